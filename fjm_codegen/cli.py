@@ -1,0 +1,141 @@
+"""The ``fjm-codegen`` command line.
+
+Bad input of any kind (config, expressions, arguments) ends with exit code 2
+and a single line on stderr naming what is wrong; nothing is written then.
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+import time
+from pathlib import Path
+
+from . import config as config_mod
+from .config import ConfigError
+
+PROG = "fjm-codegen"
+
+
+class UsageError(Exception):
+    """Bad command-line input; exits with code 2."""
+
+
+class _Parser(argparse.ArgumentParser):
+    def error(self, message):  # one line, not usage + message
+        raise UsageError(message)
+
+
+def _load_config(args) -> config_mod.Config:
+    cfg = config_mod.load(args.config)
+    for name in getattr(args, "task", None) or []:
+        cfg.task(name)
+    return cfg
+
+
+def _tasks(args, cfg) -> list[str]:
+    return args.task or list(cfg.tasks)
+
+
+# ---------------------------------------------------------------- generate
+
+
+def cmd_generate(args) -> int:
+    from .emit import emit_all, render_tree, stale_diff, write_tree
+
+    cfg = _load_config(args)
+    start = time.perf_counter()
+    controllers = emit_all(cfg, real=args.real, tasks=_tasks(args, cfg))
+    tree = render_tree(controllers)
+    elapsed = time.perf_counter() - start
+    out = Path(args.out)
+    if args.check:
+        diff = stale_diff(tree, out)
+        if diff:
+            sys.stdout.write(diff)
+            print(f"{PROG}: {out} is stale: run '{PROG} generate' and commit the result", file=sys.stderr)
+            return 1
+        print(f"{out}: up to date ({len(tree)} files)")
+        return 0
+    write_tree(tree, out)
+    for c in controllers:
+        print(f"generated {out / c.task}/fjm_{c.task}.[ch]  ({c.n_instructions} operations, {args.real})")
+    print(f"{len(controllers)} controller(s) in {elapsed:.2f} s")
+    return 0
+
+
+# ---------------------------------------------------------------- verify
+
+
+def cmd_verify(args) -> int:
+    from .harness import CompiledController
+    from .verify import verify_controller
+
+    cfg = _load_config(args)
+    directory = Path(args.dir)
+    failed = 0
+    for name in _tasks(args, cfg):
+        src = directory / name
+        if not (src / f"fjm_{name}.c").exists():
+            raise UsageError(f"{src}: no generated controller for task '{name}' (run '{PROG} generate' first)")
+        controller = CompiledController(src)
+        result = verify_controller(cfg, name, controller, samples=args.samples, seed=args.seed)
+        print(result.summary())
+        failed += not result.passed
+    if failed:
+        print(f"{PROG}: {failed} controller(s) disagree with the reference", file=sys.stderr)
+        return 1
+    return 0
+
+
+# ---------------------------------------------------------------- parser
+
+
+def _positive_int(text: str) -> int:
+    try:
+        value = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a whole number, got {text!r}") from None
+    if value <= 0:
+        raise argparse.ArgumentTypeError(f"must be positive, got {value}")
+    return value
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = _Parser(prog=PROG, description="Symbolic U-K control of flexible-joint arms, emitted as verified C.")
+    sub = parser.add_subparsers(dest="command", required=True, parser_class=_Parser)
+
+    def common(p):
+        p.add_argument("--config", help="TOML config (default: the built-in paper preset)")
+        p.add_argument("--task", action="append", help="only this task (repeatable; default: all)")
+
+    p = sub.add_parser("generate", help="emit C controllers for the tasks of a config")
+    common(p)
+    p.add_argument("--out", default="generated", help="output directory (default: generated)")
+    p.add_argument("--real", choices=("double", "float"), default="double", help="C arithmetic type")
+    p.add_argument("--check", action="store_true", help="exit 1 with a diff if --out is stale; write nothing")
+    p.set_defaults(func=cmd_generate)
+
+    p = sub.add_parser("verify", help="compile generated controllers and compare them with the NumPy reference")
+    common(p)
+    p.add_argument("--dir", default="generated", help="directory of generated controllers (default: generated)")
+    p.add_argument("--samples", type=_positive_int, default=10_000, help="states per task (default: 10000)")
+    p.add_argument("--seed", type=int, default=0, help="random seed of the states")
+    p.set_defaults(func=cmd_verify)
+    return parser
+
+
+def main(argv: list[str] | None = None) -> int:
+    try:
+        args = build_parser().parse_args(argv)
+        return args.func(args)
+    except (ConfigError, UsageError) as exc:
+        print(f"{PROG}: error: {exc}", file=sys.stderr)
+        return 2
+    except KeyboardInterrupt:
+        print(f"{PROG}: interrupted", file=sys.stderr)
+        return 130
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,339 @@
+"""TOML configuration to validated, immutable objects.
+
+Every error raised here is a :class:`ConfigError` whose message starts with the
+dotted path of the offending field (``arm.mass[1]``, ``task.ellipse.x_d``), so
+that the CLI can print one line that names it.
+"""
+
+from __future__ import annotations
+
+import difflib
+import math
+import re
+import tomllib
+from dataclasses import dataclass, field, replace
+from importlib import resources
+from pathlib import Path
+
+from .expressions import Expression, ExpressionError, parse
+
+
+class ConfigError(ValueError):
+    """A config that cannot be accepted; ``str()`` names the field."""
+
+    def __init__(self, where: str, message: str):
+        super().__init__(f"{where}: {message}")
+        self.where = where
+
+
+TASK_KINDS = ("joint_angle", "joint_velocity", "end_effector", "raw")
+PINV_METHODS = ("svd", "damped")
+FAST_LAWS = ("paper",)
+_NAME = re.compile(r"^[a-z][a-z0-9_]{0,31}$")
+
+
+@dataclass(frozen=True)
+class Arm:
+    """A planar serial arm with elastic joints (SI units, per-link tuples)."""
+
+    mass: tuple[float, ...]
+    length: tuple[float, ...]
+    com: tuple[float, ...]
+    inertia: tuple[float, ...]
+    motor_inertia: tuple[float, ...]
+    stiffness: tuple[float, ...]
+    gravity: float = 9.81
+    torque_limit: float = 1000.0
+
+    @property
+    def n(self) -> int:
+        return len(self.mass)
+
+
+@dataclass(frozen=True)
+class Gains:
+    """Gains of one subsystem: constraint gain ``k`` and violation gain ``C1`` (< 0)."""
+
+    k: float
+    C1: float
+
+
+@dataclass(frozen=True)
+class PinvOptions:
+    """How the pseudo-inverse of A M^-1 B is formed.
+
+    ``svd``: Moore-Penrose, singular values <= ``rcond * sigma_max`` dropped
+    (the semantics of ``numpy.linalg.pinv(a, rcond)``). ``damped``: damped
+    least squares ``P = Phi^T (Phi Phi^T + damping^2 I)^-1``.
+    """
+
+    method: str = "svd"
+    rcond: float = 1e-10
+    damping: float = 1e-2
+    sweeps: int = 0  # Jacobi sweeps; 0 picks a default from the matrix size
+
+
+@dataclass(frozen=True)
+class Task:
+    """A servo constraint (eq. 23) with its slow and fast gains.
+
+    Which expression fields are set depends on ``kind``:
+    ``joint_angle`` uses ``q_d``; ``joint_velocity`` uses ``dq_d``;
+    ``end_effector`` uses ``x_d`` and ``y_d``; ``raw`` uses ``A`` and ``c``.
+    ``S`` (optional, any kind) is the null-space torque of eq. (29).
+    """
+
+    name: str
+    kind: str
+    slow: Gains
+    fast: Gains
+    q_d: tuple[Expression, ...] = ()
+    dq_d: tuple[Expression, ...] = ()
+    x_d: Expression | None = None
+    y_d: Expression | None = None
+    A: tuple[tuple[Expression, ...], ...] = ()
+    c: tuple[Expression, ...] = ()
+    S: tuple[Expression, ...] = ()
+    fast_law: str = "paper"
+
+    @property
+    def m(self) -> int:
+        """Number of constraint rows."""
+        if self.kind == "end_effector":
+            return 2
+        if self.kind == "raw":
+            return len(self.c)
+        return len(self.q_d or self.dq_d)
+
+
+@dataclass(frozen=True)
+class Config:
+    arm: Arm
+    tasks: dict[str, Task]
+    pinv: PinvOptions = field(default_factory=PinvOptions)
+    source: str = "<built-in>"
+
+    def task(self, name: str) -> Task:
+        if name not in self.tasks:
+            raise ConfigError("task", _unknown(name, self.tasks, "task"))
+        return self.tasks[name]
+
+    def with_gains(self, name: str, slow: Gains | None = None, fast: Gains | None = None) -> "Config":
+        """A copy with the gains of task ``name`` replaced."""
+        task = self.task(name)
+        new = replace(task, slow=slow or task.slow, fast=fast or task.fast)
+        return replace(self, tasks={**self.tasks, name: new})
+
+
+# ---------------------------------------------------------------- loading
+
+
+def preset_path(name: str = "paper") -> Path:
+    """Path of a built-in preset (works from a checkout and from a wheel)."""
+    return Path(str(resources.files("fjm_codegen.presets").joinpath(f"{name}.toml")))
+
+
+def load(path: str | Path | None = None) -> Config:
+    """Load and validate a config file; ``None`` loads the built-in paper preset."""
+    path = Path(path) if path is not None else preset_path("paper")
+    try:
+        data = tomllib.loads(path.read_text(encoding="utf-8"))
+    except FileNotFoundError:
+        raise ConfigError(str(path), "config file does not exist") from None
+    except (OSError, UnicodeDecodeError) as exc:
+        raise ConfigError(str(path), f"cannot read config file ({exc.__class__.__name__})") from None
+    except tomllib.TOMLDecodeError as exc:
+        raise ConfigError(str(path), f"not valid TOML: {exc}") from None
+    return from_dict(data, source=path.name)
+
+
+def from_dict(data: dict, source: str = "<dict>") -> Config:
+    _check_keys(data, {"arm", "task", "pinv"}, "")
+    arm = _arm(_table(data, "arm", ""))
+    pinv = _pinv(data.get("pinv", {}))
+    tasks_table = _table(data, "task", "")
+    if not tasks_table:
+        raise ConfigError("task", "at least one [task.NAME] table is required")
+    tasks = {}
+    for name, table in tasks_table.items():
+        where = f"task.{name}"
+        if not _NAME.match(name):
+            raise ConfigError(where, "task names must be lower-case C identifiers (a-z, 0-9, _)")
+        if not isinstance(table, dict):
+            raise ConfigError(where, "must be a table")
+        tasks[name] = _task(name, table, arm.n, where)
+    return Config(arm=arm, tasks=tasks, pinv=pinv, source=source)
+
+
+# ---------------------------------------------------------------- pieces
+
+
+def _unknown(key: str, known, what: str) -> str:
+    hint = difflib.get_close_matches(key, list(known), n=1)
+    msg = f"unknown {what} '{key}'"
+    return msg + (f" (did you mean '{hint[0]}'?)" if hint else f" (known: {', '.join(sorted(known))})")
+
+
+def _check_keys(table: dict, allowed: set[str], where: str) -> None:
+    for key in table:
+        if key not in allowed:
+            raise ConfigError(_join(where, key), _unknown(key, allowed, "key"))
+
+
+def _join(where: str, key: str) -> str:
+    return f"{where}.{key}" if where else key
+
+
+def _table(data: dict, key: str, where: str) -> dict:
+    if key not in data:
+        raise ConfigError(_join(where, key), "missing")
+    value = data[key]
+    if not isinstance(value, dict):
+        raise ConfigError(_join(where, key), "must be a table")
+    return value
+
+
+def _number(value, where: str) -> float:
+    if isinstance(value, bool) or not isinstance(value, (int, float)):
+        raise ConfigError(where, f"must be a number, got {value!r}")
+    value = float(value)
+    if not math.isfinite(value):
+        raise ConfigError(where, "must be finite")
+    return value
+
+
+_ARM_LISTS = ("mass", "length", "com", "inertia", "motor_inertia", "stiffness")
+
+
+def _arm(table: dict) -> Arm:
+    _check_keys(table, set(_ARM_LISTS) | {"gravity", "torque_limit"}, "arm")
+    lists = {}
+    for key in _ARM_LISTS:
+        where = f"arm.{key}"
+        if key not in table:
+            raise ConfigError(where, "missing")
+        values = table[key]
+        if not isinstance(values, list) or not values:
+            raise ConfigError(where, "must be a non-empty list with one value per link")
+        lists[key] = tuple(_number(v, f"{where}[{i}]") for i, v in enumerate(values))
+    n = len(lists["mass"])
+    for key, values in lists.items():
+        if len(values) != n:
+            raise ConfigError(f"arm.{key}", f"has {len(values)} values but arm.mass has {n} (one per link)")
+    for key in ("mass", "length", "inertia", "motor_inertia", "stiffness"):
+        for i, v in enumerate(lists[key]):
+            if v <= 0:
+                raise ConfigError(f"arm.{key}[{i}]", f"must be positive, got {v:g}")
+    for i, (c, l) in enumerate(zip(lists["com"], lists["length"])):
+        if not 0 <= c <= l:
+            raise ConfigError(f"arm.com[{i}]", f"centre of mass {c:g} m lies outside the link (0..{l:g} m)")
+    gravity = _number(table.get("gravity", 9.81), "arm.gravity")
+    if gravity < 0:
+        raise ConfigError("arm.gravity", "must be >= 0 (it acts along -y)")
+    limit = _number(table.get("torque_limit", 1000.0), "arm.torque_limit")
+    if limit <= 0:
+        raise ConfigError("arm.torque_limit", f"must be positive, got {limit:g}")
+    return Arm(**lists, gravity=gravity, torque_limit=limit)
+
+
+def _pinv(table) -> PinvOptions:
+    if not isinstance(table, dict):
+        raise ConfigError("pinv", "must be a table")
+    _check_keys(table, {"method", "rcond", "damping", "sweeps"}, "pinv")
+    method = table.get("method", "svd")
+    if method not in PINV_METHODS:
+        raise ConfigError("pinv.method", _unknown(str(method), PINV_METHODS, "method"))
+    rcond = _number(table.get("rcond", 1e-10), "pinv.rcond")
+    if not 1e-15 <= rcond < 1:
+        raise ConfigError("pinv.rcond", "must lie in [1e-15, 1)")
+    damping = _number(table.get("damping", 1e-2), "pinv.damping")
+    if damping < 1e-15:
+        raise ConfigError("pinv.damping", f"must be at least 1e-15, got {damping:g}")
+    sweeps = table.get("sweeps", 0)
+    if isinstance(sweeps, bool) or not isinstance(sweeps, int) or not 0 <= sweeps <= 30:
+        raise ConfigError("pinv.sweeps", "must be an integer in 0..30 (0 = automatic)")
+    return PinvOptions(method=method, rcond=rcond, damping=damping, sweeps=sweeps)
+
+
+def _gains(table, where: str, needs_k: bool) -> Gains:
+    if not isinstance(table, dict):
+        raise ConfigError(where, "must be a table with k and C1")
+    _check_keys(table, {"k", "C1"}, where)
+    if "C1" not in table:
+        raise ConfigError(f"{where}.C1", "missing")
+    c1 = _number(table["C1"], f"{where}.C1")
+    if c1 >= 0:
+        raise ConfigError(f"{where}.C1", f"must be negative for the violation to decay (eq. 34), got {c1:g}")
+    if needs_k and "k" not in table:
+        raise ConfigError(f"{where}.k", "missing")
+    k = _number(table.get("k", 0.0), f"{where}.k")
+    if needs_k and k <= 0:
+        raise ConfigError(f"{where}.k", f"must be positive, got {k:g}")
+    return Gains(k=k, C1=c1)
+
+
+def _expr_list(value, where: str, allowed: set[str], length: int | None) -> tuple[Expression, ...]:
+    if not isinstance(value, list) or not value:
+        raise ConfigError(where, "must be a non-empty list of expressions")
+    if length is not None and len(value) != length:
+        raise ConfigError(where, f"has {len(value)} entries, expected {length} (one per link)")
+    return tuple(_expr(v, f"{where}[{i}]", allowed) for i, v in enumerate(value))
+
+
+def _expr(value, where: str, allowed: set[str]) -> Expression:
+    try:
+        return parse(value, allowed)
+    except ExpressionError as exc:
+        raise ConfigError(where, str(exc)) from None
+
+
+_KIND_FIELDS = {
+    "joint_angle": {"q_d"},
+    "joint_velocity": {"dq_d"},
+    "end_effector": {"x_d", "y_d"},
+    "raw": {"A", "c"},
+}
+
+
+def state_symbols(n: int) -> set[str]:
+    """Names usable in raw constraints: ``t``, link angles ``q1..qn`` and rates ``dq1..dqn``."""
+    return {"t"} | {f"q{i + 1}" for i in range(n)} | {f"dq{i + 1}" for i in range(n)}
+
+
+def _task(name: str, table: dict, n: int, where: str) -> Task:
+    kind = table.get("kind")
+    if kind not in TASK_KINDS:
+        raise ConfigError(f"{where}.kind", "missing" if kind is None else _unknown(str(kind), TASK_KINDS, "kind"))
+    fields = _KIND_FIELDS[kind]
+    _check_keys(table, fields | {"kind", "slow", "fast", "S", "fast_law"}, where)
+    for f in sorted(fields):
+        if f not in table:
+            raise ConfigError(f"{where}.{f}", f"missing (a {kind} task needs {', '.join(sorted(fields))})")
+    for sub in ("slow", "fast"):
+        if sub not in table:
+            raise ConfigError(f"{where}.{sub}", "missing (gains k and C1)")
+    slow = _gains(table["slow"], f"{where}.slow", needs_k=kind != "joint_velocity")
+    fast = _gains(table["fast"], f"{where}.fast", needs_k=True)
+    fast_law = table.get("fast_law", "paper")
+    if fast_law not in FAST_LAWS:
+        raise ConfigError(f"{where}.fast_law", _unknown(str(fast_law), FAST_LAWS, "fast law"))
+    state = state_symbols(n)
+    kw: dict = {}
+    if kind == "joint_angle":
+        kw["q_d"] = _expr_list(table["q_d"], f"{where}.q_d", {"t"}, n)
+    elif kind == "joint_velocity":
+        kw["dq_d"] = _expr_list(table["dq_d"], f"{where}.dq_d", {"t"}, n)
+    elif kind == "end_effector":
+        kw["x_d"] = _expr(table["x_d"], f"{where}.x_d", {"t"})
+        kw["y_d"] = _expr(table["y_d"], f"{where}.y_d", {"t"})
+    else:
+        c = _expr_list(table["c"], f"{where}.c", state, None)
+        rows = table["A"]
+        if not isinstance(rows, list) or len(rows) != len(c):
+            got = len(rows) if isinstance(rows, list) else "no"
+            raise ConfigError(f"{where}.A", f"has {got} rows but c has {len(c)} (A q' = c needs one row per entry of c)")
+        kw["A"] = tuple(_expr_list(r, f"{where}.A[{i}]", state, n) for i, r in enumerate(rows))
+        kw["c"] = c
+    if "S" in table:
+        kw["S"] = _expr_list(table["S"], f"{where}.S", state, n)
+    return Task(name=name, kind=kind, slow=slow, fast=fast, fast_law=fast_law, **kw)

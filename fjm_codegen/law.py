@@ -1,0 +1,163 @@
+"""The U-K control law, slow part eq. (43) plus fast part eq. (46)/(53), built once as SX.
+
+Everything downstream (C emission, simulation, sweeps) uses the
+:class:`LawBuild` made here. The gains are kept as a symbolic parameter vector
+``p = [k_slow, C1_slow, k_fast, C1_fast]`` so that sweeps can vary them; the
+emitter substitutes numbers, which CasADi folds into constants.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import casadi as ca
+import numpy as np
+
+from .config import Config, Gains, PinvOptions, Task
+from .constraints import ServoConstraint, servo_constraint
+from .model import ArmModel, derive
+from .pinv import pseudo_inverse
+
+GAIN_NAMES = ("k_slow", "C1_slow", "k_fast", "C1_fast")
+
+
+def spd_solve(M: ca.SX, R: ca.SX) -> ca.SX:
+    """Solve ``M X = R`` for symmetric positive definite ``M`` by an unrolled LDL^T.
+
+    Unlike cofactor formulas, the cost grows as n^3 and it is stable for any n.
+    """
+    n = M.shape[0]
+    L = [[None] * n for _ in range(n)]
+    d = [None] * n
+    for j in range(n):
+        dj = M[j, j]
+        for k in range(j):
+            dj = dj - L[j][k] * L[j][k] * d[k]
+        d[j] = dj
+        for i in range(j + 1, n):
+            lij = M[i, j]
+            for k in range(j):
+                lij = lij - L[i][k] * L[j][k] * d[k]
+            L[i][j] = lij / dj
+    cols = []
+    for c in range(R.shape[1]):
+        y = [None] * n
+        for i in range(n):
+            yi = R[i, c]
+            for k in range(i):
+                yi = yi - L[i][k] * y[k]
+            y[i] = yi
+        x = [None] * n
+        for i in reversed(range(n)):
+            xi = y[i] / d[i]
+            for k in range(i + 1, n):
+                xi = xi - L[k][i] * x[k]
+            x[i] = xi
+        cols.append(ca.vertcat(*x))
+    return ca.horzcat(*cols)
+
+
+@dataclass(frozen=True)
+class LawBuild:
+    """The symbolic law of one task.
+
+    Inputs are ``t`` (s), the state ``x = [q_link, dq_link, q_motor, dq_motor]``
+    and the gains ``p``. ``u_raw`` is u_s + u_f before the torque limit, ``u``
+    after it.
+    """
+
+    task: Task
+    model: ArmModel
+    pinv: PinvOptions
+    t: ca.SX
+    x: ca.SX
+    p: ca.SX
+    u: ca.SX
+    u_raw: ca.SX
+    parts: dict[str, ca.SX]
+    constraint: ServoConstraint
+
+    @property
+    def n(self) -> int:
+        return self.model.n
+
+    def gains(self) -> np.ndarray:
+        """The task's configured gains, in the order of ``p``."""
+        s, f = self.task.slow, self.task.fast
+        return np.array([s.k, s.C1, f.k, f.C1], dtype=float)
+
+    def parametric(self) -> ca.Function:
+        """``(t, x, p) -> (u, u_raw)`` with the gains as an input."""
+        return ca.Function(f"{self.task.name}_law", [self.t, self.x, self.p], [self.u, self.u_raw],
+                           ["t", "x", "p"], ["u", "u_raw"])
+
+    def function(self, gains: np.ndarray | None = None) -> ca.Function:
+        """``(t, x) -> (u, u_raw)`` with the gains baked in (the configured ones by default).
+
+        Common subexpressions are merged, so this is the form that is emitted.
+        """
+        values = self.gains() if gains is None else np.asarray(gains, dtype=float)
+        outs = [ca.densify(ca.substitute(e, self.p, ca.DM(values))) for e in (self.u, self.u_raw)]
+        outs = ca.cse(outs)
+        return ca.Function(f"fjm_{self.task.name}", [self.t, self.x], outs, ["t", "x"], ["u", "u_raw"])
+
+    def diagnostics(self) -> ca.Function:
+        """``(t, x, p) ->`` every intermediate quantity of the law, for tests and plots."""
+        names = list(self.parts)
+        return ca.Function(f"{self.task.name}_parts", [self.t, self.x, self.p],
+                           [self.parts[k] for k in names], ["t", "x", "p"], names)
+
+
+def build_law(model: ArmModel, task: Task, pinv: PinvOptions) -> LawBuild:
+    """Assemble u = u_s + u_f for ``task`` on ``model``, clipped to the torque limit."""
+    n = model.n
+    t = ca.SX.sym("t")
+    p = ca.SX.sym("p", 4)
+    k_s, c1_s, k_f, c1_f = p[0], p[1], p[2], p[3]
+    q, dq = model.q, model.dq
+    q_m, dq_m = ca.SX.sym("q_m", n), ca.SX.sym("dq_m", n)
+    x = ca.vertcat(q, dq, q_m, dq_m)
+    B, J, K = ca.DM(model.B), ca.DM(model.J), ca.DM(model.K)
+
+    # ---- slow system (16) and its law (43)
+    con = servo_constraint(task, model, t, k_s)
+    M = J + model.D
+    h = ca.mtimes(model.C, dq) + model.G
+    Minv_B, Minv_h = ca.horzsplit(spd_solve(M, ca.horzcat(B, h)), [0, n, n + 1])
+    Phi = ca.mtimes(con.A, Minv_B)  # Phi1 Phi2 = A M^-1 B
+    P = pseudo_inverse(Phi, pinv)
+    b_bar = con.b + ca.mtimes(con.A, Minv_h)
+    tau_n = ca.mtimes(P, b_bar) + ca.mtimes(ca.SX.eye(n) - ca.mtimes(P, Phi), con.S)
+    tau_s = c1_s * ca.mtimes(P, con.phi)
+    u_s = tau_n + tau_s
+
+    # ---- fast system (17) and its law (46): a constraint on the joint-torque error
+    qdd_s = ca.mtimes(Minv_B, u_s) - Minv_h  # slow-system acceleration
+    e = ca.mtimes(K, q_m - q)
+    e_s = ca.mtimes(B, u_s) - ca.mtimes(J, qdd_s)
+    e_f = e - e_s
+    mu = 1.0 / float(np.min(np.diag(model.K)))
+    K_mu = mu * K
+    de_f = np.sqrt(mu) * ca.mtimes(K, dq_m - dq)  # d e_f / d tau, tau = t / sqrt(mu)
+    Jinv_Kmu = ca.DM(np.linalg.inv(model.J)) @ K_mu
+    Phi_f = ca.SX(Jinv_Kmu @ B)  # constant: its pseudo-inverse folds to numbers
+    P_f = pseudo_inverse(Phi_f, pinv)
+    z_f = de_f + k_f * e_f
+    u_f = ca.mtimes(P_f, -k_f * de_f + ca.mtimes(ca.SX(Jinv_Kmu), e_f)) + c1_f * ca.mtimes(P_f, z_f)
+
+    u_raw = u_s + u_f
+    limit = model.arm.torque_limit
+    u = ca.fmin(ca.fmax(u_raw, -limit), limit)
+    parts = {
+        "u_s": u_s, "u_f": u_f, "tau_n": tau_n, "tau_s": tau_s, "z": con.phi, "A": con.A, "b": con.b,
+        "c": con.c, "e": e, "e_s": e_s, "e_f": e_f, "de_f": de_f, "qdd_s": qdd_s,
+    }
+    return LawBuild(task=task, model=model, pinv=pinv, t=t, x=x, p=p, u=u, u_raw=u_raw,
+                    parts=parts, constraint=con)
+
+
+def build(config: Config, task_name: str, gains: tuple[Gains, Gains] | None = None) -> LawBuild:
+    """Derive the arm of ``config`` and build the law of one of its tasks."""
+    if gains is not None:
+        config = config.with_gains(task_name, *gains)
+    return build_law(derive(config.arm), config.task(task_name), config.pinv)

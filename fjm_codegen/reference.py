@@ -1,0 +1,220 @@
+"""An independent NumPy implementation of the law, straight from the paper.
+
+Nothing here uses the symbolic build: the link dynamics come from recursive
+Newton-Euler (not from a Lagrangian), task derivatives are written by hand or
+taken by sympy (not by CasADi AD), and the pseudo-inverse is
+``numpy.linalg.pinv``. Agreement between this module and the generated C is
+therefore evidence that both are right.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+import sympy as sp
+
+from .config import Arm, PinvOptions, Task, state_symbols
+
+
+# ---------------------------------------------------------------- dynamics
+
+
+def _unit(theta):
+    return np.array([np.sin(theta), -np.cos(theta)])
+
+
+def _unit_prime(theta):
+    return np.array([np.cos(theta), np.sin(theta)])
+
+
+def _cross(a, b) -> float:
+    return a[0] * b[1] - a[1] * b[0]
+
+
+def inverse_dynamics(arm: Arm, q, dq, ddq, gravity: bool = True) -> np.ndarray:
+    """Joint torques of the rigid links by recursive Newton-Euler (planar chain)."""
+    n = arm.n
+    theta, omega, alpha = np.cumsum(q), np.cumsum(dq), np.cumsum(ddq)
+    a_origin = np.array([0.0, arm.gravity if gravity else 0.0])  # gravity as base acceleration
+    a_com, r_com, r_next = [], [], []
+    for i in range(n):
+        u, up = _unit(theta[i]), _unit_prime(theta[i])
+        r_com.append(arm.com[i] * u)
+        r_next.append(arm.length[i] * u)
+        a_com.append(a_origin + arm.com[i] * (alpha[i] * up - omega[i] ** 2 * u))
+        a_origin = a_origin + arm.length[i] * (alpha[i] * up - omega[i] ** 2 * u)
+    tau = np.zeros(n)
+    f_next, n_next = np.zeros(2), 0.0
+    for i in reversed(range(n)):
+        f = arm.mass[i] * a_com[i] + f_next
+        moment = (n_next + arm.inertia[i] * alpha[i] + _cross(r_com[i], arm.mass[i] * a_com[i])
+                  + _cross(r_next[i], f_next))
+        tau[i] = moment
+        f_next, n_next = f, moment
+    return tau
+
+
+def mass_matrix(arm: Arm, q) -> np.ndarray:
+    n = arm.n
+    zero = np.zeros(n)
+    return np.column_stack([inverse_dynamics(arm, q, zero, np.eye(n)[j], gravity=False) for j in range(n)])
+
+
+def bias(arm: Arm, q, dq) -> np.ndarray:
+    """C(q, q') q' + G(q)."""
+    return inverse_dynamics(arm, q, dq, np.zeros(arm.n), gravity=True)
+
+
+def end_effector(arm: Arm, q) -> np.ndarray:
+    theta = np.cumsum(q)
+    return sum(arm.length[i] * _unit(theta[i]) for i in range(arm.n))
+
+
+def end_effector_jacobian(arm: Arm, q) -> np.ndarray:
+    theta = np.cumsum(q)
+    cols = []
+    for j in range(arm.n):
+        cols.append(sum(arm.length[i] * _unit_prime(theta[i]) for i in range(j, arm.n)))
+    return np.column_stack(cols)
+
+
+def end_effector_bias(arm: Arm, q, dq) -> np.ndarray:
+    """The J'(q, q') q' part of the end-effector acceleration."""
+    theta, omega = np.cumsum(q), np.cumsum(dq)
+    return -sum(arm.length[i] * omega[i] ** 2 * _unit(theta[i]) for i in range(arm.n))
+
+
+# ---------------------------------------------------------------- tasks
+
+
+def _lambdify(exprs, names):
+    syms = [sp.Symbol(s, real=True) for s in names]
+    return sp.lambdify(syms, sp.Matrix(exprs), modules="numpy")
+
+
+@dataclass
+class ReferenceTask:
+    """A task evaluated numerically: ``(A, b, z)`` of eqs (22), (23), (31) and S."""
+
+    arm: Arm
+    task: Task
+
+    def __post_init__(self):
+        n, task = self.arm.n, self.task
+        t = sp.Symbol("t", real=True)
+        self._names = ["t"] + [f"q{i + 1}" for i in range(n)] + [f"dq{i + 1}" for i in range(n)]
+        if task.kind == "joint_angle":
+            exprs = [e.sym for e in task.q_d]
+        elif task.kind == "joint_velocity":
+            exprs = [e.sym for e in task.dq_d]
+        elif task.kind == "end_effector":
+            exprs = [task.x_d.sym, task.y_d.sym]
+        else:
+            exprs = None
+        if exprs is not None:  # f(t), f'(t), f''(t) by sympy
+            self._ref = [_lambdify([sp.diff(e, t, k) for e in exprs], ["t"]) for k in range(3)]
+        else:
+            syms = {s: sp.Symbol(s, real=True) for s in state_symbols(n)}
+            q = sp.Matrix([syms[f"q{i + 1}"] for i in range(n)])
+            dq = sp.Matrix([syms[f"dq{i + 1}"] for i in range(n)])
+            A1 = sp.Matrix([[e.sym for e in row] for row in task.A])
+            phi = A1 * dq - sp.Matrix([e.sym for e in task.c])
+            A = phi.jacobian(dq)
+            b = -(phi.jacobian(q) * dq + phi.diff(t))
+            self._raw = [_lambdify(list(M), self._names) for M in (phi, A, b)]
+        if task.S:
+            self._S = _lambdify([e.sym for e in task.S], self._names)
+
+    def _ref_at(self, t):
+        return [np.asarray(f(t), dtype=float).reshape(-1) for f in self._ref]
+
+    def evaluate(self, t, q, dq, k):
+        """Return ``(A, b, z, S)`` at time ``t``; ``k`` is the slow constraint gain."""
+        arm, n, kind = self.arm, self.arm.n, self.task.kind
+        if kind == "joint_angle":
+            r, dr, ddr = self._ref_at(t)
+            A = np.eye(n)
+            z = dq - dr + k * (q - r)
+            b = ddr + k * (dr - dq)
+        elif kind == "joint_velocity":
+            r, dr, _ = self._ref_at(t)
+            A = np.eye(n)
+            z = dq - r
+            b = dr
+        elif kind == "end_effector":
+            p, dp, ddp = self._ref_at(t)
+            A = end_effector_jacobian(arm, q)
+            z = A @ dq - dp - k * (p - end_effector(arm, q))
+            b = ddp + k * (dp - A @ dq) - end_effector_bias(arm, q, dq)
+        else:
+            args = (t, *q, *dq)
+            z = np.asarray(self._raw[0](*args), dtype=float).reshape(-1)
+            m = z.size
+            A = np.asarray(self._raw[1](*args), dtype=float).reshape(m, n)
+            b = np.asarray(self._raw[2](*args), dtype=float).reshape(-1)
+        S = np.asarray(self._S(t, *q, *dq), dtype=float).reshape(-1) if self.task.S else np.zeros(n)
+        return A, b, z, S
+
+
+# ---------------------------------------------------------------- the law
+
+
+def _pinv(Phi: np.ndarray, options: PinvOptions) -> np.ndarray:
+    if options.method == "svd":
+        return np.linalg.pinv(Phi, rcond=options.rcond)
+    m = Phi.shape[0]
+    return Phi.T @ np.linalg.inv(Phi @ Phi.T + options.damping**2 * np.eye(m))
+
+
+class ReferenceController:
+    """The paper's law, evaluated in NumPy.
+
+    Parameters
+    ----------
+    arm, task, pinv : config objects
+        The arm, the task with its gains, and the pseudo-inverse options.
+    """
+
+    def __init__(self, arm: Arm, task: Task, pinv: PinvOptions):
+        self.arm, self.task, self.pinv = arm, task, pinv
+        self._task = ReferenceTask(arm, task)
+        self.J = np.diag(arm.motor_inertia)
+        self.K = np.diag(arm.stiffness)
+        self.B = np.eye(arm.n)
+
+    def parts(self, t: float, x) -> dict[str, np.ndarray]:
+        n, arm = self.arm.n, self.arm
+        x = np.asarray(x, dtype=float)
+        q, dq, q_m, dq_m = x[:n], x[n:2 * n], x[2 * n:3 * n], x[3 * n:]
+        slow, fast = self.task.slow, self.task.fast
+        A, b, z, S = self._task.evaluate(t, q, dq, slow.k)
+        # slow law, eq. (43)
+        M = self.J + mass_matrix(arm, q)
+        h = bias(arm, q, dq)
+        Minv_B = np.linalg.solve(M, self.B)
+        Minv_h = np.linalg.solve(M, h)
+        Phi = A @ Minv_B
+        P = _pinv(Phi, self.pinv)
+        tau_n = P @ (b + A @ Minv_h) + (np.eye(n) - P @ Phi) @ S
+        tau_s = slow.C1 * (P @ z)
+        u_s = tau_n + tau_s
+        # fast law, eq. (46)
+        qdd_s = Minv_B @ u_s - Minv_h
+        e = self.K @ (q_m - q)
+        e_s = self.B @ u_s - self.J @ qdd_s
+        e_f = e - e_s
+        mu = 1.0 / np.min(arm.stiffness)
+        K_mu = mu * self.K
+        de_f = np.sqrt(mu) * self.K @ (dq_m - dq)
+        Jinv_Kmu = np.linalg.inv(self.J) @ K_mu
+        P_f = _pinv(Jinv_Kmu @ self.B, self.pinv)
+        u_f = P_f @ (-fast.k * de_f + Jinv_Kmu @ e_f) + fast.C1 * (P_f @ (de_f + fast.k * e_f))
+        u_raw = u_s + u_f
+        u = np.clip(u_raw, -arm.torque_limit, arm.torque_limit)
+        return {"u": u, "u_raw": u_raw, "u_s": u_s, "u_f": u_f, "z": z, "A": A, "b": b,
+                "e_f": e_f, "de_f": de_f, "Phi": Phi}
+
+    def __call__(self, t: float, x) -> np.ndarray:
+        """Torques ``u`` (N m, clipped) at time ``t`` and state ``x``."""
+        return self.parts(t, x)["u"]

@@ -1,0 +1,1 @@
+"""Jinja2 templates of the emitted C (a package so that wheels carry them)."""
