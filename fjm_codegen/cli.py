@@ -7,6 +7,8 @@ and a single line on stderr naming what is wrong; nothing is written then.
 from __future__ import annotations
 
 import argparse
+import importlib
+import pkgutil
 import sys
 import time
 from pathlib import Path
@@ -122,6 +124,11 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--samples", type=_positive_int, default=10_000, help="states per task (default: 10000)")
     p.add_argument("--seed", type=int, default=0, help="random seed of the states")
     p.set_defaults(func=cmd_verify)
+
+    from . import commands
+
+    for info in sorted(pkgutil.iter_modules(commands.__path__), key=lambda m: m.name):
+        importlib.import_module(f"{commands.__name__}.{info.name}").register(sub, common)
     return parser
 
 

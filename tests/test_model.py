@@ -53,3 +53,20 @@ def test_lagrangian_agrees_with_newton_euler(preset, request, rng):
         Dm = np.array(f(q - eps * dq, dq)[0])
         N = (Dp - Dm) / (2 * eps) - 2 * C
         np.testing.assert_allclose(N + N.T, 0, atol=1e-7)
+
+
+def test_plant_rhs_matches_newton_euler(three_link, rng):
+    from fjm_codegen import plant
+
+    arm = three_link.arm
+    f = plant.plant_rhs(model.derive(arm))
+    n = arm.n
+    for _ in range(50):
+        x = np.r_[rng.uniform(-3, 3, n), rng.normal(size=n), rng.uniform(-3, 3, n), rng.normal(size=n)]
+        u = rng.normal(0, 50, n)
+        dx = np.array(f(x, u)).ravel()
+        q, dq, qm, dqm = np.split(x, 4)
+        spring = np.asarray(arm.stiffness) * (qm - q)
+        ddq = np.linalg.solve(reference.mass_matrix(arm, q), spring - reference.bias(arm, q, dq))
+        ddqm = (u - spring) / np.asarray(arm.motor_inertia)
+        np.testing.assert_allclose(dx, np.r_[dq, ddq, dqm, ddqm], rtol=1e-10, atol=1e-9)
