@@ -28,7 +28,7 @@ class ConfigError(ValueError):
 
 TASK_KINDS = ("joint_angle", "joint_velocity", "end_effector", "raw")
 PINV_METHODS = ("svd", "damped")
-FAST_LAWS = ("paper",)
+FAST_LAWS = ("paper", "corrected")  # "corrected": slow-manifold correction, see law.py
 _NAME = re.compile(r"^[a-z][a-z0-9_]{0,31}$")
 
 
