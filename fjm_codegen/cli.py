@@ -7,6 +7,7 @@ and a single line on stderr naming what is wrong; nothing is written then.
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import importlib
 import pkgutil
 import sys
@@ -32,6 +33,10 @@ def _load_config(args) -> config_mod.Config:
     cfg = config_mod.load(args.config)
     for name in getattr(args, "task", None) or []:
         cfg.task(name)
+    fast_law = getattr(args, "fast_law", None)
+    if fast_law:  # the command line overrides every task's fast_law
+        tasks = {k: dataclasses.replace(t, fast_law=fast_law) for k, t in cfg.tasks.items()}
+        cfg = dataclasses.replace(cfg, tasks=tasks)
     return cfg
 
 
@@ -110,6 +115,9 @@ def build_parser() -> argparse.ArgumentParser:
     def common(p):
         p.add_argument("--config", help="TOML config (default: the built-in paper preset)")
         p.add_argument("--task", action="append", help="only this task (repeatable; default: all)")
+        p.add_argument("--fast-law", choices=config_mod.FAST_LAWS, default=None,
+                       help="fast law for every task: 'paper' (eq. 46, as published) or 'corrected' "
+                            "(with the slow-torque rate; default: each task's fast_law)")
 
     p = sub.add_parser("generate", help="emit C controllers for the tasks of a config")
     common(p)

@@ -138,7 +138,17 @@ def build_law(model: ArmModel, task: Task, pinv: PinvOptions) -> LawBuild:
     e_f = e - e_s
     mu = 1.0 / float(np.min(np.diag(model.K)))
     K_mu = mu * K
-    de_f = np.sqrt(mu) * ca.mtimes(K, dq_m - dq)  # d e_f / d tau, tau = t / sqrt(mu)
+    de = ca.mtimes(K, dq_m - dq)
+    if task.fast_law == "corrected":
+        # The paper takes e_s' = 0 (note 1). e_s(t, q, q') is known, so its rate
+        # along the actual motion follows by forward AD, with q'' from the full
+        # link dynamics and the measured joint torque e: q'' = D^-1 (e - C q' - G).
+        ddq = spd_solve(model.D, e - h)
+        de_s = ca.jtimes(e_s, ca.vertcat(t, q, dq), ca.vertcat(1, dq, ddq))
+        de = de - de_s
+    elif task.fast_law != "paper":
+        raise ValueError(f"unknown fast law {task.fast_law!r}")
+    de_f = np.sqrt(mu) * de  # d e_f / d tau, tau = t / sqrt(mu)
     Jinv_Kmu = ca.DM(np.linalg.inv(model.J)) @ K_mu
     Phi_f = ca.SX(Jinv_Kmu @ B)  # constant: its pseudo-inverse folds to numbers
     P_f = pseudo_inverse(Phi_f, pinv)

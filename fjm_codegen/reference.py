@@ -183,13 +183,10 @@ class ReferenceController:
         self.K = np.diag(arm.stiffness)
         self.B = np.eye(arm.n)
 
-    def parts(self, t: float, x) -> dict[str, np.ndarray]:
-        n, arm = self.arm.n, self.arm
-        x = np.asarray(x, dtype=float)
-        q, dq, q_m, dq_m = x[:n], x[n:2 * n], x[2 * n:3 * n], x[3 * n:]
-        slow, fast = self.task.slow, self.task.fast
+    def slow(self, t: float, q, dq) -> dict[str, np.ndarray]:
+        """The slow law, eq. (43), and the slow torque ``e_s = B u_s - J q''_s``."""
+        n, arm, slow = self.arm.n, self.arm, self.task.slow
         A, b, z, S = self._task.evaluate(t, q, dq, slow.k)
-        # slow law, eq. (43)
         M = self.J + mass_matrix(arm, q)
         h = bias(arm, q, dq)
         Minv_B = np.linalg.solve(M, self.B)
@@ -199,21 +196,46 @@ class ReferenceController:
         tau_n = P @ (b + A @ Minv_h) + (np.eye(n) - P @ Phi) @ S
         tau_s = slow.C1 * (P @ z)
         u_s = tau_n + tau_s
-        # fast law, eq. (46)
         qdd_s = Minv_B @ u_s - Minv_h
-        e = self.K @ (q_m - q)
         e_s = self.B @ u_s - self.J @ qdd_s
+        return {"u_s": u_s, "e_s": e_s, "z": z, "A": A, "b": b, "Phi": Phi}
+
+    def slow_torque_rate(self, t: float, q, dq, ddq, step: float = 1e-4) -> np.ndarray:
+        """d e_s / dt along (1, q', q'') by a fourth-order central difference.
+
+        Used by the corrected fast law; independent of the AD in law.py. The
+        step balances truncation (~step^4) against rounding (~eps/step); it is
+        shrunk for fast motions so that no coordinate moves by more than ``step``.
+        """
+        def at(s):
+            return self.slow(t + s, q + s * dq, dq + s * ddq)["e_s"]
+
+        h = step / max(1.0, np.max(np.abs(dq)), np.max(np.abs(ddq)))
+        return (8 * (at(h) - at(-h)) - (at(2 * h) - at(-2 * h))) / (12 * h)
+
+    def parts(self, t: float, x) -> dict[str, np.ndarray]:
+        n, arm = self.arm.n, self.arm
+        x = np.asarray(x, dtype=float)
+        q, dq, q_m, dq_m = x[:n], x[n:2 * n], x[2 * n:3 * n], x[3 * n:]
+        fast = self.task.fast
+        slow = self.slow(t, q, dq)
+        u_s, e_s = slow["u_s"], slow["e_s"]
+        # fast law, eq. (46)
+        e = self.K @ (q_m - q)
         e_f = e - e_s
         mu = 1.0 / np.min(arm.stiffness)
         K_mu = mu * self.K
-        de_f = np.sqrt(mu) * self.K @ (dq_m - dq)
+        de = self.K @ (dq_m - dq)
+        if self.task.fast_law == "corrected":
+            ddq = np.linalg.solve(mass_matrix(arm, q), e - bias(arm, q, dq))
+            de = de - self.slow_torque_rate(t, q, dq, ddq)
+        de_f = np.sqrt(mu) * de
         Jinv_Kmu = np.linalg.inv(self.J) @ K_mu
         P_f = _pinv(Jinv_Kmu @ self.B, self.pinv)
         u_f = P_f @ (-fast.k * de_f + Jinv_Kmu @ e_f) + fast.C1 * (P_f @ (de_f + fast.k * e_f))
         u_raw = u_s + u_f
         u = np.clip(u_raw, -arm.torque_limit, arm.torque_limit)
-        return {"u": u, "u_raw": u_raw, "u_s": u_s, "u_f": u_f, "z": z, "A": A, "b": b,
-                "e_f": e_f, "de_f": de_f, "Phi": Phi}
+        return {**slow, "u": u, "u_raw": u_raw, "u_f": u_f, "e_f": e_f, "de_f": de_f}
 
     def __call__(self, t: float, x) -> np.ndarray:
         """Torques ``u`` (N m, clipped) at time ``t`` and state ``x``."""

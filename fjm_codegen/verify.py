@@ -22,6 +22,9 @@ from .harness import CompiledController
 from .reference import ReferenceController
 
 TOLERANCE = 1e-9
+#: The corrected fast law's reference differentiates e_s by finite differences
+#: (fourth order), which are good to about 1e-10 relative; allow 1e-8.
+TOLERANCE_CORRECTED = 1e-8
 
 
 @dataclass(frozen=True)
@@ -58,6 +61,11 @@ def sample_states(reference: ReferenceController, count: int, rng: np.random.Gen
     dq = rng.normal(0.0, 1.5, (count, n))
     family = rng.integers(0, 5, count)  # 0-1 broad, 2-3 near manifold, 4 singular
     singular = np.zeros(count, dtype=bool)
+    # The corrected fast law differentiates e_s, whose pseudo-inverse jumps
+    # where the rank changes; its finite-difference reference is meaningful
+    # only away from such points, so singular states are not drawn for it.
+    if reference.task.fast_law == "corrected":
+        family[family == 4] = 2
     if n >= 2:
         singular = family == 4
         exact = singular & (rng.random(count) < 0.5)
@@ -75,7 +83,9 @@ def sample_states(reference: ReferenceController, count: int, rng: np.random.Gen
             if n >= 2 and singular[i]:
                 q[i, 1] = x[i, 1]
             A, _, z0, _ = reference._task.evaluate(t[i], q[i], np.zeros(n), reference.task.slow.k)
-            dq[i] = np.linalg.pinv(A) @ (-z0) + rng.normal(0.0, 1e-2, n)
+            dq[i] = np.linalg.pinv(A) @ (-z0)
+            dq[i] *= min(1.0, 10.0 / max(np.max(np.abs(dq[i])), 1e-300))  # at most 10 rad/s
+            dq[i] += rng.normal(0.0, 1e-2, n)
             x[i, :n], x[i, n:2 * n] = q[i], dq[i]
             probe = np.concatenate([q[i], dq[i], q[i], dq[i]])
             e_s = reference.parts(t[i], probe)["u_s"]  # e_s differs from u_s by J q''_s only
@@ -110,9 +120,15 @@ def compare(controller: CompiledController, reference: ReferenceController, t, x
 
 
 def verify_controller(config: Config, task: str, controller: CompiledController, samples: int = 10_000,
-                      seed: int = 0, tolerance: float = TOLERANCE) -> VerifyResult:
-    """Compare ``controller`` with the reference for ``task`` at ``samples`` states."""
+                      seed: int = 0, tolerance: float | None = None) -> VerifyResult:
+    """Compare ``controller`` with the reference for ``task`` at ``samples`` states.
+
+    ``tolerance`` defaults to :data:`TOLERANCE`, or :data:`TOLERANCE_CORRECTED`
+    for the corrected fast law.
+    """
     reference = ReferenceController(config.arm, config.task(task), config.pinv)
+    if tolerance is None:
+        tolerance = TOLERANCE_CORRECTED if config.task(task).fast_law == "corrected" else TOLERANCE
     rng = np.random.default_rng([seed, samples, *task.encode()])
     t, x, singular = sample_states(reference, samples, rng)
     return compare(controller, reference, t, x, singular, tolerance)

@@ -20,6 +20,7 @@
  * Task "angle" (joint_angle, 2 constraint rows):
  *   q_d(t) = [0.2, 0.3]
  *   slow gains k = 5, C1 = -20; fast gains k = 10, C1 = -100
+ *   fast law: paper (eq. 46)
  *   pseudo-inverse: Moore-Penrose, rcond = 1e-10
  *
  * Arithmetic: double. No heap, no global state, reentrant.

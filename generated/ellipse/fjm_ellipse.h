@@ -20,6 +20,7 @@
  * Task "ellipse" (end_effector, 2 constraint rows):
  *   x_d(t) = 0.3*sin(t), y_d(t) = -0.6*cos(t)
  *   slow gains k = 5, C1 = -20; fast gains k = 10, C1 = -100
+ *   fast law: paper (eq. 46)
  *   pseudo-inverse: Moore-Penrose, rcond = 1e-10
  *
  * Arithmetic: double. No heap, no global state, reentrant.

@@ -20,6 +20,7 @@
  * Task "velocity" (joint_velocity, 2 constraint rows):
  *   q_d'(t) = [-sin(t), cos(t)]
  *   slow gains k = 0, C1 = -20; fast gains k = 10, C1 = -100
+ *   fast law: paper (eq. 46)
  *   pseudo-inverse: Moore-Penrose, rcond = 1e-10
  *
  * Arithmetic: double. No heap, no global state, reentrant.

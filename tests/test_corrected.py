@@ -1,0 +1,49 @@
+"""The corrected fast law: AD-derived slow-torque rate, checked against finite differences."""
+import dataclasses
+
+import numpy as np
+import pytest
+
+from fjm_codegen import emit
+from fjm_codegen.harness import compile_emitted
+from fjm_codegen.reference import ReferenceController, bias, mass_matrix
+from fjm_codegen.verify import TOLERANCE_CORRECTED, verify_controller
+
+
+def corrected(cfg, name):
+    task = dataclasses.replace(cfg.task(name), fast_law="corrected")
+    return dataclasses.replace(cfg, tasks={name: task})
+
+
+@pytest.mark.parametrize("name", ["angle", "velocity", "ellipse"])
+def test_generated_corrected_law_matches_reference(paper, name):
+    cfg = corrected(paper, name)
+    [controller] = emit.emit_all(cfg)
+    assert "fast law: corrected" in controller.files[f"{name}/fjm_{name}.h"]
+    result = verify_controller(cfg, name, compile_emitted(controller), samples=2000, seed=11)
+    assert result.tolerance == TOLERANCE_CORRECTED
+    assert result.unsaturated > 20
+    assert result.passed, result.summary()
+
+
+def test_correction_changes_the_torque_by_the_slow_torque_rate(paper, rng):
+    """u_corrected - u_paper = -sqrt(mu) * P_f (C1 - k) * (-e_s') for the fast gains, J, K_mu = I."""
+    name = "ellipse"
+    cfg = corrected(paper, name)
+    ref_paper = ReferenceController(paper.arm, paper.task(name), paper.pinv)
+    ref_corr = ReferenceController(cfg.arm, cfg.task(name), cfg.pinv)
+    fast = paper.task(name).fast
+    J = np.diag(paper.arm.motor_inertia)
+    for _ in range(20):
+        q = rng.uniform(-1, 1, 2)
+        q[1] = 0.5 + abs(q[1])
+        dq = rng.normal(size=2)
+        x = np.r_[q, dq, q + 1e-3 * rng.normal(size=2), dq]
+        t = rng.uniform(0, 5)
+        a, b = ref_paper.parts(t, x), ref_corr.parts(t, x)
+        spring = np.asarray(paper.arm.stiffness) * (x[4:6] - q)
+        ddq = np.linalg.solve(mass_matrix(paper.arm, q), spring - bias(paper.arm, q, dq))
+        de_s = ref_corr.slow_torque_rate(t, q, dq, ddq)
+        expected = J @ ((fast.C1 - fast.k) * (-0.01 * de_s))  # sqrt(mu) = 0.01
+        np.testing.assert_allclose(b["u_raw"] - a["u_raw"], expected, rtol=1e-6, atol=1e-9)
+        assert np.abs(expected).max() > 1e-3
