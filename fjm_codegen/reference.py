@@ -183,10 +183,14 @@ class ReferenceController:
         self.K = np.diag(arm.stiffness)
         self.B = np.eye(arm.n)
 
+    def constraint(self, t: float, q, dq):
+        """``(A, b, z, S)`` of the task at ``(t, q, q')`` with the slow gain k."""
+        return self._task.evaluate(t, q, dq, self.task.slow.k)
+
     def slow(self, t: float, q, dq) -> dict[str, np.ndarray]:
         """The slow law, eq. (43), and the slow torque ``e_s = B u_s - J q''_s``."""
         n, arm, slow = self.arm.n, self.arm, self.task.slow
-        A, b, z, S = self._task.evaluate(t, q, dq, slow.k)
+        A, b, z, S = self.constraint(t, q, dq)
         M = self.J + mass_matrix(arm, q)
         h = bias(arm, q, dq)
         Minv_B = np.linalg.solve(M, self.B)
@@ -204,13 +208,15 @@ class ReferenceController:
         """d e_s / dt along (1, q', q'') by a fourth-order central difference.
 
         Used by the corrected fast law; independent of the AD in law.py. The
-        step balances truncation (~step^4) against rounding (~eps/step); it is
-        shrunk for fast motions so that no coordinate moves by more than ``step``.
+        step balances truncation (~step^4) against rounding (~eps/step). It is
+        shrunk for fast motions so that no angle moves by more than ``step``;
+        it is not shrunk for large q'': e_s is quadratic in q', which the
+        stencil differentiates exactly.
         """
         def at(s):
             return self.slow(t + s, q + s * dq, dq + s * ddq)["e_s"]
 
-        h = step / max(1.0, np.max(np.abs(dq)), np.max(np.abs(ddq)))
+        h = step / max(1.0, np.max(np.abs(dq)))
         return (8 * (at(h) - at(-h)) - (at(2 * h) - at(-2 * h))) / (12 * h)
 
     def parts(self, t: float, x) -> dict[str, np.ndarray]:

@@ -53,45 +53,39 @@ class VerifyResult:
 
 def sample_states(reference: ReferenceController, count: int, rng: np.random.Generator):
     """Draw ``count`` test states: returns ``(t, x, singular_mask)``."""
-    arm = reference.arm
-    n = arm.n
-    K = np.asarray(arm.stiffness)
+    n = reference.arm.n
+    K = np.asarray(reference.arm.stiffness)
     t = rng.uniform(0.0, 20.0, count)
-    q = rng.uniform(-np.pi, np.pi, (count, n))
-    dq = rng.normal(0.0, 1.5, (count, n))
-    family = rng.integers(0, 5, count)  # 0-1 broad, 2-3 near manifold, 4 singular
-    singular = np.zeros(count, dtype=bool)
-    # The corrected fast law differentiates e_s, whose pseudo-inverse jumps
-    # where the rank changes; its finite-difference reference is meaningful
-    # only away from such points, so singular states are not drawn for it.
-    if reference.task.fast_law == "corrected":
+    family = rng.integers(0, 5, count)  # 0-1 broad, 2-3 near the manifold, 4 singular
+    # The corrected fast law differentiates e_s, whose pseudo-inverse varies
+    # like 1/sigma^2 near a rank change; its finite-difference reference is
+    # accurate only away from one, so for it states with cond(A M^-1 B) > 1e3
+    # are redrawn and no singular ones are drawn.
+    corrected = reference.task.fast_law == "corrected"
+    if corrected or n < 2:
         family[family == 4] = 2
-    if n >= 2:
-        singular = family == 4
-        exact = singular & (rng.random(count) < 0.5)
-        q[singular, 1] = rng.choice([-1, 1], singular.sum()) * 10 ** rng.uniform(-9, -3, singular.sum())
-        q[exact, 1] = 0.0
     x = np.zeros((count, 4 * n))
-    x[:, :n], x[:, n:2 * n] = q, dq
     for i in range(count):
         if family[i] <= 1:
-            x[i, 2 * n:3 * n] = q[i] + rng.normal(0.0, 1e-2, n)
-            x[i, 3 * n:] = dq[i] + rng.normal(0.0, 0.1, n)
-        else:  # on the constraint (z ~ 0) with the deflection the slow law asks for
-            if family[i] <= 3:
-                q[i] = rng.uniform(-1.0, 1.0, n)
-            if n >= 2 and singular[i]:
-                q[i, 1] = x[i, 1]
-            A, _, z0, _ = reference._task.evaluate(t[i], q[i], np.zeros(n), reference.task.slow.k)
-            dq[i] = np.linalg.pinv(A) @ (-z0)
-            dq[i] *= min(1.0, 10.0 / max(np.max(np.abs(dq[i])), 1e-300))  # at most 10 rad/s
-            dq[i] += rng.normal(0.0, 1e-2, n)
-            x[i, :n], x[i, n:2 * n] = q[i], dq[i]
-            probe = np.concatenate([q[i], dq[i], q[i], dq[i]])
-            e_s = reference.parts(t[i], probe)["u_s"]  # e_s differs from u_s by J q''_s only
-            x[i, 2 * n:3 * n] = q[i] + (e_s + rng.normal(0.0, 1.0, n)) / K
-            x[i, 3 * n:] = dq[i] + rng.normal(0.0, 1e-3, n)
-    return t, x, singular
+            q = rng.uniform(-np.pi, np.pi, n)
+            while corrected and np.linalg.cond(reference.slow(t[i], q, np.zeros(n))["Phi"]) > 1e3:
+                q = rng.uniform(-np.pi, np.pi, n)
+            dq = rng.normal(0.0, 1.5, n)
+            x[i] = np.concatenate([q, dq, q + rng.normal(0.0, 1e-2, n), dq + rng.normal(0.0, 0.1, n)])
+            continue
+        q = rng.uniform(-1.0, 1.0, n)
+        while corrected and np.linalg.cond(reference.slow(t[i], q, np.zeros(n))["Phi"]) > 1e3:
+            q = rng.uniform(-1.0, 1.0, n)
+        if family[i] == 4:  # second link stretched: exactly, or within 1e-9..1e-3 rad
+            q[1] = 0.0 if rng.random() < 0.5 else rng.choice([-1, 1]) * 10 ** rng.uniform(-9, -3)
+        # on the constraint (z ~ 0), at most 10 rad/s, with the deflection the slow law asks for
+        A, _, z0, _ = reference.constraint(t[i], q, np.zeros(n))
+        dq = np.linalg.pinv(A) @ (-z0)
+        dq *= min(1.0, 10.0 / max(np.max(np.abs(dq)), 1e-300))
+        dq += rng.normal(0.0, 1e-2, n)
+        e_s = reference.slow(t[i], q, dq)["e_s"]
+        x[i] = np.concatenate([q, dq, q + (e_s + rng.normal(0.0, 1.0, n)) / K, dq + rng.normal(0.0, 1e-3, n)])
+    return t, x, family == 4
 
 
 def compare(controller: CompiledController, reference: ReferenceController, t, x, singular,
