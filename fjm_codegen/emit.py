@@ -11,7 +11,7 @@ from __future__ import annotations
 import difflib
 import os
 import tempfile
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from importlib import resources
 from pathlib import Path
 
@@ -19,11 +19,18 @@ import casadi as ca
 import jinja2
 import numpy as np
 
-from .config import Config
+from .config import Config, PinvOptions
 from .law import LawBuild, build_law
 from .model import derive
 
 REALS = ("double", "float")
+
+#: Smallest pseudo-inverse ``rcond`` of a float build. A float SVD of ``Phi``
+#: resolves singular values only to about ten float epsilons (1e-6) of
+#: ``sigma_max``; at ``rcond = 1e-4`` a kept singular value is still known to
+#: about 1 %, so inverting it cannot blow rounding up. In angles this is a link
+#: within about 1e-4 rad of a singular pose, below a typical encoder's resolution.
+FLOAT_MIN_RCOND = 1e-4
 
 
 # ---------------------------------------------------------------- printer
@@ -67,21 +74,73 @@ _COMPARE_OPS = {ca.OP_LT: "<", ca.OP_LE: "<=", ca.OP_EQ: "==", ca.OP_NE: "!=",
                 ca.OP_AND: "&&", ca.OP_OR: "||"}
 
 
-def print_body(f: ca.Function, inputs: list[str], outputs: list[str], real: str) -> tuple[list[str], int]:
+def _trig_groups(f: ca.Function) -> dict[int, int | None]:
+    """Sine and cosine of the same value: ``first instruction -> the other one (or None)``.
+
+    CasADi reuses work slots, so a value is a slot plus the number of writes
+    to it so far. Repeats of the same function of one value (which CSE has
+    merged away in an emitted law) are left out and printed as plain calls.
+    """
+    version: dict[int, int] = {}
+    groups: dict[tuple[int, int], dict[int, int]] = {}
+    for k in range(f.n_instructions()):
+        op = f.instruction_id(k)
+        if op in (ca.OP_SIN, ca.OP_COS):
+            slot = f.instruction_input(k)[0]
+            groups.setdefault((slot, version.get(slot, 0)), {}).setdefault(op, k)
+        if op != ca.OP_OUTPUT:
+            out = f.instruction_output(k)[0]
+            version[out] = version.get(out, 0) + 1
+    pairs = {}
+    for ops in groups.values():
+        ks = sorted(ops.values())
+        pairs[ks[0]] = ks[1] if len(ks) == 2 else None
+    return pairs
+
+
+def print_body(f: ca.Function, inputs: list[str], outputs: list[str], real: str,
+               mcu: bool = False) -> tuple[list[str], int]:
     """C statements evaluating SX Function ``f``; returns ``(lines, work size)``.
 
     ``inputs[i]`` / ``outputs[i]`` name the C arrays of argument / result ``i``
     (a scalar argument is still indexed as ``name[0]`` unless it has no ``[``).
+
+    ``mcu=True`` prints cheaper forms for a microcontroller's FPU, where libm
+    calls dominate the cost: the sine and cosine of each distinct argument
+    come from one call ``fjm_sincos_t fjm_sincosf(x)`` (members ``s``, ``c``)
+    that the caller defines (``controller.c.j2`` does), the second of a pair
+    being kept in a spare work slot; ``fmin``/``fmax`` become comparisons
+    with the same NaN rule (a NaN operand yields the other one).
     """
     fn = (lambda name: name + "f") if real == "float" else (lambda name: name)
     lit = lambda v: c_literal(v, real)  # noqa: E731
     scalar_in = [f.nnz_in(i) == 1 and f.size1_in(i) == 1 for i in range(f.n_in())]
     lines = []
+    work = f.sz_w()
+    pending: dict[int, str] = {}  # later instruction of a sin/cos pair -> slot holding its result
+    groups = _trig_groups(f) if mcu else {}
+    member = {ca.OP_SIN: "s", ca.OP_COS: "c"}
     for k in range(f.n_instructions()):
         op = f.instruction_id(k)
         i = f.instruction_input(k)
         o = f.instruction_output(k)
         w = lambda j: f"w[{j}]"  # noqa: E731
+        if k in pending:
+            lines.append(f"{w(o[0])} = {pending.pop(k)};")
+            continue
+        if k in groups:
+            stores = [f"{w(o[0])} = sc.{member[op]};"]
+            partner = groups[k]
+            if partner is not None:
+                pending[partner] = w(work)
+                stores.append(f"{w(work)} = sc.{member[f.instruction_id(partner)]};")
+                work += 1
+            lines.append(f"{{ const fjm_sincos_t sc = fjm_sincosf({w(i[0])}); {' '.join(stores)} }}")
+            continue
+        if mcu and op in (ca.OP_FMIN, ca.OP_FMAX):
+            a, b = w(i[0]), w(i[1])
+            lines.append(f"{w(o[0])} = ({b} != {b} || {a} {'<' if op == ca.OP_FMIN else '>'} {b}) ? {a} : {b};")
+            continue
         if op == ca.OP_CONST:
             rhs = lit(f.instruction_constant(k))
         elif op == ca.OP_INPUT:
@@ -117,7 +176,7 @@ def print_body(f: ca.Function, inputs: list[str], outputs: list[str], real: str)
         else:
             raise NotImplementedError(f"SX operation {op} is not supported by the C printer")
         lines.append(f"{w(o[0])} = {rhs};")
-    return lines, f.sz_w()
+    return lines, work
 
 
 # ---------------------------------------------------------------- templates
@@ -148,19 +207,39 @@ def _fmt(v: float) -> str:
     return f"{v:.12g}"
 
 
+def pinv_for(pinv: PinvOptions, real: str) -> PinvOptions:
+    """The pseudo-inverse options a build in ``real`` arithmetic uses.
+
+    Float builds raise an SVD cutoff below :data:`FLOAT_MIN_RCOND` to it; double
+    builds use ``pinv`` unchanged.
+    """
+    if real == "float" and pinv.method == "svd" and pinv.rcond < FLOAT_MIN_RCOND:
+        return replace(pinv, rcond=FLOAT_MIN_RCOND)
+    return pinv
+
+
 def emit_controller(law: LawBuild, real: str = "double", source: str = "") -> EmittedController:
-    """Render header and source of the controller of ``law``."""
+    """Render header and source of the controller of ``law``.
+
+    A float build whose cutoff is too small for float is rebuilt with the
+    options of :func:`pinv_for` (the header states the cutoff used).
+    """
     if real not in REALS:
         raise ValueError(f"real must be one of {REALS}")
+    configured_rcond = law.pinv.rcond
+    if pinv_for(law.pinv, real) != law.pinv:
+        law = build_law(law.model, law.task, pinv_for(law.pinv, real))
     f = law.function()
     name = law.task.name
-    body, work = print_body(f, ["t", "x"], ["u", "u_raw"], real)
+    # float builds target an MCU's single-precision FPU: cheap sin/cos pairs, no fmin/fmax calls
+    body, work = print_body(f, ["t", "x"], ["u", "u_raw"], real, mcu=real == "float")
     arm, task = law.model.arm, law.task
     ctx = dict(
         name=name, NAME=name.upper(), real=real, n=arm.n, nx=4 * arm.n, body=body, work=work,
         n_instructions=f.n_instructions(), source=source, task=task, arm=arm, pinv=law.pinv,
         fmt=_fmt, fmt_list=lambda vs: ", ".join(_fmt(v) for v in vs), zero=c_literal(0.0, real),
-        m=law.constraint.m, limit_literal=c_literal(arm.torque_limit, real),
+        m=law.constraint.m, limit_literal=c_literal(arm.torque_limit, real), configured_rcond=configured_rcond,
+        sincos_used=any("fjm_sincosf(" in line for line in body),
     )
     env = template_environment()
     files = {
@@ -187,39 +266,128 @@ def render_tree(controllers: list[EmittedController]) -> dict[str, str]:
     return tree
 
 
+def _read_existing(path: Path) -> str | None:
+    """Text of ``path`` for comparison: ``None`` if it is missing or not a file."""
+    try:
+        return path.read_bytes().decode("utf-8", errors="replace")
+    except (FileNotFoundError, NotADirectoryError, IsADirectoryError):
+        return None
+
+
 def stale_diff(tree: dict[str, str], out: Path) -> str:
     """A unified diff between ``tree`` and what is on disk under ``out`` ('' if equal)."""
     chunks = []
     for rel, text in sorted(tree.items()):
-        path = out / rel
-        old = path.read_text(encoding="utf-8") if path.exists() else ""
+        path = Path(out) / rel
+        old = _read_existing(path)
         if old != text:
-            chunks.extend(difflib.unified_diff(old.splitlines(True), text.splitlines(True),
+            chunks.extend(difflib.unified_diff((old or "").splitlines(True), text.splitlines(True),
                                                f"a/{rel}", f"b/{rel}"))
-            if not path.exists():
+            if old is None:
                 chunks.append(f"(missing: {rel})\n")
     return "".join(chunks)
 
 
-def write_tree(tree: dict[str, str], out: Path) -> list[Path]:
-    """Write ``tree`` under ``out`` only once every file is rendered.
+def _check_destinations(out: Path, rels: list[str]) -> None:
+    """Raise the ``OSError`` that writing would meet, before anything is written."""
+    import errno
 
-    The files are first written into a temporary directory beside ``out`` and
-    then moved into place one by one with ``os.replace``, which is atomic, so a
-    reader (or a concurrent run) never sees a half-written file.
+    for rel in rels:
+        path = out / rel
+        for parent in [*reversed(path.relative_to(out).parents), None]:
+            node = out / parent if parent is not None else None
+            if node is not None and node.exists() and not node.is_dir():
+                raise NotADirectoryError(errno.ENOTDIR, os.strerror(errno.ENOTDIR), str(node))
+        if path.is_dir():
+            raise IsADirectoryError(errno.EISDIR, os.strerror(errno.EISDIR), str(path))
+
+
+class _DirectoryLock:
+    """An exclusive advisory lock on a directory (POSIX ``flock``), so that two
+    runs writing into the same tree put their files in place one after the other."""
+
+    def __init__(self, directory: Path):
+        self._fd = None
+        try:
+            import fcntl
+        except ImportError:  # not POSIX: per-file atomic replacement still holds
+            return
+        self._fd = os.open(directory, os.O_RDONLY)
+        fcntl.flock(self._fd, fcntl.LOCK_EX)
+
+    def release(self) -> None:
+        if self._fd is not None:
+            os.close(self._fd)  # closing drops the flock
+            self._fd = None
+
+
+def write_tree(tree: dict[str, str], out: Path) -> list[Path]:
+    """Write ``tree`` (relative path -> text) under ``out``, all or nothing.
+
+    Every destination is checked first (a file where a directory is needed, a
+    directory where a file goes), then every file is written in full, and
+    flushed, to a temporary name beside its destination; only when all of them
+    are staged are they moved into place with ``os.replace``, which is atomic.
+    A failure before that point removes what was staged (and any directory it
+    created), leaving ``out`` exactly as it was. Files whose content is already
+    right are left untouched, so their modification times do not change. A
+    lock on ``out`` serialises concurrent runs.
+
+    Returns
+    -------
+    list of Path
+        The files that were created or changed.
     """
     out = Path(out)
-    out.mkdir(parents=True, exist_ok=True)
-    written = []
-    with tempfile.TemporaryDirectory(dir=out, prefix=".fjm-tmp-") as tmp:
-        staged = []
-        for rel, text in sorted(tree.items()):
-            path = Path(tmp) / rel
-            path.parent.mkdir(parents=True, exist_ok=True)
-            path.write_text(text, encoding="utf-8")
-            staged.append((path, out / rel))
-        for src, dst in staged:
-            dst.parent.mkdir(parents=True, exist_ok=True)
-            os.replace(src, dst)
-            written.append(dst)
-    return written
+    rels = sorted(tree)
+    _check_destinations(out, rels)
+    changed = [rel for rel in rels if _read_existing(out / rel) != tree[rel]]
+    if not changed:
+        return []
+    created: list[Path] = []  # directories made here, removed again on failure
+    missing = set()
+    for rel in changed:
+        node = (out / rel).parent
+        while not node.exists():
+            missing.add(node)
+            node = node.parent
+    for node in sorted(missing, key=lambda p: len(p.parts)):
+        try:
+            node.mkdir()
+            created.append(node)
+        except FileExistsError:  # made by a concurrent run meanwhile
+            if not node.is_dir():
+                raise
+    lock = _DirectoryLock(out)
+    staged: list[tuple[str, Path]] = []
+    try:
+        umask = os.umask(0)
+        os.umask(umask)
+        for rel in changed:
+            dst = out / rel
+            fd, tmp = tempfile.mkstemp(dir=dst.parent, prefix=f".{dst.name}.", suffix=".tmp")
+            staged.append((tmp, dst))
+            with os.fdopen(fd, "wb") as fh:
+                fh.write(tree[rel].encode("utf-8"))
+                fh.flush()
+                os.fsync(fh.fileno())
+            os.chmod(tmp, dst.stat().st_mode & 0o7777 if dst.exists() else 0o666 & ~umask)
+    except BaseException:
+        for tmp, _ in staged:
+            try:
+                os.unlink(tmp)
+            except FileNotFoundError:
+                pass
+        lock.release()
+        for node in reversed(created):
+            try:
+                node.rmdir()
+            except OSError:
+                pass
+        raise
+    try:
+        for tmp, dst in staged:
+            os.replace(tmp, dst)
+    finally:
+        lock.release()
+    return [dst for _, dst in staged]

@@ -1,0 +1,582 @@
+"""The Cortex-M4F target: cross-compilation, footprint, on-target runs under QEMU, costs.
+
+Controllers are built with the GNU Arm toolchain for a Cortex-M4F
+(:data:`CPU_FLAGS`: single-precision FPU, hard-float ABI) and run on QEMU's
+``mps2-an386`` board inside a small firmware (``templates/firmware_*.j2``)
+that evaluates them at states the host writes into a generated table and
+prints the exact bits of every torque over semihosting.
+
+Instruction counts come from QEMU's ``-icount shift=0``, under which virtual
+time advances by one nanosecond per instruction: SysTick, clocked from the
+core clock, then counts instructions in a fixed ratio that the firmware
+calibrates against a loop of known length. The counts are exact and repeat
+from run to run; they are instructions, not cycles.
+
+Float builds are checked against an error budget (:func:`float_budget`) that
+is derived from what rounding the inputs to ``float`` alone does to the
+torque; double builds must match the reference to :data:`DOUBLE_TOLERANCE` and
+the host's double build to :data:`DOUBLE_HOST_TOLERANCE`.
+"""
+
+from __future__ import annotations
+
+import re
+import shutil
+import subprocess
+import tempfile
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from .config import Config
+from .emit import EmittedController, emit_controller, pinv_for, template_environment
+from .harness import STRICT_CFLAGS, compiler
+from .law import build_law
+from .model import derive
+from .reference import ReferenceController
+from .verify import TOLERANCE, sample_states
+
+ARM_CC = "arm-none-eabi-gcc"
+QEMU = "qemu-system-arm"
+TOOLS = (ARM_CC, "arm-none-eabi-size", "arm-none-eabi-objdump", "arm-none-eabi-nm", QEMU)
+
+#: The Cortex-M4F: Thumb-2, single-precision FPU (no double-precision one), hard-float ABI.
+CPU_FLAGS = ("-mcpu=cortex-m4", "-mthumb", "-mfpu=fpv4-sp-d16", "-mfloat-abi=hard")
+#: Flags every controller must compile clean under for the target.
+TARGET_CFLAGS = (*CPU_FLAGS, "-Os", "-Wall", "-Wextra", "-Werror")
+#: Extra flags of float builds: any silent promotion to double is an error.
+FLOAT_CFLAGS = ("-Wdouble-promotion", "-Wfloat-conversion")
+#: QEMU command line (the image is appended).
+QEMU_ARGS = ("-M", "mps2-an386", "-cpu", "cortex-m4", "-nographic", "-monitor", "none", "-serial", "none",
+             "-semihosting-config", "enable=on,target=native", "-icount", "shift=0", "-kernel")
+#: Every QEMU run is killed after this many seconds.
+QEMU_TIMEOUT = 120.0
+
+#: Unit roundoff of IEEE single precision.
+FLOAT_UNIT_ROUNDOFF = 2.0 ** -24
+#: Float error budget factor: see :func:`float_budget`.
+FLOAT_BUDGET_FACTOR = 8.0
+#: Double builds on the target against the NumPy reference (relative to the torque scale).
+DOUBLE_TOLERANCE = TOLERANCE
+#: Double builds on the target against the host's double build (relative to the torque scale).
+DOUBLE_HOST_TOLERANCE = 1e-12
+#: States whose singular-value ratio lies within this factor of the pseudo-inverse
+#: cutoff are not used: Moore-Penrose is discontinuous there.
+CUTOFF_MARGIN = 1.05
+
+#: Symbols that mean dynamic memory.
+HEAP_SYMBOLS = ("malloc", "_malloc_r", "free", "_free_r", "calloc", "realloc", "_sbrk", "_sbrk_r")
+
+
+class TargetError(RuntimeError):
+    """The toolchain or QEMU failed; the message has their output."""
+
+
+def missing_tools() -> list[str]:
+    """The tools of :data:`TOOLS` that are not on ``PATH``."""
+    return [tool for tool in TOOLS if shutil.which(tool) is None]
+
+
+def _run(cmd: list[str], timeout: float | None = None, cwd: Path | None = None) -> subprocess.CompletedProcess:
+    try:
+        proc = subprocess.run([str(c) for c in cmd], capture_output=True, text=True, timeout=timeout,
+                              stdin=subprocess.DEVNULL, cwd=cwd)
+    except subprocess.TimeoutExpired as exc:
+        raise TargetError(f"timed out after {timeout} s: {' '.join(map(str, cmd))}") from exc
+    if proc.returncode != 0:
+        raise TargetError(f"{' '.join(map(str, cmd))} (exit {proc.returncode})\n{proc.stdout}{proc.stderr}")
+    return proc
+
+
+def controller_cflags(real: str) -> tuple[str, ...]:
+    """All flags a generated controller is compiled with for the target."""
+    return (*TARGET_CFLAGS, *STRICT_CFLAGS, *(FLOAT_CFLAGS if real == "float" else ()))
+
+
+def emit_task(config: Config, task: str, real: str) -> EmittedController:
+    """Emit the controller of ``task`` with arithmetic ``real``."""
+    return emit_controller(build_law(derive(config.arm), config.task(task), config.pinv), real, config.source)
+
+
+def write_sources(emitted: EmittedController, directory: Path) -> Path:
+    """Write the controller's files under ``directory``; returns the folder of its ``.c``."""
+    for rel, text in emitted.files.items():
+        path = Path(directory) / rel
+        path.parent.mkdir(parents=True, exist_ok=True)
+        path.write_text(text, encoding="utf-8")
+    return Path(directory) / emitted.task
+
+
+def _real_of(emitted: EmittedController) -> str:
+    header = next(text for rel, text in emitted.files.items() if rel.endswith(".h"))
+    return re.search(r"int fjm_\w+_control\((\w+) t", header).group(1)
+
+
+def compile_object(emitted: EmittedController, directory: Path) -> tuple[Path, str]:
+    """Cross-compile the controller to an object file with :func:`controller_cflags`.
+
+    Returns ``(object, compiler stderr)``; also writes the ``.su`` stack-usage file
+    and the ``.ci`` call-graph file beside the object.
+    """
+    src = write_sources(emitted, directory)
+    obj = Path(directory) / f"fjm_{emitted.task}.o"
+    proc = _run([ARM_CC, *controller_cflags(_real_of(emitted)), "-ffunction-sections", "-fstack-usage",
+                 "-fcallgraph-info=su", "-c", src / f"fjm_{emitted.task}.c", "-o", obj])
+    return obj, proc.stderr
+
+
+# ---------------------------------------------------------------- footprint
+
+
+@dataclass(frozen=True)
+class Footprint:
+    """Memory of one controller on the target, in bytes.
+
+    ``text``/``data``/``bss`` are the controller's own object; ``linked_*`` an
+    image holding only the controller and what it pulls from libm/libc/libgcc.
+    ``stack`` is the worst case over the call graph of that image: the
+    controller's frames from ``-fstack-usage``, library frames from their
+    prologues (``push``/``vpush``/``sub sp``).
+    """
+
+    task: str
+    real: str
+    text: int
+    data: int
+    bss: int
+    linked_text: int
+    linked_data: int
+    linked_bss: int
+    stack: int
+    stack_own: int
+    externals: tuple[str, ...]
+    heap_symbols: tuple[str, ...]
+    cycles: tuple[tuple[str, ...], ...]
+    indirect_calls: tuple[str, ...]
+    warnings: str = ""
+
+    @property
+    def heap_free(self) -> bool:
+        return not self.heap_symbols
+
+    @property
+    def recursion_free(self) -> bool:
+        return not self.cycles
+
+
+def _size(path: Path) -> tuple[int, int, int]:
+    out = _run(["arm-none-eabi-size", path]).stdout.splitlines()
+    text, data, bss = out[1].split()[:3]
+    return int(text), int(data), int(bss)
+
+
+def _stack_usage(su: Path) -> dict[str, int]:
+    """``function -> bytes`` from a GCC ``.su`` file (dynamic frames are an error)."""
+    usage = {}
+    for line in su.read_text().splitlines():
+        where, size, kind = line.rsplit("\t", 2)
+        if kind.strip() != "static":
+            raise TargetError(f"{where}: stack frame is {kind.strip()}, not static")
+        usage[where.rsplit(":", 1)[-1]] = int(size)
+    return usage
+
+
+_FUNC = re.compile(r"^([0-9a-f]+) <([^>]+)>:$")
+_CALL = re.compile(r"\t(bl|blx|b|b\.w|b\.n|bx)(?:eq|ne|cs|cc|mi|pl|vs|vc|hi|ls|ge|lt|gt|le)?(?:\.w|\.n)?\t"
+                   r"(?:([0-9a-f]+) <([^>+]+)(?:\+0x[0-9a-f]+)?>|(r\d+|lr|ip))")
+_PUSH = re.compile(r"\t(push|stmdb)(?:\.w)?\t(?:sp!, )?\{([^}]*)\}")
+_VPUSH = re.compile(r"\tvpush\t\{([^}]*)\}")
+_SUBSP = re.compile(r"\tsub(?:\.w|w)?\tsp, (?:sp, )?#(\d+)")
+
+
+def _reg_count(regs: str) -> int:
+    count = 0
+    for part in regs.split(","):
+        part = part.strip()
+        if "-" in part:
+            lo, hi = part.split("-")
+            count += int(hi[1:]) - int(lo[1:]) + 1
+        elif part:
+            count += 1
+    return count
+
+
+def call_graph(disassembly: str) -> tuple[dict[str, set[str]], dict[str, int], set[str]]:
+    """Direct calls, prologue stack bytes and functions with indirect calls, from ``objdump -d``.
+
+    A branch to another function (a tail call) counts as a call; register
+    branches other than ``bx lr`` are indirect calls.
+    """
+    graph: dict[str, set[str]] = {}
+    frame: dict[str, int] = {}
+    indirect: set[str] = set()
+    current = None
+    for line in disassembly.splitlines():
+        m = _FUNC.match(line)
+        if m:
+            current = m.group(2)
+            graph[current], frame[current] = set(), 0
+            continue
+        if current is None:
+            continue
+        c = _CALL.search(line)
+        if c:
+            target, reg = c.group(3), c.group(4)
+            if target and target != current:
+                graph[current].add(target)
+            elif reg and reg != "lr" and c.group(1) in ("blx", "bx"):
+                indirect.add(current)
+        p = _PUSH.search(line)
+        if p:
+            frame[current] += 4 * _reg_count(p.group(2))
+        v = _VPUSH.search(line)
+        if v:
+            frame[current] += 4 * _reg_count(v.group(1))
+        s = _SUBSP.search(line)
+        if s:
+            frame[current] += int(s.group(1))
+    return graph, frame, indirect
+
+
+def find_cycles(graph: dict[str, set[str]]) -> list[tuple[str, ...]]:
+    """Every cycle found by depth-first search (one per back edge)."""
+    cycles, state = [], {}
+
+    def visit(node, path):
+        state[node] = 1
+        path.append(node)
+        for nxt in sorted(graph.get(node, ())):
+            if state.get(nxt) == 1:
+                cycles.append(tuple(path[path.index(nxt):]))
+            elif nxt not in state:
+                visit(nxt, path)
+        path.pop()
+        state[node] = 2
+
+    for node in sorted(graph):
+        if node not in state:
+            visit(node, [])
+    return cycles
+
+
+def worst_stack(graph: dict[str, set[str]], frame: dict[str, int], root: str) -> int:
+    """Largest sum of frames along any call chain from ``root`` (the graph must be acyclic)."""
+    memo: dict[str, int] = {}
+
+    def depth(node):
+        if node not in memo:
+            memo[node] = frame.get(node, 0) + max((depth(c) for c in graph.get(node, ())), default=0)
+        return memo[node]
+
+    return depth(root)
+
+
+def footprint(emitted: EmittedController, directory: Path | None = None) -> Footprint:
+    """Cross-compile ``emitted`` and measure its memory (see :class:`Footprint`)."""
+    with tempfile.TemporaryDirectory(prefix="fjm-size-") as tmp:
+        work = Path(directory or tmp)
+        real = _real_of(emitted)
+        obj, warnings = compile_object(emitted, work)
+        text, data, bss = _size(obj)
+        own = _stack_usage(obj.with_suffix(".su"))
+        entry = f"fjm_{emitted.task}_control"
+        image = work / f"fjm_{emitted.task}_closure.elf"
+        # only the controller and what it needs: the entry point is the control function
+        _run([ARM_CC, *CPU_FLAGS, "-nostartfiles", "-Wl,--gc-sections", f"-Wl,-e,{entry}", obj, "-lm",
+              "-o", image])
+        ltext, ldata, lbss = _size(image)
+        symbols = _run(["arm-none-eabi-nm", image]).stdout.split()
+        externals = sorted({s for s in _run(["arm-none-eabi-nm", "-u", obj]).stdout.split() if s != "U"})
+        graph, frame, indirect = call_graph(_run(["arm-none-eabi-objdump", "-d", image]).stdout)
+        frame.update(own)  # the compiler's figures where it has them
+        cycles = find_cycles(graph)
+        stack = worst_stack(graph, frame, entry) if not cycles else -1
+        return Footprint(
+            task=emitted.task, real=real, text=text, data=data, bss=bss, linked_text=ltext, linked_data=ldata,
+            linked_bss=lbss, stack=stack, stack_own=worst_stack({k: v & set(own) for k, v in graph.items()},
+                                                                own, entry),
+            externals=tuple(externals), heap_symbols=tuple(s for s in HEAP_SYMBOLS if s in symbols),
+            cycles=tuple(cycles), indirect_calls=tuple(sorted(indirect)), warnings=warnings)
+
+
+# ---------------------------------------------------------------- states and budget
+
+
+@dataclass
+class Cases:
+    """States for an on-target run, with the reference torques and tolerances.
+
+    ``x`` and ``t`` are what the target receives (rounded to ``float`` for a float
+    build); ``u_ref`` is the reference at the unrounded ``t_exact``, ``x_exact``.
+    """
+
+    task: str
+    real: str
+    t: np.ndarray
+    x: np.ndarray
+    t_exact: np.ndarray
+    x_exact: np.ndarray
+    u_ref: np.ndarray
+    tol: np.ndarray
+    scale: np.ndarray
+    singular: np.ndarray
+
+
+def input_sensitivity(reference: ReferenceController, t: float, x: np.ndarray) -> np.ndarray:
+    """``sum_j |du_i/dv_j| |v_j|`` over the inputs ``v = (t, x)``, by central differences.
+
+    Rounding input ``v_j`` to float moves it by at most ``u |v_j|`` (``u`` the unit
+    roundoff), so ``u`` times this is the first-order torque error that the float
+    representation of the inputs alone causes.
+    """
+    v = np.concatenate([[t], x])
+    total = np.zeros(reference.arm.n)
+    for j in range(v.size):
+        if v[j] == 0.0:
+            continue
+        h = 1e-6 * abs(v[j])
+        hi, lo = v.copy(), v.copy()
+        hi[j] += h
+        lo[j] -= h
+        du = (reference(hi[0], hi[1:]) - reference(lo[0], lo[1:])) / (2 * h)
+        total += np.abs(du) * abs(v[j])
+    return total
+
+
+def float_budget(reference: ReferenceController, t: float, x: np.ndarray) -> np.ndarray:
+    """Absolute tolerance (N m, per torque) of a float32 controller at ``(t, x)``.
+
+    ``FLOAT_BUDGET_FACTOR * u * (input_sensitivity + scale)`` with ``u = 2^-24``
+    and ``scale = max(max_i |u_i|, 1e-3 * torque_limit)``. The first term is the
+    unavoidable error of feeding float inputs: through ``e = K (q_motor - q_link)``
+    the stiff joint multiplies the rounding of each angle by ``K`` and by the
+    fast loop's gain ``1 + |C1_f| k_f J / (mu K)`` (about 150 for the paper's arm,
+    so about 0.06 N m at |q| = pi). The second is rounding of the torque itself.
+    The factor allows for the rounding inside the law, which adds to that of
+    the inputs by a comparable amount.
+    """
+    u_ref = reference(t, x)
+    scale = max(np.max(np.abs(u_ref)), 1e-3 * reference.arm.torque_limit)
+    return FLOAT_BUDGET_FACTOR * FLOAT_UNIT_ROUNDOFF * (input_sensitivity(reference, t, x) + scale)
+
+
+def _near_cutoff(reference: ReferenceController, t: float, x: np.ndarray) -> bool:
+    if reference.pinv.method != "svd":
+        return False
+    s = np.linalg.svd(reference.parts(t, x)["Phi"], compute_uv=False)
+    if s[0] == 0:
+        return False
+    ratio = s[-1] / s[0] / reference.pinv.rcond
+    return 1 / CUTOFF_MARGIN < ratio < CUTOFF_MARGIN
+
+
+def make_cases(config: Config, task: str, real: str, count: int, seed: int = 0) -> Cases:
+    """``count`` verification states of ``task`` (the families of :func:`fjm_codegen.verify.sample_states`)."""
+    reference = ReferenceController(config.arm, config.task(task), pinv_for(config.pinv, real))
+    rng = np.random.default_rng([seed, count, *task.encode(), real == "float"])
+    t, x, singular = sample_states(reference, 2 * count, rng)
+    keep = np.array([not _near_cutoff(reference, t[i], x[i]) for i in range(len(t))])
+    t, x, singular = t[keep][:count], x[keep][:count], singular[keep][:count]
+    dtype = np.float32 if real == "float" else np.float64
+    t_in, x_in = t.astype(dtype).astype(float), x.astype(dtype).astype(float)
+    u_ref = np.array([reference(t[i], x[i]) for i in range(len(t))])
+    scale = np.maximum(np.abs(u_ref).max(axis=1), 1e-3 * config.arm.torque_limit)
+    if real == "float":
+        tol = np.array([float_budget(reference, t[i], x[i]) for i in range(len(t))])
+    else:
+        tol = DOUBLE_TOLERANCE * np.repeat(scale[:, None], config.arm.n, axis=1)
+    return Cases(task, real, t_in, x_in, t, x, u_ref, tol, scale, singular)
+
+
+# ---------------------------------------------------------------- firmware
+
+
+def _hex_literal(value: float, real: str) -> str:
+    text = float(value).hex()
+    return text + "f" if real == "float" else text
+
+
+@dataclass
+class TargetRun:
+    """The parsed output of one firmware run.
+
+    ``instructions[k]`` is the count of one call of the controller at state ``k``
+    (the timing loop's own overhead, measured on an empty function, removed).
+    """
+
+    task: str
+    real: str
+    status: np.ndarray
+    u: np.ndarray
+    instructions: np.ndarray
+    stack_measured: np.ndarray
+    in_tolerance: np.ndarray
+    passed: bool
+    result_line: str
+    instructions_per_tick: float
+    output: str = field(repr=False, default="")
+
+
+def build_firmware(emitted: EmittedController, cases: Cases, directory: Path, reps: int = 8,
+                   cal_spins: int = 20000) -> Path:
+    """Cross-compile the controller and the test firmware for ``cases``; returns the ELF image."""
+    directory = Path(directory)
+    real = _real_of(emitted)
+    obj, _ = compile_object(emitted, directory)
+    env = template_environment()
+    n, nx = cases.u_ref.shape[1], cases.x.shape[1]
+    rows = [dict(t=_hex_literal(cases.t[k], real), x=[_hex_literal(v, real) for v in cases.x[k]],
+                 u_ref=[_hex_literal(v, "double") for v in cases.u_ref[k]],
+                 tol=[_hex_literal(v, "double") for v in cases.tol[k]]) for k in range(len(cases.t))]
+    main = directory / "firmware_main.c"
+    main.write_text(env.get_template("firmware_main.c.j2").render(
+        name=emitted.task, real=real, n=n, nx=nx, count=len(rows), reps=reps, cal_spins=cal_spins, cases=rows))
+    startup = directory / "firmware_startup.c"
+    startup.write_text(env.get_template("firmware_startup.c.j2").render())
+    script = directory / "firmware.ld"
+    script.write_text(env.get_template("firmware.ld.j2").render())
+    image = directory / f"fjm_{emitted.task}_{real}.elf"
+    _run([ARM_CC, *TARGET_CFLAGS, *(FLOAT_CFLAGS if real == "float" else ()), f"-I{directory / emitted.task}",
+          "--specs=rdimon.specs", "-T", script, startup, main, obj, "-lm", "-o", image])
+    return image
+
+
+def run_qemu(image: Path, timeout: float = QEMU_TIMEOUT) -> str:
+    """Run ``image`` on the emulated Cortex-M4F; returns what it printed."""
+    try:
+        proc = subprocess.run([QEMU, *QEMU_ARGS, str(image)], capture_output=True, text=True, timeout=timeout,
+                              stdin=subprocess.DEVNULL)
+    except subprocess.TimeoutExpired as exc:
+        raise TargetError(f"QEMU did not finish within {timeout} s") from exc
+    out = proc.stdout
+    if "FJM-RESULT" not in out:
+        raise TargetError(f"no result line from the firmware (QEMU exit {proc.returncode})\n{out}{proc.stderr}")
+    return out
+
+
+def _decode(word: str, real: str) -> float:
+    raw = int(word, 16).to_bytes(4 if real == "float" else 8, "big")
+    return float(np.frombuffer(raw, dtype=">f4" if real == "float" else ">f8")[0])
+
+
+def parse_output(output: str, task: str, real: str, reps: int) -> TargetRun:
+    """Turn the firmware's lines into arrays (see ``templates/firmware_main.c.j2``)."""
+    cal = re.search(r"^FJM-CAL (\d+) (\d+) (\d+)$", output, re.M)
+    spins, t1, t2 = map(int, cal.groups())
+    per_tick = 2 * spins / (t2 - t1)  # the extra spins are 2 instructions each
+    null_ticks = int(re.search(r"^FJM-NULL \d+ (\d+)$", output, re.M).group(1))
+    status, u, insn, stack, ok = [], [], [], [], []
+    for line in output.splitlines():
+        if line.startswith("FJM-U "):
+            parts = line.split()
+            status.append(int(parts[2]))
+            insn.append((int(parts[3]) - null_ticks) * per_tick / reps)
+            stack.append(int(parts[4]))
+            ok.append(parts[5] == "ok")
+            u.append([_decode(w, real) for w in parts[6:]])
+    result = re.search(r"^FJM-RESULT .*$", output, re.M).group(0)
+    return TargetRun(task=task, real=real, status=np.array(status), u=np.array(u), instructions=np.array(insn),
+                     stack_measured=np.array(stack), in_tolerance=np.array(ok),
+                     passed=result.startswith("FJM-RESULT PASS"), result_line=result,
+                     instructions_per_tick=per_tick, output=output)
+
+
+def run_on_target(emitted: EmittedController, cases: Cases, reps: int = 8, directory: Path | None = None,
+                  timeout: float = QEMU_TIMEOUT) -> TargetRun:
+    """Build the firmware for ``cases``, run it under QEMU and parse what it printed."""
+    with tempfile.TemporaryDirectory(prefix="fjm-fw-") as tmp:
+        work = Path(directory or tmp)
+        work.mkdir(parents=True, exist_ok=True)
+        image = build_firmware(emitted, cases, work, reps=reps)
+        return parse_output(run_qemu(image, timeout), emitted.task, _real_of(emitted), reps)
+
+
+@dataclass
+class TargetCheck:
+    """One controller run on the target and compared with the reference and the host build.
+
+    ``max_error`` is ``max |u_target - u_ref| / scale`` (scale as in
+    :mod:`fjm_codegen.verify`); ``budget_used`` the largest ratio of the error to
+    the per-torque tolerance (float: :func:`float_budget`). ``host_error`` is the
+    largest difference to the same controller compiled for the host, relative
+    to the scale: float builds must agree bit for bit (same IEEE single
+    operations, no contraction under ``-std=c99``, the same sine and cosine
+    code), double builds to :data:`DOUBLE_HOST_TOLERANCE` (libm's ``sin``/``cos``
+    differ in the last bit).
+    """
+
+    cases: Cases
+    run: TargetRun
+    max_error: float
+    budget_used: float
+    host_error: float
+    host_identical: int
+
+    @property
+    def passed(self) -> bool:
+        host_ok = (self.host_identical == len(self.cases.t) if self.cases.real == "float"
+                   else self.host_error <= DOUBLE_HOST_TOLERANCE)
+        return self.run.passed and not np.any(self.run.status) and self.budget_used <= 1.0 and host_ok
+
+    def summary(self) -> str:
+        r = self.run
+        return (f"{'PASS' if self.passed else 'FAIL'} {r.task:<10} {r.real:<6} states={len(r.u)} "
+                f"max_rel_err={self.max_error:.2e} budget_used={self.budget_used:.2f} "
+                f"host_diff={self.host_error:.1e} (identical {self.host_identical}/{len(r.u)}) "
+                f"instructions mean={r.instructions.mean():.0f} max={r.instructions.max():.0f} "
+                f"stack={r.stack_measured.max()} B")
+
+
+def check_on_target(config: Config, task: str, real: str, count: int = 48, reps: int = 8, seed: int = 0,
+                    directory: Path | None = None, timeout: float = QEMU_TIMEOUT) -> TargetCheck:
+    """Emit ``task`` in ``real``, run it under QEMU at ``count`` states and compare (see :class:`TargetCheck`)."""
+    from .harness import compile_emitted
+
+    emitted = emit_task(config, task, real)
+    cases = make_cases(config, task, real, count, seed)
+    run = run_on_target(emitted, cases, reps=reps, directory=directory, timeout=timeout)
+    _, u_host = compile_emitted(emitted).batch(cases.t, cases.x)
+    err = np.abs(run.u - cases.u_ref)
+    return TargetCheck(
+        cases=cases, run=run, max_error=float((err.max(axis=1) / cases.scale).max()),
+        budget_used=float((err / cases.tol).max()),
+        host_error=float((np.abs(run.u - u_host).max(axis=1) / cases.scale).max()),
+        host_identical=int(np.sum(np.all(run.u == u_host, axis=1))))
+
+
+# ---------------------------------------------------------------- host cost
+
+
+@dataclass(frozen=True)
+class HostCost:
+    """Per-call cost of a controller on the build machine."""
+
+    instructions: float  # callgrind, mean over the states
+    ns: float  # wall clock, median of repeated passes
+
+
+def host_cost(emitted: EmittedController, cases: Cases, passes: int = 200,
+              directory: Path | None = None) -> HostCost:
+    """Instructions per call (valgrind callgrind) and ns per call (clock_gettime) on the host."""
+    with tempfile.TemporaryDirectory(prefix="fjm-host-") as tmp:
+        work = Path(directory or tmp)
+        src = write_sources(emitted, work)
+        real = _real_of(emitted)
+        rows = [dict(t=_hex_literal(cases.t[k], real), x=[_hex_literal(v, real) for v in cases.x[k]])
+                for k in range(len(cases.t))]
+        main = work / "host_cost.c"
+        main.write_text(template_environment().get_template("firmware_host_cost.c.j2").render(
+            name=emitted.task, real=real, nx=cases.x.shape[1], n=cases.u_ref.shape[1], count=len(rows),
+            cases=rows))
+        exe = work / "host_cost"
+        _run([*compiler(), *STRICT_CFLAGS, "-O2", f"-I{src}", src / f"fjm_{emitted.task}.c", main, "-lm",
+              "-o", exe])
+        out = _run([exe, str(passes)]).stdout
+        ns = float(re.search(r"ns_per_call (\S+)", out).group(1))
+        prof = work / "callgrind.out"
+        _run(["valgrind", "--tool=callgrind", f"--callgrind-out-file={prof}",
+              f"--toggle-collect=fjm_{emitted.task}_control", exe, "1"])
+        totals = re.search(r"^(?:totals|summary): (\d+)", prof.read_text(), re.M)
+        return HostCost(instructions=int(totals.group(1)) / len(rows), ns=ns)
+
