@@ -1,0 +1,564 @@
+"""Section 4 of the paper reproduced: Figs 3-10, a metrics table and the paper's claims checked.
+
+Every run starts from the paper's initial state (zero) on the full flexible
+plant. The main runs are continuous (controller inside the right-hand side,
+LSODA at rtol 1e-8, atol 1e-10), like the paper's MATLAB simulation; the
+effect of a sampled-data implementation is shown separately for a few rates.
+
+Metrics (all from the task error ``e(t)`` of :class:`~fjm_codegen.simulate.SimulationResult`):
+
+- settling time: the first time after which ``||e||`` stays within 2 % of
+  ``||e(0)||`` until the end of the run (``None`` if it never does);
+- overshoot: for each error component that starts non-zero, how far it swings
+  past zero to the other side, in % of ``||e(0)||``; the largest is reported;
+- error at 2 s: ``||e(2 s)||``;
+- steady error: the largest and the RMS ``||e||`` over the last 5 s of a 10 s run;
+- peak torque: ``max |u_i|``;
+- time saturated: total time during which some ``|u_i|`` is at the torque limit;
+- torque settling time: the first time after which every ``|u_i'|`` stays
+  below 0.2 torque limits per second (200 N m/s for the paper's arm; the
+  torques that follow the paper's references change at most about 100 N m/s),
+  i.e. when the torque has stopped oscillating (the claim of Figs 9-10).
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import asdict, dataclass
+from pathlib import Path
+
+import numpy as np
+
+from .config import Config
+from .simulate import SimulationResult, simulate
+
+#: The controllers of the report: label -> (controller, pid_feedback).
+CONTROLLERS = {"U-K": ("uk", "motor"), "PID (motor)": ("pid", "motor"), "PID (link)": ("pid", "link")}
+#: Sampled-data rates shown in the report, Hz.
+RATES = (2_000, 5_000, 10_000, 20_000)
+SETTLING_BAND = 0.02
+TORQUE_RATE = 0.2  # torque limits per second, see torque_settling_time
+UNITS = {"joint_angle": "rad", "joint_velocity": "rad/s", "end_effector": "m"}
+
+
+@dataclass(frozen=True)
+class Metrics:
+    """Tracking metrics of one run (see the module docstring); units those of the task error."""
+
+    settling_time: float | None
+    overshoot_percent: float
+    error_at_2s: float | None
+    steady_max: float | None
+    steady_rms: float | None
+    peak_torque: float
+    time_saturated: float
+    torque_settling_time: float | None
+    diverged_at: float | None
+
+    def as_dict(self) -> dict:
+        return asdict(self)
+
+
+def _at(result: SimulationResult, t: float) -> float | None:
+    if result.t[-1] < t - 1e-9:
+        return None
+    return float(np.interp(t, result.t, result.error))
+
+
+def metrics(result: SimulationResult, steady_window: float = 5.0) -> Metrics:
+    """Compute :class:`Metrics` of ``result``."""
+    t, err, comps = result.t, result.error, result.task_error
+    e0 = err[0]
+    settling = None
+    if not result.diverged and e0 > 0:
+        outside = np.nonzero(err > SETTLING_BAND * e0)[0]
+        settling = 0.0 if len(outside) == 0 else (float(t[outside[-1] + 1]) if outside[-1] + 1 < len(t) else None)
+    overshoot = 0.0
+    if e0 > 0:
+        for i in range(comps.shape[1]):
+            c0 = comps[0, i]
+            if abs(c0) > 1e-9 * e0:
+                overshoot = max(overshoot, float(np.max(np.maximum(0.0, -np.sign(c0) * comps[:, i]))) / e0 * 100)
+    steady_max = steady_rms = None
+    if not result.diverged and t[-1] >= result.horizon - 1e-9 and result.horizon > steady_window:
+        window = t >= result.horizon - steady_window - 1e-12
+        steady_max = float(np.max(err[window]))
+        steady_rms = float(np.sqrt(np.mean(err[window] ** 2)))
+    saturated = np.any(np.abs(result.u) >= result.torque_limit * (1 - 1e-9), axis=1)
+    dt = np.diff(t, append=t[-1])  # row k holds from t_k to t_k+1
+    torque_settling = None
+    if not result.diverged and len(t) > 2:
+        rate = np.max(np.abs(np.gradient(result.u, t, axis=0)), axis=1)
+        fast = np.nonzero(rate > TORQUE_RATE * result.torque_limit)[0]
+        torque_settling = 0.0 if len(fast) == 0 else (float(t[fast[-1] + 1]) if fast[-1] + 1 < len(t) else None)
+    return Metrics(
+        settling_time=settling, overshoot_percent=overshoot, error_at_2s=_at(result, 2.0),
+        steady_max=steady_max, steady_rms=steady_rms, peak_torque=float(np.max(np.abs(result.u))),
+        time_saturated=float(np.sum(dt[saturated])), torque_settling_time=torque_settling,
+        diverged_at=result.diverged_at)
+
+
+# ---------------------------------------------------------------- runs
+
+
+def run_all(config: Config, horizon: float = 10.0, rates=RATES, progress: bool = True) -> dict:
+    """Every simulation of the report: ``{(task, label): result}`` plus rate runs ``{("rate", task, hz): ...}``."""
+    from tqdm import tqdm
+
+    jobs = [(task, label) for task in ("angle", "velocity", "ellipse") for label in CONTROLLERS]
+    jobs += [("rate", "ellipse", hz) for hz in rates] + [("rate", "velocity", hz) for hz in rates]
+    runs = {}
+    for job in tqdm(jobs, desc="report simulations", disable=not progress):
+        if job[0] == "rate":
+            _, task, hz = job
+            runs[job] = simulate(config, task, "uk", rate=hz, horizon=horizon, output_dt=1e-4)
+        else:
+            task, label = job
+            controller, feedback = CONTROLLERS[label]
+            runs[job] = simulate(config, task, controller, horizon=horizon, pid_feedback=feedback, output_dt=1e-4)
+    return runs
+
+
+def corrected_config(config: Config) -> Config:
+    """``config`` with every task switched to the corrected fast law (for comparison rows)."""
+    from dataclasses import replace
+
+    return replace(config, tasks={k: replace(v, fast_law="corrected") for k, v in config.tasks.items()})
+
+
+# ---------------------------------------------------------------- figures
+
+COLORS = {"U-K": "tab:blue", "PID (motor)": "tab:red", "PID (link)": "tab:orange", "reference": "k"}
+
+
+def _style(label: str, result: SimulationResult | None = None) -> dict:
+    style = {"color": COLORS[label], "lw": 1.6 if label == "U-K" else 1.3}
+    if label == "PID (link)":
+        style.update(lw=1.0, ls=":")
+    if label == "reference":
+        style.update(ls="--", lw=1.2)
+    return style
+
+
+def _legend_label(label: str, result: SimulationResult) -> str:
+    names = {"U-K": "U-K (paper's law)", "PID (motor)": "PID, motor-side feedback",
+             "PID (link)": "PID, link-side feedback"}
+    text = names[label]
+    if result.diverged:
+        text += f" (diverges, t = {result.diverged_at:.2f} s)"
+    return text
+
+
+def _limits(ax, arrays, pad=0.08):
+    lo = min(float(np.nanmin(a)) for a in arrays)
+    hi = max(float(np.nanmax(a)) for a in arrays)
+    span = hi - lo or 1.0
+    ax.set_ylim(lo - pad * span, hi + pad * span)
+
+
+def _joint_figure(runs, task, column, what, unit, ref, fig_no, title):
+    import matplotlib.pyplot as plt
+
+    fig, (ax, ax_err) = plt.subplots(2, 1, figsize=(7.5, 6.2), sharex=True, height_ratios=(3, 2),
+                                     layout="constrained")
+    shown = []
+    for label in CONTROLLERS:
+        r = runs[(task, label)]
+        values = (r.q_link if what == "angle" else r.dq_link)[:, column]
+        ax.plot(r.t, values, label=_legend_label(label, r), **_style(label))
+        err = np.abs(r.task_error[:, column])
+        ax_err.semilogy(r.t, np.maximum(err, 1e-12), **_style(label))
+        if not r.diverged:
+            shown.append(values)
+    t = runs[(task, "U-K")].t
+    ref_values = ref(t)
+    ax.plot(t, ref_values, label="reference", **_style("reference"))
+    _limits(ax, shown + [ref_values])
+    symbol = f"q_link_{column + 1}" if what == "angle" else f"dq_link_{column + 1}"
+    paper = ["q^(2)", "q^(4)"][column] if what == "angle" else ["q^(2)'", "q^(4)'"][column]
+    ax.set_ylabel(f"{symbol} = {paper} ({unit})")
+    ax.set_title(f"Fig. {fig_no}: {title}")
+    ax.legend(loc="best", fontsize=8)
+    ax_err.set_ylabel(f"|{symbol} error| ({unit})")
+    ax_err.set_xlabel("time t (s)")
+    ax_err.set_ylim(1e-10, None)
+    for a in (ax, ax_err):
+        a.grid(True, alpha=0.3)
+    return fig
+
+
+def _ellipse_path(runs, config):
+    import matplotlib.pyplot as plt
+
+    fig, ax = plt.subplots(figsize=(6.2, 6.8), layout="constrained")
+    for label in CONTROLLERS:
+        r = runs[("ellipse", label)]
+        from .reference import end_effector
+
+        p = np.array([end_effector(config.arm, q) for q in r.q_link[::10]])
+        ax.plot(p[:, 0], p[:, 1], label=_legend_label(label, r), **_style(label))
+    s = np.linspace(0, 2 * np.pi, 400)
+    ax.plot(0.3 * np.sin(s), -0.6 * np.cos(s), label="desired ellipse", **_style("reference"))
+    ax.plot([0], [-1.2], "ks", ms=5, label="start (arm hanging, q = 0)")
+    ax.set_xlim(-0.9, 0.9)
+    ax.set_ylim(-1.3, 0.75)
+    ax.set_aspect("equal")
+    ax.set_xlabel("end-effector x (m)")
+    ax.set_ylabel("end-effector y (m)")
+    ax.set_title("Fig. 7: end-effector path, 0-10 s")
+    ax.legend(loc="lower right", fontsize=8)
+    ax.grid(True, alpha=0.3)
+    return fig
+
+
+def _ellipse_error(runs):
+    import matplotlib.pyplot as plt
+
+    fig, axes = plt.subplots(3, 1, figsize=(7.5, 8), sharex=True, layout="constrained")
+    for label in ("U-K", "PID (motor)"):
+        r = runs[("ellipse", label)]
+        axes[0].plot(r.t, r.ex * 1000, label=_legend_label(label, r), **_style(label))
+        axes[1].plot(r.t, r.ey * 1000, **_style(label))
+        axes[2].semilogy(r.t, np.maximum(r.error, 1e-12), **_style(label))
+    axes[0].set_ylabel("x error ex = x - x_d (mm)")
+    axes[1].set_ylabel("y error ey = y - y_d (mm)")
+    axes[2].set_ylabel("||p - p_d|| (m)")
+    axes[2].set_xlabel("time t (s)")
+    axes[0].set_ylim(-60, 100)
+    axes[1].set_ylim(-620, 250)
+    axes[0].set_title("Fig. 8: end-effector position error (x panel clipped)")
+    axes[0].legend(loc="upper right", fontsize=8)
+    for a in axes:
+        a.grid(True, alpha=0.3)
+    return fig
+
+
+def _torque_figure(runs, column, fig_no, limit):
+    import matplotlib.pyplot as plt
+
+    fig, (ax, ax_zoom) = plt.subplots(2, 1, figsize=(7.5, 6.5), layout="constrained")
+    for label in ("U-K", "PID (motor)"):
+        r = runs[("ellipse", label)]
+        for a in (ax, ax_zoom):
+            a.plot(r.t, r.u[:, column], label=_legend_label(label, r), **_style(label))
+    for a in (ax, ax_zoom):
+        a.axhline(limit, color="0.5", ls="--", lw=0.8)
+        a.axhline(-limit, color="0.5", ls="--", lw=0.8, label="torque limit")
+        a.set_ylabel(f"u_{column + 1} (N m)")
+        a.grid(True, alpha=0.3)
+    ax.set_ylim(-150, 150)
+    ax.set_title(f"Fig. {fig_no}: motor torque u_{column + 1}, ellipse task (y axis clipped; "
+                 "first 0.3 s below)")
+    ax.set_xlabel("time t (s)")
+    ax_zoom.set_xlim(0, 0.3)
+    ax_zoom.set_ylim(-1.1 * limit, 1.1 * limit)
+    ax_zoom.set_xlabel("time t (s), first 0.3 s")
+    ax_zoom.legend(loc="upper right", fontsize=8)
+    return fig
+
+
+def _rate_figure(runs, rates):
+    import matplotlib.pyplot as plt
+
+    fig, axes = plt.subplots(2, 1, figsize=(7.5, 7), sharex=True, layout="constrained")
+    cmap = plt.get_cmap("viridis")
+    for ax, task, unit in ((axes[0], "ellipse", "m"), (axes[1], "velocity", "rad/s")):
+        cont = runs[(task, "U-K")]
+        ax.semilogy(cont.t, np.maximum(cont.error, 1e-12), color="0.6", lw=4, label="continuous")
+        styles = ["--", "-.", "-", ":"]
+        for i, hz in enumerate(rates):
+            r = runs[("rate", task, hz)]
+            ax.semilogy(r.t, np.maximum(r.error, 1e-12), color=cmap(0.9 * i / max(1, len(rates) - 1)), lw=1.1,
+                        ls=styles[i % len(styles)], label=f"{hz / 1000:g} kHz sampled, ZOH")
+        ax.set_ylabel(f"{task} task: error norm ({unit})")
+        ax.grid(True, alpha=0.3)
+    handles, labels = axes[0].get_legend_handles_labels()
+    fig.legend(handles, labels, loc="outside lower center", ncol=3, fontsize=8)
+    axes[0].set_title("Sampled-data U-K controller: effect of the control rate")
+    axes[1].set_xlabel("time t (s)")
+    return fig
+
+
+def figures(runs: dict, config: Config, out: Path, rates=RATES) -> list[Path]:
+    """Write Figs 3-10 and the rate figure as PNG into ``out``; returns the paths."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    q_d = [float(e.sym) for e in config.task("angle").q_d]
+    made = {
+        "fig03_angle_q1.png": _joint_figure(runs, "angle", 0, "angle", "rad", lambda t: np.full_like(t, q_d[0]), 3,
+                                            "link 1 angle, angle task q_d = [0.2, 0.3] rad"),
+        "fig04_angle_q2.png": _joint_figure(runs, "angle", 1, "angle", "rad", lambda t: np.full_like(t, q_d[1]), 4,
+                                            "link 2 angle, angle task"),
+        "fig05_velocity_dq1.png": _joint_figure(runs, "velocity", 0, "velocity", "rad/s", lambda t: -np.sin(t), 5,
+                                                "link 1 rate, velocity task q_d' = [-sin t, cos t]"),
+        "fig06_velocity_dq2.png": _joint_figure(runs, "velocity", 1, "velocity", "rad/s", np.cos, 6,
+                                                "link 2 rate, velocity task"),
+        "fig07_ellipse_path.png": _ellipse_path(runs, config),
+        "fig08_ellipse_error.png": _ellipse_error(runs),
+        "fig09_torque_u1.png": _torque_figure(runs, 0, 9, config.arm.torque_limit),
+        "fig10_torque_u2.png": _torque_figure(runs, 1, 10, config.arm.torque_limit),
+        "rate_effect.png": _rate_figure(runs, rates),
+    }
+    out.mkdir(parents=True, exist_ok=True)
+    paths = []
+    for name, fig in made.items():
+        path = out / name
+        fig.savefig(path, dpi=100)
+        plt.close(fig)
+        paths.append(path)
+    return paths
+
+
+# ---------------------------------------------------------------- claims
+
+
+@dataclass(frozen=True)
+class Claim:
+    """One statement of the paper, what was measured, and whether it holds here."""
+
+    where: str
+    paper: str
+    measured: str
+    holds: bool
+
+
+def _fmt(v, unit: str = "") -> str:
+    if v is None:
+        return "n/a"
+    if isinstance(v, float) and (abs(v) >= 1e4 or (abs(v) < 1e-2 and v != 0)):
+        text = f"{v:.2e}"
+    else:
+        text = f"{v:.3g}"
+    return f"{text} {unit}".strip()
+
+
+def _steady_component_max(r: SimulationResult, column: int, window: float = 5.0) -> float:
+    sel = r.t >= r.horizon - window - 1e-12
+    return float(np.max(np.abs(r.task_error[sel, column])))
+
+
+def claims(runs: dict, table: dict) -> list[Claim]:
+    """Check each claim of section 4 against the runs (``table``: ``{(task, label): Metrics}``)."""
+    out = []
+    uk, pid = (lambda task: table[(task, "U-K")]), (lambda task: table[(task, "PID (motor)")])
+
+    a_uk, a_pid = uk("angle"), pid("angle")
+    out.append(Claim("4.1, Figs 3-4", "better error accuracy than PID",
+                     f"steady error (max over 5-10 s): U-K {_fmt(a_uk.steady_max, 'rad')}, "
+                     f"PID {_fmt(a_pid.steady_max, 'rad')}", a_uk.steady_max < a_pid.steady_max))
+    out.append(Claim("4.1, Figs 3-4", "faster convergence than PID",
+                     f"2 % settling time: U-K {_fmt(a_uk.settling_time, 's')}, PID {_fmt(a_pid.settling_time, 's')}",
+                     a_pid.settling_time is None or (a_uk.settling_time is not None
+                                                     and a_uk.settling_time < a_pid.settling_time)))
+    out.append(Claim("4.1, Figs 3-4", "less overshoot than PID",
+                     f"overshoot: U-K {a_uk.overshoot_percent:.3g} %, PID {a_pid.overshoot_percent:.3g} %",
+                     a_uk.overshoot_percent < a_pid.overshoot_percent))
+
+    v_uk, v_pid = uk("velocity"), pid("velocity")
+    corrected = table.get(("velocity", "U-K (corrected fast law)"))
+    extra = (f"; with the corrected fast law (not the paper's) {_fmt(corrected.steady_max, 'rad/s')}"
+             if corrected else "")
+    out.append(Claim("4.2, Figs 5-6", "the U-K tracking error is only 1e-4 rad/s",
+                     f"steady error (max over 5-10 s) of the paper's law: {_fmt(v_uk.steady_max, 'rad/s')}, "
+                     f"RMS {_fmt(v_uk.steady_rms, 'rad/s')}{extra}. Counted as holding only within a factor 2 "
+                     "(<= 2e-4 rad/s)", v_uk.steady_max <= 2e-4))
+    out.append(Claim("4.2, Figs 5-6", "PID has a large tracking error where U-K does not",
+                     f"steady error: PID {_fmt(v_pid.steady_max, 'rad/s')} vs U-K {_fmt(v_uk.steady_max, 'rad/s')}; "
+                     f"error at 2 s: PID {_fmt(v_pid.error_at_2s, 'rad/s')} vs U-K {_fmt(v_uk.error_at_2s, 'rad/s')}",
+                     v_pid.steady_max > v_uk.steady_max and v_pid.error_at_2s > v_uk.error_at_2s))
+    out.append(Claim("4.2, Figs 5-6", "U-K suppresses the oscillation of the flexible joints",
+                     f"torque settling time (oscillation over): U-K {_fmt(v_uk.torque_settling_time, 's')}, "
+                     f"PID {_fmt(v_pid.torque_settling_time, 's')}",
+                     v_uk.torque_settling_time is not None and (v_pid.torque_settling_time is None
+                                                                or v_uk.torque_settling_time
+                                                                < v_pid.torque_settling_time)))
+
+    e_uk, e_pid = uk("ellipse"), pid("ellipse")
+    r_uk, r_pid = runs[("ellipse", "U-K")], runs[("ellipse", "PID (motor)")]
+    out.append(Claim("4.3, Figs 7-8", "smaller end-effector tracking error than PID",
+                     f"steady error: U-K {_fmt(e_uk.steady_max, 'm')}, PID {_fmt(e_pid.steady_max, 'm')}; "
+                     f"at 2 s: U-K {_fmt(e_uk.error_at_2s, 'm')}, PID {_fmt(e_pid.error_at_2s, 'm')}",
+                     e_uk.steady_max < e_pid.steady_max and e_uk.error_at_2s < e_pid.error_at_2s))
+    ex = [_steady_component_max(r, 0) for r in (r_uk, r_pid)]
+    ey = [_steady_component_max(r, 1) for r in (r_uk, r_pid)]
+    out.append(Claim("4.3, Fig 8", "better in both x and y",
+                     f"max |ex| over 5-10 s: U-K {_fmt(ex[0], 'm')}, PID {_fmt(ex[1], 'm')}; "
+                     f"max |ey|: U-K {_fmt(ey[0], 'm')}, PID {_fmt(ey[1], 'm')}", ex[0] < ex[1] and ey[0] < ey[1]))
+    limit = r_uk.torque_limit
+    early = [float(np.max(np.abs(r.u[r.t <= 0.1]))) for r in (r_uk, r_pid)]
+    out.append(Claim("4.3, Figs 9-10", "both controllers reach the torque limit at the start",
+                     f"max |u| in the first 0.1 s: U-K {early[0]:.4g} N m, PID {early[1]:.4g} N m "
+                     f"(limit {limit:g} N m)", min(early) >= limit * (1 - 1e-9)))
+    out.append(Claim("4.3, Figs 9-10", "the U-K torque settles sooner than the PID torque",
+                     f"torque settling time: U-K {_fmt(e_uk.torque_settling_time, 's')}, "
+                     f"PID {_fmt(e_pid.torque_settling_time, 's')}",
+                     e_uk.torque_settling_time is not None and (e_pid.torque_settling_time is None
+                                                                or e_uk.torque_settling_time
+                                                                < e_pid.torque_settling_time)))
+    sel_uk, sel_pid = r_uk.t >= 5.0 - 1e-12, r_pid.t >= 5.0 - 1e-12
+    diff = float(np.sqrt(np.mean((r_uk.u[sel_uk] - r_pid.u[sel_pid]) ** 2)))
+    size = float(np.sqrt(np.mean(r_uk.u[sel_uk] ** 2)))
+    out.append(Claim("4.3, Figs 9-10", "once settled, both torques are about the same",
+                     f"RMS torque difference over 5-10 s: {diff:.3g} N m, {100 * diff / size:.2g} % of the RMS "
+                     "U-K torque (counted as holding below 10 %)", diff < 0.1 * size))
+    return out
+
+
+# ---------------------------------------------------------------- markdown
+
+
+def _metrics_table(table: dict, task: str, unit: str, labels) -> list[str]:
+    lines = [f"| controller | settling time (s) | overshoot (%) | error at 2 s ({unit}) | "
+             f"steady error, max ({unit}) | steady error, RMS ({unit}) | peak torque (N m) | "
+             f"time saturated (s) | torque settling (s) |",
+             "| --- | ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: |"]
+    for label in labels:
+        m = table.get((task, label))
+        if m is None:
+            continue
+        name = label if m.diverged_at is None else f"{label}: diverges at t = {m.diverged_at:.3f} s"
+        settle = "not settled" if m.settling_time is None else _fmt(m.settling_time)
+        lines.append(f"| {name} | {settle} | {m.overshoot_percent:.3g} | {_fmt(m.error_at_2s)} | "
+                     f"{_fmt(m.steady_max)} | {_fmt(m.steady_rms)} | {m.peak_torque:.4g} | "
+                     f"{m.time_saturated:.3g} | {_fmt(m.torque_settling_time)} |")
+    return lines
+
+
+FIGURES = [
+    ("fig03_angle_q1.png", "Fig. 3: link 1 angle, angle task"),
+    ("fig04_angle_q2.png", "Fig. 4: link 2 angle, angle task"),
+    ("fig05_velocity_dq1.png", "Fig. 5: link 1 rate, velocity task"),
+    ("fig06_velocity_dq2.png", "Fig. 6: link 2 rate, velocity task"),
+    ("fig07_ellipse_path.png", "Fig. 7: end-effector path"),
+    ("fig08_ellipse_error.png", "Fig. 8: end-effector position error"),
+    ("fig09_torque_u1.png", "Fig. 9: torque u_1, ellipse task"),
+    ("fig10_torque_u2.png", "Fig. 10: torque u_2, ellipse task"),
+]
+
+
+def markdown(runs: dict, table: dict, claim_list: list[Claim], config: Config, rates=RATES,
+             command: str = "fjm-codegen report --out docs/report") -> str:
+    """The report as markdown (figures referenced by file name, next to it)."""
+    from .pid import PAPER_GAINS
+
+    arm = config.arm
+    labels = list(CONTROLLERS) + ["U-K (corrected fast law)"]
+    lines = [
+        "# Section 4 of the paper reproduced: U-K against PID on the full flexible-joint arm",
+        "",
+        f"Regenerate with `{command}`. Every number and figure below comes from that run.",
+        "",
+        "## Set-up",
+        "",
+        "- Plant: the full 4n-state flexible-joint model, eqs (3)-(4), with the Table 1 arm "
+        f"(masses {list(arm.mass)} kg, lengths {list(arm.length)} m, J = {list(arm.motor_inertia)} kg m^2, "
+        f"K = {list(arm.stiffness)} N m/rad); never the reduced slow/fast models.",
+        "- Initial state zero (arm hanging, at rest), as in the paper; 10 s per run.",
+        "- Continuous mode for the main runs (controller inside the right-hand side, SciPy LSODA, "
+        "rtol 1e-8, atol 1e-10), like the paper's MATLAB simulation; output every 0.1 ms.",
+        "- U-K: the generated C controller (paper's law, eqs 43 and 46, gains of section 4).",
+        f"- PID (section 4.1): Kp = diag{PAPER_GAINS.kp}, Ki = diag{PAPER_GAINS.ki}, Kd = diag{PAPER_GAINS.kd}, "
+        f"torque limit {arm.torque_limit:g} N m as for U-K. `u = -A^+ (Kp e + Ki int e + Kd e')`, with "
+        "`e` the task error (joint angles; for the velocity task the integral of the rate reference; "
+        "for the ellipse the end-effector position, mapped through the pseudo-inverse of the Jacobian A).",
+        "- The paper does not say which angles its PID feeds back. **PID (motor)** feeds back the motor "
+        "angles and rates (collocated): stable, and the baseline used in the claims. **PID (link)** feeds "
+        "back the link angles and rates across the elastic joints (non-collocated): with the paper's gains "
+        "it diverges within 0.3 s on every task. Both are reported.",
+        "- **U-K (corrected fast law)** is not the paper's law; it is shown in the tables only, for "
+        "comparison (see corrected_fast_law.md).",
+        "",
+        "Metric definitions: settling time is the first time after which the error norm stays within 2 % "
+        "of its initial value; overshoot is how far an error component that starts non-zero swings past "
+        "zero, in % of the initial error norm; steady error is over the last 5 s (5-10 s); time saturated "
+        "counts time with some |u_i| at the limit; torque settling is the first time after which every "
+        f"|du_i/dt| stays below {TORQUE_RATE:g} torque limits per second (the torque has stopped oscillating).",
+        "",
+        "## Metrics",
+        "",
+    ]
+    for task, title in (("angle", "Angle task (4.1), error ||q_link - q_d|| in rad"),
+                        ("velocity", "Velocity task (4.2), error ||q_link' - q_d'|| in rad/s"),
+                        ("ellipse", "Ellipse task (4.3), error ||p - p_d|| in m")):
+        kind = config.task(task).kind
+        lines += [f"### {title}", ""] + _metrics_table(table, task, UNITS[kind], labels) + [""]
+    lines += [
+        "## Sampled data: the control rate",
+        "",
+        "The U-K controller runs at the sample instants and its torque is held between them (zero-order "
+        "hold); the plant is integrated by RK4 with steps of at most 50 us. The fast loop of the law has "
+        "poles near -1e3 and -1e4 rad/s, so the rate matters: where the sampled fast loop is no longer "
+        "stable the torque chatters between the limits (the time-saturated column) and the error grows. "
+        "The last column is the largest difference from the continuous run's error over the whole run.",
+        "",
+    ]
+    for task in ("ellipse", "velocity"):
+        unit = UNITS[config.task(task).kind]
+        lines += [f"**{task}**", "",
+                  f"| rate | error at 2 s ({unit}) | steady error, max ({unit}) | time saturated (s) | "
+                  f"max deviation from continuous ({unit}) |",
+                  "| --- | ---: | ---: | ---: | ---: |"]
+        cont = runs[(task, "U-K")]
+        rows = [("continuous", table[(task, "U-K")], None)]
+        for hz in rates:
+            r = runs[("rate", task, hz)]
+            gap = float(np.max(np.abs(r.error - np.interp(r.t, cont.t, cont.error))))
+            rows.append((f"{hz / 1000:g} kHz", table[("rate", task, hz)], gap))
+        for name, m, gap in rows:
+            lines.append(f"| {name} | {_fmt(m.error_at_2s)} | {_fmt(m.steady_max)} | {m.time_saturated:.3g} | "
+                         f"{'-' if gap is None else _fmt(gap)} |")
+        lines.append("")
+    lines += ["![effect of the control rate](rate_effect.png)", "",
+              "## The paper's claims", "",
+              "| where | the paper says | measured here | holds? |", "| --- | --- | --- | --- |"]
+    for c in claim_list:
+        lines.append(f"| {c.where} | {c.paper} | {c.measured} | {'yes' if c.holds else '**no**'} |")
+    failed = [c for c in claim_list if not c.holds]
+    lines += [""]
+    if failed:
+        lines += ["Where the measurement differs from the paper:", ""]
+        for c in failed:
+            lines.append(f"- {c.where}, \"{c.paper}\": {c.measured}.")
+        lines.append("")
+    lines += ["## Figures", "",
+              "U-K and PID on the same axes; the lower panels show the error on a log scale. "
+              "The link-side PID is drawn dotted up to where it diverges.", ""]
+    for name, caption in FIGURES:
+        lines += [f"![{caption}]({name})", ""]
+    return "\n".join(lines)
+
+
+def build_report(config: Config, out: Path, horizon: float = 10.0, rates=RATES, progress: bool = True,
+                 command: str = "fjm-codegen report --out docs/report") -> dict:
+    """Run every simulation and write ``report.md``, ``metrics.csv`` and the PNG figures into ``out``."""
+    out = Path(out)
+    runs = run_all(config, horizon, rates, progress)
+    corrected = None
+    try:
+        corrected = corrected_config(config)
+    except Exception:  # pragma: no cover - only if the corrected law is unavailable
+        corrected = None
+    if corrected is not None:
+        for task in ("angle", "velocity", "ellipse"):
+            runs[(task, "U-K (corrected fast law)")] = simulate(corrected, task, "uk", horizon=horizon,
+                                                                output_dt=1e-4)
+    table = {key: metrics(r) for key, r in runs.items()}
+    claim_list = claims(runs, table)
+    out.mkdir(parents=True, exist_ok=True)
+    figures(runs, config, out, rates)
+    (out / "report.md").write_text(markdown(runs, table, claim_list, config, rates, command), encoding="utf-8")
+    _metrics_csv(table, out / "metrics.csv")
+    return {"runs": runs, "metrics": table, "claims": claim_list}
+
+
+def _metrics_csv(table: dict, path: Path) -> None:
+    fields = list(Metrics.__dataclass_fields__)
+    rows = [",".join(["task", "controller", "rate_hz"] + fields)]
+    for key, m in table.items():
+        task, label, hz = (key[1], "U-K", str(key[2])) if key[0] == "rate" else (key[0], key[1], "continuous")
+        values = ["" if v is None else repr(float(v)) for v in (getattr(m, f) for f in fields)]
+        rows.append(",".join([task, f'"{label}"', hz] + values))
+    path.write_text("\n".join(rows) + "\n", encoding="utf-8")
