@@ -47,15 +47,40 @@ def _tasks(args, cfg) -> list[str]:
 # ---------------------------------------------------------------- generate
 
 
+def _emit(cfg, real: str, names: list[str]):
+    """Emit the controllers of ``names``; a law that folds to an unprintable constant names its task."""
+    from .emit import emit_all
+
+    try:
+        return emit_all(cfg, real=real, tasks=names)
+    except ValueError as exc:
+        if "constant" not in str(exc):  # only the printer's literal checks are bad input
+            raise
+        for name in names:  # find the task: emission is deterministic
+            try:
+                emit_all(cfg, real=real, tasks=[name])
+            except ValueError as one:
+                raise ConfigError(f"task.{name}", f"{one}; the gains or arm values are too extreme "
+                                                  f"for {real} arithmetic") from None
+        raise
+
+
+def _output_dir(text: str) -> Path:
+    out = Path(text)
+    if out.exists() and not out.is_dir():
+        raise UsageError(f"--out: {out} exists and is not a directory")
+    return out
+
+
 def cmd_generate(args) -> int:
-    from .emit import emit_all, render_tree, stale_diff, write_tree
+    from .emit import render_tree, stale_diff, write_tree
 
     cfg = _load_config(args)
+    out = _output_dir(args.out)
     start = time.perf_counter()
-    controllers = emit_all(cfg, real=args.real, tasks=_tasks(args, cfg))
+    controllers = _emit(cfg, args.real, _tasks(args, cfg))
     tree = render_tree(controllers)
     elapsed = time.perf_counter() - start
-    out = Path(args.out)
     if args.check:
         diff = stale_diff(tree, out)
         if diff:
@@ -64,7 +89,11 @@ def cmd_generate(args) -> int:
             return 1
         print(f"{out}: up to date ({len(tree)} files)")
         return 0
-    write_tree(tree, out)
+    try:
+        write_tree(tree, out)
+    except OSError as exc:
+        where = exc.filename or out
+        raise UsageError(f"--out: cannot write {where}: {exc.strerror or exc}") from None
     for c in controllers:
         print(f"generated {out / c.task}/fjm_{c.task}.[ch]  ({c.n_instructions} operations, {args.real})")
     print(f"{len(controllers)} controller(s) in {elapsed:.2f} s")
@@ -74,18 +103,40 @@ def cmd_generate(args) -> int:
 # ---------------------------------------------------------------- verify
 
 
+def _compile(src: Path):
+    """Compile the controller in ``src``; problems with it or with $CC are bad input (exit 2)."""
+    from .harness import CompiledController, CompileError, compiler
+
+    cc = compiler()
+    try:
+        return CompiledController(src)
+    except OSError as exc:
+        if cc and exc.filename == cc[0]:
+            raise UsageError(f"$CC: the C compiler {cc[0]!r} cannot be run: {exc.strerror}") from None
+        raise UsageError(f"{src}: {exc.strerror or exc}") from None
+    except ValueError as exc:  # header without the controller's declarations
+        raise UsageError(f"{src}: {exc}") from None
+    except CompileError as exc:
+        lines = [ln for ln in str(exc).splitlines()[1:] if "error" in ln] or ["see the compiler output"]
+        raise UsageError(f"{src}: the controller does not compile: {lines[0].strip()}") from None
+
+
 def cmd_verify(args) -> int:
-    from .harness import CompiledController
     from .verify import verify_controller
 
     cfg = _load_config(args)
     directory = Path(args.dir)
+    if not directory.is_dir():
+        raise UsageError(f"--dir: {directory} is not a directory (run '{PROG} generate' first)")
     failed = 0
     for name in _tasks(args, cfg):
         src = directory / name
         if not (src / f"fjm_{name}.c").exists():
             raise UsageError(f"{src}: no generated controller for task '{name}' (run '{PROG} generate' first)")
-        controller = CompiledController(src)
+        controller = _compile(src)
+        if controller.n != cfg.arm.n:
+            raise UsageError(f"{src}: the controller is for a {controller.n}-link arm but the config "
+                             f"has {cfg.arm.n} links (generate it from this config)")
         result = verify_controller(cfg, name, controller, samples=args.samples, seed=args.seed)
         print(result.summary())
         failed += not result.passed

@@ -193,12 +193,22 @@ def _table(data: dict, key: str, where: str) -> dict:
     return value
 
 
+#: Largest magnitude accepted for any number in a config. Nothing physical comes
+#: near it, and beyond it products in the law (m l^2, C1 k, ...) can overflow.
+MAX_MAGNITUDE = 1e12
+
+
 def _number(value, where: str) -> float:
     if isinstance(value, bool) or not isinstance(value, (int, float)):
         raise ConfigError(where, f"must be a number, got {value!r}")
-    value = float(value)
+    try:
+        value = float(value)
+    except OverflowError:  # a TOML integer beyond the range of a double
+        raise ConfigError(where, "must be finite") from None
     if not math.isfinite(value):
         raise ConfigError(where, "must be finite")
+    if abs(value) > MAX_MAGNITUDE:
+        raise ConfigError(where, f"magnitude {abs(value):g} exceeds {MAX_MAGNITUDE:g}")
     return value
 
 
@@ -267,7 +277,7 @@ def _gains(table, where: str, needs_k: bool) -> Gains:
     if needs_k and "k" not in table:
         raise ConfigError(f"{where}.k", "missing")
     k = _number(table.get("k", 0.0), f"{where}.k")
-    if needs_k and k <= 0:
+    if k < 0 or (needs_k and k == 0):
         raise ConfigError(f"{where}.k", f"must be positive, got {k:g}")
     return Gains(k=k, C1=c1)
 
