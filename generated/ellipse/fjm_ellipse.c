@@ -3,6 +3,12 @@
 
 #include <math.h>
 
+/* The NaN and infinity checks in fjm_ellipse_control need IEEE semantics:
+ * -ffast-math and -ffinite-math-only let the compiler assume they never fire. */
+#if defined(__FINITE_MATH_ONLY__) && __FINITE_MATH_ONLY__
+#error "compile without -ffast-math or -ffinite-math-only: they remove the NaN and infinity checks"
+#endif
+
 /* The law as straight-line code (355 operations): u is clipped, u_raw is not. */
 static void fjm_ellipse_law(double t, const double x[8], double u[2], double u_raw[2])
 {
