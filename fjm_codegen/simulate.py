@@ -34,6 +34,7 @@ sampled-data mode. It is slow and exists to check the compiled path.
 from __future__ import annotations
 
 import ctypes
+import functools
 import hashlib
 import itertools
 import math
@@ -256,12 +257,41 @@ def task_error_function(model: ArmModel, task: Task) -> ca.Function:
     return ca.Function("task_error", [t, x], [ca.norm_2(e), e], ["t", "x"], ["error", "e"])
 
 
-def _evaluate_error(model, task, t, x) -> tuple[np.ndarray, np.ndarray]:
-    if len(t) == 0:
-        return np.zeros(0), np.zeros((0, n_outputs(task, model.n) if task.kind != "raw" else len(task.c)))
-    f = task_error_function(model, task).map(len(t))
-    err, comps = f(ca.DM(np.asarray(t)).T, ca.DM(np.asarray(x)).T)
-    return np.array(err).reshape(-1), np.array(comps).T
+def numpy_task_error(arm, task: Task, t, x) -> tuple[np.ndarray, np.ndarray]:
+    """The task error in NumPy (independent of :func:`task_error_function`): ``(norm (N,), components (N, m))``."""
+    n = arm.n
+    ref = reference.ReferenceTask(arm, task)
+    comps = []
+    for tk, xk in zip(np.asarray(t, dtype=float), np.asarray(x, dtype=float)):
+        q, dq = xk[:n], xk[n:2 * n]
+        if task.kind == "raw":
+            comps.append(ref.evaluate(tk, q, dq, task.slow.k)[2])
+            continue
+        r = ref._ref_at(tk)[0]
+        if task.kind == "joint_angle":
+            comps.append(q - r)
+        elif task.kind == "joint_velocity":
+            comps.append(dq - r)
+        else:
+            comps.append(reference.end_effector(arm, q) - r)
+    m = len(task.c) if task.kind == "raw" else n_outputs(task, n)
+    comps = np.array(comps, dtype=float).reshape(len(comps), m)
+    return np.linalg.norm(comps, axis=1), comps
+
+
+@functools.lru_cache(maxsize=16)
+def _derive_cached(arm) -> ArmModel:
+    return derive(arm)
+
+
+@functools.lru_cache(maxsize=64)
+def _task_error_cached(arm, task: Task) -> ca.Function:
+    return task_error_function(_derive_cached(arm), task)
+
+
+@functools.lru_cache(maxsize=64)
+def _emit_cached(arm, task: Task, pinv, source: str) -> EmittedController:
+    return emit_controller(build_law(_derive_cached(arm), task, pinv), "double", source)
 
 
 # ---------------------------------------------------------------- compiled closed loop
@@ -288,12 +318,15 @@ class CompiledLoop:
         :func:`fjm_codegen.pid.pid_function`), printed into the library.
     label : str
         Name of the controller, for messages.
+    task_error : casadi.Function, optional
+        ``(t, x) -> (error, components)`` (see :func:`task_error_function`),
+        printed into the library for :meth:`errors`; default: a zero error.
     cflags : tuple of str
         Extra compiler flags.
     """
 
     def __init__(self, model: ArmModel, source=None, pid: ca.Function | None = None, label: str = "",
-                 cflags: tuple[str, ...] = ("-O2",)):
+                 task_error: ca.Function | None = None, cflags: tuple[str, ...] = ("-O2",)):
         if (source is None) == (pid is None):
             raise ValueError("give exactly one of source and pid")
         n = model.n
@@ -302,9 +335,15 @@ class CompiledLoop:
         build = Path(self._tmp.name)
         plant_f = plant_rhs(model)
         plant_body, plant_work = print_body(plant_f, ["x", "u"], ["dx"], "double")
+        if task_error is None:
+            t_sym, x_sym = ca.SX.sym("t"), ca.SX.sym("x", self.nx)
+            task_error = ca.Function("task_error", [t_sym, x_sym], [ca.SX(1, 1), ca.SX.zeros(1)])
+        err_body, err_work = print_body(task_error, ["t", "x"], ["error", "e"], "double")
+        self.n_err = task_error.nnz_out(1)
         ctx = dict(task="", label=label or "given", n=n, nx=self.nx, plant_body=plant_body,
                    plant_work=plant_work, plant_ops=plant_f.n_instructions(), include=None,
-                   control_call=None, real="double", ctrl_body=[], ctrl_work=1)
+                   control_call=None, real="double", ctrl_body=[], ctrl_work=1, err_body=err_body,
+                   err_work=max(1, err_work), n_err=self.n_err, err_ops=task_error.n_instructions())
         sources = []
         if source is not None:
             directory, emitted = _as_emitted(source)
@@ -352,6 +391,9 @@ class CompiledLoop:
         self._outputs = lib.fjm_sim_outputs
         self._outputs.argtypes = [ctypes.c_long, dp, dp, dp, ip]
         self._outputs.restype = ctypes.c_int
+        self._errors = lib.fjm_sim_errors
+        self._errors.argtypes = [ctypes.c_long, dp, dp, dp, dp]
+        self._errors.restype = ctypes.c_int
         self._sampled = lib.fjm_sim_sampled
         self._sampled.argtypes = [ctypes.c_long, ctypes.c_double, ctypes.c_int, ctypes.c_long, ctypes.c_double,
                                   dp, dp, dp, dp, ip, ip]
@@ -392,6 +434,16 @@ class CompiledLoop:
                       status.ctypes.data_as(ip))
         return u, status
 
+    def errors(self, t, y) -> tuple[np.ndarray, np.ndarray]:
+        """Task error at many rows: ``(error (N,), components (N, m))``."""
+        t = np.ascontiguousarray(t, dtype=float)
+        y = np.ascontiguousarray(y, dtype=float).reshape(len(t), self.ny)
+        err, comps = np.zeros(len(t)), np.zeros((len(t), self.n_err))
+        dp = ctypes.POINTER(ctypes.c_double)
+        self._errors(len(t), t.ctypes.data_as(dp), y.ctypes.data_as(dp), err.ctypes.data_as(dp),
+                     comps.ctypes.data_as(dp))
+        return err, comps
+
     def sampled(self, y0, samples: int, h: float, substeps: int, stride: int = 1,
                 bound: float = DIVERGENCE_BOUND):
         """Run the sampled-data loop in C: ``(t, y, u, status, diverged)``."""
@@ -409,7 +461,7 @@ class CompiledLoop:
         return t[:got], y[:got], u[:got], status[:got], bool(diverged.value)
 
 
-def _compiled(model: ArmModel, key_text: str, make) -> CompiledLoop:
+def _compiled(key_text: str, make) -> CompiledLoop:
     """Reuse a compiled loop for identical inputs (sweeps simulate one build many times)."""
     key = hashlib.sha256(key_text.encode()).hexdigest()
     loop = _cache.get(key)
@@ -514,7 +566,7 @@ def simulate(config: Config, task: str, controller="uk", rate: float | None = No
     if pid_feedback not in FEEDBACKS:
         raise ValueError(f"pid_feedback must be one of {FEEDBACKS}, got {pid_feedback!r}")
     task_obj = config.task(task)
-    model = derive(config.arm)
+    model = _derive_cached(config.arm)
     n = config.arm.n
     x0 = np.zeros(4 * n) if x0 is None else np.asarray(x0, dtype=float).reshape(-1)
     if x0.shape != (4 * n,):
@@ -529,6 +581,8 @@ def simulate(config: Config, task: str, controller="uk", rate: float | None = No
     label = "uk" if is_uk else (f"pid-{pid_feedback}" if is_pid else "uk-build")
     ni = 0
     if is_pid:
+        if gains is not None and not isinstance(gains, PidGains):
+            raise ValueError("PID gains must be a fjm_codegen.pid.PidGains")
         check_task(task_obj)
         ni = n_outputs(task_obj, n)
         q0 = x0[:n] if pid_feedback == "link" else x0[2 * n:3 * n]
@@ -548,16 +602,19 @@ def simulate(config: Config, task: str, controller="uk", rate: float | None = No
     start = time.perf_counter()
     info: dict = {}
     if backend == "c":
+        err_f = _task_error_cached(config.arm, task_obj)
         if is_pid:
             f_pid = pid_function(model, task_obj, gains, pid_feedback, q0)
-            loop = _compiled(model, repr((config.arm, "pid", f_pid.serialize())),
-                             lambda: CompiledLoop(model, pid=f_pid, label=label))
-        elif is_uk:
-            emitted = emit_controller(build_law(model, task_obj, config.pinv), "double", config.source)
-            loop = _compiled(model, repr((config.arm, emitted.files)),
-                             lambda: CompiledLoop(model, source=emitted, label=label))
+            key = repr((config.arm, "pid", f_pid.serialize(), err_f.serialize()))
+            loop = _compiled(key, lambda: CompiledLoop(model, pid=f_pid, label=label, task_error=err_f))
         else:
-            loop = CompiledLoop(model, source=controller, label=label)
+            emitted = _emit_cached(config.arm, task_obj, config.pinv, config.source) if is_uk else controller
+            if isinstance(emitted, EmittedController):
+                files = emitted.files
+            else:
+                files = {p.name: p.read_text(encoding="utf-8") for p in sorted(Path(emitted).glob("fjm_*.[ch]"))}
+            key = repr((config.arm, "source", files, err_f.serialize()))
+            loop = _compiled(key, lambda: CompiledLoop(model, source=emitted, label=label, task_error=err_f))
         info["compile_time"] = time.perf_counter() - start
         if rate is None:
             t, y, nfev, diverged_at = _continuous(loop.rhs_callable(), y0, n, horizon, output_dt, rtol, atol, method)
@@ -584,9 +641,12 @@ def simulate(config: Config, task: str, controller="uk", rate: float | None = No
             t, y, u, diverged = _numpy_sampled(config, ctrl, y0, horizon, rate, output_dt, progress)
             diverged_at = float(t[-1] + 1.0 / rate) if diverged else None
             status = np.zeros(len(t), dtype=np.intc)
-    wall = time.perf_counter() - start - info.get("compile_time", 0.0)
     x = y[:, :4 * n]
-    error, comps = _evaluate_error(model, task_obj, t, x)
+    if backend == "c":
+        error, comps = loop.errors(t, y)
+    else:
+        error, comps = numpy_task_error(config.arm, task_obj, t, x)
+    wall = time.perf_counter() - start - info.get("compile_time", 0.0)
     if is_pid:
         info["xi"] = y[:, 4 * n:]
     return SimulationResult(
