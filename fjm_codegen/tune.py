@@ -1,0 +1,310 @@
+"""Tuning of the slow gains (k, C1) by a global-then-local search on the compiled closed loop.
+
+Cost of a run over the horizon ``T`` (from the arm at rest, hanging down):
+
+    J(k, C1) = (1/T) int_0^T ||e(t)||^2 dt  +  rho (1/T) int_0^T sum_i (u_i(t) / u_max)^2 dt
+
+with ``e`` the task error (the end-effector position error for the ellipse, m),
+``u`` the applied (clipped) motor torques and ``rho`` the torque weight
+(default 1, in the units of ``||e||^2``). Both integrals are the left Riemann
+sums of :mod:`fjm_codegen.closed_loop` at its integration step.
+
+Constraints, each checked on the simulated loop (fixed fast gains, the
+given control rate or continuous control):
+
+- the torque limit: the loop is simulated with the torques clipped as the
+  generated C clips them, and the time during which some torque sits at the
+  limit is at most ``max_saturation`` (default 0.1 s); gains that only work by
+  riding the limit are rejected;
+- stability at the given sample rate: the run must not diverge, and the
+  frozen-time linearisation at the horizon must be stable
+  (:meth:`fjm_codegen.closed_loop.ClosedLoop.stability`: eigenvalues in the left
+  half plane for continuous control, spectral radius of the sample-period map
+  below 1 for sampled-data control).
+
+Search, in ``(log k, log -C1)`` inside the box ``k_bounds x C1_bounds``:
+
+1. global: a log-spaced ``grid x grid`` lattice over the box, all points run at
+   once in compiled code on ``workers`` threads;
+2. local: bounded Nelder-Mead (SciPy) from the best feasible lattice point,
+   with infeasible points given an infinite cost.
+
+The cost is not smooth (the torque limit switches on and off, the saturation
+time is counted in integration steps), which is why a derivative-free local
+method follows the lattice rather than a gradient method.
+"""
+
+from __future__ import annotations
+
+import math
+import tomllib
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+from scipy.optimize import minimize
+
+from .closed_loop import METRICS, LoopSpec, closed_loop
+from .config import Config, Gains
+
+_I = {name: i for i, name in enumerate(METRICS)}
+
+
+class TuneError(ValueError):
+    """Bad tuner settings, or no feasible gains in the box; the message says which."""
+
+
+@dataclass(frozen=True)
+class Evaluation:
+    """One set of slow gains and what the loop did with them."""
+
+    k: float
+    C1: float
+    cost: float  # inf if infeasible
+    tracking: float  # (1/T) int ||e||^2
+    torque: float  # (1/T) int sum (u/u_max)^2
+    error: float  # task error norm at the horizon
+    saturation_time: float
+    stability: float  # < 0: stable (see ClosedLoop.stability)
+    feasible: bool
+    reason: str = ""
+
+
+@dataclass(frozen=True)
+class TuneResult:
+    """The tuned gains, the configured gains for comparison, and how the search went."""
+
+    task: str
+    best: Evaluation
+    configured: Evaluation
+    evaluations: int
+    torque_weight: float
+    max_saturation: float
+    horizon: float
+    rate: float | None
+    fast: Gains
+
+    def summary(self) -> str:
+        b, c = self.best, self.configured
+        mode = "continuous" if self.rate is None else f"{self.rate:g} Hz"
+        lines = [
+            f"task {self.task} ({mode}, horizon {self.horizon:g} s, torque weight {self.torque_weight:g}, "
+            f"fast k={self.fast.k:g} C1={self.fast.C1:g}; {self.evaluations} runs)",
+            _line("tuned", b),
+            _line("configured", c),
+        ]
+        return "\n".join(lines)
+
+
+def _line(label: str, e: Evaluation) -> str:
+    text = (f"{label:>10}: k={e.k:.4g} C1={e.C1:.4g}  cost={e.cost:.6g} (tracking {e.tracking:.4g} + "
+            f"torque {e.torque:.4g})  error@T={e.error:.3g}  saturated {e.saturation_time:.3g} s  "
+            f"stability {e.stability:.3g}")
+    return text if e.feasible else f"{text}  INFEASIBLE: {e.reason}"
+
+
+class _Problem:
+    def __init__(self, config: Config, task: str, horizon: float, rate, fast: Gains, step, torque_weight: float,
+                 max_saturation: float, workers: int):
+        self.spec = LoopSpec(config=config, task=task, horizon=horizon, rate=rate, step=step, fast=fast)
+        self.loop = closed_loop(self.spec)
+        self.fast = fast
+        self.T = horizon
+        self.rho = torque_weight
+        self.max_sat = max_saturation
+        self.workers = workers
+        self.count = 0
+
+    def evaluate(self, points: np.ndarray) -> list[Evaluation]:
+        points = np.atleast_2d(points)
+        gains = np.column_stack([points, np.tile([self.fast.k, self.fast.C1], (points.shape[0], 1))])
+        metrics, x_final = self.loop.evaluate(gains, workers=self.workers)
+        diverged = self.loop.diverged(metrics, x_final)
+        self.count += points.shape[0]
+        out = []
+        for (k, c1), m, xf, div, g in zip(points, metrics, x_final, diverged, gains):
+            tracking, torque = m[_I["ise"]] / self.T, m[_I["torque_cost"]] / self.T
+            sat = m[_I["saturation_time"]]
+            if div:
+                out.append(Evaluation(k, c1, math.inf, tracking, torque, m[_I["error"]], sat, math.nan, False,
+                                      "diverged"))
+                continue
+            margin = self.loop.stability(xf, self.T, g)
+            reason = ""
+            if not margin < 0:
+                reason = "unstable linearisation at the horizon"
+            elif sat > self.max_sat:
+                reason = f"at the torque limit for {sat:.3g} s > {self.max_sat:g} s"
+            cost = tracking + self.rho * torque
+            out.append(Evaluation(k, c1, cost if not reason else math.inf, tracking, torque, m[_I["error"]], sat,
+                                  margin, not reason, reason))
+        return out
+
+
+def tune(config: Config, task: str, *, horizon: float = 2.0, rate: float | None = None, fast: Gains | None = None,
+         step: float | None = None, torque_weight: float = 1.0, max_saturation: float = 0.1, k_bounds=(0.5, 50.0), c1_bounds=(-1000.0, -1.0),
+         grid: int = 9, max_evaluations: int = 150, workers: int = 2) -> TuneResult:
+    """Find slow gains ``(k, C1)`` of ``task`` that minimise the documented cost.
+
+    Parameters
+    ----------
+    config : Config
+        Arm and task; the fast gains are the task's unless ``fast`` is given.
+    horizon : float
+        Seconds of closed loop per evaluation.
+    rate : float, optional
+        Control rate (Hz) of a sampled-data loop; continuous if None.
+    fast : Gains, optional
+        Fast gains (default: the task's).
+    step : float, optional
+        RK4 step (s), see :class:`fjm_codegen.closed_loop.LoopSpec`.
+    torque_weight : float
+        ``rho`` of the cost.
+    max_saturation : float
+        Longest admissible time (s) with some torque at the limit.
+    k_bounds, c1_bounds : (float, float)
+        Search box; ``0 < k_lo < k_hi`` and ``c1_lo < c1_hi < 0``.
+    grid : int
+        Lattice points per axis of the global stage.
+    max_evaluations : int
+        Budget of the local stage (closed-loop runs).
+    workers : int
+        Threads for the lattice.
+
+    Raises
+    ------
+    TuneError
+        For a bad box or settings, or if no lattice point is feasible.
+    """
+    task_obj = config.task(task)
+    if task_obj.kind == "joint_velocity":
+        raise TuneError(f"task.{task}: a joint_velocity task has no slow gain k to tune")
+    (k_lo, k_hi), (c_lo, c_hi) = map(float, k_bounds), map(float, c1_bounds)
+    if not 0 < k_lo < k_hi or not c_lo < c_hi < 0:
+        raise TuneError(f"bounds: need 0 < k_lo < k_hi and C1_lo < C1_hi < 0, got k {k_bounds}, C1 {c1_bounds}")
+    if not (math.isfinite(horizon) and horizon > 0):
+        raise TuneError(f"--horizon: must be a positive number of seconds, got {horizon:g}")
+    if rate is not None and not (math.isfinite(rate) and rate * horizon >= 1):
+        raise TuneError(f"--rate: must be a positive number of Hz with a sample in the horizon, got {rate:g}")
+    if torque_weight < 0 or max_saturation < 0 or grid < 2 or max_evaluations < 0:
+        raise TuneError("torque weight and max saturation must be >= 0, grid >= 2, evaluations >= 0")
+    fast = fast or task_obj.fast
+    if step is not None and not (math.isfinite(step) and 0 < step <= horizon):
+        raise TuneError(f"--step: must be positive and at most the horizon, got {step:g}")
+    prob = _Problem(config, task, horizon, rate, fast, step, torque_weight, max_saturation, workers)
+
+    lo = np.array([math.log(k_lo), math.log(-c_hi)])
+    hi = np.array([math.log(k_hi), math.log(-c_lo)])
+
+    def gains_of(z):
+        return math.exp(z[0]), -math.exp(z[1])
+
+    # 1. global lattice
+    axes = [np.linspace(lo[i], hi[i], grid) for i in range(2)]
+    Z = np.array([(a, b) for a in axes[0] for b in axes[1]])
+    lattice = prob.evaluate(np.array([gains_of(z) for z in Z]))
+    order = np.argsort([e.cost for e in lattice])
+    if not lattice[order[0]].feasible:
+        reasons = sorted({e.reason for e in lattice})
+        raise TuneError(f"no feasible gains in the box ({'; '.join(reasons)})")
+    best = lattice[order[0]]
+
+    # 2. local Nelder-Mead in log coordinates, cached so repeated vertices cost nothing
+    cache: dict[tuple[float, float], Evaluation] = {}
+
+    def cost(z):
+        z = np.clip(z, lo, hi)
+        key = (round(float(z[0]), 12), round(float(z[1]), 12))
+        if key not in cache:
+            cache[key] = prob.evaluate(np.array([gains_of(z)]))[0]
+        return cache[key].cost
+
+    if max_evaluations:
+        z0 = np.array([math.log(best.k), math.log(-best.C1)])
+        step = (hi - lo) / (grid - 1) / 2  # half a lattice cell
+        simplex = np.array([z0, np.clip(z0 + [step[0], 0], lo, hi), np.clip(z0 + [0, step[1]], lo, hi)])
+        minimize(cost, z0, method="Nelder-Mead", bounds=list(zip(lo, hi)),
+                 options={"initial_simplex": simplex, "maxfev": max_evaluations, "xatol": 1e-3, "fatol": 1e-9})
+        local_best = min(cache.values(), key=lambda e: e.cost)
+        if local_best.cost < best.cost:
+            best = local_best
+
+    g = task_obj.slow
+    configured = prob.evaluate(np.array([[g.k, g.C1]]))[0]
+    if math.isinf(configured.cost):  # still show what it would cost
+        configured = Evaluation(**{**configured.__dict__,
+                                   "cost": configured.tracking + torque_weight * configured.torque})
+    return TuneResult(task=task, best=best, configured=configured, evaluations=prob.count,
+                      torque_weight=torque_weight, max_saturation=max_saturation, horizon=horizon, rate=rate,
+                      fast=fast)
+
+
+# ---------------------------------------------------------------- writing the config back
+
+
+def tuned_config_text(source: str | Path, result: TuneResult) -> str:
+    """The TOML of ``source`` with the tuned slow gains (and the fast gains used) written into the task.
+
+    The file is re-written from its parsed form (comments are not kept); a
+    header records the cost.
+    """
+    data = tomllib.loads(Path(source).read_text(encoding="utf-8"))
+    table = data["task"][result.task]
+    table["slow"] = {"k": float(f"{result.best.k:.6g}"), "C1": float(f"{result.best.C1:.6g}")}
+    table["fast"] = {"k": result.fast.k, "C1": result.fast.C1}
+    mode = "continuous control" if result.rate is None else f"{result.rate:g} Hz"
+    head = [
+        f"# Slow gains of task '{result.task}' tuned by fjm-codegen tune ({mode}, horizon {result.horizon:g} s,",
+        f"# torque weight {result.torque_weight:g}): cost {result.best.cost:.6g}, "
+        f"configured gains k={result.configured.k:g} C1={result.configured.C1:g} cost {result.configured.cost:.6g}.",
+        "",
+    ]
+    return "\n".join(head) + dump_toml(data)
+
+
+def dump_toml(data: dict) -> str:
+    """Serialise a config dict (tables of numbers, strings, lists and inline tables) as TOML."""
+    out: list[str] = []
+
+    def value(v) -> str:
+        if isinstance(v, bool):
+            return "true" if v else "false"
+        if isinstance(v, int):
+            return str(v)
+        if isinstance(v, float):
+            if not math.isfinite(v):
+                raise ValueError("non-finite number in config")
+            return repr(v)
+        if isinstance(v, str):
+            return '"' + v.replace("\\", "\\\\").replace('"', '\\"') + '"'
+        if isinstance(v, list):
+            return "[" + ", ".join(value(x) for x in v) + "]"
+        if isinstance(v, dict):
+            return "{ " + ", ".join(f"{_key(k)} = {value(x)}" for k, x in v.items()) + " }"
+        raise TypeError(f"cannot write {type(v).__name__} to TOML")
+
+    def table(name: str, d: dict) -> None:
+        scalars = {k: v for k, v in d.items() if not _is_table(k, v)}
+        subs = {k: v for k, v in d.items() if _is_table(k, v)}
+        if scalars or not subs:
+            out.append(f"[{name}]")
+            out.extend(f"{_key(k)} = {value(v)}" for k, v in scalars.items())
+            out.append("")
+        for k, v in subs.items():
+            table(f"{name}.{_key(k)}", v)
+
+    for k, v in data.items():
+        if not isinstance(v, dict):
+            raise TypeError(f"top-level key {k!r}: a config has only tables")
+        table(_key(k), v)
+    return "\n".join(out)
+
+
+def _is_table(key: str, v) -> bool:
+    # gains stay inline ({ k = ..., C1 = ... }); task.NAME and top-level tables are [headers]
+    return isinstance(v, dict) and key not in ("slow", "fast")
+
+
+def _key(k: str) -> str:
+    bare = k.replace("_", "").replace("-", "")
+    return k if bare.isascii() and bare.isalnum() else '"' + k.replace("\\", "\\\\").replace('"', '\\"') + '"'
