@@ -1,0 +1,92 @@
+"""Speed of the Fig. 11 sweep: a 21 x 21 grid of 2 s closed-loop runs of the ellipse task.
+
+Runs, in one process:
+
+- the law and closed loop built as CasADi SX (timed), compiled from CasADi's
+  generated C (timed), then the 441 runs on ``--workers`` threads (best of
+  ``--repeat``; the target is <= 10 s wall on a 2-core machine);
+- the baseline: one plain SciPy ``solve_ivp`` (LSODA, rtol 1e-8, atol 1e-10) of
+  the NumPy reference controller on the NumPy plant, same 2 s and gains.
+
+Prints wall and CPU times and the ratios. The machine may be shared, so the
+ratios are the figures to compare; the CPU/wall ratio of the grid shows how
+many cores it actually got.
+
+    python3 benchmarks/sweep_speed.py [--repeat 3] [--workers 2]
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import time
+
+import numpy as np
+from scipy.integrate import solve_ivp
+
+from fjm_codegen import closed_loop as cl
+from fjm_codegen import config
+from fjm_codegen.reference import ReferenceController
+from fjm_codegen.simulate import ATOL, RTOL, numpy_plant
+from fjm_codegen.sweep import parse_grid
+
+
+def cpu() -> float:
+    t = os.times()
+    return t.user + t.system
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--repeat", type=int, default=3)
+    parser.add_argument("--workers", type=int, default=2)
+    args = parser.parse_args()
+
+    cfg = config.load()
+    horizon = 2.0
+    k_values, c1_values = parse_grid("1:10:21", "k"), parse_grid("-100:-5:21", "c1")
+    kk, cc = (a.ravel() for a in np.meshgrid(k_values, c1_values, indexing="ij"))
+    gains = np.column_stack([kk, cc, np.full_like(kk, 10.0), np.full_like(kk, -100.0)])
+
+    start = time.perf_counter()
+    loop = cl.closed_loop(cl.LoopSpec(cfg, "ellipse", horizon=horizon))
+    t_build = time.perf_counter() - start
+    start = time.perf_counter()
+    loop.compiled()
+    t_compile = time.perf_counter() - start
+
+    walls, cpus = [], []
+    for _ in range(args.repeat):
+        c0, start = cpu(), time.perf_counter()
+        metrics, _ = loop.evaluate(gains, workers=args.workers)
+        walls.append(time.perf_counter() - start)
+        cpus.append(cpu() - c0)
+    i = int(np.argmin(walls))
+    t_grid, c_grid = walls[i], cpus[i]
+
+    # baseline: one plain SciPy run of the NumPy reference at the paper's gains
+    ctrl = ReferenceController(cfg.arm, cfg.task("ellipse"), cfg.pinv)
+    arm = cfg.arm
+    c0, start = cpu(), time.perf_counter()
+    sol = solve_ivp(lambda t, x: numpy_plant(arm, x, ctrl(t, x)), (0.0, horizon), np.zeros(4 * arm.n),
+                    method="LSODA", rtol=RTOL, atol=ATOL)
+    t_scipy, c_scipy = time.perf_counter() - start, cpu() - c0
+    assert sol.success
+
+    runs = gains.shape[0]
+    steps = loop.n_periods * loop.substeps
+    print(f"grid               {len(k_values)} x {len(c1_values)} = {runs} runs of {horizon:g} s, "
+          f"RK4 step {loop.step:.3g} s ({steps} steps per run), {args.workers} threads")
+    print(f"build (SX)         {t_build:8.2f} s")
+    print(f"compile (C)        {t_compile:8.2f} s")
+    print(f"grid evaluation    {t_grid:8.2f} s wall, {c_grid:.2f} s CPU (best of {args.repeat}; "
+          f"CPU/wall {c_grid / t_grid:.2f})  {runs / t_grid:.1f} runs/s")
+    print(f"grid incl. build   {t_build + t_compile + t_grid:8.2f} s wall  (target <= 10 s)")
+    print(f"one SciPy run      {t_scipy:8.2f} s wall, {c_scipy:.2f} s CPU (NumPy reference, LSODA rtol {RTOL:g}, "
+          f"{sol.nfev} evaluations)")
+    print(f"ratio              one SciPy run / whole grid = {t_scipy / t_grid:.2f}; "
+          f"per run {t_scipy / (t_grid / runs):.0f}x faster")
+
+
+if __name__ == "__main__":
+    main()
