@@ -60,8 +60,8 @@ def _emit(cfg, real: str, names: list[str]):
             try:
                 emit_all(cfg, real=real, tasks=[name])
             except ValueError as one:
-                raise ConfigError(f"task.{name}", f"{one}; the gains or arm values are too extreme "
-                                                  f"for {real} arithmetic") from None
+                raise ConfigError(f"task.{name}", f"{one}: a constant of the task, its gains or the arm "
+                                                  f"is out of the range of {real}") from None
         raise
 
 

@@ -169,7 +169,9 @@ def from_dict(data: dict, source: str = "<dict>") -> Config:
 
 
 def _unknown(key: str, known, what: str) -> str:
-    hint = difflib.get_close_matches(key, list(known), n=1)
+    # compare case-insensitively: 'c1' must point to 'C1'
+    lower = {k.lower(): k for k in known}
+    hint = [lower[h] for h in difflib.get_close_matches(key.lower(), list(lower), n=1)]
     msg = f"unknown {what} '{key}'"
     return msg + (f" (did you mean '{hint[0]}'?)" if hint else f" (known: {', '.join(sorted(known))})")
 

@@ -90,8 +90,14 @@ def parse(text: str, allowed: set[str]) -> Expression:
         When the text does not parse, uses an unknown symbol or a function
         outside :data:`FUNCTIONS`.
     """
-    if isinstance(text, bool) or isinstance(text, (int, float)):
-        text = repr(float(text))
+    if isinstance(text, (int, float)) and not isinstance(text, bool):  # TOML numbers as constants
+        try:
+            value = float(text)
+        except OverflowError:
+            value = math.inf
+        if not math.isfinite(value):
+            raise ExpressionError(f"the number {_short(str(text), 30)} is not a finite double")
+        text = repr(value)
     if not isinstance(text, str):
         raise ExpressionError(f"expected a string expression, got {type(text).__name__}")
     if len(text) > _MAX_LENGTH:

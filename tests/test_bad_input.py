@@ -1,0 +1,509 @@
+"""Bad input of every kind: exit code 2, one line on stderr naming the field, nothing written.
+
+Each case edits the paper preset (or writes a config from scratch), runs the
+command line in-process and checks three things: the exit code is 2, stderr
+is exactly one line that names the offending field, expression or argument,
+and the output directory is byte-for-byte what it was before (hashed). Cases
+that tests/test_cli.py already covers are not repeated here. A few cases run
+as real subprocesses to show that no traceback reaches the terminal.
+
+docs/bad_input.md lists every case id with what it gets; a test below keeps
+that table and this file in step.
+"""
+from __future__ import annotations
+
+import hashlib
+import os
+import re
+import shutil
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+from fjm_codegen import cli
+from fjm_codegen.config import preset_path
+
+ROOT = Path(__file__).resolve().parent.parent
+PAPER = preset_path("paper").read_text()
+ARM_ONLY = PAPER.split("# Section 4.1")[0]
+
+
+def edit(old: str, new: str, text: str = PAPER) -> str:
+    """The preset with ``old`` replaced once by ``new`` (``old`` must occur)."""
+    assert text.count(old) >= 1, old
+    return text.replace(old, new, 1)
+
+
+def with_task(body: str) -> str:
+    """The preset's arm and pinv tables plus one task table ``[task.bad]``."""
+    return ARM_ONLY + "[task.bad]\n" + body + "\n"
+
+
+ANGLE = 'kind = "joint_angle"\nq_d = ["0.2", "0.3"]\nslow = { k = 5.0, C1 = -20.0 }\nfast = { k = 10.0, C1 = -100.0 }'
+RAW = ('kind = "raw"\nA = [["1", "0"]]\nc = ["-4*(q1 - sin(t))"]\n'
+       'slow = { k = 4.0, C1 = -20.0 }\nfast = { k = 10.0, C1 = -100.0 }')
+
+
+def angle(old: str, new: str) -> str:
+    return with_task(edit(old, new, ANGLE))
+
+
+def raw(old: str, new: str) -> str:
+    return with_task(edit(old, new, RAW))
+
+
+def x_d(expression: str) -> str:
+    """The ellipse task with ``x_d`` replaced by ``expression`` (TOML basic-string escapes apply)."""
+    return edit('x_d  = "0.3*sin(t)"', f'x_d  = "{expression}"')
+
+
+# (id, config text, fragment that stderr must contain)
+CONFIG_CASES = [
+    # physically impossible values
+    ("mass_zero", edit("mass          = [8.0, 8.0]", "mass = [0.0, 8.0]"), "arm.mass[0]: must be positive"),
+    ("length_negative", edit("length        = [0.6, 0.6]", "length = [0.6, -0.6]"), "arm.length[1]: must be positive"),
+    ("length_zero", edit("length        = [0.6, 0.6]", "length = [0, 0.6]"), "arm.length[0]"),
+    ("inertia_zero", edit("inertia       = [0.72, 0.72]", "inertia = [0.72, 0]"), "arm.inertia[1]: must be positive"),
+    ("inertia_negative", edit("inertia       = [0.72, 0.72]", "inertia = [-0.72, 0.72]"), "arm.inertia[0]"),
+    ("motor_inertia_zero", edit("motor_inertia = [0.135, 0.15]", "motor_inertia = [0.135, 0.0]"),
+     "arm.motor_inertia[1]: must be positive"),
+    ("motor_inertia_negative", edit("motor_inertia = [0.135, 0.15]", "motor_inertia = [-1, 0.15]"),
+     "arm.motor_inertia[0]"),
+    ("stiffness_zero", edit("stiffness     = [10000.0, 10000.0]", "stiffness = [10000.0, 0]"),
+     "arm.stiffness[1]: must be positive"),
+    ("stiffness_negative", edit("stiffness     = [10000.0, 10000.0]", "stiffness = [-1e4, 1e4]"), "arm.stiffness[0]"),
+    ("com_negative", edit("com           = [0.3, 0.3]", "com = [-0.01, 0.3]"), "arm.com[0]: centre of mass -0.01 m lies outside"),
+    ("com_beyond_tip", edit("com           = [0.3, 0.3]", "com = [0.61, 0.3]"), "arm.com[0]"),
+    ("torque_limit_negative", edit("torque_limit  = 1000.0", "torque_limit = -1000.0"), "arm.torque_limit: must be positive"),
+    ("torque_limit_zero", edit("torque_limit  = 1000.0", "torque_limit = 0"), "arm.torque_limit"),
+    ("gravity_negative", edit("gravity       = 9.81", "gravity = -9.81"), "arm.gravity: must be >= 0"),
+    ("value_nan", edit("mass          = [8.0, 8.0]", "mass = [nan, 8.0]"), "arm.mass[0]: must be finite"),
+    ("value_inf", edit("stiffness     = [10000.0, 10000.0]", "stiffness = [inf, 1e4]"), "arm.stiffness[0]: must be finite"),
+    ("value_huge", edit("stiffness     = [10000.0, 10000.0]", "stiffness = [1e13, 1e4]"), "arm.stiffness[0]: magnitude"),
+    ("value_int_beyond_double", edit("mass          = [8.0, 8.0]", "mass = [8, 1" + "0" * 400 + "]"), "arm.mass[1]: must be finite"),
+    ("value_string", edit("mass          = [8.0, 8.0]", 'mass = ["8", 8.0]'), "arm.mass[0]: must be a number"),
+    ("value_bool", edit("length        = [0.6, 0.6]", "length = [0.6, true]"), "arm.length[1]: must be a number"),
+    ("value_nested_list", edit("mass          = [8.0, 8.0]", "mass = [[8.0], 8.0]"), "arm.mass[0]: must be a number"),
+    ("list_scalar", edit("mass          = [8.0, 8.0]", "mass = 8.0"), "arm.mass: must be a non-empty list"),
+    ("list_empty", edit("inertia       = [0.72, 0.72]", "inertia = []"), "arm.inertia: must be a non-empty list"),
+    ("arm_key_missing", edit("stiffness     = [10000.0, 10000.0]", ""), "arm.stiffness: missing"),
+    ("arm_missing", PAPER.replace("[arm]", "[arm_]"), "arm_: unknown key 'arm_' (did you mean 'arm'?)"),
+    ("arm_not_table", "arm = 3\n[task.bad]\n" + ANGLE, "arm: must be a table"),
+    # unknown keys, with a hint
+    ("top_key_typo", PAPER.replace("[task.", "[tasks.", 1), "tasks: unknown key 'tasks' (did you mean 'task'?)"),
+    ("pinv_key_typo", edit("rcond  = 1e-10", "rcnd = 1e-10"), "pinv.rcnd: unknown key 'rcnd' (did you mean 'rcond'?)"),
+    ("task_key_typo", angle("q_d = ", "qd = "), "task.bad.qd: unknown key 'qd' (did you mean 'q_d'?)"),
+    ("gain_key_typo", angle("slow = { k = 5.0, C1", "slow = { k = 5.0, c1"), "task.bad.slow.c1: unknown key 'c1' (did you mean 'C1'?)"),
+    ("pinv_method_typo", edit('method = "svd"', 'method = "svdd"'), "pinv.method: unknown method 'svdd' (did you mean 'svd'?)"),
+    ("fast_law_typo", angle('kind = "joint_angle"', 'kind = "joint_angle"\nfast_law = "corected"'),
+     "task.bad.fast_law: unknown fast law 'corected' (did you mean 'corrected'?)"),
+    ("key_of_other_kind", angle('kind = "joint_angle"', 'kind = "joint_angle"\nx_d = "t"'), "task.bad.x_d: unknown key 'x_d'"),
+    # lists of unequal length across links
+    ("com_too_short", edit("com           = [0.3, 0.3]", "com = [0.3]"), "arm.com: has 1 values but arm.mass has 2"),
+    ("stiffness_too_long", edit("stiffness     = [10000.0, 10000.0]", "stiffness = [1e4, 1e4, 1e4]"),
+     "arm.stiffness: has 3 values but arm.mass has 2"),
+    # missing tasks and task fields
+    ("no_tasks", ARM_ONLY, "task: missing"),
+    ("empty_task_table", ARM_ONLY + "[task]\n", "task: at least one [task.NAME] table is required"),
+    ("task_not_table", ARM_ONLY.replace("[arm]", "task = 3\n[arm]"), "task: must be a table"),
+    ("task_entry_not_table", ARM_ONLY + "[task]\nbad = 3\n", "task.bad: must be a table"),
+    ("task_name_upper", ARM_ONLY + "[task.Bad]\n" + ANGLE, "task.Bad: task names must be lower-case C identifiers"),
+    ("task_name_digit", ARM_ONLY + '[task."1st"]\n' + ANGLE, "task.1st: task names must be lower-case"),
+    ("kind_missing", angle('kind = "joint_angle"\n', ""), "task.bad.kind: missing"),
+    ("q_d_missing", angle('q_d = ["0.2", "0.3"]\n', ""), "task.bad.q_d: missing (a joint_angle task needs q_d)"),
+    ("y_d_missing", edit('y_d  = "-0.6*cos(t)"\n', ""), "task.ellipse.y_d: missing"),
+    ("slow_missing", angle("slow = { k = 5.0, C1 = -20.0 }\n", ""), "task.bad.slow: missing"),
+    ("gains_not_table", angle("slow = { k = 5.0, C1 = -20.0 }", "slow = -20.0"), "task.bad.slow: must be a table with k and C1"),
+    ("C1_missing", angle("fast = { k = 10.0, C1 = -100.0 }", "fast = { k = 10.0 }"), "task.bad.fast.C1: missing"),
+    ("k_missing", angle("fast = { k = 10.0, C1 = -100.0 }", "fast = { C1 = -100.0 }"), "task.bad.fast.k: missing"),
+    # wrong gain signs (C1 < 0 is what makes the violation decay, eq. 34)
+    ("C1_zero", angle("C1 = -20.0", "C1 = 0.0"), "task.bad.slow.C1: must be negative for the violation to decay (eq. 34)"),
+    ("fast_C1_positive", angle("C1 = -100.0", "C1 = 100.0"), "task.bad.fast.C1: must be negative"),
+    ("velocity_fast_C1_positive", edit("fast = { k = 10.0, C1 = -100.0 }\n\n# Section 4.3", "fast = { k = 10.0, C1 = 1.0 }\n\n# Section 4.3"),
+     "task.velocity.fast.C1: must be negative"),
+    ("k_zero", angle("k = 10.0", "k = 0"), "task.bad.fast.k: must be positive"),
+    ("k_negative", angle("k = 5.0", "k = -5.0"), "task.bad.slow.k: must be positive"),
+    ("velocity_k_negative", edit("slow = { C1 = -20.0 }", "slow = { k = -1.0, C1 = -20.0 }"), "task.velocity.slow.k: must be positive"),
+    ("gain_not_number", angle("C1 = -20.0", 'C1 = "-20"'), "task.bad.slow.C1: must be a number"),
+    ("gain_huge", angle("k = 10.0", "k = 1e15"), "task.bad.fast.k: magnitude"),
+    # pseudo-inverse options
+    ("rcond_zero", edit("rcond  = 1e-10", "rcond = 0.0"), "pinv.rcond: must lie in [1e-15, 1)"),
+    ("rcond_one", edit("rcond  = 1e-10", "rcond = 1.0"), "pinv.rcond"),
+    ("damping_zero", edit("damping = 1e-2", "damping = 0.0"), "pinv.damping: must be at least 1e-15"),
+    ("sweeps_negative", edit("damping = 1e-2", "damping = 1e-2\nsweeps = -1"), "pinv.sweeps: must be an integer in 0..30"),
+    ("sweeps_fraction", edit("damping = 1e-2", "damping = 1e-2\nsweeps = 2.5"), "pinv.sweeps"),
+    ("pinv_not_table", ARM_ONLY.split("[pinv]")[0].replace("[arm]", "pinv = 1\n[arm]") + "[task.bad]\n" + ANGLE,
+     "pinv: must be a table"),
+    # expressions: unparseable, unknown symbols, functions outside the allow-list, never evaluated
+    ("expr_unparseable", x_d("0.3*"), "task.ellipse.x_d: cannot parse '0.3*'"),
+    ("expr_unbalanced", angle('"0.3"', '"(0.3"'), "task.bad.q_d[1]: cannot parse"),
+    ("expr_empty", angle('"0.2"', '"  "'), "task.bad.q_d[0]: empty expression"),
+    ("expr_not_string", angle('"0.2"', "true"), "task.bad.q_d[0]: expected a string expression, got bool"),
+    ("expr_list_not_list", angle('q_d = ["0.2", "0.3"]', 'q_d = "0.2"'), "task.bad.q_d: must be a non-empty list"),
+    ("expr_unknown_symbol", angle('"0.3"', '"0.3*x"'), "task.bad.q_d[1]: '0.3*x': unknown symbol 'x' (allowed: t)"),
+    ("expr_state_in_reference", angle('"0.3"', '"dq1"'), "task.bad.q_d[1]: 'dq1': unknown symbol 'dq1'"),
+    ("raw_symbol_beyond_links", raw('"-4*(q1 - sin(t))"', '"-4*(q3 - sin(t))"'), "task.bad.c[0]: '-4*(q3 - sin(t))': unknown symbol 'q3'"),
+    ("expr_eval", x_d("eval('1')"), "task.ellipse.x_d: \"eval('1')\": function 'eval' is not allowed"),
+    ("expr_import", x_d("__import__('os').getcwd()"), "task.ellipse.x_d"),
+    ("expr_attribute", x_d("t.real"), "task.ellipse.x_d: 't.real': 't.real' is not an allowed expression"),
+    ("expr_dunder_name", x_d("__builtins__"), "unknown symbol '__builtins__'"),
+    ("expr_lambda", x_d("(lambda: 1)()"), "task.ellipse.x_d"),
+    ("expr_comparison", x_d("t > 1"), "'t > 1' is not an allowed expression"),
+    ("expr_conditional", x_d("1 if t else 0"), "is not an allowed expression"),
+    ("expr_string_constant", x_d("'abc'"), "only numbers are allowed as constants"),
+    ("expr_complex_literal", x_d("2j*t"), "only numbers are allowed as constants"),
+    ("expr_keyword_argument", x_d("sin(x=t)"), "keyword arguments are not allowed"),
+    ("expr_wrong_arity", x_d("atan2(t)"), "atan2 takes 2 argument(s)"),
+    ("expr_division_by_zero", x_d("t/0"), "task.ellipse.x_d: 't/0' is not finite"),
+    ("expr_power_tower", x_d("9**9**9*t"), "task.ellipse.x_d: '9**9**9*t': the power 9**387420489 is out of the range"),
+    ("expr_overflowing_constant", x_d("exp(1000)*t"), "has a constant that is not a finite double (it evaluates to inf)"),
+    ("expr_nan_constant", x_d("asin(2)*t"), "has a constant that is not a finite double (it evaluates to nan)"),
+    ("expr_complex_value", x_d("log(-1) + t"), "has a complex (non-real) value"),
+    ("expr_huge_integer", x_d("1" + "0" * 400), "too large for a double"),
+    ("expr_deep_nesting", x_d("-" * 500 + "t"), "nested more than 100 levels deep"),
+    ("expr_deep_parentheses", x_d("(" * 300 + "t" + ")" * 300), "task.ellipse.x_d: cannot parse"),
+    ("expr_too_long", x_d("+".join(["t"] * 1100)), "expression longer than 2000 characters"),
+    ("expr_null_byte", x_d("t\\u0000"), "task.ellipse.x_d: cannot parse"),
+    ("expr_number_nan", angle('"0.2"', "nan"), "task.bad.q_d[0]: the number 'nan' is not a finite double"),
+    # constraint dimension mismatches
+    ("q_d_too_long", angle('q_d = ["0.2", "0.3"]', 'q_d = ["0.2", "0.3", "0.1"]'), "task.bad.q_d: has 3 entries, expected 2"),
+    ("dq_d_too_short", edit('dq_d = ["-sin(t)", "cos(t)"]', 'dq_d = ["-sin(t)"]'), "task.velocity.dq_d: has 1 entries, expected 2"),
+    ("raw_rows_vs_c", raw('c = ["-4*(q1 - sin(t))"]', 'c = ["0", "1"]'), "task.bad.A: has 1 rows but c has 2"),
+    ("raw_row_length", raw('A = [["1", "0"]]', 'A = [["1", "0", "1"]]'), "task.bad.A[0]: has 3 entries, expected 2"),
+    ("raw_A_not_rows", raw('A = [["1", "0"]]', 'A = ["1", "0"]'), "task.bad.A"),
+    ("raw_A_scalar", raw('A = [["1", "0"]]', 'A = "1"'), "task.bad.A: has no rows but c has 1"),
+    ("S_wrong_length", angle('kind = "joint_angle"', 'kind = "joint_angle"\nS = ["0"]'), "task.bad.S: has 1 entries, expected 2"),
+    # files that are not configs
+    ("empty_file", "", "arm: missing"),
+    ("not_toml", "[arm\nmass = 1", "not valid TOML"),
+    ("duplicate_key", edit("gravity       = 9.81", "gravity = 9.81\ngravity = 9.0"), "not valid TOML"),
+]
+
+
+def tree_hash(root: Path) -> str:
+    """Hash of every path, file mode and file content under ``root`` ('absent' if it does not exist)."""
+    if not root.exists():
+        return "absent"
+    h = hashlib.sha256()
+    for path in sorted(root.rglob("*")):
+        rel = path.relative_to(root).as_posix()
+        h.update(f"{rel}\0{path.stat().st_mode:o}\0".encode())
+        if path.is_file():
+            h.update(path.read_bytes())
+    return h.hexdigest()
+
+
+@pytest.fixture(scope="module")
+def good_tree(tmp_path_factory) -> Path:
+    """A generated tree of the paper preset, copied into each test's --out."""
+    out = tmp_path_factory.mktemp("good") / "generated"
+    assert cli.main(["generate", "--out", str(out)]) == 0
+    return out
+
+
+@pytest.fixture
+def out_dir(tmp_path, good_tree) -> Path:
+    out = tmp_path / "out"
+    shutil.copytree(good_tree, out)
+    return out
+
+
+def run_main(argv, capsys) -> tuple[int, str]:
+    capsys.readouterr()
+    code = cli.main([str(a) for a in argv])
+    return code, capsys.readouterr().err
+
+
+def assert_one_line(code: int, err: str, fragment: str) -> None:
+    lines = err.strip().splitlines()
+    assert code == 2, err
+    assert len(lines) == 1, err
+    assert lines[0].startswith("fjm-codegen: error: "), err
+    assert fragment in lines[0], (fragment, lines[0])
+
+
+@pytest.mark.parametrize("case, text, fragment", CONFIG_CASES, ids=[c[0] for c in CONFIG_CASES])
+def test_bad_config(case, text, fragment, tmp_path, out_dir, capsys):
+    cfg = tmp_path / "bad.toml"
+    cfg.write_text(text, encoding="utf-8")
+    before = tree_hash(out_dir)
+    code, err = run_main(["generate", "--config", cfg, "--out", out_dir], capsys)
+    assert_one_line(code, err, fragment)
+    assert tree_hash(out_dir) == before
+    fresh = tmp_path / "fresh"
+    code, err = run_main(["generate", "--config", cfg, "--out", fresh], capsys)
+    assert code == 2 and not fresh.exists()
+    code, err = run_main(["verify", "--config", cfg, "--dir", out_dir, "--samples", 10], capsys)
+    assert_one_line(code, err, fragment)
+
+
+def test_config_cases_are_real_edits():
+    """Every case differs from the preset, and the unedited preset is accepted."""
+    from fjm_codegen import config
+
+    config.from_dict(__import__("tomllib").loads(PAPER))
+    assert all(text != PAPER for _, text, _ in CONFIG_CASES)
+    assert len({c[0] for c in CONFIG_CASES}) == len(CONFIG_CASES)
+
+
+# ---------------------------------------------------------------- files
+
+
+def test_config_is_a_directory(tmp_path, out_dir, capsys):
+    before = tree_hash(out_dir)
+    code, err = run_main(["generate", "--config", tmp_path, "--out", out_dir], capsys)
+    assert_one_line(code, err, "cannot read config file (IsADirectoryError)")
+    assert tree_hash(out_dir) == before
+
+
+def test_config_is_not_utf8(tmp_path, out_dir, capsys):
+    cfg = tmp_path / "latin1.toml"
+    cfg.write_bytes(PAPER.replace("# Copy", "# Caf\u00e9 copy").encode("latin-1"))
+    code, err = run_main(["generate", "--config", cfg, "--out", out_dir], capsys)
+    assert_one_line(code, err, "cannot read config file (UnicodeDecodeError)")
+
+
+@pytest.mark.skipif(os.name != "posix" or os.geteuid() == 0, reason="root reads files whatever their mode")
+def test_config_is_unreadable(tmp_path, out_dir, capsys):
+    cfg = tmp_path / "secret.toml"
+    cfg.write_text(PAPER)
+    cfg.chmod(0)
+    code, err = run_main(["generate", "--config", cfg, "--out", out_dir], capsys)
+    assert_one_line(code, err, "cannot read config file (PermissionError)")
+
+
+# ---------------------------------------------------------------- command-line arguments
+
+ARG_CASES = [
+    ("no_subcommand", [], "the following arguments are required: command"),
+    ("unknown_subcommand", ["generat"], "invalid choice: 'generat'"),
+    ("unknown_option", ["generate", "--outt", "x"], "unrecognized arguments: --outt"),
+    ("real_unknown", ["generate", "--real", "half"], "argument --real: invalid choice: 'half'"),
+    ("fast_law_unknown", ["generate", "--fast-law", "fast"], "argument --fast-law: invalid choice: 'fast'"),
+    ("task_unknown_did_you_mean", ["generate", "--task", "elipse"], "unknown task 'elipse' (did you mean 'ellipse'?)"),
+    ("samples_zero", ["verify", "--samples", "0"], "argument --samples: must be positive, got 0"),
+    ("samples_negative", ["verify", "--samples", "-5"], "argument --samples"),
+    ("samples_not_number", ["verify", "--samples", "many"], "argument --samples: expected a whole number, got 'many'"),
+    ("seed_not_number", ["verify", "--seed", "x1"], "argument --seed: invalid int value: 'x1'"),
+    ("option_missing_value", ["verify", "--dir"], "argument --dir: expected one argument"),
+]
+
+
+@pytest.mark.parametrize("case, argv, fragment", ARG_CASES, ids=[c[0] for c in ARG_CASES])
+def test_bad_arguments(case, argv, fragment, out_dir, capsys):
+    before = tree_hash(out_dir)
+    code, err = run_main(argv, capsys)
+    assert_one_line(code, err, fragment)
+    assert tree_hash(out_dir) == before
+
+
+def test_out_is_a_file(tmp_path, capsys):
+    target = tmp_path / "generated"
+    target.write_text("not a directory")
+    code, err = run_main(["generate", "--out", target], capsys)
+    assert_one_line(code, err, f"--out: {target} exists and is not a directory")
+    assert target.read_text() == "not a directory"
+    code, err = run_main(["generate", "--out", target / "sub"], capsys)
+    assert_one_line(code, err, "--out: cannot write")
+    assert target.read_text() == "not a directory"
+
+
+def test_out_with_a_file_where_a_task_directory_goes(out_dir, capsys):
+    """All or nothing: the blocked task stops the run before any other task's files change."""
+    shutil.rmtree(out_dir / "velocity")
+    (out_dir / "velocity").write_text("in the way")
+    for f in (out_dir / "angle").iterdir():
+        f.write_text("old")  # stale, so a partial write would show
+    before = tree_hash(out_dir)
+    code, err = run_main(["generate", "--out", out_dir], capsys)
+    assert_one_line(code, err, "--out: cannot write")
+    assert "velocity" in err
+    assert tree_hash(out_dir) == before
+
+
+def test_out_with_a_directory_where_a_file_goes(out_dir, capsys):
+    (out_dir / "ellipse" / "fjm_ellipse.h").unlink()
+    (out_dir / "ellipse" / "fjm_ellipse.h").mkdir()
+    (out_dir / "angle" / "fjm_angle.c").write_text("old")
+    before = tree_hash(out_dir)
+    code, err = run_main(["generate", "--out", out_dir], capsys)
+    assert_one_line(code, err, "fjm_ellipse.h: Is a directory")
+    assert tree_hash(out_dir) == before
+    code, err = run_main(["generate", "--check", "--out", out_dir], capsys)
+    assert code == 1  # stale, reported as a diff rather than a crash
+
+
+@pytest.mark.skipif(os.name != "posix" or os.geteuid() == 0, reason="root writes whatever the mode")
+def test_out_is_read_only(out_dir, capsys):
+    (out_dir / "angle" / "fjm_angle.c").write_text("old")
+    (out_dir / "angle").chmod(0o555)
+    try:
+        before = tree_hash(out_dir)
+        code, err = run_main(["generate", "--out", out_dir], capsys)
+        assert_one_line(code, err, "--out: cannot write")
+        assert tree_hash(out_dir) == before
+    finally:
+        (out_dir / "angle").chmod(0o755)
+
+
+def test_verify_dir_missing_or_a_file(tmp_path, capsys):
+    code, err = run_main(["verify", "--dir", tmp_path / "none"], capsys)
+    assert_one_line(code, err, "--dir: ")
+    (tmp_path / "f").write_text("x")
+    code, err = run_main(["verify", "--dir", tmp_path / "f"], capsys)
+    assert_one_line(code, err, "is not a directory")
+
+
+def test_verify_controller_that_does_not_compile(out_dir, capsys):
+    src = out_dir / "angle" / "fjm_angle.c"
+    src.write_text(src.read_text() + "\nthis is not C\n")
+    code, err = run_main(["verify", "--dir", out_dir, "--task", "angle", "--samples", 10], capsys)
+    assert_one_line(code, err, "angle: the controller does not compile: ")
+    assert "error" in err
+
+
+def test_verify_foreign_header(out_dir, capsys):
+    (out_dir / "velocity" / "fjm_velocity.h").write_text("/* something else */\n")
+    code, err = run_main(["verify", "--dir", out_dir, "--task", "velocity", "--samples", 10], capsys)
+    assert_one_line(code, err, "velocity: not a fjm-codegen controller header")
+
+
+def test_verify_controller_for_another_arm(tmp_path, out_dir, capsys):
+    """A 3-link config with a task named like a 2-link controller on disk."""
+    three = preset_path("three_link").read_text().replace("[task.circle]", "[task.angle]")
+    cfg = tmp_path / "three.toml"
+    cfg.write_text(three)
+    code, err = run_main(["verify", "--config", cfg, "--dir", out_dir, "--task", "angle", "--samples", 10], capsys)
+    assert_one_line(code, err, "the controller is for a 2-link arm but the config has 3 links")
+
+
+def test_verify_without_a_compiler(out_dir, capsys, monkeypatch):
+    monkeypatch.setenv("CC", "no-such-cc")
+    code, err = run_main(["verify", "--dir", out_dir, "--task", "angle", "--samples", 10], capsys)
+    assert_one_line(code, err, "$CC: the C compiler 'no-such-cc' cannot be run")
+
+
+def test_float_constant_out_of_range_names_the_task(tmp_path, out_dir, capsys):
+    """1e-50 is a double but flushes to zero in float: the printer refuses it, the CLI names the task."""
+    cfg = tmp_path / "tiny.toml"
+    cfg.write_text(x_d("1e-50*t + 0.3*sin(t)"))
+    before = tree_hash(out_dir)
+    code, err = run_main(["generate", "--config", cfg, "--out", out_dir, "--real", "float"], capsys)
+    assert_one_line(code, err, "task.ellipse: constant 1e-50 is not representable as float")
+    assert tree_hash(out_dir) == before
+
+
+def test_disk_full_while_staging_leaves_the_tree_as_it_was(out_dir, capsys, monkeypatch):
+    """Fault injection: the third staged file cannot be written (ENOSPC)."""
+    import errno
+    import tempfile
+
+    from fjm_codegen import emit
+
+    for f in out_dir.rglob("fjm_*"):
+        f.write_text("old")  # every file must be rewritten
+    before = tree_hash(out_dir)
+    real_mkstemp, calls = tempfile.mkstemp, []
+
+    def failing_mkstemp(*args, **kwargs):
+        calls.append(kwargs.get("dir"))
+        if len(calls) == 3:
+            raise OSError(errno.ENOSPC, os.strerror(errno.ENOSPC), str(kwargs.get("dir")))
+        return real_mkstemp(*args, **kwargs)
+
+    monkeypatch.setattr(emit.tempfile, "mkstemp", failing_mkstemp)
+    code, err = run_main(["generate", "--out", out_dir], capsys)
+    assert_one_line(code, err, "No space left on device")
+    assert len(calls) == 3
+    assert tree_hash(out_dir) == before  # no staged file left behind, nothing replaced
+
+
+def test_generation_into_a_new_directory_cleans_up_after_a_fault(tmp_path, capsys, monkeypatch):
+    import errno
+    import tempfile
+
+    from fjm_codegen import emit
+
+    def no_space(*args, **kwargs):
+        raise OSError(errno.ENOSPC, os.strerror(errno.ENOSPC))
+
+    monkeypatch.setattr(emit.tempfile, "mkstemp", no_space)
+    out = tmp_path / "a" / "b"
+    code, err = run_main(["generate", "--out", out], capsys)
+    assert code == 2 and not (tmp_path / "a").exists()
+
+
+def test_unchanged_files_are_not_rewritten(out_dir, capsys):
+    stamps = {p: p.stat().st_mtime_ns for p in out_dir.rglob("fjm_*")}
+    os.utime(out_dir / "angle" / "fjm_angle.c", ns=(1, 1))
+    (out_dir / "ellipse" / "fjm_ellipse.h").write_text("old")
+    assert run_main(["generate", "--out", out_dir], capsys)[0] == 0
+    assert (out_dir / "angle" / "fjm_angle.c").stat().st_mtime_ns == 1
+    assert (out_dir / "ellipse" / "fjm_ellipse.h").read_text() != "old"
+    assert sorted(p.name for p in out_dir.rglob("*") if p.is_file()) == sorted(p.name for p in stamps)
+
+
+# ---------------------------------------------------------------- determinism and concurrency
+
+
+def _generate(out: Path, seed: str) -> subprocess.Popen:
+    env = {**os.environ, "PYTHONHASHSEED": seed}
+    return subprocess.Popen([sys.executable, "-m", "fjm_codegen", "generate", "--out", str(out)],
+                            env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+
+
+def test_output_is_identical_under_different_hash_seeds(tmp_path):
+    """Set and dict order must not leak into the C: three seeds, three identical trees, equal to generated/."""
+    outs = [tmp_path / f"seed{seed}" for seed in ("0", "1", "4242")]
+    procs = [_generate(out, out.name[4:]) for out in outs]
+    for proc in procs:
+        assert proc.wait(timeout=120) == 0, proc.stderr.read()
+    hashes = {tree_hash(out) for out in outs}
+    assert len(hashes) == 1
+    files = sorted(p.relative_to(outs[0]) for p in outs[0].rglob("*") if p.is_file())
+    committed = sorted(p.relative_to(ROOT / "generated") for p in (ROOT / "generated").rglob("fjm_*.[ch]"))
+    assert files == committed
+    for rel in files:
+        assert (outs[0] / rel).read_bytes() == (ROOT / "generated" / rel).read_bytes(), rel
+
+
+def test_two_generate_runs_at_once_do_not_corrupt_the_tree(tmp_path):
+    out = tmp_path / "shared"
+    for round_ in range(2):  # into a missing directory, then over a stale tree
+        procs = [_generate(out, seed) for seed in ("1", "2")]
+        for proc in procs:
+            assert proc.wait(timeout=120) == 0, proc.stderr.read()
+        check = subprocess.run([sys.executable, "-m", "fjm_codegen", "generate", "--check", "--out", str(out)],
+                               capture_output=True, text=True)
+        assert check.returncode == 0, check.stdout + check.stderr
+        leftovers = [p for p in out.rglob("*") if p.name.startswith(".")]
+        assert leftovers == []
+        for f in out.rglob("fjm_*"):
+            f.write_text("stale")
+
+
+# ---------------------------------------------------------------- as a user sees it
+
+
+@pytest.mark.parametrize("case", ["expr_power_tower", "expr_deep_nesting", "expr_complex_value", "value_huge"])
+def test_subprocess_shows_no_traceback(case, tmp_path):
+    text = dict((c[0], c[1]) for c in CONFIG_CASES)[case]
+    cfg = tmp_path / "bad.toml"
+    cfg.write_text(text)
+    proc = subprocess.run([sys.executable, "-m", "fjm_codegen", "generate", "--config", str(cfg),
+                           "--out", str(tmp_path / "o")], capture_output=True, text=True, timeout=60)
+    assert proc.returncode == 2
+    assert "Traceback" not in proc.stderr and len(proc.stderr.strip().splitlines()) == 1
+    assert proc.stdout == "" and not (tmp_path / "o").exists()
+
+
+# ---------------------------------------------------------------- the table in docs/
+
+
+def test_docs_table_lists_every_case():
+    doc = (ROOT / "docs" / "bad_input.md").read_text()
+    listed = set(re.findall(r"^\| `([A-Za-z0-9_]+)` \|", doc, flags=re.M))
+    ids = {c[0] for c in CONFIG_CASES} | {c[0] for c in ARG_CASES}
+    assert ids <= listed, sorted(ids - listed)
