@@ -361,10 +361,13 @@ def claims(runs: dict, table: dict) -> list[Claim]:
     corrected = table.get(("velocity", "U-K (corrected fast law)"))
     extra = (f"; with the corrected fast law (not the paper's) {_fmt(corrected.steady_max, 'rad/s')}"
              if corrected else "")
+    r_v = runs[("velocity", "U-K")]
+    v_min = float(np.min(r_v.error[r_v.t >= r_v.horizon - 5.0 - 1e-12]))
     out.append(Claim("4.2, Figs 5-6", "the U-K tracking error is only 1e-4 rad/s",
                      f"steady error (max over 5-10 s) of the paper's law: {_fmt(v_uk.steady_max, 'rad/s')}, "
-                     f"RMS {_fmt(v_uk.steady_rms, 'rad/s')}{extra}. Counted as holding only within a factor 2 "
-                     "(<= 2e-4 rad/s)", v_uk.steady_max <= 2e-4))
+                     f"RMS {_fmt(v_uk.steady_rms, 'rad/s')}; the error oscillates with the reference and only "
+                     f"dips to {_fmt(v_min, 'rad/s')} at its minima{extra}. Counted as holding only within a "
+                     "factor 2 (<= 2e-4 rad/s)", v_uk.steady_max <= 2e-4))
     out.append(Claim("4.2, Figs 5-6", "PID has a large tracking error where U-K does not",
                      f"steady error: PID {_fmt(v_pid.steady_max, 'rad/s')} vs U-K {_fmt(v_uk.steady_max, 'rad/s')}; "
                      f"error at 2 s: PID {_fmt(v_pid.error_at_2s, 'rad/s')} vs U-K {_fmt(v_uk.error_at_2s, 'rad/s')}",
@@ -515,7 +518,8 @@ def markdown(runs: dict, table: dict, claim_list: list[Claim], config: Config, r
               "## The paper's claims", "",
               "| where | the paper says | measured here | holds? |", "| --- | --- | --- | --- |"]
     for c in claim_list:
-        lines.append(f"| {c.where} | {c.paper} | {c.measured} | {'yes' if c.holds else '**no**'} |")
+        cell = c.measured.replace("|", "\\|")  # a bare | would end the table cell
+        lines.append(f"| {c.where} | {c.paper} | {cell} | {'yes' if c.holds else '**no**'} |")
     failed = [c for c in claim_list if not c.holds]
     lines += [""]
     if failed:
