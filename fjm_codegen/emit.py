@@ -41,7 +41,8 @@ def c_literal(value: float, real: str) -> str:
     if not np.isfinite(value):
         raise ValueError(f"non-finite constant {value!r} in the law")
     if real == "float":
-        f32 = np.float32(value)
+        with np.errstate(over="ignore"):  # overflow is reported below
+            f32 = np.float32(value)
         if not np.isfinite(f32) or (value != 0 and f32 == 0):
             raise ValueError(f"constant {value!r} is not representable as float")
         text = np.format_float_positional(f32, unique=True, trim="0") if 1e-4 <= abs(f32) < 1e7 or f32 == 0 \

@@ -231,8 +231,8 @@ def call_graph(disassembly: str) -> tuple[dict[str, set[str]], dict[str, int], s
         if p:
             frame[current] += 4 * _reg_count(p.group(2))
         v = _VPUSH.search(line)
-        if v:
-            frame[current] += 4 * _reg_count(v.group(1))
+        if v:  # d registers are 8 bytes, s registers 4
+            frame[current] += (8 if v.group(1).strip().startswith("d") else 4) * _reg_count(v.group(1))
         s = _SUBSP.search(line)
         if s:
             frame[current] += int(s.group(1))
@@ -344,21 +344,47 @@ def input_sensitivity(reference: ReferenceController, t: float, x: np.ndarray) -
     return total
 
 
+def fast_gain(reference: ReferenceController, t: float, x: np.ndarray) -> float:
+    """``max_ij |du_raw_i / dq_motor_j| / K_j``: how much the fast law amplifies a torque error.
+
+    The fast law acts on ``e_f = K (q_motor - q_link) - e_s``, so an error in any
+    torque-sized quantity (``e_s``, the slow torque) reaches ``u`` multiplied by
+    this gain; for the paper's law it is ``1 + |C1_f| k_f J / (mu K)``, about 150.
+    ``u_raw`` is linear in ``q_motor``, so a difference quotient is exact.
+    """
+    n = reference.arm.n
+    K = np.asarray(reference.arm.stiffness)
+    base = reference.parts(t, x)["u_raw"]
+    gain = 0.0
+    for j in range(n):
+        h = 1e-6 * max(1.0, abs(x[2 * n + j]))
+        xp = x.copy()
+        xp[2 * n + j] += h
+        gain = max(gain, float(np.max(np.abs(reference.parts(t, xp)["u_raw"] - base))) / h / K[j])
+    return gain
+
+
 def float_budget(reference: ReferenceController, t: float, x: np.ndarray) -> np.ndarray:
     """Absolute tolerance (N m, per torque) of a float32 controller at ``(t, x)``.
 
-    ``FLOAT_BUDGET_FACTOR * u * (input_sensitivity + scale)`` with ``u = 2^-24``
-    and ``scale = max(max_i |u_i|, 1e-3 * torque_limit)``. The first term is the
-    unavoidable error of feeding float inputs: through ``e = K (q_motor - q_link)``
-    the stiff joint multiplies the rounding of each angle by ``K`` and by the
-    fast loop's gain ``1 + |C1_f| k_f J / (mu K)`` (about 150 for the paper's arm,
-    so about 0.06 N m at |q| = pi). The second is rounding of the torque itself.
-    The factor allows for the rounding inside the law, which adds to that of
-    the inputs by a comparable amount.
+    ``FLOAT_BUDGET_FACTOR * u * (input_sensitivity + G * scale)`` with the unit
+    roundoff ``u = 2^-24``, ``G`` the :func:`fast_gain` and ``scale =
+    max(max_i |u_raw,i|, 1e-3 * torque_limit)``.
+
+    - The first term is the unavoidable error of feeding float inputs: through
+      ``e = K (q_motor - q_link)`` the stiff joint multiplies the rounding of
+      each angle by ``K`` and by ``G`` (for the paper's arm about 0.06 N m at
+      ``|q| = pi``).
+    - The second is the rounding of the law's torque-sized intermediates
+      (unclipped), which the fast law passes on multiplied by ``G``.
+    - The factor covers the number of such roundings that add up: at 6000
+      sampled states of the paper's three tasks the error reached 2.1 times
+      ``u * (...)``, so 8 leaves a margin of about 4.
     """
-    u_ref = reference(t, x)
-    scale = max(np.max(np.abs(u_ref)), 1e-3 * reference.arm.torque_limit)
-    return FLOAT_BUDGET_FACTOR * FLOAT_UNIT_ROUNDOFF * (input_sensitivity(reference, t, x) + scale)
+    u_raw = reference.parts(t, x)["u_raw"]  # the sums are formed at this size, before the clip
+    scale = max(np.max(np.abs(u_raw)), 1e-3 * reference.arm.torque_limit)
+    return FLOAT_BUDGET_FACTOR * FLOAT_UNIT_ROUNDOFF * (input_sensitivity(reference, t, x)
+                                                        + fast_gain(reference, t, x) * scale)
 
 
 def _near_cutoff(reference: ReferenceController, t: float, x: np.ndarray) -> bool:

@@ -1,0 +1,138 @@
+"""Float32 controllers: genuinely single precision, accurate sine/cosine, error budget, float in the loop."""
+import ctypes
+import re
+import subprocess
+
+import numpy as np
+import pytest
+
+from fjm_codegen import emit, target
+from fjm_codegen.config import PinvOptions
+from fjm_codegen.harness import STRICT_CFLAGS, compile_emitted, compiler
+
+TASKS = ["angle", "velocity", "ellipse"]
+DOUBLE_MATH = ("sin", "cos", "tan", "asin", "acos", "atan", "atan2", "sqrt", "fabs", "fmin", "fmax", "exp",
+               "log", "pow", "sinh", "cosh", "tanh", "hypot", "floor", "ceil", "fmod")
+
+
+@pytest.fixture(scope="module")
+def float_controllers(paper):
+    return {c.task: c for c in emit.emit_all(paper, real="float")}
+
+
+def _code(text: str) -> str:
+    """C text without comments."""
+    return re.sub(r"/\*.*?\*/", "", text, flags=re.S)
+
+
+@pytest.mark.parametrize("task", TASKS)
+def test_float_source_is_single_precision(float_controllers, task):
+    source = _code("".join(float_controllers[task].files.values()))
+    assert not re.search(r"\bdouble\b", source)
+    literals = re.findall(r"(?<![\w.])(?:\d+\.\d*|\.\d+|\d+(?=[eE]))(?:[eE][-+]?\d+)?f?", source)
+    assert literals and all(lit.endswith("f") for lit in literals), [lit for lit in literals if lit[-1] != "f"]
+    for name in DOUBLE_MATH:
+        assert not re.search(rf"\b{name}\s*\(", source), name
+
+
+@pytest.mark.parametrize("task", TASKS)
+def test_float_source_has_no_promotion_warning(float_controllers, task, tmp_path):
+    src = target.write_sources(float_controllers[task], tmp_path) / f"fjm_{task}.c"
+    cmd = [*compiler(), *STRICT_CFLAGS, *target.FLOAT_CFLAGS, "-O2", "-c", str(src), "-o", str(tmp_path / "x.o")]
+    proc = subprocess.run(cmd, capture_output=True, text=True)
+    assert proc.returncode == 0 and proc.stderr == "", proc.stderr
+
+
+def test_float_constants_must_be_representable():
+    assert emit.c_literal(0.1, "float") == "0.1f"
+    assert emit.c_literal(1e-20, "float").endswith("f")
+    with pytest.raises(ValueError, match="not representable"):
+        emit.c_literal(1e-300, "float")
+    with pytest.raises(ValueError, match="not representable"):
+        emit.c_literal(1e39, "float")
+
+
+def test_float_pinv_cutoff():
+    options = PinvOptions(rcond=1e-10)
+    assert emit.pinv_for(options, "double") == options
+    assert emit.pinv_for(options, "float").rcond == emit.FLOAT_MIN_RCOND
+    assert emit.pinv_for(PinvOptions(rcond=1e-2), "float").rcond == 1e-2
+    damped = PinvOptions(method="damped")
+    assert emit.pinv_for(damped, "float") == damped
+    # the squared cutoff the law compares with is a normal float
+    assert np.finfo(np.float32).tiny < emit.FLOAT_MIN_RCOND ** 2
+
+
+def test_double_build_has_no_mcu_forms(paper):
+    """The double build keeps plain libm calls (its output is unchanged by the float path)."""
+    source = "".join(emit.emit_all(paper, tasks=["ellipse"])[0].files.values())
+    assert "fjm_sincosf" not in source and "fmax(" in source
+
+
+# ---------------------------------------------------------------- sine and cosine
+
+
+@pytest.fixture(scope="module")
+def sincosf(float_controllers, tmp_path_factory):
+    """The generated fjm_sincosf, compiled for the host (bit-identical to the target: see test_target)."""
+    tmp = tmp_path_factory.mktemp("sincos")
+    src = target.write_sources(float_controllers["ellipse"], tmp)
+    probe = tmp / "probe.c"
+    probe.write_text('#include "fjm_ellipse.c"\n'
+                     "void probe(long n, const float *x, float *s, float *c);\n"
+                     "void probe(long n, const float *x, float *s, float *c)\n{\n    long i;\n"
+                     "    for (i = 0; i < n; ++i) {\n        fjm_sincos_t r = fjm_sincosf(x[i]);\n"
+                     "        s[i] = r.s;\n        c[i] = r.c;\n    }\n}\n")
+    lib = tmp / "libprobe.so"
+    subprocess.run([*compiler(), *STRICT_CFLAGS, *target.FLOAT_CFLAGS, "-O2", "-fPIC", "-shared", f"-I{src}",
+                    str(probe), "-o", str(lib), "-lm"], check=True)
+    dll = ctypes.CDLL(str(lib))
+    ptr = ctypes.POINTER(ctypes.c_float)
+
+    def call(x):
+        x = np.ascontiguousarray(x, dtype=np.float32)
+        s, c = np.zeros_like(x), np.zeros_like(x)
+        dll.probe(x.size, x.ctypes.data_as(ptr), s.ctypes.data_as(ptr), c.ctypes.data_as(ptr))
+        return s.astype(float), c.astype(float)
+
+    return call
+
+
+def test_sincosf_accuracy(sincosf, rng):
+    """Within 2 units of 2^-24 of the exact sine and cosine of the float argument for |x| <= 8192."""
+    quadrant_edges = np.arange(-5216, 5217) * (np.pi / 4)
+    x = np.concatenate([rng.uniform(-1, 1, 200_000), rng.uniform(-10, 10, 200_000),
+                        rng.uniform(-8192, 8192, 400_000), quadrant_edges, np.nextafter(quadrant_edges, 0),
+                        [0.0, 8192.0, -8192.0, 1e-30]]).astype(np.float32)
+    x = x[np.abs(x) <= 8192]
+    s, c = sincosf(x)
+    exact = x.astype(float)
+    assert np.max(np.abs(s - np.sin(exact))) <= 2 * 2.0 ** -24
+    assert np.max(np.abs(c - np.cos(exact))) <= 2 * 2.0 ** -24
+
+
+def test_sincosf_outside_range_and_non_finite(sincosf):
+    x = np.array([8192.5, -1e4, 3e5, 1e30, np.inf, -np.inf, np.nan], dtype=np.float32)
+    s, c = sincosf(x)
+    exact = x[:4].astype(float)
+    assert np.max(np.abs(s[:4] - np.sin(exact))) < 1e-6 and np.max(np.abs(c[:4] - np.cos(exact))) < 1e-6
+    assert np.all(np.isnan(s[4:])) and np.all(np.isnan(c[4:]))
+
+
+# ---------------------------------------------------------------- error budget
+
+
+@pytest.mark.parametrize("task", TASKS)
+def test_float_error_budget_on_host(paper, float_controllers, task):
+    """At 200 states (singular ones included) the float law stays within its budget.
+
+    The host build is what runs on the target bit for bit (test_target), so
+    this extends the on-target check to more states.
+    """
+    cases = target.make_cases(paper, task, "float", 200, seed=3)
+    status, u = compile_emitted(float_controllers[task]).batch(cases.t, cases.x)
+    assert np.all(status == 0)
+    used = np.abs(u - cases.u_ref) / cases.tol
+    assert used.max() <= 1.0, (used.max(), np.unravel_index(used.argmax(), used.shape))
+    # the budget is a bound, not a formality: it is within a factor 100 of the actual error
+    assert used.max() > 0.01

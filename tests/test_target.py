@@ -1,0 +1,140 @@
+"""Cortex-M4F target: clean cross-compilation, footprint, QEMU runs checked against the reference."""
+import re
+
+import numpy as np
+import pytest
+
+from fjm_codegen import config, target
+
+pytestmark = pytest.mark.skipif(bool(target.missing_tools()),
+                                reason=f"needs {', '.join(target.missing_tools())}")
+
+TASKS = ["angle", "velocity", "ellipse"]
+REALS = ["float", "double"]
+#: what a float controller may call: single-precision libm only (no soft double)
+FLOAT_EXTERNALS = {"sinf", "cosf", "sqrtf", "tanf", "asinf", "acosf", "atanf", "atan2f", "expf", "logf",
+                   "fabsf", "sinhf", "coshf", "tanhf", "powf", "hypotf"}
+
+
+@pytest.fixture(scope="module")
+def emitted(paper):
+    return {(task, real): target.emit_task(paper, task, real) for task in TASKS for real in REALS}
+
+
+@pytest.fixture(scope="module")
+def checks(paper):
+    return {(task, real): target.check_on_target(paper, task, real, count=32, reps=8)
+            for task in TASKS for real in REALS}
+
+
+@pytest.mark.parametrize("real", REALS)
+@pytest.mark.parametrize("task", TASKS)
+def test_footprint(emitted, task, real, tmp_path):
+    """Compiles clean for the M4F; no heap, no recursion, no indirect calls; only the expected libm."""
+    fp = target.footprint(emitted[task, real], tmp_path)
+    assert fp.warnings == ""
+    assert 0 < fp.text < 16_384 and fp.data == 0 and fp.bss == 0
+    assert fp.heap_free, fp.heap_symbols
+    assert fp.recursion_free, fp.cycles
+    assert fp.indirect_calls == ()
+    assert 0 < fp.stack_own <= fp.stack < 4096
+    if real == "float":
+        assert set(fp.externals) <= FLOAT_EXTERNALS, fp.externals  # no __aeabi_d*, no double libm
+    else:
+        assert any(s.startswith("__aeabi_d") for s in fp.externals)  # the M4F has no double FPU
+
+
+def test_three_link_float_cross_compiles(three_link, tmp_path):
+    for name in three_link.tasks:
+        fp = target.footprint(target.emit_task(three_link, name, "float"), tmp_path / name)
+        assert fp.warnings == "" and fp.heap_free and fp.recursion_free
+        assert set(fp.externals) <= FLOAT_EXTERNALS, fp.externals
+
+
+@pytest.mark.parametrize("real", REALS)
+@pytest.mark.parametrize("task", TASKS)
+def test_on_target_matches_reference(checks, task, real):
+    check = checks[task, real]
+    assert check.run.result_line.startswith("FJM-RESULT PASS"), check.run.result_line
+    assert np.all(check.run.status == 0)
+    assert len(check.run.u) == 32 and np.all(np.isfinite(check.run.u))
+    assert check.budget_used <= 1.0, check.summary()
+    if real == "float":
+        # the same IEEE single operations on both machines: bit for bit
+        assert check.host_identical == 32, check.summary()
+    else:
+        assert check.max_error <= target.DOUBLE_TOLERANCE, check.summary()
+        assert check.host_error <= target.DOUBLE_HOST_TOLERANCE, check.summary()
+    assert check.passed
+    # the singular family is present (the ellipse is rank-deficient at q2 = 0)
+    assert check.cases.singular.sum() >= 3
+
+
+def test_ellipse_float_instruction_goal(checks):
+    """At most 1000 instructions per control step in float32 (QEMU icount, exact)."""
+    run = checks["ellipse", "float"].run
+    assert run.instructions_per_tick > 0
+    assert run.instructions.max() <= 1000, run.instructions.max()
+    # float is far cheaper than software double on a single-precision FPU
+    assert run.instructions.mean() * 10 < checks["ellipse", "double"].run.instructions.mean()
+
+
+def test_instruction_counts_repeat(paper, emitted):
+    cases = target.make_cases(paper, "angle", "float", 4)
+    a = target.run_on_target(emitted["angle", "float"], cases, reps=4)
+    b = target.run_on_target(emitted["angle", "float"], cases, reps=4)
+    assert np.array_equal(a.instructions, b.instructions) and np.array_equal(a.u, b.u)
+
+
+def test_firmware_reports_fail_on_wrong_reference(paper, emitted):
+    """The on-target comparison can fail: shift the reference by ten tolerances at one state."""
+    cases = target.make_cases(paper, "velocity", "float", 4)
+    cases.u_ref[2, 1] += 10 * cases.tol[2, 1]
+    run = target.run_on_target(emitted["velocity", "float"], cases, reps=1)
+    assert not run.passed and run.result_line.startswith("FJM-RESULT FAIL")
+    assert list(run.in_tolerance) == [True, True, False, True]
+
+
+def test_qemu_timeout_is_an_error(paper, emitted, tmp_path):
+    cases = target.make_cases(paper, "angle", "double", 2)
+    # about 3e11 instructions: far beyond the timeout
+    image = target.build_firmware(emitted["angle", "double"], cases, tmp_path, reps=10_000_000)
+    with pytest.raises(target.TargetError, match="did not finish"):
+        target.run_qemu(image, timeout=1.0)
+
+
+def test_float_header_states_the_raised_cutoff(emitted):
+    header = next(t for r, t in emitted["ellipse", "float"].files.items() if r.endswith(".h"))
+    assert re.search(r"rcond = 0\.0001 \(configured 1e-10, raised for float\)", header)
+    header = next(t for r, t in emitted["ellipse", "double"].files.items() if r.endswith(".h"))
+    assert "rcond = 1e-10\n" in header
+
+
+# ---------------------------------------------------------------- call-graph tools
+
+
+def test_find_cycles_and_worst_stack():
+    graph = {"a": {"b", "c"}, "b": {"d"}, "c": {"d"}, "d": set()}
+    frames = {"a": 8, "b": 100, "c": 16, "d": 4}
+    assert target.find_cycles(graph) == []
+    assert target.worst_stack(graph, frames, "a") == 112
+    graph["d"] = {"a"}
+    assert target.find_cycles(graph) == [("a", "b", "d")]
+
+
+def test_call_graph_from_disassembly():
+    text = """
+00000010 <f>:
+  10:\tb5f0      \tpush\t{r4, r5, r6, r7, lr}
+  12:\ted2d 8b04 \tvpush\t{d8-d9}
+  16:\tb082      \tsub\tsp, #8
+  18:\tf000 f804 \tbl\t24 <g>
+  1c:\t4798      \tblx\tr3
+  1e:\tf000 b801 \tb.w\t24 <g>
+00000024 <g>:
+  24:\t4770      \tbx\tlr
+"""
+    graph, frame, indirect = target.call_graph(text)
+    assert graph == {"f": {"g"}, "g": set()}
+    assert frame == {"f": 5 * 4 + 4 * 4 + 8, "g": 0}
+    assert indirect == {"f"}
