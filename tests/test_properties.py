@@ -1,0 +1,215 @@
+"""Property-based tests: random arms, tasks of every kind and states, singular ones included.
+
+A seeded generator draws a small set of random arms (1 to 3 links, random
+positive parameters) with tasks of every kind; each is generated, compiled
+once and paired with the independent NumPy reference. Hypothesis then draws
+the states: ordinary, exactly singular (the constraint matrix loses rank, or
+is zero), near-singular (a link within 1e-14..1e-1 rad of the singular pose),
+close to the slow manifold (so that the torque is not simply clipped), and,
+for the robustness properties, any finite double at all or non-finite values.
+
+Where the reference is well defined the generated C must agree with it. The
+Moore-Penrose pseudo-inverse is discontinuous where a singular value crosses
+the cutoff ``rcond * sigma_max``: there two correct implementations may keep
+or drop it, so within a factor of 1000 of the cutoff only the robustness
+properties are checked. Beyond a condition number of 1e6 any two SVDs differ
+by about machine epsilon times the condition number, and the tolerance grows
+with it.
+"""
+from __future__ import annotations
+
+import numpy as np
+import pytest
+from hypothesis import HealthCheck, event, given, settings
+from hypothesis import strategies as st
+
+from fjm_codegen import config, emit
+from fjm_codegen.harness import compile_emitted
+from fjm_codegen.reference import ReferenceController
+from fjm_codegen.verify import TOLERANCE, TOLERANCE_CORRECTED
+
+#: Kept modest so that the file runs in well under a minute (about 10 s here).
+EXAMPLES = 1000
+SETTINGS = settings(max_examples=EXAMPLES, deadline=None, derandomize=True, database=None,
+                    suppress_health_check=[HealthCheck.too_slow])
+
+# (links, task, pinv options): every task kind, tall / square / wide / rank-deficient Phi
+SPECS = [
+    (1, {"kind": "joint_angle", "q_d": ["0.3*sin(2*t) + 0.1"]}, {}),
+    (1, {"kind": "end_effector", "x_d": "0.2*sin(t)", "y_d": "-0.3"}, {}),  # 2 rows on 1 link: Phi is tall
+    (2, {"kind": "end_effector", "x_d": "0.3*sin(t)", "y_d": "-0.5*cos(t)"}, {}),  # rank 1 at q2 = 0, pi
+    (2, {"kind": "joint_velocity", "dq_d": ["-sin(t)", "cos(2*t)"]}, {}),
+    (2, {"kind": "joint_angle", "q_d": ["0.2", "0.5*sin(t)"], "fast_law": "corrected"}, {}),
+    # A vanishes entirely at q2 = 0 (rank 0); S acts alone there
+    (2, {"kind": "raw", "A": [["sin(q2)", "sin(q2)"]], "c": ["-3*sin(q2)*(q1 + q2 - 0.5)"],
+         "S": ["0.5*sin(t)", "-dq2"]}, {}),
+    (3, {"kind": "end_effector", "x_d": "0.4 + 0.1*cos(t)", "y_d": "-0.6 + 0.1*sin(t)",
+         "S": ["0", "-2*dq2", "-2*dq3"]}, {}),  # redundant; rank 1 at q2 = q3 = 0
+    # two parallel rows: rank 1 at every state
+    (3, {"kind": "raw", "A": [["1", "1", "1"], ["2*cos(q3)", "2*cos(q3)", "2*cos(q3)"]],
+         "c": ["-4*(q1 + q2 + q3 - 1)", "-8*cos(q3)*(q1 + q2 + q3 - 1)"]}, {}),
+    (2, {"kind": "end_effector", "x_d": "0.3*sin(t)", "y_d": "-0.5*cos(t)"}, {"method": "damped", "damping": 0.05}),
+]
+
+
+def random_arm(rng: np.random.Generator, n: int) -> dict:
+    length = rng.uniform(0.2, 1.0, n)
+    com = length * rng.choice([0.0, 0.3, 0.5, 1.0], n)  # both ends of the link included
+    return {"mass": rng.uniform(0.5, 10.0, n).tolist(), "length": length.tolist(), "com": com.tolist(),
+            "inertia": rng.uniform(0.005, 1.0, n).tolist(), "motor_inertia": rng.uniform(0.02, 0.5, n).tolist(),
+            "stiffness": rng.uniform(2e3, 3e4, n).tolist(), "gravity": float(rng.choice([0.0, 9.81])),
+            "torque_limit": float(rng.uniform(50.0, 2000.0))}
+
+
+def random_gains(rng: np.random.Generator) -> dict:
+    return {"slow": {"k": float(rng.uniform(1, 10)), "C1": -float(rng.uniform(5, 50))},
+            "fast": {"k": float(rng.uniform(5, 20)), "C1": -float(rng.uniform(50, 200))}}
+
+
+class Case:
+    """One random arm and task: config, compiled controller, reference."""
+
+    def __init__(self, index: int, rng: np.random.Generator):
+        n, task, pinv = SPECS[index]
+        data = {"arm": random_arm(rng, n), "task": {"prop": {**task, **random_gains(rng)}}}
+        if pinv:
+            data["pinv"] = pinv
+        self.index = index
+        self.cfg = config.from_dict(data)  # the random configs also pass validation
+        [emitted] = emit.emit_all(self.cfg)
+        self.c = compile_emitted(emitted)
+        self.ref = ReferenceController(self.cfg.arm, self.cfg.task("prop"), self.cfg.pinv)
+        self.n = n
+        self.limit = self.cfg.arm.torque_limit
+        self.K = np.asarray(self.cfg.arm.stiffness)
+
+    def __repr__(self):
+        return f"Case({self.index}: {self.n} links, {self.cfg.task('prop').kind})"
+
+
+@pytest.fixture(scope="module")
+def cases() -> list[Case]:
+    rng = np.random.default_rng(20231105)
+    return [Case(i, rng) for i in range(len(SPECS))]
+
+
+def check_invariants(case: Case, status: int, u: np.ndarray) -> None:
+    assert status in (0, 1, 2)
+    assert np.all(np.isfinite(u)), u
+    assert np.all(np.abs(u) <= case.limit), u
+    if status != 0:
+        assert np.all(u == 0.0), (status, u)
+
+
+# ---------------------------------------------------------------- states
+
+finite_angle = st.floats(-np.pi, np.pi)
+rate = st.floats(-3.0, 3.0)
+
+
+@st.composite
+def physical_states(draw):
+    """``(case index, t, q, dq, torque offset, motor-rate offset, near manifold)``."""
+    index = draw(st.integers(0, len(SPECS) - 1))
+    n = SPECS[index][0]
+    t = draw(st.floats(-20.0, 20.0))
+    q = np.array(draw(st.lists(finite_angle, min_size=n, max_size=n)))
+    dq = np.array(draw(st.lists(rate, min_size=n, max_size=n)))
+    pose = draw(st.sampled_from(["any", "exact", "near", "pi"]))
+    if n >= 2 and pose != "any":
+        if pose == "exact":
+            value = 0.0
+        elif pose == "pi":
+            value = np.pi
+        else:
+            value = draw(st.sampled_from([-1.0, 1.0])) * 10.0 ** draw(st.floats(-14.0, -1.0))
+        q[1:] = value  # every link after the first folded onto (or next to) the singular pose
+        event(f"pose {pose}")
+    offset = np.array(draw(st.lists(st.floats(-5.0, 5.0), min_size=n, max_size=n)))
+    motor_rate = np.array(draw(st.lists(st.floats(-1e-2, 1e-2), min_size=n, max_size=n)))
+    near = draw(st.booleans())
+    return index, t, q, dq, offset, motor_rate, near
+
+
+def tolerance(case: Case, Phi: np.ndarray) -> float | None:
+    """Tolerance of the comparison at this ``Phi``; ``None`` where the pseudo-inverse is ill-posed."""
+    if case.cfg.task("prop").fast_law == "corrected":
+        return TOLERANCE_CORRECTED
+    pinv = case.cfg.pinv
+    s = np.linalg.svd(Phi, compute_uv=False)
+    if pinv.method == "damped" or s[0] == 0.0:
+        event("damped" if pinv.method == "damped" else "Phi = 0")
+        return TOLERANCE
+    ratio = s / s[0]
+    if np.any((ratio > pinv.rcond * 1e-3) & (ratio < pinv.rcond * 1e3)):
+        event("singular value at the cutoff")
+        return None
+    kept = s[ratio > pinv.rcond]
+    cond = s[0] / kept.min()
+    event(f"rank {kept.size} of {s.size}, cond 1e{int(np.log10(cond))}")
+    return TOLERANCE * max(1.0, cond / 1e6)
+
+
+@SETTINGS
+@given(state=physical_states())
+def test_generated_c_agrees_with_reference(cases, state):
+    index, t, q, dq, offset, motor_rate, near = state
+    case = cases[index]
+    if near:  # motor deflection close to what the slow law asks for: torques mostly below the limit
+        q_m = q + (case.ref.slow(t, q, dq)["e_s"] + offset) / case.K
+    else:
+        q_m = q + offset * 1e-3
+    x = np.concatenate([q, dq, q_m, dq + motor_rate])
+    status, u = case.c(t, x)
+    check_invariants(case, status, u)
+    assert status == 0
+    parts = case.ref.parts(t, x)
+    tol = tolerance(case, parts["Phi"])
+    saturated = bool(np.any(np.abs(parts["u_raw"]) >= case.limit))
+    event("saturated" if saturated else "unsaturated")
+    if tol is None:
+        return
+    error = np.max(np.abs(u - parts["u"])) / max(np.max(np.abs(parts["u"])), 1e-3 * case.limit)
+    assert error <= tol, (case, t, x.tolist(), u, parts["u"])
+
+
+any_finite = st.floats(allow_nan=False, allow_infinity=False)
+
+
+@SETTINGS
+@given(data=st.data())
+def test_any_finite_state_gives_bounded_torque_or_a_defined_error(cases, data):
+    """The whole double range, 1e30 and 1.7e308 included: never NaN, never beyond the limit."""
+    case = cases[data.draw(st.integers(0, len(cases) - 1))]
+    scale = data.draw(st.sampled_from([1.0, 1e3, 1e30, 1e100, 1e300]))
+    t = data.draw(any_finite)
+    x = np.array(data.draw(st.lists(any_finite | st.floats(-scale, scale), min_size=4 * case.n, max_size=4 * case.n)))
+    status, u = case.c(t, x)
+    check_invariants(case, status, u)
+    assert status in (0, 2)
+    event(f"status {status}")
+
+
+@settings(max_examples=EXAMPLES // 3, deadline=None, derandomize=True, database=None)
+@given(data=st.data())
+def test_non_finite_input_gives_status_1_and_zero_torque(cases, data):
+    case = cases[data.draw(st.integers(0, len(cases) - 1))]
+    values = data.draw(st.lists(st.floats(-10.0, 10.0), min_size=4 * case.n + 1, max_size=4 * case.n + 1))
+    bad = data.draw(st.lists(st.integers(0, 4 * case.n), min_size=1, max_size=3, unique=True))
+    for i in bad:
+        values[i] = data.draw(st.sampled_from([np.nan, np.inf, -np.inf]))
+    status, u = case.c(values[0], np.array(values[1:]))
+    assert status == 1 and np.all(u == 0.0)
+
+
+def test_states_of_the_singular_families_are_singular(cases):
+    """The strategy's singular poses really make A lose rank (so the test exercises the guards)."""
+    q = np.zeros(2)
+    A = cases[2].ref.constraint(0.3, q, np.zeros(2))[0]
+    assert np.linalg.matrix_rank(A) == 1
+    A = cases[5].ref.constraint(0.3, q, np.zeros(2))[0]
+    assert not A.any()
+    A = cases[7].ref.constraint(0.3, np.array([0.1, 0.2, 0.3]), np.zeros(3))[0]
+    assert np.linalg.matrix_rank(A) == 1
+    A = cases[6].ref.constraint(0.3, np.array([0.4, 0.0, 0.0]), np.zeros(3))[0]
+    assert np.linalg.matrix_rank(A) == 1
