@@ -190,7 +190,7 @@ def _joint_figure(runs, task, column, what, unit, ref, fig_no, title):
 def _ellipse_path(runs, config):
     import matplotlib.pyplot as plt
 
-    fig, ax = plt.subplots(figsize=(6.2, 6.8), layout="constrained")
+    fig, ax = plt.subplots(figsize=(6.4, 7.4), layout="constrained")
     for label in CONTROLLERS:
         r = runs[("ellipse", label)]
         from .reference import end_effector
@@ -206,7 +206,7 @@ def _ellipse_path(runs, config):
     ax.set_xlabel("end-effector x (m)")
     ax.set_ylabel("end-effector y (m)")
     ax.set_title("Fig. 7: end-effector path, 0-10 s")
-    ax.legend(loc="lower right", fontsize=8)
+    fig.legend(*ax.get_legend_handles_labels(), loc="outside lower center", ncol=2, fontsize=8)
     ax.grid(True, alpha=0.3)
     return fig
 
@@ -281,9 +281,6 @@ def _rate_figure(runs, rates):
 
 def figures(runs: dict, config: Config, out: Path, rates=RATES) -> list[Path]:
     """Write Figs 3-10 and the rate figure as PNG into ``out``; returns the paths."""
-    import matplotlib
-
-    matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
     q_d = [float(e.sym) for e in config.task("angle").q_d]
@@ -472,7 +469,7 @@ def markdown(runs: dict, table: dict, claim_list: list[Claim], config: Config, r
         "back the link angles and rates across the elastic joints (non-collocated): with the paper's gains "
         "it diverges within 0.3 s on every task. Both are reported.",
         "- **U-K (corrected fast law)** is not the paper's law; it is shown in the tables only, for "
-        "comparison (see corrected_fast_law.md).",
+        "comparison (see [corrected_fast_law.md](../corrected_fast_law.md)).",
         "",
         "Metric definitions: settling time is the first time after which the error norm stays within 2 % "
         "of its initial value; overshoot is how far an error component that starts non-zero swings past "

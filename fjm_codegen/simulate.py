@@ -195,9 +195,6 @@ class SimulationResult:
 
         Returns the matplotlib Figure; with ``path`` also writes it as PNG.
         """
-        import matplotlib
-
-        matplotlib.use("Agg")
         import matplotlib.pyplot as plt
 
         fig, axes = plt.subplots(3, 1, figsize=(8, 9), sharex=True, layout="constrained")
