@@ -17,7 +17,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
-from tqdm.auto import tqdm
+from tqdm import tqdm
 
 from .closed_loop import METRICS, UNCERTAIN, LoopSpec, closed_loop
 from .config import Config, Gains

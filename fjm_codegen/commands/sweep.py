@@ -79,7 +79,9 @@ def cmd_sweep(args) -> int:
     out = result.to_csv(args.out)
     best = result.best()
     n_div = int(result.table["diverged"].sum())
-    print(f"{out}: {len(result.table['k'])} runs of {result.horizon:g} s (RK4 step {result.step:.3g} s), "
+    points = len(result.table["k"])
+    extra = f" (+{points * result.monte_carlo} on perturbed plants)" if result.monte_carlo else ""
+    print(f"{out}: {points} runs{extra} of {result.horizon:g} s (RK4 step {result.step:.3g} s), "
           f"{n_div} diverged")
     print(f"smallest error {best['error']:.4g} at k={best['k']:g}, C1={best['c1']:g}")
     if result.monte_carlo:
