@@ -445,11 +445,19 @@ class TargetRun:
 
 
 def build_firmware(emitted: EmittedController, cases: Cases, directory: Path, reps: int = 8,
-                   cal_spins: int = 20000) -> Path:
-    """Cross-compile the controller and the test firmware for ``cases``; returns the ELF image."""
+                   cal_spins: int = 20000, objects: list[Path] | None = None) -> Path:
+    """Cross-compile the controller and the test firmware for ``cases``; returns the ELF image.
+
+    ``objects``, if given, replace the controller's own object: they must
+    define ``fjm_<task>_control`` with the API of ``emitted``'s header (used to
+    measure other implementations of the same law).
+    """
     directory = Path(directory)
     real = _real_of(emitted)
-    obj, _ = compile_object(emitted, directory)
+    if objects is None:
+        objects = [compile_object(emitted, directory)[0]]
+    else:
+        write_sources(emitted, directory)
     env = template_environment()
     n, nx = cases.u_ref.shape[1], cases.x.shape[1]
     rows = [dict(t=_hex_literal(cases.t[k], real), x=[_hex_literal(v, real) for v in cases.x[k]],
@@ -464,7 +472,7 @@ def build_firmware(emitted: EmittedController, cases: Cases, directory: Path, re
     script.write_text(env.get_template("firmware.ld.j2").render())
     image = directory / f"fjm_{emitted.task}_{real}.elf"
     _run([ARM_CC, *TARGET_CFLAGS, *(FLOAT_CFLAGS if real == "float" else ()), f"-I{directory / emitted.task}",
-          "--specs=rdimon.specs", "-T", script, startup, main, obj, "-lm", "-o", image])
+          "--specs=rdimon.specs", "-T", script, startup, main, *objects, "-lm", "-o", image])
     return image
 
 
@@ -509,12 +517,12 @@ def parse_output(output: str, task: str, real: str, reps: int) -> TargetRun:
 
 
 def run_on_target(emitted: EmittedController, cases: Cases, reps: int = 8, directory: Path | None = None,
-                  timeout: float = QEMU_TIMEOUT) -> TargetRun:
+                  timeout: float = QEMU_TIMEOUT, objects: list[Path] | None = None) -> TargetRun:
     """Build the firmware for ``cases``, run it under QEMU and parse what it printed."""
     with tempfile.TemporaryDirectory(prefix="fjm-fw-") as tmp:
         work = Path(directory or tmp)
         work.mkdir(parents=True, exist_ok=True)
-        image = build_firmware(emitted, cases, work, reps=reps)
+        image = build_firmware(emitted, cases, work, reps=reps, objects=objects)
         return parse_output(run_qemu(image, timeout), emitted.task, _real_of(emitted), reps)
 
 

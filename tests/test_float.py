@@ -136,3 +136,31 @@ def test_float_error_budget_on_host(paper, float_controllers, task):
     assert used.max() <= 1.0, (used.max(), np.unravel_index(used.argmax(), used.shape))
     # the budget is a bound, not a formality: it is within a factor 100 of the actual error
     assert used.max() > 0.01
+
+
+# ---------------------------------------------------------------- float in the loop
+
+
+@pytest.fixture(scope="module")
+def closed_loops(paper):
+    from fjm_codegen.simulate import simulate
+
+    return {(task, real): simulate(paper, task, controller=target.emit_task(paper, task, real), rate=10_000.0,
+                                   horizon=10.0)
+            for task in TASKS for real in ("double", "float")}
+
+
+@pytest.mark.parametrize("task", TASKS)
+def test_float_in_the_loop(closed_loops, task):
+    """The float32 controller, sampled at 10 kHz on the full plant, tracks within 2x of the double one."""
+    d, f = closed_loops[task, "double"], closed_loops[task, "float"]
+    assert not d.diverged and not f.diverged
+    assert np.all(f.status == 0) and np.array_equal(f.t, d.t)
+    rms = lambda e: float(np.sqrt(np.mean(e ** 2)))  # noqa: E731
+    assert rms(f.error) <= 2 * rms(d.error), (rms(f.error), rms(d.error))
+    assert f.error.max() <= 2 * d.error.max()
+    # over the last second (converged): float stops at its resolution, far below the task's scale
+    tail = f.t >= 9.0
+    assert f.error[tail].max() <= 2 * d.error[tail].max() + 1e-5, (f.error[tail].max(), d.error[tail].max())
+    # the float controller really is a different computation
+    assert not np.array_equal(f.u, d.u)

@@ -1,0 +1,171 @@
+"""Per-step cost and footprint of every controller on the Cortex-M4F target and on the host.
+
+For each task of the config and each arithmetic (float, double):
+
+- target instructions per control step: QEMU mps2-an386 with ``-icount shift=0``
+  and SysTick (exact, repeatable; mean and max over the states);
+- footprint: ``.text``/``.data``/``.bss`` of the controller object, the text of
+  an image holding only the controller and the library code it pulls in, and
+  the worst-case stack (static call-graph bound / measured on the target);
+- host: instructions per step from valgrind callgrind, and ns per step (median
+  of repeated passes; noisy on a shared machine, compare ratios).
+
+For scale, the ellipse law is also measured as CasADi's own code generator
+prints it (same law, same states, same firmware): in double; in float with
+CasADi's double literals and double math left in; and in float after a textual
+rewrite of its literals and math calls to float.
+
+Run from the repository root::
+
+    python3 benchmarks/target_cost.py                          # print the table
+    python3 benchmarks/target_cost.py --update-doc docs/target.md
+
+``--update-doc`` replaces the block between ``<!-- target-cost:begin -->`` and
+``<!-- target-cost:end -->`` in that file with the table. The state sample is
+:func:`fjm_codegen.target.make_cases` (seeded); only the ns columns vary
+between runs.
+"""
+
+from __future__ import annotations
+
+import argparse
+import re
+import subprocess
+import sys
+import tempfile
+from pathlib import Path
+
+import casadi as ca
+from tqdm import tqdm
+
+from fjm_codegen import config as config_mod
+from fjm_codegen import target
+from fjm_codegen.emit import pinv_for
+from fjm_codegen.law import build_law
+from fjm_codegen.model import derive
+
+BEGIN, END = "<!-- target-cost:begin -->", "<!-- target-cost:end -->"
+_MATH = r"\b(sin|cos|tan|sqrt|fabs|fmin|fmax|exp|log|pow|atan2|asin|acos|atan)\("
+
+
+def casadi_controller(law, directory: Path, real: str, truly_float: bool) -> Path:
+    """CasADi's C for ``law`` plus an adapter to the fjm API, cross-compiled; returns the object."""
+    f = law.function()
+    name = law.task.name
+    directory.mkdir(parents=True, exist_ok=True)
+    gen = ca.CodeGenerator(f"casadi_{name}.c", {"casadi_real": real})
+    gen.add(f)
+    gen.generate(str(directory) + "/")
+    src = directory / f"casadi_{name}.c"
+    if truly_float:
+        text = src.read_text()
+        text = re.sub(r"(?<![\w.])(\d+\.\d*(?:e[-+]?\d+)?)(?![\w.])", r"\1f", text)
+        text = re.sub(_MATH, r"\1f(", text)
+        src.write_text(text)
+    n, nx = law.model.n, 4 * law.model.n
+    adapter = directory / f"casadi_{name}_adapter.c"
+    adapter.write_text(f"""#include "fjm_{name}.h"
+#define casadi_real {real}
+#define casadi_int long long int
+int fjm_{name}(const casadi_real** arg, casadi_real** res, casadi_int* iw, casadi_real* w, int mem);
+int fjm_{name}_control({real} t, const {real} x[], {real} u[])
+{{
+    static casadi_int iw[{max(f.sz_iw(), 1)}];
+    static casadi_real w[{max(f.sz_w(), 1)}];
+    {real} u_raw[{n}];
+    const casadi_real *arg[{max(f.sz_arg(), 2)}];
+    casadi_real *res[{max(f.sz_res(), 2)}];
+    arg[0] = &t;
+    arg[1] = x;
+    res[0] = u;
+    res[1] = u_raw;
+    (void)sizeof(x[{nx - 1}]);
+    return fjm_{name}(arg, res, iw, w, 0);
+}}
+""")
+    objects = []
+    for c in (src, adapter):
+        obj = c.with_suffix(".o")
+        subprocess.run([target.ARM_CC, *target.CPU_FLAGS, "-Os", "-std=c99", f"-I{directory / name}", "-c",
+                        str(c), "-o", str(obj)], check=True, capture_output=True)
+        objects.append(obj)
+    return objects
+
+
+def measure(cfg, tasks, states, reps, baseline, progress=True):
+    rows, base_rows = [], []
+    jobs = [(task, real) for task in tasks for real in ("float", "double")]
+    model = derive(cfg.arm)
+    with tempfile.TemporaryDirectory(prefix="fjm-cost-") as tmp:
+        for task, real in tqdm(jobs, desc="controllers", disable=not progress):
+            emitted = target.emit_task(cfg, task, real)
+            cases = target.make_cases(cfg, task, real, states)
+            run = target.run_on_target(emitted, cases, reps=reps)
+            fp = target.footprint(emitted)
+            host = target.host_cost(emitted, cases)
+            rows.append(dict(task=task, real=real, mean=run.instructions.mean(), max=run.instructions.max(),
+                             passed=run.passed, fp=fp, stack_measured=int(run.stack_measured.max()), host=host))
+        if baseline and "ellipse" in tasks:
+            for real, truly, label in (("double", False, "CasADi codegen, double"),
+                                       ("float", False, "CasADi codegen, casadi_real=float"),
+                                       ("float", True, "CasADi codegen, float literals and math")):
+                law = build_law(model, cfg.task("ellipse"), pinv_for(cfg.pinv, real))
+                emitted = target.emit_task(cfg, "ellipse", real)
+                cases = target.make_cases(cfg, "ellipse", real, states)
+                work = Path(tmp) / f"casadi_{real}_{truly}"
+                target.write_sources(emitted, work)
+                objects = casadi_controller(law, work, real, truly)
+                run = target.run_on_target(emitted, cases, reps=reps, objects=objects)
+                base_rows.append(dict(label=label, mean=run.instructions.mean(), max=run.instructions.max(),
+                                      passed=run.passed))
+    return rows, base_rows
+
+
+def table(rows, base_rows) -> str:
+    out = ["| controller | real | M4F instructions/step, mean | max | on-target check | .text | .data | .bss "
+           "| linked .text | stack, static / measured (B) | host instructions/step | host ns/step |",
+           "| --- | --- | ---: | ---: | --- | ---: | ---: | ---: | ---: | ---: | ---: | ---: |"]
+    for r in rows:
+        fp = r["fp"]
+        out.append(f"| {r['task']} | {r['real']} | {r['mean']:.0f} | {r['max']:.0f} | "
+                   f"{'PASS' if r['passed'] else 'FAIL'} | {fp.text} | {fp.data} | {fp.bss} | {fp.linked_text} | "
+                   f"{fp.stack} / {r['stack_measured']} | {r['host'].instructions:.0f} | {r['host'].ns:.0f} |")
+    if base_rows:
+        out += ["", "Same ellipse law, same states and firmware, as CasADi's code generator prints it:", "",
+                "| implementation | M4F instructions/step, mean | max | on-target check |",
+                "| --- | ---: | ---: | --- |"]
+        for b in base_rows:
+            out.append(f"| {b['label']} | {b['mean']:.0f} | {b['max']:.0f} | {'PASS' if b['passed'] else 'FAIL'} |")
+    return "\n".join(out)
+
+
+def main(argv=None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    parser.add_argument("--config", help="TOML config (default: the paper preset)")
+    parser.add_argument("--states", type=int, default=64, help="states per controller (default: 64)")
+    parser.add_argument("--reps", type=int, default=16, help="timed calls per state (default: 16)")
+    parser.add_argument("--no-baseline", action="store_true", help="skip the CasADi code-generator rows")
+    parser.add_argument("--update-doc", help="markdown file whose target-cost block is replaced by the table")
+    args = parser.parse_args(argv)
+    missing = target.missing_tools()
+    if missing:
+        print(f"target_cost: {', '.join(missing)} not found", file=sys.stderr)
+        return 2
+    cfg = config_mod.load(args.config)
+    rows, base_rows = measure(cfg, list(cfg.tasks), args.states, args.reps, not args.no_baseline)
+    text = table(rows, base_rows)
+    print(text)
+    if args.update_doc:
+        path = Path(args.update_doc)
+        doc = path.read_text(encoding="utf-8")
+        if BEGIN not in doc or END not in doc:
+            print(f"target_cost: {path} has no {BEGIN} ... {END} block", file=sys.stderr)
+            return 2
+        head, rest = doc.split(BEGIN, 1)
+        path.write_text(f"{head}{BEGIN}\n{text}\n{END}{rest.split(END, 1)[1]}", encoding="utf-8")
+        print(f"updated {path}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
