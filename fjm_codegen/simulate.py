@@ -627,10 +627,20 @@ def simulate(config: Config, task: str, controller="uk", rate: float | None = No
     else:
         ctrl = _numpy_controller(config, task_obj, is_pid, gains, pid_feedback, q0 if is_pid else None)
         if rate is None:
+            from tqdm import tqdm
+
+            bar = tqdm(total=round(horizon, 6), disable=not progress, desc="numpy continuous",
+                       bar_format="{desc}: {percentage:3.0f}%|{bar}| t = {n:.3f}/{total:.3g} s [{elapsed}<{remaining}]")
+
             def rhs(tt, yy):
+                if tt > bar.n:
+                    bar.update(round(tt - bar.n, 6))
                 uu, dxi = ctrl(tt, yy)
                 return np.concatenate([numpy_plant(config.arm, yy[:4 * n], uu), dxi])
-            t, y, nfev, diverged_at = _continuous(rhs, y0, n, horizon, output_dt, rtol, atol, method)
+            try:
+                t, y, nfev, diverged_at = _continuous(rhs, y0, n, horizon, output_dt, rtol, atol, method)
+            finally:
+                bar.close()
             u = np.array([ctrl(tt, yy)[0] for tt, yy in zip(t, y)]).reshape(len(t), n)
             status = np.zeros(len(t), dtype=np.intc)
             info["nfev"] = nfev

@@ -45,6 +45,15 @@ def test_sampled_c_and_numpy_agree(paper, controller):
     np.testing.assert_allclose(c.u, ref.u, rtol=0, atol=1e-5 * paper.arm.torque_limit)
 
 
+def test_three_link_raw_task_c_and_numpy_agree(three_link):
+    # a 3-link arm and a raw constraint: nothing in the closed loop is specific to two links
+    c = simulate(three_link, "level_tool", "uk", horizon=0.1)
+    ref = simulate(three_link, "level_tool", "uk", horizon=0.1, backend="numpy")
+    assert c.x.shape == ref.x.shape == (101, 12) and c.columns()[-1] == "error"
+    assert np.max(np.abs(c.x - ref.x)) < 1e-6 * np.max(np.abs(ref.x))
+    assert np.max(np.abs(c.error - ref.error)) < 1e-7
+
+
 def test_numpy_plant_matches_casadi_plant(paper, rng):
     from fjm_codegen.plant import plant_rhs
 
