@@ -138,3 +138,27 @@ def test_call_graph_from_disassembly():
     assert graph == {"f": {"g"}, "g": set()}
     assert frame == {"f": 5 * 4 + 4 * 4 + 8, "g": 0}
     assert indirect == {"f"}
+
+
+# ---------------------------------------------------------------- command line
+
+
+def test_target_command(capsys):
+    from fjm_codegen.cli import main
+
+    assert main(["target", "--task", "angle", "--real", "float", "--states", "4", "--reps", "1"]) == 0
+    out = capsys.readouterr().out
+    assert out.startswith("PASS angle") and "instructions mean=" in out
+    assert main(["target", "size", "--task", "ellipse", "--real", "double"]) == 0
+    assert re.search(r"^ellipse\s+double\s+\d+\s+0\s+0\s+\d+", capsys.readouterr().out, re.M)
+
+
+@pytest.mark.parametrize("argv, field", [(["target", "--states", "0"], "--states"),
+                                         (["target", "--real", "half"], "--real"),
+                                         (["target", "--task", "nope"], "task")])
+def test_target_command_bad_input(capsys, argv, field):
+    from fjm_codegen.cli import main
+
+    assert main(argv) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and field in err[0]
