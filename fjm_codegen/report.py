@@ -537,12 +537,10 @@ def build_report(config: Config, out: Path, horizon: float = 10.0, rates=RATES, 
     """Run every simulation and write ``report.md``, ``metrics.csv`` and the PNG figures into ``out``."""
     out = Path(out)
     runs = run_all(config, horizon, rates, progress)
-    corrected = None
-    try:
+    from .config import FAST_LAWS
+
+    if "corrected" in FAST_LAWS:  # comparison rows only; the figures show the paper's law
         corrected = corrected_config(config)
-    except Exception:  # pragma: no cover - only if the corrected law is unavailable
-        corrected = None
-    if corrected is not None:
         for task in ("angle", "velocity", "ellipse"):
             runs[(task, "U-K (corrected fast law)")] = simulate(corrected, task, "uk", horizon=horizon,
                                                                 output_dt=1e-4)
