@@ -76,6 +76,16 @@ def pseudo_inverse(Phi: ca.SX, options: PinvOptions) -> ca.SX:
     wide = m <= n
     X = Phi.T if wide else Phi  # columns to orthogonalise: min(m, n) of them
     cols = X.shape[1]
+    # Work on X / sigma, sigma its largest entry: the squares below would
+    # overflow for entries beyond about 1e154 (and vanish below 1e-154), which
+    # silently dropped the constraint. pinv(X) = pinv(X / sigma) / sigma.
+    sigma = ca.fabs(X[0, 0])
+    for r in range(X.shape[0]):
+        for k in range(cols):
+            if r or k:
+                sigma = ca.fmax(sigma, ca.fabs(X[r, k]))
+    sigma = sigma + (sigma == 0)  # a zero matrix stays zero
+    X = X / sigma
     sweeps = options.sweeps or default_sweeps(cols)
     W, V = _svd_columns(X, sweeps)
     s2 = [sum(W[r][k] * W[r][k] for r in range(X.shape[0])) for k in range(cols)]
@@ -85,10 +95,11 @@ def pseudo_inverse(Phi: ca.SX, options: PinvOptions) -> ca.SX:
             s2max = ca.fmax(s2max, s)
         cut = options.rcond * options.rcond * s2max
         # 1/s where s > cut, else 0; the denominator is never zero
-        weight = [(s > cut) / (s + (s <= cut)) for s in s2]
+        weight = [(s > cut) / ((s + (s <= cut)) * sigma) for s in s2]
     elif options.method == "damped":
+        # sigma w / (sigma^2 s + lambda^2), without forming sigma^2
         lam2 = options.damping * options.damping
-        weight = [1 / (s + lam2) for s in s2]
+        weight = [1 / (sigma * s + lam2 / sigma) for s in s2]
     else:
         raise ValueError(f"unknown pseudo-inverse method {options.method!r}")
     # pinv(X^T) = sum_k weight_k w_k v_k^T  (rows of X by columns of V)

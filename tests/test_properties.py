@@ -213,3 +213,67 @@ def test_states_of_the_singular_families_are_singular(cases):
     assert np.linalg.matrix_rank(A) == 1
     A = cases[6].ref.constraint(0.3, np.array([0.4, 0.0, 0.0]), np.zeros(3))[0]
     assert np.linalg.matrix_rank(A) == 1
+
+
+# ---------------------------------------------------------------- scale of the constraint
+
+
+@pytest.mark.parametrize("scale", ["1e-170", "1e-160", "1e-100", "1e100", "1e160", "1e170"])
+def test_scaling_a_constraint_row_changes_nothing(paper, scale):
+    """``s A q' = s c`` is the same constraint for any s != 0, and the U-K torque is the same.
+
+    The Jacobi SVD squares the entries of Phi: without scaling them first,
+    s = 1e160 overflowed and silently dropped the constraint (torques of
+    +-1000 N m where the reference asks for tens), and s = 1e-160 underflowed.
+    """
+    def controller(s: str):
+        task = {"kind": "raw", "A": [[s, "0"]], "c": [f"{s}*(-4*(q1 - sin(t)))"], "S": ["0", "-dq2"],
+                "slow": {"k": 4.0, "C1": -20.0}, "fast": {"k": 10.0, "C1": -100.0}}
+        arm = {k: list(v) if isinstance(v, tuple) else v for k, v in vars(paper.arm).items()}
+        cfg = config.from_dict({"arm": arm, "task": {"row": task}})
+        [emitted] = emit.emit_all(cfg)
+        return compile_emitted(emitted), ReferenceController(cfg.arm, cfg.task("row"), cfg.pinv)
+
+    c, ref = controller(scale)
+    rng = np.random.default_rng(8)
+    for _ in range(200):
+        q, dq = rng.uniform(-1, 1, 2), rng.normal(0, 1, 2)
+        t = rng.uniform(0, 10)
+        x = np.concatenate([q, dq, q + (ref.slow(t, q, dq)["e_s"] + rng.normal(0, 1, 2)) / 1e4, dq])
+        status, u = c(t, x)
+        expected = ref(t, x)
+        assert status == 0
+        assert np.abs(u - expected).max() <= 1e-9 * max(np.abs(expected).max(), 1.0), (scale, u, expected)
+
+
+@SETTINGS
+@given(data=st.data())
+def test_pinv_is_scale_invariant(data):
+    """pinv(s M) = pinv(M) / s over the whole double range, exactly singular M included."""
+    import casadi as ca
+
+    from fjm_codegen.config import PinvOptions
+    from fjm_codegen.pinv import pseudo_inverse
+
+    shape = data.draw(st.sampled_from([(1, 2), (2, 2), (2, 3), (3, 2), (3, 3)]))
+    key = (shape, "svd")
+    if key not in _PINV:
+        A = ca.SX.sym("A", *shape)
+        _PINV[key] = ca.Function("pinv", [A], [pseudo_inverse(A, PinvOptions())])
+    # entries 0 or of magnitude 1e-3..4, so that s * M is exact to rounding for every s drawn
+    magnitude = st.floats(1e-3, 4.0) | st.floats(-4.0, -1e-3)
+    entries = data.draw(st.lists(st.sampled_from([0.0, 1.0, -1.0, 0.5, 2.0]) | magnitude,
+                                 min_size=shape[0] * shape[1], max_size=shape[0] * shape[1]))
+    M = np.array(entries).reshape(shape)
+    exponent = data.draw(st.integers(-300, 300))
+    s = 10.0 ** exponent
+    ref = np.linalg.pinv(M)
+    sv = np.linalg.svd(M, compute_uv=False)
+    if sv[0] > 0 and np.any((sv / sv[0] > 1e-13) & (sv / sv[0] < 1e-7)):
+        return  # a singular value at the cutoff: either answer is right
+    P = np.array(_PINV[key](M * s)) * s
+    assert np.all(np.isfinite(P))
+    assert np.abs(P - ref).max() <= 1e-9 * max(np.abs(ref).max(), 1e-300), (M, exponent)
+
+
+_PINV: dict = {}
