@@ -83,13 +83,14 @@ class TuneResult:
     horizon: float
     rate: float | None
     fast: Gains
+    fast_law: str = "paper"
 
     def summary(self) -> str:
         b, c = self.best, self.configured
         mode = "continuous" if self.rate is None else f"{self.rate:g} Hz"
         lines = [
             f"task {self.task} ({mode}, horizon {self.horizon:g} s, torque weight {self.torque_weight:g}, "
-            f"fast k={self.fast.k:g} C1={self.fast.C1:g}; {self.evaluations} runs)",
+            f"{self.fast_law} fast law k={self.fast.k:g} C1={self.fast.C1:g}; {self.evaluations} runs)",
             _line("tuned", b),
             _line("configured", c),
         ]
@@ -236,14 +237,14 @@ def tune(config: Config, task: str, *, horizon: float = 2.0, rate: float | None 
                                    "cost": configured.tracking + torque_weight * configured.torque})
     return TuneResult(task=task, best=best, configured=configured, evaluations=prob.count,
                       torque_weight=torque_weight, max_saturation=max_saturation, horizon=horizon, rate=rate,
-                      fast=fast)
+                      fast=fast, fast_law=task_obj.fast_law)
 
 
 # ---------------------------------------------------------------- writing the config back
 
 
 def tuned_config_text(source: str | Path, result: TuneResult) -> str:
-    """The TOML of ``source`` with the tuned slow gains (and the fast gains used) written into the task.
+    """The TOML of ``source`` with the tuned slow gains (and the fast gains and fast law used) in the task.
 
     The file is re-written from its parsed form (comments are not kept); a
     header records the cost.
@@ -252,6 +253,8 @@ def tuned_config_text(source: str | Path, result: TuneResult) -> str:
     table = data["task"][result.task]
     table["slow"] = {"k": float(f"{result.best.k:.6g}"), "C1": float(f"{result.best.C1:.6g}")}
     table["fast"] = {"k": result.fast.k, "C1": result.fast.C1}
+    if result.fast_law != table.get("fast_law", "paper"):  # tuned with a --fast-law override
+        table["fast_law"] = result.fast_law
     mode = "continuous control" if result.rate is None else f"{result.rate:g} Hz"
     head = [
         f"# Slow gains of task '{result.task}' tuned by fjm-codegen tune ({mode}, horizon {result.horizon:g} s,",
