@@ -116,13 +116,13 @@ def _real_of(emitted: EmittedController) -> str:
 def compile_object(emitted: EmittedController, directory: Path) -> tuple[Path, str]:
     """Cross-compile the controller to an object file with :func:`controller_cflags`.
 
-    Returns ``(object, compiler stderr)``; also writes the ``.su`` stack-usage file
-    and the ``.ci`` call-graph file beside the object.
+    Returns ``(object, compiler stderr)``; also writes the ``.su`` stack-usage
+    file beside the object.
     """
     src = write_sources(emitted, directory)
     obj = Path(directory) / f"fjm_{emitted.task}.o"
     proc = _run([ARM_CC, *controller_cflags(_real_of(emitted)), "-ffunction-sections", "-fstack-usage",
-                 "-fcallgraph-info=su", "-c", src / f"fjm_{emitted.task}.c", "-o", obj])
+                 "-c", src / f"fjm_{emitted.task}.c", "-o", obj])
     return obj, proc.stderr
 
 

@@ -44,11 +44,26 @@ def test_footprint(emitted, task, real, tmp_path):
         assert any(s.startswith("__aeabi_d") for s in fp.externals)  # the M4F has no double FPU
 
 
-def test_three_link_float_cross_compiles(three_link, tmp_path):
+@pytest.mark.parametrize("task", TASKS)
+def test_generated_tree_cross_compiles(task, tmp_path):
+    """The committed generated/ controllers build clean for the M4F with the strict flags."""
+    import subprocess
+    from pathlib import Path
+
+    src = Path(__file__).resolve().parent.parent / "generated" / task / f"fjm_{task}.c"
+    proc = subprocess.run([target.ARM_CC, *target.controller_cflags("double"), "-c", str(src),
+                           "-o", str(tmp_path / "x.o")], capture_output=True, text=True)
+    assert proc.returncode == 0 and proc.stderr == "", proc.stderr
+
+
+def test_three_link_float_on_target(three_link, tmp_path):
+    """A 3-link arm with a circle and a raw task: clean build, no heap/recursion, passes on QEMU."""
     for name in three_link.tasks:
         fp = target.footprint(target.emit_task(three_link, name, "float"), tmp_path / name)
         assert fp.warnings == "" and fp.heap_free and fp.recursion_free
         assert set(fp.externals) <= FLOAT_EXTERNALS, fp.externals
+        check = target.check_on_target(three_link, name, "float", count=16, reps=2)
+        assert check.passed, check.summary()
 
 
 @pytest.mark.parametrize("real", REALS)
