@@ -206,7 +206,7 @@ class ClosedLoop:
     step_function: ca.Function  # s -> s over one period, s = [x, t, accumulators, max_state, p, theta]
     run: ca.Function  # (p, theta) -> (metrics, x_final), symbolic
     _compiled: "_Library | None" = field(default=None, repr=False)
-    _maps: dict = field(default_factory=dict, repr=False)
+    _cache: dict = field(default_factory=dict, repr=False)
     _lock: threading.Lock = field(default_factory=threading.Lock, repr=False)
     _tmp: tempfile.TemporaryDirectory | None = field(default=None, repr=False)
 
@@ -280,7 +280,7 @@ class ClosedLoop:
         return float(np.max(np.abs(eig)) - 1.0)
 
     def _jacobian(self) -> ca.Function:
-        if "jacobian" not in self._maps:
+        if "jacobian" not in self._cache:
             b = self.build
             theta1 = ca.DM.ones(self.n_theta)
             plant = uncertain_plant(self.spec.config)
@@ -294,8 +294,8 @@ class ClosedLoop:
                 for _ in range(self.substeps):
                     xk = _rk4(lambda tt, xx: plant(xx, u, theta1), b.t, xk, self.step)
                 out = ca.jacobian(xk, b.x)
-            self._maps["jacobian"] = ca.Function("stability_jacobian", [b.x, b.t, b.p], [out])
-        return self._maps["jacobian"]
+            self._cache["jacobian"] = ca.Function("stability_jacobian", [b.x, b.t, b.p], [out])
+        return self._cache["jacobian"]
 
 
 _DRIVER = r"""
