@@ -279,7 +279,7 @@ def run_sweep(config: Config, task: str, k_values, c1_values, *, horizon: float 
     _check(k_values, c1_values, horizon, rate, step, monte_carlo, uncertainty, task_obj.kind)
     fast = fast or task_obj.fast
     if fast.k <= 0 or fast.C1 >= 0:
-        raise GridError(f"fast gains: need k > 0 and C1 < 0, got k={fast.k:g}, C1={fast.C1:g}")
+        raise GridError(f"--fast-k/--fast-c1: need k > 0 and C1 < 0, got k={fast.k:g}, C1={fast.C1:g}")
     spec = LoopSpec(config=config, task=task, horizon=float(horizon), rate=rate, step=step, fast=fast)
     kk, cc = np.meshgrid(k_values, c1_values, indexing="ij")
     kk, cc = kk.ravel(), cc.ravel()
