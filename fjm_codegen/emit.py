@@ -362,6 +362,8 @@ def write_tree(tree: dict[str, str], out: Path) -> list[Path]:
     lock = _DirectoryLock(out)
     staged: list[tuple[str, Path]] = []
     try:
+        # again under the lock: a concurrent run may have written some files meanwhile
+        changed = [rel for rel in rels if _read_existing(out / rel) != tree[rel]]
         umask = os.umask(0)
         os.umask(umask)
         for rel in changed:

@@ -484,6 +484,24 @@ def test_two_generate_runs_at_once_do_not_corrupt_the_tree(tmp_path):
             f.write_text("stale")
 
 
+def test_two_runs_of_different_configs_at_once_leave_one_whole_tree(tmp_path):
+    """Writers are serialised by a lock on --out: the result is all of one run, never a mix."""
+    other = tmp_path / "other.toml"
+    other.write_text(x_d("0.25*sin(2*t)").replace("q_d  = [\"0.2\", \"0.3\"]", "q_d  = [\"0.1\", \"0.4\"]"))
+    out = tmp_path / "shared"
+    for round_ in range(2):
+        env = {**os.environ, "PYTHONHASHSEED": "0"}
+        procs = [subprocess.Popen([sys.executable, "-m", "fjm_codegen", "generate", "--out", str(out), *extra],
+                                  env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+                 for extra in ([], ["--config", str(other)])]
+        for proc in procs:
+            assert proc.wait(timeout=120) == 0, proc.stderr.read()
+        checks = [subprocess.run([sys.executable, "-m", "fjm_codegen", "generate", "--check", "--out", str(out),
+                                  *extra], capture_output=True, text=True).returncode
+                  for extra in ([], ["--config", str(other)])]
+        assert sorted(checks) == [0, 1], checks  # exactly one of the two configs matches the whole tree
+
+
 # ---------------------------------------------------------------- as a user sees it
 
 

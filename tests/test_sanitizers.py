@@ -210,3 +210,16 @@ def test_sanitizers_catch_a_planted_fault(built, tmp_path):
     proc = subprocess.run([str(exe), str(inp), str(out)], capture_output=True, text=True,
                           env={**os.environ, **SAN_ENV}, timeout=60)
     assert proc.returncode != 0 and "heap-buffer-overflow" in proc.stderr
+
+
+@pytest.mark.parametrize("flag", ["-ffast-math", "-ffinite-math-only"])
+def test_fast_math_builds_are_refused(flag, tmp_path):
+    """Under these flags the compiler may assume no NaN or infinity exists and drop the input
+    check (gcc -O2 -ffast-math then answered a NaN state with status 0 and full torque), so the
+    generated source stops such a build with an #error."""
+    for cc in [compiler(), ["clang"]] if shutil.which("clang") else [compiler()]:
+        src = ROOT / "generated" / "angle" / "fjm_angle.c"
+        proc = subprocess.run([*cc, *STRICT_CFLAGS, "-O2", flag, "-c", str(src), "-o", str(tmp_path / "a.o")],
+                              capture_output=True, text=True)
+        assert proc.returncode != 0
+        assert "compile without -ffast-math or -ffinite-math-only" in proc.stderr
