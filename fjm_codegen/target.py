@@ -579,6 +579,23 @@ def check_on_target(config: Config, task: str, real: str, count: int = 48, reps:
         host_identical=int(np.sum(np.all(run.u == u_host, axis=1))))
 
 
+def check_float_on_host(config: Config, task: str, controller, count: int = 200,
+                        seed: int = 0) -> tuple[float, float, Cases]:
+    """Compare a float controller compiled for the host with the reference under :func:`float_budget`.
+
+    ``controller`` is a :class:`fjm_codegen.harness.CompiledController` of a
+    float build. The host build computes what the target computes bit for bit
+    (see :class:`TargetCheck`), so this checks more states quickly. Returns
+    ``(max relative error, budget used, cases)``; the budget holds when the
+    second value is at most 1 and every status is ``FJM_OK``.
+    """
+    cases = make_cases(config, task, "float", count, seed)
+    status, u = controller.batch(cases.t, cases.x)
+    err = np.abs(u - cases.u_ref)
+    used = float((err / cases.tol).max()) if not np.any(status) else np.inf
+    return float((err.max(axis=1) / cases.scale).max()), used, cases
+
+
 # ---------------------------------------------------------------- host cost
 
 

@@ -129,13 +129,13 @@ def test_float_error_budget_on_host(paper, float_controllers, task):
     The host build is what runs on the target bit for bit (test_target), so
     this extends the on-target check to more states.
     """
-    cases = target.make_cases(paper, task, "float", 200, seed=3)
-    status, u = compile_emitted(float_controllers[task]).batch(cases.t, cases.x)
-    assert np.all(status == 0)
-    used = np.abs(u - cases.u_ref) / cases.tol
-    assert used.max() <= 1.0, (used.max(), np.unravel_index(used.argmax(), used.shape))
+    max_error, used, cases = target.check_float_on_host(paper, task, compile_emitted(float_controllers[task]),
+                                                        count=200, seed=3)
+    assert cases.singular.sum() > 20
+    assert used <= 1.0, (used, max_error)
     # the budget is a bound, not a formality: it is within a factor 100 of the actual error
-    assert used.max() > 0.01
+    assert used > 0.01
+    assert 1e-5 < max_error < 1e-2
 
 
 # ---------------------------------------------------------------- float in the loop
