@@ -277,3 +277,33 @@ def test_pinv_is_scale_invariant(data):
 
 
 _PINV: dict = {}
+
+
+@pytest.mark.parametrize("method", ["svd", "damped"])
+def test_pinv_guards_do_not_change_well_defined_results(method):
+    """Matrices on which every guard fires: zero (scale guard), orthogonal columns of equal norm
+    (the rotation's 0/0 guard), exact rank loss (the cutoff weight). The result is numpy's."""
+    import casadi as ca
+
+    from fjm_codegen.config import PinvOptions
+    from fjm_codegen.pinv import pseudo_inverse
+
+    options = PinvOptions(method=method, damping=0.05)
+
+    def reference(M):
+        if method == "svd":
+            return np.linalg.pinv(M, rcond=options.rcond)
+        return M.T @ np.linalg.inv(M @ M.T + options.damping**2 * np.eye(M.shape[0]))
+
+    matrices = [np.zeros((2, 2)), np.eye(2), np.eye(3), np.array([[0.0, 1.0], [1.0, 0.0]]),
+                np.array([[1.0, 1.0], [1.0, -1.0]]), np.array([[3.0, 0.0, 0.0], [0.0, 0.0, 3.0]]),
+                np.array([[1.0, 2.0], [2.0, 4.0]]), np.array([[1.0, 1.0, 1.0], [2.0, 2.0, 2.0]]),
+                np.array([[0.0, 0.0], [0.0, 5.0]]), np.array([[2.0, 0.0], [0.0, 0.0], [0.0, 0.0]])]
+    for M in matrices:
+        A = ca.SX.sym("A", *M.shape)
+        f = ca.Function("pinv", [A], [pseudo_inverse(A, options)])
+        for scale in (1.0, 1e-200, 1e200) if method == "svd" else (1.0,):
+            P = np.array(f(M * scale)) * scale
+            R = reference(M)
+            assert np.all(np.isfinite(P))
+            assert np.abs(P - R).max() <= 1e-12 * max(np.abs(R).max(), 1.0), (M, scale, P, R)
