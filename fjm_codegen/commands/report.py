@@ -12,22 +12,24 @@ def register(subparsers, common) -> None:
                     "flexible plant and write report.md, metrics.csv and PNG figures into --out.")
     p.add_argument("--config", help="TOML config with tasks angle, velocity and ellipse (default: the paper preset)")
     p.add_argument("--out", required=True, help="output directory (created if needed)")
+    p.add_argument("--fast-law", choices=("paper", "corrected"), default=None,
+                   help="fast law of the U-K runs (default: each task's fast_law)")
     p.set_defaults(func=run)
 
 
 def run(args) -> int:
-    from .. import config as config_mod
-    from ..cli import UsageError
+    from ..cli import UsageError, _load_config
     from ..report import build_report
 
-    cfg = config_mod.load(args.config)
+    cfg = _load_config(args)
     missing = [t for t in ("angle", "velocity", "ellipse") if t not in cfg.tasks]
     if missing:
         raise UsageError(f"--config: the report needs tasks angle, velocity and ellipse (missing: {', '.join(missing)})")
     out = Path(args.out)
     if out.exists() and not out.is_dir():
         raise UsageError(f"--out: {out} exists and is not a directory")
-    result = build_report(cfg, out, command=f"fjm-codegen report --out {args.out}")
+    command = f"fjm-codegen report --out {args.out}" + (f" --fast-law {args.fast_law}" if args.fast_law else "")
+    result = build_report(cfg, out, command=command)
     held = sum(c.holds for c in result["claims"])
     print(f"wrote {out / 'report.md'}, {out / 'metrics.csv'} and figures; "
           f"{held} of {len(result['claims'])} claims of the paper hold here")

@@ -79,11 +79,10 @@ def register(subparsers, common) -> None:
 
 
 def run(args) -> int:
-    from .. import config as config_mod
-    from ..cli import UsageError
+    from ..cli import UsageError, _load_config
     from ..simulate import simulate
 
-    cfg = config_mod.load(args.config)
+    cfg = _load_config(args)
     if not args.task or len(args.task) != 1:
         raise UsageError(f"--task: give exactly one task (known: {', '.join(sorted(cfg.tasks))})")
     name = args.task[0]
