@@ -4,7 +4,7 @@ import re
 import numpy as np
 import pytest
 
-from fjm_codegen import config, target
+from fjm_codegen import target
 
 pytestmark = pytest.mark.skipif(bool(target.missing_tools()),
                                 reason=f"needs {', '.join(target.missing_tools())}")
