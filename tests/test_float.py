@@ -164,3 +164,48 @@ def test_float_in_the_loop(closed_loops, task):
     assert f.error[tail].max() <= 2 * d.error[tail].max() + 1e-5, (f.error[tail].max(), d.error[tail].max())
     # the float controller really is a different computation
     assert not np.array_equal(f.u, d.u)
+
+
+# ---------------------------------------------------------------- the printer's MCU forms
+
+
+def test_mcu_forms_match_plain_math(float_controllers, tmp_path, rng):
+    """Lone sines and cosines, shared arguments, reused work slots and fmin/fmax with NaN."""
+    import casadi as ca
+
+    a = ca.SX.sym("a", 4)
+    y = ca.vertcat(ca.sin(a[0]), ca.cos(a[1]), ca.sin(a[2]) * ca.cos(a[2]) + ca.cos(a[2]),
+                   ca.sin(a[0] + a[1]) - ca.cos(a[0] + a[1]), ca.fmax(a[3], a[0]), ca.fmin(a[0], a[3]),
+                   ca.fmax(ca.sin(a[3]), 0.25))
+    # merged as in an emitted law: five distinct arguments, one call each
+    merged = ca.Function("f", [a], [ca.cse(y)])
+    text = "\n".join(emit.print_body(merged, ["a"], ["y"], "float", mcu=True)[0])
+    assert text.count("fjm_sincosf(") == 5 and "fmaxf" not in text and "fminf" not in text
+    # unmerged: a repeated cos and a recomputed sum are printed correctly too
+    f = ca.Function("f", [a], [y])
+    lines, work = emit.print_body(f, ["a"], ["y"], "float", mcu=True)
+    assert "cosf(" in "\n".join(lines)
+    source = float_controllers["ellipse"].files["ellipse/fjm_ellipse.c"]
+    start = source.index("#ifndef FJM_SINCOSF_DEFINED")
+    helper = source[start:source.index("#endif", start) + len("#endif")]
+    body = "\n    ".join(lines)
+    src = tmp_path / "mcu.c"
+    src.write_text(f"#include <math.h>\n{helper}\n"
+                   "void probe(const float a[4], float y[7]);\n"
+                   f"void probe(const float a[4], float y[7])\n{{\n    float w[{work}];\n    {body}\n}}\n")
+    lib = tmp_path / "libmcu.so"
+    subprocess.run([*compiler(), *STRICT_CFLAGS, *target.FLOAT_CFLAGS, "-O2", "-fPIC", "-shared", str(src),
+                    "-o", str(lib), "-lm"], check=True)
+    probe = ctypes.CDLL(str(lib)).probe
+    ptr = ctypes.POINTER(ctypes.c_float)
+    for args in [*rng.uniform(-20, 20, (50, 4)), [1.0, 2.0, 3.0, np.nan], [np.nan, 0.5, 0.5, 0.5]]:
+        x = np.asarray(args, dtype=np.float32)
+        out = np.zeros(7, dtype=np.float32)
+        probe(x.ctypes.data_as(ptr), out.ctypes.data_as(ptr))
+        exact = np.array(f(x.astype(float))).ravel()
+        # NaN rules of fmin/fmax: a NaN operand yields the other one
+        assert np.array_equal(np.isnan(out), np.isnan(exact)), (x, out, exact)
+        ok = ~np.isnan(exact)
+        # float rounding of the arguments (a0 + a1 is formed in float) and of the results
+        tol = 8 * 2.0 ** -24 * (1 + np.nansum(np.abs(x)))
+        assert np.allclose(out[ok], exact[ok], rtol=0, atol=tol), (x, out, exact)
