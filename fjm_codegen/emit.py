@@ -111,8 +111,10 @@ def print_body(f: ca.Function, inputs: list[str], outputs: list[str], real: str,
     come from one call ``fjm_sincos_t fjm_sincosf(x)`` (members ``s``, ``c``)
     that the caller defines (``controller.c.j2`` does), the second of a pair
     being kept in a spare work slot; ``fmin``/``fmax`` become comparisons
-    with the same NaN rule (a NaN operand yields the other one).
+    with the same NaN rule (a NaN operand yields the other one). Float only.
     """
+    if mcu and real != "float":
+        raise ValueError("the MCU forms are single precision: use real='float'")
     fn = (lambda name: name + "f") if real == "float" else (lambda name: name)
     lit = lambda v: c_literal(v, real)  # noqa: E731
     scalar_in = [f.nnz_in(i) == 1 and f.size1_in(i) == 1 for i in range(f.n_in())]
