@@ -24,11 +24,20 @@ Run from the repository root::
 ``<!-- target-cost:end -->`` in that file with the table. The state sample is
 :func:`fjm_codegen.target.make_cases` (seeded); only the ns columns vary
 between runs.
+
+``--csv PATH`` also writes one row per controller with the columns ``task``,
+``real``, ``target_instructions_mean``, ``target_instructions_max`` (per control
+step on the M4F), ``passed`` (on-target check, 1/0), ``text``, ``data``, ``bss``
+(bytes of the controller object), ``linked_text``, ``linked_data``,
+``linked_bss`` (bytes of the image with only the controller and its library
+code), ``stack_static``, ``stack_measured`` (bytes), ``host_instructions``
+(callgrind, per step) and ``host_ns`` (median ns per step).
 """
 
 from __future__ import annotations
 
 import argparse
+import csv
 import re
 import subprocess
 import sys
@@ -139,6 +148,19 @@ def table(rows, base_rows) -> str:
     return "\n".join(out)
 
 
+def write_csv(rows, path: Path) -> None:
+    with path.open("w", newline="", encoding="utf-8") as fh:
+        writer = csv.writer(fh)
+        writer.writerow(["task", "real", "target_instructions_mean", "target_instructions_max", "passed", "text",
+                         "data", "bss", "linked_text", "linked_data", "linked_bss", "stack_static",
+                         "stack_measured", "host_instructions", "host_ns"])
+        for r in rows:
+            fp = r["fp"]
+            writer.writerow([r["task"], r["real"], f"{r['mean']:.1f}", f"{r['max']:.1f}", int(r["passed"]), fp.text,
+                             fp.data, fp.bss, fp.linked_text, fp.linked_data, fp.linked_bss, fp.stack,
+                             r["stack_measured"], f"{r['host'].instructions:.1f}", f"{r['host'].ns:.1f}"])
+
+
 def main(argv=None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--config", help="TOML config (default: the paper preset)")
@@ -146,6 +168,7 @@ def main(argv=None) -> int:
     parser.add_argument("--reps", type=int, default=16, help="timed calls per state (default: 16)")
     parser.add_argument("--no-baseline", action="store_true", help="skip the CasADi code-generator rows")
     parser.add_argument("--update-doc", help="markdown file whose target-cost block is replaced by the table")
+    parser.add_argument("--csv", help="also write the per-controller figures as CSV (columns: see above)")
     args = parser.parse_args(argv)
     missing = target.missing_tools()
     if missing:
@@ -155,6 +178,9 @@ def main(argv=None) -> int:
     rows, base_rows = measure(cfg, list(cfg.tasks), args.states, args.reps, not args.no_baseline)
     text = table(rows, base_rows)
     print(text)
+    if args.csv:
+        write_csv(rows, Path(args.csv))
+        print(f"wrote {args.csv}")
     if args.update_doc:
         path = Path(args.update_doc)
         doc = path.read_text(encoding="utf-8")

@@ -621,8 +621,9 @@ def host_cost(emitted: EmittedController, cases: Cases, passes: int = 200,
             name=emitted.task, real=real, nx=cases.x.shape[1], n=cases.u_ref.shape[1], count=len(rows),
             cases=rows))
         exe = work / "host_cost"
+        # -z now: resolve libm at load time, not inside the first counted call
         _run([*compiler(), *STRICT_CFLAGS, "-O2", f"-I{src}", src / f"fjm_{emitted.task}.c", main, "-lm",
-              "-o", exe])
+              "-Wl,-z,now", "-o", exe])
         out = _run([exe, str(passes)]).stdout
         ns = float(re.search(r"ns_per_call (\S+)", out).group(1))
         prof = work / "callgrind.out"
