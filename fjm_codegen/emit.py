@@ -25,11 +25,12 @@ from .model import derive
 
 REALS = ("double", "float")
 
-#: Smallest pseudo-inverse ``rcond`` of a float build. A float SVD of ``Phi``
-#: resolves singular values only to about ten float epsilons (1e-6) of
-#: ``sigma_max``; at ``rcond = 1e-4`` a kept singular value is still known to
-#: about 1 %, so inverting it cannot blow rounding up. In angles this is a link
-#: within about 1e-4 rad of a singular pose, below a typical encoder's resolution.
+#: Smallest pseudo-inverse ``rcond`` of a float build. In float the singular
+#: values of ``Phi`` carry errors of several float epsilons times ``sigma_max``
+#: (about 1e-6 of it); at ``rcond = 1e-4`` a kept singular value is still known
+#: to about 1 %, so inverting it cannot blow rounding up. In angles this is a link
+#: within about 1e-4 rad of a singular pose, below a typical encoder's resolution
+#: (docs/target.md has the measurements).
 FLOAT_MIN_RCOND = 1e-4
 
 
