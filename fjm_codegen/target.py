@@ -12,10 +12,12 @@ core clock, then counts instructions in a fixed ratio that the firmware
 calibrates against a loop of known length. The counts are exact and repeat
 from run to run; they are instructions, not cycles.
 
-Float builds are checked against an error budget (:func:`float_budget`) that
-is derived from what rounding the inputs to ``float`` alone does to the
-torque; double builds must match the reference to :data:`DOUBLE_TOLERANCE` and
-the host's double build to :data:`DOUBLE_HOST_TOLERANCE`.
+Float builds are checked against an error budget (:func:`float_budget`)
+derived from the rounding of the inputs and of the law's torque-sized
+intermediates, both amplified by the stiff joint's fast loop; double builds
+must match the reference to :data:`DOUBLE_TOLERANCE` and the host's double
+build to :data:`DOUBLE_HOST_TOLERANCE`. Host costs (:func:`host_cost`) need
+valgrind.
 """
 
 from __future__ import annotations
