@@ -47,3 +47,33 @@ def test_correction_changes_the_torque_by_the_slow_torque_rate(paper, rng):
         expected = J @ ((fast.C1 - fast.k) * (-0.01 * de_s))  # sqrt(mu) = 0.01
         np.testing.assert_allclose(b["u_raw"] - a["u_raw"], expected, rtol=1e-6, atol=1e-9)
         assert np.abs(expected).max() > 1e-3
+
+
+@pytest.mark.parametrize("name, goal", [("velocity", 1e-6), ("ellipse", 1e-7)])
+def test_corrected_law_meets_the_steady_error_goal(paper, name, goal):
+    """Continuous time, paper's gains, full plant: steady error (last 5 s of 10 s) within the goal,
+    and at least 100 times below the paper's law."""
+    from fjm_codegen.report import metrics
+    from fjm_codegen.simulate import simulate
+
+    steady = {}
+    for law in ("paper", "corrected"):
+        cfg = dataclasses.replace(paper, tasks={name: dataclasses.replace(paper.task(name), fast_law=law)})
+        steady[law] = metrics(simulate(cfg, name, "uk", horizon=10.0)).steady_max
+    assert steady["corrected"] <= goal, steady
+    assert steady["paper"] >= 100 * steady["corrected"], steady
+
+
+def test_simulate_cli_takes_the_fast_law(tmp_path):
+    import subprocess
+    import sys
+
+    proc = subprocess.run([sys.executable, "-m", "fjm_codegen", "simulate", "--task", "velocity", "--fast-law",
+                           "corrected", "--horizon", "3", "--out", str(tmp_path / "run.csv")],
+                          capture_output=True, text=True)
+    assert proc.returncode == 0, proc.stderr
+    final = float(proc.stdout.split("final error ")[1].split()[0])
+    assert final < 1e-5
+    bad = subprocess.run([sys.executable, "-m", "fjm_codegen", "simulate", "--task", "velocity", "--fast-law",
+                          "fancy"], capture_output=True, text=True)
+    assert bad.returncode == 2 and len(bad.stderr.strip().splitlines()) == 1

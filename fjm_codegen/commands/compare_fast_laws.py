@@ -1,0 +1,43 @@
+"""``fjm-codegen compare-fast-laws``: the paper's fast law against the corrected one."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+
+def register(subparsers, common) -> None:
+    p = subparsers.add_parser(
+        "compare-fast-laws", help="compare the paper's fast law with the corrected one on the paper's tasks",
+        description="Simulate angle, velocity and ellipse with both fast laws (continuous and 10 kHz), measure "
+                    "the float32 per-step cost on the Cortex-M4F (if the ARM toolchain and QEMU are installed) "
+                    "and the error under Monte-Carlo plant uncertainty; write fast_law_comparison.md into --out.")
+    p.add_argument("--config", help="TOML config with tasks angle, velocity and ellipse (default: the paper preset)")
+    p.add_argument("--out", required=True, help="output directory (created if needed)")
+    p.add_argument("--monte-carlo", type=int, default=100, help="perturbed plants per task and law (default: 100)")
+    p.add_argument("--uncertainty", type=float, action="append", default=None,
+                   help="relative parameter half-width, repeatable (default: 0.001, 0.01 and 0.1)")
+    p.set_defaults(func=run)
+
+
+def run(args) -> int:
+    from .. import config as config_mod
+    from ..cli import UsageError
+    from ..fast_law_report import TASKS, build_fast_law_report
+
+    cfg = config_mod.load(args.config)
+    missing = [t for t in TASKS if t not in cfg.tasks]
+    if missing:
+        raise UsageError(f"--config: the comparison needs tasks {', '.join(TASKS)} (missing: {', '.join(missing)})")
+    if args.monte_carlo < 1:
+        raise UsageError(f"--monte-carlo: must be at least 1, got {args.monte_carlo}")
+    uncertainties = tuple(args.uncertainty or (0.001, 0.01, 0.1))
+    for u in uncertainties:
+        if not 0 < u < 1:
+            raise UsageError(f"--uncertainty: must lie in (0, 1), got {u:g}")
+    out = Path(args.out)
+    if out.exists() and not out.is_dir():
+        raise UsageError(f"--out: {out} exists and is not a directory")
+    command = f"fjm-codegen compare-fast-laws --out {args.out}"
+    result = build_fast_law_report(cfg, out, args.monte_carlo, uncertainties, command=command)
+    print(f"wrote {result['path']}")
+    return 0

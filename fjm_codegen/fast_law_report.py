@@ -1,0 +1,169 @@
+"""The paper's fast law against the corrected one (see docs/corrected_fast_law.md).
+
+For each of the paper's tasks and both laws, in continuous time and sampled
+at 10 kHz: steady error (max over the last 5 s of a 10 s run), error at 2 s,
+peak torque; the per-step cost of the float32 build on the Cortex-M4F target;
+and the error at the horizon under Monte-Carlo plant uncertainty, to show how
+much of the gain survives a model that is not exact.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, replace
+from pathlib import Path
+
+import numpy as np
+
+from .config import Config
+from .report import UNITS, metrics
+from .simulate import simulate
+
+LAWS = ("paper", "corrected")
+TASKS = ("angle", "velocity", "ellipse")
+
+
+def with_fast_law(config: Config, law: str) -> Config:
+    """``config`` with every task on fast law ``law``."""
+    return replace(config, tasks={k: replace(v, fast_law=law) for k, v in config.tasks.items()})
+
+
+@dataclass(frozen=True)
+class Row:
+    task: str
+    unit: str
+    law: str
+    mode: str  # "continuous" or "<rate> Hz"
+    steady_max: float | None
+    error_at_2s: float | None
+    peak_torque: float
+    peak_torque_steady: float
+
+
+def run_tracking(config: Config, rate: float = 10_000.0, horizon: float = 10.0, progress: bool = True) -> list[Row]:
+    """Simulate every task with both laws, continuous and at ``rate``."""
+    from tqdm import tqdm
+
+    jobs = [(task, law, r) for task in TASKS for law in LAWS for r in (None, rate)]
+    rows = []
+    for task, law, r in tqdm(jobs, desc="fast-law runs", disable=not progress):
+        result = simulate(with_fast_law(config, law), task, "uk", rate=r, horizon=horizon,
+                          output_dt=1e-4 if r is None else None)
+        m = metrics(result)
+        steady = result.t >= horizon - 5.0
+        rows.append(Row(task, UNITS[result.task_kind], law, "continuous" if r is None else f"{r:g} Hz", m.steady_max, m.error_at_2s,
+                        m.peak_torque, float(np.max(np.abs(result.u[steady])))))
+    return rows
+
+
+def run_target_cost(config: Config, count: int = 16) -> dict[tuple[str, str], tuple[float, bool]]:
+    """Mean M4F instructions per float32 step and the on-target check, per (task, law)."""
+    from . import target
+
+    if target.missing_tools():
+        return {}
+    out = {}
+    for task in TASKS:
+        for law in LAWS:
+            cfg = with_fast_law(config, law)
+            run = target.run_on_target(target.emit_task(cfg, task, "float"),
+                                       target.make_cases(cfg, task, "float", count))
+            out[(task, law)] = (float(np.mean(run.instructions)), bool(run.passed))
+    return out
+
+
+def run_monte_carlo(config: Config, samples: int = 100, uncertainties=(0.001, 0.01, 0.1), horizon: float = 10.0,
+                    progress: bool = True) -> dict[tuple[str, str, float], dict[str, float]]:
+    """Error at ``horizon`` on the nominal plant and on ``samples`` perturbed plants.
+
+    Keyed by (task, law, uncertainty); the same plants are used for both laws.
+    """
+    from .sweep import run_sweep
+
+    out = {}
+    for task in ("velocity", "ellipse"):
+        for uncertainty in uncertainties:
+            for law in LAWS:
+                cfg = with_fast_law(config, law)
+                slow = cfg.task(task).slow
+                res = run_sweep(cfg, task, [slow.k if slow.k > 0 else 1.0], [slow.C1], horizon=horizon,
+                                monte_carlo=samples, uncertainty=uncertainty, progress=progress)
+                out[(task, law, uncertainty)] = {c: float(res.table[c][0]) for c in
+                                                 ("error", "error_mean", "error_p95", "error_max",
+                                                  "diverged_fraction")}
+    return out
+
+
+def _f(v, digits: int = 2) -> str:
+    return "-" if v is None or not np.isfinite(v) else f"{v:.{digits}e}"
+
+
+def markdown(rows: list[Row], cost: dict, mc: dict, samples: int, command: str) -> str:
+    lines = [
+        "# Paper's fast law against the corrected fast law",
+        "",
+        f"Regenerate with `{command}`. Full flexible plant, paper's gains, from the arm at rest hanging down.",
+        "The derivation is in [corrected_fast_law.md](corrected_fast_law.md).",
+        "",
+        "## Tracking",
+        "",
+        "Steady error: max over the last 5 s of a 10 s run. Peak torque: over the whole run (the start always",
+        "saturates) and over the last 5 s.",
+        "",
+        "| task | unit | mode | steady error, paper | steady error, corrected | ratio | error at 2 s, paper | "
+        "error at 2 s, corrected | peak torque, paper (last 5 s) | peak torque, corrected (last 5 s) |",
+        "| --- | --- | --- | ---: | ---: | ---: | ---: | ---: | ---: | ---: |",
+    ]
+    by = {(r.task, r.law, r.mode): r for r in rows}
+    for task in TASKS:
+        for mode in dict.fromkeys(r.mode for r in rows):
+            p, c = by[(task, "paper", mode)], by[(task, "corrected", mode)]
+            ratio = p.steady_max / c.steady_max if p.steady_max and c.steady_max else None
+            lines.append(
+                f"| {task} | {p.unit} | {mode} | "
+                f"{_f(p.steady_max)} | {_f(c.steady_max)} | {'-' if ratio is None else f'{ratio:.3g}x'} | "
+                f"{_f(p.error_at_2s)} | {_f(c.error_at_2s)} | "
+                f"{p.peak_torque:.4g} ({p.peak_torque_steady:.3g}) N m | {c.peak_torque:.4g} ({c.peak_torque_steady:.3g}) N m |")
+    lines += ["", "## Per-step cost on the Cortex-M4F (float32)", ""]
+    if cost:
+        lines += ["Mean instructions per call of `fjm_<task>_control` under QEMU (`-icount shift=0`), and the "
+                  "on-target check against the NumPy reference within the float error budget.", "",
+                  "| task | paper | corrected | on-target check (paper / corrected) |", "| --- | ---: | ---: | --- |"]
+        for task in TASKS:
+            (ip, okp), (ic, okc) = cost[(task, "paper")], cost[(task, "corrected")]
+            lines.append(f"| {task} | {ip:.0f} | {ic:.0f} | {'PASS' if okp else 'FAIL'} / {'PASS' if okc else 'FAIL'} |")
+    else:
+        lines.append("Not measured: the ARM toolchain or QEMU is not installed.")
+    lines += [
+        "", f"## Under plant uncertainty ({samples} plants per level)", "",
+        "The controller keeps the nominal parameters; each of the plant's masses, lengths, centres of mass,",
+        "inertias, motor inertias and stiffnesses is scaled by an independent factor uniform in",
+        "[1 - u, 1 + u] (see `fjm-codegen sweep --monte-carlo`). Error at 10 s, continuous time (fixed-step",
+        "RK4 of the sweep).", "",
+        "| task | u | law | nominal plant | mean | 95th percentile | max | diverged |",
+        "| --- | ---: | --- | ---: | ---: | ---: | ---: | ---: |",
+    ]
+    for (task, law, u), s in mc.items():
+        lines.append(f"| {task} | {u:g} | {law} | {_f(s['error'])} | {_f(s['error_mean'])} | {_f(s['error_p95'])} | "
+                     f"{_f(s['error_max'])} | {s['diverged_fraction'] * 100:.0f} % |")
+    lines += [
+        "",
+        "The correction differentiates the model's slow torque. With an exact model it removes the residual",
+        "error left by the paper's frozen-e_s assumption; with a perturbed plant the model error itself",
+        "dominates, and the two laws end up alike: the correction does not make the law robust to parameter",
+        "errors, which is the paper's stated future work.",
+        "",
+    ]
+    return "\n".join(lines)
+
+
+def build_fast_law_report(config: Config, out: Path, samples: int = 100, uncertainties=(0.001, 0.01, 0.1),
+                          progress: bool = True, command: str = "fjm-codegen compare-fast-laws --out docs") -> dict:
+    """Run everything and write ``fast_law_comparison.md`` into ``out``."""
+    rows = run_tracking(config, progress=progress)
+    cost = run_target_cost(config)
+    mc = run_monte_carlo(config, samples, uncertainties, progress=progress)
+    out = Path(out)
+    out.mkdir(parents=True, exist_ok=True)
+    path = out / "fast_law_comparison.md"
+    path.write_text(markdown(rows, cost, mc, samples, command), encoding="utf-8")
+    return {"rows": rows, "cost": cost, "monte_carlo": mc, "path": path}
