@@ -41,7 +41,7 @@ def _load_config(args) -> config_mod.Config:
 
 
 def _tasks(args, cfg) -> list[str]:
-    return args.task or list(cfg.tasks)
+    return list(dict.fromkeys(args.task)) if args.task else list(cfg.tasks)  # '--task a --task a' once
 
 
 # ---------------------------------------------------------------- generate
@@ -121,10 +121,17 @@ def _compile(src: Path):
         raise UsageError(f"{src}: the controller does not compile: {lines[0].strip()}") from None
 
 
+MAX_SAMPLES = 10_000_000
+
+
 def cmd_verify(args) -> int:
     from .verify import verify_controller
 
     cfg = _load_config(args)
+    if args.seed < 0:
+        raise UsageError(f"--seed: must be >= 0, got {args.seed}")
+    if args.samples > MAX_SAMPLES:  # the states are held in memory at once
+        raise UsageError(f"--samples: at most {MAX_SAMPLES}, got {args.samples}")
     directory = Path(args.dir)
     if not directory.is_dir():
         raise UsageError(f"--dir: {directory} is not a directory (run '{PROG} generate' first)")

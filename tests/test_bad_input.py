@@ -288,6 +288,8 @@ ARG_CASES = [
     ("samples_not_number", ["verify", "--samples", "many"], "argument --samples: expected a whole number, got 'many'"),
     ("seed_not_number", ["verify", "--seed", "x1"], "argument --seed: invalid int value: 'x1'"),
     ("option_missing_value", ["verify", "--dir"], "argument --dir: expected one argument"),
+    ("seed_negative", ["verify", "--seed", "-1"], "--seed: must be >= 0, got -1"),
+    ("samples_too_many", ["verify", "--samples", "1000000000"], "--samples: at most 10000000"),
 ]
 
 

@@ -45,8 +45,10 @@ def _fuzzer_available() -> bool:
     return proc.returncode == 0
 
 
-pytestmark = pytest.mark.skipif(not _fuzzer_available(), reason="needs clang with the libFuzzer runtime "
-                                "(Debian: clang, libclang-rt-14-dev)")
+REASON = "needs clang with the libFuzzer runtime (Debian: clang, libclang-rt-14-dev)"
+if not _fuzzer_available() and os.environ.get("CI"):  # in CI a missing tool is a failure, not a skip
+    raise RuntimeError(REASON)
+pytestmark = pytest.mark.skipif(not _fuzzer_available(), reason=REASON)
 
 
 def build(src: Path, name: str, n: int, real: str, exe: Path) -> None:

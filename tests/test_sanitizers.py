@@ -175,8 +175,12 @@ def _clang_runtime(flag: str) -> bool:
     return proc.returncode == 0
 
 
-@pytest.mark.skipif(not _clang_runtime("-fsanitize=memory"), reason="needs clang with its MemorySanitizer "
-                    "runtime (Debian: clang, libclang-rt-14-dev)")
+MSAN_REASON = "needs clang with its MemorySanitizer runtime (Debian: clang, libclang-rt-14-dev)"
+if not _clang_runtime("-fsanitize=memory") and os.environ.get("CI"):  # in CI: fail, do not skip
+    raise RuntimeError(MSAN_REASON)
+
+
+@pytest.mark.skipif(not _clang_runtime("-fsanitize=memory"), reason=MSAN_REASON)
 def test_msan_no_uninitialised_reads(built):
     """Every torque written comes from initialised data, on the error paths too."""
     tmp, items = built
