@@ -1,4 +1,5 @@
 """Cortex-M4F target: clean cross-compilation, footprint, QEMU runs checked against the reference."""
+import os
 import re
 
 import numpy as np
@@ -6,8 +7,11 @@ import pytest
 
 from fjm_codegen import target
 
-pytestmark = pytest.mark.skipif(bool(target.missing_tools()),
-                                reason=f"needs {', '.join(target.missing_tools())}")
+REASON = (f"needs {', '.join(target.missing_tools())} "
+          "(Debian: gcc-arm-none-eabi, libnewlib-arm-none-eabi, qemu-system-arm)")
+if target.missing_tools() and os.environ.get("CI"):  # in CI a missing tool is a failure, not a skip
+    raise RuntimeError(REASON)
+pytestmark = pytest.mark.skipif(bool(target.missing_tools()), reason=REASON)
 
 TASKS = ["angle", "velocity", "ellipse"]
 REALS = ["float", "double"]
