@@ -116,8 +116,15 @@ def parse(text: str, allowed: set[str]) -> Expression:
     symbols = {name: sp.Symbol(name, real=True) for name in allowed}
     try:
         sym = _convert(tree.body, symbols, shown, 0)
+    except ExpressionError:
+        raise
     except RecursionError:  # sympy itself recursing on a pathological tree
         raise ExpressionError(f"{shown}: nested too deeply") from None
+    except ZeroDivisionError:  # sympy's floats raise on 0.0 / 0.0
+        raise ExpressionError(f"{shown} is not finite (it divides by zero)") from None
+    except (ArithmeticError, ValueError) as exc:  # e.g. decimal.InvalidOperation for 2**exp(1e308)
+        raise ExpressionError(f"{shown} cannot be evaluated ({exc.__class__.__name__}): "
+                              f"a constant is out of the range of a double") from None
     if not isinstance(sym, sp.Expr):
         raise ExpressionError(f"{shown} is not a scalar expression")
     if sym.has(sp.zoo, sp.nan, sp.oo, -sp.oo):
@@ -144,7 +151,7 @@ def _check_constants(sym: sp.Expr, names: list[str], shown: str) -> None:
     mapping = {name: ca.SX.sym(name) for name in names}
     try:
         value = to_casadi(sym, mapping)
-    except (OverflowError, ExpressionError):
+    except (ArithmeticError, ValueError, ExpressionError):  # OverflowError from float(huge), ...
         raise ExpressionError(f"{shown} has a constant that is not a finite double") from None
     except RecursionError:
         raise ExpressionError(f"{shown}: nested too deeply") from None
@@ -157,7 +164,7 @@ def _check_constants(sym: sp.Expr, names: list[str], shown: str) -> None:
 
 def _log2_magnitude(value: sp.Number) -> float:
     """``log2 |value|`` without converting a huge integer to float."""
-    if value == 0:
+    if value.is_zero:  # also 0.0, which sympy does not compare equal to 0
         return -math.inf
     if value.is_Integer:
         return float(abs(int(value)).bit_length() - 1)
@@ -170,7 +177,7 @@ def _log2_magnitude(value: sp.Number) -> float:
 def _power(base: sp.Expr, exponent: sp.Expr, text: str) -> sp.Expr:
     if base.is_Number and exponent.is_Number:
         # sympy evaluates number ** number exactly: 9**9**9 has 370 million digits
-        size = abs(float(exponent)) * abs(_log2_magnitude(base)) if base != 0 else 0.0
+        size = abs(float(exponent)) * abs(_log2_magnitude(base)) if not base.is_zero else 0.0
         if size > _MAX_LOG2:
             raise ExpressionError(f"{text}: the power {base}**{exponent} is out of the range of a double")
     return base**exponent

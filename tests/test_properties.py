@@ -307,3 +307,124 @@ def test_pinv_guards_do_not_change_well_defined_results(method):
             R = reference(M)
             assert np.all(np.isfinite(P))
             assert np.abs(P - R).max() <= 1e-12 * max(np.abs(R).max(), 1.0), (M, scale, P, R)
+
+
+# ---------------------------------------------------------------- adversarial config text
+
+# mostly what the allow-list permits, so that deep accepted expressions are reached too;
+# weights by repetition, because hypothesis merges equal branches of one_of
+NAMES = st.sampled_from(["t", "q1", "dq1", "pi", "e"] * 6 + ["x", "__class__", "inf", "nan", "True"])
+FUNCS = st.sampled_from(["sin", "cos", "tan", "asin", "acos", "atan", "atan2", "sinh", "cosh", "tanh", "exp",
+                         "log", "sqrt", "abs", "eval", "open", "pow", "max", "getattr", "sign"])
+numbers = st.sampled_from(["0", "1", "2", "9", "0.5", "10", "1000", "0.0"] * 4
+                          + ["1e-300", "1e300", "1e308", "1e-50", "123456789012345678901234567890", "3.5e-324"])
+leaves = st.one_of(numbers, NAMES)
+
+
+def _compose(children):
+    binary = st.tuples(children, st.sampled_from(["+", "-", "*", "/", "**", "^"] * 6
+                                                 + ["%", "//", "==", "<", "and", "@", "|"]), children).map(
+        lambda a: f"({a[0]} {a[1]} {a[2]})")
+    unary = st.tuples(st.sampled_from(["-", "+"] * 6 + ["not ", "~"]), children).map(lambda a: f"{a[0]}{a[1]}")
+    good_call = st.tuples(st.sampled_from(["sin", "cos", "tan", "asin", "acos", "atan", "sinh", "cosh", "tanh",
+                                           "exp", "log", "sqrt", "abs"]), children).map(lambda a: f"{a[0]}({a[1]})")
+    atan2 = st.tuples(children, children).map(lambda a: f"atan2({a[0]}, {a[1]})")
+    any_call = st.tuples(FUNCS, st.lists(children, min_size=0, max_size=3)).map(
+        lambda a: f"{a[0]}({', '.join(a[1])})")
+    attribute = children.map(lambda a: f"{a}.real")
+    kind = st.sampled_from(["binary"] * 8 + ["unary"] * 2 + ["call"] * 4 + ["atan2", "any_call", "attribute"])
+    table = {"binary": binary, "unary": unary, "call": good_call, "atan2": atan2, "any_call": any_call,
+             "attribute": attribute}
+    return kind.flatmap(table.__getitem__)
+
+
+_grammar = st.recursive(leaves, _compose, max_leaves=12)
+expression_text = st.integers(0, 4).flatmap(lambda i: st.text(max_size=40) if i == 0 else _grammar)
+
+
+@settings(max_examples=EXAMPLES, deadline=None, derandomize=True, database=None)
+@given(text=expression_text)
+def test_expression_parser_accepts_or_refuses_but_never_crashes(text):
+    """Hostile expression text: the result is an Expression whose every constant is a finite
+    double, or an ExpressionError; no other exception, no hang, nothing evaluated."""
+    import casadi as ca
+
+    from fjm_codegen.expressions import ExpressionError, parse, to_casadi
+
+    try:
+        expr = parse(text, {"t", "q1", "dq1"})
+    except ExpressionError as exc:
+        event("refused")
+        assert str(exc)
+        return
+    event("accepted")
+    names = {"t": ca.SX.sym("t"), "q1": ca.SX.sym("q1"), "dq1": ca.SX.sym("dq1")}
+    f = ca.Function("f", list(names.values()), [to_casadi(expr.sym, names)])
+    constants = [f.instruction_constant(k) for k in range(f.n_instructions())
+                 if f.instruction_id(k) == ca.OP_CONST]
+    assert all(np.isfinite(constants))
+
+
+def _preset_dict() -> dict:
+    import tomllib
+
+    return tomllib.loads(config.preset_path("paper").read_text())
+
+
+def _paths(node, prefix=()):
+    yield prefix
+    if isinstance(node, dict):
+        for k, v in node.items():
+            yield from _paths(v, (*prefix, k))
+    elif isinstance(node, list):
+        for i, v in enumerate(node):
+            yield from _paths(v, (*prefix, i))
+
+
+toml_values = st.one_of(
+    st.floats(0.01, 100.0), st.floats(-100.0, -0.01), st.floats(0.0, 1e4),  # plausible, often valid
+    st.integers(-10**30, 10**30), st.floats(allow_nan=True, allow_infinity=True), st.booleans(),
+    st.text(max_size=10), st.lists(st.floats(-1e3, 1e3), max_size=4), st.just({}), st.just([]),
+    st.dictionaries(st.sampled_from(["k", "C1", "x", "kind"]), st.floats(-100, 100), max_size=2),
+    st.sampled_from(["sin(t)", "q1", "-1", "raw", "joint_angle", "end_effector", "damped"]))
+
+
+@settings(max_examples=EXAMPLES // 2, deadline=None, derandomize=True, database=None)
+@given(data=st.data())
+def test_mutated_configs_are_accepted_or_refused_by_name(data):
+    """The preset with 1-3 random edits (a value replaced by anything TOML can hold, a key
+    removed or added): validation either accepts it, and the law then emits, or raises a
+    ConfigError naming a field. Nothing else escapes."""
+    import copy
+
+    from fjm_codegen.cli import _emit
+    from fjm_codegen.config import ConfigError
+
+    d = _preset_dict()
+    for _ in range(data.draw(st.integers(1, 3))):
+        paths = [p for p in _paths(d) if p]
+        path = data.draw(st.sampled_from(paths))
+        parent = d
+        for key in path[:-1]:
+            parent = parent[key]
+        action = data.draw(st.sampled_from(["replace", "replace", "delete", "add"]))
+        if action == "replace":
+            parent[path[-1]] = copy.deepcopy(data.draw(toml_values))
+        elif action == "delete":
+            del parent[path[-1]]
+        elif isinstance(parent, dict):
+            parent[data.draw(st.sampled_from(["extra", "K", "mass_", "c1"]))] = 1.0
+    try:
+        cfg = config.from_dict(d)
+    except ConfigError as exc:
+        event("refused")
+        assert exc.where and str(exc).startswith(exc.where)
+        return
+    event("accepted")
+    try:
+        [emitted] = _emit(cfg, "double", [next(iter(cfg.tasks))])
+    except ConfigError as exc:
+        event("refused at emission")
+        assert exc.where.startswith("task.")
+        return
+    assert emitted.n_instructions > 0
