@@ -122,6 +122,7 @@ def _compile(src: Path):
 
 
 MAX_SAMPLES = 10_000_000
+FLOAT_SAMPLES = 2000  # the float budget is computed per state, which is slower
 
 
 def cmd_verify(args) -> int:
@@ -144,6 +145,16 @@ def cmd_verify(args) -> int:
         if controller.n != cfg.arm.n:
             raise UsageError(f"{src}: the controller is for a {controller.n}-link arm but the config "
                              f"has {cfg.arm.n} links (generate it from this config)")
+        if controller.real == "float":  # judged by the float error budget of docs/target.md
+            from .target import check_float_on_host
+
+            count = min(args.samples, FLOAT_SAMPLES)
+            error, used, _ = check_float_on_host(cfg, name, controller, count=count, seed=args.seed)
+            passed = used <= 1.0
+            print(f"{'PASS' if passed else 'FAIL'} {name:<12} float states={count} max_rel_err={error:.2e} "
+                  f"budget_used={used:.2f} (float budget, limit 1)")
+            failed += not passed
+            continue
         result = verify_controller(cfg, name, controller, samples=args.samples, seed=args.seed)
         print(result.summary())
         failed += not result.passed

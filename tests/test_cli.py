@@ -96,3 +96,15 @@ def test_bad_task_gain_and_expression(tmp_path):
     proc = run("generate", "--task", "nope", "--out", str(tmp_path / "o"))
     assert proc.returncode == 2 and "unknown task 'nope'" in proc.stderr
     assert not (tmp_path / "o").exists()
+
+
+def test_verify_judges_a_float_build_by_the_float_budget(tmp_path):
+    out = tmp_path / "f32"
+    assert run("generate", "--real", "float", "--out", str(out), "--task", "ellipse").returncode == 0
+    proc = run("verify", "--dir", str(out), "--task", "ellipse", "--samples", "100")
+    assert proc.returncode == 0, proc.stderr
+    assert proc.stdout.startswith("PASS ellipse") and "float states=100" in proc.stdout
+    target = out / "ellipse" / "fjm_ellipse.c"
+    target.write_text(target.read_text().replace("0.135f", "0.145f", 1))
+    proc = run("verify", "--dir", str(out), "--task", "ellipse", "--samples", "100")
+    assert proc.returncode == 1 and proc.stdout.startswith("FAIL ellipse")
