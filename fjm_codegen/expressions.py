@@ -122,7 +122,7 @@ def parse(text: str, allowed: set[str]) -> Expression:
         raise ExpressionError(f"{shown}: nested too deeply") from None
     except ZeroDivisionError:  # sympy's floats raise on 0.0 / 0.0
         raise ExpressionError(f"{shown} is not finite (it divides by zero)") from None
-    except (ArithmeticError, ValueError) as exc:  # e.g. decimal.InvalidOperation for 2**exp(1e308)
+    except (ArithmeticError, ValueError, TypeError) as exc:  # raised inside sympy, e.g. "Invalid NaN comparison"
         raise ExpressionError(f"{shown} cannot be evaluated ({exc.__class__.__name__}): "
                               f"a constant is out of the range of a double") from None
     if not isinstance(sym, sp.Expr):
@@ -216,6 +216,8 @@ def _convert(node: ast.AST, symbols: dict[str, sp.Symbol], text: str, depth: int
             out = None
             for op, operand in _chain(node, group):
                 value = _convert(operand, symbols, text, depth + 1)
+                if op is ast.Div and value.is_zero:
+                    raise ExpressionError(f"{text} is not finite (it divides by zero)")
                 out = value if op is None else _BINARY[op](out, value)
             return out
     if isinstance(node, ast.BinOp) and isinstance(node.op, ast.Pow):
@@ -238,6 +240,10 @@ def _convert(node: ast.AST, symbols: dict[str, sp.Symbol], text: str, depth: int
         if len(node.args) != expected:
             raise ExpressionError(f"{text}: {node.func.id} takes {expected} argument(s)")
         args = [_convert(a, symbols, text, depth + 1) for a in node.args]
+        if not any(a.free_symbols for a in args):
+            # a constant: CasADi folds it and _check_constants judges the value. sympy's own
+            # evaluation can take a minute (atan2 of complex constants) or raise (atan2(0, nan))
+            return FUNCTIONS[node.func.id][0](*args, evaluate=False)
         return FUNCTIONS[node.func.id][0](*args)
     raise ExpressionError(f"{text}: '{_short(ast.unparse(node), 40)[1:-1]}' is not an allowed expression")
 
