@@ -525,11 +525,104 @@ def test_subprocess_shows_no_traceback(case, tmp_path):
     assert proc.stdout == "" and not (tmp_path / "o").exists()
 
 
+# ---------------------------------------------------------------- the other subcommands
+
+SUBCOMMAND_CASES = [
+    ("simulate_unknown_task", ["simulate", "--task", "angel"], "unknown task 'angel' (did you mean 'angle'?)"),
+    ("simulate_no_task", ["simulate"], "--task: give exactly one task"),
+    ("simulate_two_tasks", ["simulate", "--task", "angle", "--task", "ellipse"], "--task: give exactly one task"),
+    ("simulate_horizon_negative", ["simulate", "--task", "angle", "--horizon", "-1"], "argument --horizon: must be a positive"),
+    ("simulate_horizon_nan", ["simulate", "--task", "angle", "--horizon", "nan"], "argument --horizon"),
+    ("simulate_rate_zero", ["simulate", "--task", "angle", "--rate", "0"], "argument --rate: must be a positive number of Hz"),
+    ("simulate_substeps_zero", ["simulate", "--task", "angle", "--substeps", "0"], "argument --substeps: must be at least 1"),
+    ("simulate_rtol_nan", ["simulate", "--task", "angle", "--rtol", "nan"], "argument --rtol"),
+    ("simulate_controller_unknown", ["simulate", "--task", "angle", "--controller", "lqr"], "argument --controller: invalid choice"),
+    ("simulate_dir_missing", ["simulate", "--task", "angle", "--dir", "no-such-dir"], "--dir: no generated controller for task 'angle'"),
+    ("simulate_dir_with_pid", ["simulate", "--task", "angle", "--controller", "pid", "--dir", "x"], "--dir: runs a generated U-K controller"),
+    ("sweep_grid_two_parts", ["sweep", "--task", "angle", "--k", "1:10"], "--k: expected start:stop:count"),
+    ("sweep_grid_not_numbers", ["sweep", "--task", "angle", "--k", "a:b:c"], "--k: expected start:stop:count or a comma list"),
+    ("sweep_grid_count_zero", ["sweep", "--task", "angle", "--k", "1:10:0"], "--k: count must be at least 1"),
+    ("sweep_grid_nan", ["sweep", "--task", "angle", "--k", "nan:2:2"], "--k: values must be finite numbers"),
+    ("sweep_C1_positive", ["sweep", "--task", "angle", "--c1", "1:5:3"], "--c1: C1 must be negative for the violation to decay (eq. 34)"),
+    ("sweep_horizon_negative", ["sweep", "--task", "angle", "--horizon", "-1"], "--horizon: must be a positive number"),
+    ("sweep_workers_zero", ["sweep", "--task", "angle", "--workers", "0"], "--workers: must be at least 1"),
+    ("sweep_rate_negative", ["sweep", "--task", "angle", "--rate", "-5"], "--rate: must be a positive number of Hz"),
+    ("sweep_step_zero", ["sweep", "--task", "angle", "--step", "0"], "--step: must be positive"),
+    ("sweep_monte_carlo_negative", ["sweep", "--task", "angle", "--monte-carlo", "-1"], "--monte-carlo: must be >= 0"),
+    ("sweep_uncertainty_negative", ["sweep", "--task", "angle", "--uncertainty", "-0.5"], "--uncertainty: must lie in [0, 1)"),
+    ("sweep_fast_C1_positive", ["sweep", "--task", "angle", "--fast-c1", "5"], "need k > 0 and C1 < 0"),
+    ("sweep_fast_k_negative", ["sweep", "--task", "angle", "--fast-k", "-1"], "need k > 0 and C1 < 0"),
+    ("tune_bounds_one_value", ["tune", "--task", "angle", "--k-bounds", "5"], "--k-bounds: expected LO:HI"),
+    ("tune_bounds_reversed", ["tune", "--task", "angle", "--k-bounds", "5:1"], "bounds: need 0 < k_lo < k_hi"),
+    ("tune_C1_bounds_positive", ["tune", "--task", "angle", "--c1-bounds", "1:5"], "bounds: need 0 < k_lo < k_hi and C1_lo < C1_hi < 0"),
+    ("tune_bounds_nan", ["tune", "--task", "angle", "--k-bounds", "nan:5"], "bounds: need"),
+    ("tune_grid_zero", ["tune", "--task", "angle", "--grid", "0"], "grid >= 2"),
+    ("tune_torque_weight_negative", ["tune", "--task", "angle", "--torque-weight", "-1"], "torque weight and max saturation must be >= 0"),
+    ("tune_workers_zero", ["tune", "--task", "angle", "--workers", "0"], "--workers: must be at least 1"),
+    ("report_out_missing", ["report"], "the following arguments are required: --out"),
+    ("report_out_is_a_file", ["report", "--out", "a_file"], "--out: a_file exists and is not a directory"),
+    ("report_config_without_tasks", ["report", "--out", "r", "--config", "THREE_LINK"], "--config: the report needs tasks angle, velocity and ellipse"),
+    ("compare_out_missing", ["compare-fast-laws"], "the following arguments are required: --out"),
+    ("compare_monte_carlo_zero", ["compare-fast-laws", "--out", "c", "--monte-carlo", "0"], "--monte-carlo: must be at least 1"),
+    ("compare_uncertainty_above_one", ["compare-fast-laws", "--out", "c", "--uncertainty", "2"], "--uncertainty: must lie in (0, 1)"),
+    ("compare_uncertainty_nan", ["compare-fast-laws", "--out", "c", "--uncertainty", "nan"], "--uncertainty: must lie in (0, 1)"),
+    ("compare_out_is_a_file", ["compare-fast-laws", "--out", "a_file"], "--out: a_file exists and is not a directory"),
+    ("target_states_zero", ["target", "--states", "0"], "argument --states: must be positive"),
+    ("target_reps_zero", ["target", "--reps", "0"], "argument --reps: must be positive"),
+    ("target_action_unknown", ["target", "flash"], "argument action: invalid choice: 'flash'"),
+    ("target_real_unknown", ["target", "size", "--real", "half"], "argument --real: invalid choice: 'half'"),
+]
+
+
+def _subcommands() -> set[str]:
+    parser = cli.build_parser()
+    action = next(a for a in parser._actions if a.dest == "command")
+    return set(action.choices)
+
+
+@pytest.mark.parametrize("case, argv, fragment", SUBCOMMAND_CASES, ids=[c[0] for c in SUBCOMMAND_CASES])
+def test_bad_subcommand_arguments(case, argv, fragment, tmp_path, monkeypatch, capsys):
+    """Run in an empty working directory (holding one file, ``a_file``): nothing may appear or change."""
+    if argv and argv[0] not in _subcommands():
+        pytest.skip(f"no '{argv[0]}' subcommand")
+    argv = [preset_path("three_link") if a == "THREE_LINK" else a for a in argv]
+    monkeypatch.chdir(tmp_path)
+    (tmp_path / "a_file").write_text("keep")
+    before = tree_hash(tmp_path)
+    code, err = run_main(argv, capsys)
+    assert_one_line(code, err, fragment)
+    assert tree_hash(tmp_path) == before
+
+
+# Gaps in the other subcommands, kept visible: each still ends in a traceback (exit 1).
+SUBCOMMAND_GAPS = [
+    ("simulate_horizon_huge", ["simulate", "--task", "angle", "--horizon", "1e300"], "--horizon"),
+    ("simulate_rate_huge", ["simulate", "--task", "angle", "--rate", "1e300", "--horizon", "0.01"], "--rate"),
+    ("simulate_out_is_a_directory", ["simulate", "--task", "angle", "--horizon", "0.01", "--out", "."], "--out"),
+    ("simulate_out_in_missing_directory", ["simulate", "--task", "angle", "--horizon", "0.01", "--out", "no/x.csv"], "--out"),
+    ("sweep_scheduler_bad_address", ["sweep", "--task", "angle", "--k", "1:2:2", "--c1", "-10:-5:2", "--horizon",
+                                     "0.01", "--quiet", "--scheduler", "notanaddress"], "--scheduler"),
+    ("sweep_out_is_a_directory", ["sweep", "--task", "angle", "--k", "1:2:2", "--c1", "-10:-5:2", "--horizon", "0.01",
+                                  "--quiet", "--out", "."], "--out"),
+]
+
+
+@pytest.mark.xfail(reason="a gap in the subcommand, reported; it should exit 2 with one line", strict=False)
+@pytest.mark.parametrize("case, argv, fragment", SUBCOMMAND_GAPS, ids=[c[0] for c in SUBCOMMAND_GAPS])
+def test_subcommand_gaps(case, argv, fragment, tmp_path, monkeypatch, capsys):
+    if argv[0] not in _subcommands():
+        pytest.skip(f"no '{argv[0]}' subcommand")
+    monkeypatch.chdir(tmp_path)
+    code, err = run_main(argv, capsys)
+    assert_one_line(code, err, fragment)
+
+
 # ---------------------------------------------------------------- the table in docs/
 
 
 def test_docs_table_lists_every_case():
     doc = (ROOT / "docs" / "bad_input.md").read_text()
     listed = set(re.findall(r"^\| `([A-Za-z0-9_]+)` \|", doc, flags=re.M))
-    ids = {c[0] for c in CONFIG_CASES} | {c[0] for c in ARG_CASES}
+    ids = {c[0] for c in CONFIG_CASES} | {c[0] for c in ARG_CASES} | {c[0] for c in SUBCOMMAND_CASES}
+    ids |= {c[0] for c in SUBCOMMAND_GAPS}
     assert ids <= listed, sorted(ids - listed)
