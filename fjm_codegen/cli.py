@@ -72,6 +72,18 @@ def _output_dir(text: str) -> Path:
     return out
 
 
+def output_file(text: str | None, option: str, make_parent: bool = False) -> Path | None:
+    """Check before any work that ``text`` can be written as a file (``None`` passes)."""
+    if text is None:
+        return None
+    path = Path(text)
+    if path.is_dir():
+        raise UsageError(f"{option}: {path} is a directory, expected a file name")
+    if not make_parent and not path.parent.is_dir():
+        raise UsageError(f"{option}: directory {path.parent} does not exist")
+    return path
+
+
 def cmd_generate(args) -> int:
     from .emit import render_tree, stale_diff, write_tree
 

@@ -36,6 +36,11 @@ COLUMNS = ("k", "c1", "error", "peak_torque", "saturation_time", "diverged", "is
 MC_COLUMNS = ("error_mean", "error_std", "error_p95", "error_max", "diverged_fraction")
 
 
+#: Bounds on one sweep: values per grid axis, closed-loop runs (each a few ms).
+MAX_AXIS = 10_000
+MAX_RUNS = 10_000_000
+
+
 class GridError(ValueError):
     """A grid or sweep argument that cannot be used; the message names it."""
 
@@ -61,10 +66,14 @@ def parse_grid(text: str, name: str) -> np.ndarray:
                 raise GridError(f"{name}: count must be a whole number, got {parts[2]!r}") from None
             if count < 1:
                 raise GridError(f"{name}: count must be at least 1, got {count}")
+            if count > MAX_AXIS:
+                raise GridError(f"{name}: count must be at most {MAX_AXIS}, got {count}")
             if count == 1 and start != stop:
                 raise GridError(f"{name}: a 1-point grid needs start == stop, got {text!r}")
             values = np.linspace(start, stop, count)
         else:
+            if text.count(",") >= MAX_AXIS:
+                raise GridError(f"{name}: at most {MAX_AXIS} values")
             values = np.array([float(v) for v in text.split(",")])
     except GridError:
         raise
@@ -218,7 +227,13 @@ def evaluate_points(spec: LoopSpec, gains: np.ndarray, theta: np.ndarray | None 
         else:
             from distributed import Client, as_completed
 
-            client = scheduler if isinstance(scheduler, Client) else Client(scheduler)
+            if isinstance(scheduler, Client):
+                client = scheduler
+            else:
+                try:
+                    client = Client(scheduler, timeout="10s")
+                except (ValueError, OSError, TimeoutError) as exc:
+                    raise GridError(f"--scheduler: cannot connect to {scheduler!r} ({exc})") from None
             try:
                 futures = {client.submit(_evaluate_chunk, spec, gains[sl], theta[sl], workers, pure=False): sl
                            for sl in slices}
@@ -345,5 +360,8 @@ def _check(k_values, c1_values, horizon, rate, step, monte_carlo, uncertainty, k
         raise GridError(f"--step: must be positive and at most the horizon, got {step:g}")
     if monte_carlo < 0:
         raise GridError(f"--monte-carlo: must be >= 0, got {monte_carlo}")
+    runs = len(k_values) * len(c1_values) * (1 + monte_carlo)
+    if runs > MAX_RUNS:
+        raise GridError(f"--monte-carlo/--k/--c1: {runs} runs; at most {MAX_RUNS} in one sweep")
     if not 0 <= uncertainty < 1:
         raise GridError(f"--uncertainty: must lie in [0, 1), got {uncertainty:g}")

@@ -142,6 +142,11 @@ class _Problem:
         return out
 
 
+#: Bounds that keep a tuning run to minutes: lattice points per axis, local evaluations.
+MAX_GRID = 100
+MAX_EVALUATIONS = 10_000
+
+
 def tune(config: Config, task: str, *, horizon: float = 2.0, rate: float | None = None, fast: Gains | None = None,
          step: float | None = None, torque_weight: float = 1.0, max_saturation: float = 0.1, k_bounds=(0.5, 50.0), c1_bounds=(-1000.0, -1.0),
          grid: int = 9, max_evaluations: int = 150, workers: int = 2) -> TuneResult:
@@ -189,6 +194,11 @@ def tune(config: Config, task: str, *, horizon: float = 2.0, rate: float | None 
         raise TuneError(f"--rate: must be a positive number of Hz with a sample in the horizon, got {rate:g}")
     if torque_weight < 0 or max_saturation < 0 or grid < 2 or max_evaluations < 0:
         raise TuneError("torque weight and max saturation must be >= 0, grid >= 2, evaluations >= 0")
+    if max_saturation > horizon:
+        raise TuneError(f"--max-saturation: {max_saturation:g} s is longer than the {horizon:g} s horizon")
+    if grid > MAX_GRID or max_evaluations > MAX_EVALUATIONS:
+        raise TuneError(f"--grid/--max-evaluations: at most {MAX_GRID} points per axis and "
+                        f"{MAX_EVALUATIONS} local evaluations")
     fast = fast or task_obj.fast
     if step is not None and not (math.isfinite(step) and 0 < step <= horizon):
         raise TuneError(f"--step: must be positive and at most the horizon, got {step:g}")

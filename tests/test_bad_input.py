@@ -528,6 +528,23 @@ def test_subprocess_shows_no_traceback(case, tmp_path):
 # ---------------------------------------------------------------- the other subcommands
 
 SUBCOMMAND_CASES = [
+    ("simulate_horizon_huge", ["simulate", "--task", "angle", "--horizon", "1e300"], "--horizon"),
+    ("simulate_rate_huge", ["simulate", "--task", "angle", "--rate", "1e300", "--horizon", "0.01"], "--rate"),
+    ("simulate_output_dt_tiny", ["simulate", "--task", "angle", "--horizon", "0.01", "--output-dt", "1e-300"],
+     "--output-dt"),
+    ("simulate_out_is_a_directory", ["simulate", "--task", "angle", "--horizon", "0.01", "--out", "."], "--out"),
+    ("simulate_out_in_missing_directory", ["simulate", "--task", "angle", "--horizon", "0.01", "--out", "no/x.csv"],
+     "--out"),
+    ("simulate_plot_in_missing_directory", ["simulate", "--task", "angle", "--horizon", "0.01", "--plot", "no/x.png"],
+     "--plot"),
+    ("sweep_scheduler_bad_address", ["sweep", "--task", "angle", "--k", "1:2:2", "--c1", "-10:-5:2", "--horizon",
+                                     "0.01", "--quiet", "--scheduler", "notanaddress"], "--scheduler"),
+    ("sweep_out_is_a_directory", ["sweep", "--task", "angle", "--k", "1:2:2", "--c1", "-10:-5:2", "--horizon", "0.01",
+                                  "--quiet", "--out", "."], "--out"),
+    ("sweep_grid_count_huge", ["sweep", "--task", "angle", "--c1", "-5:-1:1000000000"], "--c1: count must be at most"),
+    ("sweep_monte_carlo_huge", ["sweep", "--task", "angle", "--monte-carlo", "100000000"], "--monte-carlo"),
+    ("tune_out_is_a_directory", ["tune", "--task", "angle", "--out", "."], "--out"),
+    ("tune_grid_huge", ["tune", "--task", "angle", "--grid", "100000"], "--grid"),
     ("simulate_unknown_task", ["simulate", "--task", "angel"], "unknown task 'angel' (did you mean 'angle'?)"),
     ("simulate_no_task", ["simulate"], "--task: give exactly one task"),
     ("simulate_two_tasks", ["simulate", "--task", "angle", "--task", "ellipse"], "--task: give exactly one task"),
@@ -595,28 +612,6 @@ def test_bad_subcommand_arguments(case, argv, fragment, tmp_path, monkeypatch, c
 
 
 # Gaps in the other subcommands, kept visible: each still ends in a traceback (exit 1).
-SUBCOMMAND_GAPS = [
-    ("simulate_horizon_huge", ["simulate", "--task", "angle", "--horizon", "1e300"], "--horizon"),
-    ("simulate_rate_huge", ["simulate", "--task", "angle", "--rate", "1e300", "--horizon", "0.01"], "--rate"),
-    ("simulate_out_is_a_directory", ["simulate", "--task", "angle", "--horizon", "0.01", "--out", "."], "--out"),
-    ("simulate_out_in_missing_directory", ["simulate", "--task", "angle", "--horizon", "0.01", "--out", "no/x.csv"], "--out"),
-    ("sweep_scheduler_bad_address", ["sweep", "--task", "angle", "--k", "1:2:2", "--c1", "-10:-5:2", "--horizon",
-                                     "0.01", "--quiet", "--scheduler", "notanaddress"], "--scheduler"),
-    ("sweep_out_is_a_directory", ["sweep", "--task", "angle", "--k", "1:2:2", "--c1", "-10:-5:2", "--horizon", "0.01",
-                                  "--quiet", "--out", "."], "--out"),
-]
-
-
-@pytest.mark.xfail(reason="a gap in the subcommand, reported; it should exit 2 with one line", strict=False)
-@pytest.mark.parametrize("case, argv, fragment", SUBCOMMAND_GAPS, ids=[c[0] for c in SUBCOMMAND_GAPS])
-def test_subcommand_gaps(case, argv, fragment, tmp_path, monkeypatch, capsys):
-    if argv[0] not in _subcommands():
-        pytest.skip(f"no '{argv[0]}' subcommand")
-    monkeypatch.chdir(tmp_path)
-    code, err = run_main(argv, capsys)
-    assert_one_line(code, err, fragment)
-
-
 # ---------------------------------------------------------------- the table in docs/
 
 
@@ -624,5 +619,4 @@ def test_docs_table_lists_every_case():
     doc = (ROOT / "docs" / "bad_input.md").read_text()
     listed = set(re.findall(r"^\| `([A-Za-z0-9_]+)` \|", doc, flags=re.M))
     ids = {c[0] for c in CONFIG_CASES} | {c[0] for c in ARG_CASES} | {c[0] for c in SUBCOMMAND_CASES}
-    ids |= {c[0] for c in SUBCOMMAND_GAPS}
     assert ids <= listed, sorted(ids - listed)

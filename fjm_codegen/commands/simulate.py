@@ -27,6 +27,11 @@ CSV columns (--out):
 """
 
 
+#: Limits that keep a run within memory: trajectory rows held at once, control samples.
+MAX_ROWS = 5e7
+MAX_SAMPLES = 1e9
+
+
 def _positive_float(what: str):
     def parse(text: str) -> float:
         try:
@@ -79,9 +84,18 @@ def register(subparsers, common) -> None:
 
 
 def run(args) -> int:
-    from ..cli import UsageError, _load_config
+    from ..cli import UsageError, _load_config, output_file
     from ..simulate import simulate
 
+    output_file(args.out, "--out")
+    output_file(args.plot, "--plot")
+    rows = args.horizon / (args.output_dt or (1.0 / args.rate if args.rate else 1e-3))
+    if args.rate and args.rate * args.horizon > MAX_SAMPLES:
+        raise UsageError(f"--rate: {args.rate:g} Hz over {args.horizon:g} s is more than {MAX_SAMPLES:.0e} samples")
+    if rows > MAX_ROWS:
+        option = "--output-dt" if args.output_dt else "--horizon"
+        raise UsageError(f"{option}: {args.horizon:g} s of output gives more than {MAX_ROWS:.0e} rows "
+                         f"(raise --output-dt)")
     cfg = _load_config(args)
     if not args.task or len(args.task) != 1:
         raise UsageError(f"--task: give exactly one task (known: {', '.join(sorted(cfg.tasks))})")

@@ -60,9 +60,11 @@ def add_loop_options(p: argparse.ArgumentParser) -> None:
 
 
 def cmd_sweep(args) -> int:
-    from ..cli import UsageError, _load_config
+    from ..cli import UsageError, _load_config, output_file
     from ..sweep import GridError, parse_grid, run_sweep
 
+    output_file(args.out, "--out")
+    output_file(args.plot, "--plot")
     cfg = _load_config(args)
     task = _task(args, cfg)
     try:

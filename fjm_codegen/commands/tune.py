@@ -32,9 +32,10 @@ def _bounds(text: str, name: str) -> tuple[float, float]:
 
 
 def cmd_tune(args) -> int:
-    from ..cli import UsageError, _load_config
+    from ..cli import UsageError, _load_config, output_file
     from ..tune import TuneError, tune, tuned_config_text
 
+    output_file(args.out, "--out", make_parent=True)
     cfg = _load_config(args)
     task = _task(args, cfg)
     source = Path(args.config) if args.config else preset_path("paper")
