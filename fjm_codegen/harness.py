@@ -35,7 +35,8 @@ def compiler() -> list[str]:
     return shlex.split(os.environ.get("CC", "cc"))
 
 
-def _controller_meta(header: str) -> tuple[str, int, int, str]:
+def controller_meta(header: str) -> tuple[str, int, int, str]:
+    """``(task, n_links, n_state, real)`` read from a generated controller header."""
     name = re.search(r"int fjm_(\w+)_control\((\w+) t", header)
     n = re.search(r"#define FJM_\w+_N_LINKS (\d+)", header)
     if not name or not n:
@@ -60,7 +61,7 @@ class CompiledController:
         headers = sorted(directory.glob("fjm_*.h"))
         if len(headers) != 1:
             raise FileNotFoundError(f"expected one fjm_*.h in {directory}")
-        self.name, self.n, self.nx, self.real = _controller_meta(headers[0].read_text())
+        self.name, self.n, self.nx, self.real = controller_meta(headers[0].read_text())
         self._tmp = tempfile.TemporaryDirectory(prefix="fjm-build-")
         build = Path(self._tmp.name)
         batch = build / f"fjm_{self.name}_batch.c"

@@ -337,6 +337,11 @@ def _steady_component_max(r: SimulationResult, column: int, window: float = 5.0)
     return float(np.max(np.abs(r.task_error[sel, column])))
 
 
+def _sooner(a: float | None, b: float | None) -> bool:
+    """``a`` settled, and before ``b`` (``None``: never settled)."""
+    return a is not None and (b is None or a < b)
+
+
 def claims(runs: dict, table: dict) -> list[Claim]:
     """Check each claim of section 4 against the runs (``table``: ``{(task, label): Metrics}``)."""
     out = []
@@ -372,9 +377,7 @@ def claims(runs: dict, table: dict) -> list[Claim]:
     out.append(Claim("4.2, Figs 5-6", "U-K suppresses the oscillation of the flexible joints",
                      f"torque settling time (oscillation over): U-K {_fmt(v_uk.torque_settling_time, 's')}, "
                      f"PID {_fmt(v_pid.torque_settling_time, 's')}",
-                     v_uk.torque_settling_time is not None and (v_pid.torque_settling_time is None
-                                                                or v_uk.torque_settling_time
-                                                                < v_pid.torque_settling_time)))
+                     _sooner(v_uk.torque_settling_time, v_pid.torque_settling_time)))
 
     e_uk, e_pid = uk("ellipse"), pid("ellipse")
     r_uk, r_pid = runs[("ellipse", "U-K")], runs[("ellipse", "PID (motor)")]
@@ -395,9 +398,7 @@ def claims(runs: dict, table: dict) -> list[Claim]:
     out.append(Claim("4.3, Figs 9-10", "the U-K torque settles sooner than the PID torque",
                      f"torque settling time: U-K {_fmt(e_uk.torque_settling_time, 's')}, "
                      f"PID {_fmt(e_pid.torque_settling_time, 's')}",
-                     e_uk.torque_settling_time is not None and (e_pid.torque_settling_time is None
-                                                                or e_uk.torque_settling_time
-                                                                < e_pid.torque_settling_time)))
+                     _sooner(e_uk.torque_settling_time, e_pid.torque_settling_time)))
     sel_uk, sel_pid = r_uk.t >= 5.0 - 1e-12, r_pid.t >= 5.0 - 1e-12
     diff = float(np.sqrt(np.mean((r_uk.u[sel_uk] - r_pid.u[sel_pid]) ** 2)))
     size = float(np.sqrt(np.mean(r_uk.u[sel_uk] ** 2)))

@@ -353,9 +353,9 @@ class CompiledLoop:
             headers = sorted(directory.glob("fjm_*.h"))
             if len(headers) != 1:
                 raise FileNotFoundError(f"expected one fjm_*.h in {directory}")
-            from .harness import _controller_meta
+            from .harness import controller_meta
 
-            name, n_links, _, real = _controller_meta(headers[0].read_text(encoding="utf-8"))
+            name, n_links, _, real = controller_meta(headers[0].read_text(encoding="utf-8"))
             if n_links != n:
                 raise ValueError(f"controller {name} is for {n_links} links, the arm has {n}")
             self.real = real
