@@ -40,6 +40,38 @@ def _load_config(args) -> config_mod.Config:
     return cfg
 
 
+def loop_and_plant(args, cfg) -> tuple:
+    """``(LoopModel or None, plant Arm or None)`` from ``--loop NAME`` and ``--plant FILE``.
+
+    ``--loop`` names a ``[loop.NAME]`` of the config and sets the rate, so it
+    excludes ``--rate``; ``--plant`` takes the ``[arm]`` of another config (the
+    controller designed for one arm, run on another) with the same link count.
+    """
+    loop = plant = None
+    if getattr(args, "loop", None) is not None:
+        if getattr(args, "rate", None) is not None:
+            raise UsageError("--rate: a loop model sets its own rate; give --loop or --rate, not both")
+        loop = cfg.loop(args.loop)
+    if getattr(args, "plant", None) is not None:
+        try:
+            plant = config_mod.load(args.plant).arm
+        except ConfigError as exc:
+            raise UsageError(f"--plant: {exc}") from None
+        if plant.n != cfg.arm.n:
+            raise UsageError(f"--plant: {args.plant} has {plant.n} links, the controller's arm {cfg.arm.n}")
+    return loop, plant
+
+
+def add_loop_arguments(p) -> None:
+    """``--loop NAME`` and ``--plant FILE``, shared by every closed-loop command."""
+    p.add_argument("--loop", default=None, metavar="NAME",
+                   help="run through the config's [loop.NAME] model (rate, delay, encoders, velocity "
+                        "estimation, noise, torque effects); it sets the rate")
+    p.add_argument("--plant", default=None, metavar="FILE",
+                   help="simulate the [arm] of another config (same number of links) under the controller "
+                        "designed for this one")
+
+
 def _tasks(args, cfg) -> list[str]:
     return list(dict.fromkeys(args.task)) if args.task else list(cfg.tasks)  # '--task a --task a' once
 
@@ -193,9 +225,13 @@ def build_parser() -> argparse.ArgumentParser:
     parser = _Parser(prog=PROG, description="Symbolic U-K control of flexible-joint arms, emitted as verified C.")
     sub = parser.add_subparsers(dest="command", required=True, parser_class=_Parser)
 
-    def common(p):
+    def common(p, one_task: bool = False, default_task: str | None = None):
         p.add_argument("--config", help="TOML config (default: the built-in paper preset)")
-        p.add_argument("--task", action="append", help="only this task (repeatable; default: all)")
+        if one_task:
+            default = f"; default: {default_task} if the config has it" if default_task else ""
+            p.add_argument("--task", action="append", help=f"the task to run (exactly one{default})")
+        else:
+            p.add_argument("--task", action="append", help="only this task (repeatable; default: all)")
         p.add_argument("--fast-law", choices=config_mod.FAST_LAWS, default=None,
                        help="fast law for every task: 'paper' (eq. 46, as published) or 'corrected' "
                             "(with the slow-torque rate; default: each task's fast_law)")

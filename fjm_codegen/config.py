@@ -106,17 +106,92 @@ class Task:
         return len(self.q_d or self.dq_d)
 
 
+VELOCITY_MODES = ("measured", "estimated")
+
+
+@dataclass(frozen=True)
+class LoopModel:
+    """How the controller meets the arm: a ``[loop.NAME]`` table.
+
+    Attributes
+    ----------
+    name : str
+    rate : float
+        Control rate, Hz.
+    delay : int
+        Computation delay in samples (0, 1 or 2): the torque computed from the
+        sample at ``t_k`` acts from ``t_k + delay / rate``.
+    link_encoder_bits, motor_encoder_bits : int or None
+        Encoder resolution: an angle is measured as ``round(angle / LSB) * LSB``
+        with ``LSB = 2 pi / 2^bits``; ``None`` is exact.
+    velocity : {"measured", "estimated"}
+        ``measured``: the controller is given the exact rates; ``estimated``:
+        only angles are measured.
+    noise : float
+        Standard deviation (rad) of white noise added to every measured angle.
+    torque_resolution, torque_rate_limit : float or None
+        Torque quantum (N m) and slew-rate limit (N m/s) of the drives.
+    seed : int
+        Seed of the noise (runs are deterministic).
+    """
+
+    name: str
+    rate: float
+    delay: int = 0
+    link_encoder_bits: int | None = None
+    motor_encoder_bits: int | None = None
+    velocity: str = "measured"
+    noise: float = 0.0
+    torque_resolution: float | None = None
+    torque_rate_limit: float | None = None
+    seed: int = 0
+
+    def lsb(self, side: str) -> float:
+        """Encoder quantum (rad) of ``side`` (``"link"`` or ``"motor"``); 0 when exact."""
+        bits = self.link_encoder_bits if side == "link" else self.motor_encoder_bits
+        return 0.0 if bits is None else 2.0 * math.pi / 2.0 ** bits
+
+    @property
+    def ideal(self) -> bool:
+        """Exact full-state measurement, no delay, no torque effects."""
+        return (self.delay == 0 and self.link_encoder_bits is None and self.motor_encoder_bits is None
+                and self.velocity == "measured" and self.noise == 0 and self.torque_resolution is None
+                and self.torque_rate_limit is None)
+
+    def describe(self) -> str:
+        """One line: rate, delay, encoders, velocity source, noise, torque effects."""
+        enc = lambda b: "exact" if b is None else f"{b}-bit"  # noqa: E731
+        parts = [f"{self.rate:g} Hz", f"delay {self.delay}", f"link {enc(self.link_encoder_bits)}",
+                 f"motor {enc(self.motor_encoder_bits)}", f"velocity {self.velocity}"]
+        if self.noise:
+            parts.append(f"noise {self.noise:g} rad")
+        if self.torque_resolution:
+            parts.append(f"torque resolution {self.torque_resolution:g} N m")
+        if self.torque_rate_limit:
+            parts.append(f"torque rate limit {self.torque_rate_limit:g} N m/s")
+        return ", ".join(parts)
+
+
 @dataclass(frozen=True)
 class Config:
     arm: Arm
     tasks: dict[str, Task]
     pinv: PinvOptions = field(default_factory=PinvOptions)
     source: str = "<built-in>"
+    loops: dict[str, LoopModel] = field(default_factory=dict)
 
     def task(self, name: str) -> Task:
         if name not in self.tasks:
             raise ConfigError("task", _unknown(name, self.tasks, "task"))
         return self.tasks[name]
+
+    def loop(self, name: str) -> LoopModel:
+        """The loop model ``[loop.NAME]``; an unknown name is a ConfigError naming ``--loop``."""
+        if name not in self.loops:
+            known = f"known: {', '.join(sorted(self.loops))}" if self.loops else "the config defines no [loop.NAME]"
+            hint = _unknown(name, self.loops, "loop") if self.loops else f"unknown loop '{name}' ({known})"
+            raise ConfigError("--loop", hint)
+        return self.loops[name]
 
     def with_gains(self, name: str, slow: Gains | None = None, fast: Gains | None = None) -> "Config":
         """A copy with the gains of task ``name`` replaced."""
@@ -148,7 +223,7 @@ def load(path: str | Path | None = None) -> Config:
 
 
 def from_dict(data: dict, source: str = "<dict>") -> Config:
-    _check_keys(data, {"arm", "task", "pinv"}, "")
+    _check_keys(data, {"arm", "task", "pinv", "loop"}, "")
     arm = _arm(_table(data, "arm", ""))
     pinv = _pinv(data.get("pinv", {}))
     tasks_table = _table(data, "task", "")
@@ -162,7 +237,62 @@ def from_dict(data: dict, source: str = "<dict>") -> Config:
         if not isinstance(table, dict):
             raise ConfigError(where, "must be a table")
         tasks[name] = _task(name, table, arm.n, where)
-    return Config(arm=arm, tasks=tasks, pinv=pinv, source=source)
+    loops_table = data.get("loop", {})
+    if not isinstance(loops_table, dict):
+        raise ConfigError("loop", "must be a table of [loop.NAME] tables")
+    loops = {}
+    for name, table in loops_table.items():
+        where = f"loop.{name}"
+        if not _NAME.match(name):
+            raise ConfigError(where, "loop names must be lower-case identifiers (a-z, 0-9, _)")
+        if not isinstance(table, dict):
+            raise ConfigError(where, "must be a table")
+        loops[name] = _loop(name, table, where)
+    return Config(arm=arm, tasks=tasks, pinv=pinv, source=source, loops=loops)
+
+
+#: Largest control rate accepted, Hz (a sample every microsecond).
+MAX_RATE = 1e6
+
+
+def _loop(name: str, table: dict, where: str) -> LoopModel:
+    _check_keys(table, {"rate", "delay", "link_encoder_bits", "motor_encoder_bits", "velocity", "noise",
+                        "torque_resolution", "torque_rate_limit", "seed"}, where)
+    if "rate" not in table:
+        raise ConfigError(f"{where}.rate", "missing (control rate in Hz)")
+    rate = _number(table["rate"], f"{where}.rate")
+    if not 0 < rate <= MAX_RATE:
+        raise ConfigError(f"{where}.rate", f"must be a positive rate in Hz up to {MAX_RATE:g}, got {rate:g}")
+
+    def integer(key, lo, hi, default):
+        value = table.get(key, default)
+        if value is None:
+            return None
+        if isinstance(value, bool) or not isinstance(value, int):
+            raise ConfigError(f"{where}.{key}", f"must be a whole number from {lo} to {hi}, got {value!r}")
+        if not lo <= value <= hi:
+            raise ConfigError(f"{where}.{key}", f"must be from {lo} to {hi}, got {value}")
+        return value
+
+    delay = integer("delay", 0, 2, 0)
+    link_bits = integer("link_encoder_bits", 8, 32, None)
+    motor_bits = integer("motor_encoder_bits", 8, 32, None)
+    seed = integer("seed", 0, 2 ** 31 - 1, 0)
+    velocity = table.get("velocity", "measured")
+    if velocity not in VELOCITY_MODES:
+        raise ConfigError(f"{where}.velocity", _unknown(str(velocity), VELOCITY_MODES, "velocity mode"))
+    noise = _number(table.get("noise", 0.0), f"{where}.noise")
+    if noise < 0:
+        raise ConfigError(f"{where}.noise", f"must be >= 0 (standard deviation, rad), got {noise:g}")
+    optional = {}
+    for key, unit in (("torque_resolution", "N m"), ("torque_rate_limit", "N m/s")):
+        if key in table:
+            value = _number(table[key], f"{where}.{key}")
+            if value <= 0:
+                raise ConfigError(f"{where}.{key}", f"must be positive ({unit}), got {value:g}")
+            optional[key] = value
+    return LoopModel(name=name, rate=rate, delay=delay, link_encoder_bits=link_bits, motor_encoder_bits=motor_bits,
+                     velocity=velocity, noise=noise, seed=seed, **optional)
 
 
 # ---------------------------------------------------------------- pieces

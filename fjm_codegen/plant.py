@@ -1,31 +1,57 @@
-"""The full flexible-joint plant, eqs (3)-(4), as a CasADi Function.
+"""The full flexible-joint plant, eqs (3)-(4), as a CasADi Function: the one plant every loop runs.
 
 This is the system that is simulated: 4n states, never the reduced slow/fast
-models, which exist only inside the controller.
+models, which exist only inside the controller. Its parameters can be scaled
+by a vector ``theta`` (one factor per link for each entry of :data:`UNCERTAIN`),
+which Monte-Carlo runs use; ``theta = 1`` is the arm as configured. The plant
+may be a different arm from the one the controller was designed for
+(``--plant OTHER.toml``).
 """
 
 from __future__ import annotations
 
+from dataclasses import replace
+
 import casadi as ca
 
+from .config import Arm
 from .law import spd_solve
-from .model import ArmModel
+from .model import ArmModel, derive
+
+#: Plant parameters that ``theta`` scales, each with one factor per link, in this order.
+UNCERTAIN = ("mass", "com", "inertia", "motor_inertia", "stiffness")
 
 
-def plant_rhs(model: ArmModel) -> ca.Function:
-    """``(x, u) -> x'`` for ``x = [q_link, dq_link, q_motor, dq_motor]``.
+def plant_function(arm: Arm) -> ca.Function:
+    """``(x, u, theta) -> x'`` for ``x = [q_link, dq_link, q_motor, dq_motor]``.
 
     Link side: ``D q'' + C q' + G = K (q_m - q)``; motor side:
-    ``J q_m'' + K (q_m - q) = B u``.
+    ``J q_m'' + K (q_m - q) = u``. ``theta`` has ``len(UNCERTAIN) * n`` relative
+    scale factors grouped by parameter (``theta[0:n]`` scales the masses, and so
+    on); the link dynamics come from :func:`fjm_codegen.model.derive` on the
+    scaled arm.
     """
-    n = model.n
+    n = arm.n
+    theta = ca.SX.sym("theta", len(UNCERTAIN) * n)
+    scale = {name: [theta[j * n + i] for i in range(n)] for j, name in enumerate(UNCERTAIN)}
+    scaled = replace(arm, **{name: tuple(getattr(arm, name)[i] * scale[name][i] for i in range(n))
+                             for name in ("mass", "com", "inertia")})
+    model = derive(scaled)
     q, dq = model.q, model.dq
     q_m, dq_m = ca.SX.sym("q_m", n), ca.SX.sym("dq_m", n)
     u = ca.SX.sym("u", n)
     x = ca.vertcat(q, dq, q_m, dq_m)
-    spring = ca.mtimes(ca.DM(model.K), q_m - q)
+    K = ca.vertcat(*[arm.stiffness[i] * scale["stiffness"][i] for i in range(n)])
+    J = ca.vertcat(*[arm.motor_inertia[i] * scale["motor_inertia"][i] for i in range(n)])
+    spring = K * (q_m - q)
     ddq = spd_solve(model.D, spring - ca.mtimes(model.C, dq) - model.G)
-    J_inv = ca.DM(1.0 / model.J.diagonal())  # J is diagonal
-    ddq_m = J_inv * (ca.mtimes(ca.DM(model.B), u) - spring)
-    dx = ca.cse(ca.vertcat(dq, ddq, dq_m, ddq_m))
-    return ca.Function("plant", [x, u], [dx], ["x", "u"], ["dx"])
+    ddq_m = (u - spring) / J
+    return ca.Function("plant", [x, u, theta], [ca.cse(ca.vertcat(dq, ddq, dq_m, ddq_m))],
+                       ["x", "u", "theta"], ["dx"])
+
+
+def plant_rhs(model: ArmModel) -> ca.Function:
+    """``(x, u) -> x'``: :func:`plant_function` of ``model``'s arm at its configured parameters."""
+    f = plant_function(model.arm)
+    x, u = ca.SX.sym("x", 4 * model.n), ca.SX.sym("u", model.n)
+    return ca.Function("plant", [x, u], [f(x, u, ca.DM.ones(len(UNCERTAIN) * model.n))], ["x", "u"], ["dx"])

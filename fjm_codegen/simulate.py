@@ -33,14 +33,8 @@ sampled-data mode. It is slow and exists to check the compiled path.
 
 from __future__ import annotations
 
-import ctypes
 import functools
-import hashlib
-import itertools
 import math
-import os
-import subprocess
-import tempfile
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -50,19 +44,16 @@ import numpy as np
 from scipy.integrate import solve_ivp
 
 from . import reference
-from .config import Config, ConfigError, Gains, Task
-from .emit import EmittedController, emit_controller, print_body, template_environment
-from .harness import STRICT_CFLAGS, CompileError, compiler
+from .config import Arm, Config, ConfigError, Gains, LoopModel, Task
+from .emit import EmittedController, emit_controller
 from .law import build_law
+from .loop import (DIVERGENCE_BOUND, MAX_SUBSTEP, Engine, default_windows, engine, pid_controller,
+                   task_error_function)
 from .model import ArmModel, derive
 from .pid import FEEDBACKS, NumpyPid, PidGains, check_task, n_outputs, pid_function
-from .plant import plant_rhs
+from .progress import progress_enabled
+from .verdict import classify, reachability, row_metrics, task_scale
 
-#: Largest RK4 step between samples, s (see the module docstring).
-MAX_SUBSTEP = 5e-5
-#: A link or motor rate beyond this (rad/s, about 10,000 rpm) counts as divergence.
-#: Angles are not bounded: an end-effector task around the base winds them up.
-DIVERGENCE_BOUND = 1e3
 #: Default tolerances of the continuous mode.
 RTOL, ATOL = 1e-8, 1e-10
 #: Output step of the continuous mode when none is given, s.
@@ -70,8 +61,6 @@ CONTINUOUS_OUTPUT_STEP = 1e-3
 
 BACKENDS = ("c", "numpy")
 CONTROLLERS = ("uk", "pid")
-_counter = itertools.count()
-_cache: dict[str, "CompiledLoop"] = {}
 
 
 # ---------------------------------------------------------------- result
@@ -98,6 +87,14 @@ class SimulationResult:
         The components of the error (``ex, ey`` in m for an end-effector task).
     status : ndarray (N,) of int
         Controller status at each row (0 = ok; see the C API).
+    verdict : str
+        ``ok``, ``saturated``, ``lost`` or ``diverged`` (rules in :mod:`fjm_codegen.verdict`).
+    metrics : dict
+        The run's metrics (:data:`fjm_codegen.loop.METRICS`).
+    meas : ndarray (N, 2n) or None
+        The angles the controller measured, ``[q_link, q_motor]`` (sampled runs).
+    loop : LoopModel or None
+        The loop model of the run, if one was given.
     """
 
     t: np.ndarray
@@ -118,6 +115,11 @@ class SimulationResult:
     diverged_at: float | None = None
     wall_time: float = 0.0
     info: dict = field(default_factory=dict)
+    verdict: str = "ok"
+    metrics: dict = field(default_factory=dict)
+    meas: np.ndarray | None = None
+    loop: LoopModel | None = None
+    reach: object = None
 
     @property
     def n(self) -> int:
@@ -156,6 +158,8 @@ class SimulationResult:
 
     @property
     def label(self) -> str:
+        if self.loop is not None:
+            return f"{self.controller} (loop {self.loop.name})"
         rate = "continuous" if self.rate is None else f"{self.rate / 1000:g} kHz"
         return f"{self.controller} ({rate})"
 
@@ -168,6 +172,8 @@ class SimulationResult:
         cols += [f"u_{i + 1}" for i in range(n)] + ["error"]
         if self.task_kind == "end_effector":
             cols += ["ex", "ey"]
+        if self.loop is not None and self.meas is not None:
+            cols += [f"meas_q_link_{i + 1}" for i in range(n)] + [f"meas_q_motor_{i + 1}" for i in range(n)]
         return cols
 
     def table(self) -> np.ndarray:
@@ -175,6 +181,8 @@ class SimulationResult:
         parts = [self.t[:, None], self.x, self.u, self.error[:, None]]
         if self.task_kind == "end_effector":
             parts.append(self.task_error[:, :2])
+        if self.loop is not None and self.meas is not None:
+            parts.append(self.meas)
         return np.hstack(parts)
 
     def to_csv(self, path: str | Path) -> Path:
@@ -183,7 +191,9 @@ class SimulationResult:
         Columns: ``t`` (s); ``q_link_i``, ``dq_link_i``, ``q_motor_i``,
         ``dq_motor_i`` (rad, rad/s) and ``u_i`` (N m) for links ``i = 1..n``;
         ``error`` (the task error norm, see :attr:`error`); for end-effector
-        tasks also ``ex``, ``ey`` (``p - p_d``, m).
+        tasks also ``ex``, ``ey`` (``p - p_d``, m); for runs through a loop
+        model also ``meas_q_link_i``, ``meas_q_motor_i`` (rad), the angles the
+        controller measured at that sample.
         """
         path = Path(path)
         # %.17g reads back to the same double
@@ -230,30 +240,6 @@ class SimulationResult:
 # ---------------------------------------------------------------- task error
 
 
-def task_error_function(model: ArmModel, task: Task) -> ca.Function:
-    """``(t, x) -> (error, components)``, the task error measured on the link side."""
-    from .constraints import servo_constraint
-    from .expressions import to_casadi
-
-    n = model.n
-    t = ca.SX.sym("t")
-    x = ca.SX.sym("x", 4 * n)
-    q, dq = x[:n], x[n:2 * n]
-    names = {"t": t}
-    if task.kind == "joint_angle":
-        e = q - ca.vertcat(*[to_casadi(v.sym, names) for v in task.q_d])
-    elif task.kind == "joint_velocity":
-        e = dq - ca.vertcat(*[to_casadi(v.sym, names) for v in task.dq_d])
-    elif task.kind == "end_effector":
-        e = model.end_effector(q) - ca.vertcat(to_casadi(task.x_d.sym, names), to_casadi(task.y_d.sym, names))
-    else:  # raw: the constraint violation A q' - c, built on this function's symbols
-        t_raw = ca.SX.sym("t_raw")
-        phi = servo_constraint(task, model, t_raw, 0.0).phi
-        e = ca.substitute([phi], [ca.vertcat(t_raw, model.q, model.dq)], [ca.vertcat(t, q, dq)])[0]
-    e = ca.densify(e)
-    return ca.Function("task_error", [t, x], [ca.norm_2(e), e], ["t", "x"], ["error", "e"])
-
-
 def numpy_task_error(arm, task: Task, t, x) -> tuple[np.ndarray, np.ndarray]:
     """The task error in NumPy (independent of :func:`task_error_function`): ``(norm (N,), components (N, m))``."""
     n = arm.n
@@ -289,185 +275,6 @@ def _task_error_cached(arm, task: Task) -> ca.Function:
 @functools.lru_cache(maxsize=64)
 def _emit_cached(arm, task: Task, pinv, source: str) -> EmittedController:
     return emit_controller(build_law(_derive_cached(arm), task, pinv), "double", source)
-
-
-# ---------------------------------------------------------------- compiled closed loop
-
-
-def _as_emitted(controller) -> tuple[Path | None, EmittedController | None]:
-    if isinstance(controller, EmittedController):
-        return None, controller
-    return Path(controller), None
-
-
-class CompiledLoop:
-    """The closed loop (plant + controller) compiled into a private shared library.
-
-    Parameters
-    ----------
-    model : ArmModel
-        The arm (its plant is printed into the library).
-    source : path or EmittedController, optional
-        A generated controller: a directory with ``fjm_<task>.h`` and ``.c``
-        (any ``real``), or an in-memory :class:`EmittedController`.
-    pid : casadi.Function, optional
-        Instead of ``source``: a PID ``(t, x, xi) -> (u, e)`` (see
-        :func:`fjm_codegen.pid.pid_function`), printed into the library.
-    label : str
-        Name of the controller, for messages.
-    task_error : casadi.Function, optional
-        ``(t, x) -> (error, components)`` (see :func:`task_error_function`),
-        printed into the library for :meth:`errors`; default: a zero error.
-    cflags : tuple of str
-        Extra compiler flags.
-    """
-
-    def __init__(self, model: ArmModel, source=None, pid: ca.Function | None = None, label: str = "",
-                 task_error: ca.Function | None = None, cflags: tuple[str, ...] = ("-O2",)):
-        if (source is None) == (pid is None):
-            raise ValueError("give exactly one of source and pid")
-        n = model.n
-        self.n, self.nx = n, 4 * n
-        self._tmp = tempfile.TemporaryDirectory(prefix="fjm-sim-")
-        build = Path(self._tmp.name)
-        plant_f = plant_rhs(model)
-        plant_body, plant_work = print_body(plant_f, ["x", "u"], ["dx"], "double")
-        if task_error is None:
-            t_sym, x_sym = ca.SX.sym("t"), ca.SX.sym("x", self.nx)
-            task_error = ca.Function("task_error", [t_sym, x_sym], [ca.SX(1, 1), ca.SX.zeros(1)])
-        err_body, err_work = print_body(task_error, ["t", "x"], ["error", "e"], "double")
-        self.n_err = task_error.nnz_out(1)
-        ctx = dict(task="", label=label or "given", n=n, nx=self.nx, plant_body=plant_body,
-                   plant_work=plant_work, plant_ops=plant_f.n_instructions(), include=None,
-                   control_call=None, real="double", ctrl_body=[], ctrl_work=1, err_body=err_body,
-                   err_work=max(1, err_work), n_err=self.n_err, err_ops=task_error.n_instructions())
-        sources = []
-        if source is not None:
-            directory, emitted = _as_emitted(source)
-            if emitted is not None:
-                for rel, text in emitted.files.items():
-                    p = build / rel
-                    p.parent.mkdir(parents=True, exist_ok=True)
-                    p.write_text(text, encoding="utf-8")
-                directory = build / emitted.task
-            headers = sorted(directory.glob("fjm_*.h"))
-            if len(headers) != 1:
-                raise FileNotFoundError(f"expected one fjm_*.h in {directory}")
-            from .harness import controller_meta
-
-            name, n_links, _, real = controller_meta(headers[0].read_text(encoding="utf-8"))
-            if n_links != n:
-                raise ValueError(f"controller {name} is for {n_links} links, the arm has {n}")
-            self.real = real
-            ctx.update(task=name, include=f"fjm_{name}.c", control_call=f"fjm_{name}_control", real=real)
-            self.ni = 0
-            include_dir = directory
-        else:
-            ctrl_body, ctrl_work = print_body(pid, ["t", "x", "xi"], ["u", "dxi"], "double")
-            self.real = "double"
-            self.ni = pid.nnz_in(2)
-            ctx.update(task=label, ctrl_body=ctrl_body, ctrl_work=ctrl_work)
-            include_dir = build
-        self.ny = self.nx + self.ni
-        ctx.update(ni=self.ni, ny=self.ny)
-        text = template_environment().get_template("sim_closed_loop.c.j2").render(**ctx)
-        src = build / "fjm_sim.c"
-        src.write_text(text, encoding="utf-8")
-        sources.append(src)
-        self.library = build / f"libfjm_sim_{os.getpid()}_{next(_counter)}.so"
-        cmd = [*compiler(), *STRICT_CFLAGS, *cflags, "-fPIC", "-shared", f"-I{include_dir}",
-               *map(str, sources), "-o", str(self.library), "-lm"]
-        proc = subprocess.run(cmd, capture_output=True, text=True)
-        if proc.returncode != 0:
-            raise CompileError(f"{' '.join(cmd)}\n{proc.stderr}")
-        lib = ctypes.CDLL(str(self.library))
-        dp, ip = ctypes.POINTER(ctypes.c_double), ctypes.POINTER(ctypes.c_int)
-        self._rhs = lib.fjm_sim_rhs
-        self._rhs.argtypes = [ctypes.c_double, dp, dp, dp]
-        self._rhs.restype = ctypes.c_int
-        self._outputs = lib.fjm_sim_outputs
-        self._outputs.argtypes = [ctypes.c_long, dp, dp, dp, ip]
-        self._outputs.restype = ctypes.c_int
-        self._errors = lib.fjm_sim_errors
-        self._errors.argtypes = [ctypes.c_long, dp, dp, dp, dp]
-        self._errors.restype = ctypes.c_int
-        self._sampled = lib.fjm_sim_sampled
-        self._sampled.argtypes = [ctypes.c_long, ctypes.c_double, ctypes.c_int, ctypes.c_long, ctypes.c_double,
-                                  dp, dp, dp, dp, ip, ip]
-        self._sampled.restype = ctypes.c_long
-        self._lib = lib
-        self.source_text = text
-
-    def rhs(self, t: float, y) -> tuple[np.ndarray, np.ndarray, int]:
-        """Closed-loop derivative: ``(dy, u, status)`` at ``(t, y)``, ``y = [x, xi]``."""
-        y = np.ascontiguousarray(y, dtype=float)
-        dy, u = np.empty(self.ny), np.empty(self.n)
-        dp = ctypes.POINTER(ctypes.c_double)
-        status = self._rhs(t, y.ctypes.data_as(dp), dy.ctypes.data_as(dp), u.ctypes.data_as(dp))
-        return dy, u, status
-
-    def rhs_callable(self):
-        """A fast ``f(t, y) -> dy`` for SciPy (buffers reused, no u returned)."""
-        dp = ctypes.POINTER(ctypes.c_double)
-        u = np.empty(self.n)
-        u_ptr = u.ctypes.data_as(dp)
-        fn = self._rhs
-
-        def f(t, y):
-            y = np.ascontiguousarray(y, dtype=float)
-            dy = np.empty(self.ny)
-            fn(t, y.ctypes.data_as(dp), dy.ctypes.data_as(dp), u_ptr)
-            return dy
-        return f
-
-    def outputs(self, t, y) -> tuple[np.ndarray, np.ndarray]:
-        """Controller torques at many rows: ``(u (N, n), status (N,))``."""
-        t = np.ascontiguousarray(t, dtype=float)
-        y = np.ascontiguousarray(y, dtype=float).reshape(len(t), self.ny)
-        u = np.zeros((len(t), self.n))
-        status = np.zeros(len(t), dtype=np.intc)
-        dp, ip = ctypes.POINTER(ctypes.c_double), ctypes.POINTER(ctypes.c_int)
-        self._outputs(len(t), t.ctypes.data_as(dp), y.ctypes.data_as(dp), u.ctypes.data_as(dp),
-                      status.ctypes.data_as(ip))
-        return u, status
-
-    def errors(self, t, y) -> tuple[np.ndarray, np.ndarray]:
-        """Task error at many rows: ``(error (N,), components (N, m))``."""
-        t = np.ascontiguousarray(t, dtype=float)
-        y = np.ascontiguousarray(y, dtype=float).reshape(len(t), self.ny)
-        err, comps = np.zeros(len(t)), np.zeros((len(t), self.n_err))
-        dp = ctypes.POINTER(ctypes.c_double)
-        self._errors(len(t), t.ctypes.data_as(dp), y.ctypes.data_as(dp), err.ctypes.data_as(dp),
-                     comps.ctypes.data_as(dp))
-        return err, comps
-
-    def sampled(self, y0, samples: int, h: float, substeps: int, stride: int = 1,
-                bound: float = DIVERGENCE_BOUND):
-        """Run the sampled-data loop in C: ``(t, y, u, status, diverged)``."""
-        rows = samples // stride + 1
-        y0 = np.ascontiguousarray(y0, dtype=float)
-        t = np.empty(rows)
-        y = np.empty((rows, self.ny))
-        u = np.empty((rows, self.n))
-        status = np.empty(rows, dtype=np.intc)
-        diverged = ctypes.c_int(0)
-        dp, ip = ctypes.POINTER(ctypes.c_double), ctypes.POINTER(ctypes.c_int)
-        got = self._sampled(samples, h, substeps, stride, bound, y0.ctypes.data_as(dp), t.ctypes.data_as(dp),
-                            y.ctypes.data_as(dp), u.ctypes.data_as(dp), status.ctypes.data_as(ip),
-                            ctypes.byref(diverged))
-        return t[:got], y[:got], u[:got], status[:got], bool(diverged.value)
-
-
-def _compiled(key_text: str, make) -> CompiledLoop:
-    """Reuse a compiled loop for identical inputs (sweeps simulate one build many times)."""
-    key = hashlib.sha256(key_text.encode()).hexdigest()
-    loop = _cache.get(key)
-    if loop is None:
-        loop = make()
-        if len(_cache) > 64:
-            _cache.pop(next(iter(_cache)))
-        _cache[key] = loop
-    return loop
 
 
 # ---------------------------------------------------------------- NumPy closed loop
@@ -511,13 +318,14 @@ def _check_args(horizon, rate, substeps, output_dt):
 def simulate(config: Config, task: str, controller="uk", rate: float | None = None, horizon: float = 10.0, *,
              backend: str = "c", gains=None, pid_feedback: str = "motor", x0=None, substeps: int | None = None,
              output_dt: float | None = None, rtol: float = RTOL, atol: float = ATOL,
-             method: str = "LSODA", progress: bool = False) -> SimulationResult:
+             method: str = "LSODA", progress: bool = False, loop: LoopModel | str | None = None,
+             plant: Arm | None = None, theta=None) -> SimulationResult:
     """Simulate the full flexible-joint arm of ``config`` in closed loop.
 
     Parameters
     ----------
     config : Config
-        Arm, tasks and pseudo-inverse options.
+        Arm, tasks, pseudo-inverse options and loop models.
     task : str
         Name of a task of ``config``.
     controller : {"uk", "pid"}, path or EmittedController
@@ -527,11 +335,12 @@ def simulate(config: Config, task: str, controller="uk", rate: float | None = No
         build) or an :class:`~fjm_codegen.emit.EmittedController` puts that
         exact code in the loop (``backend="c"`` only).
     rate : float, optional
-        Control rate in Hz for sampled-data mode (ZOH); ``None`` for continuous.
+        Control rate in Hz of the ideal sampled loop (ZOH); ``None`` for continuous.
     horizon : float
         Simulated time, s (from ``t = 0``).
     backend : {"c", "numpy"}
-        Compiled closed loop, or the NumPy reference with a NumPy plant.
+        The loop engine (compiled C), or the NumPy reference with a NumPy
+        plant (ideal loops only).
     gains : optional
         For ``"uk"``: ``(Gains slow, Gains fast)`` or ``[k_slow, C1_slow,
         k_fast, C1_fast]`` instead of the configured gains. For ``"pid"``: a
@@ -552,11 +361,25 @@ def simulate(config: Config, task: str, controller="uk", rate: float | None = No
         SciPy integrator of the continuous mode (``"LSODA"``, ``"Radau"``, ``"BDF"``).
     progress : bool
         Show a progress bar (NumPy backend only; the C loop is one call).
+    loop : LoopModel or str, optional
+        A loop model, or the name of one of ``config.loops``: the run is
+        sampled at its rate with its delay, encoders, velocity source, noise
+        and torque effects (``rate`` is then ignored).
+    plant : Arm, optional
+        The arm that is simulated, if not the one the controller was designed
+        for (same number of links).
+    theta : array_like, optional
+        Scale factors of the plant's parameters (:data:`fjm_codegen.plant.UNCERTAIN`).
 
     Returns
     -------
     SimulationResult
+        With the run's :attr:`~SimulationResult.verdict`.
     """
+    if isinstance(loop, str):
+        loop = config.loop(loop)
+    if loop is not None:
+        rate = loop.rate
     _check_args(horizon, rate, substeps, output_dt)
     if backend not in BACKENDS:
         raise ValueError(f"backend must be one of {BACKENDS}, got {backend!r}")
@@ -565,6 +388,11 @@ def simulate(config: Config, task: str, controller="uk", rate: float | None = No
     task_obj = config.task(task)
     model = _derive_cached(config.arm)
     n = config.arm.n
+    plant_arm = plant or config.arm
+    if plant_arm.n != n:
+        raise ValueError(f"the plant has {plant_arm.n} links, the controller's arm {n}")
+    if backend != "c" and (loop is not None and not loop.ideal or plant is not None or theta is not None):
+        raise ValueError("loop effects, another plant and plant scale factors need backend='c'")
     x0 = np.zeros(4 * n) if x0 is None else np.asarray(x0, dtype=float).reshape(-1)
     if x0.shape != (4 * n,):
         raise ValueError(f"x0 must have {4 * n} entries")
@@ -598,38 +426,47 @@ def simulate(config: Config, task: str, controller="uk", rate: float | None = No
     y0 = np.concatenate([x0, np.zeros(ni)])
     start = time.perf_counter()
     info: dict = {}
+    meas = None
+    horizon = float(horizon)
+    windows = default_windows(horizon)
+    metrics = None
     if backend == "c":
         err_f = _task_error_cached(config.arm, task_obj)
+        limits = config.arm.torque_limit
         if is_pid:
-            f_pid = pid_function(model, task_obj, gains, pid_feedback, q0)
-            key = repr((config.arm, "pid", f_pid.serialize(), err_f.serialize()))
-            loop = _compiled(key, lambda: CompiledLoop(model, pid=f_pid, label=label, task_error=err_f))
+            f_pid = pid_controller(pid_function(model, task_obj, gains, pid_feedback, q0))
+            key = ("pid", plant_arm, limits, f_pid.serialize(), err_f.serialize())
+            eng = engine(key, lambda: Engine(plant_arm, err_f, controller=f_pid, limits=limits, label=label,
+                                             task=task))
         else:
             emitted = _emit_cached(config.arm, task_obj, config.pinv, config.source) if is_uk else controller
             if isinstance(emitted, EmittedController):
                 files = emitted.files
             else:
                 files = {p.name: p.read_text(encoding="utf-8") for p in sorted(Path(emitted).glob("fjm_*.[ch]"))}
-            key = repr((config.arm, "source", files, err_f.serialize()))
-            loop = _compiled(key, lambda: CompiledLoop(model, source=emitted, label=label, task_error=err_f))
+            key = ("source", plant_arm, limits, files, err_f.serialize())
+            eng = engine(key, lambda: Engine(plant_arm, err_f, source=emitted, limits=limits, label=label,
+                                             task=task))
         info["compile_time"] = time.perf_counter() - start
         if rate is None:
-            t, y, nfev, diverged_at = _continuous(loop.rhs_callable(), y0, n, horizon, output_dt, rtol, atol, method)
-            u, status = loop.outputs(t, y)
+            t, y, nfev, diverged_at = _continuous(eng.rhs_callable(theta=theta), y0, n, horizon, output_dt, rtol,
+                                                  atol, method)
+            u, status = eng.outputs(t, y)
             info["nfev"] = nfev
         else:
-            h = 1.0 / rate
-            samples = int(math.floor(horizon * rate + 1e-9))
-            substeps = substeps or max(1, math.ceil(h / MAX_SUBSTEP - 1e-9))
             stride = 1 if output_dt is None else max(1, int(round(output_dt * rate)))
-            t, y, u, status, diverged = loop.sampled(y0, samples, h, substeps, stride)
-            diverged_at = float(t[-1] + h) if diverged else None
+            run = eng.run(y0, horizon=horizon, rate=rate, loop=loop, substeps=substeps, theta=theta,
+                          stride=stride, windows=windows)
+            t, y, u, status, meas = run["t"], run["y"], run["u"], run["status"], run["meas"]
+            metrics = run["metrics"]
+            substeps = run["substeps"]
+            diverged_at = metrics["diverged_at"] if metrics["diverged_at"] >= 0 else None
     else:
         ctrl = _numpy_controller(config, task_obj, is_pid, gains, pid_feedback, q0 if is_pid else None)
         if rate is None:
             from tqdm import tqdm
 
-            bar = tqdm(total=round(horizon, 6), disable=not progress, desc="numpy continuous",
+            bar = tqdm(total=round(horizon, 6), disable=not progress_enabled(progress), desc="numpy continuous",
                        bar_format="{desc}: {percentage:3.0f}%|{bar}| t = {n:.3f}/{total:.3g} s [{elapsed}<{remaining}]")
 
             def rhs(tt, yy):
@@ -650,17 +487,22 @@ def simulate(config: Config, task: str, controller="uk", rate: float | None = No
             status = np.zeros(len(t), dtype=np.intc)
     x = y[:, :4 * n]
     if backend == "c":
-        error, comps = loop.errors(t, y)
+        error, comps = eng.errors(t, y)
     else:
         error, comps = numpy_task_error(config.arm, task_obj, t, x)
+    if metrics is None:  # continuous runs and the NumPy backend: metrics from the rows
+        metrics = row_metrics(t, error, u, status, config.arm.torque_limit, windows, diverged_at, horizon)
+    reach = reachability(config.arm, task_obj, horizon)
+    verdict = classify(metrics, horizon, task_scale(config.arm, task_obj), reach is None or reach.reachable)
     wall = time.perf_counter() - start - info.get("compile_time", 0.0)
     if is_pid:
         info["xi"] = y[:, 4 * n:]
     return SimulationResult(
         t=t, x=x, u=u, error=error, task_error=comps, status=np.asarray(status), task=task,
-        task_kind=task_obj.kind, controller=label, backend=backend, rate=rate, horizon=float(horizon),
+        task_kind=task_obj.kind, controller=label, backend=backend, rate=rate, horizon=horizon,
         torque_limit=config.arm.torque_limit, substeps=(substeps or 0) if rate is not None else 0,
-        diverged=diverged_at is not None, diverged_at=diverged_at, wall_time=wall, info=info)
+        diverged=diverged_at is not None, diverged_at=diverged_at, wall_time=wall, info=info,
+        verdict=verdict, metrics=metrics, meas=meas, loop=loop, reach=reach)
 
 
 def _continuous(fun, y0, n4, horizon, output_dt, rtol, atol, method):

@@ -20,7 +20,9 @@ import numpy as np
 from tqdm import tqdm
 
 from .closed_loop import METRICS, UNCERTAIN, LoopSpec, closed_loop
-from .config import Config, Gains
+from .config import Arm, Config, Gains, LoopModel
+from .progress import progress_enabled
+from .verdict import VERDICTS, classify_rows, reachability, task_scale
 
 #: CSV columns, in order: slow gains ``k`` and ``c1`` (C1); ``error``: task
 #: error norm at the horizon (end-effector position error in m for
@@ -28,12 +30,17 @@ from .config import Config, Gains
 #: ``peak_torque`` (N m); ``saturation_time`` (s with some torque at the
 #: limit); ``diverged`` (1 if the run blew up, then ``error`` is empty);
 #: ``ise`` (integral of the squared error norm); ``torque_cost`` (integral of
-#: ``sum (u_i / limit)^2``).
-COLUMNS = ("k", "c1", "error", "peak_torque", "saturation_time", "diverged", "ise", "torque_cost")
+#: ``sum (u_i / limit)^2``); ``saturation_after`` (s at the limit after the
+#: transient); ``error_steady`` (largest error norm over the second half of the
+#: run); ``verdict`` (``ok``, ``saturated``, ``lost`` or ``diverged``, see
+#: :mod:`fjm_codegen.verdict`).
+COLUMNS = ("k", "c1", "error", "peak_torque", "saturation_time", "diverged", "ise", "torque_cost",
+           "saturation_after", "error_steady", "verdict")
 
 #: Extra columns of a Monte-Carlo sweep: statistics of ``error`` over the
-#: perturbed plants (diverged samples excluded) and the fraction that diverged.
-MC_COLUMNS = ("error_mean", "error_std", "error_p95", "error_max", "diverged_fraction")
+#: perturbed plants (diverged samples excluded), the fraction that diverged,
+#: and the fraction whose verdict is not ``ok`` (``verdict`` stays the nominal plant's).
+MC_COLUMNS = ("error_mean", "error_std", "error_p95", "error_max", "diverged_fraction", "flagged_fraction")
 
 
 #: Bounds on one sweep: values per grid axis, closed-loop runs (each a few ms).
@@ -100,16 +107,25 @@ class SweepResult:
     monte_carlo: int = 0
     uncertainty: float = 0.0
     columns: tuple[str, ...] = field(default=COLUMNS)
+    loop: str | None = None
 
     def grid(self, column: str = "error") -> np.ndarray:
         """``column`` as an array of shape (len(c1_values), len(k_values))."""
         return np.asarray(self.table[column], dtype=float).reshape(len(self.k_values), len(self.c1_values)).T
 
-    def best(self) -> dict[str, float]:
-        """The row with the smallest error among runs that did not diverge."""
-        err = np.where(self.table["diverged"] > 0, np.inf, self.table["error"])
+    def best(self) -> dict | None:
+        """The row with the smallest error among the runs whose verdict is ``ok`` (``None`` if none is)."""
+        ok = np.asarray(self.table["verdict"]) == "ok"
+        if not ok.any():
+            return None
+        err = np.where(ok, np.nan_to_num(np.asarray(self.table["error"], dtype=float), nan=np.inf), np.inf)
         i = int(np.argmin(err))
-        return {c: float(self.table[c][i]) for c in self.columns}
+        return {c: (self.table[c][i] if c == "verdict" else float(self.table[c][i])) for c in self.columns}
+
+    def counts(self) -> dict[str, int]:
+        """How many grid points got each verdict."""
+        v = np.asarray(self.table["verdict"])
+        return {name: int(np.count_nonzero(v == name)) for name in VERDICTS}
 
     def to_csv(self, path: str | Path) -> Path:
         """Write the table (header line with the column names, one row per grid point)."""
@@ -121,6 +137,9 @@ class SweepResult:
             for i in range(len(self.table["k"])):
                 row = []
                 for c in self.columns:
+                    if c == "verdict":
+                        row.append(self.table[c][i])
+                        continue
                     v = float(self.table[c][i])
                     row.append(int(v) if c == "diverged" else ("" if not math.isfinite(v) else f"{v:.10g}"))
                 writer.writerow(row)
@@ -161,9 +180,23 @@ class SweepResult:
         if diverged.any() and min(diverged.shape) > 1:
             ax.contourf(self.k_values, self.c1_values, diverged.astype(float), levels=[0.5, 1.5],
                         hatches=["xx"], colors="none")
+        verdicts = np.asarray(self.table["verdict"]).reshape(len(self.k_values), len(self.c1_values)).T
+        kk, cc = np.meshgrid(self.k_values, self.c1_values)
+        for name, marker, colour in (("saturated", "s", "orange"), ("lost", "x", "red"), ("diverged", "+", "black")):
+            mask = verdicts == name
+            if mask.any():
+                ax.scatter(kk[mask], cc[mask], marker=marker, s=14, facecolors="none" if marker == "s" else colour,
+                           edgecolors=colour if marker == "s" else None, linewidths=0.8,
+                           label=f"{name} ({int(mask.sum())})")
+        best = self.best()
+        if best is not None:
+            ax.scatter([best["k"]], [best["c1"]], marker="*", s=90, color="white", edgecolors="black",
+                       label="smallest ok error")
+        if ax.get_legend_handles_labels()[0]:
+            ax.legend(loc="upper center", bbox_to_anchor=(0.5, -0.14), ncol=4, fontsize=7, frameon=False)
         ax.set_xlabel("slow constraint gain k")
         ax.set_ylabel("slow violation gain C1")
-        mode = "continuous" if self.rate is None else f"{self.rate:g} Hz"
+        mode = f"loop {self.loop}" if self.loop else ("continuous" if self.rate is None else f"{self.rate:g} Hz")
         what = f"{self.task}: error {self.horizon:g} s after switch-on ({mode})"
         if self.monte_carlo:
             what += f"\n{column}, {self.monte_carlo} plants, +/-{100 * self.uncertainty:g} %"
@@ -217,10 +250,10 @@ def evaluate_points(spec: LoopSpec, gains: np.ndarray, theta: np.ndarray | None 
     metrics = np.empty((count, len(METRICS)))
     diverged = np.empty(count, dtype=bool)
     slices = _chunks(count, workers)
-    bar = tqdm(total=count, desc=desc, unit="run", disable=not progress, leave=False)
+    bar = tqdm(total=count, desc=desc, unit="run", disable=not progress_enabled(progress), leave=False)
     try:
         if scheduler is None:
-            closed_loop(spec).compiled()  # compile before the bar starts moving
+            closed_loop(spec)  # compile before the bar starts moving
             for sl in slices:
                 metrics[sl], diverged[sl] = _evaluate_chunk(spec, gains[sl], theta[sl], workers)
                 bar.update(sl.stop - sl.start)
@@ -252,7 +285,7 @@ def evaluate_points(spec: LoopSpec, gains: np.ndarray, theta: np.ndarray | None 
 def run_sweep(config: Config, task: str, k_values, c1_values, *, horizon: float = 2.0, fast: Gains | None = None,
               rate: float | None = None, step: float | None = None, monte_carlo: int = 0,
               uncertainty: float = 0.1, seed: int = 0, workers: int = 2, scheduler=None,
-              progress: bool = True) -> SweepResult:
+              progress: bool = True, loop: LoopModel | None = None, plant: Arm | None = None) -> SweepResult:
     """Sweep the slow gains of ``task`` over the grid ``k_values x c1_values``.
 
     Parameters
@@ -281,6 +314,10 @@ def run_sweep(config: Config, task: str, k_values, c1_values, *, horizon: float 
         Seed of the plant perturbations.
     workers, scheduler, progress :
         See :func:`evaluate_points`.
+    loop : LoopModel, optional
+        Run every point through this loop model (it sets the rate).
+    plant : Arm, optional
+        Simulate this arm instead of the config's (the controller keeps the config's).
 
     Raises
     ------
@@ -291,17 +328,20 @@ def run_sweep(config: Config, task: str, k_values, c1_values, *, horizon: float 
     task_obj = config.task(task)
     k_values = np.atleast_1d(np.asarray(k_values, dtype=float))
     c1_values = np.atleast_1d(np.asarray(c1_values, dtype=float))
-    _check(k_values, c1_values, horizon, rate, step, monte_carlo, uncertainty, task_obj.kind)
+    _check(k_values, c1_values, horizon, loop.rate if loop else rate, step, monte_carlo, uncertainty,
+           task_obj.kind)
     fast = fast or task_obj.fast
     if fast.k <= 0 or fast.C1 >= 0:
         raise GridError(f"--fast-k/--fast-c1: need k > 0 and C1 < 0, got k={fast.k:g}, C1={fast.C1:g}")
-    spec = LoopSpec(config=config, task=task, horizon=float(horizon), rate=rate, step=step, fast=fast)
+    spec = LoopSpec(config=config, task=task, horizon=float(horizon), rate=None if loop else rate, step=step,
+                    fast=fast, loop=loop, plant=plant)
+    judge = _judge(config, task_obj, float(horizon))
     kk, cc = np.meshgrid(k_values, c1_values, indexing="ij")
     kk, cc = kk.ravel(), cc.ravel()
     gains = np.column_stack([kk, cc, np.full_like(kk, fast.k), np.full_like(kk, fast.C1)])
     metrics, diverged = evaluate_points(spec, gains, workers=workers, scheduler=scheduler, progress=progress,
                                         desc=f"sweep {task}")
-    table = _table(kk, cc, metrics, diverged)
+    table = _table(kk, cc, metrics, diverged, judge)
     columns = COLUMNS
     if monte_carlo:
         rng = np.random.default_rng(seed)
@@ -313,11 +353,22 @@ def run_sweep(config: Config, task: str, k_values, c1_values, *, horizon: float 
                                              progress=progress, desc=f"monte-carlo {task}")
         err = np.where(mc_div, np.nan, mc_metrics[:, METRICS.index("error")]).reshape(-1, monte_carlo)
         table.update(_statistics(err))
+        flagged = np.array([v != "ok" for v in judge(mc_metrics)]).reshape(-1, monte_carlo)
+        table["flagged_fraction"] = flagged.mean(axis=1)
         columns = COLUMNS + MC_COLUMNS
-    loop = closed_loop(spec)
+    built = closed_loop(spec)
     return SweepResult(task=task, kind=task_obj.kind, horizon=float(horizon), k_values=k_values,
-                       c1_values=c1_values, table=table, fast=fast, rate=rate, step=loop.step,
-                       monte_carlo=monte_carlo, uncertainty=uncertainty if monte_carlo else 0.0, columns=columns)
+                       c1_values=c1_values, table=table, fast=fast, rate=spec.sample_rate, step=built.step,
+                       monte_carlo=monte_carlo, uncertainty=uncertainty if monte_carlo else 0.0, columns=columns,
+                       loop=loop.name if loop else None)
+
+
+def _judge(config: Config, task, horizon: float):
+    """``metrics (N, len(METRICS)) -> verdicts``: :func:`fjm_codegen.verdict.classify` for this task."""
+    reach = reachability(config.arm, task, horizon)
+    scale = task_scale(config.arm, task)
+    reachable = reach is None or reach.reachable
+    return lambda metrics: classify_rows(np.atleast_2d(metrics), METRICS, horizon, scale, reachable)
 
 
 def _statistics(err: np.ndarray) -> dict[str, np.ndarray]:
@@ -335,13 +386,15 @@ def _statistics(err: np.ndarray) -> dict[str, np.ndarray]:
     return stats
 
 
-def _table(kk, cc, metrics, diverged) -> dict[str, np.ndarray]:
+def _table(kk, cc, metrics, diverged, judge) -> dict[str, np.ndarray]:
     col = {name: metrics[:, i] for i, name in enumerate(METRICS)}
     error = np.where(diverged, np.nan, col["error"])
     return {
         "k": kk, "c1": cc, "error": error, "peak_torque": col["peak_torque"],
         "saturation_time": col["saturation_time"], "diverged": diverged.astype(float),
         "ise": np.where(diverged, np.nan, col["ise"]), "torque_cost": np.where(diverged, np.nan, col["torque_cost"]),
+        "saturation_after": col["saturation_after"], "error_steady": np.where(diverged, np.nan, col["error_steady"]),
+        "verdict": np.array(judge(metrics), dtype=object),
     }
 
 

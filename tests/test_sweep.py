@@ -123,7 +123,26 @@ def test_cli_sweep_writes_csv_and_heat_map(tmp_path):
     assert [(float(r["k"]), float(r["c1"])) for r in rows] == [(k, c) for k in (2, 8) for c in (-60, -35, -10)]
     assert all(r["diverged"] == "0" and float(r["error"]) > 0 for r in rows)
     assert png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
-    assert "smallest error" in proc.stdout
+    # 0.3 s from 0.6 m off the ellipse is too short to settle: no point may be called ok
+    assert {r["verdict"] for r in rows} == {"lost"}
+    assert "no run was ok" in proc.stdout and "smallest error" not in proc.stdout
+
+
+def test_sweep_best_point_is_never_flagged(paper):
+    """On a 1 kHz grid many points ride the torque limit; the reported best is one whose verdict is ok."""
+    res = run_sweep(paper, "ellipse", [2.0, 5.0, 10.0], [-100.0, -20.0, -5.0], horizon=2.0, rate=2_000.0,
+                    progress=False)
+    verdicts = list(res.table["verdict"])
+    sat = np.asarray(res.table["saturation_after"], dtype=float)
+    # independent of the verdict code: more than 5 % of the 1.6 s after the transient at the limit
+    for v, s in zip(verdicts, sat):
+        if v == "ok" and s > 0.05 * 1.6:
+            pytest.fail(f"a run at the limit for {s:.3f} s was called {v}")
+    assert "ok" not in verdicts and res.best() is None  # 2 kHz cannot hold the paper's fast poles
+    fine = run_sweep(paper, "ellipse", [5.0, 10.0], [-100.0, -20.0], horizon=2.0, progress=False)
+    best = fine.best()
+    assert best["verdict"] == "ok" and best["error"] == min(
+        e for e, v in zip(fine.table["error"], fine.table["verdict"]) if v == "ok")
 
 
 @pytest.mark.parametrize("args, word", [
@@ -180,7 +199,9 @@ def test_monte_carlo_statistics(paper):
 
 
 def test_diverged_flag():
-    metrics = np.array([[1e-3, 0, 0, 1, 0, 10.0], [1e-3, 0, 0, 1, 0, 2e4], [np.nan] * 6])
-    x_final = np.array([[0.0] * 8, [0.0] * 8, [np.nan] * 8])
+    metrics = np.zeros((3, len(cl.METRICS)))
+    metrics[:, cl.METRICS.index("diverged_at")] = [-1.0, 0.5, -1.0]
+    metrics[2, 0] = np.nan
+    x_final = np.array([[0.0] * 8, [0.0] * 8, [0.0] * 8])
     loop = type("L", (), {})()
     assert cl.ClosedLoop.diverged(loop, metrics, x_final).tolist() == [False, True, True]

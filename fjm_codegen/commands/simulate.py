@@ -6,6 +6,8 @@ import argparse
 import math
 from pathlib import Path
 
+from ..verdict import transient_end
+
 EPILOG = """\
 modes:
   without --rate the controller is evaluated inside the right-hand side
@@ -24,6 +26,11 @@ CSV columns (--out):
                      ||q_link' - q_d'|| (rad/s, joint_velocity),
                      ||p - p_d|| (m, end_effector), ||A q' - c|| (raw)
   ex, ey             end_effector tasks only: p - p_d, m
+  meas_q_link_i      with --loop: link angle i as the controller measured it, rad
+  meas_q_motor_i     with --loop: motor angle i as the controller measured it, rad
+
+summary line: TASK LABEL backend=B: VERDICT; ... where VERDICT is ok, saturated,
+lost or diverged (rules: fjm_codegen.verdict; README, "Verdicts").
 """
 
 
@@ -54,18 +61,38 @@ def _positive_int(text: str) -> int:
     return value
 
 
+def summary_line(result, backend: str = "c") -> str:
+    """``TASK LABEL backend=B: VERDICT; ...``: the verdict is the word after the colon."""
+    unit = {"joint_angle": "rad", "joint_velocity": "rad/s", "end_effector": "m"}.get(result.task_kind, "")
+    m = result.metrics
+    what = result.verdict
+    if result.diverged:
+        what += f" at t = {result.diverged_at:.4g} s"
+    elif m.get("bad_status", 0) > 0:
+        what += f" ({int(m['bad_status'])} controller error(s))"
+    after = result.horizon - transient_end(result.horizon)
+    sat = 100 * m.get("saturation_after", 0.0) / after if after > 0 else 0.0
+    return (f"{result.task} {result.label} backend={backend}: {what}; final error {result.error[-1]:.3e} {unit}; "
+            f"steady max {m.get('error_steady', float('nan')):.3e} {unit}; max |u| {abs(result.u).max():.4g} N m; "
+            f"at the limit {sat:.3g} % after {transient_end(result.horizon):.3g} s; {len(result.t)} rows; "
+            f"wall {result.wall_time:.3f} s")
+
+
 def register(subparsers, common) -> None:
+    from ..cli import add_loop_arguments
+
     p = subparsers.add_parser(
         "simulate", help="simulate the full flexible-joint arm in closed loop (U-K or PID)",
         description="Simulate the full 4n-state flexible-joint arm in closed loop from the zero state.",
         epilog=EPILOG, formatter_class=argparse.RawDescriptionHelpFormatter)
-    common(p)
+    common(p, one_task=True)
     p.add_argument("--controller", choices=("uk", "pid"), default="uk",
                    help="uk: the generated U-K controller; pid: the section 4.1 baseline (default: uk)")
     p.add_argument("--backend", choices=("c", "numpy"), default="c",
                    help="c: compiled closed loop; numpy: the NumPy reference and plant (slow; default: c)")
     p.add_argument("--rate", type=_positive_float("Hz"), default=None,
                    help="control rate in Hz for sampled data with zero-order hold (default: continuous)")
+    add_loop_arguments(p)
     p.add_argument("--horizon", type=_positive_float("seconds"), default=10.0, help="simulated time, s (default: 10)")
     p.add_argument("--pid-feedback", choices=("motor", "link"), default="motor",
                    help="angles the PID feeds back: motor (collocated, stable; default) or link (diverges)")
@@ -84,7 +111,7 @@ def register(subparsers, common) -> None:
 
 
 def run(args) -> int:
-    from ..cli import UsageError, _load_config, output_file
+    from ..cli import UsageError, _load_config, loop_and_plant, output_file
     from ..simulate import simulate
 
     output_file(args.out, "--out")
@@ -101,6 +128,9 @@ def run(args) -> int:
         raise UsageError(f"--task: give exactly one task (known: {', '.join(sorted(cfg.tasks))})")
     name = args.task[0]
     task = cfg.task(name)
+    loop, plant = loop_and_plant(args, cfg)
+    if (loop is not None and not loop.ideal or plant is not None) and args.backend != "c":
+        raise UsageError("--backend: loop effects and --plant run on the compiled loop only (--backend c)")
     controller = args.controller
     if args.dir is not None:
         if args.controller != "uk" or args.backend != "c":
@@ -112,13 +142,13 @@ def run(args) -> int:
     if args.controller == "pid":
         from ..pid import check_task
         check_task(task)
-    result = simulate(cfg, name, controller, rate=args.rate, horizon=args.horizon, backend=args.backend,
+    rate = args.rate
+    if loop is not None and args.rate is None and args.output_dt is None and loop.rate * args.horizon > MAX_ROWS:
+        raise UsageError(f"--output-dt: {args.horizon:g} s at {loop.rate:g} Hz gives more than {MAX_ROWS:.0e} rows")
+    result = simulate(cfg, name, controller, rate=rate, horizon=args.horizon, backend=args.backend,
                       pid_feedback=args.pid_feedback, substeps=args.substeps, output_dt=args.output_dt,
-                      rtol=args.rtol, atol=args.atol, progress=args.backend == "numpy")
-    unit = {"joint_angle": "rad", "joint_velocity": "rad/s", "end_effector": "m"}.get(result.task_kind, "")
-    status = f"DIVERGED at t = {result.diverged_at:.4g} s" if result.diverged else "ok"
-    print(f"{name} {result.label} backend={args.backend}: {status}; final error {result.error[-1]:.3e} {unit}; "
-          f"max |u| {abs(result.u).max():.4g} N m; {len(result.t)} rows; wall {result.wall_time:.3f} s")
+                      rtol=args.rtol, atol=args.atol, progress=args.backend == "numpy", loop=loop, plant=plant)
+    print(summary_line(result, args.backend))
     if args.out:
         print(f"wrote {result.to_csv(args.out)}")
     if args.plot:

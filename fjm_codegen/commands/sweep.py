@@ -16,9 +16,15 @@ end-effector position error in m for end-effector tasks, the link angle /
 link rate error for joint tasks, the constraint violation for raw tasks;
 empty if the run diverged); peak_torque (N m); saturation_time (s with some
 torque at the limit); diverged (0/1); ise (integral of the squared error
-norm); torque_cost (integral of sum (u_i/limit)^2). With --monte-carlo also
-error_mean, error_std, error_p95, error_max (over the perturbed plants that did
-not diverge) and diverged_fraction.
+norm); torque_cost (integral of sum (u_i/limit)^2); saturation_after (s at the
+limit after the transient); error_steady (largest error over the second half
+of the run); verdict (ok, saturated, lost or diverged: README, "Verdicts").
+With --monte-carlo also error_mean, error_std, error_p95, error_max (over the
+perturbed plants that did not diverge), diverged_fraction and flagged_fraction
+(perturbed plants whose verdict is not ok); verdict stays the nominal plant's.
+
+The smallest error reported is the smallest among runs whose verdict is ok;
+the heat map marks saturated, lost and diverged points.
 """
 
 
@@ -48,25 +54,29 @@ def accept_negative_grids(p: argparse.ArgumentParser) -> None:
 
 
 def add_loop_options(p: argparse.ArgumentParser) -> None:
-    """Options shared by sweep and tune: horizon, fast gains, rate, step."""
+    """Options shared by sweep and tune: horizon, fast gains, rate, loop model, plant, step."""
+    from ..cli import add_loop_arguments
+
     p.add_argument("--horizon", type=float, default=2.0, help="seconds after the law is switched on (default: 2)")
     p.add_argument("--fast-k", type=float, help="fast-law gain k for every run (default: the task's)")
     p.add_argument("--fast-c1", type=float, help="fast-law gain C1 for every run (default: the task's)")
     p.add_argument("--rate", type=float,
                    help="control rate in Hz (sampled data, zero-order hold); default: continuous control")
+    add_loop_arguments(p)
     p.add_argument("--step", type=float,
                    help="RK4 step in s (default: 2/|fastest pole|, at most 2e-4)")
     p.add_argument("--workers", type=int, default=2, help="threads (default: 2)")
 
 
 def cmd_sweep(args) -> int:
-    from ..cli import UsageError, _load_config, output_file
+    from ..cli import UsageError, _load_config, loop_and_plant, output_file
     from ..sweep import GridError, parse_grid, run_sweep
 
     output_file(args.out, "--out")
     output_file(args.plot, "--plot")
     cfg = _load_config(args)
     task = _task(args, cfg)
+    loop, plant = loop_and_plant(args, cfg)
     try:
         k_values = parse_grid(args.k, "--k")
         c1_values = parse_grid(args.c1, "--c1")
@@ -75,18 +85,20 @@ def cmd_sweep(args) -> int:
         result = run_sweep(cfg, task, k_values, c1_values, horizon=args.horizon, fast=_fast(args, cfg, task),
                            rate=args.rate, step=args.step, monte_carlo=args.monte_carlo,
                            uncertainty=args.uncertainty, seed=args.seed, workers=args.workers,
-                           scheduler=args.scheduler, progress=not args.quiet)
+                           scheduler=args.scheduler, progress=not args.quiet, loop=loop, plant=plant)
     except GridError as exc:
         raise UsageError(str(exc)) from None
     out = result.to_csv(args.out)
     best = result.best()
-    n_div = int(result.table["diverged"].sum())
     points = len(result.table["k"])
     extra = f" (+{points * result.monte_carlo} on perturbed plants)" if result.monte_carlo else ""
-    print(f"{out}: {points} runs{extra} of {result.horizon:g} s (RK4 step {result.step:.3g} s), "
-          f"{n_div} diverged")
-    print(f"smallest error {best['error']:.4g} at k={best['k']:g}, C1={best['c1']:g}")
-    if result.monte_carlo:
+    counts = ", ".join(f"{v} {c}" for c, v in result.counts().items())
+    print(f"{out}: {points} runs{extra} of {result.horizon:g} s (RK4 step {result.step:.3g} s): {counts}")
+    if best is None:
+        print("no run was ok: every point saturated, lost the task or diverged")
+    else:
+        print(f"smallest error {best['error']:.4g} at k={best['k']:g}, C1={best['c1']:g} (verdict ok)")
+    if result.monte_carlo and best is not None:
         t = result.table
         i = int(((t["k"] == best["k"]) & (t["c1"] == best["c1"])).argmax())
         print(f"monte-carlo ({result.monte_carlo} plants, +/-{100 * result.uncertainty:g} %) at that point: "
@@ -103,7 +115,7 @@ def register(subparsers, common) -> None:
                               description="Sweep the slow gains k and C1 of one task and record the error at "
                                           "the horizon, from the arm at rest hanging down.",
                               epilog=HELP_EPILOG, formatter_class=argparse.RawDescriptionHelpFormatter)
-    common(p)
+    common(p, one_task=True, default_task="ellipse")
     accept_negative_grids(p)
     p.add_argument("--k", default="1:10:21", help="grid of the slow gain k (default: 1:10:21)")
     p.add_argument("--c1", default="-100:-5:21", help="grid of the slow gain C1 (default: -100:-5:21)")

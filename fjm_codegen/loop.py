@@ -1,0 +1,424 @@
+"""The one loop engine: plant, controller and loop model compiled into one C library.
+
+Every closed-loop command (``simulate``, ``sweep``, ``tune``, Monte-Carlo,
+``report``, ``compare-fast-laws``) runs through :class:`Engine`, so a loop
+effect added here applies everywhere. An engine is the C text of
+``templates/loop_engine.c.j2`` filled with three printed pieces:
+
+- the plant (:func:`fjm_codegen.plant.plant_function`: full 4n-state model,
+  parameters scaled by ``theta``; its arm may differ from the controller's);
+- a controller: a generated controller source (gains baked in, any ``real``),
+  or a printed CasADi Function ``(t, x, xi, p) -> (u, dxi)`` such as the law
+  with its gains as the parameter ``p`` (:func:`law_controller`) or the PID
+  baseline;
+- the task error ``(t, x) -> (norm, components)``.
+
+A run is either **sampled** through a :class:`~fjm_codegen.config.LoopModel`
+(the controller runs at ``t_k = k / rate`` on measured angles: white noise of
+the configured standard deviation, then encoder quantisation
+``round(angle / LSB) * LSB`` with ``LSB = 2 pi / 2^bits``; rates exact
+(``velocity = "measured"``) or backward differences of the measured angles
+(``"estimated"``); the torque is rate limited, rounded to the torque
+resolution, clipped, and acts from ``t_k + delay / rate``, zero torque before
+the first one arrives; the plant is integrated by RK4 sub-steps no longer than
+:data:`MAX_SUBSTEP`), or **continuous** (one classical RK4 step of the closed
+loop per period, the controller at every stage, on the exact state).
+
+Each run accumulates the metrics of :data:`METRICS` in C and can record its
+trajectory. :meth:`Engine.batch` runs many (gains, plant) points on POSIX
+threads; ctypes releases the GIL while it runs.
+"""
+
+from __future__ import annotations
+
+import ctypes
+import hashlib
+import itertools
+import math
+import os
+import subprocess
+import tempfile
+import threading
+from dataclasses import dataclass
+from pathlib import Path
+
+import casadi as ca
+import numpy as np
+
+from .config import Arm, LoopModel, Task
+from .constraints import servo_constraint
+from .expressions import to_casadi
+from .emit import EmittedController, print_body, template_environment
+from .harness import STRICT_CFLAGS, CompileError, compiler
+from .model import ArmModel
+from .plant import UNCERTAIN, plant_function
+
+#: Largest RK4 sub-step (s) of the plant between samples. The plant alone is not
+#: stiff; its fastest modes are the joint oscillations near 300 rad/s for the
+#: paper's arm, so omega h <= 0.015 and the RK4 phase error per step is below 1e-11.
+MAX_SUBSTEP = 5e-5
+
+#: A link or motor rate beyond this (rad/s, about 10,000 rpm) counts as divergence;
+#: the run stops there. Angles are not bounded: an end-effector task around the
+#: base winds them up.
+DIVERGENCE_BOUND = 1e3
+
+#: Per-run metrics, in order (indices of the C ``metrics`` array):
+#:
+#: - ``error``: task error norm at the end of the run (end-effector position
+#:   error in m, link angle error in rad, link rate error in rad/s, or the
+#:   constraint violation ``A q' - c`` for raw tasks);
+#: - ``ise``: integral of the squared error norm; ``torque_cost``: integral of
+#:   ``sum (u_i / limit_i)^2`` (left Riemann sums over the periods);
+#: - ``peak_torque``: largest commanded ``|u_i|`` (N m);
+#: - ``saturation_time``: time (s) with some commanded ``|u_i|`` at its limit;
+#: - ``max_state``: largest ``|x_i|`` seen;
+#: - ``saturation_after``, ``peak_torque_after``: the same after the transient
+#:   (``t >= t_transient``);
+#: - ``error_steady``: largest error norm in the steady window ``[t_steady, T]``,
+#:   and ``error_steady_early`` / ``error_steady_late`` over its two halves;
+#: - ``diverged_at``: time the run stopped diverging, -1 if it did not;
+#: - ``bad_status``: number of controller calls that returned an error status;
+#: - ``error_max``: largest error norm over the run.
+METRICS = ("error", "ise", "torque_cost", "peak_torque", "saturation_time", "max_state", "saturation_after",
+           "peak_torque_after", "error_steady", "error_steady_early", "error_steady_late", "diverged_at",
+           "bad_status", "error_max")
+
+#: Loop options passed to C, in order (see ``templates/loop_engine.c.j2``).
+OPTIONS = ("sampled", "period", "substeps", "periods", "delay", "lsb_link", "lsb_motor", "velocity_measured",
+           "noise", "torque_resolution", "torque_rate_limit", "t_transient", "t_steady", "seed", "bound",
+           "stride")
+
+_counter = itertools.count()
+_CACHE: dict[str, "Engine"] = {}
+_CACHE_LOCK = threading.Lock()
+
+
+# ---------------------------------------------------------------- controllers
+
+
+def law_controller(build) -> ca.Function:
+    """``(t, x, xi, p) -> (u, dxi)`` of a :class:`~fjm_codegen.law.LawBuild`, gains as ``p`` (4 entries)."""
+    xi = ca.SX.sym("xi", 0)
+    u = ca.densify(build.u)
+    return ca.Function("law", [build.t, build.x, xi, build.p], [ca.cse(u), ca.SX(0, 1)],
+                       ["t", "x", "xi", "p"], ["u", "dxi"])
+
+
+def pid_controller(pid: ca.Function) -> ca.Function:
+    """``(t, x, xi, p) -> (u, dxi)`` from a PID ``(t, x, xi) -> (u, dxi)`` (``p`` is empty)."""
+    t, x, xi = pid.sx_in()
+    p = ca.SX.sym("p", 0)
+    return ca.Function("pid", [t, x, xi, p], pid.call([t, x, xi]), ["t", "x", "xi", "p"], ["u", "dxi"])
+
+
+def _c_names(f: ca.Function, names: list[str], scalars=("t",)) -> list[str]:
+    """C names for the printer: a one-element array argument is ``name[0]``, not a bare scalar."""
+    out = []
+    for i, name in enumerate(names):
+        if name not in scalars and f.nnz_in(i) == 1 and f.size1_in(i) == 1:
+            out.append(f"{name}[0]")
+        else:
+            out.append(name)
+    return out
+
+
+# ---------------------------------------------------------------- task error
+
+
+def task_error_function(model: ArmModel, task: Task) -> ca.Function:
+    """``(t, x) -> (error, components)``, the task error measured on the link side."""
+    n = model.n
+    t = ca.SX.sym("t")
+    x = ca.SX.sym("x", 4 * n)
+    q, dq = x[:n], x[n:2 * n]
+    names = {"t": t}
+    if task.kind == "joint_angle":
+        e = q - ca.vertcat(*[to_casadi(v.sym, names) for v in task.q_d])
+    elif task.kind == "joint_velocity":
+        e = dq - ca.vertcat(*[to_casadi(v.sym, names) for v in task.dq_d])
+    elif task.kind == "end_effector":
+        e = model.end_effector(q) - ca.vertcat(to_casadi(task.x_d.sym, names), to_casadi(task.y_d.sym, names))
+    else:  # raw: the constraint violation A q' - c, built on this function's symbols
+        t_raw = ca.SX.sym("t_raw")
+        phi = servo_constraint(task, model, t_raw, 0.0).phi
+        e = ca.substitute([phi], [ca.vertcat(t_raw, model.q, model.dq)], [ca.vertcat(t, q, dq)])[0]
+    e = ca.densify(e)
+    return ca.Function("task_error", [t, x], [ca.norm_2(e), e], ["t", "x"], ["error", "e"])
+
+
+
+# ---------------------------------------------------------------- the engine
+
+
+@dataclass(frozen=True)
+class Windows:
+    """Time windows of a run's metrics: transient end and steady window start (s)."""
+
+    t_transient: float
+    t_steady: float
+
+
+class Engine:
+    """Plant + controller + task error compiled into one private shared library.
+
+    Parameters
+    ----------
+    plant_arm : Arm
+        The arm that is simulated (its full flexible model).
+    task_error : casadi.Function
+        ``(t, x) -> (error, components)``.
+    controller : casadi.Function, optional
+        ``(t, x, xi, p) -> (u, dxi)`` (see :func:`law_controller`, :func:`pid_controller`).
+    source : path or EmittedController, optional
+        Instead of ``controller``: a generated controller (directory with
+        ``fjm_<task>.h``/``.c``, any ``real``, or an in-memory build).
+    limits : sequence of float
+        Torque limit per joint (N m), for the saturation metrics.
+    label : str
+        Name of the controller, for messages.
+    """
+
+    def __init__(self, plant_arm: Arm, task_error: ca.Function, *, controller: ca.Function | None = None,
+                 source=None, limits=None, label: str = "", task: str = ""):
+        if (controller is None) == (source is None):
+            raise ValueError("give exactly one of controller and source")
+        n = plant_arm.n
+        self.n, self.nx = n, 4 * n
+        self.n_theta = len(UNCERTAIN) * n
+        self._tmp = tempfile.TemporaryDirectory(prefix="fjm-loop-")
+        build = Path(self._tmp.name)
+        plant_f = plant_function(plant_arm)
+        plant_body, plant_work = print_body(plant_f, _c_names(plant_f, ["x", "u", "theta"]), ["dx"], "double")
+        err_body, err_work = print_body(task_error, _c_names(task_error, ["t", "x"]), ["error", "e"], "double")
+        self.n_err = task_error.nnz_out(1)
+        limits = np.broadcast_to(np.asarray(limits if limits is not None else plant_arm.torque_limit,
+                                            dtype=float), (n,))
+        ctx = dict(task=task, label=label or "given", n=n, nx=self.nx, nth=self.n_theta, nm=len(METRICS),
+                   plant_body=plant_body, plant_work=max(1, plant_work), plant_ops=plant_f.n_instructions(),
+                   include=None, control_call=None, real="double", ctrl_body=[], ctrl_work=1, err_body=err_body,
+                   err_work=max(1, err_work), n_err=self.n_err, err_ops=task_error.n_instructions(),
+                   limits=", ".join(repr(float(v)) for v in limits))
+        include_dir = build
+        if source is not None:
+            directory, emitted = (None, source) if isinstance(source, EmittedController) else (Path(source), None)
+            if emitted is not None:
+                for rel, text in emitted.files.items():
+                    p = build / rel
+                    p.parent.mkdir(parents=True, exist_ok=True)
+                    p.write_text(text, encoding="utf-8")
+                directory = build / emitted.task
+            headers = sorted(directory.glob("fjm_*.h"))
+            if len(headers) != 1:
+                raise FileNotFoundError(f"expected one fjm_*.h in {directory}")
+            from .harness import controller_meta
+
+            name, n_links, _, real = controller_meta(headers[0].read_text(encoding="utf-8"))
+            if n_links != n:
+                raise ValueError(f"controller {name} is for {n_links} links, the arm has {n}")
+            self.real, self.ni, self.np = real, 0, 0
+            ctx.update(include=f"fjm_{name}.c", control_call=f"fjm_{name}_control", real=real)
+            include_dir = directory
+        else:
+            self.real = "double"
+            self.ni, self.np = controller.nnz_in(2), controller.nnz_in(3)
+            body, work = print_body(controller, _c_names(controller, ["t", "x", "xi", "p"]), ["u", "dxi"], "double")
+            ctx.update(ctrl_body=body, ctrl_work=max(1, work))
+        self.ny = self.nx + self.ni
+        ctx.update(ni=self.ni, ny=self.ny, np=self.np)
+        text = template_environment().get_template("loop_engine.c.j2").render(**ctx)
+        src = build / "fjm_loop.c"
+        src.write_text(text, encoding="utf-8")
+        self.library = build / f"libfjm_loop_{os.getpid()}_{next(_counter)}.so"
+        cmd = [*compiler(), *STRICT_CFLAGS, "-O2", "-fPIC", "-shared", "-pthread", f"-I{include_dir}", str(src),
+               "-o", str(self.library), "-lm"]
+        proc = subprocess.run(cmd, capture_output=True, text=True)
+        if proc.returncode != 0:
+            raise CompileError(f"{' '.join(cmd)}\n{proc.stderr}")
+        self.source_text = text
+        lib = ctypes.CDLL(str(self.library))
+        dp, ip = ctypes.POINTER(ctypes.c_double), ctypes.POINTER(ctypes.c_int)
+        self._rhs = lib.fjm_loop_rhs
+        self._rhs.argtypes = [ctypes.c_double, dp, dp, dp, dp, dp]
+        self._rhs.restype = ctypes.c_int
+        self._outputs = lib.fjm_loop_outputs
+        self._outputs.argtypes = [ctypes.c_long, dp, dp, dp, dp, ip]
+        self._errors = lib.fjm_loop_errors
+        self._errors.argtypes = [ctypes.c_long, dp, dp, dp, dp]
+        self._run = lib.fjm_loop_run
+        self._run.argtypes = [dp] * 6 + [dp, dp, dp, dp, ip]
+        self._run.restype = ctypes.c_long
+        self._batch = lib.fjm_loop_batch
+        self._batch.argtypes = [dp, ctypes.c_long, dp, dp, dp, dp, dp, ctypes.c_int]
+        self._batch.restype = ctypes.c_int
+        self._lib = lib
+
+    # ---- argument helpers
+
+    def _p(self, p) -> np.ndarray:
+        p = np.zeros(0) if p is None else np.asarray(p, dtype=float).reshape(-1)
+        if p.size != self.np:
+            raise ValueError(f"controller parameters must have {self.np} entries, got {p.size}")
+        return np.ascontiguousarray(np.concatenate([p, [0.0]]))
+
+    def _theta(self, theta) -> np.ndarray:
+        theta = np.ones(self.n_theta) if theta is None else np.asarray(theta, dtype=float).reshape(-1)
+        if theta.size != self.n_theta:
+            raise ValueError(f"theta must have {self.n_theta} entries, got {theta.size}")
+        return np.ascontiguousarray(np.concatenate([theta, [0.0]]))
+
+    def options(self, *, horizon: float, rate: float | None = None, loop: LoopModel | None = None,
+                step: float | None = None, substeps: int | None = None, windows: Windows | None = None,
+                stride: int = 0, seed: int | None = None) -> tuple[np.ndarray, float, int]:
+        """The C option vector of a run: ``(options, period, periods)``.
+
+        A ``loop`` sets the rate and every loop effect; a bare ``rate`` is the
+        ideal sampled loop (exact state, no delay); neither is continuous time
+        with RK4 steps of ``step`` s (required then).
+        """
+        if not (math.isfinite(horizon) and horizon > 0):
+            raise ValueError(f"horizon must be a positive number of seconds, got {horizon!r}")
+        if loop is not None:
+            rate = loop.rate
+        o = dict.fromkeys(OPTIONS, 0.0)
+        if rate is None:
+            if step is None or not (math.isfinite(step) and step > 0):
+                raise ValueError(f"step must be a positive number of seconds, got {step!r}")
+            periods = max(1, math.ceil(horizon / step - 1e-9))
+            period = horizon / periods
+            o.update(sampled=0.0, substeps=1.0)
+        else:
+            if not (math.isfinite(rate) and rate > 0):
+                raise ValueError(f"rate must be a positive number of Hz, got {rate!r}")
+            period = 1.0 / rate
+            periods = max(1, int(math.floor(horizon * rate + 1e-9)))
+            h_max = MAX_SUBSTEP if step is None else step
+            subs = substeps or max(1, math.ceil(period / h_max - 1e-9))
+            o.update(sampled=1.0, substeps=float(subs), velocity_measured=1.0)
+            if loop is not None:
+                o.update(delay=float(loop.delay), lsb_link=loop.lsb("link"), lsb_motor=loop.lsb("motor"),
+                         velocity_measured=1.0 if loop.velocity == "measured" else 0.0, noise=loop.noise,
+                         torque_resolution=loop.torque_resolution or 0.0,
+                         torque_rate_limit=loop.torque_rate_limit or 0.0)
+                seed = loop.seed if seed is None else seed
+        windows = windows or default_windows(horizon)
+        o.update(period=period, periods=float(periods), t_transient=windows.t_transient,
+                 t_steady=windows.t_steady, seed=float(seed or 0), bound=DIVERGENCE_BOUND, stride=float(stride))
+        return np.ascontiguousarray([o[k] for k in OPTIONS], dtype=float), period, periods
+
+    # ---- runs
+
+    def run(self, y0, *, horizon: float, p=None, theta=None, stride: int = 1, **options) -> dict:
+        """One run with its trajectory (rows every ``stride`` periods).
+
+        Returns a dict with ``t``, ``y`` (rows, 4n + ni), ``u``, ``meas`` (the
+        measured angles ``[q_link, q_motor]`` the controller saw), ``status``,
+        ``metrics`` (dict by :data:`METRICS`), ``y_final``, ``period``, ``substeps``.
+        """
+        opt, period, periods = self.options(horizon=horizon, stride=max(1, int(stride)), **options)
+        y0 = np.ascontiguousarray(np.asarray(y0, dtype=float).reshape(-1))
+        if y0.size != self.ny:
+            raise ValueError(f"initial state must have {self.ny} entries")
+        rows = periods // max(1, int(stride)) + 1
+        t = np.empty(rows)
+        y, u = np.empty((rows, self.ny)), np.empty((rows, self.n))
+        meas, status = np.empty((rows, 2 * self.n)), np.empty(rows, dtype=np.intc)
+        metrics, y_final = np.empty(len(METRICS)), np.empty(self.ny)
+        dp, ip = ctypes.POINTER(ctypes.c_double), ctypes.POINTER(ctypes.c_int)
+        pp, th = self._p(p), self._theta(theta)
+        got = self._run(opt.ctypes.data_as(dp), y0.ctypes.data_as(dp), pp.ctypes.data_as(dp), th.ctypes.data_as(dp),
+                        metrics.ctypes.data_as(dp), y_final.ctypes.data_as(dp), t.ctypes.data_as(dp),
+                        y.ctypes.data_as(dp), u.ctypes.data_as(dp), meas.ctypes.data_as(dp),
+                        status.ctypes.data_as(ip))
+        return dict(t=t[:got], y=y[:got], u=u[:got], meas=meas[:got], status=status[:got],
+                    metrics=dict(zip(METRICS, metrics.tolist())), y_final=y_final, period=period,
+                    substeps=int(opt[OPTIONS.index("substeps")]))
+
+    def batch(self, p, theta=None, *, y0=None, horizon: float, workers: int = 2, **options):
+        """Many runs without trajectories: ``(metrics (N, len(METRICS)), y_final (N, ny))``.
+
+        ``p`` is (N, np) (or (np,)); ``theta`` (N, n_theta), (n_theta,) or None
+        (the plant as configured). Run ``i`` uses noise seed ``seed + i``.
+        """
+        p = np.atleast_2d(np.asarray(p, dtype=float))
+        if self.np == 0 and p.size == 0:
+            p = np.zeros((p.shape[0] or 1, 0))
+        count = p.shape[0]
+        if p.shape[1] != self.np:
+            raise ValueError(f"controller parameters must have {self.np} columns")
+        theta = np.ones((count, self.n_theta)) if theta is None else np.asarray(theta, dtype=float)
+        theta = np.broadcast_to(np.atleast_2d(theta), (count, self.n_theta))
+        pp = np.ascontiguousarray(np.hstack([p, np.zeros((count, 1))]))
+        th = np.ascontiguousarray(np.hstack([theta, np.zeros((count, 1))]))
+        y0 = np.zeros(self.ny) if y0 is None else np.asarray(y0, dtype=float).reshape(-1)
+        y0 = np.ascontiguousarray(y0)
+        opt, _, _ = self.options(horizon=horizon, **options)
+        metrics, y_final = np.zeros((count, len(METRICS))), np.zeros((count, self.ny))
+        dp = ctypes.POINTER(ctypes.c_double)
+        status = self._batch(opt.ctypes.data_as(dp), count, y0.ctypes.data_as(dp), pp.ctypes.data_as(dp),
+                             th.ctypes.data_as(dp), metrics.ctypes.data_as(dp), y_final.ctypes.data_as(dp),
+                             int(workers))
+        if status:
+            raise RuntimeError(f"compiled closed loop failed (status {status})")
+        return metrics, y_final
+
+    # ---- pieces, for SciPy's continuous integration and for tests
+
+    def rhs_callable(self, p=None, theta=None):
+        """A fast ``f(t, y) -> dy`` for SciPy (buffers reused)."""
+        dp = ctypes.POINTER(ctypes.c_double)
+        pp, th = self._p(p), self._theta(theta)
+        u = np.empty(self.n)
+        args = (pp.ctypes.data_as(dp), th.ctypes.data_as(dp))
+        u_ptr = u.ctypes.data_as(dp)
+        fn, ny = self._rhs, self.ny
+
+        def f(t, y):
+            y = np.ascontiguousarray(y, dtype=float)
+            dy = np.empty(ny)
+            fn(t, y.ctypes.data_as(dp), *args, dy.ctypes.data_as(dp), u_ptr)
+            return dy
+        f._keep = (pp, th, u)
+        return f
+
+    def outputs(self, t, y, p=None) -> tuple[np.ndarray, np.ndarray]:
+        """Controller torques at many rows: ``(u (N, n), status (N,))``."""
+        t = np.ascontiguousarray(t, dtype=float)
+        y = np.ascontiguousarray(y, dtype=float).reshape(len(t), self.ny)
+        u, status = np.zeros((len(t), self.n)), np.zeros(len(t), dtype=np.intc)
+        dp, ip = ctypes.POINTER(ctypes.c_double), ctypes.POINTER(ctypes.c_int)
+        pp = self._p(p)
+        self._outputs(len(t), t.ctypes.data_as(dp), y.ctypes.data_as(dp), pp.ctypes.data_as(dp),
+                      u.ctypes.data_as(dp), status.ctypes.data_as(ip))
+        return u, status
+
+    def errors(self, t, y) -> tuple[np.ndarray, np.ndarray]:
+        """Task error at many rows: ``(error (N,), components (N, m))``."""
+        t = np.ascontiguousarray(t, dtype=float)
+        y = np.ascontiguousarray(y, dtype=float).reshape(len(t), self.ny)
+        err, comps = np.zeros(len(t)), np.zeros((len(t), self.n_err))
+        dp = ctypes.POINTER(ctypes.c_double)
+        self._errors(len(t), t.ctypes.data_as(dp), y.ctypes.data_as(dp), err.ctypes.data_as(dp),
+                     comps.ctypes.data_as(dp))
+        return err, comps
+
+
+def default_windows(horizon: float) -> Windows:
+    """The metric windows of :mod:`fjm_codegen.verdict`: transient ``min(1 s, 0.2 T)``, steady ``[T/2, T]``."""
+    from .verdict import transient_end
+
+    return Windows(t_transient=transient_end(horizon), t_steady=0.5 * horizon)
+
+
+def engine(key_parts, make) -> Engine:
+    """The engine for ``key_parts`` (any repr-stable value), built once per process by ``make()``."""
+    key = hashlib.sha256(repr(key_parts).encode()).hexdigest()
+    with _CACHE_LOCK:
+        found = _CACHE.get(key)
+    if found is not None:
+        return found
+    made = make()
+    with _CACHE_LOCK:
+        if len(_CACHE) > 64:
+            _CACHE.pop(next(iter(_CACHE)))
+        return _CACHE.setdefault(key, made)
