@@ -2,6 +2,8 @@
 
 Bad input of any kind (config, expressions, arguments) ends with exit code 2
 and a single line on stderr naming what is wrong; nothing is written then.
+A reader of stdout that goes away early (``| head``) ends the run quietly with
+exit code 141 (128 + SIGPIPE).
 """
 
 from __future__ import annotations
@@ -9,6 +11,7 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import importlib
+import os
 import pkgutil
 import sys
 import time
@@ -221,10 +224,22 @@ def build_parser() -> argparse.ArgumentParser:
     return parser
 
 
+#: Exit code when the reader of stdout goes away (``... | head``): 128 + SIGPIPE, as a shell reports it.
+EXIT_BROKEN_PIPE = 141
+
+
 def main(argv: list[str] | None = None) -> int:
     try:
         args = build_parser().parse_args(argv)
-        return args.func(args)
+        code = args.func(args)
+        sys.stdout.flush()  # a pipe closed early fails here rather than at interpreter exit
+        return code
+    except BrokenPipeError:
+        # the Python docs' recipe: point stdout at devnull so that the flush at exit cannot fail again
+        devnull = os.open(os.devnull, os.O_WRONLY)
+        os.dup2(devnull, sys.stdout.fileno())
+        os.close(devnull)
+        return EXIT_BROKEN_PIPE
     except (ConfigError, UsageError) as exc:
         print(f"{PROG}: error: {exc}", file=sys.stderr)
         return 2
