@@ -96,6 +96,10 @@ def cmd_generate(args) -> int:
     controllers = _emit(cfg, args.real, _tasks(args, cfg))
     tree = render_tree(controllers)
     elapsed = time.perf_counter() - start
+    from .workspace import warnings as reach_warnings  # an unreachable reference is generated all the same
+
+    for line in reach_warnings(cfg, _tasks(args, cfg)):
+        print(f"{PROG}: {line}", file=sys.stderr)
     if args.check:
         diff = stale_diff(tree, out)
         if diff:
