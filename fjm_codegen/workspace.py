@@ -47,7 +47,7 @@ STEP = 1e-3
 #: boundary is on it (reachable, and touching it).
 TOL = 1e-9
 
-_MAX_SAMPLES = 10_000_000  # samples are held in memory at once
+_MAX_SAMPLES = 1_000_000  # samples (and 7 interpolated points per interval) are held in memory at once
 _MAX_REFINED = 10_000  # intervals sampled densely
 _MAX_POLISHED = 50  # local extremes located exactly
 _DENSE = 32  # points per densely sampled interval
@@ -178,7 +178,7 @@ def check_reachability(arm: Arm, task: Task, window: tuple[float, float] = WINDO
         A simulation passes ``(0, horizon)``. Nothing outside it is checked.
     step : float, optional
         Spacing of the samples, s (default :data:`STEP`, 1 ms; widened if the
-        window would need more than ten million samples). Between samples a
+        window would need more than a million samples). Between samples a
         cubic Hermite interpolant of ``|p_d|`` built from its exact derivative
         flags intervals that may leave, and those are sampled densely; local
         extremes near or beyond a boundary are located exactly. An excursion
