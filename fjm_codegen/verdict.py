@@ -119,5 +119,19 @@ def row_metrics(t, error, u, status, limits, windows, diverged_at, horizon: floa
 
 
 def reachability(arm, task, horizon: float):
-    """Whether the task's reference stays in the arm's workspace over the run (``None``: not checked)."""
-    return None
+    """:func:`fjm_codegen.workspace.check_reachability` of the task over the run ``[0, horizon]``."""
+    from .workspace import check_reachability
+
+    return _reach_cached(arm, task, float(horizon), check_reachability)
+
+
+_REACH: dict = {}
+
+
+def _reach_cached(arm, task, horizon, check):
+    key = (arm, task, horizon)
+    if key not in _REACH:
+        if len(_REACH) > 256:
+            _REACH.clear()
+        _REACH[key] = check(arm, task, window=(0.0, horizon))
+    return _REACH[key]

@@ -70,6 +70,8 @@ def summary_line(result, backend: str = "c") -> str:
         what += f" at t = {result.diverged_at:.4g} s"
     elif m.get("bad_status", 0) > 0:
         what += f" ({int(m['bad_status'])} controller error(s))"
+    elif result.reach is not None and not result.reach.reachable:
+        what += f" (the reference leaves the workspace at t = {result.reach.first_exit:.3f} s)"
     after = result.horizon - transient_end(result.horizon)
     sat = 100 * m.get("saturation_after", 0.0) / after if after > 0 else 0.0
     return (f"{result.task} {result.label} backend={backend}: {what}; final error {result.error[-1]:.3e} {unit}; "
