@@ -2,9 +2,12 @@
 
 Runs, in one process:
 
-- the law and closed loop built as CasADi SX (timed), compiled from CasADi's
-  generated C (timed), then the 441 runs on ``--workers`` threads (best of
+- the law built as CasADi SX and printed into the loop engine, compiled with
+  ``$CC`` (timed together), then the 441 runs on ``--workers`` threads (best of
   ``--repeat``; the target is <= 10 s wall on a 2-core machine);
+- the same grid through the paper preset's ``fci`` and ``mcu`` loop models
+  (1 and 10 kHz, one sample of delay, quantised angles, differenced rates),
+  as a ratio to the ideal grid (the target is <= 2x);
 - the baseline: one plain SciPy ``solve_ivp`` (LSODA, rtol 1e-8, atol 1e-10) of
   the NumPy reference controller on the NumPy plant, same 2 s and gains.
 
@@ -51,18 +54,20 @@ def main() -> None:
     start = time.perf_counter()
     loop = cl.closed_loop(cl.LoopSpec(cfg, "ellipse", horizon=horizon))
     t_build = time.perf_counter() - start
-    start = time.perf_counter()
-    loop.compiled()
-    t_compile = time.perf_counter() - start
 
-    walls, cpus = [], []
-    for _ in range(args.repeat):
-        c0, start = cpu(), time.perf_counter()
-        metrics, _ = loop.evaluate(gains, workers=args.workers)
-        walls.append(time.perf_counter() - start)
-        cpus.append(cpu() - c0)
-    i = int(np.argmin(walls))
-    t_grid, c_grid = walls[i], cpus[i]
+    def best(closed):
+        walls, cpus = [], []
+        for _ in range(args.repeat):
+            c0, start = cpu(), time.perf_counter()
+            closed.evaluate(gains, workers=args.workers)
+            walls.append(time.perf_counter() - start)
+            cpus.append(cpu() - c0)
+        i = int(np.argmin(walls))
+        return walls[i], cpus[i]
+
+    t_grid, c_grid = best(loop)
+    t_loops = {name: best(cl.closed_loop(cl.LoopSpec(cfg, "ellipse", horizon=horizon, loop=cfg.loop(name))))[0]
+               for name in ("fci", "mcu")}
 
     # baseline: one plain SciPy run of the NumPy reference at the paper's gains
     ctrl = ReferenceController(cfg.arm, cfg.task("ellipse"), cfg.pinv)
@@ -77,11 +82,12 @@ def main() -> None:
     steps = loop.n_periods * loop.substeps
     print(f"grid               {len(k_values)} x {len(c1_values)} = {runs} runs of {horizon:g} s, "
           f"RK4 step {loop.step:.3g} s ({steps} steps per run), {args.workers} threads")
-    print(f"build (SX)         {t_build:8.2f} s")
-    print(f"compile (C)        {t_compile:8.2f} s")
+    print(f"build + compile    {t_build:8.2f} s")
     print(f"grid evaluation    {t_grid:8.2f} s wall, {c_grid:.2f} s CPU (best of {args.repeat}; "
           f"CPU/wall {c_grid / t_grid:.2f})  {runs / t_grid:.1f} runs/s")
-    print(f"grid incl. build   {t_build + t_compile + t_grid:8.2f} s wall  (target <= 10 s)")
+    print(f"grid incl. build   {t_build + t_grid:8.2f} s wall  (target <= 10 s)")
+    for name, wall in t_loops.items():
+        print(f"grid, loop {name:<7} {wall:8.2f} s wall  ratio to the ideal grid {wall / t_grid:.2f} (target <= 2)")
     print(f"one SciPy run      {t_scipy:8.2f} s wall, {c_scipy:.2f} s CPU (NumPy reference, LSODA rtol {RTOL:g}, "
           f"{sol.nfev} evaluations)")
     print(f"ratio              one SciPy run / whole grid = {t_scipy / t_grid:.2f}; "

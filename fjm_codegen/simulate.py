@@ -565,5 +565,5 @@ def _numpy_sampled(config, ctrl, y0, horizon, rate, output_dt, progress):
     return np.array(ts), np.array(ys).reshape(len(ts), -1), np.array(us).reshape(len(ts), n), diverged
 
 
-__all__ = ["simulate", "SimulationResult", "CompiledLoop", "task_error_function", "numpy_plant",
+__all__ = ["simulate", "SimulationResult", "task_error_function", "numpy_plant",
            "MAX_SUBSTEP", "RTOL", "ATOL", "ConfigError"]
