@@ -20,14 +20,31 @@ given control rate or continuous control):
   frozen-time linearisation at the horizon must be stable
   (:meth:`fjm_codegen.closed_loop.ClosedLoop.stability`: eigenvalues in the left
   half plane for continuous control, spectral radius of the sample-period map
-  below 1 for sampled-data control).
+  below 1 for sampled-data control);
+- tracking no worse than the configured gains' (unless
+  ``allow_worse_tracking``): the tracking term and the task error at the
+  horizon are at most those of the task's configured slow gains, so the torque
+  weight can only buy less torque at equal or better tracking, never trade
+  tracking away.
 
 Search, in ``(log k, log -C1)`` inside the box ``k_bounds x C1_bounds``:
 
-1. global: a log-spaced ``grid x grid`` lattice over the box, all points run at
-   once in compiled code on ``workers`` threads;
-2. local: bounded Nelder-Mead (SciPy) from the best feasible lattice point,
-   with infeasible points given an infinite cost.
+0. the configured gains are run first: they give the tracking bound and are a
+   candidate themselves, so the result never costs more than they do;
+1. global: a log-spaced ``grid x grid`` lattice over the box and ``grid``
+   points on its diagonal ``k = -C1``, all run at once in compiled code on
+   ``workers`` threads;
+2. local: bounded Nelder-Mead (SciPy), with infeasible points given an
+   infinite cost, from the best feasible point off the diagonal (the
+   configured gains or the lattice) and from the best on it, half the budget
+   each.
+
+The closed loop is the same for ``(k, C1)`` and ``(-C1, -k)``: the slow law
+enforces ``e'' + (k - C1) e' - k C1 e = 0`` on the task error, i.e. error poles
+``-k`` and ``C1``, and uses the gains only through that polynomial. The cost is
+therefore symmetric about the diagonal ``k = -C1``, and its minimum lies either
+on it (a double pole) or at a mirrored pair of points (docs/sweep.md has the
+numbers).
 
 The cost is not smooth (the torque limit switches on and off, the saturation
 time is counted in integration steps), which is why a derivative-free local
@@ -84,23 +101,31 @@ class TuneResult:
     rate: float | None
     fast: Gains
     fast_law: str = "paper"
+    #: ``(tracking, error at the horizon)`` no tuned gains may exceed (the configured gains'), or None
+    tracking_bound: tuple[float, float] | None = None
 
     def summary(self) -> str:
         b, c = self.best, self.configured
         mode = "continuous" if self.rate is None else f"{self.rate:g} Hz"
         lines = [
-            f"task {self.task} ({mode}, horizon {self.horizon:g} s, torque weight {self.torque_weight:g}, "
+            f"task {self.task} ({mode}, horizon {self.horizon:g} s, torque weight rho={self.torque_weight:g}, "
             f"{self.fast_law} fast law k={self.fast.k:g} C1={self.fast.C1:g}; {self.evaluations} runs)",
-            _line("tuned", b),
-            _line("configured", c),
+            f"cost = tracking + rho x torque: tracking = (1/T) int ||e||^2 dt (m^2 for end-effector tasks), "
+            f"torque = (1/T) int sum (u_i/u_max)^2 dt",
         ]
+        if self.tracking_bound is not None:
+            lines.append(f"tracking bound (the configured gains'; --allow-worse-tracking lifts it): "
+                         f"tracking <= {self.tracking_bound[0]:.6g}, error@T <= {self.tracking_bound[1]:.6g}")
+        lines += [_line("tuned", b, self.torque_weight), _line("configured", c, self.torque_weight)]
+        if b.k == c.k and b.C1 == c.C1:
+            lines.append("no feasible gains in the box beat the configured ones; they are kept")
         return "\n".join(lines)
 
 
-def _line(label: str, e: Evaluation) -> str:
-    text = (f"{label:>10}: k={e.k:.4g} C1={e.C1:.4g}  cost={e.cost:.6g} (tracking {e.tracking:.4g} + "
-            f"torque {e.torque:.4g})  error@T={e.error:.3g}  saturated {e.saturation_time:.3g} s  "
-            f"stability {e.stability:.3g}")
+def _line(label: str, e: Evaluation, rho: float) -> str:
+    """One gain set; the cost is printed as the sum of its weighted terms (they add up to it)."""
+    text = (f"{label:>10}: k={e.k:.4g} C1={e.C1:.4g}  cost={_terms(e, rho)}  rms error {math.sqrt(e.tracking):.3g}  "
+            f"error@T={e.error:.3g}  saturated {e.saturation_time:.3g} s  stability {e.stability:.3g}")
     return text if e.feasible else f"{text}  INFEASIBLE: {e.reason}"
 
 
@@ -115,6 +140,7 @@ class _Problem:
         self.max_sat = max_saturation
         self.workers = workers
         self.count = 0
+        self.bound: tuple[float, float] | None = None  # (tracking, error at T), see tune()
 
     def evaluate(self, points: np.ndarray) -> list[Evaluation]:
         points = np.atleast_2d(points)
@@ -136,6 +162,10 @@ class _Problem:
                 reason = "unstable linearisation at the horizon"
             elif sat > self.max_sat:
                 reason = f"at the torque limit for {sat:.3g} s > {self.max_sat:g} s"
+            elif self.bound is not None and tracking > self.bound[0]:
+                reason = f"tracking {tracking:.4g} worse than the configured gains' {self.bound[0]:.4g}"
+            elif self.bound is not None and m[_I["error"]] > self.bound[1]:
+                reason = f"error@T {m[_I['error']]:.3g} worse than the configured gains' {self.bound[1]:.3g}"
             cost = tracking + self.rho * torque
             out.append(Evaluation(k, c1, cost if not reason else math.inf, tracking, torque, m[_I["error"]], sat,
                                   margin, not reason, reason))
@@ -149,7 +179,8 @@ MAX_EVALUATIONS = 10_000
 
 def tune(config: Config, task: str, *, horizon: float = 2.0, rate: float | None = None, fast: Gains | None = None,
          step: float | None = None, torque_weight: float = 1.0, max_saturation: float = 0.1, k_bounds=(0.5, 50.0), c1_bounds=(-1000.0, -1.0),
-         grid: int = 9, max_evaluations: int = 150, workers: int = 2) -> TuneResult:
+         grid: int = 9, max_evaluations: int = 150, workers: int = 2,
+         allow_worse_tracking: bool = False) -> TuneResult:
     """Find slow gains ``(k, C1)`` of ``task`` that minimise the documented cost.
 
     Parameters
@@ -176,11 +207,16 @@ def tune(config: Config, task: str, *, horizon: float = 2.0, rate: float | None 
         Budget of the local stage (closed-loop runs).
     workers : int
         Threads for the lattice.
+    allow_worse_tracking : bool
+        Drop the default bound that the tuned gains track no worse than the
+        configured ones (tracking term and error at the horizon).
 
     Raises
     ------
     TuneError
-        For a bad box or settings, or if no lattice point is feasible.
+        For a bad box or settings, or if neither the configured gains nor any
+        lattice point is feasible (the message says why, see
+        :func:`_nothing_feasible`).
     """
     task_obj = config.task(task)
     if task_obj.kind == "joint_velocity":
@@ -204,6 +240,14 @@ def tune(config: Config, task: str, *, horizon: float = 2.0, rate: float | None 
         raise TuneError(f"--step: must be positive and at most the horizon, got {step:g}")
     prob = _Problem(config, task, horizon, rate, fast, step, torque_weight, max_saturation, workers)
 
+    # 0. the configured gains: a candidate (the result is never worse), and the tracking bound
+    g = task_obj.slow
+    configured = prob.evaluate(np.array([[g.k, g.C1]]))[0]
+    bound = None
+    if not allow_worse_tracking and configured.reason != "diverged":
+        bound = (configured.tracking, configured.error)
+    prob.bound = bound
+
     lo = np.array([math.log(k_lo), math.log(-c_hi)])
     hi = np.array([math.log(k_hi), math.log(-c_lo)])
 
@@ -214,13 +258,18 @@ def tune(config: Config, task: str, *, horizon: float = 2.0, rate: float | None 
     axes = [np.linspace(lo[i], hi[i], grid) for i in range(2)]
     Z = np.array([(a, b) for a in axes[0] for b in axes[1]])
     lattice = prob.evaluate(np.array([gains_of(z) for z in Z]))
-    order = np.argsort([e.cost for e in lattice])
-    if not lattice[order[0]].feasible:
-        reasons = sorted({e.reason for e in lattice})
-        raise TuneError(f"no feasible gains in the box ({'; '.join(reasons)})")
-    best = lattice[order[0]]
+    # the diagonal k = -C1 (a double error pole): the cost is symmetric about it, so it has no slope across
+    # it there and the optimum is often on it, between lattice points
+    d_lo, d_hi = max(lo[0], lo[1]), min(hi[0], hi[1])
+    diagonal = prob.evaluate(np.array([gains_of((d, d)) for d in np.linspace(d_lo, d_hi, grid)])) \
+        if d_lo < d_hi else []
+    by_cost = lambda e: e.cost  # noqa: E731
+    best = min([configured, *lattice, *diagonal], key=by_cost)  # the configured gains first: kept on a tie
+    if not best.feasible:
+        raise TuneError(_nothing_feasible([configured, *lattice, *diagonal], config, rate, fast))
 
-    # 2. local Nelder-Mead in log coordinates, cached so repeated vertices cost nothing
+    # 2. local Nelder-Mead in log coordinates from the best off the diagonal and the best on it (a coarse
+    # lattice alone can start it in the wrong valley), cached so repeated vertices cost nothing
     cache: dict[tuple[float, float], Evaluation] = {}
 
     def cost(z):
@@ -230,24 +279,57 @@ def tune(config: Config, task: str, *, horizon: float = 2.0, rate: float | None 
             cache[key] = prob.evaluate(np.array([gains_of(z)]))[0]
         return cache[key].cost
 
+    starts = [e for e in (min([configured, *lattice], key=by_cost), min(diagonal, key=by_cost, default=None))
+              if e is not None and e.feasible]
     if max_evaluations:
-        z0 = np.array([math.log(best.k), math.log(-best.C1)])
-        step = (hi - lo) / (grid - 1) / 2  # half a lattice cell
-        simplex = np.array([z0, np.clip(z0 + [step[0], 0], lo, hi), np.clip(z0 + [0, step[1]], lo, hi)])
-        minimize(cost, z0, method="Nelder-Mead", bounds=list(zip(lo, hi)),
-                 options={"initial_simplex": simplex, "maxfev": max_evaluations, "xatol": 1e-3, "fatol": 1e-9})
-        local_best = min(cache.values(), key=lambda e: e.cost)
+        for start in starts:
+            z0 = np.clip([math.log(start.k), math.log(-start.C1)], lo, hi)
+            step = (hi - lo) / (grid - 1) / 2  # half a lattice cell
+            simplex = np.array([z0, np.clip(z0 + [step[0], 0], lo, hi), np.clip(z0 + [0, step[1]], lo, hi)])
+            minimize(cost, z0, method="Nelder-Mead", bounds=list(zip(lo, hi)),
+                     options={"initial_simplex": simplex, "maxfev": max(1, max_evaluations // len(starts)),
+                              "xatol": 1e-3, "fatol": 1e-9})
+        local_best = min(cache.values(), key=by_cost, default=best)
         if local_best.cost < best.cost:
             best = local_best
 
-    g = task_obj.slow
-    configured = prob.evaluate(np.array([[g.k, g.C1]]))[0]
     if math.isinf(configured.cost):  # still show what it would cost
         configured = Evaluation(**{**configured.__dict__,
                                    "cost": configured.tracking + torque_weight * configured.torque})
     return TuneResult(task=task, best=best, configured=configured, evaluations=prob.count,
                       torque_weight=torque_weight, max_saturation=max_saturation, horizon=horizon, rate=rate,
-                      fast=fast, fast_law=task_obj.fast_law)
+                      fast=fast, fast_law=task_obj.fast_law, tracking_bound=bound)
+
+
+#: Fastest fast-loop pole, in rad per sample, that a sampled-data loop was seen to hold: the paper's arm
+#: and fast gains (10000 rad/s) are feasible at 6 kHz (1.67 rad per sample) and not at 5.5 kHz (1.82),
+#: close to the bound |lambda| T < 2 of a forward-Euler step.
+RAD_PER_SAMPLE = 1.7
+
+
+def fast_poles(config: Config, fast: Gains) -> tuple[float, float, float]:
+    """``(mu, -k_fast / sqrt(mu), C1_fast / sqrt(mu))``: the fast loop's poles (rad/s), ``mu = 1 / min K``."""
+    mu = 1.0 / float(np.min(config.arm.stiffness))
+    return mu, -fast.k / math.sqrt(mu), fast.C1 / math.sqrt(mu)
+
+
+def _nothing_feasible(evaluations: list[Evaluation], config: Config, rate, fast: Gains) -> str:
+    """One line saying why no gains were feasible, naming the option to change."""
+    reasons = "; ".join(sorted({e.reason for e in evaluations if not e.feasible}))
+    if rate is not None:
+        mu, p1, p2 = fast_poles(config, fast)
+        fastest = max(abs(p1), abs(p2))
+        if fastest / rate > RAD_PER_SAMPLE:
+            return (f"--rate: no feasible gains at {rate:g} Hz: tune changes only the slow gains k, C1, and the fixed "
+                    f"fast gains (k={fast.k:g}, C1={fast.C1:g}) place the fast loop's poles at -k_fast/sqrt(mu) = "
+                    f"{p1:.6g} and C1_fast/sqrt(mu) = {p2:.6g} rad/s (mu = 1/min stiffness = {mu:.3g}), "
+                    f"{fastest / rate:.3g} rad per sample at {rate:g} Hz, more than the about {RAD_PER_SAMPLE:g} "
+                    f"a sampled loop holds (fastest pole below {RAD_PER_SAMPLE * rate:.4g} rad/s); raise --rate, "
+                    f"lower --fast-k/--fast-c1, or use fast-gain tuning in a loop (`tune --loop`) ({reasons})")
+    if "worse than the configured" in reasons:
+        return (f"no feasible gains in the box track as well as the configured gains ({reasons}); "
+                f"--allow-worse-tracking accepts worse tracking for less torque")
+    return f"no feasible gains in the box ({reasons})"
 
 
 # ---------------------------------------------------------------- writing the config back
@@ -268,11 +350,16 @@ def tuned_config_text(source: str | Path, result: TuneResult) -> str:
     mode = "continuous control" if result.rate is None else f"{result.rate:g} Hz"
     head = [
         f"# Slow gains of task '{result.task}' tuned by fjm-codegen tune ({mode}, horizon {result.horizon:g} s,",
-        f"# torque weight {result.torque_weight:g}): cost {result.best.cost:.6g}, "
-        f"configured gains k={result.configured.k:g} C1={result.configured.C1:g} cost {result.configured.cost:.6g}.",
+        f"# torque weight {result.torque_weight:g}): cost {_terms(result.best, result.torque_weight)},",
+        f"# configured gains k={result.configured.k:g} C1={result.configured.C1:g}: "
+        f"cost {_terms(result.configured, result.torque_weight)}.",
         "",
     ]
     return "\n".join(head) + dump_toml(data)
+
+
+def _terms(e: Evaluation, rho: float) -> str:
+    return f"{e.cost:.6g} = tracking {e.tracking:.6g} + torque {rho * e.torque:.6g} ({rho:g} x {e.torque:.6g})"
 
 
 def dump_toml(data: dict) -> str:

@@ -576,6 +576,8 @@ SUBCOMMAND_CASES = [
     ("tune_grid_zero", ["tune", "--task", "angle", "--grid", "0"], "grid >= 2"),
     ("tune_torque_weight_negative", ["tune", "--task", "angle", "--torque-weight", "-1"], "torque weight and max saturation must be >= 0"),
     ("tune_workers_zero", ["tune", "--task", "angle", "--workers", "0"], "--workers: must be at least 1"),
+    ("tune_rate_too_slow_for_fast_gains", ["tune", "--task", "ellipse", "--rate", "1000", "--horizon", "0.2", "--grid",
+                                           "2", "--max-evaluations", "0"], "--rate: no feasible gains at 1000 Hz"),
     ("report_out_missing", ["report"], "the following arguments are required: --out"),
     ("report_out_is_a_file", ["report", "--out", "a_file"], "--out: a_file exists and is not a directory"),
     ("report_config_without_tasks", ["report", "--out", "r", "--config", "THREE_LINK"], "--config: the report needs tasks angle, velocity and ellipse"),

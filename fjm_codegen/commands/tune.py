@@ -11,12 +11,17 @@ from .sweep import _fast, _task, accept_negative_grids, add_loop_options
 HELP_EPILOG = """\
 cost: (1/T) int ||e||^2 dt + rho (1/T) int sum (u_i/u_max)^2 dt over the
 horizon T, e the task error (end-effector position error for end-effector
-tasks), u the applied torques, rho = --torque-weight. Feasible gains keep some
-torque at the limit for at most --max-saturation s, do not diverge, and give a
-stable linearised loop at the horizon (at --rate if given). Search: a
---grid x --grid log-spaced lattice over the bounds, then bounded Nelder-Mead
-from the best feasible point. The config written to --out is the input config
-with the task's slow gains replaced: pass it to 'fjm-codegen generate --config'.
+tasks), u the applied torques, rho = --torque-weight; the printed cost is the
+sum of the printed terms. Feasible gains keep some torque at the limit for at
+most --max-saturation s, do not diverge, give a stable linearised loop at the
+horizon (at --rate if given) and, unless --allow-worse-tracking, track no worse
+than the configured gains (tracking term and error at the horizon). Search:
+the configured gains, a --grid x --grid log-spaced lattice over the bounds,
+then bounded Nelder-Mead from the best feasible point; the result never costs
+more than the configured gains. Only the slow gains are tuned: a --rate too
+slow for the fixed fast gains finds nothing and says so (exit 2). The config
+written to --out is the input config with the task's slow gains replaced: pass
+it to 'fjm-codegen generate --config'.
 """
 
 
@@ -45,7 +50,8 @@ def cmd_tune(args) -> int:
         result = tune(cfg, task, horizon=args.horizon, rate=args.rate, fast=_fast(args, cfg, task), step=args.step,
                       torque_weight=args.torque_weight, max_saturation=args.max_saturation,
                       k_bounds=_bounds(args.k_bounds, "--k-bounds"), c1_bounds=_bounds(args.c1_bounds, "--c1-bounds"),
-                      grid=args.grid, max_evaluations=args.max_evaluations, workers=args.workers)
+                      grid=args.grid, max_evaluations=args.max_evaluations, workers=args.workers,
+                      allow_worse_tracking=args.allow_worse_tracking)
     except TuneError as exc:
         raise UsageError(str(exc)) from None
     print(result.summary())
@@ -66,6 +72,9 @@ def register(subparsers, common) -> None:
     accept_negative_grids(p)
     add_loop_options(p)
     p.add_argument("--torque-weight", type=float, default=1.0, help="rho of the cost (default: 1)")
+    p.add_argument("--allow-worse-tracking", action="store_true",
+                   help="let the cost trade tracking for torque; by default the tuned gains track no worse than "
+                        "the configured ones (tracking term and error at the horizon)")
     p.add_argument("--max-saturation", type=float, default=0.1,
                    help="longest time in s with a torque at the limit (default: 0.1)")
     p.add_argument("--k-bounds", default="0.5:50", help="search range of k, LO:HI (default: 0.5:50)")
