@@ -301,9 +301,10 @@ def tune(config: Config, task: str, *, horizon: float = 2.0, rate: float | None 
                       fast=fast, fast_law=task_obj.fast_law, tracking_bound=bound)
 
 
-#: Fastest fast-loop pole, in rad per sample, that a sampled-data loop was seen to hold: the paper's arm
-#: and fast gains (10000 rad/s) are feasible at 6 kHz (1.67 rad per sample) and not at 5.5 kHz (1.82),
-#: close to the bound |lambda| T < 2 of a forward-Euler step.
+#: Fastest fast-loop pole, in rad per sample, that a sampled-data loop was seen to hold: with the paper's
+#: arm and fast gains (10000 rad/s) the ellipse task is feasible at 6 kHz (1.67 rad per sample), only just
+#: at 5.5 kHz (1.82: one point, spectral radius 1 - 9e-5) and not at 5 kHz (2.0), the bound
+#: |lambda| T < 2 of a forward-Euler step.
 RAD_PER_SAMPLE = 1.7
 
 
