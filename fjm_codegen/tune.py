@@ -53,6 +53,7 @@ method follows the lattice rather than a gradient method.
 
 from __future__ import annotations
 
+import csv
 import math
 import tomllib
 from dataclasses import dataclass
@@ -62,7 +63,9 @@ import numpy as np
 from scipy.optimize import minimize
 
 from .closed_loop import METRICS, LoopSpec, closed_loop
-from .config import Config, Gains
+from .config import Arm, Config, Gains, LoopModel
+from .progress import progress_enabled
+from .verdict import classify, reachability, task_scale
 
 _I = {name: i for i, name in enumerate(METRICS)}
 
@@ -85,6 +88,7 @@ class Evaluation:
     stability: float  # < 0: stable (see ClosedLoop.stability)
     feasible: bool
     reason: str = ""
+    verdict: str = "ok"  # see fjm_codegen.verdict: a tuned result is always ok
 
 
 @dataclass(frozen=True)
@@ -103,10 +107,33 @@ class TuneResult:
     fast_law: str = "paper"
     #: ``(tracking, error at the horizon)`` no tuned gains may exceed (the configured gains'), or None
     tracking_bound: tuple[float, float] | None = None
+    #: every gain set evaluated, in order (the configured gains first)
+    history: tuple[Evaluation, ...] = ()
+    loop: str | None = None
+
+    #: Columns of :meth:`to_csv`.
+    CSV_COLUMNS = ("k", "c1", "cost", "tracking", "torque", "error", "saturation_time", "stability", "feasible",
+                   "verdict", "reason")
+
+    def to_csv(self, path) -> Path:
+        """Every evaluation as CSV: slow gains ``k``, ``c1``; ``cost`` (empty if infeasible); ``tracking``
+        ((1/T) int ||e||^2); ``torque`` ((1/T) int sum (u/u_max)^2); ``error`` (at the horizon);
+        ``saturation_time`` (s at the limit); ``stability`` (< 0 stable); ``feasible`` (0/1); ``verdict``
+        (ok, saturated, lost, diverged); ``reason`` (why infeasible)."""
+        path = Path(path)
+        with path.open("w", newline="") as fh:
+            writer = csv.writer(fh)
+            writer.writerow(self.CSV_COLUMNS)
+            for e in self.history:
+                writer.writerow([f"{e.k:.10g}", f"{e.C1:.10g}", "" if math.isinf(e.cost) else f"{e.cost:.10g}",
+                                 f"{e.tracking:.10g}", f"{e.torque:.10g}", f"{e.error:.10g}",
+                                 f"{e.saturation_time:.10g}", f"{e.stability:.6g}", int(e.feasible), e.verdict,
+                                 e.reason])
+        return path
 
     def summary(self) -> str:
         b, c = self.best, self.configured
-        mode = "continuous" if self.rate is None else f"{self.rate:g} Hz"
+        mode = f"loop {self.loop}" if self.loop else ("continuous" if self.rate is None else f"{self.rate:g} Hz")
         lines = [
             f"task {self.task} ({mode}, horizon {self.horizon:g} s, torque weight rho={self.torque_weight:g}, "
             f"{self.fast_law} fast law k={self.fast.k:g} C1={self.fast.C1:g}; {self.evaluations} runs)",
@@ -124,16 +151,26 @@ class TuneResult:
 
 def _line(label: str, e: Evaluation, rho: float) -> str:
     """One gain set; the cost is printed as the sum of its weighted terms (they add up to it)."""
-    text = (f"{label:>10}: k={e.k:.4g} C1={e.C1:.4g}  cost={_terms(e, rho)}  rms error {math.sqrt(e.tracking):.3g}  "
+    text = (f"{label:>10}: {e.verdict}; k={e.k:.4g} C1={e.C1:.4g}  cost={_terms(e, rho)}  "
+            f"rms error {math.sqrt(e.tracking):.3g}  "
             f"error@T={e.error:.3g}  saturated {e.saturation_time:.3g} s  stability {e.stability:.3g}")
     return text if e.feasible else f"{text}  INFEASIBLE: {e.reason}"
 
 
 class _Problem:
     def __init__(self, config: Config, task: str, horizon: float, rate, fast: Gains, step, torque_weight: float,
-                 max_saturation: float, workers: int):
-        self.spec = LoopSpec(config=config, task=task, horizon=horizon, rate=rate, step=step, fast=fast)
+                 max_saturation: float, workers: int, loop: LoopModel | None = None, plant: Arm | None = None,
+                 progress: bool = False):
+        self.spec = LoopSpec(config=config, task=task, horizon=horizon, rate=None if loop else rate, step=step,
+                             fast=fast, loop=loop, plant=plant)
         self.loop = closed_loop(self.spec)
+        task_obj = config.task(task)
+        reach = reachability(config.arm, task_obj, horizon)
+        self._judge = (task_scale(config.arm, task_obj), reach is None or reach.reachable)
+        self.history: list[Evaluation] = []
+        from tqdm import tqdm
+
+        self.bar = tqdm(desc=f"tune {task}", unit="run", disable=not progress_enabled(progress), leave=False)
         self.fast = fast
         self.T = horizon
         self.rho = torque_weight
@@ -149,12 +186,14 @@ class _Problem:
         diverged = self.loop.diverged(metrics, x_final)
         self.count += points.shape[0]
         out = []
+        self.bar.update(points.shape[0])
         for (k, c1), m, xf, div, g in zip(points, metrics, x_final, diverged, gains):
             tracking, torque = m[_I["ise"]] / self.T, m[_I["torque_cost"]] / self.T
             sat = m[_I["saturation_time"]]
+            verdict = classify(dict(zip(METRICS, m)), self.T, *self._judge)
             if div:
                 out.append(Evaluation(k, c1, math.inf, tracking, torque, m[_I["error"]], sat, math.nan, False,
-                                      "diverged"))
+                                      "diverged", verdict))
                 continue
             margin = self.loop.stability(xf, self.T, g)
             reason = ""
@@ -166,9 +205,12 @@ class _Problem:
                 reason = f"tracking {tracking:.4g} worse than the configured gains' {self.bound[0]:.4g}"
             elif self.bound is not None and m[_I["error"]] > self.bound[1]:
                 reason = f"error@T {m[_I['error']]:.3g} worse than the configured gains' {self.bound[1]:.3g}"
+            elif verdict != "ok":
+                reason = f"verdict {verdict}"
             cost = tracking + self.rho * torque
             out.append(Evaluation(k, c1, cost if not reason else math.inf, tracking, torque, m[_I["error"]], sat,
-                                  margin, not reason, reason))
+                                  margin, not reason, reason, verdict))
+        self.history += out
         return out
 
 
@@ -180,7 +222,8 @@ MAX_EVALUATIONS = 10_000
 def tune(config: Config, task: str, *, horizon: float = 2.0, rate: float | None = None, fast: Gains | None = None,
          step: float | None = None, torque_weight: float = 1.0, max_saturation: float = 0.1, k_bounds=(0.5, 50.0), c1_bounds=(-1000.0, -1.0),
          grid: int = 9, max_evaluations: int = 150, workers: int = 2,
-         allow_worse_tracking: bool = False) -> TuneResult:
+         allow_worse_tracking: bool = False, loop: LoopModel | None = None, plant: Arm | None = None,
+         progress: bool = False) -> TuneResult:
     """Find slow gains ``(k, C1)`` of ``task`` that minimise the documented cost.
 
     Parameters
@@ -210,6 +253,16 @@ def tune(config: Config, task: str, *, horizon: float = 2.0, rate: float | None 
     allow_worse_tracking : bool
         Drop the default bound that the tuned gains track no worse than the
         configured ones (tracking term and error at the horizon).
+    loop : LoopModel, optional
+        Tune in this loop model (it sets the rate). Only the slow gains are
+        tuned; the fast gains stay as given.
+    plant : Arm, optional
+        Tune on this arm instead of the config's (the law keeps the config's).
+    progress : bool
+        Show a progress bar of the closed-loop runs (on a terminal only).
+
+    Only gains whose run's verdict is ``ok`` (:mod:`fjm_codegen.verdict`) are
+    feasible, so the result is never flagged.
 
     Raises
     ------
@@ -226,6 +279,8 @@ def tune(config: Config, task: str, *, horizon: float = 2.0, rate: float | None 
         raise TuneError(f"bounds: need 0 < k_lo < k_hi and C1_lo < C1_hi < 0, got k {k_bounds}, C1 {c1_bounds}")
     if not (math.isfinite(horizon) and horizon > 0):
         raise TuneError(f"--horizon: must be a positive number of seconds, got {horizon:g}")
+    if loop is not None:
+        rate = loop.rate
     if rate is not None and not (math.isfinite(rate) and rate * horizon >= 1):
         raise TuneError(f"--rate: must be a positive number of Hz with a sample in the horizon, got {rate:g}")
     if torque_weight < 0 or max_saturation < 0 or grid < 2 or max_evaluations < 0:
@@ -238,8 +293,18 @@ def tune(config: Config, task: str, *, horizon: float = 2.0, rate: float | None 
     fast = fast or task_obj.fast
     if step is not None and not (math.isfinite(step) and 0 < step <= horizon):
         raise TuneError(f"--step: must be positive and at most the horizon, got {step:g}")
-    prob = _Problem(config, task, horizon, rate, fast, step, torque_weight, max_saturation, workers)
+    prob = _Problem(config, task, horizon, rate, fast, step, torque_weight, max_saturation, workers, loop, plant,
+                    progress)
 
+    try:
+        return _search(prob, config, task, task_obj, fast, rate, loop, horizon, torque_weight, max_saturation,
+                       allow_worse_tracking, k_lo, k_hi, c_lo, c_hi, grid, max_evaluations)
+    finally:
+        prob.bar.close()
+
+
+def _search(prob, config, task, task_obj, fast, rate, loop, horizon, torque_weight, max_saturation,
+            allow_worse_tracking, k_lo, k_hi, c_lo, c_hi, grid, max_evaluations) -> TuneResult:
     # 0. the configured gains: a candidate (the result is never worse), and the tracking bound
     g = task_obj.slow
     configured = prob.evaluate(np.array([[g.k, g.C1]]))[0]
@@ -298,7 +363,8 @@ def tune(config: Config, task: str, *, horizon: float = 2.0, rate: float | None 
                                    "cost": configured.tracking + torque_weight * configured.torque})
     return TuneResult(task=task, best=best, configured=configured, evaluations=prob.count,
                       torque_weight=torque_weight, max_saturation=max_saturation, horizon=horizon, rate=rate,
-                      fast=fast, fast_law=task_obj.fast_law, tracking_bound=bound)
+                      fast=fast, fast_law=task_obj.fast_law, tracking_bound=bound, history=tuple(prob.history),
+                      loop=loop.name if loop else None)
 
 
 #: Fastest fast-loop pole, in rad per sample, that a sampled-data loop was seen to hold: with the paper's
@@ -326,7 +392,8 @@ def _nothing_feasible(evaluations: list[Evaluation], config: Config, rate, fast:
                     f"{p1:.6g} and C1_fast/sqrt(mu) = {p2:.6g} rad/s (mu = 1/min stiffness = {mu:.3g}), "
                     f"{fastest / rate:.3g} rad per sample at {rate:g} Hz, more than the about {RAD_PER_SAMPLE:g} "
                     f"a sampled loop holds (fastest pole below {RAD_PER_SAMPLE * rate:.4g} rad/s); raise --rate, "
-                    f"lower --fast-k/--fast-c1, or use fast-gain tuning in a loop (`tune --loop`) ({reasons})")
+                    f"or lower --fast-k/--fast-c1 (tune tunes the slow gains only, also with --loop; fast-gain "
+                    f"tuning in a loop is not available yet) ({reasons})")
     if "worse than the configured" in reasons:
         return (f"no feasible gains in the box track as well as the configured gains ({reasons}); "
                 f"--allow-worse-tracking accepts worse tracking for less torque")

@@ -14,14 +14,21 @@ horizon T, e the task error (end-effector position error for end-effector
 tasks), u the applied torques, rho = --torque-weight; the printed cost is the
 sum of the printed terms. Feasible gains keep some torque at the limit for at
 most --max-saturation s, do not diverge, give a stable linearised loop at the
-horizon (at --rate if given) and, unless --allow-worse-tracking, track no worse
-than the configured gains (tracking term and error at the horizon). Search:
+horizon (at --rate if given), get the verdict ok (README, "Verdicts") and,
+unless --allow-worse-tracking, track no worse than the configured gains
+(tracking term and error at the horizon). With --loop NAME every run goes
+through that loop model (its rate, delay, encoders, ...). Search:
 the configured gains, a --grid x --grid log-spaced lattice over the bounds,
 then bounded Nelder-Mead from the best feasible point; the result never costs
 more than the configured gains. Only the slow gains are tuned: a --rate too
 slow for the fixed fast gains finds nothing and says so (exit 2). The config
 written to --out is the input config with the task's slow gains replaced: pass
 it to 'fjm-codegen generate --config'.
+
+CSV columns (--log): k, c1 (slow gains); cost (empty if infeasible);
+tracking, torque (the two terms, unweighted); error (at the horizon);
+saturation_time (s at the limit); stability (< 0: stable); feasible (0/1);
+verdict (ok, saturated, lost, diverged); reason (why infeasible).
 """
 
 
@@ -37,12 +44,14 @@ def _bounds(text: str, name: str) -> tuple[float, float]:
 
 
 def cmd_tune(args) -> int:
-    from ..cli import UsageError, _load_config, output_file
+    from ..cli import UsageError, _load_config, loop_and_plant, output_file
     from ..tune import TuneError, tune, tuned_config_text
 
     output_file(args.out, "--out", make_parent=True)
+    output_file(args.log, "--log")
     cfg = _load_config(args)
     task = _task(args, cfg)
+    loop, plant = loop_and_plant(args, cfg)
     source = Path(args.config) if args.config else preset_path("paper")
     if args.workers < 1:
         raise UsageError(f"--workers: must be at least 1, got {args.workers}")
@@ -51,7 +60,8 @@ def cmd_tune(args) -> int:
                       torque_weight=args.torque_weight, max_saturation=args.max_saturation,
                       k_bounds=_bounds(args.k_bounds, "--k-bounds"), c1_bounds=_bounds(args.c1_bounds, "--c1-bounds"),
                       grid=args.grid, max_evaluations=args.max_evaluations, workers=args.workers,
-                      allow_worse_tracking=args.allow_worse_tracking)
+                      allow_worse_tracking=args.allow_worse_tracking, loop=loop, plant=plant,
+                      progress=not args.quiet)
     except TuneError as exc:
         raise UsageError(str(exc)) from None
     print(result.summary())
@@ -60,6 +70,8 @@ def cmd_tune(args) -> int:
     out.write_text(tuned_config_text(source, result), encoding="utf-8")
     print(f"{out}: config with the tuned gains; regenerate the C with: "
           f"fjm-codegen generate --config {out} --task {task}")
+    if args.log:
+        print(f"{result.to_csv(args.log)}: {len(result.history)} evaluations (CSV)")
     return 0
 
 
@@ -68,7 +80,7 @@ def register(subparsers, common) -> None:
                               description="Minimise tracking error plus a torque penalty over the slow gains of "
                                           "one task, subject to the torque limit and closed-loop stability.",
                               epilog=HELP_EPILOG, formatter_class=argparse.RawDescriptionHelpFormatter)
-    common(p)
+    common(p, one_task=True, default_task="ellipse")
     accept_negative_grids(p)
     add_loop_options(p)
     p.add_argument("--torque-weight", type=float, default=1.0, help="rho of the cost (default: 1)")
@@ -83,4 +95,6 @@ def register(subparsers, common) -> None:
     p.add_argument("--max-evaluations", type=int, default=150,
                    help="closed-loop runs of the local stage (default: 150)")
     p.add_argument("--out", default="tuned.toml", help="config to write (default: tuned.toml)")
+    p.add_argument("--log", default=None, help="write every evaluation as CSV (columns below)")
+    p.add_argument("--quiet", action="store_true", help="no progress bar")
     p.set_defaults(func=cmd_tune)
