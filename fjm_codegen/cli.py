@@ -84,8 +84,26 @@ def output_file(text: str | None, option: str, make_parent: bool = False) -> Pat
     return path
 
 
+def regenerate_command(args) -> str:
+    """The ``generate`` command line that rewrites what ``args`` checked, ready to copy and paste."""
+    import shlex
+
+    parts = [PROG, "generate"]
+    if args.config:
+        parts += ["--config", args.config]
+    parts += ["--out", args.out]
+    if args.real != "double":
+        parts += ["--real", args.real]
+    for name in list(dict.fromkeys(args.task)) if args.task else []:
+        parts += ["--task", name]
+    if args.fast_law:
+        parts += ["--fast-law", args.fast_law]
+    return " ".join(shlex.quote(str(p)) for p in parts)
+
+
 def cmd_generate(args) -> int:
     from .emit import render_tree, stale_diff, write_tree
+    from .law import rate_guidance
 
     cfg = _load_config(args)
     out = _output_dir(args.out)
@@ -97,7 +115,8 @@ def cmd_generate(args) -> int:
         diff = stale_diff(tree, out)
         if diff:
             sys.stdout.write(diff)
-            print(f"{PROG}: {out} is stale: run '{PROG} generate' and commit the result", file=sys.stderr)
+            print(f"{PROG}: {out} is stale; regenerate it, then commit the result: {regenerate_command(args)}",
+                  file=sys.stderr)
             return 1
         print(f"{out}: up to date ({len(tree)} files)")
         return 0
@@ -107,7 +126,8 @@ def cmd_generate(args) -> int:
         where = exc.filename or out
         raise UsageError(f"--out: cannot write {where}: {exc.strerror or exc}") from None
     for c in controllers:
-        print(f"generated {out / c.task}/fjm_{c.task}.[ch]  ({c.n_instructions} operations, {args.real})")
+        print(f"generated {out / c.task}/fjm_{c.stem}.[ch]  ({c.n_instructions} operations, {args.real})")
+        print(f"  {rate_guidance(cfg.arm, cfg.task(c.task).fast).summary()}")
     print(f"{len(controllers)} controller(s) in {elapsed:.2f} s")
     return 0
 
@@ -115,13 +135,13 @@ def cmd_generate(args) -> int:
 # ---------------------------------------------------------------- verify
 
 
-def _compile(src: Path):
+def _compile(src: Path, stem: str | None = None):
     """Compile the controller in ``src``; problems with it or with $CC are bad input (exit 2)."""
     from .harness import CompiledController, CompileError, compiler
 
     cc = compiler()
     try:
-        return CompiledController(src)
+        return CompiledController(src, stem=stem)
     except OSError as exc:
         if cc and exc.filename == cc[0]:
             raise UsageError(f"$CC: the C compiler {cc[0]!r} cannot be run: {exc.strerror}") from None
@@ -148,12 +168,18 @@ def cmd_verify(args) -> int:
     directory = Path(args.dir)
     if not directory.is_dir():
         raise UsageError(f"--dir: {directory} is not a directory (run '{PROG} generate' first)")
+    from .emit import REALS, controller_stem
+
     failed = 0
+    builds = []
     for name in _tasks(args, cfg):
         src = directory / name
-        if not (src / f"fjm_{name}.c").exists():
+        stems = [controller_stem(name, real) for real in REALS if (src / f"fjm_{controller_stem(name, real)}.c").exists()]
+        if not stems:
             raise UsageError(f"{src}: no generated controller for task '{name}' (run '{PROG} generate' first)")
-        controller = _compile(src)
+        builds += [(name, src, stem) for stem in stems]
+    for name, src, stem in builds:  # a task directory may hold a double and a float build: both are checked
+        controller = _compile(src, stem)
         if controller.n != cfg.arm.n:
             raise UsageError(f"{src}: the controller is for a {controller.n}-link arm but the config "
                              f"has {cfg.arm.n} links (generate it from this config)")

@@ -43,11 +43,27 @@ class Arm:
     motor_inertia: tuple[float, ...]
     stiffness: tuple[float, ...]
     gravity: float = 9.81
-    torque_limit: float = 1000.0
+    #: Per-joint torque limits, N m: always a tuple of n floats. A single
+    #: number given here (or in the config) is broadcast to every joint.
+    torque_limit: tuple[float, ...] = 1000.0
+
+    def __post_init__(self):
+        limit = self.torque_limit
+        if isinstance(limit, (int, float)):
+            limit = (float(limit),) * len(self.mass)
+        limit = tuple(float(v) for v in limit)
+        if len(limit) != len(self.mass):
+            raise ValueError(f"torque_limit has {len(limit)} values for {len(self.mass)} links")
+        object.__setattr__(self, "torque_limit", limit)
 
     @property
     def n(self) -> int:
         return len(self.mass)
+
+    @property
+    def max_torque_limit(self) -> float:
+        """The largest per-joint limit: no ``|u_i|`` exceeds it."""
+        return max(self.torque_limit)
 
 
 @dataclass(frozen=True)
@@ -242,10 +258,27 @@ def _arm(table: dict) -> Arm:
     gravity = _number(table.get("gravity", 9.81), "arm.gravity")
     if gravity < 0:
         raise ConfigError("arm.gravity", "must be >= 0 (it acts along -y)")
-    limit = _number(table.get("torque_limit", 1000.0), "arm.torque_limit")
+    return Arm(**lists, gravity=gravity, torque_limit=_torque_limit(table.get("torque_limit", 1000.0), n))
+
+
+def _torque_limit(value, n: int) -> tuple[float, ...]:
+    """``arm.torque_limit``: one positive number for every joint, or a list of n of them."""
+    where = "arm.torque_limit"
+    if isinstance(value, list):
+        if len(value) != n:
+            raise ConfigError(where, f"has {len(value)} values but arm.mass has {n} "
+                                     "(give one number for every joint, or one per link)")
+        limits = tuple(_number(v, f"{where}[{i}]") for i, v in enumerate(value))
+        for i, v in enumerate(limits):
+            if v <= 0:
+                raise ConfigError(f"{where}[{i}]", f"must be positive, got {v:g}")
+        return limits
+    if isinstance(value, bool) or not isinstance(value, (int, float)):
+        raise ConfigError(where, f"must be a number or a list with one number per link, got {value!r}")
+    limit = _number(value, where)
     if limit <= 0:
-        raise ConfigError("arm.torque_limit", f"must be positive, got {limit:g}")
-    return Arm(**lists, gravity=gravity, torque_limit=limit)
+        raise ConfigError(where, f"must be positive, got {limit:g}")
+    return (limit,) * n
 
 
 def _pinv(table) -> PinvOptions:

@@ -20,7 +20,7 @@ import jinja2
 import numpy as np
 
 from .config import Config, PinvOptions
-from .law import LawBuild, build_law
+from .law import LawBuild, build_law, rate_guidance
 from .model import derive
 
 REALS = ("double", "float")
@@ -188,23 +188,52 @@ def print_body(f: ca.Function, inputs: list[str], outputs: list[str], real: str,
 
 def template_environment() -> jinja2.Environment:
     """Jinja2 environment over the packaged templates (checkout or installed wheel)."""
-    try:
-        root = resources.files("fjm_codegen.templates")
-        loader = jinja2.FileSystemLoader(str(root))
-    except ModuleNotFoundError:  # running from a checkout without installing
-        loader = jinja2.FileSystemLoader(str(Path(__file__).resolve().parent.parent / "templates"))
+    # A checkout's own templates come first: an installed (or editable) copy of
+    # the package elsewhere must not supply the templates of this source tree.
+    checkout = Path(__file__).resolve().parent.parent / "templates"
+    if (checkout / "controller.h.j2").is_file():
+        loader = jinja2.FileSystemLoader(str(checkout))
+    else:
+        loader = jinja2.FileSystemLoader(str(resources.files("fjm_codegen.templates")))
     return jinja2.Environment(loader=loader, undefined=jinja2.StrictUndefined, keep_trailing_newline=True,
                               trim_blocks=True, lstrip_blocks=True)
 
 
+def controller_stem(task: str, real: str) -> str:
+    """The name of a build in its files and symbols: ``fjm_<stem>.h``, ``fjm_<stem>_control``, ``FJM_<STEM>_*``.
+
+    Double builds use the task name; float builds add ``_f``, so that both
+    builds of one task can be linked into one image and their headers included
+    in one translation unit.
+    """
+    if real not in REALS:
+        raise ValueError(f"real must be one of {REALS}")
+    return task if real == "double" else f"{task}_f"
+
+
 @dataclass(frozen=True)
 class EmittedController:
-    """The C sources of one controller."""
+    """The C sources of one controller.
+
+    ``files`` maps paths relative to the output directory
+    (``<task>/fjm_<stem>.h`` and ``.c``, see :func:`controller_stem`) to their text.
+    """
 
     task: str
     files: dict[str, str]  # relative path -> text
     n_instructions: int
     work_size: int
+    real: str = "double"
+
+    @property
+    def stem(self) -> str:
+        """``<task>`` for a double build, ``<task>_f`` for a float build."""
+        return controller_stem(self.task, self.real)
+
+    @property
+    def header(self) -> str:
+        """The text of the header."""
+        return self.files[f"{self.task}/fjm_{self.stem}.h"]
 
 
 def _fmt(v: float) -> str:
@@ -234,23 +263,29 @@ def emit_controller(law: LawBuild, real: str = "double", source: str = "") -> Em
     if pinv_for(law.pinv, real) != law.pinv:
         law = build_law(law.model, law.task, pinv_for(law.pinv, real))
     f = law.function()
-    name = law.task.name
+    task_name = law.task.name
+    name = controller_stem(task_name, real)
     # float builds target an MCU's single-precision FPU: cheap sin/cos pairs, no fmin/fmax calls
     body, work = print_body(f, ["t", "x"], ["u", "u_raw"], real, mcu=real == "float")
     arm, task = law.model.arm, law.task
+    limits = arm.torque_limit
+    rate = rate_guidance(arm, task.fast)
     ctx = dict(
-        name=name, NAME=name.upper(), real=real, n=arm.n, nx=4 * arm.n, body=body, work=work,
-        n_instructions=f.n_instructions(), source=source, task=task, arm=arm, pinv=law.pinv,
+        name=name, NAME=name.upper(), task_name=task_name, real=real, n=arm.n, nx=4 * arm.n, body=body,
+        work=work, n_instructions=f.n_instructions(), source=source, task=task, arm=arm, pinv=law.pinv,
         fmt=_fmt, fmt_list=lambda vs: ", ".join(_fmt(v) for v in vs), zero=c_literal(0.0, real),
-        m=law.constraint.m, limit_literal=c_literal(arm.torque_limit, real), configured_rcond=configured_rcond,
-        sincos_used=any("fjm_sincosf(" in line for line in body),
+        m=law.constraint.m, limit_literal=c_literal(max(limits), real),
+        limit_literals=[c_literal(v, real) for v in limits], uniform_limit=len(set(limits)) == 1,
+        configured_rcond=configured_rcond, sincos_used=any("fjm_sincosf(" in line for line in body),
+        rate=rate, min_rate_literal=c_literal(rate.min_rate, real),
     )
     env = template_environment()
     files = {
-        f"{name}/fjm_{name}.h": env.get_template("controller.h.j2").render(**ctx),
-        f"{name}/fjm_{name}.c": env.get_template("controller.c.j2").render(**ctx),
+        f"{task_name}/fjm_{name}.h": env.get_template("controller.h.j2").render(**ctx),
+        f"{task_name}/fjm_{name}.c": env.get_template("controller.c.j2").render(**ctx),
     }
-    return EmittedController(task=name, files=files, n_instructions=f.n_instructions(), work_size=work)
+    return EmittedController(task=task_name, files=files, n_instructions=f.n_instructions(), work_size=work,
+                             real=real)
 
 
 def emit_all(config: Config, real: str = "double", tasks: list[str] | None = None) -> list[EmittedController]:

@@ -13,7 +13,7 @@ from dataclasses import dataclass
 import casadi as ca
 import numpy as np
 
-from .config import Config, Gains, PinvOptions, Task
+from .config import Arm, Config, Gains, PinvOptions, Task
 from .constraints import ServoConstraint, servo_constraint
 from .model import ArmModel, derive
 from .pinv import pseudo_inverse
@@ -108,6 +108,64 @@ class LawBuild:
                            [self.parts[k] for k in names], ["t", "x", "p"], names)
 
 
+#: The sampled-data rule for the fast loop: a control period ``T`` is taken to
+#: support the gains when ``|lambda_max| T <= RATE_BOUND``, with ``lambda_max``
+#: the fastest closed-loop pole of the fast loop (:func:`rate_guidance`).
+#: Holding the torque for one period acts on the fast error like an explicit
+#: Euler step of it: a mode at ``lambda`` is multiplied by ``1 - |lambda| T`` per
+#: period, which is stable only for ``|lambda| T < 2`` and is monotone (no
+#: alternation between the torque limits) for ``|lambda| T <= 1``. The README
+#: ("Control rate") has the closed-loop runs that fix the bound.
+RATE_BOUND = 1.0
+
+
+@dataclass(frozen=True)
+class RateGuidance:
+    """The fast loop's closed-loop poles and the lowest control rate its gains support.
+
+    ``poles`` are ``-k_fast / sqrt(mu)`` and ``C1_fast / sqrt(mu)`` in rad/s
+    (the fast law places the poles ``-k`` and ``C1`` in the fast time scale
+    ``tau = t / sqrt(mu)``, ``mu = 1 / min K``); ``min_rate`` is
+    ``max |pole| / bound`` in Hz, the rate at which ``|lambda_max| T = bound``.
+    """
+
+    poles: tuple[float, float]
+    mu: float
+    bound: float
+
+    @property
+    def fastest(self) -> float:
+        """``|lambda_max|``, rad/s."""
+        return max(abs(p) for p in self.poles)
+
+    @property
+    def min_rate(self) -> float:
+        """Lowest control rate (Hz) with ``|lambda_max| / rate <= bound``."""
+        return self.fastest / self.bound
+
+    def supports(self, rate: float) -> bool:
+        """Whether sampling at ``rate`` Hz meets the rule."""
+        return self.fastest / rate <= self.bound * (1 + 1e-12)
+
+    def summary(self) -> str:
+        poles = ", ".join(f"{p:.6g}" for p in self.poles)
+        return (f"fast-loop poles {poles} rad/s (-k/sqrt(mu), C1/sqrt(mu); mu = 1/min K = {self.mu:.6g}); "
+                f"control rate >= {self.min_rate:.6g} Hz (|lambda_max| T <= {self.bound:g})")
+
+
+def rate_guidance(arm: Arm, fast: Gains, bound: float = RATE_BOUND) -> RateGuidance:
+    """The fast loop's poles and the lowest control rate for the arm ``arm`` and fast gains ``fast``.
+
+    The rule is ``|lambda_max| T <= bound`` (:data:`RATE_BOUND`); see
+    :class:`RateGuidance`.
+    """
+    if not bound > 0:
+        raise ValueError(f"bound must be positive, got {bound!r}")
+    mu = 1.0 / float(min(arm.stiffness))
+    root = float(np.sqrt(mu))
+    return RateGuidance(poles=(-fast.k / root, fast.C1 / root), mu=mu, bound=bound)
+
+
 def build_law(model: ArmModel, task: Task, pinv: PinvOptions) -> LawBuild:
     """Assemble u = u_s + u_f for ``task`` on ``model``, clipped to the torque limit."""
     n = model.n
@@ -156,7 +214,7 @@ def build_law(model: ArmModel, task: Task, pinv: PinvOptions) -> LawBuild:
     u_f = ca.mtimes(P_f, -k_f * de_f + ca.mtimes(ca.SX(Jinv_Kmu), e_f)) + c1_f * ca.mtimes(P_f, z_f)
 
     u_raw = u_s + u_f
-    limit = model.arm.torque_limit
+    limit = ca.DM(model.arm.torque_limit)  # per joint
     u = ca.fmin(ca.fmax(u_raw, -limit), limit)
     parts = {
         "u_s": u_s, "u_f": u_f, "tau_n": tau_n, "tau_s": tau_s, "z": con.phi, "A": con.A, "b": con.b,

@@ -240,7 +240,8 @@ class ReferenceController:
         P_f = _pinv(Jinv_Kmu @ self.B, self.pinv)
         u_f = P_f @ (-fast.k * de_f + Jinv_Kmu @ e_f) + fast.C1 * (P_f @ (de_f + fast.k * e_f))
         u_raw = u_s + u_f
-        u = np.clip(u_raw, -arm.torque_limit, arm.torque_limit)
+        limit = np.asarray(arm.torque_limit, dtype=float)  # per joint
+        u = np.clip(u_raw, -limit, limit)
         return {**slow, "u": u, "u_raw": u_raw, "u_f": u_f, "e_f": e_f, "de_f": de_f}
 
     def __call__(self, t: float, x) -> np.ndarray:

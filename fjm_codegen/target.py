@@ -111,8 +111,44 @@ def write_sources(emitted: EmittedController, directory: Path) -> Path:
 
 
 def _real_of(emitted: EmittedController) -> str:
-    header = next(text for rel, text in emitted.files.items() if rel.endswith(".h"))
-    return re.search(r"int fjm_\w+_control\((\w+) t", header).group(1)
+    from .harness import controller_info
+
+    return controller_info(emitted.header).real
+
+
+def load_emitted(directory: Path, task: str, real: str | None = None) -> EmittedController:
+    """The controller generated for ``task`` under ``directory`` (as ``generate --out directory`` writes it).
+
+    ``directory/<task>/`` holds ``fjm_<task>.[ch]`` (double) and/or
+    ``fjm_<task>_f.[ch]`` (float); ``real`` picks one, and may be left out when
+    there is only one. The files are used exactly as they are. Raises
+    ``FileNotFoundError`` or ``ValueError`` with a message naming the problem.
+    """
+    from .emit import REALS, controller_stem
+    from .harness import controller_info
+
+    folder = Path(directory) / task
+    reals = [real] if real is not None else list(REALS)
+    found = [r for r in reals if (folder / f"fjm_{controller_stem(task, r)}.h").is_file()]
+    if not found:
+        what = f"{real} controller" if real else "controller"
+        raise FileNotFoundError(f"no generated {what} for task '{task}' in {directory}")
+    if len(found) > 1:
+        raise ValueError(f"{folder} holds a double and a float build: choose one with --real")
+    header_path = folder / f"fjm_{controller_stem(task, found[0])}.h"
+    try:
+        info = controller_info(header_path.read_text(encoding="utf-8"))
+    except ValueError as exc:
+        raise ValueError(f"{header_path.name}: {exc}") from None
+    if info.real != found[0] or info.stem != controller_stem(task, found[0]):
+        raise ValueError(f"{header_path}: declares fjm_{info.stem}_control({info.real} ...), "
+                         f"not the {found[0]} build of task '{task}'")
+    source = folder / info.source_name
+    if not source.is_file():
+        raise FileNotFoundError(f"{folder}: {info.header_name} without {info.source_name}")
+    files = {f"{task}/{info.header_name}": header_path.read_text(encoding="utf-8"),
+             f"{task}/{info.source_name}": source.read_text(encoding="utf-8")}
+    return EmittedController(task=task, files=files, n_instructions=0, work_size=0, real=info.real)
 
 
 def compile_object(emitted: EmittedController, directory: Path) -> tuple[Path, str]:
@@ -122,9 +158,9 @@ def compile_object(emitted: EmittedController, directory: Path) -> tuple[Path, s
     file beside the object.
     """
     src = write_sources(emitted, directory)
-    obj = Path(directory) / f"fjm_{emitted.task}.o"
+    obj = Path(directory) / f"fjm_{emitted.stem}.o"
     proc = _run([ARM_CC, *controller_cflags(_real_of(emitted)), "-ffunction-sections", "-fstack-usage",
-                 "-c", src / f"fjm_{emitted.task}.c", "-o", obj])
+                 "-c", src / f"fjm_{emitted.stem}.c", "-o", obj])
     return obj, proc.stderr
 
 
@@ -282,8 +318,8 @@ def footprint(emitted: EmittedController, directory: Path | None = None) -> Foot
         obj, warnings = compile_object(emitted, work)
         text, data, bss = _size(obj)
         own = _stack_usage(obj.with_suffix(".su"))
-        entry = f"fjm_{emitted.task}_control"
-        image = work / f"fjm_{emitted.task}_closure.elf"
+        entry = f"fjm_{emitted.stem}_control"
+        image = work / f"fjm_{emitted.stem}_closure.elf"
         # only the controller and what it needs: the entry point is the control function
         _run([ARM_CC, *CPU_FLAGS, "-nostartfiles", "-Wl,--gc-sections", f"-Wl,-e,{entry}", obj, "-lm",
               "-o", image])
@@ -384,7 +420,7 @@ def float_budget(reference: ReferenceController, t: float, x: np.ndarray) -> np.
       ``u * (...)``, so 8 leaves a margin of about 4.
     """
     u_raw = reference.parts(t, x)["u_raw"]  # the sums are formed at this size, before the clip
-    scale = max(np.max(np.abs(u_raw)), 1e-3 * reference.arm.torque_limit)
+    scale = max(np.max(np.abs(u_raw)), 1e-3 * max(reference.arm.torque_limit))
     return FLOAT_BUDGET_FACTOR * FLOAT_UNIT_ROUNDOFF * (input_sensitivity(reference, t, x)
                                                         + fast_gain(reference, t, x) * scale)
 
@@ -409,7 +445,7 @@ def make_cases(config: Config, task: str, real: str, count: int, seed: int = 0) 
     dtype = np.float32 if real == "float" else np.float64
     t_in, x_in = t.astype(dtype).astype(float), x.astype(dtype).astype(float)
     u_ref = np.array([reference(t[i], x[i]) for i in range(len(t))])
-    scale = np.maximum(np.abs(u_ref).max(axis=1), 1e-3 * config.arm.torque_limit)
+    scale = np.maximum(np.abs(u_ref).max(axis=1), 1e-3 * max(config.arm.torque_limit))
     if real == "float":
         tol = np.array([float_budget(reference, t[i], x[i]) for i in range(len(t))])
     else:
@@ -451,7 +487,7 @@ def build_firmware(emitted: EmittedController, cases: Cases, directory: Path, re
     """Cross-compile the controller and the test firmware for ``cases``; returns the ELF image.
 
     ``objects``, if given, replace the controller's own object: they must
-    define ``fjm_<task>_control`` with the API of ``emitted``'s header (used to
+    define ``fjm_<stem>_control`` with the API of ``emitted``'s header (used to
     measure other implementations of the same law).
     """
     directory = Path(directory)
@@ -467,12 +503,12 @@ def build_firmware(emitted: EmittedController, cases: Cases, directory: Path, re
                  tol=[_hex_literal(v, "double") for v in cases.tol[k]]) for k in range(len(cases.t))]
     main = directory / "firmware_main.c"
     main.write_text(env.get_template("firmware_main.c.j2").render(
-        name=emitted.task, real=real, n=n, nx=nx, count=len(rows), reps=reps, cal_spins=cal_spins, cases=rows))
+        name=emitted.stem, real=real, n=n, nx=nx, count=len(rows), reps=reps, cal_spins=cal_spins, cases=rows))
     startup = directory / "firmware_startup.c"
     startup.write_text(env.get_template("firmware_startup.c.j2").render())
     script = directory / "firmware.ld"
     script.write_text(env.get_template("firmware.ld.j2").render())
-    image = directory / f"fjm_{emitted.task}_{real}.elf"
+    image = directory / f"fjm_{emitted.stem}_{real}.elf"
     _run([ARM_CC, *TARGET_CFLAGS, *(FLOAT_CFLAGS if real == "float" else ()), f"-I{directory / emitted.task}",
           "--specs=rdimon.specs", "-T", script, startup, main, *objects, "-lm", "-o", image])
     return image
@@ -565,11 +601,19 @@ class TargetCheck:
 
 
 def check_on_target(config: Config, task: str, real: str, count: int = 48, reps: int = 8, seed: int = 0,
-                    directory: Path | None = None, timeout: float = QEMU_TIMEOUT) -> TargetCheck:
-    """Emit ``task`` in ``real``, run it under QEMU at ``count`` states and compare (see :class:`TargetCheck`)."""
+                    directory: Path | None = None, timeout: float = QEMU_TIMEOUT,
+                    emitted: EmittedController | None = None) -> TargetCheck:
+    """Emit ``task`` in ``real``, run it under QEMU at ``count`` states and compare (see :class:`TargetCheck`).
+
+    ``emitted``, if given, is checked instead of a fresh emission (for
+    instance files read by :func:`load_emitted`); its arithmetic must be ``real``.
+    """
     from .harness import compile_emitted
 
-    emitted = emit_task(config, task, real)
+    if emitted is None:
+        emitted = emit_task(config, task, real)
+    elif emitted.real != real:
+        raise ValueError(f"the controller is a {emitted.real} build, not {real}")
     cases = make_cases(config, task, real, count, seed)
     run = run_on_target(emitted, cases, reps=reps, directory=directory, timeout=timeout)
     _, u_host = compile_emitted(emitted).batch(cases.t, cases.x)
@@ -620,17 +664,17 @@ def host_cost(emitted: EmittedController, cases: Cases, passes: int = 200,
                 for k in range(len(cases.t))]
         main = work / "host_cost.c"
         main.write_text(template_environment().get_template("firmware_host_cost.c.j2").render(
-            name=emitted.task, real=real, nx=cases.x.shape[1], n=cases.u_ref.shape[1], count=len(rows),
+            name=emitted.stem, real=real, nx=cases.x.shape[1], n=cases.u_ref.shape[1], count=len(rows),
             cases=rows))
         exe = work / "host_cost"
         # -z now: resolve libm at load time, not inside the first counted call
-        _run([*compiler(), *STRICT_CFLAGS, "-O2", f"-I{src}", src / f"fjm_{emitted.task}.c", main, "-lm",
+        _run([*compiler(), *STRICT_CFLAGS, "-O2", f"-I{src}", src / f"fjm_{emitted.stem}.c", main, "-lm",
               "-Wl,-z,now", "-o", exe])
         out = _run([exe, str(passes)]).stdout
         ns = float(re.search(r"ns_per_call (\S+)", out).group(1))
         prof = work / "callgrind.out"
         _run(["valgrind", "--tool=callgrind", f"--callgrind-out-file={prof}",
-              f"--toggle-collect=fjm_{emitted.task}_control", exe, "1"])
+              f"--toggle-collect=fjm_{emitted.stem}_control", exe, "1"])
         totals = re.search(r"^(?:totals|summary): (\d+)", prof.read_text(), re.M)
         return HostCost(instructions=int(totals.group(1)) / len(rows), ns=ns)
 

@@ -7,8 +7,12 @@ clip), and singular ones (second link angle exactly zero or within 1e-9..1e-3
 of it, where the end-effector Jacobian loses rank).
 
 The error measure is ``max_i |u_c,i - u_ref,i| / max(max_i |u_ref,i|, 1e-3 * torque_limit)``:
-relative to the torque, with a floor of one thousandth of the limit so that
-torques that are almost zero do not divide by almost nothing.
+relative to the torque, with a floor of one thousandth of the (largest
+per-joint) limit so that torques that are almost zero do not divide by almost
+nothing. A controller with ``fjm_<task>_control_raw`` is called through it,
+and its torques before the clip, ``u_raw``, are compared the same way (with
+``u_raw`` in place of ``u``): the clip hides any error of the law at a
+saturated state, ``u_raw`` does not.
 """
 
 from __future__ import annotations
@@ -25,6 +29,13 @@ TOLERANCE = 1e-9
 #: The corrected fast law's reference differentiates e_s by finite differences
 #: (fourth order), which are good to about 1e-10 relative; allow 1e-8.
 TOLERANCE_CORRECTED = 1e-8
+#: ``u_raw`` is not clipped, so near a singular pose it carries the full
+#: sensitivity of the pseudo-inverse: two correct implementations differ by
+#: about machine epsilon times cond(A M^-1 B) (at 10,000 ellipse states the C
+#: and the reference differed by up to 80 eps cond, at cond up to 1.6e9, where
+#: |u_raw| reaches 1e11 N m). Its tolerance at a state is therefore
+#: ``tolerance + RAW_COND_FACTOR * eps * cond``.
+RAW_COND_FACTOR = 1000.0
 
 
 @dataclass(frozen=True)
@@ -39,16 +50,23 @@ class VerifyResult:
     max_error_unsaturated: float
     bad_status: int
     tolerance: float
+    #: the same measure on u_raw (before the clip); None if the controller has no _control_raw
+    max_error_raw: float | None = None
+    #: largest ratio of the u_raw error to its per-state tolerance (see RAW_COND_FACTOR)
+    raw_budget_used: float | None = None
 
     @property
     def passed(self) -> bool:
-        return self.bad_status == 0 and self.max_error <= self.tolerance
+        raw_ok = self.raw_budget_used is None or self.raw_budget_used <= 1.0
+        return self.bad_status == 0 and self.max_error <= self.tolerance and raw_ok
 
     def summary(self) -> str:
         flag = "PASS" if self.passed else "FAIL"
+        raw = ("" if self.max_error_raw is None else
+               f", before the clip {self.max_error_raw:.2e} using {self.raw_budget_used:.2f} of its budget")
         return (f"{flag} {self.task:<12} states={self.samples} singular={self.singular} "
                 f"unsaturated={self.unsaturated} max_rel_err={self.max_error:.2e} "
-                f"(unsaturated {self.max_error_unsaturated:.2e}, tol {self.tolerance:.0e})")
+                f"(unsaturated {self.max_error_unsaturated:.2e}{raw}, tol {self.tolerance:.0e})")
 
 
 def sample_states(reference: ReferenceController, count: int, rng: np.random.Generator):
@@ -88,19 +106,47 @@ def sample_states(reference: ReferenceController, count: int, rng: np.random.Gen
     return t, x, family == 4
 
 
+def _kept_condition(Phi: np.ndarray, pinv) -> float:
+    """Condition number of the part of ``Phi`` its pseudo-inverse inverts.
+
+    Moore-Penrose: the largest over the smallest singular value above the
+    cutoff; damped least squares: the largest over max(smallest, damping).
+    """
+    sv = np.linalg.svd(Phi, compute_uv=False)
+    if sv[0] == 0:
+        return 1.0
+    if pinv.method == "svd":
+        return float(sv[0] / sv[sv > pinv.rcond * sv[0]].min())
+    return float(sv[0] / max(sv[-1], pinv.damping))
+
+
 def compare(controller: CompiledController, reference: ReferenceController, t, x, singular,
             tolerance: float = TOLERANCE) -> VerifyResult:
-    status, u_c = controller.batch(t, x)
-    limit = reference.arm.torque_limit
+    raw = getattr(controller, "has_raw", False)
+    if raw:
+        status, u_c, u_raw_c = controller.batch_raw(t, x)
+    else:
+        status, u_c = controller.batch(t, x)
+    limit = np.asarray(reference.arm.torque_limit, dtype=float)  # per joint
+    floor = 1e-3 * float(limit.max())
     errors = np.zeros(len(t))
+    raw_errors = np.zeros(len(t))
+    raw_used = np.zeros(len(t))
     unsaturated = np.zeros(len(t), dtype=bool)
     for i in range(len(t)):
         parts = reference.parts(t[i], x[i])
         u_r = parts["u"]
-        scale = max(np.max(np.abs(u_r)), 1e-3 * limit)
+        scale = max(np.max(np.abs(u_r)), floor)
         errors[i] = np.max(np.abs(u_c[i] - u_r)) / scale
         unsaturated[i] = np.all(np.abs(parts["u_raw"]) < limit)
+        if raw:
+            raw_scale = max(np.max(np.abs(parts["u_raw"])), floor)
+            raw_errors[i] = np.max(np.abs(u_raw_c[i] - parts["u_raw"])) / raw_scale
+            cond = _kept_condition(parts["Phi"], reference.pinv)
+            raw_used[i] = raw_errors[i] / (tolerance + RAW_COND_FACTOR * np.finfo(float).eps * cond)
     errors[~np.isfinite(errors)] = np.inf
+    raw_errors[~np.isfinite(raw_errors)] = np.inf
+    raw_used[~np.isfinite(raw_used)] = np.inf
     return VerifyResult(
         task=controller.name,
         samples=len(t),
@@ -110,6 +156,8 @@ def compare(controller: CompiledController, reference: ReferenceController, t, x
         max_error_unsaturated=float(errors[unsaturated].max()) if unsaturated.any() else 0.0,
         bad_status=int(np.count_nonzero(status)),
         tolerance=tolerance,
+        max_error_raw=float(raw_errors.max()) if raw else None,
+        raw_budget_used=float(raw_used.max()) if raw else None,
     )
 
 

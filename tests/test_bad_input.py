@@ -78,6 +78,20 @@ CONFIG_CASES = [
     ("com_beyond_tip", edit("com           = [0.3, 0.3]", "com = [0.61, 0.3]"), "arm.com[0]"),
     ("torque_limit_negative", edit("torque_limit  = 1000.0", "torque_limit = -1000.0"), "arm.torque_limit: must be positive"),
     ("torque_limit_zero", edit("torque_limit  = 1000.0", "torque_limit = 0"), "arm.torque_limit"),
+    ("torque_limit_list_too_short", edit("torque_limit  = 1000.0", "torque_limit = [1000.0]"),
+     "arm.torque_limit: has 1 values but arm.mass has 2"),
+    ("torque_limit_list_empty", edit("torque_limit  = 1000.0", "torque_limit = []"),
+     "arm.torque_limit: has 0 values but arm.mass has 2"),
+    ("torque_limit_list_zero", edit("torque_limit  = 1000.0", "torque_limit = [1000.0, 0]"),
+     "arm.torque_limit[1]: must be positive, got 0"),
+    ("torque_limit_list_negative", edit("torque_limit  = 1000.0", "torque_limit = [-5.0, 1000.0]"),
+     "arm.torque_limit[0]: must be positive, got -5"),
+    ("torque_limit_list_string", edit("torque_limit  = 1000.0", 'torque_limit = [1000.0, "500"]'),
+     "arm.torque_limit[1]: must be a number, got '500'"),
+    ("torque_limit_list_nan", edit("torque_limit  = 1000.0", "torque_limit = [nan, 1000.0]"),
+     "arm.torque_limit[0]: must be finite"),
+    ("torque_limit_string", edit("torque_limit  = 1000.0", 'torque_limit = "1000"'),
+     "arm.torque_limit: must be a number or a list with one number per link"),
     ("gravity_negative", edit("gravity       = 9.81", "gravity = -9.81"), "arm.gravity: must be >= 0"),
     ("value_nan", edit("mass          = [8.0, 8.0]", "mass = [nan, 8.0]"), "arm.mass[0]: must be finite"),
     ("value_inf", edit("stiffness     = [10000.0, 10000.0]", "stiffness = [inf, 1e4]"), "arm.stiffness[0]: must be finite"),
@@ -588,6 +602,13 @@ SUBCOMMAND_CASES = [
     ("target_reps_zero", ["target", "--reps", "0"], "argument --reps: must be positive"),
     ("target_action_unknown", ["target", "flash"], "argument action: invalid choice: 'flash'"),
     ("target_real_unknown", ["target", "size", "--real", "half"], "argument --real: invalid choice: 'half'"),
+    ("target_dir_missing", ["target", "--dir", "no-such-dir"], "--dir: no-such-dir is not a directory"),
+    ("target_dir_is_a_file", ["target", "--dir", "a_file"], "--dir: a_file is not a directory"),
+    ("target_dir_without_controller", ["target", "--dir", "."], "--dir: no generated controller in . for the tasks"),
+    ("target_dir_task_without_controller", ["target", "--dir", ".", "--task", "angle"],
+     "--dir: no generated controller for task 'angle' in ."),
+    ("target_dir_foreign_header", ["target", "--dir", "FOREIGN", "--task", "angle"],
+     "FOREIGN/angle: fjm_angle.h: not a fjm-codegen controller header"),
 ]
 
 
@@ -605,6 +626,9 @@ def test_bad_subcommand_arguments(case, argv, fragment, tmp_path, monkeypatch, c
     argv = [preset_path("three_link") if a == "THREE_LINK" else a for a in argv]
     monkeypatch.chdir(tmp_path)
     (tmp_path / "a_file").write_text("keep")
+    if "FOREIGN" in argv:  # a directory holding a header that is not a generated controller's
+        (tmp_path / "FOREIGN" / "angle").mkdir(parents=True)
+        (tmp_path / "FOREIGN" / "angle" / "fjm_angle.h").write_text("/* something else */\n")
     before = tree_hash(tmp_path)
     code, err = run_main(argv, capsys)
     assert_one_line(code, err, fragment)

@@ -42,6 +42,30 @@ def test_check_reports_stale_tree(tmp_path):
     assert "stale" in proc.stderr
 
 
+def test_check_says_how_to_regenerate(tmp_path):
+    """The stale message ends with the generate command that refreshes the tree; running it makes --check pass."""
+    import shlex
+
+    from fjm_codegen.config import preset_path
+
+    cfg = tmp_path / "my arm.toml"  # a space, so the command must be quoted to be pasted
+    cfg.write_text(preset_path("paper").read_text().replace("0.3*sin(t)", "0.25*sin(t)"))
+    out = tmp_path / "f32"
+    check = ["generate", "--check", "--config", str(cfg), "--out", str(out), "--real", "float", "--task", "ellipse"]
+    proc = run(*check)
+    assert proc.returncode == 1
+    lines = proc.stderr.strip().splitlines()
+    assert len(lines) == 1 and "is stale" in lines[0]
+    command = lines[0].split("commit the result: ", 1)[1]
+    expected = ["fjm-codegen", "generate", "--config", str(cfg), "--out", str(out), "--real", "float", "--task",
+                "ellipse"]
+    assert shlex.split(command) == expected
+    assert run(*shlex.split(command)[1:]).returncode == 0
+    assert run(*check).returncode == 0
+    proc = run("generate", "--check", "--out", str(tmp_path / "none"))
+    assert proc.stderr.strip().endswith(f"commit the result: fjm-codegen generate --out {tmp_path / 'none'}")
+
+
 def test_verify_detects_a_wrong_controller(tmp_path):
     out = tmp_path / "gen"
     assert run("generate", "--out", str(out), "--task", "ellipse").returncode == 0
@@ -104,7 +128,7 @@ def test_verify_judges_a_float_build_by_the_float_budget(tmp_path):
     proc = run("verify", "--dir", str(out), "--task", "ellipse", "--samples", "100")
     assert proc.returncode == 0, proc.stderr
     assert proc.stdout.startswith("PASS ellipse") and "float states=100" in proc.stdout
-    target = out / "ellipse" / "fjm_ellipse.c"
+    target = out / "ellipse" / "fjm_ellipse_f.c"
     target.write_text(target.read_text().replace("0.135f", "0.145f", 1))
     proc = run("verify", "--dir", str(out), "--task", "ellipse", "--samples", "100")
     assert proc.returncode == 1 and proc.stdout.startswith("FAIL ellipse")

@@ -78,7 +78,7 @@ def test_torque_never_exceeds_limit(paper, compiled, name, rng):
     x = rng.normal(0, 2, (2000, compiled[name].nx))
     status, u = compiled[name].batch(rng.uniform(0, 10, 2000), x)
     assert np.all(status == 0)
-    assert np.abs(u).max() <= paper.arm.torque_limit
+    assert np.all(np.abs(u) <= np.asarray(paper.arm.torque_limit))
 
 
 def test_ellipse_start_is_singular_and_finite(paper, compiled):

@@ -112,7 +112,7 @@ def test_fuzz_generated_controllers(tmp_path):
     for i, (cfg, name, real, src) in enumerate(targets(tmp_path)):
         n = cfg.arm.n
         exe = tmp_path / f"fuzz{i}_{name}"
-        build(src, name, n, real, exe)
+        build(src, emit.controller_stem(name, real), n, real, exe)  # a float build is fjm_<task>_f
         corpus = tmp_path / f"corpus{i}"
         seed_corpus(cfg, name, real, corpus, rng)
         proc = fuzz(exe, corpus, 4 * n, real, RUNS, tmp_path)

@@ -80,7 +80,7 @@ class Case:
         self.c = compile_emitted(emitted)
         self.ref = ReferenceController(self.cfg.arm, self.cfg.task("prop"), self.cfg.pinv)
         self.n = n
-        self.limit = self.cfg.arm.torque_limit
+        self.limit = np.asarray(self.cfg.arm.torque_limit)  # per joint
         self.K = np.asarray(self.cfg.arm.stiffness)
 
     def __repr__(self):
@@ -169,7 +169,7 @@ def test_generated_c_agrees_with_reference(cases, state):
     event("saturated" if saturated else "unsaturated")
     if tol is None:
         return
-    error = np.max(np.abs(u - parts["u"])) / max(np.max(np.abs(parts["u"])), 1e-3 * case.limit)
+    error = np.max(np.abs(u - parts["u"])) / max(np.max(np.abs(parts["u"])), 1e-3 * case.limit.max())
     assert error <= tol, (case, t, x.tolist(), u, parts["u"])
 
 

@@ -142,13 +142,13 @@ def test_asan_ubsan_over_hostile_states(built):
         build(cc, SANITIZERS, src, name, n, real, exe)
         records = states(n, STATES, rng, real)
         result = run(exe, records, n, tmp)
-        counts = check_contract(records, result, cfg.arm.torque_limit)
+        counts = check_contract(records, result, max(cfg.arm.torque_limit))
         # the sanitized build computes what the ordinary -O2 build computes
         plain = CompiledController(src)
         status, u = plain.batch(records[:, 0], records[:, 1:])
         np.testing.assert_array_equal(status, result[:, 0].astype(int))
         np.testing.assert_allclose(u, result[:, 1:], rtol=1e-5 if real == "float" else 1e-12,
-                                   atol=1e-5 * cfg.arm.torque_limit if real == "float" else 0.0)
+                                   atol=1e-5 * max(cfg.arm.torque_limit) if real == "float" else 0.0)
         summary.append((label, counts))
     print("sanitized states per controller (status 0/1/2):", summary)
 
@@ -164,7 +164,7 @@ def test_huge_states_of_1e30_give_torques_not_errors(built):
         x = rng.choice([-1.0, 1.0], (4000, plain.nx)) * 10.0 ** rng.uniform(0, 30, (4000, plain.nx))
         status, u = plain.batch(rng.uniform(0, 1e30, 4000), x)
         assert (status == 0).all(), label
-        assert np.isfinite(u).all() and np.abs(u).max() <= cfg.arm.torque_limit
+        assert np.isfinite(u).all() and np.abs(u).max() <= max(cfg.arm.torque_limit)
 
 
 def _clang_runtime(flag: str) -> bool:
@@ -192,7 +192,7 @@ def test_msan_no_uninitialised_reads(built):
         exe = tmp / f"msan_{label}"
         build(["clang"], flags, src, name, n, real, exe)
         records = states(n, STATES // 4, rng, real)
-        check_contract(records, run(exe, records, n, tmp), cfg.arm.torque_limit)
+        check_contract(records, run(exe, records, n, tmp), max(cfg.arm.torque_limit))
 
 
 def test_sanitizers_catch_a_planted_fault(built, tmp_path):

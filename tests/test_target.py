@@ -172,6 +172,42 @@ def test_target_command(capsys):
     assert re.search(r"^ellipse\s+double\s+\d+\s+0\s+0\s+\d+", capsys.readouterr().out, re.M)
 
 
+def test_target_dir_checks_the_files_on_disk(tmp_path, capsys):
+    """--dir runs the files as written by 'generate --real float', not a fresh emission: a float
+    build passes; the same build with one constant altered on disk fails, while a fresh
+    emission (no --dir) still passes."""
+    from fjm_codegen.cli import main
+
+    out = tmp_path / "gen32"
+    assert main(["generate", "--real", "float", "--task", "angle", "--out", str(out)]) == 0
+    args = ["target", "--dir", str(out), "--task", "angle", "--states", "4", "--reps", "1"]
+    capsys.readouterr()
+    assert main(args) == 0
+    lines = capsys.readouterr().out.splitlines()
+    assert len(lines) == 1 and re.match(r"PASS angle\s+float ", lines[0]), lines
+    src = out / "angle" / "fjm_angle_f.c"
+    text = src.read_text()
+    assert text.count("0.135f") >= 1
+    src.write_text(text.replace("0.135f", "0.145f"))  # the first motor inertia, as if edited by hand
+    assert main(args) == 1
+    assert capsys.readouterr().out.startswith("FAIL angle")
+    assert main(["target", "--task", "angle", "--real", "float", "--states", "4", "--reps", "1"]) == 0
+    # size reads the same files
+    assert main(["target", "size", "--dir", str(out), "--task", "angle"]) == 0
+    assert re.search(r"^angle\s+float\s+\d+\s+0\s+0\s+", capsys.readouterr().out, re.M)
+
+
+def test_target_dir_with_a_double_build_and_real_float(tmp_path, capsys):
+    from fjm_codegen.cli import main
+
+    out = tmp_path / "gen"
+    assert main(["generate", "--task", "velocity", "--out", str(out)]) == 0
+    capsys.readouterr()
+    assert main(["target", "--dir", str(out), "--task", "velocity", "--real", "float"]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "--dir: no generated float controller for task 'velocity'" in err[0]
+
+
 @pytest.mark.parametrize("argv, field", [(["target", "--states", "0"], "--states"),
                                          (["target", "--real", "half"], "--real"),
                                          (["target", "--task", "nope"], "task")])

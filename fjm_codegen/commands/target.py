@@ -3,7 +3,9 @@
 ``target run`` cross-compiles each controller, runs it at host-written states
 on QEMU's mps2-an386 and compares the torques with the NumPy reference (and
 with the host's build); ``target size`` prints the footprint. Exit code 1 if a
-controller fails its check.
+controller fails its check. With ``--dir DIR`` the controllers are the files
+under ``DIR`` (as ``generate --out DIR`` wrote them), used exactly as they
+are, instead of a fresh emission from the config.
 """
 
 from __future__ import annotations
@@ -28,31 +30,67 @@ def _reals(args) -> list[str]:
     return ["float", "double"] if args.real == "both" else [args.real]
 
 
+def _jobs_from_dir(args, cfg) -> list[tuple[str, str, object]]:
+    """``(task, real, emitted)`` for the controllers under ``--dir``; bad input is a UsageError."""
+    from ..cli import PROG, UsageError
+    from ..emit import controller_stem
+    from ..harness import controller_info
+    from ..target import load_emitted
+
+    directory = Path(args.dir)
+    if not directory.is_dir():
+        raise UsageError(f"--dir: {directory} is not a directory (run '{PROG} generate --out {directory}' first)")
+    names = list(dict.fromkeys(args.task)) if args.task else list(cfg.tasks)
+    jobs = []
+    for task in names:
+        reals = [r for r in _reals(args) if (directory / task / f"fjm_{controller_stem(task, r)}.h").is_file()]
+        if not reals and (args.task or args.real != "both"):
+            what = "" if args.real == "both" else f"{args.real} "
+            raise UsageError(f"--dir: no generated {what}controller for task '{task}' in {directory}")
+        for real in reals:
+            try:
+                emitted = load_emitted(directory, task, real)
+            except (OSError, ValueError) as exc:
+                raise UsageError(f"--dir: {directory / task}: {exc}") from None
+            n = controller_info(emitted.header).n_links
+            if n != cfg.arm.n:
+                raise UsageError(f"--dir: {directory / task}: the controller is for a {n}-link arm but the config "
+                                 f"has {cfg.arm.n} links (give the --config it was generated from)")
+            jobs.append((task, real, emitted))
+    if not jobs:
+        raise UsageError(f"--dir: no generated controller in {directory} for the tasks "
+                         f"{', '.join(names)} (run '{PROG} generate --out {directory}' first)")
+    return jobs
+
+
 def cmd_target(args) -> int:
     from ..cli import _load_config, _tasks
     from ..target import TargetError, check_on_target, emit_task, footprint
 
     _check_tools()
     cfg = _load_config(args)
-    jobs = [(task, real) for real in _reals(args) for task in _tasks(args, cfg)]
+    if args.dir is not None:
+        jobs = _jobs_from_dir(args, cfg)
+    else:
+        jobs = [(task, real, None) for real in _reals(args) for task in _tasks(args, cfg)]
     failed = 0
     try:
         if args.action == "size":
             print(f"{'task':<12} {'real':<6} {'text':>6} {'data':>5} {'bss':>4} {'linked text':>11} "
                   f"{'linked data':>11} {'stack':>6}  heap  recursion")
-            for task, real in jobs:
+            for task, real, emitted in jobs:
                 keep = Path(args.keep) / f"{task}_{real}" if args.keep else None
-                fp = footprint(emit_task(cfg, task, real), keep)
+                fp = footprint(emitted or emit_task(cfg, task, real), keep)
                 print(f"{task:<12} {real:<6} {fp.text:>6} {fp.data:>5} {fp.bss:>4} {fp.linked_text:>11} "
                       f"{fp.linked_data:>11} {fp.stack:>6}  {'no' if fp.heap_free else 'YES'}   "
                       f"{'no' if fp.recursion_free else 'YES'}")
                 failed += not (fp.heap_free and fp.recursion_free)
         else:
-            for task, real in tqdm(jobs, desc="on target", unit="controller", file=sys.stderr,
-                                   disable=not sys.stderr.isatty()):
+            for task, real, emitted in tqdm(jobs, desc="on target", unit="controller", file=sys.stderr,
+                                            disable=not sys.stderr.isatty()):
                 keep = Path(args.keep) / f"{task}_{real}" if args.keep else None
                 check = check_on_target(cfg, task, real, count=args.states, reps=args.reps, seed=args.seed,
-                                        directory=keep)
+                                        directory=keep, emitted=emitted)
                 print(check.summary())
                 failed += not check.passed
     except TargetError as exc:
@@ -76,4 +114,7 @@ def register(subparsers, common):
     p.add_argument("--reps", type=_positive_int, default=8, help="timed calls per state (default: 8)")
     p.add_argument("--seed", type=int, default=0, help="random seed of the states")
     p.add_argument("--keep", help="keep the build files (sources, objects, firmware images) under this directory")
+    p.add_argument("--dir", help="check the controllers generated in DIR/<task>/ (for instance by 'generate "
+                                 "--real float --out DIR') exactly as they are, instead of emitting them afresh; "
+                                 "--real picks the builds (default: every build found)")
     p.set_defaults(func=cmd_target)

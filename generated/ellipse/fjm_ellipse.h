@@ -22,6 +22,8 @@
  *   slow gains k = 5, C1 = -20; fast gains k = 10, C1 = -100
  *   fast law: paper (eq. 46)
  *   pseudo-inverse: Moore-Penrose, rcond = 1e-10
+ *   fast-loop poles: -1000, -10000 rad/s (-k/sqrt(mu) and C1/sqrt(mu) of the fast gains, mu = 1/min K = 0.0001)
+ *   control rate: at least 10000 Hz, from |lambda_max| T <= 1 (T the control period)
  *
  * Arithmetic: double. No heap, no global state, reentrant.
  */
@@ -42,9 +44,19 @@ extern "C" {
 #define FJM_ELLIPSE_N_LINKS 2
 #define FJM_ELLIPSE_N_STATE 8
 #define FJM_ELLIPSE_TORQUE_LIMIT 1000.0
+/* Torque limit of each joint, N m; FJM_ELLIPSE_TORQUE_LIMIT is the largest of them. */
+#define FJM_ELLIPSE_TORQUE_LIMIT_0 1000.0
+#define FJM_ELLIPSE_TORQUE_LIMIT_1 1000.0
+/* Lowest control rate the fast gains support, Hz (see above). */
+#define FJM_ELLIPSE_MIN_RATE_HZ 10000.0
 
 /* Evaluate the controller: returns FJM_OK, or an error code with u set to zero. */
 int fjm_ellipse_control(double t, const double x[], double u[]);
+
+/* The same, and u_raw[i] = u_s + u_f, the torque of joint i before the clip: joint i
+ * is saturated when |u_raw[i]| > FJM_ELLIPSE_TORQUE_LIMIT_i. Same status; on an
+ * error both u and u_raw are set to zero. */
+int fjm_ellipse_control_raw(double t, const double x[], double u[], double u_raw[]);
 
 #ifdef __cplusplus
 }

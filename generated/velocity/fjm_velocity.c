@@ -329,3 +329,34 @@ int fjm_velocity_control(double t, const double x[], double u[])
     }
     return status;
 }
+
+/* fjm_velocity_control, also returning the torques before the clip (a local copy until the
+ * end, so that u_raw may be any array). */
+int fjm_velocity_control_raw(double t, const double x[], double u[], double u_raw[])
+{
+    double u_sat[2], u_unclipped[2];
+    int i, status = FJM_OK;
+
+    if (!isfinite(t)) {
+        status = FJM_ERR_NONFINITE_INPUT;
+    }
+    for (i = 0; i < 8; ++i) {
+        if (!isfinite(x[i])) {
+            status = FJM_ERR_NONFINITE_INPUT;
+        }
+    }
+    if (status == FJM_OK) {
+        fjm_velocity_law(t, x, u_sat, u_unclipped);
+        /* checked before the clip: fmin/fmax would turn NaN into a limit */
+        for (i = 0; i < 2; ++i) {
+            if (!isfinite(u_unclipped[i])) {
+                status = FJM_ERR_NONFINITE_OUTPUT;
+            }
+        }
+    }
+    for (i = 0; i < 2; ++i) {
+        u[i] = (status == FJM_OK) ? u_sat[i] : 0.0;
+        u_raw[i] = (status == FJM_OK) ? u_unclipped[i] : 0.0;
+    }
+    return status;
+}
