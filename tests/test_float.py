@@ -37,7 +37,7 @@ def test_float_source_is_single_precision(float_controllers, task):
 
 @pytest.mark.parametrize("task", TASKS)
 def test_float_source_has_no_promotion_warning(float_controllers, task, tmp_path):
-    src = target.write_sources(float_controllers[task], tmp_path) / f"fjm_{task}.c"
+    src = target.write_sources(float_controllers[task], tmp_path) / f"fjm_{task}_f.c"  # float builds are fjm_<task>_f
     cmd = [*compiler(), *STRICT_CFLAGS, *target.FLOAT_CFLAGS, "-O2", "-c", str(src), "-o", str(tmp_path / "x.o")]
     proc = subprocess.run(cmd, capture_output=True, text=True)
     assert proc.returncode == 0 and proc.stderr == "", proc.stderr
@@ -78,7 +78,7 @@ def sincosf(float_controllers, tmp_path_factory):
     tmp = tmp_path_factory.mktemp("sincos")
     src = target.write_sources(float_controllers["ellipse"], tmp)
     probe = tmp / "probe.c"
-    probe.write_text('#include "fjm_ellipse.c"\n'
+    probe.write_text('#include "fjm_ellipse_f.c"\n'
                      "void probe(long n, const float *x, float *s, float *c);\n"
                      "void probe(long n, const float *x, float *s, float *c)\n{\n    long i;\n"
                      "    for (i = 0; i < n; ++i) {\n        fjm_sincos_t r = fjm_sincosf(x[i]);\n"
@@ -185,7 +185,7 @@ def test_mcu_forms_match_plain_math(float_controllers, tmp_path, rng):
     f = ca.Function("f", [a], [y])
     lines, work = emit.print_body(f, ["a"], ["y"], "float", mcu=True)
     assert "cosf(" in "\n".join(lines)
-    source = float_controllers["ellipse"].files["ellipse/fjm_ellipse.c"]
+    source = float_controllers["ellipse"].files["ellipse/fjm_ellipse_f.c"]
     start = source.index("#ifndef FJM_SINCOSF_DEFINED")
     helper = source[start:source.index("#endif", start) + len("#endif")]
     body = "\n    ".join(lines)

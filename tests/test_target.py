@@ -187,8 +187,9 @@ def test_target_dir_checks_the_files_on_disk(tmp_path, capsys):
     assert len(lines) == 1 and re.match(r"PASS angle\s+float ", lines[0]), lines
     src = out / "angle" / "fjm_angle_f.c"
     text = src.read_text()
-    assert text.count("0.135f") >= 1
-    src.write_text(text.replace("0.135f", "0.145f"))  # the first motor inertia, as if edited by hand
+    line = "        u[i] = (status == FJM_OK) ? u_sat[i] : 0.0f;\n"
+    assert text.count(line) == 2
+    src.write_text(text.replace(line, line.replace("u_sat[i]", "1.1f * u_sat[i]"), 1))  # 10 % more torque
     assert main(args) == 1
     assert capsys.readouterr().out.startswith("FAIL angle")
     assert main(["target", "--task", "angle", "--real", "float", "--states", "4", "--reps", "1"]) == 0
