@@ -15,6 +15,7 @@ from pathlib import Path
 import numpy as np
 
 from .config import Config
+from .progress import progress_enabled
 from .report import UNITS, metrics
 from .simulate import simulate
 
@@ -45,7 +46,7 @@ def run_tracking(config: Config, rate: float = 10_000.0, horizon: float = 10.0, 
 
     jobs = [(task, law, r) for task in TASKS for law in LAWS for r in (None, rate)]
     rows = []
-    for task, law, r in tqdm(jobs, desc="fast-law runs", disable=not progress):
+    for task, law, r in tqdm(jobs, desc="fast-law runs", disable=not progress_enabled(progress)):
         result = simulate(with_fast_law(config, law), task, "uk", rate=r, horizon=horizon,
                           output_dt=1e-4 if r is None else None)
         m = metrics(result)
@@ -86,7 +87,8 @@ def run_monte_carlo(config: Config, samples: int = 100, uncertainties=(0.001, 0.
                 cfg = with_fast_law(config, law)
                 slow = cfg.task(task).slow
                 res = run_sweep(cfg, task, [slow.k if slow.k > 0 else 1.0], [slow.C1], horizon=horizon,
-                                monte_carlo=samples, uncertainty=uncertainty, progress=progress)
+                                monte_carlo=samples, uncertainty=uncertainty,
+                                progress=progress_enabled(progress))
                 out[(task, law, uncertainty)] = {c: float(res.table[c][0]) for c in
                                                  ("error", "error_mean", "error_p95", "error_max",
                                                   "diverged_fraction")}

@@ -30,6 +30,7 @@ from pathlib import Path
 import numpy as np
 
 from .config import Config
+from .progress import progress_enabled
 from .simulate import SimulationResult, simulate
 
 #: The controllers of the report: label -> (controller, pid_feedback).
@@ -108,7 +109,7 @@ def run_all(config: Config, horizon: float = 10.0, rates=RATES, progress: bool =
     jobs = [(task, label) for task in ("angle", "velocity", "ellipse") for label in CONTROLLERS]
     jobs += [("rate", "ellipse", hz) for hz in rates] + [("rate", "velocity", hz) for hz in rates]
     runs = {}
-    for job in tqdm(jobs, desc="report simulations", disable=not progress):
+    for job in tqdm(jobs, desc="report simulations", disable=not progress_enabled(progress)):
         if job[0] == "rate":
             _, task, hz = job
             runs[job] = simulate(config, task, "uk", rate=hz, horizon=horizon, output_dt=1e-4)
