@@ -1,10 +1,13 @@
 """The paper's fast law against the corrected one (see docs/corrected_fast_law.md).
 
-For each of the paper's tasks and both laws, in continuous time and sampled
+For each task of the config and both laws, in continuous time and sampled
 at 10 kHz: steady error (max over the last 5 s of a 10 s run), error at 2 s,
 peak torque; the per-step cost of the float32 build on the Cortex-M4F target;
 and the error at the horizon under Monte-Carlo plant uncertainty, to show how
-much of the gain survives a model that is not exact.
+much of the gain survives a model that is not exact. For the paper preset
+(:func:`fjm_codegen.report.is_paper_preset`) the tasks are taken in the
+paper's order and the Monte-Carlo runs cover velocity and ellipse, as in
+docs/fast_law_comparison.md; for any other config every task is run.
 """
 
 from __future__ import annotations
@@ -16,11 +19,18 @@ import numpy as np
 
 from .config import Config
 from .progress import progress_enabled
-from .report import UNITS, metrics
+from .report import PAPER_TASKS, is_paper_preset, metrics, unit_of
 from .simulate import simulate
 
 LAWS = ("paper", "corrected")
-TASKS = ("angle", "velocity", "ellipse")
+TASKS = PAPER_TASKS
+#: Tasks of the Monte-Carlo runs for the paper preset (the angle task is exact under both laws).
+PAPER_MC_TASKS = ("velocity", "ellipse")
+
+
+def report_tasks(config: Config) -> tuple[str, ...]:
+    """The tasks compared: the paper's three in order for the paper preset, else every task of ``config``."""
+    return TASKS if is_paper_preset(config) else tuple(config.tasks)
 
 
 def with_fast_law(config: Config, law: str) -> Config:
@@ -40,30 +50,35 @@ class Row:
     peak_torque_steady: float
 
 
-def run_tracking(config: Config, rate: float = 10_000.0, horizon: float = 10.0, progress: bool = True) -> list[Row]:
-    """Simulate every task with both laws, continuous and at ``rate``."""
+def run_tracking(config: Config, rate: float = 10_000.0, horizon: float = 10.0, progress: bool = True,
+                 tasks=None) -> list[Row]:
+    """Simulate ``tasks`` (default :func:`report_tasks`) with both laws, continuous and at ``rate``.
+
+    The progress bar shows only when ``progress`` is set and standard error is a terminal.
+    """
     from tqdm import tqdm
 
-    jobs = [(task, law, r) for task in TASKS for law in LAWS for r in (None, rate)]
+    tasks = report_tasks(config) if tasks is None else tuple(tasks)
+    jobs = [(task, law, r) for task in tasks for law in LAWS for r in (None, rate)]
     rows = []
     for task, law, r in tqdm(jobs, desc="fast-law runs", disable=not progress_enabled(progress)):
         result = simulate(with_fast_law(config, law), task, "uk", rate=r, horizon=horizon,
                           output_dt=1e-4 if r is None else None)
         m = metrics(result)
         steady = result.t >= horizon - 5.0
-        rows.append(Row(task, UNITS[result.task_kind], law, "continuous" if r is None else f"{r:g} Hz", m.steady_max, m.error_at_2s,
+        rows.append(Row(task, unit_of(result.task_kind) or "-", law, "continuous" if r is None else f"{r:g} Hz", m.steady_max, m.error_at_2s,
                         m.peak_torque, float(np.max(np.abs(result.u[steady])))))
     return rows
 
 
-def run_target_cost(config: Config, count: int = 16) -> dict[tuple[str, str], tuple[float, bool]]:
+def run_target_cost(config: Config, count: int = 16, tasks=None) -> dict[tuple[str, str], tuple[float, bool]]:
     """Mean M4F instructions per float32 step and the on-target check, per (task, law)."""
     from . import target
 
     if target.missing_tools():
         return {}
     out = {}
-    for task in TASKS:
+    for task in (report_tasks(config) if tasks is None else tuple(tasks)):
         for law in LAWS:
             cfg = with_fast_law(config, law)
             run = target.run_on_target(target.emit_task(cfg, task, "float"),
@@ -73,15 +88,18 @@ def run_target_cost(config: Config, count: int = 16) -> dict[tuple[str, str], tu
 
 
 def run_monte_carlo(config: Config, samples: int = 100, uncertainties=(0.001, 0.01, 0.1), horizon: float = 10.0,
-                    progress: bool = True) -> dict[tuple[str, str, float], dict[str, float]]:
+                    progress: bool = True, tasks=None) -> dict[tuple[str, str, float], dict[str, float]]:
     """Error at ``horizon`` on the nominal plant and on ``samples`` perturbed plants.
 
-    Keyed by (task, law, uncertainty); the same plants are used for both laws.
+    Keyed by (task, law, uncertainty); the same plants are used for both laws. ``tasks`` defaults to
+    velocity and ellipse for the paper preset and to every task otherwise.
     """
     from .sweep import run_sweep
 
+    if tasks is None:
+        tasks = PAPER_MC_TASKS if is_paper_preset(config) else tuple(config.tasks)
     out = {}
-    for task in ("velocity", "ellipse"):
+    for task in tasks:
         for uncertainty in uncertainties:
             for law in LAWS:
                 cfg = with_fast_law(config, law)
@@ -99,11 +117,13 @@ def _f(v, digits: int = 2) -> str:
     return "-" if v is None or not np.isfinite(v) else f"{v:.{digits}e}"
 
 
-def markdown(rows: list[Row], cost: dict, mc: dict, samples: int, command: str) -> str:
+def markdown(rows: list[Row], cost: dict, mc: dict, samples: int, command: str, paper: bool = True) -> str:
+    """The comparison as markdown; ``paper``: the config is the paper preset (else the config's gains are named)."""
+    gains = "paper's gains" if paper else "the config's gains (not the paper's preset)"
     lines = [
         "# Paper's fast law against the corrected fast law",
         "",
-        f"Regenerate with `{command}`. Full flexible plant, paper's gains, from the arm at rest hanging down.",
+        f"Regenerate with `{command}`. Full flexible plant, {gains}, from the arm at rest hanging down.",
         "The derivation is in [corrected_fast_law.md](corrected_fast_law.md).",
         "",
         "## Tracking",
@@ -116,7 +136,8 @@ def markdown(rows: list[Row], cost: dict, mc: dict, samples: int, command: str) 
         "| --- | --- | --- | ---: | ---: | ---: | ---: | ---: | ---: | ---: |",
     ]
     by = {(r.task, r.law, r.mode): r for r in rows}
-    for task in TASKS:
+    tasks = list(dict.fromkeys(r.task for r in rows))
+    for task in tasks:
         for mode in dict.fromkeys(r.mode for r in rows):
             p, c = by[(task, "paper", mode)], by[(task, "corrected", mode)]
             ratio = p.steady_max / c.steady_max if p.steady_max and c.steady_max else None
@@ -130,7 +151,7 @@ def markdown(rows: list[Row], cost: dict, mc: dict, samples: int, command: str) 
         lines += ["Mean instructions per call of `fjm_<task>_control` under QEMU (`-icount shift=0`), and the "
                   "on-target check against the NumPy reference within the float error budget.", "",
                   "| task | paper | corrected | on-target check (paper / corrected) |", "| --- | ---: | ---: | --- |"]
-        for task in TASKS:
+        for task in tasks:
             (ip, okp), (ic, okc) = cost[(task, "paper")], cost[(task, "corrected")]
             lines.append(f"| {task} | {ip:.0f} | {ic:.0f} | {'PASS' if okp else 'FAIL'} / {'PASS' if okc else 'FAIL'} |")
     else:
@@ -147,8 +168,10 @@ def markdown(rows: list[Row], cost: dict, mc: dict, samples: int, command: str) 
     for (task, law, u), s in mc.items():
         lines.append(f"| {task} | {u:g} | {law} | {_f(s['error'])} | {_f(s['error_mean'])} | {_f(s['error_p95'])} | "
                      f"{_f(s['error_max'])} | {s['diverged_fraction'] * 100:.0f} % |")
+    lines += [""]
+    if not paper:  # the conclusion below was drawn from the paper preset's runs
+        return "\n".join(lines)
     lines += [
-        "",
         "The correction differentiates the model's slow torque. With an exact model it removes the residual",
         "error left by the paper's frozen-e_s assumption; with a perturbed plant the model error itself",
         "dominates, and the two laws end up alike: the correction does not make the law robust to parameter",
@@ -167,5 +190,5 @@ def build_fast_law_report(config: Config, out: Path, samples: int = 100, uncerta
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     path = out / "fast_law_comparison.md"
-    path.write_text(markdown(rows, cost, mc, samples, command), encoding="utf-8")
+    path.write_text(markdown(rows, cost, mc, samples, command, paper=is_paper_preset(config)), encoding="utf-8")
     return {"rows": rows, "cost": cost, "monte_carlo": mc, "path": path}

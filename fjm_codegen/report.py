@@ -1,4 +1,12 @@
-"""Section 4 of the paper reproduced: Figs 3-10, a metrics table and the paper's claims checked.
+"""Closed-loop report: U-K against the PID baseline on the full flexible plant.
+
+For the paper's preset (:func:`is_paper_preset`: the config's arm and tasks
+are those of the built-in ``paper`` preset) this is section 4 of the paper
+reproduced: Figs 3-10, a metrics table, the sampled-data rates and the paper's
+claims checked. For any other config (1 to 4 links, tasks of any kind) it is a
+generic report of the tasks the config has: per task the error norm, the link
+angles (rates for a ``joint_velocity`` task), the torques, the end-effector
+path for an ``end_effector`` task, and the metrics table; no claims.
 
 Every run starts from the paper's initial state (zero) on the full flexible
 plant. The main runs are continuous (controller inside the right-hand side,
@@ -19,6 +27,12 @@ Metrics (all from the task error ``e(t)`` of :class:`~fjm_codegen.simulate.Simul
   below 0.2 torque limits per second (200 N m/s for the paper's arm; the
   torques that follow the paper's references change at most about 100 N m/s),
   i.e. when the torque has stopped oscillating (the claim of Figs 9-10).
+
+``metrics.csv`` has one row per run: ``task``, ``controller`` (the labels of
+the tables), ``rate_hz`` (``continuous`` or the sampled-data rate in Hz), then
+the fields of :class:`Metrics` in order, in SI units and the units of the task
+error (rad, rad/s, m, or those of ``c`` for a ``raw`` task); empty where a
+metric is undefined (``n/a`` in the tables).
 """
 
 from __future__ import annotations
@@ -40,6 +54,61 @@ RATES = (2_000, 5_000, 10_000, 20_000)
 SETTLING_BAND = 0.02
 TORQUE_RATE = 0.2  # torque limits per second, see torque_settling_time
 UNITS = {"joint_angle": "rad", "joint_velocity": "rad/s", "end_effector": "m"}
+#: The paper's tasks, in the order of section 4.
+PAPER_TASKS = ("angle", "velocity", "ellipse")
+CORRECTED = "U-K (corrected fast law)"
+
+
+def unit_of(kind: str) -> str:
+    """Unit of the task error of a task of ``kind`` (``""`` for ``raw``: the units of its ``c``)."""
+    return UNITS.get(kind, "")
+
+
+def _task_key(task) -> tuple:
+    """What makes a task the same task: every field but the fast law, expressions by their sympy form."""
+    from dataclasses import fields
+
+    from .expressions import Expression
+
+    def norm(v):
+        if isinstance(v, Expression):
+            return v.sym
+        if isinstance(v, tuple):
+            return tuple(norm(x) for x in v)
+        return v
+    return tuple((f.name, norm(getattr(task, f.name))) for f in fields(task) if f.name != "fast_law")
+
+
+def _paper_preset() -> Config:
+    global _PAPER
+    if _PAPER is None:
+        from .config import load
+
+        _PAPER = load()
+    return _PAPER
+
+
+_PAPER: Config | None = None
+
+
+def is_paper_preset(config: Config) -> bool:
+    """Whether ``config`` has the built-in paper preset's arm and tasks.
+
+    Decided by content, not by file name: the same arm parameters, the same
+    task names, kinds, gains and expressions (compared as sympy expressions, so
+    ``0.20`` and ``0.2`` are alike). The fast law is a run option
+    (``--fast-law``) and is not compared; nor are the pseudo-inverse options.
+    Only such a config gets the paper's figure numbering and claims.
+    """
+    paper = _paper_preset()
+    if config.arm != paper.arm or set(config.tasks) != set(paper.tasks):
+        return False
+    return all(_task_key(config.tasks[name]) == _task_key(task) for name, task in paper.tasks.items())
+
+
+def controllers_for(task) -> dict:
+    """The controllers run on ``task``: U-K and, except for ``raw`` tasks (no PID baseline), both PIDs."""
+    return dict(CONTROLLERS) if task.kind != "raw" else {"U-K": CONTROLLERS["U-K"]}
 
 
 @dataclass(frozen=True)
@@ -103,16 +172,38 @@ def metrics(result: SimulationResult, steady_window: float = 5.0) -> Metrics:
 
 
 def run_all(config: Config, horizon: float = 10.0, rates=RATES, progress: bool = True) -> dict:
-    """Every simulation of the report: ``{(task, label): result}`` plus rate runs ``{("rate", task, hz): ...}``."""
+    """Every simulation of the report: ``{(task, label): result}``.
+
+    For the paper preset: U-K and both PIDs on the three tasks plus the rate runs
+    ``{("rate", task, hz): ...}`` (the corrected-law rows are added by
+    :func:`build_report`). For any other config: the controllers of
+    :func:`controllers_for` on every task, and ``U-K (corrected fast law)`` for
+    the tasks on the paper's fast law; ``rates`` is not used. The progress bar
+    shows only when ``progress`` is set and standard error is a terminal.
+    """
     from tqdm import tqdm
 
-    jobs = [(task, label) for task in ("angle", "velocity", "ellipse") for label in CONTROLLERS]
-    jobs += [("rate", "ellipse", hz) for hz in rates] + [("rate", "velocity", hz) for hz in rates]
+    paper = is_paper_preset(config)
+    if paper:
+        jobs = [(task, label) for task in PAPER_TASKS for label in CONTROLLERS]
+        jobs += [("rate", "ellipse", hz) for hz in rates] + [("rate", "velocity", hz) for hz in rates]
+    else:
+        from .config import FAST_LAWS
+
+        jobs = []
+        for name, task in config.tasks.items():
+            jobs += [(name, label) for label in controllers_for(task)]
+            if "corrected" in FAST_LAWS and task.fast_law != "corrected":
+                jobs.append((name, CORRECTED))
+    corrected = None
     runs = {}
     for job in tqdm(jobs, desc="report simulations", disable=not progress_enabled(progress)):
         if job[0] == "rate":
             _, task, hz = job
             runs[job] = simulate(config, task, "uk", rate=hz, horizon=horizon, output_dt=1e-4)
+        elif job[1] == CORRECTED:
+            corrected = corrected or corrected_config(config)
+            runs[job] = simulate(corrected, job[0], "uk", horizon=horizon, output_dt=1e-4)
         else:
             task, label = job
             controller, feedback = CONTROLLERS[label]
@@ -412,20 +503,37 @@ def claims(runs: dict, table: dict) -> list[Claim]:
 # ---------------------------------------------------------------- markdown
 
 
+def _metric_columns(unit: str) -> list[tuple[str, object]]:
+    """The columns of every metrics table after ``controller``: ``(header, cell of a Metrics)``.
+
+    This list is the one place that defines them, for the paper's report and
+    the generic one alike. A per-run verdict (ok / saturated / lost / diverged)
+    is one more entry here, fed by a field of :class:`Metrics` (which also puts
+    it in ``metrics.csv``).
+    """
+    u = f" ({unit})" if unit else ""
+    return [
+        ("settling time (s)", lambda m: "not settled" if m.settling_time is None else _fmt(m.settling_time)),
+        ("overshoot (%)", lambda m: f"{m.overshoot_percent:.3g}"),
+        (f"error at 2 s{u}", lambda m: _fmt(m.error_at_2s)),
+        (f"steady error, max{u}", lambda m: _fmt(m.steady_max)),
+        (f"steady error, RMS{u}", lambda m: _fmt(m.steady_rms)),
+        ("peak torque (N m)", lambda m: f"{m.peak_torque:.4g}"),
+        ("time saturated (s)", lambda m: f"{m.time_saturated:.3g}"),
+        ("torque settling (s)", lambda m: _fmt(m.torque_settling_time)),
+    ]
+
+
 def _metrics_table(table: dict, task: str, unit: str, labels) -> list[str]:
-    lines = [f"| controller | settling time (s) | overshoot (%) | error at 2 s ({unit}) | "
-             f"steady error, max ({unit}) | steady error, RMS ({unit}) | peak torque (N m) | "
-             f"time saturated (s) | torque settling (s) |",
-             "| --- | ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: |"]
+    columns = _metric_columns(unit)
+    lines = ["| controller | " + " | ".join(header for header, _ in columns) + " |",
+             "| --- |" + " ---: |" * len(columns)]
     for label in labels:
         m = table.get((task, label))
         if m is None:
             continue
         name = label if m.diverged_at is None else f"{label}: diverges at t = {m.diverged_at:.3f} s"
-        settle = "not settled" if m.settling_time is None else _fmt(m.settling_time)
-        lines.append(f"| {name} | {settle} | {m.overshoot_percent:.3g} | {_fmt(m.error_at_2s)} | "
-                     f"{_fmt(m.steady_max)} | {_fmt(m.steady_rms)} | {m.peak_torque:.4g} | "
-                     f"{m.time_saturated:.3g} | {_fmt(m.torque_settling_time)} |")
+        lines.append(f"| {name} | " + " | ".join(cell(m) for _, cell in columns) + " |")
     return lines
 
 
@@ -536,23 +644,35 @@ def markdown(runs: dict, table: dict, claim_list: list[Claim], config: Config, r
 
 def build_report(config: Config, out: Path, horizon: float = 10.0, rates=RATES, progress: bool = True,
                  command: str = "fjm-codegen report --out docs/report") -> dict:
-    """Run every simulation and write ``report.md``, ``metrics.csv`` and the PNG figures into ``out``."""
-    out = Path(out)
-    runs = run_all(config, horizon, rates, progress)
-    from .config import FAST_LAWS
+    """Run every simulation and write ``report.md``, ``metrics.csv`` and the PNG figures into ``out``.
 
-    if "corrected" in FAST_LAWS:  # comparison rows only; the figures show the paper's law
-        corrected = corrected_config(config)
-        for task in ("angle", "velocity", "ellipse"):
-            runs[(task, "U-K (corrected fast law)")] = simulate(corrected, task, "uk", horizon=horizon,
-                                                                output_dt=1e-4)
+    The paper preset (:func:`is_paper_preset`) gets section 4 of the paper with
+    its claims; any other config the generic report of its own tasks
+    (``claims`` is then empty). Returns ``{"runs", "metrics", "claims",
+    "paper", "figures"}``.
+    """
+    out = Path(out)
+    paper = is_paper_preset(config)
+    runs = run_all(config, horizon, rates, progress)
+    if paper:
+        from .config import FAST_LAWS
+
+        if "corrected" in FAST_LAWS:  # comparison rows only; the figures show the paper's law
+            corrected = corrected_config(config)
+            for task in PAPER_TASKS:
+                runs[(task, CORRECTED)] = simulate(corrected, task, "uk", horizon=horizon, output_dt=1e-4)
     table = {key: metrics(r) for key, r in runs.items()}
-    claim_list = claims(runs, table)
+    claim_list = claims(runs, table) if paper else []
     out.mkdir(parents=True, exist_ok=True)
-    figures(runs, config, out, rates)
-    (out / "report.md").write_text(markdown(runs, table, claim_list, config, rates, command), encoding="utf-8")
+    if paper:
+        paths = figures(runs, config, out, rates)
+        text = markdown(runs, table, claim_list, config, rates, command)
+    else:
+        paths = generic_figures(runs, config, out)
+        text = generic_markdown(table, config, command, horizon)
+    (out / "report.md").write_text(text, encoding="utf-8")
     _metrics_csv(table, out / "metrics.csv")
-    return {"runs": runs, "metrics": table, "claims": claim_list}
+    return {"runs": runs, "metrics": table, "claims": claim_list, "paper": paper, "figures": paths}
 
 
 def _metrics_csv(table: dict, path: Path) -> None:
@@ -563,3 +683,259 @@ def _metrics_csv(table: dict, path: Path) -> None:
         values = ["" if v is None else repr(float(v)) for v in (getattr(m, f) for f in fields)]
         rows.append(",".join([task, f'"{label}"', hz] + values))
     path.write_text("\n".join(rows) + "\n", encoding="utf-8")
+
+
+# ---------------------------------------------------------------- any other config
+
+#: What the error norm of each task kind measures.
+ERROR_OF = {"joint_angle": "||q_link - q_d||", "joint_velocity": "||q_link' - q_d'||",
+            "end_effector": "||p - p_d||", "raw": "||A q' - c||, the constraint violation"}
+GENERIC_LABELS = tuple(CONTROLLERS) + (CORRECTED,)
+
+
+def _generic_legend(label: str, result: SimulationResult, task) -> str:
+    names = {"U-K": f"U-K ({task.fast_law} fast law)", "PID (motor)": "PID, motor-side feedback",
+             "PID (link)": "PID, link-side feedback"}
+    text = names[label]
+    if result.diverged:
+        text += f" (diverges, t = {result.diverged_at:.2f} s)"
+    return text
+
+
+def _task_runs(runs: dict, name: str, task) -> list[tuple[str, SimulationResult]]:
+    """The figure runs of task ``name``: its controllers in order (the corrected law is in the tables only)."""
+    return [(label, runs[(name, label)]) for label in controllers_for(task) if (name, label) in runs]
+
+
+def _finite_span(arrays, log: bool = False) -> tuple[float, float] | None:
+    values = [np.asarray(a, dtype=float).ravel() for a in arrays]
+    values = np.concatenate(values) if values else np.array([])
+    values = values[np.isfinite(values) & ((values > 0) if log else True)]
+    if values.size == 0:
+        return None
+    return float(values.min()), float(values.max())
+
+
+def _error_figure(name, task, task_runs):
+    import matplotlib.pyplot as plt
+
+    fig, ax = plt.subplots(figsize=(7.5, 4.2), layout="constrained")
+    for label, r in task_runs:
+        ax.semilogy(r.t, np.maximum(r.error, 1e-12), label=_generic_legend(label, r, task), **_style(label))
+    span = _finite_span([np.maximum(r.error, 1e-12) for _, r in task_runs if not r.diverged], log=True)
+    if span is not None:
+        ax.set_ylim(max(1e-12, span[0] / 3), span[1] * 3)
+    unit = unit_of(task.kind)
+    ax.set_ylabel(f"error {ERROR_OF[task.kind].split(',')[0]}" + (f" ({unit})" if unit else ""))
+    ax.set_xlabel("time t (s)")
+    ax.set_title(f"task {name} ({task.kind}): error norm")
+    ax.legend(loc="best", fontsize=8)
+    ax.grid(True, alpha=0.3)
+    return fig
+
+
+def _reference_of(task, r: SimulationResult) -> np.ndarray | None:
+    """The joint reference, recovered exactly from a run: ``q_d = q - e`` (angles) or ``q_d' = q' - e`` (rates)."""
+    if task.kind == "joint_angle":
+        return r.q_link - r.task_error
+    if task.kind == "joint_velocity":
+        return r.dq_link - r.task_error
+    return None
+
+
+def _links_figure(name, task, task_runs, n):
+    import matplotlib.pyplot as plt
+
+    rates = task.kind == "joint_velocity"
+    symbol, unit = ("dq_link", "rad/s") if rates else ("q_link", "rad")
+    fig, axes = plt.subplots(n, 1, figsize=(7.5, 1.2 + 2.2 * n), sharex=True, layout="constrained", squeeze=False)
+    axes = axes[:, 0]
+    uk = dict(task_runs)["U-K"]
+    ref = _reference_of(task, uk)
+    for i, ax in enumerate(axes):
+        shown = []
+        for label, r in task_runs:
+            values = (r.dq_link if rates else r.q_link)[:, i]
+            ax.plot(r.t, values, label=_generic_legend(label, r, task), **_style(label))
+            if not r.diverged:
+                shown.append(values)
+        if ref is not None:
+            ax.plot(uk.t, ref[:, i], label="reference", **_style("reference"))
+            shown.append(ref[:, i])
+        span = _finite_span(shown)
+        if span is not None:
+            pad = 0.08 * ((span[1] - span[0]) or 1.0)
+            ax.set_ylim(span[0] - pad, span[1] + pad)
+        ax.set_ylabel(f"{symbol}_{i + 1} ({unit})")
+        ax.grid(True, alpha=0.3)
+    axes[0].set_title(f"task {name}: link {'rates' if rates else 'angles'}")
+    axes[0].legend(loc="best", fontsize=8)
+    axes[-1].set_xlabel("time t (s)")
+    return fig
+
+
+def _torques_figure(name, task, task_runs, n, limit):
+    import matplotlib.pyplot as plt
+
+    fig, axes = plt.subplots(n, 1, figsize=(7.5, 1.2 + 2.2 * n), sharex=True, layout="constrained", squeeze=False)
+    axes = axes[:, 0]
+    for i, ax in enumerate(axes):
+        for label, r in task_runs:
+            ax.plot(r.t, r.u[:, i], label=_generic_legend(label, r, task), **_style(label))
+        ax.axhline(limit, color="0.5", ls="--", lw=0.8)
+        ax.axhline(-limit, color="0.5", ls="--", lw=0.8, label="torque limit")
+        ax.set_ylim(-1.1 * limit, 1.1 * limit)
+        ax.set_ylabel(f"u_{i + 1} (N m)")
+        ax.grid(True, alpha=0.3)
+    axes[0].set_title(f"task {name}: motor torques")
+    axes[0].legend(loc="best", fontsize=8)
+    axes[-1].set_xlabel("time t (s)")
+    return fig
+
+
+def _path_figure(name, task, task_runs, arm):
+    import matplotlib.pyplot as plt
+
+    from .reference import end_effector
+
+    fig, ax = plt.subplots(figsize=(6.4, 6.8), layout="constrained")
+    shown = []
+    for label, r in task_runs:
+        p = np.array([end_effector(arm, q) for q in r.q_link[::10]])
+        ax.plot(p[:, 0], p[:, 1], label=_generic_legend(label, r, task), **_style(label))
+        if not r.diverged:
+            shown.append(p)
+    uk = dict(task_runs)["U-K"]
+    stride = slice(None, None, 10)
+    p_uk = np.array([end_effector(arm, q) for q in uk.q_link[stride]])
+    desired = p_uk - uk.task_error[stride, :2]  # p_d(t) = p - e, exactly
+    ax.plot(desired[:, 0], desired[:, 1], label="desired path", **_style("reference"))
+    start = end_effector(arm, uk.q_link[0])
+    ax.plot([start[0]], [start[1]], "ks", ms=5, label="start (arm hanging, q = 0)")
+    shown += [desired, np.array([start])]
+    pts = np.vstack(shown)
+    pts = pts[np.all(np.isfinite(pts), axis=1)]
+    lo, hi = pts.min(axis=0), pts.max(axis=0)
+    pad = 0.08 * max(float(np.max(hi - lo)), 1e-3)
+    ax.set_xlim(lo[0] - pad, hi[0] + pad)
+    ax.set_ylim(lo[1] - pad, hi[1] + pad)
+    ax.set_aspect("equal")
+    ax.set_xlabel("end-effector x (m)")
+    ax.set_ylabel("end-effector y (m)")
+    ax.set_title(f"task {name}: end-effector path, 0-{uk.t[-1]:g} s")
+    fig.legend(*ax.get_legend_handles_labels(), loc="outside lower center", ncol=2, fontsize=8)
+    ax.grid(True, alpha=0.3)
+    return fig
+
+
+def generic_figure_names(config: Config) -> dict[str, list[tuple[str, str]]]:
+    """``{task: [(file name, caption), ...]}`` of the generic report's figures."""
+    out = {}
+    for name, task in config.tasks.items():
+        rows = [(f"{name}_error.png", f"task {name}: error norm"),
+                (f"{name}_{'rates' if task.kind == 'joint_velocity' else 'angles'}.png",
+                 f"task {name}: link {'rates' if task.kind == 'joint_velocity' else 'angles'}"),
+                (f"{name}_torques.png", f"task {name}: motor torques")]
+        if task.kind == "end_effector":
+            rows.append((f"{name}_path.png", f"task {name}: end-effector path"))
+        out[name] = rows
+    return out
+
+
+def generic_figures(runs: dict, config: Config, out: Path) -> list[Path]:
+    """Write the figures of every task of ``config`` as PNG into ``out`` (see :func:`generic_figure_names`)."""
+    import matplotlib.pyplot as plt
+
+    out.mkdir(parents=True, exist_ok=True)
+    n, limit = config.arm.n, config.arm.torque_limit
+    paths = []
+    for name, names in generic_figure_names(config).items():
+        task = config.task(name)
+        task_runs = _task_runs(runs, name, task)
+        makers = [lambda: _error_figure(name, task, task_runs), lambda: _links_figure(name, task, task_runs, n),
+                  lambda: _torques_figure(name, task, task_runs, n, limit)]
+        if task.kind == "end_effector":
+            makers.append(lambda: _path_figure(name, task, task_runs, config.arm))
+        for (file_name, _caption), make in zip(names, makers):
+            fig = make()
+            path = out / file_name
+            fig.savefig(path, dpi=100)
+            plt.close(fig)
+            paths.append(path)
+    return paths
+
+
+def _task_definition(task) -> str:
+    if task.kind == "joint_angle":
+        text = "q_d = [" + ", ".join(e.text for e in task.q_d) + "]"
+    elif task.kind == "joint_velocity":
+        text = "q_d' = [" + ", ".join(e.text for e in task.dq_d) + "]"
+    elif task.kind == "end_effector":
+        text = f"x_d = {task.x_d.text}, y_d = {task.y_d.text}"
+    else:
+        rows = "; ".join(", ".join(e.text for e in row) for row in task.A)
+        text = f"A = [{rows}], c = [" + ", ".join(e.text for e in task.c) + "]"
+    return f"`{text}`".replace("|", "\\|")
+
+
+def generic_markdown(table: dict, config: Config, command: str, horizon: float = 10.0) -> str:
+    """The report of a config that is not the paper preset: set-up, metrics per task, figures."""
+    from .pid import PAPER_GAINS
+
+    arm = config.arm
+    names = generic_figure_names(config)
+    raw = [name for name, task in config.tasks.items() if task.kind == "raw"]
+    lines = [
+        f"# Closed-loop report: U-K against PID on the full flexible-joint arm ({arm.n} "
+        f"link{'s' if arm.n > 1 else ''})",
+        "",
+        f"Regenerate with `{command}`. Every number and figure below comes from that run. This config is not "
+        "the paper's preset, so the report shows its own tasks and checks none of the paper's claims.",
+        "",
+        "## Set-up",
+        "",
+        f"- Arm: masses {list(arm.mass)} kg, lengths {list(arm.length)} m, centres of mass {list(arm.com)} m, "
+        f"inertias {list(arm.inertia)} kg m^2, J = {list(arm.motor_inertia)} kg m^2, "
+        f"K = {list(arm.stiffness)} N m/rad, gravity {arm.gravity:g} m/s^2, torque limit {arm.torque_limit:g} N m.",
+        "- Plant: the full 4n-state flexible-joint model, eqs (3)-(4); never the reduced slow/fast models.",
+        f"- Initial state zero (arm hanging, at rest); {horizon:g} s per run.",
+        "- Continuous mode (controller inside the right-hand side, SciPy LSODA, rtol 1e-8, atol 1e-10); "
+        "output every 0.1 ms.",
+        "- U-K: the generated C controller of each task, with the task's gains and fast law.",
+        f"- PID (section 4.1 of the paper): Kp = diag{PAPER_GAINS.kp}, Ki = diag{PAPER_GAINS.ki}, "
+        f"Kd = diag{PAPER_GAINS.kd}, one entry per task output (the last repeated for more outputs, the first "
+        "ones taken for fewer), the same torque limit. **PID (motor)** feeds back the motor angles and rates, "
+        "**PID (link)** the link angles and rates."
+        + (f" Raw tasks ({', '.join(raw)}) have no PID baseline." if raw else ""),
+        f"- **{CORRECTED}**: the U-K law with the corrected fast law, in the tables only, for the tasks "
+        "configured with the paper's fast law (see [corrected_fast_law.md](../corrected_fast_law.md)).",
+        "",
+        "Metric definitions: settling time is the first time after which the error norm stays within 2 % "
+        "of its initial value; overshoot is how far an error component that starts non-zero swings past "
+        "zero, in % of the initial error norm; steady error is over the last 5 s (defined for runs longer "
+        "than 5 s); time saturated counts time with some |u_i| at the limit; torque settling is the first "
+        f"time after which every |du_i/dt| stays below {TORQUE_RATE:g} torque limits per second.",
+        "",
+        "## Tasks",
+        "",
+        "| task | kind | definition | slow k, C1 | fast k, C1 | fast law |",
+        "| --- | --- | --- | --- | --- | --- |",
+    ]
+    for name, task in config.tasks.items():
+        lines.append(f"| {name} | {task.kind} | {_task_definition(task)} | {task.slow.k:g}, {task.slow.C1:g} | "
+                     f"{task.fast.k:g}, {task.fast.C1:g} | {task.fast_law} |")
+    lines += ["", "## Metrics", ""]
+    for name, task in config.tasks.items():
+        unit = unit_of(task.kind)
+        title = f"Task {name} ({task.kind}), error {ERROR_OF[task.kind]}" + (f" in {unit}" if unit else "")
+        lines += [f"### {title}", ""] + _metrics_table(table, name, unit, GENERIC_LABELS) + [""]
+    lines += ["`metrics.csv` holds the same numbers, one row per run: `task`, `controller`, `rate_hz` "
+              "(`continuous`), then " + ", ".join(f"`{f}`" for f in Metrics.__dataclass_fields__)
+              + " (empty where a table says n/a).", "",
+              "## Figures", "",
+              "U-K and PID on the same axes. The link-side PID is drawn up to where it diverges.", ""]
+    for name, rows in names.items():
+        lines += [f"### {name}", ""]
+        for file_name, caption in rows:
+            lines += [f"![{caption}]({file_name})", ""]
+    return "\n".join(lines)

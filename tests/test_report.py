@@ -123,10 +123,198 @@ def test_sampled_rates_in_report(built):
     assert m[("rate", "ellipse", 10_000)].steady_max == pytest.approx(m[("ellipse", "U-K")].steady_max, rel=0.05)
 
 
-def test_report_command_rejects_a_config_without_the_paper_tasks(three_link, tmp_path):
+# ---------------------------------------------------------------- any other config: a generic report
+
+
+def _edit_paper(old: str, new: str) -> str:
     from fjm_codegen.config import preset_path
 
-    proc = subprocess.run([sys.executable, "-m", "fjm_codegen", "report", "--config", str(preset_path("three_link")),
-                           "--out", str(tmp_path / "r")], capture_output=True, text=True)
-    assert proc.returncode == 2
-    assert len(proc.stderr.strip().splitlines()) == 1 and "--config" in proc.stderr
+    text = preset_path("paper").read_text()
+    assert old in text
+    return text.replace(old, new, 1)
+
+
+def test_paper_preset_is_recognised_by_content_not_by_name(paper, three_link, tmp_path):
+    from dataclasses import replace
+
+    from fjm_codegen import config
+
+    def load(text):
+        path = tmp_path / "my_arm.toml"
+        path.write_text(text)
+        return config.load(path)
+
+    assert report.is_paper_preset(paper)
+    assert report.is_paper_preset(load(_edit_paper("", "# a copy under another name\n")))
+    assert report.is_paper_preset(load(_edit_paper('"0.2"', '"0.20"')))  # the same expression, written differently
+    assert report.is_paper_preset(replace(paper, tasks={k: replace(t, fast_law="corrected")
+                                                        for k, t in paper.tasks.items()}))  # a run option
+    assert not report.is_paper_preset(three_link)
+    assert not report.is_paper_preset(load(_edit_paper("mass          = [8.0, 8.0]", "mass = [8.0, 8.5]")))
+    assert not report.is_paper_preset(load(_edit_paper('"0.2"', '"0.25"')))
+    assert not report.is_paper_preset(load(_edit_paper("[task.angle]", "[task.angle2]")))
+    assert not report.is_paper_preset(replace(paper, tasks={"angle": paper.task("angle")}))
+
+
+def fake_simulate(config, task, controller="uk", rate=None, horizon=10.0, *, pid_feedback="motor", **kwargs):
+    """A stand-in for simulate with the right shapes: a decaying error; the link-side PID diverges at 0.3 s."""
+    from fjm_codegen.simulate import SimulationResult
+
+    task_obj, n = config.task(task), config.arm.n
+    diverged = controller == "pid" and pid_feedback == "link"
+    t = np.linspace(0, 0.3 if diverged else horizon, 301)
+    comps = np.outer(np.exp(-3 * t), np.linspace(0.2, 0.4, task_obj.m))
+    x = np.zeros((len(t), 4 * n))
+    x[:, :n] = 0.1 * np.sin(t)[:, None]
+    if diverged:
+        comps[-1] = 1e6
+    u = np.outer(np.cos(t), np.ones(n)) * config.arm.torque_limit / 2
+    return SimulationResult(t=t, x=x, u=u, error=np.linalg.norm(comps, axis=1), task_error=comps,
+                            status=np.zeros(len(t), dtype=int), task=task, task_kind=task_obj.kind,
+                            controller=str(controller), backend="c", rate=rate, horizon=horizon,
+                            torque_limit=config.arm.torque_limit, diverged=diverged,
+                            diverged_at=0.3 if diverged else None)
+
+
+def _arm_config(n: int):
+    from fjm_codegen import config
+
+    arm = {"mass": [1.0] * n, "length": [0.5] * n, "com": [0.25] * n, "inertia": [0.02] * n,
+           "motor_inertia": [0.01] * n, "stiffness": [500.0] * n, "torque_limit": 20.0}
+    gains = {"slow": {"k": 5.0, "C1": -20.0}, "fast": {"k": 10.0, "C1": -100.0}}
+    qs = [f"q{i + 1}" for i in range(n)]
+    tasks = {
+        "hold": {"kind": "joint_angle", "q_d": [f"0.{i + 1}*sin(t)" for i in range(n)], **gains},
+        "spin": {"kind": "joint_velocity", "dq_d": ["cos(t)"] * n, **gains},
+        "reach": {"kind": "end_effector", "x_d": "0.1*sin(t)", "y_d": f"-{0.5 * n - 0.1}", **gains},
+        "first": {"kind": "raw", "A": [["1"] + ["0"] * (n - 1)], "c": [f"cos(t) - 4*({qs[0]} - sin(t))"], **gains},
+    }
+    return config.from_dict({"arm": arm, "task": tasks}, source="generic.toml")
+
+
+@pytest.mark.parametrize("n", [1, 2, 4])
+def test_generic_report_of_every_task_kind(n, tmp_path, monkeypatch):
+    monkeypatch.setattr(report, "simulate", fake_simulate)
+    cfg = _arm_config(n)
+    res = report.build_report(cfg, tmp_path, horizon=6.0, progress=False, command="fjm-codegen report ...")
+    assert not res["paper"] and res["claims"] == []
+    text = (tmp_path / "report.md").read_text()
+    names = report.generic_figure_names(cfg)
+    assert list(names) == ["hold", "spin", "reach", "first"]
+    assert [f for f, _ in names["reach"]][-1] == "reach_path.png"
+    assert "spin_rates.png" in dict(names["spin"]) and "hold_angles.png" in dict(names["hold"])
+    assert not any(f.endswith("_path.png") for task in ("hold", "spin", "first") for f, _ in names[task])
+    assert sorted(p.name for p in res["figures"]) == sorted(f for rows in names.values() for f, _ in rows)
+    for rows in names.values():
+        for file_name, caption in rows:
+            assert (tmp_path / file_name).read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+            assert f"![{caption}]({file_name})" in text
+    assert "Fig. 3" not in text and "The paper's claims" not in text and "Sampled data" not in text
+    # one metrics table per task; the raw task has no PID rows, the link-side PID shows its divergence
+    for task, unit in (("hold", "rad"), ("spin", "rad/s"), ("reach", "m")):
+        assert f"### Task {task} (" in text and f"error at 2 s ({unit})" in text
+    assert "### Task first (raw), error ||A q' - c||, the constraint violation" in text
+    assert "PID (link): diverges at t = 0.300 s" in text
+    rows = (tmp_path / "metrics.csv").read_text().splitlines()
+    keys = [tuple(r.split(",")[:2]) for r in rows[1:]]
+    assert keys == [(t, f'"{c}"') for t in ("hold", "spin", "reach") for c in report.GENERIC_LABELS] + [
+        ("first", '"U-K"'), ("first", '"U-K (corrected fast law)"')]
+
+
+def test_metrics_table_columns_are_defined_once():
+    """Both reports take their columns from one list: a new entry (say, a verdict) appears in every table."""
+    m = report.Metrics(0.5, 1.0, 1e-3, 1e-4, 5e-5, 20.0, 0.0, 0.1, None)
+    lines = report._metrics_table({("a", "U-K"): m}, "a", "rad", ["U-K"])
+    assert lines[0].count("|") == len(report._metric_columns("rad")) + 2
+    assert lines[1] == "| --- |" + " ---: |" * len(report._metric_columns("rad"))
+    assert lines[2] == "| U-K | 0.5 | 1 | 1.00e-03 | 1.00e-04 | 5.00e-05 | 20 | 0 | 0.1 |"
+
+
+@pytest.fixture(scope="module")
+def three_link_report(tmp_path_factory):
+    """The command itself, in-process, on the three-link preset (an end-effector and a raw task)."""
+    from fjm_codegen import cli
+    from fjm_codegen.config import preset_path
+
+    out = tmp_path_factory.mktemp("three_link_report")
+    code = cli.main(["report", "--config", str(preset_path("three_link")), "--out", str(out)])
+    return code, out
+
+
+def test_report_command_on_the_three_link_preset(three_link_report, three_link):
+    code, out = three_link_report
+    assert code == 0
+    text = (out / "report.md").read_text()
+    assert "(3 links)" in text and "checks none of the paper's claims" in text
+    for rows in report.generic_figure_names(three_link).values():
+        for file_name, _ in rows:
+            assert (out / file_name).read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+            assert f"({file_name})" in text
+    assert (out / "circle_path.png").exists() and not (out / "level_tool_path.png").exists()
+    import csv
+
+    with open(out / "metrics.csv", newline="") as f:
+        rows = {(r["task"], r["controller"]): r for r in csv.DictReader(f)}
+    assert set(rows) == {("circle", c) for c in report.GENERIC_LABELS} | {
+        ("level_tool", "U-K"), ("level_tool", "U-K (corrected fast law)")}
+    uk, pid = rows[("circle", "U-K")], rows[("circle", "PID (motor)")]
+    assert float(uk["error_at_2s"]) < float(pid["error_at_2s"]) / 10  # the runs are real
+    assert float(uk["settling_time"]) < float(pid["settling_time"])
+    assert rows[("circle", "PID (link)")]["diverged_at"] != ""
+
+
+
+def test_compare_fast_laws_on_the_three_link_preset(tmp_path, capsys):
+    from fjm_codegen import cli
+    from fjm_codegen.config import preset_path
+
+    code = cli.main(["compare-fast-laws", "--config", str(preset_path("three_link")), "--out", str(tmp_path),
+                     "--monte-carlo", "1", "--uncertainty", "0.01"])
+    assert code == 0, capsys.readouterr().err
+    text = (tmp_path / "fast_law_comparison.md").read_text()
+    assert "the config's gains (not the paper's preset)" in text
+    for task, unit in (("circle", "m"), ("level_tool", "-")):
+        for mode in ("continuous", "10000 Hz"):
+            assert f"| {task} | {unit} | {mode} |" in text
+        for law in ("paper", "corrected"):
+            assert f"| {task} | 0.01 | {law} |" in text
+    assert "| angle |" not in text and "stated future work" not in text
+
+ONE_LINK = """
+[arm]
+mass          = [1.0]
+length        = [0.5]
+com           = [0.25]
+inertia       = [0.02]
+motor_inertia = [0.01]
+stiffness     = [500.0]
+gravity       = 9.81
+torque_limit  = 20.0
+
+[task.swing]
+kind = "joint_angle"
+q_d  = ["0.5*sin(t)"]
+slow = { k = 5.0, C1 = -20.0 }
+fast = { k = 10.0, C1 = -100.0 }
+"""
+
+
+@pytest.mark.xfail(strict=True, raises=__import__("fjm_codegen.harness", fromlist=["CompileError"]).CompileError,
+                   reason="simulate cannot compile the plant of a 1-link arm yet (the plant's C printing assigns "
+                          "the torque vector to a scalar); remove this mark once that is fixed")
+def test_report_of_a_one_link_arm(tmp_path):
+    from fjm_codegen import config
+
+    path = tmp_path / "one_link.toml"
+    path.write_text(ONE_LINK)
+    cfg = config.load(path)
+    res = report.build_report(cfg, tmp_path / "r", horizon=6.0, progress=False)
+    assert not res["paper"]
+    assert sorted(p.name for p in res["figures"]) == ["swing_angles.png", "swing_error.png", "swing_torques.png"]
+    m = res["metrics"]
+    assert set(m) == {("swing", c) for c in report.GENERIC_LABELS}
+    uk, pid = m[("swing", "U-K")], m[("swing", "PID (motor)")]
+    assert uk.diverged_at is None and pid.diverged_at is None
+    assert uk.steady_max < 2e-3 and uk.steady_max < pid.steady_max  # the reference starts at q = 0: no settling time
+    text = (tmp_path / "r" / "report.md").read_text()
+    assert "(1 link)" in text and "![task swing: link angles](swing_angles.png)" in text

@@ -7,11 +7,12 @@ from pathlib import Path
 
 def register(subparsers, common) -> None:
     p = subparsers.add_parser(
-        "compare-fast-laws", help="compare the paper's fast law with the corrected one on the paper's tasks",
-        description="Simulate angle, velocity and ellipse with both fast laws (continuous and 10 kHz), measure "
+        "compare-fast-laws", help="compare the paper's fast law with the corrected one on the config's tasks",
+        description="Simulate every task of the config (for the paper preset: angle, velocity and ellipse) "
+                    "with both fast laws (continuous and 10 kHz), measure "
                     "the float32 per-step cost on the Cortex-M4F (if the ARM toolchain and QEMU are installed) "
                     "and the error under Monte-Carlo plant uncertainty; write fast_law_comparison.md into --out.")
-    p.add_argument("--config", help="TOML config with tasks angle, velocity and ellipse (default: the paper preset)")
+    p.add_argument("--config", help="TOML config, any number of links and tasks (default: the paper preset)")
     p.add_argument("--out", required=True, help="output directory (created if needed)")
     p.add_argument("--monte-carlo", type=int, default=100, help="perturbed plants per task and law (default: 100)")
     p.add_argument("--uncertainty", type=float, action="append", default=None,
@@ -22,12 +23,9 @@ def register(subparsers, common) -> None:
 def run(args) -> int:
     from .. import config as config_mod
     from ..cli import UsageError
-    from ..fast_law_report import TASKS, build_fast_law_report
+    from ..fast_law_report import build_fast_law_report
 
     cfg = config_mod.load(args.config)
-    missing = [t for t in TASKS if t not in cfg.tasks]
-    if missing:
-        raise UsageError(f"--config: the comparison needs tasks {', '.join(TASKS)} (missing: {', '.join(missing)})")
     if args.monte_carlo < 1:
         raise UsageError(f"--monte-carlo: must be at least 1, got {args.monte_carlo}")
     uncertainties = tuple(args.uncertainty or (0.001, 0.01, 0.1))
@@ -37,7 +35,7 @@ def run(args) -> int:
     out = Path(args.out)
     if out.exists() and not out.is_dir():
         raise UsageError(f"--out: {out} exists and is not a directory")
-    command = f"fjm-codegen compare-fast-laws --out {args.out}"
+    command = "fjm-codegen compare-fast-laws" + (f" --config {args.config}" if args.config else "") + f" --out {args.out}"
     result = build_fast_law_report(cfg, out, args.monte_carlo, uncertainties, command=command)
     print(f"wrote {result['path']}")
     return 0

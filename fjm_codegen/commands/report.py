@@ -1,4 +1,4 @@
-"""``fjm-codegen report``: section 4 of the paper reproduced (Figs 3-10, metrics, claims)."""
+"""``fjm-codegen report``: closed-loop report of a config's tasks; for the paper preset, section 4 of the paper."""
 
 from __future__ import annotations
 
@@ -7,10 +7,12 @@ from pathlib import Path
 
 def register(subparsers, common) -> None:
     p = subparsers.add_parser(
-        "report", help="reproduce section 4 of the paper: Figs 3-10, metrics table, claims checked",
-        description="Simulate the angle, velocity and ellipse tasks with U-K and the PID baseline on the full "
-                    "flexible plant and write report.md, metrics.csv and PNG figures into --out.")
-    p.add_argument("--config", help="TOML config with tasks angle, velocity and ellipse (default: the paper preset)")
+        "report", help="closed-loop report: U-K against PID per task; for the paper preset Figs 3-10 and its claims",
+        description="Simulate every task of the config with U-K and the PID baseline on the full flexible plant "
+                    "and write report.md, metrics.csv and PNG figures into --out. For the paper preset (its arm "
+                    "and tasks, whatever the file is called) the report is section 4 of the paper: Figs 3-10, "
+                    "the sampled-data rates and the paper's claims checked.")
+    p.add_argument("--config", help="TOML config, any number of links and tasks (default: the paper preset)")
     p.add_argument("--out", required=True, help="output directory (created if needed)")
     p.add_argument("--fast-law", choices=("paper", "corrected"), default=None,
                    help="fast law of the U-K runs (default: each task's fast_law)")
@@ -22,15 +24,17 @@ def run(args) -> int:
     from ..report import build_report
 
     cfg = _load_config(args)
-    missing = [t for t in ("angle", "velocity", "ellipse") if t not in cfg.tasks]
-    if missing:
-        raise UsageError(f"--config: the report needs tasks angle, velocity and ellipse (missing: {', '.join(missing)})")
     out = Path(args.out)
     if out.exists() and not out.is_dir():
         raise UsageError(f"--out: {out} exists and is not a directory")
-    command = f"fjm-codegen report --out {args.out}" + (f" --fast-law {args.fast_law}" if args.fast_law else "")
+    command = "fjm-codegen report" + (f" --config {args.config}" if args.config else "") + f" --out {args.out}"
+    command += f" --fast-law {args.fast_law}" if args.fast_law else ""
     result = build_report(cfg, out, command=command)
-    held = sum(c.holds for c in result["claims"])
-    print(f"wrote {out / 'report.md'}, {out / 'metrics.csv'} and figures; "
-          f"{held} of {len(result['claims'])} claims of the paper hold here")
+    if result["paper"]:
+        held = sum(c.holds for c in result["claims"])
+        print(f"wrote {out / 'report.md'}, {out / 'metrics.csv'} and figures; "
+              f"{held} of {len(result['claims'])} claims of the paper hold here")
+    else:
+        print(f"wrote {out / 'report.md'}, {out / 'metrics.csv'} and {len(result['figures'])} figures for "
+              f"{len(cfg.tasks)} task(s); not the paper preset, so no claims of the paper are checked")
     return 0
