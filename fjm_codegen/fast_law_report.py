@@ -66,7 +66,8 @@ def run_tracking(config: Config, rate: float = 10_000.0, horizon: float = 10.0, 
                           output_dt=1e-4 if r is None else None)
         m = metrics(result)
         steady = result.t >= horizon - 5.0
-        rows.append(Row(task, unit_of(result.task_kind) or "-", law, "continuous" if r is None else f"{r:g} Hz", m.steady_max, m.error_at_2s,
+        mode = "continuous" if r is None else f"{r:g} Hz"
+        rows.append(Row(task, unit_of(result.task_kind) or "-", law, mode, m.steady_max, m.error_at_2s,
                         m.peak_torque, float(np.max(np.abs(result.u[steady])))))
     return rows
 

@@ -35,7 +35,8 @@ def run(args) -> int:
     out = Path(args.out)
     if out.exists() and not out.is_dir():
         raise UsageError(f"--out: {out} exists and is not a directory")
-    command = "fjm-codegen compare-fast-laws" + (f" --config {args.config}" if args.config else "") + f" --out {args.out}"
+    command = "fjm-codegen compare-fast-laws" + (f" --config {args.config}" if args.config else "")
+    command += f" --out {args.out}"
     result = build_fast_law_report(cfg, out, args.monte_carlo, uncertainties, command=command)
     print(f"wrote {result['path']}")
     return 0
