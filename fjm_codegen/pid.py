@@ -154,7 +154,7 @@ def pid_function(model: ArmModel, task: Task, gains: PidGains | None = None, fee
         A_pinv = pseudo_inverse(A, PinvOptions())  # A has rank 1 at the stretched start
     else:
         A_pinv = ca.SX.eye(n)
-    limit = model.arm.torque_limit
+    limit = ca.DM(model.arm.torque_limit)  # per joint
     u = ca.fmin(ca.fmax(-ca.mtimes(A_pinv, v), -limit), limit)
     outs = ca.cse([ca.densify(u), ca.densify(e)])
     return ca.Function("pid", [t, x, xi], outs, ["t", "x", "xi"], ["u", "e"])
@@ -196,4 +196,5 @@ class NumpyPid:
         e = y - r
         de = A @ dq - dr
         u = -A_pinv @ (self.kp * e + self.ki * np.asarray(xi, dtype=float) + self.kd * de)
-        return np.clip(u, -arm.torque_limit, arm.torque_limit), e
+        limit = np.asarray(arm.torque_limit, dtype=float)
+        return np.clip(u, -limit, limit), e

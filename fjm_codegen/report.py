@@ -32,7 +32,9 @@ Metrics (all from the task error ``e(t)`` of :class:`~fjm_codegen.simulate.Simul
 the tables), ``rate_hz`` (``continuous`` or the sampled-data rate in Hz), then
 the fields of :class:`Metrics` in order, in SI units and the units of the task
 error (rad, rad/s, m, or those of ``c`` for a ``raw`` task); empty where a
-metric is undefined (``n/a`` in the tables).
+metric is undefined (``n/a`` in the tables). The ``verdict`` column is the
+run's verdict (``ok``, ``saturated``, ``lost``, ``diverged``;
+:mod:`fjm_codegen.verdict`).
 """
 
 from __future__ import annotations
@@ -124,6 +126,7 @@ class Metrics:
     time_saturated: float
     torque_settling_time: float | None
     diverged_at: float | None
+    verdict: str = "ok"  # ok / saturated / lost / diverged, see fjm_codegen.verdict
 
     def as_dict(self) -> dict:
         return asdict(self)
@@ -154,18 +157,19 @@ def metrics(result: SimulationResult, steady_window: float = 5.0) -> Metrics:
         window = t >= result.horizon - steady_window - 1e-12
         steady_max = float(np.max(err[window]))
         steady_rms = float(np.sqrt(np.mean(err[window] ** 2)))
-    saturated = np.any(np.abs(result.u) >= result.torque_limit * (1 - 1e-9), axis=1)
+    limits = np.broadcast_to(np.asarray(result.torque_limit, dtype=float), (result.u.shape[1],))
+    saturated = np.any(np.abs(result.u) >= limits * (1 - 1e-9), axis=1)
     dt = np.diff(t, append=t[-1])  # row k holds from t_k to t_k+1
     torque_settling = None
     if not result.diverged and len(t) > 2:
-        rate = np.max(np.abs(np.gradient(result.u, t, axis=0)), axis=1)
-        fast = np.nonzero(rate > TORQUE_RATE * result.torque_limit)[0]
+        rate = np.max(np.abs(np.gradient(result.u, t, axis=0)) / limits, axis=1)
+        fast = np.nonzero(rate > TORQUE_RATE)[0]
         torque_settling = 0.0 if len(fast) == 0 else (float(t[fast[-1] + 1]) if fast[-1] + 1 < len(t) else None)
     return Metrics(
         settling_time=settling, overshoot_percent=overshoot, error_at_2s=_at(result, 2.0),
         steady_max=steady_max, steady_rms=steady_rms, peak_torque=float(np.max(np.abs(result.u))),
         time_saturated=float(np.sum(dt[saturated])), torque_settling_time=torque_settling,
-        diverged_at=result.diverged_at)
+        diverged_at=result.diverged_at, verdict=result.verdict)
 
 
 # ---------------------------------------------------------------- runs
@@ -387,8 +391,8 @@ def figures(runs: dict, config: Config, out: Path, rates=RATES) -> list[Path]:
                                                 "link 2 rate, velocity task"),
         "fig07_ellipse_path.png": _ellipse_path(runs, config),
         "fig08_ellipse_error.png": _ellipse_error(runs),
-        "fig09_torque_u1.png": _torque_figure(runs, 0, 9, config.arm.torque_limit),
-        "fig10_torque_u2.png": _torque_figure(runs, 1, 10, config.arm.torque_limit),
+        "fig09_torque_u1.png": _torque_figure(runs, 0, 9, config.arm.torque_limit[0]),
+        "fig10_torque_u2.png": _torque_figure(runs, 1, 10, config.arm.torque_limit[1]),
         "rate_effect.png": _rate_figure(runs, rates),
     }
     out.mkdir(parents=True, exist_ok=True)
@@ -482,7 +486,7 @@ def claims(runs: dict, table: dict) -> list[Claim]:
     out.append(Claim("4.3, Fig 8", "better in both x and y",
                      f"max |ex| over 5-10 s: U-K {_fmt(ex[0], 'm')}, PID {_fmt(ex[1], 'm')}; "
                      f"max |ey|: U-K {_fmt(ey[0], 'm')}, PID {_fmt(ey[1], 'm')}", ex[0] < ex[1] and ey[0] < ey[1]))
-    limit = r_uk.torque_limit
+    limit = max(r_uk.torque_limit)
     early = [float(np.max(np.abs(r.u[r.t <= 0.1]))) for r in (r_uk, r_pid)]
     out.append(Claim("4.3, Figs 9-10", "both controllers reach the torque limit at the start",
                      f"max |u| in the first 0.1 s: U-K {early[0]:.4g} N m, PID {early[1]:.4g} N m "
@@ -513,6 +517,7 @@ def _metric_columns(unit: str) -> list[tuple[str, object]]:
     """
     u = f" ({unit})" if unit else ""
     return [
+        ("verdict", lambda m: m.verdict),
         ("settling time (s)", lambda m: "not settled" if m.settling_time is None else _fmt(m.settling_time)),
         ("overshoot (%)", lambda m: f"{m.overshoot_percent:.3g}"),
         (f"error at 2 s{u}", lambda m: _fmt(m.error_at_2s)),
@@ -571,7 +576,7 @@ def markdown(runs: dict, table: dict, claim_list: list[Claim], config: Config, r
         "rtol 1e-8, atol 1e-10), like the paper's MATLAB simulation; output every 0.1 ms.",
         "- U-K: the generated C controller (paper's law, eqs 43 and 46, gains of section 4).",
         f"- PID (section 4.1): Kp = diag{PAPER_GAINS.kp}, Ki = diag{PAPER_GAINS.ki}, Kd = diag{PAPER_GAINS.kd}, "
-        f"torque limit {arm.torque_limit:g} N m as for U-K. `u = -A^+ (Kp e + Ki int e + Kd e')`, with "
+        f"torque limit {_limit_text(arm.torque_limit)} N m as for U-K. `u = -A^+ (Kp e + Ki int e + Kd e')`, with "
         "`e` the task error (joint angles; for the velocity task the integral of the rate reference; "
         "for the ellipse the end-effector position, mapped through the pseudo-inverse of the Jacobian A).",
         "- The paper does not say which angles its PID feeds back. **PID (motor)** feeds back the motor "
@@ -680,7 +685,8 @@ def _metrics_csv(table: dict, path: Path) -> None:
     rows = [",".join(["task", "controller", "rate_hz"] + fields)]
     for key, m in table.items():
         task, label, hz = (key[1], "U-K", str(key[2])) if key[0] == "rate" else (key[0], key[1], "continuous")
-        values = ["" if v is None else repr(float(v)) for v in (getattr(m, f) for f in fields)]
+        values = ["" if v is None else (v if isinstance(v, str) else repr(float(v)))
+                  for v in (getattr(m, f) for f in fields)]
         rows.append(",".join([task, f'"{label}"', hz] + values))
     path.write_text("\n".join(rows) + "\n", encoding="utf-8")
 
@@ -774,6 +780,12 @@ def _links_figure(name, task, task_runs, n):
     return fig
 
 
+def _limit_text(limits) -> str:
+    """``1000`` for equal per-joint limits, ``[50, 30]`` otherwise."""
+    limits = tuple(limits)
+    return f"{limits[0]:g}" if len(set(limits)) == 1 else "[" + ", ".join(f"{v:g}" for v in limits) + "]"
+
+
 def _torques_figure(name, task, task_runs, n, limit):
     import matplotlib.pyplot as plt
 
@@ -782,9 +794,9 @@ def _torques_figure(name, task, task_runs, n, limit):
     for i, ax in enumerate(axes):
         for label, r in task_runs:
             ax.plot(r.t, r.u[:, i], label=_generic_legend(label, r, task), **_style(label))
-        ax.axhline(limit, color="0.5", ls="--", lw=0.8)
-        ax.axhline(-limit, color="0.5", ls="--", lw=0.8, label="torque limit")
-        ax.set_ylim(-1.1 * limit, 1.1 * limit)
+        ax.axhline(limit[i], color="0.5", ls="--", lw=0.8)
+        ax.axhline(-limit[i], color="0.5", ls="--", lw=0.8, label="torque limit")
+        ax.set_ylim(-1.1 * limit[i], 1.1 * limit[i])
         ax.set_ylabel(f"u_{i + 1} (N m)")
         ax.grid(True, alpha=0.3)
     axes[0].set_title(f"task {name}: motor torques")
@@ -896,7 +908,7 @@ def generic_markdown(table: dict, config: Config, command: str, horizon: float =
         "",
         f"- Arm: masses {list(arm.mass)} kg, lengths {list(arm.length)} m, centres of mass {list(arm.com)} m, "
         f"inertias {list(arm.inertia)} kg m^2, J = {list(arm.motor_inertia)} kg m^2, "
-        f"K = {list(arm.stiffness)} N m/rad, gravity {arm.gravity:g} m/s^2, torque limit {arm.torque_limit:g} N m.",
+        f"K = {list(arm.stiffness)} N m/rad, gravity {arm.gravity:g} m/s^2, torque limit {_limit_text(arm.torque_limit)} N m.",
         "- Plant: the full 4n-state flexible-joint model, eqs (3)-(4); never the reduced slow/fast models.",
         f"- Initial state zero (arm hanging, at rest); {horizon:g} s per run.",
         "- Continuous mode (controller inside the right-hand side, SciPy LSODA, rtol 1e-8, atol 1e-10); "

@@ -109,7 +109,7 @@ class SimulationResult:
     backend: str
     rate: float | None
     horizon: float
-    torque_limit: float
+    torque_limit: tuple[float, ...]
     substeps: int = 0
     diverged: bool = False
     diverged_at: float | None = None
@@ -220,8 +220,9 @@ class SimulationResult:
         axes[1].set_ylabel(f"{name} ({unit2})")
         for i in range(self.n):
             axes[2].plot(self.t, self.u[:, i], label=f"u_{i + 1}")
-        axes[2].axhline(self.torque_limit, color="0.6", lw=0.8, ls="--", label="torque limit")
-        axes[2].axhline(-self.torque_limit, color="0.6", lw=0.8, ls="--")
+        for j, lim in enumerate(sorted(set(np.atleast_1d(self.torque_limit).tolist()))):
+            axes[2].axhline(lim, color="0.6", lw=0.8, ls="--", label="torque limit" if j == 0 else None)
+            axes[2].axhline(-lim, color="0.6", lw=0.8, ls="--")
         axes[2].set_ylabel("motor torque (N m)")
         axes[2].set_xlabel("time t (s)")
         for ax in axes:
@@ -500,7 +501,7 @@ def simulate(config: Config, task: str, controller="uk", rate: float | None = No
     return SimulationResult(
         t=t, x=x, u=u, error=error, task_error=comps, status=np.asarray(status), task=task,
         task_kind=task_obj.kind, controller=label, backend=backend, rate=rate, horizon=horizon,
-        torque_limit=config.arm.torque_limit, substeps=(substeps or 0) if rate is not None else 0,
+        torque_limit=tuple(np.broadcast_to(np.asarray(config.arm.torque_limit, dtype=float), (n,)).tolist()), substeps=(substeps or 0) if rate is not None else 0,
         diverged=diverged_at is not None, diverged_at=diverged_at, wall_time=wall, info=info,
         verdict=verdict, metrics=metrics, meas=meas, loop=loop, reach=reach)
 

@@ -168,7 +168,7 @@ def fake_simulate(config, task, controller="uk", rate=None, horizon=10.0, *, pid
     x[:, :n] = 0.1 * np.sin(t)[:, None]
     if diverged:
         comps[-1] = 1e6
-    u = np.outer(np.cos(t), np.ones(n)) * config.arm.torque_limit / 2
+    u = np.outer(np.cos(t), np.ones(n)) * np.asarray(config.arm.torque_limit) / 2
     return SimulationResult(t=t, x=x, u=u, error=np.linalg.norm(comps, axis=1), task_error=comps,
                             status=np.zeros(len(t), dtype=int), task=task, task_kind=task_obj.kind,
                             controller=str(controller), backend="c", rate=rate, horizon=horizon,
@@ -223,11 +223,12 @@ def test_generic_report_of_every_task_kind(n, tmp_path, monkeypatch):
 
 def test_metrics_table_columns_are_defined_once():
     """Both reports take their columns from one list: a new entry (say, a verdict) appears in every table."""
-    m = report.Metrics(0.5, 1.0, 1e-3, 1e-4, 5e-5, 20.0, 0.0, 0.1, None)
+    m = report.Metrics(0.5, 1.0, 1e-3, 1e-4, 5e-5, 20.0, 0.0, 0.1, None, "saturated")
     lines = report._metrics_table({("a", "U-K"): m}, "a", "rad", ["U-K"])
     assert lines[0].count("|") == len(report._metric_columns("rad")) + 2
+    assert lines[0].startswith("| controller | verdict |")
     assert lines[1] == "| --- |" + " ---: |" * len(report._metric_columns("rad"))
-    assert lines[2] == "| U-K | 0.5 | 1 | 1.00e-03 | 1.00e-04 | 5.00e-05 | 20 | 0 | 0.1 |"
+    assert lines[2] == "| U-K | saturated | 0.5 | 1 | 1.00e-03 | 1.00e-04 | 5.00e-05 | 20 | 0 | 0.1 |"
 
 
 @pytest.fixture(scope="module")

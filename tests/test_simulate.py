@@ -42,7 +42,7 @@ def test_sampled_c_and_numpy_agree(paper, controller):
     assert c.substeps == 2
     assert c.x.shape == ref.x.shape == (401, 8)
     np.testing.assert_allclose(c.x, ref.x, rtol=0, atol=1e-5 * np.max(np.abs(ref.x)))
-    np.testing.assert_allclose(c.u, ref.u, rtol=0, atol=1e-5 * paper.arm.torque_limit)
+    np.testing.assert_allclose(c.u, ref.u, rtol=0, atol=1e-5 * max(paper.arm.torque_limit))
 
 
 def test_three_link_raw_task_c_and_numpy_agree(three_link):
