@@ -611,6 +611,82 @@ def test_bad_subcommand_arguments(case, argv, fragment, tmp_path, monkeypatch, c
     assert tree_hash(tmp_path) == before
 
 
+# ---------------------------------------------------------------- loop models
+
+
+def with_loop(body: str) -> str:
+    """The preset plus one loop model ``[loop.x]`` with ``body``."""
+    return PAPER + "\n[loop.x]\n" + body + "\n"
+
+
+# (id, config text or None for the preset, --loop NAME, fragment that stderr must contain)
+LOOP_CASES = [
+    ("loop_rate_zero", with_loop("rate = 0.0"), "x", "loop.x.rate: must be a positive rate in Hz up to 1e+06, got 0"),
+    ("loop_rate_negative", with_loop("rate = -1000.0"), "x", "loop.x.rate: must be a positive rate"),
+    ("loop_rate_missing", with_loop("delay = 1"), "x", "loop.x.rate: missing (control rate in Hz)"),
+    ("loop_delay_three", with_loop("rate = 1000.0\ndelay = 3"), "x", "loop.x.delay: must be from 0 to 2, got 3"),
+    ("loop_delay_negative", with_loop("rate = 1000.0\ndelay = -1"), "x", "loop.x.delay: must be from 0 to 2, got -1"),
+    ("loop_delay_fraction", with_loop("rate = 1000.0\ndelay = 1.5"), "x",
+     "loop.x.delay: must be a whole number from 0 to 2, got 1.5"),
+    ("loop_delay_bool", with_loop("rate = 1000.0\ndelay = true"), "x", "loop.x.delay: must be a whole number"),
+    ("loop_link_bits_low", with_loop("rate = 1000.0\nlink_encoder_bits = 7"), "x",
+     "loop.x.link_encoder_bits: must be from 8 to 32, got 7"),
+    ("loop_motor_bits_high", with_loop("rate = 1000.0\nmotor_encoder_bits = 33"), "x",
+     "loop.x.motor_encoder_bits: must be from 8 to 32, got 33"),
+    ("loop_bits_fraction", with_loop("rate = 1000.0\nlink_encoder_bits = 16.5"), "x",
+     "loop.x.link_encoder_bits: must be a whole number from 8 to 32, got 16.5"),
+    ("loop_noise_negative", with_loop("rate = 1000.0\nnoise = -1e-4"), "x", "loop.x.noise: must be >= 0"),
+    ("loop_noise_nan", with_loop("rate = 1000.0\nnoise = nan"), "x", "loop.x.noise: must be finite"),
+    ("loop_velocity_unknown", with_loop('rate = 1000.0\nvelocity = "estimate"'), "x",
+     "loop.x.velocity: unknown velocity mode 'estimate' (did you mean 'estimated'?)"),
+    ("loop_key_unknown", with_loop("rate = 1000.0\ndelays = 1"), "x",
+     "loop.x.delays: unknown key 'delays' (did you mean 'delay'?)"),
+    ("loop_name_unknown", None, "x", "--loop: unknown loop 'x' (known: fci, ideal, mcu)"),
+    ("loop_name_typo", None, "fcii", "--loop: unknown loop 'fcii' (did you mean 'fci'?)"),
+]
+
+
+def loop_argv(text, name, tmp_path) -> list:
+    argv = ["simulate", "--task", "ellipse", "--loop", name, "--horizon", "0.01", "--out", "run.csv"]
+    if text is not None:
+        cfg = tmp_path / "bad.toml"
+        cfg.write_text(text, encoding="utf-8")
+        argv += ["--config", str(cfg)]
+    return argv
+
+
+@pytest.mark.parametrize("case, text, name, fragment", LOOP_CASES, ids=[c[0] for c in LOOP_CASES])
+def test_bad_loop(case, text, name, fragment, tmp_path, monkeypatch, capsys):
+    """``simulate --loop NAME`` with a bad ``[loop.NAME]``: nothing runs, nothing is written."""
+    monkeypatch.chdir(tmp_path)
+    argv = loop_argv(text, name, tmp_path)
+    before = tree_hash(tmp_path)
+    code, err = run_main(argv, capsys)
+    assert_one_line(code, err, fragment)
+    assert tree_hash(tmp_path) == before
+
+
+def test_loop_cases_are_real_edits(tmp_path, monkeypatch, capsys):
+    """Every loop case differs from a good loop table, and the good one runs."""
+    good = with_loop("rate = 1000.0\ndelay = 1\nlink_encoder_bits = 20\nvelocity = \"estimated\"\nnoise = 1e-5")
+    assert all(text != good for _, text, _, _ in LOOP_CASES)
+    assert len({c[0] for c in LOOP_CASES}) == len(LOOP_CASES)
+    monkeypatch.chdir(tmp_path)
+    code, err = run_main(loop_argv(good, "x", tmp_path), capsys)
+    assert code == 0, err
+    assert (tmp_path / "run.csv").read_text().startswith("t,")
+
+
+@pytest.mark.parametrize("case", ["loop_delay_fraction", "loop_velocity_unknown", "loop_name_unknown"])
+def test_loop_subprocess_shows_no_traceback(case, tmp_path):
+    _, text, name, fragment = next(c for c in LOOP_CASES if c[0] == case)
+    proc = subprocess.run([sys.executable, "-m", "fjm_codegen", *loop_argv(text, name, tmp_path)],
+                          capture_output=True, text=True, timeout=60, cwd=tmp_path)
+    assert proc.returncode == 2
+    assert "Traceback" not in proc.stderr and len(proc.stderr.strip().splitlines()) == 1, proc.stderr
+    assert fragment in proc.stderr and proc.stdout == "" and not (tmp_path / "run.csv").exists()
+
+
 # Gaps in the other subcommands, kept visible: each still ends in a traceback (exit 1).
 # ---------------------------------------------------------------- the table in docs/
 
@@ -619,4 +695,5 @@ def test_docs_table_lists_every_case():
     doc = (ROOT / "docs" / "bad_input.md").read_text()
     listed = set(re.findall(r"^\| `([A-Za-z0-9_]+)` \|", doc, flags=re.M))
     ids = {c[0] for c in CONFIG_CASES} | {c[0] for c in ARG_CASES} | {c[0] for c in SUBCOMMAND_CASES}
+    ids |= {c[0] for c in LOOP_CASES}
     assert ids <= listed, sorted(ids - listed)
