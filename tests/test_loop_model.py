@@ -48,6 +48,7 @@ from __future__ import annotations
 import dataclasses
 import functools
 import math
+import tomllib
 
 import numpy as np
 import pytest
@@ -329,8 +330,6 @@ def held_arm() -> config.Config:
     """The paper's arm holding the hanging pose (an equilibrium): the angle task with q_d = 0."""
     text = config.preset_path("paper").read_text(encoding="utf-8")
     assert 'q_d  = ["0.2", "0.3"]' in text
-    import tomllib
-
     return config.from_dict(tomllib.loads(text.replace('q_d  = ["0.2", "0.3"]', 'q_d  = ["0", "0"]')))
 
 
@@ -414,6 +413,10 @@ def test_ideal_loop_is_a_bare_rate_run_bit_for_bit():
     np.testing.assert_array_equal(ideal.meas, ideal.x[:, ANGLES])
 
 
+def prefix(run, rows):
+    return dataclasses.replace(run, t=run.t[:rows], x=run.x[:rows], u=run.u[:rows], meas=run.meas[:rows])
+
+
 def test_paper_ellipse_diverges_in_fci_and_is_ok_in_ideal():
     # the 1 kHz loop with one sample of delay and differenced 20-bit angles diverges at about 0.8 s
     fci = simulate(PAPER, "ellipse", "uk", loop="fci", horizon=2.0)
@@ -425,11 +428,7 @@ def test_paper_ellipse_diverges_in_fci_and_is_ok_in_ideal():
     # the blow-up is the loop's, not the engine's: before it the NumPy loop follows the same path
     lp = PAPER.loop("fci")
     ref = numpy_loop(lp, horizon_of(lp))
-    assert_same_loop(fci_prefix(fci, len(ref["t"])), ref, lp, (ANGLE_TOL_RK4, RATE_TOL_RK4, TORQUE_TOL_RK4))
-
-
-def fci_prefix(run, rows):
-    return dataclasses.replace(run, t=run.t[:rows], x=run.x[:rows], u=run.u[:rows], meas=run.meas[:rows])
+    assert_same_loop(prefix(fci, len(ref["t"])), ref, lp, (ANGLE_TOL_RK4, RATE_TOL_RK4, TORQUE_TOL_RK4))
 
 
 @pytest.mark.xfail(strict=True, reason=(
