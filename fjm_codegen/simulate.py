@@ -77,8 +77,10 @@ class SimulationResult:
     x : ndarray (N, 4n)
         Plant state ``[q_link, dq_link, q_motor, dq_motor]`` (rad, rad/s).
     u : ndarray (N, n)
-        Motor torques applied from ``t`` on, N m (held until the next sample in
-        sampled-data mode).
+        Motor torques the controller commanded at ``t``, N m. In the ideal
+        sampled loop they act from ``t`` until the next sample; through a loop
+        model the drive applies them after its rate limit and torque quantum,
+        ``delay`` samples later.
     error : ndarray (N,)
         Task error norm: ``||q_link - q_d||`` (rad) for ``joint_angle``,
         ``||q_link' - q_d'||`` (rad/s) for ``joint_velocity``, ``||p - p_d||``

@@ -21,7 +21,8 @@ CSV columns (--out):
   dq_link_i          link rate i, rad/s
   q_motor_i          motor angle i, rad (paper: q1)
   dq_motor_i         motor rate i, rad/s
-  u_i                motor torque i, N m (held until the next sample)
+  u_i                motor torque i the controller commanded, N m (with --loop the drive
+                     applies it after its rate limit, quantum and delay)
   error              task error norm: ||q_link - q_d|| (rad, joint_angle),
                      ||q_link' - q_d'|| (rad/s, joint_velocity),
                      ||p - p_d|| (m, end_effector), ||A q' - c|| (raw)
