@@ -112,7 +112,8 @@ def actuate(u, last, loop: LoopModel) -> np.ndarray:
         v = np.clip(v, last - step, last + step)
     if loop.torque_resolution:
         v = np.round(v / loop.torque_resolution) * loop.torque_resolution
-    return np.clip(v, -ARM.torque_limit, ARM.torque_limit)
+    limit = np.asarray(ARM.torque_limit, dtype=float)
+    return np.clip(v, -limit, limit)
 
 
 @functools.lru_cache(maxsize=None)
