@@ -129,6 +129,10 @@ class ReferenceTask:
     def _ref_at(self, t):
         return [np.asarray(f(t), dtype=float).reshape(-1) for f in self._ref]
 
+    def desired(self, t):
+        """``(f, f', f'')`` of the task's reference at ``t`` (``q_d``, ``q_d'`` or ``p_d``); ``None`` for raw."""
+        return self._ref_at(t) if self.task.kind != "raw" else None
+
     def evaluate(self, t, q, dq, k):
         """Return ``(A, b, z, S)`` at time ``t``; ``k`` is the slow constraint gain."""
         arm, n, kind = self.arm, self.arm.n, self.task.kind
@@ -187,6 +191,10 @@ class ReferenceController:
         """``(A, b, z, S)`` of the task at ``(t, q, q')`` with the slow gain k."""
         return self._task.evaluate(t, q, dq, self.task.slow.k)
 
+    def desired(self, t: float):
+        """The task's reference ``(f, f', f'')`` at ``t`` (``None`` for a raw task)."""
+        return self._task.desired(t)
+
     def slow(self, t: float, q, dq) -> dict[str, np.ndarray]:
         """The slow law, eq. (43), and the slow torque ``e_s = B u_s - J q''_s``."""
         n, arm, slow = self.arm.n, self.arm, self.task.slow
@@ -219,12 +227,14 @@ class ReferenceController:
         h = step / max(1.0, np.max(np.abs(dq)))
         return (8 * (at(h) - at(-h)) - (at(2 * h) - at(-2 * h))) / (12 * h)
 
-    def parts(self, t: float, x) -> dict[str, np.ndarray]:
+    def parts(self, t: float, x, slow: dict[str, np.ndarray] | None = None) -> dict[str, np.ndarray]:
+        """Every intermediate of the law at ``(t, x)``; ``slow`` may pass ``self.slow(t, q, q')`` in."""
         n, arm = self.arm.n, self.arm
         x = np.asarray(x, dtype=float)
         q, dq, q_m, dq_m = x[:n], x[n:2 * n], x[2 * n:3 * n], x[3 * n:]
         fast = self.task.fast
-        slow = self.slow(t, q, dq)
+        if slow is None:
+            slow = self.slow(t, q, dq)
         u_s, e_s = slow["u_s"], slow["e_s"]
         # fast law, eq. (46)
         e = self.K @ (q_m - q)
@@ -240,7 +250,8 @@ class ReferenceController:
         P_f = _pinv(Jinv_Kmu @ self.B, self.pinv)
         u_f = P_f @ (-fast.k * de_f + Jinv_Kmu @ e_f) + fast.C1 * (P_f @ (de_f + fast.k * e_f))
         u_raw = u_s + u_f
-        u = np.clip(u_raw, -arm.torque_limit, arm.torque_limit)
+        limit = np.asarray(arm.torque_limit, dtype=float)  # one number, or one per joint
+        u = np.clip(u_raw, -limit, limit)
         return {**slow, "u": u, "u_raw": u_raw, "u_f": u_f, "e_f": e_f, "de_f": de_f}
 
     def __call__(self, t: float, x) -> np.ndarray:

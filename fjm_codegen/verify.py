@@ -1,10 +1,12 @@
 """Verification of compiled controllers against the independent NumPy reference.
 
-States are drawn in three families: broad random states, states near the slow
-manifold (motor deflection close to what the slow law asks for, so that the
-torque is mostly below the limit and the comparison is not masked by the
-clip), and singular ones (second link angle exactly zero or within 1e-9..1e-3
-of it, where the end-effector Jacobian loses rank).
+States are drawn in three families (see :func:`sample_states`): most near the
+slow manifold of the arm and task at hand (link angles where the task puts the
+arm, rates on the constraint, the motor deflection close to what the slow law
+asks for), scaled so that the torque stays below the limit and the comparison
+is not masked by the clip; singular ones (second link stretched, exactly or
+within 1e-9..1e-3 rad, where the end-effector Jacobian loses rank); and a few
+far-off ones.
 
 The error measure is ``max_i |u_c,i - u_ref,i| / max(max_i |u_ref,i|, 1e-3 * torque_limit)``:
 relative to the torque, with a floor of one thousandth of the limit so that
@@ -19,7 +21,7 @@ import numpy as np
 
 from .config import Config
 from .harness import CompiledController
-from .reference import ReferenceController
+from .reference import ReferenceController, bias, end_effector, end_effector_jacobian, mass_matrix
 
 TOLERANCE = 1e-9
 #: The corrected fast law's reference differentiates e_s by finite differences
@@ -51,53 +53,157 @@ class VerifyResult:
                 f"(unsaturated {self.max_error_unsaturated:.2e}, tol {self.tolerance:.0e})")
 
 
-def sample_states(reference: ReferenceController, count: int, rng: np.random.Generator):
-    """Draw ``count`` test states: returns ``(t, x, singular_mask)``."""
-    n = reference.arm.n
-    K = np.asarray(reference.arm.stiffness)
-    t = rng.uniform(0.0, 20.0, count)
-    family = rng.integers(0, 5, count)  # 0-1 broad, 2-3 near the manifold, 4 singular
-    # The corrected fast law differentiates e_s, whose pseudo-inverse varies
-    # like 1/sigma^2 near a rank change; its finite-difference reference is
-    # accurate only away from one, so for it states with cond(A M^-1 B) > 1e3
-    # are redrawn and no singular ones are drawn.
+#: Shares of the far-off and of the singular states; the rest lie near the slow manifold.
+FAR_SHARE = 0.05
+SINGULAR_SHARE = 0.20
+#: A near-manifold state's spread ``s`` is log-uniform in ``[SPREAD_MIN, 1]``.
+SPREAD_MIN = 1e-3
+#: Link rates placed on the constraint are scaled down to at most this (rad/s).
+MAX_RATE = 10.0
+#: The corrected law's reference is trusted only where cond(A M^-1 B) is at most this.
+MAX_COND_CORRECTED = 1e3
+
+
+def torque_limits(arm) -> np.ndarray:
+    """The torque limit of each joint (the config gives one number or one per joint)."""
+    return np.broadcast_to(np.asarray(arm.torque_limit, dtype=float), (arm.n,)).copy()
+
+
+def _task_angles(reference: ReferenceController, t: float, rng: np.random.Generator) -> np.ndarray:
+    """Link angles where the task puts the arm at ``t``: on ``q_d(t)``, on ``p_d(t)``, or anywhere."""
+    arm, n, kind = reference.arm, reference.arm.n, reference.task.kind
+    if kind == "joint_angle":
+        return reference.desired(t)[0].copy()
+    if kind == "end_effector":  # damped least-squares inverse kinematics from a random pose
+        p = reference.desired(t)[0]
+        q = rng.uniform(-np.pi, np.pi, n)
+        damping = 1e-4 * max(sum(arm.length), 1e-12) ** 2
+        for _ in range(40):
+            jac = end_effector_jacobian(arm, q)
+            err = p - end_effector(arm, q)
+            step = jac.T @ np.linalg.solve(jac @ jac.T + damping * np.eye(2), err)
+            q = q + step * min(1.0, 0.5 / max(np.max(np.abs(step)), 1e-300))
+            if np.max(np.abs(step)) < 1e-6:  # the spread added next is far larger
+                break
+        return (q + np.pi) % (2 * np.pi) - np.pi
+    if kind == "joint_velocity":  # q_d' fixes only the rates
+        return rng.uniform(-np.pi, np.pi, n)
+    return rng.uniform(-1.0, 1.0, n)  # raw: no position to aim at
+
+
+def _stretch(q: np.ndarray, rng: np.random.Generator) -> None:
+    """Make the second link stretched: exactly (a quarter of those with every angle zero) or nearly."""
+    if rng.random() < 0.5:
+        q[1] = 0.0
+        if rng.random() < 0.25:
+            q[:] = 0.0
+    else:
+        q[1] = rng.choice([-1, 1]) * 10 ** rng.uniform(-9, -3)
+
+
+def _near_manifold(reference: ReferenceController, t: float, rng: np.random.Generator, singular: bool):
+    """One state near the slow manifold (see :func:`sample_states`)."""
+    arm, n = reference.arm, reference.arm.n
+    K, limit = np.asarray(arm.stiffness), torque_limits(arm)
     corrected = reference.task.fast_law == "corrected"
-    if corrected or n < 2:
-        family[family == 4] = 2
+    spread = 10 ** rng.uniform(np.log10(SPREAD_MIN), 0.0)
+    for _ in range(4):  # shrink the spread while the slow torque alone exceeds the limit
+        while True:
+            q = _task_angles(reference, t, rng) + spread * rng.normal(0.0, 0.2, n)
+            if singular:
+                _stretch(q, rng)
+            if not corrected or np.linalg.cond(reference.slow(t, q, np.zeros(n))["Phi"]) <= MAX_COND_CORRECTED:
+                break
+        A, _, z0, _ = reference.constraint(t, q, np.zeros(n))
+        dq = np.linalg.pinv(A) @ (-z0)  # on the constraint (z = 0 for constraints linear in q')
+        dq *= min(1.0, MAX_RATE / max(np.max(np.abs(dq)), 1e-300))
+        dq += spread * rng.normal(0.0, 0.2, n)
+        slow = reference.slow(t, q, dq)
+        if np.all(np.abs(slow["u_s"]) < limit):
+            break
+        spread /= 4
+    e_s = slow["e_s"]
+    rate = np.zeros(n)  # deflection rate on the manifold: the corrected law's e_s'
+    if corrected:
+        ddq = np.linalg.solve(mass_matrix(arm, q), e_s - bias(arm, q, dq))
+        rate = reference.slow_torque_rate(t, q, dq, ddq)
+    e_f = spread * limit * rng.normal(0.0, 1.0, n)  # off the manifold: deflection and its rate
+    de_f = spread * limit * reference.task.fast.k * rng.normal(0.0, 1.0, n)
+
+    def state(f):
+        return np.concatenate([q, dq, q + (e_s + f * e_f) / K, dq + (rate + f * de_f) / K])
+
+    # The fast torque is linear in (e_f, e_f'): scale them so that u_s + u_f stays below the limit.
+    u_s = slow["u_s"]
+    u_f = reference.parts(t, state(1.0), slow)["u_raw"] - u_s
+    with np.errstate(divide="ignore", invalid="ignore"):
+        room = np.where(u_f != 0, (limit - np.sign(u_f) * u_s) / np.abs(u_f), np.inf)
+    f_max = float(np.min(room))
+    f = 1.0 if f_max > 1.0 else max(f_max, 0.0) * rng.uniform(0.1, 0.9)
+    return state(f)
+
+
+def sample_states(reference: ReferenceController, count: int, rng: np.random.Generator):
+    """Draw ``count`` test states: returns ``(t, x, singular_mask)``.
+
+    ``t`` is uniform in [0, 20] s. Three families:
+
+    - near the slow manifold (75 %, or 95 % when there are no singular states):
+      link angles where the task puts the arm (on ``q_d(t)``; on ``p_d(t)`` by
+      inverse kinematics from a random pose; uniform in [-pi, pi] for a
+      velocity task and in [-1, 1] for a raw one) plus ``N(0, (0.2 s)^2)`` rad;
+      link rates on the constraint (``z = 0``, scaled to at most 10 rad/s) plus
+      ``N(0, (0.2 s)^2)`` rad/s; the motor side at the deflection the slow law
+      asks for, ``q_m = q + (e_s + e_f) / K``, ``q_m' = q' + e_f' / K`` (plus
+      ``e_s' / K`` for the corrected law), with ``e_f ~ N(0, (s limit)^2)``
+      N m and ``e_f' ~ N(0, (s k_fast limit)^2)`` N m/s. The spread ``s`` is
+      log-uniform in [1e-3, 1], divided by 4 (up to three times) while the slow
+      torque alone exceeds the limit; ``e_f`` and ``e_f'`` are then scaled, by
+      the linearity of the fast law, to a random 10-90 % of what keeps every
+      unclipped torque below the limit. So most torques are compared
+      unclipped, for any arm whose limit exceeds what the task needs.
+    - singular (20 %, arms of two or more links): near-manifold states with the
+      second link stretched, exactly (a quarter of those with every angle zero,
+      where the paper's ellipse starts and A has rank 1) or within
+      1e-9..1e-3 rad of it, where the end-effector Jacobian loses rank.
+    - far off (5 %): angles uniform in [-pi, pi], rates ``N(0, 1.5^2)``, motor
+      angles and rates off by ``N(0, 0.01^2)`` rad and ``N(0, 0.1^2)`` rad/s;
+      mostly clipped.
+
+    The states are placed with the NumPy reference only, never with the
+    symbolic build under test. For the corrected fast law, whose reference
+    differentiates e_s by finite differences, no singular states are drawn
+    and near-manifold states with ``cond(A M^-1 B) > 1e3`` are redrawn.
+    """
+    n = reference.arm.n
+    corrected = reference.task.fast_law == "corrected"
+    t = rng.uniform(0.0, 20.0, count)
+    singular_share = 0.0 if corrected or n < 2 else SINGULAR_SHARE
+    draw = rng.random(count)
+    far = draw < FAR_SHARE
+    singular = (draw >= FAR_SHARE) & (draw < FAR_SHARE + singular_share)
     x = np.zeros((count, 4 * n))
     for i in range(count):
-        if family[i] <= 1:
+        if far[i]:
             q = rng.uniform(-np.pi, np.pi, n)
-            while corrected and np.linalg.cond(reference.slow(t[i], q, np.zeros(n))["Phi"]) > 1e3:
-                q = rng.uniform(-np.pi, np.pi, n)
             dq = rng.normal(0.0, 1.5, n)
             x[i] = np.concatenate([q, dq, q + rng.normal(0.0, 1e-2, n), dq + rng.normal(0.0, 0.1, n)])
-            continue
-        q = rng.uniform(-1.0, 1.0, n)
-        while corrected and np.linalg.cond(reference.slow(t[i], q, np.zeros(n))["Phi"]) > 1e3:
-            q = rng.uniform(-1.0, 1.0, n)
-        if family[i] == 4:  # second link stretched: exactly, or within 1e-9..1e-3 rad
-            q[1] = 0.0 if rng.random() < 0.5 else rng.choice([-1, 1]) * 10 ** rng.uniform(-9, -3)
-        # on the constraint (z ~ 0), at most 10 rad/s, with the deflection the slow law asks for
-        A, _, z0, _ = reference.constraint(t[i], q, np.zeros(n))
-        dq = np.linalg.pinv(A) @ (-z0)
-        dq *= min(1.0, 10.0 / max(np.max(np.abs(dq)), 1e-300))
-        dq += rng.normal(0.0, 1e-2, n)
-        e_s = reference.slow(t[i], q, dq)["e_s"]
-        x[i] = np.concatenate([q, dq, q + (e_s + rng.normal(0.0, 1.0, n)) / K, dq + rng.normal(0.0, 1e-3, n)])
-    return t, x, family == 4
+        else:
+            x[i] = _near_manifold(reference, t[i], rng, singular[i])
+    return t, x, singular
 
 
 def compare(controller: CompiledController, reference: ReferenceController, t, x, singular,
             tolerance: float = TOLERANCE) -> VerifyResult:
     status, u_c = controller.batch(t, x)
-    limit = reference.arm.torque_limit
+    limit = torque_limits(reference.arm)
+    floor = 1e-3 * float(np.min(limit))
     errors = np.zeros(len(t))
     unsaturated = np.zeros(len(t), dtype=bool)
     for i in range(len(t)):
         parts = reference.parts(t[i], x[i])
         u_r = parts["u"]
-        scale = max(np.max(np.abs(u_r)), 1e-3 * limit)
+        scale = max(np.max(np.abs(u_r)), floor)
         errors[i] = np.max(np.abs(u_c[i] - u_r)) / scale
         unsaturated[i] = np.all(np.abs(parts["u_raw"]) < limit)
     errors[~np.isfinite(errors)] = np.inf
@@ -126,3 +232,4 @@ def verify_controller(config: Config, task: str, controller: CompiledController,
     rng = np.random.default_rng([seed, samples, *task.encode()])
     t, x, singular = sample_states(reference, samples, rng)
     return compare(controller, reference, t, x, singular, tolerance)
+
