@@ -10,6 +10,8 @@ import argparse
 import dataclasses
 import importlib
 import pkgutil
+import re
+import shlex
 import sys
 import time
 from pathlib import Path
@@ -137,6 +139,32 @@ MAX_SAMPLES = 10_000_000
 FLOAT_SAMPLES = 2000  # the float budget is computed per state, which is slower
 
 
+def _stale_controllers(args, cfg, directory: Path, names: list[str]) -> str | None:
+    """One line naming what differs if a controller in ``directory`` was generated from another config."""
+    from .verify import describe_mismatches, header_mismatches
+
+    stale = []
+    for name in names:
+        headers = sorted((directory / name).glob("fjm_*.h"))
+        try:
+            header = headers[0].read_text(encoding="utf-8") if len(headers) == 1 else ""
+        except (OSError, UnicodeDecodeError):
+            continue  # compiling it reports the problem
+        mismatches = header_mismatches(header, cfg, name)
+        if mismatches:
+            stale.append((name, mismatches, re.search(r"\bint fjm_\w+\((float|double) t\b", header)))
+    if not stale:
+        return None
+    name, mismatches, real = stale[0]
+    command = [PROG, "generate", *(["--config", args.config] if args.config else []), "--out", str(directory)]
+    if real and real.group(1) == "float":
+        command += ["--real", "float"]
+    if args.fast_law:
+        command += ["--fast-law", args.fast_law]
+    return describe_mismatches(name, str(directory / name), mismatches, shlex.join(command),
+                               others=[s[0] for s in stale[1:]])
+
+
 def cmd_verify(args) -> int:
     from .verify import verify_controller
 
@@ -148,11 +176,18 @@ def cmd_verify(args) -> int:
     directory = Path(args.dir)
     if not directory.is_dir():
         raise UsageError(f"--dir: {directory} is not a directory (run '{PROG} generate' first)")
-    failed = 0
-    for name in _tasks(args, cfg):
+    names = _tasks(args, cfg)
+    for name in names:
         src = directory / name
         if not (src / f"fjm_{name}.c").exists():
             raise UsageError(f"{src}: no generated controller for task '{name}' (run '{PROG} generate' first)")
+    stale = _stale_controllers(args, cfg, directory, names)
+    if stale:  # a failed verification (exit 1), like 'generate --check' on a stale tree
+        print(f"{PROG}: {stale}", file=sys.stderr)
+        return 1
+    failed = 0
+    for name in names:
+        src = directory / name
         controller = _compile(src)
         if controller.n != cfg.arm.n:
             raise UsageError(f"{src}: the controller is for a {controller.n}-link arm but the config "

@@ -15,6 +15,8 @@ torques that are almost zero do not divide by almost nothing.
 
 from __future__ import annotations
 
+import math
+import re
 from dataclasses import dataclass
 
 import numpy as np
@@ -233,3 +235,160 @@ def verify_controller(config: Config, task: str, controller: CompiledController,
     t, x, singular = sample_states(reference, samples, rng)
     return compare(controller, reference, t, x, singular, tolerance)
 
+
+# ---------------------------------------------------------------- provenance of a generated controller
+
+_NUM = r"[-+]?(?:\d+\.?\d*|\.\d+)(?:[eE][-+]?\d+)?"
+_LIST = rf"({_NUM}(?:\s*,\s*{_NUM})*)"
+#: (label, pattern over the header comment joined into one line, unit printed after the values)
+_ARM_FIELDS = (
+    ("mass", rf"(?<!of )\bmass {_LIST} kg\b", "kg", "mass"),
+    ("length", rf"\blength {_LIST} m\b", "m", "length"),
+    ("centre of mass", rf"\bcentre of mass {_LIST} m\b", "m", "com"),
+    ("inertia", rf"(?<!motor )\binertia {_LIST} kg\b", "kg m^2", "inertia"),
+    ("motor inertia", rf"\bmotor inertia {_LIST} kg\b", "kg m^2", "motor_inertia"),
+    ("joint stiffness", rf"\bstiffness {_LIST} N\b", "N m/rad", "stiffness"),
+    ("gravity", rf"\bgravity ({_NUM}) m/s", "m/s^2", "gravity"),
+)
+
+
+@dataclass(frozen=True)
+class Mismatch:
+    """One thing a generated header records differently from the config: ``field``, both values as text."""
+
+    field: str
+    generated: str
+    configured: str
+
+
+def _numbers(text: str) -> list[float]:
+    return [float(v) for v in re.findall(_NUM, text)]
+
+
+def _fmt(v: float) -> str:
+    return f"{v:.12g}"
+
+
+def _same_numbers(recorded: list[float], configured, n: int | None = None) -> bool:
+    """Equal to the 12 significant digits a header prints (one value may stand for all ``n``)."""
+    configured = [float(v) for v in np.atleast_1d(np.asarray(configured, dtype=float))]
+    if n is not None:  # a number or one per joint, on either side
+        recorded = recorded * n if len(recorded) == 1 else recorded
+        configured = configured * n if len(configured) == 1 else configured
+    return len(recorded) == len(configured) and all(
+        math.isclose(a, b, rel_tol=1e-11, abs_tol=0.0) for a, b in zip(recorded, configured))
+
+
+def _squeeze(text: str) -> str:
+    return re.sub(r"\s+", "", text)
+
+
+def _task_lines(task) -> dict[str, str]:
+    """The lines a header prints for the task's expressions, keyed by what they name."""
+    def joined(exprs):
+        return "[" + ", ".join(e.text for e in exprs) + "]"
+
+    lines = {}
+    if task.kind == "joint_angle":
+        lines["q_d(t)"] = joined(task.q_d)
+    elif task.kind == "joint_velocity":
+        lines["q_d'(t)"] = joined(task.dq_d)
+    elif task.kind == "end_effector":
+        lines["x_d(t)"] = f"{task.x_d.text}, y_d(t) = {task.y_d.text}"
+    else:
+        for i, row in enumerate(task.A):
+            lines[f"A[{i}]"] = f"{joined(row)}, c[{i}] = {task.c[i].text}"
+    if task.S:
+        lines["S"] = joined(task.S)
+    return lines
+
+
+def header_mismatches(header: str, config: Config, task_name: str) -> list[Mismatch] | None:
+    """What the header of a generated controller records differently from ``config``'s task ``task_name``.
+
+    The header states the link count, the arm, the task (kind and
+    expressions), the gains, the fast law and the pseudo-inverse in its leading
+    comment (``templates/controller.h.j2``). Returns ``None`` if ``header`` is
+    not a fjm-codegen header, else the list of differences (empty when the
+    controller was generated from this config). Lines the header does not
+    have are not compared; lines it has beyond these are ignored.
+    """
+    comments = re.findall(r"/\*(.*?)\*/", header, flags=re.S)
+    links = re.search(r"#define FJM_\w+_N_LINKS (\d+)", header)
+    if not comments or not links:
+        return None
+    lines = [re.sub(r"^\s*\*\s?", "", ln).strip() for c in comments for ln in c.splitlines()]
+    text = " ".join(ln for ln in lines if ln)
+    arm, task, pinv = config.arm, config.task(task_name), config.pinv
+    out: list[Mismatch] = []
+
+    n = int(links.group(1))
+    if n != arm.n:
+        out.append(Mismatch("link count", f"a {n}-link arm", f"{arm.n} links"))
+    found = re.search(r'Task "(\w+)" \((\w+)', text)
+    if found and found.group(2) != task.kind:
+        out.append(Mismatch("task kind", f"a {found.group(2)} task", f"a {task.kind} task"))
+    elif found:
+        recorded = {}
+        for ln in lines:
+            m = re.match(r"(q_d\(t\)|q_d'\(t\)|x_d\(t\)|A\[\d+\]|S) = (.*)$", ln)
+            if m:
+                recorded[m.group(1)] = m.group(2)
+        for key, expected in _task_lines(task).items():
+            got = recorded.get(key)
+            if got is None and key.startswith("A[") and any(k.startswith("A[") for k in recorded):
+                got = "(no such row)"
+            if got is not None and _squeeze(got) != _squeeze(expected):
+                out.append(Mismatch(key.split("(")[0].split("[")[0], f"{key} = {got}", f"{key} = {expected}"))
+        extra = sorted(k for k in recorded if k not in _task_lines(task))
+        for key in extra:
+            out.append(Mismatch(key.split("(")[0].split("[")[0], f"{key} = {recorded[key]}", f"no {key}"))
+    m = re.search(rf"slow gains k = ({_NUM}), C1 = ({_NUM}); fast gains k = ({_NUM}), C1 = ({_NUM})", text)
+    if m:
+        got = [float(v) for v in m.groups()]
+        for which, pair, gains in (("slow", got[:2], task.slow), ("fast", got[2:], task.fast)):
+            if not _same_numbers(pair, [gains.k, gains.C1]):
+                out.append(Mismatch(f"{which} gains", f"{which} gains k = {_fmt(pair[0])}, C1 = {_fmt(pair[1])}",
+                                    f"k = {_fmt(gains.k)}, C1 = {_fmt(gains.C1)}"))
+    m = re.search(r"fast law: (\w+)", text)
+    if m and m.group(1) != task.fast_law:
+        out.append(Mismatch("fast law", f"the {m.group(1)} fast law", f"the {task.fast_law} one"))
+    for label, pattern, unit, attr in _ARM_FIELDS:
+        m = re.search(pattern, text)
+        value = getattr(arm, attr)
+        if m and not _same_numbers(_numbers(m.group(1)), value):
+            shown = ", ".join(_fmt(v) for v in np.atleast_1d(value))
+            out.append(Mismatch(label, f"{label} {m.group(1)} {unit}", f"{shown} {unit}"))
+    limit_line = next((ln for ln in lines if re.search(r"\|u\S*\|\s*<=", ln)), None)
+    if limit_line is not None:  # "|u_i| <= 1000." or one value per joint
+        recorded = _numbers(re.sub(r"\bu(?:_\w+|\[\w+\])", "", limit_line.split("<=", 1)[1]))
+        if recorded and not _same_numbers(recorded, arm.torque_limit, arm.n):
+            shown = ", ".join(_fmt(v) for v in np.atleast_1d(arm.torque_limit))
+            out.append(Mismatch("torque limit", f"torque limit {', '.join(_fmt(v) for v in recorded)} N m",
+                                f"{shown} N m"))
+    m = re.search(rf"pseudo-inverse: (Moore-Penrose, rcond = ({_NUM})(?: \(configured ({_NUM}))?"
+                  rf"|damped least squares, lambda = ({_NUM}))", text)
+    if m:
+        if m.group(4) is not None:
+            method, value = "damped", float(m.group(4))
+        else:
+            method, value = "svd", float(m.group(3) or m.group(2))
+        configured = pinv.damping if pinv.method == "damped" else pinv.rcond
+        if method != pinv.method or not _same_numbers([value], configured):
+            name = {"svd": "rcond", "damped": "damping"}
+            out.append(Mismatch("pseudo-inverse", f"pinv {method}, {name[method]} = {_fmt(value)}",
+                                f"{pinv.method}, {name[pinv.method]} = {_fmt(configured)}"))
+    return out
+
+
+def describe_mismatches(task_name: str, where: str, mismatches: list[Mismatch], regenerate: str,
+                        others: list[str] = ()) -> str:
+    """One line: what ``where`` was generated for, what the config has, and how to regenerate.
+
+    ``others`` names further tasks whose controllers are stale too.
+    """
+    first, more = mismatches[0], mismatches[1:]
+    also = f" (also differ: {', '.join(m.field for m in more)})" if more else ""
+    too = f"; so were {', '.join(others)}" if others else ""
+    return (f"{task_name}: {where} was generated for {first.generated} but the config has "
+            f"{first.configured}{also}{too}: regenerate with {regenerate}")

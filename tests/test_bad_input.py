@@ -379,12 +379,22 @@ def test_verify_foreign_header(out_dir, capsys):
 
 
 def test_verify_controller_for_another_arm(tmp_path, out_dir, capsys):
-    """A 3-link config with a task named like a 2-link controller on disk."""
+    """A 3-link config with a task named like a 2-link controller on disk.
+
+    Not bad input but a failed verification (exit 1): the controller on disk
+    is stale for this config, as ``generate --check`` would say.
+    """
     three = preset_path("three_link").read_text().replace("[task.circle]", "[task.angle]")
     cfg = tmp_path / "three.toml"
     cfg.write_text(three)
+    before = tree_hash(out_dir)
     code, err = run_main(["verify", "--config", cfg, "--dir", out_dir, "--task", "angle", "--samples", 10], capsys)
-    assert_one_line(code, err, "the controller is for a 2-link arm but the config has 3 links")
+    lines = err.strip().splitlines()
+    assert code == 1 and len(lines) == 1, err
+    assert lines[0].startswith(f"fjm-codegen: angle: {out_dir / 'angle'} was generated for a 2-link arm but the "
+                               "config has 3 links"), lines[0]
+    assert lines[0].endswith(f": regenerate with fjm-codegen generate --config {cfg} --out {out_dir}"), lines[0]
+    assert tree_hash(out_dir) == before
 
 
 def test_verify_without_a_compiler(out_dir, capsys, monkeypatch):

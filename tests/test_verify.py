@@ -1,14 +1,15 @@
-"""Verification itself: its states test the law unclipped."""
+"""Verification itself: its states test the law unclipped, and controllers generated from another config are named."""
 import dataclasses
 import tomllib
 
 import numpy as np
 import pytest
 
-from fjm_codegen import config, emit
+from fjm_codegen import cli, config, emit
 from fjm_codegen.harness import compile_emitted
 from fjm_codegen.reference import ReferenceController
-from fjm_codegen.verify import FAR_SHARE, SINGULAR_SHARE, TOLERANCE, sample_states, verify_controller
+from fjm_codegen.verify import (FAR_SHARE, SINGULAR_SHARE, TOLERANCE, header_mismatches, sample_states,
+                                verify_controller)
 
 # A Spong-like single elastic joint: a 1 kg, 0.5 m rod, a light motor, a soft joint, a small motor.
 ONE_LINK = """
@@ -109,4 +110,119 @@ def test_per_joint_torque_limits_are_respected():
     _, _, _, _, parts = _families(cfg, "angle", count=300)
     unsaturated = [np.all(np.abs(p["u_raw"]) < limits) for p in parts]
     assert np.mean(unsaturated) >= 0.8
+
+
+# ---------------------------------------------------------------- the header against the config
+
+
+@pytest.fixture(scope="module")
+def paper_headers():
+    return {c.task: c.files[f"{c.task}/fjm_{c.task}.h"] for c in emit.emit_all(CONFIGS["paper"]())}
+
+
+def test_header_of_the_same_config_matches(paper_headers):
+    cfg = CONFIGS["paper"]()
+    for name, header in paper_headers.items():
+        assert header_mismatches(header, cfg, name) == []
+    three = CONFIGS["three_link"]()
+    for c in emit.emit_all(three, real="float"):  # raw rows, float build with a raised cutoff
+        assert header_mismatches(c.files[f"{c.task}/fjm_{c.task}.h"], three, c.task) == []
+
+
+def _arm(**kw):
+    return lambda cfg: dataclasses.replace(cfg, arm=dataclasses.replace(cfg.arm, **kw))
+
+
+def _task(name, **kw):
+    return lambda cfg: dataclasses.replace(cfg, tasks={**cfg.tasks, name: dataclasses.replace(cfg.task(name), **kw)})
+
+
+def _angle_task(q_d):
+    from fjm_codegen.expressions import parse
+
+    return _task("angle", q_d=tuple(parse(e, {"t"}) for e in q_d))
+
+
+def _ellipse_as_angle(cfg):
+    return _task("ellipse", kind="joint_angle", q_d=cfg.task("angle").q_d)(cfg)
+
+
+# (id, task whose header is read, edit of the paper config, fragment the first mismatch must have)
+EDITS = [
+    ("slow_gains", "ellipse", lambda cfg: cfg.with_gains("ellipse", slow=config.Gains(13.9, -13.9)),
+     "was generated for slow gains k = 5, C1 = -20 but the config has k = 13.9, C1 = -13.9"),
+    ("fast_gains", "angle", lambda cfg: cfg.with_gains("angle", fast=config.Gains(10.0, -99.0)),
+     "fast gains k = 10, C1 = -100 but the config has k = 10, C1 = -99"),
+    ("fast_law", "velocity", _task("velocity", fast_law="corrected"), "the paper fast law but the config has the corrected one"),
+    ("kind", "ellipse", _ellipse_as_angle, "a end_effector task but the config has a joint_angle task"),
+    ("q_d", "angle", _angle_task(["0.2", "0.35"]), "q_d(t) = [0.2, 0.3] but the config has q_d(t) = [0.2, 0.35]"),
+    ("mass", "angle", _arm(mass=(8.0, 9.0)), "mass 8, 8 kg but the config has 8, 9 kg"),
+    ("length", "angle", _arm(length=(0.6, 0.7)), "length 0.6, 0.6 m but the config has 0.6, 0.7 m"),
+    ("com", "angle", _arm(com=(0.3, 0.31)), "centre of mass 0.3, 0.3 m but the config has 0.3, 0.31 m"),
+    ("inertia", "angle", _arm(inertia=(0.72, 0.7)), "inertia 0.72, 0.72 kg m^2 but the config has 0.72, 0.7"),
+    ("motor_inertia", "angle", _arm(motor_inertia=(0.1350001, 0.15)), "motor inertia 0.135, 0.15 kg m^2 but"),
+    ("stiffness", "angle", _arm(stiffness=(10000.0, 9000.0)), "joint stiffness 10000, 10000 N m/rad but"),
+    ("gravity", "angle", _arm(gravity=9.8), "gravity 9.81 m/s^2 but the config has 9.8 m/s^2"),
+    ("torque_limit", "angle", _arm(torque_limit=500.0), "torque limit 1000 N m but the config has 500 N m"),
+    ("torque_limit_per_joint", "angle", _arm(torque_limit=(1000.0, 500.0)), "torque limit 1000 N m but the config has 1000, 500 N m"),
+    ("pinv", "ellipse", lambda cfg: dataclasses.replace(cfg, pinv=dataclasses.replace(cfg.pinv, rcond=1e-8)),
+     "pinv svd, rcond = 1e-10 but the config has svd, rcond = 1e-08"),
+    ("links", "angle", lambda cfg: _three_link_angle(), "a 2-link arm but the config has 3 links"),
+]
+
+
+def _three_link_angle():
+    text = config.preset_path("three_link").read_text().replace("[task.circle]", "[task.angle]")
+    return config.from_dict(tomllib.loads(text))
+
+
+@pytest.mark.parametrize("case, name, edit, fragment", EDITS, ids=[e[0] for e in EDITS])
+def test_header_mismatch_names_what_differs(case, name, edit, fragment, paper_headers):
+    mismatches = header_mismatches(paper_headers[name], edit(CONFIGS["paper"]()), name)
+    assert mismatches, case
+    line = f"was generated for {mismatches[0].generated} but the config has {mismatches[0].configured}"
+    assert fragment in line, line
+
+
+def test_header_parsing_tolerates_added_lines_and_per_joint_limits(paper_headers):
+    cfg = CONFIGS["paper"]()
+    header = paper_headers["ellipse"].replace(
+        " * Arm (per link):\n", " * Build: double, symbols without suffix.\n * Arm (per link):\n"
+    ).replace("|u_i| <= 1000.", "|u_i| <= 1000, 1000 (per joint).")
+    assert header != paper_headers["ellipse"]
+    assert header_mismatches(header, cfg, "ellipse") == []
+    per_joint = dataclasses.replace(cfg, arm=dataclasses.replace(cfg.arm, torque_limit=(1000.0, 1000.0)))
+    assert header_mismatches(header, per_joint, "ellipse") == []
+    other = dataclasses.replace(cfg, arm=dataclasses.replace(cfg.arm, torque_limit=(1000.0, 400.0)))
+    assert [m.field for m in header_mismatches(header, other, "ellipse")] == ["torque limit"]
+    assert header_mismatches("/* something else */\n", cfg, "ellipse") is None
+
+
+# ---------------------------------------------------------------- on the command line
+
+
+def run_main(argv, capsys):
+    capsys.readouterr()
+    code = cli.main([str(a) for a in argv])
+    out = capsys.readouterr()
+    return code, out.out, out.err
+
+
+def test_verify_of_a_folder_generated_from_another_config(tmp_path, capsys):
+    out = tmp_path / "gen"
+    assert cli.main(["generate", "--out", str(out), "--task", "ellipse", "--task", "angle"]) == 0
+    text = config.preset_path("paper").read_text()
+    i = text.index("[task.ellipse]")
+    other = tmp_path / "tuned.toml"
+    other.write_text(text[:i] + text[i:].replace("slow = { k = 5.0, C1 = -20.0 }", "slow = { k = 13.9, C1 = -13.9 }"))
+    code, stdout, err = run_main(["verify", "--config", other, "--dir", out, "--task", "angle", "--task", "ellipse",
+                                  "--samples", 20], capsys)
+    assert code == 1 and stdout == ""
+    [line] = err.strip().splitlines()
+    assert line == (f"fjm-codegen: ellipse: {out / 'ellipse'} was generated for slow gains k = 5, C1 = -20 but the "
+                    f"config has k = 13.9, C1 = -13.9: regenerate with fjm-codegen generate --config {other} --out {out}")
+    # the same folder against the config it came from verifies
+    code, stdout, err = run_main(["verify", "--dir", out, "--task", "ellipse", "--task", "angle", "--samples", 50], capsys)
+    assert code == 0, err
+    assert stdout.startswith("PASS ellipse") and "PASS angle" in stdout
 
