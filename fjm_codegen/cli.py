@@ -13,6 +13,8 @@ import dataclasses
 import importlib
 import os
 import pkgutil
+import re
+import shlex
 import sys
 import time
 from pathlib import Path
@@ -196,6 +198,32 @@ MAX_SAMPLES = 10_000_000
 FLOAT_SAMPLES = 2000  # the float budget is computed per state, which is slower
 
 
+def _stale_controllers(args, cfg, directory: Path, names: list[str]) -> str | None:
+    """One line naming what differs if a controller in ``directory`` was generated from another config."""
+    from .verify import describe_mismatches, header_mismatches
+
+    stale = []
+    for name in names:
+        for path in sorted((directory / name).glob("fjm_*.h")):  # a double and a float build may sit together
+            try:
+                header = path.read_text(encoding="utf-8")
+            except (OSError, UnicodeDecodeError):
+                continue  # compiling it reports the problem
+            mismatches = header_mismatches(header, cfg, name)
+            if mismatches:
+                stale.append((name, mismatches, re.search(r"\bint fjm_\w+\((float|double) t\b", header)))
+    if not stale:
+        return None
+    name, mismatches, real = stale[0]
+    command = [PROG, "generate", *(["--config", args.config] if args.config else []), "--out", str(directory)]
+    if real and real.group(1) == "float":
+        command += ["--real", "float"]
+    if args.fast_law:
+        command += ["--fast-law", args.fast_law]
+    return describe_mismatches(name, str(directory / name), mismatches, shlex.join(command),
+                               others=[s[0] for s in stale[1:]])
+
+
 def cmd_verify(args) -> int:
     from .verify import verify_controller
 
@@ -209,14 +237,19 @@ def cmd_verify(args) -> int:
         raise UsageError(f"--dir: {directory} is not a directory (run '{PROG} generate' first)")
     from .emit import REALS, controller_stem
 
-    failed = 0
+    names = _tasks(args, cfg)
     builds = []
-    for name in _tasks(args, cfg):
+    for name in names:
         src = directory / name
         stems = [controller_stem(name, real) for real in REALS if (src / f"fjm_{controller_stem(name, real)}.c").exists()]
         if not stems:
             raise UsageError(f"{src}: no generated controller for task '{name}' (run '{PROG} generate' first)")
         builds += [(name, src, stem) for stem in stems]
+    stale = _stale_controllers(args, cfg, directory, names)
+    if stale:  # a failed verification (exit 1), like 'generate --check' on a stale tree
+        print(f"{PROG}: {stale}", file=sys.stderr)
+        return 1
+    failed = 0
     for name, src, stem in builds:  # a task directory may hold a double and a float build: both are checked
         controller = _compile(src, stem)
         if controller.n != cfg.arm.n:
