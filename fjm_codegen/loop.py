@@ -171,8 +171,9 @@ class Engine:
     controller : casadi.Function, optional
         ``(t, x, xi, p) -> (u, dxi)`` (see :func:`law_controller`, :func:`pid_controller`).
     source : path or EmittedController, optional
-        Instead of ``controller``: a generated controller (directory with
-        ``fjm_<task>.h``/``.c``, any ``real``, or an in-memory build).
+        Instead of ``controller``: a generated controller (a directory with one
+        ``fjm_<stem>.h``/``.c`` pair, the header of one build in a directory
+        holding several, or an in-memory build; any ``real``).
     limits : sequence of float
         Torque limit per joint (N m), for the saturation metrics.
     label : str
@@ -208,9 +209,12 @@ class Engine:
                     p.parent.mkdir(parents=True, exist_ok=True)
                     p.write_text(text, encoding="utf-8")
                 directory = build / emitted.task
-            headers = sorted(directory.glob("fjm_*.h"))
+            if directory.is_file():  # one header picks one of several builds in its directory
+                directory, headers = directory.parent, [directory]
+            else:
+                headers = sorted(directory.glob("fjm_*.h"))
             if len(headers) != 1:
-                raise FileNotFoundError(f"expected one fjm_*.h in {directory}")
+                raise FileNotFoundError(f"expected one fjm_*.h in {directory} (give the header of the build to run)")
             from .harness import controller_meta
 
             name, n_links, _, real = controller_meta(headers[0].read_text(encoding="utf-8"))

@@ -333,10 +333,11 @@ def simulate(config: Config, task: str, controller="uk", rate: float | None = No
         Name of a task of ``config``.
     controller : {"uk", "pid"}, path or EmittedController
         ``"uk"``: the U-K law of the task, emitted as C (double) and compiled;
-        ``"pid"``: the section 4.1 PID baseline. A directory holding a
-        generated ``fjm_<task>.h``/``.c`` pair (for instance a ``--real float``
-        build) or an :class:`~fjm_codegen.emit.EmittedController` puts that
-        exact code in the loop (``backend="c"`` only).
+        ``"pid"``: the section 4.1 PID baseline. A directory holding one
+        generated ``fjm_<stem>.h``/``.c`` pair (for instance a ``--real float``
+        build, ``fjm_<task>_f``), the header of one build in a directory that
+        holds several, or an :class:`~fjm_codegen.emit.EmittedController` puts
+        that exact code in the loop (``backend="c"`` only).
     rate : float, optional
         Control rate in Hz of the ideal sampled loop (ZOH); ``None`` for continuous.
     horizon : float
@@ -402,7 +403,7 @@ def simulate(config: Config, task: str, controller="uk", rate: float | None = No
 
     is_pid = isinstance(controller, str) and controller == "pid"
     is_uk = isinstance(controller, str) and controller == "uk"
-    if isinstance(controller, str) and not (is_pid or is_uk) and not Path(controller).is_dir():
+    if isinstance(controller, str) and not (is_pid or is_uk) and not Path(controller).exists():
         raise ValueError(f"controller must be 'uk', 'pid', a directory or an EmittedController, got {controller!r}")
     if not (is_pid or is_uk) and backend != "c":
         raise ValueError("a given controller build runs with backend='c' only")
@@ -422,7 +423,8 @@ def simulate(config: Config, task: str, controller="uk", rate: float | None = No
         if isinstance(controller, EmittedController):
             label = f"uk-{'float' if 'float t' in next(iter(controller.files.values())) else 'build'}"
         else:
-            header = next(iter(sorted(Path(controller).glob("fjm_*.h"))), None)
+            path = Path(controller)
+            header = path if path.is_file() else next(iter(sorted(path.glob("fjm_*.h"))), None)
             if header is not None and "float t" in header.read_text(encoding="utf-8"):
                 label = "uk-float"
 
@@ -446,7 +448,9 @@ def simulate(config: Config, task: str, controller="uk", rate: float | None = No
             if isinstance(emitted, EmittedController):
                 files = emitted.files
             else:
-                files = {p.name: p.read_text(encoding="utf-8") for p in sorted(Path(emitted).glob("fjm_*.[ch]"))}
+                folder = Path(emitted).parent if Path(emitted).is_file() else Path(emitted)
+                files = {p.name: p.read_text(encoding="utf-8") for p in sorted(folder.glob("fjm_*.[ch]"))}
+                files["<run>"] = str(Path(emitted).name)
             key = ("source", plant_arm, limits, files, err_f.serialize())
             eng = engine(key, lambda: Engine(plant_arm, err_f, source=emitted, limits=limits, label=label,
                                              task=task))

@@ -102,6 +102,8 @@ def register(subparsers, common) -> None:
     p.add_argument("--dir", default=None,
                    help="run the controller generated in DIR/<task>/ (for instance a --real float build) "
                         "instead of building it from the config")
+    p.add_argument("--real", choices=("double", "float"), default=None,
+                   help="with --dir: which build to run when DIR/<task>/ holds both (default: the one there)")
     p.add_argument("--substeps", type=_positive_int, default=None,
                    help="RK4 steps per sample (default: step <= 50 us)")
     p.add_argument("--output-dt", type=_positive_float("seconds"), default=None,
@@ -136,12 +138,19 @@ def run(args) -> int:
         raise UsageError("--backend: loop effects and --plant run on the compiled loop only (--backend c)")
     controller = args.controller
     if args.dir is not None:
+        from ..emit import REALS, controller_stem
+
         if args.controller != "uk" or args.backend != "c":
             raise UsageError("--dir: runs a generated U-K controller, only with --controller uk --backend c")
         directory = Path(args.dir) / name
-        if not (directory / f"fjm_{name}.c").exists():
-            raise UsageError(f"--dir: no generated controller for task '{name}' in {args.dir}")
-        controller = directory
+        reals = [r for r in ((args.real,) if args.real else REALS)
+                 if (directory / f"fjm_{controller_stem(name, r)}.c").exists()]
+        if not reals:
+            what = f"{args.real} " if args.real else ""
+            raise UsageError(f"--dir: no generated {what}controller for task '{name}' in {args.dir}")
+        if len(reals) > 1:
+            raise UsageError(f"--real: {directory} holds a double and a float build; say which to run")
+        controller = directory / f"fjm_{controller_stem(name, reals[0])}.h"
     if args.controller == "pid":
         from ..pid import check_task
         check_task(task)
