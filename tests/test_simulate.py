@@ -189,13 +189,13 @@ def test_api_rejects_bad_arguments(paper):
 
 def test_cli_dir_runs_the_float_build_and_asks_when_both_are_there(tmp_path):
     gen = tmp_path / "gen"
-    assert cli("generate", "--real", "float", "--out", str(gen), "--task", "ellipse").returncode == 0
-    run = cli("simulate", "--task", "ellipse", "--dir", str(gen), "--rate", "10000", "--horizon", "0.2")
+    assert run_cli("generate", "--real", "float", "--out", str(gen), "--task", "ellipse").returncode == 0
+    run = run_cli("simulate", "--task", "ellipse", "--dir", str(gen), "--rate", "10000", "--horizon", "0.2")
     assert run.returncode == 0, run.stderr
     assert run.stdout.startswith("ellipse uk-float (10 kHz) backend=c: ")
-    assert cli("generate", "--out", str(gen), "--task", "ellipse").returncode == 0  # the double build beside it
-    both = cli("simulate", "--task", "ellipse", "--dir", str(gen), "--rate", "10000", "--horizon", "0.2")
+    assert run_cli("generate", "--out", str(gen), "--task", "ellipse").returncode == 0  # the double build beside it
+    both = run_cli("simulate", "--task", "ellipse", "--dir", str(gen), "--rate", "10000", "--horizon", "0.2")
     assert both.returncode == 2 and both.stderr.count("\n") == 1 and "--real" in both.stderr
-    double = cli("simulate", "--task", "ellipse", "--dir", str(gen), "--real", "double", "--rate", "10000",
+    double = run_cli("simulate", "--task", "ellipse", "--dir", str(gen), "--real", "double", "--rate", "10000",
                  "--horizon", "0.2")
     assert double.returncode == 0 and double.stdout.startswith("ellipse uk-build (10 kHz)")
