@@ -84,18 +84,20 @@ def _tasks(args, cfg) -> list[str]:
 # ---------------------------------------------------------------- generate
 
 
-def _emit(cfg, real: str, names: list[str]):
+def _emit(cfg, real: str, names: list[str], loop: str | None = None):
     """Emit the controllers of ``names``; a law that folds to an unprintable constant names its task."""
     from .emit import emit_all
 
+    if loop is not None:
+        cfg.loop(loop)  # an unknown name is bad input
     try:
-        return emit_all(cfg, real=real, tasks=names)
+        return emit_all(cfg, real=real, tasks=names, loop=loop)
     except ValueError as exc:
         if "constant" not in str(exc):  # only the printer's literal checks are bad input
             raise
         for name in names:  # find the task: emission is deterministic
             try:
-                emit_all(cfg, real=real, tasks=[name])
+                emit_all(cfg, real=real, tasks=[name], loop=loop)
             except ValueError as one:
                 raise ConfigError(f"task.{name}", f"{one}: a constant of the task, its gains or the arm "
                                                   f"is out of the range of {real}") from None
@@ -131,6 +133,8 @@ def regenerate_command(args) -> str:
     parts += ["--out", args.out]
     if args.real != "double":
         parts += ["--real", args.real]
+    if getattr(args, "loop", None):
+        parts += ["--loop", args.loop]
     for name in list(dict.fromkeys(args.task)) if args.task else []:
         parts += ["--task", name]
     if args.fast_law:
@@ -145,7 +149,7 @@ def cmd_generate(args) -> int:
     cfg = _load_config(args)
     out = _output_dir(args.out)
     start = time.perf_counter()
-    controllers = _emit(cfg, args.real, _tasks(args, cfg))
+    controllers = _emit(cfg, args.real, _tasks(args, cfg), getattr(args, "loop", None))
     tree = render_tree(controllers)
     elapsed = time.perf_counter() - start
     from .workspace import warnings as reach_warnings  # an unreachable reference is generated all the same
@@ -306,6 +310,9 @@ def build_parser() -> argparse.ArgumentParser:
     common(p)
     p.add_argument("--out", default="generated", help="output directory (default: generated)")
     p.add_argument("--real", choices=("double", "float"), default="double", help="C arithmetic type")
+    p.add_argument("--loop", default=None, metavar="NAME",
+                   help="also emit the stateful API (estimator, delay predictor, fault handling) for the "
+                        "config's [loop.NAME]")
     p.add_argument("--check", action="store_true", help="exit 1 with a diff if --out is stale; write nothing")
     p.set_defaults(func=cmd_generate)
 

@@ -251,22 +251,36 @@ def pinv_for(pinv: PinvOptions, real: str) -> PinvOptions:
     return pinv
 
 
-def emit_controller(law: LawBuild, real: str = "double", source: str = "") -> EmittedController:
+def emit_controller(law: LawBuild, real: str = "double", source: str = "", estimator=None,
+                    tunable: bool = False) -> EmittedController:
     """Render header and source of the controller of ``law``.
 
     A float build whose cutoff is too small for float is rebuilt with the
     options of :func:`pinv_for` (the header states the cutoff used).
+
+    With an :class:`~fjm_codegen.estimator.Estimator` the controller also gets
+    the stateful API for that loop (``fjm_<stem>_state``, ``_init``, ``_step``):
+    estimator, delay predictor and law in straight-line code. ``tunable``
+    prints the law with its gains as a run-time argument and adds
+    ``fjm_<stem>_step_p(s, t, y, p, u)`` (the tuner's build; the default gains
+    are those of the task).
     """
     if real not in REALS:
         raise ValueError(f"real must be one of {REALS}")
     configured_rcond = law.pinv.rcond
     if pinv_for(law.pinv, real) != law.pinv:
         law = build_law(law.model, law.task, pinv_for(law.pinv, real))
-    f = law.function()
+    if tunable and estimator is None:
+        raise ValueError("a tunable build is a stateful one: give the loop's estimator")
+    mcu = real == "float"  # float builds target an MCU's single-precision FPU: cheap sin/cos pairs, no fmin/fmax
+    if tunable:
+        f = ca.Function("law_p", [law.t, law.x, law.p], list(ca.cse([ca.densify(law.u), ca.densify(law.u_raw)])))
+        body, work = print_body(f, ["t", "x", "p"], ["u", "u_raw"], real, mcu=mcu)
+    else:
+        f = law.function()
+        body, work = print_body(f, ["t", "x"], ["u", "u_raw"], real, mcu=mcu)
     task_name = law.task.name
     name = controller_stem(task_name, real)
-    # float builds target an MCU's single-precision FPU: cheap sin/cos pairs, no fmin/fmax calls
-    body, work = print_body(f, ["t", "x"], ["u", "u_raw"], real, mcu=real == "float")
     arm, task = law.model.arm, law.task
     limits = arm.torque_limit
     rate = rate_guidance(arm, task.fast)
@@ -277,8 +291,12 @@ def emit_controller(law: LawBuild, real: str = "double", source: str = "") -> Em
         m=law.constraint.m, limit_literal=c_literal(max(limits), real),
         limit_literals=[c_literal(v, real) for v in limits], uniform_limit=len(set(limits)) == 1,
         configured_rcond=configured_rcond, sincos_used=any("fjm_sincosf(" in line for line in body),
-        rate=rate, min_rate_literal=c_literal(rate.min_rate, real),
+        rate=rate, min_rate_literal=c_literal(rate.min_rate, real), est=None, tunable=tunable,
+        gain_literals=[c_literal(v, real) for v in law.gains()],
     )
+    if estimator is not None:
+        ctx["est"] = _estimator_context(estimator, law, real, mcu)
+        ctx["sincos_used"] = ctx["sincos_used"] or any("fjm_sincosf(" in line for line in ctx["est"]["body"])
     env = template_environment()
     files = {
         f"{task_name}/fjm_{name}.h": env.get_template("controller.h.j2").render(**ctx),
@@ -288,11 +306,42 @@ def emit_controller(law: LawBuild, real: str = "double", source: str = "") -> Em
                              real=real)
 
 
-def emit_all(config: Config, real: str = "double", tasks: list[str] | None = None) -> list[EmittedController]:
-    """Emit every task of ``config`` (or the named ones), deriving the arm once."""
+def _estimator_context(est, law: LawBuild, real: str, mcu: bool) -> dict:
+    """Template values of the stateful API: predictor body, gain table, limits of the measurement check."""
+    from .estimator import step_function
+
+    arm = law.model.arm
+    phi = step_function(arm, est.period, est.substeps)
+    body, work = print_body(phi, ["x", "a"], ["x_next"], real, mcu=mcu)
+    lit = lambda v: c_literal(float(v), real)  # noqa: E731
+    loop = est.loop
+    return dict(
+        loop=loop, body=body, work=max(1, work), n_instructions=phi.n_instructions(), ny=est.ny,
+        delay=loop.delay, period=lit(est.period), measured=list(est.measured),
+        gain=[[lit(v) for v in row] for row in est.gain], max_jump=[lit(v) for v in est.max_jump],
+        jump_floor=[lit(v) for v in est.jump_floor], max_coast=est.max_coast, substeps=est.substeps,
+        torque_noise=est.torque_noise, time_constant=est.time_constant(),
+        pole_max=float(np.max(np.abs(est.poles))), lsb_link=loop.lsb("link"), lsb_motor=loop.lsb("motor"),
+        lead=lit(loop.delay * est.period), rate=lit(loop.rate),
+    )
+
+
+def emit_all(config: Config, real: str = "double", tasks: list[str] | None = None,
+             loop: str | None = None) -> list[EmittedController]:
+    """Emit every task of ``config`` (or the named ones), deriving the arm once.
+
+    ``loop`` names a ``[loop.NAME]`` of the config: the controllers then also
+    get the stateful API for it (:func:`emit_controller`).
+    """
     model = derive(config.arm)
     names = tasks or list(config.tasks)
-    return [emit_controller(build_law(model, config.task(t), config.pinv), real, config.source) for t in names]
+    est = None
+    if loop is not None:
+        from .estimator import design
+
+        est = design(config.arm, config.loop(loop))
+    return [emit_controller(build_law(model, config.task(t), config.pinv), real, config.source, estimator=est)
+            for t in names]
 
 
 # ---------------------------------------------------------------- writing and checking

@@ -36,6 +36,7 @@ import hashlib
 import itertools
 import math
 import os
+import re
 import subprocess
 import tempfile
 import threading
@@ -84,10 +85,13 @@ METRICS = ("error", "ise", "torque_cost", "peak_torque", "saturation_time", "max
            "peak_torque_after", "error_steady", "error_steady_early", "error_steady_late", "diverged_at",
            "bad_status", "error_max")
 
+#: Status of a stateful controller that did not use a measurement but computed its torque: not an error.
+COASTING = 3
+
 #: Loop options passed to C, in order (see ``templates/loop_engine.c.j2``).
 OPTIONS = ("sampled", "period", "substeps", "periods", "delay", "lsb_link", "lsb_motor", "velocity_measured",
            "noise", "torque_resolution", "torque_rate_limit", "t_transient", "t_steady", "seed", "bound",
-           "stride")
+           "stride", "dropout_start", "dropout_samples")
 
 _counter = itertools.count()
 _CACHE: dict[str, "Engine"] = {}
@@ -195,7 +199,9 @@ class Engine:
         self.n_err = task_error.nnz_out(1)
         limits = np.broadcast_to(np.asarray(limits if limits is not None else plant_arm.torque_limit,
                                             dtype=float), (n,))
+        self.stateful = False
         ctx = dict(task=task, label=label or "given", n=n, nx=self.nx, nth=self.n_theta, nm=len(METRICS),
+                   stateful=False, coasting=COASTING,
                    plant_body=plant_body, plant_work=max(1, plant_work), plant_ops=plant_f.n_instructions(),
                    include=None, control_call=None, real="double", ctrl_body=[], ctrl_work=1, err_body=err_body,
                    err_work=max(1, err_work), n_err=self.n_err, err_ops=task_error.n_instructions(),
@@ -217,11 +223,22 @@ class Engine:
                 raise FileNotFoundError(f"expected one fjm_*.h in {directory} (give the header of the build to run)")
             from .harness import controller_meta
 
-            name, n_links, _, real = controller_meta(headers[0].read_text(encoding="utf-8"))
+            header = headers[0].read_text(encoding="utf-8")
+            name, n_links, _, real = controller_meta(header)
             if n_links != n:
                 raise ValueError(f"controller {name} is for {n_links} links, the arm has {n}")
             self.real, self.ni, self.np = real, 0, 0
             ctx.update(include=f"fjm_{name}.c", control_call=f"fjm_{name}_control", real=real)
+            self.stateful = f"int fjm_{name}_step(" in header
+            if self.stateful:
+                self.delay = int(re.search(rf"#define FJM_{name.upper()}_DELAY (\d+)", header).group(1))
+                self.loop_rate = float(re.search(rf"#define FJM_{name.upper()}_RATE_HZ ([0-9.eE+-]+)f?",
+                                                 header).group(1))
+                n_meas = int(re.search(rf"#define FJM_{name.upper()}_N_MEASURED (\d+)", header).group(1))
+                tunable = f"int fjm_{name}_step_p(" in header
+                self.np = 4 if tunable else 0
+                ctx.update(stateful=True, state_type=f"fjm_{name}_state", init_call=f"fjm_{name}_init",
+                           step_call=f"fjm_{name}_step_p" if tunable else f"fjm_{name}_step", n_meas=n_meas)
             include_dir = directory
         else:
             self.real = "double"
@@ -273,7 +290,8 @@ class Engine:
 
     def options(self, *, horizon: float, rate: float | None = None, loop: LoopModel | None = None,
                 step: float | None = None, substeps: int | None = None, windows: Windows | None = None,
-                stride: int = 0, seed: int | None = None) -> tuple[np.ndarray, float, int]:
+                stride: int = 0, seed: int | None = None, dropout: tuple[float, int] | None = None
+                ) -> tuple[np.ndarray, float, int]:
         """The C option vector of a run: ``(options, period, periods)``.
 
         A ``loop`` sets the rate and every loop effect; a bare ``rate`` is the
@@ -284,7 +302,15 @@ class Engine:
             raise ValueError(f"horizon must be a positive number of seconds, got {horizon!r}")
         if loop is not None:
             rate = loop.rate
+        if self.stateful:
+            if loop is None:
+                raise ValueError("a stateful controller runs in a loop model: give loop=")
+            if loop.rate != self.loop_rate or loop.delay != self.delay:
+                raise ValueError(f"the controller is built for {self.loop_rate:g} Hz with delay {self.delay}, "
+                                 f"the loop {loop.name} runs at {loop.rate:g} Hz with delay {loop.delay}")
         o = dict.fromkeys(OPTIONS, 0.0)
+        if dropout is not None:
+            o.update(dropout_start=float(dropout[0]), dropout_samples=float(dropout[1]))
         if rate is None:
             if step is None or not (math.isfinite(step) and step > 0):
                 raise ValueError(f"step must be a positive number of seconds, got {step!r}")

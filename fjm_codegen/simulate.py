@@ -276,6 +276,14 @@ def _task_error_cached(arm, task: Task) -> ca.Function:
 
 
 @functools.lru_cache(maxsize=64)
+def _emit_loop_cached(arm, task: Task, pinv, source: str, loop: LoopModel) -> EmittedController:
+    from .estimator import design
+
+    return emit_controller(build_law(_derive_cached(arm), task, pinv), "double", source,
+                           estimator=design(arm, loop))
+
+
+@functools.lru_cache(maxsize=64)
 def _emit_cached(arm, task: Task, pinv, source: str) -> EmittedController:
     return emit_controller(build_law(_derive_cached(arm), task, pinv), "double", source)
 
@@ -322,7 +330,8 @@ def simulate(config: Config, task: str, controller="uk", rate: float | None = No
              backend: str = "c", gains=None, pid_feedback: str = "motor", x0=None, substeps: int | None = None,
              output_dt: float | None = None, rtol: float = RTOL, atol: float = ATOL,
              method: str = "LSODA", progress: bool = False, loop: LoopModel | str | None = None,
-             plant: Arm | None = None, theta=None) -> SimulationResult:
+             plant: Arm | None = None, theta=None, stateless: bool = False,
+             dropout: tuple[float, int] | None = None) -> SimulationResult:
     """Simulate the full flexible-joint arm of ``config`` in closed loop.
 
     Parameters
@@ -369,9 +378,18 @@ def simulate(config: Config, task: str, controller="uk", rate: float | None = No
         A loop model, or the name of one of ``config.loops``: the run is
         sampled at its rate with its delay, encoders, velocity source, noise
         and torque effects (``rate`` is then ignored).
+        With ``"uk"`` the controller is the stateful one that ``generate
+        --loop`` emits for it (estimator, delay predictor), unless ``stateless``.
     plant : Arm, optional
         The arm that is simulated, if not the one the controller was designed
         for (same number of links).
+    stateless : bool
+        With a loop model and ``"uk"``: run today's stateless controller
+        through it instead (rates by backward differences of the measured
+        angles, no delay compensation), to see what the loop does to it.
+    dropout : (float, int), optional
+        ``(t0, count)``: the ``count`` measurements from ``t0`` on are not
+        finite (a fault the stateful controller must ride through).
     theta : array_like, optional
         Scale factors of the plant's parameters (:data:`fjm_codegen.plant.UNCERTAIN`).
 
@@ -444,7 +462,12 @@ def simulate(config: Config, task: str, controller="uk", rate: float | None = No
             eng = engine(key, lambda: Engine(plant_arm, err_f, controller=f_pid, limits=limits, label=label,
                                              task=task))
         else:
-            emitted = _emit_cached(config.arm, task_obj, config.pinv, config.source) if is_uk else controller
+            stateful = is_uk and loop is not None and not stateless
+            if stateful:
+                emitted = _emit_loop_cached(config.arm, task_obj, config.pinv, config.source, loop)
+                label = "uk-loop"
+            else:
+                emitted = _emit_cached(config.arm, task_obj, config.pinv, config.source) if is_uk else controller
             if isinstance(emitted, EmittedController):
                 files = emitted.files
             else:
@@ -463,7 +486,7 @@ def simulate(config: Config, task: str, controller="uk", rate: float | None = No
         else:
             stride = 1 if output_dt is None else max(1, int(round(output_dt * rate)))
             run = eng.run(y0, horizon=horizon, rate=rate, loop=loop, substeps=substeps, theta=theta,
-                          stride=stride, windows=windows)
+                          stride=stride, windows=windows, dropout=dropout)
             t, y, u, status, meas = run["t"], run["y"], run["u"], run["status"], run["meas"]
             metrics = run["metrics"]
             substeps = run["substeps"]
