@@ -105,7 +105,9 @@ class LoopSpec:
     x0 : tuple or None
         Initial state; ``None`` is the arm at rest hanging down (all zeros).
     loop : LoopModel or None
-        A loop model (rate, delay, encoders, ...); it sets the rate.
+        A loop model (rate, delay, encoders, ...); it sets the rate, and the
+        controller is then the stateful one built for it (estimator, delay
+        predictor), with its gains as a run-time input.
     plant : Arm or None
         The arm that is simulated; ``None`` is the config's own arm.
     """
@@ -160,7 +162,7 @@ class ClosedLoop:
         spec = self.spec
         if spec.sample_rate is None:
             return dict(step=self.step)
-        return dict(rate=spec.rate, loop=spec.loop, substeps=self.substeps)
+        return dict(rate=None if spec.loop else spec.rate, loop=spec.loop, substeps=self.substeps)
 
     def evaluate(self, gains, theta=None, workers: int = 2) -> tuple[np.ndarray, np.ndarray]:
         """Run the closed loop at many points in compiled code.
@@ -258,11 +260,26 @@ def closed_loop(spec: LoopSpec) -> ClosedLoop:
     return found
 
 
-def law_engine(config: Config, task: str, plant: Arm | None = None) -> tuple[LawBuild, Engine]:
-    """The law of ``task`` (gains as a run-time input) on the loop engine, for ``plant`` (default: the arm)."""
+def law_engine(config: Config, task: str, plant: Arm | None = None,
+               loop: LoopModel | None = None) -> tuple[LawBuild, Engine]:
+    """The law of ``task`` (gains as a run-time input) on the loop engine, for ``plant`` (default: the arm).
+
+    With a ``loop`` the controller is the stateful one ``generate --loop``
+    emits for it (estimator, delay predictor), printed with its gains as a
+    run-time input; without, the bare law on the exact state.
+    """
     build = build_law(derive(config.arm), config.task(task), config.pinv)
     plant = plant or config.arm
     err = task_error_function(derive(config.arm), config.task(task))
+    if loop is not None:
+        from .emit import emit_controller
+        from .estimator import design
+
+        def make():
+            emitted = emit_controller(build, "double", config.source, estimator=design(config.arm, loop),
+                                      tunable=True)
+            return Engine(plant, err, source=emitted, limits=config.arm.torque_limit, label="uk-loop", task=task)
+        return build, engine(("loop-law", config.arm, config.task(task), config.pinv, plant, loop), make)
     made = engine(("law", config.arm, config.task(task), config.pinv, plant),
                   lambda: Engine(plant, err, controller=law_controller(build), limits=config.arm.torque_limit,
                                  label="uk", task=task))
@@ -298,5 +315,5 @@ def _build(spec: LoopSpec) -> ClosedLoop:
         raise ValueError(f"x0 must have {4 * cfg.arm.n} entries")
     if spec.plant is not None and spec.plant.n != cfg.arm.n:
         raise ValueError(f"the plant has {spec.plant.n} links, the controller's arm {cfg.arm.n}")
-    build, eng = law_engine(cfg, spec.task, spec.plant)
+    build, eng = law_engine(cfg, spec.task, spec.plant, spec.loop)
     return ClosedLoop(spec=spec, build=build, step=h, substeps=substeps, n_periods=n_periods, engine=eng)

@@ -65,7 +65,7 @@ from scipy.optimize import minimize
 from .closed_loop import METRICS, LoopSpec, closed_loop
 from .config import Arm, Config, Gains, LoopModel
 from .progress import progress_enabled
-from .verdict import classify, reachability, task_scale
+from .verdict import classify, reachability, task_scale, transient_end
 
 _I = {name: i for i, name in enumerate(METRICS)}
 
@@ -89,6 +89,8 @@ class Evaluation:
     feasible: bool
     reason: str = ""
     verdict: str = "ok"  # see fjm_codegen.verdict: a tuned result is always ok
+    k_fast: float = math.nan  # the fast gains of the run
+    C1_fast: float = math.nan
 
 
 @dataclass(frozen=True)
@@ -112,11 +114,12 @@ class TuneResult:
     loop: str | None = None
 
     #: Columns of :meth:`to_csv`.
-    CSV_COLUMNS = ("k", "c1", "cost", "tracking", "torque", "error", "saturation_time", "stability", "feasible",
-                   "verdict", "reason")
+    CSV_COLUMNS = ("k", "c1", "k_fast", "c1_fast", "cost", "tracking", "torque", "error", "saturation_time",
+                   "stability", "feasible", "verdict", "reason")
 
     def to_csv(self, path) -> Path:
-        """Every evaluation as CSV: slow gains ``k``, ``c1``; ``cost`` (empty if infeasible); ``tracking``
+        """Every evaluation as CSV: slow gains ``k``, ``c1``; fast gains ``k_fast``, ``c1_fast``; ``cost``
+        (empty if infeasible); ``tracking``
         ((1/T) int ||e||^2); ``torque`` ((1/T) int sum (u/u_max)^2); ``error`` (at the horizon);
         ``saturation_time`` (s at the limit); ``stability`` (< 0 stable); ``feasible`` (0/1); ``verdict``
         (ok, saturated, lost, diverged); ``reason`` (why infeasible)."""
@@ -125,7 +128,8 @@ class TuneResult:
             writer = csv.writer(fh)
             writer.writerow(self.CSV_COLUMNS)
             for e in self.history:
-                writer.writerow([f"{e.k:.10g}", f"{e.C1:.10g}", "" if math.isinf(e.cost) else f"{e.cost:.10g}",
+                writer.writerow([f"{e.k:.10g}", f"{e.C1:.10g}", f"{e.k_fast:.10g}", f"{e.C1_fast:.10g}",
+                                 "" if math.isinf(e.cost) else f"{e.cost:.10g}",
                                  f"{e.tracking:.10g}", f"{e.torque:.10g}", f"{e.error:.10g}",
                                  f"{e.saturation_time:.10g}", f"{e.stability:.6g}", int(e.feasible), e.verdict,
                                  e.reason])
@@ -151,7 +155,8 @@ class TuneResult:
 
 def _line(label: str, e: Evaluation, rho: float) -> str:
     """One gain set; the cost is printed as the sum of its weighted terms (they add up to it)."""
-    text = (f"{label:>10}: {e.verdict}; k={e.k:.4g} C1={e.C1:.4g}  cost={_terms(e, rho)}  "
+    fast = f" fast k={e.k_fast:.4g} C1={e.C1_fast:.4g}" if math.isfinite(e.k_fast) else ""
+    text = (f"{label:>10}: {e.verdict}; k={e.k:.4g} C1={e.C1:.4g}{fast}  cost={_terms(e, rho)}  "
             f"rms error {math.sqrt(e.tracking):.3g}  "
             f"error@T={e.error:.3g}  saturated {e.saturation_time:.3g} s  stability {e.stability:.3g}")
     return text if e.feasible else f"{text}  INFEASIBLE: {e.reason}"
@@ -180,24 +185,36 @@ class _Problem:
         self.bound: tuple[float, float] | None = None  # (tracking, error at T), see tune()
 
     def evaluate(self, points: np.ndarray) -> list[Evaluation]:
-        points = np.atleast_2d(points)
-        gains = np.column_stack([points, np.tile([self.fast.k, self.fast.C1], (points.shape[0], 1))])
+        """Run slow gains ``(k, C1)`` with the fixed fast gains, or all four ``(k, C1, k_fast, C1_fast)``."""
+        points = np.atleast_2d(np.asarray(points, dtype=float))
+        if points.shape[1] == 2:
+            gains = np.column_stack([points, np.tile([self.fast.k, self.fast.C1], (points.shape[0], 1))])
+        else:
+            gains = points
+        points = gains[:, :2]
         metrics, x_final = self.loop.evaluate(gains, workers=self.workers)
         diverged = self.loop.diverged(metrics, x_final)
         self.count += points.shape[0]
         out = []
         self.bar.update(points.shape[0])
         for (k, c1), m, xf, div, g in zip(points, metrics, x_final, diverged, gains):
-            tracking, torque = m[_I["ise"]] / self.T, m[_I["torque_cost"]] / self.T
+            if self.spec.loop is None:
+                tracking, torque = m[_I["ise"]] / self.T, m[_I["torque_cost"]] / self.T
+            else:  # in a loop: what the arm does after the start-up transient
+                span = self.T - transient_end(self.T)
+                tracking, torque = m[_I["ise_after"]] / span, m[_I["torque_cost_after"]] / span
             sat = m[_I["saturation_time"]]
             verdict = classify(dict(zip(METRICS, m)), self.T, *self._judge)
+            fk, fc = float(g[2]), float(g[3])
             if div:
                 out.append(Evaluation(k, c1, math.inf, tracking, torque, m[_I["error"]], sat, math.nan, False,
-                                      "diverged", verdict))
+                                      "diverged", verdict, fk, fc))
                 continue
-            margin = self.loop.stability(xf, self.T, g)
+            # in a loop model the estimator and the delay are not in the frozen-time linearisation: the run's
+            # verdict judges it instead
+            margin = math.nan if self.spec.loop is not None else self.loop.stability(xf, self.T, g)
             reason = ""
-            if not margin < 0:
+            if self.spec.loop is None and not margin < 0:
                 reason = "unstable linearisation at the horizon"
             elif sat > self.max_sat:
                 reason = f"at the torque limit for {sat:.3g} s > {self.max_sat:g} s"
@@ -209,7 +226,7 @@ class _Problem:
                 reason = f"verdict {verdict}"
             cost = tracking + self.rho * torque
             out.append(Evaluation(k, c1, cost if not reason else math.inf, tracking, torque, m[_I["error"]], sat,
-                                  margin, not reason, reason, verdict))
+                                  margin, not reason, reason, verdict, fk, fc))
         self.history += out
         return out
 
@@ -223,7 +240,7 @@ def tune(config: Config, task: str, *, horizon: float = 2.0, rate: float | None 
          step: float | None = None, torque_weight: float = 1.0, max_saturation: float = 0.1, k_bounds=(0.5, 50.0), c1_bounds=(-1000.0, -1.0),
          grid: int = 9, max_evaluations: int = 150, workers: int = 2,
          allow_worse_tracking: bool = False, loop: LoopModel | None = None, plant: Arm | None = None,
-         progress: bool = False) -> TuneResult:
+         progress: bool = False, search_fast_law: bool = True) -> TuneResult:
     """Find slow gains ``(k, C1)`` of ``task`` that minimise the documented cost.
 
     Parameters
@@ -254,8 +271,15 @@ def tune(config: Config, task: str, *, horizon: float = 2.0, rate: float | None 
         Drop the default bound that the tuned gains track no worse than the
         configured ones (tracking term and error at the horizon).
     loop : LoopModel, optional
-        Tune in this loop model (it sets the rate). Only the slow gains are
-        tuned; the fast gains stay as given.
+        Tune all four gains in this loop model (it sets the rate), with the
+        stateful controller built for it (estimator, delay predictor): first
+        the fast gains on a lattice whose poles reach ``|lambda| T = 2``, with
+        the configured slow gains; then the slow gains with the best fast
+        ones; then a four-dimensional Nelder-Mead from the best. Unless
+        ``search_fast_law`` is false, this is done for both fast laws and the
+        cheaper wins (it is written into the config).
+    search_fast_law : bool
+        With ``loop``: also try the other fast law.
     plant : Arm, optional
         Tune on this arm instead of the config's (the law keeps the config's).
     progress : bool
@@ -293,6 +317,10 @@ def tune(config: Config, task: str, *, horizon: float = 2.0, rate: float | None 
     fast = fast or task_obj.fast
     if step is not None and not (math.isfinite(step) and 0 < step <= horizon):
         raise TuneError(f"--step: must be positive and at most the horizon, got {step:g}")
+    if loop is not None:
+        return _tune_in_loop(config, task, task_obj, fast, loop, plant, horizon, step, torque_weight,
+                             max_saturation, allow_worse_tracking, (k_lo, k_hi, c_lo, c_hi), grid, max_evaluations,
+                             workers, progress, search_fast_law)
     prob = _Problem(config, task, horizon, rate, fast, step, torque_weight, max_saturation, workers, loop, plant,
                     progress)
 
@@ -367,6 +395,88 @@ def _search(prob, config, task, task_obj, fast, rate, loop, horizon, torque_weig
                       loop=loop.name if loop else None)
 
 
+#: Fast gains searched in a loop: up to this many rad per sample at the fastest pole, down to 1/100 of it.
+LOOP_FAST_REACH = 2.0
+
+#: Default horizon (s) of ``tune --loop``: the cost counts the error after the transient (min(1 s, 0.2 T)),
+#: so the horizon must leave a few seconds of tracking after it.
+LOOP_HORIZON = 4.0
+
+
+def _tune_in_loop(config, task, task_obj, fast, loop, plant, horizon, step, rho, max_saturation,
+                  allow_worse_tracking, box, grid, max_evaluations, workers, progress, search_fast_law):
+    """All four gains in a loop model (see :func:`tune`)."""
+    import dataclasses
+
+    k_lo, k_hi, c_lo, c_hi = box
+    laws = [task_obj.fast_law] + ([law for law in ("paper", "corrected") if law != task_obj.fast_law]
+                                  if search_fast_law else [])
+    mu = 1.0 / float(np.min(config.arm.stiffness))
+    f_hi = LOOP_FAST_REACH * math.sqrt(mu) * loop.rate  # |lambda| T = LOOP_FAST_REACH
+    f_lo = f_hi / 100.0
+    g = task_obj.slow
+    by_cost = lambda e: e.cost  # noqa: E731
+    configured, bound, outcomes, total = None, None, [], 0
+    history: list[Evaluation] = []
+    for law in laws:
+        cfg = dataclasses.replace(config, tasks={**config.tasks, task: dataclasses.replace(task_obj, fast_law=law)})
+        prob = _Problem(cfg, task, horizon, None, fast, step, rho, max_saturation, workers, loop, plant, progress)
+        try:
+            here = prob.evaluate(np.array([[g.k, g.C1, fast.k, fast.C1]]))[0]
+            if configured is None:  # the config as given: the bound, and what the result must beat
+                configured = here
+                if not allow_worse_tracking and here.reason != "diverged":
+                    bound = (here.tracking, here.error)
+            prob.bound = bound
+            # 1. fast gains, slow gains as configured
+            fa = np.exp(np.linspace(math.log(f_lo), math.log(f_hi), grid))
+            fast_runs = prob.evaluate(np.array([[g.k, g.C1, kf, -cf] for kf in fa for cf in fa]))
+            best_fast = min([here, *fast_runs], key=by_cost)
+            # 2. slow gains with the best fast ones (lattice and the diagonal k = -C1)
+            lo = np.array([math.log(k_lo), math.log(-c_hi)])
+            hi = np.array([math.log(k_hi), math.log(-c_lo)])
+            axes = [np.linspace(lo[i], hi[i], grid) for i in range(2)]
+            pts = [(math.exp(a), -math.exp(b)) for a in axes[0] for b in axes[1]]
+            d_lo, d_hi = max(lo[0], lo[1]), min(hi[0], hi[1])
+            if d_lo < d_hi:
+                pts += [(math.exp(d), -math.exp(d)) for d in np.linspace(d_lo, d_hi, grid)]
+            slow_runs = prob.evaluate(np.array([[k, c, best_fast.k_fast, best_fast.C1_fast] for k, c in pts]))
+            best = min([best_fast, *slow_runs], key=by_cost)
+            # 3. all four, Nelder-Mead in log coordinates
+            if best.feasible and max_evaluations:
+                lo4 = np.concatenate([lo, [math.log(f_lo)] * 2])
+                hi4 = np.concatenate([hi, [math.log(f_hi)] * 2])
+                cache: dict = {}
+
+                def cost(z):
+                    z = np.clip(z, lo4, hi4)
+                    key = tuple(round(float(v), 12) for v in z)
+                    if key not in cache:
+                        cache[key] = prob.evaluate(np.array([[math.exp(z[0]), -math.exp(z[1]), math.exp(z[2]),
+                                                              -math.exp(z[3])]]))[0]
+                    return cache[key].cost
+
+                z0 = np.clip([math.log(best.k), math.log(-best.C1), math.log(best.k_fast),
+                              math.log(-best.C1_fast)], lo4, hi4)
+                minimize(cost, z0, method="Nelder-Mead", bounds=list(zip(lo4, hi4)),
+                         options={"maxfev": max_evaluations, "xatol": 1e-3, "fatol": 1e-9})
+                best = min([best, *cache.values()], key=by_cost)
+        finally:
+            prob.bar.close()
+        total += prob.count
+        history += prob.history
+        outcomes.append((best, law, [here, *fast_runs, *slow_runs]))
+    best, law, tried = min(outcomes, key=lambda o: o[0].cost)
+    if not best.feasible:
+        raise TuneError(_nothing_feasible([e for o in outcomes for e in o[2]], config, None, fast))
+    if math.isinf(configured.cost):
+        configured = Evaluation(**{**configured.__dict__, "cost": configured.tracking + rho * configured.torque})
+    return TuneResult(task=task, best=best, configured=configured, evaluations=total, torque_weight=rho,
+                      max_saturation=max_saturation, horizon=horizon, rate=loop.rate,
+                      fast=Gains(best.k_fast, best.C1_fast), fast_law=law, tracking_bound=bound,
+                      history=tuple(history), loop=loop.name)
+
+
 #: Fastest fast-loop pole, in rad per sample, that a sampled-data loop was seen to hold: with the paper's
 #: arm and fast gains (10000 rad/s) the ellipse task is feasible at 6 kHz (1.67 rad per sample), only just
 #: at 5.5 kHz (1.82: one point, spectral radius 1 - 9e-5) and not at 5 kHz (2.0), the bound
@@ -416,8 +526,11 @@ def tuned_config_text(source: str | Path, result: TuneResult) -> str:
     if result.fast_law != table.get("fast_law", "paper"):  # tuned with a --fast-law override
         table["fast_law"] = result.fast_law
     mode = "continuous control" if result.rate is None else f"{result.rate:g} Hz"
+    what = "Slow gains"
+    if result.loop:
+        mode, what = f"loop {result.loop}", f"Slow and fast gains ({result.fast_law} fast law)"
     head = [
-        f"# Slow gains of task '{result.task}' tuned by fjm-codegen tune ({mode}, horizon {result.horizon:g} s,",
+        f"# {what} of task '{result.task}' tuned by fjm-codegen tune ({mode}, horizon {result.horizon:g} s,",
         f"# torque weight {result.torque_weight:g}): cost {_terms(result.best, result.torque_weight)},",
         f"# configured gains k={result.configured.k:g} C1={result.configured.C1:g}: "
         f"cost {_terms(result.configured, result.torque_weight)}.",

@@ -115,6 +115,8 @@ def row_metrics(t, error, u, status, limits, windows, diverged_at, horizon: floa
         "diverged_at": -1.0 if diverged_at is None else float(diverged_at),
         "bad_status": float(np.count_nonzero(np.asarray(status))),
         "error_max": top(np.ones(len(t), bool)),
+        "ise_after": float(np.sum((dt * error ** 2)[after])),
+        "torque_cost_after": float(np.sum((dt[:, None] * (u / limits) ** 2)[after])),
     }
 
 

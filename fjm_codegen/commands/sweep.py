@@ -57,7 +57,8 @@ def add_loop_options(p: argparse.ArgumentParser) -> None:
     """Options shared by sweep and tune: horizon, fast gains, rate, loop model, plant, step."""
     from ..cli import add_loop_arguments
 
-    p.add_argument("--horizon", type=float, default=2.0, help="seconds after the law is switched on (default: 2)")
+    p.add_argument("--horizon", type=float, default=None,
+                   help="seconds after the law is switched on (default: 2; tune --loop: 4)")
     p.add_argument("--fast-k", type=float, help="fast-law gain k for every run (default: the task's)")
     p.add_argument("--fast-c1", type=float, help="fast-law gain C1 for every run (default: the task's)")
     p.add_argument("--rate", type=float,
@@ -82,7 +83,8 @@ def cmd_sweep(args) -> int:
         c1_values = parse_grid(args.c1, "--c1")
         if args.workers < 1:
             raise GridError(f"--workers: must be at least 1, got {args.workers}")
-        result = run_sweep(cfg, task, k_values, c1_values, horizon=args.horizon, fast=_fast(args, cfg, task),
+        horizon = 2.0 if args.horizon is None else args.horizon
+        result = run_sweep(cfg, task, k_values, c1_values, horizon=horizon, fast=_fast(args, cfg, task),
                            rate=args.rate, step=args.step, monte_carlo=args.monte_carlo,
                            uncertainty=args.uncertainty, seed=args.seed, workers=args.workers,
                            scheduler=args.scheduler, progress=not args.quiet, loop=loop, plant=plant)

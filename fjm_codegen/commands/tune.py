@@ -6,6 +6,7 @@ import argparse
 from pathlib import Path
 
 from ..config import preset_path
+from ..tune import LOOP_HORIZON
 from .sweep import _fast, _task, accept_negative_grids, add_loop_options
 
 HELP_EPILOG = """\
@@ -56,12 +57,14 @@ def cmd_tune(args) -> int:
     if args.workers < 1:
         raise UsageError(f"--workers: must be at least 1, got {args.workers}")
     try:
-        result = tune(cfg, task, horizon=args.horizon, rate=args.rate, fast=_fast(args, cfg, task), step=args.step,
-                      torque_weight=args.torque_weight, max_saturation=args.max_saturation,
+        horizon = args.horizon if args.horizon is not None else (LOOP_HORIZON if loop else 2.0)
+        rho = args.torque_weight if args.torque_weight is not None else (0.0 if loop else 1.0)
+        result = tune(cfg, task, horizon=horizon, rate=args.rate, fast=_fast(args, cfg, task), step=args.step,
+                      torque_weight=rho, max_saturation=args.max_saturation,
                       k_bounds=_bounds(args.k_bounds, "--k-bounds"), c1_bounds=_bounds(args.c1_bounds, "--c1-bounds"),
                       grid=args.grid, max_evaluations=args.max_evaluations, workers=args.workers,
                       allow_worse_tracking=args.allow_worse_tracking, loop=loop, plant=plant,
-                      progress=not args.quiet)
+                      progress=not args.quiet, search_fast_law=args.fast_law is None)
     except TuneError as exc:
         raise UsageError(str(exc)) from None
     print(result.summary())
@@ -83,7 +86,8 @@ def register(subparsers, common) -> None:
     common(p, one_task=True, default_task="ellipse")
     accept_negative_grids(p)
     add_loop_options(p)
-    p.add_argument("--torque-weight", type=float, default=1.0, help="rho of the cost (default: 1)")
+    p.add_argument("--torque-weight", type=float, default=None,
+                   help="rho of the cost (default: 1; with --loop 0: steady tracking only)")
     p.add_argument("--allow-worse-tracking", action="store_true",
                    help="let the cost trade tracking for torque; by default the tuned gains track no worse than "
                         "the configured ones (tracking term and error at the horizon)")
