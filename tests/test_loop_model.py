@@ -152,7 +152,7 @@ def default_substeps(rate: float) -> int:
 def engine_run(loop: LoopModel, horizon: float, fine: bool = True, **kwargs):
     """The compiled loop; ``fine``: 4 times the default sub-steps (RK4 error 256 times smaller)."""
     substeps = 4 * default_substeps(loop.rate) if fine else None
-    return simulate(PAPER, kwargs.pop("task", "ellipse"), "uk", loop=loop, horizon=horizon, substeps=substeps,
+    return simulate(PAPER, kwargs.pop("task", "ellipse"), "uk", stateless=True, loop=loop, horizon=horizon, substeps=substeps,
                     **kwargs)
 
 
@@ -340,12 +340,12 @@ NOISE = 1e-4
 @functools.lru_cache(maxsize=None)
 def noisy_run(seed: int, bits: int | None = None):
     lp = loop(noise=NOISE, seed=seed, link_encoder_bits=bits, motor_encoder_bits=bits)
-    return simulate(held_arm(), "angle", "uk", loop=lp, horizon=0.5)
+    return simulate(held_arm(), "angle", "uk", stateless=True, loop=lp, horizon=0.5)
 
 
 def test_noise_is_deterministic_for_a_seed_and_changes_with_it():
     a, b = noisy_run(7), noisy_run(7)
-    fresh = simulate(held_arm(), "angle", "uk", loop=loop(noise=NOISE, seed=7), horizon=0.5)
+    fresh = simulate(held_arm(), "angle", "uk", stateless=True, loop=loop(noise=NOISE, seed=7), horizon=0.5)
     for r in (b, fresh):
         np.testing.assert_array_equal(r.meas, a.meas)
         np.testing.assert_array_equal(r.x, a.x)
@@ -357,7 +357,7 @@ def test_noise_is_deterministic_for_a_seed_and_changes_with_it():
     corr = np.corrcoef(na.ravel(), no.ravel())[0, 1]
     assert abs(corr) < 5 / math.sqrt(na.size), corr
     # without noise the seed changes nothing
-    quiet = [simulate(PAPER, "ellipse", "uk", loop=loop(seed=s), horizon=0.01) for s in (0, 12345)]
+    quiet = [simulate(PAPER, "ellipse", "uk", stateless=True, loop=loop(seed=s), horizon=0.01) for s in (0, 12345)]
     np.testing.assert_array_equal(quiet[0].x, quiet[1].x)
 
 
@@ -405,7 +405,7 @@ def test_noise_comes_before_the_encoder():
 
 
 def test_ideal_loop_is_a_bare_rate_run_bit_for_bit():
-    ideal = simulate(PAPER, "ellipse", "uk", loop="ideal", horizon=0.5)
+    ideal = simulate(PAPER, "ellipse", "uk", stateless=True, loop="ideal", horizon=0.5)
     bare = simulate(PAPER, "ellipse", "uk", rate=10_000, horizon=0.5)
     assert PAPER.loop("ideal").ideal and ideal.rate == bare.rate == 10_000
     for field in ("t", "x", "u", "meas", "error", "task_error", "status"):
@@ -420,8 +420,8 @@ def prefix(run, rows):
 
 def test_paper_ellipse_diverges_in_fci_and_is_ok_in_ideal():
     # the 1 kHz loop with one sample of delay and differenced 20-bit angles diverges at about 0.8 s
-    fci = simulate(PAPER, "ellipse", "uk", loop="fci", horizon=2.0)
-    ideal = simulate(PAPER, "ellipse", "uk", loop="ideal", horizon=2.0)
+    fci = simulate(PAPER, "ellipse", "uk", stateless=True, loop="fci", horizon=2.0)
+    ideal = simulate(PAPER, "ellipse", "uk", stateless=True, loop="ideal", horizon=2.0)
     assert fci.verdict == "diverged", fci.verdict
     assert 0.6 < fci.diverged_at < 1.0, fci.diverged_at
     assert ideal.verdict == "ok", ideal.verdict

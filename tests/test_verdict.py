@@ -57,7 +57,9 @@ def test_runs_that_ride_the_limit_or_diverge_are_not_ok(paper):
     at_limit = np.mean(np.any(np.abs(r.u[r.t >= 0.8]) >= 1000.0 * (1 - 1e-12), axis=1))
     assert at_limit > 0.5 and r.metrics["saturation_after"] == pytest.approx(at_limit * after, rel=0.02)
     assert r.verdict == "saturated"
-    assert simulate(paper, "ellipse", loop="fci", horizon=4.0).verdict == "diverged"
+    assert simulate(paper, "ellipse", loop="fci", horizon=4.0, stateless=True).verdict == "diverged"
+    # the stateful controller built for the loop rides the limit instead: the paper's fast poles need 10 kHz
+    assert simulate(paper, "ellipse", loop="fci", horizon=4.0).verdict == "saturated"
     assert simulate(paper, "ellipse", rate=10_000, horizon=4.0).verdict == "ok"
 
 
