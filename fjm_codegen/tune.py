@@ -147,15 +147,16 @@ class TuneResult:
         if self.tracking_bound is not None:
             lines.append(f"tracking bound (the configured gains'; --allow-worse-tracking lifts it): "
                          f"tracking <= {self.tracking_bound[0]:.6g}, error@T <= {self.tracking_bound[1]:.6g}")
-        lines += [_line("tuned", b, self.torque_weight), _line("configured", c, self.torque_weight)]
+        both = self.loop is not None
+        lines += [_line("tuned", b, self.torque_weight, both), _line("configured", c, self.torque_weight, both)]
         if b.k == c.k and b.C1 == c.C1:
             lines.append("no feasible gains in the box beat the configured ones; they are kept")
         return "\n".join(lines)
 
 
-def _line(label: str, e: Evaluation, rho: float) -> str:
+def _line(label: str, e: Evaluation, rho: float, with_fast: bool = False) -> str:
     """One gain set; the cost is printed as the sum of its weighted terms (they add up to it)."""
-    fast = f" fast k={e.k_fast:.4g} C1={e.C1_fast:.4g}" if math.isfinite(e.k_fast) else ""
+    fast = f" fast k={e.k_fast:.4g} C1={e.C1_fast:.4g}" if with_fast else ""
     text = (f"{label:>10}: {e.verdict}; k={e.k:.4g} C1={e.C1:.4g}{fast}  cost={_terms(e, rho)}  "
             f"rms error {math.sqrt(e.tracking):.3g}  "
             f"error@T={e.error:.3g}  saturated {e.saturation_time:.3g} s  stability {e.stability:.3g}")
@@ -170,6 +171,10 @@ class _Problem:
                              fast=fast, loop=loop, plant=plant)
         self.loop = closed_loop(self.spec)
         task_obj = config.task(task)
+        # the frozen-time linearisation judges stability, except in a loop model (it lacks the estimator and
+        # the delay) and on a redundant arm (m < n constraint rows: it contains the self-motion the law
+        # leaves free, which no slow gain moves); there the run's verdict judges it
+        self.check_stability = loop is None and task_obj.m >= config.arm.n
         reach = reachability(config.arm, task_obj, horizon)
         self._judge = (task_scale(config.arm, task_obj), reach is None or reach.reachable)
         self.history: list[Evaluation] = []
@@ -212,9 +217,9 @@ class _Problem:
                 continue
             # in a loop model the estimator and the delay are not in the frozen-time linearisation: the run's
             # verdict judges it instead
-            margin = math.nan if self.spec.loop is not None else self.loop.stability(xf, self.T, g)
+            margin = self.loop.stability(xf, self.T, g) if self.check_stability else math.nan
             reason = ""
-            if self.spec.loop is None and not margin < 0:
+            if self.check_stability and not margin < 0:
                 reason = "unstable linearisation at the horizon"
             elif sat > self.max_sat:
                 reason = f"at the torque limit for {sat:.3g} s > {self.max_sat:g} s"

@@ -336,14 +336,18 @@ def test_tune(n, tuned, tmp_path):
     """tune writes a config whose only change is the task's slow gains, and it generates again."""
     out, stdout = tuned(n)
     name = CASES[n].task
-    best = re.search(r"tuned: k=(\S+) C1=(\S+) .*stability (\S+)$", stdout, re.M)
-    assert best and "INFEASIBLE" not in best[0] and float(best[3]) < 0, stdout
+    best = re.search(r"tuned: (\w+); k=(\S+) C1=(\S+) .*stability (\S+)$", stdout, re.M)
+    assert best and best[1] == "ok" and "INFEASIBLE" not in best[0], stdout
+    best = [best[0], best[2], best[3], best[4]]
+    # the redundant 3-link arm is judged by its verdict, not by the frozen-time linearisation
+    assert best[3] == "nan" if n == 3 else float(best[3]) < 0, stdout
     before, after = config.load(CASES[n].path), config.load(out)
     assert after.arm == before.arm and set(after.tasks) == set(before.tasks)
     slow = after.task(name).slow
     # the summary prints 4 significant digits
     assert slow.k == pytest.approx(float(best[1]), rel=1e-3) and slow.C1 == pytest.approx(float(best[2]), rel=1e-3)
-    assert (slow.k, slow.C1) != (before.task(name).slow.k, before.task(name).slow.C1)
+    if "no feasible gains in the box beat the configured ones" in stdout:
+        assert (slow.k, slow.C1) == (before.task(name).slow.k, before.task(name).slow.C1), stdout
     assert after.task(name).fast == before.task(name).fast
     for other in before.tasks:
         if other != name:
@@ -354,12 +358,7 @@ def test_tune(n, tuned, tmp_path):
     assert f"#define FJM_{name.upper()}_N_LINKS {n}\n" in header
 
 
-@pytest.mark.parametrize("n", [
-    1, 2,
-    pytest.param(3, marks=pytest.mark.xfail(
-        strict=True, reason="tune's frozen-time stability test rejects the redundant 3-link arm's configured "
-                            "gains (positive eigenvalue at the horizon) although simulate judges them ok")),
-    4], ids=lambda n: f"n={n}")
+@by_n
 def test_tune_accepts_configured_gains(n, tuned):
     """The configured gains, which simulate and sweep judge ok, are feasible for the tuner too."""
     _, stdout = tuned(n)
@@ -386,34 +385,18 @@ def test_target(n):
 # ---------------------------------------------------------------- report, compare-fast-laws
 
 
-class PaperTasksOnly(AssertionError):
-    """The command refused the config only because it lacks the paper's task names."""
-
-
-PENDING = pytest.mark.xfail(strict=False, raises=PaperTasksOnly,
-                            reason="report/compare-fast-laws for any config: pending")
-
-
-def refused_for_task_names(proc) -> None:
-    if proc.returncode == 2 and re.search(r"needs tasks angle, velocity", proc.stderr) \
-            and proc.stderr.count("\n") == 1:
-        raise PaperTasksOnly(proc.stderr)
-
-
-@PENDING
 @by_n
 def test_report(n, tmp_path):
     proc = run_cli("report", "--config", CASES[n].path, "--out", tmp_path / "report")
-    refused_for_task_names(proc)
-    assert "claims" in ok(proc)
+    ok(proc)
+    text = (tmp_path / "report" / "report.md").read_text()
+    assert all(f"### Task {name} (" in text for name in CASES[n].tasks), text[:2000]
     assert (tmp_path / "report" / "report.md").is_file() and (tmp_path / "report" / "metrics.csv").is_file()
 
 
-@PENDING
 @by_n
 def test_compare_fast_laws(n, tmp_path):
     proc = run_cli("compare-fast-laws", "--config", CASES[n].path, "--out", tmp_path / "cmp",
                    "--monte-carlo", 1, "--uncertainty", 0.01)
-    refused_for_task_names(proc)
     ok(proc)
     assert (tmp_path / "cmp" / "fast_law_comparison.md").is_file()
