@@ -310,19 +310,25 @@ def worst_stack(graph: dict[str, set[str]], frame: dict[str, int], root: str) ->
     return depth(root)
 
 
-def footprint(emitted: EmittedController, directory: Path | None = None) -> Footprint:
-    """Cross-compile ``emitted`` and measure its memory (see :class:`Footprint`)."""
+def footprint(emitted: EmittedController, directory: Path | None = None, entry: str | None = None,
+              keep: tuple[str, ...] = ()) -> Footprint:
+    """Cross-compile ``emitted`` and measure its memory (see :class:`Footprint`).
+
+    ``entry`` is the function the image and the stack bound start from
+    (default ``fjm_<stem>_control``); ``keep`` are further functions the image
+    keeps (for a stateful controller: ``entry`` its step, ``keep`` its init).
+    """
     with tempfile.TemporaryDirectory(prefix="fjm-size-") as tmp:
         work = Path(directory or tmp)
         real = _real_of(emitted)
         obj, warnings = compile_object(emitted, work)
         text, data, bss = _size(obj)
         own = _stack_usage(obj.with_suffix(".su"))
-        entry = f"fjm_{emitted.stem}_control"
+        entry = entry or f"fjm_{emitted.stem}_control"
         image = work / f"fjm_{emitted.stem}_closure.elf"
         # only the controller and what it needs: the entry point is the control function
-        _run([ARM_CC, *CPU_FLAGS, "-nostartfiles", "-Wl,--gc-sections", f"-Wl,-e,{entry}", obj, "-lm",
-              "-o", image])
+        _run([ARM_CC, *CPU_FLAGS, "-nostartfiles", "-Wl,--gc-sections", f"-Wl,-e,{entry}",
+              *(f"-Wl,--undefined={name}" for name in keep), obj, "-lm", "-o", image])
         ltext, ldata, lbss = _size(image)
         symbols = _run(["arm-none-eabi-nm", image]).stdout.split()
         externals = sorted({s for s in _run(["arm-none-eabi-nm", "-u", obj]).stdout.split() if s != "U"})
@@ -678,3 +684,357 @@ def host_cost(emitted: EmittedController, cases: Cases, passes: int = 200,
         totals = re.search(r"^(?:totals|summary): (\d+)", prof.read_text(), re.M)
         return HostCost(instructions=int(totals.group(1)) / len(rows), ns=ns)
 
+
+
+# ---------------------------------------------------------------- the stateful controller of a loop
+
+
+#: Double builds of a stateful controller on the target against the independent Python evaluation of
+#: the step (CasADi's ``Phi``, NumPy's law): the tolerance of ``verify``, relative to the torque scale
+#: (and to ``max(1, |x|)`` for the estimate). Measured on the paper's ellipse: below 6e-12.
+STEP_DOUBLE_TOLERANCE = TOLERANCE
+#: Float builds against the same double evaluation, relative as above. No budget is derived for the
+#: float estimate fed back through the loop; this bound is empirical: the paper's ellipse reaches
+#: 2e-3 (torques at 10 kHz) and 6e-5 (estimate), a stateless float step up to 6e-3 of the torque
+#: scale. It catches a wrong gain or a wrong model, not a last-bit difference (the host comparison
+#: does that).
+STEP_FLOAT_TOLERANCE = 2e-2
+#: Samples of the recorded sequence that carry no measurement (a dropout, as ``simulate --dropout``).
+STEP_DROPOUT = 3
+
+
+def emit_loop_task(config: Config, task: str, real: str, loop: str) -> EmittedController:
+    """Emit ``task`` with the stateful API for the config's ``[loop.<loop>]`` (as ``generate --loop``)."""
+    from .estimator import design
+
+    est = design(config.arm, config.loop(loop))
+    return emit_controller(build_law(derive(config.arm), config.task(task), config.pinv), real, config.source,
+                           estimator=est)
+
+
+@dataclass
+class StepCases:
+    """A sequence of measurements for a stateful controller, with the Python evaluation of its steps.
+
+    ``t[k]``, ``y[k]`` are what sample ``k`` receives (rounded to ``float`` for a
+    float build; some ``y`` are not finite), ``x0`` what ``init`` receives.
+    ``status_ref``, ``u_ref`` and ``x_ref`` (the estimate after the step) are
+    :func:`reference_steps` of exactly these inputs, in double. ``scale`` is the
+    torque scale of each sample, ``max(|u_ref|, 1e-3 * torque_limit)``.
+    """
+
+    task: str
+    real: str
+    loop: str
+    x0: np.ndarray
+    t: np.ndarray
+    y: np.ndarray
+    status_ref: np.ndarray
+    u_ref: np.ndarray
+    x_ref: np.ndarray
+    scale: np.ndarray
+
+
+def reference_steps(config: Config, task: str, real: str, loop: str, x0, t, y):
+    """``(status, u, x)`` of every step, computed in Python from the same design as the generated code.
+
+    An independent evaluation of what ``fjm_<stem>_step`` does (see
+    :mod:`fjm_codegen.estimator`): ``Phi`` evaluated by CasADi, the correction
+    with the designed gain in NumPy, the law by
+    :class:`~fjm_codegen.reference.ReferenceController` (with the cutoff of a
+    ``real`` build), the measurement check and coasting as documented in the
+    generated header.
+    """
+    from .estimator import design, step_function
+    from .loop import COASTING
+
+    est = design(config.arm, config.loop(loop))
+    phi = step_function(config.arm, est.period, est.substeps)
+    law = ReferenceController(config.arm, config.task(task), pinv_for(config.pinv, real))
+    n, delay, meas = config.arm.n, est.loop.delay, list(est.measured)
+    x = np.array(x0, dtype=float)
+    a = np.zeros((delay + 1, n))
+    y_last, since, started = x[meas].copy(), 0, False
+    status, us, xs = [], [], []
+    for k in range(len(t)):
+        xp = np.array(phi(x, a[0])).ravel() if started else x.copy()
+        yk = np.asarray(y[k], dtype=float)
+        use = bool(np.all(np.isfinite(yk)) and np.all(np.abs(yk - y_last) <= est.max_jump * (since + 1)
+                                                           + est.jump_floor))
+        if use:
+            x = xp + est.gain @ (yk - xp[meas])
+            y_last, since = yk.copy(), 0
+        else:
+            x = xp
+            since = min(since + 1, est.max_coast + 1)
+        started = True
+        z = x.copy()
+        for j in range(1, delay + 1):
+            z = np.array(phi(z, a[j])).ravel()
+        code, u = 0, np.zeros(n)
+        if not np.isfinite(t[k]):
+            code = 1
+        if not np.all(np.isfinite(z)):
+            code = 2
+        if since > est.max_coast:
+            code = 4
+        if code == 0:
+            parts = law.parts(t[k] + delay * est.period, z)
+            u = parts["u"] if np.all(np.isfinite(parts["u_raw"])) else np.zeros(n)
+            code = 0 if np.all(np.isfinite(parts["u_raw"])) else 2
+        if code == 0 and since > 0:
+            code = COASTING
+        a[:-1] = a[1:]
+        a[-1] = u
+        status.append(code)
+        us.append(u.copy())
+        xs.append(x.copy())
+    return np.array(status), np.array(us), np.array(xs)
+
+
+def make_step_cases(config: Config, task: str, real: str, loop: str, count: int) -> StepCases:
+    """``count`` samples measured in a closed-loop run of ``task`` through ``[loop.<loop>]``.
+
+    The run is :func:`fjm_codegen.simulate.simulate` from rest with the double
+    stateful controller, a dropout of :data:`STEP_DROPOUT` samples (not
+    finite) from sample ``count // 2``, and afterwards one angle of one more
+    sample replaced by infinity; ``y`` holds the quantised angles the
+    controller measured (and with measured rates the exact rates, as the loop
+    engine gives them). Deterministic.
+    """
+    from .simulate import simulate
+
+    lm = config.loop(loop)
+    n = config.arm.n
+    k_drop = count // 2
+    run = simulate(config, task, loop=loop, horizon=count / lm.rate, dropout=(k_drop / lm.rate, STEP_DROPOUT))
+    t, meas, xs = run.t[:count], run.meas[:count].copy(), run.x[:count]
+    if len(t) < count:
+        raise TargetError(f"the recorded run has {len(t)} samples, not {count}")
+    k_inf = min(k_drop + STEP_DROPOUT + 4, count - 1)
+    meas[k_inf, n - 1] = np.inf  # one channel of one sample: the whole sample is not used
+    y = meas
+    from .estimator import design
+
+    ny = design(config.arm, lm).ny
+    if ny > 2 * n:  # measured rates: exact, [dq_link, dq_motor]
+        y = np.hstack([meas, xs[:, n:2 * n], xs[:, 3 * n:4 * n]])
+    dtype = np.float32 if real == "float" else np.float64
+    t_in = t.astype(dtype).astype(float)
+    y_in = y.astype(dtype).astype(float)
+    x0 = np.zeros(4 * n)
+    status, u_ref, x_ref = reference_steps(config, task, real, loop, x0, t_in, y_in)
+    scale = np.maximum(np.abs(u_ref).max(axis=1), 1e-3 * max(config.arm.torque_limit))
+    return StepCases(task, real, loop, x0, t_in, y_in, status, u_ref, x_ref, scale)
+
+
+def _c_value(value: float, real: str) -> str:
+    """An exact C literal of ``value``, non-finite values included."""
+    if np.isnan(value):
+        return "NAN"
+    if np.isinf(value):
+        return "INFINITY" if value > 0 else "-INFINITY"
+    return _hex_literal(value, real)
+
+
+@dataclass
+class StepRun:
+    """The parsed output of one run of the stateful driver (target or host).
+
+    ``u[k]`` and ``x[k]`` are the torques and the state estimate after the step
+    of sample ``k``; on the target ``instructions[k]`` is the count of one step
+    (the copy of the state and the timing loop's own overhead removed) and
+    ``stack_measured[k]`` the stack it used.
+    """
+
+    status: np.ndarray
+    u: np.ndarray
+    x: np.ndarray
+    instructions: np.ndarray
+    stack_measured: np.ndarray
+    in_tolerance: np.ndarray
+    passed: bool
+    result_line: str
+    output: str = field(repr=False, default="")
+
+
+def _render_step_main(emitted: EmittedController, cases: StepCases, host: bool, reps: int = 8,
+                      cal_spins: int = 20000, expected=None) -> str:
+    from .harness import controller_info
+
+    info = controller_info(emitted.header)
+    real = info.real
+    ny = cases.y.shape[1]
+    rows = []
+    for k in range(len(cases.t)):
+        row = dict(t=_c_value(cases.t[k], real), y=[_c_value(v, real) for v in cases.y[k]])
+        if expected is not None:
+            status, u, tol = expected
+            row.update(status=int(status[k]), u_ref=[_hex_literal(v, "double") for v in u[k]],
+                       tol=[_hex_literal(v, "double") for v in tol[k]])
+        rows.append(row)
+    return template_environment().get_template("firmware_step_main.c.j2").render(
+        name=emitted.stem, real=real, n=info.n_links, nx=info.n_state, ny=ny, count=len(rows), reps=reps,
+        cal_spins=cal_spins, host=host, x0=[_c_value(v, real) for v in cases.x0], cases=rows)
+
+
+def parse_step_output(output: str, real: str, reps: int, target: bool = True) -> StepRun:
+    """Turn the FJM-S lines of the stateful driver into arrays (see ``templates/firmware_step_main.c.j2``)."""
+    per_tick, null_ticks = 1.0, 0
+    if target:
+        spins, t1, t2 = map(int, re.search(r"^FJM-CAL (\d+) (\d+) (\d+)$", output, re.M).groups())
+        per_tick = 2 * spins / (t2 - t1)
+        null_ticks = int(re.search(r"^FJM-NULL \d+ (\d+)$", output, re.M).group(1))
+    status, u, x, insn, stack, ok = [], [], [], [], [], []
+    for line in output.splitlines():
+        if line.startswith("FJM-S "):
+            head, tail = line.split(" :")
+            parts = head.split()
+            status.append(int(parts[2]))
+            insn.append((int(parts[3]) - null_ticks) * per_tick / reps if target else 0.0)
+            stack.append(int(parts[4]))
+            ok.append(parts[5] == "ok")
+            u.append([_decode(w, real) for w in parts[6:]])
+            x.append([_decode(w, real) for w in tail.split()])
+    result = re.search(r"^FJM-RESULT .*$", output, re.M).group(0)
+    return StepRun(status=np.array(status), u=np.array(u), x=np.array(x), instructions=np.array(insn),
+                   stack_measured=np.array(stack), in_tolerance=np.array(ok),
+                   passed=result.startswith("FJM-RESULT PASS"), result_line=result, output=output)
+
+
+def run_steps_on_host(emitted: EmittedController, cases: StepCases, directory: Path | None = None) -> StepRun:
+    """The same sequence through the same controller source compiled for the host (``cc -O2``, strict flags)."""
+    with tempfile.TemporaryDirectory(prefix="fjm-hoststep-") as tmp:
+        work = Path(directory or tmp)
+        work.mkdir(parents=True, exist_ok=True)
+        src = write_sources(emitted, work)
+        real = _real_of(emitted)
+        main = work / "host_step_main.c"
+        main.write_text(_render_step_main(emitted, cases, host=True))
+        exe = work / f"host_step_{emitted.stem}"
+        _run([*compiler(), *STRICT_CFLAGS, *(FLOAT_CFLAGS if real == "float" else ()), "-O2", f"-I{src}",
+              src / f"fjm_{emitted.stem}.c", main, "-lm", "-o", exe])
+        return parse_step_output(_run([exe]).stdout, real, 1, target=False)
+
+
+def build_step_firmware(emitted: EmittedController, cases: StepCases, expected, directory: Path,
+                        reps: int = 8) -> Path:
+    """Cross-compile the stateful controller and its test firmware; returns the ELF image.
+
+    ``expected`` is ``(status, u, tol)`` per sample, against which the firmware
+    gives its own verdict.
+    """
+    directory = Path(directory)
+    real = _real_of(emitted)
+    obj = compile_object(emitted, directory)[0]
+    env = template_environment()
+    main = directory / "firmware_step_main.c"
+    main.write_text(_render_step_main(emitted, cases, host=False, reps=reps, expected=expected))
+    startup = directory / "firmware_startup.c"
+    startup.write_text(env.get_template("firmware_startup.c.j2").render())
+    script = directory / "firmware.ld"
+    script.write_text(env.get_template("firmware.ld.j2").render())
+    image = directory / f"fjm_{emitted.stem}_{real}_step.elf"
+    _run([ARM_CC, *TARGET_CFLAGS, *(FLOAT_CFLAGS if real == "float" else ()), f"-I{directory / emitted.task}",
+          "--specs=rdimon.specs", "-T", script, startup, main, obj, "-lm", "-o", image])
+    return image
+
+
+@dataclass
+class StepCheck:
+    """A stateful controller run on the target over a measured sequence, against the host and Python.
+
+    - ``host_error``: largest ``|u_target - u_host| / scale``; float builds must
+      be bit-identical to the host's build in every torque and every component
+      of the estimate (``host_identical`` counts the samples that are), double
+      builds within :data:`DOUBLE_HOST_TOLERANCE` (libm's ``sin``/``cos`` differ in
+      the last bit between newlib and the host's C library).
+    - ``host_state_error``, ``ref_state_error``: the same for the state
+      estimate after each step, relative to ``max(1, |x|_inf)`` of that step
+      (at 1 kHz the law saturates at most samples, so the torques alone say
+      little; the estimate carries everything the step computed), under the
+      same tolerances.
+    - ``ref_error``: largest ``|u_target - u_ref| / scale`` against
+      :func:`reference_steps`; double builds must stay within
+      :data:`STEP_DOUBLE_TOLERANCE`, float builds within the empirical
+      :data:`STEP_FLOAT_TOLERANCE`.
+    - every status must equal the host's and the reference's.
+    """
+
+    cases: StepCases
+    run: StepRun
+    host: StepRun
+    host_error: float
+    host_identical: int
+    ref_error: float
+    host_state_error: float
+    ref_state_error: float
+    footprint: Footprint | None = None
+
+    @property
+    def status_ok(self) -> bool:
+        return (np.array_equal(self.run.status, self.host.status)
+                and np.array_equal(self.run.status, self.cases.status_ref))
+
+    @property
+    def passed(self) -> bool:
+        if self.cases.real == "float":
+            host_ok = self.host_identical == len(self.cases.t)
+            ref_ok = max(self.ref_error, self.ref_state_error) <= STEP_FLOAT_TOLERANCE
+        else:
+            host_ok = max(self.host_error, self.host_state_error) <= DOUBLE_HOST_TOLERANCE
+            ref_ok = max(self.ref_error, self.ref_state_error) <= STEP_DOUBLE_TOLERANCE
+        return self.run.passed and self.status_ok and host_ok and ref_ok
+
+    def summary(self) -> str:
+        r, c = self.run, self.cases
+        codes = ", ".join(f"{code}:{int(np.sum(r.status == code))}" for code in sorted(set(r.status.tolist())))
+        line = (f"{'PASS' if self.passed else 'FAIL'} {c.task:<10} {c.real:<6} loop={c.loop} steps={len(r.u)} "
+                f"(status {codes}) host_diff={self.host_error:.1e} (estimate {self.host_state_error:.1e}; "
+                f"identical {self.host_identical}/{len(r.u)}) ref_err={self.ref_error:.1e} (estimate {self.ref_state_error:.1e}) instructions/step mean={r.instructions.mean():.0f} "
+                f"max={r.instructions.max():.0f} stack={r.stack_measured.max()} B")
+        if self.footprint is not None:
+            fp = self.footprint
+            line += f" text={fp.text} data={fp.data} bss={fp.bss} stack_static={fp.stack} B"
+        return line
+
+
+def check_steps_on_target(config: Config, task: str, real: str, loop: str, count: int = 48, reps: int = 8,
+                          directory: Path | None = None, timeout: float = QEMU_TIMEOUT,
+                          emitted: EmittedController | None = None, with_footprint: bool = True) -> StepCheck:
+    """Emit the stateful ``task`` for ``loop`` in ``real``, run it under QEMU over a measured sequence, compare.
+
+    See :func:`make_step_cases` for the sequence and :class:`StepCheck` for
+    the verdict; ``emitted``, if given, is checked instead of a fresh emission.
+    """
+    if emitted is None:
+        emitted = emit_loop_task(config, task, real, loop)
+    elif emitted.real != real:
+        raise ValueError(f"the controller is a {emitted.real} build, not {real}")
+    if f"int fjm_{emitted.stem}_step(" not in emitted.header:
+        raise ValueError(f"fjm_{emitted.stem}.h has no stateful API (generate it with --loop)")
+    cases = make_step_cases(config, task, real, loop, count)
+    with tempfile.TemporaryDirectory(prefix="fjm-step-") as tmp:
+        work = Path(directory or tmp)
+        work.mkdir(parents=True, exist_ok=True)
+        host = run_steps_on_host(emitted, cases, work / "host")
+        scale = np.maximum(np.abs(host.u).max(axis=1), 1e-3 * max(config.arm.torque_limit))
+        tol = (np.zeros_like(host.u) if real == "float"
+               else DOUBLE_HOST_TOLERANCE * np.repeat(scale[:, None], host.u.shape[1], axis=1))
+        image = build_step_firmware(emitted, cases, (host.status, host.u, tol), work / "target", reps=reps)
+        run = parse_step_output(run_qemu(image, timeout), real, reps)
+        fp = footprint(emitted, work / "size", entry=f"fjm_{emitted.stem}_step",
+                       keep=(f"fjm_{emitted.stem}_init",)) if with_footprint else None
+    if len(run.u) != len(cases.t) or len(host.u) != len(cases.t):
+        raise TargetError(f"expected {len(cases.t)} steps, the target printed {len(run.u)}, the host {len(host.u)}")
+    same = np.all(run.u == host.u, axis=1) & np.all(run.x == host.x, axis=1)
+
+    def state_error(a, b):
+        return float((np.abs(a - b).max(axis=1) / np.maximum(1.0, np.abs(b).max(axis=1))).max())
+
+    return StepCheck(cases=cases, run=run, host=host,
+                     host_error=float((np.abs(run.u - host.u).max(axis=1) / cases.scale).max()),
+                     host_identical=int(np.sum(same)),
+                     ref_error=float((np.abs(run.u - cases.u_ref).max(axis=1) / cases.scale).max()),
+                     host_state_error=state_error(run.x, host.x), ref_state_error=state_error(run.x, cases.x_ref),
+                     footprint=fp)

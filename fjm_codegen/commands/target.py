@@ -5,7 +5,11 @@ on QEMU's mps2-an386 and compares the torques with the NumPy reference (and
 with the host's build); ``target size`` prints the footprint. Exit code 1 if a
 controller fails its check. With ``--dir DIR`` the controllers are the files
 under ``DIR`` (as ``generate --out DIR`` wrote them), used exactly as they
-are, instead of a fresh emission from the config.
+are, instead of a fresh emission from the config. With ``--loop NAME`` the
+controller is the stateful one for the config's ``[loop.NAME]`` (``generate
+--loop NAME``): ``run`` feeds it a sequence of measurements recorded in a
+closed-loop run, through ``init``/``step`` on the target and on the host, and
+prints the instructions per step; ``size`` measures the image of ``step``.
 """
 
 from __future__ import annotations
@@ -63,16 +67,39 @@ def _jobs_from_dir(args, cfg) -> list[tuple[str, str, object]]:
     return jobs
 
 
+def _check_loop_builds(args, jobs) -> None:
+    """With ``--loop`` and ``--dir``: every controller found must be the stateful one for that loop."""
+    from ..cli import UsageError
+
+    for task, _real, emitted in jobs:
+        where = Path(args.dir) / task
+        if f"int fjm_{emitted.stem}_step(" not in emitted.header:
+            raise UsageError(f"--loop: {where}: fjm_{emitted.stem}.h has no stateful API "
+                             f"(generate it with --loop {args.loop})")
+        if f'Loop "{args.loop}":' not in emitted.header:
+            raise UsageError(f"--loop: {where}: fjm_{emitted.stem}.h is not built for the loop '{args.loop}'")
+
+
 def cmd_target(args) -> int:
     from ..cli import _load_config, _tasks
-    from ..target import TargetError, check_on_target, emit_task, footprint
+    from ..target import (TargetError, check_on_target, check_steps_on_target, emit_loop_task, emit_task,
+                          footprint)
 
     _check_tools()
     cfg = _load_config(args)
+    loop = args.loop
+    if loop is not None:
+        cfg.loop(loop)  # an unknown name is bad input
     if args.dir is not None:
         jobs = _jobs_from_dir(args, cfg)
+        if loop is not None:
+            _check_loop_builds(args, jobs)
     else:
         jobs = [(task, real, None) for real in _reals(args) for task in _tasks(args, cfg)]
+
+    def emit(task, real):
+        return emit_task(cfg, task, real) if loop is None else emit_loop_task(cfg, task, real, loop)
+
     failed = 0
     try:
         if args.action == "size":
@@ -80,7 +107,9 @@ def cmd_target(args) -> int:
                   f"{'linked data':>11} {'stack':>6}  heap  recursion")
             for task, real, emitted in jobs:
                 keep = Path(args.keep) / f"{task}_{real}" if args.keep else None
-                fp = footprint(emitted or emit_task(cfg, task, real), keep)
+                built = emitted or emit(task, real)
+                entry = dict(entry=f"fjm_{built.stem}_step", keep=(f"fjm_{built.stem}_init",)) if loop else {}
+                fp = footprint(built, keep, **entry)
                 print(f"{task:<12} {real:<6} {fp.text:>6} {fp.data:>5} {fp.bss:>4} {fp.linked_text:>11} "
                       f"{fp.linked_data:>11} {fp.stack:>6}  {'no' if fp.heap_free else 'YES'}   "
                       f"{'no' if fp.recursion_free else 'YES'}")
@@ -89,8 +118,12 @@ def cmd_target(args) -> int:
             for task, real, emitted in tqdm(jobs, desc="on target", unit="controller", file=sys.stderr,
                                             disable=not sys.stderr.isatty()):
                 keep = Path(args.keep) / f"{task}_{real}" if args.keep else None
-                check = check_on_target(cfg, task, real, count=args.states, reps=args.reps, seed=args.seed,
-                                        directory=keep, emitted=emitted)
+                if loop is None:
+                    check = check_on_target(cfg, task, real, count=args.states, reps=args.reps, seed=args.seed,
+                                            directory=keep, emitted=emitted)
+                else:
+                    check = check_steps_on_target(cfg, task, real, loop, count=args.states, reps=args.reps,
+                                                  directory=keep, emitted=emitted)
                 print(check.summary())
                 failed += not check.passed
     except TargetError as exc:
@@ -110,11 +143,16 @@ def register(subparsers, common):
                    help="run: check on QEMU against the reference (default); size: footprint")
     common(p)
     p.add_argument("--real", choices=("float", "double", "both"), default="both", help="arithmetic (default: both)")
-    p.add_argument("--states", type=_positive_int, default=48, help="states per controller (default: 48)")
+    p.add_argument("--states", type=_positive_int, default=48,
+                   help="states per controller; with --loop, samples of the measured sequence (default: 48)")
     p.add_argument("--reps", type=_positive_int, default=8, help="timed calls per state (default: 8)")
     p.add_argument("--seed", type=int, default=0, help="random seed of the states")
     p.add_argument("--keep", help="keep the build files (sources, objects, firmware images) under this directory")
     p.add_argument("--dir", help="check the controllers generated in DIR/<task>/ (for instance by 'generate "
                                  "--real float --out DIR') exactly as they are, instead of emitting them afresh; "
                                  "--real picks the builds (default: every build found)")
+    p.add_argument("--loop", default=None, metavar="NAME",
+                   help="the stateful controller for the config's [loop.NAME] (as 'generate --loop NAME'): run "
+                        "feeds it measurements recorded in a closed-loop run (with a dropout) through init/step "
+                        "on QEMU and on the host; size measures the image of its step")
     p.set_defaults(func=cmd_target)
