@@ -693,12 +693,12 @@ def host_cost(emitted: EmittedController, cases: Cases, passes: int = 200,
 #: the step (CasADi's ``Phi``, NumPy's law): the tolerance of ``verify``, relative to the torque scale
 #: (and to ``max(1, |x|)`` for the estimate). Measured on the paper's ellipse: below 6e-12.
 STEP_DOUBLE_TOLERANCE = TOLERANCE
-#: Float builds against the same double evaluation, relative as above. No budget is derived for the
-#: float estimate fed back through the loop; this bound is empirical: the paper's ellipse reaches
-#: 2e-3 (torques at 10 kHz) and 6e-5 (estimate), a stateless float step up to 6e-3 of the torque
-#: scale. It catches a wrong gain or a wrong model, not a last-bit difference (the host comparison
-#: does that).
-STEP_FLOAT_TOLERANCE = 2e-2
+#: Float builds against the same double evaluation of each step from the build's own state, relative
+#: as above. Empirical, not derived: over 300 samples of the paper's three tasks at 1 and 10 kHz the
+#: torques reached 9.2e-4 of the torque scale and the estimate 2.2e-6, and a stateless float step
+#: reaches 6e-3 (:func:`float_budget`). It catches a wrong model or law, not a last-bit difference
+#: (the bit-for-bit host comparison does that).
+STEP_FLOAT_TOLERANCE = 1e-2
 #: Samples of the recorded sequence that carry no measurement (a dropout, as ``simulate --dropout``).
 STEP_DROPOUT = 3
 
@@ -719,8 +719,9 @@ class StepCases:
     ``t[k]``, ``y[k]`` are what sample ``k`` receives (rounded to ``float`` for a
     float build; some ``y`` are not finite), ``x0`` what ``init`` receives.
     ``status_ref``, ``u_ref`` and ``x_ref`` (the estimate after the step) are
-    :func:`reference_steps` of exactly these inputs, in double. ``scale`` is the
-    torque scale of each sample, ``max(|u_ref|, 1e-3 * torque_limit)``.
+    :func:`reference_steps` of exactly these inputs, in double, run on its own
+    (the whole sequence, from ``x0``). ``scale`` is the torque scale of each
+    sample, ``max(|u_ref|, 1e-3 * torque_limit)``.
     """
 
     task: str
@@ -735,8 +736,14 @@ class StepCases:
     scale: np.ndarray
 
 
-def reference_steps(config: Config, task: str, real: str, loop: str, x0, t, y):
+def reference_steps(config: Config, task: str, real: str, loop: str, x0, t, y, observed=None):
     """``(status, u, x)`` of every step, computed in Python from the same design as the generated code.
+
+    With ``observed = (u, x)``, the torques and estimates a build printed after
+    each step, every step ``k`` starts from that build's state after step
+    ``k - 1`` (its estimate and committed torques; which measurements were
+    used does not depend on them), so each step is checked on its own and
+    rounding differences are not carried from step to step.
 
     An independent evaluation of what ``fjm_<stem>_step`` does (see
     :mod:`fjm_codegen.estimator`): ``Phi`` evaluated by CasADi, the correction
@@ -757,6 +764,11 @@ def reference_steps(config: Config, task: str, real: str, loop: str, x0, t, y):
     y_last, since, started = x[meas].copy(), 0, False
     status, us, xs = [], [], []
     for k in range(len(t)):
+        if observed is not None and k > 0:
+            u_obs, x_obs = observed
+            x = np.array(x_obs[k - 1], dtype=float)
+            a = np.array([u_obs[k - 1 - delay + j] if k - 1 - delay + j >= 0 else np.zeros(n)
+                          for j in range(delay + 1)], dtype=float)
         xp = np.array(phi(x, a[0])).ravel() if started else x.copy()
         yk = np.asarray(y[k], dtype=float)
         use = bool(np.all(np.isfinite(yk)) and np.all(np.abs(yk - y_last) <= est.max_jump * (since + 1)
@@ -955,10 +967,18 @@ class StepCheck:
       little; the estimate carries everything the step computed), under the
       same tolerances.
     - ``ref_error``: largest ``|u_target - u_ref| / scale`` against
-      :func:`reference_steps`; double builds must stay within
+      :func:`reference_steps` of each step from the target's own state before
+      it (``observed``); double builds must stay within
       :data:`STEP_DOUBLE_TOLERANCE`, float builds within the empirical
-      :data:`STEP_FLOAT_TOLERANCE`.
-    - every status must equal the host's and the reference's.
+      :data:`STEP_FLOAT_TOLERANCE`. Step by step, because the sequence as a
+      whole amplifies rounding where the loop's rate is below what the fast
+      gains need (1 kHz for the paper's 10 kHz law): from ``x0`` on, double
+      runs on two machines drift apart by a factor of about 10 every 10 to 20
+      samples there.
+    - ``drift``: largest difference of the estimate to the reference run on
+      its own over the whole sequence (``x_ref``), relative to ``max(1, |x|)``;
+      reported, not checked (see above).
+    - every status must equal the host's and the step-by-step reference's.
     """
 
     cases: StepCases
@@ -969,12 +989,14 @@ class StepCheck:
     ref_error: float
     host_state_error: float
     ref_state_error: float
+    status_ref: np.ndarray
+    drift: float
     footprint: Footprint | None = None
 
     @property
     def status_ok(self) -> bool:
         return (np.array_equal(self.run.status, self.host.status)
-                and np.array_equal(self.run.status, self.cases.status_ref))
+                and np.array_equal(self.run.status, self.status_ref))
 
     @property
     def passed(self) -> bool:
@@ -991,8 +1013,9 @@ class StepCheck:
         codes = ", ".join(f"{code}:{int(np.sum(r.status == code))}" for code in sorted(set(r.status.tolist())))
         line = (f"{'PASS' if self.passed else 'FAIL'} {c.task:<10} {c.real:<6} loop={c.loop} steps={len(r.u)} "
                 f"(status {codes}) host_diff={self.host_error:.1e} (estimate {self.host_state_error:.1e}; "
-                f"identical {self.host_identical}/{len(r.u)}) ref_err={self.ref_error:.1e} (estimate {self.ref_state_error:.1e}) instructions/step mean={r.instructions.mean():.0f} "
-                f"max={r.instructions.max():.0f} stack={r.stack_measured.max()} B")
+                f"identical {self.host_identical}/{len(r.u)}) ref_err={self.ref_error:.1e} "
+                f"(estimate {self.ref_state_error:.1e}; drift {self.drift:.1e}) "
+                f"instructions/step mean={r.instructions.mean():.0f} max={r.instructions.max():.0f} stack={r.stack_measured.max()} B")
         if self.footprint is not None:
             fp = self.footprint
             line += f" text={fp.text} data={fp.data} bss={fp.bss} stack_static={fp.stack} B"
@@ -1032,9 +1055,12 @@ def check_steps_on_target(config: Config, task: str, real: str, loop: str, count
     def state_error(a, b):
         return float((np.abs(a - b).max(axis=1) / np.maximum(1.0, np.abs(b).max(axis=1))).max())
 
+    status, u_ref, x_ref = reference_steps(config, task, real, loop, cases.x0, cases.t, cases.y,
+                                           observed=(run.u, run.x))
+    scale = np.maximum(np.abs(u_ref).max(axis=1), 1e-3 * max(config.arm.torque_limit))
     return StepCheck(cases=cases, run=run, host=host,
                      host_error=float((np.abs(run.u - host.u).max(axis=1) / cases.scale).max()),
                      host_identical=int(np.sum(same)),
-                     ref_error=float((np.abs(run.u - cases.u_ref).max(axis=1) / cases.scale).max()),
-                     host_state_error=state_error(run.x, host.x), ref_state_error=state_error(run.x, cases.x_ref),
-                     footprint=fp)
+                     ref_error=float((np.abs(run.u - u_ref).max(axis=1) / scale).max()),
+                     host_state_error=state_error(run.x, host.x), ref_state_error=state_error(run.x, x_ref),
+                     status_ref=status, drift=state_error(run.x, cases.x_ref), footprint=fp)

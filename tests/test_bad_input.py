@@ -622,6 +622,8 @@ SUBCOMMAND_CASES = [
      "--dir: no generated controller for task 'angle' in ."),
     ("target_dir_foreign_header", ["target", "--dir", "FOREIGN", "--task", "angle"],
      "FOREIGN/angle: fjm_angle.h: not a fjm-codegen controller header"),
+    ("target_loop_unknown", ["target", "--loop", "x"], "--loop: unknown loop 'x' (known: fci, ideal, mcu)"),
+    ("target_size_loop_typo", ["target", "size", "--loop", "fcii"], "--loop: unknown loop 'fcii' (did you mean 'fci'?)"),
 ]
 
 

@@ -218,3 +218,96 @@ def test_target_command_bad_input(capsys, argv, field):
     assert main(argv) == 2
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and field in err[0]
+
+
+# ---------------------------------------------------------------- the stateful controller of a loop
+
+
+@pytest.fixture(scope="module")
+def fci_float(paper):
+    return target.check_steps_on_target(paper, "ellipse", "float", "fci", count=48, reps=8)
+
+
+def test_stateful_float_ellipse_on_target(fci_float):
+    """The stateful float ellipse controller for 'fci' on QEMU: bit for bit the host's build over a
+    measured sequence with a dropout, the reference's statuses, at most 4,000 instructions per step."""
+    check = fci_float
+    assert check.run.result_line.startswith("FJM-RESULT PASS"), check.run.result_line
+    assert len(check.run.u) == 48
+    # the sequence exercises the coasting path: 3 dropped samples and one with an infinite angle
+    assert np.sum(check.run.status == 3) == target.STEP_DROPOUT + 1, check.run.status
+    assert np.sum(check.run.status == 0) == 48 - target.STEP_DROPOUT - 1
+    assert np.array_equal(check.run.status, check.status_ref)
+    assert np.array_equal(check.run.status, check.cases.status_ref)
+    assert check.host_identical == 48, check.summary()
+    assert check.ref_error <= target.STEP_FLOAT_TOLERANCE and check.ref_state_error <= target.STEP_FLOAT_TOLERANCE
+    assert check.passed, check.summary()
+    assert check.run.instructions.mean() <= 4000, check.summary()
+    assert check.run.instructions.max() < 5000, check.summary()
+    fp = check.footprint
+    assert fp.data == 0 and fp.bss == 0 and 0 < fp.text < 16_384
+    assert fp.heap_free and fp.recursion_free and fp.indirect_calls == ()
+    assert set(fp.externals) <= FLOAT_EXTERNALS, fp.externals
+    assert 0 < check.run.stack_measured.max() <= fp.stack < 4096
+
+
+def test_stateful_double_ellipse_on_target(paper):
+    check = target.check_steps_on_target(paper, "ellipse", "double", "fci", count=24, reps=1,
+                                         with_footprint=False)
+    assert check.host_error <= target.DOUBLE_HOST_TOLERANCE, check.summary()
+    assert check.ref_error <= target.STEP_DOUBLE_TOLERANCE, check.summary()
+    assert check.ref_state_error <= target.STEP_DOUBLE_TOLERANCE, check.summary()
+    assert check.passed, check.summary()
+
+
+def test_stateful_check_fails_on_a_wrong_predictor(paper):
+    """The Python evaluation is independent of the printed C: the predictor's joint stiffness 1 % off
+    fails (the host's build of the same wrong source still agrees with the target)."""
+    emitted = target.emit_loop_task(paper, "ellipse", "double", "fci")
+    rel = next(r for r in emitted.files if r.endswith(".c"))
+    text = emitted.files[rel]
+    start = text.index("_predict(const double x[8]")
+    line = "    w[4] = 10000.0;\n"  # K of the paper's arm, the first time the predictor uses it
+    at = text.index(line, start)
+    emitted.files[rel] = text[:at] + line.replace("10000.0", "10100.0") + text[at + len(line):]
+    check = target.check_steps_on_target(paper, "ellipse", "double", "fci", count=24, reps=1, emitted=emitted,
+                                         with_footprint=False)
+    assert check.run.passed  # target and host agree on the wrong source
+    assert not check.passed and check.ref_state_error > 10 * target.STEP_DOUBLE_TOLERANCE, check.summary()
+
+
+def test_stateful_firmware_reports_fail_on_wrong_expectation(paper, tmp_path):
+    emitted = target.emit_loop_task(paper, "ellipse", "float", "fci")
+    cases = target.make_step_cases(paper, "ellipse", "float", "fci", 6)
+    host = target.run_steps_on_host(emitted, cases)
+    u = host.u.copy()
+    u[3, 0] = np.nextafter(np.float32(u[3, 0]), np.float32(np.inf))  # one ulp: float builds must be identical
+    image = target.build_step_firmware(emitted, cases, (host.status, u, np.zeros_like(u)), tmp_path, reps=1)
+    run = target.parse_step_output(target.run_qemu(image), "float", 1)
+    assert not run.passed and list(run.in_tolerance) == [True, True, True, False, True, True]
+
+
+def test_target_loop_command(capsys):
+    from fjm_codegen.cli import main
+
+    assert main(["target", "--loop", "fci", "--task", "angle", "--real", "float", "--states", "12",
+                 "--reps", "1"]) == 0
+    out = capsys.readouterr().out
+    assert re.match(r"PASS angle\s+float\s+loop=fci steps=12 ", out) and "instructions/step mean=" in out
+    assert main(["target", "size", "--loop", "fci", "--task", "ellipse", "--real", "float"]) == 0
+    assert re.search(r"^ellipse\s+float\s+\d+\s+0\s+0\s+\d+", capsys.readouterr().out, re.M)
+
+
+def test_target_loop_dir(tmp_path, capsys):
+    """--loop with --dir runs the stateful files as written; a stateless build there is bad input."""
+    from fjm_codegen.cli import main
+
+    out = tmp_path / "gen"
+    assert main(["generate", "--loop", "fci", "--real", "float", "--task", "velocity", "--out", str(out)]) == 0
+    capsys.readouterr()
+    assert main(["target", "--dir", str(out), "--loop", "fci", "--task", "velocity", "--states", "8",
+                 "--reps", "1"]) == 0
+    assert capsys.readouterr().out.startswith("PASS velocity")
+    assert main(["target", "--dir", str(out), "--loop", "mcu", "--task", "velocity"]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "is not built for the loop 'mcu'" in err[0]
