@@ -10,6 +10,14 @@ For each task of the config and each arithmetic (float, double):
 - host: instructions per step from valgrind callgrind, and ns per step (median
   of repeated passes; noisy on a shared machine, compare ratios).
 
+For each loop model of the config with delay or estimated rates (the paper's
+``fci`` at 1 kHz and ``mcu`` at 10 kHz), the stateful controller ``generate
+--loop NAME`` emits is measured the same way, per call of ``fjm_<stem>_step``
+(estimator prediction, correction, delay predictor, law), over a sequence of
+measurements recorded in a closed-loop run with a dropout
+(:func:`fjm_codegen.target.check_steps_on_target`, ``--steps`` samples). The
+goal for the float ellipse controller is at most 4,000 instructions per step.
+
 For scale, the ellipse law is also measured as CasADi's own code generator
 prints it (same law, same states, same firmware): in double; in float with
 CasADi's double literals and double math left in; and in float after a textual
@@ -49,7 +57,7 @@ from tqdm import tqdm
 
 from fjm_codegen import config as config_mod
 from fjm_codegen import target
-from fjm_codegen.emit import pinv_for
+from fjm_codegen.emit import controller_stem, pinv_for
 from fjm_codegen.law import build_law
 from fjm_codegen.model import derive
 
@@ -73,11 +81,12 @@ def casadi_controller(law, directory: Path, real: str, truly_float: bool) -> Pat
         src.write_text(text)
     n, nx = law.model.n, 4 * law.model.n
     adapter = directory / f"casadi_{name}_adapter.c"
-    adapter.write_text(f"""#include "fjm_{name}.h"
+    stem = controller_stem(name, real)  # the float build's names end in _f
+    adapter.write_text(f"""#include "fjm_{stem}.h"
 #define casadi_real {real}
 #define casadi_int long long int
 int fjm_{name}(const casadi_real** arg, casadi_real** res, casadi_int* iw, casadi_real* w, int mem);
-int fjm_{name}_control({real} t, const {real} x[], {real} u[])
+int fjm_{stem}_control({real} t, const {real} x[], {real} u[])
 {{
     static casadi_int iw[{max(f.sz_iw(), 1)}];
     static casadi_real w[{max(f.sz_w(), 1)}];
@@ -130,6 +139,36 @@ def measure(cfg, tasks, states, reps, baseline, progress=True):
     return rows, base_rows
 
 
+def measure_loops(cfg, tasks, steps, reps, progress=True):
+    loops = [name for name, lm in cfg.loops.items() if not lm.ideal]
+    jobs = [(loop, task, real) for loop in loops for task in tasks for real in ("float", "double")]
+    rows = []
+    for loop, task, real in tqdm(jobs, desc="stateful controllers", disable=not progress):
+        check = target.check_steps_on_target(cfg, task, real, loop, count=steps, reps=reps)
+        rows.append(dict(loop=loop, task=task, real=real, check=check))
+    return rows
+
+
+def loop_table(rows) -> str:
+    out = ["Stateful controllers (`generate --loop NAME`), per call of `fjm_<stem>_step`:", "",
+           "| controller | loop | real | M4F instructions/step, mean | max | on-target check | .text | .data | .bss "
+           "| linked .text | stack, static / measured (B) |",
+           "| --- | --- | --- | ---: | ---: | --- | ---: | ---: | ---: | ---: | ---: |"]
+    for r in rows:
+        c = r["check"]
+        fp = c.footprint
+        out.append(f"| {r['task']} | {r['loop']} | {r['real']} | {c.run.instructions.mean():.0f} | "
+                   f"{c.run.instructions.max():.0f} | {'PASS' if c.passed else 'FAIL'} | {fp.text} | {fp.data} | "
+                   f"{fp.bss} | {fp.linked_text} | {fp.stack} / {int(c.run.stack_measured.max())} |")
+    goal = [r for r in rows if (r["task"], r["real"]) == ("ellipse", "float")]
+    for r in goal:
+        mean = r["check"].run.instructions.mean()
+        out += ["", f"Goal, float ellipse for `{r['loop']}`: at most 4,000 instructions per step; measured "
+                    f"{mean:.0f} (max {r['check'].run.instructions.max():.0f}): "
+                    f"{'met' if mean <= 4000 else 'NOT met'}."]
+    return "\n".join(out)
+
+
 def table(rows, base_rows) -> str:
     out = ["| controller | real | M4F instructions/step, mean | max | on-target check | .text | .data | .bss "
            "| linked .text | stack, static / measured (B) | host instructions/step | host ns/step |",
@@ -166,6 +205,9 @@ def main(argv=None) -> int:
     parser.add_argument("--config", help="TOML config (default: the paper preset)")
     parser.add_argument("--states", type=int, default=64, help="states per controller (default: 64)")
     parser.add_argument("--reps", type=int, default=16, help="timed calls per state (default: 16)")
+    parser.add_argument("--steps", type=int, default=48,
+                        help="samples of the measured sequence per stateful controller (default: 48)")
+    parser.add_argument("--no-loops", action="store_true", help="skip the stateful controllers")
     parser.add_argument("--no-baseline", action="store_true", help="skip the CasADi code-generator rows")
     parser.add_argument("--update-doc", help="markdown file whose target-cost block is replaced by the table")
     parser.add_argument("--csv", help="also write the per-controller figures as CSV (columns: see above)")
@@ -177,6 +219,8 @@ def main(argv=None) -> int:
     cfg = config_mod.load(args.config)
     rows, base_rows = measure(cfg, list(cfg.tasks), args.states, args.reps, not args.no_baseline)
     text = table(rows, base_rows)
+    if not args.no_loops:
+        text += "\n\n" + loop_table(measure_loops(cfg, list(cfg.tasks), args.steps, args.reps))
     print(text)
     if args.csv:
         write_csv(rows, Path(args.csv))
