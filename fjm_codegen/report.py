@@ -13,6 +13,16 @@ plant. The main runs are continuous (controller inside the right-hand side,
 LSODA at rtol 1e-8, atol 1e-10), like the paper's MATLAB simulation; the
 effect of a sampled-data implementation is shown separately for a few rates.
 
+With a loop model (``loop``, ``--loop NAME``: a ``[loop.NAME]`` of the config)
+every run goes through it instead: the U-K runs use the stateful controller
+built for that loop (``generate --loop NAME``), the PIDs the same loop, and the
+row ``U-K, stateless, through the loop`` runs the stateless controller through
+it, to show what the estimator does. The report states the loop; the rate
+section is left out (the loop sets the rate) and the paper's claims, which are
+about the ideal loop, are not checked. ``plant`` (``--plant FILE``) simulates
+another arm under the controller designed for the config's; the claims are
+then not checked either.
+
 Metrics (all from the task error ``e(t)`` of :class:`~fjm_codegen.simulate.SimulationResult`):
 
 - settling time: the first time after which ``||e||`` stays within 2 % of
@@ -29,7 +39,8 @@ Metrics (all from the task error ``e(t)`` of :class:`~fjm_codegen.simulate.Simul
   i.e. when the torque has stopped oscillating (the claim of Figs 9-10).
 
 ``metrics.csv`` has one row per run: ``task``, ``controller`` (the labels of
-the tables), ``rate_hz`` (``continuous`` or the sampled-data rate in Hz), then
+the tables), ``rate_hz`` (``continuous``, the sampled-data rate in Hz, or the
+loop model's rate for a report through a loop), then
 the fields of :class:`Metrics` in order, in SI units and the units of the task
 error (rad, rad/s, m, or those of ``c`` for a ``raw`` task); empty where a
 metric is undefined (``n/a`` in the tables). The ``verdict`` column is the
@@ -45,7 +56,7 @@ from pathlib import Path
 
 import numpy as np
 
-from .config import Config
+from .config import Arm, Config, LoopModel
 from .progress import progress_enabled
 from .simulate import SimulationResult, simulate
 
@@ -59,6 +70,8 @@ UNITS = {"joint_angle": "rad", "joint_velocity": "rad/s", "end_effector": "m"}
 #: The paper's tasks, in the order of section 4.
 PAPER_TASKS = ("angle", "velocity", "ellipse")
 CORRECTED = "U-K (corrected fast law)"
+#: The stateless controller through the loop model (tables of a report with a loop only).
+STATELESS = "U-K, stateless, through the loop"
 
 
 def unit_of(kind: str) -> str:
@@ -175,22 +188,29 @@ def metrics(result: SimulationResult, steady_window: float = 5.0) -> Metrics:
 # ---------------------------------------------------------------- runs
 
 
-def run_all(config: Config, horizon: float = 10.0, rates=RATES, progress: bool = True) -> dict:
+def run_all(config: Config, horizon: float = 10.0, rates=RATES, progress: bool = True,
+            loop: LoopModel | None = None, plant: Arm | None = None) -> dict:
     """Every simulation of the report: ``{(task, label): result}``.
 
     For the paper preset: U-K and both PIDs on the three tasks plus the rate runs
     ``{("rate", task, hz): ...}`` (the corrected-law rows are added by
     :func:`build_report`). For any other config: the controllers of
     :func:`controllers_for` on every task, and ``U-K (corrected fast law)`` for
-    the tasks on the paper's fast law; ``rates`` is not used. The progress bar
-    shows only when ``progress`` is set and standard error is a terminal.
+    the tasks on the paper's fast law; ``rates`` is not used. With a ``loop``
+    every run goes through it (no rate runs) and each task also gets the
+    :data:`STATELESS` row; ``plant`` is the arm simulated (default: the
+    config's). The progress bar shows only when ``progress`` is set and
+    standard error is a terminal.
     """
     from tqdm import tqdm
 
     paper = is_paper_preset(config)
     if paper:
         jobs = [(task, label) for task in PAPER_TASKS for label in CONTROLLERS]
-        jobs += [("rate", "ellipse", hz) for hz in rates] + [("rate", "velocity", hz) for hz in rates]
+        if loop is None:
+            jobs += [("rate", "ellipse", hz) for hz in rates] + [("rate", "velocity", hz) for hz in rates]
+        else:
+            jobs += [(task, STATELESS) for task in PAPER_TASKS]
     else:
         from .config import FAST_LAWS
 
@@ -199,19 +219,25 @@ def run_all(config: Config, horizon: float = 10.0, rates=RATES, progress: bool =
             jobs += [(name, label) for label in controllers_for(task)]
             if "corrected" in FAST_LAWS and task.fast_law != "corrected":
                 jobs.append((name, CORRECTED))
+            if loop is not None:
+                jobs.append((name, STATELESS))
     corrected = None
+    through = {"loop": loop, "plant": plant}
     runs = {}
     for job in tqdm(jobs, desc="report simulations", disable=not progress_enabled(progress)):
         if job[0] == "rate":
             _, task, hz = job
-            runs[job] = simulate(config, task, "uk", rate=hz, horizon=horizon, output_dt=1e-4)
+            runs[job] = simulate(config, task, "uk", rate=hz, horizon=horizon, output_dt=1e-4, plant=plant)
         elif job[1] == CORRECTED:
             corrected = corrected or corrected_config(config)
-            runs[job] = simulate(corrected, job[0], "uk", horizon=horizon, output_dt=1e-4)
+            runs[job] = simulate(corrected, job[0], "uk", horizon=horizon, output_dt=1e-4, **through)
+        elif job[1] == STATELESS:
+            runs[job] = simulate(config, job[0], "uk", horizon=horizon, output_dt=1e-4, stateless=True, **through)
         else:
             task, label = job
             controller, feedback = CONTROLLERS[label]
-            runs[job] = simulate(config, task, controller, horizon=horizon, pid_feedback=feedback, output_dt=1e-4)
+            runs[job] = simulate(config, task, controller, horizon=horizon, pid_feedback=feedback, output_dt=1e-4,
+                                 **through)
     return runs
 
 
@@ -375,8 +401,11 @@ def _rate_figure(runs, rates):
     return fig
 
 
-def figures(runs: dict, config: Config, out: Path, rates=RATES) -> list[Path]:
-    """Write Figs 3-10 and the rate figure as PNG into ``out``; returns the paths."""
+def figures(runs: dict, config: Config, out: Path, rates=RATES, loop: LoopModel | None = None) -> list[Path]:
+    """Write Figs 3-10 and the rate figure as PNG into ``out``; returns the paths.
+
+    With a ``loop`` (the runs went through it) the titles name it and there is no rate figure.
+    """
     import matplotlib.pyplot as plt
 
     q_d = [float(e.sym) for e in config.task("angle").q_d]
@@ -393,11 +422,14 @@ def figures(runs: dict, config: Config, out: Path, rates=RATES) -> list[Path]:
         "fig08_ellipse_error.png": _ellipse_error(runs),
         "fig09_torque_u1.png": _torque_figure(runs, 0, 9, config.arm.torque_limit[0]),
         "fig10_torque_u2.png": _torque_figure(runs, 1, 10, config.arm.torque_limit[1]),
-        "rate_effect.png": _rate_figure(runs, rates),
     }
+    if loop is None:
+        made["rate_effect.png"] = _rate_figure(runs, rates)
     out.mkdir(parents=True, exist_ok=True)
     paths = []
     for name, fig in made.items():
+        if loop is not None:
+            fig.axes[0].set_title(f"{fig.axes[0].get_title()}; loop {loop.name}")
         path = out / name
         fig.savefig(path, dpi=100)
         plt.close(fig)
@@ -554,27 +586,75 @@ FIGURES = [
 ]
 
 
+def _arm_text(arm: Arm) -> str:
+    return (f"masses {list(arm.mass)} kg, lengths {list(arm.length)} m, J = {list(arm.motor_inertia)} kg m^2, "
+            f"K = {list(arm.stiffness)} N m/rad")
+
+
+def _through_lines(loop: LoopModel | None, plant: Arm | None, generic: bool) -> list[str]:
+    """The set-up bullets of a report through a loop model and/or on another plant (none without either)."""
+    lines = []
+    if plant is not None:
+        lines.append(f"- Simulated arm (`--plant`): {_arm_text(plant)}, torque limit {_limit_text(plant.torque_limit)} "
+                     "N m; every controller keeps the parameters of the config's arm, above.")
+    if loop is not None:
+        lines += [
+            f"- Loop `{loop.name}` (`[loop.{loop.name}]` of the config): {loop.describe()}. Every run goes "
+            "through it: the controller runs at its rate on what it measures, the torque acts after its delay "
+            "and is held between samples, and the plant is integrated by RK4 with steps of at most 50 us; "
+            "output every 0.1 ms or every sample if slower.",
+            f"- U-K: the stateful C controller that `fjm-codegen generate --loop {loop.name}` emits "
+            + ("for each task (the task's gains and fast law" if generic else
+               "(paper's law, eqs 43 and 46, gains of section 4")
+            + ", behind a state estimator and a predictor over the loop's delay). The PIDs run through the "
+            "same loop.",
+            f"- **{STATELESS}**: the stateless controller of `fjm-codegen generate` (rates by backward "
+            "differences of the measured angles, no delay compensation) through the same loop, in the tables "
+            "only: the difference from the U-K row is what the estimator and the predictor do.",
+        ]
+    return lines
+
+
+def _labels(loop: LoopModel | None, labels) -> list[str]:
+    """The table rows: ``labels``, with :data:`STATELESS` after U-K for a report through a loop."""
+    labels = list(labels)
+    return labels[:1] + [STATELESS] + labels[1:] if loop is not None else labels
+
+
 def markdown(runs: dict, table: dict, claim_list: list[Claim], config: Config, rates=RATES,
-             command: str = "fjm-codegen report --out docs/report") -> str:
-    """The report as markdown (figures referenced by file name, next to it)."""
+             command: str = "fjm-codegen report --out docs/report", loop: LoopModel | None = None,
+             plant: Arm | None = None) -> str:
+    """The report as markdown (figures referenced by file name, next to it).
+
+    Without ``loop`` and ``plant``: section 4 of the paper with the rate section
+    and the claims. With a ``loop`` (the runs went through it) the report states
+    it, has no rate section and checks no claims; with another ``plant`` it
+    checks no claims either.
+    """
     from .pid import PAPER_GAINS
 
     arm = config.arm
-    labels = list(CONTROLLERS) + ["U-K (corrected fast law)"]
+    labels = _labels(loop, list(CONTROLLERS) + ["U-K (corrected fast law)"])
+    title = "Section 4 of the paper reproduced" if loop is None else f"Section 4 of the paper through the loop `{loop.name}`"
     lines = [
-        "# Section 4 of the paper reproduced: U-K against PID on the full flexible-joint arm",
+        f"# {title}: U-K against PID on the full flexible-joint arm",
         "",
         f"Regenerate with `{command}`. Every number and figure below comes from that run.",
         "",
         "## Set-up",
         "",
         "- Plant: the full 4n-state flexible-joint model, eqs (3)-(4), with the Table 1 arm "
-        f"(masses {list(arm.mass)} kg, lengths {list(arm.length)} m, J = {list(arm.motor_inertia)} kg m^2, "
-        f"K = {list(arm.stiffness)} N m/rad); never the reduced slow/fast models.",
-        "- Initial state zero (arm hanging, at rest), as in the paper; 10 s per run.",
-        "- Continuous mode for the main runs (controller inside the right-hand side, SciPy LSODA, "
-        "rtol 1e-8, atol 1e-10), like the paper's MATLAB simulation; output every 0.1 ms.",
-        "- U-K: the generated C controller (paper's law, eqs 43 and 46, gains of section 4).",
+        f"({_arm_text(arm)}); never the reduced slow/fast models.",
+    ]
+    lines += _through_lines(loop, plant, generic=False)
+    lines += ["- Initial state zero (arm hanging, at rest), as in the paper; 10 s per run."]
+    if loop is None:
+        lines += [
+            "- Continuous mode for the main runs (controller inside the right-hand side, SciPy LSODA, "
+            "rtol 1e-8, atol 1e-10), like the paper's MATLAB simulation; output every 0.1 ms.",
+            "- U-K: the generated C controller (paper's law, eqs 43 and 46, gains of section 4).",
+        ]
+    lines += [
         f"- PID (section 4.1): Kp = diag{PAPER_GAINS.kp}, Ki = diag{PAPER_GAINS.ki}, Kd = diag{PAPER_GAINS.kd}, "
         f"torque limit {_limit_text(arm.torque_limit)} N m as for U-K. `u = -A^+ (Kp e + Ki int e + Kd e')`, with "
         "`e` the task error (joint angles; for the velocity task the integral of the rate reference; "
@@ -582,7 +662,7 @@ def markdown(runs: dict, table: dict, claim_list: list[Claim], config: Config, r
         "- The paper does not say which angles its PID feeds back. **PID (motor)** feeds back the motor "
         "angles and rates (collocated): stable, and the baseline used in the claims. **PID (link)** feeds "
         "back the link angles and rates across the elastic joints (non-collocated): with the paper's gains "
-        "it diverges within 0.3 s on every task. Both are reported.",
+        f"it diverges within 0.3 s on every task{'' if loop is None else ' in continuous time'}. Both are reported.",
         "- **U-K (corrected fast law)** is not the paper's law; it is shown in the tables only, for "
         "comparison (see [corrected_fast_law.md](../corrected_fast_law.md)).",
         "",
@@ -600,7 +680,39 @@ def markdown(runs: dict, table: dict, claim_list: list[Claim], config: Config, r
                         ("ellipse", "Ellipse task (4.3), error ||p - p_d|| in m")):
         kind = config.task(task).kind
         lines += [f"### {title}", ""] + _metrics_table(table, task, UNITS[kind], labels) + [""]
-    lines += [
+    if loop is None:
+        lines += _rate_section(runs, table, config, rates)
+    lines += ["## The paper's claims", ""]
+    if loop is not None or plant is not None:
+        about = (f"about the ideal loop (the exact state, no delay, continuous time as the paper simulates), "
+                 f"not the loop `{loop.name}`" if loop is not None else
+                 "about the paper's arm simulated exactly, not another plant (`--plant`)")
+        lines += [f"The claims of section 4 are {about}, so this report does not check them; the metrics "
+                  "tables above show what happens here. `fjm-codegen report --out DIR` without "
+                  f"`{'--loop' if loop is not None else '--plant'}` checks them.", ""]
+    else:
+        lines += ["| where | the paper says | measured here | holds? |", "| --- | --- | --- | --- |"]
+        for c in claim_list:
+            cell = c.measured.replace("|", "\\|")  # a bare | would end the table cell
+            lines.append(f"| {c.where} | {c.paper} | {cell} | {'yes' if c.holds else '**no**'} |")
+        failed = [c for c in claim_list if not c.holds]
+        lines += [""]
+        if failed:
+            lines += ["Where the measurement differs from the paper:", ""]
+            for c in failed:
+                lines.append(f"- {c.where}, \"{c.paper}\": {c.measured}.")
+            lines.append("")
+    lines += ["## Figures", "",
+              "U-K and PID on the same axes; the lower panels show the error on a log scale. "
+              "The link-side PID is drawn dotted up to where it diverges."
+              + ("" if loop is None else f" Every run through the loop `{loop.name}`."), ""]
+    for name, caption in FIGURES:
+        lines += [f"![{caption}]({name})", ""]
+    return "\n".join(lines)
+
+
+def _rate_section(runs: dict, table: dict, config: Config, rates) -> list[str]:
+    lines = [
         "## Sampled data: the control rate",
         "",
         "The U-K controller runs at the sample instants and its torque is held between them (zero-order "
@@ -626,65 +738,55 @@ def markdown(runs: dict, table: dict, claim_list: list[Claim], config: Config, r
             lines.append(f"| {name} | {_fmt(m.error_at_2s)} | {_fmt(m.steady_max)} | {m.time_saturated:.3g} | "
                          f"{'-' if gap is None else _fmt(gap)} |")
         lines.append("")
-    lines += ["![effect of the control rate](rate_effect.png)", "",
-              "## The paper's claims", "",
-              "| where | the paper says | measured here | holds? |", "| --- | --- | --- | --- |"]
-    for c in claim_list:
-        cell = c.measured.replace("|", "\\|")  # a bare | would end the table cell
-        lines.append(f"| {c.where} | {c.paper} | {cell} | {'yes' if c.holds else '**no**'} |")
-    failed = [c for c in claim_list if not c.holds]
-    lines += [""]
-    if failed:
-        lines += ["Where the measurement differs from the paper:", ""]
-        for c in failed:
-            lines.append(f"- {c.where}, \"{c.paper}\": {c.measured}.")
-        lines.append("")
-    lines += ["## Figures", "",
-              "U-K and PID on the same axes; the lower panels show the error on a log scale. "
-              "The link-side PID is drawn dotted up to where it diverges.", ""]
-    for name, caption in FIGURES:
-        lines += [f"![{caption}]({name})", ""]
-    return "\n".join(lines)
+    return lines + ["![effect of the control rate](rate_effect.png)", ""]
 
 
 def build_report(config: Config, out: Path, horizon: float = 10.0, rates=RATES, progress: bool = True,
-                 command: str = "fjm-codegen report --out docs/report") -> dict:
+                 command: str = "fjm-codegen report --out docs/report", loop: LoopModel | str | None = None,
+                 plant: Arm | None = None) -> dict:
     """Run every simulation and write ``report.md``, ``metrics.csv`` and the PNG figures into ``out``.
 
     The paper preset (:func:`is_paper_preset`) gets section 4 of the paper with
     its claims; any other config the generic report of its own tasks
-    (``claims`` is then empty). Returns ``{"runs", "metrics", "claims",
-    "paper", "figures"}``.
+    (``claims`` is then empty). With a ``loop`` (a :class:`LoopModel` or the
+    name of one of the config's) every run goes through it; with a ``plant``
+    that arm is simulated; either way the paper's claims are not checked.
+    Returns ``{"runs", "metrics", "claims", "paper", "figures", "loop"}``.
     """
     out = Path(out)
+    if isinstance(loop, str):
+        loop = config.loop(loop)
     paper = is_paper_preset(config)
-    runs = run_all(config, horizon, rates, progress)
+    runs = run_all(config, horizon, rates, progress, loop=loop, plant=plant)
     if paper:
         from .config import FAST_LAWS
 
         if "corrected" in FAST_LAWS:  # comparison rows only; the figures show the paper's law
             corrected = corrected_config(config)
             for task in PAPER_TASKS:
-                runs[(task, CORRECTED)] = simulate(corrected, task, "uk", horizon=horizon, output_dt=1e-4)
+                runs[(task, CORRECTED)] = simulate(corrected, task, "uk", horizon=horizon, output_dt=1e-4,
+                                                   loop=loop, plant=plant)
     table = {key: metrics(r) for key, r in runs.items()}
-    claim_list = claims(runs, table) if paper else []
+    claim_list = claims(runs, table) if paper and loop is None and plant is None else []
     out.mkdir(parents=True, exist_ok=True)
     if paper:
-        paths = figures(runs, config, out, rates)
-        text = markdown(runs, table, claim_list, config, rates, command)
+        paths = figures(runs, config, out, rates, loop=loop)
+        text = markdown(runs, table, claim_list, config, rates, command, loop=loop, plant=plant)
     else:
-        paths = generic_figures(runs, config, out)
-        text = generic_markdown(table, config, command, horizon)
+        paths = generic_figures(runs, config, out, loop=loop)
+        text = generic_markdown(table, config, command, horizon, loop=loop, plant=plant)
     (out / "report.md").write_text(text, encoding="utf-8")
-    _metrics_csv(table, out / "metrics.csv")
-    return {"runs": runs, "metrics": table, "claims": claim_list, "paper": paper, "figures": paths}
+    _metrics_csv(table, out / "metrics.csv", None if loop is None else loop.rate)
+    return {"runs": runs, "metrics": table, "claims": claim_list, "paper": paper, "figures": paths, "loop": loop}
 
 
-def _metrics_csv(table: dict, path: Path) -> None:
+def _metrics_csv(table: dict, path: Path, rate: float | None = None) -> None:
+    """One row per run; ``rate``: the loop model's rate of a report through a loop (else ``continuous``)."""
     fields = list(Metrics.__dataclass_fields__)
     rows = [",".join(["task", "controller", "rate_hz"] + fields)]
+    main = "continuous" if rate is None else f"{rate:g}"
     for key, m in table.items():
-        task, label, hz = (key[1], "U-K", str(key[2])) if key[0] == "rate" else (key[0], key[1], "continuous")
+        task, label, hz = (key[1], "U-K", str(key[2])) if key[0] == "rate" else (key[0], key[1], main)
         values = ["" if v is None else (v if isinstance(v, str) else repr(float(v)))
                   for v in (getattr(m, f) for f in fields)]
         rows.append(",".join([task, f'"{label}"', hz] + values))
@@ -854,8 +956,11 @@ def generic_figure_names(config: Config) -> dict[str, list[tuple[str, str]]]:
     return out
 
 
-def generic_figures(runs: dict, config: Config, out: Path) -> list[Path]:
-    """Write the figures of every task of ``config`` as PNG into ``out`` (see :func:`generic_figure_names`)."""
+def generic_figures(runs: dict, config: Config, out: Path, loop: LoopModel | None = None) -> list[Path]:
+    """Write the figures of every task of ``config`` as PNG into ``out`` (see :func:`generic_figure_names`).
+
+    With a ``loop`` (the runs went through it) the titles name it.
+    """
     import matplotlib.pyplot as plt
 
     out.mkdir(parents=True, exist_ok=True)
@@ -870,6 +975,8 @@ def generic_figures(runs: dict, config: Config, out: Path) -> list[Path]:
             makers.append(lambda: _path_figure(name, task, task_runs, config.arm))
         for (file_name, _caption), make in zip(names, makers):
             fig = make()
+            if loop is not None:
+                fig.axes[0].set_title(f"{fig.axes[0].get_title()}; loop {loop.name}")
             path = out / file_name
             fig.savefig(path, dpi=100)
             plt.close(fig)
@@ -890,8 +997,12 @@ def _task_definition(task) -> str:
     return f"`{text}`".replace("|", "\\|")
 
 
-def generic_markdown(table: dict, config: Config, command: str, horizon: float = 10.0) -> str:
-    """The report of a config that is not the paper preset: set-up, metrics per task, figures."""
+def generic_markdown(table: dict, config: Config, command: str, horizon: float = 10.0,
+                     loop: LoopModel | None = None, plant: Arm | None = None) -> str:
+    """The report of a config that is not the paper preset: set-up, metrics per task, figures.
+
+    With a ``loop`` (the runs went through it) and/or another ``plant`` the set-up says so.
+    """
     from .pid import PAPER_GAINS
 
     arm = config.arm
@@ -899,7 +1010,7 @@ def generic_markdown(table: dict, config: Config, command: str, horizon: float =
     raw = [name for name, task in config.tasks.items() if task.kind == "raw"]
     lines = [
         f"# Closed-loop report: U-K against PID on the full flexible-joint arm ({arm.n} "
-        f"link{'s' if arm.n > 1 else ''})",
+        f"link{'s' if arm.n > 1 else ''})" + ("" if loop is None else f", through the loop `{loop.name}`"),
         "",
         f"Regenerate with `{command}`. Every number and figure below comes from that run. This config is not "
         "the paper's preset, so the report shows its own tasks and checks none of the paper's claims.",
@@ -910,10 +1021,14 @@ def generic_markdown(table: dict, config: Config, command: str, horizon: float =
         f"inertias {list(arm.inertia)} kg m^2, J = {list(arm.motor_inertia)} kg m^2, "
         f"K = {list(arm.stiffness)} N m/rad, gravity {arm.gravity:g} m/s^2, torque limit {_limit_text(arm.torque_limit)} N m.",
         "- Plant: the full 4n-state flexible-joint model, eqs (3)-(4); never the reduced slow/fast models.",
-        f"- Initial state zero (arm hanging, at rest); {horizon:g} s per run.",
-        "- Continuous mode (controller inside the right-hand side, SciPy LSODA, rtol 1e-8, atol 1e-10); "
-        "output every 0.1 ms.",
-        "- U-K: the generated C controller of each task, with the task's gains and fast law.",
+    ]
+    lines += _through_lines(loop, plant, generic=True)
+    lines += [f"- Initial state zero (arm hanging, at rest); {horizon:g} s per run."]
+    if loop is None:
+        lines += ["- Continuous mode (controller inside the right-hand side, SciPy LSODA, rtol 1e-8, atol 1e-10); "
+                  "output every 0.1 ms.",
+                  "- U-K: the generated C controller of each task, with the task's gains and fast law."]
+    lines += [
         f"- PID (section 4.1 of the paper): Kp = diag{PAPER_GAINS.kp}, Ki = diag{PAPER_GAINS.ki}, "
         f"Kd = diag{PAPER_GAINS.kd}, one entry per task output (the last repeated for more outputs, the first "
         "ones taken for fewer), the same torque limit. **PID (motor)** feeds back the motor angles and rates, "
@@ -940,12 +1055,14 @@ def generic_markdown(table: dict, config: Config, command: str, horizon: float =
     for name, task in config.tasks.items():
         unit = unit_of(task.kind)
         title = f"Task {name} ({task.kind}), error {ERROR_OF[task.kind]}" + (f" in {unit}" if unit else "")
-        lines += [f"### {title}", ""] + _metrics_table(table, name, unit, GENERIC_LABELS) + [""]
+        lines += [f"### {title}", ""] + _metrics_table(table, name, unit, _labels(loop, GENERIC_LABELS)) + [""]
+    rate = "`continuous`" if loop is None else f"`{loop.rate:g}`, the loop's rate"
     lines += ["`metrics.csv` holds the same numbers, one row per run: `task`, `controller`, `rate_hz` "
-              "(`continuous`), then " + ", ".join(f"`{f}`" for f in Metrics.__dataclass_fields__)
+              f"({rate}), then " + ", ".join(f"`{f}`" for f in Metrics.__dataclass_fields__)
               + " (empty where a table says n/a).", "",
               "## Figures", "",
-              "U-K and PID on the same axes. The link-side PID is drawn up to where it diverges.", ""]
+              "U-K and PID on the same axes. The link-side PID is drawn up to where it diverges."
+              + ("" if loop is None else f" Every run through the loop `{loop.name}`."), ""]
     for name, rows in names.items():
         lines += [f"### {name}", ""]
         for file_name, caption in rows:
