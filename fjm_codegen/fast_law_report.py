@@ -8,6 +8,11 @@ much of the gain survives a model that is not exact. For the paper preset
 (:func:`fjm_codegen.report.is_paper_preset`) the tasks are taken in the
 paper's order and the Monte-Carlo runs cover velocity and ellipse, as in
 docs/fast_law_comparison.md; for any other config every task is run.
+
+With a loop model (``loop``, ``--loop NAME``) every tracking run and every
+Monte-Carlo plant goes through it instead (the stateful controller built for
+that loop, at the loop's rate); ``plant`` (``--plant FILE``) simulates another
+arm under the controller designed for the config's.
 """
 
 from __future__ import annotations
@@ -17,7 +22,7 @@ from pathlib import Path
 
 import numpy as np
 
-from .config import Config
+from .config import Arm, Config, LoopModel
 from .progress import progress_enabled
 from .report import PAPER_TASKS, is_paper_preset, metrics, unit_of
 from .simulate import simulate
@@ -43,7 +48,7 @@ class Row:
     task: str
     unit: str
     law: str
-    mode: str  # "continuous" or "<rate> Hz"
+    mode: str  # "continuous", "<rate> Hz" or "loop <name>"
     steady_max: float | None
     error_at_2s: float | None
     peak_torque: float
@@ -51,22 +56,25 @@ class Row:
 
 
 def run_tracking(config: Config, rate: float = 10_000.0, horizon: float = 10.0, progress: bool = True,
-                 tasks=None) -> list[Row]:
+                 tasks=None, loop: LoopModel | None = None, plant: Arm | None = None) -> list[Row]:
     """Simulate ``tasks`` (default :func:`report_tasks`) with both laws, continuous and at ``rate``.
 
-    The progress bar shows only when ``progress`` is set and standard error is a terminal.
+    With a ``loop`` each task and law runs once, through it (its rate; ``rate`` is
+    not used); ``plant`` is the arm simulated. The progress bar shows only when
+    ``progress`` is set and standard error is a terminal.
     """
     from tqdm import tqdm
 
     tasks = report_tasks(config) if tasks is None else tuple(tasks)
-    jobs = [(task, law, r) for task in tasks for law in LAWS for r in (None, rate)]
+    rates = (None, rate) if loop is None else (loop.rate,)
+    jobs = [(task, law, r) for task in tasks for law in LAWS for r in rates]
     rows = []
     for task, law, r in tqdm(jobs, desc="fast-law runs", disable=not progress_enabled(progress)):
         result = simulate(with_fast_law(config, law), task, "uk", rate=r, horizon=horizon,
-                          output_dt=1e-4 if r is None else None)
+                          output_dt=1e-4 if r is None else None, loop=loop, plant=plant)
         m = metrics(result)
         steady = result.t >= horizon - 5.0
-        mode = "continuous" if r is None else f"{r:g} Hz"
+        mode = f"loop {loop.name}" if loop is not None else ("continuous" if r is None else f"{r:g} Hz")
         rows.append(Row(task, unit_of(result.task_kind) or "-", law, mode, m.steady_max, m.error_at_2s,
                         m.peak_torque, float(np.max(np.abs(result.u[steady])))))
     return rows
@@ -89,11 +97,14 @@ def run_target_cost(config: Config, count: int = 16, tasks=None) -> dict[tuple[s
 
 
 def run_monte_carlo(config: Config, samples: int = 100, uncertainties=(0.001, 0.01, 0.1), horizon: float = 10.0,
-                    progress: bool = True, tasks=None) -> dict[tuple[str, str, float], dict[str, float]]:
+                    progress: bool = True, tasks=None, loop: LoopModel | None = None,
+                    plant: Arm | None = None) -> dict[tuple[str, str, float], dict[str, float]]:
     """Error at ``horizon`` on the nominal plant and on ``samples`` perturbed plants.
 
     Keyed by (task, law, uncertainty); the same plants are used for both laws. ``tasks`` defaults to
-    velocity and ellipse for the paper preset and to every task otherwise.
+    velocity and ellipse for the paper preset and to every task otherwise. With a ``loop`` every
+    plant runs through it (:func:`fjm_codegen.sweep.run_sweep`); ``plant`` is the nominal plant
+    that is perturbed (default: the config's arm).
     """
     from .sweep import run_sweep
 
@@ -107,7 +118,7 @@ def run_monte_carlo(config: Config, samples: int = 100, uncertainties=(0.001, 0.
                 slow = cfg.task(task).slow
                 res = run_sweep(cfg, task, [slow.k if slow.k > 0 else 1.0], [slow.C1], horizon=horizon,
                                 monte_carlo=samples, uncertainty=uncertainty,
-                                progress=progress_enabled(progress))
+                                progress=progress_enabled(progress), loop=loop, plant=plant)
                 out[(task, law, uncertainty)] = {c: float(res.table[c][0]) for c in
                                                  ("error", "error_mean", "error_p95", "error_max",
                                                   "diverged_fraction")}
@@ -118,15 +129,30 @@ def _f(v, digits: int = 2) -> str:
     return "-" if v is None or not np.isfinite(v) else f"{v:.{digits}e}"
 
 
-def markdown(rows: list[Row], cost: dict, mc: dict, samples: int, command: str, paper: bool = True) -> str:
-    """The comparison as markdown; ``paper``: the config is the paper preset (else the config's gains are named)."""
+def markdown(rows: list[Row], cost: dict, mc: dict, samples: int, command: str, paper: bool = True,
+             loop: LoopModel | None = None, plant: Arm | None = None) -> str:
+    """The comparison as markdown; ``paper``: the config is the paper preset (else the config's gains are named).
+
+    ``loop``, ``plant``: the runs went through that loop model, on that arm; the set-up says so.
+    """
     gains = "paper's gains" if paper else "the config's gains (not the paper's preset)"
     lines = [
-        "# Paper's fast law against the corrected fast law",
+        "# Paper's fast law against the corrected fast law"
+        + ("" if loop is None else f", through the loop `{loop.name}`"),
         "",
         f"Regenerate with `{command}`. Full flexible plant, {gains}, from the arm at rest hanging down.",
         "The derivation is in [corrected_fast_law.md](corrected_fast_law.md).",
         "",
+    ]
+    if loop is not None:
+        lines += [f"Every run, on the nominal and on the perturbed plants, goes through the loop `{loop.name}` "
+                  f"(`[loop.{loop.name}]` of the config: {loop.describe()}), with the stateful controller that "
+                  f"`fjm-codegen generate --loop {loop.name}` emits for each law.", ""]
+    if plant is not None:
+        lines += [f"Simulated arm (`--plant`): masses {list(plant.mass)} kg, lengths {list(plant.length)} m, "
+                  f"J = {list(plant.motor_inertia)} kg m^2, K = {list(plant.stiffness)} N m/rad; the "
+                  "controllers keep the config's arm.", ""]
+    lines += [
         "## Tracking",
         "",
         "Steady error: max over the last 5 s of a 10 s run. Peak torque: over the whole run (the start always",
@@ -150,7 +176,9 @@ def markdown(rows: list[Row], cost: dict, mc: dict, samples: int, command: str, 
     lines += ["", "## Per-step cost on the Cortex-M4F (float32)", ""]
     if cost:
         lines += ["Mean instructions per call of `fjm_<task>_control` under QEMU (`-icount shift=0`), and the "
-                  "on-target check against the NumPy reference within the float error budget.", "",
+                  "on-target check against the NumPy reference within the float error budget."
+                  + ("" if loop is None else " This is the stateless law's step; the estimator and delay "
+                     "predictor of the loop's stateful controller are not included."), "",
                   "| task | paper | corrected | on-target check (paper / corrected) |", "| --- | ---: | ---: | --- |"]
         for task in tasks:
             (ip, okp), (ic, okc) = cost[(task, "paper")], cost[(task, "corrected")]
@@ -161,8 +189,9 @@ def markdown(rows: list[Row], cost: dict, mc: dict, samples: int, command: str, 
         "", f"## Under plant uncertainty ({samples} plants per level)", "",
         "The controller keeps the nominal parameters; each of the plant's masses, lengths, centres of mass,",
         "inertias, motor inertias and stiffnesses is scaled by an independent factor uniform in",
-        "[1 - u, 1 + u] (see `fjm-codegen sweep --monte-carlo`). Error at 10 s, continuous time (fixed-step",
-        "RK4 of the sweep).", "",
+        "[1 - u, 1 + u] (see `fjm-codegen sweep --monte-carlo`). Error at 10 s, "
+        + ("continuous time (fixed-step\nRK4 of the sweep)." if loop is None else f"through the loop `{loop.name}`."),
+        "",
         "| task | u | law | nominal plant | mean | 95th percentile | max | diverged |",
         "| --- | ---: | --- | ---: | ---: | ---: | ---: | ---: |",
     ]
@@ -170,7 +199,8 @@ def markdown(rows: list[Row], cost: dict, mc: dict, samples: int, command: str, 
         lines.append(f"| {task} | {u:g} | {law} | {_f(s['error'])} | {_f(s['error_mean'])} | {_f(s['error_p95'])} | "
                      f"{_f(s['error_max'])} | {s['diverged_fraction'] * 100:.0f} % |")
     lines += [""]
-    if not paper:  # the conclusion below was drawn from the paper preset's runs
+    if not paper or loop is not None or plant is not None:  # the conclusion below was drawn from the
+        # paper preset's continuous runs on its own arm
         return "\n".join(lines)
     lines += [
         "The correction differentiates the model's slow torque. With an exact model it removes the residual",
@@ -183,13 +213,22 @@ def markdown(rows: list[Row], cost: dict, mc: dict, samples: int, command: str, 
 
 
 def build_fast_law_report(config: Config, out: Path, samples: int = 100, uncertainties=(0.001, 0.01, 0.1),
-                          progress: bool = True, command: str = "fjm-codegen compare-fast-laws --out docs") -> dict:
-    """Run everything and write ``fast_law_comparison.md`` into ``out``."""
-    rows = run_tracking(config, progress=progress)
+                          progress: bool = True, command: str = "fjm-codegen compare-fast-laws --out docs",
+                          loop: LoopModel | str | None = None, plant: Arm | None = None,
+                          horizon: float = 10.0) -> dict:
+    """Run everything and write ``fast_law_comparison.md`` into ``out``.
+
+    ``loop`` (a :class:`LoopModel` or the name of one of the config's): every
+    tracking and Monte-Carlo run goes through it; ``plant``: the arm simulated.
+    """
+    if isinstance(loop, str):
+        loop = config.loop(loop)
+    rows = run_tracking(config, horizon=horizon, progress=progress, loop=loop, plant=plant)
     cost = run_target_cost(config)
-    mc = run_monte_carlo(config, samples, uncertainties, progress=progress)
+    mc = run_monte_carlo(config, samples, uncertainties, horizon=horizon, progress=progress, loop=loop, plant=plant)
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     path = out / "fast_law_comparison.md"
-    path.write_text(markdown(rows, cost, mc, samples, command, paper=is_paper_preset(config)), encoding="utf-8")
-    return {"rows": rows, "cost": cost, "monte_carlo": mc, "path": path}
+    path.write_text(markdown(rows, cost, mc, samples, command, paper=is_paper_preset(config), loop=loop, plant=plant),
+                    encoding="utf-8")
+    return {"rows": rows, "cost": cost, "monte_carlo": mc, "path": path, "loop": loop}

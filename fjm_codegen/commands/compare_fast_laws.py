@@ -6,26 +6,32 @@ from pathlib import Path
 
 
 def register(subparsers, common) -> None:
+    from ..cli import add_loop_arguments
+
     p = subparsers.add_parser(
         "compare-fast-laws", help="compare the paper's fast law with the corrected one on the config's tasks",
         description="Simulate every task of the config (for the paper preset: angle, velocity and ellipse) "
                     "with both fast laws (continuous and 10 kHz), measure "
                     "the float32 per-step cost on the Cortex-M4F (if the ARM toolchain and QEMU are installed) "
-                    "and the error under Monte-Carlo plant uncertainty; write fast_law_comparison.md into --out.")
+                    "and the error under Monte-Carlo plant uncertainty; write fast_law_comparison.md into --out. "
+                    "With --loop NAME every run (tracking and Monte-Carlo) goes through the config's "
+                    "[loop.NAME] with the stateful controller built for it, at the loop's rate.")
     p.add_argument("--config", help="TOML config, any number of links and tasks (default: the paper preset)")
     p.add_argument("--out", required=True, help="output directory (created if needed)")
     p.add_argument("--monte-carlo", type=int, default=100, help="perturbed plants per task and law (default: 100)")
     p.add_argument("--uncertainty", type=float, action="append", default=None,
                    help="relative parameter half-width, repeatable (default: 0.001, 0.01 and 0.1)")
+    add_loop_arguments(p)
     p.set_defaults(func=run)
 
 
 def run(args) -> int:
     from .. import config as config_mod
-    from ..cli import UsageError
+    from ..cli import UsageError, loop_and_plant
     from ..fast_law_report import build_fast_law_report
 
     cfg = config_mod.load(args.config)
+    loop, plant = loop_and_plant(args, cfg)
     if args.monte_carlo < 1:
         raise UsageError(f"--monte-carlo: must be at least 1, got {args.monte_carlo}")
     uncertainties = tuple(args.uncertainty or (0.001, 0.01, 0.1))
@@ -37,6 +43,8 @@ def run(args) -> int:
         raise UsageError(f"--out: {out} exists and is not a directory")
     command = "fjm-codegen compare-fast-laws" + (f" --config {args.config}" if args.config else "")
     command += f" --out {args.out}"
-    result = build_fast_law_report(cfg, out, args.monte_carlo, uncertainties, command=command)
+    command += f" --loop {args.loop}" if loop is not None else ""
+    command += f" --plant {args.plant}" if plant is not None else ""
+    result = build_fast_law_report(cfg, out, args.monte_carlo, uncertainties, command=command, loop=loop, plant=plant)
     print(f"wrote {result['path']}")
     return 0
