@@ -635,7 +635,7 @@ def markdown(runs: dict, table: dict, claim_list: list[Claim], config: Config, r
 
     arm = config.arm
     labels = _labels(loop, list(CONTROLLERS) + ["U-K (corrected fast law)"])
-    title = "Section 4 of the paper reproduced" if loop is None else f"Section 4 of the paper through the loop `{loop.name}`"
+    title = "Section 4 of the paper " + ("reproduced" if loop is None else f"through the loop `{loop.name}`")
     lines = [
         f"# {title}: U-K against PID on the full flexible-joint arm",
         "",

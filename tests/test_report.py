@@ -64,6 +64,7 @@ def built(paper, tmp_path_factory):
 def test_report_files(built):
     out, _ = built
     text = (out / "report.md").read_text()
+    assert report.STATELESS not in text and "loop" not in text.split("## Set-up")[1].split("## Metrics")[0]
     for name, _caption in report.FIGURES:
         assert (out / name).read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
         assert f"({name})" in text
@@ -316,3 +317,113 @@ def test_report_of_a_one_link_arm(tmp_path):
     assert uk.steady_max < 2e-3 and uk.steady_max < pid.steady_max  # the reference starts at q = 0: no settling time
     text = (tmp_path / "r" / "report.md").read_text()
     assert "(1 link)" in text and "![task swing: link angles](swing_angles.png)" in text
+
+
+# ---------------------------------------------------------------- through a loop model
+
+
+@pytest.fixture(scope="module")
+def fci_report(tmp_path_factory):
+    """``report --loop fci`` on the paper preset, the command itself, in-process."""
+    from fjm_codegen import cli
+
+    out = tmp_path_factory.mktemp("fci_report")
+    code = cli.main(["report", "--loop", "fci", "--out", str(out)])
+    return code, out
+
+
+def _csv_rows(path):
+    import csv
+
+    with open(path, newline="") as f:
+        return {(r["task"], r["controller"]): r for r in csv.DictReader(f)}
+
+
+def test_report_through_the_fci_loop(fci_report, paper, capsys):
+    code, out = fci_report
+    assert code == 0
+    text = (out / "report.md").read_text()
+    assert text.startswith("# Section 4 of the paper through the loop `fci`")
+    assert "--loop fci`" in text.splitlines()[2]  # the regenerate command
+    assert paper.loop("fci").describe() in text
+    for name, _caption in report.FIGURES:
+        assert (out / name).read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+        assert f"({name})" in text
+    # the loop sets the rate: no rate section; the claims are about the ideal loop: none checked
+    assert not (out / "rate_effect.png").exists() and "## Sampled data" not in text
+    assert "| where | the paper says |" not in text and "about the ideal loop" in text
+    assert text.count("| controller | verdict |") == 3
+    rows = _csv_rows(out / "metrics.csv")
+    assert set(rows) == {(task, label) for task in report.PAPER_TASKS
+                         for label in list(report.CONTROLLERS) + [report.CORRECTED, report.STATELESS]}
+    assert {r["rate_hz"] for r in rows.values()} == {"1000"}
+    for task in report.PAPER_TASKS:
+        # the paper's fast poles (-1e3, -1e4 rad/s) need about 10 kHz: at 1 kHz the U-K run is not ok,
+        # and the stateless controller (rates by differences, no delay compensation) does worse still
+        assert rows[(task, "U-K")]["verdict"] != "ok", task
+        assert rows[(task, report.STATELESS)]["verdict"] == "diverged", task
+        assert f"| {report.STATELESS}: diverges at t = " in text
+
+
+def test_report_through_the_ideal_loop(paper, tmp_path):
+    """The same report through the ideal loop (exact state, 10 kHz): every U-K row is ok."""
+    res = report.build_report(paper, tmp_path, horizon=3.0, progress=False, loop="ideal",
+                              command="fjm-codegen report --out r --loop ideal")
+    assert res["claims"] == [] and res["loop"].name == "ideal"
+    m = res["metrics"]
+    for task in report.PAPER_TASKS:
+        assert m[(task, "U-K")].verdict == "ok", task
+        assert m[(task, report.STATELESS)].verdict == "ok", task  # nothing to estimate in the ideal loop
+        assert res["runs"][(task, "U-K")].loop.name == "ideal"
+        assert res["runs"][(task, "PID (motor)")].rate == 10_000
+    text = (tmp_path / "report.md").read_text()
+    assert "Loop `ideal`" in text and f"| {report.STATELESS} | ok |" in text
+
+
+def test_generic_report_through_a_loop_runs_everything_through_it(tmp_path, monkeypatch):
+    """Any config: every run gets the loop, the stateless row runs the stateless controller."""
+    from fjm_codegen import config
+
+    calls = []
+
+    def recording(cfg, task, controller="uk", rate=None, horizon=10.0, **kwargs):
+        calls.append((task, controller, kwargs.get("loop"), kwargs.get("stateless", False)))
+        return fake_simulate(cfg, task, controller, rate, horizon, **kwargs)
+
+    monkeypatch.setattr(report, "simulate", recording)
+    base = _arm_config(2)
+    loop = config.LoopModel(name="slow", rate=500.0, delay=1, velocity="estimated")
+    cfg = config.Config(arm=base.arm, tasks=base.tasks, loops={"slow": loop})
+    res = report.build_report(cfg, tmp_path, horizon=6.0, progress=False, loop="slow", command="c")
+    assert not res["paper"] and calls and all(c[2] is loop for c in calls)
+    assert sum(c[3] for c in calls) == len(cfg.tasks)  # one stateless run per task
+    text = (tmp_path / "report.md").read_text()
+    assert ", through the loop `slow`" in text.splitlines()[0] and loop.describe() in text
+    assert "generate --loop slow" in text and "Continuous mode" not in text
+    assert f"| {report.STATELESS} |" in text
+    assert {r["rate_hz"] for r in _csv_rows(tmp_path / "metrics.csv").values()} == {"500"}
+
+
+def test_compare_fast_laws_through_the_mcu_loop(tmp_path, capsys, monkeypatch):
+    """``compare-fast-laws --loop mcu``: the tracking rows and the Monte-Carlo runs go through the loop."""
+    from fjm_codegen import cli, fast_law_report
+    from fjm_codegen.simulate import simulate
+
+    monkeypatch.setattr(fast_law_report, "run_target_cost", lambda *a, **k: {})  # QEMU cost: not the point here
+    code = cli.main(["compare-fast-laws", "--loop", "mcu", "--out", str(tmp_path), "--monte-carlo", "1",
+                     "--uncertainty", "0.01"])
+    assert code == 0, capsys.readouterr().err
+    text = (tmp_path / "fast_law_comparison.md").read_text()
+    assert text.startswith("# Paper's fast law against the corrected fast law, through the loop `mcu`")
+    assert "--loop mcu`" in text and "10000 Hz, delay 1, link 17-bit" in text
+    assert "continuous" not in text.split("## Tracking")[1].split("## Per-step")[0]
+    assert "stated future work" not in text  # the conclusion was drawn without a loop
+    # 17-bit encoders and estimated rates: the exact angle task is no longer exact (1e-11 rad without a loop)
+    angle = next(line for line in text.splitlines() if line.startswith("| angle | rad | loop mcu |"))
+    assert float(angle.split("|")[4]) > 1e-7
+    # the Monte-Carlo nominal plant is the run through the loop, not the continuous one
+    # (corrected law: about 1e-7 rad/s at 10 s without a loop, 3.5e-5 through mcu)
+    nominal = next(line for line in text.splitlines() if line.startswith("| velocity | 0.01 | corrected |"))
+    through = simulate(fast_law_report.with_fast_law(cli.config_mod.load(), "corrected"), "velocity", "uk",
+                       loop="mcu", horizon=10.0).error[-1]
+    assert float(nominal.split("|")[4]) == pytest.approx(through, rel=1e-2)
