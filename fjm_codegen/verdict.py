@@ -11,9 +11,10 @@ accumulates (:data:`fjm_codegen.loop.METRICS`). For a run of horizon ``T``:
 The rules, first match wins:
 
 1. ``diverged``: the state became non-finite or a link or motor rate exceeded
-   :data:`fjm_codegen.loop.DIVERGENCE_BOUND` (the run stops there), or the
-   controller returned an error status at some sample.
-2. ``lost``: the reference leaves the arm's workspace within the run; or the
+   :data:`fjm_codegen.loop.DIVERGENCE_BOUND` (the run stops there).
+2. ``lost``: the controller returned an error status at some sample (zero
+   torque: it gave up, for instance after too long without a usable
+   measurement); or the reference leaves the arm's workspace within the run; or the
    largest task error in the steady window exceeds :data:`LOST_FRACTION` of
    the task's scale (:func:`task_scale`); or the error does not settle: its
    maximum over the second half of the steady window exceeds
@@ -62,9 +63,10 @@ def task_scale(arm, task) -> float:
 def classify(metrics: dict, horizon: float, scale: float, reachable: bool = True) -> str:
     """The verdict of one run from its metrics (a dict by :data:`fjm_codegen.loop.METRICS`)."""
     values = [metrics.get(k, 0.0) for k in ("error", "error_steady")]
-    if metrics.get("diverged_at", -1.0) >= 0 or not all(math.isfinite(v) for v in values) \
-            or metrics.get("bad_status", 0) > 0:
+    if metrics.get("diverged_at", -1.0) >= 0 or not all(math.isfinite(v) for v in values):
         return "diverged"
+    if metrics.get("bad_status", 0) > 0:
+        return "lost"
     steady, early, late = metrics["error_steady"], metrics["error_steady_early"], metrics["error_steady_late"]
     if not reachable or steady > LOST_FRACTION * scale:
         return "lost"

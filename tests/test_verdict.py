@@ -24,7 +24,7 @@ def metrics(**over):
     ({}, "ok"),
     ({"diverged_at": 0.8}, "diverged"),
     ({"error": np.nan}, "diverged"),
-    ({"bad_status": 3}, "diverged"),
+    ({"bad_status": 3}, "lost"),
     ({"error_steady": 0.051 * 1.2}, "lost"),           # above 5 % of the paper arm's 1.2 m reach
     ({"error_steady": 0.049 * 1.2}, "ok"),
     ({"error_steady": 0.01, "error_steady_early": 0.004, "error_steady_late": 0.01}, "lost"),  # growing

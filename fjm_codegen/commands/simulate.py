@@ -70,7 +70,7 @@ def summary_line(result, backend: str = "c") -> str:
     if result.diverged:
         what += f" at t = {result.diverged_at:.4g} s"
     elif m.get("bad_status", 0) > 0:
-        what += f" ({int(m['bad_status'])} controller error(s))"
+        what += f" ({int(m['bad_status'])} sample(s) with a controller error and zero torque)"
     elif result.reach is not None and not result.reach.reachable:
         what += f" (the reference leaves the workspace at t = {result.reach.first_exit:.3f} s)"
     after = result.horizon - transient_end(result.horizon)
@@ -96,6 +96,11 @@ def register(subparsers, common) -> None:
     p.add_argument("--rate", type=_positive_float("Hz"), default=None,
                    help="control rate in Hz for sampled data with zero-order hold (default: continuous)")
     add_loop_arguments(p)
+    p.add_argument("--stateless", action="store_true",
+                   help="with --loop: run today's stateless controller through the loop (rates by differencing, "
+                        "no delay compensation) instead of the stateful one built for it")
+    p.add_argument("--dropout", default=None, metavar="T,N",
+                   help="with --loop: the N measurements from time T (s) on are not finite (an injected fault)")
     p.add_argument("--horizon", type=_positive_float("seconds"), default=10.0, help="simulated time, s (default: 10)")
     p.add_argument("--pid-feedback", choices=("motor", "link"), default="motor",
                    help="angles the PID feeds back: motor (collocated, stable; default) or link (diverges)")
@@ -154,12 +159,26 @@ def run(args) -> int:
     if args.controller == "pid":
         from ..pid import check_task
         check_task(task)
+    dropout = None
+    if args.dropout is not None:
+        if loop is None:
+            raise UsageError("--dropout: needs --loop (faults are injected into the loop's measurements)")
+        try:
+            t0, count = args.dropout.split(",")
+            dropout = (float(t0), int(count))
+        except ValueError:
+            raise UsageError(f"--dropout: expected T,N (seconds, samples), got {args.dropout!r}") from None
+        if not (math.isfinite(dropout[0]) and dropout[0] >= 0 and dropout[1] >= 1):
+            raise UsageError(f"--dropout: need T >= 0 and N >= 1, got {args.dropout!r}")
+    if args.stateless and loop is None:
+        raise UsageError("--stateless: needs --loop (without a loop the controller is the stateless one)")
     rate = args.rate
     if loop is not None and args.rate is None and args.output_dt is None and loop.rate * args.horizon > MAX_ROWS:
         raise UsageError(f"--output-dt: {args.horizon:g} s at {loop.rate:g} Hz gives more than {MAX_ROWS:.0e} rows")
     result = simulate(cfg, name, controller, rate=rate, horizon=args.horizon, backend=args.backend,
                       pid_feedback=args.pid_feedback, substeps=args.substeps, output_dt=args.output_dt,
-                      rtol=args.rtol, atol=args.atol, progress=args.backend == "numpy", loop=loop, plant=plant)
+                      rtol=args.rtol, atol=args.atol, progress=args.backend == "numpy", loop=loop, plant=plant,
+                      stateless=args.stateless, dropout=dropout)
     print(summary_line(result, args.backend))
     if args.out:
         print(f"wrote {result.to_csv(args.out)}")
