@@ -309,6 +309,7 @@ ARG_CASES = [
     ("seed_not_number", ["verify", "--seed", "x1"], "argument --seed: invalid int value: 'x1'"),
     ("option_missing_value", ["verify", "--dir"], "argument --dir: expected one argument"),
     ("seed_negative", ["verify", "--seed", "-1"], "--seed: must be >= 0, got -1"),
+    ("generate_loop_unknown", ["generate", "--loop", "fcii"], "--loop: unknown loop 'fcii' (did you mean 'fci'?)"),
     ("samples_too_many", ["verify", "--samples", "1000000000"], "--samples: at most 10000000"),
 ]
 
