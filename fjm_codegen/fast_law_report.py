@@ -215,7 +215,7 @@ def markdown(rows: list[Row], cost: dict, mc: dict, samples: int, command: str, 
 def build_fast_law_report(config: Config, out: Path, samples: int = 100, uncertainties=(0.001, 0.01, 0.1),
                           progress: bool = True, command: str = "fjm-codegen compare-fast-laws --out docs",
                           loop: LoopModel | str | None = None, plant: Arm | None = None,
-                          horizon: float = 10.0) -> dict:
+                          horizon: float = 10.0, target: bool = True) -> dict:
     """Run everything and write ``fast_law_comparison.md`` into ``out``.
 
     ``loop`` (a :class:`LoopModel` or the name of one of the config's): every
@@ -224,7 +224,7 @@ def build_fast_law_report(config: Config, out: Path, samples: int = 100, uncerta
     if isinstance(loop, str):
         loop = config.loop(loop)
     rows = run_tracking(config, horizon=horizon, progress=progress, loop=loop, plant=plant)
-    cost = run_target_cost(config)
+    cost = run_target_cost(config) if target else {}
     mc = run_monte_carlo(config, samples, uncertainties, horizon=horizon, progress=progress, loop=loop, plant=plant)
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)

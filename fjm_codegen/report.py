@@ -767,7 +767,7 @@ def build_report(config: Config, out: Path, horizon: float = 10.0, rates=RATES, 
                 runs[(task, CORRECTED)] = simulate(corrected, task, "uk", horizon=horizon, output_dt=1e-4,
                                                    loop=loop, plant=plant)
     table = {key: metrics(r) for key, r in runs.items()}
-    claim_list = claims(runs, table) if paper and loop is None and plant is None else []
+    claim_list = claims(runs, table) if paper and loop is None and plant is None and horizon == 10.0 else []
     out.mkdir(parents=True, exist_ok=True)
     if paper:
         paths = figures(runs, config, out, rates, loop=loop)

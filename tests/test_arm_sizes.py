@@ -387,7 +387,7 @@ def test_target(n):
 
 @by_n
 def test_report(n, tmp_path):
-    proc = run_cli("report", "--config", CASES[n].path, "--out", tmp_path / "report")
+    proc = run_cli("report", "--config", CASES[n].path, "--out", tmp_path / "report", "--horizon", 1)
     ok(proc)
     text = (tmp_path / "report" / "report.md").read_text()
     assert all(f"### Task {name} (" in text for name in CASES[n].tasks), text[:2000]
@@ -397,6 +397,6 @@ def test_report(n, tmp_path):
 @by_n
 def test_compare_fast_laws(n, tmp_path):
     proc = run_cli("compare-fast-laws", "--config", CASES[n].path, "--out", tmp_path / "cmp",
-                   "--monte-carlo", 1, "--uncertainty", 0.01)
+                   "--monte-carlo", 1, "--uncertainty", 0.01, "--horizon", 1, "--no-target")
     ok(proc)
     assert (tmp_path / "cmp" / "fast_law_comparison.md").is_file()

@@ -21,6 +21,10 @@ def register(subparsers, common) -> None:
     p.add_argument("--monte-carlo", type=int, default=100, help="perturbed plants per task and law (default: 100)")
     p.add_argument("--uncertainty", type=float, action="append", default=None,
                    help="relative parameter half-width, repeatable (default: 0.001, 0.01 and 0.1)")
+    p.add_argument("--horizon", type=float, default=10.0,
+                   help="seconds per run (default: 10; the steady error is the max over the last half)")
+    p.add_argument("--no-target", action="store_true",
+                   help="skip the Cortex-M4F cost (it needs the ARM toolchain and QEMU, and takes a while)")
     add_loop_arguments(p)
     p.set_defaults(func=run)
 
@@ -32,6 +36,8 @@ def run(args) -> int:
 
     cfg = config_mod.load(args.config)
     loop, plant = loop_and_plant(args, cfg)
+    if not 0 < args.horizon <= 1000:
+        raise UsageError(f"--horizon: must be a positive number of seconds up to 1000, got {args.horizon:g}")
     if args.monte_carlo < 1:
         raise UsageError(f"--monte-carlo: must be at least 1, got {args.monte_carlo}")
     uncertainties = tuple(args.uncertainty or (0.001, 0.01, 0.1))
@@ -45,6 +51,9 @@ def run(args) -> int:
     command += f" --out {args.out}"
     command += f" --loop {args.loop}" if loop is not None else ""
     command += f" --plant {args.plant}" if plant is not None else ""
-    result = build_fast_law_report(cfg, out, args.monte_carlo, uncertainties, command=command, loop=loop, plant=plant)
+    command += f" --horizon {args.horizon:g}" if args.horizon != 10.0 else ""
+    command += " --no-target" if args.no_target else ""
+    result = build_fast_law_report(cfg, out, args.monte_carlo, uncertainties, command=command, loop=loop, plant=plant,
+                                   horizon=args.horizon, target=not args.no_target)
     print(f"wrote {result['path']}")
     return 0

@@ -21,6 +21,9 @@ def register(subparsers, common) -> None:
     p.add_argument("--out", required=True, help="output directory (created if needed)")
     p.add_argument("--fast-law", choices=("paper", "corrected"), default=None,
                    help="fast law of the U-K runs (default: each task's fast_law)")
+    p.add_argument("--horizon", type=float, default=10.0,
+                   help="seconds per run (default: 10, what the paper's claims are about; another horizon checks "
+                        "no claims)")
     add_loop_arguments(p)
     p.set_defaults(func=run)
 
@@ -31,6 +34,8 @@ def run(args) -> int:
 
     cfg = _load_config(args)
     loop, plant = loop_and_plant(args, cfg)
+    if not (args.horizon > 0 and args.horizon <= 1000):
+        raise UsageError(f"--horizon: must be a positive number of seconds up to 1000, got {args.horizon:g}")
     out = Path(args.out)
     if out.exists() and not out.is_dir():
         raise UsageError(f"--out: {out} exists and is not a directory")
@@ -38,11 +43,12 @@ def run(args) -> int:
     command += f" --fast-law {args.fast_law}" if args.fast_law else ""
     command += f" --loop {args.loop}" if loop is not None else ""
     command += f" --plant {args.plant}" if plant is not None else ""
-    result = build_report(cfg, out, command=command, loop=loop, plant=plant)
+    command += f" --horizon {args.horizon:g}" if args.horizon != 10.0 else ""
+    result = build_report(cfg, out, horizon=args.horizon, command=command, loop=loop, plant=plant)
     through = f" through the loop {loop.name} ({loop.describe()})" if loop is not None else ""
-    if result["paper"] and (loop is not None or plant is not None):
+    if result["paper"] and (loop is not None or plant is not None or args.horizon != 10.0):
         print(f"wrote {out / 'report.md'}, {out / 'metrics.csv'} and figures{through}; the paper's claims are "
-              f"about the ideal loop and the paper's arm, so none are checked")
+              f"about the ideal loop, the paper's arm and 10 s runs, so none are checked")
     elif result["paper"]:
         held = sum(c.holds for c in result["claims"])
         print(f"wrote {out / 'report.md'}, {out / 'metrics.csv'} and figures; "
