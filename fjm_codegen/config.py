@@ -30,6 +30,8 @@ TASK_KINDS = ("joint_angle", "joint_velocity", "end_effector", "raw")
 PINV_METHODS = ("svd", "damped")
 FAST_LAWS = ("paper", "corrected")  # "corrected": slow-manifold correction, see law.py
 _NAME = re.compile(r"^[a-z][a-z0-9_]{0,31}$")
+#: Optional per-link friction and damping keys of ``[arm]`` (all default to 0).
+FRICTION_KEYS = ("motor_viscous", "motor_coulomb", "joint_damping")
 
 
 @dataclass(frozen=True)
@@ -46,8 +48,22 @@ class Arm:
     #: Per-joint torque limits, N m: always a tuple of n floats. A single
     #: number given here (or in the config) is broadcast to every joint.
     torque_limit: tuple[float, ...] = 1000.0
+    #: Motor viscous friction, N m s/rad (per link; acts on the motor rate).
+    motor_viscous: tuple[float, ...] = ()
+    #: Motor Coulomb friction, N m (per link): ``motor_coulomb * tanh(dq_motor / coulomb_smoothing)``.
+    motor_coulomb: tuple[float, ...] = ()
+    #: Joint damping, N m s/rad (per link; acts on ``dq_motor - dq_link``).
+    joint_damping: tuple[float, ...] = ()
+    #: Rate (rad/s) that smooths the sign of the Coulomb friction.
+    coulomb_smoothing: float = 1e-3
 
     def __post_init__(self):
+        for key in FRICTION_KEYS:  # absent: no friction (zeros)
+            values = tuple(float(v) for v in getattr(self, key)) or (0.0,) * len(self.mass)
+            if len(values) != len(self.mass):
+                raise ValueError(f"{key} has {len(values)} values for {len(self.mass)} links")
+            object.__setattr__(self, key, values)
+        object.__setattr__(self, "coulomb_smoothing", float(self.coulomb_smoothing))
         limit = self.torque_limit
         if isinstance(limit, (int, float)):
             limit = (float(limit),) * len(self.mass)
@@ -59,6 +75,11 @@ class Arm:
     @property
     def n(self) -> int:
         return len(self.mass)
+
+    @property
+    def has_friction(self) -> bool:
+        """Whether any friction or damping coefficient is nonzero."""
+        return any(v != 0 for key in FRICTION_KEYS for v in getattr(self, key))
 
     @property
     def max_torque_limit(self) -> float:
@@ -364,7 +385,8 @@ _ARM_LISTS = ("mass", "length", "com", "inertia", "motor_inertia", "stiffness")
 
 
 def _arm(table: dict) -> Arm:
-    _check_keys(table, set(_ARM_LISTS) | {"gravity", "torque_limit"}, "arm")
+    _check_keys(table, set(_ARM_LISTS) | set(FRICTION_KEYS) | {"gravity", "torque_limit", "coulomb_smoothing"},
+                "arm")
     lists = {}
     for key in _ARM_LISTS:
         where = f"arm.{key}"
@@ -388,7 +410,25 @@ def _arm(table: dict) -> Arm:
     gravity = _number(table.get("gravity", 9.81), "arm.gravity")
     if gravity < 0:
         raise ConfigError("arm.gravity", "must be >= 0 (it acts along -y)")
-    return Arm(**lists, gravity=gravity, torque_limit=_torque_limit(table.get("torque_limit", 1000.0), n))
+    friction = {}
+    for key in FRICTION_KEYS:
+        if key not in table:
+            continue
+        where = f"arm.{key}"
+        values = table[key]
+        if not isinstance(values, list):
+            raise ConfigError(where, f"must be a list with one value per link, got {values!r}")
+        if len(values) != n:
+            raise ConfigError(where, f"has {len(values)} values but arm.mass has {n} (one per link)")
+        friction[key] = tuple(_number(v, f"{where}[{i}]") for i, v in enumerate(values))
+        for i, v in enumerate(friction[key]):
+            if v < 0:
+                raise ConfigError(f"{where}[{i}]", f"must be >= 0, got {v:g}")
+    smoothing = _number(table.get("coulomb_smoothing", 1e-3), "arm.coulomb_smoothing")
+    if smoothing <= 0:
+        raise ConfigError("arm.coulomb_smoothing", f"must be positive (rad/s), got {smoothing:g}")
+    return Arm(**lists, gravity=gravity, torque_limit=_torque_limit(table.get("torque_limit", 1000.0), n),
+               coulomb_smoothing=smoothing, **friction)
 
 
 def _torque_limit(value, n: int) -> tuple[float, ...]:

@@ -15,7 +15,7 @@ import numpy as np
 
 from .config import Arm, Config, Gains, PinvOptions, Task
 from .constraints import ServoConstraint, servo_constraint
-from .model import ArmModel, derive
+from .model import ArmModel, derive, joint_damping, motor_friction
 from .pinv import pseudo_inverse
 
 GAIN_NAMES = ("k_slow", "C1_slow", "k_fast", "C1_fast")
@@ -181,7 +181,11 @@ def build_law(model: ArmModel, task: Task, pinv: PinvOptions) -> LawBuild:
     con = servo_constraint(task, model, t, k_s)
     M = J + model.D
     h = ca.mtimes(model.C, dq) + model.G
-    Minv_B, Minv_h = ca.horzsplit(spd_solve(M, ca.horzcat(B, h)), [0, n, n + 1])
+    # Motor friction F and joint damping (docs/identification.md, "Friction in the law"):
+    # on the slow manifold q_m = q, so the slow system is M q'' + C q' + G + F(q') = B u.
+    friction_s = motor_friction(model.arm, dq)
+    h_s = h if friction_s is None else h + friction_s
+    Minv_B, Minv_h = ca.horzsplit(spd_solve(M, ca.horzcat(B, h_s)), [0, n, n + 1])
     Phi = ca.mtimes(con.A, Minv_B)  # Phi1 Phi2 = A M^-1 B
     P = pseudo_inverse(Phi, pinv)
     b_bar = con.b + ca.mtimes(con.A, Minv_h)
@@ -193,6 +197,8 @@ def build_law(model: ArmModel, task: Task, pinv: PinvOptions) -> LawBuild:
     qdd_s = ca.mtimes(Minv_B, u_s) - Minv_h  # slow-system acceleration
     e = ca.mtimes(K, q_m - q)
     e_s = ca.mtimes(B, u_s) - ca.mtimes(J, qdd_s)
+    if friction_s is not None:  # the motor loses F(q') on the way to the joint
+        e_s = e_s - friction_s
     e_f = e - e_s
     mu = 1.0 / float(np.min(np.diag(model.K)))
     K_mu = mu * K
@@ -201,7 +207,8 @@ def build_law(model: ArmModel, task: Task, pinv: PinvOptions) -> LawBuild:
         # The paper takes e_s' = 0 (note 1). e_s(t, q, q') is known, so its rate
         # along the actual motion follows by forward AD, with q'' from the full
         # link dynamics and the measured joint torque e: q'' = D^-1 (e - C q' - G).
-        ddq = spd_solve(model.D, e - h)
+        damping = joint_damping(model.arm, dq_m - dq)
+        ddq = spd_solve(model.D, e - h if damping is None else e + damping - h)
         de_s = ca.jtimes(e_s, ca.vertcat(t, q, dq), ca.vertcat(1, dq, ddq))
         de = de - de_s
     elif task.fast_law != "paper":
@@ -212,6 +219,16 @@ def build_law(model: ArmModel, task: Task, pinv: PinvOptions) -> LawBuild:
     P_f = pseudo_inverse(Phi_f, pinv)
     z_f = de_f + k_f * e_f
     u_f = ca.mtimes(P_f, -k_f * de_f + ca.mtimes(ca.SX(Jinv_Kmu), e_f)) + c1_f * ca.mtimes(P_f, z_f)
+    # The fast system of the paper has no friction: cancel what the motor feels
+    # beyond the slow model's F(q'), i.e. F(q_m') - F(q') and D_j (q_m' - q').
+    u_fric = None
+    friction_m, damping = motor_friction(model.arm, dq_m), joint_damping(model.arm, dq_m - dq)
+    if friction_m is not None:
+        u_fric = friction_m - friction_s
+    if damping is not None:
+        u_fric = damping if u_fric is None else u_fric + damping
+    if u_fric is not None:
+        u_f = u_f + u_fric  # B = I
 
     u_raw = u_s + u_f
     limit = ca.DM(model.arm.torque_limit)  # per joint
@@ -220,6 +237,8 @@ def build_law(model: ArmModel, task: Task, pinv: PinvOptions) -> LawBuild:
         "u_s": u_s, "u_f": u_f, "tau_n": tau_n, "tau_s": tau_s, "z": con.phi, "A": con.A, "b": con.b,
         "c": con.c, "e": e, "e_s": e_s, "e_f": e_f, "de_f": de_f, "qdd_s": qdd_s,
     }
+    if u_fric is not None:
+        parts["u_fric"] = u_fric
     return LawBuild(task=task, model=model, pinv=pinv, t=t, x=x, p=p, u=u, u_raw=u_raw,
                     parts=parts, constraint=con)
 

@@ -1,7 +1,10 @@
 """Symbolic model of a planar elastic-joint arm, eqs (3)-(4).
 
-The link dynamics ``D(q) q'' + C(q, q') q' + G(q) = K (q_m - q)`` come out of
-the Lagrangian by CasADi's AD; the motor side is ``J q_m'' + K (q_m - q) = B u``.
+The link dynamics ``D(q) q'' + C(q, q') q' + G(q) = K (q_m - q) + D_j (q_m' - q')`` come out of
+the Lagrangian by CasADi's AD; the motor side is
+``J q_m'' + K (q_m - q) + D_j (q_m' - q') + F(q_m') = B u`` with the motor friction
+``F(w) = motor_viscous w + motor_coulomb tanh(w / coulomb_smoothing)`` and the joint
+damping ``D_j`` (:func:`motor_friction`, :func:`joint_damping`; both zero by default).
 Angles are relative joint angles measured from the downward vertical.
 """
 
@@ -41,6 +44,33 @@ class ArmModel:
     def functions(self) -> ca.Function:
         """``(q, dq) -> (D, C, G)`` as a CasADi Function, for inspection and tests."""
         return ca.Function("arm", [self.q, self.dq], [self.D, self.C, self.G], ["q", "dq"], ["D", "C", "G"])
+
+
+def motor_friction(arm: Arm, dq_m: ca.SX) -> ca.SX | None:
+    """Motor friction ``motor_viscous * dq_m + motor_coulomb * tanh(dq_m / coulomb_smoothing)``.
+
+    ``None`` when the arm has no motor friction, so that a frictionless arm
+    builds exactly the expressions it built before friction existed. Links
+    without friction get a structural zero.
+    """
+    if not any(arm.motor_viscous) and not any(arm.motor_coulomb):
+        return None
+    terms = []
+    for i in range(arm.n):
+        term = ca.SX(0)
+        if arm.motor_viscous[i]:
+            term = term + arm.motor_viscous[i] * dq_m[i]
+        if arm.motor_coulomb[i]:
+            term = term + arm.motor_coulomb[i] * ca.tanh(dq_m[i] / arm.coulomb_smoothing)
+        terms.append(term)
+    return ca.vertcat(*terms)
+
+
+def joint_damping(arm: Arm, rate: ca.SX) -> ca.SX | None:
+    """Joint damping torque ``joint_damping * (dq_m - dq)`` for ``rate = dq_m - dq``; ``None`` without damping."""
+    if not any(arm.joint_damping):
+        return None
+    return ca.vertcat(*[arm.joint_damping[i] * rate[i] if arm.joint_damping[i] else ca.SX(0) for i in range(arm.n)])
 
 
 def _absolute_angles(q: ca.SX) -> list[ca.SX]:

@@ -16,7 +16,7 @@ import casadi as ca
 
 from .config import Arm
 from .law import spd_solve
-from .model import ArmModel, derive
+from .model import ArmModel, derive, joint_damping, motor_friction
 
 #: Plant parameters that ``theta`` scales, each with one factor per link, in this order.
 UNCERTAIN = ("mass", "com", "inertia", "motor_inertia", "stiffness")
@@ -25,8 +25,11 @@ UNCERTAIN = ("mass", "com", "inertia", "motor_inertia", "stiffness")
 def plant_function(arm: Arm) -> ca.Function:
     """``(x, u, theta) -> x'`` for ``x = [q_link, dq_link, q_motor, dq_motor]``.
 
-    Link side: ``D q'' + C q' + G = K (q_m - q)``; motor side:
-    ``J q_m'' + K (q_m - q) = u``. ``theta`` has ``len(UNCERTAIN) * n`` relative
+    Link side: ``D q'' + C q' + G = K (q_m - q) + D_j (q_m' - q')``; motor side:
+    ``J q_m'' + K (q_m - q) + D_j (q_m' - q') + F(q_m') = u``, with the motor
+    friction ``F`` and joint damping ``D_j`` of the arm
+    (:func:`fjm_codegen.model.motor_friction`, :func:`~fjm_codegen.model.joint_damping`;
+    ``theta`` does not scale them). ``theta`` has ``len(UNCERTAIN) * n`` relative
     scale factors grouped by parameter (``theta[0:n]`` scales the masses, and so
     on); the link dynamics come from :func:`fjm_codegen.model.derive` on the
     scaled arm.
@@ -44,8 +47,12 @@ def plant_function(arm: Arm) -> ca.Function:
     K = ca.vertcat(*[arm.stiffness[i] * scale["stiffness"][i] for i in range(n)])
     J = ca.vertcat(*[arm.motor_inertia[i] * scale["motor_inertia"][i] for i in range(n)])
     spring = K * (q_m - q)
+    damping = joint_damping(arm, dq_m - dq)
+    if damping is not None:
+        spring = spring + damping
     ddq = spd_solve(model.D, spring - ca.mtimes(model.C, dq) - model.G)
-    ddq_m = (u - spring) / J
+    friction = motor_friction(arm, dq_m)
+    ddq_m = (u - spring if friction is None else u - spring - friction) / J
     return ca.Function("plant", [x, u, theta], [ca.cse(ca.vertcat(dq, ddq, dq_m, ddq_m))],
                        ["x", "u", "theta"], ["dx"])
 

@@ -66,6 +66,18 @@ def bias(arm: Arm, q, dq) -> np.ndarray:
     return inverse_dynamics(arm, q, dq, np.zeros(arm.n), gravity=True)
 
 
+def motor_friction(arm: Arm, w) -> np.ndarray:
+    """Motor friction at motor rates ``w``: ``b_v w + f_c tanh(w / coulomb_smoothing)`` (N m)."""
+    w = np.asarray(w, dtype=float)
+    return (np.asarray(arm.motor_viscous) * w
+            + np.asarray(arm.motor_coulomb) * np.tanh(w / arm.coulomb_smoothing))
+
+
+def joint_damping(arm: Arm, dq_m, dq) -> np.ndarray:
+    """Joint damping torque ``d_j (q_m' - q')`` (N m), acting on link and motor alike."""
+    return np.asarray(arm.joint_damping) * (np.asarray(dq_m, dtype=float) - np.asarray(dq, dtype=float))
+
+
 def end_effector(arm: Arm, q) -> np.ndarray:
     theta = np.cumsum(q)
     return sum(arm.length[i] * _unit(theta[i]) for i in range(arm.n))
@@ -200,7 +212,8 @@ class ReferenceController:
         n, arm, slow = self.arm.n, self.arm, self.task.slow
         A, b, z, S = self.constraint(t, q, dq)
         M = self.J + mass_matrix(arm, q)
-        h = bias(arm, q, dq)
+        friction = motor_friction(arm, dq)  # on the slow manifold the motor turns at q'
+        h = bias(arm, q, dq) + friction
         Minv_B = np.linalg.solve(M, self.B)
         Minv_h = np.linalg.solve(M, h)
         Phi = A @ Minv_B
@@ -209,7 +222,7 @@ class ReferenceController:
         tau_s = slow.C1 * (P @ z)
         u_s = tau_n + tau_s
         qdd_s = Minv_B @ u_s - Minv_h
-        e_s = self.B @ u_s - self.J @ qdd_s
+        e_s = self.B @ u_s - self.J @ qdd_s - friction
         return {"u_s": u_s, "e_s": e_s, "z": z, "A": A, "b": b, "Phi": Phi}
 
     def slow_torque_rate(self, t: float, q, dq, ddq, step: float = 1e-4) -> np.ndarray:
@@ -243,12 +256,14 @@ class ReferenceController:
         K_mu = mu * self.K
         de = self.K @ (dq_m - dq)
         if self.task.fast_law == "corrected":
-            ddq = np.linalg.solve(mass_matrix(arm, q), e - bias(arm, q, dq))
+            ddq = np.linalg.solve(mass_matrix(arm, q), e + joint_damping(arm, dq_m, dq) - bias(arm, q, dq))
             de = de - self.slow_torque_rate(t, q, dq, ddq)
         de_f = np.sqrt(mu) * de
         Jinv_Kmu = np.linalg.inv(self.J) @ K_mu
         P_f = _pinv(Jinv_Kmu @ self.B, self.pinv)
         u_f = P_f @ (-fast.k * de_f + Jinv_Kmu @ e_f) + fast.C1 * (P_f @ (de_f + fast.k * e_f))
+        # what the motor loses beyond the slow model's friction
+        u_f = u_f + motor_friction(arm, dq_m) - motor_friction(arm, dq) + joint_damping(arm, dq_m, dq)
         u_raw = u_s + u_f
         limit = np.asarray(arm.torque_limit, dtype=float)  # per joint
         u = np.clip(u_raw, -limit, limit)

@@ -284,12 +284,13 @@ def _emit_cached(arm, task: Task, pinv, source: str) -> EmittedController:
 
 
 def numpy_plant(arm, x, u) -> np.ndarray:
-    """The full plant in NumPy: Newton-Euler ``D``, ``C q' + G`` from :mod:`fjm_codegen.reference`."""
+    """The full plant in NumPy: Newton-Euler ``D``, ``C q' + G`` from :mod:`fjm_codegen.reference`,
+    with the arm's motor friction and joint damping."""
     n = arm.n
     q, dq, qm, dqm = x[:n], x[n:2 * n], x[2 * n:3 * n], x[3 * n:4 * n]
-    spring = np.asarray(arm.stiffness) * (qm - q)
+    spring = np.asarray(arm.stiffness) * (qm - q) + reference.joint_damping(arm, dqm, dq)
     ddq = np.linalg.solve(reference.mass_matrix(arm, q), spring - reference.bias(arm, q, dq))
-    ddqm = (np.asarray(u) - spring) / np.asarray(arm.motor_inertia)
+    ddqm = (np.asarray(u) - spring - reference.motor_friction(arm, dqm)) / np.asarray(arm.motor_inertia)
     return np.concatenate([dq, ddq, dqm, ddqm])
 
 
