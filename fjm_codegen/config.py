@@ -209,6 +209,27 @@ class LoopModel:
         return ", ".join(parts)
 
 
+#: Defaults of the optional ``[excite]`` table: joint angle limit (rad, from the
+#: hanging pose), joint rate limit (rad/s) and the fraction of ``arm.torque_limit``
+#: the excitation may use (the rest is left to the controller that tracks it).
+EXCITE_ANGLE_LIMIT = 1.5
+EXCITE_RATE_LIMIT = 3.0
+EXCITE_TORQUE_FRACTION = 0.5
+
+
+@dataclass(frozen=True)
+class ExciteLimits:
+    """Limits of an excitation trajectory (``[excite]``), one value per joint.
+
+    ``torque_limit`` bounds the rigid-body torque ``M q'' + C q' + G + F(q')``
+    of the nominal model along the trajectory.
+    """
+
+    angle_limit: tuple[float, ...]
+    rate_limit: tuple[float, ...]
+    torque_limit: tuple[float, ...]
+
+
 @dataclass(frozen=True)
 class Config:
     arm: Arm
@@ -216,6 +237,16 @@ class Config:
     pinv: PinvOptions = field(default_factory=PinvOptions)
     source: str = "<built-in>"
     loops: dict[str, LoopModel] = field(default_factory=dict)
+    #: ``[excite]``: limits of ``fjm-codegen excite`` (defaults when the table is absent).
+    excite: ExciteLimits | None = None
+
+    def excite_limits(self) -> ExciteLimits:
+        """The ``[excite]`` limits, or the documented defaults."""
+        if self.excite is not None:
+            return self.excite
+        n = self.arm.n
+        return ExciteLimits(angle_limit=(EXCITE_ANGLE_LIMIT,) * n, rate_limit=(EXCITE_RATE_LIMIT,) * n,
+                            torque_limit=tuple(EXCITE_TORQUE_FRACTION * v for v in self.arm.torque_limit))
 
     def task(self, name: str) -> Task:
         if name not in self.tasks:
@@ -260,7 +291,7 @@ def load(path: str | Path | None = None) -> Config:
 
 
 def from_dict(data: dict, source: str = "<dict>") -> Config:
-    _check_keys(data, {"arm", "task", "pinv", "loop"}, "")
+    _check_keys(data, {"arm", "task", "pinv", "loop", "excite"}, "")
     arm = _arm(_table(data, "arm", ""))
     pinv = _pinv(data.get("pinv", {}))
     tasks_table = _table(data, "task", "")
@@ -285,7 +316,34 @@ def from_dict(data: dict, source: str = "<dict>") -> Config:
         if not isinstance(table, dict):
             raise ConfigError(where, "must be a table")
         loops[name] = _loop(name, table, where)
-    return Config(arm=arm, tasks=tasks, pinv=pinv, source=source, loops=loops)
+    excite = _excite(data["excite"], arm) if "excite" in data else None
+    return Config(arm=arm, tasks=tasks, pinv=pinv, source=source, loops=loops, excite=excite)
+
+
+def _excite(table, arm: Arm) -> ExciteLimits:
+    if not isinstance(table, dict):
+        raise ConfigError("excite", "must be a table")
+    _check_keys(table, {"angle_limit", "rate_limit", "torque_limit"}, "excite")
+    defaults = {"angle_limit": (EXCITE_ANGLE_LIMIT,) * arm.n, "rate_limit": (EXCITE_RATE_LIMIT,) * arm.n,
+                "torque_limit": tuple(EXCITE_TORQUE_FRACTION * v for v in arm.torque_limit)}
+    units = {"angle_limit": "rad", "rate_limit": "rad/s", "torque_limit": "N m"}
+    values = {}
+    for key, default in defaults.items():
+        where = f"excite.{key}"
+        value = table.get(key, list(default))
+        if isinstance(value, list):
+            if len(value) != arm.n:
+                raise ConfigError(where, f"has {len(value)} values but arm.mass has {arm.n} "
+                                         "(give one number for every joint, or one per link)")
+            got = tuple(_number(v, f"{where}[{i}]") for i, v in enumerate(value))
+        else:
+            got = (_number(value, where),) * arm.n
+        for i, v in enumerate(got):
+            if v <= 0:
+                raise ConfigError(where if not isinstance(value, list) else f"{where}[{i}]",
+                                  f"must be positive ({units[key]}), got {v:g}")
+        values[key] = got
+    return ExciteLimits(**values)
 
 
 #: Largest control rate accepted, Hz (a sample every microsecond).

@@ -1,0 +1,84 @@
+"""Excitation design: the written task is the designed series, within its limits, better conditioned.
+
+The trajectory is read back from the written config (sympy, not the design's
+own series), its torques are taken by Newton-Euler (:mod:`fjm_codegen.reference`)
+and the condition number is recomputed from the regressor with NumPy.
+"""
+from __future__ import annotations
+
+import dataclasses
+import tomllib
+
+import numpy as np
+import pytest
+import sympy as sp
+
+from fjm_codegen import cli, config, excite, reference, regressor
+
+
+@pytest.fixture(scope="module")
+def designed(tmp_path_factory):
+    out = tmp_path_factory.mktemp("excite") / "excite.toml"
+    code = cli.main(["excite", "--horizon", "6", "--period", "3", "--harmonics", "3", "--points", "30",
+                     "--starts", "1", "--fast-k", "5", "--fast-c1", "-5", "--quiet", "--out", str(out)])
+    assert code == 0
+    return config.load(out)
+
+
+def series(cfg):
+    """``q_d(t)`` and its derivatives from the written expressions, by sympy."""
+    t = sp.Symbol("t", real=True)
+    exprs = [e.sym for e in cfg.task("excite").q_d]
+    return [sp.lambdify(t, sp.Matrix([sp.diff(e, t, k) for e in exprs]), "numpy") for k in range(3)]
+
+
+def test_task_is_written_and_keeps_the_config(designed, paper):
+    task = designed.task("excite")
+    assert task.kind == "joint_angle" and task.fast.k == 5 and task.fast.C1 == -5
+    assert set(paper.tasks) < set(designed.tasks) and designed.arm == paper.arm
+    assert set(designed.loops) == set(paper.loops)
+
+
+def test_limits_start_and_period(designed):
+    f, df, ddf = series(designed)
+    lim = designed.excite_limits()
+    assert lim.angle_limit == (1.5, 1.5) and lim.rate_limit == (3.0, 3.0) and lim.torque_limit == (500.0, 500.0)
+    np.testing.assert_allclose(np.ravel(f(0.0)), 0, atol=1e-14)
+    np.testing.assert_allclose(np.ravel(df(0.0)), 0, atol=1e-9)
+    np.testing.assert_allclose(np.ravel(f(3.0)), 0, atol=1e-9)  # one period later: back at rest pose
+    arm = designed.arm
+    peak = np.zeros((3, 2))
+    for tk in np.linspace(0, 3, 1201):
+        q, dq, ddq = (np.ravel(g(tk)).astype(float) for g in (f, df, ddf))
+        u = (reference.mass_matrix(arm, q) @ ddq + reference.bias(arm, q, dq) + np.asarray(arm.motor_inertia) * ddq
+             + reference.motor_friction(arm, dq))
+        peak = np.maximum(peak, np.abs([q, dq, u]))
+    assert np.all(peak[0] <= 1.5 * (1 + 2e-3)) and np.all(peak[1] <= 3.0 * (1 + 2e-3))
+    assert np.all(peak[2] <= 500.0)
+    assert peak[0].max() > 0.1  # it moves
+
+
+def test_condition_number_is_the_regressors_and_improves(paper):
+    result = excite.design(paper, horizon=6, period=3, harmonics=3, points=30, starts=1)
+    assert result.cond < 0.9 * result.cond_start
+    # recompute the objective: stacked regressor at the 30 instants, rigid prediction, unit columns
+    arm = dataclasses.replace(paper.arm, coulomb_smoothing=excite.DESIGN_SMOOTHING)
+    t = 3.0 * np.arange(30) / 30
+    q, dq, ddq = result.trajectory(t)
+    tau = np.array([reference.mass_matrix(arm, a) @ c + reference.bias(arm, a, b) for a, b, c in zip(q, dq, ddq)])
+    u = tau + np.asarray(arm.motor_inertia) * ddq
+    Y, _ = regressor.stacked(arm, np.hstack([q, dq, ddq, q + tau / np.asarray(arm.stiffness), dq, ddq, u]))
+    lay = regressor.layout(arm)
+    damping = lay.group("joint_damping")
+    Y = np.delete(Y, np.arange(damping.start, damping.stop), axis=1)
+    Y = Y / np.linalg.norm(Y, axis=0)
+    np.testing.assert_allclose(np.linalg.cond(Y), result.cond, rtol=1e-6)
+
+
+def test_excite_limits_from_config(paper):
+    text = config.preset_path("paper").read_text() + "\n[excite]\nangle_limit = [0.5, 0.4]\nrate_limit = 1.0\n"
+    cfg = config.from_dict(tomllib.loads(text))
+    assert cfg.excite_limits().angle_limit == (0.5, 0.4) and cfg.excite_limits().rate_limit == (1.0, 1.0)
+    result = excite.design(cfg, horizon=6, period=3, harmonics=2, points=20, starts=1)
+    assert np.all(result.peak_angle <= np.array([0.5, 0.4]) * (1 + 2e-3))
+    assert np.all(result.peak_rate <= 1.0 * (1 + 2e-3))
