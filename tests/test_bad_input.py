@@ -20,6 +20,7 @@ import subprocess
 import sys
 from pathlib import Path
 
+import numpy as np
 import pytest
 
 from fjm_codegen import cli
@@ -744,6 +745,90 @@ def test_loop_subprocess_shows_no_traceback(case, tmp_path):
     assert fragment in proc.stderr and proc.stdout == "" and not (tmp_path / "run.csv").exists()
 
 
+# ---------------------------------------------------------------- identify logs
+
+
+def log_text(rows: int = 400, links: int = 2, drop: str | None = None, edit=None) -> str:
+    """A log CSV: t at 1 kHz and smooth made-up angles and torques (``edit(data)`` may change the rows)."""
+    cols = ["t"] + [f"{g}_{i + 1}" for g in ("q_link", "q_motor", "u") for i in range(links)]
+    t = np.arange(rows) / 1000.0
+    data = np.column_stack([t] + [np.sin((j + 1) * t) for j in range(len(cols) - 1)])
+    if edit is not None:
+        data = edit(data)
+    if drop is not None:
+        keep = [j for j, c in enumerate(cols) if c != drop]
+        cols, data = [cols[j] for j in keep], data[:, keep]
+    return ",".join(cols) + "\n" + "\n".join(",".join(repr(float(v)) for v in row) for row in data) + "\n"
+
+
+def _set(r, c, v):
+    def edit(data):
+        data = data.copy()
+        data[r, c] = v
+        return data
+    return edit
+
+
+def _still(data):
+    data = data.copy()
+    data[:, 1:] = 0.0
+    return data
+
+
+def _gap(data):
+    data = data.copy()
+    data[200:, 0] += 0.0005
+    return data
+
+
+# (id, log text or None for a missing file, extra argv, fragment)
+IDENTIFY_CASES = [
+    ("identify_log_missing", None, [], "--log: run.csv does not exist"),
+    ("identify_log_missing_column", log_text(drop="u_2"), [], "run.csv: missing column u_2"),
+    ("identify_log_t_not_increasing", log_text(edit=_set(100, 0, 0.05)), [], "run.csv: t is not increasing at row 102"),
+    ("identify_log_not_uniform", log_text(edit=_gap), [], "run.csv: t is not uniformly sampled"),
+    ("identify_log_nonfinite", log_text(edit=_set(7, 3, np.nan)), [], "run.csv: row 9, column q_motor_1: non-finite"),
+    ("identify_log_not_a_number", log_text().replace("0.001,", "0.001x,", 1), [],
+     "run.csv: row 3, column t: not a number ('0.001x')"),
+    ("identify_log_too_few_samples", log_text(rows=10), [], "log: 10 samples are fewer than the 14 parameters"),
+    ("identify_log_too_short_for_filter", log_text(rows=60), [], "log: 60 samples are too few for the filter"),
+    ("identify_rate_mismatch", log_text(), ["--rate", "500"], "--rate: 500 Hz does not match the log's t"),
+    ("identify_links_mismatch", log_text(links=3), [], "run.csv: the log has columns for 3 links"),
+    ("identify_log_excites_too_little", log_text(rows=2000, edit=_still), [],
+     "log: excites too little to identify m1 c1 + 0.6 m2"),
+    ("identify_cutoff_too_high", log_text(), ["--cutoff", "600"], "--cutoff: must lie in (0, 450) Hz"),
+]
+
+
+@pytest.mark.parametrize("case, text, extra, fragment", IDENTIFY_CASES, ids=[c[0] for c in IDENTIFY_CASES])
+def test_bad_identify(case, text, extra, fragment, tmp_path, monkeypatch, capsys):
+    """``identify`` on a bad log: exit 2, one line, nothing written (the log is the only file there)."""
+    if "identify" not in _subcommands():
+        pytest.skip("no 'identify' subcommand")
+    monkeypatch.chdir(tmp_path)
+    if text is not None:
+        (tmp_path / "run.csv").write_text(text)
+    before = tree_hash(tmp_path)
+    code, err = run_main(["identify", "--log", "run.csv", "--out", "identified.toml", "--quiet", *extra], capsys)
+    assert_one_line(code, err, fragment)
+    assert tree_hash(tmp_path) == before
+
+
+def test_identify_cases_are_real_edits():
+    """The unedited log is read; every bad log differs from it."""
+    from fjm_codegen.identify import read_log
+
+    good = log_text()
+    assert all(text != good for _, text, extra, _ in IDENTIFY_CASES if not extra)
+    assert len({c[0] for c in IDENTIFY_CASES}) == len(IDENTIFY_CASES)
+    import tempfile
+
+    with tempfile.TemporaryDirectory() as d:
+        path = Path(d) / "run.csv"
+        path.write_text(good)
+        assert read_log(path, 2, rate=1000.0).q.shape == (400, 2)
+
+
 # Gaps in the other subcommands, kept visible: each still ends in a traceback (exit 1).
 # ---------------------------------------------------------------- the table in docs/
 
@@ -752,5 +837,5 @@ def test_docs_table_lists_every_case():
     doc = (ROOT / "docs" / "bad_input.md").read_text()
     listed = set(re.findall(r"^\| `([A-Za-z0-9_]+)` \|", doc, flags=re.M))
     ids = {c[0] for c in CONFIG_CASES} | {c[0] for c in ARG_CASES} | {c[0] for c in SUBCOMMAND_CASES}
-    ids |= {c[0] for c in LOOP_CASES}
+    ids |= {c[0] for c in LOOP_CASES} | {c[0] for c in IDENTIFY_CASES}
     assert ids <= listed, sorted(ids - listed)
