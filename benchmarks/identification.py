@@ -1,0 +1,138 @@
+"""From a logged run to the arm's model: the figures of docs/identification.md.
+
+Runs, in a temporary directory, the loop of the command line:
+
+1. ``fjm-codegen excite`` on the paper preset (10 s, fast gains k = 5, C1 = -5 for
+   a 1 kHz loop), timed;
+2. ``fjm-codegen simulate`` of the ``excite`` task through a 1 kHz loop with
+   20-bit encoders on a true plant that differs from the preset by up to 20 %
+   and has motor friction; the log holds the measured (quantised) angles;
+3. ``fjm-codegen identify``, timed (best of ``--repeat``);
+4. the ellipse task on the true plant (ideal 10 kHz loop) under the
+   controllers generated from the nominal, the identified and the true
+   parameters.
+
+Prints the times, the parameter table (true, nominal, identified +- standard
+error) as Markdown, the relative model errors and the steady ellipse errors;
+with ``--figure PATH`` writes the closed-loop error before and after
+identification as PNG.
+
+    python3 benchmarks/identification.py [--repeat 3] [--figure docs/identification_error.png]
+"""
+
+from __future__ import annotations
+
+import argparse
+import contextlib
+import io
+import tempfile
+import time
+import tomllib
+from pathlib import Path
+
+import numpy as np
+
+from fjm_codegen import cli, config, identify, reference, regressor
+from fjm_codegen.simulate import simulate
+from fjm_codegen.tune import dump_toml
+
+LOG_LOOP = "\n[loop.log]\nrate = 1000.0\nlink_encoder_bits = 20\nmotor_encoder_bits = 20\n"
+SCALE = {"mass": (1.2, 0.85), "com": (1.15, 0.82), "inertia": (0.8, 1.18), "motor_inertia": (1.2, 0.83),
+         "stiffness": (0.81, 1.19)}
+FRICTION = {"motor_viscous": [2.0, 1.5], "motor_coulomb": [3.0, 2.0]}
+
+
+def quiet(argv):
+    with contextlib.redirect_stdout(io.StringIO()) as out:
+        code = cli.main([str(a) for a in argv])
+    assert code == 0, (argv, out.getvalue())
+    return out.getvalue()
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--repeat", type=int, default=3, help="identify runs; the best time is printed")
+    parser.add_argument("--figure", default=None, help="write the closed-loop error figure here (PNG)")
+    args = parser.parse_args()
+    d = Path(tempfile.mkdtemp())
+    excite = d / "excite.toml"
+    start = time.perf_counter()
+    summary = quiet(["excite", "--horizon", 10, "--fast-k", 5, "--fast-c1", -5, "--quiet", "--out", excite])
+    t_excite = time.perf_counter() - start
+    print(summary.splitlines()[0])
+    excite.write_text(excite.read_text() + LOG_LOOP)
+    data = tomllib.loads(excite.read_text())
+    for key, factors in SCALE.items():
+        data["arm"][key] = [v * f for v, f in zip(data["arm"][key], factors)]
+    data["arm"].update(FRICTION)
+    true_path = d / "true.toml"
+    true_path.write_text(dump_toml(data))
+    run = d / "run.csv"
+    quiet(["simulate", "--config", excite, "--task", "excite", "--loop", "log", "--horizon", 10, "--plant",
+           true_path, "--out", run])
+    table = np.genfromtxt(run, delimiter=",", names=True)
+    cols = ["t", "meas_q_link_1", "meas_q_link_2", "meas_q_motor_1", "meas_q_motor_2", "u_1", "u_2"]
+    log = d / "log.csv"
+    np.savetxt(log, np.column_stack([table[c] for c in cols]), fmt="%.17g", delimiter=",", comments="",
+               header="t,q_link_1,q_link_2,q_motor_1,q_motor_2,u_1,u_2")
+    identified = d / "identified.toml"
+    times = []
+    for _ in range(max(1, args.repeat)):
+        start = time.perf_counter()
+        quiet(["identify", "--config", excite, "--log", log, "--out", identified])
+        times.append(time.perf_counter() - start)
+    print(f"excite: {t_excite:.1f} s wall (goal < 60 s); identify: best {min(times):.2f} s of {len(times)} "
+          f"(goal < 30 s), {len(table)} samples")
+
+    nominal, true, ident = config.load(excite), config.load(true_path), config.load(identified)
+    result = identify.identify(nominal, identify.read_log(log, 2))
+    lay = regressor.layout(true.arm)
+    t_true = lay.of(true.arm)
+    print("\n| parameter | unit | true | nominal | identified | std. error | error |")
+    print("| --- | --- | ---: | ---: | ---: | ---: | ---: |")
+    for j, (name, unit) in enumerate(zip(lay.names(), lay.units())):
+        if result.determined[j]:
+            est, se = f"{result.theta[j]:.6g}", f"{result.std_error[j]:.2g}"
+            err = f"{(result.theta[j] - t_true[j]) / t_true[j]:+.2%}" if t_true[j] else f"{result.theta[j]:+.3g}"
+        else:
+            est, se, err = "not determined", "", ""
+        print(f"| `{name}` | {unit} | {t_true[j]:.6g} | {result.nominal[j]:.6g} | {est} | {se} | {err} |")
+    rng = np.random.default_rng(0)
+    eD = eG = 0.0
+    gmax = max(np.linalg.norm(reference.bias(true.arm, q, np.zeros(2))) for q in rng.uniform(-np.pi, np.pi, (200, 2)))
+    for q in rng.uniform(-np.pi, np.pi, (500, 2)):
+        Dt = reference.mass_matrix(true.arm, q)
+        eD = max(eD, np.linalg.norm(reference.mass_matrix(ident.arm, q) - Dt, 2) / np.linalg.norm(Dt, 2))
+        Gt = reference.bias(true.arm, q, np.zeros(2))
+        if np.linalg.norm(Gt) > 0.1 * gmax:
+            eG = max(eG, np.linalg.norm(reference.bias(ident.arm, q, np.zeros(2)) - Gt) / np.linalg.norm(Gt))
+    print(f"\nlargest relative error over 500 random q: D {eD:.2e}, G {eG:.2e} (where |G| > 10 % of its max)")
+
+    runs = {}
+    for label, cfg in (("nominal model", nominal), ("identified model", ident), ("true parameters", true)):
+        runs[label] = simulate(cfg, "ellipse", loop="ideal", horizon=10.0, plant=true.arm)
+    ideal = runs["true parameters"].metrics["error_steady"]
+    print("\nellipse on the true plant, ideal 10 kHz loop, steady error (max over [5, 10] s):")
+    for label, r in runs.items():
+        print(f"  {label:17s} {r.metrics['error_steady']:.3e} m  ({r.metrics['error_steady'] / ideal:.3g}x), "
+              f"verdict {r.verdict}")
+    if args.figure:
+        import matplotlib
+
+        matplotlib.use("Agg")
+        import matplotlib.pyplot as plt
+
+        fig, ax = plt.subplots(figsize=(8, 4.5), layout="constrained")
+        for label, r in runs.items():
+            ax.semilogy(r.t[::10], np.maximum(r.error[::10], 1e-9), label=f"controller from the {label}")
+        ax.set_xlabel("time t (s)")
+        ax.set_ylabel("end-effector error |p - p_d| (m)")
+        ax.set_title("Ellipse task on the true plant (+-20 % parameters, motor friction), 10 kHz")
+        ax.grid(True, which="both", alpha=0.3)
+        ax.legend()
+        fig.savefig(args.figure, dpi=110)
+        print(f"wrote {args.figure}")
+
+
+if __name__ == "__main__":
+    main()
