@@ -95,7 +95,8 @@ def main() -> None:
             est, se = f"{result.theta[j]:.6g}", f"{result.std_error[j]:.2g}"
             err = f"{(result.theta[j] - t_true[j]) / t_true[j]:+.2%}" if t_true[j] else f"{result.theta[j]:+.3g}"
         else:
-            est, se, err = "not determined", "", ""
+            est = f"not determined (fit: {result.dropped[j]:.2g} +- {result.dropped_se[j]:.2g})"
+            se, err = "", ""
         print(f"| `{name}` | {unit} | {t_true[j]:.6g} | {result.nominal[j]:.6g} | {est} | {se} | {err} |")
     rng = np.random.default_rng(0)
     eD = eG = 0.0

@@ -204,6 +204,9 @@ class Identification:
     std_error: np.ndarray
     determined: np.ndarray
     excited: np.ndarray
+    #: For parameters that are not determined: the estimate and standard error of the fit that dropped them.
+    dropped: np.ndarray
+    dropped_se: np.ndarray
     residual_rms: np.ndarray
     torque_rms: float
     rows: int
@@ -221,11 +224,15 @@ class Identification:
             if not self.excited[j]:
                 status = "not determined (not excited): nominal kept"
             elif not self.determined[j]:
-                status = "not determined: nominal kept"
+                status = (f"not determined (fit gave {self.dropped[j]:.3g} +- {self.dropped_se[j]:.2g}): "
+                          "nominal kept")
             else:
                 status = "determined"
-            lines.append(f"{name:<{width}}  {units[j]:<9}  {self.nominal[j]:>12.6g}  {self.theta[j]:>12.6g}  "
-                         f"{self.std_error[j]:>10.3g}  {100 * rel:>7.3g}%  {status}")
+            if self.determined[j]:
+                values = f"{self.theta[j]:>12.6g}  {self.std_error[j]:>10.3g}  {100 * rel:>7.3g}%"
+            else:
+                values = f"{'-':>12}  {'-':>10}  {'-':>8}"
+            lines.append(f"{name:<{width}}  {units[j]:<9}  {self.nominal[j]:>12.6g}  {values}  {status}")
         n = self.layout.n
         res = ", ".join(f"motor {i + 1} {self.residual_rms[i]:.3g}" for i in range(n))
         res += ", " + ", ".join(f"link {i + 1} {self.residual_rms[n + i]:.3g}" for i in range(n))
@@ -278,6 +285,7 @@ def identify(config: Config, log: Log, cutoff: float | None = None,
     determined = excited.copy()
     theta = nominal.copy()
     std = np.full(p, np.inf)
+    dropped, dropped_se = np.full(p, np.nan), np.full(p, np.nan)  # the estimate when it was dropped
     for _ in range(p):  # drop the undetermined parameters one pass at a time
         free = np.flatnonzero(determined)
         if free.size == 0:
@@ -294,6 +302,8 @@ def identify(config: Config, log: Log, cutoff: float | None = None,
         bad = free[rel > max_rel_error]
         if bad.size == 0:
             break
+        dropped[bad] = est[rel > max_rel_error]
+        dropped_se[bad] = err[rel > max_rel_error]
         determined[bad] = False
     fixed = np.flatnonzero(~determined)
     r = y - Y @ theta
@@ -306,7 +316,7 @@ def identify(config: Config, log: Log, cutoff: float | None = None,
     new_arm = arm_from(arm, lay, theta, determined)
     u_rms = float(np.sqrt(np.mean(sig.values[:, 6 * n:] ** 2)))
     result = Identification(layout=lay, nominal=nominal, theta=theta, std_error=std, determined=determined,
-                            excited=excited, residual_rms=rms, torque_rms=u_rms, rows=N, arm=new_arm,
+                            excited=excited, dropped=dropped, dropped_se=dropped_se, residual_rms=rms, torque_rms=u_rms, rows=N, arm=new_arm,
                             wall_time=0.0, signals=sig)
     del fixed
     result.wall_time = time.perf_counter() - start
