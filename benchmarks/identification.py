@@ -53,6 +53,8 @@ def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--repeat", type=int, default=3, help="identify runs; the best time is printed")
     parser.add_argument("--figure", default=None, help="write the closed-loop error figure here (PNG)")
+    parser.add_argument("--cutoffs", default="10,20,40,80,150",
+                        help="filter cutoffs (Hz) at which to print the errors of J and D (comma list)")
     args = parser.parse_args()
     d = Path(tempfile.mkdtemp())
     excite = d / "excite.toml"
@@ -108,6 +110,16 @@ def main() -> None:
         if np.linalg.norm(Gt) > 0.1 * gmax:
             eG = max(eG, np.linalg.norm(reference.bias(ident.arm, q, np.zeros(2)) - Gt) / np.linalg.norm(Gt))
     print(f"\nlargest relative error over 500 random q: D {eD:.2e}, G {eG:.2e} (where |G| > 10 % of its max)")
+
+    print("\n| cutoff (Hz) | J1 | J2 | largest D error (100 random q) | largest error of any identified parameter |")
+    print("| ---: | ---: | ---: | ---: | ---: |")
+    for cutoff in (float(c) for c in args.cutoffs.split(",") if c):
+        r = identify.identify(nominal, identify.read_log(log, 2), cutoff=cutoff)
+        Jerr = (np.asarray(r.arm.motor_inertia) - true.arm.motor_inertia) / true.arm.motor_inertia
+        worst = max(np.linalg.norm(reference.mass_matrix(r.arm, q) - reference.mass_matrix(true.arm, q), 2)
+                    / np.linalg.norm(reference.mass_matrix(true.arm, q), 2) for q in rng.uniform(-np.pi, np.pi, (100, 2)))
+        errs = [abs(r.theta[j] - t_true[j]) / t_true[j] for j in range(lay.size) if t_true[j] and r.determined[j]]
+        print(f"| {cutoff:g} | {Jerr[0]:+.2%} | {Jerr[1]:+.2%} | {worst:.2e} | {max(errs):.2%} |")
 
     runs = {}
     for label, cfg in (("nominal model", nominal), ("identified model", ident), ("true parameters", true)):

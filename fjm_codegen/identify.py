@@ -15,6 +15,9 @@ Method (docs/identification.md has the details and the measured figures):
    the filtered angles. Filtering and differentiation are linear and
    time-invariant, so they commute: the linear terms of the equations
    (``J q_m''``, ``K (q_m - q)``, ...) see exactly the same filter on both sides.
+   The Coulomb term is nearly a sign, and the filtered sign is not the sign
+   of the filtered rate: around each reversal of a motor's rate (within
+   :data:`REVERSAL_GUARD` cutoff periods) that motor's equation is left out.
    ``edge`` samples at each end (filter transients) are dropped, and the rest
    is decimated to about four samples per cutoff period, so that neighbouring
    residuals are roughly independent.
@@ -53,10 +56,11 @@ from .config import Arm, Config
 from .regressor import JOINT_GROUPS, Layout, layout, stacked, standard_parameters
 
 #: Default low-pass cutoff (Hz) of the zero-phase filter, capped at :data:`CUTOFF_FRACTION` of the
-#: sample rate. It lies above the joint resonances ``sqrt(K / J) / 2 pi`` (about 40 Hz for the
-#: paper's arm), through which the motor inertias show.
-CUTOFF = 80.0
+#: sample rate (docs/identification.md has the errors at other cutoffs).
+CUTOFF = 20.0
 CUTOFF_FRACTION = 0.2
+#: Half-width, in cutoff periods, of the window around a motor rate reversal whose motor rows are dropped.
+REVERSAL_GUARD = 2.0
 #: Relative standard error above which a parameter counts as not determined.
 MAX_REL_ERROR = 0.1
 #: Butterworth order of the filter (filtfilt doubles it).
@@ -150,6 +154,8 @@ class Signals:
     cutoff: float
     edge: int
     step: int
+    #: (N, n): whether joint i's motor rate reverses nearby (its motor equation is then left out).
+    near_reversal: np.ndarray | None = None
 
 
 def prepare(log: Log, cutoff: float | None = None) -> Signals:
@@ -178,7 +184,13 @@ def prepare(log: Log, cutoff: float | None = None) -> Signals:
     dqm, ddqm = _derivatives(qm, h)
     keep = slice(edge, len(log.t) - edge, step)
     values = np.hstack([q, dq, ddq, qm, dqm, ddqm, u])[keep]
-    return Signals(t=log.t[keep], values=values, cutoff=cutoff, edge=edge, step=step)
+    # motor rate reversals: within REVERSAL_GUARD / cutoff of one, joint i's motor equation is left out
+    guard = int(math.ceil(REVERSAL_GUARD * fs / cutoff))
+    near = np.zeros(dqm.shape, bool)
+    for i in range(dqm.shape[1]):
+        for k in np.flatnonzero(np.sign(dqm[1:, i]) != np.sign(dqm[:-1, i])):
+            near[max(0, k - guard):k + guard + 1, i] = True
+    return Signals(t=log.t[keep], values=values, cutoff=cutoff, edge=edge, step=step, near_reversal=near[keep])
 
 
 def _derivatives(x: np.ndarray, h: float) -> tuple[np.ndarray, np.ndarray]:
@@ -210,6 +222,7 @@ class Identification:
     residual_rms: np.ndarray
     torque_rms: float
     rows: int
+    dropped_rows: int
     arm: Arm
     wall_time: float
     signals: Signals = field(repr=False)
@@ -237,7 +250,8 @@ class Identification:
         res = ", ".join(f"motor {i + 1} {self.residual_rms[i]:.3g}" for i in range(n))
         res += ", " + ", ".join(f"link {i + 1} {self.residual_rms[n + i]:.3g}" for i in range(n))
         lines.append(f"residual RMS (N m): {res}; torque RMS {self.torque_rms:.4g} N m; {self.rows} samples used "
-                     f"(filter {self.signals.cutoff:g} Hz, 1 in {self.signals.step} samples); "
+                     f"(filter {self.signals.cutoff:g} Hz, 1 in {self.signals.step} samples; {self.dropped_rows} motor "
+                     f"equations left out near rate reversals); "
                      f"wall {self.wall_time:.2f} s")
         return "\n".join(lines)
 
@@ -277,8 +291,12 @@ def identify(config: Config, log: Log, cutoff: float | None = None,
         raise IdentifyError(f"--max-rel-error: must lie in (0, 1), got {max_rel_error:g}")
     sig = prepare(log, cutoff)
     Y, y = stacked(arm, sig.values)
+    motor_rows = np.arange(len(sig.t))[:, None] * 2 * n + np.arange(n)[None, :]  # (N, n): row of joint i
+    drop = motor_rows[sig.near_reversal]
+    rows = np.setdiff1d(np.arange(len(y)), drop)
+    Y, y = Y[rows], y[rows]
+    blocks = np.tile(np.arange(2 * n), len(sig.t))[rows]
     N = len(sig.t)
-    blocks = np.tile(np.arange(2 * n), N)
     nominal = lay.of(arm)
     norms = np.linalg.norm(Y, axis=0)
     excited = norms > 1e-9 * max(norms.max(), 1e-300)
@@ -316,7 +334,8 @@ def identify(config: Config, log: Log, cutoff: float | None = None,
     new_arm = arm_from(arm, lay, theta, determined)
     u_rms = float(np.sqrt(np.mean(sig.values[:, 6 * n:] ** 2)))
     result = Identification(layout=lay, nominal=nominal, theta=theta, std_error=std, determined=determined,
-                            excited=excited, dropped=dropped, dropped_se=dropped_se, residual_rms=rms, torque_rms=u_rms, rows=N, arm=new_arm,
+                            excited=excited, dropped=dropped, dropped_se=dropped_se, residual_rms=rms, torque_rms=u_rms, rows=N,
+                            dropped_rows=int(sig.near_reversal.sum()), arm=new_arm,
                             wall_time=0.0, signals=sig)
     del fixed
     result.wall_time = time.perf_counter() - start

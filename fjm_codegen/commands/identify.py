@@ -68,7 +68,7 @@ def register(subparsers, common) -> None:
     p.add_argument("--rate", type=_positive_float("Hz"), default=None,
                    help="sample rate of the log, Hz, checked against its t (default: from t)")
     p.add_argument("--cutoff", type=_positive_float("Hz"), default=None,
-                   help="low-pass cutoff, Hz (default: 80, at most a fifth of the sample rate)")
+                   help="low-pass cutoff, Hz (default: 20, at most a fifth of the sample rate)")
     p.add_argument("--max-rel-error", type=float, default=0.1,
                    help="relative standard error above which a parameter is not determined (default: 0.1)")
     p.add_argument("--out", default="identified.toml", help="config to write (default: identified.toml)")
