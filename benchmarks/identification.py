@@ -121,6 +121,22 @@ def main() -> None:
         errs = [abs(r.theta[j] - t_true[j]) / t_true[j] for j in range(lay.size) if t_true[j] and r.determined[j]]
         print(f"| {cutoff:g} | {Jerr[0]:+.2%} | {Jerr[1]:+.2%} | {worst:.2e} | {max(errs):.2%} |")
 
+    for cutoff in (20.0, 150.0):
+        ls = identify.identify(nominal, identify.read_log(log, 2), cutoff=cutoff)
+        start = time.perf_counter()
+        ref = identify.identify(nominal, identify.read_log(log, 2), cutoff=cutoff, refine=True)
+        t_ref = time.perf_counter() - start
+        errs = []
+        for r in (ls, ref):
+            worst = max(np.linalg.norm(reference.mass_matrix(r.arm, q) - reference.mass_matrix(true.arm, q), 2)
+                        / np.linalg.norm(reference.mass_matrix(true.arm, q), 2) for q in rng.uniform(-np.pi, np.pi, (100, 2)))
+            par = max(abs(r.theta[j] - t_true[j]) / t_true[j] for j in range(lay.size) if t_true[j] and r.determined[j])
+            errs.append((worst, par))
+        info = ref.refinement
+        print(f"--refine from the {cutoff:g} Hz fit: D error {errs[0][0]:.2e} -> {errs[1][0]:.2e}, largest parameter "
+              f"error {errs[0][1]:.2%} -> {errs[1][1]:.2%}, angle RMS {info['rms_rad_start']:.3g} -> "
+              f"{info['rms_rad']:.3g} rad, IPOPT {info['status']}, identify --refine {t_ref:.1f} s")
+
     runs = {}
     for label, cfg in (("nominal model", nominal), ("identified model", ident), ("true parameters", true)):
         runs[label] = simulate(cfg, "ellipse", loop="ideal", horizon=10.0, plant=true.arm)

@@ -158,8 +158,12 @@ class Signals:
     near_reversal: np.ndarray | None = None
 
 
-def prepare(log: Log, cutoff: float | None = None) -> Signals:
-    """Zero-phase filtering and differentiation (module docstring, step 1)."""
+def prepare(log: Log, cutoff: float | None = None, full: bool = False):
+    """Zero-phase filtering and differentiation (module docstring, step 1).
+
+    With ``full``, returns instead ``{"x": (N, 4n)}``: the filtered state
+    ``[q, q', q_m, q_m']`` at every sample (initial states for :mod:`fjm_codegen.refine`).
+    """
     from scipy.signal import butter, filtfilt
 
     fs = log.rate
@@ -182,6 +186,8 @@ def prepare(log: Log, cutoff: float | None = None) -> Signals:
     q, qm, u = smooth(log.q), smooth(log.qm), smooth(u_mid)
     dq, ddq = _derivatives(q, h)
     dqm, ddqm = _derivatives(qm, h)
+    if full:
+        return {"x": np.hstack([q, dq, qm, dqm])}
     keep = slice(edge, len(log.t) - edge, step)
     values = np.hstack([q, dq, ddq, qm, dqm, ddqm, u])[keep]
     # motor rate reversals: within REVERSAL_GUARD / cutoff of one, joint i's motor equation is left out
@@ -191,6 +197,11 @@ def prepare(log: Log, cutoff: float | None = None) -> Signals:
         for k in np.flatnonzero(np.sign(dqm[1:, i]) != np.sign(dqm[:-1, i])):
             near[max(0, k - guard):k + guard + 1, i] = True
     return Signals(t=log.t[keep], values=values, cutoff=cutoff, edge=edge, step=step, near_reversal=near[keep])
+
+
+def prepare_full(log: Log, cutoff: float) -> dict:
+    """The filtered state at every sample: ``prepare(log, cutoff, full=True)``."""
+    return prepare(log, cutoff, full=True)
 
 
 def _derivatives(x: np.ndarray, h: float) -> tuple[np.ndarray, np.ndarray]:
@@ -226,6 +237,8 @@ class Identification:
     arm: Arm
     wall_time: float
     signals: Signals = field(repr=False)
+    #: Set by :func:`fjm_codegen.refine.refine`: IPOPT status, angle residual RMS (rad), windows, wall time.
+    refinement: dict | None = None
 
     def table(self) -> str:
         names, units = self.layout.names(), self.layout.units()
@@ -249,7 +262,13 @@ class Identification:
         n = self.layout.n
         res = ", ".join(f"motor {i + 1} {self.residual_rms[i]:.3g}" for i in range(n))
         res += ", " + ", ".join(f"link {i + 1} {self.residual_rms[n + i]:.3g}" for i in range(n))
-        lines.append(f"residual RMS (N m): {res}; torque RMS {self.torque_rms:.4g} N m; {self.rows} samples used "
+        if self.refinement:
+            ref = self.refinement
+            lines.append(f"refined by output error over the full plant ({ref['segments']} windows of "
+                         f"{ref['samples']} samples, IPOPT {ref['status']}): angle residual RMS "
+                         f"{ref['rms_rad']:.3g} rad (least squares: {ref['rms_rad_start']:.3g}); "
+                         f"{ref['wall_time']:.1f} s")
+        lines.append(f"least-squares residual RMS (N m): {res}; torque RMS {self.torque_rms:.4g} N m; {self.rows} samples used "
                      f"(filter {self.signals.cutoff:g} Hz, 1 in {self.signals.step} samples; {self.dropped_rows} motor "
                      f"equations left out near rate reversals); "
                      f"wall {self.wall_time:.2f} s")
@@ -278,7 +297,7 @@ def _wls(Y, y, blocks, nb):
 
 
 def identify(config: Config, log: Log, cutoff: float | None = None,
-             max_rel_error: float = MAX_REL_ERROR) -> Identification:
+             max_rel_error: float = MAX_REL_ERROR, refine: bool = False) -> Identification:
     """Identify the arm of ``config`` (the nominal model) from ``log``."""
     start = time.perf_counter()
     arm = config.arm
@@ -338,6 +357,10 @@ def identify(config: Config, log: Log, cutoff: float | None = None,
                             dropped_rows=int(sig.near_reversal.sum()), arm=new_arm,
                             wall_time=0.0, signals=sig)
     del fixed
+    if refine:
+        from .refine import refine as output_error
+
+        result = output_error(config, log, result)
     result.wall_time = time.perf_counter() - start
     return result
 

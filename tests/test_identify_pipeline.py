@@ -96,3 +96,24 @@ def test_identified_controller_tracks_like_the_true_one(loop_run):
     assert ident.verdict == "ok"
     assert ident.metrics["error_steady"] <= 1.5 * ideal, (ident.metrics["error_steady"], ideal)
     assert nominal > 10 * ideal, (nominal, ideal)
+
+
+def _worst_D(a, b, rng):
+    return max(np.linalg.norm(reference.mass_matrix(a, q) - reference.mass_matrix(b, q), 2)
+               / np.linalg.norm(reference.mass_matrix(b, q), 2) for q in rng.uniform(-np.pi, np.pi, (100, 2)))
+
+
+def test_output_error_refinement_recovers_from_a_biased_fit(loop_run, rng):
+    """At a 150 Hz cutoff the differentiated quantisation biases the least squares (D off by > 1 %);
+    the output-error refinement over the full plant brings it back within 0.5 %."""
+    from fjm_codegen import identify
+
+    log = identify.read_log(loop_run["log"], 2)
+    true = loop_run["true"].arm
+    ls = identify.identify(loop_run["excite"], log, cutoff=150.0)
+    refined = identify.identify(loop_run["excite"], log, cutoff=150.0, refine=True)
+    assert _worst_D(ls.arm, true, rng) > 0.01
+    assert _worst_D(refined.arm, true, rng) < 0.005
+    assert refined.refinement["rms_rad"] < 0.2 * refined.refinement["rms_rad_start"]
+    for key in ("motor_inertia", "stiffness", "motor_viscous", "motor_coulomb"):
+        np.testing.assert_allclose(getattr(refined.arm, key), getattr(true, key), rtol=0.01, err_msg=key)

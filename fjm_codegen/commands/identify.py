@@ -17,7 +17,9 @@ angles and torques, central differences for rates and accelerations; the
 motor and link equations as a regressor linear in the base parameters (CasADi
 AD of the symbolic model); weighted least squares with standard errors.
 A parameter with a relative standard error above --max-rel-error is reported
-as not determined and keeps its nominal value. Printed: each parameter with
+as not determined and keeps its nominal value. --refine then fits the full
+flexible plant's simulated angles to the logged ones over 20 windows of 50
+samples (IPOPT with a Gauss-Newton Hessian). Printed: each parameter with
 nominal value, estimate, standard error and status, and the residual RMS of
 each equation.
 
@@ -42,7 +44,7 @@ def run(args) -> int:
     source = Path(args.config) if args.config else preset_path("paper")
     try:
         log = read_log(args.log, cfg.arm.n, rate=args.rate)
-        result = identify(cfg, log, cutoff=args.cutoff, max_rel_error=args.max_rel_error)
+        result = identify(cfg, log, cutoff=args.cutoff, max_rel_error=args.max_rel_error, refine=args.refine)
     except IdentifyError as exc:
         raise UsageError(str(exc)) from None
     data = identified_config(tomllib.loads(source.read_text(encoding="utf-8")), result)
@@ -71,6 +73,9 @@ def register(subparsers, common) -> None:
                    help="low-pass cutoff, Hz (default: 20, at most a fifth of the sample rate)")
     p.add_argument("--max-rel-error", type=float, default=0.1,
                    help="relative standard error above which a parameter is not determined (default: 0.1)")
+    p.add_argument("--refine", action="store_true",
+                   help="refine the least-squares estimates by output error over the full flexible plant (IPOPT, "
+                        "Gauss-Newton; 20 windows of 50 samples)")
     p.add_argument("--out", default="identified.toml", help="config to write (default: identified.toml)")
     p.add_argument("--quiet", action="store_true", help="accepted for symmetry with the other commands (no progress bar)")
     p.set_defaults(func=run)
