@@ -260,19 +260,18 @@ def design(config: Config, horizon: float = 10.0, period: float | None = None, h
     ubg = np.r_[np.ones(ng - n), np.zeros(n)]
 
     rng = np.random.default_rng(seed)
-    f_g_num = f_g
     best = None
     cond_start = None
     for _ in tqdm(range(starts), disable=not progress_enabled(progress), desc="excite", unit="start"):
-        x0 = rng.normal(size=x.numel()) / np.repeat(np.arange(1, L + 1), 1)[np.tile(np.arange(L), 2 * n)]
+        x0 = rng.normal(size=x.numel()) / np.tile(np.arange(1, L + 1), 2 * n)  # harmonic l: amplitude 1/l
         x0 = _fix_start_rate(x0, n, L)
-        scale = np.max(np.abs(np.array(f_g_num(x0)).ravel()[:ng - n]))
+        scale = np.max(np.abs(np.array(f_g(x0)).ravel()[:ng - n]))
         x0 = x0 * (0.5 / scale)
         c0 = float(cond_cb(f_Wn(x0)))
         cond_start = c0 if cond_start is None else min(cond_start, c0)
         sol = solver(x0=x0, lbg=lbg, ubg=ubg)
         xs = np.array(sol["x"]).ravel()
-        viol = np.max(np.abs(np.array(f_g_num(xs)).ravel()[:ng - n]))
+        viol = np.max(np.abs(np.array(f_g(xs)).ravel()[:ng - n]))
         status = solver.stats()["return_status"]
         c = float(sol["f"])
         if viol > 1 + 1e-6:  # infeasible: scale back into the limits

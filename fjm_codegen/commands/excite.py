@@ -65,7 +65,7 @@ def run(args) -> int:
 
 
 def register(subparsers, common) -> None:
-    from .simulate import _positive_float, _positive_int
+    from .simulate import _positive_float
 
     p = subparsers.add_parser("excite", help="design a periodic excitation trajectory for identification",
                               description="Design a Fourier-series joint trajectory that minimises the condition "
@@ -90,4 +90,3 @@ def register(subparsers, common) -> None:
     p.add_argument("--out", default="excite.toml", help="config to write (default: excite.toml)")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
     p.set_defaults(func=run)
-    del _positive_int
