@@ -30,6 +30,8 @@ TASK_KINDS = ("joint_angle", "joint_velocity", "end_effector", "raw")
 PINV_METHODS = ("svd", "damped")
 FAST_LAWS = ("paper", "corrected")  # "corrected": slow-manifold correction, see law.py
 _NAME = re.compile(r"^[a-z][a-z0-9_]{0,31}$")
+#: Optional per-link friction and damping keys of ``[arm]`` (all default to 0).
+FRICTION_KEYS = ("motor_viscous", "motor_coulomb", "joint_damping")
 
 
 @dataclass(frozen=True)
@@ -46,8 +48,22 @@ class Arm:
     #: Per-joint torque limits, N m: always a tuple of n floats. A single
     #: number given here (or in the config) is broadcast to every joint.
     torque_limit: tuple[float, ...] = 1000.0
+    #: Motor viscous friction, N m s/rad (per link; acts on the motor rate).
+    motor_viscous: tuple[float, ...] = ()
+    #: Motor Coulomb friction, N m (per link): ``motor_coulomb * tanh(dq_motor / coulomb_smoothing)``.
+    motor_coulomb: tuple[float, ...] = ()
+    #: Joint damping, N m s/rad (per link; acts on ``dq_motor - dq_link``).
+    joint_damping: tuple[float, ...] = ()
+    #: Rate (rad/s) that smooths the sign of the Coulomb friction.
+    coulomb_smoothing: float = 1e-3
 
     def __post_init__(self):
+        for key in FRICTION_KEYS:  # absent: no friction (zeros)
+            values = tuple(float(v) for v in getattr(self, key)) or (0.0,) * len(self.mass)
+            if len(values) != len(self.mass):
+                raise ValueError(f"{key} has {len(values)} values for {len(self.mass)} links")
+            object.__setattr__(self, key, values)
+        object.__setattr__(self, "coulomb_smoothing", float(self.coulomb_smoothing))
         limit = self.torque_limit
         if isinstance(limit, (int, float)):
             limit = (float(limit),) * len(self.mass)
@@ -59,6 +75,11 @@ class Arm:
     @property
     def n(self) -> int:
         return len(self.mass)
+
+    @property
+    def has_friction(self) -> bool:
+        """Whether any friction or damping coefficient is nonzero."""
+        return any(v != 0 for key in FRICTION_KEYS for v in getattr(self, key))
 
     @property
     def max_torque_limit(self) -> float:
@@ -188,6 +209,27 @@ class LoopModel:
         return ", ".join(parts)
 
 
+#: Defaults of the optional ``[excite]`` table: joint angle limit (rad, from the
+#: hanging pose), joint rate limit (rad/s) and the fraction of ``arm.torque_limit``
+#: the excitation may use (the rest is left to the controller that tracks it).
+EXCITE_ANGLE_LIMIT = 1.5
+EXCITE_RATE_LIMIT = 3.0
+EXCITE_TORQUE_FRACTION = 0.5
+
+
+@dataclass(frozen=True)
+class ExciteLimits:
+    """Limits of an excitation trajectory (``[excite]``), one value per joint.
+
+    ``torque_limit`` bounds the rigid-body torque ``M q'' + C q' + G + F(q')``
+    of the nominal model along the trajectory.
+    """
+
+    angle_limit: tuple[float, ...]
+    rate_limit: tuple[float, ...]
+    torque_limit: tuple[float, ...]
+
+
 @dataclass(frozen=True)
 class Config:
     arm: Arm
@@ -195,6 +237,16 @@ class Config:
     pinv: PinvOptions = field(default_factory=PinvOptions)
     source: str = "<built-in>"
     loops: dict[str, LoopModel] = field(default_factory=dict)
+    #: ``[excite]``: limits of ``fjm-codegen excite`` (defaults when the table is absent).
+    excite: ExciteLimits | None = None
+
+    def excite_limits(self) -> ExciteLimits:
+        """The ``[excite]`` limits, or the documented defaults."""
+        if self.excite is not None:
+            return self.excite
+        n = self.arm.n
+        return ExciteLimits(angle_limit=(EXCITE_ANGLE_LIMIT,) * n, rate_limit=(EXCITE_RATE_LIMIT,) * n,
+                            torque_limit=tuple(EXCITE_TORQUE_FRACTION * v for v in self.arm.torque_limit))
 
     def task(self, name: str) -> Task:
         if name not in self.tasks:
@@ -239,7 +291,7 @@ def load(path: str | Path | None = None) -> Config:
 
 
 def from_dict(data: dict, source: str = "<dict>") -> Config:
-    _check_keys(data, {"arm", "task", "pinv", "loop"}, "")
+    _check_keys(data, {"arm", "task", "pinv", "loop", "excite"}, "")
     arm = _arm(_table(data, "arm", ""))
     pinv = _pinv(data.get("pinv", {}))
     tasks_table = _table(data, "task", "")
@@ -264,7 +316,34 @@ def from_dict(data: dict, source: str = "<dict>") -> Config:
         if not isinstance(table, dict):
             raise ConfigError(where, "must be a table")
         loops[name] = _loop(name, table, where)
-    return Config(arm=arm, tasks=tasks, pinv=pinv, source=source, loops=loops)
+    excite = _excite(data["excite"], arm) if "excite" in data else None
+    return Config(arm=arm, tasks=tasks, pinv=pinv, source=source, loops=loops, excite=excite)
+
+
+def _excite(table, arm: Arm) -> ExciteLimits:
+    if not isinstance(table, dict):
+        raise ConfigError("excite", "must be a table")
+    _check_keys(table, {"angle_limit", "rate_limit", "torque_limit"}, "excite")
+    defaults = {"angle_limit": (EXCITE_ANGLE_LIMIT,) * arm.n, "rate_limit": (EXCITE_RATE_LIMIT,) * arm.n,
+                "torque_limit": tuple(EXCITE_TORQUE_FRACTION * v for v in arm.torque_limit)}
+    units = {"angle_limit": "rad", "rate_limit": "rad/s", "torque_limit": "N m"}
+    values = {}
+    for key, default in defaults.items():
+        where = f"excite.{key}"
+        value = table.get(key, list(default))
+        if isinstance(value, list):
+            if len(value) != arm.n:
+                raise ConfigError(where, f"has {len(value)} values but arm.mass has {arm.n} "
+                                         "(give one number for every joint, or one per link)")
+            got = tuple(_number(v, f"{where}[{i}]") for i, v in enumerate(value))
+        else:
+            got = (_number(value, where),) * arm.n
+        for i, v in enumerate(got):
+            if v <= 0:
+                raise ConfigError(where if not isinstance(value, list) else f"{where}[{i}]",
+                                  f"must be positive ({units[key]}), got {v:g}")
+        values[key] = got
+    return ExciteLimits(**values)
 
 
 #: Largest control rate accepted, Hz (a sample every microsecond).
@@ -364,7 +443,8 @@ _ARM_LISTS = ("mass", "length", "com", "inertia", "motor_inertia", "stiffness")
 
 
 def _arm(table: dict) -> Arm:
-    _check_keys(table, set(_ARM_LISTS) | {"gravity", "torque_limit"}, "arm")
+    _check_keys(table, set(_ARM_LISTS) | set(FRICTION_KEYS) | {"gravity", "torque_limit", "coulomb_smoothing"},
+                "arm")
     lists = {}
     for key in _ARM_LISTS:
         where = f"arm.{key}"
@@ -388,7 +468,25 @@ def _arm(table: dict) -> Arm:
     gravity = _number(table.get("gravity", 9.81), "arm.gravity")
     if gravity < 0:
         raise ConfigError("arm.gravity", "must be >= 0 (it acts along -y)")
-    return Arm(**lists, gravity=gravity, torque_limit=_torque_limit(table.get("torque_limit", 1000.0), n))
+    friction = {}
+    for key in FRICTION_KEYS:
+        if key not in table:
+            continue
+        where = f"arm.{key}"
+        values = table[key]
+        if not isinstance(values, list):
+            raise ConfigError(where, f"must be a list with one value per link, got {values!r}")
+        if len(values) != n:
+            raise ConfigError(where, f"has {len(values)} values but arm.mass has {n} (one per link)")
+        friction[key] = tuple(_number(v, f"{where}[{i}]") for i, v in enumerate(values))
+        for i, v in enumerate(friction[key]):
+            if v < 0:
+                raise ConfigError(f"{where}[{i}]", f"must be >= 0, got {v:g}")
+    smoothing = _number(table.get("coulomb_smoothing", 1e-3), "arm.coulomb_smoothing")
+    if smoothing <= 0:
+        raise ConfigError("arm.coulomb_smoothing", f"must be positive (rad/s), got {smoothing:g}")
+    return Arm(**lists, gravity=gravity, torque_limit=_torque_limit(table.get("torque_limit", 1000.0), n),
+               coulomb_smoothing=smoothing, **friction)
 
 
 def _torque_limit(value, n: int) -> tuple[float, ...]:
