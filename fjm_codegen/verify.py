@@ -33,6 +33,10 @@ TOLERANCE = 1e-9
 #: The corrected fast law's reference differentiates e_s by finite differences
 #: (fourth order), which are good to about 1e-10 relative; allow 1e-8.
 TOLERANCE_CORRECTED = 1e-8
+#: The same for the torque before the clip. Away from the limit u_raw is u; beyond it, where |u_raw| runs to
+#: many times the limit, the reference's finite-difference rate of the slow torque is good to about 1e-8
+#: of that rate, not of u_raw, and the two differ by up to 6.5e-8 of |u_raw| over 2,000 states.
+RAW_TOLERANCE_CORRECTED = 1e-7
 #: ``u_raw`` is not clipped, so near a singular pose it carries the full
 #: sensitivity of the pseudo-inverse: two correct implementations differ by
 #: about machine epsilon times cond(A M^-1 B) (at 10,000 ellipse states the C
@@ -228,7 +232,7 @@ def _kept_condition(Phi: np.ndarray, pinv) -> float:
 
 
 def compare(controller: CompiledController, reference: ReferenceController, t, x, singular,
-            tolerance: float = TOLERANCE) -> VerifyResult:
+            tolerance: float = TOLERANCE, raw_tolerance: float | None = None) -> VerifyResult:
     raw = getattr(controller, "has_raw", False)
     if raw:
         status, u_c, u_raw_c = controller.batch_raw(t, x)
@@ -250,7 +254,7 @@ def compare(controller: CompiledController, reference: ReferenceController, t, x
             raw_scale = max(np.max(np.abs(parts["u_raw"])), floor)
             raw_errors[i] = np.max(np.abs(u_raw_c[i] - parts["u_raw"])) / raw_scale
             cond = _kept_condition(parts["Phi"], reference.pinv)
-            raw_used[i] = raw_errors[i] / (tolerance + RAW_COND_FACTOR * np.finfo(float).eps * cond)
+            raw_used[i] = raw_errors[i] / ((raw_tolerance or tolerance) + RAW_COND_FACTOR * np.finfo(float).eps * cond)
     errors[~np.isfinite(errors)] = np.inf
     raw_errors[~np.isfinite(raw_errors)] = np.inf
     raw_used[~np.isfinite(raw_used)] = np.inf
@@ -278,9 +282,10 @@ def verify_controller(config: Config, task: str, controller: CompiledController,
     reference = ReferenceController(config.arm, config.task(task), config.pinv)
     if tolerance is None:
         tolerance = TOLERANCE_CORRECTED if config.task(task).fast_law == "corrected" else TOLERANCE
+    raw_tolerance = RAW_TOLERANCE_CORRECTED if config.task(task).fast_law == "corrected" else None
     rng = np.random.default_rng([seed, samples, *task.encode()])
     t, x, singular = sample_states(reference, samples, rng)
-    return compare(controller, reference, t, x, singular, tolerance)
+    return compare(controller, reference, t, x, singular, tolerance, raw_tolerance)
 
 
 # ---------------------------------------------------------------- provenance of a generated controller
@@ -410,7 +415,8 @@ def header_mismatches(header: str, config: Config, task_name: str) -> list[Misma
     if limit_line is not None:  # "|u_i| <= 1000." or one value per joint
         recorded = _numbers(re.sub(r"\bu(?:_\w+|\[\w+\])", "", limit_line.split("<=", 1)[1]))
         if recorded and not _same_numbers(recorded, arm.torque_limit, arm.n):
-            shown = ", ".join(_fmt(v) for v in np.atleast_1d(arm.torque_limit))
+            limits = np.atleast_1d(arm.torque_limit)
+            shown = _fmt(limits[0]) if len(set(limits.tolist())) == 1 else ", ".join(_fmt(v) for v in limits)
             out.append(Mismatch("torque limit", f"torque limit {', '.join(_fmt(v) for v in recorded)} N m",
                                 f"{shown} N m"))
     m = re.search(rf"pseudo-inverse: (Moore-Penrose, rcond = ({_NUM})(?: \(configured ({_NUM}))?"

@@ -97,7 +97,7 @@ def test_families_of_states():
     assert np.linalg.matrix_rank(parts[int(np.flatnonzero(np.all(q == 0, axis=1))[0])]["A"]) == 1
     # the deflection K (q_m - q) is within the limit of what the slow law asks for, except in the far-off family
     off = np.array([np.max(np.abs(K * (q_m[i] - q[i]) - parts[i]["e_s"])) for i in range(count)])
-    near = off <= cfg.arm.torque_limit
+    near = off <= max(cfg.arm.torque_limit)
     assert 1 - near.mean() <= FAR_SHARE + 0.03
     assert np.median(off) > 1e-3  # but not all on it: the fast law has something to do
 
@@ -126,7 +126,7 @@ def test_header_of_the_same_config_matches(paper_headers):
         assert header_mismatches(header, cfg, name) == []
     three = CONFIGS["three_link"]()
     for c in emit.emit_all(three, real="float"):  # raw rows, float build with a raised cutoff
-        assert header_mismatches(c.files[f"{c.task}/fjm_{c.task}.h"], three, c.task) == []
+        assert header_mismatches(c.header, three, c.task) == []
 
 
 def _arm(**kw):
