@@ -33,6 +33,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from fjm_codegen.emit import controller_stem
+
 from fjm_codegen import config
 from fjm_codegen.harness import STRICT_CFLAGS, compiler
 from fjm_codegen.verdict import VERDICTS
@@ -172,12 +174,13 @@ def generated(tmp_path_factory):
 def test_generate(n, real, generated, tmp_path):
     out, stdout = generated(n, real)
     for name in CASES[n].tasks:
-        assert f"fjm_{name}.[ch]" in stdout and f", {real})" in stdout, stdout
-        header = (out / name / f"fjm_{name}.h").read_text()
-        assert f"#define FJM_{name.upper()}_N_LINKS {n}\n" in header
-        assert f"#define FJM_{name.upper()}_N_STATE {4 * n}\n" in header
-        assert f"int fjm_{name}_control({real} t" in header
-        src = out / name / f"fjm_{name}.c"
+        stem = controller_stem(name, real)  # float builds carry their own suffix
+        assert f"fjm_{stem}.[ch]" in stdout and f", {real})" in stdout, stdout
+        header = (out / name / f"fjm_{stem}.h").read_text()
+        assert f"#define FJM_{stem.upper()}_N_LINKS {n}\n" in header
+        assert f"#define FJM_{stem.upper()}_N_STATE {4 * n}\n" in header
+        assert f"int fjm_{stem}_control({real} t" in header
+        src = out / name / f"fjm_{stem}.c"
         proc = subprocess.run([*compiler(), *STRICT_CFLAGS, "-O2", "-c", str(src), "-o", str(tmp_path / "x.o")],
                               capture_output=True, text=True)
         assert proc.returncode == 0 and proc.stderr == "", proc.stderr
