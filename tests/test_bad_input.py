@@ -569,6 +569,18 @@ def test_subprocess_shows_no_traceback(case, tmp_path):
 # ---------------------------------------------------------------- the other subcommands
 
 SUBCOMMAND_CASES = [
+    ("simulate_dropout_without_loop", ["simulate", "--task", "ellipse", "--dropout", "6,5"],
+     "--dropout: needs --loop"),
+    ("simulate_dropout_malformed", ["simulate", "--task", "ellipse", "--loop", "fci", "--dropout", "6"],
+     "--dropout: expected T,N"),
+    ("simulate_dropout_negative", ["simulate", "--task", "ellipse", "--loop", "fci", "--dropout=-1,5"],
+     "--dropout: need T >= 0 and N >= 1"),
+    ("simulate_stateless_without_loop", ["simulate", "--task", "ellipse", "--stateless"], "--stateless: needs --loop"),
+    ("simulate_loop_and_rate", ["simulate", "--task", "ellipse", "--loop", "fci", "--rate", "1000"],
+     "--rate: a loop model sets its own rate"),
+    ("report_horizon_zero", ["report", "--out", "r", "--horizon", "0"], "--horizon: must be a positive number"),
+    ("compare_horizon_zero", ["compare-fast-laws", "--out", "c", "--horizon", "0"],
+     "--horizon: must be a positive number"),
     ("simulate_horizon_huge", ["simulate", "--task", "angle", "--horizon", "1e300"], "--horizon"),
     ("simulate_rate_huge", ["simulate", "--task", "angle", "--rate", "1e300", "--horizon", "0.01"], "--rate"),
     ("simulate_output_dt_tiny", ["simulate", "--task", "angle", "--horizon", "0.01", "--output-dt", "1e-300"],
