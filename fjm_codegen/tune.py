@@ -507,8 +507,8 @@ def _nothing_feasible(evaluations: list[Evaluation], config: Config, rate, fast:
                     f"{p1:.6g} and C1_fast/sqrt(mu) = {p2:.6g} rad/s (mu = 1/min stiffness = {mu:.3g}), "
                     f"{fastest / rate:.3g} rad per sample at {rate:g} Hz, more than the about {RAD_PER_SAMPLE:g} "
                     f"a sampled loop holds (fastest pole below {RAD_PER_SAMPLE * rate:.4g} rad/s); raise --rate, "
-                    f"or lower --fast-k/--fast-c1 (tune tunes the slow gains only, also with --loop; fast-gain "
-                    f"tuning in a loop is not available yet) ({reasons})")
+                    f"lower --fast-k/--fast-c1, or tune all four gains for a loop model with --loop NAME "
+                    f"({reasons})")
     if "worse than the configured" in reasons:
         return (f"no feasible gains in the box track as well as the configured gains ({reasons}); "
                 f"--allow-worse-tracking accepts worse tracking for less torque")

@@ -211,7 +211,7 @@ def test_rate_too_slow_for_the_fast_gains_says_why(paper):
         tune(paper, "ellipse", horizon=0.2, rate=1000.0, grid=2, max_evaluations=0)
     text = str(info.value)
     assert text.startswith("--rate: no feasible gains at 1000 Hz")
-    assert "only the slow gains" in text and "fast-gain tuning in a loop is not available yet" in text
+    assert "only the slow gains" in text and "tune all four gains for a loop model with --loop NAME" in text
     assert "-1000 and C1_fast/sqrt(mu) = -10000 rad/s" in text and "10 rad per sample" in text
     assert "\n" not in text
 
@@ -220,5 +220,5 @@ def test_cli_rate_too_slow_exits_2_with_one_line(tmp_path):
     proc = cli("tune", "--rate", "1000", "--horizon", "0.2", "--grid", "2", "--max-evaluations", "0",
                "--out", str(tmp_path / "t.toml"))
     assert proc.returncode == 2
-    assert len(proc.stderr.strip().splitlines()) == 1 and "--rate" in proc.stderr and "fast-gain tuning in a loop" in proc.stderr
+    assert len(proc.stderr.strip().splitlines()) == 1 and "--rate" in proc.stderr and "--loop NAME" in proc.stderr
     assert not (tmp_path / "t.toml").exists()
