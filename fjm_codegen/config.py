@@ -170,6 +170,12 @@ class LoopModel:
         Torque quantum (N m) and slew-rate limit (N m/s) of the drives.
     seed : int
         Seed of the noise (runs are deterministic).
+    max_rate : float
+        For the stateful controller: the fastest an angle can move (rad/s); a
+        measurement that moved further since the last one used is rejected.
+    max_coast : float
+        For the stateful controller: the longest it coasts on its prediction
+        without a usable measurement before it returns zero torque (s).
     """
 
     name: str
@@ -182,6 +188,8 @@ class LoopModel:
     torque_resolution: float | None = None
     torque_rate_limit: float | None = None
     seed: int = 0
+    max_rate: float = 100.0
+    max_coast: float = 0.01
 
     def lsb(self, side: str) -> float:
         """Encoder quantum (rad) of ``side`` (``"link"`` or ``"motor"``); 0 when exact."""
@@ -352,7 +360,7 @@ MAX_RATE = 1e6
 
 def _loop(name: str, table: dict, where: str) -> LoopModel:
     _check_keys(table, {"rate", "delay", "link_encoder_bits", "motor_encoder_bits", "velocity", "noise",
-                        "torque_resolution", "torque_rate_limit", "seed"}, where)
+                        "torque_resolution", "torque_rate_limit", "seed", "max_rate", "max_coast"}, where)
     if "rate" not in table:
         raise ConfigError(f"{where}.rate", "missing (control rate in Hz)")
     rate = _number(table["rate"], f"{where}.rate")
@@ -386,8 +394,14 @@ def _loop(name: str, table: dict, where: str) -> LoopModel:
             if value <= 0:
                 raise ConfigError(f"{where}.{key}", f"must be positive ({unit}), got {value:g}")
             optional[key] = value
+    max_rate = _number(table.get("max_rate", 100.0), f"{where}.max_rate")
+    if max_rate <= 0:
+        raise ConfigError(f"{where}.max_rate", f"must be positive (rad/s), got {max_rate:g}")
+    max_coast = _number(table.get("max_coast", 0.01), f"{where}.max_coast")
+    if not 0 < max_coast <= 1.0:
+        raise ConfigError(f"{where}.max_coast", f"must lie in (0, 1] s, got {max_coast:g}")
     return LoopModel(name=name, rate=rate, delay=delay, link_encoder_bits=link_bits, motor_encoder_bits=motor_bits,
-                     velocity=velocity, noise=noise, seed=seed, **optional)
+                     velocity=velocity, noise=noise, seed=seed, max_rate=max_rate, max_coast=max_coast, **optional)
 
 
 # ---------------------------------------------------------------- pieces

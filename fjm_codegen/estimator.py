@@ -59,11 +59,6 @@ TORQUE_NOISE = 1.0
 #: Measurement noise floor (rad or rad/s) for exact channels, so that the Riccati equation stays regular.
 NOISE_FLOOR = 1e-9
 
-#: Fastest motion (rad/s) a measurement may show against the last one used before it is rejected as a glitch.
-MAX_RATE = 100.0
-
-#: Longest coasting on the prediction (s) before the controller gives up and returns zero torque.
-MAX_COAST = 0.01
 
 
 @dataclass(frozen=True)
@@ -139,9 +134,14 @@ def step_function(arm: Arm, period: float, substeps: int) -> ca.Function:
     return ca.Function("predict", [x, a], [ca.cse(z)], ["x", "a"], ["x_next"])
 
 
-def design(arm: Arm, loop: LoopModel, torque_noise: float = TORQUE_NOISE, max_rate: float = MAX_RATE,
-           max_coast: float = MAX_COAST) -> Estimator:
-    """The estimator of a controller for ``loop`` on ``arm`` (see the module docstring)."""
+def design(arm: Arm, loop: LoopModel, torque_noise: float = TORQUE_NOISE, max_rate: float | None = None,
+           max_coast: float | None = None) -> Estimator:
+    """The estimator of a controller for ``loop`` on ``arm`` (see the module docstring).
+
+    ``max_rate`` and ``max_coast`` default to the loop's (``[loop.NAME]`` keys of those names).
+    """
+    max_rate = loop.max_rate if max_rate is None else max_rate
+    max_coast = loop.max_coast if max_coast is None else max_coast
     from scipy.linalg import solve_discrete_are
 
     n = arm.n

@@ -700,6 +700,8 @@ def with_loop(body: str) -> str:
 # (id, config text or None for the preset, --loop NAME, fragment that stderr must contain)
 LOOP_CASES = [
     ("loop_rate_zero", with_loop("rate = 0.0"), "x", "loop.x.rate: must be a positive rate in Hz up to 1e+06, got 0"),
+    ("loop_max_rate_zero", with_loop("rate = 1000.0\nmax_rate = 0.0"), "x", "loop.x.max_rate: must be positive"),
+    ("loop_max_coast_long", with_loop("rate = 1000.0\nmax_coast = 5.0"), "x", "loop.x.max_coast: must lie in (0, 1] s"),
     ("loop_rate_negative", with_loop("rate = -1000.0"), "x", "loop.x.rate: must be a positive rate"),
     ("loop_rate_missing", with_loop("delay = 1"), "x", "loop.x.rate: missing (control rate in Hz)"),
     ("loop_delay_three", with_loop("rate = 1000.0\ndelay = 3"), "x", "loop.x.delay: must be from 0 to 2, got 3"),
