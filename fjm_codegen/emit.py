@@ -100,6 +100,17 @@ def _trig_groups(f: ca.Function) -> dict[int, int | None]:
     return pairs
 
 
+def c_array_names(f: ca.Function, names: list[str], scalars=("t",)) -> list[str]:
+    """Input names for :func:`print_body` where every input but ``scalars`` is a C array.
+
+    The printer writes a one-element input bare (right for a scalar such as
+    ``t``); an array argument that happens to have one element (the torque of a
+    1-link arm) must be read as ``name[0]``.
+    """
+    return [f"{name}[0]" if name not in scalars and f.nnz_in(i) == 1 and f.size1_in(i) == 1 else name
+            for i, name in enumerate(names)]
+
+
 def print_body(f: ca.Function, inputs: list[str], outputs: list[str], real: str,
                mcu: bool = False) -> tuple[list[str], int]:
     """C statements evaluating SX Function ``f``; returns ``(lines, work size)``.
@@ -312,7 +323,7 @@ def _estimator_context(est, law: LawBuild, real: str, mcu: bool) -> dict:
 
     arm = law.model.arm
     phi = step_function(arm, est.period, est.substeps)
-    body, work = print_body(phi, ["x", "a"], ["x_next"], real, mcu=mcu)
+    body, work = print_body(phi, c_array_names(phi, ["x", "a"]), ["x_next"], real, mcu=mcu)
     lit = lambda v: c_literal(float(v), real)  # noqa: E731
     loop = est.loop
     return dict(

@@ -49,7 +49,7 @@ import numpy as np
 from .config import Arm, LoopModel, Task
 from .constraints import servo_constraint
 from .expressions import to_casadi
-from .emit import EmittedController, print_body, template_environment
+from .emit import EmittedController, c_array_names, print_body, template_environment
 from .harness import STRICT_CFLAGS, CompileError, compiler
 from .model import ArmModel
 from .plant import UNCERTAIN, plant_function
@@ -115,17 +115,6 @@ def pid_controller(pid: ca.Function) -> ca.Function:
     t, x, xi = pid.sx_in()
     p = ca.SX.sym("p", 0)
     return ca.Function("pid", [t, x, xi, p], pid.call([t, x, xi]), ["t", "x", "xi", "p"], ["u", "dxi"])
-
-
-def _c_names(f: ca.Function, names: list[str], scalars=("t",)) -> list[str]:
-    """C names for the printer: a one-element array argument is ``name[0]``, not a bare scalar."""
-    out = []
-    for i, name in enumerate(names):
-        if name not in scalars and f.nnz_in(i) == 1 and f.size1_in(i) == 1:
-            out.append(f"{name}[0]")
-        else:
-            out.append(name)
-    return out
 
 
 # ---------------------------------------------------------------- task error
@@ -195,8 +184,8 @@ class Engine:
         self._tmp = tempfile.TemporaryDirectory(prefix="fjm-loop-")
         build = Path(self._tmp.name)
         plant_f = plant_function(plant_arm)
-        plant_body, plant_work = print_body(plant_f, _c_names(plant_f, ["x", "u", "theta"]), ["dx"], "double")
-        err_body, err_work = print_body(task_error, _c_names(task_error, ["t", "x"]), ["error", "e"], "double")
+        plant_body, plant_work = print_body(plant_f, c_array_names(plant_f, ["x", "u", "theta"]), ["dx"], "double")
+        err_body, err_work = print_body(task_error, c_array_names(task_error, ["t", "x"]), ["error", "e"], "double")
         self.n_err = task_error.nnz_out(1)
         limits = np.broadcast_to(np.asarray(limits if limits is not None else plant_arm.torque_limit,
                                             dtype=float), (n,))
@@ -244,7 +233,7 @@ class Engine:
         else:
             self.real = "double"
             self.ni, self.np = controller.nnz_in(2), controller.nnz_in(3)
-            body, work = print_body(controller, _c_names(controller, ["t", "x", "xi", "p"]), ["u", "dxi"], "double")
+            body, work = print_body(controller, c_array_names(controller, ["t", "x", "xi", "p"]), ["u", "dxi"], "double")
             ctx.update(ctrl_body=body, ctrl_work=max(1, work))
         self.ny = self.nx + self.ni
         ctx.update(ni=self.ni, ny=self.ny, np=self.np)

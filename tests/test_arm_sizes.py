@@ -243,7 +243,7 @@ def test_simulate(n, tmp_path):
         np.testing.assert_allclose(err, expected_error(name, n, t, x), rtol=1e-6, atol=1e-9)
         assert err[-1] < 0.05 * err.max() or err[-1] < 1e-3
         u = data[:, 1 + 4 * n:1 + 5 * n]
-        assert np.abs(u).max() <= config.load(CASES[n].path).arm.torque_limit
+        assert np.all(np.abs(u) <= np.asarray(config.load(CASES[n].path).arm.torque_limit))
 
 
 @by_n
@@ -277,7 +277,7 @@ def test_simulate_loop(n, tmp_path):
     stdout = ok(run_cli("simulate", "--config", cfg_path, "--task", name, "--loop", "mcu", "--horizon", 1,
                         "--out", tmp_path / "run.csv"))
     m = summary(stdout)
-    assert m["label"] == "uk (loop mcu)" and m["verdict"] != "diverged", stdout
+    assert m["label"] == "uk-loop (loop mcu)" and m["verdict"] != "diverged", stdout
     columns, data = read_csv(tmp_path / "run.csv")
     meas = [f"meas_q_{side}_{i}" for side in ("link", "motor") for i in range(1, n + 1)]
     assert columns[1:1 + 4 * n] == state_columns(n) and columns[-2 * n:] == meas
