@@ -54,7 +54,7 @@ class Case:
 
 CASES = {
     1: Case(CONFIGS / "one_link.toml", ("swing",)),
-    2: Case(CONFIGS / "light_arm.toml", ("ellipse",)),  # its task 'far' is out of reach on purpose
+    2: Case(CONFIGS / "light_arm.toml", ("ellipse",)),
     3: Case(config.preset_path("three_link"), ("circle", "level_tool")),
     4: Case(CONFIGS / "four_link.toml", ("wave",)),
 }

@@ -64,10 +64,10 @@ def test_runs_that_ride_the_limit_or_diverge_are_not_ok(paper):
 
 
 def test_reference_outside_the_workspace_is_lost():
-    cfg = config.load(CONFIGS / "light_arm.toml")
-    far = simulate(cfg, "far", rate=10_000, horizon=3.0)
+    far = simulate(config.load(CONFIGS / "far_circle.toml"), "far", rate=10_000, horizon=3.0)
     assert far.verdict == "lost" and far.reach is not None and not far.reach.reachable
-    assert simulate(cfg, "ellipse", rate=10_000, horizon=3.0).verdict == "ok"
+    near = simulate(config.load(CONFIGS / "light_arm.toml"), "ellipse", rate=10_000, horizon=3.0)
+    assert near.verdict == "ok" and near.reach.reachable
 
 
 def test_engine_metrics_agree_with_the_recorded_trajectory(paper):
@@ -88,7 +88,7 @@ def test_summary_line_carries_the_verdict_after_the_colon():
     assert proc.returncode == 0, proc.stderr
     assert proc.stdout.split(": ", 1)[1].split(";")[0].split()[0] == "saturated"
     proc = subprocess.run([sys.executable, "-m", "fjm_codegen", "simulate", "--config",
-                           str(CONFIGS / "light_arm.toml"), "--task", "far", "--rate", "10000", "--horizon", "2"],
+                           str(CONFIGS / "far_circle.toml"), "--task", "far", "--rate", "10000", "--horizon", "2"],
                           capture_output=True, text=True)
     assert proc.returncode == 0, proc.stderr
     assert proc.stdout.split(": ", 1)[1].startswith("lost (the reference leaves the workspace at t = 0.000 s)")
