@@ -349,6 +349,13 @@ def main(argv: list[str] | None = None) -> int:
     except (ConfigError, UsageError) as exc:
         print(f"{PROG}: error: {exc}", file=sys.stderr)
         return 2
+    except RuntimeError as exc:
+        from .simulate import IntegrationGaveUp
+
+        if not isinstance(exc, IntegrationGaveUp):
+            raise
+        print(f"{PROG}: {exc}", file=sys.stderr)  # a run that could not be finished: a failure, not bad input
+        return 1
     except KeyboardInterrupt:
         print(f"{PROG}: interrupted", file=sys.stderr)
         return 130

@@ -56,6 +56,20 @@ from .verdict import classify, reachability, row_metrics, task_scale
 
 #: Default tolerances of the continuous mode.
 RTOL, ATOL = 1e-8, 1e-10
+#: Right-hand-side evaluations after which the continuous mode gives up: a loop that chatters between the
+#: torque limits (a saturated PID on an unreachable path, say) makes LSODA take ever smaller steps.
+MAX_CONTINUOUS_EVALUATIONS = 1_000_000
+
+
+class IntegrationGaveUp(RuntimeError):
+    """The continuous integrator stopped at ``t`` after ``evaluations`` right-hand sides (the loop chatters)."""
+
+    def __init__(self, t: float, evaluations: int):
+        super().__init__(f"the continuous integrator gave up at t = {t:.4g} s after {evaluations} evaluations: "
+                         f"the closed loop chatters between the torque limits; run it sampled (--rate)")
+        self.t, self.evaluations = t, evaluations
+
+
 #: Output step of the continuous mode when none is given, s.
 CONTINUOUS_OUTPUT_STEP = 1e-3
 
@@ -544,7 +558,15 @@ def _continuous(fun, y0, n4, horizon, output_dt, rtol, atol, method):
         rates = np.concatenate([y[n4:2 * n4], y[3 * n4:4 * n4]])
         return DIVERGENCE_BOUND - np.max(np.abs(rates))
     blow_up.terminal = True
-    sol = solve_ivp(fun, (0.0, horizon), y0, method=method, t_eval=t_eval, rtol=rtol, atol=atol, events=blow_up)
+    count = [0]
+
+    def counted(t, y):  # a loop that chatters between the torque limits makes a stiff integrator crawl
+        count[0] += 1
+        if count[0] > MAX_CONTINUOUS_EVALUATIONS:
+            raise IntegrationGaveUp(float(t), count[0] - 1)
+        return fun(t, y)
+
+    sol = solve_ivp(counted, (0.0, horizon), y0, method=method, t_eval=t_eval, rtol=rtol, atol=atol, events=blow_up)
     y = sol.y.T
     ok = np.all(np.isfinite(y), axis=1)
     diverged_at = None

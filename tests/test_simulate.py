@@ -199,3 +199,18 @@ def test_cli_dir_runs_the_float_build_and_asks_when_both_are_there(tmp_path):
     double = run_cli("simulate", "--task", "ellipse", "--dir", str(gen), "--real", "double", "--rate", "10000",
                  "--horizon", "0.2")
     assert double.returncode == 0 and double.stdout.startswith("ellipse uk-build (10 kHz)")
+
+
+def test_a_chattering_continuous_run_gives_up_in_one_line(monkeypatch):
+    """A saturated PID on an unreachable path chatters: LSODA would crawl for hours. It stops, and says why."""
+    from pathlib import Path
+
+    from fjm_codegen import cli, config, simulate as sim
+
+    monkeypatch.setattr(sim, "MAX_CONTINUOUS_EVALUATIONS", 20_000)
+    far = Path(__file__).parent / "configs" / "far_circle.toml"
+    with pytest.raises(sim.IntegrationGaveUp, match="gave up at t = .* after 20000 evaluations"):
+        sim.simulate(config.load(far), "far", "pid", horizon=0.2)
+    assert sim.simulate(config.load(far), "far", "pid", rate=10_000, horizon=0.2).verdict != "ok"  # sampled: fine
+    code = cli.main(["simulate", "--config", str(far), "--task", "far", "--controller", "pid", "--horizon", "0.2"])
+    assert code == 1

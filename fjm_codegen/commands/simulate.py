@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import argparse
 import math
+import sys
 from pathlib import Path
 
 from ..verdict import transient_end
@@ -175,10 +176,7 @@ def run(args) -> int:
     rate = args.rate
     if loop is not None and args.rate is None and args.output_dt is None and loop.rate * args.horizon > MAX_ROWS:
         raise UsageError(f"--output-dt: {args.horizon:g} s at {loop.rate:g} Hz gives more than {MAX_ROWS:.0e} rows")
-    result = simulate(cfg, name, controller, rate=rate, horizon=args.horizon, backend=args.backend,
-                      pid_feedback=args.pid_feedback, substeps=args.substeps, output_dt=args.output_dt,
-                      rtol=args.rtol, atol=args.atol, progress=args.backend == "numpy", loop=loop, plant=plant,
-                      stateless=args.stateless, dropout=dropout)
+    result = _run(args, cfg, name, controller, rate, loop, plant, dropout)  # IntegrationGaveUp: exit 1, one line
     print(summary_line(result, args.backend))
     if args.out:
         print(f"wrote {result.to_csv(args.out)}")
@@ -186,3 +184,12 @@ def run(args) -> int:
         result.plot(args.plot)
         print(f"wrote {args.plot}")
     return 0
+
+
+def _run(args, cfg, name, controller, rate, loop, plant, dropout):
+    from ..simulate import simulate
+
+    return simulate(cfg, name, controller, rate=rate, horizon=args.horizon, backend=args.backend,
+                    pid_feedback=args.pid_feedback, substeps=args.substeps, output_dt=args.output_dt,
+                    rtol=args.rtol, atol=args.atol, progress=args.backend == "numpy", loop=loop, plant=plant,
+                    stateless=args.stateless, dropout=dropout)
