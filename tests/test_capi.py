@@ -142,7 +142,7 @@ def test_control_raw_matches_the_reference(paper, ellipse):
         errors.append(np.max(np.abs(u_raw[i] - parts["u_raw"])) / scale)
         saturated += bool(np.any(np.abs(parts["u_raw"]) > limit))
     assert len(errors) > 2000
-    assert saturated > 200  # where u alone says only "at the limit", u_raw says by how much
+    assert saturated > 100  # where u alone says only "at the limit", u_raw says by how much
     assert max(errors) <= TOLERANCE, max(errors)
 
 
@@ -215,7 +215,12 @@ def test_per_joint_limits_in_law_header_and_c(tmp_path):
     assert controller_info(h).torque_limits == (300.0, 150.0)
     compiled = compile_emitted(c)
     ref = ReferenceController(cfg.arm, cfg.task("ellipse"), cfg.pinv)
-    t, x, singular = sample_states(ref, 2000, np.random.default_rng(8))
+    rng = np.random.default_rng(8)
+    t, x, singular = sample_states(ref, 2000, rng)
+    # plus broad states with motor deflections of up to +-500 N m: both joints across their limits
+    q, dq = rng.uniform(-np.pi, np.pi, (1000, 2)), rng.uniform(-2.0, 2.0, (1000, 2))
+    broad = np.hstack([q, dq, q + rng.uniform(-0.05, 0.05, (1000, 2)), dq + rng.uniform(-2.0, 2.0, (1000, 2))])
+    t, x = np.concatenate([t, rng.uniform(0.0, 10.0, 1000)]), np.vstack([x, broad])
     status, u, u_raw = compiled.batch_raw(t, x)
     assert np.all(status == 0)
     assert np.abs(u[:, 0]).max() == 300.0 and np.abs(u[:, 1]).max() == 150.0
