@@ -34,8 +34,8 @@ def test_notebook_executes(tmp_path, monkeypatch):
     monkeypatch.setenv("MPLBACKEND", "Agg")
     monkeypatch.setenv("FJM_NOTEBOOK_OUT", str(out))
     text = _run(nbformat.read(NOTEBOOK, as_version=4), work)
-    assert "25 runs, 0 diverged" in text
-    assert "tuned: k=" in text and "configured: k=5 C1=-20" in text
+    assert "25 runs, verdicts {'ok': " in text and "'diverged': 0}" in text
+    assert "tuned: ok; k=" in text and "configured: ok; k=5 C1=-20" in text  # each line opens with its verdict
     assert "PASS ellipse" in text
     assert f"artefacts go to {out.resolve()}" in text
     for name in ("fig11.png", "tuned_vs_paper.png", "sweep.csv", "tuned.toml"):
