@@ -119,19 +119,20 @@ def step_function(arm: Arm, period: float, substeps: int) -> ca.Function:
     plant = plant_function(arm)
     theta = ca.DM.ones(len(UNCERTAIN) * n)
     x, a = ca.SX.sym("x", 4 * n), ca.SX.sym("a", n)
-    h = period / substeps
+    z = _rk4(lambda v: plant(v, a, theta), x, period / substeps, substeps)
+    return ca.Function("predict", [x, a], [ca.cse(z)], ["x", "a"], ["x_next"])
 
-    def f(z):
-        return plant(z, a, theta)
 
+def _rk4(f, x, h: float, steps: int):
+    """``steps`` classical RK4 steps of ``x' = f(x)`` of length ``h`` (symbolic)."""
     z = x
-    for _ in range(substeps):
+    for _ in range(steps):
         k1 = f(z)
         k2 = f(z + h / 2 * k1)
         k3 = f(z + h / 2 * k2)
         k4 = f(z + h * k3)
         z = z + h / 6 * (k1 + 2 * k2 + 2 * k3 + k4)
-    return ca.Function("predict", [x, a], [ca.cse(z)], ["x", "a"], ["x_next"])
+    return z
 
 
 def design(arm: Arm, loop: LoopModel, torque_noise: float = TORQUE_NOISE, max_rate: float | None = None,
@@ -182,20 +183,14 @@ def _link_input(arm: Arm, T: float, substeps: int) -> np.ndarray:
     plant = plant_function(arm)
     theta = ca.DM.ones(len(UNCERTAIN) * n)
     x, w = ca.SX.sym("x", 4 * n), ca.SX.sym("w", n)
-    h = T / substeps
+    inv_mass = _inv_mass(arm)
 
     def f(z):
         dz = plant(z, ca.DM.zeros(n), theta)
         # a link torque w adds D^-1 w to the link acceleration: at rest D = D(0), taken from the plant
-        return dz + ca.vertcat(ca.DM.zeros(n), ca.mtimes(_inv_mass(arm), w), ca.DM.zeros(2 * n))
+        return dz + ca.vertcat(ca.DM.zeros(n), ca.mtimes(inv_mass, w), ca.DM.zeros(2 * n))
 
-    z = x
-    for _ in range(substeps):
-        k1 = f(z)
-        k2 = f(z + h / 2 * k1)
-        k3 = f(z + h / 2 * k2)
-        k4 = f(z + h * k3)
-        z = z + h / 6 * (k1 + 2 * k2 + 2 * k3 + k4)
+    z = _rk4(f, x, T / substeps, substeps)
     jac = ca.Function("jw", [x, w], [ca.jacobian(z, w)])
     return np.array(jac(np.zeros(4 * n), np.zeros(n)), dtype=float)
 
