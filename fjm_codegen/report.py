@@ -50,7 +50,6 @@ run's verdict (``ok``, ``saturated``, ``lost``, ``diverged``;
 
 from __future__ import annotations
 
-import math
 from dataclasses import asdict, dataclass
 from pathlib import Path
 

@@ -141,8 +141,8 @@ class TuneResult:
         lines = [
             f"task {self.task} ({mode}, horizon {self.horizon:g} s, torque weight rho={self.torque_weight:g}, "
             f"{self.fast_law} fast law k={self.fast.k:g} C1={self.fast.C1:g}; {self.evaluations} runs)",
-            f"cost = tracking + rho x torque: tracking = (1/T) int ||e||^2 dt (m^2 for end-effector tasks), "
-            f"torque = (1/T) int sum (u_i/u_max)^2 dt",
+            "cost = tracking + rho x torque: tracking = (1/T) int ||e||^2 dt (m^2 for end-effector tasks), "
+            "torque = (1/T) int sum (u_i/u_max)^2 dt",
         ]
         if self.tracking_bound is not None:
             lines.append(f"tracking bound (the configured gains'; --allow-worse-tracking lifts it): "

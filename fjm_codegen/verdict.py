@@ -27,6 +27,7 @@ The rules, first match wins:
 
 from __future__ import annotations
 
+import functools
 import math
 
 #: Longest transient (s), and its share of a shorter horizon.
@@ -122,20 +123,9 @@ def row_metrics(t, error, u, status, limits, windows, diverged_at, horizon: floa
     }
 
 
+@functools.lru_cache(maxsize=256)
 def reachability(arm, task, horizon: float):
-    """:func:`fjm_codegen.workspace.check_reachability` of the task over the run ``[0, horizon]``."""
+    """:func:`fjm_codegen.workspace.check_reachability` of the task over the run ``[0, horizon]`` (cached)."""
     from .workspace import check_reachability
 
-    return _reach_cached(arm, task, float(horizon), check_reachability)
-
-
-_REACH: dict = {}
-
-
-def _reach_cached(arm, task, horizon, check):
-    key = (arm, task, horizon)
-    if key not in _REACH:
-        if len(_REACH) > 256:
-            _REACH.clear()
-        _REACH[key] = check(arm, task, window=(0.0, horizon))
-    return _REACH[key]
+    return check_reachability(arm, task, window=(0.0, float(horizon)))

@@ -4,7 +4,6 @@ from __future__ import annotations
 
 import argparse
 import math
-import sys
 from pathlib import Path
 
 from ..verdict import transient_end
@@ -123,7 +122,6 @@ def register(subparsers, common) -> None:
 
 def run(args) -> int:
     from ..cli import UsageError, _load_config, loop_and_plant, output_file
-    from ..simulate import simulate
 
     output_file(args.out, "--out")
     output_file(args.plot, "--plot")
