@@ -188,7 +188,7 @@ def test_target_dir_checks_the_files_on_disk(tmp_path, capsys):
     src = out / "angle" / "fjm_angle_f.c"
     text = src.read_text()
     line = "        u[i] = (status == FJM_OK) ? u_sat[i] : 0.0f;\n"
-    assert text.count(line) == 2
+    assert text.count(line) == 1  # one clip, shared by _control and _control_raw
     src.write_text(text.replace(line, line.replace("u_sat[i]", "1.1f * u_sat[i]"), 1))  # 10 % more torque
     assert main(args) == 1
     assert capsys.readouterr().out.startswith("FAIL angle")

@@ -302,36 +302,8 @@ static void fjm_velocity_law(double t, const double x[8], double u[2], double u_
     u_raw[1] = w[2];
 }
 
-int fjm_velocity_control(double t, const double x[], double u[])
-{
-    double u_sat[2], u_raw[2];
-    int i, status = FJM_OK;
-
-    if (!isfinite(t)) {
-        status = FJM_ERR_NONFINITE_INPUT;
-    }
-    for (i = 0; i < 8; ++i) {
-        if (!isfinite(x[i])) {
-            status = FJM_ERR_NONFINITE_INPUT;
-        }
-    }
-    if (status == FJM_OK) {
-        fjm_velocity_law(t, x, u_sat, u_raw);
-        /* checked before the clip: fmin/fmax would turn NaN into a limit */
-        for (i = 0; i < 2; ++i) {
-            if (!isfinite(u_raw[i])) {
-                status = FJM_ERR_NONFINITE_OUTPUT;
-            }
-        }
-    }
-    for (i = 0; i < 2; ++i) {
-        u[i] = (status == FJM_OK) ? u_sat[i] : 0.0;
-    }
-    return status;
-}
-
-/* fjm_velocity_control, also returning the torques before the clip (a local copy until the
- * end, so that u_raw may be any array). */
+/* The controller: u clipped to the limits, u_raw before the clip (both written from local copies at
+ * the end, so that they may be any arrays); fjm_velocity_control is this without u_raw. */
 int fjm_velocity_control_raw(double t, const double x[], double u[], double u_raw[])
 {
     double u_sat[2], u_unclipped[2];
@@ -359,4 +331,11 @@ int fjm_velocity_control_raw(double t, const double x[], double u[], double u_ra
         u_raw[i] = (status == FJM_OK) ? u_unclipped[i] : 0.0;
     }
     return status;
+}
+
+/* Evaluate the controller: returns FJM_OK, or an error code with u set to zero. */
+int fjm_velocity_control(double t, const double x[], double u[])
+{
+    double u_raw[2];
+    return fjm_velocity_control_raw(t, x, u, u_raw);
 }
