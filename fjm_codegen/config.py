@@ -29,6 +29,12 @@ class ConfigError(ValueError):
 TASK_KINDS = ("joint_angle", "joint_velocity", "end_effector", "raw")
 PINV_METHODS = ("svd", "damped")
 FAST_LAWS = ("paper", "corrected")  # "corrected": slow-manifold correction, see law.py
+#: Groups a task may declare in ``runtime = [...]`` and the ``p[]`` slots of each, in layout order.
+RUNTIME_GROUPS = {
+    "gains": ("k_slow", "C1_slow", "k_fast", "C1_fast"),
+    "payload": ("payload_mass", "payload_com", "payload_inertia"),
+}
+_INPUT_NAME = re.compile(r"^[A-Za-z][A-Za-z0-9_]{0,31}$")
 _NAME = re.compile(r"^[a-z][a-z0-9_]{0,31}$")
 #: Optional per-link friction and damping keys of ``[arm]`` (all default to 0).
 FRICTION_KEYS = ("motor_viscous", "motor_coulomb", "joint_damping")
@@ -132,6 +138,29 @@ class Task:
     c: tuple[Expression, ...] = ()
     S: tuple[Expression, ...] = ()
     fast_law: str = "paper"
+    #: Names of the run-time reference signals (``inputs = [...]``): each ``s`` reaches
+    #: the controller as ``r[] = [..., s, s', s'', ...]`` (:func:`reference_layout`).
+    inputs: tuple[str, ...] = ()
+    #: Run-time parameters (``runtime = [...]``), a subset of :data:`RUNTIME_GROUPS` in that order.
+    runtime: tuple[str, ...] = ()
+
+    @property
+    def n_r(self) -> int:
+        """Length of the controller's ``r[]`` (three slots per input)."""
+        return 3 * len(self.inputs)
+
+    @property
+    def n_p(self) -> int:
+        """Length of the controller's ``p[]``."""
+        return sum(len(RUNTIME_GROUPS[g]) for g in self.runtime)
+
+    def reference_layout(self) -> tuple[str, ...]:
+        """Slot names of ``r[]``: ``s``, ``s_dot``, ``s_ddot`` input by input."""
+        return tuple(f"{s}{suffix}" for s in self.inputs for suffix in ("", "_dot", "_ddot"))
+
+    def parameter_layout(self) -> tuple[str, ...]:
+        """Slot names of ``p[]``: the gains, then the payload, as declared."""
+        return tuple(name for g in self.runtime for name in RUNTIME_GROUPS[g])
 
     @property
     def m(self) -> int:
@@ -592,7 +621,7 @@ def _task(name: str, table: dict, n: int, where: str) -> Task:
     if kind not in TASK_KINDS:
         raise ConfigError(f"{where}.kind", "missing" if kind is None else _unknown(str(kind), TASK_KINDS, "kind"))
     fields = _KIND_FIELDS[kind]
-    _check_keys(table, fields | {"kind", "slow", "fast", "S", "fast_law"}, where)
+    _check_keys(table, fields | {"kind", "slow", "fast", "S", "fast_law", "inputs", "runtime"}, where)
     for f in sorted(fields):
         if f not in table:
             raise ConfigError(f"{where}.{f}", f"missing (a {kind} task needs {', '.join(sorted(fields))})")
@@ -604,15 +633,18 @@ def _task(name: str, table: dict, n: int, where: str) -> Task:
     fast_law = table.get("fast_law", "paper")
     if fast_law not in FAST_LAWS:
         raise ConfigError(f"{where}.fast_law", _unknown(str(fast_law), FAST_LAWS, "fast law"))
-    state = state_symbols(n)
+    inputs = _inputs(table.get("inputs", []), f"{where}.inputs", n)
+    runtime = _runtime(table.get("runtime", []), f"{where}.runtime")
+    time = {"t", *inputs}  # an input may stand wherever t may
+    state = state_symbols(n) | set(inputs)
     kw: dict = {}
     if kind == "joint_angle":
-        kw["q_d"] = _expr_list(table["q_d"], f"{where}.q_d", {"t"}, n)
+        kw["q_d"] = _expr_list(table["q_d"], f"{where}.q_d", time, n)
     elif kind == "joint_velocity":
-        kw["dq_d"] = _expr_list(table["dq_d"], f"{where}.dq_d", {"t"}, n)
+        kw["dq_d"] = _expr_list(table["dq_d"], f"{where}.dq_d", time, n)
     elif kind == "end_effector":
-        kw["x_d"] = _expr(table["x_d"], f"{where}.x_d", {"t"})
-        kw["y_d"] = _expr(table["y_d"], f"{where}.y_d", {"t"})
+        kw["x_d"] = _expr(table["x_d"], f"{where}.x_d", time)
+        kw["y_d"] = _expr(table["y_d"], f"{where}.y_d", time)
     else:
         c = _expr_list(table["c"], f"{where}.c", state, None)
         rows = table["A"]
@@ -623,4 +655,40 @@ def _task(name: str, table: dict, n: int, where: str) -> Task:
         kw["c"] = c
     if "S" in table:
         kw["S"] = _expr_list(table["S"], f"{where}.S", state, n)
-    return Task(name=name, kind=kind, slow=slow, fast=fast, fast_law=fast_law, **kw)
+    return Task(name=name, kind=kind, slow=slow, fast=fast, fast_law=fast_law, inputs=inputs, runtime=runtime, **kw)
+
+
+def _inputs(value, where: str, n: int) -> tuple[str, ...]:
+    """``inputs = [...]``: distinct identifiers that clash with no state, time, function or constant name."""
+    from .expressions import CONSTANTS, FUNCTIONS
+
+    if not isinstance(value, list):
+        raise ConfigError(where, "must be a list of names, such as [\"px\", \"py\"]")
+    reserved = state_symbols(n)
+    seen: list[str] = []
+    for i, name in enumerate(value):
+        at = f"{where}[{i}]"
+        if not isinstance(name, str) or not _INPUT_NAME.match(name):
+            raise ConfigError(at, f"{name!r} is not a name (a letter, then letters, digits or _; at most 32)")
+        if name in reserved or re.fullmatch(r"d?q\d+", name):
+            raise ConfigError(at, f"'{name}' is the time or a state of the arm (t, q1.., dq1..); choose another name")
+        if name in FUNCTIONS or name in CONSTANTS:
+            raise ConfigError(at, f"'{name}' is a function or constant of expressions; choose another name")
+        if name in seen:
+            raise ConfigError(at, f"'{name}' is declared twice")
+        if any(name.endswith(suffix) and name[: -len(suffix)] in seen + list(value) for suffix in ("_dot", "_ddot")):
+            raise ConfigError(at, f"'{name}' clashes with the derivative slot of another input")
+        seen.append(name)
+    return tuple(seen)
+
+
+def _runtime(value, where: str) -> tuple[str, ...]:
+    """``runtime = [...]``: a subset of :data:`RUNTIME_GROUPS`, kept in its layout order."""
+    if not isinstance(value, list):
+        raise ConfigError(where, f"must be a list drawn from {', '.join(RUNTIME_GROUPS)}")
+    for i, group in enumerate(value):
+        if group not in RUNTIME_GROUPS:
+            raise ConfigError(f"{where}[{i}]", _unknown(str(group), RUNTIME_GROUPS, "runtime entry"))
+        if value.index(group) != i:
+            raise ConfigError(f"{where}[{i}]", f"'{group}' is declared twice")
+    return tuple(g for g in RUNTIME_GROUPS if g in value)

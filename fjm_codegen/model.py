@@ -31,6 +31,8 @@ class ArmModel:
     J: np.ndarray
     K: np.ndarray
     B: np.ndarray
+    #: payload symbols (mass, centre, inertia) on the last link, or None
+    payload: ca.SX | None = None
 
     @property
     def n(self) -> int:
@@ -91,8 +93,30 @@ def _point(length, theta, upto: int, last: float | None) -> ca.SX:
     return ca.vertcat(x, y)
 
 
-def derive(arm: Arm) -> ArmModel:
+def combined_last_link(arm: Arm, mass: float, com: float, inertia: float) -> Arm:
+    """``arm`` with a payload merged into its last link (parallel-axis theorem).
+
+    The payload is a rigid body of ``mass`` (kg) whose centre lies ``com`` (m)
+    from the last joint along the last link, with ``inertia`` (kg m^2) about
+    that centre. The merged link has mass ``m + M``, centre ``(m c + M C) / (m + M)``
+    and inertia ``I + m (c - c')^2 + I_p + M (C - c')^2`` about the new centre ``c'``.
+    """
+    from dataclasses import replace
+
+    m, c, i = arm.mass[-1], arm.com[-1], arm.inertia[-1]
+    total = m + mass
+    centre = (m * c + mass * com) / total
+    merged = i + m * (c - centre) ** 2 + inertia + mass * (com - centre) ** 2
+    return replace(arm, mass=(*arm.mass[:-1], total), com=(*arm.com[:-1], centre),
+                   inertia=(*arm.inertia[:-1], merged))
+
+
+def derive(arm: Arm, payload: ca.SX | None = None) -> ArmModel:
     """Derive the symbolic model of ``arm`` from its Lagrangian.
+
+    ``payload`` (SX of 3: mass, centre distance from the last joint along the
+    last link, inertia about its centre) adds a rigid body fixed to the last
+    link, as symbols; ``None`` derives the arm alone, exactly as configured.
 
     The kinetic energy uses the centre-of-mass velocities written through the
     relative angles (``u'(theta_a) . u'(theta_b) = cos(theta_a - theta_b)``),
@@ -113,9 +137,12 @@ def derive(arm: Arm) -> ArmModel:
 
     kinetic = 0
     potential = 0
-    for i in range(n):
-        # centre of mass of link i: sum_{a<i} l_a u(theta_a) + lc_i u(theta_i)
-        arms = [(a, arm.length[a]) for a in range(i)] + [(i, arm.com[i])]
+    bodies = [(i, arm.mass[i], arm.com[i], arm.inertia[i]) for i in range(n)]
+    if payload is not None:
+        bodies.append((n - 1, payload[0], payload[1], payload[2]))
+    for i, mass, com, inertia in bodies:
+        # centre of mass of a body on link i: sum_{a<i} l_a u(theta_a) + lc_i u(theta_i)
+        arms = [(a, arm.length[a]) for a in range(i)] + [(i, com)]
         v2 = 0
         for a, la in arms:
             for b, lb in arms:
@@ -124,9 +151,9 @@ def derive(arm: Arm) -> ArmModel:
                 else:
                     cos_ab = ca.cos(relative(max(a, b), min(a, b)))
                     v2 = v2 + la * lb * omega[a] * omega[b] * cos_ab
-        kinetic = kinetic + 0.5 * arm.mass[i] * v2 + 0.5 * arm.inertia[i] * omega[i] * omega[i]
-        y_com = _point(arm.length, theta, i + 1, arm.com[i])[1]
-        potential = potential + arm.mass[i] * arm.gravity * y_com
+        kinetic = kinetic + 0.5 * mass * v2 + 0.5 * inertia * omega[i] * omega[i]
+        y_com = _point(arm.length, theta, i + 1, com)[1]
+        potential = potential + mass * arm.gravity * y_com
 
     D = ca.hessian(kinetic, dq)[0]
     G = ca.gradient(potential, q)
@@ -150,4 +177,5 @@ def derive(arm: Arm) -> ArmModel:
         J=np.diag(arm.motor_inertia),
         K=np.diag(arm.stiffness),
         B=np.eye(n),
+        payload=payload,
     )
