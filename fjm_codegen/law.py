@@ -14,7 +14,7 @@ import casadi as ca
 import numpy as np
 
 from .config import Arm, Config, Gains, PinvOptions, Task
-from .constraints import ServoConstraint, servo_constraint
+from .constraints import ServoConstraint, reference_rate, servo_constraint
 from .model import ArmModel, derive, joint_damping, motor_friction
 from .pinv import pseudo_inverse
 
@@ -62,8 +62,10 @@ class LawBuild:
     """The symbolic law of one task.
 
     Inputs are ``t`` (s), the state ``x = [q_link, dq_link, q_motor, dq_motor]``
-    and the gains ``p``. ``u_raw`` is u_s + u_f before the torque limit, ``u``
-    after it.
+    and the gains ``p``; a task with run-time inputs adds ``r`` (value, rate and
+    acceleration of each input) and one with a run-time payload adds ``payload``
+    (mass, centre, inertia; :func:`fjm_codegen.model.derive`). ``u_raw`` is
+    u_s + u_f before the torque limit, ``u`` after it.
     """
 
     task: Task
@@ -76,36 +78,80 @@ class LawBuild:
     u_raw: ca.SX
     parts: dict[str, ca.SX]
     constraint: ServoConstraint
+    r: ca.SX = None  # run-time inputs (0 x 1 without them)
+    payload: ca.SX | None = None
 
     @property
     def n(self) -> int:
         return self.model.n
+
+    def runtime(self) -> ca.SX:
+        """The symbols of the controller's ``p[]``: the gains and/or the payload, as the task declares."""
+        groups = {"gains": self.p, "payload": self.payload}
+        parts = [groups[g] for g in self.task.runtime]
+        return ca.vertcat(*parts) if parts else ca.SX(0, 1)
+
+    def runtime_defaults(self) -> np.ndarray:
+        """``p[]`` for the configured gains and no payload."""
+        values = {"gains": self.gains(), "payload": np.zeros(3)}
+        return np.concatenate([values[g] for g in self.task.runtime]) if self.task.runtime else np.zeros(0)
+
+    def _extra_inputs(self) -> tuple[list[ca.SX], list[str]]:
+        """The symbol vectors beyond ``(t, x)`` the emitted controller takes: ``r`` and/or ``p[]``."""
+        syms, names = [], []
+        if self.task.inputs:
+            syms.append(self.r)
+            names.append("r")
+        if self.task.runtime:
+            syms.append(self.runtime())
+            names.append("p")
+        return syms, names
 
     def gains(self) -> np.ndarray:
         """The task's configured gains, in the order of ``p``."""
         s, f = self.task.slow, self.task.fast
         return np.array([s.k, s.C1, f.k, f.C1], dtype=float)
 
+    def _signal_inputs(self) -> tuple[list[ca.SX], list[str]]:
+        syms, names = [], []
+        if self.task.inputs:
+            syms.append(self.r)
+            names.append("r")
+        if self.payload is not None:
+            syms.append(self.payload)
+            names.append("payload")
+        return syms, names
+
     def parametric(self) -> ca.Function:
-        """``(t, x, p) -> (u, u_raw)`` with the gains as an input."""
-        return ca.Function(f"{self.task.name}_law", [self.t, self.x, self.p], [self.u, self.u_raw],
-                           ["t", "x", "p"], ["u", "u_raw"])
+        """``(t, x, p[, r][, payload]) -> (u, u_raw)`` with the gains as an input."""
+        syms, names = self._signal_inputs()
+        return ca.Function(f"{self.task.name}_law", [self.t, self.x, self.p, *syms], [self.u, self.u_raw],
+                           ["t", "x", "p", *names], ["u", "u_raw"])
 
     def function(self, gains: np.ndarray | None = None) -> ca.Function:
-        """``(t, x) -> (u, u_raw)`` with the gains baked in (the configured ones by default).
+        """``(t, x[, r][, p]) -> (u, u_raw)``: the emitted form.
 
-        Common subexpressions are merged, so this is the form that is emitted.
+        The gains are baked in (the configured ones by default) unless the task
+        declares them run-time, and ``r`` / ``p`` are there when the task
+        declares inputs / run-time parameters (``p`` in the layout of
+        :meth:`~fjm_codegen.config.Task.parameter_layout`). Common subexpressions
+        are merged.
         """
-        values = self.gains() if gains is None else np.asarray(gains, dtype=float)
-        outs = [ca.densify(ca.substitute(e, self.p, ca.DM(values))) for e in (self.u, self.u_raw)]
-        outs = ca.cse(outs)
-        return ca.Function(f"fjm_{self.task.name}", [self.t, self.x], outs, ["t", "x"], ["u", "u_raw"])
+        outs = [self.u, self.u_raw]
+        if "gains" not in self.task.runtime:
+            values = self.gains() if gains is None else np.asarray(gains, dtype=float)
+            outs = [ca.substitute(e, self.p, ca.DM(values)) for e in outs]
+        outs = ca.cse([ca.densify(e) for e in outs])
+        syms, names = self._extra_inputs()
+        return ca.Function(f"fjm_{self.task.name}", [self.t, self.x, *syms], outs, ["t", "x", *names],
+                           ["u", "u_raw"])
 
     def diagnostics(self) -> ca.Function:
-        """``(t, x, p) ->`` every intermediate quantity of the law, for tests and plots."""
+        """``(t, x, p[, r][, payload]) ->`` every intermediate quantity of the law, for tests and plots."""
         names = list(self.parts)
-        return ca.Function(f"{self.task.name}_parts", [self.t, self.x, self.p],
-                           [self.parts[k] for k in names], ["t", "x", "p"], names)
+        syms, extra = self._signal_inputs()
+        return ca.Function(f"{self.task.name}_parts", [self.t, self.x, self.p, *syms],
+                           [self.parts[k] for k in names], ["t", "x", "p", *extra], names)
 
 
 #: The sampled-data rule for the fast loop: a control period ``T`` is taken to
@@ -167,9 +213,16 @@ def rate_guidance(arm: Arm, fast: Gains, bound: float = RATE_BOUND) -> RateGuida
 
 
 def build_law(model: ArmModel, task: Task, pinv: PinvOptions) -> LawBuild:
-    """Assemble u = u_s + u_f for ``task`` on ``model``, clipped to the torque limit."""
+    """Assemble u = u_s + u_f for ``task`` on ``model``, clipped to the torque limit.
+
+    A task with a run-time payload is built on ``model``'s arm re-derived with
+    the payload as symbols (unless ``model`` already has them).
+    """
+    if "payload" in task.runtime and model.payload is None:
+        model = derive(model.arm, ca.SX.sym("payload", 3))
     n = model.n
     t = ca.SX.sym("t")
+    r = ca.SX.sym("r", task.n_r) if task.inputs else ca.SX(0, 1)
     p = ca.SX.sym("p", 4)
     k_s, c1_s, k_f, c1_f = p[0], p[1], p[2], p[3]
     q, dq = model.q, model.dq
@@ -178,7 +231,7 @@ def build_law(model: ArmModel, task: Task, pinv: PinvOptions) -> LawBuild:
     B, J, K = ca.DM(model.B), ca.DM(model.J), ca.DM(model.K)
 
     # ---- slow system (16) and its law (43)
-    con = servo_constraint(task, model, t, k_s)
+    con = servo_constraint(task, model, t, k_s, r if task.inputs else None)
     M = J + model.D
     h = ca.mtimes(model.C, dq) + model.G
     # Motor friction F and joint damping (docs/identification.md, "Friction in the law"):
@@ -209,7 +262,10 @@ def build_law(model: ArmModel, task: Task, pinv: PinvOptions) -> LawBuild:
         # link dynamics and the measured joint torque e: q'' = D^-1 (e - C q' - G).
         damping = joint_damping(model.arm, dq_m - dq)
         ddq = spd_solve(model.D, e - h if damping is None else e + damping - h)
-        de_s = ca.jtimes(e_s, ca.vertcat(t, q, dq), ca.vertcat(1, dq, ddq))
+        if task.inputs:  # the inputs move too: r' = [s', s'', 0] (the jerk is not known)
+            de_s = ca.jtimes(e_s, ca.vertcat(t, q, dq, r), ca.vertcat(1, dq, ddq, reference_rate(r)))
+        else:
+            de_s = ca.jtimes(e_s, ca.vertcat(t, q, dq), ca.vertcat(1, dq, ddq))
         de = de - de_s
     elif task.fast_law != "paper":
         raise ValueError(f"unknown fast law {task.fast_law!r}")
@@ -240,7 +296,7 @@ def build_law(model: ArmModel, task: Task, pinv: PinvOptions) -> LawBuild:
     if u_fric is not None:
         parts["u_fric"] = u_fric
     return LawBuild(task=task, model=model, pinv=pinv, t=t, x=x, p=p, u=u, u_raw=u_raw,
-                    parts=parts, constraint=con)
+                    parts=parts, constraint=con, r=r, payload=model.payload)
 
 
 def build(config: Config, task_name: str, gains: tuple[Gains, Gains] | None = None) -> LawBuild:
