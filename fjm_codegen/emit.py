@@ -283,13 +283,15 @@ def emit_controller(law: LawBuild, real: str = "double", source: str = "", estim
         law = build_law(law.model, law.task, pinv_for(law.pinv, real))
     if tunable and estimator is None:
         raise ValueError("a tunable build is a stateful one: give the loop's estimator")
+    if tunable and law.task.runtime:
+        raise ValueError(f"task {law.task.name} already takes its run-time parameters in p[]")
     mcu = real == "float"  # float builds target an MCU's single-precision FPU: cheap sin/cos pairs, no fmin/fmax
     if tunable:
         f = ca.Function("law_p", [law.t, law.x, law.p], list(ca.cse([ca.densify(law.u), ca.densify(law.u_raw)])))
         body, work = print_body(f, ["t", "x", "p"], ["u", "u_raw"], real, mcu=mcu)
     else:
         f = law.function()
-        body, work = print_body(f, ["t", "x"], ["u", "u_raw"], real, mcu=mcu)
+        body, work = print_body(f, [f.name_in(i) for i in range(f.n_in())], ["u", "u_raw"], real, mcu=mcu)
     task_name = law.task.name
     name = controller_stem(task_name, real)
     arm, task = law.model.arm, law.task
@@ -304,6 +306,7 @@ def emit_controller(law: LawBuild, real: str = "double", source: str = "", estim
         configured_rcond=configured_rcond, sincos_used=any("fjm_sincosf(" in line for line in body),
         rate=rate, min_rate_literal=c_literal(rate.min_rate, real), est=None, tunable=tunable,
         gain_literals=[c_literal(v, real) for v in law.gains()],
+        **_runtime_context(law, name.upper(), real),
     )
     if estimator is not None:
         ctx["est"] = _estimator_context(estimator, law, real, mcu)
@@ -315,6 +318,47 @@ def emit_controller(law: LawBuild, real: str = "double", source: str = "", estim
     }
     return EmittedController(task=task_name, files=files, n_instructions=f.n_instructions(), work_size=work,
                              real=real)
+
+
+#: ``p[]`` slots: (unit, valid range as C condition on ``v`` and as text, description).
+_PARAMETER_RULES = {
+    "k_slow": ("1/s", "v > 0", "> 0", "slow constraint gain k (eq. 23)"),
+    "C1_slow": ("-", "v < 0", "< 0", "slow violation gain C1 (eq. 34)"),
+    "k_fast": ("-", "v > 0", "> 0", "fast constraint gain k"),
+    "C1_fast": ("-", "v < 0", "< 0", "fast violation gain C1"),
+    "payload_mass": ("kg", "v >= 0", ">= 0", "payload mass"),
+    "payload_com": ("m", "", "any finite value", "payload centre: distance from the last joint along the last link"),
+    "payload_inertia": ("kg m^2", "v >= 0", ">= 0", "payload inertia about its centre"),
+}
+
+
+def _macro(name: str) -> str:
+    return name.upper()
+
+
+def _runtime_context(law: LawBuild, NAME: str, real: str) -> dict:
+    """Template values of the run-time arguments ``r[]`` and ``p[]`` (empty for a task without them)."""
+    task = law.task
+    defaults = law.runtime_defaults()
+    params = []
+    for i, slot in enumerate(task.parameter_layout()):
+        unit, cond, text, what = _PARAMETER_RULES[slot]
+        if slot == "k_slow" and task.kind == "joint_velocity":  # k is not used by a velocity task
+            cond, text = "v >= 0", ">= 0 (not used by a velocity task)"
+        params.append(dict(index=i, slot=slot, macro=f"FJM_{NAME}_P_{_macro(slot)}", unit=unit,
+                           check=cond.replace("v", f"p[{i}]") if cond else "", range=text, what=what,
+                           default=c_literal(float(defaults[i]), real), default_text=_fmt(float(defaults[i]))))
+    refs = []
+    for i, slot in enumerate(task.reference_layout()):
+        base = slot.removesuffix("_ddot").removesuffix("_dot")
+        order = {"": 0, "_dot": 1, "_ddot": 2}[slot[len(base):]]
+        what = [f"{base}", f"d{base}/dt", f"d^2 {base}/dt^2"][order]
+        refs.append(dict(index=i, slot=slot, macro=f"FJM_{NAME}_R_{_macro(slot)}", what=what))
+    args = (["r"] if task.inputs else []) + (["p"] if task.runtime else [])
+    decl = "".join(f", const {real} {a}[]" for a in args)
+    return dict(inputs=task.inputs, refs=refs, params=params, n_r=task.n_r, n_p=task.n_p,
+                extra_decl=decl, extra_call="".join(f", {a}" for a in args),
+                runtime_checks=[p["check"] for p in params if p["check"]])
 
 
 def _estimator_context(est, law: LawBuild, real: str, mcu: bool) -> dict:

@@ -66,6 +66,9 @@ class ControllerInfo:
     has_raw: bool
     torque_limits: tuple[float, ...]
     min_rate: float | None
+    #: lengths of the run-time reference r[] and parameters p[] (0: the controller does not take them)
+    n_r: int = 0
+    n_p: int = 0
 
     @property
     def n_state(self) -> int:
@@ -110,8 +113,13 @@ def controller_info(header: str) -> ControllerInfo:
         limits.append(_c_number(m.group(1)))
     rate = re.search(rf"^#define FJM_{stem.upper()}_MIN_RATE_HZ (\S+)$", header, re.M)
     has_raw = re.search(rf"^int fjm_{stem}_control_raw\(", header, re.M) is not None
+    sizes = {}
+    for key in ("N_R", "N_P"):
+        m = re.search(rf"^#define FJM_{stem.upper()}_{key} (\d+)$", header, re.M)
+        sizes[key] = int(m.group(1)) if m else 0
     return ControllerInfo(task=task, stem=stem, n_links=n_links, real=real, has_raw=has_raw,
-                          torque_limits=tuple(limits), min_rate=_c_number(rate.group(1)) if rate else None)
+                          torque_limits=tuple(limits), min_rate=_c_number(rate.group(1)) if rate else None,
+                          n_r=sizes["N_R"], n_p=sizes["N_P"])
 
 
 def find_headers(directory: str | Path) -> list[Path]:
@@ -152,8 +160,10 @@ class CompiledController:
         self._tmp = tempfile.TemporaryDirectory(prefix="fjm-build-")
         build = Path(self._tmp.name)
         batch = build / f"fjm_{self.name}_batch.c"
+        self.n_r, self.n_p = self.info.n_r, self.info.n_p
         batch.write_text(template_environment().get_template("harness_batch.c.j2").render(
-            name=self.name, real=self.real, n=self.n, nx=self.nx, raw=self.info.has_raw))
+            name=self.name, real=self.real, n=self.n, nx=self.nx, raw=self.info.has_raw, n_r=self.n_r,
+            n_p=self.n_p))
         self.library = build / f"libfjm_{self.name}_{os.getpid()}_{next(_counter)}.so"
         cmd = [*compiler(), *STRICT_CFLAGS, *cflags, "-fPIC", "-shared", f"-I{directory}",
                str(directory / self.info.source_name), str(batch), "-o", str(self.library), "-lm"]
@@ -165,19 +175,20 @@ class CompiledController:
         self._ctype = ctypes.c_float if self.real == "float" else ctypes.c_double
         self._dtype = np.float32 if self.real == "float" else np.float64
         ptr = ctypes.POINTER(self._ctype)
+        extra = [ptr] * ((self.n_r > 0) + (self.n_p > 0))  # r[] and/or p[]
         self._control = getattr(self._lib, f"fjm_{self.name}_control")
-        self._control.argtypes = [self._ctype, ptr, ptr]
+        self._control.argtypes = [self._ctype, ptr, *extra, ptr]
         self._control.restype = ctypes.c_int
         self._batch = getattr(self._lib, f"fjm_{self.name}_batch")
-        self._batch.argtypes = [ctypes.c_long, ptr, ptr, ptr, ctypes.POINTER(ctypes.c_int)]
+        self._batch.argtypes = [ctypes.c_long, ptr, ptr, *extra, ptr, ctypes.POINTER(ctypes.c_int)]
         self._batch.restype = ctypes.c_int
         self._control_raw = self._batch_raw = None
         if self.info.has_raw:
             self._control_raw = getattr(self._lib, f"fjm_{self.name}_control_raw")
-            self._control_raw.argtypes = [self._ctype, ptr, ptr, ptr]
+            self._control_raw.argtypes = [self._ctype, ptr, *extra, ptr, ptr]
             self._control_raw.restype = ctypes.c_int
             self._batch_raw = getattr(self._lib, f"fjm_{self.name}_batch_raw")
-            self._batch_raw.argtypes = [ctypes.c_long, ptr, ptr, ptr, ptr, ctypes.POINTER(ctypes.c_int)]
+            self._batch_raw.argtypes = [ctypes.c_long, ptr, ptr, *extra, ptr, ptr, ctypes.POINTER(ctypes.c_int)]
             self._batch_raw.restype = ctypes.c_int
         self.function_pointer = ctypes.cast(self._control, ctypes.c_void_p).value
 
@@ -192,15 +203,39 @@ class CompiledController:
             raise ValueError(f"x must have {self.nx} entries")
         return x
 
-    def __call__(self, t: float, x) -> tuple[int, np.ndarray]:
-        """Evaluate once: ``(status, u)``."""
+    def _runtime(self, r, p, rows: int | None) -> list[np.ndarray]:
+        """``[r, p]`` as the controller takes them (only those it has), checked for size.
+
+        ``rows`` None: one evaluation (vectors); else ``rows`` evaluations
+        (``(rows, n)`` arrays, or one vector broadcast to every row).
+        """
+        out = []
+        for name, value, size in (("r", r, self.n_r), ("p", p, self.n_p)):
+            if size == 0:
+                if value is not None and np.size(value):
+                    raise ValueError(f"fjm_{self.name} takes no {name}[]")
+                continue
+            if value is None:
+                raise ValueError(f"fjm_{self.name} takes {name}[{size}]: give {name}=")
+            arr = np.asarray(value, dtype=self._dtype)
+            shape = (size,) if rows is None else (rows, size)
+            if arr.shape != shape:
+                if rows is None or arr.shape != (size,):
+                    raise ValueError(f"{name} must have shape {shape}, got {arr.shape}")
+                arr = np.broadcast_to(arr, shape)
+            out.append(np.ascontiguousarray(arr))
+        return out
+
+    def __call__(self, t: float, x, r=None, p=None) -> tuple[int, np.ndarray]:
+        """Evaluate once: ``(status, u)``; ``r`` and ``p`` when the controller takes them."""
         x = self._state(x)
         u = np.zeros(self.n, dtype=self._dtype)
         ptr = ctypes.POINTER(self._ctype)
-        status = self._control(t, x.ctypes.data_as(ptr), u.ctypes.data_as(ptr))
+        extra = [a.ctypes.data_as(ptr) for a in self._runtime(r, p, None)]
+        status = self._control(t, x.ctypes.data_as(ptr), *extra, u.ctypes.data_as(ptr))
         return status, u.astype(float)
 
-    def raw(self, t: float, x) -> tuple[int, np.ndarray, np.ndarray]:
+    def raw(self, t: float, x, r=None, p=None) -> tuple[int, np.ndarray, np.ndarray]:
         """Evaluate once with ``fjm_<stem>_control_raw``: ``(status, u, u_raw)``."""
         if not self.has_raw:
             raise ValueError(f"fjm_{self.name} has no fjm_{self.name}_control_raw (regenerate it)")
@@ -208,36 +243,38 @@ class CompiledController:
         u = np.zeros(self.n, dtype=self._dtype)
         u_raw = np.zeros(self.n, dtype=self._dtype)
         ptr = ctypes.POINTER(self._ctype)
-        status = self._control_raw(t, x.ctypes.data_as(ptr), u.ctypes.data_as(ptr), u_raw.ctypes.data_as(ptr))
+        extra = [a.ctypes.data_as(ptr) for a in self._runtime(r, p, None)]
+        status = self._control_raw(t, x.ctypes.data_as(ptr), *extra, u.ctypes.data_as(ptr), u_raw.ctypes.data_as(ptr))
         return status, u.astype(float), u_raw.astype(float)
 
-    def _batch_args(self, t, x):
+    def _batch_args(self, t, x, r=None, p=None):
         x = np.ascontiguousarray(np.atleast_2d(x), dtype=self._dtype)
         t = np.ascontiguousarray(np.broadcast_to(t, (x.shape[0],)), dtype=self._dtype)
         if x.shape[1] != self.nx:
             raise ValueError(f"x must have {self.nx} columns")
-        return t, x
+        return t, x, self._runtime(r, p, x.shape[0])
 
-    def batch(self, t, x) -> tuple[np.ndarray, np.ndarray]:
-        """Evaluate at many states in one call: ``t`` (N,), ``x`` (N, nx) -> ``(status, u)``."""
-        t, x = self._batch_args(t, x)
+    def batch(self, t, x, r=None, p=None) -> tuple[np.ndarray, np.ndarray]:
+        """Evaluate at many states in one call: ``t`` (N,), ``x`` (N, nx) [, ``r`` (N, n_r), ``p`` (N, n_p)] -> ``(status, u)``."""
+        t, x, extra = self._batch_args(t, x, r, p)
         u = np.zeros((x.shape[0], self.n), dtype=self._dtype)
         status = np.zeros(x.shape[0], dtype=np.intc)
         ptr = ctypes.POINTER(self._ctype)
-        self._batch(x.shape[0], t.ctypes.data_as(ptr), x.ctypes.data_as(ptr), u.ctypes.data_as(ptr),
-                    status.ctypes.data_as(ctypes.POINTER(ctypes.c_int)))
+        self._batch(x.shape[0], t.ctypes.data_as(ptr), x.ctypes.data_as(ptr), *[a.ctypes.data_as(ptr) for a in extra],
+                    u.ctypes.data_as(ptr), status.ctypes.data_as(ctypes.POINTER(ctypes.c_int)))
         return status, u.astype(float)
 
-    def batch_raw(self, t, x) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    def batch_raw(self, t, x, r=None, p=None) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """:meth:`batch` through ``fjm_<stem>_control_raw``: ``(status, u, u_raw)``."""
         if not self.has_raw:
             raise ValueError(f"fjm_{self.name} has no fjm_{self.name}_control_raw (regenerate it)")
-        t, x = self._batch_args(t, x)
+        t, x, extra = self._batch_args(t, x, r, p)
         u = np.zeros((x.shape[0], self.n), dtype=self._dtype)
         u_raw = np.zeros((x.shape[0], self.n), dtype=self._dtype)
         status = np.zeros(x.shape[0], dtype=np.intc)
         ptr = ctypes.POINTER(self._ctype)
-        self._batch_raw(x.shape[0], t.ctypes.data_as(ptr), x.ctypes.data_as(ptr), u.ctypes.data_as(ptr),
+        self._batch_raw(x.shape[0], t.ctypes.data_as(ptr), x.ctypes.data_as(ptr),
+                        *[a.ctypes.data_as(ptr) for a in extra], u.ctypes.data_as(ptr),
                         u_raw.ctypes.data_as(ptr), status.ctypes.data_as(ctypes.POINTER(ctypes.c_int)))
         return status, u.astype(float), u_raw.astype(float)
 
