@@ -149,10 +149,10 @@ def _near_manifold(reference: ReferenceController, t: float, rng: np.random.Gene
     e_s = slow["e_s"]
     rate = np.zeros(n)  # deflection rate on the manifold: the corrected law's e_s'
     if corrected:
-        ddq = np.linalg.solve(mass_matrix(arm, q), e_s - bias(arm, q, dq))
+        ddq = np.linalg.solve(mass_matrix(arm, q, reference.payload), e_s - bias(arm, q, dq, reference.payload))
         rate = reference.slow_torque_rate(t, q, dq, ddq)
     e_f = spread * limit * rng.normal(0.0, 1.0, n)  # off the manifold: deflection and its rate
-    de_f = spread * limit * reference.task.fast.k * rng.normal(0.0, 1.0, n)
+    de_f = spread * limit * reference.fast_gains.k * rng.normal(0.0, 1.0, n)
 
     def state(f):
         return np.concatenate([q, dq, q + (e_s + f * e_f) / K, dq + (rate + f * de_f) / K])
@@ -167,8 +167,58 @@ def _near_manifold(reference: ReferenceController, t: float, rng: np.random.Gene
     return state(f)
 
 
-def sample_states(reference: ReferenceController, count: int, rng: np.random.Generator):
+#: Share of the states with run-time parameters at their defaults (configured gains, no payload).
+DEFAULT_PARAMETER_SHARE = 0.1
+
+
+def input_scale(reference: ReferenceController) -> float:
+    """The size of a run-time input of the task: 0.7 of the reach (m) for an end-effector task, else 1 (rad, rad/s)."""
+    return 0.7 * float(sum(reference.arm.length)) if reference.task.kind == "end_effector" else 1.0
+
+
+def sample_runtime(reference: ReferenceController, count: int, rng: np.random.Generator):
+    """Run-time inputs and parameters for ``count`` states: ``(r (count, n_r), p (count, n_p))``.
+
+    Each input's value is uniform in ``[-L, L]`` and its rate and acceleration
+    ``N(0, (L/2)^2)`` per s and s^2, with ``L`` of :func:`input_scale` (for the
+    end effector, points within the reach). Gains are the configured ones times
+    ``10^U(-0.5, 0.5)`` each; the payload mass, centre and inertia are uniform in
+    ``[0, m]``, ``[0, l]`` and ``[0, I]`` of the last link. A tenth of the states
+    keep the default parameters (configured gains, no payload).
+    """
+    task, arm = reference.task, reference.arm
+    scale = input_scale(reference)
+    r = np.zeros((count, task.n_r))
+    r[:, 0::3] = rng.uniform(-scale, scale, (count, len(task.inputs)))
+    r[:, 1::3] = rng.normal(0.0, scale / 2, (count, len(task.inputs)))
+    r[:, 2::3] = rng.normal(0.0, scale / 2, (count, len(task.inputs)))
+    columns = []
+    if "gains" in task.runtime:
+        base = np.array([task.slow.k, task.slow.C1, task.fast.k, task.fast.C1])
+        if task.kind == "joint_velocity" and base[0] == 0:
+            base[0] = 1.0  # unused by a velocity task
+        columns.append(base * 10 ** rng.uniform(-0.5, 0.5, (count, 4)))
+    if "payload" in task.runtime:
+        top = np.array([arm.mass[-1], arm.length[-1], arm.inertia[-1]])
+        columns.append(rng.uniform(0.0, 1.0, (count, 3)) * top)
+    p = np.hstack(columns) if columns else np.zeros((count, 0))
+    if task.runtime:
+        keep = rng.random(count) < DEFAULT_PARAMETER_SHARE
+        defaults = []
+        if "gains" in task.runtime:
+            defaults += [task.slow.k, task.slow.C1, task.fast.k, task.fast.C1]
+        if "payload" in task.runtime:
+            defaults += [0.0, 0.0, 0.0]
+        p[keep] = defaults
+    return r, p
+
+
+def sample_states(reference: ReferenceController, count: int, rng: np.random.Generator, bound=None):
     """Draw ``count`` test states: returns ``(t, x, singular_mask)``.
+
+    For a task with run-time inputs or parameters, draw them first with
+    :func:`sample_runtime` and pass ``reference`` bound to each state's
+    (:func:`sample_states_runtime` does both).
 
     ``t`` is uniform in [0, 20] s. Three families:
 
@@ -213,8 +263,16 @@ def sample_states(reference: ReferenceController, count: int, rng: np.random.Gen
             dq = rng.normal(0.0, 1.5, n)
             x[i] = np.concatenate([q, dq, q + rng.normal(0.0, 1e-2, n), dq + rng.normal(0.0, 0.1, n)])
         else:
-            x[i] = _near_manifold(reference, t[i], rng, singular[i])
+            x[i] = _near_manifold(reference if bound is None else bound[i], t[i], rng, singular[i])
     return t, x, singular
+
+
+def sample_states_runtime(reference: ReferenceController, count: int, rng: np.random.Generator):
+    """:func:`sample_runtime` then :func:`sample_states` at those values: ``(t, x, singular, r, p)``."""
+    r, p = sample_runtime(reference, count, rng)
+    bound = [reference.bind(r[i], p[i] if reference.task.runtime else None) for i in range(count)]
+    t, x, singular = sample_states(reference, count, rng, bound)
+    return t, x, singular, r, p
 
 
 def _kept_condition(Phi: np.ndarray, pinv) -> float:
@@ -232,12 +290,19 @@ def _kept_condition(Phi: np.ndarray, pinv) -> float:
 
 
 def compare(controller: CompiledController, reference: ReferenceController, t, x, singular,
-            tolerance: float = TOLERANCE, raw_tolerance: float | None = None) -> VerifyResult:
+            tolerance: float = TOLERANCE, raw_tolerance: float | None = None, r=None, p=None) -> VerifyResult:
+    """Compare at the states ``(t, x)`` (and run-time ``r``, ``p`` rows, for a controller that takes them)."""
     raw = getattr(controller, "has_raw", False)
+    task = reference.task
+    rp = {}
+    if task.inputs:
+        rp["r"] = r
+    if task.runtime:
+        rp["p"] = p
     if raw:
-        status, u_c, u_raw_c = controller.batch_raw(t, x)
+        status, u_c, u_raw_c = controller.batch_raw(t, x, **rp)
     else:
-        status, u_c = controller.batch(t, x)
+        status, u_c = controller.batch(t, x, **rp)
     limit = torque_limits(reference.arm)
     floor = 1e-3 * float(np.min(limit))
     errors = np.zeros(len(t))
@@ -245,7 +310,8 @@ def compare(controller: CompiledController, reference: ReferenceController, t, x
     raw_used = np.zeros(len(t))
     unsaturated = np.zeros(len(t), dtype=bool)
     for i in range(len(t)):
-        parts = reference.parts(t[i], x[i])
+        ref = reference.bind(r[i] if task.inputs else None, p[i] if task.runtime else None) if rp else reference
+        parts = ref.parts(t[i], x[i])
         u_r = parts["u"]
         scale = max(np.max(np.abs(u_r)), floor)
         errors[i] = np.max(np.abs(u_c[i] - u_r)) / scale
@@ -284,6 +350,9 @@ def verify_controller(config: Config, task: str, controller: CompiledController,
         tolerance = TOLERANCE_CORRECTED if config.task(task).fast_law == "corrected" else TOLERANCE
     raw_tolerance = RAW_TOLERANCE_CORRECTED if config.task(task).fast_law == "corrected" else None
     rng = np.random.default_rng([seed, samples, *task.encode()])
+    if reference.task.inputs or reference.task.runtime:
+        t, x, singular, r, p = sample_states_runtime(reference, samples, rng)
+        return compare(controller, reference, t, x, singular, tolerance, raw_tolerance, r, p)
     t, x, singular = sample_states(reference, samples, rng)
     return compare(controller, reference, t, x, singular, tolerance, raw_tolerance)
 

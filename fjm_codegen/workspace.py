@@ -63,7 +63,8 @@ class Reach:
         The task's name and kind.
     checked : bool
         False for ``raw`` tasks: an arbitrary constraint ``A q' = c`` has no
-        reference position to check. ``joint_angle`` and ``joint_velocity``
+        reference position to check; False too for a task whose reference
+        comes at run time (``inputs``). ``joint_angle`` and ``joint_velocity``
         tasks are checked trivially: without joint limits every joint
         trajectory is reachable.
     reachable : bool
@@ -214,6 +215,10 @@ def check_reachability(arm: Arm, task: Task, window: tuple[float, float] = WINDO
     if task.kind != "end_effector":
         return Reach(task.name, task.kind, checked=False, reachable=True, first_exit=None, excess=0.0,
                      window=span, note="raw constraint: the workspace is not checked")
+    if task.inputs:
+        return Reach(task.name, task.kind, checked=False, reachable=True, first_exit=None, excess=0.0,
+                     window=span, note=f"the reference comes at run time ({', '.join(task.inputs)}): "
+                                       "the workspace is not checked when the code is generated")
     return _check_path(arm, task, span, step, tol)
 
 
