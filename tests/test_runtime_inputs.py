@@ -1,0 +1,217 @@
+"""Run-time references r[] and parameters p[] in the generated C.
+
+Each check compares two independently generated controllers, compiled with
+the system C compiler, on the same states: one that takes a quantity at run
+time and one that has it baked in. Relative errors are
+``max |u_a - u_b| / max(|u_b|, 1e-3 * torque_limit)`` over the states, so that
+a torque near zero does not make the ratio meaningless; 1e-12 leaves room for
+a different evaluation order of the same expressions (observed ~1e-15).
+"""
+import math
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from fjm_codegen import config, emit
+from fjm_codegen.harness import CompiledController, compile_emitted
+from fjm_codegen.model import combined_last_link
+from fjm_codegen.reference import ReferenceController
+from fjm_codegen.verify import sample_states
+
+ROOT = Path(__file__).resolve().parent.parent
+RUNTIME = ROOT / "examples" / "runtime.toml"
+TOL = 1e-12
+COUNT = 400
+
+
+def _rel(u, v, limit):
+    floor = 1e-3 * max(limit)
+    return float(np.max(np.abs(u - v)) / max(float(np.max(np.abs(v))), floor))
+
+
+def _ellipse_r(t):
+    """r = [px, px', px'', py, py', py''] of x_d = 0.3 sin t, y_d = -0.6 cos t."""
+    return np.array([0.3 * math.sin(t), 0.3 * math.cos(t), -0.3 * math.sin(t),
+                     -0.6 * math.cos(t), 0.6 * math.sin(t), 0.6 * math.cos(t)])
+
+
+@pytest.fixture(scope="module")
+def runtime_cfg():
+    return config.load(RUNTIME)
+
+
+@pytest.fixture(scope="module")
+def runtime_compiled(runtime_cfg):
+    return {e.task: compile_emitted(e) for e in emit.emit_all(runtime_cfg)}
+
+
+@pytest.fixture(scope="module")
+def paper_compiled():
+    return {name: CompiledController(ROOT / "generated" / name) for name in ("angle", "ellipse")}
+
+
+@pytest.fixture(scope="module")
+def ellipse_states(paper):
+    ref = ReferenceController(paper.arm, paper.task("ellipse"), paper.pinv)
+    t, x, _ = sample_states(ref, COUNT, np.random.default_rng(3))
+    return t, x
+
+
+def _defaults(cfg, task):
+    """p of the config's own gains and a zero payload, from the task's declared layout."""
+    tk = cfg.task(task)
+    p = []
+    if "gains" in tk.runtime:
+        p += [tk.slow.k, tk.slow.C1, tk.fast.k, tk.fast.C1]
+    if "payload" in tk.runtime:
+        p += [0.0, 0.0, 0.0]
+    return np.array(p)
+
+
+def test_header_layout(runtime_cfg):
+    """The header names the size and every slot of r and p, in the documented order."""
+    (track,) = emit.emit_all(runtime_cfg, tasks=["track"])
+    h = track.files["track/fjm_track.h"]
+    assert "#define FJM_TRACK_N_R 6" in h and "#define FJM_TRACK_N_P 7" in h
+    for i, slot in enumerate(["PX", "PX_DOT", "PX_DDOT", "PY", "PY_DOT", "PY_DDOT"]):
+        assert f"#define FJM_TRACK_R_{slot} {i}" in h
+    for i, slot in enumerate(["K_SLOW", "C1_SLOW", "K_FAST", "C1_FAST",
+                              "PAYLOAD_MASS", "PAYLOAD_COM", "PAYLOAD_INERTIA"]):
+        assert f"#define FJM_TRACK_P_{slot} {i}" in h
+    assert "const double r[], const double p[], double u[]" in h
+    (joints,) = emit.emit_all(runtime_cfg, tasks=["joints"])
+    hj = joints.files["joints/fjm_joints.h"]
+    assert "#define FJM_JOINTS_N_R 6" in hj and "FJM_JOINTS_N_P" not in hj
+    assert "const double r[], double u[]" in hj
+
+
+def test_without_inputs_the_code_is_todays(paper):
+    """A config with no inputs and no runtime emits byte for byte the committed tree."""
+    tree = emit.render_tree(emit.emit_all(paper))
+    assert emit.stale_diff(tree, ROOT / "generated") == ""
+
+
+def test_ellipse_through_r_equals_builtin(runtime_cfg, runtime_compiled, paper_compiled, ellipse_states):
+    """x_d = px, y_d = py fed with the ellipse and its derivatives gives the ellipse's torques."""
+    t, x = ellipse_states
+    r = np.array([_ellipse_r(tk) for tk in t])
+    limit = runtime_cfg.arm.torque_limit
+    for task in ("track", "carry"):
+        p = np.tile(_defaults(runtime_cfg, task), (len(t), 1))
+        st, u = runtime_compiled[task].batch(t, x, r, p)
+        st0, u0 = paper_compiled["ellipse"].batch(t, x)
+        assert np.array_equal(st, st0)
+        assert _rel(u, u0, limit) <= TOL, task
+
+
+def test_a_different_reference_changes_the_torque(runtime_cfg, runtime_compiled, paper_compiled, ellipse_states):
+    """The comparison above can fail: a reference shifted by 1 cm does not match the ellipse."""
+    t, x = ellipse_states
+    r = np.array([_ellipse_r(tk) + np.array([0.01, 0, 0, 0, 0, 0]) for tk in t])
+    p = np.tile(_defaults(runtime_cfg, "track"), (len(t), 1))
+    _, u = runtime_compiled["track"].batch(t, x, r, p)
+    _, u0 = paper_compiled["ellipse"].batch(t, x)
+    assert _rel(u, u0, runtime_cfg.arm.torque_limit) > 1e-4
+
+
+def test_joint_inputs_equal_constant_angles(runtime_cfg, runtime_compiled, paper_compiled, paper, rng):
+    """joints fed a1 = 0.2, a2 = 0.3 (rates zero) gives the paper's 'angle' torques."""
+    ref = ReferenceController(paper.arm, paper.task("angle"), paper.pinv)
+    t, x, _ = sample_states(ref, COUNT, rng)
+    r = np.tile([0.2, 0.0, 0.0, 0.3, 0.0, 0.0], (len(t), 1))
+    st, u = runtime_compiled["joints"].batch(t, x, r)
+    st0, u0 = paper_compiled["angle"].batch(t, x)
+    assert np.array_equal(st, st0)
+    assert _rel(u, u0, runtime_cfg.arm.torque_limit) <= TOL
+
+
+def test_runtime_gains_equal_baked_gains(runtime_cfg, runtime_compiled, ellipse_states):
+    """track with p's gains set to other values equals a controller with those gains baked in."""
+    t, x = ellipse_states
+    r = np.array([_ellipse_r(tk) for tk in t])
+    gains = dict(slow={"k": 3.0, "C1": -12.0}, fast={"k": 7.0, "C1": -60.0})
+    data = {"arm": _arm_dict(runtime_cfg.arm),
+            "task": {"baked": {"kind": "end_effector", "inputs": ["px", "py"], "x_d": "px", "y_d": "py",
+                               "runtime": ["payload"], **gains}}}
+    baked = compile_emitted(emit.emit_all(config.from_dict(data))[0])
+    p = np.tile([3.0, -12.0, 7.0, -60.0, 0.0, 0.0, 0.0], (len(t), 1))
+    _, u = runtime_compiled["track"].batch(t, x, r, p)
+    _, u0 = baked.batch(t, x, r, p[:, 4:])
+    assert _rel(u, u0, runtime_cfg.arm.torque_limit) <= TOL
+    _, u_default = runtime_compiled["track"].batch(t, x, r, np.tile(_defaults(runtime_cfg, "track"), (len(t), 1)))
+    assert _rel(u_default, u0, runtime_cfg.arm.torque_limit) > 1e-4  # the gains do act
+
+
+def _arm_dict(arm):
+    return {"mass": list(arm.mass), "length": list(arm.length), "com": list(arm.com),
+            "inertia": list(arm.inertia), "motor_inertia": list(arm.motor_inertia),
+            "stiffness": list(arm.stiffness), "gravity": arm.gravity, "torque_limit": list(arm.torque_limit)}
+
+
+@pytest.mark.parametrize("payload", [(2.0, 0.6, 0.0), (5.0, 0.45, 0.03)])
+def test_payload_equals_combined_link_arm(runtime_cfg, runtime_compiled, payload):
+    """A payload in p gives the torques of the arm whose last link holds it (parallel-axis theorem).
+
+    The states are drawn near the combined arm's own constraint manifold, where
+    the law is well conditioned; the two controllers evaluate differently
+    arranged expressions of the same dynamics.
+    """
+    merged = combined_last_link(runtime_cfg.arm, *payload)
+    data = {"arm": _arm_dict(merged),
+            "task": {"ellipse": {"kind": "end_effector", "x_d": "0.3*sin(t)", "y_d": "-0.6*cos(t)",
+                                 "slow": {"k": 5.0, "C1": -20.0}, "fast": {"k": 10.0, "C1": -100.0}}}}
+    cfg_m = config.from_dict(data)
+    combined = compile_emitted(emit.emit_all(cfg_m)[0])
+    ref = ReferenceController(cfg_m.arm, cfg_m.task("ellipse"), cfg_m.pinv)
+    t, x, _ = sample_states(ref, COUNT, np.random.default_rng(11))
+    r = np.array([_ellipse_r(tk) for tk in t])
+    p = np.tile([*payload], (len(t), 1))
+    _, u = runtime_compiled["carry"].batch(t, x, r, p)
+    _, u0 = combined.batch(t, x)
+    assert _rel(u, u0, runtime_cfg.arm.torque_limit) <= 1e-9
+    _, u_none = runtime_compiled["carry"].batch(t, x, r, np.zeros_like(p))
+    assert _rel(u_none, u0, runtime_cfg.arm.torque_limit) > 1e-4  # the payload does act
+
+
+def test_zero_payload_is_exactly_the_arm(runtime_cfg, runtime_compiled, paper_compiled, ellipse_states):
+    """Payload mass 0 gives the paper ellipse's torques (whatever its centre and inertia are not: 0)."""
+    t, x = ellipse_states
+    r = np.array([_ellipse_r(tk) for tk in t])
+    _, u = runtime_compiled["carry"].batch(t, x, r, np.zeros((len(t), 3)))
+    _, u0 = paper_compiled["ellipse"].batch(t, x)
+    assert _rel(u, u0, runtime_cfg.arm.torque_limit) <= TOL
+
+
+@pytest.mark.parametrize("slot,value", [(0, 0.0), (0, -1.0), (1, 0.0), (1, 5.0), (2, -0.1), (3, 1.0),
+                                        (4, -0.5), (6, -1e-3)])
+def test_invalid_parameter_gives_status_and_zero_torque(runtime_cfg, runtime_compiled, slot, value):
+    """k <= 0, C1 >= 0, a negative mass or inertia: FJM_ERR_INVALID_PARAMETER (5), u = 0."""
+    ctrl = runtime_compiled["track"]
+    p = np.array([5.0, -20.0, 10.0, -100.0, 1.0, 0.5, 0.01])
+    x = np.array([0.1, 0.2, 0.0, 0.0, 0.1, 0.2, 0.0, 0.0])
+    st, u = ctrl(0.3, x, _ellipse_r(0.3), p)
+    assert st == 0 and np.any(u != 0)
+    p[slot] = value
+    st, u = ctrl(0.3, x, _ellipse_r(0.3), p)
+    assert st == 5 and np.all(u == 0)
+
+
+@pytest.mark.parametrize("where", ["r", "p"])
+def test_non_finite_runtime_value_gives_status_and_zero_torque(runtime_compiled, where):
+    ctrl = runtime_compiled["track"]
+    r, p = _ellipse_r(0.3), np.array([5.0, -20.0, 10.0, -100.0, 1.0, 0.5, 0.01])
+    (r if where == "r" else p)[1] = math.nan
+    st, u = ctrl(0.3, np.zeros(8), r, p)
+    assert st == 1 and np.all(u == 0)
+
+
+def test_header_documents_valid_ranges(runtime_cfg):
+    (track,) = emit.emit_all(runtime_cfg, tasks=["track"])
+    h = track.files["track/fjm_track.h"]
+    assert "FJM_ERR_INVALID_PARAMETER 5" in h
+    lines = {line.split(":")[0].strip(" *"): line for line in h.splitlines() if line.startswith(" *   p[")}
+    for slot, valid in [("p[0] k_slow", "valid > 0"), ("p[1] C1_slow", "valid < 0"), ("p[2] k_fast", "valid > 0"),
+                        ("p[3] C1_fast", "valid < 0"), ("p[4] payload_mass", "valid >= 0"),
+                        ("p[6] payload_inertia", "valid >= 0")]:
+        assert valid in lines[slot], slot
