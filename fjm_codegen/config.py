@@ -676,6 +676,10 @@ def _inputs(value, where: str, n: int) -> tuple[str, ...]:
             raise ConfigError(at, f"'{name}' is a function or constant of expressions; choose another name")
         if name in seen:
             raise ConfigError(at, f"'{name}' is declared twice")
+        twin = next((other for other in seen if other.upper() == name.upper()), None)
+        if twin is not None:
+            raise ConfigError(at, f"'{name}' and '{twin}' differ only in case; the header's macros "
+                                  f"(FJM_<TASK>_R_{name.upper()}) would clash")
         if any(name.endswith(suffix) and name[: -len(suffix)] in seen + list(value) for suffix in ("_dot", "_ddot")):
             raise ConfigError(at, f"'{name}' clashes with the derivative slot of another input")
         seen.append(name)

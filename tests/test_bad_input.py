@@ -55,6 +55,15 @@ def raw(old: str, new: str) -> str:
     return with_task(edit(old, new, RAW))
 
 
+TRACK = ('kind = "end_effector"\ninputs = ["px", "py"]\nruntime = ["gains"]\nx_d = "px"\ny_d = "py"\n'
+         'slow = { k = 5.0, C1 = -20.0 }\nfast = { k = 10.0, C1 = -100.0 }')
+
+
+def track(old: str, new: str) -> str:
+    """An end-effector task following run-time inputs px, py, with ``old`` replaced by ``new``."""
+    return with_task(edit(old, new, TRACK))
+
+
 def x_d(expression: str) -> str:
     """The ellipse task with ``x_d`` replaced by ``expression`` (TOML basic-string escapes apply)."""
     return edit('x_d  = "0.3*sin(t)"', f'x_d  = "{expression}"')
@@ -211,6 +220,22 @@ CONFIG_CASES = [
     ("raw_A_not_rows", raw('A = [["1", "0"]]', 'A = ["1", "0"]'), "task.bad.A"),
     ("raw_A_scalar", raw('A = [["1", "0"]]', 'A = "1"'), "task.bad.A: has no rows but c has 1"),
     ("S_wrong_length", angle('kind = "joint_angle"', 'kind = "joint_angle"\nS = ["0"]'), "task.bad.S: has 1 entries, expected 2"),
+    # run-time inputs and parameters (inputs = [...], runtime = [...])
+    ("input_is_t", track('inputs = ["px", "py"]', 'inputs = ["px", "t"]'), "task.bad.inputs[1]: 't' is the time or a state"),
+    ("input_is_state", track('inputs = ["px", "py"]', 'inputs = ["q1", "py"]'), "task.bad.inputs[0]: 'q1' is the time or a state"),
+    ("input_is_state_beyond_links", track('inputs = ["px", "py"]', 'inputs = ["px", "dq7"]'), "task.bad.inputs[1]: 'dq7' is the time or a state"),
+    ("input_is_function", track('inputs = ["px", "py"]', 'inputs = ["px", "sin"]'), "task.bad.inputs[1]: 'sin' is a function or constant"),
+    ("input_is_constant", track('inputs = ["px", "py"]', 'inputs = ["pi", "py"]'), "task.bad.inputs[0]: 'pi' is a function or constant"),
+    ("input_twice", track('inputs = ["px", "py"]', 'inputs = ["px", "px"]'), "task.bad.inputs[1]: 'px' is declared twice"),
+    ("input_case_twin", track('inputs = ["px", "py"]', 'inputs = ["px", "PX"]'), "task.bad.inputs[1]: 'PX' and 'px' differ only in case"),
+    ("input_derivative_slot", track('inputs = ["px", "py"]', 'inputs = ["px", "px_dot"]'), "task.bad.inputs[1]: 'px_dot' clashes with the derivative slot"),
+    ("input_not_name", track('inputs = ["px", "py"]', 'inputs = ["px", "2y"]'), "task.bad.inputs[1]: '2y' is not a name"),
+    ("inputs_not_list", track('inputs = ["px", "py"]', 'inputs = "px"'), "task.bad.inputs: must be a list of names"),
+    ("input_undeclared", track('inputs = ["px", "py"]', 'inputs = ["px"]'), "task.bad.y_d: 'py': unknown symbol 'py' (allowed: px, t)"),
+    ("input_without_inputs", x_d("px"), "task.ellipse.x_d: 'px': unknown symbol 'px' (allowed: t)"),
+    ("runtime_unknown", track('runtime = ["gains"]', 'runtime = ["gain"]'), "task.bad.runtime[0]: unknown runtime entry 'gain' (did you mean 'gains'?)"),
+    ("runtime_twice", track('runtime = ["gains"]', 'runtime = ["gains", "gains"]'), "task.bad.runtime[1]: 'gains' is declared twice"),
+    ("runtime_not_list", track('runtime = ["gains"]', 'runtime = "gains"'), "task.bad.runtime: must be a list drawn from gains, payload"),
     # files that are not configs
     ("empty_file", "", "arm: missing"),
     ("not_toml", "[arm\nmass = 1", "not valid TOML"),
