@@ -77,6 +77,28 @@ def add_loop_arguments(p) -> None:
                         "designed for this one")
 
 
+def closed_form_tasks(cfg, command: str):
+    """``cfg`` without the tasks whose reference comes at run time (``inputs``), with a warning per run.
+
+    The closed-loop commands that run every task of a config (``report``,
+    ``compare-fast-laws``) need each reference as a function of ``t``; a task
+    with inputs is replayed by ``simulate --reference FILE`` instead. When no
+    task is left the input is bad (exit 2).
+    """
+    skipped = [name for name, task in cfg.tasks.items() if task.inputs]
+    if not skipped:
+        return cfg
+    kept = {name: task for name, task in cfg.tasks.items() if not task.inputs}
+    if not kept:
+        name = skipped[0]
+        raise ConfigError(f"task.{name}.inputs", f"'{command}' needs references in closed form and every task of "
+                                                 f"the config takes its reference at run time; replay one with "
+                                                 f"'fjm-codegen simulate --task {name} --reference FILE'")
+    print(f"{PROG}: warning: {command} skips task(s) {', '.join(skipped)}: their references come at run time "
+          f"(replay one with 'fjm-codegen simulate --task NAME --reference FILE')", file=sys.stderr)
+    return dataclasses.replace(cfg, tasks=kept)
+
+
 def _tasks(args, cfg) -> list[str]:
     return list(dict.fromkeys(args.task)) if args.task else list(cfg.tasks)  # '--task a --task a' once
 

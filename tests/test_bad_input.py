@@ -656,6 +656,14 @@ SUBCOMMAND_CASES = [
     ("tune_workers_zero", ["tune", "--task", "angle", "--workers", "0"], "--workers: must be at least 1"),
     ("tune_rate_too_slow_for_fast_gains", ["tune", "--task", "ellipse", "--rate", "1000", "--horizon", "0.2", "--grid",
                                            "2", "--max-evaluations", "0"], "--rate: no feasible gains at 1000 Hz"),
+    ("sweep_input_task", ["sweep", "--config", "RUNTIME", "--task", "track"],
+     "--task: 'track' takes its reference at run time (px, py); sweep and tune need a reference in closed form"),
+    ("tune_input_task", ["tune", "--config", "RUNTIME", "--task", "joints"],
+     "--task: 'joints' takes its reference at run time (a1, a2)"),
+    ("report_only_input_tasks", ["report", "--config", "RUNTIME", "--out", "r"],
+     "task.track.inputs: 'report' needs references in closed form"),
+    ("compare_only_input_tasks", ["compare-fast-laws", "--config", "RUNTIME", "--out", "c"],
+     "task.track.inputs: 'compare-fast-laws' needs references in closed form"),
     ("excite_period_not_dividing", ["excite", "--horizon", "10", "--period", "3"],
      "--period: 3 s does not divide the horizon 10 s into whole periods"),
     ("excite_harmonics_zero", ["excite", "--harmonics", "0"], "--harmonics: must be from 1 to 10, got 0"),
@@ -702,7 +710,8 @@ def test_bad_subcommand_arguments(case, argv, fragment, tmp_path, monkeypatch, c
     """Run in an empty working directory (holding one file, ``a_file``): nothing may appear or change."""
     if argv and argv[0] not in _subcommands():
         pytest.skip(f"no '{argv[0]}' subcommand")
-    argv = [preset_path("three_link") if a == "THREE_LINK" else a for a in argv]
+    argv = [preset_path("three_link") if a == "THREE_LINK" else ROOT / "examples" / "runtime.toml" if a == "RUNTIME"
+            else a for a in argv]
     monkeypatch.chdir(tmp_path)
     (tmp_path / "a_file").write_text("keep")
     if "FOREIGN" in argv:  # a directory holding a header that is not a generated controller's

@@ -31,10 +31,10 @@ def register(subparsers, common) -> None:
 
 def run(args) -> int:
     from .. import config as config_mod
-    from ..cli import UsageError, loop_and_plant
+    from ..cli import UsageError, closed_form_tasks, loop_and_plant
     from ..fast_law_report import build_fast_law_report
 
-    cfg = config_mod.load(args.config)
+    cfg = closed_form_tasks(config_mod.load(args.config), "compare-fast-laws")
     loop, plant = loop_and_plant(args, cfg)
     if not 0 < args.horizon <= 1000:
         raise UsageError(f"--horizon: must be a positive number of seconds up to 1000, got {args.horizon:g}")

@@ -29,10 +29,10 @@ def register(subparsers, common) -> None:
 
 
 def run(args) -> int:
-    from ..cli import UsageError, _load_config, loop_and_plant
+    from ..cli import UsageError, _load_config, closed_form_tasks, loop_and_plant
     from ..report import build_report
 
-    cfg = _load_config(args)
+    cfg = closed_form_tasks(_load_config(args), "report")
     loop, plant = loop_and_plant(args, cfg)
     if not (args.horizon > 0 and args.horizon <= 1000):
         raise UsageError(f"--horizon: must be a positive number of seconds up to 1000, got {args.horizon:g}")

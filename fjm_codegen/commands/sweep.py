@@ -34,7 +34,10 @@ def _task(args, cfg) -> str:
     tasks = args.task or (["ellipse"] if "ellipse" in cfg.tasks else [])
     if len(tasks) != 1:
         raise UsageError(f"--task: give exactly one task (known: {', '.join(cfg.tasks)})")
-    cfg.task(tasks[0])
+    task = cfg.task(tasks[0])
+    if task.inputs:
+        raise UsageError(f"--task: '{tasks[0]}' takes its reference at run time ({', '.join(task.inputs)}); "
+                         f"sweep and tune need a reference in closed form (a task whose expressions use t only)")
     return tasks[0]
 
 
