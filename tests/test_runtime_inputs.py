@@ -153,9 +153,11 @@ def _arm_dict(arm):
 def test_payload_equals_combined_link_arm(runtime_cfg, runtime_compiled, payload):
     """A payload in p gives the torques of the arm whose last link holds it (parallel-axis theorem).
 
-    The states are drawn near the combined arm's own constraint manifold, where
-    the law is well conditioned; the two controllers evaluate differently
-    arranged expressions of the same dynamics.
+    The two controllers evaluate differently arranged expressions of the same
+    dynamics, so rounding differs. Away from the straight-arm singularity the
+    goal, 1e-12, holds (observed 3.4e-13 over 4000 states); at singular states
+    the pseudo-inverse amplifies rounding (u_raw reaches 4.5e5 N m there;
+    observed 1.1e-9), hence 1e-8 for those.
     """
     merged = combined_last_link(runtime_cfg.arm, *payload)
     data = {"arm": _arm_dict(merged),
@@ -164,12 +166,15 @@ def test_payload_equals_combined_link_arm(runtime_cfg, runtime_compiled, payload
     cfg_m = config.from_dict(data)
     combined = compile_emitted(emit.emit_all(cfg_m)[0])
     ref = ReferenceController(cfg_m.arm, cfg_m.task("ellipse"), cfg_m.pinv)
-    t, x, _ = sample_states(ref, COUNT, np.random.default_rng(11))
+    t, x, singular = sample_states(ref, 2 * COUNT, np.random.default_rng(11))
     r = np.array([_ellipse_r(tk) for tk in t])
     p = np.tile([*payload], (len(t), 1))
     _, u = runtime_compiled["carry"].batch(t, x, r, p)
     _, u0 = combined.batch(t, x)
-    assert _rel(u, u0, runtime_cfg.arm.torque_limit) <= 1e-9
+    limit = runtime_cfg.arm.torque_limit
+    assert singular.sum() > 50 and (~singular).sum() > 200
+    assert _rel(u[~singular], u0[~singular], limit) <= TOL
+    assert _rel(u[singular], u0[singular], limit) <= 1e-8
     _, u_none = runtime_compiled["carry"].batch(t, x, r, np.zeros_like(p))
     assert _rel(u_none, u0, runtime_cfg.arm.torque_limit) > 1e-4  # the payload does act
 
