@@ -22,8 +22,8 @@ from .model import ArmModel, derive, joint_damping, motor_friction
 UNCERTAIN = ("mass", "com", "inertia", "motor_inertia", "stiffness")
 
 
-def plant_function(arm: Arm) -> ca.Function:
-    """``(x, u, theta) -> x'`` for ``x = [q_link, dq_link, q_motor, dq_motor]``.
+def plant_function(arm: Arm, payload: bool = False) -> ca.Function:
+    """``(x, u, theta[, payload]) -> x'`` for ``x = [q_link, dq_link, q_motor, dq_motor]``.
 
     Link side: ``D q'' + C q' + G = K (q_m - q) + D_j (q_m' - q')``; motor side:
     ``J q_m'' + K (q_m - q) + D_j (q_m' - q') + F(q_m') = u``, with the motor
@@ -33,13 +33,20 @@ def plant_function(arm: Arm) -> ca.Function:
     scale factors grouped by parameter (``theta[0:n]`` scales the masses, and so
     on); the link dynamics come from :func:`fjm_codegen.model.derive` on the
     scaled arm.
+
+    ``payload=True`` adds the input ``payload`` (3: mass in kg, centre distance
+    from the last joint along the last link in m, inertia about its centre in
+    kg m^2): a rigid body fixed to the last link, derived as symbols
+    (:func:`fjm_codegen.model.derive`; ``theta`` does not scale it). Without it
+    the Function is the arm alone, exactly as before payloads existed.
     """
     n = arm.n
     theta = ca.SX.sym("theta", len(UNCERTAIN) * n)
     scale = {name: [theta[j * n + i] for i in range(n)] for j, name in enumerate(UNCERTAIN)}
     scaled = replace(arm, **{name: tuple(getattr(arm, name)[i] * scale[name][i] for i in range(n))
                              for name in ("mass", "com", "inertia")})
-    model = derive(scaled)
+    load = ca.SX.sym("payload", 3) if payload else None
+    model = derive(scaled, load)
     q, dq = model.q, model.dq
     q_m, dq_m = ca.SX.sym("q_m", n), ca.SX.sym("dq_m", n)
     u = ca.SX.sym("u", n)
@@ -53,8 +60,10 @@ def plant_function(arm: Arm) -> ca.Function:
     ddq = spd_solve(model.D, spring - ca.mtimes(model.C, dq) - model.G)
     friction = motor_friction(arm, dq_m)
     ddq_m = (u - spring if friction is None else u - spring - friction) / J
-    return ca.Function("plant", [x, u, theta], [ca.cse(ca.vertcat(dq, ddq, dq_m, ddq_m))],
-                       ["x", "u", "theta"], ["dx"])
+    dx = ca.cse(ca.vertcat(dq, ddq, dq_m, ddq_m))
+    if payload:
+        return ca.Function("plant", [x, u, theta, load], [dx], ["x", "u", "theta", "payload"], ["dx"])
+    return ca.Function("plant", [x, u, theta], [dx], ["x", "u", "theta"], ["dx"])
 
 
 def plant_rhs(model: ArmModel) -> ca.Function:
