@@ -366,8 +366,9 @@ def _estimator_context(est, law: LawBuild, real: str, mcu: bool) -> dict:
     from .estimator import step_function
 
     arm = law.model.arm
-    phi = step_function(arm, est.period, est.substeps)
-    body, work = print_body(phi, c_array_names(phi, ["x", "a"]), ["x_next"], real, mcu=mcu)
+    payload = law.payload is not None
+    phi = step_function(arm, est.period, est.substeps, payload=payload)
+    body, work = print_body(phi, c_array_names(phi, ["x", "a", "pl"][:phi.n_in()]), ["x_next"], real, mcu=mcu)
     lit = lambda v: c_literal(float(v), real)  # noqa: E731
     loop = est.loop
     return dict(
@@ -377,7 +378,8 @@ def _estimator_context(est, law: LawBuild, real: str, mcu: bool) -> dict:
         jump_floor=[lit(v) for v in est.jump_floor], max_coast=est.max_coast, substeps=est.substeps,
         torque_noise=est.torque_noise, time_constant=est.time_constant(),
         pole_max=float(np.max(np.abs(est.poles))), lsb_link=loop.lsb("link"), lsb_motor=loop.lsb("motor"),
-        lead=lit(loop.delay * est.period), rate=lit(loop.rate),
+        lead=lit(loop.delay * est.period), rate=lit(loop.rate), payload=payload,
+        payload_at=law.task.parameter_layout().index("payload_mass") if payload else None,
     )
 
 

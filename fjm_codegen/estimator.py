@@ -113,12 +113,21 @@ class Estimator:
         return math.inf if mag >= 1 else -self.period / math.log(max(mag, 1e-300))
 
 
-def step_function(arm: Arm, period: float, substeps: int) -> ca.Function:
-    """``(x, a) -> x_next``: ``substeps`` RK4 steps over ``period`` of the nominal plant under torque ``a``."""
+def step_function(arm: Arm, period: float, substeps: int, payload: bool = False) -> ca.Function:
+    """``(x, a[, payload]) -> x_next``: ``substeps`` RK4 steps over ``period`` of the nominal plant under torque ``a``.
+
+    ``payload=True`` adds the input ``payload`` (mass, centre, inertia of a body
+    on the last link, as in :func:`fjm_codegen.plant.plant_function`), so that
+    the prediction uses the payload the controller is told at run time.
+    """
     n = arm.n
-    plant = plant_function(arm)
+    plant = plant_function(arm, payload=payload)
     theta = ca.DM.ones(len(UNCERTAIN) * n)
     x, a = ca.SX.sym("x", 4 * n), ca.SX.sym("a", n)
+    if payload:
+        load = ca.SX.sym("payload", 3)
+        z = _rk4(lambda v: plant(v, a, theta, load), x, period / substeps, substeps)
+        return ca.Function("predict", [x, a, load], [ca.cse(z)], ["x", "a", "payload"], ["x_next"])
     z = _rk4(lambda v: plant(v, a, theta), x, period / substeps, substeps)
     return ca.Function("predict", [x, a], [ca.cse(z)], ["x", "a"], ["x_next"])
 

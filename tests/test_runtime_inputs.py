@@ -238,3 +238,127 @@ def test_closed_loop_commands_skip_input_tasks_with_a_warning(capsys):
                    "time (replay one with 'fjm-codegen simulate --task NAME --reference FILE')"]
     paper = config.load()
     assert cli.closed_form_tasks(paper, "report") is paper and capsys.readouterr().err == ""
+
+
+# ---------------------------------------------------------------- the stateful API (generate --loop)
+
+_RUNNER = """
+#include "fjm_{name}.h"
+int run(long n, const double *x0, const double *t, const double *y, const double *r, const double *p,
+        double *u, int *status)
+{{
+    fjm_{name}_state s;
+    long k;
+    (void)r;
+    (void)p;
+    fjm_{name}_init(&s, x0);
+    for (k = 0; k < n; ++k) {{
+        status[k] = fjm_{name}_step(&s, t[k], y + k * FJM_{NAME}_N_MEASURED{r_arg}{p_arg}, u + k * FJM_{NAME}_N_LINKS);
+    }}
+    return 0;
+}}
+"""
+
+
+def _stateful(emitted, tmp_path):
+    """Compile a stateful controller and a loop over its step; returns run(t, y, r, p) -> (status, u)."""
+    import ctypes
+    import subprocess
+
+    from fjm_codegen.harness import STRICT_CFLAGS, compiler
+
+    d = tmp_path / emitted.task
+    d.mkdir()
+    for rel, text in emitted.files.items():
+        (d / Path(rel).name).write_text(text)
+    tk = emitted.task
+    header = next(text for rel, text in emitted.files.items() if rel.endswith(".h"))
+    source = next(Path(rel).name for rel in emitted.files if rel.endswith(".c"))
+    n_r = 6 if f"FJM_{tk.upper()}_N_R " in header else 0
+    n_p = int(header.split(f"#define FJM_{tk.upper()}_N_P ")[1].split()[0]) if f"FJM_{tk.upper()}_N_P " in header else 0
+    (d / "runner.c").write_text(_RUNNER.format(
+        name=tk, NAME=tk.upper(), r_arg=", r + k * 6" if n_r else "", p_arg=f", p + k * {n_p}" if n_p else ""))
+    lib = d / "librun.so"
+    subprocess.run([*compiler(), *STRICT_CFLAGS, "-O2", "-shared", "-fPIC", "-o", str(lib), str(d / "runner.c"),
+                    str(d / source), "-lm"], check=True, capture_output=True, text=True)
+    so = ctypes.CDLL(str(lib))
+    dp = ctypes.POINTER(ctypes.c_double)
+
+    def run(x0, t, y, r=None, p=None):
+        n = len(t)
+        u = np.zeros((n, 2))
+        st = np.zeros(n, dtype=np.intc)
+        arrays = [np.ascontiguousarray(a, dtype=float) for a in (x0, t, y, r if r is not None else np.zeros((n, 1)),
+                                                                   p if p is not None else np.zeros((n, 1)))]
+        so.run(ctypes.c_long(n), *[a.ctypes.data_as(dp) for a in arrays], u.ctypes.data_as(dp),
+               st.ctypes.data_as(ctypes.POINTER(ctypes.c_int)))
+        return st, u
+    return run
+
+
+def _measurements(count=2000, rate=10000.0):
+    """The arm on the ellipse (inverse kinematics), sampled at the loop's rate.
+
+    Returns ``(t, y = [q_link, q_motor] (rad), x0)``; the motor leads the link
+    by 5 mrad. Open loop: the samples do not respond to the torques, but they
+    are close to what the controller expects, so that its torques stay below
+    the limit (a saturated law switches sign on rounding differences).
+    """
+    t = np.arange(count) / rate
+    a, b = 0.6 * np.cos(t), 0.3 * np.sin(t)  # -y and x of the end effector
+    q2 = np.arccos((a * a + b * b - 0.72) / 0.72)
+    q1 = np.arctan2(b, a) - np.arctan2(0.6 * np.sin(q2), 0.6 + 0.6 * np.cos(q2))
+    q = np.stack([q1, q2], axis=1)
+    y = np.concatenate([q, q + 5e-3], axis=1)
+    dq = (q[1] - q[0]) * rate
+    return t, y, np.concatenate([q[0], dq, q[0] + 5e-3, dq])
+
+
+def test_stateful_ellipse_through_r_equals_builtin(runtime_cfg, paper, tmp_path):
+    """step(s, t, y, r, p, u) with r(t + delay T) of the ellipse gives the paper's stateful ellipse, sample by sample."""
+    (track,) = emit.emit_all(runtime_cfg, tasks=["track"], loop="mcu")
+    (ellipse,) = emit.emit_all(paper, tasks=["ellipse"], loop="mcu")  # the same loop in both configs
+    run_track, run_ellipse = _stateful(track, tmp_path), _stateful(ellipse, tmp_path)
+    t, y, x0 = _measurements()
+    lead = runtime_cfg.loop("mcu").delay / runtime_cfg.loop("mcu").rate
+    r = np.array([_ellipse_r(tk + lead) for tk in t])
+    p = np.tile(_defaults(runtime_cfg, "track"), (len(t), 1))
+    st, u = run_track(x0, t, y, r, p)
+    st0, u0 = run_ellipse(x0, t, y)
+    assert np.array_equal(st, st0) and np.all(st == 0)
+    assert _rel(u, u0, runtime_cfg.arm.torque_limit) <= TOL
+    _, u_late = run_track(x0, t, y, np.array([_ellipse_r(tk) for tk in t]), p)
+    assert _rel(u_late, u0, runtime_cfg.arm.torque_limit) > 1e-6  # r at t, not t + delay T, is another reference
+
+
+def test_stateful_predictor_carries_the_payload(runtime_cfg, tmp_path):
+    """carry's step with a payload equals a controller built on the merged-link arm whose estimator gain is
+    designed on the arm without payload (what carry's is): the delay predictor uses p's payload."""
+    from fjm_codegen.estimator import design
+    from fjm_codegen.law import build_law
+    from fjm_codegen.model import derive
+
+    payload = (2.0, 0.6, 0.0)
+    (carry,) = emit.emit_all(runtime_cfg, tasks=["carry"], loop="mcu")
+    merged = combined_last_link(runtime_cfg.arm, *payload)
+    baked_task = config.from_dict({"arm": _arm_dict(merged), "task": {"e": {
+        "kind": "end_effector", "x_d": "0.3*sin(t)", "y_d": "-0.6*cos(t)",
+        "slow": {"k": 5.0, "C1": -20.0}, "fast": {"k": 10.0, "C1": -100.0}}}}).task("e")
+    baked = emit.emit_controller(build_law(derive(merged), baked_task, runtime_cfg.pinv), "double",
+                                 estimator=design(runtime_cfg.arm, runtime_cfg.loop("mcu")))
+    run_carry, run_baked = _stateful(carry, tmp_path), _stateful(baked, tmp_path)
+    t, y, x0 = _measurements()
+    lead = 1.0 / runtime_cfg.loop("mcu").rate
+    r = np.array([_ellipse_r(tk + lead) for tk in t])
+    p = np.tile(payload, (len(t), 1))
+    st, u = run_carry(x0, t, y, r, p)
+    st0, u0 = run_baked(x0, t, y)
+    assert np.array_equal(st, st0) and np.all(st == 0)
+    assert _rel(u, u0, runtime_cfg.arm.torque_limit) <= TOL
+    # an invalid payload for 5 samples: status 5 and zero torque there, then the same torques as a run that
+    # had no payload during those samples only in its prediction (the estimate stays finite and usable)
+    bad = p.copy()
+    bad[100:105, 0] = -1.0
+    st_bad, u_bad = run_carry(x0, t, y, r, bad)
+    assert np.all(st_bad[100:105] == 5) and np.all(u_bad[100:105] == 0)
+    assert np.all(st_bad[105:] == 0) and np.all(np.isfinite(u_bad))
