@@ -328,7 +328,13 @@ def build_parser() -> argparse.ArgumentParser:
                        help="fast law for every task: 'paper' (eq. 46, as published) or 'corrected' "
                             "(with the slow-torque rate; default: each task's fast_law)")
 
-    p = sub.add_parser("generate", help="emit C controllers for the tasks of a config")
+    p = sub.add_parser("generate", help="emit C controllers for the tasks of a config",
+                       description="Emit one C controller per task. A task that declares inputs = [...] takes "
+                                   "its reference at run time as const double r[] (per input: value, first and "
+                                   "second derivative); one that declares runtime = [\"gains\", \"payload\"] "
+                                   "takes const double p[] (k_slow, C1_slow, k_fast, C1_fast, then payload mass, "
+                                   "centre and inertia). The header defines the layouts (FJM_<TASK>_N_R, "
+                                   "FJM_<TASK>_R_*, FJM_<TASK>_N_P, FJM_<TASK>_P_*); see docs/runtime_inputs.md.")
     common(p)
     p.add_argument("--out", default="generated", help="output directory (default: generated)")
     p.add_argument("--real", choices=("double", "float"), default="double", help="C arithmetic type")
@@ -338,7 +344,12 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--check", action="store_true", help="exit 1 with a diff if --out is stale; write nothing")
     p.set_defaults(func=cmd_generate)
 
-    p = sub.add_parser("verify", help="compile generated controllers and compare them with the NumPy reference")
+    p = sub.add_parser("verify", help="compile generated controllers and compare them with the NumPy reference",
+                       description="Compile each generated controller and compare its torques with the NumPy "
+                                   "reference on random states, singular ones included. For a task with run-time "
+                                   "inputs, references of the task's size are drawn with each state; with runtime "
+                                   "gains, gains around the configured ones; with a runtime payload, payloads "
+                                   "from none up to the last link's mass, centre and inertia.")
     common(p)
     p.add_argument("--dir", default="generated", help="directory of generated controllers (default: generated)")
     p.add_argument("--samples", type=_positive_int, default=10_000, help="states per task (default: 10000)")
