@@ -37,7 +37,7 @@ from .harness import STRICT_CFLAGS, compiler
 from .law import build_law
 from .model import derive
 from .reference import ReferenceController
-from .verify import TOLERANCE, sample_states
+from .verify import TOLERANCE, sample_states, sample_states_runtime
 
 ARM_CC = "arm-none-eabi-gcc"
 QEMU = "qemu-system-arm"
@@ -353,6 +353,13 @@ class Cases:
 
     ``x`` and ``t`` are what the target receives (rounded to ``float`` for a float
     build); ``u_ref`` is the reference at the unrounded ``t_exact``, ``x_exact``.
+    For a task with run-time inputs or parameters, ``r`` and ``p`` are the rows
+    the target receives (rounded likewise; ``r_exact``, ``p_exact`` unrounded);
+    they have zero columns otherwise. ``status`` is the status each case must
+    return: ``FJM_OK`` for the sampled states, and for a task with ``r`` or
+    ``p`` a few cases at the end (:data:`ERROR_CASES`) with a non-finite or an
+    invalid entry, which must return the error code and zero torque
+    (``u_ref`` and ``tol`` zero).
     """
 
     task: str
@@ -365,16 +372,56 @@ class Cases:
     tol: np.ndarray
     scale: np.ndarray
     singular: np.ndarray
+    r: np.ndarray | None = None
+    p: np.ndarray | None = None
+    r_exact: np.ndarray | None = None
+    p_exact: np.ndarray | None = None
+    status: np.ndarray | None = None
+
+    def __post_init__(self):
+        count = len(self.t)
+        for name in ("r", "p", "r_exact", "p_exact"):
+            if getattr(self, name) is None:
+                setattr(self, name, np.zeros((count, 0)))
+        if self.status is None:
+            self.status = np.zeros(count, dtype=int)
+
+    @property
+    def valid(self) -> np.ndarray:
+        """The cases that must return ``FJM_OK`` (the sampled states)."""
+        return self.status == 0
 
 
-def input_sensitivity(reference: ReferenceController, t: float, x: np.ndarray) -> np.ndarray:
-    """``sum_j |du_i/dv_j| |v_j|`` over the inputs ``v = (t, x)``, by central differences.
+#: Status codes of the generated C (``FJM_ERR_NONFINITE_INPUT``, ``FJM_ERR_INVALID_PARAMETER``).
+NONFINITE_INPUT = 1
+INVALID_PARAMETER = 5
+#: The error cases appended for a task with run-time inputs or parameters: (what, expected status).
+ERROR_CASES = (("r[0] = NaN", NONFINITE_INPUT), ("p[last] = +inf", NONFINITE_INPUT),
+               ("k_fast (or, without run-time gains, the payload mass) = -1", INVALID_PARAMETER))
+
+
+def input_sensitivity(reference: ReferenceController, t: float, x: np.ndarray, r=None, p=None) -> np.ndarray:
+    """``sum_j |du_i/dv_j| |v_j|`` over the inputs ``v = (t, x[, r, p])``, by central differences.
 
     Rounding input ``v_j`` to float moves it by at most ``u |v_j|`` (``u`` the unit
     roundoff), so ``u`` times this is the first-order torque error that the float
-    representation of the inputs alone causes.
+    representation of the inputs alone causes. ``r`` and ``p`` are the run-time
+    inputs and parameters ``reference`` is bound to (see
+    :meth:`~fjm_codegen.reference.ReferenceController.bind`); they are rounded too.
     """
-    v = np.concatenate([[t], x])
+    r = np.zeros(0) if r is None else np.asarray(r, dtype=float).reshape(-1)
+    p = np.zeros(0) if p is None else np.asarray(p, dtype=float).reshape(-1)
+    nx = len(x)
+    v = np.concatenate([[t], x, r, p])
+    has_r, has_p = bool(reference.task.inputs), bool(reference.task.runtime)
+
+    def torque(w):
+        if w is v or (not r.size and not p.size):
+            return reference(w[0], w[1:1 + nx])
+        rr, pp = w[1 + nx:1 + nx + r.size], w[1 + nx + r.size:]
+        bound = reference.bind(rr if has_r else None, pp if has_p else None)
+        return bound(w[0], w[1:1 + nx])
+
     total = np.zeros(reference.arm.n)
     for j in range(v.size):
         if v[j] == 0.0:
@@ -383,7 +430,7 @@ def input_sensitivity(reference: ReferenceController, t: float, x: np.ndarray) -
         hi, lo = v.copy(), v.copy()
         hi[j] += h
         lo[j] -= h
-        du = (reference(hi[0], hi[1:]) - reference(lo[0], lo[1:])) / (2 * h)
+        du = (torque(hi) - torque(lo)) / (2 * h)
         total += np.abs(du) * abs(v[j])
     return total
 
@@ -408,8 +455,11 @@ def fast_gain(reference: ReferenceController, t: float, x: np.ndarray) -> float:
     return gain
 
 
-def float_budget(reference: ReferenceController, t: float, x: np.ndarray) -> np.ndarray:
+def float_budget(reference: ReferenceController, t: float, x: np.ndarray, r=None, p=None) -> np.ndarray:
     """Absolute tolerance (N m, per torque) of a float32 controller at ``(t, x)``.
+
+    For a task with run-time inputs or parameters, ``reference`` is bound to
+    ``r`` and ``p`` (their rounding counts among the inputs).
 
     ``FLOAT_BUDGET_FACTOR * u * (input_sensitivity + G * scale)`` with the unit
     roundoff ``u = 2^-24``, ``G`` the :func:`fast_gain` and ``scale =
@@ -427,7 +477,7 @@ def float_budget(reference: ReferenceController, t: float, x: np.ndarray) -> np.
     """
     u_raw = reference.parts(t, x)["u_raw"]  # the sums are formed at this size, before the clip
     scale = max(np.max(np.abs(u_raw)), 1e-3 * max(reference.arm.torque_limit))
-    return FLOAT_BUDGET_FACTOR * FLOAT_UNIT_ROUNDOFF * (input_sensitivity(reference, t, x)
+    return FLOAT_BUDGET_FACTOR * FLOAT_UNIT_ROUNDOFF * (input_sensitivity(reference, t, x, r, p)
                                                         + fast_gain(reference, t, x) * scale)
 
 
@@ -442,21 +492,70 @@ def _near_cutoff(reference: ReferenceController, t: float, x: np.ndarray) -> boo
 
 
 def make_cases(config: Config, task: str, real: str, count: int, seed: int = 0) -> Cases:
-    """``count`` verification states of ``task`` (the families of :func:`fjm_codegen.verify.sample_states`)."""
-    reference = ReferenceController(config.arm, config.task(task), pinv_for(config.pinv, real))
+    """``count`` verification states of ``task`` (the families of :func:`fjm_codegen.verify.sample_states`).
+
+    For a task with run-time inputs or parameters the states come with ``r``
+    and ``p`` drawn by :func:`fjm_codegen.verify.sample_runtime` (the
+    reference bound to each state's), and the :data:`ERROR_CASES` follow them.
+    """
+    spec = config.task(task)
+    reference = ReferenceController(config.arm, spec, pinv_for(config.pinv, real))
     rng = np.random.default_rng([seed, count, *task.encode(), real == "float"])
-    t, x, singular = sample_states(reference, 2 * count, rng)
-    keep = np.array([not _near_cutoff(reference, t[i], x[i]) for i in range(len(t))])
-    t, x, singular = t[keep][:count], x[keep][:count], singular[keep][:count]
+    runtime = bool(spec.inputs or spec.runtime)
+    if runtime:
+        t, x, singular, r, p = sample_states_runtime(reference, 2 * count, rng)
+        bound = [reference.bind(r[i] if spec.inputs else None, p[i] if spec.runtime else None)
+                 for i in range(len(t))]
+    else:
+        t, x, singular = sample_states(reference, 2 * count, rng)
+        r, p = np.zeros((len(t), 0)), np.zeros((len(t), 0))
+        bound = [reference] * len(t)
+    keep = np.array([not _near_cutoff(bound[i], t[i], x[i]) for i in range(len(t))])
+    index = np.flatnonzero(keep)[:count]
+    t, x, singular, r, p = t[index], x[index], singular[index], r[index], p[index]
+    bound = [bound[i] for i in index]
     dtype = np.float32 if real == "float" else np.float64
-    t_in, x_in = t.astype(dtype).astype(float), x.astype(dtype).astype(float)
-    u_ref = np.array([reference(t[i], x[i]) for i in range(len(t))])
+
+    def rounded(a):
+        return a.astype(dtype).astype(float)
+
+    u_ref = np.array([bound[i](t[i], x[i]) for i in range(len(t))])
     scale = np.maximum(np.abs(u_ref).max(axis=1), 1e-3 * max(config.arm.torque_limit))
     if real == "float":
-        tol = np.array([float_budget(reference, t[i], x[i]) for i in range(len(t))])
+        tol = np.array([float_budget(bound[i], t[i], x[i], r[i], p[i]) for i in range(len(t))])
     else:
         tol = DOUBLE_TOLERANCE * np.repeat(scale[:, None], config.arm.n, axis=1)
-    return Cases(task, real, t_in, x_in, t, x, u_ref, tol, scale, singular)
+    status = np.zeros(len(t), dtype=int)
+    if runtime:  # the error cases: at the first state, one bad entry each
+        extra = []
+        for what, code in ERROR_CASES:
+            rr, pp = r[0].copy(), p[0].copy()
+            if what.startswith("r["):
+                if not rr.size:
+                    continue
+                rr[0] = np.nan
+            elif "inf" in what:
+                if not pp.size:
+                    continue
+                pp[-1] = np.inf
+            else:
+                layout = spec.parameter_layout()
+                if not pp.size:
+                    continue
+                pp[layout.index("k_fast" if "k_fast" in layout else "payload_mass")] = -1.0  # valid: > 0, >= 0
+            extra.append((rr, pp, code))
+        n = config.arm.n
+        t = np.concatenate([t, np.full(len(extra), t[0])])
+        x = np.vstack([x, np.repeat(x[:1], len(extra), axis=0)])
+        r = np.vstack([r, [e[0] for e in extra]]) if extra else r
+        p = np.vstack([p, [e[1] for e in extra]]) if extra else p
+        u_ref = np.vstack([u_ref, np.zeros((len(extra), n))])
+        tol = np.vstack([tol, np.zeros((len(extra), n))])
+        scale = np.concatenate([scale, np.full(len(extra), 1e-3 * max(config.arm.torque_limit))])
+        singular = np.concatenate([singular, np.zeros(len(extra), dtype=bool)])
+        status = np.concatenate([status, [e[2] for e in extra]]).astype(int)
+    return Cases(task, real, rounded(t), rounded(x), t, x, u_ref, tol, scale, singular,
+                 r=rounded(r), p=rounded(p), r_exact=r, p_exact=p, status=status)
 
 
 # ---------------------------------------------------------------- firmware
@@ -488,6 +587,18 @@ class TargetRun:
     output: str = field(repr=False, default="")
 
 
+def _runtime_sizes(emitted: EmittedController, cases: Cases) -> tuple[int, int]:
+    """``(n_r, n_p)`` of the controller's header; the cases must have as many columns."""
+    from .harness import controller_info
+
+    info = controller_info(emitted.header)
+    if (info.n_r, info.n_p) != (cases.r.shape[1], cases.p.shape[1]):
+        raise ValueError(f"fjm_{emitted.stem}.h takes r[{info.n_r}] and p[{info.n_p}], but the task "
+                         f"'{cases.task}' of the config has r[{cases.r.shape[1]}] and p[{cases.p.shape[1]}] "
+                         "(generated from another config?)")
+    return info.n_r, info.n_p
+
+
 def build_firmware(emitted: EmittedController, cases: Cases, directory: Path, reps: int = 8,
                    cal_spins: int = 20000, objects: list[Path] | None = None) -> Path:
     """Cross-compile the controller and the test firmware for ``cases``; returns the ELF image.
@@ -504,12 +615,16 @@ def build_firmware(emitted: EmittedController, cases: Cases, directory: Path, re
         write_sources(emitted, directory)
     env = template_environment()
     n, nx = cases.u_ref.shape[1], cases.x.shape[1]
+    n_r, n_p = _runtime_sizes(emitted, cases)
     rows = [dict(t=_hex_literal(cases.t[k], real), x=[_hex_literal(v, real) for v in cases.x[k]],
+                 r=[_c_value(v, real) for v in cases.r[k]], p=[_c_value(v, real) for v in cases.p[k]],
+                 status=int(cases.status[k]),
                  u_ref=[_hex_literal(v, "double") for v in cases.u_ref[k]],
                  tol=[_hex_literal(v, "double") for v in cases.tol[k]]) for k in range(len(cases.t))]
     main = directory / "firmware_main.c"
     main.write_text(env.get_template("firmware_main.c.j2").render(
-        name=emitted.stem, real=real, n=n, nx=nx, count=len(rows), reps=reps, cal_spins=cal_spins, cases=rows))
+        name=emitted.stem, real=real, n=n, nx=nx, n_r=n_r, n_p=n_p, count=len(rows), reps=reps,
+        cal_spins=cal_spins, cases=rows))
     startup = directory / "firmware_startup.c"
     startup.write_text(env.get_template("firmware_startup.c.j2").render())
     script = directory / "firmware.ld"
@@ -592,17 +707,32 @@ class TargetCheck:
     host_identical: int
 
     @property
+    def status_ok(self) -> bool:
+        """Every case returned the status it must (``FJM_OK``, or the error code of an error case)."""
+        return len(self.run.status) == len(self.cases.status) and np.array_equal(self.run.status, self.cases.status)
+
+    @property
+    def instructions(self) -> np.ndarray:
+        """Instructions per call at the sampled states (the error cases, which return early, left out)."""
+        return self.run.instructions[self.cases.valid]
+
+    @property
     def passed(self) -> bool:
         host_ok = (self.host_identical == len(self.cases.t) if self.cases.real == "float"
                    else self.host_error <= DOUBLE_HOST_TOLERANCE)
-        return self.run.passed and not np.any(self.run.status) and self.budget_used <= 1.0 and host_ok
+        return self.run.passed and self.status_ok and self.budget_used <= 1.0 and host_ok
 
     def summary(self) -> str:
-        r = self.run
-        return (f"{'PASS' if self.passed else 'FAIL'} {r.task:<10} {r.real:<6} states={len(r.u)} "
-                f"max_rel_err={self.max_error:.2e} budget_used={self.budget_used:.2f} "
+        r, c = self.run, self.cases
+        n_err = int(np.sum(~c.valid))
+        errors = (f" error_cases={n_err} ({'statuses ok' if self.status_ok else 'WRONG STATUS'})"
+                  if n_err else "")
+        runtime = f" r[{c.r.shape[1]}] p[{c.p.shape[1]}]" if c.r.shape[1] or c.p.shape[1] else ""
+        insn = self.instructions
+        return (f"{'PASS' if self.passed else 'FAIL'} {r.task:<10} {r.real:<6} states={int(np.sum(c.valid))}"
+                f"{runtime}{errors} max_rel_err={self.max_error:.2e} budget_used={self.budget_used:.2f} "
                 f"host_diff={self.host_error:.1e} (identical {self.host_identical}/{len(r.u)}) "
-                f"instructions mean={r.instructions.mean():.0f} max={r.instructions.max():.0f} "
+                f"instructions mean={insn.mean():.0f} max={insn.max():.0f} "
                 f"stack={r.stack_measured.max()} B")
 
 
@@ -622,13 +752,26 @@ def check_on_target(config: Config, task: str, real: str, count: int = 48, reps:
         raise ValueError(f"the controller is a {emitted.real} build, not {real}")
     cases = make_cases(config, task, real, count, seed)
     run = run_on_target(emitted, cases, reps=reps, directory=directory, timeout=timeout)
-    _, u_host = compile_emitted(emitted).batch(cases.t, cases.x)
-    err = np.abs(run.u - cases.u_ref)
-    return TargetCheck(
-        cases=cases, run=run, max_error=float((err.max(axis=1) / cases.scale).max()),
-        budget_used=float((err / cases.tol).max()),
-        host_error=float((np.abs(run.u - u_host).max(axis=1) / cases.scale).max()),
-        host_identical=int(np.sum(np.all(run.u == u_host, axis=1))))
+    if len(run.u) != len(cases.t):
+        raise TargetError(f"expected {len(cases.t)} cases, the target printed {len(run.u)}")
+    _, u_host = compile_emitted(emitted).batch(cases.t, cases.x, r=cases.r, p=cases.p)
+    return TargetCheck(cases=cases, run=run, **_errors(cases, run.u, u_host))
+
+
+def _errors(cases: Cases, u: np.ndarray, u_host: np.ndarray) -> dict:
+    """``max_error``, ``budget_used``, ``host_error`` and ``host_identical`` of torques ``u``.
+
+    The error cases must give exactly zero torque: any other value uses an
+    infinite budget.
+    """
+    err = np.abs(u - cases.u_ref)
+    ok = cases.valid
+    used = (err[ok] / cases.tol[ok]).max() if ok.any() else 0.0
+    if np.any(err[~ok] != 0):
+        used = np.inf
+    return dict(max_error=float((err.max(axis=1) / cases.scale).max()), budget_used=float(used),
+                host_error=float((np.abs(u - u_host).max(axis=1) / cases.scale).max()),
+                host_identical=int(np.sum(np.all(u == u_host, axis=1))))
 
 
 def check_float_on_host(config: Config, task: str, controller, count: int = 200,
@@ -642,10 +785,10 @@ def check_float_on_host(config: Config, task: str, controller, count: int = 200,
     second value is at most 1 and every status is ``FJM_OK``.
     """
     cases = make_cases(config, task, "float", count, seed)
-    status, u = controller.batch(cases.t, cases.x)
-    err = np.abs(u - cases.u_ref)
-    used = float((err / cases.tol).max()) if not np.any(status) else np.inf
-    return float((err.max(axis=1) / cases.scale).max()), used, cases
+    status, u = controller.batch(cases.t, cases.x, r=cases.r, p=cases.p)
+    e = _errors(cases, u, u)
+    used = e["budget_used"] if np.array_equal(status, cases.status) else np.inf
+    return e["max_error"], used, cases
 
 
 # ---------------------------------------------------------------- host cost
@@ -666,12 +809,14 @@ def host_cost(emitted: EmittedController, cases: Cases, passes: int = 200,
         work = Path(directory or tmp)
         src = write_sources(emitted, work)
         real = _real_of(emitted)
-        rows = [dict(t=_hex_literal(cases.t[k], real), x=[_hex_literal(v, real) for v in cases.x[k]])
-                for k in range(len(cases.t))]
+        n_r, n_p = _runtime_sizes(emitted, cases)
+        rows = [dict(t=_hex_literal(cases.t[k], real), x=[_hex_literal(v, real) for v in cases.x[k]],
+                     r=[_hex_literal(v, real) for v in cases.r[k]], p=[_hex_literal(v, real) for v in cases.p[k]])
+                for k in np.flatnonzero(cases.valid)]
         main = work / "host_cost.c"
         main.write_text(template_environment().get_template("firmware_host_cost.c.j2").render(
-            name=emitted.stem, real=real, nx=cases.x.shape[1], n=cases.u_ref.shape[1], count=len(rows),
-            cases=rows))
+            name=emitted.stem, real=real, nx=cases.x.shape[1], n=cases.u_ref.shape[1], n_r=n_r, n_p=n_p,
+            count=len(rows), cases=rows))
         exe = work / "host_cost"
         # -z now: resolve libm at load time, not inside the first counted call
         _run([*compiler(), *STRICT_CFLAGS, "-O2", f"-I{src}", src / f"fjm_{emitted.stem}.c", main, "-lm",
