@@ -774,6 +774,21 @@ def _errors(cases: Cases, u: np.ndarray, u_host: np.ndarray) -> dict:
                 host_identical=int(np.sum(np.all(u == u_host, axis=1))))
 
 
+#: Goal for a float controller that takes r and p: instructions per step at most this many times the
+#: baked ellipse's (the paper preset, float).
+RUNTIME_COST_GOAL = 1.15
+
+
+def baked_baseline(count: int = 48, reps: int = 8, seed: int = 0, timeout: float = QEMU_TIMEOUT) -> TargetCheck:
+    """The paper preset's ``ellipse`` task (its reference and gains baked in), float, checked on the target.
+
+    The baseline against which :data:`RUNTIME_COST_GOAL` is measured.
+    """
+    from .config import load
+
+    return check_on_target(load(), "ellipse", "float", count=count, reps=reps, seed=seed, timeout=timeout)
+
+
 def check_float_on_host(config: Config, task: str, controller, count: int = 200,
                         seed: int = 0) -> tuple[float, float, Cases]:
     """Compare a float controller compiled for the host with the reference under :func:`float_budget`.

@@ -10,6 +10,11 @@ controller is the stateful one for the config's ``[loop.NAME]`` (``generate
 --loop NAME``): ``run`` feeds it a sequence of measurements recorded in a
 closed-loop run, through ``init``/``step`` on the target and on the host, and
 prints the instructions per step; ``size`` measures the image of ``step``.
+
+A controller that takes run-time inputs ``r`` or parameters ``p`` is checked
+at sampled ``r`` and ``p`` and at error cases (non-finite or invalid entries);
+for the float ones ``run`` also measures the paper preset's baked ellipse and
+prints the ratio of the costs (``cost:`` lines).
 """
 
 from __future__ import annotations
@@ -56,10 +61,16 @@ def _jobs_from_dir(args, cfg) -> list[tuple[str, str, object]]:
                 emitted = load_emitted(directory, task, real)
             except (OSError, ValueError) as exc:
                 raise UsageError(f"--dir: {directory / task}: {exc}") from None
-            n = controller_info(emitted.header).n_links
+            info = controller_info(emitted.header)
+            n = info.n_links
             if n != cfg.arm.n:
                 raise UsageError(f"--dir: {directory / task}: the controller is for a {n}-link arm but the config "
                                  f"has {cfg.arm.n} links (give the --config it was generated from)")
+            spec = cfg.task(task)
+            if (info.n_r, info.n_p) != (spec.n_r, spec.n_p):
+                raise UsageError(f"--dir: {directory / task}: the controller takes r[{info.n_r}] and p[{info.n_p}] "
+                                 f"but the config's task '{task}' has r[{spec.n_r}] and p[{spec.n_p}] (give the "
+                                 "--config it was generated from)")
             jobs.append((task, real, emitted))
     if not jobs:
         raise UsageError(f"--dir: no generated controller in {directory} for the tasks "
@@ -80,6 +91,42 @@ def _check_loop_builds(args, jobs) -> None:
             raise UsageError(f"--loop: {where}: fjm_{emitted.stem}.h is not built for the loop '{args.loop}'")
 
 
+def _check_loop_tasks(cfg, jobs, loop) -> None:
+    """``run --loop``: the recorded closed-loop run needs a reference known in advance (no r, no p)."""
+    from ..cli import UsageError
+
+    for task, _real, _emitted in jobs:
+        spec = cfg.task(task)
+        if spec.inputs or spec.runtime:
+            raise UsageError(f"--loop {loop}: task '{task}' takes r[{spec.n_r}] and p[{spec.n_p}] at run time; the "
+                             "check of the stateful controller over a recorded run does not support them (check "
+                             "the stateless controller without --loop, or measure the size with 'target size "
+                             f"--loop {loop}')")
+
+
+def print_runtime_cost(checks, reps: int, states: int, seed: int) -> None:
+    """For float controllers that take r or p: their cost against the baked ellipse of the paper preset.
+
+    The baseline is measured in the same way, in the same firmware, now.
+    """
+    from ..target import RUNTIME_COST_GOAL, baked_baseline
+
+    runtime = [c for c in checks if c.cases.real == "float" and (c.cases.r.shape[1] or c.cases.p.shape[1])]
+    if not runtime:
+        return
+    base = baked_baseline(count=states, reps=reps, seed=seed)
+    b = base.instructions.mean()
+    print(f"baseline: the paper preset's baked ellipse, float: instructions/step mean={b:.0f} "
+          f"({'PASS' if base.passed else 'FAIL'} on the target)")
+    for check in runtime:
+        mean = check.instructions.mean()
+        ratio = mean / b
+        verdict = "met" if ratio <= RUNTIME_COST_GOAL else "NOT met"
+        print(f"cost: {check.cases.task} float r[{check.cases.r.shape[1]}] p[{check.cases.p.shape[1]}] "
+              f"{mean:.0f} instructions/step = {ratio:.3f} x the baked ellipse ({100 * (ratio - 1):+.1f} %); "
+              f"goal <= {RUNTIME_COST_GOAL:.2f} x: {verdict}")
+
+
 def cmd_target(args) -> int:
     from ..cli import _load_config, _tasks
     from ..target import (TargetError, check_on_target, check_steps_on_target, emit_loop_task, emit_task,
@@ -96,6 +143,8 @@ def cmd_target(args) -> int:
             _check_loop_builds(args, jobs)
     else:
         jobs = [(task, real, None) for real in _reals(args) for task in _tasks(args, cfg)]
+    if loop is not None and args.action == "run":
+        _check_loop_tasks(cfg, jobs, loop)
 
     def emit(task, real):
         return emit_task(cfg, task, real) if loop is None else emit_loop_task(cfg, task, real, loop)
@@ -115,6 +164,7 @@ def cmd_target(args) -> int:
                       f"{'no' if fp.recursion_free else 'YES'}")
                 failed += not (fp.heap_free and fp.recursion_free)
         else:
+            checks = []
             for task, real, emitted in tqdm(jobs, desc="on target", unit="controller", file=sys.stderr,
                                             disable=not sys.stderr.isatty()):
                 keep = Path(args.keep) / f"{task}_{real}" if args.keep else None
@@ -126,6 +176,9 @@ def cmd_target(args) -> int:
                                                   directory=keep, emitted=emitted)
                 print(check.summary())
                 failed += not check.passed
+                checks.append(check)
+            if loop is None and args.cost_baseline:
+                print_runtime_cost(checks, args.reps, args.states, args.seed)
     except TargetError as exc:
         print(f"fjm-codegen: target: {exc}", file=sys.stderr)
         return 1
@@ -155,4 +208,8 @@ def register(subparsers, common):
                    help="the stateful controller for the config's [loop.NAME] (as 'generate --loop NAME'): run "
                         "feeds it measurements recorded in a closed-loop run (with a dropout) through init/step "
                         "on QEMU and on the host; size measures the image of its step")
+    p.add_argument("--no-cost-baseline", dest="cost_baseline", action="store_false",
+                   help="run: do not measure the paper preset's baked ellipse to compare the cost of float "
+                        "controllers that take r or p with (by default it is measured, and one 'cost:' line "
+                        "per such controller gives the ratio)")
     p.set_defaults(func=cmd_target)
