@@ -311,3 +311,119 @@ def test_target_loop_dir(tmp_path, capsys):
     assert main(["target", "--dir", str(out), "--loop", "mcu", "--task", "velocity"]) == 2
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and "is not built for the loop 'mcu'" in err[0]
+
+
+# ---------------------------------------------------------------- run-time references, gains and payload
+
+RUNTIME_TASKS = ["track", "carry", "joints"]
+RUNTIME_CONFIG = os.path.join(os.path.dirname(os.path.dirname(os.path.abspath(__file__))), "examples", "runtime.toml")
+
+
+@pytest.fixture(scope="module")
+def runtime_cfg():
+    from fjm_codegen import config
+
+    return config.load(RUNTIME_CONFIG)
+
+
+@pytest.fixture(scope="module")
+def runtime_checks(runtime_cfg):
+    return {task: target.check_on_target(runtime_cfg, task, "float", count=24, reps=8) for task in RUNTIME_TASKS}
+
+
+@pytest.mark.parametrize("task", RUNTIME_TASKS)
+def test_runtime_float_on_target(runtime_cfg, runtime_checks, task):
+    """r and p sampled per state (verify.sample_runtime), rounded to float like x; the error cases last."""
+    check, spec = runtime_checks[task], runtime_cfg.task(task)
+    c = check.cases
+    assert c.r.shape == (len(c.t), spec.n_r) and c.p.shape == (len(c.t), spec.n_p)
+    ok = c.valid
+    assert ok.sum() == 24
+    assert np.all(c.r[ok] == c.r_exact[ok].astype(np.float32))  # what the target receives
+    assert len(np.unique(c.r[ok][:, 0])) == 24  # a different reference at every state
+    if spec.runtime:  # gains and payloads away from the defaults at most states
+        defaults = np.array([*(() if "gains" not in spec.runtime else
+                               (spec.slow.k, spec.slow.C1, spec.fast.k, spec.fast.C1)),
+                             *((0.0, 0.0, 0.0) if "payload" in spec.runtime else ())])
+        assert np.sum(np.any(c.p[ok] != defaults.astype(np.float32), axis=1)) >= 18
+    # error cases: r NaN (status 1); with p also p = inf (1) and an invalid p (5); all with zero torque
+    expected = [1] + ([1, 5] if spec.n_p else [])
+    assert list(c.status[~ok]) == expected
+    assert np.array_equal(check.run.status, c.status) and np.all(check.run.u[~ok] == 0)
+    assert check.host_identical == len(c.t), check.summary()  # bit for bit with the host build
+    assert check.budget_used <= 1.0 and check.passed, check.summary()
+
+
+def test_runtime_budget_counts_the_rounding_of_r_and_p(runtime_cfg):
+    """The float budget's input term includes r and p: at a state with a payload it is larger than (t, x) alone."""
+    from fjm_codegen.emit import pinv_for
+    from fjm_codegen.reference import ReferenceController
+
+    cases = target.make_cases(runtime_cfg, "track", "float", 4)
+    ref = ReferenceController(runtime_cfg.arm, runtime_cfg.task("track"), pinv_for(runtime_cfg.pinv, "float"))
+    i = int(np.flatnonzero(cases.p_exact[:, 4] > 0)[0])
+    bound = ref.bind(cases.r_exact[i], cases.p_exact[i])
+    with_rp = target.input_sensitivity(bound, cases.t_exact[i], cases.x_exact[i], cases.r_exact[i],
+                                       cases.p_exact[i])
+    alone = target.input_sensitivity(bound, cases.t_exact[i], cases.x_exact[i])
+    assert np.all(with_rp > alone)
+
+
+def test_runtime_firmware_fails_on_a_wrong_status(runtime_cfg):
+    """The firmware checks the status of each case: expecting FJM_OK at the invalid-p case fails there."""
+    emitted = target.emit_task(runtime_cfg, "carry", "float")
+    cases = target.make_cases(runtime_cfg, "carry", "float", 2)
+    assert cases.status[-1] == target.INVALID_PARAMETER
+    cases.status[-1] = 0
+    run = target.run_on_target(emitted, cases, reps=1)
+    assert not run.passed and list(run.in_tolerance) == [True] * (len(cases.t) - 1) + [False]
+
+
+def test_runtime_cost_against_the_baked_ellipse(runtime_checks):
+    """Exact instruction counts (QEMU icount): r and p cost at most 15 % over the paper's baked ellipse.
+
+    With 8 timed calls per state a count is resolved to 40/8 = 5 instructions. ``fjm-codegen
+    target`` (48 states) measured track 924, carry 857, joints 744 against 826 for the ellipse.
+    """
+    base = target.baked_baseline(count=24, reps=8).instructions.mean()
+    for task in RUNTIME_TASKS:
+        assert runtime_checks[task].instructions.mean() <= target.RUNTIME_COST_GOAL * base, (task, base)
+
+
+def test_target_command_prints_the_cost_ratio(capsys):
+    from fjm_codegen.cli import main
+
+    assert main(["target", "--config", RUNTIME_CONFIG, "--task", "carry", "--real", "float", "--states", "4",
+                 "--reps", "2"]) == 0
+    out = capsys.readouterr().out
+    assert re.match(r"PASS carry\s+float\s+states=4 r\[6\] p\[3\] error_cases=3 \(statuses ok\)", out)
+    mean = float(re.search(r"instructions mean=(\d+)", out).group(1))
+    base = float(re.search(r"^baseline: .* mean=(\d+) \(PASS", out, re.M).group(1))
+    ratio = float(re.search(r"^cost: carry float r\[6\] p\[3\] \d+ instructions/step = ([\d.]+) x", out, re.M).group(1))
+    assert ratio == pytest.approx(mean / base, abs=2e-3)  # printed from unrounded means
+    assert main(["target", "--config", RUNTIME_CONFIG, "--task", "joints", "--real", "float", "--states", "4",
+                 "--reps", "1", "--no-cost-baseline"]) == 0
+    assert "cost:" not in capsys.readouterr().out
+
+
+def test_target_runtime_bad_input(tmp_path, capsys):
+    """A build whose r/p sizes differ from the config's task, and --loop run with r or p: exit 2, one line."""
+    from fjm_codegen.cli import main
+
+    out = tmp_path / "gen"
+    assert main(["generate", "--config", RUNTIME_CONFIG, "--task", "track", "--real", "float", "--out", str(out)]) == 0
+    other = tmp_path / "other.toml"
+    text = open(RUNTIME_CONFIG).read()
+    assert text.count('runtime = ["gains", "payload"]') == 1
+    other.write_text(text.replace('runtime = ["gains", "payload"]', 'runtime = ["payload"]'))
+    capsys.readouterr()
+    assert main(["target", "--config", str(other), "--dir", str(out), "--task", "track"]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "takes r[6] and p[7] but the config's task 'track' has r[6] and p[3]" in err[0]
+    assert main(["target", "--config", RUNTIME_CONFIG, "--task", "track", "--loop", "fci"]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "--loop fci: task 'track' takes r[6] and p[7]" in err[0]
+    # the size of the stateful build is measured (the step compiles with r and p)
+    assert main(["target", "size", "--config", RUNTIME_CONFIG, "--task", "track", "--loop", "fci",
+                 "--real", "float"]) == 0
+    assert re.search(r"^track\s+float\s+\d+\s+0\s+0\s+\d+", capsys.readouterr().out, re.M)
