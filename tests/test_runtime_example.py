@@ -126,3 +126,32 @@ def test_plant_is_the_flexible_model_with_the_payload(run):
         ddq = np.linalg.solve(mass_matrix(arm, q, PAYLOAD), e - bias(arm, q, dq, PAYLOAD))
         expected = np.concatenate([dq, ddq, dqm, (u - e) / J])
         assert np.max(np.abs(dx - expected)) <= 1e-9 * max(1.0, np.max(np.abs(expected)))
+
+
+def test_the_program_in_the_doc(run, tmp_path):
+    """docs/runtime_inputs.md's complete C program compiles clean, runs, and its torques match the reference."""
+    import re
+
+    doc = (ROOT / "docs" / "runtime_inputs.md").read_text()
+    block = re.search(r"```c\n(/\* circle\.c:.*?)```", doc, re.S).group(1)
+    src = tmp_path / "circle.c"
+    src.write_text(block)
+    build = next(p for p in Path(run.args[0]).parent.iterdir() if p.name == "build") / "track"
+    exe = tmp_path / "circle"
+    proc = subprocess.run([*compiler(), *CFLAGS, f"-I{build}", str(src), str(build / "fjm_track.c"), "-lm", "-o",
+                           str(exe)], capture_output=True, text=True)
+    assert proc.returncode == 0 and proc.stderr == "", proc.stderr
+    out = subprocess.run([str(exe)], capture_output=True, text=True, timeout=30)
+    assert out.returncode == 0, out.stdout + out.stderr
+    rows = re.findall(r"^t = (\S+) s  u = +(\S+) +(\S+) N m$", out.stdout, re.M)
+    assert len(rows) == 5 and "status 5 (FJM_ERR_INVALID_PARAMETER = 5), u = 0 0" in out.stdout
+    cfg = config.load(CONFIG)
+    reference = ReferenceController(cfg.arm, cfg.task("track"), cfg.pinv)
+    x = np.array([0.4, 0.8, 0.0, 0.0, 0.4, 0.8, 0.0, 0.0])
+    p = np.array([5.0, -20.0, 10.0, -100.0, 1.0, 0.6, 0.0])
+    for t, u0, u1 in rows:
+        t = float(t)
+        r = [0.3 + 0.1 * np.cos(2 * t), -0.2 * np.sin(2 * t), -0.4 * np.cos(2 * t),
+             -0.8 + 0.1 * np.sin(2 * t), 0.2 * np.cos(2 * t), -0.4 * np.sin(2 * t)]
+        u_ref = reference.bind(r, p)(t, x)
+        assert [float(u0), float(u1)] == pytest.approx(u_ref, abs=1e-3)  # printed to 1e-3 N m
