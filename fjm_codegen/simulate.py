@@ -29,6 +29,18 @@ SciPy drives the compiled closed-loop right-hand side.
 dynamics), integrated by SciPy: ``solve_ivp`` over the whole horizon in
 continuous mode, over each sample interval (DOP853, ``rtol=1e-10``) in
 sampled-data mode. It is slow and exists to check the compiled path.
+
+Run-time inputs and payloads (compiled loop only). A task with inputs
+(``inputs = ["px", ...]``) follows a :class:`~fjm_codegen.signals.ReferenceSignal`
+(``reference=``): it is sampled into a table (every sample period for a
+sampled run, every :data:`REFERENCE_STEP` s for a continuous one) that the loop
+engine interpolates linearly, and the controller and the task error both read
+it. ``payload=(M, C, I)`` puts a rigid body on the plant's last link (mass
+``M`` in kg, centre ``C`` m from the last joint along the link, inertia ``I``
+in kg m^2 about its centre), from the start or from ``payload_at`` s on (a
+pick-up). A controller whose task declares ``runtime = ["payload"]`` is told
+the payload through its ``p[]`` at the same instant, unless
+``payload_told=False``; any other controller is never told.
 """
 
 from __future__ import annotations
@@ -47,7 +59,7 @@ from . import reference
 from .config import Arm, Config, ConfigError, Gains, LoopModel, Task
 from .emit import EmittedController, emit_controller
 from .law import build_law
-from .loop import (DIVERGENCE_BOUND, MAX_SUBSTEP, Engine, default_windows, engine, pid_controller,
+from .loop import (DIVERGENCE_BOUND, MAX_SUBSTEP, Engine, Switch, default_windows, engine, pid_controller,
                    task_error_function)
 from .model import ArmModel, derive
 from .pid import FEEDBACKS, NumpyPid, PidGains, check_task, n_outputs, pid_function
@@ -72,6 +84,13 @@ class IntegrationGaveUp(RuntimeError):
 
 #: Output step of the continuous mode when none is given, s.
 CONTINUOUS_OUTPUT_STEP = 1e-3
+
+#: Spacing (s) of the reference table of a continuous run. Linear interpolation
+#: between rows is off by at most ``dt^2 / 8 max |s''|`` (for the rate and
+#: acceleration entries: the next derivatives), 1.25e-9 max |s''| at 1e-4 s.
+REFERENCE_STEP = 1e-4
+#: Most rows of a reference table; a longer run spaces its rows further (by whole sample periods).
+MAX_REFERENCE_ROWS = 2_000_000
 
 BACKENDS = ("c", "numpy")
 CONTROLLERS = ("uk", "pid")
@@ -346,7 +365,8 @@ def simulate(config: Config, task: str, controller="uk", rate: float | None = No
              output_dt: float | None = None, rtol: float = RTOL, atol: float = ATOL,
              method: str = "LSODA", progress: bool = False, loop: LoopModel | str | None = None,
              plant: Arm | None = None, theta=None, stateless: bool = False,
-             dropout: tuple[float, int] | None = None) -> SimulationResult:
+             dropout: tuple[float, int] | None = None, reference=None, payload=None,
+             payload_at: float | None = None, payload_told: bool = True) -> SimulationResult:
     """Simulate the full flexible-joint arm of ``config`` in closed loop.
 
     Parameters
@@ -407,6 +427,19 @@ def simulate(config: Config, task: str, controller="uk", rate: float | None = No
         finite (a fault the stateful controller must ride through).
     theta : array_like, optional
         Scale factors of the plant's parameters (:data:`fjm_codegen.plant.UNCERTAIN`).
+    reference : ReferenceSignal, optional
+        The run-time inputs of a task that declares them
+        (:mod:`fjm_codegen.signals`); required for such a task and refused for
+        any other.
+    payload : (float, float, float), optional
+        ``(mass kg, centre m, inertia kg m^2)`` of a body the plant carries on
+        its last link (mass and inertia >= 0).
+    payload_at : float, optional
+        The plant picks the payload up at this time (s); before it, it carries none.
+    payload_told : bool
+        Tell a controller with a run-time payload (``runtime = ["payload"]``)
+        the payload through ``p[]`` when the plant gets it (default); with
+        ``False`` its ``p[]`` payload stays zero. Other controllers are never told.
 
     Returns
     -------
@@ -423,6 +456,9 @@ def simulate(config: Config, task: str, controller="uk", rate: float | None = No
     if pid_feedback not in FEEDBACKS:
         raise ValueError(f"pid_feedback must be one of {FEEDBACKS}, got {pid_feedback!r}")
     task_obj = config.task(task)
+    reference, payload, payload_at = _check_signals(task_obj, reference, payload, payload_at)
+    if backend != "c" and (reference is not None or payload is not None):
+        raise ValueError("a task with run-time inputs and a payload run on the compiled loop (backend='c') only")
     model = _derive_cached(config.arm)
     n = config.arm.n
     plant_arm = plant or config.arm
@@ -446,6 +482,9 @@ def simulate(config: Config, task: str, controller="uk", rate: float | None = No
         if gains is not None and not isinstance(gains, PidGains):
             raise ValueError("PID gains must be a fjm_codegen.pid.PidGains")
         check_task(task_obj)
+        if task_obj.inputs:
+            raise ValueError(f"the PID baseline follows a task's own reference; task {task} takes its "
+                             f"reference at run time ({', '.join(task_obj.inputs)})")
         ni = n_outputs(task_obj, n)
         q0 = x0[:n] if pid_feedback == "link" else x0[2 * n:3 * n]
     if is_uk:
@@ -471,11 +510,12 @@ def simulate(config: Config, task: str, controller="uk", rate: float | None = No
     if backend == "c":
         err_f = _task_error_cached(config.arm, task_obj)
         limits = config.arm.torque_limit
+        loaded = payload is not None  # the plant with a payload input, else exactly the arm
         if is_pid:
             f_pid = pid_controller(pid_function(model, task_obj, gains, pid_feedback, q0))
-            key = ("pid", plant_arm, limits, f_pid.serialize(), err_f.serialize())
+            key = ("pid", plant_arm, limits, f_pid.serialize(), err_f.serialize()) + (("payload",) if loaded else ())
             eng = engine(key, lambda: Engine(plant_arm, err_f, controller=f_pid, limits=limits, label=label,
-                                             task=task))
+                                             task=task, payload=loaded))
         else:
             stateful = is_uk and loop is not None and not stateless
             if stateful:
@@ -489,19 +529,46 @@ def simulate(config: Config, task: str, controller="uk", rate: float | None = No
                 folder = Path(emitted).parent if Path(emitted).is_file() else Path(emitted)
                 files = {p.name: p.read_text(encoding="utf-8") for p in sorted(folder.glob("fjm_*.[ch]"))}
                 files["<run>"] = str(Path(emitted).name)
-            key = ("source", plant_arm, limits, files, err_f.serialize())
+            key = ("source", plant_arm, limits, files, err_f.serialize()) + (("payload",) if loaded else ())
             eng = engine(key, lambda: Engine(plant_arm, err_f, source=emitted, limits=limits, label=label,
-                                             task=task))
+                                             task=task, payload=loaded))
         info["compile_time"] = time.perf_counter() - start
+        p_before, p_after = _runtime_p(eng, task_obj, payload, payload_told)
+        table = _reference_table(reference, horizon, rate, loop, eng)
+        if reference is not None:
+            info["reference"] = dict(t_start=reference.t_start, t_end=reference.t_end,
+                                     covered=reference.covers(0.0, horizon), table_dt=table[1])
+        if payload is not None:
+            info["payload"] = dict(value=tuple(payload), at=payload_at or 0.0,
+                                   told=bool(payload_told and "payload" in task_obj.runtime))
+        load_before = None if payload is None or payload_at is None else (0.0, 0.0, 0.0)
+        load_after = payload
         if rate is None:
-            t, y, nfev, diverged_at = _continuous(eng.rhs_callable(theta=theta), y0, n, horizon, output_dt, rtol,
-                                                  atol, method)
-            u, status = eng.outputs(t, y)
+            if payload_at is None:
+                fun = eng.rhs_callable(p=p_after, theta=theta, payload=load_after, reference=table)
+                t, y, nfev, diverged_at = _continuous(fun, y0, n, horizon, output_dt, rtol, atol, method)
+            else:
+                segments = [(0.0, payload_at, p_before, load_before), (payload_at, horizon, p_after, load_after)]
+                t, y, nfev, diverged_at = _continuous_segments(eng, segments, theta, table, y0, n, horizon,
+                                                               output_dt, rtol, atol, method)
+            if payload_at is None:
+                u, status = eng.outputs(t, y, p=p_after, reference=table)
+            else:
+                after = t >= payload_at
+                u, status = eng.outputs(t, y, p=p_before, reference=table)
+                if after.any():
+                    u[after], status[after] = eng.outputs(t[after], y[after], p=p_after, reference=table)
             info["nfev"] = nfev
         else:
             stride = 1 if output_dt is None else max(1, int(round(output_dt * rate)))
+            switch = None
+            if payload_at is not None:
+                switch = Switch(at=payload_at, p=p_after, payload=load_after)
             run = eng.run(y0, horizon=horizon, rate=rate, loop=loop, substeps=substeps, theta=theta,
-                          stride=stride, windows=windows, dropout=dropout)
+                          stride=stride, windows=windows, dropout=dropout,
+                          p=p_before if payload_at is not None else p_after,
+                          payload=load_before if payload_at is not None else load_after, reference=table,
+                          switch=switch)
             t, y, u, status, meas = run["t"], run["y"], run["u"], run["status"], run["meas"]
             metrics = run["metrics"]
             substeps = run["substeps"]
@@ -532,7 +599,7 @@ def simulate(config: Config, task: str, controller="uk", rate: float | None = No
             status = np.zeros(len(t), dtype=np.intc)
     x = y[:, :4 * n]
     if backend == "c":
-        error, comps = eng.errors(t, y)
+        error, comps = eng.errors(t, y, reference=table)
     else:
         error, comps = numpy_task_error(config.arm, task_obj, t, x)
     if metrics is None:  # continuous runs and the NumPy backend: metrics from the rows
@@ -550,9 +617,133 @@ def simulate(config: Config, task: str, controller="uk", rate: float | None = No
         verdict=verdict, metrics=metrics, meas=meas, loop=loop, reach=reach)
 
 
-def _continuous(fun, y0, n4, horizon, output_dt, rtol, atol, method):
+def _check_signals(task: Task, reference, payload, payload_at):
+    """Validate the run-time reference and the payload of a run; ``(reference, payload tuple, payload_at)``."""
+    from .signals import ReferenceSignal
+
+    if task.inputs and reference is None:
+        raise ValueError(f"task {task.name} takes its reference at run time ({', '.join(task.inputs)}): "
+                         f"give reference= (fjm_codegen.signals.load_reference or from_function)")
+    if reference is not None:
+        if not task.inputs:
+            raise ValueError(f"task {task.name} has no run-time inputs: it follows its own reference")
+        if not isinstance(reference, ReferenceSignal):
+            raise ValueError(f"reference must be a fjm_codegen.signals.ReferenceSignal, got {type(reference).__name__}")
+        if tuple(reference.inputs) != tuple(task.inputs):
+            raise ValueError(f"the reference gives {', '.join(reference.inputs)}, task {task.name} takes "
+                             f"{', '.join(task.inputs)}")
+    if payload is not None:
+        payload = check_payload(payload)
+    if payload_at is not None:
+        if payload is None:
+            raise ValueError("payload_at needs a payload")
+        payload_at = float(payload_at)
+        if not (math.isfinite(payload_at) and payload_at >= 0):
+            raise ValueError(f"payload_at must be a time >= 0 s, got {payload_at!r}")
+    return reference, payload, payload_at
+
+
+def check_payload(payload) -> tuple[float, float, float]:
+    """``(mass, centre, inertia)`` as floats, or ValueError naming the entry at fault."""
+    try:
+        values = [float(v) for v in payload]
+    except (TypeError, ValueError):
+        raise ValueError(f"payload must be three numbers: mass (kg), centre (m), inertia (kg m^2); "
+                         f"got {payload!r}") from None
+    if len(values) != 3:
+        raise ValueError(f"payload must be three numbers: mass (kg), centre (m), inertia (kg m^2); "
+                         f"got {len(values)}")
+    for name, v in zip(("mass", "centre", "inertia"), values):
+        if not math.isfinite(v):
+            raise ValueError(f"payload {name} must be finite, got {v!r}")
+    if values[0] < 0:
+        raise ValueError(f"payload mass must be >= 0 kg, got {values[0]!r}")
+    if values[2] < 0:
+        raise ValueError(f"payload inertia must be >= 0 kg m^2, got {values[2]!r}")
+    return tuple(values)
+
+
+def _runtime_p(eng: Engine, task: Task, payload, told: bool):
+    """The controller's ``p[]`` before and after the payload arrives (``None`` when it takes none).
+
+    Generated controllers take the task's layout (:meth:`~fjm_codegen.config.Task.parameter_layout`);
+    the gains are the task's (with any override already applied).
+    """
+    if eng.np == 0:
+        return None, None
+    layout = task.parameter_layout()
+    if len(layout) != eng.np:
+        raise ValueError(f"the controller takes {eng.np} parameters, task {task.name} declares {len(layout)}")
+    gains = {"k_slow": task.slow.k, "C1_slow": task.slow.C1, "k_fast": task.fast.k, "C1_fast": task.fast.C1}
+    before = np.array([gains.get(name, 0.0) for name in layout])
+    after = before.copy()
+    if payload is not None and told and "payload" in task.runtime:
+        for name, v in zip(("payload_mass", "payload_com", "payload_inertia"), payload):
+            after[layout.index(name)] = v
+    return before, after
+
+
+def _reference_table(reference, horizon: float, rate, loop, eng: Engine):
+    """``(t0, dt, rows)`` of ``reference`` for the engine, or None.
+
+    A sampled run gets one row per sample period (the controller and the task
+    error are evaluated at the samples, a stateful controller ``delay`` periods
+    ahead), so they see the signal's own values; a continuous run one row every
+    :data:`REFERENCE_STEP` s. Either grid reaches past the horizon.
+    """
+    if reference is None:
+        return None
+    from .signals import table
+
+    if rate is None:
+        count = int(math.ceil(horizon / REFERENCE_STEP)) + 2
+        dt = REFERENCE_STEP
+        if count > MAX_REFERENCE_ROWS:
+            count = MAX_REFERENCE_ROWS
+            dt = horizon / (count - 2)
+    else:
+        period = 1.0 / rate
+        delay = loop.delay if loop is not None else 0
+        samples = int(math.floor(horizon * rate + 1e-9)) + delay + 2
+        every = max(1, math.ceil(samples / MAX_REFERENCE_ROWS))
+        dt, count = every * period, samples // every + 2
+    return 0.0, dt, table(reference, 0.0, dt, count)
+
+
+def _continuous_segments(eng, segments, theta, table, y0, n4, horizon, output_dt, rtol, atol, method):
+    """:func:`_continuous` over consecutive segments ``(t0, t1, p, payload)`` (a switch between them).
+
+    The rows are those of the output grid of the whole run; each segment
+    starts from the state the one before ended in.
+    """
+    ts, ys, nfev, y = [], [], 0, y0
+    for a, b, p, load in segments:
+        if b <= a:
+            continue
+        fun = eng.rhs_callable(p=p, theta=theta, payload=load, reference=table)
+        t, yy, count, diverged_at, on_grid = _continuous(fun, y, n4, horizon, output_dt, rtol, atol, method,
+                                                         span=(a, min(b, horizon)))
+        nfev += count
+        if diverged_at is not None or len(t) == 0 or b >= horizon:
+            ts.append(t[on_grid]), ys.append(yy[on_grid])
+            return np.concatenate(ts), np.vstack(ys), nfev, diverged_at
+        keep = on_grid & (t < b)  # a grid row at b belongs to the next segment
+        ts.append(t[keep]), ys.append(yy[keep])
+        y = yy[-1]
+    return np.concatenate(ts), np.vstack(ys), nfev, None
+
+
+def _continuous(fun, y0, n4, horizon, output_dt, rtol, atol, method, span=None):
     dt = output_dt or CONTINUOUS_OUTPUT_STEP
     t_eval = np.linspace(0.0, horizon, int(round(horizon / dt)) + 1)
+    t0 = 0.0
+    if span is not None:  # one segment of the run: its grid points and both ends; which rows are on the grid
+        t0, t1 = span
+        inner = t_eval[(t_eval > t0) & (t_eval < t1)]
+        grid_ends = [v for v in (t0, t1) if np.any(np.abs(t_eval - v) <= 1e-12 * max(1.0, horizon))]
+        t_eval = np.unique(np.concatenate([[t0], inner, [t1]]))
+        grid = set(inner.tolist()) | set(grid_ends)
+        horizon = t1
 
     def blow_up(t, y):
         rates = np.concatenate([y[n4:2 * n4], y[3 * n4:4 * n4]])
@@ -566,7 +757,7 @@ def _continuous(fun, y0, n4, horizon, output_dt, rtol, atol, method):
             raise IntegrationGaveUp(float(t), count[0] - 1)
         return fun(t, y)
 
-    sol = solve_ivp(counted, (0.0, horizon), y0, method=method, t_eval=t_eval, rtol=rtol, atol=atol, events=blow_up)
+    sol = solve_ivp(counted, (t0, horizon), y0, method=method, t_eval=t_eval, rtol=rtol, atol=atol, events=blow_up)
     y = sol.y.T
     ok = np.all(np.isfinite(y), axis=1)
     diverged_at = None
@@ -574,6 +765,9 @@ def _continuous(fun, y0, n4, horizon, output_dt, rtol, atol, method):
         diverged_at = float(sol.t_events[0][0])
     elif sol.status == -1 or not ok.all():  # the integrator gave up: the state ran away
         diverged_at = float(sol.t[ok][-1]) if ok.any() else 0.0
+    if span is not None:
+        on_grid = np.array([v in grid for v in sol.t[ok].tolist()], dtype=bool)
+        return sol.t[ok], y[ok], sol.nfev, diverged_at, on_grid
     return sol.t[ok], y[ok], sol.nfev, diverged_at
 
 

@@ -30,6 +30,17 @@ CSV columns (--out):
   meas_q_link_i      with --loop: link angle i as the controller measured it, rad
   meas_q_motor_i     with --loop: motor angle i as the controller measured it, rad
 
+run-time inputs and payloads:
+  a task with inputs (inputs = ["px", "py"]) needs --reference FILE.csv: a
+  column t (s, increasing) and one per input, optionally <name>_dot and
+  <name>_ddot (otherwise a smoothing spline gives the derivatives); outside
+  the file's time range the reference holds its end values. --payload M,C,I
+  puts a body on the last link (mass kg, centre m from the last joint,
+  inertia kg m^2 about its centre), from the start or from --payload-at T s.
+  A controller whose task declares runtime = ["payload"] is told it through
+  p[] at the same instant unless --payload-untold; any other controller is
+  never told (a note says so).
+
 summary line: TASK LABEL backend=B: VERDICT; ... where VERDICT is ok, saturated,
 lost or diverged (rules: fjm_codegen.verdict; README, "Verdicts").
 """
@@ -115,6 +126,16 @@ def register(subparsers, common) -> None:
                    help="output spacing, s (default: every sample; 1 ms when continuous)")
     p.add_argument("--rtol", type=_positive_float("(relative)"), default=1e-8, help="continuous mode rtol (1e-8)")
     p.add_argument("--atol", type=_positive_float("(absolute)"), default=1e-10, help="continuous mode atol (1e-10)")
+    p.add_argument("--reference", default=None, metavar="FILE.csv",
+                   help="the run-time inputs of a task that declares them (columns t and one per input; "
+                        "see below)")
+    p.add_argument("--payload", default=None, metavar="M,C,I",
+                   help="the plant carries a payload on its last link: mass (kg), centre (m from the last "
+                        "joint), inertia (kg m^2 about its centre)")
+    p.add_argument("--payload-at", type=float, default=None, metavar="T",
+                   help="with --payload: the arm picks it up at T s (default: it carries it from the start)")
+    p.add_argument("--payload-untold", action="store_true",
+                   help="with --payload: the controller's p[] payload stays zero (it is not told)")
     p.add_argument("--out", default=None, help="write the trajectory as CSV (columns below)")
     p.add_argument("--plot", default=None, help="write a PNG of error, angles (or rates) and torques")
     p.set_defaults(func=run)
@@ -174,7 +195,13 @@ def run(args) -> int:
     rate = args.rate
     if loop is not None and args.rate is None and args.output_dt is None and loop.rate * args.horizon > MAX_ROWS:
         raise UsageError(f"--output-dt: {args.horizon:g} s at {loop.rate:g} Hz gives more than {MAX_ROWS:.0e} rows")
-    result = _run(args, cfg, name, controller, rate, loop, plant, dropout)  # IntegrationGaveUp: exit 1, one line
+    reference, payload = _signals(args, cfg, task)
+    result = _run(args, cfg, name, controller, rate, loop, plant, dropout, reference, payload)  # IntegrationGaveUp: exit 1
+    if payload is not None:
+        told = result.info["payload"]["told"]
+        when = f"from t = {args.payload_at:g} s" if args.payload_at is not None else "from the start"
+        print(f"payload {payload[0]:g} kg, centre {payload[1]:g} m, inertia {payload[2]:g} kg m^2 {when}; "
+              f"controller {'told through p[]' if told else 'not told'}")
     print(summary_line(result, args.backend))
     if args.out:
         print(f"wrote {result.to_csv(args.out)}")
@@ -184,10 +211,70 @@ def run(args) -> int:
     return 0
 
 
-def _run(args, cfg, name, controller, rate, loop, plant, dropout):
+def _signals(args, cfg, task):
+    """``(ReferenceSignal or None, payload or None)`` from --reference and --payload*, checked against the task."""
+    import sys
+
+    from ..cli import PROG, UsageError
+    from ..simulate import check_payload
+
+    reference = None
+    if task.inputs and args.controller == "pid":
+        raise UsageError(f"--controller: the PID baseline follows a task's own reference; task '{task.name}' "
+                         f"takes its reference at run time ({', '.join(task.inputs)})")
+    if task.inputs and args.reference is None:
+        raise UsageError(f"--reference: task '{task.name}' takes its reference at run time "
+                         f"({', '.join(task.inputs)}); give --reference FILE.csv with columns t, "
+                         f"{', '.join(task.inputs)}")
+    if args.reference is not None:
+        if not task.inputs:
+            raise UsageError(f"--reference: task '{task.name}' has no run-time inputs (it follows its own "
+                             f"reference); give a task with inputs = [...]")
+        if args.backend != "c":
+            raise UsageError("--reference: runs on the compiled loop only (--backend c)")
+        from ..signals import ReferenceError, load_reference
+
+        try:
+            reference = load_reference(args.reference, task.inputs)
+        except ReferenceError as exc:
+            raise UsageError(f"--reference: {exc}") from None
+        if not reference.covers(0.0, args.horizon):
+            print(f"{PROG}: note: {args.reference} covers t in [{reference.t_start:g}, {reference.t_end:g}] s, "
+                  f"the run [0, {args.horizon:g}] s; outside the file the reference holds its end value "
+                  f"(rates zero)", file=sys.stderr)
+    payload = None
+    if args.payload is None:
+        if args.payload_at is not None:
+            raise UsageError("--payload-at: needs --payload M,C,I")
+        if args.payload_untold:
+            raise UsageError("--payload-untold: needs --payload M,C,I")
+        return reference, None
+    if args.backend != "c":
+        raise UsageError("--payload: runs on the compiled loop only (--backend c)")
+    parts = args.payload.split(",")
+    try:
+        if len(parts) != 3:
+            raise ValueError(f"expected M,C,I (mass kg, centre m, inertia kg m^2), got {args.payload!r}")
+        try:
+            values = [float(v) for v in parts]
+        except ValueError:
+            raise ValueError(f"expected three numbers M,C,I, got {args.payload!r}") from None
+        payload = check_payload(values)
+    except ValueError as exc:
+        raise UsageError(f"--payload: {exc}") from None
+    if args.payload_at is not None and not (math.isfinite(args.payload_at) and 0 <= args.payload_at):
+        raise UsageError(f"--payload-at: must be a time >= 0 s, got {args.payload_at!r}")
+    if "payload" not in task.runtime and args.controller == "uk":
+        print(f"{PROG}: note: task '{task.name}' has no run-time payload (runtime = [\"payload\"]): the plant "
+              f"carries it, the controller is not told", file=sys.stderr)
+    return reference, payload
+
+
+def _run(args, cfg, name, controller, rate, loop, plant, dropout, reference=None, payload=None):
     from ..simulate import simulate
 
     return simulate(cfg, name, controller, rate=rate, horizon=args.horizon, backend=args.backend,
                     pid_feedback=args.pid_feedback, substeps=args.substeps, output_dt=args.output_dt,
                     rtol=args.rtol, atol=args.atol, progress=args.backend == "numpy", loop=loop, plant=plant,
-                    stateless=args.stateless, dropout=dropout)
+                    stateless=args.stateless, dropout=dropout, reference=reference, payload=payload,
+                    payload_at=args.payload_at, payload_told=not args.payload_untold)
