@@ -30,7 +30,10 @@ k in [1, 10], C1 in [-100, -5] (``tests/test_sweep.py`` checks 2 %).
 Plant. The plant is the config's arm unless ``plant`` names another
 (:class:`~fjm_codegen.config.Arm`); its parameters are scaled by ``theta``
 (:data:`fjm_codegen.plant.UNCERTAIN`), ``theta = 1`` being that arm. The law
-always uses the config's nominal parameters.
+always uses the config's nominal parameters; a task with a run-time payload
+is evaluated with the payload it is told set to zero (the plant carries none).
+Tasks with run-time inputs need a reference and are run by
+:func:`fjm_codegen.simulate.simulate` (``reference=``), not by these grids.
 """
 
 from __future__ import annotations
@@ -185,14 +188,20 @@ class ClosedLoop:
         if gains.shape[1] != 4:
             raise ValueError("gains must have 4 columns: k_slow, C1_slow, k_fast, C1_fast")
         x0 = None if self.spec.x0 is None else np.asarray(self.spec.x0, dtype=float)
-        return self.engine.batch(gains, theta, y0=x0, horizon=self.spec.horizon, workers=workers,
+        return self.engine.batch(self._p(gains), theta, y0=x0, horizon=self.spec.horizon, workers=workers,
                                  **self._options())
+
+    def _p(self, gains: np.ndarray) -> np.ndarray:
+        """The engine's ``p`` for rows of gains: a law with a payload input is told none (zeros appended)."""
+        gains = np.atleast_2d(gains)
+        extra = self.engine.np - 4
+        return np.hstack([gains, np.zeros((gains.shape[0], extra))]) if extra > 0 else gains
 
     def trajectory(self, gains=None, theta=None, stride: int = 1) -> dict:
         """One run with its trajectory (see :meth:`fjm_codegen.loop.Engine.run`)."""
         gains = self.gains if gains is None else np.asarray(gains, dtype=float)
         x0 = np.zeros(4 * self.build.n) if self.spec.x0 is None else np.asarray(self.spec.x0, dtype=float)
-        return self.engine.run(x0, horizon=self.spec.horizon, p=gains, theta=theta, stride=stride,
+        return self.engine.run(x0, horizon=self.spec.horizon, p=self._p(gains)[0], theta=theta, stride=stride,
                                **self._options())
 
     def diverged(self, metrics: np.ndarray, x_final: np.ndarray) -> np.ndarray:
@@ -223,11 +232,12 @@ class ClosedLoop:
             theta1 = ca.DM.ones(self.n_theta)
             plant = uncertain_plant(self.spec.config, self.spec.plant)
             law = b.parametric()
+            told = [ca.DM.zeros(3)] if b.payload is not None else []  # no payload (module notes)
             if self.spec.sample_rate is None:
-                dx = plant(b.x, law(b.t, b.x, b.p)[1], theta1)
+                dx = plant(b.x, law(b.t, b.x, b.p, *told)[1], theta1)
                 out = ca.jacobian(dx, b.x)
             else:
-                u = law(b.t, b.x, b.p)[1]
+                u = law(b.t, b.x, b.p, *told)[1]
                 xk = b.x
                 for _ in range(self.substeps):
                     xk = _rk4(lambda tt, xx: plant(xx, u, theta1), b.t, xk, self.step)
@@ -268,7 +278,14 @@ def law_engine(config: Config, task: str, plant: Arm | None = None,
     emits for it (estimator, delay predictor), printed with its gains as a
     run-time input; without, the bare law on the exact state.
     """
-    build = build_law(derive(config.arm), config.task(task), config.pinv)
+    task_obj = config.task(task)
+    if task_obj.inputs:
+        raise ValueError(f"task {task} takes its reference at run time ({', '.join(task_obj.inputs)}): "
+                         f"gain grids and tuning need a task with its own reference")
+    if loop is not None and task_obj.runtime:
+        raise ValueError(f"task {task} takes run-time parameters ({', '.join(task_obj.runtime)}): "
+                         f"through a loop model its stateful controller is not built with run-time gains")
+    build = build_law(derive(config.arm), task_obj, config.pinv)
     plant = plant or config.arm
     err = task_error_function(derive(config.arm), config.task(task))
     if loop is not None:
