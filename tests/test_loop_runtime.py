@@ -223,7 +223,7 @@ def test_continuous_switch_runs_on_the_output_grid(rt):
     assert np.max(np.abs(c.q_link[k + 50:] - after.q_link[49:300])) < 1e-4
 
 
-def test_switch_api_on_the_engine(rt, sig):
+def test_switch_api_on_the_engine():
     """Engine.run with a Switch of theta alone: before it the run is the unswitched one, bit for bit."""
     from fjm_codegen.loop import Switch
     from fjm_codegen.closed_loop import LoopSpec, closed_loop
@@ -287,7 +287,7 @@ def test_bad_runtime_arguments_exit_2(tmp_path, capsys, args, words):
     assert len(err) == 1 and words in err[0], err
 
 
-def test_payload_on_a_task_that_cannot_be_told_is_a_note(tmp_path, capsys):
+def test_payload_on_a_task_that_cannot_be_told_is_a_note(capsys):
     code = main(["simulate", "--task", "ellipse", "--rate", "1000", "--horizon", "0.05", "--payload", "1,0.6,0"])
     out = capsys.readouterr()
     assert code == 0
