@@ -196,7 +196,8 @@ def run(args) -> int:
     if loop is not None and args.rate is None and args.output_dt is None and loop.rate * args.horizon > MAX_ROWS:
         raise UsageError(f"--output-dt: {args.horizon:g} s at {loop.rate:g} Hz gives more than {MAX_ROWS:.0e} rows")
     reference, payload = _signals(args, cfg, task)
-    result = _run(args, cfg, name, controller, rate, loop, plant, dropout, reference, payload)  # IntegrationGaveUp: exit 1
+    # IntegrationGaveUp: exit 1, one line
+    result = _run(args, cfg, name, controller, rate, loop, plant, dropout, reference, payload)
     if payload is not None:
         told = result.info["payload"]["told"]
         when = f"from t = {args.payload_at:g} s" if args.payload_at is not None else "from the start"
