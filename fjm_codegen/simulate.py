@@ -130,6 +130,12 @@ class SimulationResult:
         The angles the controller measured, ``[q_link, q_motor]`` (sampled runs).
     loop : LoopModel or None
         The loop model of the run, if one was given.
+    reference : ndarray (N, 3 m) or None
+        For a task with run-time inputs, ``r`` at each row's time (value, first
+        and second derivative per input, as the task's ``reference_layout()``),
+        evaluated from the signal given to :func:`simulate`.
+    reference_names : tuple of str
+        The slot names of ``reference`` (``px``, ``px_dot``, ``px_ddot``, ...).
     """
 
     t: np.ndarray
@@ -155,6 +161,8 @@ class SimulationResult:
     meas: np.ndarray | None = None
     loop: LoopModel | None = None
     reach: object = None
+    reference: np.ndarray | None = None
+    reference_names: tuple[str, ...] = ()
 
     @property
     def n(self) -> int:
@@ -209,6 +217,8 @@ class SimulationResult:
             cols += ["ex", "ey"]
         if self.loop is not None and self.meas is not None:
             cols += [f"meas_q_link_{i + 1}" for i in range(n)] + [f"meas_q_motor_{i + 1}" for i in range(n)]
+        if self.reference is not None:
+            cols += [f"r_{name}" for name in self.reference_names]
         return cols
 
     def table(self) -> np.ndarray:
@@ -218,6 +228,8 @@ class SimulationResult:
             parts.append(self.task_error[:, :2])
         if self.loop is not None and self.meas is not None:
             parts.append(self.meas)
+        if self.reference is not None:
+            parts.append(self.reference)
         return np.hstack(parts)
 
     def to_csv(self, path: str | Path) -> Path:
@@ -228,7 +240,10 @@ class SimulationResult:
         ``error`` (the task error norm, see :attr:`error`); for end-effector
         tasks also ``ex``, ``ey`` (``p - p_d``, m); for runs through a loop
         model also ``meas_q_link_i``, ``meas_q_motor_i`` (rad), the angles the
-        controller measured at that sample.
+        controller measured at that sample; for a task with run-time inputs
+        also ``r_<slot>`` for every slot of ``r`` (``r_px``, ``r_px_dot``,
+        ``r_px_ddot``, ...; the input's unit, per s, per s^2), the reference at
+        the row's time.
         """
         path = Path(path)
         # %.17g reads back to the same double
@@ -614,7 +629,9 @@ def simulate(config: Config, task: str, controller="uk", rate: float | None = No
         task_kind=task_obj.kind, controller=label, backend=backend, rate=rate, horizon=horizon,
         torque_limit=tuple(np.broadcast_to(np.asarray(config.arm.torque_limit, dtype=float), (n,)).tolist()), substeps=(substeps or 0) if rate is not None else 0,
         diverged=diverged_at is not None, diverged_at=diverged_at, wall_time=wall, info=info,
-        verdict=verdict, metrics=metrics, meas=meas, loop=loop, reach=reach)
+        verdict=verdict, metrics=metrics, meas=meas, loop=loop, reach=reach,
+        reference=None if reference is None else np.asarray(reference(t)).reshape(len(t), task_obj.n_r),
+        reference_names=task_obj.reference_layout() if reference is not None else ())
 
 
 def _check_signals(task: Task, reference, payload, payload_at):

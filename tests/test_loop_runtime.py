@@ -124,6 +124,12 @@ def test_csv_replay_through_the_cli(paper, tmp_path):
     assert np.max(np.abs(got["q_link_1"] - want.q_link[:, 0])) < 1e-8
     assert np.max(np.abs(got["q_link_2"] - want.q_link[:, 1])) < 1e-8
     assert np.max(np.abs(got["error"] - want.error)) < 1e-9
+    # the reference the run followed, one column per slot of r: the ellipse and its derivatives (checked at 1e-8;
+    # the file's Hermite splines between 1 kHz rows)
+    t = got["t"]
+    for column, exact in [("r_px", 0.3 * np.sin(t)), ("r_px_dot", 0.3 * np.cos(t)), ("r_px_ddot", -0.3 * np.sin(t)),
+                          ("r_py", -0.6 * np.cos(t)), ("r_py_dot", 0.6 * np.sin(t)), ("r_py_ddot", 0.6 * np.cos(t))]:
+        assert np.max(np.abs(got[column] - exact)) < 1e-8, column
 
 
 def test_a_task_with_inputs_needs_a_reference(rt, paper, sig):

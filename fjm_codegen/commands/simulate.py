@@ -29,6 +29,8 @@ CSV columns (--out):
   ex, ey             end_effector tasks only: p - p_d, m
   meas_q_link_i      with --loop: link angle i as the controller measured it, rad
   meas_q_motor_i     with --loop: motor angle i as the controller measured it, rad
+  r_<slot>           with --reference: the reference at t, one column per slot of r
+                     (r_px, r_px_dot, r_px_ddot, ...: the input's unit, per s, per s^2)
 
 run-time inputs and payloads:
   a task with inputs (inputs = ["px", "py"]) needs --reference FILE.csv: a
