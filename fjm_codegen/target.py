@@ -894,10 +894,26 @@ class StepCases:
     u_ref: np.ndarray
     x_ref: np.ndarray
     scale: np.ndarray
+    r: np.ndarray | None = None
+    p: np.ndarray | None = None
 
 
-def reference_steps(config: Config, task: str, real: str, loop: str, x0, t, y, observed=None):
+def step_payload(config: Config, task: str) -> tuple[float, float, float] | None:
+    """The payload of a recorded run of a task with a runtime payload: half the last link's mass at its tip.
+
+    ``None`` for a task without a runtime payload.
+    """
+    if "payload" not in config.task(task).runtime:
+        return None
+    return 0.5 * config.arm.mass[-1], float(config.arm.length[-1]), 0.1 * config.arm.inertia[-1]
+
+
+def reference_steps(config: Config, task: str, real: str, loop: str, x0, t, y, observed=None, r=None, p=None):
     """``(status, u, x)`` of every step, computed in Python from the same design as the generated code.
+
+    ``r[k]`` and ``p[k]`` (finite and valid) are what step ``k`` receives for a
+    task with run-time inputs or parameters: the law is bound to them and the
+    predictions carry ``p[k]``'s payload.
 
     With ``observed = (u, x)``, the torques and estimates a build printed after
     each step, every step ``k`` starts from that build's state after step
@@ -916,8 +932,12 @@ def reference_steps(config: Config, task: str, real: str, loop: str, x0, t, y, o
     from .loop import COASTING
 
     est = design(config.arm, config.loop(loop))
-    phi = step_function(config.arm, est.period, est.substeps)
-    law = ReferenceController(config.arm, config.task(task), pinv_for(config.pinv, real))
+    spec = config.task(task)
+    with_payload = "payload" in spec.runtime
+    phi = step_function(config.arm, est.period, est.substeps, payload=with_payload)
+    base = ReferenceController(config.arm, spec, pinv_for(config.pinv, real))
+    law = base
+    at = spec.parameter_layout().index("payload_mass") if with_payload else 0
     n, delay, meas = config.arm.n, est.loop.delay, list(est.measured)
     x = np.array(x0, dtype=float)
     a = np.zeros((delay + 1, n))
@@ -929,7 +949,11 @@ def reference_steps(config: Config, task: str, real: str, loop: str, x0, t, y, o
             x = np.array(x_obs[k - 1], dtype=float)
             a = np.array([u_obs[k - 1 - delay + j] if k - 1 - delay + j >= 0 else np.zeros(n)
                           for j in range(delay + 1)], dtype=float)
-        xp = np.array(phi(x, a[0])).ravel() if started else x.copy()
+        if spec.inputs or spec.runtime:
+            law = base.bind(r[k] if spec.inputs else None, p[k] if spec.runtime else None)
+        predict = ((lambda v, w, load=np.asarray(p[k][at:at + 3], dtype=float): phi(v, w, load)) if with_payload
+                   else phi)
+        xp = np.array(predict(x, a[0])).ravel() if started else x.copy()
         yk = np.asarray(y[k], dtype=float)
         use = bool(np.all(np.isfinite(yk)) and np.all(np.abs(yk - y_last) <= est.max_jump * (since + 1)
                                                            + est.jump_floor))
@@ -942,7 +966,7 @@ def reference_steps(config: Config, task: str, real: str, loop: str, x0, t, y, o
         started = True
         z = x.copy()
         for j in range(1, delay + 1):
-            z = np.array(phi(z, a[j])).ravel()
+            z = np.array(predict(z, a[j])).ravel()
         code, u = 0, np.zeros(n)
         if not np.isfinite(t[k]):
             code = 1
@@ -964,7 +988,7 @@ def reference_steps(config: Config, task: str, real: str, loop: str, x0, t, y, o
     return np.array(status), np.array(us), np.array(xs)
 
 
-def make_step_cases(config: Config, task: str, real: str, loop: str, count: int) -> StepCases:
+def make_step_cases(config: Config, task: str, real: str, loop: str, count: int, reference=None) -> StepCases:
     """``count`` samples measured in a closed-loop run of ``task`` through ``[loop.<loop>]``.
 
     The run is :func:`fjm_codegen.simulate.simulate` from rest with the double
@@ -973,13 +997,26 @@ def make_step_cases(config: Config, task: str, real: str, loop: str, count: int)
     sample replaced by infinity; ``y`` holds the quantised angles the
     controller measured (and with measured rates the exact rates, as the loop
     engine gives them). Deterministic.
+
+    A task with run-time inputs needs ``reference`` (a
+    :class:`~fjm_codegen.signals.ReferenceSignal`); step ``k`` gets ``r`` at
+    ``t[k] + delay / rate``, when its torque acts. A task with run-time
+    parameters gets the configured gains and, with a runtime payload, the
+    payload of :func:`step_payload`, which the recorded run's plant carries
+    too.
     """
     from .simulate import simulate
 
     lm = config.loop(loop)
     n = config.arm.n
+    spec = config.task(task)
+    if spec.inputs and reference is None:
+        raise ValueError(f"task '{task}' takes its reference at run time ({', '.join(spec.inputs)}): "
+                         f"give reference=")
+    load = step_payload(config, task)
     k_drop = count // 2
-    run = simulate(config, task, loop=loop, horizon=count / lm.rate, dropout=(k_drop / lm.rate, STEP_DROPOUT))
+    run = simulate(config, task, loop=loop, horizon=count / lm.rate, dropout=(k_drop / lm.rate, STEP_DROPOUT),
+                   reference=reference if spec.inputs else None, payload=load)
     t, meas, xs = run.t[:count], run.meas[:count].copy(), run.x[:count]
     if len(t) < count:
         raise TargetError(f"the recorded run has {len(t)} samples, not {count}")
@@ -995,9 +1032,17 @@ def make_step_cases(config: Config, task: str, real: str, loop: str, count: int)
     t_in = t.astype(dtype).astype(float)
     y_in = y.astype(dtype).astype(float)
     x0 = np.zeros(4 * n)
-    status, u_ref, x_ref = reference_steps(config, task, real, loop, x0, t_in, y_in)
+    r_in = (np.asarray(reference(t + lm.delay / lm.rate)).reshape(len(t), spec.n_r).astype(dtype).astype(float)
+            if spec.inputs else np.zeros((len(t), 0)))
+    p_row = []
+    if "gains" in spec.runtime:
+        p_row += [spec.slow.k, spec.slow.C1, spec.fast.k, spec.fast.C1]
+    if load is not None:
+        p_row += list(load)
+    p_in = np.tile(np.array(p_row, dtype=float), (len(t), 1)).astype(dtype).astype(float)
+    status, u_ref, x_ref = reference_steps(config, task, real, loop, x0, t_in, y_in, r=r_in, p=p_in)
     scale = np.maximum(np.abs(u_ref).max(axis=1), 1e-3 * max(config.arm.torque_limit))
-    return StepCases(task, real, loop, x0, t_in, y_in, status, u_ref, x_ref, scale)
+    return StepCases(task, real, loop, x0, t_in, y_in, status, u_ref, x_ref, scale, r=r_in, p=p_in)
 
 
 def _c_value(value: float, real: str) -> str:
@@ -1039,7 +1084,9 @@ def _render_step_main(emitted: EmittedController, cases: StepCases, host: bool, 
     ny = cases.y.shape[1]
     rows = []
     for k in range(len(cases.t)):
-        row = dict(t=_c_value(cases.t[k], real), y=[_c_value(v, real) for v in cases.y[k]])
+        row = dict(t=_c_value(cases.t[k], real), y=[_c_value(v, real) for v in cases.y[k]],
+                   r=[_c_value(v, real) for v in cases.r[k]] if cases.r is not None else [],
+                   p=[_c_value(v, real) for v in cases.p[k]] if cases.p is not None else [])
         if expected is not None:
             status, u, tol = expected
             row.update(status=int(status[k]), u_ref=[_hex_literal(v, "double") for v in u[k]],
@@ -1047,6 +1094,7 @@ def _render_step_main(emitted: EmittedController, cases: StepCases, host: bool, 
         rows.append(row)
     return template_environment().get_template("firmware_step_main.c.j2").render(
         name=emitted.stem, real=real, n=info.n_links, nx=info.n_state, ny=ny, count=len(rows), reps=reps,
+        n_r=info.n_r, n_p=info.n_p,
         cal_spins=cal_spins, host=host, x0=[_c_value(v, real) for v in cases.x0], cases=rows)
 
 
@@ -1184,10 +1232,12 @@ class StepCheck:
 
 def check_steps_on_target(config: Config, task: str, real: str, loop: str, count: int = 48, reps: int = 8,
                           directory: Path | None = None, timeout: float = QEMU_TIMEOUT,
-                          emitted: EmittedController | None = None, with_footprint: bool = True) -> StepCheck:
+                          emitted: EmittedController | None = None, with_footprint: bool = True,
+                          reference=None) -> StepCheck:
     """Emit the stateful ``task`` for ``loop`` in ``real``, run it under QEMU over a measured sequence, compare.
 
-    See :func:`make_step_cases` for the sequence and :class:`StepCheck` for
+    See :func:`make_step_cases` for the sequence (and ``reference``, the
+    run-time inputs of a task that declares them) and :class:`StepCheck` for
     the verdict; ``emitted``, if given, is checked instead of a fresh emission.
     """
     if emitted is None:
@@ -1196,7 +1246,7 @@ def check_steps_on_target(config: Config, task: str, real: str, loop: str, count
         raise ValueError(f"the controller is a {emitted.real} build, not {real}")
     if f"int fjm_{emitted.stem}_step(" not in emitted.header:
         raise ValueError(f"fjm_{emitted.stem}.h has no stateful API (generate it with --loop)")
-    cases = make_step_cases(config, task, real, loop, count)
+    cases = make_step_cases(config, task, real, loop, count, reference=reference)
     with tempfile.TemporaryDirectory(prefix="fjm-step-") as tmp:
         work = Path(directory or tmp)
         work.mkdir(parents=True, exist_ok=True)
@@ -1216,7 +1266,7 @@ def check_steps_on_target(config: Config, task: str, real: str, loop: str, count
         return float((np.abs(a - b).max(axis=1) / np.maximum(1.0, np.abs(b).max(axis=1))).max())
 
     status, u_ref, x_ref = reference_steps(config, task, real, loop, cases.x0, cases.t, cases.y,
-                                           observed=(run.u, run.x))
+                                           observed=(run.u, run.x), r=cases.r, p=cases.p)
     scale = np.maximum(np.abs(u_ref).max(axis=1), 1e-3 * max(config.arm.torque_limit))
     return StepCheck(cases=cases, run=run, host=host,
                      host_error=float((np.abs(run.u - host.u).max(axis=1) / cases.scale).max()),

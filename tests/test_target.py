@@ -1,11 +1,14 @@
 """Cortex-M4F target: clean cross-compilation, footprint, QEMU runs checked against the reference."""
 import os
 import re
+from pathlib import Path
 
 import numpy as np
 import pytest
 
 from fjm_codegen import target
+
+ROOT = Path(__file__).resolve().parent.parent
 
 REASON = (f"needs {', '.join(target.missing_tools())} "
           "(Debian: gcc-arm-none-eabi, libnewlib-arm-none-eabi, qemu-system-arm)")
@@ -258,6 +261,37 @@ def test_stateful_double_ellipse_on_target(paper):
     assert check.ref_error <= target.STEP_DOUBLE_TOLERANCE, check.summary()
     assert check.ref_state_error <= target.STEP_DOUBLE_TOLERANCE, check.summary()
     assert check.passed, check.summary()
+
+
+def _ellipse_signal():
+    from fjm_codegen import signals
+
+    return signals.from_function(("px", "py"), lambda t: [0.3 * np.sin(t), 0.3 * np.cos(t), -0.3 * np.sin(t),
+                                                          -0.6 * np.cos(t), 0.6 * np.sin(t), 0.6 * np.cos(t)])
+
+
+@pytest.mark.parametrize("real", ["float", "double"])
+def test_stateful_step_with_r_and_p_on_target(real):
+    """track (r, gains, payload) through the 'mcu' loop on QEMU: the step gets r at the time its torque acts
+    and p with a payload the recorded run's plant carries; bit for bit the host's build (float), the
+    independent Python evaluation of every step within the stateful tolerances, the same statuses."""
+    from fjm_codegen import config
+
+    cfg = config.load(ROOT / "examples" / "runtime.toml")
+    check = target.check_steps_on_target(cfg, "track", real, "mcu", count=32, reps=2, with_footprint=False,
+                                         reference=_ellipse_signal())
+    assert check.cases.r.shape == (32, 6) and check.cases.p.shape == (32, 7)
+    assert check.cases.p[0, 4] == 4.0  # half the last link's mass, told through p
+    assert np.array_equal(check.run.status, check.status_ref)
+    assert check.passed, check.summary()
+    tol = target.STEP_FLOAT_TOLERANCE if real == "float" else target.STEP_DOUBLE_TOLERANCE
+    assert check.ref_state_error <= tol
+    # the comparison sees the payload: the same steps evaluated without it differ well beyond the tolerance
+    p0 = check.cases.p.copy()
+    p0[:, 4:] = 0.0
+    _, _, x_none = target.reference_steps(cfg, "track", real, "mcu", check.cases.x0, check.cases.t, check.cases.y,
+                                          observed=(check.run.u, check.run.x), r=check.cases.r, p=p0)
+    assert np.max(np.abs(x_none - check.run.x)) > 100 * target.STEP_DOUBLE_TOLERANCE
 
 
 def test_stateful_check_fails_on_a_wrong_predictor(paper):

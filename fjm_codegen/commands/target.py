@@ -14,7 +14,10 @@ prints the instructions per step; ``size`` measures the image of ``step``.
 A controller that takes run-time inputs ``r`` or parameters ``p`` is checked
 at sampled ``r`` and ``p`` and at error cases (non-finite or invalid entries);
 for the float ones ``run`` also measures the paper preset's baked ellipse and
-prints the ratio of the costs (``cost:`` lines).
+prints the ratio of the costs (``cost:`` lines). ``run --loop`` of such a task
+records its closed-loop run on the reference of ``--reference FILE.csv`` (for
+a task with inputs) and, with a runtime payload, with half the last link's
+mass at its tip in the plant and in ``p``.
 """
 
 from __future__ import annotations
@@ -91,17 +94,31 @@ def _check_loop_builds(args, jobs) -> None:
             raise UsageError(f"--loop: {where}: fjm_{emitted.stem}.h is not built for the loop '{args.loop}'")
 
 
-def _check_loop_tasks(cfg, jobs, loop) -> None:
-    """``run --loop``: the recorded closed-loop run needs a reference known in advance (no r, no p)."""
+def _loop_references(args, cfg, jobs, loop) -> dict:
+    """``run --loop``: the reference of each task with run-time inputs, from ``--reference FILE.csv``.
+
+    The recorded closed-loop run, and the steps fed from it, follow that
+    reference; a task without inputs ignores it.
+    """
     from ..cli import UsageError
 
+    refs = {}
     for task, _real, _emitted in jobs:
         spec = cfg.task(task)
-        if spec.inputs or spec.runtime:
-            raise UsageError(f"--loop {loop}: task '{task}' takes r[{spec.n_r}] and p[{spec.n_p}] at run time; the "
-                             "check of the stateful controller over a recorded run does not support them (check "
-                             "the stateless controller without --loop, or measure the size with 'target size "
-                             f"--loop {loop}')")
+        if not spec.inputs:
+            continue
+        if args.reference is None:
+            raise UsageError(f"--reference: run --loop {loop} of task '{task}' records a closed-loop run, and the "
+                             f"task takes its reference at run time ({', '.join(spec.inputs)}); give "
+                             f"--reference FILE.csv with columns t, {', '.join(spec.inputs)}")
+        if task not in refs:
+            from ..signals import ReferenceError, load_reference
+
+            try:
+                refs[task] = load_reference(args.reference, spec.inputs)
+            except ReferenceError as exc:
+                raise UsageError(f"--reference: {exc}") from None
+    return refs
 
 
 def print_runtime_cost(checks, reps: int, states: int, seed: int) -> None:
@@ -143,8 +160,11 @@ def cmd_target(args) -> int:
             _check_loop_builds(args, jobs)
     else:
         jobs = [(task, real, None) for real in _reals(args) for task in _tasks(args, cfg)]
-    if loop is not None and args.action == "run":
-        _check_loop_tasks(cfg, jobs, loop)
+    refs = _loop_references(args, cfg, jobs, loop) if loop is not None and args.action == "run" else {}
+    if args.reference is not None and not refs:
+        from ..cli import UsageError
+
+        raise UsageError("--reference: only 'run --loop NAME' of a task with run-time inputs uses it")
 
     def emit(task, real):
         return emit_task(cfg, task, real) if loop is None else emit_loop_task(cfg, task, real, loop)
@@ -173,7 +193,7 @@ def cmd_target(args) -> int:
                                             directory=keep, emitted=emitted)
                 else:
                     check = check_steps_on_target(cfg, task, real, loop, count=args.states, reps=args.reps,
-                                                  directory=keep, emitted=emitted)
+                                                  directory=keep, emitted=emitted, reference=refs.get(task))
                 print(check.summary())
                 failed += not check.passed
                 checks.append(check)
@@ -208,6 +228,10 @@ def register(subparsers, common):
                    help="the stateful controller for the config's [loop.NAME] (as 'generate --loop NAME'): run "
                         "feeds it measurements recorded in a closed-loop run (with a dropout) through init/step "
                         "on QEMU and on the host; size measures the image of its step")
+    p.add_argument("--reference", default=None, metavar="FILE.csv",
+                   help="run --loop of a task with run-time inputs: the reference the recorded run and the steps "
+                        "follow (the format of 'simulate --reference'; each step gets r at the time its torque "
+                        "acts)")
     p.add_argument("--no-cost-baseline", dest="cost_baseline", action="store_false",
                    help="run: do not measure the paper preset's baked ellipse to compare the cost of float "
                         "controllers that take r or p with (by default it is measured, and one 'cost:' line "
