@@ -441,7 +441,8 @@ def test_target_command_prints_the_cost_ratio(capsys):
 
 
 def test_target_runtime_bad_input(tmp_path, capsys):
-    """A build whose r/p sizes differ from the config's task, and --loop run with r or p: exit 2, one line."""
+    """A build whose r/p sizes differ from the config's task, and --loop run of a task with inputs but no
+    --reference: exit 2, one line."""
     from fjm_codegen.cli import main
 
     out = tmp_path / "gen"
@@ -456,7 +457,7 @@ def test_target_runtime_bad_input(tmp_path, capsys):
     assert len(err) == 1 and "takes r[6] and p[7] but the config's task 'track' has r[6] and p[3]" in err[0]
     assert main(["target", "--config", RUNTIME_CONFIG, "--task", "track", "--loop", "fci"]) == 2
     err = capsys.readouterr().err.strip().splitlines()
-    assert len(err) == 1 and "--loop fci: task 'track' takes r[6] and p[7]" in err[0]
+    assert len(err) == 1 and "--reference: run --loop fci of task 'track' records a closed-loop run" in err[0]
     # the size of the stateful build is measured (the step compiles with r and p)
     assert main(["target", "size", "--config", RUNTIME_CONFIG, "--task", "track", "--loop", "fci",
                  "--real", "float"]) == 0
