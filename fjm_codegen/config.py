@@ -162,6 +162,12 @@ class Task:
         """Slot names of ``p[]``: the gains, then the payload, as declared."""
         return tuple(name for g in self.runtime for name in RUNTIME_GROUPS[g])
 
+    def parameter_values(self, payload=None) -> tuple[float, ...]:
+        """``p[]`` of the configured gains and ``payload`` (mass, centre, inertia; none by default), as laid out."""
+        values = {"k_slow": self.slow.k, "C1_slow": self.slow.C1, "k_fast": self.fast.k, "C1_fast": self.fast.C1}
+        values.update(zip(RUNTIME_GROUPS["payload"], (0.0, 0.0, 0.0) if payload is None else payload))
+        return tuple(float(values[name]) for name in self.parameter_layout())
+
     @property
     def m(self) -> int:
         """Number of constraint rows."""

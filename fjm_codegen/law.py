@@ -93,8 +93,7 @@ class LawBuild:
 
     def runtime_defaults(self) -> np.ndarray:
         """``p[]`` for the configured gains and no payload."""
-        values = {"gains": self.gains(), "payload": np.zeros(3)}
-        return np.concatenate([values[g] for g in self.task.runtime]) if self.task.runtime else np.zeros(0)
+        return np.array(self.task.parameter_values(), dtype=float)
 
     def _extra_inputs(self) -> tuple[list[ca.SX], list[str]]:
         """The symbol vectors beyond ``(t, x)`` the emitted controller takes: ``r`` and/or ``p[]``."""

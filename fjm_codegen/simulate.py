@@ -691,12 +691,8 @@ def _runtime_p(eng: Engine, task: Task, payload, told: bool):
     layout = task.parameter_layout()
     if len(layout) != eng.np:
         raise ValueError(f"the controller takes {eng.np} parameters, task {task.name} declares {len(layout)}")
-    gains = {"k_slow": task.slow.k, "C1_slow": task.slow.C1, "k_fast": task.fast.k, "C1_fast": task.fast.C1}
-    before = np.array([gains.get(name, 0.0) for name in layout])
-    after = before.copy()
-    if payload is not None and told and "payload" in task.runtime:
-        for name, v in zip(("payload_mass", "payload_com", "payload_inertia"), payload):
-            after[layout.index(name)] = v
+    before = np.array(task.parameter_values())
+    after = np.array(task.parameter_values(payload if told else None))
     return before, after
 
 

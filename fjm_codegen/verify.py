@@ -204,12 +204,7 @@ def sample_runtime(reference: ReferenceController, count: int, rng: np.random.Ge
     p = np.hstack(columns) if columns else np.zeros((count, 0))
     if task.runtime:
         keep = rng.random(count) < DEFAULT_PARAMETER_SHARE
-        defaults = []
-        if "gains" in task.runtime:
-            defaults += [task.slow.k, task.slow.C1, task.fast.k, task.fast.C1]
-        if "payload" in task.runtime:
-            defaults += [0.0, 0.0, 0.0]
-        p[keep] = defaults
+        p[keep] = task.parameter_values()
     return r, p
 
 
