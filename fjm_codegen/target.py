@@ -395,9 +395,10 @@ class Cases:
 #: Status codes of the generated C (``FJM_ERR_NONFINITE_INPUT``, ``FJM_ERR_INVALID_PARAMETER``).
 NONFINITE_INPUT = 1
 INVALID_PARAMETER = 5
-#: The error cases appended for a task with run-time inputs or parameters: (what, expected status).
-ERROR_CASES = (("r[0] = NaN", NONFINITE_INPUT), ("p[last] = +inf", NONFINITE_INPUT),
-               ("k_fast (or, without run-time gains, the payload mass) = -1", INVALID_PARAMETER))
+#: The error cases appended for a task with run-time inputs or parameters: (what, array, slot, value,
+#: expected status); ``slot`` None is k_fast, or the payload mass without run-time gains (valid: > 0, >= 0).
+ERROR_CASES = (("r[0] = NaN", "r", 0, np.nan, NONFINITE_INPUT), ("p[last] = +inf", "p", -1, np.inf, NONFINITE_INPUT),
+               ("k_fast (or, without run-time gains, the payload mass) = -1", "p", None, -1.0, INVALID_PARAMETER))
 
 
 def input_sensitivity(reference: ReferenceController, t: float, x: np.ndarray, r=None, p=None) -> np.ndarray:
@@ -528,22 +529,15 @@ def make_cases(config: Config, task: str, real: str, count: int, seed: int = 0) 
     status = np.zeros(len(t), dtype=int)
     if runtime:  # the error cases: at the first state, one bad entry each
         extra = []
-        for what, code in ERROR_CASES:
-            rr, pp = r[0].copy(), p[0].copy()
-            if what.startswith("r["):
-                if not rr.size:
-                    continue
-                rr[0] = np.nan
-            elif "inf" in what:
-                if not pp.size:
-                    continue
-                pp[-1] = np.inf
-            else:
-                layout = spec.parameter_layout()
-                if not pp.size:
-                    continue
-                pp[layout.index("k_fast" if "k_fast" in layout else "payload_mass")] = -1.0  # valid: > 0, >= 0
-            extra.append((rr, pp, code))
+        layout = spec.parameter_layout()
+        for _what, array, slot, value, code in ERROR_CASES:
+            rows = {"r": r[0].copy(), "p": p[0].copy()}
+            if not rows[array].size:
+                continue
+            if slot is None:
+                slot = layout.index("k_fast" if "k_fast" in layout else "payload_mass")
+            rows[array][slot] = value
+            extra.append((rows["r"], rows["p"], code))
         n = config.arm.n
         t = np.concatenate([t, np.full(len(extra), t[0])])
         x = np.vstack([x, np.repeat(x[:1], len(extra), axis=0)])
@@ -1034,12 +1028,7 @@ def make_step_cases(config: Config, task: str, real: str, loop: str, count: int,
     x0 = np.zeros(4 * n)
     r_in = (np.asarray(reference(t + lm.delay / lm.rate)).reshape(len(t), spec.n_r).astype(dtype).astype(float)
             if spec.inputs else np.zeros((len(t), 0)))
-    p_row = []
-    if "gains" in spec.runtime:
-        p_row += [spec.slow.k, spec.slow.C1, spec.fast.k, spec.fast.C1]
-    if load is not None:
-        p_row += list(load)
-    p_in = np.tile(np.array(p_row, dtype=float), (len(t), 1)).astype(dtype).astype(float)
+    p_in = np.tile(np.array(spec.parameter_values(load), dtype=float), (len(t), 1)).astype(dtype).astype(float)
     status, u_ref, x_ref = reference_steps(config, task, real, loop, x0, t_in, y_in, r=r_in, p=p_in)
     scale = np.maximum(np.abs(u_ref).max(axis=1), 1e-3 * max(config.arm.torque_limit))
     return StepCases(task, real, loop, x0, t_in, y_in, status, u_ref, x_ref, scale, r=r_in, p=p_in)
