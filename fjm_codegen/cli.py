@@ -67,6 +67,19 @@ def loop_and_plant(args, cfg) -> tuple:
     return loop, plant
 
 
+def load_reference_option(path, inputs):
+    """``--reference FILE.csv`` read for a task's ``inputs`` (:func:`fjm_codegen.signals.load_reference`).
+
+    A file that cannot be used is bad input: one line naming the column.
+    """
+    from .signals import ReferenceError, load_reference
+
+    try:
+        return load_reference(path, inputs)
+    except ReferenceError as exc:
+        raise UsageError(f"--reference: {exc}") from None
+
+
 def add_loop_arguments(p) -> None:
     """``--loop NAME`` and ``--plant FILE``, shared by every closed-loop command."""
     p.add_argument("--loop", default=None, metavar="NAME",

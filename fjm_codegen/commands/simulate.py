@@ -235,12 +235,9 @@ def _signals(args, cfg, task):
                              f"reference); give a task with inputs = [...]")
         if args.backend != "c":
             raise UsageError("--reference: runs on the compiled loop only (--backend c)")
-        from ..signals import ReferenceError, load_reference
+        from ..cli import load_reference_option
 
-        try:
-            reference = load_reference(args.reference, task.inputs)
-        except ReferenceError as exc:
-            raise UsageError(f"--reference: {exc}") from None
+        reference = load_reference_option(args.reference, task.inputs)
         if not reference.covers(0.0, args.horizon):
             print(f"{PROG}: note: {args.reference} covers t in [{reference.t_start:g}, {reference.t_end:g}] s, "
                   f"the run [0, {args.horizon:g}] s; outside the file the reference holds its end value "

@@ -112,12 +112,9 @@ def _loop_references(args, cfg, jobs, loop) -> dict:
                              f"task takes its reference at run time ({', '.join(spec.inputs)}); give "
                              f"--reference FILE.csv with columns t, {', '.join(spec.inputs)}")
         if task not in refs:
-            from ..signals import ReferenceError, load_reference
+            from ..cli import load_reference_option
 
-            try:
-                refs[task] = load_reference(args.reference, spec.inputs)
-            except ReferenceError as exc:
-                raise UsageError(f"--reference: {exc}") from None
+            refs[task] = load_reference_option(args.reference, spec.inputs)
     return refs
 
 
