@@ -269,18 +269,15 @@ class Engine:
                 headers = sorted(directory.glob("fjm_*.h"))
             if len(headers) != 1:
                 raise FileNotFoundError(f"expected one fjm_*.h in {directory} (give the header of the build to run)")
-            from .harness import controller_meta
+            from .harness import controller_info
 
             header = headers[0].read_text(encoding="utf-8")
-            name, n_links, _, real = controller_meta(header)
+            info = controller_info(header)
+            name, n_links, real = info.stem, info.n_links, info.real
             if n_links != n:
                 raise ValueError(f"controller {name} is for {n_links} links, the arm has {n}")
             self.real, self.ni = real, 0
-            macro = name.upper()
-            found = re.search(rf"#define FJM_{macro}_N_R (\d+)", header)
-            ctrl_nr = int(found.group(1)) if found else 0
-            found = re.search(rf"#define FJM_{macro}_N_P (\d+)", header)
-            self.np = int(found.group(1)) if found else 0
+            ctrl_nr, self.np = info.n_r, info.n_p
             ctx.update(include=f"fjm_{name}.c", control_call=f"fjm_{name}_control", real=real,
                        src_r=ctrl_nr > 0, src_p=self.np > 0)
             self.stateful = f"int fjm_{name}_step(" in header
