@@ -355,8 +355,8 @@ def test_stateful_predictor_carries_the_payload(runtime_cfg, tmp_path):
     st0, u0 = run_baked(x0, t, y)
     assert np.array_equal(st, st0) and np.all(st == 0)
     assert _rel(u, u0, runtime_cfg.arm.torque_limit) <= TOL
-    # an invalid payload for 5 samples: status 5 and zero torque there, then the same torques as a run that
-    # had no payload during those samples only in its prediction (the estimate stays finite and usable)
+    # an invalid payload for 5 samples: status 5 and zero torque there; the estimate stays usable, so the
+    # samples after them are FJM_OK again with finite torques
     bad = p.copy()
     bad[100:105, 0] = -1.0
     st_bad, u_bad = run_carry(x0, t, y, r, bad)
