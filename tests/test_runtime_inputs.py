@@ -362,3 +362,9 @@ def test_stateful_predictor_carries_the_payload(runtime_cfg, tmp_path):
     st_bad, u_bad = run_carry(x0, t, y, r, bad)
     assert np.all(st_bad[100:105] == 5) and np.all(u_bad[100:105] == 0)
     assert np.all(st_bad[105:] == 0) and np.all(np.isfinite(u_bad))
+    # a non-finite payload centre at one sample: FJM_ERR_NONFINITE_INPUT (1) and zero torque there
+    bad[100:105, 0] = payload[0]
+    bad[200, 1] = math.nan
+    st_nan, u_nan = run_carry(x0, t, y, r, bad)
+    assert st_nan[200] == 1 and np.all(u_nan[200] == 0)
+    assert np.all(st_nan[201:] == 0) and np.all(np.isfinite(u_nan))
