@@ -18,7 +18,7 @@ empty if the run diverged); peak_torque (N m); saturation_time (s with some
 torque at the limit); diverged (0/1); ise (integral of the squared error
 norm); torque_cost (integral of sum (u_i/limit)^2); saturation_after (s at the
 limit after the transient); error_steady (largest error over the second half
-of the run); verdict (ok, saturated, lost or diverged: README, "Verdicts").
+of the run); verdict (ok, saturated, lost or diverged: docs/verdicts.md).
 With --monte-carlo also error_mean, error_std, error_p95, error_max (over the
 perturbed plants that did not diverge), diverged_fraction and flagged_fraction
 (perturbed plants whose verdict is not ok); verdict stays the nominal plant's.
