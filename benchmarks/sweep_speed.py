@@ -28,6 +28,7 @@ import numpy as np
 from scipy.integrate import solve_ivp
 
 from fjm_codegen import closed_loop as cl
+from fjm_codegen.scenario import Scenario
 from fjm_codegen import config
 from fjm_codegen.reference import ReferenceController
 from fjm_codegen.simulate import ATOL, RTOL, numpy_plant
@@ -52,7 +53,7 @@ def main() -> None:
     gains = np.column_stack([kk, cc, np.full_like(kk, 10.0), np.full_like(kk, -100.0)])
 
     start = time.perf_counter()
-    loop = cl.closed_loop(cl.LoopSpec(cfg, "ellipse", horizon=horizon))
+    loop = cl.closed_loop(Scenario.of(cfg, "ellipse", horizon=horizon))
     t_build = time.perf_counter() - start
 
     def best(closed):
@@ -66,7 +67,7 @@ def main() -> None:
         return walls[i], cpus[i]
 
     t_grid, c_grid = best(loop)
-    t_loops = {name: best(cl.closed_loop(cl.LoopSpec(cfg, "ellipse", horizon=horizon, loop=cfg.loop(name))))[0]
+    t_loops = {name: best(cl.closed_loop(Scenario.of(cfg, "ellipse", horizon=horizon, loop=cfg.loop(name))))[0]
                for name in ("fci", "mcu")}
 
     # baseline: one plain SciPy run of the NumPy reference at the paper's gains

@@ -52,6 +52,7 @@ from .law import LawBuild, build_law
 from .loop import METRICS, Engine, engine, law_controller, task_error_function
 from .model import derive
 from .plant import UNCERTAIN, plant_function
+from .scenario import Scenario
 
 #: Largest step (s) used even for slow fast-gains; measured accuracy bound, see module docstring.
 MAX_STEP = 2e-4
@@ -84,54 +85,11 @@ def uncertain_plant(cfg: Config, plant: Arm | None = None) -> ca.Function:
 # ---------------------------------------------------------------- the loop
 
 
-@dataclass(frozen=True)
-class LoopSpec:
-    """Everything that defines a compiled closed loop (picklable, for remote workers).
-
-    Parameters
-    ----------
-    config : Config
-        Arm, tasks and pseudo-inverse options; the law uses these nominal values.
-    task : str
-        Task name.
-    horizon : float
-        Simulated time (s) after the law is switched on.
-    rate : float or None
-        Control rate (Hz) of an ideal sampled-data loop; ``None`` for continuous
-        control (ignored when ``loop`` is given).
-    step : float or None
-        Largest RK4 step (s). ``None`` picks :func:`default_step` for a
-        continuous loop and :data:`fjm_codegen.loop.MAX_SUBSTEP` for a sampled
-        one, whose sample period is split into equal sub-steps no longer than this.
-    fast : Gains or None
-        Fast gains that runs default to; ``None`` uses the task's.
-    x0 : tuple or None
-        Initial state; ``None`` is the arm at rest hanging down (all zeros).
-    loop : LoopModel or None
-        A loop model (rate, delay, encoders, ...); it sets the rate, and the
-        controller is then the stateful one built for it (estimator, delay
-        predictor), with its gains as a run-time input.
-    plant : Arm or None
-        The arm that is simulated; ``None`` is the config's own arm.
-    """
-
-    config: Config
-    task: str
-    horizon: float = 2.0
-    rate: float | None = None
-    step: float | None = None
-    fast: Gains | None = None
-    x0: tuple[float, ...] | None = None
-    loop: LoopModel | None = None
-    plant: Arm | None = None
-
-    def key(self) -> str:
-        return hashlib.sha256(pickle.dumps(self)).hexdigest()[:16]
-
-    @property
-    def sample_rate(self) -> float | None:
-        """The control rate (Hz) of the runs, ``None`` when continuous."""
-        return self.loop.rate if self.loop is not None else self.rate
+def grid_key(sc: Scenario) -> str:
+    """What a compiled grid loop depends on: the fields of the scenario that the runs share."""
+    parts = (sc.config, sc.task, sc.horizon, sc.loop.rate, sc.loop.model, sc.numerics.step, sc.fast_default,
+             sc.x0, sc.plant.arm)
+    return hashlib.sha256(pickle.dumps(parts)).hexdigest()[:16]
 
 
 @dataclass
@@ -141,7 +99,7 @@ class ClosedLoop:
     Use :func:`closed_loop` to build one (cached per process).
     """
 
-    spec: LoopSpec
+    scenario: Scenario
     build: LawBuild
     step: float  # RK4 step (s)
     substeps: int  # RK4 steps per law evaluation (1 when continuous)
@@ -157,15 +115,16 @@ class ClosedLoop:
     def gains(self) -> np.ndarray:
         """The gains ``[k_slow, C1_slow, k_fast, C1_fast]`` runs default to."""
         g = self.build.gains()
-        if self.spec.fast is not None:
-            g[2:] = (self.spec.fast.k, self.spec.fast.C1)
+        override = self.scenario.controller.uk_gains()
+        if override is not None:
+            g[:] = (override[0].k, override[0].C1, override[1].k, override[1].C1)
         return g
 
     def _options(self) -> dict:
-        spec = self.spec
-        if spec.sample_rate is None:
+        sc = self.scenario
+        if sc.sample_rate is None:
             return dict(step=self.step)
-        return dict(rate=None if spec.loop else spec.rate, loop=spec.loop, substeps=self.substeps)
+        return dict(rate=None if sc.loop.model else sc.loop.rate, loop=sc.loop.model, substeps=self.substeps)
 
     def evaluate(self, gains, theta=None, workers: int = 2) -> tuple[np.ndarray, np.ndarray]:
         """Run the closed loop at many points in compiled code.
@@ -187,8 +146,8 @@ class ClosedLoop:
         gains = np.ascontiguousarray(np.atleast_2d(np.asarray(gains, dtype=float)))
         if gains.shape[1] != 4:
             raise ValueError("gains must have 4 columns: k_slow, C1_slow, k_fast, C1_fast")
-        x0 = None if self.spec.x0 is None else np.asarray(self.spec.x0, dtype=float)
-        return self.engine.batch(self._p(gains), theta, y0=x0, horizon=self.spec.horizon, workers=workers,
+        x0 = None if self.scenario.x0 is None else np.asarray(self.scenario.x0, dtype=float)
+        return self.engine.batch(self._p(gains), theta, y0=x0, horizon=self.scenario.horizon, workers=workers,
                                  **self._options())
 
     def _p(self, gains: np.ndarray) -> np.ndarray:
@@ -200,8 +159,8 @@ class ClosedLoop:
     def trajectory(self, gains=None, theta=None, stride: int = 1) -> dict:
         """One run with its trajectory (see :meth:`fjm_codegen.loop.Engine.run`)."""
         gains = self.gains if gains is None else np.asarray(gains, dtype=float)
-        x0 = np.zeros(4 * self.build.n) if self.spec.x0 is None else np.asarray(self.spec.x0, dtype=float)
-        return self.engine.run(x0, horizon=self.spec.horizon, p=self._p(gains)[0], theta=theta, stride=stride,
+        x0 = np.zeros(4 * self.build.n) if self.scenario.x0 is None else np.asarray(self.scenario.x0, dtype=float)
+        return self.engine.run(x0, horizon=self.scenario.horizon, p=self._p(gains)[0], theta=theta, stride=stride,
                                **self._options())
 
     def diverged(self, metrics: np.ndarray, x_final: np.ndarray) -> np.ndarray:
@@ -222,7 +181,7 @@ class ClosedLoop:
         jac = self._jacobian()
         A = np.array(jac(x, t, gains), dtype=float)
         eig = np.linalg.eigvals(A)
-        if self.spec.sample_rate is None:
+        if self.scenario.sample_rate is None:
             return float(np.max(eig.real))
         return float(np.max(np.abs(eig)) - 1.0)
 
@@ -230,10 +189,10 @@ class ClosedLoop:
         if "jacobian" not in self._cache:
             b = self.build
             theta1 = ca.DM.ones(self.n_theta)
-            plant = uncertain_plant(self.spec.config, self.spec.plant)
+            plant = uncertain_plant(self.scenario.config, self.scenario.plant.arm)
             law = b.parametric()
             told = [ca.DM.zeros(3)] if b.payload is not None else []  # no payload (module notes)
-            if self.spec.sample_rate is None:
+            if self.scenario.sample_rate is None:
                 dx = plant(b.x, law(b.t, b.x, b.p, *told)[1], theta1)
                 out = ca.jacobian(dx, b.x)
             else:
@@ -258,13 +217,18 @@ _CACHE: dict[str, ClosedLoop] = {}
 _CACHE_LOCK = threading.Lock()
 
 
-def closed_loop(spec: LoopSpec) -> ClosedLoop:
-    """The :class:`ClosedLoop` of ``spec``, built once per process (compiled on build)."""
-    key = spec.key()
+def closed_loop(sc: Scenario) -> ClosedLoop:
+    """The :class:`ClosedLoop` of scenario ``sc``, built once per process (compiled on build).
+
+    The runs share the scenario's config, task, horizon, rate or loop model,
+    step, initial state and plant arm; each run brings its gains and plant
+    scale factors (the scenario's ``fast`` gains are the default fast ones).
+    """
+    key = grid_key(sc)
     with _CACHE_LOCK:
         found = _CACHE.get(key)
     if found is None:
-        found = _build(spec)
+        found = _build(sc)
         with _CACHE_LOCK:
             found = _CACHE.setdefault(key, found)
     return found
@@ -303,34 +267,24 @@ def law_engine(config: Config, task: str, plant: Arm | None = None,
     return build, made
 
 
-def _build(spec: LoopSpec) -> ClosedLoop:
-    cfg = spec.config
-    task = cfg.task(spec.task)
-    if not (math.isfinite(spec.horizon) and spec.horizon > 0):
-        raise ValueError(f"horizon must be a positive number of seconds, got {spec.horizon!r}")
-    rate = spec.sample_rate
-    if spec.step is not None:
-        h_max = spec.step
+def _build(sc: Scenario) -> ClosedLoop:
+    cfg = sc.config
+    task = cfg.task(sc.task)
+    rate = sc.sample_rate
+    if sc.numerics.step is not None:
+        h_max = sc.numerics.step
     elif rate is None:
-        h_max = default_step(cfg, task.name, spec.fast)
+        h_max = default_step(cfg, task.name, sc.fast_default)
     else:  # open-loop plant between samples: not stiff, resolve the joint oscillations
         from .loop import MAX_SUBSTEP
         h_max = MAX_SUBSTEP
-    if not (math.isfinite(h_max) and h_max > 0):
-        raise ValueError(f"step must be a positive number of seconds, got {h_max!r}")
     if rate is None:
-        n_periods = max(1, math.ceil(spec.horizon / h_max - 1e-9))
-        substeps, h = 1, spec.horizon / n_periods
+        n_periods = max(1, math.ceil(sc.horizon / h_max - 1e-9))
+        substeps, h = 1, sc.horizon / n_periods
     else:
-        if not (math.isfinite(rate) and rate > 0):
-            raise ValueError(f"rate must be a positive number of Hz, got {rate!r}")
         period = 1.0 / rate
-        n_periods = max(1, int(math.floor(spec.horizon * rate + 1e-9)))
+        n_periods = max(1, int(math.floor(sc.horizon * rate + 1e-9)))
         substeps = max(1, math.ceil(period / h_max - 1e-9))
         h = period / substeps
-    if spec.x0 is not None and len(spec.x0) != 4 * cfg.arm.n:
-        raise ValueError(f"x0 must have {4 * cfg.arm.n} entries")
-    if spec.plant is not None and spec.plant.n != cfg.arm.n:
-        raise ValueError(f"the plant has {spec.plant.n} links, the controller's arm {cfg.arm.n}")
-    build, eng = law_engine(cfg, spec.task, spec.plant, spec.loop)
-    return ClosedLoop(spec=spec, build=build, step=h, substeps=substeps, n_periods=n_periods, engine=eng)
+    build, eng = law_engine(cfg, sc.task, sc.plant.arm, sc.loop.model)
+    return ClosedLoop(scenario=sc, build=build, step=h, substeps=substeps, n_periods=n_periods, engine=eng)

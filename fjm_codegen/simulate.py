@@ -56,18 +56,17 @@ import numpy as np
 from scipy.integrate import solve_ivp
 
 from . import reference
-from .config import Arm, Config, ConfigError, Gains, LoopModel, Task
+from .config import Config, ConfigError, LoopModel, Task
 from .emit import EmittedController, emit_controller
 from .law import build_law
 from .loop import (DIVERGENCE_BOUND, MAX_SUBSTEP, Engine, Switch, default_windows, engine, pid_controller,
                    task_error_function)
 from .model import ArmModel, derive
-from .pid import FEEDBACKS, NumpyPid, PidGains, check_task, n_outputs, pid_function
+from .pid import NumpyPid, PidGains, check_task, n_outputs, pid_function
 from .progress import progress_enabled
+from .scenario import ATOL, RTOL, Scenario
 from .verdict import classify, reachability, row_metrics, task_scale
 
-#: Default tolerances of the continuous mode.
-RTOL, ATOL = 1e-8, 1e-10
 #: Right-hand-side evaluations after which the continuous mode gives up: a loop that chatters between the
 #: torque limits (a saturated PID on an unreachable path, say) makes LSODA take ever smaller steps.
 MAX_CONTINUOUS_EVALUATIONS = 1_000_000
@@ -92,8 +91,6 @@ REFERENCE_STEP = 1e-4
 #: Most rows of a reference table; a longer run spaces its rows further (by whole sample periods).
 MAX_REFERENCE_ROWS = 2_000_000
 
-BACKENDS = ("c", "numpy")
-CONTROLLERS = ("uk", "pid")
 
 
 # ---------------------------------------------------------------- result
@@ -163,6 +160,7 @@ class SimulationResult:
     reach: object = None
     reference: np.ndarray | None = None
     reference_names: tuple[str, ...] = ()
+    scenario: Scenario | None = None
 
     @property
     def n(self) -> int:
@@ -353,285 +351,227 @@ def numpy_plant(arm, x, u) -> np.ndarray:
 # ---------------------------------------------------------------- the API
 
 
-def _gains_for_uk(gains) -> tuple[Gains, Gains] | None:
-    if gains is None:
-        return None
-    if isinstance(gains, (tuple, list)) and len(gains) == 2 and all(isinstance(g, Gains) for g in gains):
-        return tuple(gains)
-    values = np.asarray(gains, dtype=float).reshape(-1)
-    if values.size != 4:
-        raise ValueError("U-K gains are (Gains slow, Gains fast) or [k_slow, C1_slow, k_fast, C1_fast]")
-    return Gains(values[0], values[1]), Gains(values[2], values[3])
-
-
-def _check_args(horizon, rate, substeps, output_dt):
-    if not (isinstance(horizon, (int, float)) and math.isfinite(horizon) and horizon > 0):
-        raise ValueError(f"horizon must be a positive number of seconds, got {horizon!r}")
-    if rate is not None and not (math.isfinite(rate) and rate > 0):
-        raise ValueError(f"rate must be a positive number of Hz, got {rate!r}")
-    if substeps is not None and (int(substeps) != substeps or substeps < 1):
-        raise ValueError(f"substeps must be a positive integer, got {substeps!r}")
-    if output_dt is not None and not (math.isfinite(output_dt) and output_dt > 0):
-        raise ValueError(f"output_dt must be positive, got {output_dt!r}")
-
-
-def simulate(config: Config, task: str, controller="uk", rate: float | None = None, horizon: float = 10.0, *,
-             backend: str = "c", gains=None, pid_feedback: str = "motor", x0=None, substeps: int | None = None,
-             output_dt: float | None = None, rtol: float = RTOL, atol: float = ATOL,
-             method: str = "LSODA", progress: bool = False, loop: LoopModel | str | None = None,
-             plant: Arm | None = None, theta=None, stateless: bool = False,
-             dropout: tuple[float, int] | None = None, reference=None, payload=None,
-             payload_at: float | None = None, payload_told: bool = True) -> SimulationResult:
-    """Simulate the full flexible-joint arm of ``config`` in closed loop.
+def simulate(scenario: Scenario | Config, task: str | None = None, controller=None, /, **changes) -> SimulationResult:
+    """Run a closed-loop :class:`~fjm_codegen.scenario.Scenario` on the full flexible-joint arm.
 
     Parameters
     ----------
-    config : Config
-        Arm, tasks, pseudo-inverse options and loop models.
-    task : str
-        Name of a task of ``config``.
-    controller : {"uk", "pid"}, path or EmittedController
-        ``"uk"``: the U-K law of the task, emitted as C (double) and compiled;
-        ``"pid"``: the section 4.1 PID baseline. A directory holding one
-        generated ``fjm_<stem>.h``/``.c`` pair (for instance a ``--real float``
-        build, ``fjm_<task>_f``), the header of one build in a directory that
-        holds several, or an :class:`~fjm_codegen.emit.EmittedController` puts
-        that exact code in the loop (``backend="c"`` only).
-    rate : float, optional
-        Control rate in Hz of the ideal sampled loop (ZOH); ``None`` for continuous.
-    horizon : float
-        Simulated time, s (from ``t = 0``).
-    backend : {"c", "numpy"}
-        The loop engine (compiled C), or the NumPy reference with a NumPy
-        plant (ideal loops only).
-    gains : optional
-        For ``"uk"``: ``(Gains slow, Gains fast)`` or ``[k_slow, C1_slow,
-        k_fast, C1_fast]`` instead of the configured gains. For ``"pid"``: a
-        :class:`~fjm_codegen.pid.PidGains` (default: the paper's).
-    pid_feedback : {"motor", "link"}
-        Which angles the PID feeds back (see :mod:`fjm_codegen.pid`).
-    x0 : array_like, optional
-        Initial plant state (default zero, as in the paper).
-    substeps : int, optional
-        RK4 steps per sample (default: enough for a step <= :data:`MAX_SUBSTEP`).
-    output_dt : float, optional
-        Output spacing, s. Default: every sample (sampled data) or
-        :data:`CONTINUOUS_OUTPUT_STEP` (continuous). In sampled-data mode it is
-        rounded to a whole number of samples.
-    rtol, atol : float
-        Tolerances of the continuous mode (and of the NumPy sampled mode).
-    method : str
-        SciPy integrator of the continuous mode (``"LSODA"``, ``"Radau"``, ``"BDF"``).
-    progress : bool
-        Show a progress bar (NumPy backend only; the C loop is one call).
-    loop : LoopModel or str, optional
-        A loop model, or the name of one of ``config.loops``: the run is
-        sampled at its rate with its delay, encoders, velocity source, noise
-        and torque effects (``rate`` is then ignored).
-        With ``"uk"`` the controller is the stateful one that ``generate
-        --loop`` emits for it (estimator, delay predictor), unless ``stateless``.
-    plant : Arm, optional
-        The arm that is simulated, if not the one the controller was designed
-        for (same number of links).
-    stateless : bool
-        With a loop model and ``"uk"``: run today's stateless controller
-        through it instead (rates by backward differences of the measured
-        angles, no delay compensation), to see what the loop does to it.
-    dropout : (float, int), optional
-        ``(t0, count)``: the ``count`` measurements from ``t0`` on are not
-        finite (a fault the stateful controller must ride through).
-    theta : array_like, optional
-        Scale factors of the plant's parameters (:data:`fjm_codegen.plant.UNCERTAIN`).
-    reference : ReferenceSignal, optional
-        The run-time inputs of a task that declares them
-        (:mod:`fjm_codegen.signals`); required for such a task and refused for
-        any other.
-    payload : (float, float, float), optional
-        ``(mass kg, centre m, inertia kg m^2)`` of a body the plant carries on
-        its last link (mass and inertia >= 0).
-    payload_at : float, optional
-        The plant picks the payload up at this time (s); before it, it carries none.
-    payload_told : bool
-        Tell a controller with a run-time payload (``runtime = ["payload"]``)
-        the payload through ``p[]`` when the plant gets it (default); with
-        ``False`` its ``p[]`` payload stays zero. Other controllers are never told.
+    scenario : Scenario or Config
+        The run. A :class:`~fjm_codegen.config.Config` with ``task`` (and
+        optionally ``controller``) builds one by :meth:`Scenario.of
+        <fjm_codegen.scenario.Scenario.of>` from the flat keywords in
+        ``changes``: ``rate``, ``horizon``, ``loop`` (a loop model or the name
+        of one of ``config.loops``), ``stateless``, ``dropout``, ``plant``,
+        ``theta``, ``payload``, ``payload_at``, ``payload_told``,
+        ``reference``, ``gains``, ``pid_feedback``, ``x0``, ``backend``,
+        ``substeps``, ``output_dt``, ``rtol``, ``atol``, ``method``,
+        ``progress`` (each documented on its group in
+        :mod:`fjm_codegen.scenario`).
+    task, controller : optional
+        With a Config: the task's name, and ``"uk"`` (default), ``"pid"`` or a build.
+    **changes
+        Flat keywords applied to the scenario (:meth:`Scenario.replace <fjm_codegen.scenario.Scenario.replace>`).
 
     Returns
     -------
     SimulationResult
         With the run's :attr:`~SimulationResult.verdict`.
-    """
-    if isinstance(loop, str):
-        loop = config.loop(loop)
-    if loop is not None:
-        rate = loop.rate
-    _check_args(horizon, rate, substeps, output_dt)
-    if backend not in BACKENDS:
-        raise ValueError(f"backend must be one of {BACKENDS}, got {backend!r}")
-    if pid_feedback not in FEEDBACKS:
-        raise ValueError(f"pid_feedback must be one of {FEEDBACKS}, got {pid_feedback!r}")
-    task_obj = config.task(task)
-    reference, payload, payload_at = _check_signals(task_obj, reference, payload, payload_at)
-    if backend != "c" and (reference is not None or payload is not None):
-        raise ValueError("a task with run-time inputs and a payload run on the compiled loop (backend='c') only")
-    model = _derive_cached(config.arm)
-    n = config.arm.n
-    plant_arm = plant or config.arm
-    if plant_arm.n != n:
-        raise ValueError(f"the plant has {plant_arm.n} links, the controller's arm {n}")
-    if backend != "c" and (loop is not None and not loop.ideal or plant is not None or theta is not None):
-        raise ValueError("loop effects, another plant and plant scale factors need backend='c'")
-    x0 = np.zeros(4 * n) if x0 is None else np.asarray(x0, dtype=float).reshape(-1)
-    if x0.shape != (4 * n,):
-        raise ValueError(f"x0 must have {4 * n} entries")
 
-    is_pid = isinstance(controller, str) and controller == "pid"
-    is_uk = isinstance(controller, str) and controller == "uk"
-    if isinstance(controller, str) and not (is_pid or is_uk) and not Path(controller).exists():
-        raise ValueError(f"controller must be 'uk', 'pid', a directory or an EmittedController, got {controller!r}")
-    if not (is_pid or is_uk) and backend != "c":
-        raise ValueError("a given controller build runs with backend='c' only")
-    label = "uk" if is_uk else (f"pid-{pid_feedback}" if is_pid else "uk-build")
-    ni = 0
-    if is_pid:
-        if gains is not None and not isinstance(gains, PidGains):
+    Examples
+    --------
+    >>> simulate(config, "ellipse", loop="fci", horizon=10.0)        # doctest: +SKIP
+    >>> simulate(Scenario.of(config, "ellipse", rate=10_000))         # doctest: +SKIP
+    """
+    if isinstance(scenario, Scenario):
+        if task is not None or controller is not None:
+            raise TypeError("simulate(scenario) takes no task or controller: they are fields of the scenario")
+        sc = scenario.replace(**changes) if changes else scenario
+    else:
+        if task is None:
+            raise TypeError("simulate(config, task, ...) needs a task")
+        sc = Scenario.of(scenario, task, "uk" if controller is None else controller, **changes)
+    return run(sc)
+
+
+def run(sc: Scenario) -> SimulationResult:
+    """The closed loop of ``sc``: the controller on the engine (or the NumPy reference), judged."""
+    task_obj = sc.task_obj
+    reference, payload, payload_at = _check_signals(task_obj, sc.reference, sc.plant.payload, sc.plant.payload_at)
+    sc = sc.replace(reference=reference, payload=payload, payload_at=payload_at)
+    _check_scenario(sc, task_obj)
+    n = sc.config.arm.n
+    ni = n_outputs(task_obj, n) if sc.controller.kind == "pid" else 0
+    y0 = np.concatenate([sc.initial_state, np.zeros(ni)])
+    start = time.perf_counter()
+    info: dict = {}
+    if sc.numerics.backend == "c":
+        eng, label = _engine(sc, task_obj)
+        info["compile_time"] = time.perf_counter() - start
+        t, y, u, status, meas, metrics, substeps, diverged_at, table = _run_engine(sc, task_obj, eng, y0, info)
+        error, comps = eng.errors(t, y, reference=table)
+    else:
+        label = _label(sc)
+        t, y, u, status, diverged_at = _run_numpy(sc, task_obj, y0, info)
+        meas, metrics, substeps = None, None, 0
+        error, comps = numpy_task_error(sc.config.arm, task_obj, t, y[:, :4 * n])
+    return _result(sc, task_obj, label, t, y, u, status, meas, metrics, substeps, diverged_at, error, comps,
+                   info, time.perf_counter() - start - info.get("compile_time", 0.0))
+
+
+def _check_scenario(sc: Scenario, task_obj: Task) -> None:
+    """What a scenario's groups cannot say alone: combinations that this runner does not take."""
+    c, backend = sc.controller, sc.numerics.backend
+    if backend != "c":
+        if sc.reference is not None or sc.plant.payload is not None:
+            raise ValueError("a task with run-time inputs and a payload run on the compiled loop (backend='c') only")
+        if (sc.loop.model is not None and not sc.loop.model.ideal) or sc.plant.arm is not None \
+                or sc.plant.theta is not None:
+            raise ValueError("loop effects, another plant and plant scale factors need backend='c'")
+        if c.kind == "build":
+            raise ValueError("a given controller build runs with backend='c' only")
+    if c.kind == "pid":
+        if c.gains is not None and not isinstance(c.gains, PidGains):
             raise ValueError("PID gains must be a fjm_codegen.pid.PidGains")
         check_task(task_obj)
         if task_obj.inputs:
-            raise ValueError(f"the PID baseline follows a task's own reference; task {task} takes its "
+            raise ValueError(f"the PID baseline follows a task's own reference; task {task_obj.name} takes its "
                              f"reference at run time ({', '.join(task_obj.inputs)})")
-        ni = n_outputs(task_obj, n)
-        q0 = x0[:n] if pid_feedback == "link" else x0[2 * n:3 * n]
-    if is_uk:
-        g = _gains_for_uk(gains)
-        if g is not None:
-            task_obj = config.with_gains(task, *g).task(task)
-    if not (is_pid or is_uk):
-        if isinstance(controller, EmittedController):
-            label = f"uk-{'float' if 'float t' in next(iter(controller.files.values())) else 'build'}"
-        else:
-            path = Path(controller)
-            header = path if path.is_file() else next(iter(sorted(path.glob("fjm_*.h"))), None)
-            if header is not None and "float t" in header.read_text(encoding="utf-8"):
-                label = "uk-float"
 
-    y0 = np.concatenate([x0, np.zeros(ni)])
-    start = time.perf_counter()
-    info: dict = {}
-    meas = None
-    horizon = float(horizon)
-    windows = default_windows(horizon)
-    metrics = None
-    if backend == "c":
-        err_f = _task_error_cached(config.arm, task_obj)
-        limits = config.arm.torque_limit
-        loaded = payload is not None  # the plant with a payload input, else exactly the arm
-        if is_pid:
-            f_pid = pid_controller(pid_function(model, task_obj, gains, pid_feedback, q0))
-            key = ("pid", plant_arm, limits, f_pid.serialize(), err_f.serialize()) + (("payload",) if loaded else ())
-            eng = engine(key, lambda: Engine(plant_arm, err_f, controller=f_pid, limits=limits, label=label,
-                                             task=task, payload=loaded))
-        else:
-            stateful = is_uk and loop is not None and not stateless
-            if stateful:
-                emitted = _emit_loop_cached(config.arm, task_obj, config.pinv, config.source, loop)
-                label = "uk-loop"
-            else:
-                emitted = _emit_cached(config.arm, task_obj, config.pinv, config.source) if is_uk else controller
-            if isinstance(emitted, EmittedController):
-                files = emitted.files
-            else:
-                folder = Path(emitted).parent if Path(emitted).is_file() else Path(emitted)
-                files = {p.name: p.read_text(encoding="utf-8") for p in sorted(folder.glob("fjm_*.[ch]"))}
-                files["<run>"] = str(Path(emitted).name)
-            key = ("source", plant_arm, limits, files, err_f.serialize()) + (("payload",) if loaded else ())
-            eng = engine(key, lambda: Engine(plant_arm, err_f, source=emitted, limits=limits, label=label,
-                                             task=task, payload=loaded))
-        info["compile_time"] = time.perf_counter() - start
-        p_before, p_after = _runtime_p(eng, task_obj, payload, payload_told)
-        table = _reference_table(reference, horizon, rate, loop, eng)
-        if reference is not None:
-            info["reference"] = dict(t_start=reference.t_start, t_end=reference.t_end,
-                                     covered=reference.covers(0.0, horizon), table_dt=table[1])
-        if payload is not None:
-            info["payload"] = dict(value=tuple(payload), at=payload_at or 0.0,
-                                   told=bool(payload_told and "payload" in task_obj.runtime))
-        load_before = None if payload is None or payload_at is None else (0.0, 0.0, 0.0)
-        load_after = payload
-        if rate is None:
-            if payload_at is None:
-                fun = eng.rhs_callable(p=p_after, theta=theta, payload=load_after, reference=table)
-                t, y, nfev, diverged_at = _continuous(fun, y0, n, horizon, output_dt, rtol, atol, method)
-            else:
-                segments = [(0.0, payload_at, p_before, load_before), (payload_at, horizon, p_after, load_after)]
-                t, y, nfev, diverged_at = _continuous_segments(eng, segments, theta, table, y0, n, horizon,
-                                                               output_dt, rtol, atol, method)
-            if payload_at is None:
-                u, status = eng.outputs(t, y, p=p_after, reference=table)
-            else:
-                after = t >= payload_at
-                u, status = eng.outputs(t, y, p=p_before, reference=table)
-                if after.any():
-                    u[after], status[after] = eng.outputs(t[after], y[after], p=p_after, reference=table)
-            info["nfev"] = nfev
-        else:
-            stride = 1 if output_dt is None else max(1, int(round(output_dt * rate)))
-            switch = None
-            if payload_at is not None:
-                switch = Switch(at=payload_at, p=p_after, payload=load_after)
-            run = eng.run(y0, horizon=horizon, rate=rate, loop=loop, substeps=substeps, theta=theta,
-                          stride=stride, windows=windows, dropout=dropout,
-                          p=p_before if payload_at is not None else p_after,
-                          payload=load_before if payload_at is not None else load_after, reference=table,
-                          switch=switch)
-            t, y, u, status, meas = run["t"], run["y"], run["u"], run["status"], run["meas"]
-            metrics = run["metrics"]
-            substeps = run["substeps"]
-            diverged_at = metrics["diverged_at"] if metrics["diverged_at"] >= 0 else None
+
+def _label(sc: Scenario) -> str:
+    c = sc.controller
+    if c.kind == "pid":
+        return f"pid-{c.pid_feedback}"
+    if c.kind == "uk":
+        return "uk-loop" if sc.stateful else "uk"
+    if isinstance(c.build, EmittedController):
+        return f"uk-{'float' if 'float t' in next(iter(c.build.files.values())) else 'build'}"
+    path = Path(c.build)
+    header = path if path.is_file() else next(iter(sorted(path.glob("fjm_*.h"))), None)
+    return "uk-float" if header is not None and "float t" in header.read_text(encoding="utf-8") else "uk-build"
+
+
+def _pid_q0(sc: Scenario) -> np.ndarray:
+    n, x0 = sc.config.arm.n, sc.initial_state
+    return x0[:n] if sc.controller.pid_feedback == "link" else x0[2 * n:3 * n]
+
+
+def _engine(sc: Scenario, task_obj: Task) -> tuple[Engine, str]:
+    """The compiled loop engine of the scenario's plant and controller (cached), and the run's label."""
+    cfg, c = sc.config, sc.controller
+    err_f = _task_error_cached(cfg.arm, task_obj)
+    limits, plant_arm, label = cfg.arm.torque_limit, sc.plant_arm, _label(sc)
+    loaded = ("payload",) if sc.plant.payload is not None else ()  # the plant with a payload input, else the arm
+    if c.kind == "pid":
+        f_pid = pid_controller(pid_function(_derive_cached(cfg.arm), task_obj, c.gains, c.pid_feedback, _pid_q0(sc)))
+        key = ("pid", plant_arm, limits, f_pid.serialize(), err_f.serialize()) + loaded
+        return engine(key, lambda: Engine(plant_arm, err_f, controller=f_pid, limits=limits, label=label,
+                                          task=sc.task, payload=bool(loaded))), label
+    if c.kind == "uk":
+        emitted = (_emit_loop_cached(cfg.arm, task_obj, cfg.pinv, cfg.source, sc.loop.model) if sc.stateful
+                   else _emit_cached(cfg.arm, task_obj, cfg.pinv, cfg.source))
     else:
-        ctrl = _numpy_controller(config, task_obj, is_pid, gains, pid_feedback, q0 if is_pid else None)
-        if rate is None:
-            from tqdm import tqdm
-
-            bar = tqdm(total=round(horizon, 6), disable=not progress_enabled(progress), desc="numpy continuous",
-                       bar_format="{desc}: {percentage:3.0f}%|{bar}| t = {n:.3f}/{total:.3g} s [{elapsed}<{remaining}]")
-
-            def rhs(tt, yy):
-                if tt > bar.n:
-                    bar.update(round(tt - bar.n, 6))
-                uu, dxi = ctrl(tt, yy)
-                return np.concatenate([numpy_plant(config.arm, yy[:4 * n], uu), dxi])
-            try:
-                t, y, nfev, diverged_at = _continuous(rhs, y0, n, horizon, output_dt, rtol, atol, method)
-            finally:
-                bar.close()
-            u = np.array([ctrl(tt, yy)[0] for tt, yy in zip(t, y)]).reshape(len(t), n)
-            status = np.zeros(len(t), dtype=np.intc)
-            info["nfev"] = nfev
-        else:
-            t, y, u, diverged = _numpy_sampled(config, ctrl, y0, horizon, rate, output_dt, progress)
-            diverged_at = float(t[-1] + 1.0 / rate) if diverged else None
-            status = np.zeros(len(t), dtype=np.intc)
-    x = y[:, :4 * n]
-    if backend == "c":
-        error, comps = eng.errors(t, y, reference=table)
+        emitted = c.build
+    if isinstance(emitted, EmittedController):
+        files = emitted.files
     else:
-        error, comps = numpy_task_error(config.arm, task_obj, t, x)
+        folder = Path(emitted).parent if Path(emitted).is_file() else Path(emitted)
+        files = {p.name: p.read_text(encoding="utf-8") for p in sorted(folder.glob("fjm_*.[ch]"))}
+        files["<run>"] = str(Path(emitted).name)
+    key = ("source", plant_arm, limits, files, err_f.serialize()) + loaded
+    return engine(key, lambda: Engine(plant_arm, err_f, source=emitted, limits=limits, label=label,
+                                      task=sc.task, payload=bool(loaded))), label
+
+
+def _run_engine(sc: Scenario, task_obj: Task, eng: Engine, y0: np.ndarray, info: dict):
+    """The scenario on the compiled engine: sampled (one C call) or continuous (SciPy on the engine's rhs)."""
+    plant, num = sc.plant, sc.numerics
+    rate, horizon, theta = sc.sample_rate, sc.horizon, plant.theta
+    p_before, p_after = _runtime_p(eng, task_obj, plant.payload, plant.payload_told)
+    table = _reference_table(sc.reference, horizon, rate, sc.loop.model, eng)
+    if sc.reference is not None:
+        info["reference"] = dict(t_start=sc.reference.t_start, t_end=sc.reference.t_end,
+                                 covered=sc.reference.covers(0.0, horizon), table_dt=table[1])
+    if plant.payload is not None:
+        info["payload"] = dict(value=tuple(plant.payload), at=plant.payload_at or 0.0,
+                               told=bool(plant.payload_told and "payload" in task_obj.runtime))
+    switching = plant.payload_at is not None
+    load_before = (0.0, 0.0, 0.0) if switching else None
+    if rate is None:
+        args = (y0, sc.config.arm.n, horizon, sc.output.dt, num.rtol, num.atol, num.method)
+        if not switching:
+            fun = eng.rhs_callable(p=p_after, theta=theta, payload=plant.payload, reference=table)
+            t, y, nfev, diverged_at = _continuous(fun, *args)
+            u, status = eng.outputs(t, y, p=p_after, reference=table)
+        else:
+            segments = [(0.0, plant.payload_at, p_before, load_before),
+                        (plant.payload_at, horizon, p_after, plant.payload)]
+            t, y, nfev, diverged_at = _continuous_segments(eng, segments, theta, table, *args)
+            after = t >= plant.payload_at
+            u, status = eng.outputs(t, y, p=p_before, reference=table)
+            if after.any():
+                u[after], status[after] = eng.outputs(t[after], y[after], p=p_after, reference=table)
+        info["nfev"] = nfev
+        return t, y, u, status, None, None, 0, diverged_at, table
+    stride = 1 if sc.output.dt is None else max(1, int(round(sc.output.dt * rate)))
+    switch = Switch(at=plant.payload_at, p=p_after, payload=plant.payload) if switching else None
+    out = eng.run(y0, horizon=horizon, rate=rate, loop=sc.loop.model, substeps=num.substeps, theta=theta,
+                  stride=stride, windows=default_windows(horizon), dropout=sc.loop.dropout,
+                  p=p_before if switching else p_after, payload=load_before if switching else plant.payload,
+                  reference=table, switch=switch)
+    metrics = out["metrics"]
+    diverged_at = metrics["diverged_at"] if metrics["diverged_at"] >= 0 else None
+    return out["t"], out["y"], out["u"], out["status"], out["meas"], metrics, out["substeps"], diverged_at, table
+
+
+def _run_numpy(sc: Scenario, task_obj: Task, y0: np.ndarray, info: dict):
+    """The scenario with the NumPy reference controller (or PID) on the NumPy plant, integrated by SciPy."""
+    cfg, num, rate, horizon = sc.config, sc.numerics, sc.sample_rate, sc.horizon
+    c, n = sc.controller, cfg.arm.n
+    ctrl = _numpy_controller(cfg, task_obj, c.kind == "pid", c.gains, c.pid_feedback,
+                             _pid_q0(sc) if c.kind == "pid" else None)
+    if rate is not None:
+        t, y, u, diverged = _numpy_sampled(cfg, ctrl, y0, horizon, rate, sc.output.dt, sc.output.progress)
+        return t, y, u, np.zeros(len(t), dtype=np.intc), (float(t[-1] + 1.0 / rate) if diverged else None)
+    from tqdm import tqdm
+
+    bar = tqdm(total=round(horizon, 6), disable=not progress_enabled(sc.output.progress), desc="numpy continuous",
+               bar_format="{desc}: {percentage:3.0f}%|{bar}| t = {n:.3f}/{total:.3g} s [{elapsed}<{remaining}]")
+
+    def rhs(tt, yy):
+        if tt > bar.n:
+            bar.update(round(tt - bar.n, 6))
+        uu, dxi = ctrl(tt, yy)
+        return np.concatenate([numpy_plant(cfg.arm, yy[:4 * n], uu), dxi])
+    try:
+        t, y, nfev, diverged_at = _continuous(rhs, y0, n, horizon, sc.output.dt, num.rtol, num.atol, num.method)
+    finally:
+        bar.close()
+    u = np.array([ctrl(tt, yy)[0] for tt, yy in zip(t, y)]).reshape(len(t), n)
+    info["nfev"] = nfev
+    return t, y, u, np.zeros(len(t), dtype=np.intc), diverged_at
+
+
+def _result(sc: Scenario, task_obj: Task, label, t, y, u, status, meas, metrics, substeps, diverged_at,
+            error, comps, info, wall) -> SimulationResult:
+    """The run's rows, metrics (from the engine, else from the rows) and verdict."""
+    cfg, n, horizon, rate = sc.config, sc.config.arm.n, sc.horizon, sc.sample_rate
     if metrics is None:  # continuous runs and the NumPy backend: metrics from the rows
-        metrics = row_metrics(t, error, u, status, config.arm.torque_limit, windows, diverged_at, horizon)
-    reach = reachability(config.arm, task_obj, horizon)
-    verdict = classify(metrics, horizon, task_scale(config.arm, task_obj), reach is None or reach.reachable)
-    wall = time.perf_counter() - start - info.get("compile_time", 0.0)
-    if is_pid:
+        metrics = row_metrics(t, error, u, status, cfg.arm.torque_limit, default_windows(horizon), diverged_at,
+                              horizon)
+    reach = reachability(cfg.arm, task_obj, horizon)
+    verdict = classify(metrics, horizon, task_scale(cfg.arm, task_obj), reach is None or reach.reachable)
+    if sc.controller.kind == "pid":
         info["xi"] = y[:, 4 * n:]
+    limits = np.broadcast_to(np.asarray(cfg.arm.torque_limit, dtype=float), (n,))
     return SimulationResult(
-        t=t, x=x, u=u, error=error, task_error=comps, status=np.asarray(status), task=task,
-        task_kind=task_obj.kind, controller=label, backend=backend, rate=rate, horizon=horizon,
-        torque_limit=tuple(np.broadcast_to(np.asarray(config.arm.torque_limit, dtype=float), (n,)).tolist()), substeps=(substeps or 0) if rate is not None else 0,
+        t=t, x=y[:, :4 * n], u=u, error=error, task_error=comps, status=np.asarray(status), task=sc.task,
+        task_kind=task_obj.kind, controller=label, backend=sc.numerics.backend, rate=rate, horizon=horizon,
+        torque_limit=tuple(limits.tolist()), substeps=(substeps or 0) if rate is not None else 0,
         diverged=diverged_at is not None, diverged_at=diverged_at, wall_time=wall, info=info,
-        verdict=verdict, metrics=metrics, meas=meas, loop=loop, reach=reach,
-        reference=None if reference is None else np.asarray(reference(t)).reshape(len(t), task_obj.n_r),
-        reference_names=task_obj.reference_layout() if reference is not None else ())
+        verdict=verdict, metrics=metrics, meas=meas, loop=sc.loop.model, reach=reach,
+        reference=None if sc.reference is None else np.asarray(sc.reference(t)).reshape(len(t), task_obj.n_r),
+        reference_names=task_obj.reference_layout() if sc.reference is not None else (), scenario=sc)
 
 
 def _check_signals(task: Task, reference, payload, payload_at):
@@ -825,5 +765,5 @@ def _numpy_sampled(config, ctrl, y0, horizon, rate, output_dt, progress):
     return np.array(ts), np.array(ys).reshape(len(ts), -1), np.array(us).reshape(len(ts), n), diverged
 
 
-__all__ = ["simulate", "SimulationResult", "task_error_function", "numpy_plant",
+__all__ = ["simulate", "run", "Scenario", "SimulationResult", "task_error_function", "numpy_plant",
            "MAX_SUBSTEP", "RTOL", "ATOL", "ConfigError"]

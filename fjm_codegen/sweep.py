@@ -19,7 +19,8 @@ from pathlib import Path
 import numpy as np
 from tqdm import tqdm
 
-from .closed_loop import METRICS, UNCERTAIN, LoopSpec, closed_loop
+from .closed_loop import METRICS, UNCERTAIN, closed_loop
+from .scenario import Scenario
 from .config import Arm, Config, Gains, LoopModel
 from .progress import progress_enabled
 from .verdict import VERDICTS, classify_rows, reachability, task_scale
@@ -212,7 +213,7 @@ class SweepResult:
 # ---------------------------------------------------------------- running
 
 
-def _evaluate_chunk(spec: LoopSpec, gains: np.ndarray, theta: np.ndarray, workers: int):
+def _evaluate_chunk(spec: Scenario, gains: np.ndarray, theta: np.ndarray, workers: int):
     """Evaluate one chunk of runs (also the task a Dask worker runs)."""
     loop = closed_loop(spec)
     metrics, x_final = loop.evaluate(gains, theta, workers=workers)
@@ -225,7 +226,7 @@ def _chunks(count: int, workers: int, target: int = 20) -> list[slice]:
     return [slice(i, min(i + size, count)) for i in range(0, count, size)]
 
 
-def evaluate_points(spec: LoopSpec, gains: np.ndarray, theta: np.ndarray | None = None, *, workers: int = 2,
+def evaluate_points(spec: Scenario, gains: np.ndarray, theta: np.ndarray | None = None, *, workers: int = 2,
                     scheduler=None, progress: bool = True, desc: str = "runs") -> tuple[np.ndarray, np.ndarray]:
     """Run the closed loop of ``spec`` at many points; returns ``(metrics, diverged)``.
 
@@ -333,8 +334,8 @@ def run_sweep(config: Config, task: str, k_values, c1_values, *, horizon: float 
     fast = fast or task_obj.fast
     if fast.k <= 0 or fast.C1 >= 0:
         raise GridError(f"--fast-k/--fast-c1: need k > 0 and C1 < 0, got k={fast.k:g}, C1={fast.C1:g}")
-    spec = LoopSpec(config=config, task=task, horizon=float(horizon), rate=None if loop else rate, step=step,
-                    fast=fast, loop=loop, plant=plant)
+    spec = Scenario.of(config, task, horizon=float(horizon), rate=None if loop else rate, step=step,
+                       fast=fast, loop=loop, plant=plant)
     judge = _judge(config, task_obj, float(horizon))
     kk, cc = np.meshgrid(k_values, c1_values, indexing="ij")
     kk, cc = kk.ravel(), cc.ravel()

@@ -62,7 +62,8 @@ from pathlib import Path
 import numpy as np
 from scipy.optimize import minimize
 
-from .closed_loop import METRICS, LoopSpec, closed_loop
+from .closed_loop import METRICS, closed_loop
+from .scenario import Scenario
 from .config import Arm, Config, Gains, LoopModel
 from .progress import progress_enabled
 from .verdict import classify, reachability, task_scale, transient_end
@@ -167,8 +168,8 @@ class _Problem:
     def __init__(self, config: Config, task: str, horizon: float, rate, fast: Gains, step, torque_weight: float,
                  max_saturation: float, workers: int, loop: LoopModel | None = None, plant: Arm | None = None,
                  progress: bool = False):
-        self.spec = LoopSpec(config=config, task=task, horizon=horizon, rate=None if loop else rate, step=step,
-                             fast=fast, loop=loop, plant=plant)
+        self.spec = Scenario.of(config, task, horizon=horizon, rate=None if loop else rate, step=step,
+                                fast=fast, loop=loop, plant=plant)
         self.loop = closed_loop(self.spec)
         task_obj = config.task(task)
         # the frozen-time linearisation judges stability, except in a loop model (it lacks the estimator and
@@ -203,7 +204,7 @@ class _Problem:
         out = []
         self.bar.update(points.shape[0])
         for (k, c1), m, xf, div, g in zip(points, metrics, x_final, diverged, gains):
-            if self.spec.loop is None:
+            if self.spec.loop.model is None:
                 tracking, torque = m[_I["ise"]] / self.T, m[_I["torque_cost"]] / self.T
             else:  # in a loop: what the arm does after the start-up transient
                 span = self.T - transient_end(self.T)

@@ -232,9 +232,10 @@ def test_continuous_switch_runs_on_the_output_grid(rt):
 def test_switch_api_on_the_engine():
     """Engine.run with a Switch of theta alone: before it the run is the unswitched one, bit for bit."""
     from fjm_codegen.loop import Switch
-    from fjm_codegen.closed_loop import LoopSpec, closed_loop
+    from fjm_codegen.closed_loop import closed_loop
+    from fjm_codegen.scenario import Scenario
 
-    cl = closed_loop(LoopSpec(config.load(), "ellipse", horizon=0.4, rate=5000.0))
+    cl = closed_loop(Scenario.of(config.load(), "ellipse", horizon=0.4, rate=5000.0))
     theta = np.ones(cl.n_theta)
     heavier = theta.copy()
     heavier[cl.build.n - 1] = 1.5  # the last link's mass

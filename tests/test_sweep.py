@@ -7,6 +7,7 @@ import numpy as np
 import pytest
 
 from fjm_codegen import closed_loop as cl
+from fjm_codegen.scenario import Scenario
 from fjm_codegen import plant, reference, simulate
 from fjm_codegen.config import Gains
 from fjm_codegen.model import derive
@@ -21,7 +22,7 @@ def cli(*args, cwd=None):
 
 @pytest.fixture(scope="module")
 def loop2s(paper):
-    return cl.closed_loop(cl.LoopSpec(paper, "ellipse", horizon=2.0))
+    return cl.closed_loop(Scenario.of(paper, "ellipse", horizon=2.0))
 
 
 @pytest.mark.parametrize("method", ["Radau", "LSODA"])
@@ -48,7 +49,7 @@ def test_agrees_with_the_independent_numpy_reference(paper, loop2s):
 
 
 def test_sampled_loop_agrees_with_the_compiled_simulation(paper):
-    loop = cl.closed_loop(cl.LoopSpec(paper, "ellipse", horizon=1.0, rate=10_000.0))
+    loop = cl.closed_loop(Scenario.of(paper, "ellipse", horizon=1.0, rate=10_000.0))
     metrics, x_final = loop.evaluate(loop.gains)
     ref = simulate.simulate(paper, "ellipse", rate=10_000.0, horizon=1.0, backend="c")
     assert metrics[0, 0] == pytest.approx(ref.error[-1], rel=1e-6)
@@ -94,8 +95,8 @@ def test_default_step_follows_the_fast_poles(paper):
 def test_stability_margin_sign(paper, loop2s):
     x = loop2s.evaluate(loop2s.gains)[1][0]
     assert loop2s.stability(x, 2.0, loop2s.gains) < 0  # continuous loop at the paper's gains
-    slow = cl.closed_loop(cl.LoopSpec(paper, "ellipse", horizon=0.05, rate=2_000.0))
-    fast = cl.closed_loop(cl.LoopSpec(paper, "ellipse", horizon=0.05, rate=20_000.0))
+    slow = cl.closed_loop(Scenario.of(paper, "ellipse", horizon=0.05, rate=2_000.0))
+    fast = cl.closed_loop(Scenario.of(paper, "ellipse", horizon=0.05, rate=20_000.0))
     assert fast.stability(x, 2.0, fast.gains) < 0
     assert slow.stability(x, 2.0, slow.gains) > 0  # 2 kHz cannot hold poles at -1e4 rad/s
 
@@ -186,7 +187,7 @@ def test_monte_carlo_statistics(paper):
     # the same perturbed plants, evaluated directly
     rng = np.random.default_rng(7)
     theta = 1.0 + 0.1 * rng.uniform(-1, 1, size=(4, 5 * paper.arm.n))
-    loop = cl.closed_loop(cl.LoopSpec(paper, "ellipse", horizon=0.5, fast=paper.task("ellipse").fast))
+    loop = cl.closed_loop(Scenario.of(paper, "ellipse", horizon=0.5, fast=paper.task("ellipse").fast))
     for i, c1 in enumerate((-20.0, -40.0)):
         err = loop.evaluate(np.tile([5.0, c1, 10.0, -100.0], (4, 1)), theta)[0][:, 0]
         assert res.table["error_mean"][i] == pytest.approx(err.mean(), rel=1e-12)

@@ -9,7 +9,8 @@ import numpy as np
 import pytest
 
 from fjm_codegen import config, simulate
-from fjm_codegen.closed_loop import METRICS, LoopSpec, closed_loop
+from fjm_codegen.closed_loop import METRICS, closed_loop
+from fjm_codegen.scenario import Scenario
 from fjm_codegen.config import Gains
 from fjm_codegen.tune import Evaluation, TuneError, TuneResult, dump_toml, tune
 
@@ -126,7 +127,7 @@ def test_printed_cost_is_the_sum_of_the_printed_terms():
 
 def _rerun(cfg, result):
     """Metrics of the tuned and the configured gains, recomputed on a fresh run of the compiled loop."""
-    loop = closed_loop(LoopSpec(config=cfg, task=result.task, horizon=result.horizon, rate=result.rate,
+    loop = closed_loop(Scenario.of(cfg, result.task, horizon=result.horizon, rate=result.rate,
                                 fast=result.fast))
     s = cfg.task(result.task).slow
     gains = [[result.best.k, result.best.C1, result.fast.k, result.fast.C1],
@@ -172,7 +173,7 @@ def test_nothing_tracks_as_well_says_so(paper):
 
 def test_closed_loop_is_the_same_for_k_and_minus_c1_swapped(paper):
     """The slow law sees (k, C1) only through the error poles -k and C1: swapping them changes nothing."""
-    loop = closed_loop(LoopSpec(config=paper, task="ellipse", horizon=1.0))
+    loop = closed_loop(Scenario.of(paper, "ellipse", horizon=1.0))
     gains = [[2.0, -30.0, 10.0, -100.0], [7.0, -4.0, 10.0, -100.0], [13.9, -13.0, 10.0, -100.0]]
     mirrored = [[-c1, -k, kf, c1f] for k, c1, kf, c1f in gains]
     m1, x1 = loop.evaluate(gains)
@@ -187,7 +188,7 @@ def test_tuned_optimum_agrees_with_a_fine_grid_from_different_starts(paper):
             for g in (4, 6, 9)]
     k0, c0 = runs[-1].best.k, -runs[-1].best.C1
     ks, cs = np.geomspace(k0 / 1.2, k0 * 1.2, 13), np.geomspace(c0 / 1.2, c0 * 1.2, 13)  # steps of 3 %
-    loop = closed_loop(LoopSpec(config=paper, task="ellipse", horizon=1.0))
+    loop = closed_loop(Scenario.of(paper, "ellipse", horizon=1.0))
     points = np.array([(k, -c, 10.0, -100.0) for k in ks for c in cs])
     metrics, x_final = loop.evaluate(points)
     ok = ~loop.diverged(metrics, x_final) & (metrics[:, METRICS.index("saturation_time")] <= 0.1)
