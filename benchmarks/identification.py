@@ -32,9 +32,13 @@ from pathlib import Path
 
 import numpy as np
 
-from fjm_codegen import cli, config, identify, reference, regressor
-from fjm_codegen.simulate import simulate
-from fjm_codegen.tune import dump_toml
+from fjm_codegen.cli import main as cli
+from fjm_codegen.config import schema as config
+from fjm_codegen.ident import identify
+from fjm_codegen.check import reference
+from fjm_codegen.ident import regressor
+from fjm_codegen.sim.simulate import simulate
+from fjm_codegen.design.tune import dump_toml
 
 LOG_LOOP = "\n[loop.log]\nrate = 1000.0\nlink_encoder_bits = 20\nmotor_encoder_bits = 20\n"
 SCALE = {"mass": (1.2, 0.85), "com": (1.15, 0.82), "inertia": (0.8, 1.18), "motor_inertia": (1.2, 0.83),

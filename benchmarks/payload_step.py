@@ -34,8 +34,9 @@ from pathlib import Path
 
 import numpy as np
 
-from fjm_codegen import config, signals
-from fjm_codegen.simulate import simulate
+from fjm_codegen.config import schema as config
+from fjm_codegen.sim import signals
+from fjm_codegen.sim.simulate import simulate
 
 ROOT = Path(__file__).resolve().parents[1]
 PAYLOAD = (2.0, 0.6, 0.0)  # kg, m from the last joint, kg m^2 about its centre

@@ -24,9 +24,9 @@ from pathlib import Path
 
 import numpy as np
 
-from fjm_codegen import config
-from fjm_codegen.simulate import simulate
-from fjm_codegen.tune import tune
+from fjm_codegen.config import schema as config
+from fjm_codegen.sim.simulate import simulate
+from fjm_codegen.design.tune import tune
 
 LOOPS = ("ideal", "mcu", "fci")
 GOALS = {"fci": (2e-5, 100.0), "mcu": (1e-4, 100.0)}

@@ -22,9 +22,9 @@ import time
 import numpy as np
 from scipy.integrate import solve_ivp
 
-from fjm_codegen import config
-from fjm_codegen.reference import ReferenceController
-from fjm_codegen.simulate import ATOL, RTOL, numpy_plant, simulate
+from fjm_codegen.config import schema as config
+from fjm_codegen.check.reference import ReferenceController
+from fjm_codegen.sim.simulate import ATOL, RTOL, numpy_plant, simulate
 
 
 def best_of(repeat, fn):

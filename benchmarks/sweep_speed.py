@@ -27,12 +27,12 @@ import time
 import numpy as np
 from scipy.integrate import solve_ivp
 
-from fjm_codegen import closed_loop as cl
-from fjm_codegen.scenario import Scenario
-from fjm_codegen import config
-from fjm_codegen.reference import ReferenceController
-from fjm_codegen.simulate import ATOL, RTOL, numpy_plant
-from fjm_codegen.sweep import parse_grid
+from fjm_codegen.design import closed_loop as cl
+from fjm_codegen.sim.scenario import Scenario
+from fjm_codegen.config import schema as config
+from fjm_codegen.check.reference import ReferenceController
+from fjm_codegen.sim.simulate import ATOL, RTOL, numpy_plant
+from fjm_codegen.design.sweep import parse_grid
 
 
 def cpu() -> float:

@@ -15,7 +15,7 @@ For each loop model of the config with delay or estimated rates (the paper's
 --loop NAME`` emits is measured the same way, per call of ``fjm_<stem>_step``
 (estimator prediction, correction, delay predictor, law), over a sequence of
 measurements recorded in a closed-loop run with a dropout
-(:func:`fjm_codegen.target.check_steps_on_target`, ``--steps`` samples). The
+(:func:`fjm_codegen.target.checks.check_steps_on_target`, ``--steps`` samples). The
 goal for the float ellipse controller is at most 4,000 instructions per step.
 
 For scale, the ellipse law is also measured as CasADi's own code generator
@@ -30,7 +30,7 @@ Run from the repository root::
 
 ``--update-doc`` replaces the block between ``<!-- target-cost:begin -->`` and
 ``<!-- target-cost:end -->`` in that file with the table. The state sample is
-:func:`fjm_codegen.target.make_cases` (seeded); only the ns columns vary
+:func:`fjm_codegen.target.checks.make_cases` (seeded); only the ns columns vary
 between runs.
 
 ``--csv PATH`` also writes one row per controller with the columns ``task``,
@@ -55,11 +55,11 @@ from pathlib import Path
 import casadi as ca
 from tqdm import tqdm
 
-from fjm_codegen import config as config_mod
+from fjm_codegen.config import schema as config_mod
 from fjm_codegen import target
-from fjm_codegen.emit import controller_stem, pinv_for
-from fjm_codegen.law import build_law
-from fjm_codegen.model import derive
+from fjm_codegen.codegen.emit import controller_stem, pinv_for
+from fjm_codegen.law.uk import build_law
+from fjm_codegen.model.planar import derive
 
 BEGIN, END = "<!-- target-cost:begin -->", "<!-- target-cost:end -->"
 _MATH = r"\b(sin|cos|tan|sqrt|fabs|fmin|fmax|exp|log|pow|atan2|asin|acos|atan)\("

@@ -13,9 +13,9 @@ import argparse
 
 import numpy as np
 
-from fjm_codegen import config
-from fjm_codegen.closed_loop import METRICS
-from fjm_codegen.tune import _Problem, tune
+from fjm_codegen.config import schema as config
+from fjm_codegen.design.closed_loop import METRICS
+from fjm_codegen.design.tune import _Problem, tune
 
 
 def main():

@@ -1,7 +1,7 @@
 import numpy as np
 import pytest
 
-from fjm_codegen import config
+from fjm_codegen.config import schema as config
 
 
 @pytest.fixture(scope="session")

@@ -33,11 +33,11 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from fjm_codegen.emit import controller_stem
+from fjm_codegen.codegen.emit import controller_stem
 
-from fjm_codegen import config
-from fjm_codegen.harness import STRICT_CFLAGS, compiler
-from fjm_codegen.verdict import VERDICTS
+from fjm_codegen.config import schema as config
+from fjm_codegen.codegen.harness import STRICT_CFLAGS, compiler
+from fjm_codegen.sim.verdict import VERDICTS
 
 CONFIGS = Path(__file__).resolve().parent / "configs"
 
@@ -139,7 +139,7 @@ def task_flags(n: int, tasks=None) -> list[str]:
 
 def cross_tools_or_skip():
     """As in test_target.py: under CI a missing cross tool is a failure, elsewhere a skip."""
-    from fjm_codegen.target import missing_tools
+    from fjm_codegen.target.toolchain import missing_tools
 
     missing = missing_tools()
     if missing:

@@ -23,8 +23,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from fjm_codegen import cli
-from fjm_codegen.config import preset_path
+from fjm_codegen.cli import main as cli
+from fjm_codegen.config.schema import preset_path
 
 ROOT = Path(__file__).resolve().parent.parent
 PAPER = preset_path("paper").read_text()
@@ -302,7 +302,7 @@ def test_bad_config(case, text, fragment, tmp_path, out_dir, capsys):
 
 def test_config_cases_are_real_edits():
     """Every case differs from the preset, and the unedited preset is accepted."""
-    from fjm_codegen import config
+    from fjm_codegen.config import schema as config
 
     config.from_dict(__import__("tomllib").loads(PAPER))
     assert all(text != PAPER for _, text, _ in CONFIG_CASES)
@@ -474,7 +474,7 @@ def test_disk_full_while_staging_leaves_the_tree_as_it_was(out_dir, capsys, monk
     import errno
     import tempfile
 
-    from fjm_codegen import emit
+    from fjm_codegen.codegen import emit
 
     for f in out_dir.rglob("fjm_*"):
         f.write_text("old")  # every file must be rewritten
@@ -498,7 +498,7 @@ def test_generation_into_a_new_directory_cleans_up_after_a_fault(tmp_path, capsy
     import errno
     import tempfile
 
-    from fjm_codegen import emit
+    from fjm_codegen.codegen import emit
 
     def no_space(*args, **kwargs):
         raise OSError(errno.ENOSPC, os.strerror(errno.ENOSPC))
@@ -878,7 +878,7 @@ def test_bad_identify(case, text, extra, fragment, tmp_path, monkeypatch, capsys
 
 def test_identify_cases_are_real_edits():
     """The unedited log is read; every bad log differs from it."""
-    from fjm_codegen.identify import read_log
+    from fjm_codegen.ident.identify import read_log
 
     good = log_text()
     assert all(text != good for _, text, extra, _ in IDENTIFY_CASES if not extra)

@@ -11,7 +11,7 @@ import sys
 
 import pytest
 
-from fjm_codegen.cli import EXIT_BROKEN_PIPE
+from fjm_codegen.cli.main import EXIT_BROKEN_PIPE
 
 
 def run_into_closed_pipe(args, cwd):

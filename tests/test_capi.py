@@ -1,6 +1,6 @@
 """The generated C API: double and float builds in one image, torques before the clip,
 per-joint torque limits and the control-rate guidance, each checked against the
-NumPy reference (fjm_codegen.reference), which shares nothing with the C but the config."""
+NumPy reference (fjm_codegen.check.reference), which shares nothing with the C but the config."""
 import ctypes
 import re
 import subprocess
@@ -9,10 +9,13 @@ import tomllib
 import numpy as np
 import pytest
 
-from fjm_codegen import config, emit, law, target
-from fjm_codegen.harness import STRICT_CFLAGS, compile_emitted, compiler, controller_info, controller_meta
-from fjm_codegen.reference import ReferenceController
-from fjm_codegen.verify import TOLERANCE, sample_states, verify_controller
+from fjm_codegen.config import schema as config
+from fjm_codegen.codegen import emit
+from fjm_codegen.law import uk as law
+from fjm_codegen import target
+from fjm_codegen.codegen.harness import STRICT_CFLAGS, compile_emitted, compiler, controller_info, controller_meta
+from fjm_codegen.check.reference import ReferenceController
+from fjm_codegen.check.verify import TOLERANCE, sample_states, verify_controller
 
 PAPER_TEXT = config.preset_path("paper").read_text()
 
@@ -289,7 +292,7 @@ def test_rate_guidance_with_other_gains_and_stiffness(paper):
 
 
 def test_header_and_generate_state_the_rate(paper, tmp_path, capsys):
-    from fjm_codegen.cli import main
+    from fjm_codegen.cli.main import main
 
     [c] = emit.emit_all(paper, tasks=["velocity"])
     assert re.search(r"fast-loop poles: -1000, -10000 rad/s .*mu = 1/min K = 0\.0001\)", c.header)

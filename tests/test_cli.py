@@ -14,7 +14,7 @@ def run(*args, cwd=None):
 
 
 def test_generate_and_verify_a_copied_config(tmp_path):
-    from fjm_codegen.config import preset_path
+    from fjm_codegen.config.schema import preset_path
 
     text = preset_path("paper").read_text().replace('x_d  = "0.3*sin(t)"', 'x_d  = "0.25*sin(2*t)"')
     cfg = tmp_path / "my_arm.toml"
@@ -46,7 +46,7 @@ def test_check_says_how_to_regenerate(tmp_path):
     """The stale message ends with the generate command that refreshes the tree; running it makes --check pass."""
     import shlex
 
-    from fjm_codegen.config import preset_path
+    from fjm_codegen.config.schema import preset_path
 
     cfg = tmp_path / "my arm.toml"  # a space, so the command must be quoted to be pasted
     cfg.write_text(preset_path("paper").read_text().replace("0.3*sin(t)", "0.25*sin(t)"))
@@ -98,7 +98,7 @@ def test_bad_config_exits_2_with_one_line(tmp_path, text, field):
 
 
 def test_bad_task_gain_and_expression(tmp_path):
-    from fjm_codegen.config import preset_path
+    from fjm_codegen.config.schema import preset_path
 
     base = preset_path("paper").read_text()
     cases = [

@@ -7,9 +7,9 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from fjm_codegen import emit
-from fjm_codegen.harness import STRICT_CFLAGS, CompiledController, compile_emitted, compiler
-from fjm_codegen.verify import verify_controller
+from fjm_codegen.codegen import emit
+from fjm_codegen.codegen.harness import STRICT_CFLAGS, CompiledController, compile_emitted, compiler
+from fjm_codegen.check.verify import verify_controller
 
 ROOT = Path(__file__).resolve().parent.parent
 GENERATED = ROOT / "generated"
@@ -83,7 +83,7 @@ def test_torque_never_exceeds_limit(paper, compiled, name, rng):
 
 def test_ellipse_start_is_singular_and_finite(paper, compiled):
     """At q = 0 the arm is stretched: A has rank 1 and the law relies on the pseudo-inverse."""
-    from fjm_codegen.reference import ReferenceController
+    from fjm_codegen.check.reference import ReferenceController
 
     ref = ReferenceController(paper.arm, paper.task("ellipse"), paper.pinv)
     x = np.zeros(8)

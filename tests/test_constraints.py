@@ -2,7 +2,9 @@
 import casadi as ca
 import numpy as np
 
-from fjm_codegen import config, constraints, model
+from fjm_codegen.config import schema as config
+from fjm_codegen.model import constraints
+from fjm_codegen.model import planar as model
 
 
 def _functions(cfg, name, k=5.0):

@@ -4,10 +4,10 @@ import dataclasses
 import numpy as np
 import pytest
 
-from fjm_codegen import emit
-from fjm_codegen.harness import compile_emitted
-from fjm_codegen.reference import ReferenceController, bias, mass_matrix
-from fjm_codegen.verify import TOLERANCE_CORRECTED, verify_controller
+from fjm_codegen.codegen import emit
+from fjm_codegen.codegen.harness import compile_emitted
+from fjm_codegen.check.reference import ReferenceController, bias, mass_matrix
+from fjm_codegen.check.verify import TOLERANCE_CORRECTED, verify_controller
 
 
 def corrected(cfg, name):
@@ -53,8 +53,8 @@ def test_correction_changes_the_torque_by_the_slow_torque_rate(paper, rng):
 def test_corrected_law_meets_the_steady_error_goal(paper, name, goal):
     """Continuous time, paper's gains, full plant: steady error (last 5 s of 10 s) within the goal,
     and at least 100 times below the paper's law."""
-    from fjm_codegen.report import metrics
-    from fjm_codegen.simulate import simulate
+    from fjm_codegen.reports.runs import metrics
+    from fjm_codegen.sim.simulate import simulate
 
     steady = {}
     for law in ("paper", "corrected"):

@@ -1,7 +1,7 @@
 """Excitation design: the written task is the designed series, within its limits, better conditioned.
 
 The trajectory is read back from the written config (sympy, not the design's
-own series), its torques are taken by Newton-Euler (:mod:`fjm_codegen.reference`)
+own series), its torques are taken by Newton-Euler (:mod:`fjm_codegen.check.reference`)
 and the condition number is recomputed from the regressor with NumPy.
 """
 from __future__ import annotations
@@ -13,7 +13,11 @@ import numpy as np
 import pytest
 import sympy as sp
 
-from fjm_codegen import cli, config, excite, reference, regressor
+from fjm_codegen.cli import main as cli
+from fjm_codegen.config import schema as config
+from fjm_codegen.ident import excite
+from fjm_codegen.check import reference
+from fjm_codegen.ident import regressor
 
 
 @pytest.fixture(scope="module")

@@ -2,7 +2,7 @@ import casadi as ca
 import pytest
 import sympy as sp
 
-from fjm_codegen.expressions import ExpressionError, parse, to_casadi
+from fjm_codegen.config.expressions import ExpressionError, parse, to_casadi
 
 
 def test_parses_maths_and_converts_to_casadi():

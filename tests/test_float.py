@@ -6,9 +6,10 @@ import subprocess
 import numpy as np
 import pytest
 
-from fjm_codegen import emit, target
-from fjm_codegen.config import PinvOptions
-from fjm_codegen.harness import STRICT_CFLAGS, compile_emitted, compiler
+from fjm_codegen.codegen import emit
+from fjm_codegen import target
+from fjm_codegen.config.schema import PinvOptions
+from fjm_codegen.codegen.harness import STRICT_CFLAGS, compile_emitted, compiler
 
 TASKS = ["angle", "velocity", "ellipse"]
 DOUBLE_MATH = ("sin", "cos", "tan", "asin", "acos", "atan", "atan2", "sqrt", "fabs", "fmin", "fmax", "exp",
@@ -143,7 +144,7 @@ def test_float_error_budget_on_host(paper, float_controllers, task):
 
 @pytest.fixture(scope="module")
 def closed_loops(paper):
-    from fjm_codegen.simulate import simulate
+    from fjm_codegen.sim.simulate import simulate
 
     return {(task, real): simulate(paper, task, controller=target.emit_task(paper, task, real), rate=10_000.0,
                                    horizon=10.0)

@@ -1,7 +1,7 @@
 """Motor friction and joint damping: plant, law and reference against independent NumPy.
 
 The plant's right-hand side is checked against the equations written out here
-with the Newton-Euler mass matrix and bias of :mod:`fjm_codegen.reference`; the
+with the Newton-Euler mass matrix and bias of :mod:`fjm_codegen.check.reference`; the
 symbolic law against the NumPy reference law; a frictionless arm gives the same
 C as before friction existed; and the compensation is judged in closed loop:
 with friction in the plant and in the model the tracking is what the
@@ -14,9 +14,13 @@ import dataclasses
 import numpy as np
 import pytest
 
-from fjm_codegen import config, law, model, plant, reference
-from fjm_codegen.emit import emit_controller
-from fjm_codegen.simulate import numpy_plant, simulate
+from fjm_codegen.config import schema as config
+from fjm_codegen.law import uk as law
+from fjm_codegen.model import planar as model
+from fjm_codegen.model import plant
+from fjm_codegen.check import reference
+from fjm_codegen.codegen.emit import emit_controller
+from fjm_codegen.sim.simulate import numpy_plant, simulate
 
 FRICTION = dict(motor_viscous=(3.0, 2.0), motor_coulomb=(4.0, 3.0), joint_damping=(0.5, 0.3))
 

@@ -25,8 +25,9 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from fjm_codegen import config, emit
-from fjm_codegen.reference import ReferenceController
+from fjm_codegen.config import schema as config
+from fjm_codegen.codegen import emit
+from fjm_codegen.check.reference import ReferenceController
 
 ROOT = Path(__file__).resolve().parent.parent
 TARGET = ROOT / "tests" / "c" / "fuzz_controller.c"

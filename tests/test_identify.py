@@ -10,7 +10,9 @@ import dataclasses
 import numpy as np
 import pytest
 
-from fjm_codegen import identify, reference, regressor
+from fjm_codegen.ident import identify
+from fjm_codegen.check import reference
+from fjm_codegen.ident import regressor
 
 
 def rough(arm):

@@ -19,9 +19,11 @@ import tomllib
 import numpy as np
 import pytest
 
-from fjm_codegen import cli, config, reference
-from fjm_codegen.simulate import simulate
-from fjm_codegen.tune import dump_toml
+from fjm_codegen.cli import main as cli
+from fjm_codegen.config import schema as config
+from fjm_codegen.check import reference
+from fjm_codegen.sim.simulate import simulate
+from fjm_codegen.design.tune import dump_toml
 
 LOG_LOOP = "\n[loop.log]\nrate = 1000.0\nlink_encoder_bits = 20\nmotor_encoder_bits = 20\n"
 SCALE = {  # true / nominal, per link
@@ -106,7 +108,7 @@ def _worst_D(a, b, rng):
 def test_output_error_refinement_recovers_from_a_biased_fit(loop_run, rng):
     """At a 150 Hz cutoff the differentiated quantisation biases the least squares (D off by > 1 %);
     the output-error refinement over the full plant brings it back within 0.5 %."""
-    from fjm_codegen import identify
+    from fjm_codegen.ident import identify
 
     log = identify.read_log(loop_run["log"], 2)
     true = loop_run["true"].arm

@@ -1,11 +1,11 @@
 """The loop engine's loop effects against an independent NumPy sampled loop.
 
 The reference here shares nothing with the compiled engine but the config: the
-plant is :func:`fjm_codegen.simulate.numpy_plant` (Newton-Euler in NumPy), the
-law is :class:`fjm_codegen.reference.ReferenceController` (NumPy, not the
+plant is :func:`fjm_codegen.sim.simulate.numpy_plant` (Newton-Euler in NumPy), the
+law is :class:`fjm_codegen.check.reference.ReferenceController` (NumPy, not the
 symbolic build), and the loop effects (encoder quantiser, backward-difference
 rates, torque rate limiter, torque resolution, clipping, delay line) are
-written below from the documented semantics of :mod:`fjm_codegen.loop`. The
+written below from the documented semantics of :mod:`fjm_codegen.sim.loop`. The
 NumPy loop has no noise; the noise is checked statistically on its own.
 Between samples the plant is integrated by SciPy's DOP853 at ``rtol = 1e-12``,
 ``atol = 1e-13``.
@@ -54,10 +54,11 @@ import numpy as np
 import pytest
 from scipy.integrate import solve_ivp
 
-from fjm_codegen import config, reference
-from fjm_codegen.config import LoopModel
-from fjm_codegen.loop import MAX_SUBSTEP
-from fjm_codegen.simulate import numpy_plant, simulate
+from fjm_codegen.config import schema as config
+from fjm_codegen.check import reference
+from fjm_codegen.config.schema import LoopModel
+from fjm_codegen.sim.loop import MAX_SUBSTEP
+from fjm_codegen.sim.simulate import numpy_plant, simulate
 
 ANGLE_TOL, RATE_TOL, TORQUE_TOL = 1e-9, 1e-6, 1e-4
 ANGLE_TOL_RK4, RATE_TOL_RK4, TORQUE_TOL_RK4 = 5e-7, 1e-4, 1e-2

@@ -5,7 +5,7 @@ paper's arm and gains, its reference ``px, py`` given at run time) on the
 paper's own ellipse ``px = 0.3 sin t, py = -0.6 cos t`` and compare with the
 paper preset's ``ellipse`` task, whose law has the same reference built in.
 The payload checks compare the plant that carries a payload with the arm
-whose last link has it merged in (:func:`fjm_codegen.model.combined_last_link`,
+whose last link has it merged in (:func:`fjm_codegen.model.planar.combined_last_link`,
 the parallel-axis theorem: an independent formula).
 """
 import dataclasses
@@ -16,11 +16,13 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from fjm_codegen import config, reference, signals
-from fjm_codegen.cli import main
-from fjm_codegen.model import combined_last_link
-from fjm_codegen.plant import UNCERTAIN, plant_function
-from fjm_codegen.simulate import simulate
+from fjm_codegen.config import schema as config
+from fjm_codegen.check import reference
+from fjm_codegen.sim import signals
+from fjm_codegen.cli.main import main
+from fjm_codegen.model.planar import combined_last_link
+from fjm_codegen.model.plant import UNCERTAIN, plant_function
+from fjm_codegen.sim.simulate import simulate
 
 ROOT = Path(__file__).resolve().parents[1]
 RUNTIME = ROOT / "examples" / "runtime.toml"
@@ -231,9 +233,9 @@ def test_continuous_switch_runs_on_the_output_grid(rt):
 
 def test_switch_api_on_the_engine():
     """Engine.run with a Switch of theta alone: before it the run is the unswitched one, bit for bit."""
-    from fjm_codegen.loop import Switch
-    from fjm_codegen.closed_loop import closed_loop
-    from fjm_codegen.scenario import Scenario
+    from fjm_codegen.sim.loop import Switch
+    from fjm_codegen.design.closed_loop import closed_loop
+    from fjm_codegen.sim.scenario import Scenario
 
     cl = closed_loop(Scenario.of(config.load(), "ellipse", horizon=0.4, rate=5000.0))
     theta = np.ones(cl.n_theta)

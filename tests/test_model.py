@@ -2,7 +2,8 @@
 import numpy as np
 import pytest
 
-from fjm_codegen import model, reference
+from fjm_codegen.model import planar as model
+from fjm_codegen.check import reference
 
 
 def paper_matrices(q, dq):
@@ -56,7 +57,7 @@ def test_lagrangian_agrees_with_newton_euler(preset, request, rng):
 
 
 def test_plant_rhs_matches_newton_euler(three_link, rng):
-    from fjm_codegen import plant
+    from fjm_codegen.model import plant
 
     arm = three_link.arm
     f = plant.plant_rhs(model.derive(arm))

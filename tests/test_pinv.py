@@ -3,8 +3,8 @@ import casadi as ca
 import numpy as np
 import pytest
 
-from fjm_codegen.config import PinvOptions
-from fjm_codegen.pinv import pseudo_inverse
+from fjm_codegen.config.schema import PinvOptions
+from fjm_codegen.law.pinv import pseudo_inverse
 
 SHAPES = [(1, 2), (2, 2), (2, 3), (3, 2), (3, 3), (2, 4)]
 

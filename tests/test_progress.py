@@ -5,9 +5,11 @@ import sys
 import numpy as np
 import pytest
 
-from fjm_codegen import fast_law_report, report
 from fjm_codegen.progress import progress_enabled
-from fjm_codegen.simulate import SimulationResult
+from fjm_codegen.reports import fast_laws as fast_law_report
+from fjm_codegen.reports import report
+from fjm_codegen.reports import runs as report_runs
+from fjm_codegen.sim.simulate import SimulationResult
 
 
 class Terminal(io.StringIO):
@@ -43,10 +45,10 @@ def fake_simulate(config, task, controller="uk", rate=None, horizon=10.0, **kwar
 
 @pytest.mark.parametrize("stream, shown", [(io.StringIO, False), (Terminal, True)])
 def test_report_bar_only_on_a_terminal(paper, monkeypatch, stream, shown):
-    monkeypatch.setattr(report, "simulate", fake_simulate)
+    monkeypatch.setattr(report_runs, "simulate", fake_simulate)
     err = stream()
     monkeypatch.setattr(sys, "stderr", err)
-    runs = report.run_all(paper, horizon=1.0, rates=(10_000,), progress=True)
+    runs = report_runs.run_all(paper, horizon=1.0, rates=(10_000,), progress=True)
     assert len(runs) == 9 + 2
     assert ("report simulations" in err.getvalue()) is shown
 

@@ -23,10 +23,11 @@ import pytest
 from hypothesis import HealthCheck, event, given, settings
 from hypothesis import strategies as st
 
-from fjm_codegen import config, emit
-from fjm_codegen.harness import compile_emitted
-from fjm_codegen.reference import ReferenceController
-from fjm_codegen.verify import TOLERANCE, TOLERANCE_CORRECTED
+from fjm_codegen.config import schema as config
+from fjm_codegen.codegen import emit
+from fjm_codegen.codegen.harness import compile_emitted
+from fjm_codegen.check.reference import ReferenceController
+from fjm_codegen.check.verify import TOLERANCE, TOLERANCE_CORRECTED
 
 #: Kept modest so that the file runs in well under a minute (about 10 s here).
 EXAMPLES = 1000
@@ -252,8 +253,8 @@ def test_pinv_is_scale_invariant(data):
     """pinv(s M) = pinv(M) / s over the whole double range, exactly singular M included."""
     import casadi as ca
 
-    from fjm_codegen.config import PinvOptions
-    from fjm_codegen.pinv import pseudo_inverse
+    from fjm_codegen.config.schema import PinvOptions
+    from fjm_codegen.law.pinv import pseudo_inverse
 
     shape = data.draw(st.sampled_from([(1, 2), (2, 2), (2, 3), (3, 2), (3, 3)]))
     key = (shape, "svd")
@@ -285,8 +286,8 @@ def test_pinv_guards_do_not_change_well_defined_results(method):
     (the rotation's 0/0 guard), exact rank loss (the cutoff weight). The result is numpy's."""
     import casadi as ca
 
-    from fjm_codegen.config import PinvOptions
-    from fjm_codegen.pinv import pseudo_inverse
+    from fjm_codegen.config.schema import PinvOptions
+    from fjm_codegen.law.pinv import pseudo_inverse
 
     options = PinvOptions(method=method, damping=0.05)
 
@@ -349,7 +350,7 @@ def test_expression_parser_accepts_or_refuses_but_never_crashes(text):
     double, or an ExpressionError; no other exception, no hang, nothing evaluated."""
     import casadi as ca
 
-    from fjm_codegen.expressions import ExpressionError, parse, to_casadi
+    from fjm_codegen.config.expressions import ExpressionError, parse, to_casadi
 
     try:
         expr = parse(text, {"t", "q1", "dq1"})
@@ -397,8 +398,8 @@ def test_mutated_configs_are_accepted_or_refused_by_name(data):
     ConfigError naming a field. Nothing else escapes."""
     import copy
 
-    from fjm_codegen.cli import _emit
-    from fjm_codegen.config import ConfigError
+    from fjm_codegen.cli.main import _emit
+    from fjm_codegen.config.schema import ConfigError
 
     d = _preset_dict()
     for _ in range(data.draw(st.integers(1, 3))):

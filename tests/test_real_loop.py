@@ -12,9 +12,9 @@ import sys
 import numpy as np
 import pytest
 
-from fjm_codegen import config
-from fjm_codegen.harness import STRICT_CFLAGS, compiler
-from fjm_codegen.simulate import simulate
+from fjm_codegen.config import schema as config
+from fjm_codegen.codegen.harness import STRICT_CFLAGS, compiler
+from fjm_codegen.sim.simulate import simulate
 
 GOALS = {"fci": (2e-5, 100.0), "mcu": (1e-4, 100.0)}  # steady error (m), peak torque (N m)
 
@@ -93,9 +93,9 @@ def test_dropout_is_ridden_through_and_recovered_from(tuned):
 
 
 def test_a_controller_runs_only_in_the_loop_it_was_built_for(paper, tmp_path):
-    from fjm_codegen.emit import emit_all
-    from fjm_codegen.loop import Engine, task_error_function
-    from fjm_codegen.model import derive
+    from fjm_codegen.codegen.emit import emit_all
+    from fjm_codegen.sim.loop import Engine, task_error_function
+    from fjm_codegen.model.planar import derive
 
     emitted = emit_all(paper, tasks=["ellipse"], loop="fci")[0]
     eng = Engine(paper.arm, task_error_function(derive(paper.arm), paper.task("ellipse")), source=emitted)

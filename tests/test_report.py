@@ -1,12 +1,10 @@
 """The section 4 report: metric definitions, the paper's claims, the command."""
-import subprocess
-import sys
 
 import numpy as np
 import pytest
 
-from fjm_codegen import report
-from fjm_codegen.simulate import SimulationResult
+from fjm_codegen.reports import figures, markdown, report, runs
+from fjm_codegen.sim.simulate import SimulationResult
 
 
 def synthetic(t, components, u=None, limit=1000.0, horizon=None):
@@ -24,7 +22,7 @@ def synthetic(t, components, u=None, limit=1000.0, horizon=None):
 def test_settling_time_of_an_exponential():
     tau = 0.5
     t = np.linspace(0, 10, 100_001)
-    m = report.metrics(synthetic(t, 0.3 * np.exp(-t / tau)))
+    m = runs.metrics(synthetic(t, 0.3 * np.exp(-t / tau)))
     assert m.settling_time == pytest.approx(tau * np.log(1 / 0.02), abs=2e-4)  # 2 % band
     assert m.overshoot_percent == 0
     assert m.error_at_2s == pytest.approx(0.3 * np.exp(-2 / tau), rel=1e-6)
@@ -37,7 +35,7 @@ def test_overshoot_of_a_damped_oscillation():
     t = np.linspace(0, 10, 200_001)
     # error of a second-order step response: starts at 1, first swing past zero is the classic overshoot
     e = np.exp(-zeta * wn * t) * (np.cos(wd * t) + zeta / np.sqrt(1 - zeta**2) * np.sin(wd * t))
-    m = report.metrics(synthetic(t, e))
+    m = runs.metrics(synthetic(t, e))
     assert m.overshoot_percent == pytest.approx(100 * np.exp(-zeta * np.pi / np.sqrt(1 - zeta**2)), rel=1e-4)
 
 
@@ -46,7 +44,7 @@ def test_saturation_and_torque_settling():
     u = np.zeros((len(t), 2))
     u[t < 0.25, 0] = 1000.0  # at the limit for 0.25 s
     u[:, 1] = np.where(t < 1.0, 50 * np.sin(60 * t), 0.0)  # oscillates at 3000 N m/s until 1 s
-    m = report.metrics(synthetic(t, np.exp(-t), u))
+    m = runs.metrics(synthetic(t, np.exp(-t), u))
     assert m.time_saturated == pytest.approx(0.25, abs=1.5e-3)
     assert m.peak_torque == 1000.0
     assert 0.9 < m.torque_settling_time <= 1.002
@@ -64,8 +62,8 @@ def built(paper, tmp_path_factory):
 def test_report_files(built):
     out, _ = built
     text = (out / "report.md").read_text()
-    assert report.STATELESS not in text and "loop" not in text.split("## Set-up")[1].split("## Metrics")[0]
-    for name, _caption in report.FIGURES:
+    assert runs.STATELESS not in text and "loop" not in text.split("## Set-up")[1].split("## Metrics")[0]
+    for name, _caption in markdown.FIGURES:
         assert (out / name).read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
         assert f"({name})" in text
     assert "rate_effect.png" in text
@@ -128,7 +126,7 @@ def test_sampled_rates_in_report(built):
 
 
 def _edit_paper(old: str, new: str) -> str:
-    from fjm_codegen.config import preset_path
+    from fjm_codegen.config.schema import preset_path
 
     text = preset_path("paper").read_text()
     assert old in text
@@ -138,28 +136,28 @@ def _edit_paper(old: str, new: str) -> str:
 def test_paper_preset_is_recognised_by_content_not_by_name(paper, three_link, tmp_path):
     from dataclasses import replace
 
-    from fjm_codegen import config
+    from fjm_codegen.config import schema as config
 
     def load(text):
         path = tmp_path / "my_arm.toml"
         path.write_text(text)
         return config.load(path)
 
-    assert report.is_paper_preset(paper)
-    assert report.is_paper_preset(load(_edit_paper("", "# a copy under another name\n")))
-    assert report.is_paper_preset(load(_edit_paper('"0.2"', '"0.20"')))  # the same expression, written differently
-    assert report.is_paper_preset(replace(paper, tasks={k: replace(t, fast_law="corrected")
+    assert runs.is_paper_preset(paper)
+    assert runs.is_paper_preset(load(_edit_paper("", "# a copy under another name\n")))
+    assert runs.is_paper_preset(load(_edit_paper('"0.2"', '"0.20"')))  # the same expression, written differently
+    assert runs.is_paper_preset(replace(paper, tasks={k: replace(t, fast_law="corrected")
                                                         for k, t in paper.tasks.items()}))  # a run option
-    assert not report.is_paper_preset(three_link)
-    assert not report.is_paper_preset(load(_edit_paper("mass          = [8.0, 8.0]", "mass = [8.0, 8.5]")))
-    assert not report.is_paper_preset(load(_edit_paper('"0.2"', '"0.25"')))
-    assert not report.is_paper_preset(load(_edit_paper("[task.angle]", "[task.angle2]")))
-    assert not report.is_paper_preset(replace(paper, tasks={"angle": paper.task("angle")}))
+    assert not runs.is_paper_preset(three_link)
+    assert not runs.is_paper_preset(load(_edit_paper("mass          = [8.0, 8.0]", "mass = [8.0, 8.5]")))
+    assert not runs.is_paper_preset(load(_edit_paper('"0.2"', '"0.25"')))
+    assert not runs.is_paper_preset(load(_edit_paper("[task.angle]", "[task.angle2]")))
+    assert not runs.is_paper_preset(replace(paper, tasks={"angle": paper.task("angle")}))
 
 
 def fake_simulate(config, task, controller="uk", rate=None, horizon=10.0, *, pid_feedback="motor", **kwargs):
     """A stand-in for simulate with the right shapes: a decaying error; the link-side PID diverges at 0.3 s."""
-    from fjm_codegen.simulate import SimulationResult
+    from fjm_codegen.sim.simulate import SimulationResult
 
     task_obj, n = config.task(task), config.arm.n
     diverged = controller == "pid" and pid_feedback == "link"
@@ -178,7 +176,7 @@ def fake_simulate(config, task, controller="uk", rate=None, horizon=10.0, *, pid
 
 
 def _arm_config(n: int):
-    from fjm_codegen import config
+    from fjm_codegen.config import schema as config
 
     arm = {"mass": [1.0] * n, "length": [0.5] * n, "com": [0.25] * n, "inertia": [0.02] * n,
            "motor_inertia": [0.01] * n, "stiffness": [500.0] * n, "torque_limit": 20.0}
@@ -195,12 +193,12 @@ def _arm_config(n: int):
 
 @pytest.mark.parametrize("n", [1, 2, 4])
 def test_generic_report_of_every_task_kind(n, tmp_path, monkeypatch):
-    monkeypatch.setattr(report, "simulate", fake_simulate)
+    monkeypatch.setattr(runs, "simulate", fake_simulate)
     cfg = _arm_config(n)
     res = report.build_report(cfg, tmp_path, horizon=6.0, progress=False, command="fjm-codegen report ...")
     assert not res["paper"] and res["claims"] == []
     text = (tmp_path / "report.md").read_text()
-    names = report.generic_figure_names(cfg)
+    names = figures.generic_figure_names(cfg)
     assert list(names) == ["hold", "spin", "reach", "first"]
     assert [f for f, _ in names["reach"]][-1] == "reach_path.png"
     assert "spin_rates.png" in dict(names["spin"]) and "hold_angles.png" in dict(names["hold"])
@@ -218,25 +216,25 @@ def test_generic_report_of_every_task_kind(n, tmp_path, monkeypatch):
     assert "PID (link): diverges at t = 0.300 s" in text
     rows = (tmp_path / "metrics.csv").read_text().splitlines()
     keys = [tuple(r.split(",")[:2]) for r in rows[1:]]
-    assert keys == [(t, f'"{c}"') for t in ("hold", "spin", "reach") for c in report.GENERIC_LABELS] + [
+    assert keys == [(t, f'"{c}"') for t in ("hold", "spin", "reach") for c in runs.GENERIC_LABELS] + [
         ("first", '"U-K"'), ("first", '"U-K (corrected fast law)"')]
 
 
 def test_metrics_table_columns_are_defined_once():
     """Both reports take their columns from one list: a new entry (say, a verdict) appears in every table."""
-    m = report.Metrics(0.5, 1.0, 1e-3, 1e-4, 5e-5, 20.0, 0.0, 0.1, None, "saturated")
-    lines = report._metrics_table({("a", "U-K"): m}, "a", "rad", ["U-K"])
-    assert lines[0].count("|") == len(report._metric_columns("rad")) + 2
+    m = runs.Metrics(0.5, 1.0, 1e-3, 1e-4, 5e-5, 20.0, 0.0, 0.1, None, "saturated")
+    lines = markdown._metrics_table({("a", "U-K"): m}, "a", "rad", ["U-K"])
+    assert lines[0].count("|") == len(markdown._metric_columns("rad")) + 2
     assert lines[0].startswith("| controller | verdict |")
-    assert lines[1] == "| --- |" + " ---: |" * len(report._metric_columns("rad"))
+    assert lines[1] == "| --- |" + " ---: |" * len(markdown._metric_columns("rad"))
     assert lines[2] == "| U-K | saturated | 0.5 | 1 | 1.00e-03 | 1.00e-04 | 5.00e-05 | 20 | 0 | 0.1 |"
 
 
 @pytest.fixture(scope="module")
 def three_link_report(tmp_path_factory):
     """The command itself, in-process, on the three-link preset (an end-effector and a raw task)."""
-    from fjm_codegen import cli
-    from fjm_codegen.config import preset_path
+    from fjm_codegen.cli import main as cli
+    from fjm_codegen.config.schema import preset_path
 
     out = tmp_path_factory.mktemp("three_link_report")
     code = cli.main(["report", "--config", str(preset_path("three_link")), "--out", str(out)])
@@ -248,7 +246,7 @@ def test_report_command_on_the_three_link_preset(three_link_report, three_link):
     assert code == 0
     text = (out / "report.md").read_text()
     assert "(3 links)" in text and "checks none of the paper's claims" in text
-    for rows in report.generic_figure_names(three_link).values():
+    for rows in figures.generic_figure_names(three_link).values():
         for file_name, _ in rows:
             assert (out / file_name).read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
             assert f"({file_name})" in text
@@ -257,7 +255,7 @@ def test_report_command_on_the_three_link_preset(three_link_report, three_link):
 
     with open(out / "metrics.csv", newline="") as f:
         rows = {(r["task"], r["controller"]): r for r in csv.DictReader(f)}
-    assert set(rows) == {("circle", c) for c in report.GENERIC_LABELS} | {
+    assert set(rows) == {("circle", c) for c in runs.GENERIC_LABELS} | {
         ("level_tool", "U-K"), ("level_tool", "U-K (corrected fast law)")}
     uk, pid = rows[("circle", "U-K")], rows[("circle", "PID (motor)")]
     assert float(uk["error_at_2s"]) < float(pid["error_at_2s"]) / 10  # the runs are real
@@ -267,8 +265,8 @@ def test_report_command_on_the_three_link_preset(three_link_report, three_link):
 
 
 def test_compare_fast_laws_on_the_three_link_preset(tmp_path, capsys):
-    from fjm_codegen import cli
-    from fjm_codegen.config import preset_path
+    from fjm_codegen.cli import main as cli
+    from fjm_codegen.config.schema import preset_path
 
     code = cli.main(["compare-fast-laws", "--config", str(preset_path("three_link")), "--out", str(tmp_path),
                      "--monte-carlo", "1", "--uncertainty", "0.01"])
@@ -302,7 +300,7 @@ fast = { k = 10.0, C1 = -100.0 }
 
 
 def test_report_of_a_one_link_arm(tmp_path):
-    from fjm_codegen import config
+    from fjm_codegen.config import schema as config
 
     path = tmp_path / "one_link.toml"
     path.write_text(ONE_LINK)
@@ -311,7 +309,7 @@ def test_report_of_a_one_link_arm(tmp_path):
     assert not res["paper"]
     assert sorted(p.name for p in res["figures"]) == ["swing_angles.png", "swing_error.png", "swing_torques.png"]
     m = res["metrics"]
-    assert set(m) == {("swing", c) for c in report.GENERIC_LABELS}
+    assert set(m) == {("swing", c) for c in runs.GENERIC_LABELS}
     uk, pid = m[("swing", "U-K")], m[("swing", "PID (motor)")]
     assert uk.diverged_at is None and pid.diverged_at is None
     assert uk.steady_max < 2e-3 and uk.steady_max < pid.steady_max  # the reference starts at q = 0: no settling time
@@ -325,7 +323,7 @@ def test_report_of_a_one_link_arm(tmp_path):
 @pytest.fixture(scope="module")
 def fci_report(tmp_path_factory):
     """``report --loop fci`` on the paper preset, the command itself, in-process."""
-    from fjm_codegen import cli
+    from fjm_codegen.cli import main as cli
 
     out = tmp_path_factory.mktemp("fci_report")
     code = cli.main(["report", "--loop", "fci", "--out", str(out)])
@@ -346,7 +344,7 @@ def test_report_through_the_fci_loop(fci_report, paper, capsys):
     assert text.startswith("# Section 4 of the paper through the loop `fci`")
     assert "--loop fci`" in text.splitlines()[2]  # the regenerate command
     assert paper.loop("fci").describe() in text
-    for name, _caption in report.FIGURES:
+    for name, _caption in markdown.FIGURES:
         assert (out / name).read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
         assert f"({name})" in text
     # the loop sets the rate: no rate section; the claims are about the ideal loop: none checked
@@ -354,15 +352,15 @@ def test_report_through_the_fci_loop(fci_report, paper, capsys):
     assert "| where | the paper says |" not in text and "about the ideal loop" in text
     assert text.count("| controller | verdict |") == 3
     rows = _csv_rows(out / "metrics.csv")
-    assert set(rows) == {(task, label) for task in report.PAPER_TASKS
-                         for label in list(report.CONTROLLERS) + [report.CORRECTED, report.STATELESS]}
+    assert set(rows) == {(task, label) for task in runs.PAPER_TASKS
+                         for label in list(runs.CONTROLLERS) + [runs.CORRECTED, runs.STATELESS]}
     assert {r["rate_hz"] for r in rows.values()} == {"1000"}
-    for task in report.PAPER_TASKS:
+    for task in runs.PAPER_TASKS:
         # the paper's fast poles (-1e3, -1e4 rad/s) need about 10 kHz: at 1 kHz the U-K run is not ok,
         # and the stateless controller (rates by differences, no delay compensation) does worse still
         assert rows[(task, "U-K")]["verdict"] != "ok", task
-        assert rows[(task, report.STATELESS)]["verdict"] == "diverged", task
-        assert f"| {report.STATELESS}: diverges at t = " in text
+        assert rows[(task, runs.STATELESS)]["verdict"] == "diverged", task
+        assert f"| {runs.STATELESS}: diverges at t = " in text
 
 
 def test_report_through_the_ideal_loop(paper, tmp_path):
@@ -371,18 +369,18 @@ def test_report_through_the_ideal_loop(paper, tmp_path):
                               command="fjm-codegen report --out r --loop ideal")
     assert res["claims"] == [] and res["loop"].name == "ideal"
     m = res["metrics"]
-    for task in report.PAPER_TASKS:
+    for task in runs.PAPER_TASKS:
         assert m[(task, "U-K")].verdict == "ok", task
-        assert m[(task, report.STATELESS)].verdict == "ok", task  # nothing to estimate in the ideal loop
+        assert m[(task, runs.STATELESS)].verdict == "ok", task  # nothing to estimate in the ideal loop
         assert res["runs"][(task, "U-K")].loop.name == "ideal"
         assert res["runs"][(task, "PID (motor)")].rate == 10_000
     text = (tmp_path / "report.md").read_text()
-    assert "Loop `ideal`" in text and f"| {report.STATELESS} | ok |" in text
+    assert "Loop `ideal`" in text and f"| {runs.STATELESS} | ok |" in text
 
 
 def test_generic_report_through_a_loop_runs_everything_through_it(tmp_path, monkeypatch):
     """Any config: every run gets the loop, the stateless row runs the stateless controller."""
-    from fjm_codegen import config
+    from fjm_codegen.config import schema as config
 
     calls = []
 
@@ -390,7 +388,7 @@ def test_generic_report_through_a_loop_runs_everything_through_it(tmp_path, monk
         calls.append((task, controller, kwargs.get("loop"), kwargs.get("stateless", False)))
         return fake_simulate(cfg, task, controller, rate, horizon, **kwargs)
 
-    monkeypatch.setattr(report, "simulate", recording)
+    monkeypatch.setattr(runs, "simulate", recording)
     base = _arm_config(2)
     loop = config.LoopModel(name="slow", rate=500.0, delay=1, velocity="estimated")
     cfg = config.Config(arm=base.arm, tasks=base.tasks, loops={"slow": loop})
@@ -400,14 +398,15 @@ def test_generic_report_through_a_loop_runs_everything_through_it(tmp_path, monk
     text = (tmp_path / "report.md").read_text()
     assert ", through the loop `slow`" in text.splitlines()[0] and loop.describe() in text
     assert "generate --loop slow" in text and "Continuous mode" not in text
-    assert f"| {report.STATELESS} |" in text
+    assert f"| {runs.STATELESS} |" in text
     assert {r["rate_hz"] for r in _csv_rows(tmp_path / "metrics.csv").values()} == {"500"}
 
 
 def test_compare_fast_laws_through_the_mcu_loop(tmp_path, capsys, monkeypatch):
     """``compare-fast-laws --loop mcu``: the tracking rows and the Monte-Carlo runs go through the loop."""
-    from fjm_codegen import cli, fast_law_report
-    from fjm_codegen.simulate import simulate
+    from fjm_codegen.cli import main as cli
+    from fjm_codegen.reports import fast_laws as fast_law_report
+    from fjm_codegen.sim.simulate import simulate
 
     monkeypatch.setattr(fast_law_report, "run_target_cost", lambda *a, **k: {})  # QEMU cost: not the point here
     code = cli.main(["compare-fast-laws", "--loop", "mcu", "--out", str(tmp_path), "--monte-carlo", "1",

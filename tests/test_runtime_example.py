@@ -21,10 +21,10 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from fjm_codegen import config
-from fjm_codegen.harness import compiler
-from fjm_codegen.reference import ReferenceController, bias, end_effector, mass_matrix
-from fjm_codegen.verify import TOLERANCE
+from fjm_codegen.config import schema as config
+from fjm_codegen.codegen.harness import compiler
+from fjm_codegen.check.reference import ReferenceController, bias, end_effector, mass_matrix
+from fjm_codegen.check.verify import TOLERANCE
 
 ROOT = Path(__file__).resolve().parent.parent
 EXAMPLE = ROOT / "examples" / "follow_trajectory.c"

@@ -13,11 +13,12 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from fjm_codegen import config, emit
-from fjm_codegen.harness import CompiledController, compile_emitted
-from fjm_codegen.model import combined_last_link
-from fjm_codegen.reference import ReferenceController
-from fjm_codegen.verify import sample_states
+from fjm_codegen.config import schema as config
+from fjm_codegen.codegen import emit
+from fjm_codegen.codegen.harness import CompiledController, compile_emitted
+from fjm_codegen.model.planar import combined_last_link
+from fjm_codegen.check.reference import ReferenceController
+from fjm_codegen.check.verify import sample_states
 
 ROOT = Path(__file__).resolve().parent.parent
 RUNTIME = ROOT / "examples" / "runtime.toml"
@@ -226,7 +227,7 @@ def test_closed_loop_commands_skip_input_tasks_with_a_warning(capsys):
     """report and compare-fast-laws keep the closed-form tasks of a mixed config and say which they skip."""
     import tomllib
 
-    from fjm_codegen import cli
+    from fjm_codegen.cli import main as cli
 
     data = tomllib.loads(RUNTIME.read_text())
     data["task"]["ellipse"] = {"kind": "end_effector", "x_d": "0.3*sin(t)", "y_d": "-0.6*cos(t)",
@@ -265,7 +266,7 @@ def _stateful(emitted, tmp_path):
     import ctypes
     import subprocess
 
-    from fjm_codegen.harness import STRICT_CFLAGS, compiler
+    from fjm_codegen.codegen.harness import STRICT_CFLAGS, compiler
 
     d = tmp_path / emitted.task
     d.mkdir()
@@ -334,9 +335,9 @@ def test_stateful_ellipse_through_r_equals_builtin(runtime_cfg, paper, tmp_path)
 def test_stateful_predictor_carries_the_payload(runtime_cfg, tmp_path):
     """carry's step with a payload equals a controller built on the merged-link arm whose estimator gain is
     designed on the arm without payload (what carry's is): the delay predictor uses p's payload."""
-    from fjm_codegen.estimator import design
-    from fjm_codegen.law import build_law
-    from fjm_codegen.model import derive
+    from fjm_codegen.law.estimator import design
+    from fjm_codegen.law.uk import build_law
+    from fjm_codegen.model.planar import derive
 
     payload = (2.0, 0.6, 0.0)
     (carry,) = emit.emit_all(runtime_cfg, tasks=["carry"], loop="mcu")

@@ -22,8 +22,9 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from fjm_codegen import config, emit
-from fjm_codegen.harness import STRICT_CFLAGS, CompiledController, compiler
+from fjm_codegen.config import schema as config
+from fjm_codegen.codegen import emit
+from fjm_codegen.codegen.harness import STRICT_CFLAGS, CompiledController, compiler
 
 ROOT = Path(__file__).resolve().parent.parent
 DRIVER = ROOT / "tests" / "c" / "sanitize_driver.c"

@@ -1,11 +1,11 @@
-"""fjm_codegen.signals: reference inputs from CSV files, against the functions they sample."""
+"""fjm_codegen.sim.signals: reference inputs from CSV files, against the functions they sample."""
 import math
 
 import numpy as np
 import pytest
 
-from fjm_codegen import signals
-from fjm_codegen.signals import ReferenceError, from_function, load_reference, table
+from fjm_codegen.sim import signals
+from fjm_codegen.sim.signals import ReferenceError, from_function, load_reference, table
 
 
 def ellipse(t):

@@ -5,8 +5,10 @@ import sys
 import numpy as np
 import pytest
 
-from fjm_codegen import emit, law, model
-from fjm_codegen.simulate import numpy_plant, simulate
+from fjm_codegen.codegen import emit
+from fjm_codegen.law import uk as law
+from fjm_codegen.model import planar as model
+from fjm_codegen.sim.simulate import numpy_plant, simulate
 
 
 def run_cli(*args):
@@ -55,7 +57,7 @@ def test_three_link_raw_task_c_and_numpy_agree(three_link):
 
 
 def test_numpy_plant_matches_casadi_plant(paper, rng):
-    from fjm_codegen.plant import plant_rhs
+    from fjm_codegen.model.plant import plant_rhs
 
     f = plant_rhs(model.derive(paper.arm))
     for _ in range(20):
@@ -114,7 +116,7 @@ def test_link_side_pid_diverges_motor_side_does_not(paper, task):
 
 
 def test_pid_c_and_numpy_laws_agree(paper, rng):
-    from fjm_codegen.pid import NumpyPid, pid_function
+    from fjm_codegen.sim.pid import NumpyPid, pid_function
 
     m = model.derive(paper.arm)
     for name in paper.tasks:
@@ -141,7 +143,7 @@ def test_csv_columns_and_values(paper, tmp_path):
     data = np.loadtxt(path, delimiter=",", skiprows=1)
     np.testing.assert_array_equal(data[:, 0], r.t)
     # error is ||p - p_d|| computed independently here from the link angles
-    from fjm_codegen.reference import end_effector
+    from fjm_codegen.check.reference import end_effector
 
     p = np.array([end_effector(paper.arm, q) for q in data[:, 1:3]])
     p_d = np.column_stack([0.3 * np.sin(data[:, 0]), -0.6 * np.cos(data[:, 0])])
@@ -205,7 +207,9 @@ def test_a_chattering_continuous_run_gives_up_in_one_line(monkeypatch):
     """A saturated PID on an unreachable path chatters: LSODA would crawl for hours. It stops, and says why."""
     from pathlib import Path
 
-    from fjm_codegen import cli, config, simulate as sim
+    from fjm_codegen.cli import main as cli
+    from fjm_codegen.config import schema as config
+    from fjm_codegen.sim import simulate as sim
 
     monkeypatch.setattr(sim, "MAX_CONTINUOUS_EVALUATIONS", 20_000)
     far = Path(__file__).parent / "configs" / "far_circle.toml"

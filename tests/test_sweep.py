@@ -6,12 +6,14 @@ import sys
 import numpy as np
 import pytest
 
-from fjm_codegen import closed_loop as cl
-from fjm_codegen.scenario import Scenario
-from fjm_codegen import plant, reference, simulate
-from fjm_codegen.config import Gains
-from fjm_codegen.model import derive
-from fjm_codegen.sweep import COLUMNS, MC_COLUMNS, GridError, parse_grid, run_sweep
+from fjm_codegen.design import closed_loop as cl
+from fjm_codegen.sim.scenario import Scenario
+from fjm_codegen.model import plant
+from fjm_codegen.check import reference
+from fjm_codegen.sim import simulate
+from fjm_codegen.config.schema import Gains
+from fjm_codegen.model.planar import derive
+from fjm_codegen.design.sweep import COLUMNS, MC_COLUMNS, GridError, parse_grid, run_sweep
 
 CORNERS = [(1.0, -100.0), (1.0, -5.0), (10.0, -100.0), (10.0, -5.0)]  # of the Fig. 11 grid
 

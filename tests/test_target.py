@@ -166,7 +166,7 @@ def test_call_graph_from_disassembly():
 
 
 def test_target_command(capsys):
-    from fjm_codegen.cli import main
+    from fjm_codegen.cli.main import main
 
     assert main(["target", "--task", "angle", "--real", "float", "--states", "4", "--reps", "1"]) == 0
     out = capsys.readouterr().out
@@ -179,7 +179,7 @@ def test_target_dir_checks_the_files_on_disk(tmp_path, capsys):
     """--dir runs the files as written by 'generate --real float', not a fresh emission: a float
     build passes; the same build with one constant altered on disk fails, while a fresh
     emission (no --dir) still passes."""
-    from fjm_codegen.cli import main
+    from fjm_codegen.cli.main import main
 
     out = tmp_path / "gen32"
     assert main(["generate", "--real", "float", "--task", "angle", "--out", str(out)]) == 0
@@ -202,7 +202,7 @@ def test_target_dir_checks_the_files_on_disk(tmp_path, capsys):
 
 
 def test_target_dir_with_a_double_build_and_real_float(tmp_path, capsys):
-    from fjm_codegen.cli import main
+    from fjm_codegen.cli.main import main
 
     out = tmp_path / "gen"
     assert main(["generate", "--task", "velocity", "--out", str(out)]) == 0
@@ -216,7 +216,7 @@ def test_target_dir_with_a_double_build_and_real_float(tmp_path, capsys):
                                          (["target", "--real", "half"], "--real"),
                                          (["target", "--task", "nope"], "task")])
 def test_target_command_bad_input(capsys, argv, field):
-    from fjm_codegen.cli import main
+    from fjm_codegen.cli.main import main
 
     assert main(argv) == 2
     err = capsys.readouterr().err.strip().splitlines()
@@ -264,7 +264,7 @@ def test_stateful_double_ellipse_on_target(paper):
 
 
 def _ellipse_signal():
-    from fjm_codegen import signals
+    from fjm_codegen.sim import signals
 
     return signals.from_function(("px", "py"), lambda t: [0.3 * np.sin(t), 0.3 * np.cos(t), -0.3 * np.sin(t),
                                                           -0.6 * np.cos(t), 0.6 * np.sin(t), 0.6 * np.cos(t)])
@@ -275,7 +275,7 @@ def test_stateful_step_with_r_and_p_on_target(real):
     """track (r, gains, payload) through the 'mcu' loop on QEMU: the step gets r at the time its torque acts
     and p with a payload the recorded run's plant carries; bit for bit the host's build (float), the
     independent Python evaluation of every step within the stateful tolerances, the same statuses."""
-    from fjm_codegen import config
+    from fjm_codegen.config import schema as config
 
     cfg = config.load(ROOT / "examples" / "runtime.toml")
     check = target.check_steps_on_target(cfg, "track", real, "mcu", count=32, reps=2, with_footprint=False,
@@ -322,7 +322,7 @@ def test_stateful_firmware_reports_fail_on_wrong_expectation(paper, tmp_path):
 
 
 def test_target_loop_command(capsys):
-    from fjm_codegen.cli import main
+    from fjm_codegen.cli.main import main
 
     assert main(["target", "--loop", "fci", "--task", "angle", "--real", "float", "--states", "12",
                  "--reps", "1"]) == 0
@@ -334,7 +334,7 @@ def test_target_loop_command(capsys):
 
 def test_target_loop_dir(tmp_path, capsys):
     """--loop with --dir runs the stateful files as written; a stateless build there is bad input."""
-    from fjm_codegen.cli import main
+    from fjm_codegen.cli.main import main
 
     out = tmp_path / "gen"
     assert main(["generate", "--loop", "fci", "--real", "float", "--task", "velocity", "--out", str(out)]) == 0
@@ -355,7 +355,7 @@ RUNTIME_CONFIG = os.path.join(os.path.dirname(os.path.dirname(os.path.abspath(__
 
 @pytest.fixture(scope="module")
 def runtime_cfg():
-    from fjm_codegen import config
+    from fjm_codegen.config import schema as config
 
     return config.load(RUNTIME_CONFIG)
 
@@ -390,8 +390,8 @@ def test_runtime_float_on_target(runtime_cfg, runtime_checks, task):
 
 def test_runtime_budget_counts_the_rounding_of_r_and_p(runtime_cfg):
     """The float budget's input term includes r and p: at a state with a payload it is larger than (t, x) alone."""
-    from fjm_codegen.emit import pinv_for
-    from fjm_codegen.reference import ReferenceController
+    from fjm_codegen.codegen.emit import pinv_for
+    from fjm_codegen.check.reference import ReferenceController
 
     cases = target.make_cases(runtime_cfg, "track", "float", 4)
     ref = ReferenceController(runtime_cfg.arm, runtime_cfg.task("track"), pinv_for(runtime_cfg.pinv, "float"))
@@ -425,7 +425,7 @@ def test_runtime_cost_against_the_baked_ellipse(runtime_checks):
 
 
 def test_target_command_prints_the_cost_ratio(capsys):
-    from fjm_codegen.cli import main
+    from fjm_codegen.cli.main import main
 
     assert main(["target", "--config", RUNTIME_CONFIG, "--task", "carry", "--real", "float", "--states", "4",
                  "--reps", "2"]) == 0
@@ -443,7 +443,7 @@ def test_target_command_prints_the_cost_ratio(capsys):
 def test_target_runtime_bad_input(tmp_path, capsys):
     """A build whose r/p sizes differ from the config's task, and --loop run of a task with inputs but no
     --reference: exit 2, one line."""
-    from fjm_codegen.cli import main
+    from fjm_codegen.cli.main import main
 
     out = tmp_path / "gen"
     assert main(["generate", "--config", RUNTIME_CONFIG, "--task", "track", "--real", "float", "--out", str(out)]) == 0

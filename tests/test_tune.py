@@ -8,11 +8,12 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from fjm_codegen import config, simulate
-from fjm_codegen.closed_loop import METRICS, closed_loop
-from fjm_codegen.scenario import Scenario
-from fjm_codegen.config import Gains
-from fjm_codegen.tune import Evaluation, TuneError, TuneResult, dump_toml, tune
+from fjm_codegen.config import schema as config
+from fjm_codegen.sim import simulate
+from fjm_codegen.design.closed_loop import METRICS, closed_loop
+from fjm_codegen.sim.scenario import Scenario
+from fjm_codegen.config.schema import Gains
+from fjm_codegen.design.tune import Evaluation, TuneError, TuneResult, dump_toml, tune
 
 SMALL = dict(horizon=1.0, grid=5, max_evaluations=30)
 LIGHT_ARM = Path(__file__).parent / "data" / "light_arm.toml"

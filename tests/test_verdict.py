@@ -6,9 +6,10 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from fjm_codegen import config, verdict
-from fjm_codegen.loop import METRICS
-from fjm_codegen.simulate import simulate
+from fjm_codegen.config import schema as config
+from fjm_codegen.sim import verdict
+from fjm_codegen.sim.loop import METRICS
+from fjm_codegen.sim.simulate import simulate
 
 CONFIGS = Path(__file__).parent / "configs"
 
@@ -73,7 +74,7 @@ def test_reference_outside_the_workspace_is_lost():
 def test_engine_metrics_agree_with_the_recorded_trajectory(paper):
     """The C accumulators against row_metrics on the same sampled rows (every sample recorded)."""
     r = simulate(paper, "ellipse", rate=2_000, horizon=2.0)
-    from fjm_codegen.loop import default_windows
+    from fjm_codegen.sim.loop import default_windows
 
     rows = verdict.row_metrics(r.t, r.error, r.u, r.status, 1000.0, default_windows(2.0), None, 2.0)
     for name in ("ise", "torque_cost", "peak_torque", "saturation_time", "saturation_after",

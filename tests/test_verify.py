@@ -5,10 +5,12 @@ import tomllib
 import numpy as np
 import pytest
 
-from fjm_codegen import cli, config, emit
-from fjm_codegen.harness import compile_emitted
-from fjm_codegen.reference import ReferenceController
-from fjm_codegen.verify import (FAR_SHARE, SINGULAR_SHARE, TOLERANCE, header_mismatches, sample_states,
+from fjm_codegen.cli import main as cli
+from fjm_codegen.config import schema as config
+from fjm_codegen.codegen import emit
+from fjm_codegen.codegen.harness import compile_emitted
+from fjm_codegen.check.reference import ReferenceController
+from fjm_codegen.check.verify import (FAR_SHARE, SINGULAR_SHARE, TOLERANCE, header_mismatches, sample_states,
                                 verify_controller)
 
 # A Spong-like single elastic joint: a 1 kg, 0.5 m rod, a light motor, a soft joint, a small motor.
@@ -138,7 +140,7 @@ def _task(name, **kw):
 
 
 def _angle_task(q_d):
-    from fjm_codegen.expressions import parse
+    from fjm_codegen.config.expressions import parse
 
     return _task("angle", q_d=tuple(parse(e, {"t"}) for e in q_d))
 

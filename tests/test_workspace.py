@@ -1,4 +1,4 @@
-"""Reachability of end-effector references (fjm_codegen/workspace.py) and the generate warning.
+"""Reachability of end-effector references (fjm_codegen/model/workspace.py) and the generate warning.
 
 Every expected exit time, radius and distance below is worked out by hand in
 closed form (in the comments) and compared with a stated tolerance; the
@@ -11,8 +11,8 @@ import sys
 import numpy as np
 import pytest
 
-from fjm_codegen import config
-from fjm_codegen.workspace import WINDOW, check_config, check_reachability, workspace_radii
+from fjm_codegen.config import schema as config
+from fjm_codegen.model.workspace import WINDOW, check_config, check_reachability, workspace_radii
 
 GAINS = 'slow = { k = 5.0, C1 = -20.0 }\nfast = { k = 10.0, C1 = -100.0 }\n'
 T_TOL = 1e-6  # s, on exit times (the search bisects to about 1e-12 s)

@@ -1,0 +1,81 @@
+"""``fjm-codegen identify``: estimate the arm from a logged run and write it as a config."""
+
+from __future__ import annotations
+
+import argparse
+from pathlib import Path
+
+EPILOG = """\
+log (--log): CSV with a header and the columns t (s, increasing, uniformly
+sampled), q_link_i and q_motor_i (rad), u_i (N m, the torque applied from that
+sample on) for i = 1..n; other columns are ignored. fjm-codegen simulate --out
+writes such a file (through --loop its meas_q_link_i / meas_q_motor_i are the
+measured angles).
+
+method: zero-phase Butterworth low-pass (filtfilt, order 4, --cutoff Hz) of
+angles and torques, central differences for rates and accelerations; the
+motor and link equations as a regressor linear in the base parameters (CasADi
+AD of the symbolic model); weighted least squares with standard errors.
+A parameter with a relative standard error above --max-rel-error is reported
+as not determined and keeps its nominal value. --refine then fits the full
+flexible plant's simulated angles to the logged ones over 20 windows of 50
+samples (IPOPT with a Gauss-Newton Hessian). Printed: each parameter with
+nominal value, estimate, standard error and status, and the residual RMS of
+each equation.
+
+written (--out): the nominal config with the identified [arm]. The link
+masses cannot be identified: they keep their nominal values, and centres of
+mass and inertias are chosen to reproduce the identified combinations (the
+identified D(q) and G(q)). Regenerate the controllers with
+fjm-codegen generate --config identified.toml.
+"""
+
+
+def run(args) -> int:
+    import tomllib
+
+    from fjm_codegen.cli.common import UsageError, _load_config, output_file
+    from fjm_codegen.config.schema import ConfigError, from_dict, preset_path
+    from fjm_codegen.ident.identify import IdentifyError, header_lines, identified_config, identify, read_log
+    from fjm_codegen.design.tune import dump_toml
+
+    out = output_file(args.out, "--out")
+    cfg = _load_config(args)
+    source = Path(args.config) if args.config else preset_path("paper")
+    try:
+        log = read_log(args.log, cfg.arm.n, rate=args.rate)
+        result = identify(cfg, log, cutoff=args.cutoff, max_rel_error=args.max_rel_error, refine=args.refine)
+    except IdentifyError as exc:
+        raise UsageError(str(exc)) from None
+    data = identified_config(tomllib.loads(source.read_text(encoding="utf-8")), result)
+    try:
+        from_dict(data, source=str(out))
+    except ConfigError as exc:
+        raise UsageError(f"--out: the identified arm is not a valid config ({exc})") from None
+    print(result.table())
+    out.write_text("\n".join(header_lines(result)) + dump_toml(data), encoding="utf-8")
+    print(f"{out}: config with the identified arm; regenerate the C with: fjm-codegen generate --config {out}")
+    return 0
+
+
+def register(subparsers, common) -> None:
+    from fjm_codegen.cli.simulate import _positive_float
+
+    p = subparsers.add_parser("identify", help="identify the arm (link combinations, J, K, friction) from a log",
+                              description="Estimate the arm's identifiable link parameters, motor inertias, joint "
+                                          "stiffnesses and friction from a logged run, and write a config.",
+                              epilog=EPILOG, formatter_class=argparse.RawDescriptionHelpFormatter)
+    common(p)
+    p.add_argument("--log", required=True, help="CSV log (columns above)")
+    p.add_argument("--rate", type=_positive_float("Hz"), default=None,
+                   help="sample rate of the log, Hz, checked against its t (default: from t)")
+    p.add_argument("--cutoff", type=_positive_float("Hz"), default=None,
+                   help="low-pass cutoff, Hz (default: 20, at most a fifth of the sample rate)")
+    p.add_argument("--max-rel-error", type=float, default=0.1,
+                   help="relative standard error above which a parameter is not determined (default: 0.1)")
+    p.add_argument("--refine", action="store_true",
+                   help="refine the least-squares estimates by output error over the full flexible plant (IPOPT, "
+                        "Gauss-Newton; 20 windows of 50 samples)")
+    p.add_argument("--out", default="identified.toml", help="config to write (default: identified.toml)")
+    p.add_argument("--quiet", action="store_true", help="accepted for symmetry with the other commands (no progress bar)")
+    p.set_defaults(func=run)

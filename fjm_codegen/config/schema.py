@@ -1,0 +1,704 @@
+"""TOML configuration to validated, immutable objects.
+
+Every error raised here is a :class:`ConfigError` whose message starts with the
+dotted path of the offending field (``arm.mass[1]``, ``task.ellipse.x_d``), so
+that the CLI can print one line that names it.
+"""
+
+from __future__ import annotations
+
+import difflib
+import math
+import re
+import tomllib
+from dataclasses import dataclass, field, replace
+from importlib import resources
+from pathlib import Path
+
+from fjm_codegen.config.expressions import Expression, ExpressionError, parse
+
+
+class ConfigError(ValueError):
+    """A config that cannot be accepted; ``str()`` names the field."""
+
+    def __init__(self, where: str, message: str):
+        super().__init__(f"{where}: {message}")
+        self.where = where
+
+
+TASK_KINDS = ("joint_angle", "joint_velocity", "end_effector", "raw")
+PINV_METHODS = ("svd", "damped")
+FAST_LAWS = ("paper", "corrected")  # "corrected": slow-manifold correction, see law.py
+#: Groups a task may declare in ``runtime = [...]`` and the ``p[]`` slots of each, in layout order.
+RUNTIME_GROUPS = {
+    "gains": ("k_slow", "C1_slow", "k_fast", "C1_fast"),
+    "payload": ("payload_mass", "payload_com", "payload_inertia"),
+}
+_INPUT_NAME = re.compile(r"^[A-Za-z][A-Za-z0-9_]{0,31}$")
+_NAME = re.compile(r"^[a-z][a-z0-9_]{0,31}$")
+#: Optional per-link friction and damping keys of ``[arm]`` (all default to 0).
+FRICTION_KEYS = ("motor_viscous", "motor_coulomb", "joint_damping")
+
+
+@dataclass(frozen=True)
+class Arm:
+    """A planar serial arm with elastic joints (SI units, per-link tuples)."""
+
+    mass: tuple[float, ...]
+    length: tuple[float, ...]
+    com: tuple[float, ...]
+    inertia: tuple[float, ...]
+    motor_inertia: tuple[float, ...]
+    stiffness: tuple[float, ...]
+    gravity: float = 9.81
+    #: Per-joint torque limits, N m: always a tuple of n floats. A single
+    #: number given here (or in the config) is broadcast to every joint.
+    torque_limit: tuple[float, ...] = 1000.0
+    #: Motor viscous friction, N m s/rad (per link; acts on the motor rate).
+    motor_viscous: tuple[float, ...] = ()
+    #: Motor Coulomb friction, N m (per link): ``motor_coulomb * tanh(dq_motor / coulomb_smoothing)``.
+    motor_coulomb: tuple[float, ...] = ()
+    #: Joint damping, N m s/rad (per link; acts on ``dq_motor - dq_link``).
+    joint_damping: tuple[float, ...] = ()
+    #: Rate (rad/s) that smooths the sign of the Coulomb friction.
+    coulomb_smoothing: float = 1e-3
+
+    def __post_init__(self):
+        for key in FRICTION_KEYS:  # absent: no friction (zeros)
+            values = tuple(float(v) for v in getattr(self, key)) or (0.0,) * len(self.mass)
+            if len(values) != len(self.mass):
+                raise ValueError(f"{key} has {len(values)} values for {len(self.mass)} links")
+            object.__setattr__(self, key, values)
+        object.__setattr__(self, "coulomb_smoothing", float(self.coulomb_smoothing))
+        limit = self.torque_limit
+        if isinstance(limit, (int, float)):
+            limit = (float(limit),) * len(self.mass)
+        limit = tuple(float(v) for v in limit)
+        if len(limit) != len(self.mass):
+            raise ValueError(f"torque_limit has {len(limit)} values for {len(self.mass)} links")
+        object.__setattr__(self, "torque_limit", limit)
+
+    @property
+    def n(self) -> int:
+        return len(self.mass)
+
+    @property
+    def has_friction(self) -> bool:
+        """Whether any friction or damping coefficient is nonzero."""
+        return any(v != 0 for key in FRICTION_KEYS for v in getattr(self, key))
+
+    @property
+    def max_torque_limit(self) -> float:
+        """The largest per-joint limit: no ``|u_i|`` exceeds it."""
+        return max(self.torque_limit)
+
+
+@dataclass(frozen=True)
+class Gains:
+    """Gains of one subsystem: constraint gain ``k`` and violation gain ``C1`` (< 0)."""
+
+    k: float
+    C1: float
+
+
+@dataclass(frozen=True)
+class PinvOptions:
+    """How the pseudo-inverse of A M^-1 B is formed.
+
+    ``svd``: Moore-Penrose, singular values <= ``rcond * sigma_max`` dropped
+    (the semantics of ``numpy.linalg.pinv(a, rcond)``). ``damped``: damped
+    least squares ``P = Phi^T (Phi Phi^T + damping^2 I)^-1``.
+    """
+
+    method: str = "svd"
+    rcond: float = 1e-10
+    damping: float = 1e-2
+    sweeps: int = 0  # Jacobi sweeps; 0 picks a default from the matrix size
+
+
+@dataclass(frozen=True)
+class Task:
+    """A servo constraint (eq. 23) with its slow and fast gains.
+
+    Which expression fields are set depends on ``kind``:
+    ``joint_angle`` uses ``q_d``; ``joint_velocity`` uses ``dq_d``;
+    ``end_effector`` uses ``x_d`` and ``y_d``; ``raw`` uses ``A`` and ``c``.
+    ``S`` (optional, any kind) is the null-space torque of eq. (29).
+    """
+
+    name: str
+    kind: str
+    slow: Gains
+    fast: Gains
+    q_d: tuple[Expression, ...] = ()
+    dq_d: tuple[Expression, ...] = ()
+    x_d: Expression | None = None
+    y_d: Expression | None = None
+    A: tuple[tuple[Expression, ...], ...] = ()
+    c: tuple[Expression, ...] = ()
+    S: tuple[Expression, ...] = ()
+    fast_law: str = "paper"
+    #: Names of the run-time reference signals (``inputs = [...]``): each ``s`` reaches
+    #: the controller as ``r[] = [..., s, s', s'', ...]`` (:func:`reference_layout`).
+    inputs: tuple[str, ...] = ()
+    #: Run-time parameters (``runtime = [...]``), a subset of :data:`RUNTIME_GROUPS` in that order.
+    runtime: tuple[str, ...] = ()
+
+    @property
+    def n_r(self) -> int:
+        """Length of the controller's ``r[]`` (three slots per input)."""
+        return 3 * len(self.inputs)
+
+    @property
+    def n_p(self) -> int:
+        """Length of the controller's ``p[]``."""
+        return sum(len(RUNTIME_GROUPS[g]) for g in self.runtime)
+
+    def reference_layout(self) -> tuple[str, ...]:
+        """Slot names of ``r[]``: ``s``, ``s_dot``, ``s_ddot`` input by input."""
+        return tuple(f"{s}{suffix}" for s in self.inputs for suffix in ("", "_dot", "_ddot"))
+
+    def parameter_layout(self) -> tuple[str, ...]:
+        """Slot names of ``p[]``: the gains, then the payload, as declared."""
+        return tuple(name for g in self.runtime for name in RUNTIME_GROUPS[g])
+
+    def parameter_values(self, payload=None) -> tuple[float, ...]:
+        """``p[]`` of the configured gains and ``payload`` (mass, centre, inertia; none by default), as laid out."""
+        values = {"k_slow": self.slow.k, "C1_slow": self.slow.C1, "k_fast": self.fast.k, "C1_fast": self.fast.C1}
+        values.update(zip(RUNTIME_GROUPS["payload"], (0.0, 0.0, 0.0) if payload is None else payload))
+        return tuple(float(values[name]) for name in self.parameter_layout())
+
+    @property
+    def m(self) -> int:
+        """Number of constraint rows."""
+        if self.kind == "end_effector":
+            return 2
+        if self.kind == "raw":
+            return len(self.c)
+        return len(self.q_d or self.dq_d)
+
+
+VELOCITY_MODES = ("measured", "estimated")
+
+
+@dataclass(frozen=True)
+class LoopModel:
+    """How the controller meets the arm: a ``[loop.NAME]`` table.
+
+    Attributes
+    ----------
+    name : str
+    rate : float
+        Control rate, Hz.
+    delay : int
+        Computation delay in samples (0, 1 or 2): the torque computed from the
+        sample at ``t_k`` acts from ``t_k + delay / rate``.
+    link_encoder_bits, motor_encoder_bits : int or None
+        Encoder resolution: an angle is measured as ``round(angle / LSB) * LSB``
+        with ``LSB = 2 pi / 2^bits``; ``None`` is exact.
+    velocity : {"measured", "estimated"}
+        ``measured``: the controller is given the exact rates; ``estimated``:
+        only angles are measured.
+    noise : float
+        Standard deviation (rad) of white noise added to every measured angle.
+    torque_resolution, torque_rate_limit : float or None
+        Torque quantum (N m) and slew-rate limit (N m/s) of the drives.
+    seed : int
+        Seed of the noise (runs are deterministic).
+    max_rate : float
+        For the stateful controller: the fastest an angle can move (rad/s); a
+        measurement that moved further since the last one used is rejected.
+    max_coast : float
+        For the stateful controller: the longest it coasts on its prediction
+        without a usable measurement before it returns zero torque (s).
+    """
+
+    name: str
+    rate: float
+    delay: int = 0
+    link_encoder_bits: int | None = None
+    motor_encoder_bits: int | None = None
+    velocity: str = "measured"
+    noise: float = 0.0
+    torque_resolution: float | None = None
+    torque_rate_limit: float | None = None
+    seed: int = 0
+    max_rate: float = 100.0
+    max_coast: float = 0.01
+
+    def lsb(self, side: str) -> float:
+        """Encoder quantum (rad) of ``side`` (``"link"`` or ``"motor"``); 0 when exact."""
+        bits = self.link_encoder_bits if side == "link" else self.motor_encoder_bits
+        return 0.0 if bits is None else 2.0 * math.pi / 2.0 ** bits
+
+    @property
+    def ideal(self) -> bool:
+        """Exact full-state measurement, no delay, no torque effects."""
+        return (self.delay == 0 and self.link_encoder_bits is None and self.motor_encoder_bits is None
+                and self.velocity == "measured" and self.noise == 0 and self.torque_resolution is None
+                and self.torque_rate_limit is None)
+
+    def describe(self) -> str:
+        """One line: rate, delay, encoders, velocity source, noise, torque effects."""
+        enc = lambda b: "exact" if b is None else f"{b}-bit"  # noqa: E731
+        parts = [f"{self.rate:g} Hz", f"delay {self.delay}", f"link {enc(self.link_encoder_bits)}",
+                 f"motor {enc(self.motor_encoder_bits)}", f"velocity {self.velocity}"]
+        if self.noise:
+            parts.append(f"noise {self.noise:g} rad")
+        if self.torque_resolution:
+            parts.append(f"torque resolution {self.torque_resolution:g} N m")
+        if self.torque_rate_limit:
+            parts.append(f"torque rate limit {self.torque_rate_limit:g} N m/s")
+        return ", ".join(parts)
+
+
+#: Defaults of the optional ``[excite]`` table: joint angle limit (rad, from the
+#: hanging pose), joint rate limit (rad/s) and the fraction of ``arm.torque_limit``
+#: the excitation may use (the rest is left to the controller that tracks it).
+EXCITE_ANGLE_LIMIT = 1.5
+EXCITE_RATE_LIMIT = 3.0
+EXCITE_TORQUE_FRACTION = 0.5
+
+
+@dataclass(frozen=True)
+class ExciteLimits:
+    """Limits of an excitation trajectory (``[excite]``), one value per joint.
+
+    ``torque_limit`` bounds the rigid-body torque ``M q'' + C q' + G + F(q')``
+    of the nominal model along the trajectory.
+    """
+
+    angle_limit: tuple[float, ...]
+    rate_limit: tuple[float, ...]
+    torque_limit: tuple[float, ...]
+
+
+@dataclass(frozen=True)
+class Config:
+    arm: Arm
+    tasks: dict[str, Task]
+    pinv: PinvOptions = field(default_factory=PinvOptions)
+    source: str = "<built-in>"
+    loops: dict[str, LoopModel] = field(default_factory=dict)
+    #: ``[excite]``: limits of ``fjm-codegen excite`` (defaults when the table is absent).
+    excite: ExciteLimits | None = None
+
+    def excite_limits(self) -> ExciteLimits:
+        """The ``[excite]`` limits, or the documented defaults."""
+        if self.excite is not None:
+            return self.excite
+        n = self.arm.n
+        return ExciteLimits(angle_limit=(EXCITE_ANGLE_LIMIT,) * n, rate_limit=(EXCITE_RATE_LIMIT,) * n,
+                            torque_limit=tuple(EXCITE_TORQUE_FRACTION * v for v in self.arm.torque_limit))
+
+    def task(self, name: str) -> Task:
+        if name not in self.tasks:
+            raise ConfigError("task", _unknown(name, self.tasks, "task"))
+        return self.tasks[name]
+
+    def loop(self, name: str) -> LoopModel:
+        """The loop model ``[loop.NAME]``; an unknown name is a ConfigError naming ``--loop``."""
+        if name not in self.loops:
+            known = f"known: {', '.join(sorted(self.loops))}" if self.loops else "the config defines no [loop.NAME]"
+            hint = _unknown(name, self.loops, "loop") if self.loops else f"unknown loop '{name}' ({known})"
+            raise ConfigError("--loop", hint)
+        return self.loops[name]
+
+    def with_gains(self, name: str, slow: Gains | None = None, fast: Gains | None = None) -> "Config":
+        """A copy with the gains of task ``name`` replaced."""
+        task = self.task(name)
+        new = replace(task, slow=slow or task.slow, fast=fast or task.fast)
+        return replace(self, tasks={**self.tasks, name: new})
+
+
+# ---------------------------------------------------------------- loading
+
+
+def preset_path(name: str = "paper") -> Path:
+    """Path of a built-in preset (works from a checkout and from a wheel)."""
+    return Path(str(resources.files("fjm_codegen.config.presets").joinpath(f"{name}.toml")))
+
+
+def load(path: str | Path | None = None) -> Config:
+    """Load and validate a config file; ``None`` loads the built-in paper preset."""
+    path = Path(path) if path is not None else preset_path("paper")
+    try:
+        data = tomllib.loads(path.read_text(encoding="utf-8"))
+    except FileNotFoundError:
+        raise ConfigError(str(path), "config file does not exist") from None
+    except (OSError, UnicodeDecodeError) as exc:
+        raise ConfigError(str(path), f"cannot read config file ({exc.__class__.__name__})") from None
+    except tomllib.TOMLDecodeError as exc:
+        raise ConfigError(str(path), f"not valid TOML: {exc}") from None
+    return from_dict(data, source=path.name)
+
+
+def from_dict(data: dict, source: str = "<dict>") -> Config:
+    _check_keys(data, {"arm", "task", "pinv", "loop", "excite"}, "")
+    arm = _arm(_table(data, "arm", ""))
+    pinv = _pinv(data.get("pinv", {}))
+    tasks_table = _table(data, "task", "")
+    if not tasks_table:
+        raise ConfigError("task", "at least one [task.NAME] table is required")
+    tasks = {}
+    for name, table in tasks_table.items():
+        where = f"task.{name}"
+        if not _NAME.match(name):
+            raise ConfigError(where, "task names must be lower-case C identifiers (a-z, 0-9, _)")
+        if not isinstance(table, dict):
+            raise ConfigError(where, "must be a table")
+        tasks[name] = _task(name, table, arm.n, where)
+    loops_table = data.get("loop", {})
+    if not isinstance(loops_table, dict):
+        raise ConfigError("loop", "must be a table of [loop.NAME] tables")
+    loops = {}
+    for name, table in loops_table.items():
+        where = f"loop.{name}"
+        if not _NAME.match(name):
+            raise ConfigError(where, "loop names must be lower-case identifiers (a-z, 0-9, _)")
+        if not isinstance(table, dict):
+            raise ConfigError(where, "must be a table")
+        loops[name] = _loop(name, table, where)
+    excite = _excite(data["excite"], arm) if "excite" in data else None
+    return Config(arm=arm, tasks=tasks, pinv=pinv, source=source, loops=loops, excite=excite)
+
+
+def _excite(table, arm: Arm) -> ExciteLimits:
+    if not isinstance(table, dict):
+        raise ConfigError("excite", "must be a table")
+    _check_keys(table, {"angle_limit", "rate_limit", "torque_limit"}, "excite")
+    defaults = {"angle_limit": (EXCITE_ANGLE_LIMIT,) * arm.n, "rate_limit": (EXCITE_RATE_LIMIT,) * arm.n,
+                "torque_limit": tuple(EXCITE_TORQUE_FRACTION * v for v in arm.torque_limit)}
+    units = {"angle_limit": "rad", "rate_limit": "rad/s", "torque_limit": "N m"}
+    values = {}
+    for key, default in defaults.items():
+        where = f"excite.{key}"
+        value = table.get(key, list(default))
+        if isinstance(value, list):
+            if len(value) != arm.n:
+                raise ConfigError(where, f"has {len(value)} values but arm.mass has {arm.n} "
+                                         "(give one number for every joint, or one per link)")
+            got = tuple(_number(v, f"{where}[{i}]") for i, v in enumerate(value))
+        else:
+            got = (_number(value, where),) * arm.n
+        for i, v in enumerate(got):
+            if v <= 0:
+                raise ConfigError(where if not isinstance(value, list) else f"{where}[{i}]",
+                                  f"must be positive ({units[key]}), got {v:g}")
+        values[key] = got
+    return ExciteLimits(**values)
+
+
+#: Largest control rate accepted, Hz (a sample every microsecond).
+MAX_RATE = 1e6
+
+
+def _loop(name: str, table: dict, where: str) -> LoopModel:
+    _check_keys(table, {"rate", "delay", "link_encoder_bits", "motor_encoder_bits", "velocity", "noise",
+                        "torque_resolution", "torque_rate_limit", "seed", "max_rate", "max_coast"}, where)
+    if "rate" not in table:
+        raise ConfigError(f"{where}.rate", "missing (control rate in Hz)")
+    rate = _number(table["rate"], f"{where}.rate")
+    if not 0 < rate <= MAX_RATE:
+        raise ConfigError(f"{where}.rate", f"must be a positive rate in Hz up to {MAX_RATE:g}, got {rate:g}")
+
+    def integer(key, lo, hi, default):
+        value = table.get(key, default)
+        if value is None:
+            return None
+        if isinstance(value, bool) or not isinstance(value, int):
+            raise ConfigError(f"{where}.{key}", f"must be a whole number from {lo} to {hi}, got {value!r}")
+        if not lo <= value <= hi:
+            raise ConfigError(f"{where}.{key}", f"must be from {lo} to {hi}, got {value}")
+        return value
+
+    delay = integer("delay", 0, 2, 0)
+    link_bits = integer("link_encoder_bits", 8, 32, None)
+    motor_bits = integer("motor_encoder_bits", 8, 32, None)
+    seed = integer("seed", 0, 2 ** 31 - 1, 0)
+    velocity = table.get("velocity", "measured")
+    if velocity not in VELOCITY_MODES:
+        raise ConfigError(f"{where}.velocity", _unknown(str(velocity), VELOCITY_MODES, "velocity mode"))
+    noise = _number(table.get("noise", 0.0), f"{where}.noise")
+    if noise < 0:
+        raise ConfigError(f"{where}.noise", f"must be >= 0 (standard deviation, rad), got {noise:g}")
+    optional = {}
+    for key, unit in (("torque_resolution", "N m"), ("torque_rate_limit", "N m/s")):
+        if key in table:
+            value = _number(table[key], f"{where}.{key}")
+            if value <= 0:
+                raise ConfigError(f"{where}.{key}", f"must be positive ({unit}), got {value:g}")
+            optional[key] = value
+    max_rate = _number(table.get("max_rate", 100.0), f"{where}.max_rate")
+    if max_rate <= 0:
+        raise ConfigError(f"{where}.max_rate", f"must be positive (rad/s), got {max_rate:g}")
+    max_coast = _number(table.get("max_coast", 0.01), f"{where}.max_coast")
+    if not 0 < max_coast <= 1.0:
+        raise ConfigError(f"{where}.max_coast", f"must lie in (0, 1] s, got {max_coast:g}")
+    return LoopModel(name=name, rate=rate, delay=delay, link_encoder_bits=link_bits, motor_encoder_bits=motor_bits,
+                     velocity=velocity, noise=noise, seed=seed, max_rate=max_rate, max_coast=max_coast, **optional)
+
+
+# ---------------------------------------------------------------- pieces
+
+
+def _unknown(key: str, known, what: str) -> str:
+    # compare case-insensitively: 'c1' must point to 'C1'
+    lower = {k.lower(): k for k in known}
+    hint = [lower[h] for h in difflib.get_close_matches(key.lower(), list(lower), n=1)]
+    msg = f"unknown {what} '{key}'"
+    return msg + (f" (did you mean '{hint[0]}'?)" if hint else f" (known: {', '.join(sorted(known))})")
+
+
+def _check_keys(table: dict, allowed: set[str], where: str) -> None:
+    for key in table:
+        if key not in allowed:
+            raise ConfigError(_join(where, key), _unknown(key, allowed, "key"))
+
+
+def _join(where: str, key: str) -> str:
+    return f"{where}.{key}" if where else key
+
+
+def _table(data: dict, key: str, where: str) -> dict:
+    if key not in data:
+        raise ConfigError(_join(where, key), "missing")
+    value = data[key]
+    if not isinstance(value, dict):
+        raise ConfigError(_join(where, key), "must be a table")
+    return value
+
+
+#: Largest magnitude accepted for any number in a config. Nothing physical comes
+#: near it, and beyond it products in the law (m l^2, C1 k, ...) can overflow.
+MAX_MAGNITUDE = 1e12
+
+
+def _number(value, where: str) -> float:
+    if isinstance(value, bool) or not isinstance(value, (int, float)):
+        raise ConfigError(where, f"must be a number, got {value!r}")
+    try:
+        value = float(value)
+    except OverflowError:  # a TOML integer beyond the range of a double
+        raise ConfigError(where, "must be finite") from None
+    if not math.isfinite(value):
+        raise ConfigError(where, "must be finite")
+    if abs(value) > MAX_MAGNITUDE:
+        raise ConfigError(where, f"magnitude {abs(value):g} exceeds {MAX_MAGNITUDE:g}")
+    return value
+
+
+_ARM_LISTS = ("mass", "length", "com", "inertia", "motor_inertia", "stiffness")
+
+
+def _arm(table: dict) -> Arm:
+    _check_keys(table, set(_ARM_LISTS) | set(FRICTION_KEYS) | {"gravity", "torque_limit", "coulomb_smoothing"},
+                "arm")
+    lists = {}
+    for key in _ARM_LISTS:
+        where = f"arm.{key}"
+        if key not in table:
+            raise ConfigError(where, "missing")
+        values = table[key]
+        if not isinstance(values, list) or not values:
+            raise ConfigError(where, "must be a non-empty list with one value per link")
+        lists[key] = tuple(_number(v, f"{where}[{i}]") for i, v in enumerate(values))
+    n = len(lists["mass"])
+    for key, values in lists.items():
+        if len(values) != n:
+            raise ConfigError(f"arm.{key}", f"has {len(values)} values but arm.mass has {n} (one per link)")
+    for key in ("mass", "length", "inertia", "motor_inertia", "stiffness"):
+        for i, v in enumerate(lists[key]):
+            if v <= 0:
+                raise ConfigError(f"arm.{key}[{i}]", f"must be positive, got {v:g}")
+    for i, (c, l) in enumerate(zip(lists["com"], lists["length"])):
+        if not 0 <= c <= l:
+            raise ConfigError(f"arm.com[{i}]", f"centre of mass {c:g} m lies outside the link (0..{l:g} m)")
+    gravity = _number(table.get("gravity", 9.81), "arm.gravity")
+    if gravity < 0:
+        raise ConfigError("arm.gravity", "must be >= 0 (it acts along -y)")
+    friction = {}
+    for key in FRICTION_KEYS:
+        if key not in table:
+            continue
+        where = f"arm.{key}"
+        values = table[key]
+        if not isinstance(values, list):
+            raise ConfigError(where, f"must be a list with one value per link, got {values!r}")
+        if len(values) != n:
+            raise ConfigError(where, f"has {len(values)} values but arm.mass has {n} (one per link)")
+        friction[key] = tuple(_number(v, f"{where}[{i}]") for i, v in enumerate(values))
+        for i, v in enumerate(friction[key]):
+            if v < 0:
+                raise ConfigError(f"{where}[{i}]", f"must be >= 0, got {v:g}")
+    smoothing = _number(table.get("coulomb_smoothing", 1e-3), "arm.coulomb_smoothing")
+    if smoothing <= 0:
+        raise ConfigError("arm.coulomb_smoothing", f"must be positive (rad/s), got {smoothing:g}")
+    return Arm(**lists, gravity=gravity, torque_limit=_torque_limit(table.get("torque_limit", 1000.0), n),
+               coulomb_smoothing=smoothing, **friction)
+
+
+def _torque_limit(value, n: int) -> tuple[float, ...]:
+    """``arm.torque_limit``: one positive number for every joint, or a list of n of them."""
+    where = "arm.torque_limit"
+    if isinstance(value, list):
+        if len(value) != n:
+            raise ConfigError(where, f"has {len(value)} values but arm.mass has {n} "
+                                     "(give one number for every joint, or one per link)")
+        limits = tuple(_number(v, f"{where}[{i}]") for i, v in enumerate(value))
+        for i, v in enumerate(limits):
+            if v <= 0:
+                raise ConfigError(f"{where}[{i}]", f"must be positive, got {v:g}")
+        return limits
+    if isinstance(value, bool) or not isinstance(value, (int, float)):
+        raise ConfigError(where, f"must be a number or a list with one number per link, got {value!r}")
+    limit = _number(value, where)
+    if limit <= 0:
+        raise ConfigError(where, f"must be positive, got {limit:g}")
+    return (limit,) * n
+
+
+def _pinv(table) -> PinvOptions:
+    if not isinstance(table, dict):
+        raise ConfigError("pinv", "must be a table")
+    _check_keys(table, {"method", "rcond", "damping", "sweeps"}, "pinv")
+    method = table.get("method", "svd")
+    if method not in PINV_METHODS:
+        raise ConfigError("pinv.method", _unknown(str(method), PINV_METHODS, "method"))
+    rcond = _number(table.get("rcond", 1e-10), "pinv.rcond")
+    if not 1e-15 <= rcond < 1:
+        raise ConfigError("pinv.rcond", "must lie in [1e-15, 1)")
+    damping = _number(table.get("damping", 1e-2), "pinv.damping")
+    if damping < 1e-15:
+        raise ConfigError("pinv.damping", f"must be at least 1e-15, got {damping:g}")
+    sweeps = table.get("sweeps", 0)
+    if isinstance(sweeps, bool) or not isinstance(sweeps, int) or not 0 <= sweeps <= 30:
+        raise ConfigError("pinv.sweeps", "must be an integer in 0..30 (0 = automatic)")
+    return PinvOptions(method=method, rcond=rcond, damping=damping, sweeps=sweeps)
+
+
+def _gains(table, where: str, needs_k: bool) -> Gains:
+    if not isinstance(table, dict):
+        raise ConfigError(where, "must be a table with k and C1")
+    _check_keys(table, {"k", "C1"}, where)
+    if "C1" not in table:
+        raise ConfigError(f"{where}.C1", "missing")
+    c1 = _number(table["C1"], f"{where}.C1")
+    if c1 >= 0:
+        raise ConfigError(f"{where}.C1", f"must be negative for the violation to decay (eq. 34), got {c1:g}")
+    if needs_k and "k" not in table:
+        raise ConfigError(f"{where}.k", "missing")
+    k = _number(table.get("k", 0.0), f"{where}.k")
+    if k < 0 or (needs_k and k == 0):
+        raise ConfigError(f"{where}.k", f"must be positive, got {k:g}")
+    return Gains(k=k, C1=c1)
+
+
+def _expr_list(value, where: str, allowed: set[str], length: int | None) -> tuple[Expression, ...]:
+    if not isinstance(value, list) or not value:
+        raise ConfigError(where, "must be a non-empty list of expressions")
+    if length is not None and len(value) != length:
+        raise ConfigError(where, f"has {len(value)} entries, expected {length} (one per link)")
+    return tuple(_expr(v, f"{where}[{i}]", allowed) for i, v in enumerate(value))
+
+
+def _expr(value, where: str, allowed: set[str]) -> Expression:
+    try:
+        return parse(value, allowed)
+    except ExpressionError as exc:
+        raise ConfigError(where, str(exc)) from None
+
+
+_KIND_FIELDS = {
+    "joint_angle": {"q_d"},
+    "joint_velocity": {"dq_d"},
+    "end_effector": {"x_d", "y_d"},
+    "raw": {"A", "c"},
+}
+
+
+def state_symbols(n: int) -> set[str]:
+    """Names usable in raw constraints: ``t``, link angles ``q1..qn`` and rates ``dq1..dqn``."""
+    return {"t"} | {f"q{i + 1}" for i in range(n)} | {f"dq{i + 1}" for i in range(n)}
+
+
+def _task(name: str, table: dict, n: int, where: str) -> Task:
+    kind = table.get("kind")
+    if kind not in TASK_KINDS:
+        raise ConfigError(f"{where}.kind", "missing" if kind is None else _unknown(str(kind), TASK_KINDS, "kind"))
+    fields = _KIND_FIELDS[kind]
+    _check_keys(table, fields | {"kind", "slow", "fast", "S", "fast_law", "inputs", "runtime"}, where)
+    for f in sorted(fields):
+        if f not in table:
+            raise ConfigError(f"{where}.{f}", f"missing (a {kind} task needs {', '.join(sorted(fields))})")
+    for sub in ("slow", "fast"):
+        if sub not in table:
+            raise ConfigError(f"{where}.{sub}", "missing (gains k and C1)")
+    slow = _gains(table["slow"], f"{where}.slow", needs_k=kind != "joint_velocity")
+    fast = _gains(table["fast"], f"{where}.fast", needs_k=True)
+    fast_law = table.get("fast_law", "paper")
+    if fast_law not in FAST_LAWS:
+        raise ConfigError(f"{where}.fast_law", _unknown(str(fast_law), FAST_LAWS, "fast law"))
+    inputs = _inputs(table.get("inputs", []), f"{where}.inputs", n)
+    runtime = _runtime(table.get("runtime", []), f"{where}.runtime")
+    time = {"t", *inputs}  # an input may stand wherever t may
+    state = state_symbols(n) | set(inputs)
+    kw: dict = {}
+    if kind == "joint_angle":
+        kw["q_d"] = _expr_list(table["q_d"], f"{where}.q_d", time, n)
+    elif kind == "joint_velocity":
+        kw["dq_d"] = _expr_list(table["dq_d"], f"{where}.dq_d", time, n)
+    elif kind == "end_effector":
+        kw["x_d"] = _expr(table["x_d"], f"{where}.x_d", time)
+        kw["y_d"] = _expr(table["y_d"], f"{where}.y_d", time)
+    else:
+        c = _expr_list(table["c"], f"{where}.c", state, None)
+        rows = table["A"]
+        if not isinstance(rows, list) or len(rows) != len(c):
+            got = len(rows) if isinstance(rows, list) else "no"
+            raise ConfigError(f"{where}.A", f"has {got} rows but c has {len(c)} (A q' = c needs one row per entry of c)")
+        kw["A"] = tuple(_expr_list(r, f"{where}.A[{i}]", state, n) for i, r in enumerate(rows))
+        kw["c"] = c
+    if "S" in table:
+        kw["S"] = _expr_list(table["S"], f"{where}.S", state, n)
+    return Task(name=name, kind=kind, slow=slow, fast=fast, fast_law=fast_law, inputs=inputs, runtime=runtime, **kw)
+
+
+def _inputs(value, where: str, n: int) -> tuple[str, ...]:
+    """``inputs = [...]``: distinct identifiers that clash with no state, time, function or constant name."""
+    from fjm_codegen.config.expressions import CONSTANTS, FUNCTIONS
+
+    if not isinstance(value, list):
+        raise ConfigError(where, "must be a list of names, such as [\"px\", \"py\"]")
+    reserved = state_symbols(n)
+    seen: list[str] = []
+    for i, name in enumerate(value):
+        at = f"{where}[{i}]"
+        if not isinstance(name, str) or not _INPUT_NAME.match(name):
+            raise ConfigError(at, f"{name!r} is not a name (a letter, then letters, digits or _; at most 32)")
+        if name in reserved or re.fullmatch(r"d?q\d+", name):
+            raise ConfigError(at, f"'{name}' is the time or a state of the arm (t, q1.., dq1..); choose another name")
+        if name in FUNCTIONS or name in CONSTANTS:
+            raise ConfigError(at, f"'{name}' is a function or constant of expressions; choose another name")
+        if name in seen:
+            raise ConfigError(at, f"'{name}' is declared twice")
+        twin = next((other for other in seen if other.upper() == name.upper()), None)
+        if twin is not None:
+            raise ConfigError(at, f"'{name}' and '{twin}' differ only in case; the header's macros "
+                                  f"(FJM_<TASK>_R_{name.upper()}) would clash")
+        if any(name.endswith(suffix) and name[: -len(suffix)] in seen + list(value) for suffix in ("_dot", "_ddot")):
+            raise ConfigError(at, f"'{name}' clashes with the derivative slot of another input")
+        seen.append(name)
+    return tuple(seen)
+
+
+def _runtime(value, where: str) -> tuple[str, ...]:
+    """``runtime = [...]``: a subset of :data:`RUNTIME_GROUPS`, kept in its layout order."""
+    if not isinstance(value, list):
+        raise ConfigError(where, f"must be a list drawn from {', '.join(RUNTIME_GROUPS)}")
+    for i, group in enumerate(value):
+        if group not in RUNTIME_GROUPS:
+            raise ConfigError(f"{where}[{i}]", _unknown(str(group), RUNTIME_GROUPS, "runtime entry"))
+        if value.index(group) != i:
+            raise ConfigError(f"{where}[{i}]", f"'{group}' is declared twice")
+    return tuple(g for g in RUNTIME_GROUPS if g in value)

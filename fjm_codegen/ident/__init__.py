@@ -1,0 +1,1 @@
+"""Identification: excitation design, least squares from a log, output-error refinement."""

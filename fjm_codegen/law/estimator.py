@@ -1,0 +1,212 @@
+"""The state estimator and delay predictor of a controller built for a real loop.
+
+A controller for a loop model (``generate --loop NAME``) is given measured
+angles only (and, with ``velocity = "measured"``, exact rates), once per sample,
+and its torque acts ``delay`` samples later. At the sample ``t_k`` it
+
+1. predicts the state from its last estimate over one period under the
+   torque that acted during it: ``x_k^- = Phi(x_{k-1}, a_{k-1})``;
+2. corrects the prediction with the measurement:
+   ``x_k = x_k^- + L (y_k - C x_k^-)``, ``C`` selecting the measured
+   quantities (a measurement that is not finite, or that jumps further than
+   the arm can move, is not used: the estimate coasts on ``x_k^-``);
+3. predicts ahead to when its torque will act, through the torques already
+   committed for the next ``delay`` periods:
+   ``z = Phi(... Phi(x_k, a_k) ..., a_{k+delay-1})``;
+4. evaluates the law at ``(t_k + delay T, z)``; that torque is ``a_{k+delay}``.
+
+``Phi`` is one classical RK4 step (or a few) of the same symbolic plant the
+simulations run (:func:`fjm_codegen.model.plant.plant_function`, at the arm's nominal
+parameters), and everything above is printed as straight-line C from the same
+CasADi build as the law.
+
+The gain ``L`` is the steady-state Kalman gain of the linearisation of ``Phi``
+at the arm hanging at rest, designed offline (SciPy's discrete algebraic
+Riccati solver) from:
+
+- measurement noise: the encoders' quantisation ``LSB^2 / 12`` plus the
+  loop's white noise ``noise^2``, per measured angle (rates, when measured,
+  are exact: a small floor);
+- process noise: a white disturbance torque of standard deviation
+  ``torque_noise`` (N m) on every link and motor, standing for model error.
+
+What it assumes: the model is the plant (parameters, no unmodelled friction),
+the applied torque is the commanded one (no drive rate limit or quantum in
+the model), the delay is a whole number of samples, and the arm stays near
+enough to the linearisation for a fixed gain (the correction is linear, the
+prediction is the full nonlinear model).
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import casadi as ca
+import numpy as np
+
+from fjm_codegen.config.schema import Arm, LoopModel
+from fjm_codegen.model.plant import UNCERTAIN, plant_function
+
+#: Largest RK4 step (s) of the predictor: one step per sample up to 1 kHz. At
+#: the paper's joint mode (about 270 rad/s) omega h = 0.27, where one RK4 step
+#: is accurate to about (omega h)^5 / 120 = 1e-5 of the mode per step.
+MAX_PREDICT_STEP = 1e-3
+
+#: Default standard deviation (N m) of the disturbance torque the gain is designed for.
+TORQUE_NOISE = 1.0
+
+#: Measurement noise floor (rad or rad/s) for exact channels, so that the Riccati equation stays regular.
+NOISE_FLOOR = 1e-9
+
+
+
+@dataclass(frozen=True)
+class Estimator:
+    """What the generated stateful controller runs besides the law.
+
+    Attributes
+    ----------
+    loop : LoopModel
+    n : int
+        Links.
+    substeps : int
+        RK4 steps of ``Phi`` per sample.
+    gain : ndarray (4n, ny)
+        ``L``.
+    measured : tuple of int
+        Indices into the state ``x`` of the ``ny`` measured quantities, in the
+        order of ``y``: ``[q_link, q_motor]`` and, with measured rates, ``[dq_link, dq_motor]``.
+    max_jump : ndarray (ny,)
+        Largest change from the last used measurement, per elapsed sample (rad, rad/s).
+    jump_floor : ndarray (ny,)
+        Change always accepted (a few encoder steps, or the noise).
+    max_coast : int
+        Samples the estimate may coast before the torque is zeroed.
+    torque_noise : float
+    poles : ndarray
+        Eigenvalues of ``(I - L C) A`` (the estimator's error dynamics, per sample).
+    """
+
+    loop: LoopModel
+    n: int
+    substeps: int
+    gain: np.ndarray
+    measured: tuple[int, ...]
+    max_jump: np.ndarray
+    jump_floor: np.ndarray
+    max_coast: int
+    torque_noise: float
+    poles: np.ndarray
+
+    @property
+    def ny(self) -> int:
+        return len(self.measured)
+
+    @property
+    def period(self) -> float:
+        return 1.0 / self.loop.rate
+
+    def time_constant(self) -> float:
+        """Slowest estimator error time constant (s), from the per-sample poles."""
+        mag = float(np.max(np.abs(self.poles)))
+        return math.inf if mag >= 1 else -self.period / math.log(max(mag, 1e-300))
+
+
+def step_function(arm: Arm, period: float, substeps: int, payload: bool = False) -> ca.Function:
+    """``(x, a[, payload]) -> x_next``: ``substeps`` RK4 steps over ``period`` of the nominal plant under torque ``a``.
+
+    ``payload=True`` adds the input ``payload`` (mass, centre, inertia of a body
+    on the last link, as in :func:`fjm_codegen.model.plant.plant_function`), so that
+    the prediction uses the payload the controller is told at run time.
+    """
+    n = arm.n
+    plant = plant_function(arm, payload=payload)
+    theta = ca.DM.ones(len(UNCERTAIN) * n)
+    x, a = ca.SX.sym("x", 4 * n), ca.SX.sym("a", n)
+    if payload:
+        load = ca.SX.sym("payload", 3)
+        z = _rk4(lambda v: plant(v, a, theta, load), x, period / substeps, substeps)
+        return ca.Function("predict", [x, a, load], [ca.cse(z)], ["x", "a", "payload"], ["x_next"])
+    z = _rk4(lambda v: plant(v, a, theta), x, period / substeps, substeps)
+    return ca.Function("predict", [x, a], [ca.cse(z)], ["x", "a"], ["x_next"])
+
+
+def _rk4(f, x, h: float, steps: int):
+    """``steps`` classical RK4 steps of ``x' = f(x)`` of length ``h`` (symbolic)."""
+    z = x
+    for _ in range(steps):
+        k1 = f(z)
+        k2 = f(z + h / 2 * k1)
+        k3 = f(z + h / 2 * k2)
+        k4 = f(z + h * k3)
+        z = z + h / 6 * (k1 + 2 * k2 + 2 * k3 + k4)
+    return z
+
+
+def design(arm: Arm, loop: LoopModel, torque_noise: float = TORQUE_NOISE, max_rate: float | None = None,
+           max_coast: float | None = None) -> Estimator:
+    """The estimator of a controller for ``loop`` on ``arm`` (see the module docstring).
+
+    ``max_rate`` and ``max_coast`` default to the loop's (``[loop.NAME]`` keys of those names).
+    """
+    max_rate = loop.max_rate if max_rate is None else max_rate
+    max_coast = loop.max_coast if max_coast is None else max_coast
+    from scipy.linalg import solve_discrete_are
+
+    n = arm.n
+    T = 1.0 / loop.rate
+    substeps = max(1, math.ceil(T / MAX_PREDICT_STEP - 1e-9))
+    phi = step_function(arm, T, substeps)
+    x, a = ca.SX.sym("x", 4 * n), ca.SX.sym("a", n)
+    lin = ca.Function("lin", [x, a], [ca.jacobian(phi(x, a), x), ca.jacobian(phi(x, a), a)])
+    A, Ba = (np.array(m, dtype=float) for m in lin(np.zeros(4 * n), np.zeros(n)))
+    measured = tuple(range(n)) + tuple(range(2 * n, 3 * n))
+    if loop.velocity == "measured":
+        measured += tuple(range(n, 2 * n)) + tuple(range(3 * n, 4 * n))
+    C = np.zeros((len(measured), 4 * n))
+    C[np.arange(len(measured)), measured] = 1.0
+    angle_var = [loop.lsb("link") ** 2 / 12 + loop.noise ** 2] * n + [loop.lsb("motor") ** 2 / 12 + loop.noise ** 2] * n
+    var = np.array(angle_var + [0.0] * (len(measured) - 2 * n))
+    R = np.diag(np.maximum(var, NOISE_FLOOR ** 2))
+    # a disturbance torque on every link and motor: the motor side enters like the input, the link
+    # side through the same period's response to a torque on the links (the input matrix of the link
+    # rows, by the symmetry of the spring)
+    G = np.hstack([Ba, _link_input(arm, T, substeps)])
+    Q = torque_noise ** 2 * T * G @ G.T + 1e-18 * np.eye(4 * n)
+    P = solve_discrete_are(A.T, C.T, Q, R)
+    L = P @ C.T @ np.linalg.inv(C @ P @ C.T + R)
+    poles = np.linalg.eigvals((np.eye(4 * n) - L @ C) @ A)
+    floor = np.array([max(4 * loop.lsb("link"), 6 * loop.noise, 1e-9)] * n
+                     + [max(4 * loop.lsb("motor"), 6 * loop.noise, 1e-9)] * n
+                     + [max(4 * loop.lsb("link") * loop.rate, 1e-6)] * (len(measured) - 2 * n))
+    jump = np.array([max_rate * T] * (2 * n) + [max_rate] * (len(measured) - 2 * n))
+    return Estimator(loop=loop, n=n, substeps=substeps, gain=L, measured=measured, max_jump=jump,
+                     jump_floor=floor, max_coast=max(1, round(max_coast * loop.rate)), torque_noise=torque_noise,
+                     poles=poles)
+
+
+def _link_input(arm: Arm, T: float, substeps: int) -> np.ndarray:
+    """Response of one period to a torque on the links (at the rest state), 4n x n."""
+    n = arm.n
+    plant = plant_function(arm)
+    theta = ca.DM.ones(len(UNCERTAIN) * n)
+    x, w = ca.SX.sym("x", 4 * n), ca.SX.sym("w", n)
+    inv_mass = _inv_mass(arm)
+
+    def f(z):
+        dz = plant(z, ca.DM.zeros(n), theta)
+        # a link torque w adds D^-1 w to the link acceleration: at rest D = D(0), taken from the plant
+        return dz + ca.vertcat(ca.DM.zeros(n), ca.mtimes(inv_mass, w), ca.DM.zeros(2 * n))
+
+    z = _rk4(f, x, T / substeps, substeps)
+    jac = ca.Function("jw", [x, w], [ca.jacobian(z, w)])
+    return np.array(jac(np.zeros(4 * n), np.zeros(n)), dtype=float)
+
+
+def _inv_mass(arm: Arm) -> ca.DM:
+    from fjm_codegen.model.planar import derive
+
+    model = derive(arm)
+    D = ca.Function("D", [model.q], [model.D])(ca.DM.zeros(arm.n))
+    return ca.DM(np.linalg.inv(np.array(D, dtype=float)))

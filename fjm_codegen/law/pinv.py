@@ -1,0 +1,113 @@
+"""A pseudo-inverse that CasADi can code-generate and that survives rank loss.
+
+``casadi.pinv`` solves the normal equations and returns NaN at a rank-deficient
+matrix, and CasADi has no SVD that can be generated. Here the SVD is a
+one-sided (Hestenes) Jacobi iteration unrolled into straight-line SX: plane
+rotations orthogonalise the columns of ``X`` (``Phi^T`` when ``Phi`` is wide),
+so that ``X V = W`` with orthogonal columns ``w_k`` of norm ``sigma_k``. Then
+
+    pinv(Phi) = sum_k f(sigma_k^2) w_k v_k^T        (transposed back if needed)
+
+with ``f(s) = 1/s`` for kept singular values (Moore-Penrose) or
+``f(s) = 1/(s + lambda^2)`` (damped least squares). No formula divides by a
+quantity that can be zero, so the emitted code needs no special cases.
+"""
+
+from __future__ import annotations
+
+import casadi as ca
+
+from fjm_codegen.config.schema import PinvOptions
+
+
+def default_sweeps(columns: int) -> int:
+    """Jacobi sweeps that reach double precision for ``columns`` columns.
+
+    Two columns need one rotation in exact arithmetic; a second sweep removes
+    the rounding left by the first. Larger problems converge quadratically.
+    """
+    if columns <= 1:
+        return 0
+    if columns == 2:
+        return 2
+    return 4 + columns
+
+
+def _rotate(X: list[list[ca.SX]], V: list[list[ca.SX]], i: int, j: int) -> None:
+    """One Jacobi rotation making columns i and j of X orthogonal (in place)."""
+    alpha = sum(x[i] * x[i] for x in X)
+    beta = sum(x[j] * x[j] for x in X)
+    gamma = sum(x[i] * x[j] for x in X)
+    d = beta - alpha
+    # t = tan(rotation angle), the smaller root, written so that nothing
+    # divides by zero: gamma == 0 gives t == 0, d == 0 gives |t| == 1.
+    sign_d = ca.if_else(d >= 0, 1.0, -1.0)
+    denom = ca.fabs(d) + ca.sqrt(d * d + 4 * gamma * gamma)
+    t = 2 * gamma * sign_d / (denom + (denom == 0))
+    c = 1 / ca.sqrt(1 + t * t)
+    s = c * t
+    for rows in (X, V):
+        for r in rows:
+            ri, rj = r[i], r[j]
+            r[i] = c * ri - s * rj
+            r[j] = s * ri + c * rj
+
+
+def _svd_columns(X: ca.SX, sweeps: int) -> tuple[list[list[ca.SX]], list[list[ca.SX]]]:
+    rows, cols = X.shape
+    Xl = [[X[r, k] for k in range(cols)] for r in range(rows)]
+    Vl = [[ca.SX(1.0 if r == k else 0.0) for k in range(cols)] for r in range(cols)]
+    for _ in range(sweeps):
+        for i in range(cols):
+            for j in range(i + 1, cols):
+                _rotate(Xl, Vl, i, j)
+    return Xl, Vl
+
+
+def pseudo_inverse(Phi: ca.SX, options: PinvOptions) -> ca.SX:
+    """Pseudo-inverse of ``Phi`` (m x n) as SX, following ``options``.
+
+    With ``method == "svd"`` this is Moore-Penrose with the cutoff of
+    ``numpy.linalg.pinv(Phi, rcond)``: singular values ``<= rcond * sigma_max``
+    are treated as zero. With ``method == "damped"`` it is
+    ``Phi^T (Phi Phi^T + damping^2 I)^-1``.
+    """
+    m, n = Phi.shape
+    wide = m <= n
+    X = Phi.T if wide else Phi  # columns to orthogonalise: min(m, n) of them
+    cols = X.shape[1]
+    # Work on X / sigma, sigma its largest entry: the squares below would
+    # overflow for entries beyond about 1e154 (and vanish below 1e-154), which
+    # silently dropped the constraint. pinv(X) = pinv(X / sigma) / sigma.
+    sigma = ca.fabs(X[0, 0])
+    for r in range(X.shape[0]):
+        for k in range(cols):
+            if r or k:
+                sigma = ca.fmax(sigma, ca.fabs(X[r, k]))
+    sigma = sigma + (sigma == 0)  # a zero matrix stays zero
+    X = X / sigma
+    sweeps = options.sweeps or default_sweeps(cols)
+    W, V = _svd_columns(X, sweeps)
+    s2 = [sum(W[r][k] * W[r][k] for r in range(X.shape[0])) for k in range(cols)]
+    if options.method == "svd":
+        s2max = s2[0]
+        for s in s2[1:]:
+            s2max = ca.fmax(s2max, s)
+        cut = options.rcond * options.rcond * s2max
+        # 1/s where s > cut, else 0; the denominator is never zero
+        weight = [(s > cut) / ((s + (s <= cut)) * sigma) for s in s2]
+    elif options.method == "damped":
+        # sigma w / (sigma^2 s + lambda^2), without forming sigma^2
+        lam2 = options.damping * options.damping
+        weight = [1 / (sigma * s + lam2 / sigma) for s in s2]
+    else:
+        raise ValueError(f"unknown pseudo-inverse method {options.method!r}")
+    # pinv(X^T) = sum_k weight_k w_k v_k^T  (rows of X by columns of V)
+    P = ca.SX.zeros(X.shape[0], cols)
+    for r in range(X.shape[0]):
+        for c in range(cols):
+            acc = 0
+            for k in range(cols):
+                acc = acc + weight[k] * W[r][k] * V[c][k]
+            P[r, c] = acc
+    return P if wide else P.T

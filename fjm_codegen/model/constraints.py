@@ -1,0 +1,101 @@
+"""Servo constraints: the first-order form (23) and, by AD, the second-order form (22).
+
+A task gives ``A1(q, q', t) q' = c(q, q', t)`` (eq. 23). Its violation is
+``phi = A1 q' - c``; differentiating ``phi`` along the motion gives
+
+    (d phi / d q') q'' = -(d phi / d q) q' - d phi / d t      i.e.  A q'' = b  (eq. 22)
+
+so ``A = d phi / d q'`` (equal to ``A1`` when A1 and c do not depend on q') and
+``b`` are produced by CasADi, never by hand.
+
+A task with run-time inputs (``inputs = ["px", ...]``) gets the symbol vector
+``r = [px, px', px'', ...]``; ``d/dt`` is then the total derivative
+``d/dt = d/dt|_r + (d/dr) r'`` with ``r' = [px', px'', 0, ...]`` (the signal's
+jerk is not an input), again by AD (:func:`total_time_derivative`).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import casadi as ca
+
+from fjm_codegen.config.schema import Task
+from fjm_codegen.config.expressions import to_casadi
+from fjm_codegen.model.planar import ArmModel
+
+
+@dataclass(frozen=True)
+class ServoConstraint:
+    """The constraint of one task as SX in (t, q, q') and the slow gain k."""
+
+    A1: ca.SX  # first-order matrix of eq. (23)
+    c: ca.SX
+    phi: ca.SX  # violation z = A1 q' - c (eq. 31)
+    A: ca.SX  # acceleration-level matrix of eq. (22)
+    b: ca.SX
+    S: ca.SX  # null-space torque of eq. (29)
+
+    @property
+    def m(self) -> int:
+        return self.phi.numel()
+
+
+def reference_rate(r: ca.SX) -> ca.SX:
+    """``r'`` for ``r = [s, s', s'', ...]``: ``[s', s'', 0, ...]`` (the jerk is taken as zero)."""
+    rows = []
+    for i in range(r.numel() // 3):
+        rows += [r[3 * i + 1], r[3 * i + 2], ca.SX(0)]
+    return ca.vertcat(*rows) if rows else ca.SX(0, 1)
+
+
+def total_time_derivative(expr: ca.SX, t: ca.SX, r: ca.SX | None = None) -> ca.SX:
+    """``d expr / dt`` with the run-time inputs ``r`` as signals of time (chain rule by AD)."""
+    out = ca.jacobian(expr, t)
+    if r is not None and r.numel():
+        out = out + ca.jtimes(expr, r, reference_rate(r))
+    return out
+
+
+def servo_constraint(task: Task, model: ArmModel, t: ca.SX, k: ca.SX, r: ca.SX | None = None) -> ServoConstraint:
+    """Build the constraint of ``task`` on ``model``; ``k`` is the slow gain (SX or float).
+
+    ``r`` holds the run-time inputs of the task (``3 * len(task.inputs)`` symbols,
+    value, rate and acceleration input by input); required when the task has inputs.
+    """
+    n = model.n
+    q, dq = model.q, model.dq
+    names = {"t": t}
+    if task.inputs:
+        if r is None or r.numel() != task.n_r:
+            raise ValueError(f"task {task.name} has inputs {', '.join(task.inputs)}: give r of {task.n_r} symbols")
+        names.update({s: r[3 * i] for i, s in enumerate(task.inputs)})
+    names.update({f"q{i + 1}": q[i] for i in range(n)})
+    names.update({f"dq{i + 1}": dq[i] for i in range(n)})
+
+    def sx(exprs) -> ca.SX:
+        return ca.vertcat(*[to_casadi(e.sym, names) for e in exprs])
+
+    if task.kind == "joint_angle":  # (q' - q_d') + k (q - q_d) = 0, eq. (48)
+        q_d = sx(task.q_d)
+        A1 = ca.SX.eye(n)
+        c = total_time_derivative(q_d, t, r) - k * (q - q_d)
+    elif task.kind == "joint_velocity":  # q' = q_d', eq. (55)
+        A1 = ca.SX.eye(n)
+        c = sx(task.dq_d)
+    elif task.kind == "end_effector":  # p' = p_d' + k (p_d - p), eq. (58)
+        p = model.end_effector()
+        p_d = sx((task.x_d, task.y_d))
+        A1 = ca.jacobian(p, q)
+        c = total_time_derivative(p_d, t, r) + k * (p_d - p)
+    elif task.kind == "raw":
+        A1 = ca.vertcat(*[ca.horzcat(*[to_casadi(e.sym, names) for e in row]) for row in task.A])
+        c = sx(task.c)
+    else:  # config validation makes this unreachable
+        raise ValueError(f"unknown task kind {task.kind!r}")
+
+    phi = ca.mtimes(A1, dq) - c
+    A = ca.jacobian(phi, dq)
+    b = -(ca.mtimes(ca.jacobian(phi, q), dq) + total_time_derivative(phi, t, r))
+    S = sx(task.S) if task.S else ca.SX.zeros(n)
+    return ServoConstraint(A1=A1, c=c, phi=phi, A=A, b=b, S=S)

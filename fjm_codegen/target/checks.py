@@ -1,0 +1,139 @@
+"""Checks of a generated controller on the target: bit-exactness against the host build and the reference."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from fjm_codegen.codegen.emit import EmittedController
+from fjm_codegen.config.schema import Config
+from fjm_codegen.target.cases import DOUBLE_HOST_TOLERANCE, Cases, make_cases
+from fjm_codegen.target.firmware import TargetRun, run_on_target
+from fjm_codegen.target.toolchain import QEMU_TIMEOUT, TargetError, emit_task
+
+
+@dataclass
+class TargetCheck:
+    """One controller run on the target and compared with the reference and the host build.
+
+    ``max_error`` is ``max |u_target - u_ref| / scale`` (scale as in
+    :mod:`fjm_codegen.check.verify`); ``budget_used`` the largest ratio of the error to
+    the per-torque tolerance (float: :func:`float_budget`). ``host_error`` is the
+    largest difference to the same controller compiled for the host, relative
+    to the scale: float builds must agree bit for bit (same IEEE single
+    operations, no contraction under ``-std=c99``, the same sine and cosine
+    code), double builds to :data:`DOUBLE_HOST_TOLERANCE` (libm's ``sin``/``cos``
+    differ in the last bit).
+    """
+
+    cases: Cases
+    run: TargetRun
+    max_error: float
+    budget_used: float
+    host_error: float
+    host_identical: int
+
+    @property
+    def status_ok(self) -> bool:
+        """Every case returned the status it must (``FJM_OK``, or the error code of an error case)."""
+        return len(self.run.status) == len(self.cases.status) and np.array_equal(self.run.status, self.cases.status)
+
+    @property
+    def instructions(self) -> np.ndarray:
+        """Instructions per call at the sampled states (the error cases, which return early, left out)."""
+        return self.run.instructions[self.cases.valid]
+
+    @property
+    def passed(self) -> bool:
+        host_ok = (self.host_identical == len(self.cases.t) if self.cases.real == "float"
+                   else self.host_error <= DOUBLE_HOST_TOLERANCE)
+        return self.run.passed and self.status_ok and self.budget_used <= 1.0 and host_ok
+
+    def summary(self) -> str:
+        r, c = self.run, self.cases
+        n_err = int(np.sum(~c.valid))
+        errors = (f" error_cases={n_err} ({'statuses ok' if self.status_ok else 'WRONG STATUS'})"
+                  if n_err else "")
+        runtime = f" r[{c.r.shape[1]}] p[{c.p.shape[1]}]" if c.r.shape[1] or c.p.shape[1] else ""
+        insn = self.instructions
+        return (f"{'PASS' if self.passed else 'FAIL'} {r.task:<10} {r.real:<6} states={int(np.sum(c.valid))}"
+                f"{runtime}{errors} max_rel_err={self.max_error:.2e} budget_used={self.budget_used:.2f} "
+                f"host_diff={self.host_error:.1e} (identical {self.host_identical}/{len(r.u)}) "
+                f"instructions mean={insn.mean():.0f} max={insn.max():.0f} "
+                f"stack={r.stack_measured.max()} B")
+
+
+def check_on_target(config: Config, task: str, real: str, count: int = 48, reps: int = 8, seed: int = 0,
+                    directory: Path | None = None, timeout: float = QEMU_TIMEOUT,
+                    emitted: EmittedController | None = None) -> TargetCheck:
+    """Emit ``task`` in ``real``, run it under QEMU at ``count`` states and compare (see :class:`TargetCheck`).
+
+    ``emitted``, if given, is checked instead of a fresh emission (for
+    instance files read by :func:`load_emitted`); its arithmetic must be ``real``.
+    """
+    from fjm_codegen.codegen.harness import compile_emitted
+
+    if emitted is None:
+        emitted = emit_task(config, task, real)
+    elif emitted.real != real:
+        raise ValueError(f"the controller is a {emitted.real} build, not {real}")
+    cases = make_cases(config, task, real, count, seed)
+    run = run_on_target(emitted, cases, reps=reps, directory=directory, timeout=timeout)
+    if len(run.u) != len(cases.t):
+        raise TargetError(f"expected {len(cases.t)} cases, the target printed {len(run.u)}")
+    _, u_host = compile_emitted(emitted).batch(cases.t, cases.x, r=cases.r, p=cases.p)
+    return TargetCheck(cases=cases, run=run, **_errors(cases, run.u, u_host))
+
+
+def _errors(cases: Cases, u: np.ndarray, u_host: np.ndarray) -> dict:
+    """``max_error``, ``budget_used``, ``host_error`` and ``host_identical`` of torques ``u``.
+
+    The error cases must give exactly zero torque: any other value uses an
+    infinite budget.
+    """
+    err = np.abs(u - cases.u_ref)
+    ok = cases.valid
+    used = (err[ok] / cases.tol[ok]).max() if ok.any() else 0.0
+    if np.any(err[~ok] != 0):
+        used = np.inf
+    return dict(max_error=float((err.max(axis=1) / cases.scale).max()), budget_used=float(used),
+                host_error=float((np.abs(u - u_host).max(axis=1) / cases.scale).max()),
+                host_identical=int(np.sum(np.all(u == u_host, axis=1))))
+
+
+#: Goal for a float controller that takes r and p: instructions per step at most this many times the
+#: baked ellipse's (the paper preset, float).
+RUNTIME_COST_GOAL = 1.15
+
+
+def baked_baseline(count: int = 48, reps: int = 8, seed: int = 0, timeout: float = QEMU_TIMEOUT) -> TargetCheck:
+    """The paper preset's ``ellipse`` task (its reference and gains baked in), float, checked on the target.
+
+    The baseline against which :data:`RUNTIME_COST_GOAL` is measured.
+    """
+    from fjm_codegen.config.schema import load
+
+    return check_on_target(load(), "ellipse", "float", count=count, reps=reps, seed=seed, timeout=timeout)
+
+
+def check_float_on_host(config: Config, task: str, controller, count: int = 200,
+                        seed: int = 0) -> tuple[float, float, Cases]:
+    """Compare a float controller compiled for the host with the reference under :func:`float_budget`.
+
+    ``controller`` is a :class:`fjm_codegen.codegen.harness.CompiledController` of a
+    float build. The host build computes what the target computes bit for bit
+    (see :class:`TargetCheck`), so this checks more states quickly. Returns
+    ``(max relative error, budget used, cases)``; the budget holds when the
+    second value is at most 1 and every status is ``FJM_OK``.
+    """
+    cases = make_cases(config, task, "float", count, seed)
+    status, u = controller.batch(cases.t, cases.x, r=cases.r, p=cases.p)
+    e = _errors(cases, u, u)
+    used = e["budget_used"] if np.array_equal(status, cases.status) else np.inf
+    return e["max_error"], used, cases
+
+
+# ---------------------------------------------------------------- the stateful controller of a loop
+
