@@ -179,7 +179,6 @@ def regenerate_command(args) -> str:
 
 def cmd_generate(args) -> int:
     from .emit import render_tree, stale_diff, write_tree
-    from .law import rate_guidance
 
     cfg = _load_config(args)
     out = _output_dir(args.out)
@@ -207,7 +206,10 @@ def cmd_generate(args) -> int:
         raise UsageError(f"--out: cannot write {where}: {exc.strerror or exc}") from None
     for c in controllers:
         print(f"generated {out / c.task}/fjm_{c.stem}.[ch]  ({c.n_instructions} operations, {args.real})")
-        print(f"  {rate_guidance(cfg.arm, cfg.task(c.task).fast).summary()}")
+        for line in c.rate_lines:  # what the header says
+            print(f"  {line}")
+        for line in c.warnings:
+            print(f"{PROG}: {line}", file=sys.stderr)
     print(f"{len(controllers)} controller(s) in {elapsed:.2f} s")
     return 0
 

@@ -235,6 +235,10 @@ class EmittedController:
     n_instructions: int
     work_size: int
     real: str = "double"
+    #: What the header says about the control rate, one line each (``generate`` prints them), and the
+    #: warnings it carries (a loop that runs slower than the stateful controller's gains support).
+    rate_lines: tuple[str, ...] = ()
+    warnings: tuple[str, ...] = ()
 
     @property
     def stem(self) -> str:
@@ -308,16 +312,28 @@ def emit_controller(law: LawBuild, real: str = "double", source: str = "", estim
         gain_literals=[c_literal(v, real) for v in law.gains()],
         **_runtime_context(law, name.upper(), real),
     )
+    rate_lines, warnings = [rate.summary()], []
     if estimator is not None:
+        rate_lines = [f"fjm_{name}_control: {rate.summary()}"]
         ctx["est"] = _estimator_context(estimator, law, real, mcu)
         ctx["sincos_used"] = ctx["sincos_used"] or any("fjm_sincosf(" in line for line in ctx["est"]["body"])
+        step = ctx["est"]["step_rate"]
+        loop_rate = estimator.loop.rate
+        rate_lines.append(f"fjm_{name}_step: control rate >= {step.min_rate:.6g} Hz (|lambda_max| T <= "
+                          f"{step.bound:g}, with the delay predictor); loop {estimator.loop.name} runs at "
+                          f"{loop_rate:g} Hz: {'supported' if step.supports(loop_rate) else 'too slow'}")
+        if not step.supports(loop_rate):
+            warnings.append(f"warning: task {task_name}: loop {estimator.loop.name} runs at {loop_rate:g} Hz, "
+                            f"below the {step.min_rate:.6g} Hz its fast gains need in fjm_{name}_step "
+                            f"(|lambda_max| T = {step.fastest / loop_rate:.3g} > {step.bound:g}): expect it "
+                            f"to saturate or lose the task; lower the fast gains or raise the rate")
     env = template_environment()
     files = {
         f"{task_name}/fjm_{name}.h": env.get_template("controller.h.j2").render(**ctx),
         f"{task_name}/fjm_{name}.c": env.get_template("controller.c.j2").render(**ctx),
     }
     return EmittedController(task=task_name, files=files, n_instructions=f.n_instructions(), work_size=work,
-                             real=real)
+                             real=real, rate_lines=tuple(rate_lines), warnings=tuple(warnings))
 
 
 #: ``p[]`` slots: (unit, valid range as C condition on ``v`` and as text, description).
@@ -363,7 +379,7 @@ def _runtime_context(law: LawBuild, NAME: str, real: str) -> dict:
 
 def _estimator_context(est, law: LawBuild, real: str, mcu: bool) -> dict:
     """Template values of the stateful API: predictor body, gain table, limits of the measurement check."""
-    from .estimator import step_function
+    from .estimator import SINCE_MAX, STEP_RATE_BOUND, step_function
 
     arm = law.model.arm
     payload = law.payload is not None
@@ -371,15 +387,20 @@ def _estimator_context(est, law: LawBuild, real: str, mcu: bool) -> dict:
     body, work = print_body(phi, c_array_names(phi, ["x", "a", "pl"][:phi.n_in()]), ["x_next"], real, mcu=mcu)
     lit = lambda v: c_literal(float(v), real)  # noqa: E731
     loop = est.loop
+    step_rate = rate_guidance(arm, law.task.fast, bound=STEP_RATE_BOUND)
     return dict(
         loop=loop, body=body, work=max(1, work), n_instructions=phi.n_instructions(), ny=est.ny,
         delay=loop.delay, period=lit(est.period), measured=list(est.measured),
         gain=[[lit(v) for v in row] for row in est.gain], max_jump=[lit(v) for v in est.max_jump],
-        jump_floor=[lit(v) for v in est.jump_floor], max_coast=est.max_coast, substeps=est.substeps,
+        jump_floor=[lit(v) for v in est.jump_floor], max_coast=est.max_coast, since_max=SINCE_MAX,
+        max_rate=float(est.max_jump[0]) * loop.rate, floor_link=float(est.jump_floor[0]),
+        floor_motor=float(est.jump_floor[est.n]),
+        substeps=est.substeps,
         torque_noise=est.torque_noise, time_constant=est.time_constant(),
         pole_max=float(np.max(np.abs(est.poles))), lsb_link=loop.lsb("link"), lsb_motor=loop.lsb("motor"),
         lead=lit(loop.delay * est.period), rate=lit(loop.rate), payload=payload,
         payload_at=law.task.parameter_layout().index("payload_mass") if payload else None,
+        step_rate=step_rate, step_min_rate_literal=c_literal(step_rate.min_rate, real),
     )
 
 

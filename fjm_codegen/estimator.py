@@ -59,6 +59,21 @@ TORQUE_NOISE = 1.0
 #: Measurement noise floor (rad or rad/s) for exact channels, so that the Riccati equation stays regular.
 NOISE_FLOOR = 1e-9
 
+#: The sampled-data rule of the stateful controller: its fast gains are taken to support a control period
+#: ``T`` when ``|lambda_max| T <= STEP_RATE_BOUND`` (``lambda_max`` the fastest pole of the fast loop,
+#: :func:`fjm_codegen.law.rate_guidance`). The stateless rule, :data:`fjm_codegen.law.RATE_BOUND` = 1, is
+#: for a controller given the state at the sample; this one predicts over the delay through the torques
+#: committed. Measured (``benchmarks/stateful_rate.py``: the ellipse through loops like ``fci`` at 1, 2
+#: and 5 kHz, both fast laws, two pairs of slow gains): every case that tracks at all tracks up to
+#: ``|lambda_max| T = 1.875`` with its error within 2x of that at 0.5, and none is ``ok`` at 2 (the
+#: explicit-Euler limit of a held torque). 1.5 keeps a factor 1.33 in rate to that edge.
+STEP_RATE_BOUND = 1.5
+
+#: The count of periods since the last measurement used saturates here (a C ``long`` has at least 32 bits):
+#: at 10 kHz that is 2.5 days, after which the allowed jump (``max_rate`` times the elapsed time) has long
+#: exceeded any angle.
+SINCE_MAX = 2 ** 31 - 2
+
 
 
 @dataclass(frozen=True)

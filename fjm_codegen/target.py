@@ -922,7 +922,7 @@ def reference_steps(config: Config, task: str, real: str, loop: str, x0, t, y, o
     ``real`` build), the measurement check and coasting as documented in the
     generated header.
     """
-    from .estimator import design, step_function
+    from .estimator import SINCE_MAX, design, step_function
     from .loop import COASTING
 
     est = design(config.arm, config.loop(loop))
@@ -951,12 +951,16 @@ def reference_steps(config: Config, task: str, real: str, loop: str, x0, t, y, o
         yk = np.asarray(y[k], dtype=float)
         use = bool(np.all(np.isfinite(yk)) and np.all(np.abs(yk - y_last) <= est.max_jump * (since + 1)
                                                            + est.jump_floor))
-        if use:
+        if use and since > est.max_coast:  # the first sample after the torque was zeroed: restart from it
+            x = xp.copy()
+            x[meas] = yk
+            y_last, since = yk.copy(), 0
+        elif use:
             x = xp + est.gain @ (yk - xp[meas])
             y_last, since = yk.copy(), 0
         else:
             x = xp
-            since = min(since + 1, est.max_coast + 1)
+            since = min(since + 1, SINCE_MAX)
         started = True
         z = x.copy()
         for j in range(1, delay + 1):
