@@ -4,6 +4,8 @@ from __future__ import annotations
 
 from pathlib import Path
 
+from . import values_may_be_negative
+
 
 def register(subparsers, common) -> None:
     from ..cli import add_loop_arguments
@@ -26,6 +28,7 @@ def register(subparsers, common) -> None:
     p.add_argument("--no-target", action="store_true",
                    help="skip the Cortex-M4F cost (it needs the ARM toolchain and QEMU, and takes a while)")
     add_loop_arguments(p)
+    values_may_be_negative(p)
     p.set_defaults(func=run)
 
 

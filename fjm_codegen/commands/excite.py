@@ -5,6 +5,8 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
+from . import values_may_be_negative
+
 EPILOG = """\
 trajectory: per joint q_i(t) = sum_l a_il sin(l w t) + b_il (cos(l w t) - 1),
 w = 2 pi / period, with q(0) = 0 and q'(0) = 0 (the arm starts hanging at rest).
@@ -89,4 +91,5 @@ def register(subparsers, common) -> None:
     p.add_argument("--fast-c1", type=float, default=-100.0, help="fast gain C1 of the task (default: -100)")
     p.add_argument("--out", default="excite.toml", help="config to write (default: excite.toml)")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
+    values_may_be_negative(p)
     p.set_defaults(func=run)

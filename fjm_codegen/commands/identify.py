@@ -5,6 +5,8 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
+from . import values_may_be_negative
+
 EPILOG = """\
 log (--log): CSV with a header and the columns t (s, increasing, uniformly
 sampled), q_link_i and q_motor_i (rad), u_i (N m, the torque applied from that
@@ -78,4 +80,5 @@ def register(subparsers, common) -> None:
                         "Gauss-Newton; 20 windows of 50 samples)")
     p.add_argument("--out", default="identified.toml", help="config to write (default: identified.toml)")
     p.add_argument("--quiet", action="store_true", help="accepted for symmetry with the other commands (no progress bar)")
+    values_may_be_negative(p)
     p.set_defaults(func=run)

@@ -4,6 +4,8 @@ from __future__ import annotations
 
 from pathlib import Path
 
+from . import values_may_be_negative
+
 
 def register(subparsers, common) -> None:
     from ..cli import add_loop_arguments
@@ -25,6 +27,7 @@ def register(subparsers, common) -> None:
                    help="seconds per run (default: 10, what the paper's claims are about; another horizon checks "
                         "no claims)")
     add_loop_arguments(p)
+    values_may_be_negative(p)
     p.set_defaults(func=run)
 
 

@@ -3,9 +3,9 @@
 from __future__ import annotations
 
 import argparse
-import re
 
 from ..config import Gains
+from . import values_may_be_negative
 
 HELP_EPILOG = """\
 grids: START:STOP:COUNT (COUNT evenly spaced values, both ends included) or a
@@ -45,15 +45,6 @@ def _fast(args, cfg, task) -> Gains:
     base = cfg.task(task).fast
     return Gains(k=base.k if args.fast_k is None else args.fast_k,
                  C1=base.C1 if args.fast_c1 is None else args.fast_c1)
-
-
-def accept_negative_grids(p: argparse.ArgumentParser) -> None:
-    """Let values such as ``-100:-5:21`` follow an option instead of reading as an option.
-
-    argparse only treats plain negative numbers as values; widen its
-    pattern on this sub-parser (no option of ours starts with a digit).
-    """
-    p._negative_number_matcher = re.compile(r"^-\.?\d")
 
 
 def add_loop_options(p: argparse.ArgumentParser) -> None:
@@ -121,7 +112,7 @@ def register(subparsers, common) -> None:
                                           "the horizon, from the arm at rest hanging down.",
                               epilog=HELP_EPILOG, formatter_class=argparse.RawDescriptionHelpFormatter)
     common(p, one_task=True, default_task="ellipse")
-    accept_negative_grids(p)
+    values_may_be_negative(p)
     p.add_argument("--k", default="1:10:21", help="grid of the slow gain k (default: 1:10:21)")
     p.add_argument("--c1", default="-100:-5:21", help="grid of the slow gain C1 (default: -100:-5:21)")
     add_loop_options(p)

@@ -27,6 +27,8 @@ from pathlib import Path
 
 from tqdm import tqdm
 
+from . import values_may_be_negative
+
 
 def _check_tools():
     from ..cli import UsageError
@@ -233,4 +235,5 @@ def register(subparsers, common):
                    help="run: do not measure the paper preset's baked ellipse to compare the cost of float "
                         "controllers that take r or p with (by default it is measured, and one 'cost:' line "
                         "per such controller gives the ratio)")
+    values_may_be_negative(p)
     p.set_defaults(func=cmd_target)

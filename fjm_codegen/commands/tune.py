@@ -7,7 +7,8 @@ from pathlib import Path
 
 from ..config import preset_path
 from ..tune import LOOP_HORIZON
-from .sweep import _fast, _task, accept_negative_grids, add_loop_options
+from . import values_may_be_negative
+from .sweep import _fast, _task, add_loop_options
 
 HELP_EPILOG = """\
 cost: (1/T) int ||e||^2 dt + rho (1/T) int sum (u_i/u_max)^2 dt over the
@@ -84,7 +85,7 @@ def register(subparsers, common) -> None:
                                           "one task, subject to the torque limit and closed-loop stability.",
                               epilog=HELP_EPILOG, formatter_class=argparse.RawDescriptionHelpFormatter)
     common(p, one_task=True, default_task="ellipse")
-    accept_negative_grids(p)
+    values_may_be_negative(p)
     add_loop_options(p)
     p.add_argument("--torque-weight", type=float, default=None,
                    help="rho of the cost (default: 1; with --loop 0: steady tracking only)")
