@@ -619,6 +619,8 @@ def simulate(config: Config, task: str, controller="uk", rate: float | None = No
         error, comps = numpy_task_error(config.arm, task_obj, t, x)
     if metrics is None:  # continuous runs and the NumPy backend: metrics from the rows
         metrics = row_metrics(t, error, u, status, config.arm.torque_limit, windows, diverged_at, horizon)
+    if diverged_at is not None:  # the run stopped before its steady window: no steady error (as the sweep's CSV)
+        metrics = {**metrics, **dict.fromkeys(("error_steady", "error_steady_early", "error_steady_late"), math.nan)}
     reach = reachability(config.arm, task_obj, horizon)
     verdict = classify(metrics, horizon, task_scale(config.arm, task_obj), reach is None or reach.reachable)
     wall = time.perf_counter() - start - info.get("compile_time", 0.0)

@@ -7,6 +7,7 @@ import math
 from pathlib import Path
 
 from ..verdict import transient_end
+from . import values_may_be_negative
 
 EPILOG = """\
 modes:
@@ -75,6 +76,23 @@ def _positive_int(text: str) -> int:
     return value
 
 
+def _last_sample(rate: float, horizon: float) -> float:
+    """Time (s) of the last sample of a run of ``horizon`` s at ``rate`` Hz (as the loop engine counts them)."""
+    return math.floor(horizon * rate + 1e-9) / rate
+
+
+def dropout_samples(dropout: tuple[float, int], rate: float, horizon: float) -> int:
+    """How many of the ``N`` samples of ``--dropout T,N`` fall within a run of ``horizon`` s at ``rate`` Hz.
+
+    The loop engine samples at ``t_k = k / rate``, ``k = 0 .. floor(horizon rate)``, and drops the ``N``
+    samples from the first with ``t_k >= T`` on.
+    """
+    t0, count = dropout
+    periods = math.floor(horizon * rate + 1e-9)
+    first = max(0, math.ceil(t0 * rate - 1e-9))
+    return max(0, min(count, periods - first + 1))
+
+
 def summary_line(result, backend: str = "c") -> str:
     """``TASK LABEL backend=B: VERDICT; ...``: the verdict is the word after the colon."""
     unit = {"joint_angle": "rad", "joint_velocity": "rad/s", "end_effector": "m"}.get(result.task_kind, "")
@@ -87,10 +105,17 @@ def summary_line(result, backend: str = "c") -> str:
     elif result.reach is not None and not result.reach.reachable:
         what += f" (the reference leaves the workspace at t = {result.reach.first_exit:.3f} s)"
     after = result.horizon - transient_end(result.horizon)
-    sat = 100 * m.get("saturation_after", 0.0) / after if after > 0 else 0.0
-    return (f"{result.task} {result.label} backend={backend}: {what}; final error {result.error[-1]:.3e} {unit}; "
-            f"steady max {m.get('error_steady', float('nan')):.3e} {unit}; max |u| {abs(result.u).max():.4g} N m; "
-            f"at the limit {sat:.3g} % after {transient_end(result.horizon):.3g} s; {len(result.t)} rows; "
+    # a run that stopped (diverged) has no final error, no steady window and no share of the time after the
+    # transient: n/a, as in the report's tables, never the zero its accumulators started from
+    stopped = result.diverged
+    final = "n/a" if stopped or not len(result.error) else f"{result.error[-1]:.3e} {unit}".rstrip()
+    steady = m.get("error_steady", math.nan)
+    steady = "n/a" if stopped or not math.isfinite(steady) else f"{steady:.3e} {unit}".rstrip()
+    sat = "n/a" if stopped or after <= 0 else f"{100 * m.get('saturation_after', 0.0) / after:.3g} %"
+    peak = f"{abs(result.u).max():.4g} N m" if result.u.size else "n/a"
+    return (f"{result.task} {result.label} backend={backend}: {what}; final error {final}; "
+            f"steady max {steady}; max |u| {peak}; "
+            f"at the limit {sat} after {transient_end(result.horizon):.3g} s; {len(result.t)} rows; "
             f"wall {result.wall_time:.3f} s")
 
 
@@ -140,6 +165,7 @@ def register(subparsers, common) -> None:
                    help="with --payload: the controller's p[] payload stays zero (it is not told)")
     p.add_argument("--out", default=None, help="write the trajectory as CSV (columns below)")
     p.add_argument("--plot", default=None, help="write a PNG of error, angles (or rates) and torques")
+    values_may_be_negative(p)
     p.set_defaults(func=run)
 
 
@@ -192,6 +218,19 @@ def run(args) -> int:
             raise UsageError(f"--dropout: expected T,N (seconds, samples), got {args.dropout!r}") from None
         if not (math.isfinite(dropout[0]) and dropout[0] >= 0 and dropout[1] >= 1):
             raise UsageError(f"--dropout: need T >= 0 and N >= 1, got {args.dropout!r}")
+        lost = dropout_samples(dropout, loop.rate, args.horizon)
+        if lost == 0:
+            raise UsageError(f"--dropout: starts at {dropout[0]:g} s, after the last sample of the run "
+                             f"({_last_sample(loop.rate, args.horizon):g} s; --horizon {args.horizon:g}): "
+                             f"nothing would be lost")
+        if lost < dropout[1]:
+            import sys
+
+            from ..cli import PROG
+
+            print(f"{PROG}: note: --dropout: the run ends at {args.horizon:g} s, within the dropout: "
+                  f"{lost} of its {dropout[1]} samples are lost, the rest would fall after the horizon",
+                  file=sys.stderr)
     if args.stateless and loop is None:
         raise UsageError("--stateless: needs --loop (without a loop the controller is the stateless one)")
     rate = args.rate
