@@ -4,6 +4,8 @@ from __future__ import annotations
 
 from pathlib import Path
 
+from fjm_codegen.cli.common import values_may_be_negative
+
 
 def register(subparsers, common) -> None:
     from fjm_codegen.cli.common import add_loop_arguments
@@ -26,12 +28,13 @@ def register(subparsers, common) -> None:
     p.add_argument("--no-target", action="store_true",
                    help="skip the Cortex-M4F cost (it needs the ARM toolchain and QEMU, and takes a while)")
     add_loop_arguments(p)
+    values_may_be_negative(p)
     p.set_defaults(func=run)
 
 
 def run(args) -> int:
-    from fjm_codegen.config import schema as config_mod
     from fjm_codegen.cli.common import UsageError, closed_form_tasks, loop_and_plant
+    from fjm_codegen.config import schema as config_mod
     from fjm_codegen.reports.fast_laws import build_fast_law_report
 
     cfg = closed_form_tasks(config_mod.load(args.config), "compare-fast-laws")

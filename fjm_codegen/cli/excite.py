@@ -5,6 +5,8 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
+from fjm_codegen.cli.common import values_may_be_negative
+
 EPILOG = """\
 trajectory: per joint q_i(t) = sum_l a_il sin(l w t) + b_il (cos(l w t) - 1),
 w = 2 pi / period, with q(0) = 0 and q'(0) = 0 (the arm starts hanging at rest).
@@ -37,8 +39,8 @@ def run(args) -> int:
 
     from fjm_codegen.cli.common import UsageError, _load_config, output_file
     from fjm_codegen.config.schema import ConfigError, from_dict, preset_path
-    from fjm_codegen.ident.excite import ExciteError, design, excite_config
     from fjm_codegen.design.tune import dump_toml
+    from fjm_codegen.ident.excite import ExciteError, design, excite_config
 
     out = output_file(args.out, "--out")
     slow = _gains_pair(args.slow_k, args.slow_c1, "slow")
@@ -89,4 +91,5 @@ def register(subparsers, common) -> None:
     p.add_argument("--fast-c1", type=float, default=-100.0, help="fast gain C1 of the task (default: -100)")
     p.add_argument("--out", default="excite.toml", help="config to write (default: excite.toml)")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
+    values_may_be_negative(p)
     p.set_defaults(func=run)

@@ -5,6 +5,8 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
+from fjm_codegen.cli.common import values_may_be_negative
+
 EPILOG = """\
 log (--log): CSV with a header and the columns t (s, increasing, uniformly
 sampled), q_link_i and q_motor_i (rad), u_i (N m, the torque applied from that
@@ -36,8 +38,14 @@ def run(args) -> int:
 
     from fjm_codegen.cli.common import UsageError, _load_config, output_file
     from fjm_codegen.config.schema import ConfigError, from_dict, preset_path
-    from fjm_codegen.ident.identify import IdentifyError, header_lines, identified_config, identify, read_log
     from fjm_codegen.design.tune import dump_toml
+    from fjm_codegen.ident.identify import (
+        IdentifyError,
+        header_lines,
+        identified_config,
+        identify,
+        read_log,
+    )
 
     out = output_file(args.out, "--out")
     cfg = _load_config(args)
@@ -78,4 +86,5 @@ def register(subparsers, common) -> None:
                         "Gauss-Newton; 20 windows of 50 samples)")
     p.add_argument("--out", default="identified.toml", help="config to write (default: identified.toml)")
     p.add_argument("--quiet", action="store_true", help="accepted for symmetry with the other commands (no progress bar)")
+    values_may_be_negative(p)
     p.set_defaults(func=run)

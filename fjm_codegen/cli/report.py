@@ -4,6 +4,8 @@ from __future__ import annotations
 
 from pathlib import Path
 
+from fjm_codegen.cli.common import values_may_be_negative
+
 
 def register(subparsers, common) -> None:
     from fjm_codegen.cli.common import add_loop_arguments
@@ -25,11 +27,17 @@ def register(subparsers, common) -> None:
                    help="seconds per run (default: 10, what the paper's claims are about; another horizon checks "
                         "no claims)")
     add_loop_arguments(p)
+    values_may_be_negative(p)
     p.set_defaults(func=run)
 
 
 def run(args) -> int:
-    from fjm_codegen.cli.common import UsageError, _load_config, closed_form_tasks, loop_and_plant
+    from fjm_codegen.cli.common import (
+        UsageError,
+        _load_config,
+        closed_form_tasks,
+        loop_and_plant,
+    )
     from fjm_codegen.reports.report import build_report
 
     cfg = closed_form_tasks(_load_config(args), "report")

@@ -3,8 +3,8 @@
 from __future__ import annotations
 
 import argparse
-import re
 
+from fjm_codegen.cli.common import values_may_be_negative
 from fjm_codegen.config.schema import Gains
 
 HELP_EPILOG = """\
@@ -47,15 +47,6 @@ def _fast(args, cfg, task) -> Gains:
                  C1=base.C1 if args.fast_c1 is None else args.fast_c1)
 
 
-def accept_negative_grids(p: argparse.ArgumentParser) -> None:
-    """Let values such as ``-100:-5:21`` follow an option instead of reading as an option.
-
-    argparse only treats plain negative numbers as values; widen its
-    pattern on this sub-parser (no option of ours starts with a digit).
-    """
-    p._negative_number_matcher = re.compile(r"^-\.?\d")
-
-
 def add_loop_options(p: argparse.ArgumentParser) -> None:
     """Options shared by sweep and tune: horizon, fast gains, rate, loop model, plant, step."""
     from fjm_codegen.cli.common import add_loop_arguments
@@ -73,7 +64,12 @@ def add_loop_options(p: argparse.ArgumentParser) -> None:
 
 
 def cmd_sweep(args) -> int:
-    from fjm_codegen.cli.common import UsageError, _load_config, loop_and_plant, output_file
+    from fjm_codegen.cli.common import (
+        UsageError,
+        _load_config,
+        loop_and_plant,
+        output_file,
+    )
     from fjm_codegen.design.sweep import GridError, parse_grid, run_sweep
 
     output_file(args.out, "--out")
@@ -121,7 +117,7 @@ def register(subparsers, common) -> None:
                                           "the horizon, from the arm at rest hanging down.",
                               epilog=HELP_EPILOG, formatter_class=argparse.RawDescriptionHelpFormatter)
     common(p, one_task=True, default_task="ellipse")
-    accept_negative_grids(p)
+    values_may_be_negative(p)
     p.add_argument("--k", default="1:10:21", help="grid of the slow gain k (default: 1:10:21)")
     p.add_argument("--c1", default="-100:-5:21", help="grid of the slow gain C1 (default: -100:-5:21)")
     add_loop_options(p)

@@ -27,6 +27,8 @@ from pathlib import Path
 
 from tqdm import tqdm
 
+from fjm_codegen.cli.common import values_may_be_negative
+
 
 def _check_tools():
     from fjm_codegen.cli.common import UsageError
@@ -144,8 +146,8 @@ def print_runtime_cost(checks, reps: int, states: int, seed: int) -> None:
 def cmd_target(args) -> int:
     from fjm_codegen.cli.common import _load_config, _tasks
     from fjm_codegen.target.checks import check_on_target
-    from fjm_codegen.target.steps import check_steps_on_target, emit_loop_task
     from fjm_codegen.target.cost import footprint
+    from fjm_codegen.target.steps import check_steps_on_target, emit_loop_task
     from fjm_codegen.target.toolchain import TargetError, emit_task
 
     _check_tools()
@@ -235,4 +237,5 @@ def register(subparsers, common):
                    help="run: do not measure the paper preset's baked ellipse to compare the cost of float "
                         "controllers that take r or p with (by default it is measured, and one 'cost:' line "
                         "per such controller gives the ratio)")
+    values_may_be_negative(p)
     p.set_defaults(func=cmd_target)

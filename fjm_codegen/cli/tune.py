@@ -5,9 +5,10 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
+from fjm_codegen.cli.common import values_may_be_negative
+from fjm_codegen.cli.sweep import _fast, _task, add_loop_options
 from fjm_codegen.config.schema import preset_path
 from fjm_codegen.design.tune import LOOP_HORIZON
-from fjm_codegen.cli.sweep import _fast, _task, accept_negative_grids, add_loop_options
 
 HELP_EPILOG = """\
 cost: (1/T) int ||e||^2 dt + rho (1/T) int sum (u_i/u_max)^2 dt over the
@@ -45,7 +46,12 @@ def _bounds(text: str, name: str) -> tuple[float, float]:
 
 
 def cmd_tune(args) -> int:
-    from fjm_codegen.cli.common import UsageError, _load_config, loop_and_plant, output_file
+    from fjm_codegen.cli.common import (
+        UsageError,
+        _load_config,
+        loop_and_plant,
+        output_file,
+    )
     from fjm_codegen.design.tune import TuneError, tune, tuned_config_text
 
     output_file(args.out, "--out", make_parent=True)
@@ -84,7 +90,7 @@ def register(subparsers, common) -> None:
                                           "one task, subject to the torque limit and closed-loop stability.",
                               epilog=HELP_EPILOG, formatter_class=argparse.RawDescriptionHelpFormatter)
     common(p, one_task=True, default_task="ellipse")
-    accept_negative_grids(p)
+    values_may_be_negative(p)
     add_loop_options(p)
     p.add_argument("--torque-weight", type=float, default=None,
                    help="rho of the cost (default: 1; with --loop 0: steady tracking only)")

@@ -57,11 +57,16 @@ from pathlib import Path
 import casadi as ca
 import numpy as np
 
+from fjm_codegen.codegen.emit import (
+    EmittedController,
+    c_array_names,
+    print_body,
+    template_environment,
+)
+from fjm_codegen.codegen.harness import STRICT_CFLAGS, CompileError, compiler
+from fjm_codegen.config.expressions import to_casadi
 from fjm_codegen.config.schema import Arm, LoopModel, Task
 from fjm_codegen.model.constraints import servo_constraint
-from fjm_codegen.config.expressions import to_casadi
-from fjm_codegen.codegen.emit import EmittedController, c_array_names, print_body, template_environment
-from fjm_codegen.codegen.harness import STRICT_CFLAGS, CompileError, compiler
 from fjm_codegen.model.planar import ArmModel
 from fjm_codegen.model.plant import UNCERTAIN, plant_function
 

@@ -35,10 +35,10 @@ import numpy as np
 import sympy as sp
 
 from fjm_codegen.check import reference
-from fjm_codegen.config.schema import Arm, ConfigError, PinvOptions, Task
 from fjm_codegen.config.expressions import to_casadi
-from fjm_codegen.model.planar import ArmModel
+from fjm_codegen.config.schema import Arm, ConfigError, PinvOptions, Task
 from fjm_codegen.law.pinv import pseudo_inverse
+from fjm_codegen.model.planar import ArmModel
 
 FEEDBACKS = ("motor", "link")
 

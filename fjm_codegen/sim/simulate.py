@@ -56,14 +56,22 @@ import numpy as np
 from scipy.integrate import solve_ivp
 
 from fjm_codegen.check import reference
-from fjm_codegen.config.schema import Config, ConfigError, LoopModel, Task
 from fjm_codegen.codegen.emit import EmittedController, emit_controller
+from fjm_codegen.config.schema import Config, ConfigError, LoopModel, Task
 from fjm_codegen.law.uk import build_law
-from fjm_codegen.sim.loop import (DIVERGENCE_BOUND, MAX_SUBSTEP, Engine, Switch, default_windows, engine, pid_controller,
-                   task_error_function)
 from fjm_codegen.model.planar import ArmModel, derive
-from fjm_codegen.sim.pid import NumpyPid, PidGains, check_task, n_outputs, pid_function
 from fjm_codegen.progress import progress_enabled
+from fjm_codegen.sim.loop import (
+    DIVERGENCE_BOUND,
+    MAX_SUBSTEP,
+    Engine,
+    Switch,
+    default_windows,
+    engine,
+    pid_controller,
+    task_error_function,
+)
+from fjm_codegen.sim.pid import NumpyPid, PidGains, check_task, n_outputs, pid_function
 from fjm_codegen.sim.scenario import ATOL, RTOL, Scenario
 from fjm_codegen.sim.verdict import classify, reachability, row_metrics, task_scale
 
@@ -559,6 +567,8 @@ def _result(sc: Scenario, task_obj: Task, label, t, y, u, status, meas, metrics,
     if metrics is None:  # continuous runs and the NumPy backend: metrics from the rows
         metrics = row_metrics(t, error, u, status, cfg.arm.torque_limit, default_windows(horizon), diverged_at,
                               horizon)
+    if diverged_at is not None:  # the run stopped before its steady window: no steady error (as the sweep's CSV)
+        metrics = {**metrics, **dict.fromkeys(("error_steady", "error_steady_early", "error_steady_late"), math.nan)}
     reach = reachability(cfg.arm, task_obj, horizon)
     verdict = classify(metrics, horizon, task_scale(cfg.arm, task_obj), reach is None or reach.reachable)
     if sc.controller.kind == "pid":

@@ -44,8 +44,21 @@ from fjm_codegen.target.checks import (
     check_float_on_host,
     check_on_target,
 )
-from fjm_codegen.target.cost import Footprint, HostCost, call_graph, find_cycles, footprint, host_cost, worst_stack
-from fjm_codegen.target.firmware import TargetRun, build_firmware, parse_output, run_on_target
+from fjm_codegen.target.cost import (
+    Footprint,
+    HostCost,
+    call_graph,
+    find_cycles,
+    footprint,
+    host_cost,
+    worst_stack,
+)
+from fjm_codegen.target.firmware import (
+    TargetRun,
+    build_firmware,
+    parse_output,
+    run_on_target,
+)
 from fjm_codegen.target.steps import (
     STEP_DOUBLE_TOLERANCE,
     STEP_DROPOUT,
