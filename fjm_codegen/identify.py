@@ -61,8 +61,15 @@ CUTOFF = 20.0
 CUTOFF_FRACTION = 0.2
 #: Half-width, in cutoff periods, of the window around a motor rate reversal whose motor rows are dropped.
 REVERSAL_GUARD = 2.0
-#: Relative standard error above which a parameter counts as not determined.
-MAX_REL_ERROR = 0.1
+#: Relative standard error above which a parameter counts as not determined: 1 %, the accuracy
+#: identification aims at (docs/identification.md).
+MAX_REL_ERROR = 0.01
+#: Angle noise (rad RMS) of 20-bit encoders (LSB / sqrt(12) = 1.7e-6 rad) with 1e-5 rad of loop
+#: noise: what a real arm's log carries. A log much noisier than this whose parameters would be
+#: determined at this noise is told that the noise, not the excitation, is at fault.
+NOISE_REFERENCE = 1e-5
+#: Fewest motor equations of a joint that may be left after those near rate reversals are left out.
+MIN_MOTOR_ROWS = 40
 #: Butterworth order of the filter (filtfilt doubles it).
 FILTER_ORDER = 4
 #: Parameters without which no controller can be generated (groups of :data:`JOINT_GROUPS`).
@@ -156,13 +163,105 @@ class Signals:
     step: int
     #: (N, n): whether joint i's motor rate reverses nearby (its motor equation is then left out).
     near_reversal: np.ndarray | None = None
+    #: Whole periods averaged (1: the log is used as it is) and the period, s (0 when not averaged).
+    periods: int = 1
+    period: float = 0.0
 
 
-def prepare(log: Log, cutoff: float | None = None, full: bool = False):
+#: A log is periodic when, at some lag, its link angles repeat to within this fraction of their
+#: variance (mean square difference over twice the variance).
+PERIODIC_MISMATCH = 1e-3
+#: Shortest period looked for, s.
+MIN_PERIOD = 0.2
+
+
+def angle_noise(log: Log) -> np.ndarray:
+    """RMS noise (rad) of each angle column ``q_link_1..n, q_motor_1..n``, estimated from the log.
+
+    For white noise of standard deviation ``s`` the fourth difference
+    ``x_{k+2} - 4 x_{k+1} + 6 x_k - 4 x_{k-1} + x_{k-2}`` has variance
+    ``70 s^2``, while that of the arm's own motion, sampled at the loop rate,
+    is far smaller (a fourth derivative times ``h^4``). Encoder quantisation
+    counts as noise: a 20-bit encoder alone gives ``LSB / sqrt(12) = 1.7e-6`` rad.
+    """
+    x = np.hstack([log.q, log.qm])
+    d = np.diff(x, 4, axis=0)
+    return np.sqrt(np.mean(d * d, axis=0) / 70.0) if len(d) else np.zeros(x.shape[1])
+
+
+def find_period(log: Log) -> int:
+    """The period of the log in samples (0 if it is not periodic with at least two whole periods).
+
+    The smallest lag ``L`` (at least :data:`MIN_PERIOD`) at which the link
+    angles repeat, ``mean |q(t + L) - q(t)|^2 <= 2 PERIODIC_MISMATCH var(q)``,
+    refined to the best lag nearby.
+    """
+    x = log.q - log.q.mean(axis=0)
+    N = len(x)
+    var = float(np.sum(x * x)) / N
+    if N < 8 or var == 0:
+        return 0
+    size = 1 << int(2 * N - 1).bit_length()
+    f = np.fft.rfft(x, size, axis=0)
+    corr = np.fft.irfft(np.sum(f * np.conj(f), axis=1), size)[:N]  # sum_t x_t . x_{t+L}
+    sq = np.cumsum(np.sum(x * x, axis=1))
+    lags = np.arange(1, N // 2 + 1)
+    head = sq[N - 1 - lags]  # sum of |x_t|^2 over t < N - L
+    tail = sq[-1] - sq[lags - 1]  # over t >= L
+    mismatch = (head + tail - 2 * corr[lags]) / (N - lags) / (2 * var)
+    lo = max(1, int(MIN_PERIOD * log.rate))
+    above = np.flatnonzero((lags >= lo) & (mismatch > 0.1))
+    if above.size == 0:
+        return 0
+    ok = np.flatnonzero((np.arange(len(lags)) > above[0]) & (mismatch < PERIODIC_MISMATCH))
+    if ok.size == 0:
+        return 0
+    first = ok[0]
+    run = first
+    while run + 1 < len(lags) and mismatch[run + 1] < PERIODIC_MISMATCH:
+        run += 1
+    return int(lags[first + int(np.argmin(mismatch[first:run + 1]))])
+
+
+#: A period is averaged with the last one when their link angles differ by at most this many times
+#: the difference the angle noise alone gives (RMS), plus :data:`SETTLED_FRACTION` of the angles' RMS.
+SETTLED_NOISE = 3.0
+SETTLED_FRACTION = 1e-4
+
+
+def _settled_periods(log: Log, lag: int) -> int:
+    """How many whole periods at the end of the log repeat the last one (the closed loop has settled).
+
+    Going back from the last period, a period counts while the RMS difference
+    of its link angles from the last period's is at most ``SETTLED_NOISE *
+    sqrt(2) * noise + SETTLED_FRACTION * RMS(q)``; the first one that differs
+    more (a start transient) ends the count.
+    """
+    N = len(log.t)
+    m = N // lag
+    x = log.q
+    noise = float(np.max(angle_noise(log)[:x.shape[1]]))
+    spread = float(np.sqrt(np.mean((x - x.mean(axis=0)) ** 2)))
+    tol = SETTLED_NOISE * math.sqrt(2) * noise + SETTLED_FRACTION * spread
+    last = x[N - lag:]
+    count = 1
+    for j in range(2, m + 1):
+        block = x[N - j * lag:N - (j - 1) * lag]
+        if np.sqrt(np.mean((block - last) ** 2)) > tol:
+            break
+        count += 1
+    return count
+
+
+def prepare(log: Log, cutoff: float | None = None, full: bool = False, period: float | None = None):
     """Zero-phase filtering and differentiation (module docstring, step 1).
 
-    With ``full``, returns instead ``{"x": (N, 4n)}``: the filtered state
-    ``[q, q', q_m, q_m']`` at every sample (initial states for :mod:`fjm_codegen.refine`).
+    ``period`` (s): average the log over its whole periods first (None: find
+    the period, :func:`find_period`; 0: do not average). The averaged period
+    is filtered and differentiated circularly, so no filter transient is
+    dropped. With ``full``, returns instead ``{"x": (N, 4n)}``: the filtered state
+    ``[q, q', q_m, q_m']`` at every sample of the log as it is (initial states
+    for :mod:`fjm_codegen.refine`).
     """
     from scipy.signal import butter, filtfilt
 
@@ -176,27 +275,70 @@ def prepare(log: Log, cutoff: float | None = None, full: bool = False):
     b, a = butter(FILTER_ORDER, cutoff / (0.5 * fs))
     edge = int(math.ceil(6 * fs / cutoff))  # filter transients: about six cutoff periods
     step = max(1, int(fs / (4 * cutoff)))
-    if len(log.t) < 2 * edge + 3 * (FILTER_ORDER + 1):
+    if full:
+        period = 0.0
+    if period is None:  # from the later half, where the loop has settled, else from the whole log
+        half = len(log.t) // 2
+        lag = find_period(Log(t=log.t[half:], q=log.q[half:], qm=log.qm[half:], u=log.u[half:])) \
+            or find_period(log)
+    elif period == 0:
+        lag = 0
+    else:
+        lag = int(round(period * fs))
+        if not (period > 0 and abs(lag - period * fs) < 1e-6 * period * fs and 2 * lag <= len(log.t)):
+            raise IdentifyError(f"--period: must be a whole number of samples and at most half the log "
+                                f"({len(log.t) / fs:g} s at {fs:g} Hz), got {period:g} s")
+    m = _settled_periods(log, lag) if lag else 1
+    if m < 2:
+        m, lag = 1, 0
+    if lag and lag < 3 * (FILTER_ORDER + 1):
+        raise IdentifyError(f"--period: {lag} samples are too few for the filter")
+    if not lag and len(log.t) < 2 * edge + 3 * (FILTER_ORDER + 1):
         raise IdentifyError(f"log: {len(log.t)} samples are too few for the filter at {cutoff:g} Hz "
                             f"(need more than {2 * edge + 3 * (FILTER_ORDER + 1)}: {edge} are dropped at each end)")
 
-    def smooth(x):
-        return filtfilt(b, a, x, axis=0)
+    if lag:  # the last m whole periods, averaged; then filtered as one period of a periodic signal
+        first = len(log.t) - m * lag
+        mean = lambda x: x[first:].reshape(m, lag, -1).mean(axis=0)  # noqa: E731
+        t = log.t[first:first + lag]
+        q0, qm0, u0 = mean(log.q), mean(log.qm), mean(u_mid)
+        reps = 1 + 2 * int(math.ceil(edge / lag))
 
-    q, qm, u = smooth(log.q), smooth(log.qm), smooth(u_mid)
-    dq, ddq = _derivatives(q, h)
-    dqm, ddqm = _derivatives(qm, h)
-    if full:
-        return {"x": np.hstack([q, dq, qm, dqm])}
-    keep = slice(edge, len(log.t) - edge, step)
+        def smooth(x):
+            y = filtfilt(b, a, np.tile(x, (reps, 1)), axis=0)
+            return y[(reps // 2) * lag:(reps // 2 + 1) * lag]
+
+        q, qm, u = smooth(q0), smooth(qm0), smooth(u0)
+        dq, ddq = _derivatives(q, h, circular=True)
+        dqm, ddqm = _derivatives(qm, h, circular=True)
+        keep = slice(0, lag, step)
+    else:
+        t = log.t
+
+        def smooth(x):
+            return filtfilt(b, a, x, axis=0)
+
+        q, qm, u = smooth(log.q), smooth(log.qm), smooth(u_mid)
+        dq, ddq = _derivatives(q, h)
+        dqm, ddqm = _derivatives(qm, h)
+        if full:
+            return {"x": np.hstack([q, dq, qm, dqm])}
+        keep = slice(edge, len(log.t) - edge, step)
     values = np.hstack([q, dq, ddq, qm, dqm, ddqm, u])[keep]
     # motor rate reversals: within REVERSAL_GUARD / cutoff of one, joint i's motor equation is left out
     guard = int(math.ceil(REVERSAL_GUARD * fs / cutoff))
     near = np.zeros(dqm.shape, bool)
+    count = len(dqm)
     for i in range(dqm.shape[1]):
-        for k in np.flatnonzero(np.sign(dqm[1:, i]) != np.sign(dqm[:-1, i])):
-            near[max(0, k - guard):k + guard + 1, i] = True
-    return Signals(t=log.t[keep], values=values, cutoff=cutoff, edge=edge, step=step, near_reversal=near[keep])
+        nxt = np.roll(dqm[:, i], -1) if lag else dqm[1:, i]
+        flips = np.flatnonzero(np.sign(nxt) != np.sign(dqm[:len(nxt), i]))
+        for k in flips:
+            if lag:
+                near[np.arange(k - guard, k + guard + 1) % count, i] = True
+            else:
+                near[max(0, k - guard):k + guard + 1, i] = True
+    return Signals(t=t[keep], values=values, cutoff=cutoff, edge=edge, step=step, near_reversal=near[keep],
+                   periods=m, period=lag / fs)
 
 
 def prepare_full(log: Log, cutoff: float) -> dict:
@@ -204,13 +346,19 @@ def prepare_full(log: Log, cutoff: float) -> dict:
     return prepare(log, cutoff, full=True)
 
 
-def _derivatives(x: np.ndarray, h: float) -> tuple[np.ndarray, np.ndarray]:
+def _derivatives(x: np.ndarray, h: float, circular: bool = False) -> tuple[np.ndarray, np.ndarray]:
     """First and second derivatives by fourth-order central differences (5-point stencils).
 
     Their gain error at ``w`` is ``(w h)^4 / 30`` and ``(w h)^4 / 90``: 1.3e-4 and
     4e-5 at 40 Hz sampled at 1 kHz. The two samples at each end (one-sided)
-    fall in the dropped edges.
+    fall in the dropped edges; with ``circular`` ``x`` is one period of a
+    periodic signal and the stencils wrap around.
     """
+    if circular:
+        r = lambda k: np.roll(x, -k, axis=0)  # noqa: E731  r(k)[i] = x[i + k]
+        d1 = (-r(2) + 8 * r(1) - 8 * r(-1) + r(-2)) / (12 * h)
+        d2 = (-r(2) + 16 * r(1) - 30 * x + 16 * r(-1) - r(-2)) / (12 * h * h)
+        return d1, d2
     d1, d2 = np.zeros_like(x), np.zeros_like(x)
     d1[2:-2] = (-x[4:] + 8 * x[3:-1] - 8 * x[1:-3] + x[:-4]) / (12 * h)
     d2[2:-2] = (-x[4:] + 16 * x[3:-1] - 30 * x[2:-2] + 16 * x[1:-3] - x[:-4]) / (12 * h * h)
@@ -237,6 +385,8 @@ class Identification:
     arm: Arm
     wall_time: float
     signals: Signals = field(repr=False)
+    #: Estimated RMS noise of each angle column, rad (:func:`angle_noise`): links 1..n, then motors 1..n.
+    noise: np.ndarray | None = None
     #: Set by :func:`fjm_codegen.refine.refine`: IPOPT status, angle residual RMS (rad), windows, wall time.
     refinement: dict | None = None
 
@@ -268,6 +418,13 @@ class Identification:
                          f"{ref['samples']} samples, IPOPT {ref['status']}): angle residual RMS "
                          f"{ref['rms_rad']:.3g} rad (least squares: {ref['rms_rad_start']:.3g}); "
                          f"{ref['wall_time']:.1f} s")
+        sig = self.signals
+        if self.noise is not None:
+            lines.append(f"angle noise (RMS, from the log's fourth differences): link "
+                         + ", ".join(f"{v:.2g}" for v in self.noise[:n]) + " rad, motor "
+                         + ", ".join(f"{v:.2g}" for v in self.noise[n:]) + " rad; "
+                         + (f"averaged over the last {sig.periods} periods of {sig.period:.6g} s (the settled ones)"
+                            if sig.periods > 1 else "not averaged over periods (no two settled periods found)"))
         lines.append(f"least-squares residual RMS (N m): {res}; torque RMS {self.torque_rms:.4g} N m; {self.rows} samples used "
                      f"(filter {self.signals.cutoff:g} Hz, 1 in {self.signals.step} samples; {self.dropped_rows} motor "
                      f"equations left out near rate reversals); "
@@ -275,17 +432,56 @@ class Identification:
         return "\n".join(lines)
 
 
-def _wls(Y, y, blocks, nb):
-    """Two-step weighted least squares; returns theta, covariance, per-block residual RMS."""
+def _whiten(Y, y, sample, blocks, sigma):
+    """``Y`` and ``y`` premultiplied, sample by sample, by ``L^-1`` with ``L L^T`` the covariance of the rows present.
+
+    The equations of one sample are correlated: the noise of the deflection
+    ``K (q_m - q)`` enters the motor and the link equation of a joint with
+    opposite signs. Whitening with the full covariance (generalised least
+    squares) lets the fit use their sum, in which ``K (q_m - q)`` cancels.
+    """
+    Yw, yw = np.empty_like(Y), np.empty_like(y)
+    nb = sigma.shape[0]
+    present = np.zeros((sample.max() + 1, nb), bool)
+    present[sample, blocks] = True
+    code = present @ (1 << np.arange(nb))  # which equations each sample has
+    for c in np.unique(code):
+        idx = np.flatnonzero((1 << np.arange(nb)) & c)
+        L = np.linalg.cholesky(sigma[np.ix_(idx, idx)])
+        sel = np.flatnonzero(code[sample] == c)  # rows of these samples, sample-major, blocks ascending
+        k = len(idx)
+        Ys = Y[sel].reshape(-1, k, Y.shape[1])
+        ys = y[sel].reshape(-1, k)
+        Yw[sel] = np.linalg.solve(L, Ys).reshape(-1, Y.shape[1])
+        yw[sel] = np.linalg.solve(L, ys[..., None])[..., 0].reshape(-1)
+    return Yw, yw
+
+
+def _wls(Y, y, blocks, nb, sample=None):
+    """Two-step generalised least squares; returns theta, covariance, per-block residual RMS.
+
+    An ordinary least-squares fit (columns scaled to unit norm) gives the
+    residuals, and from them the covariance of the ``nb`` equations of a
+    sample (over the samples that have all of them); the rows are whitened
+    with it (:func:`_whiten`) and the fit repeated.
+    """
     scale = np.linalg.norm(Y, axis=0)
     scale[scale == 0] = 1.0
     Ys = Y / scale
     theta = np.linalg.lstsq(Ys, y, rcond=None)[0]
     r = y - Ys @ theta
-    sigma = np.array([np.sqrt(np.mean(r[blocks == b] ** 2)) for b in range(nb)])
-    sigma[sigma == 0] = 1.0
-    w = 1.0 / sigma[blocks]
-    Yw, yw = Ys * w[:, None], y * w
+    if sample is None:
+        sample = np.arange(len(y)) // nb
+    full = np.bincount(sample, minlength=sample.max() + 1) == nb
+    if full.sum() > 4 * nb:
+        R = r[full[sample]].reshape(-1, nb)
+        sigma = R.T @ R / len(R)
+    else:
+        sigma = np.diag([np.mean(r[blocks == b] ** 2) if np.any(blocks == b) else 1.0 for b in range(nb)])
+    d = np.sqrt(np.diag(sigma))
+    d[d == 0] = 1.0
+    sigma = sigma + np.diag(1e-12 * d * d)  # a block that fits exactly
+    Yw, yw = _whiten(Ys, y, sample, blocks, sigma)
     theta, *_ = np.linalg.lstsq(Yw, yw, rcond=None)
     rw = yw - Yw @ theta
     dof = max(1, len(y) - Y.shape[1])
@@ -297,7 +493,8 @@ def _wls(Y, y, blocks, nb):
 
 
 def identify(config: Config, log: Log, cutoff: float | None = None,
-             max_rel_error: float = MAX_REL_ERROR, refine: bool = False) -> Identification:
+             max_rel_error: float = MAX_REL_ERROR, refine: bool = False,
+             period: float | None = None) -> Identification:
     """Identify the arm of ``config`` (the nominal model) from ``log``."""
     start = time.perf_counter()
     arm = config.arm
@@ -308,14 +505,22 @@ def identify(config: Config, log: Log, cutoff: float | None = None,
         raise IdentifyError(f"log: {len(log.t)} samples are fewer than the {p} parameters")
     if not 0 < max_rel_error < 1:
         raise IdentifyError(f"--max-rel-error: must lie in (0, 1), got {max_rel_error:g}")
-    sig = prepare(log, cutoff)
+    sig = prepare(log, cutoff, period=period)
     Y, y = stacked(arm, sig.values)
     motor_rows = np.arange(len(sig.t))[:, None] * 2 * n + np.arange(n)[None, :]  # (N, n): row of joint i
     drop = motor_rows[sig.near_reversal]
     rows = np.setdiff1d(np.arange(len(y)), drop)
     Y, y = Y[rows], y[rows]
     blocks = np.tile(np.arange(2 * n), len(sig.t))[rows]
+    sample = rows // (2 * n)
     N = len(sig.t)
+    kept = N - sig.near_reversal.sum(axis=0)
+    for i in range(n):
+        if kept[i] < MIN_MOTOR_ROWS:
+            raise IdentifyError(f"log: only {kept[i]} of {N} motor equations of joint {i + 1} are left at "
+                                f"--cutoff {sig.cutoff:g} Hz (the others lie within {REVERSAL_GUARD:g} cutoff "
+                                f"periods of a reversal of its motor rate); J{i + 1} needs at least "
+                                f"{MIN_MOTOR_ROWS}: raise --cutoff")
     nominal = lay.of(arm)
     norms = np.linalg.norm(Y, axis=0)
     excited = norms > 1e-9 * max(norms.max(), 1e-300)
@@ -329,7 +534,7 @@ def identify(config: Config, log: Log, cutoff: float | None = None,
             break
         fixed = np.flatnonzero(~determined)
         rhs = y - Y[:, fixed] @ nominal[fixed]
-        est, cov, rms = _wls(Y[:, free], rhs, blocks, 2 * n)
+        est, cov, rms = _wls(Y[:, free], rhs, blocks, 2 * n, sample)
         err = np.sqrt(np.clip(np.diag(cov), 0, None))
         theta = nominal.copy()
         theta[free] = est
@@ -346,15 +551,15 @@ def identify(config: Config, log: Log, cutoff: float | None = None,
     r = y - Y @ theta
     rms = np.array([np.sqrt(np.mean(r[blocks == b] ** 2)) for b in range(2 * n)])
     core = list(range(lay.n_base)) + [j for key in CORE_GROUPS for j in range(*lay.group(key).indices(p))]
-    missing = [lay.names()[j] for j in core if not determined[j]]
+    noise = angle_noise(log)
+    missing = [j for j in core if not determined[j]]
     if missing:
-        raise IdentifyError(f"log: excites too little to identify {', '.join(missing)} (not excited, or a relative "
-                            f"standard error above {100 * max_rel_error:g} %): log a run of the task written by fjm-codegen excite")
+        raise IdentifyError(_too_little(lay, missing, excited, dropped, dropped_se, noise, max_rel_error, sig))
     new_arm = arm_from(arm, lay, theta, determined)
     u_rms = float(np.sqrt(np.mean(sig.values[:, 6 * n:] ** 2)))
     result = Identification(layout=lay, nominal=nominal, theta=theta, std_error=std, determined=determined,
                             excited=excited, dropped=dropped, dropped_se=dropped_se, residual_rms=rms, torque_rms=u_rms, rows=N,
-                            dropped_rows=int(sig.near_reversal.sum()), arm=new_arm,
+                            dropped_rows=int(sig.near_reversal.sum()), arm=new_arm, noise=noise,
                             wall_time=0.0, signals=sig)
     del fixed
     if refine:
@@ -363,6 +568,35 @@ def identify(config: Config, log: Log, cutoff: float | None = None,
         result = output_error(config, log, result)
     result.wall_time = time.perf_counter() - start
     return result
+
+
+def _too_little(lay: Layout, missing: list[int], excited, estimate, std_error, noise, max_rel_error: float,
+                sig: Signals) -> str:
+    """The one-line message when core parameters are not determined: the noise or the excitation at fault.
+
+    The standard errors grow in proportion to the angle noise. When the log
+    is much noisier than :data:`NOISE_REFERENCE` and, scaled down to it, every
+    missing parameter's relative standard error would be within the
+    threshold, the run excites enough and the noise is the cause.
+    """
+    names = lay.names()
+    level = float(np.max(noise)) if len(noise) else 0.0
+    rel = [abs(std_error[j] / estimate[j]) if excited[j] and np.isfinite(estimate[j]) and estimate[j] else math.inf
+           for j in missing]
+    listed = ", ".join(names[j] for j in missing)
+    at_ref = [r * NOISE_REFERENCE / level if level > 0 else math.inf for r in rel]
+    periods = (f"{sig.periods} settled periods of {sig.period:.6g} s averaged" if sig.periods > 1
+               else "no two settled periods to average")
+    if level > 2 * NOISE_REFERENCE and all(r <= max_rel_error for r in at_ref):
+        return (f"log: the angle noise, not the excitation, keeps {listed} from being determined (relative standard "
+                f"error {', '.join(f'{100 * r:.2g} %' for r in rel)}, above {100 * max_rel_error:g} %): the log's "
+                f"angles carry about {level:.2g} rad RMS of noise (estimated from their fourth differences), and "
+                f"at {NOISE_REFERENCE:g} rad (20-bit encoders with {NOISE_REFERENCE:g} rad of loop noise) this run "
+                f"would give about {', '.join(f'{100 * r:.2g} %' for r in at_ref)}; reduce the noise, or log more "
+                f"periods of the excitation (identify averages the settled ones; {periods})")
+    return (f"log: excites too little to identify {listed} (not excited, or a relative standard error above "
+            f"{100 * max_rel_error:g} %; the angle noise, about {level:.2g} rad RMS, is not the cause): log a run of "
+            f"the task written by fjm-codegen excite")
 
 
 def _link_moments(beta: np.ndarray, lay: Layout, mass: np.ndarray) -> tuple[np.ndarray, np.ndarray]:

@@ -15,9 +15,14 @@ measured angles).
 method: zero-phase Butterworth low-pass (filtfilt, order 4, --cutoff Hz) of
 angles and torques, central differences for rates and accelerations; the
 motor and link equations as a regressor linear in the base parameters (CasADi
-AD of the symbolic model); weighted least squares with standard errors.
-A parameter with a relative standard error above --max-rel-error is reported
-as not determined and keeps its nominal value. --refine then fits the full
+AD of the symbolic model); generalised least squares (the equations of a
+sample whitened by their residual covariance) with standard errors. A
+periodic log (the excite task) is first averaged over its settled periods
+(--period). A parameter with a relative standard error above --max-rel-error
+(default 1 %) is reported as not determined and keeps its nominal value; if a
+link combination, a motor inertia or a stiffness is not determined, identify
+says whether the angle noise (estimated from the log) or the excitation is at
+fault, and exits 2. --refine then fits the full
 flexible plant's simulated angles to the logged ones over 20 windows of 50
 samples (IPOPT with a Gauss-Newton Hessian). Printed: each parameter with
 nominal value, estimate, standard error and status, and the residual RMS of
@@ -44,7 +49,8 @@ def run(args) -> int:
     source = Path(args.config) if args.config else preset_path("paper")
     try:
         log = read_log(args.log, cfg.arm.n, rate=args.rate)
-        result = identify(cfg, log, cutoff=args.cutoff, max_rel_error=args.max_rel_error, refine=args.refine)
+        result = identify(cfg, log, cutoff=args.cutoff, max_rel_error=args.max_rel_error, refine=args.refine,
+                          period=args.period)
     except IdentifyError as exc:
         raise UsageError(str(exc)) from None
     data = identified_config(tomllib.loads(source.read_text(encoding="utf-8")), result)
@@ -71,8 +77,11 @@ def register(subparsers, common) -> None:
                    help="sample rate of the log, Hz, checked against its t (default: from t)")
     p.add_argument("--cutoff", type=_positive_float("Hz"), default=None,
                    help="low-pass cutoff, Hz (default: 20, at most a fifth of the sample rate)")
-    p.add_argument("--max-rel-error", type=float, default=0.1,
-                   help="relative standard error above which a parameter is not determined (default: 0.1)")
+    p.add_argument("--max-rel-error", type=float, default=0.01,
+                   help="relative standard error above which a parameter is not determined (default: 0.01)")
+    p.add_argument("--period", type=float, default=None,
+                   help="period of the excitation, s: the settled periods at the end of the log are averaged "
+                        "before the fit (default: found in the log; 0: no averaging)")
     p.add_argument("--refine", action="store_true",
                    help="refine the least-squares estimates by output error over the full flexible plant (IPOPT, "
                         "Gauss-Newton; 20 windows of 50 samples)")
