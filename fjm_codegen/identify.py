@@ -92,15 +92,24 @@ class Log:
         return 1.0 / float(np.median(np.diff(self.t)))
 
 
-def read_log(path: str | Path, n: int, rate: float | None = None) -> Log:
-    """Read and check a log for an arm of ``n`` links (see the module docstring)."""
+def read_log(path: str | Path, n: int, rate: float | None = None, measured: bool = False) -> Log:
+    """Read and check a log for an arm of ``n`` links (see the module docstring).
+
+    With ``measured`` the angles come from the columns ``meas_q_link_i`` and
+    ``meas_q_motor_i`` (what ``simulate --loop`` writes as measured) instead of
+    ``q_link_i`` and ``q_motor_i``. Messages name a place in the file by its
+    line number, as an editor shows it (the header is line 1).
+    """
     path = Path(path)
     name = path.name
     try:
         with path.open(newline="", encoding="utf-8") as fh:
             reader = csv.reader(fh)
             header = next(reader, None)
-            rows = list(reader)
+            rows, lines = [], []
+            for row in reader:
+                rows.append(row)
+                lines.append(reader.line_num)
     except FileNotFoundError:
         raise IdentifyError(f"--log: {path} does not exist") from None
     except IsADirectoryError:
@@ -110,41 +119,45 @@ def read_log(path: str | Path, n: int, rate: float | None = None) -> Log:
     if not header:
         raise IdentifyError(f"{name}: empty file (expected a header with t, q_link_i, q_motor_i, u_i)")
     header = [h.strip() for h in header]
+    prefix = "meas_" if measured else ""
     links = sorted(int(h[len("q_link_"):]) for h in header
                    if h.startswith("q_link_") and h[len("q_link_"):].isdigit())
     if links and max(links) != n:
         raise IdentifyError(f"{name}: the log has columns for {max(links)} links (q_link_1..q_link_{max(links)}) "
                             f"but the config's arm has {n}")
-    needed = ["t"] + [f"{g}_{i + 1}" for g in ("q_link", "q_motor", "u") for i in range(n)]
+    needed = ["t"] + [f"{prefix}{g}_{i + 1}" for g in ("q_link", "q_motor") for i in range(n)] \
+        + [f"u_{i + 1}" for i in range(n)]
     for col in needed:
         if col not in header:
-            raise IdentifyError(f"{name}: missing column {col} (needed: t, q_link_i, q_motor_i, u_i for i = 1..{n})")
+            what = (f"t, {prefix}q_link_i, {prefix}q_motor_i, u_i for i = 1..{n}"
+                    + ("; --measured takes the angles from the meas_ columns of simulate --loop" if measured else ""))
+            raise IdentifyError(f"{name}: missing column {col} (needed: {what})")
     index = [header.index(c) for c in needed]
     data = np.empty((len(rows), len(needed)))
     for r, row in enumerate(rows):
         if len(row) != len(header):
-            raise IdentifyError(f"{name}: row {r + 2} has {len(row)} fields, the header {len(header)}")
+            raise IdentifyError(f"{name}: line {lines[r]} has {len(row)} fields, the header {len(header)}")
         for j, c in enumerate(index):
             try:
                 data[r, j] = float(row[c])
             except ValueError:
-                raise IdentifyError(f"{name}: row {r + 2}, column {needed[j]}: not a number ({row[c]!r})") from None
+                raise IdentifyError(f"{name}: line {lines[r]}, column {needed[j]}: not a number ({row[c]!r})") from None
     bad = ~np.isfinite(data)
     if bad.any():
         r, j = np.argwhere(bad)[0]
-        raise IdentifyError(f"{name}: row {r + 2}, column {needed[j]}: non-finite value {data[r, j]}")
+        raise IdentifyError(f"{name}: line {lines[r]}, column {needed[j]}: non-finite value {data[r, j]}")
     if len(data) < 3:
         raise IdentifyError(f"{name}: {len(data)} samples; a log needs many more")
     t = data[:, 0]
     dt = np.diff(t)
     if np.any(dt <= 0):
         r = int(np.argmax(dt <= 0))
-        raise IdentifyError(f"{name}: t is not increasing at row {r + 3} (t = {t[r + 1]:.9g} after {t[r]:.9g})")
+        raise IdentifyError(f"{name}: t is not increasing at line {lines[r + 1]} (t = {t[r + 1]:.9g} after {t[r]:.9g})")
     step = float(np.median(dt))
     off = np.abs(dt - step)
     if off.max() > 1e-6 * step + 1e-12:
         r = int(np.argmax(off))
-        raise IdentifyError(f"{name}: t is not uniformly sampled (step {dt[r]:.9g} s at row {r + 3}, "
+        raise IdentifyError(f"{name}: t is not uniformly sampled (step {dt[r]:.9g} s at line {lines[r + 1]}, "
                             f"median step {step:.9g} s)")
     if rate is not None and abs(rate * step - 1.0) > 1e-6:
         raise IdentifyError(f"--rate: {rate:g} Hz does not match the log's t (step {step:.9g} s, {1 / step:.9g} Hz)")

@@ -31,8 +31,10 @@ Notes
 comma-separated values. Lines whose first non-blank character is ``#`` are
 comments and blank lines are skipped; both may appear anywhere. The first
 other line is the header, which names the columns; every line after it is a
-data row, and rows are numbered from 1 in that order (header, comments and
-blank lines are not counted). Whitespace around a name or a value is ignored.
+data row. Messages name a row by its line number in the file, as an editor
+shows it (the first line is 1; the header, comments and blank lines count),
+the convention of every CSV reader of fjm-codegen. Whitespace around a name
+or a value is ignored.
 
 - Column ``t`` is the time in seconds. It must be strictly increasing.
 - Every input of the task has a column of its own name: ``px`` for the input
@@ -97,11 +99,11 @@ the file.
 
 **Errors.** Every problem with the file raises :class:`ReferenceError` with a
 one-line message that starts with the path of the file and names the column
-at fault, and the row where there is one::
+at fault, and the line of the file where there is one::
 
     traj.csv: column 'py' is missing (the task's inputs are px, py)
-    traj.csv: column 't' is not increasing at row 17 (t = 0.5 after 0.5)
-    traj.csv: column 'px' has a non-finite value at row 3 (nan)
+    traj.csv: column 't' is not increasing at line 17 (t = 0.5 after 0.5)
+    traj.csv: column 'px' has a non-finite value at line 3 (nan)
 
 A file that is missing, cannot be read, is not UTF-8 text or has no header
 row gives a message that names the file only.
@@ -156,14 +158,15 @@ class ReferenceError(ValueError):  # noqa: A001 - the name is the module's API
     column : str or None
         The column at fault, or None when the fault is the file as a whole
         (missing, unreadable, not UTF-8, no header).
-    row : int or None
-        The 1-based data row at fault, when there is one.
+    line : int or None
+        The line of the file at fault (1-based, the header and comments
+        counted), when there is one.
     """
 
-    def __init__(self, message: str, column: str | None = None, row: int | None = None):
+    def __init__(self, message: str, column: str | None = None, line: int | None = None):
         super().__init__(message)
         self.column = column
-        self.row = row
+        self.line = line
 
 
 @dataclass(frozen=True, eq=False)
@@ -295,6 +298,7 @@ def load_reference(path: str | os.PathLike, inputs: Sequence[str], *,
     for name in names:
         used += [c for c in (name, name + DOT, name + DDOT) if c in index]
     data = _parse(shown, rows, used, [index[c] for c in used], len(header))
+    lines = [lineno for lineno, _ in rows]
 
     t = data[TIME]
     if t.size < MIN_ROWS:
@@ -304,9 +308,9 @@ def load_reference(path: str | os.PathLike, inputs: Sequence[str], *,
     bad = np.flatnonzero(np.diff(t) <= 0)
     if bad.size:
         k = int(bad[0]) + 1
-        raise ReferenceError(f"{shown}: column {TIME!r} is not increasing at row {k + 1} "
+        raise ReferenceError(f"{shown}: column {TIME!r} is not increasing at line {lines[k]} "
                              f"(t = {float(t[k])!r} after {float(t[k - 1])!r})",
-                             column=TIME, row=k + 1)
+                             column=TIME, line=lines[k])
 
     splines, source = [], {}
     for name in names:
@@ -495,28 +499,27 @@ def _read(path, shown: str) -> tuple[list[str], list[tuple[int, list[str]]]]:
 def _parse(shown: str, rows, columns: list[str], positions: list[int],
            width: int) -> dict[str, np.ndarray]:
     data = np.empty((len(rows), len(columns)))
-    for r, (_lineno, cells) in enumerate(rows):
-        row = r + 1
+    for r, (row, cells) in enumerate(rows):  # row: the line number in the file
         if len(cells) > width and any(cells[width:]):
-            raise ReferenceError(f"{shown}: row {row} has {len(cells)} cells but the header "
-                                 f"names {width} columns", row=row)
+            raise ReferenceError(f"{shown}: line {row} has {len(cells)} cells but the header "
+                                 f"names {width} columns", line=row)
         for j, (column, pos) in enumerate(zip(columns, positions)):
             if pos >= len(cells):
-                raise ReferenceError(f"{shown}: column {column!r} has no cell at row {row} "
+                raise ReferenceError(f"{shown}: column {column!r} has no cell at line {row} "
                                      f"(the row has {len(cells)} cells, the header {width})",
-                                     column=column, row=row)
+                                     column=column, line=row)
             cell = cells[pos]
             if not cell:
-                raise ReferenceError(f"{shown}: column {column!r} has an empty cell at row {row}",
-                                     column=column, row=row)
+                raise ReferenceError(f"{shown}: column {column!r} has an empty cell at line {row}",
+                                     column=column, line=row)
             try:
                 value = float(cell)
             except ValueError:
                 raise ReferenceError(f"{shown}: column {column!r} has a value that is not a "
-                                     f"number at row {row} ({cell!r})",
-                                     column=column, row=row) from None
+                                     f"number at line {row} ({cell!r})",
+                                     column=column, line=row) from None
             if not math.isfinite(value):
                 raise ReferenceError(f"{shown}: column {column!r} has a non-finite value at "
-                                     f"row {row} ({cell})", column=column, row=row)
+                                     f"line {row} ({cell})", column=column, line=row)
             data[r, j] = value
     return {column: data[:, j].copy() for j, column in enumerate(columns)}

@@ -94,3 +94,58 @@ def test_too_few_rows_and_missing_file(tmp_path):
     with pytest.raises(ReferenceError, match="no such file"):
         load_reference(tmp_path / "none.csv", ("px",))
     assert signals.MIN_ROWS == 5
+
+
+# ------------------------------------------------------------ one row convention for every CSV reader
+
+
+def _line_of(text: str, marker: str) -> int:
+    """The 1-based line of ``text`` that holds ``marker``, as an editor numbers it (independent of the readers)."""
+    hits = [k + 1 for k, line in enumerate(text.split("\n")) if marker in line]
+    assert len(hits) == 1
+    return hits[0]
+
+
+def _cli(*args):
+    import subprocess
+    import sys
+    from pathlib import Path
+
+    root = Path(__file__).resolve().parents[1]
+    return subprocess.run([sys.executable, "-m", "fjm_codegen", *map(str, args)], capture_output=True, text=True,
+                          cwd=root)
+
+
+def test_reference_and_log_readers_name_the_same_line(tmp_path):
+    """``simulate --reference`` and ``identify --log`` name a bad cell by its line in the file (header = line 1).
+
+    The reference file has comment and blank lines before and among the data, so its line numbers, data-row
+    numbers and data indices all differ; the identification log has none, so there a data-row count would be
+    off by one.
+    """
+    from pathlib import Path
+
+    root = Path(__file__).resolve().parents[1]
+    t = np.arange(0.0, 0.05 + 5e-4, 1e-3)
+    rows = [",".join(repr(float(v)) for v in [tk, *ellipse(tk)]) for tk in t]
+    rows[20] = rows[20].replace(rows[20].split(",")[1], "nan", 1)  # px at data index 20
+    text = "# a comment\n\nt,px,px_dot,px_ddot,py,py_dot,py_ddot\n" + "\n".join(rows[:10]) + "\n# gap\n" \
+        + "\n".join(rows[10:]) + "\n"
+    ref = tmp_path / "ref.csv"
+    ref.write_text(text)
+    proc = _cli("simulate", "--config", root / "examples" / "runtime.toml", "--task", "track", "--rate", 1000,
+                "--horizon", 0.02, "--reference", ref)
+    assert proc.returncode == 2 and len(proc.stderr.strip().splitlines()) == 1, proc.stderr
+    assert f"at line {_line_of(text, 'nan')} (nan)" in proc.stderr, proc.stderr
+
+    n, samples = 2, 400
+    tt = np.arange(samples) * 1e-3
+    data = np.column_stack([tt] + [0.01 * np.sin((k + 1) * tt) for k in range(3 * n)])
+    lines = [",".join(repr(float(v)) for v in row) for row in data]
+    lines[250] = lines[250].split(",", 1)[0] + ",nan," + lines[250].split(",", 2)[2]  # q_link_1, data index 250
+    log_text = "t,q_link_1,q_link_2,q_motor_1,q_motor_2,u_1,u_2\n" + "\n".join(lines) + "\n"
+    log = tmp_path / "log.csv"
+    log.write_text(log_text)
+    proc = _cli("identify", "--log", log, "--out", tmp_path / "identified.toml")
+    assert proc.returncode == 2 and len(proc.stderr.strip().splitlines()) == 1, proc.stderr
+    assert f"line {_line_of(log_text, ',nan,')}, column q_link_1" in proc.stderr, proc.stderr

@@ -9,8 +9,9 @@ EPILOG = """\
 log (--log): CSV with a header and the columns t (s, increasing, uniformly
 sampled), q_link_i and q_motor_i (rad), u_i (N m, the torque applied from that
 sample on) for i = 1..n; other columns are ignored. fjm-codegen simulate --out
-writes such a file (through --loop its meas_q_link_i / meas_q_motor_i are the
-measured angles).
+writes such a file; through --loop its meas_q_link_i / meas_q_motor_i are the
+measured angles (quantised, noisy), which --measured takes instead. Errors
+name a place in the log by its line number (the header is line 1).
 
 method: zero-phase Butterworth low-pass (filtfilt, order 4, --cutoff Hz) of
 angles and torques, central differences for rates and accelerations; the
@@ -48,7 +49,7 @@ def run(args) -> int:
     cfg = _load_config(args)
     source = Path(args.config) if args.config else preset_path("paper")
     try:
-        log = read_log(args.log, cfg.arm.n, rate=args.rate)
+        log = read_log(args.log, cfg.arm.n, rate=args.rate, measured=args.measured)
         result = identify(cfg, log, cutoff=args.cutoff, max_rel_error=args.max_rel_error, refine=args.refine,
                           period=args.period)
     except IdentifyError as exc:
@@ -73,6 +74,9 @@ def register(subparsers, common) -> None:
                               epilog=EPILOG, formatter_class=argparse.RawDescriptionHelpFormatter)
     common(p)
     p.add_argument("--log", required=True, help="CSV log (columns above)")
+    p.add_argument("--measured", action="store_true",
+                   help="take the angles from the columns meas_q_link_i, meas_q_motor_i (the measured angles "
+                        "that simulate --loop writes) instead of q_link_i, q_motor_i")
     p.add_argument("--rate", type=_positive_float("Hz"), default=None,
                    help="sample rate of the log, Hz, checked against its t (default: from t)")
     p.add_argument("--cutoff", type=_positive_float("Hz"), default=None,
