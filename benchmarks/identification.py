@@ -15,9 +15,11 @@ Runs, in a temporary directory, the loop of the command line:
 Prints the times, the parameter table (true, nominal, identified +- standard
 error) as Markdown, the relative model errors and the steady ellipse errors;
 with ``--figure PATH`` writes the closed-loop error before and after
-identification as PNG.
+identification as PNG; with ``--write`` writes the excitation's figures into
+docs/identification.md (blocks ``excite_figures``, ``identification_results`` and
+``identification_cutoffs``; this script is their only source).
 
-    python3 benchmarks/identification.py [--repeat 3] [--figure docs/identification_error.png]
+    python3 benchmarks/identification.py [--repeat 3] [--figure docs/identification_error.png] [--write]
 """
 
 from __future__ import annotations
@@ -25,6 +27,7 @@ from __future__ import annotations
 import argparse
 import contextlib
 import io
+import re
 import tempfile
 import time
 import tomllib
@@ -32,6 +35,7 @@ from pathlib import Path
 
 import numpy as np
 
+import doc_markers
 from fjm_codegen import cli, config, identify, reference, regressor
 from fjm_codegen.simulate import simulate
 from fjm_codegen.tune import dump_toml
@@ -49,12 +53,30 @@ def quiet(argv):
     return out.getvalue()
 
 
+#: What ``fjm-codegen excite`` prints, and the sentence of docs/identification.md made of it.
+SUMMARY = re.compile(r"condition number (?P<cond>[0-9.]+) \(start (?P<start>[0-9.]+)\); "
+                     r"peak \|q\| (?P<q1>[0-9.]+), (?P<q2>[0-9.]+) rad .*?"
+                     r"\|q'\| (?P<dq1>[0-9.]+), (?P<dq2>[0-9.]+) rad/s .*?"
+                     r"\|u\| (?P<u1>[0-9.]+), (?P<u2>[0-9.]+) N m .*?IPOPT (?P<status>\w+)")
+
+
+def excite_figures(summary: str, wall: float) -> str:
+    """The figures of ``excite``'s summary line as the sentence of docs/identification.md."""
+    f = SUMMARY.search(summary).groupdict()
+    return (f"On the paper's arm (`fjm-codegen excite --horizon 10`, defaults otherwise): condition number "
+            f"{f['cond']} from {f['start']} at the best start; peak `|q|` {f['q1']} and {f['q2']} rad, `|q'|` "
+            f"{f['dq1']} and {f['dq2']} rad/s, `|u|` {f['u1']} and {f['u2']} N m; {wall:.0f} s of wall time on a "
+            f"shared 2-core machine (goal: under 60 s); IPOPT status `{f['status']}`.\n")
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--repeat", type=int, default=3, help="identify runs; the best time is printed")
     parser.add_argument("--figure", default=None, help="write the closed-loop error figure here (PNG)")
     parser.add_argument("--cutoffs", default="10,20,40,80,150",
                         help="filter cutoffs (Hz) at which to print the errors of J and D (comma list)")
+    parser.add_argument("--write", action="store_true",
+                        help="write the excitation's figures into docs/identification.md (block excite_figures)")
     args = parser.parse_args()
     d = Path(tempfile.mkdtemp())
     excite = d / "excite.toml"
@@ -62,6 +84,10 @@ def main() -> None:
     summary = quiet(["excite", "--horizon", 10, "--fast-k", 5, "--fast-c1", -5, "--quiet", "--out", excite])
     t_excite = time.perf_counter() - start
     print(summary.splitlines()[0])
+    figures = excite_figures(summary.splitlines()[0], t_excite)
+    print(figures, end="")
+    if args.write:
+        doc_markers.replace("docs/identification.md", "excite_figures", figures)
     excite.write_text(excite.read_text() + LOG_LOOP)
     data = tomllib.loads(excite.read_text())
     for key, factors in SCALE.items():
@@ -90,8 +116,8 @@ def main() -> None:
     result = identify.identify(nominal, identify.read_log(log, 2))
     lay = regressor.layout(true.arm)
     t_true = lay.of(true.arm)
-    print("\n| parameter | unit | true | nominal | identified | std. error | error |")
-    print("| --- | --- | ---: | ---: | ---: | ---: | ---: |")
+    ptable = ["| parameter | unit | true | nominal | identified | std. error | error |",
+              "| --- | --- | ---: | ---: | ---: | ---: | ---: |"]
     for j, (name, unit) in enumerate(zip(lay.names(), lay.units())):
         if result.determined[j]:
             est, se = f"{result.theta[j]:.6g}", f"{result.std_error[j]:.2g}"
@@ -99,7 +125,8 @@ def main() -> None:
         else:
             est = f"not determined (fit: {result.dropped[j]:.2g} +- {result.dropped_se[j]:.2g})"
             se, err = "", ""
-        print(f"| `{name}` | {unit} | {t_true[j]:.6g} | {result.nominal[j]:.6g} | {est} | {se} | {err} |")
+        ptable.append(f"| `{name}` | {unit} | {t_true[j]:.6g} | {result.nominal[j]:.6g} | {est} | {se} | {err} |")
+    print("\n" + "\n".join(ptable))
     rng = np.random.default_rng(0)
     eD = eG = 0.0
     gmax = max(np.linalg.norm(reference.bias(true.arm, q, np.zeros(2))) for q in rng.uniform(-np.pi, np.pi, (200, 2)))
@@ -111,20 +138,24 @@ def main() -> None:
             eG = max(eG, np.linalg.norm(reference.bias(ident.arm, q, np.zeros(2)) - Gt) / np.linalg.norm(Gt))
     print(f"\nlargest relative error over 500 random q: D {eD:.2e}, G {eG:.2e} (where |G| > 10 % of its max)")
 
-    print("\n| cutoff (Hz) | J1 | J2 | largest D error (100 random q) | largest error of any identified parameter |")
-    print("| ---: | ---: | ---: | ---: | ---: |")
+    ctable = ["| cutoff (Hz) | J1 | J2 | largest D error (100 random q) | largest error of any identified parameter |",
+              "| ---: | ---: | ---: | ---: | ---: |"]
     for cutoff in (float(c) for c in args.cutoffs.split(",") if c):
-        r = identify.identify(nominal, identify.read_log(log, 2), cutoff=cutoff)
+        r = identify.identify(nominal, identify.read_log(log, 2), cutoff=cutoff, max_rel_error=0.1)
         Jerr = (np.asarray(r.arm.motor_inertia) - true.arm.motor_inertia) / true.arm.motor_inertia
         worst = max(np.linalg.norm(reference.mass_matrix(r.arm, q) - reference.mass_matrix(true.arm, q), 2)
                     / np.linalg.norm(reference.mass_matrix(true.arm, q), 2) for q in rng.uniform(-np.pi, np.pi, (100, 2)))
         errs = [abs(r.theta[j] - t_true[j]) / t_true[j] for j in range(lay.size) if t_true[j] and r.determined[j]]
-        print(f"| {cutoff:g} | {Jerr[0]:+.2%} | {Jerr[1]:+.2%} | {worst:.2e} | {max(errs):.2%} |")
+        ctable.append(f"| {cutoff:g} | {Jerr[0]:+.2%} | {Jerr[1]:+.2%} | {worst:.2e} | {max(errs):.2%} |")
+    print("\n" + "\n".join(ctable))
+    if args.write:
+        doc_markers.replace("docs/identification.md", "identification_results", "\n".join(ptable))
+        doc_markers.replace("docs/identification.md", "identification_cutoffs", "\n".join(ctable))
 
     for cutoff in (20.0, 150.0):
-        ls = identify.identify(nominal, identify.read_log(log, 2), cutoff=cutoff)
+        ls = identify.identify(nominal, identify.read_log(log, 2), cutoff=cutoff, max_rel_error=0.1)
         start = time.perf_counter()
-        ref = identify.identify(nominal, identify.read_log(log, 2), cutoff=cutoff, refine=True)
+        ref = identify.identify(nominal, identify.read_log(log, 2), cutoff=cutoff, refine=True, max_rel_error=0.1)
         t_ref = time.perf_counter() - start
         errs = []
         for r in (ls, ref):
