@@ -82,3 +82,30 @@ def test_excite_limits_from_config(paper):
     result = excite.design(cfg, horizon=6, period=3, harmonics=2, points=20, starts=1)
     assert np.all(result.peak_angle <= np.array([0.5, 0.4]) * (1 + 2e-3))
     assert np.all(result.peak_rate <= 1.0 * (1 + 2e-3))
+
+
+def test_the_printed_next_steps_run_as_printed(tmp_path, monkeypatch, capsys):
+    """``excite`` ends with the commands that log its task and identify the arm; run as printed, they write
+    ``run.csv`` and ``identified.toml`` (the config has a ``[loop.log]``, 20-bit encoders at 1 kHz)."""
+    import shlex
+
+    monkeypatch.chdir(tmp_path)
+    arm = tmp_path / "arm.toml"
+    arm.write_text(config.preset_path("paper").read_text()
+                   + "\n[loop.log]\nrate = 1000.0\nlink_encoder_bits = 20\nmotor_encoder_bits = 20\n")
+    assert cli.main(["excite", "--config", str(arm), "--horizon", "10", "--harmonics", "3", "--points", "30",
+                     "--starts", "1", "--fast-k", "5", "--fast-c1", "-5", "--quiet", "--out", "excite.toml"]) == 0
+    line = capsys.readouterr().out.strip().splitlines()[-1]
+    assert "run: " in line, line
+    steps = line.split("run: ", 1)[1].split(" && ")
+    assert [s.split()[:2] for s in steps] == [["fjm-codegen", "simulate"], ["fjm-codegen", "identify"]], steps
+    for step in steps:
+        assert cli.main(shlex.split(step)[1:]) == 0, step
+    assert (tmp_path / "run.csv").exists() and config.load(tmp_path / "identified.toml").arm.n == 2
+
+
+def test_next_steps_say_to_add_a_loop_when_there_is_none(tmp_path, capsys):
+    from fjm_codegen.commands.excite import next_steps
+
+    assert "add a loop model to excite.toml" in next_steps("excite.toml", 10.0, False)
+    assert "add a loop" not in next_steps("excite.toml", 10.0, True)

@@ -15,11 +15,13 @@ torque_limit (N m, on the rigid-body torque M q'' + C q' + G + F(q'), default
 half of arm.torque_limit); each a number or one per joint.
 
 The config written to --out is the input config plus a joint_angle task
-'excite' that tracks the trajectory with the given gains. Run it, log it and
-identify the arm:
+'excite' that tracks the trajectory with the given gains. Run it through a
+loop model with encoders, say [loop.log] (rate = 1000.0, link_encoder_bits =
+20, motor_encoder_bits = 20), log it and identify the arm from the measured
+angles:
 
-  fjm-codegen simulate --config excite.toml --task excite --loop LOG --horizon 10 --out run.csv
-  fjm-codegen identify --config excite.toml --log run.csv --out identified.toml
+  fjm-codegen simulate --config excite.toml --task excite --loop log --horizon 10 --out run.csv
+  fjm-codegen identify --config excite.toml --log run.csv --measured --out identified.toml
 """
 
 
@@ -59,9 +61,22 @@ def run(args) -> int:
             f"{result.period:g} s, condition number {result.cond:.4g}.", ""]
     print(result.summary())
     out.write_text("\n".join(head) + dump_toml(data), encoding="utf-8")
-    print(f"{out}: config with the joint_angle task 'excite'; run it with: fjm-codegen simulate --config {out} "
-          f"--task excite --horizon {args.horizon:g}")
+    print(next_steps(out, args.horizon, "log" in data.get("loop", {})))
     return 0
+
+
+def next_steps(out, horizon: float, has_log_loop: bool) -> str:
+    """The line that tells how to log the written task and identify the arm from the log.
+
+    Its commands run as printed: ``simulate`` through the loop model ``[loop.log]``
+    (a sampled loop with encoders; without one in the config, the line says to add it),
+    writing ``run.csv``, and ``identify`` on that log's measured angles.
+    """
+    commands = (f"fjm-codegen simulate --config {out} --task excite --loop log --horizon {horizon:g} --out run.csv"
+                f" && fjm-codegen identify --config {out} --log run.csv --measured --out identified.toml")
+    add = "" if has_log_loop else (f"add a loop model to {out} (for example [loop.log] with rate = 1000.0, "
+                                   "link_encoder_bits = 20, motor_encoder_bits = 20), then ")
+    return f"{out}: config with the joint_angle task 'excite'; to log it and identify the arm, {add}run: {commands}"
 
 
 def register(subparsers, common) -> None:
