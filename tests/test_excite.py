@@ -109,3 +109,37 @@ def test_next_steps_say_to_add_a_loop_when_there_is_none(tmp_path, capsys):
 
     assert "add a loop model to excite.toml" in next_steps("excite.toml", 10.0, False)
     assert "add a loop" not in next_steps("excite.toml", 10.0, True)
+
+
+def _benchmark(name):
+    import importlib.util
+    import sys
+    from pathlib import Path
+
+    bench = Path(__file__).resolve().parents[1] / "benchmarks"
+    sys.path.insert(0, str(bench))
+    try:
+        spec = importlib.util.spec_from_file_location(f"bench_{name}", bench / f"{name}.py")
+        module = importlib.util.module_from_spec(spec)
+        spec.loader.exec_module(module)
+    finally:
+        sys.path.remove(str(bench))
+    return module
+
+
+def test_docs_excite_figures_are_the_benchmarks_output():
+    """docs/identification.md's excite figures sit between the markers benchmarks/identification.py writes,
+    in the form that benchmark gives the summary ``excite`` prints (numbers aside)."""
+    import re
+
+    bench = _benchmark("identification")
+    doc = _benchmark("doc_markers").read("docs/identification.md", "excite_figures")
+    lim = config.ExciteLimits(angle_limit=(1.5, 1.5), rate_limit=(3.0, 3.0), torque_limit=(500.0, 500.0))
+    made = excite.ExciteResult(a=np.zeros((2, 5)), b=np.zeros((2, 5)), period=5.0, horizon=10.0, cond=2.5,
+                               cond_start=4.25, limits=lim, peak_angle=np.array([0.95, 1.5]),
+                               peak_rate=np.array([1.5, 2.9]), peak_torque=np.array([85.1, 31.2]),
+                               wall_time=1.0, status="Solve_Succeeded")
+    sentence = bench.excite_figures(made.summary(), 12.0)
+    assert "0.95 and 1.5 rad" in sentence and "85.1 and 31.2 N m" in sentence
+    shape = lambda text: re.sub(r"`\w+`\.$", "`S`.", re.sub(r"\d+(\.\d+)?", "N", text.strip()))  # noqa: E731
+    assert shape(doc) == shape(sentence), doc

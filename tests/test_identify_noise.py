@@ -170,3 +170,29 @@ def test_averaging_the_periods_removes_the_noise_bias(logs, capsys, tmp_path):
         rows = table(out, names)
         worst[label] = max(abs(rows[names[j]][0] / truth[j] - 1) for j in check)
     assert worst["averaged"] < 0.5 * worst["plain"], worst
+
+
+def test_docs_noise_table_is_the_benchmarks_output():
+    """docs/identification.md's noise table sits between the markers of benchmarks/identification_noise.py:
+    one row per noise level and log length of the benchmark, in its order, and its closing sentence."""
+    import importlib.util
+    import sys
+    from pathlib import Path
+
+    bench = Path(__file__).resolve().parents[1] / "benchmarks"
+    sys.path.insert(0, str(bench))
+    try:
+        mods = {}
+        for name in ("doc_markers", "identification_noise"):
+            spec = importlib.util.spec_from_file_location(f"bench_{name}", bench / f"{name}.py")
+            mods[name] = importlib.util.module_from_spec(spec)
+            spec.loader.exec_module(mods[name])
+    finally:
+        sys.path.remove(str(bench))
+    block = mods["doc_markers"].read("docs/identification.md", "identification_noise")
+    rows = [line for line in block.splitlines() if line.startswith("| ") and not line.startswith("| angle")]
+    b = mods["identification_noise"]
+    expected = [(noise, horizon) for horizon in b.HORIZONS for noise in b.NOISES]
+    got = [(float(r.split("|")[1]), float(r.split("|")[3])) for r in rows]
+    assert got == expected, got
+    assert "The largest noise up to which every parameter is determined" in block
