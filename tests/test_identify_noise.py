@@ -190,7 +190,7 @@ def test_docs_noise_table_is_the_benchmarks_output():
     finally:
         sys.path.remove(str(bench))
     block = mods["doc_markers"].read("docs/identification.md", "identification_noise")
-    rows = [line for line in block.splitlines() if line.startswith("| ") and not line.startswith("| angle")]
+    rows = [line for line in block.splitlines() if line.startswith("| ") and not line.startswith(("| angle", "| ---"))]
     b = mods["identification_noise"]
     expected = [(noise, horizon) for horizon in b.HORIZONS for noise in b.NOISES]
     got = [(float(r.split("|")[1]), float(r.split("|")[3])) for r in rows]
