@@ -152,6 +152,9 @@ def main() -> None:
         doc_markers.replace("docs/identification.md", "identification_results", "\n".join(ptable))
         doc_markers.replace("docs/identification.md", "identification_cutoffs", "\n".join(ctable))
 
+    rtable = ["| least squares at | D error, least squares | after `--refine` | largest parameter error, least squares "
+              "| after `--refine` | angle residual RMS | `identify --refine` |",
+              "| ---: | ---: | ---: | ---: | ---: | ---: | ---: |"]
     for cutoff in (20.0, 150.0):
         ls = identify.identify(nominal, identify.read_log(log, 2), cutoff=cutoff, max_rel_error=0.1)
         start = time.perf_counter()
@@ -167,15 +170,30 @@ def main() -> None:
         print(f"--refine from the {cutoff:g} Hz fit: D error {errs[0][0]:.2e} -> {errs[1][0]:.2e}, largest parameter "
               f"error {errs[0][1]:.2%} -> {errs[1][1]:.2%}, angle RMS {info['rms_rad_start']:.3g} -> "
               f"{info['rms_rad']:.3g} rad, IPOPT {info['status']}, identify --refine {t_ref:.1f} s")
+        rtable.append(f"| {cutoff:g} Hz{' (default)' if cutoff == 20.0 else ''} | {errs[0][0]:.2g} | {errs[1][0]:.2g} "
+                      f"| {errs[0][1]:.2%} | {errs[1][1]:.2%} | {info['rms_rad_start']:.3g} -> {info['rms_rad']:.3g} rad "
+                      f"| {t_ref:.0f} s |")
+    if args.write:
+        doc_markers.replace("docs/identification.md", "identification_refine", "\n".join(rtable))
 
     runs = {}
     for label, cfg in (("nominal model", nominal), ("identified model", ident), ("true parameters", true)):
         runs[label] = simulate(cfg, "ellipse", loop="ideal", horizon=10.0, plant=true.arm)
     ideal = runs["true parameters"].metrics["error_steady"]
     print("\nellipse on the true plant, ideal 10 kHz loop, steady error (max over [5, 10] s):")
+    etable = ["| controller generated from | steady error | vs. true parameters |", "| --- | ---: | ---: |"]
     for label, r in runs.items():
         print(f"  {label:17s} {r.metrics['error_steady']:.3e} m  ({r.metrics['error_steady'] / ideal:.3g}x), "
               f"verdict {r.verdict}")
+        etable.append(f"| the {label.replace(' model', ' config')} | {r.metrics['error_steady']:.4g} m "
+                      f"| {r.metrics['error_steady'] / ideal:.3g}x |")
+    if args.write:
+        doc_markers.replace("docs/identification.md", "identification_ellipse", "\n".join(etable))
+        doc_markers.replace("docs/identification.md", "identification_model",
+                            f"- Over 500 random `q`, the identified `D(q)` is within {eD:.2g} of the true one\n"
+                            f"  (spectral norm, relative) and `G(q)` within {eG:.2g} (where `|G|` exceeds 10 %\n"
+                            f"  of its largest value, so that a relative error means something). Goal: 1 %.\n"
+                            f"- `identify` takes {min(times):.1f} s on {len(table)} samples (goal: under 30 s).")
     if args.figure:
         import matplotlib
 

@@ -196,3 +196,13 @@ def test_docs_noise_table_is_the_benchmarks_output():
     got = [(float(r.split("|")[1]), float(r.split("|")[3])) for r in rows]
     assert got == expected, got
     assert "The largest noise up to which every parameter is determined" in block
+
+
+def test_a_cutoff_that_leaves_too_few_motor_equations_says_so(logs, capsys, tmp_path):
+    """At --cutoff 5 the windows around the motor rate reversals (two cutoff periods each side) cover almost
+    the whole log: identify names the cutoff, not the excitation."""
+    cfg, run = logs(1e-3)
+    code, out, err = identify_cli(capsys, cfg, run, tmp_path / "id.toml", "--cutoff", "5")
+    assert code == 2 and len(err.strip().splitlines()) == 1, err
+    assert re.search(r"only \d+ of \d+ motor equations of joint \d are left at --cutoff 5 Hz", err), err
+    assert "raise --cutoff" in err
