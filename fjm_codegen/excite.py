@@ -303,11 +303,16 @@ def _fix_start_rate(x, n, L):
     return x
 
 
+def excite_updates(result: ExciteResult, slow: Gains, fast: Gains) -> dict:
+    """The table ``[task.excite]`` that tracks the design (for :func:`fjm_codegen.toml_write.update_text`)."""
+    return {"task.excite": {"kind": "joint_angle", "q_d": result.expressions(),
+                            "slow": {"k": slow.k, "C1": slow.C1}, "fast": {"k": fast.k, "C1": fast.C1}}}
+
+
 def excite_config(source: dict, result: ExciteResult, slow: Gains, fast: Gains) -> dict:
     """The config ``source`` (parsed TOML) with a ``joint_angle`` task ``excite`` tracking the design."""
     data = dict(source)
     tasks = dict(data.get("task", {}))
-    tasks["excite"] = {"kind": "joint_angle", "q_d": result.expressions(),
-                       "slow": {"k": slow.k, "C1": slow.C1}, "fast": {"k": fast.k, "C1": fast.C1}}
+    tasks["excite"] = excite_updates(result, slow, fast)["task.excite"]
     data["task"] = tasks
     return data

@@ -663,15 +663,18 @@ def arm_from(nominal: Arm, lay: Layout, theta: np.ndarray, determined: np.ndarra
     return out
 
 
+def identified_updates(result: Identification) -> dict:
+    """The keys of ``[arm]`` the identification changes (for :func:`fjm_codegen.toml_write.update_text`)."""
+    a = result.arm
+    return {"arm": {key: [float(f"{v:.12g}") for v in getattr(a, key)]
+                    for key in ("mass", "com", "inertia", "motor_inertia", "stiffness", "motor_viscous",
+                                "motor_coulomb", "joint_damping")}}
+
+
 def identified_config(source: dict, result: Identification) -> dict:
     """The nominal config (parsed TOML) with ``[arm]`` replaced by the identified arm."""
     data = dict(source)
-    arm_table = dict(data["arm"])
-    a = result.arm
-    for key in ("mass", "com", "inertia", "motor_inertia", "stiffness", "motor_viscous", "motor_coulomb",
-                "joint_damping"):
-        arm_table[key] = [float(f"{v:.12g}") for v in getattr(a, key)]
-    data["arm"] = arm_table
+    data["arm"] = {**data["arm"], **identified_updates(result)["arm"]}
     return data
 
 

@@ -143,3 +143,27 @@ def test_docs_excite_figures_are_the_benchmarks_output():
     assert "0.95 and 1.5 rad" in sentence and "85.1 and 31.2 N m" in sentence
     shape = lambda text: re.sub(r"`\w+`\.$", "`S`.", re.sub(r"\d+(\.\d+)?", "N", text.strip()))  # noqa: E731
     assert shape(doc) == shape(sentence), doc
+
+
+def test_written_config_keeps_the_source_lines(tmp_path):
+    """excite writes its source config back with comments and layout: every line of the source is in the
+    written file, in order, and the only new lines are the header and the task excite."""
+
+    src = tmp_path / "arm.toml"
+    src.write_text(config.preset_path("paper").read_text().replace("[pinv]", "# my own note\n[pinv]   # keep me"))
+    out = tmp_path / "excite.toml"
+    assert cli.main(["excite", "--config", str(src), "--horizon", "6", "--period", "3", "--harmonics", "2",
+                     "--points", "20", "--starts", "1", "--quiet", "--out", str(out)]) == 0
+    a, b = src.read_text().splitlines(), out.read_text().splitlines()
+    added, i = [], 0
+    for line in b:  # the source's lines, in order, as a subsequence of the written file
+        if i < len(a) and line == a[i]:
+            i += 1
+        else:
+            added.append(line)
+    assert i == len(a), f"source line {i + 1} not kept: {a[i]!r}"
+    assert added[0].startswith("# Excitation designed by fjm-codegen excite")
+    assert "[task.excite]" in added and all(
+        line == "" or line.startswith(("#", "[task.excite]", "kind", "q_d", "slow", "fast")) for line in added), added
+    assert "# my own note" in b and "[pinv]   # keep me" in b
+    assert config.load(out).task("excite").kind == "joint_angle"

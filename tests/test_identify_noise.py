@@ -206,3 +206,31 @@ def test_a_cutoff_that_leaves_too_few_motor_equations_says_so(logs, capsys, tmp_
     assert code == 2 and len(err.strip().splitlines()) == 1, err
     assert re.search(r"only \d+ of \d+ motor equations of joint \d are left at --cutoff 5 Hz", err), err
     assert "raise --cutoff" in err
+
+
+def test_written_config_keeps_the_source_and_changes_only_the_identified_values(logs, capsys, tmp_path):
+    """identify writes the source config back with only the identified [arm] values changed: every comment,
+    blank line and alignment of the source survives (compared line by line with difflib)."""
+    import difflib
+
+    cfg, run = logs(1e-5)
+    src = cfg.read_text()
+    code, out, err = identify_cli(capsys, cfg, run, tmp_path / "id.toml")
+    assert code == 0, err
+    written = (tmp_path / "id.toml").read_text()
+    body = written[written.index(src.splitlines()[0]):]  # after the header comments
+    assert written[:len(written) - len(body)].startswith("# Arm identified by fjm-codegen identify")
+    changed = {"mass", "com", "inertia", "motor_inertia", "stiffness", "motor_viscous", "motor_coulomb",
+               "joint_damping"}
+    src_lines, out_lines = src.splitlines(), body.splitlines()
+    for tag, i1, i2, j1, j2 in difflib.SequenceMatcher(a=src_lines, b=out_lines, autojunk=False).get_opcodes():
+        if tag == "equal":
+            continue
+        for line in src_lines[i1:i2] + out_lines[j1:j2]:
+            assert line.split("=")[0].strip() in changed, (tag, line)
+    for old in src_lines:  # a replaced value keeps its key's alignment and trailing comment
+        key = old.split("=")[0].strip()
+        if key in changed and "#" in old:
+            new = next(line for line in out_lines if line.split("=")[0].strip() == key)
+            assert new.split("=")[0] == old.split("=")[0] and new.endswith(old[old.index("#"):]), (old, new)
+    assert config.load(tmp_path / "id.toml").arm.n == 2

@@ -39,8 +39,8 @@ def run(args) -> int:
 
     from ..cli import UsageError, _load_config, output_file
     from ..config import ConfigError, from_dict, preset_path
-    from ..excite import ExciteError, design, excite_config
-    from ..tune import dump_toml
+    from ..excite import ExciteError, design, excite_updates
+    from ..toml_write import update_text, write_text
 
     out = output_file(args.out, "--out")
     slow = _gains_pair(args.slow_k, args.slow_c1, "slow")
@@ -52,15 +52,17 @@ def run(args) -> int:
                         points=args.points, starts=args.starts, seed=args.seed, progress=not args.quiet)
     except ExciteError as exc:
         raise UsageError(str(exc)) from None
-    data = excite_config(tomllib.loads(source.read_text(encoding="utf-8")), result, slow, fast)
+    head = [f"# Excitation designed by fjm-codegen excite: {result.a.shape[1]} harmonics, period "
+            f"{result.period:g} s, condition number {result.cond:.4g}."]
+    # the source config with the task added: its comments and layout are kept
+    text = update_text(source.read_text(encoding="utf-8"), excite_updates(result, slow, fast), head)
+    data = tomllib.loads(text)
     try:
         from_dict(data, source=str(out))
     except ConfigError as exc:  # pragma: no cover - the design always gives a valid task
         raise UsageError(f"--out: the designed config does not load ({exc})") from None
-    head = [f"# Excitation designed by fjm-codegen excite: {result.a.shape[1]} harmonics, period "
-            f"{result.period:g} s, condition number {result.cond:.4g}.", ""]
     print(result.summary())
-    out.write_text("\n".join(head) + dump_toml(data), encoding="utf-8")
+    write_text(out, text)
     print(next_steps(out, args.horizon, "log" in data.get("loop", {})))
     return 0
 

@@ -42,8 +42,8 @@ def run(args) -> int:
 
     from ..cli import UsageError, _load_config, output_file
     from ..config import ConfigError, from_dict, preset_path
-    from ..identify import IdentifyError, header_lines, identified_config, identify, read_log
-    from ..tune import dump_toml
+    from ..identify import IdentifyError, header_lines, identified_updates, identify, read_log
+    from ..toml_write import update_text, write_text
 
     out = output_file(args.out, "--out")
     cfg = _load_config(args)
@@ -54,13 +54,14 @@ def run(args) -> int:
                           period=args.period)
     except IdentifyError as exc:
         raise UsageError(str(exc)) from None
-    data = identified_config(tomllib.loads(source.read_text(encoding="utf-8")), result)
+    # the source config with the identified values in place: its comments and layout are kept
+    text = update_text(source.read_text(encoding="utf-8"), identified_updates(result), header_lines(result)[:-1])
     try:
-        from_dict(data, source=str(out))
+        from_dict(tomllib.loads(text), source=str(out))
     except ConfigError as exc:
         raise UsageError(f"--out: the identified arm is not a valid config ({exc})") from None
     print(result.table())
-    out.write_text("\n".join(header_lines(result)) + dump_toml(data), encoding="utf-8")
+    write_text(out, text)
     print(f"{out}: config with the identified arm; regenerate the C with: fjm-codegen generate --config {out}")
     return 0
 

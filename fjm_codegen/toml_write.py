@@ -1,0 +1,89 @@
+"""Write a config that differs from its source only in the values changed, comments and layout kept.
+
+``fjm-codegen excite``, ``identify`` (and ``tune``) write the user's config back with a few values
+replaced or a table added. :func:`update_text` does that on the TOML text with :mod:`tomlkit`, which
+keeps every comment, blank line, key order and alignment of the source: a key that is replaced keeps
+its place and its trailing comment, a new key is appended to its table, a new table to the end of
+its parent's tables (or of the file).
+
+``updates`` maps a table, as a dotted path (``"arm"``, ``"task.excite"``), to the keys to set in it.
+A value may be a number, a string, a list of them, or a dict (written as an inline table, as the
+presets write ``slow = { k = 5.0, C1 = -20.0 }``).
+"""
+
+from __future__ import annotations
+
+import os
+import tempfile
+from collections.abc import Iterable, Mapping
+from pathlib import Path
+
+import tomlkit
+from tomlkit.items import InlineTable, Table
+
+
+def _value(v):
+    if isinstance(v, Mapping):
+        table = tomlkit.inline_table()
+        table.update({k: _value(x) for k, x in v.items()})
+        return table
+    if isinstance(v, (list, tuple)):
+        return [_value(x) for x in v]
+    return v
+
+
+def _table(doc, path: str):
+    node = doc
+    parts = path.split(".")
+    for k, part in enumerate(parts):
+        if part not in node:
+            new = tomlkit.table(is_super_table=k < len(parts) - 1)
+            node[part] = new
+        node = node[part]
+        if not isinstance(node, (Table, InlineTable, tomlkit.TOMLDocument)):
+            raise ValueError(f"{'.'.join(parts[:k + 1])} is not a table")
+    return node
+
+
+def update_text(text: str, updates: Mapping[str, Mapping[str, object]], header: Iterable[str] = ()) -> str:
+    """``text`` (TOML) with the keys of ``updates`` set, and ``header`` comment lines put on top.
+
+    Each line of ``header`` is written as it is (give the ``#``); a blank line separates them from
+    the source.
+    """
+    doc = tomlkit.parse(text)
+    for path, values in updates.items():
+        table = _table(doc, path)
+        new_table = len(table) == 0
+        for key, value in values.items():
+            table[key] = _value(value)
+        if new_table and isinstance(table, Table):
+            table.add(tomlkit.nl())
+    out = tomlkit.dumps(doc)
+    lines = list(header)
+    return ("\n".join(lines) + "\n\n" if lines else "") + out
+
+
+def update_config(src_path: str | os.PathLike, dst_path: str | os.PathLike,
+                  updates: Mapping[str, Mapping[str, object]], header: Iterable[str] = ()) -> Path:
+    """Write ``dst_path``: the TOML file ``src_path`` with ``updates`` (see :func:`update_text`).
+
+    The file is written to a temporary file beside it and renamed over ``dst_path``, so a reader
+    never sees half of it. Returns ``dst_path``.
+    """
+    text = update_text(Path(src_path).read_text(encoding="utf-8"), updates, header)
+    return write_text(dst_path, text)
+
+
+def write_text(dst_path: str | os.PathLike, text: str) -> Path:
+    """Write ``text`` to ``dst_path`` by an atomic rename."""
+    dst = Path(dst_path)
+    fd, tmp = tempfile.mkstemp(dir=dst.parent, prefix=f".{dst.name}.", suffix=".tmp")
+    try:
+        with os.fdopen(fd, "w", encoding="utf-8") as fh:
+            fh.write(text)
+        os.replace(tmp, dst)
+    except BaseException:
+        Path(tmp).unlink(missing_ok=True)
+        raise
+    return dst
