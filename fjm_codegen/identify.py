@@ -24,15 +24,22 @@ Method (docs/identification.md has the details and the measured figures):
 2. **Regressor.** :mod:`fjm_codegen.regressor`: motor and link equations per
    joint, by AD from the symbolic model, linear in ``theta = [base parameters,
    J, K, d_j, b_v, f_c]``.
-3. **Weighted least squares.** An ordinary least-squares fit gives the residual
-   standard deviation of each of the 2n equations; each row is weighted by the
-   inverse of its equation's, and the fit repeated. Standard errors are the
-   square roots of the diagonal of ``s^2 (Y_w^T Y_w)^-1``.
+3. **Generalised least squares.** An ordinary least-squares fit gives the
+   residuals and from them the covariance of the 2n equations of a sample; each
+   sample's rows are whitened by it and the fit repeated (the noise of the
+   deflection enters a joint's motor and link equations with opposite signs).
+   Standard errors are the square roots of the diagonal of ``s^2 (Y_w^T Y_w)^-1``.
+   A periodic log (the ``excite`` task) is first averaged over its settled
+   periods (:func:`find_period`, :func:`_settled_periods`), which divides the
+   noise variance and the bias it causes by their number; the averaged period
+   is filtered and differentiated circularly.
 4. **What is determined.** A parameter whose column is not excited, or whose
-   relative standard error exceeds ``max_rel_error``, is *not determined*: it
-   is reported as such, held at its nominal value and the fit repeated without
-   it. If a link combination, a motor inertia or a stiffness is not determined,
-   the log excites too little (:class:`IdentifyError`).
+   relative standard error exceeds ``max_rel_error`` (:data:`MAX_REL_ERROR`,
+   1 %), is *not determined*: it is reported as such, held at its nominal
+   value and the fit repeated without it. If a link combination, a motor
+   inertia or a stiffness is not determined, :class:`IdentifyError` says
+   whether the angle noise (:func:`angle_noise`, estimated from the log) or
+   the excitation is at fault.
 5. **Back to an arm.** ``generate`` takes masses, centres of mass and
    inertias, the data only their base combinations. Lengths and gravity are
    known; the masses keep their nominal values (raised where needed to keep
