@@ -86,3 +86,88 @@ def test_excite_limits_from_config(paper):
     result = excite.design(cfg, horizon=6, period=3, harmonics=2, points=20, starts=1)
     assert np.all(result.peak_angle <= np.array([0.5, 0.4]) * (1 + 2e-3))
     assert np.all(result.peak_rate <= 1.0 * (1 + 2e-3))
+
+
+def test_the_printed_next_steps_run_as_printed(tmp_path, monkeypatch, capsys):
+    """``excite`` ends with the commands that log its task and identify the arm; run as printed, they write
+    ``run.csv`` and ``identified.toml`` (the config has a ``[loop.log]``, 20-bit encoders at 1 kHz)."""
+    import shlex
+
+    monkeypatch.chdir(tmp_path)
+    arm = tmp_path / "arm.toml"
+    arm.write_text(config.preset_path("paper").read_text()
+                   + "\n[loop.log]\nrate = 1000.0\nlink_encoder_bits = 20\nmotor_encoder_bits = 20\n")
+    assert cli.main(["excite", "--config", str(arm), "--horizon", "10", "--harmonics", "3", "--points", "30",
+                     "--starts", "1", "--fast-k", "5", "--fast-c1", "-5", "--quiet", "--out", "excite.toml"]) == 0
+    line = capsys.readouterr().out.strip().splitlines()[-1]
+    assert "run: " in line, line
+    steps = line.split("run: ", 1)[1].split(" && ")
+    assert [s.split()[:2] for s in steps] == [["fjm-codegen", "simulate"], ["fjm-codegen", "identify"]], steps
+    for step in steps:
+        assert cli.main(shlex.split(step)[1:]) == 0, step
+    assert (tmp_path / "run.csv").exists() and config.load(tmp_path / "identified.toml").arm.n == 2
+
+
+def test_next_steps_say_to_add_a_loop_when_there_is_none(tmp_path, capsys):
+    from fjm_codegen.cli.excite import next_steps
+
+    assert "add a loop model to excite.toml" in next_steps("excite.toml", 10.0, False)
+    assert "add a loop" not in next_steps("excite.toml", 10.0, True)
+
+
+def _benchmark(name):
+    import importlib.util
+    import sys
+    from pathlib import Path
+
+    bench = Path(__file__).resolve().parents[1] / "benchmarks"
+    sys.path.insert(0, str(bench))
+    try:
+        spec = importlib.util.spec_from_file_location(f"bench_{name}", bench / f"{name}.py")
+        module = importlib.util.module_from_spec(spec)
+        spec.loader.exec_module(module)
+    finally:
+        sys.path.remove(str(bench))
+    return module
+
+
+def test_docs_excite_figures_are_the_benchmarks_output():
+    """docs/identification.md's excite figures sit between the markers benchmarks/identification.py writes,
+    in the form that benchmark gives the summary ``excite`` prints (numbers aside)."""
+    import re
+
+    bench = _benchmark("identification")
+    doc = _benchmark("doc_markers").read("docs/identification.md", "excite_figures")
+    lim = config.ExciteLimits(angle_limit=(1.5, 1.5), rate_limit=(3.0, 3.0), torque_limit=(500.0, 500.0))
+    made = excite.ExciteResult(a=np.zeros((2, 5)), b=np.zeros((2, 5)), period=5.0, horizon=10.0, cond=2.5,
+                               cond_start=4.25, limits=lim, peak_angle=np.array([0.95, 1.5]),
+                               peak_rate=np.array([1.5, 2.9]), peak_torque=np.array([85.1, 31.2]),
+                               wall_time=1.0, status="Solve_Succeeded")
+    sentence = bench.excite_figures(made.summary(), 12.0)
+    assert "0.95 and 1.5 rad" in sentence and "85.1 and 31.2 N m" in sentence
+    shape = lambda text: re.sub(r"`\w+`\.$", "`S`.", re.sub(r"\d+(\.\d+)?", "N", text.strip()))  # noqa: E731
+    assert shape(doc) == shape(sentence), doc
+
+
+def test_written_config_keeps_the_source_lines(tmp_path):
+    """excite writes its source config back with comments and layout: every line of the source is in the
+    written file, in order, and the only new lines are the header and the task excite."""
+
+    src = tmp_path / "arm.toml"
+    src.write_text(config.preset_path("paper").read_text().replace("[pinv]", "# my own note\n[pinv]   # keep me"))
+    out = tmp_path / "excite.toml"
+    assert cli.main(["excite", "--config", str(src), "--horizon", "6", "--period", "3", "--harmonics", "2",
+                     "--points", "20", "--starts", "1", "--quiet", "--out", str(out)]) == 0
+    a, b = src.read_text().splitlines(), out.read_text().splitlines()
+    added, i = [], 0
+    for line in b:  # the source's lines, in order, as a subsequence of the written file
+        if i < len(a) and line == a[i]:
+            i += 1
+        else:
+            added.append(line)
+    assert i == len(a), f"source line {i + 1} not kept: {a[i]!r}"
+    assert added[0].startswith("# Excitation designed by fjm-codegen excite")
+    assert "[task.excite]" in added and all(
+        line == "" or line.startswith(("#", "[task.excite]", "kind", "q_d", "slow", "fast")) for line in added), added
+    assert "# my own note" in b and "[pinv]   # keep me" in b
+    assert config.load(out).task("excite").kind == "joint_angle"

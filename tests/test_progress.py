@@ -7,7 +7,6 @@ import pytest
 
 from fjm_codegen.progress import progress_enabled
 from fjm_codegen.reports import fast_laws as fast_law_report
-from fjm_codegen.reports import report
 from fjm_codegen.reports import runs as report_runs
 from fjm_codegen.sim.simulate import SimulationResult
 

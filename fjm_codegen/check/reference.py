@@ -21,7 +21,6 @@ import sympy as sp
 
 from fjm_codegen.config.schema import Arm, PinvOptions, Task, state_symbols
 
-
 # ---------------------------------------------------------------- dynamics
 
 

@@ -25,9 +25,15 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from fjm_codegen.config.schema import Config
+from fjm_codegen.check.reference import (
+    ReferenceController,
+    bias,
+    end_effector,
+    end_effector_jacobian,
+    mass_matrix,
+)
 from fjm_codegen.codegen.harness import CompiledController
-from fjm_codegen.check.reference import ReferenceController, bias, end_effector, end_effector_jacobian, mass_matrix
+from fjm_codegen.config.schema import Config
 
 TOLERANCE = 1e-9
 #: The corrected fast law's reference differentiates e_s by finite differences

@@ -11,15 +11,21 @@ EPILOG = """\
 log (--log): CSV with a header and the columns t (s, increasing, uniformly
 sampled), q_link_i and q_motor_i (rad), u_i (N m, the torque applied from that
 sample on) for i = 1..n; other columns are ignored. fjm-codegen simulate --out
-writes such a file (through --loop its meas_q_link_i / meas_q_motor_i are the
-measured angles).
+writes such a file; through --loop its meas_q_link_i / meas_q_motor_i are the
+measured angles (quantised, noisy), which --measured takes instead. Errors
+name a place in the log by its line number (the header is line 1).
 
 method: zero-phase Butterworth low-pass (filtfilt, order 4, --cutoff Hz) of
 angles and torques, central differences for rates and accelerations; the
 motor and link equations as a regressor linear in the base parameters (CasADi
-AD of the symbolic model); weighted least squares with standard errors.
-A parameter with a relative standard error above --max-rel-error is reported
-as not determined and keeps its nominal value. --refine then fits the full
+AD of the symbolic model); generalised least squares (the equations of a
+sample whitened by their residual covariance) with standard errors. A
+periodic log (the excite task) is first averaged over its settled periods
+(--period). A parameter with a relative standard error above --max-rel-error
+(default 1 %) is reported as not determined and keeps its nominal value; if a
+link combination, a motor inertia or a stiffness is not determined, identify
+says whether the angle noise (estimated from the log) or the excitation is at
+fault, and exits 2. --refine then fits the full
 flexible plant's simulated angles to the logged ones over 20 windows of 50
 samples (IPOPT with a Gauss-Newton Hessian). Printed: each parameter with
 nominal value, estimate, standard error and status, and the residual RMS of
@@ -38,11 +44,11 @@ def run(args) -> int:
 
     from fjm_codegen.cli.common import UsageError, _load_config, output_file
     from fjm_codegen.config.schema import ConfigError, from_dict, preset_path
-    from fjm_codegen.design.tune import dump_toml
+    from fjm_codegen.config.write import update_text, write_text
     from fjm_codegen.ident.identify import (
         IdentifyError,
         header_lines,
-        identified_config,
+        identified_updates,
         identify,
         read_log,
     )
@@ -51,17 +57,19 @@ def run(args) -> int:
     cfg = _load_config(args)
     source = Path(args.config) if args.config else preset_path("paper")
     try:
-        log = read_log(args.log, cfg.arm.n, rate=args.rate)
-        result = identify(cfg, log, cutoff=args.cutoff, max_rel_error=args.max_rel_error, refine=args.refine)
+        log = read_log(args.log, cfg.arm.n, rate=args.rate, measured=args.measured)
+        result = identify(cfg, log, cutoff=args.cutoff, max_rel_error=args.max_rel_error, refine=args.refine,
+                          period=args.period)
     except IdentifyError as exc:
         raise UsageError(str(exc)) from None
-    data = identified_config(tomllib.loads(source.read_text(encoding="utf-8")), result)
+    # the source config with the identified values in place: its comments and layout are kept
+    text = update_text(source.read_text(encoding="utf-8"), identified_updates(result), header_lines(result)[:-1])
     try:
-        from_dict(data, source=str(out))
+        from_dict(tomllib.loads(text), source=str(out))
     except ConfigError as exc:
         raise UsageError(f"--out: the identified arm is not a valid config ({exc})") from None
     print(result.table())
-    out.write_text("\n".join(header_lines(result)) + dump_toml(data), encoding="utf-8")
+    write_text(out, text)
     print(f"{out}: config with the identified arm; regenerate the C with: fjm-codegen generate --config {out}")
     return 0
 
@@ -75,12 +83,18 @@ def register(subparsers, common) -> None:
                               epilog=EPILOG, formatter_class=argparse.RawDescriptionHelpFormatter)
     common(p)
     p.add_argument("--log", required=True, help="CSV log (columns above)")
+    p.add_argument("--measured", action="store_true",
+                   help="take the angles from the columns meas_q_link_i, meas_q_motor_i (the measured angles "
+                        "that simulate --loop writes) instead of q_link_i, q_motor_i")
     p.add_argument("--rate", type=_positive_float("Hz"), default=None,
                    help="sample rate of the log, Hz, checked against its t (default: from t)")
     p.add_argument("--cutoff", type=_positive_float("Hz"), default=None,
                    help="low-pass cutoff, Hz (default: 20, at most a fifth of the sample rate)")
-    p.add_argument("--max-rel-error", type=float, default=0.1,
-                   help="relative standard error above which a parameter is not determined (default: 0.1)")
+    p.add_argument("--max-rel-error", type=float, default=0.01,
+                   help="relative standard error above which a parameter is not determined (default: 0.01)")
+    p.add_argument("--period", type=float, default=None,
+                   help="period of the excitation, s: the settled periods at the end of the log are averaged "
+                        "before the fit (default: found in the log; 0: no averaging)")
     p.add_argument("--refine", action="store_true",
                    help="refine the least-squares estimates by output error over the full flexible plant (IPOPT, "
                         "Gauss-Newton; 20 windows of 50 samples)")

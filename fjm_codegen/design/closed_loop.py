@@ -49,9 +49,15 @@ import numpy as np
 
 from fjm_codegen.config.schema import Arm, Config, Gains, LoopModel
 from fjm_codegen.law.uk import LawBuild, build_law
-from fjm_codegen.sim.loop import METRICS, Engine, engine, law_controller, task_error_function
 from fjm_codegen.model.planar import derive
 from fjm_codegen.model.plant import UNCERTAIN, plant_function
+from fjm_codegen.sim.loop import (
+    METRICS,
+    Engine,
+    engine,
+    law_controller,
+    task_error_function,
+)
 from fjm_codegen.sim.scenario import Scenario
 
 #: Largest step (s) used even for slow fast-gains; measured accuracy bound, see module docstring.

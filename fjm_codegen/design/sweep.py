@@ -19,10 +19,10 @@ from pathlib import Path
 import numpy as np
 from tqdm import tqdm
 
-from fjm_codegen.design.closed_loop import METRICS, UNCERTAIN, closed_loop
-from fjm_codegen.sim.scenario import Scenario
 from fjm_codegen.config.schema import Arm, Config, Gains, LoopModel
+from fjm_codegen.design.closed_loop import METRICS, UNCERTAIN, closed_loop
 from fjm_codegen.progress import progress_enabled
+from fjm_codegen.sim.scenario import Scenario
 from fjm_codegen.sim.verdict import VERDICTS, classify_rows, reachability, task_scale
 
 #: CSV columns, in order: slow gains ``k`` and ``c1`` (C1); ``error``: task

@@ -62,10 +62,10 @@ from pathlib import Path
 import numpy as np
 from scipy.optimize import minimize
 
-from fjm_codegen.design.closed_loop import METRICS, closed_loop
-from fjm_codegen.sim.scenario import Scenario
 from fjm_codegen.config.schema import Arm, Config, Gains, LoopModel
+from fjm_codegen.design.closed_loop import METRICS, closed_loop
 from fjm_codegen.progress import progress_enabled
+from fjm_codegen.sim.scenario import Scenario
 from fjm_codegen.sim.verdict import classify, reachability, task_scale, transient_end
 
 _I = {name: i for i, name in enumerate(METRICS)}

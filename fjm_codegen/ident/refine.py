@@ -33,10 +33,16 @@ import casadi as ca
 import numpy as np
 
 from fjm_codegen.config.schema import Config
-from fjm_codegen.ident.identify import Identification, IdentifyError, Log, arm_from, prepare_full
+from fjm_codegen.ident.identify import (
+    Identification,
+    IdentifyError,
+    Log,
+    arm_from,
+    prepare_full,
+)
+from fjm_codegen.ident.regressor import JOINT_GROUPS
 from fjm_codegen.model.linalg import spd_solve
 from fjm_codegen.model.planar import derive
-from fjm_codegen.ident.regressor import JOINT_GROUPS
 
 
 def _plant(arm, lay, theta: ca.SX, mass: np.ndarray):

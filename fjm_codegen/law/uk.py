@@ -14,10 +14,14 @@ import casadi as ca
 import numpy as np
 
 from fjm_codegen.config.schema import Arm, Config, Gains, PinvOptions, Task
-from fjm_codegen.model.constraints import ServoConstraint, reference_rate, servo_constraint
-from fjm_codegen.model.planar import ArmModel, derive, joint_damping, motor_friction
 from fjm_codegen.law.pinv import pseudo_inverse
+from fjm_codegen.model.constraints import (
+    ServoConstraint,
+    reference_rate,
+    servo_constraint,
+)
 from fjm_codegen.model.linalg import spd_solve
+from fjm_codegen.model.planar import ArmModel, derive, joint_damping, motor_friction
 
 GAIN_NAMES = ("k_slow", "C1_slow", "k_fast", "C1_fast")
 

@@ -20,8 +20,8 @@ from dataclasses import dataclass
 
 import casadi as ca
 
-from fjm_codegen.config.schema import Task
 from fjm_codegen.config.expressions import to_casadi
+from fjm_codegen.config.schema import Task
 from fjm_codegen.model.planar import ArmModel
 
 

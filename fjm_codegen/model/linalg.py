@@ -1,6 +1,7 @@
 """Linear algebra on CasADi expressions shared by the model, the law and identification."""
 
 from __future__ import annotations
+
 import casadi as ca
 
 

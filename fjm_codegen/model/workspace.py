@@ -31,8 +31,8 @@ from dataclasses import dataclass
 import casadi as ca
 import numpy as np
 
-from fjm_codegen.config.schema import Arm, Config, Task
 from fjm_codegen.config.expressions import to_casadi
+from fjm_codegen.config.schema import Arm, Config, Task
 
 #: Default window of time checked, s: from the start of a run to 20 s, twice the
 #: default simulation horizon and about three periods of the paper's ellipse.

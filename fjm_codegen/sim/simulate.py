@@ -359,7 +359,7 @@ def numpy_plant(arm, x, u) -> np.ndarray:
 # ---------------------------------------------------------------- the API
 
 
-def simulate(scenario: Scenario | Config, task: str | None = None, controller=None, /, **changes) -> SimulationResult:
+def simulate(scenario: Scenario | Config, task: str | None = None, controller=None, **changes) -> SimulationResult:
     """Run a closed-loop :class:`~fjm_codegen.sim.scenario.Scenario` on the full flexible-joint arm.
 
     Parameters
