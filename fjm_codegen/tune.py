@@ -112,6 +112,10 @@ class TuneResult:
     #: every gain set evaluated, in order (the configured gains first)
     history: tuple[Evaluation, ...] = ()
     loop: str | None = None
+    #: the box searched, one :class:`Bound` per tuned gain (slow k, C1; with a loop also fast k, C1)
+    bounds: tuple["Bound", ...] = ()
+    #: what judged stability (see :data:`STABILITY_CHECKS`): "continuous", "sampled", "loop" or "redundant"
+    stability_check: str = "continuous"
 
     #: Columns of :meth:`to_csv`.
     CSV_COLUMNS = ("k", "c1", "k_fast", "c1_fast", "cost", "tracking", "torque", "error", "saturation_time",
@@ -121,7 +125,8 @@ class TuneResult:
         """Every evaluation as CSV: slow gains ``k``, ``c1``; fast gains ``k_fast``, ``c1_fast``; ``cost``
         (empty if infeasible); ``tracking``
         ((1/T) int ||e||^2); ``torque`` ((1/T) int sum (u/u_max)^2); ``error`` (at the horizon);
-        ``saturation_time`` (s at the limit); ``stability`` (< 0 stable); ``feasible`` (0/1); ``verdict``
+        ``saturation_time`` (s at the limit); ``stability`` (< 0 stable; empty where no linearisation
+        was made, see :data:`STABILITY_CHECKS`, or the run diverged); ``feasible`` (0/1); ``verdict``
         (ok, saturated, lost, diverged); ``reason`` (why infeasible)."""
         path = Path(path)
         with path.open("w", newline="") as fh:
@@ -131,7 +136,8 @@ class TuneResult:
                 writer.writerow([f"{e.k:.10g}", f"{e.C1:.10g}", f"{e.k_fast:.10g}", f"{e.C1_fast:.10g}",
                                  "" if math.isinf(e.cost) else f"{e.cost:.10g}",
                                  f"{e.tracking:.10g}", f"{e.torque:.10g}", f"{e.error:.10g}",
-                                 f"{e.saturation_time:.10g}", f"{e.stability:.6g}", int(e.feasible), e.verdict,
+                                 f"{e.saturation_time:.10g}", "" if math.isnan(e.stability) else f"{e.stability:.6g}",
+                                 int(e.feasible), e.verdict,
                                  e.reason])
         return path
 
@@ -148,10 +154,87 @@ class TuneResult:
             lines.append(f"tracking bound (the configured gains'; --allow-worse-tracking lifts it): "
                          f"tracking <= {self.tracking_bound[0]:.6g}, error@T <= {self.tracking_bound[1]:.6g}")
         both = self.loop is not None
+        lines.append(f"stability: {STABILITY_CHECKS[self.stability_check]}")
         lines += [_line("tuned", b, self.torque_weight, both), _line("configured", c, self.torque_weight, both)]
-        if b.k == c.k and b.C1 == c.C1:
+        if self.kept:
             lines.append("no feasible gains in the box beat the configured ones; they are kept")
+        elif self.bounds:
+            lines.append("tuned within: " + "; ".join(_bound_text(bd, _value(b, bd.gain)) for bd in self.bounds))
+            if not self.loop:
+                lines.append(f"not tuned: the fast gains k={self.fast.k:g} C1={self.fast.C1:g} (--fast-k, --fast-c1; "
+                             f"--loop NAME tunes them too)")
+            lines += [f"note: {text}" for text in self.edges()]
         return "\n".join(lines)
+
+    @property
+    def kept(self) -> bool:
+        """The configured gains won (every tuned gain is the configured one)."""
+        b, c = self.best, self.configured
+        same = b.k == c.k and b.C1 == c.C1
+        return same and (not self.loop or (b.k_fast == c.k_fast and b.C1_fast == c.C1_fast))
+
+    def edges(self) -> list[str]:
+        """One line per tuned gain that lies on the edge of its bounds (within :data:`EDGE_TOLERANCE`)."""
+        if self.kept:
+            return []
+        out = []
+        for bd in self.bounds:
+            side = bd.edge(_value(self.best, bd.gain))
+            if side:
+                out.append(f"{bd.gain} = {_value(self.best, bd.gain):.4g} is on the {side} edge of {bd.option} "
+                           f"{bd.lo:g}:{bd.hi:g} (within {100 * EDGE_TOLERANCE:g} %): the best gains may lie "
+                           f"beyond it; widen {bd.option} to search there")
+        return out
+
+
+#: A tuned gain on the edge of its bounds: within this fraction of the bound (in |value|).
+EDGE_TOLERANCE = 0.01
+
+#: What judged the stability of a run, by mode (printed by :meth:`TuneResult.summary`).
+STABILITY_CHECKS = {
+    "continuous": "the loop linearised at the horizon (frozen time, unclipped law): the printed value is the "
+                  "largest real part of its eigenvalues, rad/s, stable if < 0; and the run must not diverge",
+    "sampled": "the one-sample map linearised at the horizon (frozen time, unclipped law): the printed value is "
+               "its spectral radius - 1, stable if < 0; and the run must not diverge",
+    "loop": "not linearised (a loop model's estimator and delay are not in the frozen-time linearisation): "
+            "the run must not diverge and its verdict must be ok (no linearised margin is printed)",
+    "redundant": "not linearised (the task constrains fewer rows than the arm has links: the linearisation "
+                 "holds the self-motion the law leaves free): the run must not diverge and its verdict must be ok "
+                 "(no linearised margin is printed)",
+}
+
+
+@dataclass(frozen=True)
+class Bound:
+    """The search range of one tuned gain: ``lo <= value <= hi``, and the option that sets it."""
+
+    gain: str  # "k", "C1", "fast k", "fast C1"
+    option: str
+    lo: float
+    hi: float
+
+    def edge(self, value: float) -> str:
+        """``"lower"`` or ``"upper"`` if ``value`` is within :data:`EDGE_TOLERANCE` of that bound, else ``""``."""
+        for side, b in (("lower", self.lo), ("upper", self.hi)):
+            if abs(value - b) <= EDGE_TOLERANCE * abs(b):
+                return side
+        return ""
+
+    def contains(self, value: float) -> bool:
+        return self.lo * (1 - 1e-12 * math.copysign(1, self.lo)) <= value <= self.hi * (1 + 1e-12 * math.copysign(1, self.hi))
+
+
+def _value(e: Evaluation, gain: str) -> float:
+    return {"k": e.k, "C1": e.C1, "fast k": e.k_fast, "fast C1": e.C1_fast}[gain]
+
+
+def _bound_text(bd: Bound, value: float) -> str:
+    where = bd.edge(value)
+    if where:
+        where = f", ON THE {where.upper()} EDGE"
+    elif not bd.contains(value):
+        where = ", OUTSIDE"
+    return f"{bd.gain}={value:.4g} in [{bd.lo:g}, {bd.hi:g}] ({bd.option}{where})"
 
 
 def _line(label: str, e: Evaluation, rho: float, with_fast: bool = False) -> str:
@@ -159,8 +242,16 @@ def _line(label: str, e: Evaluation, rho: float, with_fast: bool = False) -> str
     fast = f" fast k={e.k_fast:.4g} C1={e.C1_fast:.4g}" if with_fast else ""
     text = (f"{label:>10}: {e.verdict}; k={e.k:.4g} C1={e.C1:.4g}{fast}  cost={_terms(e, rho)}  "
             f"rms error {math.sqrt(e.tracking):.3g}  "
-            f"error@T={e.error:.3g}  saturated {e.saturation_time:.3g} s  stability {e.stability:.3g}")
+            f"error@T={e.error:.3g}  saturated {e.saturation_time:.3g} s  {_stability_text(e)}")
     return text if e.feasible else f"{text}  INFEASIBLE: {e.reason}"
+
+
+def _stability_text(e: Evaluation) -> str:
+    if e.reason == "diverged":
+        return "stability: diverged"
+    if math.isnan(e.stability):
+        return "stability: not linearised, did not diverge"
+    return f"stability {e.stability:.3g}"
 
 
 class _Problem:
@@ -175,6 +266,8 @@ class _Problem:
         # the delay) and on a redundant arm (m < n constraint rows: it contains the self-motion the law
         # leaves free, which no slow gain moves); there the run's verdict judges it
         self.check_stability = loop is None and task_obj.m >= config.arm.n
+        self.stability_check = ("loop" if loop is not None else "redundant" if not self.check_stability
+                                else "continuous" if rate is None else "sampled")
         reach = reachability(config.arm, task_obj, horizon)
         self._judge = (task_scale(config.arm, task_obj), reach is None or reach.reachable)
         self.history: list[Evaluation] = []
@@ -245,7 +338,8 @@ def tune(config: Config, task: str, *, horizon: float = 2.0, rate: float | None 
          step: float | None = None, torque_weight: float = 1.0, max_saturation: float = 0.1, k_bounds=(0.5, 50.0), c1_bounds=(-1000.0, -1.0),
          grid: int = 9, max_evaluations: int = 150, workers: int = 2,
          allow_worse_tracking: bool = False, loop: LoopModel | None = None, plant: Arm | None = None,
-         progress: bool = False, search_fast_law: bool = True) -> TuneResult:
+         progress: bool = False, search_fast_law: bool = True, fast_k_bounds=None,
+         fast_c1_bounds=None) -> TuneResult:
     """Find slow gains ``(k, C1)`` of ``task`` that minimise the documented cost.
 
     Parameters
@@ -265,7 +359,10 @@ def tune(config: Config, task: str, *, horizon: float = 2.0, rate: float | None 
     max_saturation : float
         Longest admissible time (s) with some torque at the limit.
     k_bounds, c1_bounds : (float, float)
-        Search box; ``0 < k_lo < k_hi`` and ``c1_lo < c1_hi < 0``.
+        Search box of the slow gains; ``0 < k_lo < k_hi`` and ``c1_lo < c1_hi < 0``.
+    fast_k_bounds, fast_c1_bounds : (float, float), optional
+        With ``loop`` only: search box of the fast gains (default
+        :func:`loop_fast_bounds`: poles from 0.02 to 2 rad per sample).
     grid : int
         Lattice points per axis of the global stage.
     max_evaluations : int
@@ -278,7 +375,7 @@ def tune(config: Config, task: str, *, horizon: float = 2.0, rate: float | None 
     loop : LoopModel, optional
         Tune all four gains in this loop model (it sets the rate), with the
         stateful controller built for it (estimator, delay predictor): first
-        the fast gains on a lattice whose poles reach ``|lambda| T = 2``, with
+        the fast gains on a lattice over ``fast_k_bounds x fast_c1_bounds``, with
         the configured slow gains; then the slow gains with the best fast
         ones; then a four-dimensional Nelder-Mead from the best. Unless
         ``search_fast_law`` is false, this is done for both fast laws and the
@@ -306,6 +403,17 @@ def tune(config: Config, task: str, *, horizon: float = 2.0, rate: float | None 
     (k_lo, k_hi), (c_lo, c_hi) = map(float, k_bounds), map(float, c1_bounds)
     if not 0 < k_lo < k_hi or not c_lo < c_hi < 0:
         raise TuneError(f"bounds: need 0 < k_lo < k_hi and C1_lo < C1_hi < 0, got k {k_bounds}, C1 {c1_bounds}")
+    if loop is None and (fast_k_bounds is not None or fast_c1_bounds is not None):
+        raise TuneError("--fast-k-bounds/--fast-c1-bounds: only with --loop NAME (without a loop model the fast "
+                        "gains are fixed: set them with --fast-k, --fast-c1)")
+    if loop is not None:
+        default_k, default_c = loop_fast_bounds(config, loop)
+        fk_lo, fk_hi = map(float, fast_k_bounds or default_k)
+        fc_lo, fc_hi = map(float, fast_c1_bounds or default_c)
+        if not 0 < fk_lo < fk_hi:
+            raise TuneError(f"--fast-k-bounds: need 0 < LO < HI, got {fk_lo:g}:{fk_hi:g}")
+        if not fc_lo < fc_hi < 0:
+            raise TuneError(f"--fast-c1-bounds: need LO < HI < 0, got {fc_lo:g}:{fc_hi:g}")
     if not (math.isfinite(horizon) and horizon > 0):
         raise TuneError(f"--horizon: must be a positive number of seconds, got {horizon:g}")
     if loop is not None:
@@ -325,7 +433,7 @@ def tune(config: Config, task: str, *, horizon: float = 2.0, rate: float | None 
     if loop is not None:
         return _tune_in_loop(config, task, task_obj, fast, loop, plant, horizon, step, torque_weight,
                              max_saturation, allow_worse_tracking, (k_lo, k_hi, c_lo, c_hi), grid, max_evaluations,
-                             workers, progress, search_fast_law)
+                             workers, progress, search_fast_law, (fk_lo, fk_hi, fc_lo, fc_hi))
     prob = _Problem(config, task, horizon, rate, fast, step, torque_weight, max_saturation, workers, loop, plant,
                     progress)
 
@@ -397,11 +505,28 @@ def _search(prob, config, task, task_obj, fast, rate, loop, horizon, torque_weig
     return TuneResult(task=task, best=best, configured=configured, evaluations=prob.count,
                       torque_weight=torque_weight, max_saturation=max_saturation, horizon=horizon, rate=rate,
                       fast=fast, fast_law=task_obj.fast_law, tracking_bound=bound, history=tuple(prob.history),
-                      loop=loop.name if loop else None)
+                      loop=loop.name if loop else None, bounds=_slow_bounds(k_lo, k_hi, c_lo, c_hi),
+                      stability_check=prob.stability_check)
+
+
+def _slow_bounds(k_lo, k_hi, c_lo, c_hi) -> tuple[Bound, Bound]:
+    return Bound("k", "--k-bounds", k_lo, k_hi), Bound("C1", "--c1-bounds", c_lo, c_hi)
 
 
 #: Fast gains searched in a loop: up to this many rad per sample at the fastest pole, down to 1/100 of it.
 LOOP_FAST_REACH = 2.0
+
+
+def loop_fast_bounds(config: Config, loop: LoopModel) -> tuple[tuple[float, float], tuple[float, float]]:
+    """Default search range of the fast gains in ``loop``: ``((k_lo, k_hi), (C1_lo, C1_hi))``.
+
+    The fast poles ``-k_fast / sqrt(mu)`` and ``C1_fast / sqrt(mu)`` (``mu = 1 / min K``) span
+    ``LOOP_FAST_REACH / 100`` to ``LOOP_FAST_REACH`` rad per sample: ``k_hi = 2 sqrt(mu) rate``,
+    ``k_lo = k_hi / 100``, and the same magnitudes for ``C1`` (0.2 to 20 for the paper's arm at 1 kHz).
+    """
+    mu = 1.0 / float(np.min(config.arm.stiffness))
+    hi = LOOP_FAST_REACH * math.sqrt(mu) * loop.rate  # |lambda| T = LOOP_FAST_REACH
+    return (hi / 100.0, hi), (-hi, -hi / 100.0)
 
 #: Default horizon (s) of ``tune --loop``: the cost counts the error after the transient (min(1 s, 0.2 T)),
 #: so the horizon must leave a few seconds of tracking after it.
@@ -409,16 +534,14 @@ LOOP_HORIZON = 4.0
 
 
 def _tune_in_loop(config, task, task_obj, fast, loop, plant, horizon, step, rho, max_saturation,
-                  allow_worse_tracking, box, grid, max_evaluations, workers, progress, search_fast_law):
+                  allow_worse_tracking, box, grid, max_evaluations, workers, progress, search_fast_law, fast_box):
     """All four gains in a loop model (see :func:`tune`)."""
     import dataclasses
 
     k_lo, k_hi, c_lo, c_hi = box
+    fk_lo, fk_hi, fc_lo, fc_hi = fast_box
     laws = [task_obj.fast_law] + ([law for law in ("paper", "corrected") if law != task_obj.fast_law]
                                   if search_fast_law else [])
-    mu = 1.0 / float(np.min(config.arm.stiffness))
-    f_hi = LOOP_FAST_REACH * math.sqrt(mu) * loop.rate  # |lambda| T = LOOP_FAST_REACH
-    f_lo = f_hi / 100.0
     g = task_obj.slow
     by_cost = lambda e: e.cost  # noqa: E731
     configured, bound, outcomes, total = None, None, [], 0
@@ -434,8 +557,9 @@ def _tune_in_loop(config, task, task_obj, fast, loop, plant, horizon, step, rho,
                     bound = (here.tracking, here.error)
             prob.bound = bound
             # 1. fast gains, slow gains as configured
-            fa = np.exp(np.linspace(math.log(f_lo), math.log(f_hi), grid))
-            fast_runs = prob.evaluate(np.array([[g.k, g.C1, kf, -cf] for kf in fa for cf in fa]))
+            fa_k = np.exp(np.linspace(math.log(fk_lo), math.log(fk_hi), grid))
+            fa_c = np.exp(np.linspace(math.log(-fc_hi), math.log(-fc_lo), grid))
+            fast_runs = prob.evaluate(np.array([[g.k, g.C1, kf, -cf] for kf in fa_k for cf in fa_c]))
             best_fast = min([here, *fast_runs], key=by_cost)
             # 2. slow gains with the best fast ones (lattice and the diagonal k = -C1)
             lo = np.array([math.log(k_lo), math.log(-c_hi)])
@@ -449,8 +573,8 @@ def _tune_in_loop(config, task, task_obj, fast, loop, plant, horizon, step, rho,
             best = min([best_fast, *slow_runs], key=by_cost)
             # 3. all four, Nelder-Mead in log coordinates
             if best.feasible and max_evaluations:
-                lo4 = np.concatenate([lo, [math.log(f_lo)] * 2])
-                hi4 = np.concatenate([hi, [math.log(f_hi)] * 2])
+                lo4 = np.concatenate([lo, [math.log(fk_lo), math.log(-fc_hi)]])
+                hi4 = np.concatenate([hi, [math.log(fk_hi), math.log(-fc_lo)]])
                 cache: dict = {}
 
                 def cost(z):
@@ -479,7 +603,10 @@ def _tune_in_loop(config, task, task_obj, fast, loop, plant, horizon, step, rho,
     return TuneResult(task=task, best=best, configured=configured, evaluations=total, torque_weight=rho,
                       max_saturation=max_saturation, horizon=horizon, rate=loop.rate,
                       fast=Gains(best.k_fast, best.C1_fast), fast_law=law, tracking_bound=bound,
-                      history=tuple(history), loop=loop.name)
+                      history=tuple(history), loop=loop.name,
+                      bounds=(*_slow_bounds(k_lo, k_hi, c_lo, c_hi), Bound("fast k", "--fast-k-bounds", fk_lo, fk_hi),
+                              Bound("fast C1", "--fast-c1-bounds", fc_lo, fc_hi)),
+                      stability_check="loop")
 
 
 #: Fastest fast-loop pole, in rad per sample, that a sampled-data loop was seen to hold: with the paper's
@@ -539,6 +666,7 @@ def tuned_config_text(source: str | Path, result: TuneResult) -> str:
         f"# torque weight {result.torque_weight:g}): cost {_terms(result.best, result.torque_weight)},",
         f"# configured gains k={result.configured.k:g} C1={result.configured.C1:g}: "
         f"cost {_terms(result.configured, result.torque_weight)}.",
+        *(f"# note: {text}" for text in result.edges()),
         "",
     ]
     return "\n".join(head) + dump_toml(data)

@@ -339,11 +339,11 @@ def test_tune(n, tuned, tmp_path):
     """tune writes a config whose only change is the task's slow gains, and it generates again."""
     out, stdout = tuned(n)
     name = CASES[n].task
-    best = re.search(r"tuned: (\w+); k=(\S+) C1=(\S+) .*stability (\S+)$", stdout, re.M)
+    best = re.search(r"tuned: (\w+); k=(\S+) C1=(\S+) .*stability:? (\S+)", stdout, re.M)
     assert best and best[1] == "ok" and "INFEASIBLE" not in best[0], stdout
     best = [best[0], best[2], best[3], best[4]]
     # the redundant 3-link arm is judged by its verdict, not by the frozen-time linearisation
-    assert best[3] == "nan" if n == 3 else float(best[3]) < 0, stdout
+    assert best[3] == "not" if n == 3 else float(best[3]) < 0, stdout  # "stability: not linearised"
     before, after = config.load(CASES[n].path), config.load(out)
     assert after.arm == before.arm and set(after.tasks) == set(before.tasks)
     slow = after.task(name).slow
