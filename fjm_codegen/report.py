@@ -26,7 +26,10 @@ then not checked either.
 Metrics (all from the task error ``e(t)`` of :class:`~fjm_codegen.simulate.SimulationResult`):
 
 - settling time: the first time after which ``||e||`` stays within 2 % of
-  ``||e(0)||`` until the end of the run (``None`` if it never does);
+  ``||e(0)||`` until the end of the run, provided that it then stays there
+  for at least 10 % of the run (``SETTLE_HOLD``: 1 s of a 10 s run);
+  ``None`` (not settled) otherwise, and for a diverged run. A run that only
+  enters the band in its last moments has not shown that it settled;
 - overshoot: for each error component that starts non-zero, how far it swings
   past zero to the other side, in % of ``||e(0)||``; the largest is reported;
 - error at 2 s: ``||e(2 s)||``;
@@ -35,8 +38,12 @@ Metrics (all from the task error ``e(t)`` of :class:`~fjm_codegen.simulate.Simul
 - time saturated: total time during which some ``|u_i|`` is at the torque limit;
 - torque settling time: the first time after which every ``|u_i'|`` stays
   below 0.2 torque limits per second (200 N m/s for the paper's arm; the
-  torques that follow the paper's references change at most about 100 N m/s),
-  i.e. when the torque has stopped oscillating (the claim of Figs 9-10).
+  torques that follow the paper's references change at most about 100 N m/s)
+  and no ``|u_i|`` is at the limit, i.e. when the torque has stopped
+  oscillating (the claim of Figs 9-10); under the same rule as the settling
+  time: it must then hold for at least 10 % of the run, else ``None``. A
+  torque that rides the limit to the end has not settled, even where it is
+  held at the limit (zero rate) for the last samples.
 
 ``metrics.csv`` has one row per run: ``task``, ``controller`` (the labels of
 the tables), ``rate_hz`` (``continuous``, the sampled-data rate in Hz, or the
@@ -64,6 +71,8 @@ CONTROLLERS = {"U-K": ("uk", "motor"), "PID (motor)": ("pid", "motor"), "PID (li
 #: Sampled-data rates shown in the report, Hz.
 RATES = (2_000, 5_000, 10_000, 20_000)
 SETTLING_BAND = 0.02
+#: A settling time counts only if the condition then holds for at least this fraction of the run.
+SETTLE_HOLD = 0.1
 TORQUE_RATE = 0.2  # torque limits per second, see torque_settling_time
 UNITS = {"joint_angle": "rad", "joint_velocity": "rad/s", "end_effector": "m"}
 #: The paper's tasks, in the order of section 4.
@@ -150,14 +159,42 @@ def _at(result: SimulationResult, t: float) -> float | None:
     return float(np.interp(t, result.t, result.error))
 
 
+def settled_from(t: np.ndarray, unsettled: np.ndarray) -> float | None:
+    """The first time after which ``unsettled`` is false to the end, if that lasts ``SETTLE_HOLD`` of the run.
+
+    ``None`` when the condition never holds to the end, or holds only over
+    less than ``SETTLE_HOLD * (t[-1] - t[0])`` before the end (the run ended
+    before it could show that it settled).
+    """
+    bad = np.nonzero(unsettled)[0]
+    if len(bad) == 0:
+        since = float(t[0])
+    elif bad[-1] + 1 < len(t):
+        since = float(t[bad[-1] + 1])
+    else:
+        return None
+    return since if float(t[-1]) - since >= SETTLE_HOLD * float(t[-1] - t[0]) - 1e-12 else None
+
+
+def metric_definitions(steady: str = "over the last 5 s (5-10 s)") -> str:
+    """The one text of the metric definitions, for the paper's report and the generic one."""
+    return ("Metric definitions: settling time is the first time after which the error norm stays within 2 % "
+            "of its initial value to the end of the run; overshoot is how far an error component that starts "
+            f"non-zero swings past zero, in % of the initial error norm; steady error is {steady}; time "
+            "saturated counts time with some |u_i| at the limit; torque settling is the first time after "
+            f"which every |du_i/dt| stays below {TORQUE_RATE:g} torque limits per second and no |u_i| is at "
+            "the limit (the torque has stopped oscillating). A settling time counts only if it then holds for "
+            f"at least {100 * SETTLE_HOLD:g} % of the run; a run that does not settle before that shows "
+            "'not settled' (settling time) or n/a (torque settling), as does a run that diverged.")
+
+
 def metrics(result: SimulationResult, steady_window: float = 5.0) -> Metrics:
     """Compute :class:`Metrics` of ``result``."""
     t, err, comps = result.t, result.error, result.task_error
     e0 = err[0]
     settling = None
     if not result.diverged and e0 > 0:
-        outside = np.nonzero(err > SETTLING_BAND * e0)[0]
-        settling = 0.0 if len(outside) == 0 else (float(t[outside[-1] + 1]) if outside[-1] + 1 < len(t) else None)
+        settling = settled_from(t, err > SETTLING_BAND * e0)
     overshoot = 0.0
     if e0 > 0:
         for i in range(comps.shape[1]):
@@ -175,8 +212,7 @@ def metrics(result: SimulationResult, steady_window: float = 5.0) -> Metrics:
     torque_settling = None
     if not result.diverged and len(t) > 2:
         rate = np.max(np.abs(np.gradient(result.u, t, axis=0)) / limits, axis=1)
-        fast = np.nonzero(rate > TORQUE_RATE)[0]
-        torque_settling = 0.0 if len(fast) == 0 else (float(t[fast[-1] + 1]) if fast[-1] + 1 < len(t) else None)
+        torque_settling = settled_from(t, (rate > TORQUE_RATE) | saturated)
     return Metrics(
         settling_time=settling, overshoot_percent=overshoot, error_at_2s=_at(result, 2.0),
         steady_max=steady_max, steady_rms=steady_rms, peak_torque=float(np.max(np.abs(result.u))),
@@ -665,11 +701,7 @@ def markdown(runs: dict, table: dict, claim_list: list[Claim], config: Config, r
         "- **U-K (corrected fast law)** is not the paper's law; it is shown in the tables only, for "
         "comparison (see [corrected_fast_law.md](../corrected_fast_law.md)).",
         "",
-        "Metric definitions: settling time is the first time after which the error norm stays within 2 % "
-        "of its initial value; overshoot is how far an error component that starts non-zero swings past "
-        "zero, in % of the initial error norm; steady error is over the last 5 s (5-10 s); time saturated "
-        "counts time with some |u_i| at the limit; torque settling is the first time after which every "
-        f"|du_i/dt| stays below {TORQUE_RATE:g} torque limits per second (the torque has stopped oscillating).",
+        metric_definitions(),
         "",
         "## Metrics",
         "",
@@ -1036,11 +1068,7 @@ def generic_markdown(table: dict, config: Config, command: str, horizon: float =
         f"- **{CORRECTED}**: the U-K law with the corrected fast law, in the tables only, for the tasks "
         "configured with the paper's fast law (see [corrected_fast_law.md](../corrected_fast_law.md)).",
         "",
-        "Metric definitions: settling time is the first time after which the error norm stays within 2 % "
-        "of its initial value; overshoot is how far an error component that starts non-zero swings past "
-        "zero, in % of the initial error norm; steady error is over the last 5 s (defined for runs longer "
-        "than 5 s); time saturated counts time with some |u_i| at the limit; torque settling is the first "
-        f"time after which every |du_i/dt| stays below {TORQUE_RATE:g} torque limits per second.",
+        metric_definitions("over the last 5 s (defined for runs longer than 5 s)"),
         "",
         "## Tasks",
         "",
