@@ -22,6 +22,7 @@ valgrind.
 
 from __future__ import annotations
 
+import math
 import re
 import shutil
 import subprocess
@@ -359,7 +360,9 @@ class Cases:
     return: ``FJM_OK`` for the sampled states, and for a task with ``r`` or
     ``p`` a few cases at the end (:data:`ERROR_CASES`) with a non-finite or an
     invalid entry, which must return the error code and zero torque
-    (``u_ref`` and ``tol`` zero).
+    (``u_ref`` and ``tol`` zero). ``limit`` is the torque limit of each joint:
+    a case whose reference torques are all below it (:attr:`unclipped`)
+    compares the law itself, one at the limit only the clip.
     """
 
     task: str
@@ -377,6 +380,7 @@ class Cases:
     r_exact: np.ndarray | None = None
     p_exact: np.ndarray | None = None
     status: np.ndarray | None = None
+    limit: np.ndarray | None = None
 
     def __post_init__(self):
         count = len(self.t)
@@ -390,6 +394,28 @@ class Cases:
     def valid(self) -> np.ndarray:
         """The cases that must return ``FJM_OK`` (the sampled states)."""
         return self.status == 0
+
+    @property
+    def unclipped(self) -> np.ndarray:
+        """The sampled states whose reference torques are all below the limit (compared before any clip)."""
+        if self.limit is None:
+            return self.valid.copy()
+        return self.valid & np.all(np.abs(self.u_ref) < np.asarray(self.limit, dtype=float), axis=1)
+
+
+#: A check compares the law only where its torques are below the limit: a stateless check on the target
+#: fails unless at least this fraction of its sampled states is compared unclipped (the verification
+#: states are placed for it: about 9 in 10 are, see :func:`fjm_codegen.verify.sample_states`).
+MIN_UNCLIPPED_FRACTION = 0.5
+#: A stateful check warns when fewer than this fraction of the torques of its recorded sequence lie below
+#: the limit (from rest the law starts at the limit, and at 1 kHz the paper's fast gains
+#: keep it there); the law of the build is then judged at sampled states (:class:`StepCheck`).
+MIN_STEP_UNCLIPPED_FRACTION = 0.25
+
+
+def unclipped_needed(count: int, fraction: float) -> int:
+    """How many of ``count`` compared cases must be unclipped: ``ceil(fraction * count)``, at least 1."""
+    return max(1, math.ceil(fraction * count - 1e-9))
 
 
 #: Status codes of the generated C (``FJM_ERR_NONFINITE_INPUT``, ``FJM_ERR_INVALID_PARAMETER``).
@@ -549,7 +575,8 @@ def make_cases(config: Config, task: str, real: str, count: int, seed: int = 0) 
         singular = np.concatenate([singular, np.zeros(len(extra), dtype=bool)])
         status = np.concatenate([status, [e[2] for e in extra]]).astype(int)
     return Cases(task, real, rounded(t), rounded(x), t, x, u_ref, tol, scale, singular,
-                 r=rounded(r), p=rounded(p), r_exact=r, p_exact=p, status=status)
+                 r=rounded(r), p=rounded(p), r_exact=r, p_exact=p, status=status,
+                 limit=np.broadcast_to(np.asarray(config.arm.torque_limit, dtype=float), (config.arm.n,)).copy())
 
 
 # ---------------------------------------------------------------- firmware
@@ -711,10 +738,29 @@ class TargetCheck:
         return self.run.instructions[self.cases.valid]
 
     @property
+    def unclipped(self) -> int:
+        """Sampled states compared with every torque below the limit."""
+        return int(np.sum(self.cases.unclipped))
+
+    @property
+    def enough_unclipped(self) -> bool:
+        """At least :data:`MIN_UNCLIPPED_FRACTION` of the sampled states compared unclipped."""
+        return self.unclipped >= unclipped_needed(int(np.sum(self.cases.valid)), MIN_UNCLIPPED_FRACTION)
+
+    @property
     def passed(self) -> bool:
         host_ok = (self.host_identical == len(self.cases.t) if self.cases.real == "float"
                    else self.host_error <= DOUBLE_HOST_TOLERANCE)
-        return self.run.passed and self.status_ok and self.budget_used <= 1.0 and host_ok
+        return (self.run.passed and self.status_ok and self.budget_used <= 1.0 and host_ok
+                and self.enough_unclipped)
+
+    def unclipped_text(self) -> str:
+        valid = int(np.sum(self.cases.valid))
+        text = f"unclipped={self.unclipped}/{valid}"
+        if not self.enough_unclipped:
+            text += (f" (TOO FEW: at least {unclipped_needed(valid, MIN_UNCLIPPED_FRACTION)} must be compared "
+                     f"below the torque limit)")
+        return text
 
     def summary(self) -> str:
         r, c = self.run, self.cases
@@ -724,7 +770,8 @@ class TargetCheck:
         runtime = f" r[{c.r.shape[1]}] p[{c.p.shape[1]}]" if c.r.shape[1] or c.p.shape[1] else ""
         insn = self.instructions
         return (f"{'PASS' if self.passed else 'FAIL'} {r.task:<10} {r.real:<6} states={int(np.sum(c.valid))}"
-                f"{runtime}{errors} max_rel_err={self.max_error:.2e} budget_used={self.budget_used:.2f} "
+                f"{runtime}{errors} {self.unclipped_text()} max_rel_err={self.max_error:.2e} "
+                f"budget_used={self.budget_used:.2f} "
                 f"host_diff={self.host_error:.1e} (identical {self.host_identical}/{len(r.u)}) "
                 f"instructions mean={insn.mean():.0f} max={insn.max():.0f} "
                 f"stack={r.stack_measured.max()} B")
@@ -1176,6 +1223,19 @@ class StepCheck:
       its own over the whole sequence (``x_ref``), relative to ``max(1, |x|)``;
       reported, not checked (see above).
     - every status must equal the host's and the step-by-step reference's.
+    - ``unclipped``: torques of the steps whose torques were computed
+      (status ``FJM_OK`` or ``FJM_COASTING``; ``computed`` counts these
+      torques, steps times joints) that lie below the limit in the reference,
+      i.e. where the comparison sees the law and not only the clip. From rest
+      the law starts at the limit, and at 1 kHz the paper's fast gains keep it
+      there (in ``fci``, of 96 torques: 6 for the paper's angle task, 5 for
+      velocity, 3 for the ellipse, 0 for ``examples/runtime.toml``'s track),
+      so the summary warns below :data:`MIN_STEP_UNCLIPPED_FRACTION`.
+    - ``law``: the same build's ``fjm_<stem>_control`` (the law ``step``
+      calls, the same static function) checked at sampled verification
+      states like ``target run`` without ``--loop`` (:class:`TargetCheck`,
+      with its own :data:`MIN_UNCLIPPED_FRACTION`); it must pass too, so a
+      PASS never rests on clipped torques alone.
     """
 
     cases: StepCases
@@ -1189,6 +1249,9 @@ class StepCheck:
     status_ref: np.ndarray
     drift: float
     footprint: Footprint | None = None
+    unclipped: int = 0
+    computed: int = 0  # torques computed (steps with FJM_OK or FJM_COASTING in the reference, times joints)
+    law: TargetCheck | None = None
 
     @property
     def status_ok(self) -> bool:
@@ -1203,7 +1266,12 @@ class StepCheck:
         else:
             host_ok = max(self.host_error, self.host_state_error) <= DOUBLE_HOST_TOLERANCE
             ref_ok = max(self.ref_error, self.ref_state_error) <= STEP_DOUBLE_TOLERANCE
-        return self.run.passed and self.status_ok and host_ok and ref_ok
+        law_ok = self.law is None or self.law.passed
+        return self.run.passed and self.status_ok and host_ok and ref_ok and law_ok
+
+    @property
+    def few_unclipped(self) -> bool:
+        return self.unclipped < unclipped_needed(self.computed, MIN_STEP_UNCLIPPED_FRACTION)
 
     def summary(self) -> str:
         r, c = self.run, self.cases
@@ -1212,22 +1280,36 @@ class StepCheck:
                 f"(status {codes}) host_diff={self.host_error:.1e} (estimate {self.host_state_error:.1e}; "
                 f"identical {self.host_identical}/{len(r.u)}) ref_err={self.ref_error:.1e} "
                 f"(estimate {self.ref_state_error:.1e}; drift {self.drift:.1e}) "
+                f"unclipped torques={self.unclipped}/{self.computed} "
                 f"instructions/step mean={r.instructions.mean():.0f} max={r.instructions.max():.0f} stack={r.stack_measured.max()} B")
         if self.footprint is not None:
             fp = self.footprint
             line += f" text={fp.text} data={fp.data} bss={fp.bss} stack_static={fp.stack} B"
+        if self.law is not None:
+            law = self.law
+            line += (f"; law at sampled states: {'pass' if law.passed else 'FAIL'} states={int(np.sum(law.cases.valid))} "
+                     f"{law.unclipped_text()} max_rel_err={law.max_error:.2e} budget_used={law.budget_used:.2f}")
+        if self.few_unclipped:
+            needed = unclipped_needed(self.computed, MIN_STEP_UNCLIPPED_FRACTION)
+            line += (f"\n  warning: only {self.unclipped} of the {self.computed} torques of the steps are below the limit "
+                     f"(fewer than {needed}, {100 * MIN_STEP_UNCLIPPED_FRACTION:g} %): the sequence compares "
+                     f"mostly clipped torques; "
+                     + ("the law is judged at the sampled states above" if self.law is not None
+                        else "the law itself is not compared"))
         return line
 
 
 def check_steps_on_target(config: Config, task: str, real: str, loop: str, count: int = 48, reps: int = 8,
                           directory: Path | None = None, timeout: float = QEMU_TIMEOUT,
                           emitted: EmittedController | None = None, with_footprint: bool = True,
-                          reference=None) -> StepCheck:
+                          reference=None, check_law: bool = True, seed: int = 0) -> StepCheck:
     """Emit the stateful ``task`` for ``loop`` in ``real``, run it under QEMU over a measured sequence, compare.
 
     See :func:`make_step_cases` for the sequence (and ``reference``, the
     run-time inputs of a task that declares them) and :class:`StepCheck` for
     the verdict; ``emitted``, if given, is checked instead of a fresh emission.
+    With ``check_law`` the same build's law is also checked at ``count``
+    sampled states (seeded by ``seed``), see :class:`StepCheck`.
     """
     if emitted is None:
         emitted = emit_loop_task(config, task, real, loop)
@@ -1257,9 +1339,19 @@ def check_steps_on_target(config: Config, task: str, real: str, loop: str, count
     status, u_ref, x_ref = reference_steps(config, task, real, loop, cases.x0, cases.t, cases.y,
                                            observed=(run.u, run.x), r=cases.r, p=cases.p)
     scale = np.maximum(np.abs(u_ref).max(axis=1), 1e-3 * max(config.arm.torque_limit))
+    limit = np.broadcast_to(np.asarray(config.arm.torque_limit, dtype=float), (config.arm.n,))
+    from .loop import COASTING
+
+    computed = np.repeat(np.isin(status, (0, COASTING))[:, None], config.arm.n, axis=1)
+    unclipped = computed & (np.abs(u_ref) < limit)
+    law = None
+    if check_law:
+        law = check_on_target(config, task, real, count=count, reps=reps, seed=seed, timeout=timeout,
+                              directory=None if directory is None else Path(directory) / "law", emitted=emitted)
     return StepCheck(cases=cases, run=run, host=host,
                      host_error=float((np.abs(run.u - host.u).max(axis=1) / cases.scale).max()),
                      host_identical=int(np.sum(same)),
                      ref_error=float((np.abs(run.u - u_ref).max(axis=1) / scale).max()),
                      host_state_error=state_error(run.x, host.x), ref_state_error=state_error(run.x, x_ref),
-                     status_ref=status, drift=state_error(run.x, cases.x_ref), footprint=fp)
+                     status_ref=status, drift=state_error(run.x, cases.x_ref), footprint=fp,
+                     unclipped=int(np.sum(unclipped)), computed=int(np.sum(computed)), law=law)

@@ -11,6 +11,14 @@ controller is the stateful one for the config's ``[loop.NAME]`` (``generate
 closed-loop run, through ``init``/``step`` on the target and on the host, and
 prints the instructions per step; ``size`` measures the image of ``step``.
 
+Every check prints how many of its cases compared torques below the limit
+(``unclipped=K/N``): a clipped torque shows the clip, not the law. ``run``
+fails a stateless check with fewer than half its sampled states unclipped
+(``target.MIN_UNCLIPPED_FRACTION``). ``run --loop`` also checks the build's
+law (the function ``step`` calls) at sampled states the same way, and warns
+when fewer than a quarter of the recorded steps' torques are unclipped
+(``target.MIN_STEP_UNCLIPPED_FRACTION``), as from rest at 1 kHz.
+
 A controller that takes run-time inputs ``r`` or parameters ``p`` is checked
 at sampled ``r`` and ``p`` and at error cases (non-finite or invalid entries);
 for the float ones ``run`` also measures the paper preset's baked ellipse and
@@ -190,7 +198,8 @@ def cmd_target(args) -> int:
                                             directory=keep, emitted=emitted)
                 else:
                     check = check_steps_on_target(cfg, task, real, loop, count=args.states, reps=args.reps,
-                                                  directory=keep, emitted=emitted, reference=refs.get(task))
+                                                  directory=keep, emitted=emitted, reference=refs.get(task),
+                                                  seed=args.seed)
                 print(check.summary())
                 failed += not check.passed
                 checks.append(check)
