@@ -664,7 +664,8 @@ def tuned_config_text(source: str | Path, result: TuneResult) -> str:
     head = [
         f"# {what} of task '{result.task}' tuned by fjm-codegen tune ({mode}, horizon {result.horizon:g} s,",
         f"# torque weight {result.torque_weight:g}): cost {_terms(result.best, result.torque_weight)},",
-        f"# configured gains k={result.configured.k:g} C1={result.configured.C1:g}: "
+        f"# configured gains k={result.configured.k:g} C1={result.configured.C1:g}"
+        + (f" fast k={result.configured.k_fast:g} C1={result.configured.C1_fast:g}" if result.loop else "") + ": "
         f"cost {_terms(result.configured, result.torque_weight)}.",
         *(f"# note: {text}" for text in result.edges()),
         "",
