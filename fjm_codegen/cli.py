@@ -295,13 +295,16 @@ def cmd_verify(args) -> int:
             raise UsageError(f"{src}: the controller is for a {controller.n}-link arm but the config "
                              f"has {cfg.arm.n} links (generate it from this config)")
         if controller.real == "float":  # judged by the float error budget of docs/target.md
-            from .target import check_float_on_host
+            from .target import MIN_UNCLIPPED_FRACTION, check_float_on_host, unclipped_needed
 
             count = min(args.samples, FLOAT_SAMPLES)
-            error, used, _ = check_float_on_host(cfg, name, controller, count=count, seed=args.seed)
-            passed = used <= 1.0
+            error, used, cases = check_float_on_host(cfg, name, controller, count=count, seed=args.seed)
+            valid, unclipped = int(cases.valid.sum()), int(cases.unclipped.sum())
+            needed = unclipped_needed(valid, MIN_UNCLIPPED_FRACTION)  # a clipped torque shows only the clip
+            passed = used <= 1.0 and unclipped >= needed
+            few = "" if unclipped >= needed else f" (TOO FEW: at least {needed} must be compared below the limit)"
             print(f"{'PASS' if passed else 'FAIL'} {name:<12} float states={count} max_rel_err={error:.2e} "
-                  f"budget_used={used:.2f} (float budget, limit 1)")
+                  f"budget_used={used:.2f} unclipped={unclipped}/{valid}{few} (float budget, limit 1)")
             failed += not passed
             continue
         result = verify_controller(cfg, name, controller, samples=args.samples, seed=args.seed)

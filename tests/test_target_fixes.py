@@ -92,3 +92,18 @@ def test_a_check_of_clipped_torques_only_fails():
     check = target.TargetCheck(cases=clipped, run=run, max_error=0.0, budget_used=0.0, host_error=0.0,
                                host_identical=4)
     assert not check.passed and "TOO FEW" in check.summary()
+
+
+def test_verify_of_a_float_build_counts_the_states_compared_unclipped(tmp_path, capsys):
+    from fjm_codegen.cli import main
+
+    out = tmp_path / "gen"
+    assert main(["generate", "--real", "float", "--task", "angle", "--out", str(out)]) == 0
+    capsys.readouterr()
+    assert main(["verify", "--dir", str(out), "--task", "angle", "--samples", "40"]) == 0
+    k, n = _unclipped(capsys.readouterr().out)
+    paper = config.load()
+    cases = target.make_cases(paper, "angle", "float", 40, seed=0)
+    ref = ReferenceController(paper.arm, paper.task("angle"), pinv_for(paper.pinv, "float"))
+    below = [np.all(np.abs(ref.parts(t, x)["u_raw"]) < 1000.0) for t, x in zip(cases.t_exact, cases.x_exact)]
+    assert (k, n) == (int(np.sum(below)), 40) and k >= 20
