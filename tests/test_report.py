@@ -261,7 +261,10 @@ def test_report_command_on_the_three_link_preset(three_link_report, three_link):
         ("level_tool", "U-K"), ("level_tool", "U-K (corrected fast law)")}
     uk, pid = rows[("circle", "U-K")], rows[("circle", "PID (motor)")]
     assert float(uk["error_at_2s"]) < float(pid["error_at_2s"]) / 10  # the runs are real
-    assert float(uk["settling_time"]) < float(pid["settling_time"])
+    # U-K settles; the motor-side PID enters the 2 % band only at 9.2 s, too late to count (less than the
+    # 10 % of the run it must then hold): not settled
+    assert uk["settling_time"] != "" and (pid["settling_time"] == ""
+                                          or float(uk["settling_time"]) < float(pid["settling_time"]))
     assert rows[("circle", "PID (link)")]["diverged_at"] != ""
 
 
