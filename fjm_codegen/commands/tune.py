@@ -29,7 +29,7 @@ horizon T, e the task error (end-effector position error for end-effector
 tasks), u the applied torques, rho = --torque-weight; with --loop both
 integrals start after the transient. The printed cost is the sum of the
 printed terms. Feasible gains keep some torque at the limit for at most
---max-saturation s, do not diverge, get the verdict ok (README, "Verdicts")
+--max-saturation s, do not diverge, get the verdict ok (docs/verdicts.md)
 and, unless --allow-worse-tracking, track no worse than the configured gains
 (tracking term and error at the horizon). Stability: without --loop, and when
 the task constrains as many rows as the arm has links, the loop linearised at
