@@ -16,9 +16,9 @@ from fjm_codegen.reports.runs import (
     GENERIC_LABELS,
     RATES,
     STATELESS,
-    TORQUE_RATE,
     UNITS,
     Metrics,
+    metric_definitions,
     unit_of,
 )
 from fjm_codegen.sim.simulate import SimulationResult
@@ -247,11 +247,7 @@ def markdown(runs: dict, table: dict, claim_list: list[Claim], config: Config, r
         "- **U-K (corrected fast law)** is not the paper's law; it is shown in the tables only, for "
         "comparison (see [corrected_fast_law.md](../corrected_fast_law.md)).",
         "",
-        "Metric definitions: settling time is the first time after which the error norm stays within 2 % "
-        "of its initial value; overshoot is how far an error component that starts non-zero swings past "
-        "zero, in % of the initial error norm; steady error is over the last 5 s (5-10 s); time saturated "
-        "counts time with some |u_i| at the limit; torque settling is the first time after which every "
-        f"|du_i/dt| stays below {TORQUE_RATE:g} torque limits per second (the torque has stopped oscillating).",
+        metric_definitions(),
         "",
         "## Metrics",
         "",
@@ -388,11 +384,7 @@ def generic_markdown(table: dict, config: Config, command: str, horizon: float =
         f"- **{CORRECTED}**: the U-K law with the corrected fast law, in the tables only, for the tasks "
         "configured with the paper's fast law (see [corrected_fast_law.md](../corrected_fast_law.md)).",
         "",
-        "Metric definitions: settling time is the first time after which the error norm stays within 2 % "
-        "of its initial value; overshoot is how far an error component that starts non-zero swings past "
-        "zero, in % of the initial error norm; steady error is over the last 5 s (defined for runs longer "
-        "than 5 s); time saturated counts time with some |u_i| at the limit; torque settling is the first "
-        f"time after which every |du_i/dt| stays below {TORQUE_RATE:g} torque limits per second.",
+        metric_definitions("over the last 5 s (defined for runs longer than 5 s)"),
         "",
         "## Tasks",
         "",

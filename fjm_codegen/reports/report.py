@@ -26,7 +26,10 @@ then not checked either.
 Metrics (all from the task error ``e(t)`` of :class:`~fjm_codegen.sim.simulate.SimulationResult`):
 
 - settling time: the first time after which ``||e||`` stays within 2 % of
-  ``||e(0)||`` until the end of the run (``None`` if it never does);
+  ``||e(0)||`` until the end of the run, provided that it then stays there
+  for at least 10 % of the run (``SETTLE_HOLD``: 1 s of a 10 s run);
+  ``None`` (not settled) otherwise, and for a diverged run. A run that only
+  enters the band in its last moments has not shown that it settled;
 - overshoot: for each error component that starts non-zero, how far it swings
   past zero to the other side, in % of ``||e(0)||``; the largest is reported;
 - error at 2 s: ``||e(2 s)||``;
@@ -35,8 +38,12 @@ Metrics (all from the task error ``e(t)`` of :class:`~fjm_codegen.sim.simulate.S
 - time saturated: total time during which some ``|u_i|`` is at the torque limit;
 - torque settling time: the first time after which every ``|u_i'|`` stays
   below 0.2 torque limits per second (200 N m/s for the paper's arm; the
-  torques that follow the paper's references change at most about 100 N m/s),
-  i.e. when the torque has stopped oscillating (the claim of Figs 9-10).
+  torques that follow the paper's references change at most about 100 N m/s)
+  and no ``|u_i|`` is at the limit, i.e. when the torque has stopped
+  oscillating (the claim of Figs 9-10); under the same rule as the settling
+  time: it must then hold for at least 10 % of the run, else ``None``. A
+  torque that rides the limit to the end has not settled, even where it is
+  held at the limit (zero rate) for the last samples.
 
 ``metrics.csv`` has one row per run: ``task``, ``controller`` (the labels of
 the tables), ``rate_hz`` (``continuous``, the sampled-data rate in Hz, or the

@@ -19,6 +19,8 @@ RATES = (2_000, 5_000, 10_000, 20_000)
 
 
 SETTLING_BAND = 0.02
+#: A settling time counts only if the condition then holds for at least this fraction of the run.
+SETTLE_HOLD = 0.1
 
 
 TORQUE_RATE = 0.2  # torque limits per second, see torque_settling_time
@@ -116,14 +118,42 @@ def _at(result: SimulationResult, t: float) -> float | None:
     return float(np.interp(t, result.t, result.error))
 
 
+def settled_from(t: np.ndarray, unsettled: np.ndarray) -> float | None:
+    """The first time after which ``unsettled`` is false to the end, if that lasts ``SETTLE_HOLD`` of the run.
+
+    ``None`` when the condition never holds to the end, or holds only over
+    less than ``SETTLE_HOLD * (t[-1] - t[0])`` before the end (the run ended
+    before it could show that it settled).
+    """
+    bad = np.nonzero(unsettled)[0]
+    if len(bad) == 0:
+        since = float(t[0])
+    elif bad[-1] + 1 < len(t):
+        since = float(t[bad[-1] + 1])
+    else:
+        return None
+    return since if float(t[-1]) - since >= SETTLE_HOLD * float(t[-1] - t[0]) - 1e-12 else None
+
+
+def metric_definitions(steady: str = "over the last 5 s (5-10 s)") -> str:
+    """The one text of the metric definitions, for the paper's report and the generic one."""
+    return ("Metric definitions: settling time is the first time after which the error norm stays within 2 % "
+            "of its initial value to the end of the run; overshoot is how far an error component that starts "
+            f"non-zero swings past zero, in % of the initial error norm; steady error is {steady}; time "
+            "saturated counts time with some |u_i| at the limit; torque settling is the first time after "
+            f"which every |du_i/dt| stays below {TORQUE_RATE:g} torque limits per second and no |u_i| is at "
+            "the limit (the torque has stopped oscillating). A settling time counts only if it then holds for "
+            f"at least {100 * SETTLE_HOLD:g} % of the run; a run that does not settle before that shows "
+            "'not settled' (settling time) or n/a (torque settling), as does a run that diverged.")
+
+
 def metrics(result: SimulationResult, steady_window: float = 5.0) -> Metrics:
     """Compute :class:`Metrics` of ``result``."""
     t, err, comps = result.t, result.error, result.task_error
     e0 = err[0]
     settling = None
     if not result.diverged and e0 > 0:
-        outside = np.nonzero(err > SETTLING_BAND * e0)[0]
-        settling = 0.0 if len(outside) == 0 else (float(t[outside[-1] + 1]) if outside[-1] + 1 < len(t) else None)
+        settling = settled_from(t, err > SETTLING_BAND * e0)
     overshoot = 0.0
     if e0 > 0:
         for i in range(comps.shape[1]):
@@ -141,8 +171,7 @@ def metrics(result: SimulationResult, steady_window: float = 5.0) -> Metrics:
     torque_settling = None
     if not result.diverged and len(t) > 2:
         rate = np.max(np.abs(np.gradient(result.u, t, axis=0)) / limits, axis=1)
-        fast = np.nonzero(rate > TORQUE_RATE)[0]
-        torque_settling = 0.0 if len(fast) == 0 else (float(t[fast[-1] + 1]) if fast[-1] + 1 < len(t) else None)
+        torque_settling = settled_from(t, (rate > TORQUE_RATE) | saturated)
     return Metrics(
         settling_time=settling, overshoot_percent=overshoot, error_at_2s=_at(result, 2.0),
         steady_max=steady_max, steady_rms=steady_rms, peak_torque=float(np.max(np.abs(result.u))),

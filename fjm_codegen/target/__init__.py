@@ -30,12 +30,15 @@ from fjm_codegen.target.cases import (
     FLOAT_BUDGET_FACTOR,
     FLOAT_UNIT_ROUNDOFF,
     INVALID_PARAMETER,
+    MIN_STEP_UNCLIPPED_FRACTION,
+    MIN_UNCLIPPED_FRACTION,
     NONFINITE_INPUT,
     Cases,
     fast_gain,
     float_budget,
     input_sensitivity,
     make_cases,
+    unclipped_needed,
 )
 from fjm_codegen.target.checks import (
     RUNTIME_COST_GOAL,

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
 import numpy as np
@@ -44,7 +45,9 @@ class Cases:
     return: ``FJM_OK`` for the sampled states, and for a task with ``r`` or
     ``p`` a few cases at the end (:data:`ERROR_CASES`) with a non-finite or an
     invalid entry, which must return the error code and zero torque
-    (``u_ref`` and ``tol`` zero).
+    (``u_ref`` and ``tol`` zero). ``limit`` is the torque limit of each joint:
+    a case whose reference torques are all below it (:attr:`unclipped`)
+    compares the law itself, one at the limit only the clip.
     """
 
     task: str
@@ -62,6 +65,7 @@ class Cases:
     r_exact: np.ndarray | None = None
     p_exact: np.ndarray | None = None
     status: np.ndarray | None = None
+    limit: np.ndarray | None = None
 
     def __post_init__(self):
         count = len(self.t)
@@ -75,6 +79,28 @@ class Cases:
     def valid(self) -> np.ndarray:
         """The cases that must return ``FJM_OK`` (the sampled states)."""
         return self.status == 0
+
+    @property
+    def unclipped(self) -> np.ndarray:
+        """The sampled states whose reference torques are all below the limit (compared before any clip)."""
+        if self.limit is None:
+            return self.valid.copy()
+        return self.valid & np.all(np.abs(self.u_ref) < np.asarray(self.limit, dtype=float), axis=1)
+
+
+#: A check compares the law only where its torques are below the limit: a stateless check on the target
+#: fails unless at least this fraction of its sampled states is compared unclipped (the verification
+#: states are placed for it: about 9 in 10 are, see :func:`fjm_codegen.check.verify.sample_states`).
+MIN_UNCLIPPED_FRACTION = 0.5
+#: A stateful check warns when fewer than this fraction of the torques of its recorded sequence lie below
+#: the limit (from rest the law starts at the limit, and at 1 kHz the paper's fast gains
+#: keep it there); the law of the build is then judged at sampled states (:class:`StepCheck`).
+MIN_STEP_UNCLIPPED_FRACTION = 0.25
+
+
+def unclipped_needed(count: int, fraction: float) -> int:
+    """How many of ``count`` compared cases must be unclipped: ``ceil(fraction * count)``, at least 1."""
+    return max(1, math.ceil(fraction * count - 1e-9))
 
 
 #: Status codes of the generated C (``FJM_ERR_NONFINITE_INPUT``, ``FJM_ERR_INVALID_PARAMETER``).
@@ -238,4 +264,5 @@ def make_cases(config: Config, task: str, real: str, count: int, seed: int = 0) 
         singular = np.concatenate([singular, np.zeros(len(extra), dtype=bool)])
         status = np.concatenate([status, [e[2] for e in extra]]).astype(int)
     return Cases(task, real, rounded(t), rounded(x), t, x, u_ref, tol, scale, singular,
-                 r=rounded(r), p=rounded(p), r_exact=r, p_exact=p, status=status)
+                 r=rounded(r), p=rounded(p), r_exact=r, p_exact=p, status=status,
+                 limit=np.broadcast_to(np.asarray(config.arm.torque_limit, dtype=float), (config.arm.n,)).copy())

@@ -9,7 +9,13 @@ import numpy as np
 
 from fjm_codegen.codegen.emit import EmittedController
 from fjm_codegen.config.schema import Config
-from fjm_codegen.target.cases import DOUBLE_HOST_TOLERANCE, Cases, make_cases
+from fjm_codegen.target.cases import (
+    DOUBLE_HOST_TOLERANCE,
+    MIN_UNCLIPPED_FRACTION,
+    Cases,
+    make_cases,
+    unclipped_needed,
+)
 from fjm_codegen.target.firmware import TargetRun, run_on_target
 from fjm_codegen.target.toolchain import QEMU_TIMEOUT, TargetError, emit_task
 
@@ -46,10 +52,29 @@ class TargetCheck:
         return self.run.instructions[self.cases.valid]
 
     @property
+    def unclipped(self) -> int:
+        """Sampled states compared with every torque below the limit."""
+        return int(np.sum(self.cases.unclipped))
+
+    @property
+    def enough_unclipped(self) -> bool:
+        """At least :data:`MIN_UNCLIPPED_FRACTION` of the sampled states compared unclipped."""
+        return self.unclipped >= unclipped_needed(int(np.sum(self.cases.valid)), MIN_UNCLIPPED_FRACTION)
+
+    @property
     def passed(self) -> bool:
         host_ok = (self.host_identical == len(self.cases.t) if self.cases.real == "float"
                    else self.host_error <= DOUBLE_HOST_TOLERANCE)
-        return self.run.passed and self.status_ok and self.budget_used <= 1.0 and host_ok
+        return (self.run.passed and self.status_ok and self.budget_used <= 1.0 and host_ok
+                and self.enough_unclipped)
+
+    def unclipped_text(self) -> str:
+        valid = int(np.sum(self.cases.valid))
+        text = f"unclipped={self.unclipped}/{valid}"
+        if not self.enough_unclipped:
+            text += (f" (TOO FEW: at least {unclipped_needed(valid, MIN_UNCLIPPED_FRACTION)} must be compared "
+                     f"below the torque limit)")
+        return text
 
     def summary(self) -> str:
         r, c = self.run, self.cases
@@ -59,7 +84,8 @@ class TargetCheck:
         runtime = f" r[{c.r.shape[1]}] p[{c.p.shape[1]}]" if c.r.shape[1] or c.p.shape[1] else ""
         insn = self.instructions
         return (f"{'PASS' if self.passed else 'FAIL'} {r.task:<10} {r.real:<6} states={int(np.sum(c.valid))}"
-                f"{runtime}{errors} max_rel_err={self.max_error:.2e} budget_used={self.budget_used:.2f} "
+                f"{runtime}{errors} {self.unclipped_text()} max_rel_err={self.max_error:.2e} "
+                f"budget_used={self.budget_used:.2f} "
                 f"host_diff={self.host_error:.1e} (identical {self.host_identical}/{len(r.u)}) "
                 f"instructions mean={insn.mean():.0f} max={insn.max():.0f} "
                 f"stack={r.stack_measured.max()} B")

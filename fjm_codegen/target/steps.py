@@ -41,7 +41,8 @@ from fjm_codegen.target.toolchain import (
 #: the step (CasADi's ``Phi``, NumPy's law): the tolerance of ``verify``, relative to the torque scale
 #: (and to ``max(1, |x|)`` for the estimate). Measured on the paper's ellipse: below 6e-12.
 STEP_DOUBLE_TOLERANCE = TOLERANCE
-
+from fjm_codegen.target.cases import MIN_STEP_UNCLIPPED_FRACTION, unclipped_needed
+from fjm_codegen.target.checks import TargetCheck, check_on_target
 
 #: Float builds against the same double evaluation of each step from the build's own state, relative
 #: as above. Empirical, not derived: over 300 samples of the paper's three tasks at 1 and 10 kHz the
@@ -369,6 +370,19 @@ class StepCheck:
       its own over the whole sequence (``x_ref``), relative to ``max(1, |x|)``;
       reported, not checked (see above).
     - every status must equal the host's and the step-by-step reference's.
+    - ``unclipped``: torques of the steps whose torques were computed
+      (status ``FJM_OK`` or ``FJM_COASTING``; ``computed`` counts these
+      torques, steps times joints) that lie below the limit in the reference,
+      i.e. where the comparison sees the law and not only the clip. From rest
+      the law starts at the limit, and at 1 kHz the paper's fast gains keep it
+      there (in ``fci``, of 96 torques: 6 for the paper's angle task, 5 for
+      velocity, 3 for the ellipse, 0 for ``examples/runtime.toml``'s track),
+      so the summary warns below :data:`MIN_STEP_UNCLIPPED_FRACTION`.
+    - ``law``: the same build's ``fjm_<stem>_control`` (the law ``step``
+      calls, the same static function) checked at sampled verification
+      states like ``target run`` without ``--loop`` (:class:`TargetCheck`,
+      with its own :data:`MIN_UNCLIPPED_FRACTION`); it must pass too, so a
+      PASS never rests on clipped torques alone.
     """
 
     cases: StepCases
@@ -382,6 +396,9 @@ class StepCheck:
     status_ref: np.ndarray
     drift: float
     footprint: Footprint | None = None
+    unclipped: int = 0
+    computed: int = 0  # torques computed (steps with FJM_OK or FJM_COASTING in the reference, times joints)
+    law: TargetCheck | None = None
 
     @property
     def status_ok(self) -> bool:
@@ -396,7 +413,12 @@ class StepCheck:
         else:
             host_ok = max(self.host_error, self.host_state_error) <= DOUBLE_HOST_TOLERANCE
             ref_ok = max(self.ref_error, self.ref_state_error) <= STEP_DOUBLE_TOLERANCE
-        return self.run.passed and self.status_ok and host_ok and ref_ok
+        law_ok = self.law is None or self.law.passed
+        return self.run.passed and self.status_ok and host_ok and ref_ok and law_ok
+
+    @property
+    def few_unclipped(self) -> bool:
+        return self.unclipped < unclipped_needed(self.computed, MIN_STEP_UNCLIPPED_FRACTION)
 
     def summary(self) -> str:
         r, c = self.run, self.cases
@@ -405,22 +427,36 @@ class StepCheck:
                 f"(status {codes}) host_diff={self.host_error:.1e} (estimate {self.host_state_error:.1e}; "
                 f"identical {self.host_identical}/{len(r.u)}) ref_err={self.ref_error:.1e} "
                 f"(estimate {self.ref_state_error:.1e}; drift {self.drift:.1e}) "
+                f"unclipped torques={self.unclipped}/{self.computed} "
                 f"instructions/step mean={r.instructions.mean():.0f} max={r.instructions.max():.0f} stack={r.stack_measured.max()} B")
         if self.footprint is not None:
             fp = self.footprint
             line += f" text={fp.text} data={fp.data} bss={fp.bss} stack_static={fp.stack} B"
+        if self.law is not None:
+            law = self.law
+            line += (f"; law at sampled states: {'pass' if law.passed else 'FAIL'} states={int(np.sum(law.cases.valid))} "
+                     f"{law.unclipped_text()} max_rel_err={law.max_error:.2e} budget_used={law.budget_used:.2f}")
+        if self.few_unclipped:
+            needed = unclipped_needed(self.computed, MIN_STEP_UNCLIPPED_FRACTION)
+            line += (f"\n  warning: only {self.unclipped} of the {self.computed} torques of the steps are below the limit "
+                     f"(fewer than {needed}, {100 * MIN_STEP_UNCLIPPED_FRACTION:g} %): the sequence compares "
+                     f"mostly clipped torques; "
+                     + ("the law is judged at the sampled states above" if self.law is not None
+                        else "the law itself is not compared"))
         return line
 
 
 def check_steps_on_target(config: Config, task: str, real: str, loop: str, count: int = 48, reps: int = 8,
                           directory: Path | None = None, timeout: float = QEMU_TIMEOUT,
                           emitted: EmittedController | None = None, with_footprint: bool = True,
-                          reference=None) -> StepCheck:
+                          reference=None, check_law: bool = True, seed: int = 0) -> StepCheck:
     """Emit the stateful ``task`` for ``loop`` in ``real``, run it under QEMU over a measured sequence, compare.
 
     See :func:`make_step_cases` for the sequence (and ``reference``, the
     run-time inputs of a task that declares them) and :class:`StepCheck` for
     the verdict; ``emitted``, if given, is checked instead of a fresh emission.
+    With ``check_law`` the same build's law is also checked at ``count``
+    sampled states (seeded by ``seed``), see :class:`StepCheck`.
     """
     if emitted is None:
         emitted = emit_loop_task(config, task, real, loop)
@@ -450,9 +486,19 @@ def check_steps_on_target(config: Config, task: str, real: str, loop: str, count
     status, u_ref, x_ref = reference_steps(config, task, real, loop, cases.x0, cases.t, cases.y,
                                            observed=(run.u, run.x), r=cases.r, p=cases.p)
     scale = np.maximum(np.abs(u_ref).max(axis=1), 1e-3 * max(config.arm.torque_limit))
+    limit = np.broadcast_to(np.asarray(config.arm.torque_limit, dtype=float), (config.arm.n,))
+    from fjm_codegen.sim.loop import COASTING
+
+    computed = np.repeat(np.isin(status, (0, COASTING))[:, None], config.arm.n, axis=1)
+    unclipped = computed & (np.abs(u_ref) < limit)
+    law = None
+    if check_law:
+        law = check_on_target(config, task, real, count=count, reps=reps, seed=seed, timeout=timeout,
+                              directory=None if directory is None else Path(directory) / "law", emitted=emitted)
     return StepCheck(cases=cases, run=run, host=host,
                      host_error=float((np.abs(run.u - host.u).max(axis=1) / cases.scale).max()),
                      host_identical=int(np.sum(same)),
                      ref_error=float((np.abs(run.u - u_ref).max(axis=1) / scale).max()),
                      host_state_error=state_error(run.x, host.x), ref_state_error=state_error(run.x, x_ref),
-                     status_ref=status, drift=state_error(run.x, cases.x_ref), footprint=fp)
+                     status_ref=status, drift=state_error(run.x, cases.x_ref), footprint=fp,
+                     unclipped=int(np.sum(unclipped)), computed=int(np.sum(computed)), law=law)
