@@ -41,6 +41,7 @@ from fjm_codegen.cli import main as cli
 from fjm_codegen.config import schema as config
 from fjm_codegen.design.tune import dump_toml
 from fjm_codegen.ident import identify, regressor
+from fjm_codegen.ident.refine import refine
 from fjm_codegen.sim.simulate import simulate
 
 LOG_LOOP = "\n[loop.log]\nrate = 1000.0\nlink_encoder_bits = 20\nmotor_encoder_bits = 20\n"
@@ -161,7 +162,8 @@ def main() -> None:
     for cutoff in (20.0, 150.0):
         ls = identify.identify(nominal, identify.read_log(log, 2), cutoff=cutoff, max_rel_error=0.1)
         start = time.perf_counter()
-        ref = identify.identify(nominal, identify.read_log(log, 2), cutoff=cutoff, refine=True, max_rel_error=0.1)
+        ref = refine(nominal, identify.read_log(log, 2),
+                     identify.identify(nominal, identify.read_log(log, 2), cutoff=cutoff, max_rel_error=0.1))
         t_ref = time.perf_counter() - start
         errs = []
         for r in (ls, ref):

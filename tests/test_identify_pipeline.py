@@ -19,11 +19,11 @@ import tomllib
 import numpy as np
 import pytest
 
+from fjm_codegen.check import reference
 from fjm_codegen.cli import main as cli
 from fjm_codegen.config import schema as config
-from fjm_codegen.check import reference
-from fjm_codegen.sim.simulate import simulate
 from fjm_codegen.design.tune import dump_toml
+from fjm_codegen.sim.simulate import simulate
 
 LOG_LOOP = "\n[loop.log]\nrate = 1000.0\nlink_encoder_bits = 20\nmotor_encoder_bits = 20\n"
 SCALE = {  # true / nominal, per link
@@ -109,11 +109,12 @@ def test_output_error_refinement_recovers_from_a_biased_fit(loop_run, rng):
     """At a 150 Hz cutoff the differentiated quantisation biases the least squares (D off by > 1 %);
     the output-error refinement over the full plant brings it back within 0.5 %."""
     from fjm_codegen.ident import identify
+    from fjm_codegen.ident.refine import refine
 
     log = identify.read_log(loop_run["log"], 2)
     true = loop_run["true"].arm
     ls = identify.identify(loop_run["excite"], log, cutoff=150.0)
-    refined = identify.identify(loop_run["excite"], log, cutoff=150.0, refine=True)
+    refined = refine(loop_run["excite"], log, identify.identify(loop_run["excite"], log, cutoff=150.0))
     assert _worst_D(ls.arm, true, rng) > 0.01
     assert _worst_D(refined.arm, true, rng) < 0.005
     assert refined.refinement["rms_rad"] < 0.2 * refined.refinement["rms_rad_start"]

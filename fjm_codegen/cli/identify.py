@@ -52,14 +52,16 @@ def run(args) -> int:
         identify,
         read_log,
     )
+    from fjm_codegen.ident.refine import refine
 
     out = output_file(args.out, "--out")
     cfg = _load_config(args)
     source = Path(args.config) if args.config else preset_path("paper")
     try:
         log = read_log(args.log, cfg.arm.n, rate=args.rate, measured=args.measured)
-        result = identify(cfg, log, cutoff=args.cutoff, max_rel_error=args.max_rel_error, refine=args.refine,
-                          period=args.period)
+        result = identify(cfg, log, cutoff=args.cutoff, max_rel_error=args.max_rel_error, period=args.period)
+        if args.refine:
+            result = refine(cfg, log, result)
     except IdentifyError as exc:
         raise UsageError(str(exc)) from None
     # the source config with the identified values in place: its comments and layout are kept

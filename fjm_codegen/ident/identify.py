@@ -519,9 +519,11 @@ def _wls(Y, y, blocks, nb, sample=None):
 
 
 def identify(config: Config, log: Log, cutoff: float | None = None,
-             max_rel_error: float = MAX_REL_ERROR, refine: bool = False,
-             period: float | None = None) -> Identification:
-    """Identify the arm of ``config`` (the nominal model) from ``log``."""
+             max_rel_error: float = MAX_REL_ERROR, period: float | None = None) -> Identification:
+    """Identify the arm of ``config`` (the nominal model) from ``log`` by least squares.
+
+    :func:`fjm_codegen.ident.refine.refine` refines the result by output error over the full plant.
+    """
     start = time.perf_counter()
     arm = config.arm
     n = arm.n
@@ -588,10 +590,6 @@ def identify(config: Config, log: Log, cutoff: float | None = None,
                             dropped_rows=int(sig.near_reversal.sum()), arm=new_arm, noise=noise,
                             wall_time=0.0, signals=sig)
     del fixed
-    if refine:
-        from fjm_codegen.ident.refine import refine as output_error
-
-        result = output_error(config, log, result)
     result.wall_time = time.perf_counter() - start
     return result
 

@@ -148,6 +148,7 @@ def refine(config: Config, log: Log, result: Identification, segments: int = 20,
     info = {"status": solver.stats()["return_status"], "rms_rad": math.sqrt(float(rv @ rv) / rv.size) * scale,
             "rms_rad_start": rms_start, "segments": segments, "samples": samples,
             "wall_time": time.perf_counter() - start}
-    out = dataclasses.replace(result, theta=theta_new, std_error=std, arm=new_arm)
+    out = dataclasses.replace(result, theta=theta_new, std_error=std, arm=new_arm,
+                              wall_time=result.wall_time + time.perf_counter() - start)
     out.refinement = info
     return out
