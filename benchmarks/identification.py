@@ -35,11 +35,11 @@ from pathlib import Path
 
 import doc_markers
 import numpy as np
+import tomlkit
 
 from fjm_codegen.check import reference
 from fjm_codegen.cli import main as cli
 from fjm_codegen.config import schema as config
-from fjm_codegen.design.tune import dump_toml
 from fjm_codegen.ident import identify, regressor
 from fjm_codegen.ident.refine import refine
 from fjm_codegen.sim.simulate import simulate
@@ -98,7 +98,7 @@ def main() -> None:
         data["arm"][key] = [v * f for v, f in zip(data["arm"][key], factors)]
     data["arm"].update(FRICTION)
     true_path = d / "true.toml"
-    true_path.write_text(dump_toml(data))
+    true_path.write_text(tomlkit.dumps(data))
     run = d / "run.csv"
     quiet(["simulate", "--config", excite, "--task", "excite", "--loop", "log", "--horizon", 10, "--plant",
            true_path, "--out", run])

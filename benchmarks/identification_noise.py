@@ -27,10 +27,10 @@ from pathlib import Path
 
 import doc_markers
 import numpy as np
+import tomlkit
 
 from fjm_codegen.cli import main as cli
 from fjm_codegen.config import schema as config
-from fjm_codegen.design.tune import dump_toml
 from fjm_codegen.ident import identify, regressor
 
 SCALE = {"mass": (1.2, 0.85), "com": (1.15, 0.82), "inertia": (0.8, 1.18), "motor_inertia": (1.2, 0.83),
@@ -61,7 +61,7 @@ def main() -> None:
         data["arm"][key] = [v * f for v, f in zip(data["arm"][key], factors)]
     data["arm"].update(FRICTION)
     true_path = d / "true.toml"
-    true_path.write_text(dump_toml(data))
+    true_path.write_text(tomlkit.dumps(data))
     true = config.load(true_path)
     lay = regressor.layout(true.arm)
     truth = lay.of(true.arm)

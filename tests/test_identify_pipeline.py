@@ -18,11 +18,11 @@ import tomllib
 
 import numpy as np
 import pytest
+import tomlkit
 
 from fjm_codegen.check import reference
 from fjm_codegen.cli import main as cli
 from fjm_codegen.config import schema as config
-from fjm_codegen.design.tune import dump_toml
 from fjm_codegen.sim.simulate import simulate
 
 LOG_LOOP = "\n[loop.log]\nrate = 1000.0\nlink_encoder_bits = 20\nmotor_encoder_bits = 20\n"
@@ -45,7 +45,7 @@ def loop_run(tmp_path_factory):
         data["arm"][key] = [v * f for v, f in zip(data["arm"][key], factors)]
     data["arm"].update(FRICTION)
     true = d / "true.toml"
-    true.write_text(dump_toml(data))
+    true.write_text(tomlkit.dumps(data))
     run = d / "run.csv"
     assert cli.main(["simulate", "--config", str(excite), "--task", "excite", "--loop", "log", "--horizon", "10",
                      "--plant", str(true), "--out", str(run)]) == 0

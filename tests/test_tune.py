@@ -2,18 +2,17 @@
 import re
 import subprocess
 import sys
-import tomllib
 from pathlib import Path
 
 import numpy as np
 import pytest
 
 from fjm_codegen.config import schema as config
-from fjm_codegen.sim import simulate
-from fjm_codegen.design.closed_loop import METRICS, closed_loop
-from fjm_codegen.sim.scenario import Scenario
 from fjm_codegen.config.schema import Gains
-from fjm_codegen.design.tune import Evaluation, TuneError, TuneResult, dump_toml, tune
+from fjm_codegen.design.closed_loop import METRICS, closed_loop
+from fjm_codegen.design.tune import Evaluation, TuneError, TuneResult, tune
+from fjm_codegen.sim import simulate
+from fjm_codegen.sim.scenario import Scenario
 
 SMALL = dict(horizon=1.0, grid=5, max_evaluations=30)
 LIGHT_ARM = Path(__file__).parent / "data" / "light_arm.toml"
@@ -68,12 +67,6 @@ def test_sample_rate_too_slow_has_no_stable_gains(paper):
         tune(paper, "ellipse", horizon=0.2, rate=2000.0, grid=3, max_evaluations=0)
 
 
-def test_dump_toml_round_trips_the_presets():
-    for name in ("paper", "three_link"):
-        data = tomllib.loads(config.preset_path(name).read_text())
-        assert tomllib.loads(dump_toml(data)) == data
-
-
 def test_cli_tune_config_regenerates_and_verifies(tmp_path):
     out = tmp_path / "tuned.toml"
     proc = cli("tune", "--task", "ellipse", "--horizon", "1", "--grid", "4", "--max-evaluations", "15",
@@ -84,6 +77,16 @@ def test_cli_tune_config_regenerates_and_verifies(tmp_path):
     cfg = config.load(out)
     assert cfg.task("ellipse").slow.k == pytest.approx(k, rel=1e-3)
     assert cfg.task("angle") == config.load().task("angle")  # other tasks untouched
+    # the written config is the source with a header and the tuned gains: its comments and layout survive
+    import difflib
+
+    source = config.preset_path("paper").read_text().splitlines()
+    written = out.read_text().splitlines()
+    header = written[:written.index("")]
+    assert header and all(line.startswith("#") for line in header)
+    changed = [d for d in difflib.ndiff(source, written[len(header) + 1:]) if d[:2] in ("- ", "+ ")]
+    assert changed and all(d[2:].startswith(("slow ", "fast ")) for d in changed), changed
+    assert sum(d.startswith("- ") for d in changed) <= 2 and any("#" in line for line in written[len(header):])
     gen = tmp_path / "gen"
     proc = cli("generate", "--config", str(out), "--task", "ellipse", "--out", str(gen))
     assert proc.returncode == 0, proc.stderr

@@ -87,6 +87,7 @@ def cmd_tune(args) -> int:
         loop_and_plant,
         output_file,
     )
+    from fjm_codegen.config.write import write_text
     from fjm_codegen.design.tune import TuneError, tune, tuned_config_text
 
     output_file(args.out, "--out", make_parent=True)
@@ -115,7 +116,7 @@ def cmd_tune(args) -> int:
     print(result.summary())
     out = Path(args.out)
     out.parent.mkdir(parents=True, exist_ok=True)
-    out.write_text(tuned_config_text(source, result), encoding="utf-8")
+    write_text(out, tuned_config_text(source, result))
     what = f"the stateful controller for the loop {args.loop}" if args.loop else "the C"
     print(f"{args.out}: config with the tuned gains; regenerate {what} with: {generate_command(args, task)}")
     if args.log:

@@ -649,15 +649,17 @@ def _nothing_feasible(evaluations: list[Evaluation], config: Config, rate, fast:
 def tuned_config_text(source: str | Path, result: TuneResult) -> str:
     """The TOML of ``source`` with the tuned slow gains (and the fast gains and fast law used) in the task.
 
-    The file is re-written from its parsed form (comments are not kept); a
-    header records the cost.
+    Only those values change (:func:`fjm_codegen.config.write.update_text`): the
+    user's comments and layout are kept; a header records the cost.
     """
-    data = tomllib.loads(Path(source).read_text(encoding="utf-8"))
-    table = data["task"][result.task]
-    table["slow"] = {"k": float(f"{result.best.k:.6g}"), "C1": float(f"{result.best.C1:.6g}")}
-    table["fast"] = {"k": result.fast.k, "C1": result.fast.C1}
+    from fjm_codegen.config.write import update_text
+
+    text = Path(source).read_text(encoding="utf-8")
+    table = tomllib.loads(text)["task"][result.task]
+    values = {"slow": {"k": float(f"{result.best.k:.6g}"), "C1": float(f"{result.best.C1:.6g}")},
+              "fast": {"k": float(result.fast.k), "C1": float(result.fast.C1)}}
     if result.fast_law != table.get("fast_law", "paper"):  # tuned with a --fast-law override
-        table["fast_law"] = result.fast_law
+        values["fast_law"] = result.fast_law
     mode = "continuous control" if result.rate is None else f"{result.rate:g} Hz"
     what = "Slow gains"
     if result.loop:
@@ -668,59 +670,12 @@ def tuned_config_text(source: str | Path, result: TuneResult) -> str:
         f"# configured gains k={result.configured.k:g} C1={result.configured.C1:g}"
         + (f" fast k={result.configured.k_fast:g} C1={result.configured.C1_fast:g}" if result.loop else "") + ": "
         f"cost {_terms(result.configured, result.torque_weight)}.",
-        *(f"# note: {text}" for text in result.edges()),
-        "",
+        *(f"# note: {note}" for note in result.edges()),
     ]
-    return "\n".join(head) + dump_toml(data)
+    return update_text(text, {f"task.{result.task}": values}, head)
 
 
 def _terms(e: Evaluation, rho: float) -> str:
     return f"{e.cost:.6g} = tracking {e.tracking:.6g} + torque {rho * e.torque:.6g} ({rho:g} x {e.torque:.6g})"
 
 
-def dump_toml(data: dict) -> str:
-    """Serialise a config dict (tables of numbers, strings, lists and inline tables) as TOML."""
-    out: list[str] = []
-
-    def value(v) -> str:
-        if isinstance(v, bool):
-            return "true" if v else "false"
-        if isinstance(v, int):
-            return str(v)
-        if isinstance(v, float):
-            if not math.isfinite(v):
-                raise ValueError("non-finite number in config")
-            return repr(v)
-        if isinstance(v, str):
-            return '"' + v.replace("\\", "\\\\").replace('"', '\\"') + '"'
-        if isinstance(v, list):
-            return "[" + ", ".join(value(x) for x in v) + "]"
-        if isinstance(v, dict):
-            return "{ " + ", ".join(f"{_key(k)} = {value(x)}" for k, x in v.items()) + " }"
-        raise TypeError(f"cannot write {type(v).__name__} to TOML")
-
-    def table(name: str, d: dict) -> None:
-        scalars = {k: v for k, v in d.items() if not _is_table(k, v)}
-        subs = {k: v for k, v in d.items() if _is_table(k, v)}
-        if scalars or not subs:
-            out.append(f"[{name}]")
-            out.extend(f"{_key(k)} = {value(v)}" for k, v in scalars.items())
-            out.append("")
-        for k, v in subs.items():
-            table(f"{name}.{_key(k)}", v)
-
-    for k, v in data.items():
-        if not isinstance(v, dict):
-            raise TypeError(f"top-level key {k!r}: a config has only tables")
-        table(_key(k), v)
-    return "\n".join(out)
-
-
-def _is_table(key: str, v) -> bool:
-    # gains stay inline ({ k = ..., C1 = ... }); task.NAME and top-level tables are [headers]
-    return isinstance(v, dict) and key not in ("slow", "fast")
-
-
-def _key(k: str) -> str:
-    bare = k.replace("_", "").replace("-", "")
-    return k if bare.isascii() and bare.isalnum() else '"' + k.replace("\\", "\\\\").replace('"', '\\"') + '"'
