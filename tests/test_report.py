@@ -426,6 +426,8 @@ def test_compare_fast_laws_through_the_mcu_loop(tmp_path, capsys, monkeypatch):
     # the Monte-Carlo nominal plant is the run through the loop, not the continuous one
     # (corrected law: about 1e-7 rad/s at 10 s without a loop, 3.5e-5 through mcu)
     nominal = next(line for line in text.splitlines() if line.startswith("| velocity | 0.01 | corrected |"))
-    through = simulate(fast_law_report.with_fast_law(cli.config_mod.load(), "corrected"), "velocity", "uk",
+    from fjm_codegen.config import load as load_config
+
+    through = simulate(fast_law_report.with_fast_law(load_config(), "corrected"), "velocity", "uk",
                        loop="mcu", horizon=10.0).error[-1]
     assert float(nominal.split("|")[4]) == pytest.approx(through, rel=1e-2)

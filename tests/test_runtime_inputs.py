@@ -227,18 +227,18 @@ def test_closed_loop_commands_skip_input_tasks_with_a_warning(capsys):
     """report and compare-fast-laws keep the closed-form tasks of a mixed config and say which they skip."""
     import tomllib
 
-    from fjm_codegen.cli import main as cli
+    from fjm_codegen.cli import common
 
     data = tomllib.loads(RUNTIME.read_text())
     data["task"]["ellipse"] = {"kind": "end_effector", "x_d": "0.3*sin(t)", "y_d": "-0.6*cos(t)",
                                "slow": {"k": 5.0, "C1": -20.0}, "fast": {"k": 10.0, "C1": -100.0}}
-    kept = cli.closed_form_tasks(config.from_dict(data), "report")
+    kept = common.closed_form_tasks(config.from_dict(data), "report")
     assert list(kept.tasks) == ["ellipse"]
     err = capsys.readouterr().err.strip().splitlines()
     assert err == ["fjm-codegen: warning: report skips task(s) track, carry, joints: their references come at run "
                    "time (replay one with 'fjm-codegen simulate --task NAME --reference FILE')"]
     paper = config.load()
-    assert cli.closed_form_tasks(paper, "report") is paper and capsys.readouterr().err == ""
+    assert common.closed_form_tasks(paper, "report") is paper and capsys.readouterr().err == ""
 
 
 # ---------------------------------------------------------------- the stateful API (generate --loop)
