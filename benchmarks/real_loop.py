@@ -25,8 +25,9 @@ from pathlib import Path
 import numpy as np
 
 from fjm_codegen.config import schema as config
-from fjm_codegen.sim.simulate import simulate
 from fjm_codegen.design.tune import tune
+from fjm_codegen.sim.scenario import Scenario
+from fjm_codegen.sim.simulate import simulate
 
 LOOPS = ("ideal", "mcu", "fci")
 GOALS = {"fci": (2e-5, 100.0), "mcu": (1e-4, 100.0)}
@@ -43,7 +44,7 @@ def measure(r) -> tuple[str, float, float]:
 def tuned_config(cfg, task: str, loop: str):
     import dataclasses
 
-    result = tune(cfg, task, loop=cfg.loop(loop), horizon=4.0, torque_weight=0.0)
+    result = tune(Scenario.of(cfg, task, loop=cfg.loop(loop), horizon=4.0), torque_weight=0.0)
     out = cfg.with_gains(task, slow=config.Gains(result.best.k, result.best.C1), fast=result.fast)
     out = dataclasses.replace(out, tasks={**out.tasks, task: dataclasses.replace(out.task(task),
                                                                                  fast_law=result.fast_law)})

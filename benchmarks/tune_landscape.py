@@ -16,6 +16,7 @@ import numpy as np
 from fjm_codegen.config import schema as config
 from fjm_codegen.design.closed_loop import METRICS
 from fjm_codegen.design.tune import _Problem, tune
+from fjm_codegen.sim.scenario import Scenario
 
 
 def main():
@@ -44,7 +45,7 @@ def main():
     print("tuner (allow_worse_tracking: the cost alone) from different lattices:")
     found = []
     for grid in (4, 9, 15):
-        r = tune(cfg, args.task, grid=grid, allow_worse_tracking=True)
+        r = tune(Scenario.of(cfg, args.task, horizon=2.0), grid=grid, allow_worse_tracking=True)
         b = r.best
         found.append((b.k, b.C1, b.cost))
         print(f"  grid {grid:2d}: k={b.k:.4f} C1={b.C1:.4f} cost={b.cost:.7g}  ({r.evaluations} runs)")

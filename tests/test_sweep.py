@@ -6,14 +6,20 @@ import sys
 import numpy as np
 import pytest
 
-from fjm_codegen.design import closed_loop as cl
-from fjm_codegen.sim.scenario import Scenario
-from fjm_codegen.model import plant
 from fjm_codegen.check import reference
-from fjm_codegen.sim import simulate
 from fjm_codegen.config.schema import Gains
+from fjm_codegen.design import closed_loop as cl
+from fjm_codegen.design.sweep import (
+    COLUMNS,
+    MC_COLUMNS,
+    GridError,
+    parse_grid,
+    run_sweep,
+)
+from fjm_codegen.model import plant
 from fjm_codegen.model.planar import derive
-from fjm_codegen.design.sweep import COLUMNS, MC_COLUMNS, GridError, parse_grid, run_sweep
+from fjm_codegen.sim import simulate
+from fjm_codegen.sim.scenario import Scenario
 
 CORNERS = [(1.0, -100.0), (1.0, -5.0), (10.0, -100.0), (10.0, -5.0)]  # of the Fig. 11 grid
 
@@ -133,7 +139,7 @@ def test_cli_sweep_writes_csv_and_heat_map(tmp_path):
 
 def test_sweep_best_point_is_never_flagged(paper):
     """On a 1 kHz grid many points ride the torque limit; the reported best is one whose verdict is ok."""
-    res = run_sweep(paper, "ellipse", [2.0, 5.0, 10.0], [-100.0, -20.0, -5.0], horizon=2.0, rate=2_000.0,
+    res = run_sweep(Scenario.of(paper, "ellipse", horizon=2.0, rate=2_000.0), [2.0, 5.0, 10.0], [-100.0, -20.0, -5.0],
                     progress=False)
     verdicts = list(res.table["verdict"])
     sat = np.asarray(res.table["saturation_after"], dtype=float)
@@ -142,7 +148,7 @@ def test_sweep_best_point_is_never_flagged(paper):
         if v == "ok" and s > 0.05 * 1.6:
             pytest.fail(f"a run at the limit for {s:.3f} s was called {v}")
     assert "ok" not in verdicts and res.best() is None  # 2 kHz cannot hold the paper's fast poles
-    fine = run_sweep(paper, "ellipse", [5.0, 10.0], [-100.0, -20.0], horizon=2.0, progress=False)
+    fine = run_sweep(Scenario.of(paper, "ellipse", horizon=2.0), [5.0, 10.0], [-100.0, -20.0], progress=False)
     best = fine.best()
     assert best["verdict"] == "ok" and best["error"] == min(
         e for e, v in zip(fine.table["error"], fine.table["verdict"]) if v == "ok")
@@ -170,20 +176,21 @@ def test_cli_sweep_bad_arguments_exit_2(tmp_path, args, word):
 
 def test_dask_cluster_gives_the_local_result(paper):
     distributed = pytest.importorskip("distributed")
-    kwargs = dict(horizon=0.2, progress=False)
-    local = run_sweep(paper, "ellipse", [2.0, 6.0], [-50.0, -10.0], **kwargs)
+    kwargs = dict(progress=False)
+    local = run_sweep(Scenario.of(paper, "ellipse", horizon=0.2), [2.0, 6.0], [-50.0, -10.0], **kwargs)
     with distributed.LocalCluster(n_workers=1, threads_per_worker=1, processes=False,
                                   dashboard_address=None) as cluster, distributed.Client(cluster) as client:
-        remote = run_sweep(paper, "ellipse", [2.0, 6.0], [-50.0, -10.0], scheduler=cluster.scheduler_address,
-                           **kwargs)
-        via_client = run_sweep(paper, "ellipse", [2.0, 6.0], [-50.0, -10.0], scheduler=client, **kwargs)
+        remote = run_sweep(Scenario.of(paper, "ellipse", horizon=0.2), [2.0, 6.0], [-50.0, -10.0],
+                           scheduler=cluster.scheduler_address, **kwargs)
+        via_client = run_sweep(Scenario.of(paper, "ellipse", horizon=0.2), [2.0, 6.0], [-50.0, -10.0],
+                               scheduler=client, **kwargs)
     for c in COLUMNS:
         np.testing.assert_array_equal(remote.table[c], local.table[c])
         np.testing.assert_array_equal(via_client.table[c], local.table[c])
 
 
 def test_monte_carlo_statistics(paper):
-    res = run_sweep(paper, "ellipse", [5.0], [-20.0, -40.0], horizon=0.5, monte_carlo=4, uncertainty=0.1,
+    res = run_sweep(Scenario.of(paper, "ellipse", horizon=0.5), [5.0], [-20.0, -40.0], monte_carlo=4, uncertainty=0.1,
                     seed=7, progress=False)
     assert res.columns == COLUMNS + MC_COLUMNS
     # the same perturbed plants, evaluated directly
@@ -196,7 +203,7 @@ def test_monte_carlo_statistics(paper):
         assert res.table["error_max"][i] == pytest.approx(err.max(), rel=1e-12)
         assert res.table["error_std"][i] == pytest.approx(err.std(ddof=1), rel=1e-9)
         assert not np.allclose(err, res.table["error"][i])  # the plants differ from the nominal one
-    none = run_sweep(paper, "ellipse", [5.0], [-20.0], horizon=0.5, monte_carlo=2, uncertainty=0.0,
+    none = run_sweep(Scenario.of(paper, "ellipse", horizon=0.5), [5.0], [-20.0], monte_carlo=2, uncertainty=0.0,
                      progress=False)
     assert none.table["error_mean"][0] == pytest.approx(none.table["error"][0], rel=1e-12)
 

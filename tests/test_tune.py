@@ -14,8 +14,8 @@ from fjm_codegen.design.tune import Evaluation, TuneError, TuneResult, tune
 from fjm_codegen.sim import simulate
 from fjm_codegen.sim.scenario import Scenario
 
-SMALL = dict(horizon=1.0, grid=5, max_evaluations=30)
-LIGHT_ARM = Path(__file__).parent / "data" / "light_arm.toml"
+SMALL = dict(grid=5, max_evaluations=30)
+LIGHT_ARM = Path(__file__).parent / "configs" / "light_arm.toml"
 
 
 def cli(*args, cwd=None):
@@ -24,7 +24,7 @@ def cli(*args, cwd=None):
 
 @pytest.fixture(scope="module")
 def tuned(paper):
-    return tune(paper, "ellipse", **SMALL)
+    return tune(Scenario.of(paper, "ellipse", horizon=1.0), **SMALL)
 
 
 def _cost_from_trajectory(paper, k, c1, horizon, rho):
@@ -52,19 +52,19 @@ def test_tuned_gains_beat_the_lattice_and_the_paper(paper, tuned):
     assert b.cost < c.cost  # the paper's k = 5, C1 = -20
     assert (c.k, c.C1) == (5.0, -20.0)
     # no lattice point of the global stage is better (they are recomputed here)
-    lattice = tune(paper, "ellipse", horizon=1.0, grid=5, max_evaluations=0)
+    lattice = tune(Scenario.of(paper, "ellipse", horizon=1.0), grid=5, max_evaluations=0)
     assert b.cost <= lattice.best.cost
     assert 0.5 <= b.k <= 50 and -1000 <= b.C1 <= -1
 
 
 def test_torque_limit_constraint_bites(paper):
-    strict = tune(paper, "ellipse", horizon=1.0, grid=5, max_evaluations=20, max_saturation=0.03)
+    strict = tune(Scenario.of(paper, "ellipse", horizon=1.0), grid=5, max_evaluations=20, max_saturation=0.03)
     assert strict.best.saturation_time <= 0.03
 
 
 def test_sample_rate_too_slow_has_no_stable_gains(paper):
     with pytest.raises(TuneError, match="no feasible gains"):
-        tune(paper, "ellipse", horizon=0.2, rate=2000.0, grid=3, max_evaluations=0)
+        tune(Scenario.of(paper, "ellipse", horizon=0.2, rate=2000.0), grid=3, max_evaluations=0)
 
 
 def test_cli_tune_config_regenerates_and_verifies(tmp_path):
@@ -145,7 +145,7 @@ def _rerun(cfg, result):
 @pytest.mark.parametrize("arm", ["paper", "light"])
 def test_default_tuning_tracks_no_worse_than_the_configured_gains(paper, arm):
     cfg = paper if arm == "paper" else config.load(LIGHT_ARM)
-    result = tune(cfg, "ellipse", **SMALL)
+    result = tune(Scenario.of(cfg, "ellipse", horizon=1.0), **SMALL)
     ise, error, cost = _rerun(cfg, result)
     assert ise[0] <= ise[1]  # tracking term
     assert error[0] <= error[1]  # error at the horizon
@@ -156,8 +156,8 @@ def test_default_tuning_tracks_no_worse_than_the_configured_gains(paper, arm):
 
 def test_allow_worse_tracking_lets_the_cost_decide():
     cfg = config.load(LIGHT_ARM)
-    free = tune(cfg, "ellipse", allow_worse_tracking=True, **SMALL)
-    bound = tune(cfg, "ellipse", **SMALL)
+    free = tune(Scenario.of(cfg, "ellipse", horizon=1.0), allow_worse_tracking=True, **SMALL)
+    bound = tune(Scenario.of(cfg, "ellipse", horizon=1.0), **SMALL)
     assert free.tracking_bound is None and bound.tracking_bound is not None
     assert free.best.cost <= bound.best.cost
     ise, _, _ = _rerun(cfg, free)
@@ -168,7 +168,7 @@ def test_nothing_tracks_as_well_says_so(paper):
     with pytest.raises(TuneError, match="--allow-worse-tracking"):
         # the configured k=5, C1=-20 ride the limit for 0.064 s > 0.05 s; the slow gains of the box are
         # within the limit but all track worse
-        tune(paper, "ellipse", horizon=1.0, k_bounds=(0.5, 1.0), c1_bounds=(-2.0, -1.0), grid=2,
+        tune(Scenario.of(paper, "ellipse", horizon=1.0), k_bounds=(0.5, 1.0), c1_bounds=(-2.0, -1.0), grid=2,
              max_evaluations=0, max_saturation=0.05)
 
 
@@ -188,7 +188,7 @@ def test_closed_loop_is_the_same_for_k_and_minus_c1_swapped(paper):
 
 def test_tuned_optimum_agrees_with_a_fine_grid_from_different_starts(paper):
     """Lattices of 4, 6 and 9 points start Nelder-Mead at different points; all must reach the fine grid's minimum."""
-    runs = [tune(paper, "ellipse", horizon=1.0, grid=g, max_evaluations=60, allow_worse_tracking=True)
+    runs = [tune(Scenario.of(paper, "ellipse", horizon=1.0), grid=g, max_evaluations=60, allow_worse_tracking=True)
             for g in (4, 6, 9)]
     k0, c0 = runs[-1].best.k, -runs[-1].best.C1
     ks, cs = np.geomspace(k0 / 1.2, k0 * 1.2, 13), np.geomspace(c0 / 1.2, c0 * 1.2, 13)  # steps of 3 %
@@ -213,7 +213,7 @@ def test_tuned_optimum_agrees_with_a_fine_grid_from_different_starts(paper):
 
 def test_rate_too_slow_for_the_fast_gains_says_why(paper):
     with pytest.raises(TuneError) as info:
-        tune(paper, "ellipse", horizon=0.2, rate=1000.0, grid=2, max_evaluations=0)
+        tune(Scenario.of(paper, "ellipse", horizon=0.2, rate=1000.0), grid=2, max_evaluations=0)
     text = str(info.value)
     assert text.startswith("--rate: no feasible gains at 1000 Hz")
     assert "only the slow gains" in text and "tune all four gains for a loop model with --loop NAME" in text

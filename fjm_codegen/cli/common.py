@@ -168,3 +168,14 @@ def values_may_be_negative(parser) -> None:
     parser calls this once; ``--opt=VALUE`` keeps working.
     """
     parser._negative_number_matcher = _NEGATIVE_VALUE
+
+
+def grid_scenario(cfg, task: str, *, horizon: float, rate=None, fast=None, step=None, loop=None, plant=None):
+    """The scenario of a gain grid's runs (sweep, tune); a field it cannot take is bad input naming its option."""
+    from fjm_codegen.sim.scenario import Scenario, ScenarioError
+
+    try:
+        return Scenario.of(cfg, task, horizon=horizon, rate=None if loop else rate, fast=fast, step=step,
+                           loop=loop, plant=plant)
+    except ScenarioError as exc:
+        raise UsageError(exc.option()) from None

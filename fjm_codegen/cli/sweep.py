@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import argparse
 
-from fjm_codegen.cli.common import values_may_be_negative
+from fjm_codegen.cli.common import grid_scenario, values_may_be_negative
 from fjm_codegen.config.schema import Gains
 
 HELP_EPILOG = """\
@@ -83,10 +83,11 @@ def cmd_sweep(args) -> int:
         if args.workers < 1:
             raise GridError(f"--workers: must be at least 1, got {args.workers}")
         horizon = 2.0 if args.horizon is None else args.horizon
-        result = run_sweep(cfg, task, k_values, c1_values, horizon=horizon, fast=_fast(args, cfg, task),
-                           rate=args.rate, step=args.step, monte_carlo=args.monte_carlo,
+        scenario = grid_scenario(cfg, task, horizon=horizon, fast=_fast(args, cfg, task), rate=args.rate,
+                                 step=args.step, loop=loop, plant=plant)
+        result = run_sweep(scenario, k_values, c1_values, monte_carlo=args.monte_carlo,
                            uncertainty=args.uncertainty, seed=args.seed, workers=args.workers,
-                           scheduler=args.scheduler, progress=not args.quiet, loop=loop, plant=plant)
+                           scheduler=args.scheduler, progress=not args.quiet)
     except GridError as exc:
         raise UsageError(str(exc)) from None
     out = result.to_csv(args.out)

@@ -5,7 +5,7 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
-from fjm_codegen.cli.common import values_may_be_negative
+from fjm_codegen.cli.common import grid_scenario, values_may_be_negative
 from fjm_codegen.cli.sweep import _fast, _task, add_loop_options
 from fjm_codegen.config.schema import preset_path
 from fjm_codegen.design.tune import LOOP_HORIZON
@@ -101,11 +101,12 @@ def cmd_tune(args) -> int:
     try:
         horizon = args.horizon if args.horizon is not None else (LOOP_HORIZON if loop else 2.0)
         rho = args.torque_weight if args.torque_weight is not None else (0.0 if loop else 1.0)
-        result = tune(cfg, task, horizon=horizon, rate=args.rate, fast=_fast(args, cfg, task), step=args.step,
-                      torque_weight=rho, max_saturation=args.max_saturation,
+        scenario = grid_scenario(cfg, task, horizon=horizon, rate=args.rate, fast=_fast(args, cfg, task),
+                                 step=args.step, loop=loop, plant=plant)
+        result = tune(scenario, torque_weight=rho, max_saturation=args.max_saturation,
                       k_bounds=_bounds(args.k_bounds, "--k-bounds"), c1_bounds=_bounds(args.c1_bounds, "--c1-bounds"),
                       grid=args.grid, max_evaluations=args.max_evaluations, workers=args.workers,
-                      allow_worse_tracking=args.allow_worse_tracking, loop=loop, plant=plant,
+                      allow_worse_tracking=args.allow_worse_tracking,
                       progress=not args.quiet, search_fast_law=args.fast_law is None,
                       fast_k_bounds=None if args.fast_k_bounds is None else _bounds(args.fast_k_bounds,
                                                                                       "--fast-k-bounds"),

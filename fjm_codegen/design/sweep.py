@@ -19,7 +19,7 @@ from pathlib import Path
 import numpy as np
 from tqdm import tqdm
 
-from fjm_codegen.config.schema import Arm, Config, Gains, LoopModel
+from fjm_codegen.config.schema import Config, Gains
 from fjm_codegen.design.closed_loop import METRICS, UNCERTAIN, closed_loop
 from fjm_codegen.progress import progress_enabled
 from fjm_codegen.sim.scenario import Scenario
@@ -283,26 +283,23 @@ def evaluate_points(spec: Scenario, gains: np.ndarray, theta: np.ndarray | None 
     return metrics, diverged
 
 
-def run_sweep(config: Config, task: str, k_values, c1_values, *, horizon: float = 2.0, fast: Gains | None = None,
-              rate: float | None = None, step: float | None = None, monte_carlo: int = 0,
-              uncertainty: float = 0.1, seed: int = 0, workers: int = 2, scheduler=None,
-              progress: bool = True, loop: LoopModel | None = None, plant: Arm | None = None) -> SweepResult:
-    """Sweep the slow gains of ``task`` over the grid ``k_values x c1_values``.
+#: The fields of a scenario that the runs of a gain grid share (:meth:`Scenario.only`).
+GRID_FIELDS = {"horizon", "rate", "loop", "plant", "step", "gains"}
+
+
+def run_sweep(scenario: Scenario, k_values, c1_values, *, monte_carlo: int = 0, uncertainty: float = 0.1,
+              seed: int = 0, workers: int = 2, scheduler=None, progress: bool = True) -> SweepResult:
+    """Sweep the slow gains of the scenario's task over the grid ``k_values x c1_values``.
 
     Parameters
     ----------
-    config : Config
-        Arm and tasks; the fast gains default to the task's.
+    scenario : Scenario
+        The runs' config and task, horizon, ideal ``rate`` or loop model
+        (``loop``, which sets the rate), ``plant`` arm, RK4 ``step`` and fast
+        gains (``Scenario.of(config, task, horizon=2.0, fast=Gains(10, -100))``;
+        the fast gains default to the task's). Other fields are refused.
     k_values, c1_values : sequence of float
         Grid of the slow constraint gain (> 0) and violation gain (< 0).
-    horizon : float
-        Seconds after the law is switched on (from the arm at rest, hanging down).
-    fast : Gains, optional
-        Fast gains for every run.
-    rate : float, optional
-        Control rate (Hz) of a sampled-data loop; continuous if None.
-    step : float, optional
-        RK4 step (s), default :func:`fjm_codegen.design.closed_loop.default_step`.
     monte_carlo : int
         If > 0, also run each grid point on this many plants whose parameters
         (:data:`fjm_codegen.design.closed_loop.UNCERTAIN`, each link separately) are
@@ -315,27 +312,23 @@ def run_sweep(config: Config, task: str, k_values, c1_values, *, horizon: float 
         Seed of the plant perturbations.
     workers, scheduler, progress :
         See :func:`evaluate_points`.
-    loop : LoopModel, optional
-        Run every point through this loop model (it sets the rate).
-    plant : Arm, optional
-        Simulate this arm instead of the config's (the controller keeps the config's).
-
     Raises
     ------
     GridError
         For gains of the wrong sign, a non-positive horizon, rate or step, or a
         bad Monte-Carlo setting.
     """
+    scenario.only(GRID_FIELDS, "a sweep")
+    config, task, horizon, loop = scenario.config, scenario.task, scenario.horizon, scenario.loop.model
     task_obj = config.task(task)
     k_values = np.atleast_1d(np.asarray(k_values, dtype=float))
     c1_values = np.atleast_1d(np.asarray(c1_values, dtype=float))
-    _check(k_values, c1_values, horizon, loop.rate if loop else rate, step, monte_carlo, uncertainty,
+    _check(k_values, c1_values, horizon, scenario.sample_rate, scenario.numerics.step, monte_carlo, uncertainty,
            task_obj.kind)
-    fast = fast or task_obj.fast
+    fast = scenario.fast_default or task_obj.fast
     if fast.k <= 0 or fast.C1 >= 0:
         raise GridError(f"--fast-k/--fast-c1: need k > 0 and C1 < 0, got k={fast.k:g}, C1={fast.C1:g}")
-    spec = Scenario.of(config, task, horizon=float(horizon), rate=None if loop else rate, step=step,
-                       fast=fast, loop=loop, plant=plant)
+    spec = scenario.replace(fast=fast)
     judge = _judge(config, task_obj, float(horizon))
     kk, cc = np.meshgrid(k_values, c1_values, indexing="ij")
     kk, cc = kk.ravel(), cc.ravel()

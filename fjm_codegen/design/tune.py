@@ -64,6 +64,7 @@ from scipy.optimize import minimize
 
 from fjm_codegen.config.schema import Arm, Config, Gains, LoopModel
 from fjm_codegen.design.closed_loop import METRICS, closed_loop
+from fjm_codegen.design.sweep import GRID_FIELDS
 from fjm_codegen.progress import progress_enabled
 from fjm_codegen.sim.scenario import Scenario
 from fjm_codegen.sim.verdict import classify, reachability, task_scale, transient_end
@@ -335,26 +336,21 @@ MAX_GRID = 100
 MAX_EVALUATIONS = 10_000
 
 
-def tune(config: Config, task: str, *, horizon: float = 2.0, rate: float | None = None, fast: Gains | None = None,
-         step: float | None = None, torque_weight: float = 1.0, max_saturation: float = 0.1, k_bounds=(0.5, 50.0), c1_bounds=(-1000.0, -1.0),
-         grid: int = 9, max_evaluations: int = 150, workers: int = 2,
-         allow_worse_tracking: bool = False, loop: LoopModel | None = None, plant: Arm | None = None,
-         progress: bool = False, search_fast_law: bool = True, fast_k_bounds=None,
-         fast_c1_bounds=None) -> TuneResult:
-    """Find slow gains ``(k, C1)`` of ``task`` that minimise the documented cost.
+def tune(scenario: Scenario, *, torque_weight: float = 1.0, max_saturation: float = 0.1, k_bounds=(0.5, 50.0),
+         c1_bounds=(-1000.0, -1.0), grid: int = 9, max_evaluations: int = 150, workers: int = 2,
+         allow_worse_tracking: bool = False, progress: bool = False, search_fast_law: bool = True,
+         fast_k_bounds=None, fast_c1_bounds=None) -> TuneResult:
+    """Find gains of the scenario's task that minimise the documented cost: ``(k, C1)``, or all four in a loop.
 
     Parameters
     ----------
-    config : Config
-        Arm and task; the fast gains are the task's unless ``fast`` is given.
-    horizon : float
-        Seconds of closed loop per evaluation.
-    rate : float, optional
-        Control rate (Hz) of a sampled-data loop; continuous if None.
-    fast : Gains, optional
-        Fast gains (default: the task's).
-    step : float, optional
-        RK4 step (s), see :class:`fjm_codegen.design.closed_loop.LoopSpec`.
+    scenario : Scenario
+        The runs of every evaluation: the config and task, the ``horizon``,
+        an ideal ``rate`` (continuous if None) or a loop model (``loop``: tune
+        all four gains in it, see below; it sets the rate), the simulated
+        ``plant`` arm (the law keeps the config's), the RK4 ``step`` (see
+        :mod:`fjm_codegen.design.closed_loop`) and the fast gains (``fast``;
+        default: the task's). Other fields are refused.
     torque_weight : float
         ``rho`` of the cost.
     max_saturation : float
@@ -373,23 +369,23 @@ def tune(config: Config, task: str, *, horizon: float = 2.0, rate: float | None 
     allow_worse_tracking : bool
         Drop the default bound that the tuned gains track no worse than the
         configured ones (tracking term and error at the horizon).
-    loop : LoopModel, optional
-        Tune all four gains in this loop model (it sets the rate), with the
-        stateful controller built for it (estimator, delay predictor): first
-        the fast gains on a lattice over ``fast_k_bounds x fast_c1_bounds``, with
-        the configured slow gains; then the slow gains with the best fast
-        ones; then a four-dimensional Nelder-Mead from the best. Unless
-        ``search_fast_law`` is false, this is done for both fast laws and the
-        cheaper wins (it is written into the config).
     search_fast_law : bool
         With ``loop``: also try the other fast law.
-    plant : Arm, optional
-        Tune on this arm instead of the config's (the law keeps the config's).
     progress : bool
         Show a progress bar of the closed-loop runs (on a terminal only).
 
     Only gains whose run's verdict is ``ok`` (:mod:`fjm_codegen.sim.verdict`) are
     feasible, so the result is never flagged.
+
+    Notes
+    -----
+    With a loop model in the scenario all four gains are tuned in it, with the
+    stateful controller built for it (estimator, delay predictor): first the
+    fast gains on a lattice over ``fast_k_bounds x fast_c1_bounds``, with the
+    configured slow gains; then the slow gains with the best fast ones; then a
+    four-dimensional Nelder-Mead from the best. Unless ``search_fast_law`` is
+    false, this is done for both fast laws and the cheaper wins (it is written
+    into the config).
 
     Raises
     ------
@@ -398,6 +394,10 @@ def tune(config: Config, task: str, *, horizon: float = 2.0, rate: float | None 
         lattice point is feasible (the message says why, see
         :func:`_nothing_feasible`).
     """
+    scenario.only(GRID_FIELDS, "the tuner")
+    config, task, horizon = scenario.config, scenario.task, scenario.horizon
+    rate, fast, step = scenario.loop.rate, scenario.fast_default, scenario.numerics.step
+    loop, plant = scenario.loop.model, scenario.plant.arm
     task_obj = config.task(task)
     if task_obj.kind == "joint_velocity":
         raise TuneError(f"task.{task}: a joint_velocity task has no slow gain k to tune")

@@ -25,6 +25,7 @@ import numpy as np
 from fjm_codegen.config.schema import Arm, Config, LoopModel
 from fjm_codegen.progress import progress_enabled
 from fjm_codegen.reports.runs import PAPER_TASKS, is_paper_preset, metrics, unit_of
+from fjm_codegen.sim.scenario import Scenario
 from fjm_codegen.sim.simulate import simulate
 
 LAWS = ("paper", "corrected")
@@ -116,9 +117,9 @@ def run_monte_carlo(config: Config, samples: int = 100, uncertainties=(0.001, 0.
             for law in LAWS:
                 cfg = with_fast_law(config, law)
                 slow = cfg.task(task).slow
-                res = run_sweep(cfg, task, [slow.k if slow.k > 0 else 1.0], [slow.C1], horizon=horizon,
-                                monte_carlo=samples, uncertainty=uncertainty,
-                                progress=progress_enabled(progress), loop=loop, plant=plant)
+                res = run_sweep(Scenario.of(cfg, task, horizon=horizon, loop=loop, plant=plant),
+                                [slow.k if slow.k > 0 else 1.0], [slow.C1], monte_carlo=samples,
+                                uncertainty=uncertainty, progress=progress_enabled(progress))
                 out[(task, law, uncertainty)] = {c: float(res.table[c][0]) for c in
                                                  ("error", "error_mean", "error_p95", "error_max",
                                                   "diverged_fraction")}

@@ -41,6 +41,18 @@ from fjm_codegen.sim.pid import FEEDBACKS
 BACKENDS = ("c", "numpy")
 CONTROLLERS = ("uk", "pid", "build")
 
+class ScenarioError(ValueError):
+    """A field of a scenario that cannot be run: ``str`` is ``"field: what is wrong"``."""
+
+    def __init__(self, field: str, text: str):
+        super().__init__(f"{field}: {text}")
+        self.field, self.text = field, text
+
+    def option(self) -> str:
+        """The message as the command line names the field: ``--horizon: must be ...``."""
+        return f"--{self.field.replace('_', '-')}: {self.text}"
+
+
 #: Default tolerances of the continuous mode.
 RTOL, ATOL = 1e-8, 1e-10
 
@@ -240,34 +252,34 @@ class Scenario:
         self.config.task(self.task)  # an unknown task is bad input
         h = self.horizon
         if not (isinstance(h, (int, float)) and not isinstance(h, bool) and math.isfinite(h) and h > 0):
-            raise ValueError(f"horizon must be a positive number of seconds, got {h!r}")
+            raise ScenarioError("horizon", f"must be a positive number of seconds, got {h!r}")
         object.__setattr__(self, "horizon", float(h))
         rate = self.loop.rate
         if rate is not None and not (math.isfinite(rate) and rate > 0):
-            raise ValueError(f"rate must be a positive number of Hz, got {rate!r}")
+            raise ScenarioError("rate", f"must be a positive number of Hz, got {rate!r}")
         s = self.numerics.substeps
         if s is not None and (int(s) != s or s < 1):
-            raise ValueError(f"substeps must be a positive integer, got {s!r}")
+            raise ScenarioError("substeps", f"must be a positive integer, got {s!r}")
         step = self.numerics.step
         if step is not None and not (math.isfinite(step) and step > 0):
-            raise ValueError(f"step must be a positive number of seconds, got {step!r}")
+            raise ScenarioError("step", f"must be positive, got {step!r}")
         dt = self.output.dt
         if dt is not None and not (math.isfinite(dt) and dt > 0):
-            raise ValueError(f"output_dt must be positive, got {dt!r}")
+            raise ScenarioError("output_dt", f"must be positive, got {dt!r}")
         if self.numerics.backend not in BACKENDS:
-            raise ValueError(f"backend must be one of {BACKENDS}, got {self.numerics.backend!r}")
+            raise ScenarioError("backend", f"must be one of {BACKENDS}, got {self.numerics.backend!r}")
         if self.controller.kind not in CONTROLLERS:
-            raise ValueError(f"controller must be one of {CONTROLLERS}, got {self.controller.kind!r}")
+            raise ScenarioError("controller", f"must be one of {CONTROLLERS}, got {self.controller.kind!r}")
         if self.controller.pid_feedback not in FEEDBACKS:
-            raise ValueError(f"pid_feedback must be one of {FEEDBACKS}, got {self.controller.pid_feedback!r}")
+            raise ScenarioError("pid_feedback", f"must be one of {FEEDBACKS}, got {self.controller.pid_feedback!r}")
         n = self.config.arm.n
         if self.x0 is not None:
             x0 = tuple(float(v) for v in np.asarray(self.x0, dtype=float).reshape(-1))
             if len(x0) != 4 * n:
-                raise ValueError(f"x0 must have {4 * n} entries")
+                raise ScenarioError("x0", f"must have {4 * n} entries")
             object.__setattr__(self, "x0", x0)
         if self.plant.arm is not None and self.plant.arm.n != n:
-            raise ValueError(f"the plant has {self.plant.arm.n} links, the controller's arm {n}")
+            raise ScenarioError("plant", f"the plant has {self.plant.arm.n} links, the controller's arm {n}")
         if self.plant.theta is not None:
             object.__setattr__(self, "plant", dataclasses.replace(
                 self.plant, theta=tuple(float(v) for v in np.asarray(self.plant.theta, dtype=float).reshape(-1))))
@@ -348,10 +360,23 @@ class Scenario:
         n = self.config.arm.n
         return np.zeros(4 * n) if self.x0 is None else np.asarray(self.x0, dtype=float)
 
+    def only(self, allowed: set[str], user: str) -> None:
+        """Refuse a scenario that sets a flat field (:data:`KEYWORDS`) outside ``allowed``: ``user`` does not use it."""
+        default = Scenario(self.config, self.task)
+        for name, (group, fname) in KEYWORDS.items():
+            if name in allowed:
+                continue
+            have = getattr(self, fname) if group is None else getattr(getattr(self, group), fname)
+            want = getattr(default, fname) if group is None else getattr(getattr(default, group), fname)
+            if have is not want and have != want:
+                raise ScenarioError(name, f"{user} does not take it (runs share {', '.join(sorted(allowed))})")
+        if self.controller.kind != "uk":
+            raise ScenarioError("controller", f"{user} runs the U-K law")
+
     @property
     def stateful(self) -> bool:
         """The U-K controller through a loop model is the stateful one, unless ``stateless``."""
         return self.controller.kind == "uk" and self.loop.model is not None and not self.controller.stateless
 
 
-__all__ = ["Scenario", "Plant", "Controller", "Loop", "Numerics", "Output", "KEYWORDS", "RTOL", "ATOL"]
+__all__ = ["Scenario", "ScenarioError", "Plant", "Controller", "Loop", "Numerics", "Output", "KEYWORDS", "RTOL", "ATOL"]
