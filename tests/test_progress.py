@@ -33,7 +33,12 @@ def test_progress_enabled_only_when_requested_and_on_a_terminal(monkeypatch):
     assert progress_enabled(True) is False
 
 
-def fake_simulate(config, task, controller="uk", rate=None, horizon=10.0, **kwargs):
+def fake_simulate(sc, *args, **kwargs):
+    if args or kwargs or not hasattr(sc, "controller"):  # simulate(config, task, ...): its scenario
+        from fjm_codegen.sim.scenario import Scenario
+
+        sc = Scenario.of(sc, *args, **kwargs)
+    config, task, controller, rate, horizon = sc.config, sc.task, sc.controller.kind, sc.loop.rate, sc.horizon
     t = np.linspace(0, horizon, 11)
     n = config.arm.n
     return SimulationResult(t=t, x=np.zeros((len(t), 4 * n)), u=np.zeros((len(t), n)), error=np.exp(-t),

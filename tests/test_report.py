@@ -155,9 +155,12 @@ def test_paper_preset_is_recognised_by_content_not_by_name(paper, three_link, tm
     assert not runs.is_paper_preset(replace(paper, tasks={"angle": paper.task("angle")}))
 
 
-def fake_simulate(config, task, controller="uk", rate=None, horizon=10.0, *, pid_feedback="motor", **kwargs):
-    """A stand-in for simulate with the right shapes: a decaying error; the link-side PID diverges at 0.3 s."""
+def fake_simulate(sc):
+    """A stand-in for simulate(scenario) with the right shapes: a decaying error; the link-side PID diverges at 0.3 s."""
     from fjm_codegen.sim.simulate import SimulationResult
+
+    config, task, controller, horizon = sc.config, sc.task, sc.controller.kind, sc.horizon
+    rate, pid_feedback = sc.loop.rate, sc.controller.pid_feedback
 
     task_obj, n = config.task(task), config.arm.n
     diverged = controller == "pid" and pid_feedback == "link"
@@ -387,9 +390,9 @@ def test_generic_report_through_a_loop_runs_everything_through_it(tmp_path, monk
 
     calls = []
 
-    def recording(cfg, task, controller="uk", rate=None, horizon=10.0, **kwargs):
-        calls.append((task, controller, kwargs.get("loop"), kwargs.get("stateless", False)))
-        return fake_simulate(cfg, task, controller, rate, horizon, **kwargs)
+    def recording(sc):
+        calls.append((sc.task, sc.controller.kind, sc.loop.model, sc.controller.stateless))
+        return fake_simulate(sc)
 
     monkeypatch.setattr(runs, "simulate", recording)
     base = _arm_config(2)

@@ -8,6 +8,7 @@ import numpy as np
 
 from fjm_codegen.config.schema import Arm, Config, LoopModel
 from fjm_codegen.progress import progress_enabled
+from fjm_codegen.sim.scenario import Scenario
 from fjm_codegen.sim.simulate import SimulationResult, simulate
 
 #: The controllers of the report: label -> (controller, pid_feedback).
@@ -179,22 +180,9 @@ def metrics(result: SimulationResult, steady_window: float = 5.0) -> Metrics:
         diverged_at=result.diverged_at, verdict=result.verdict)
 
 
-def run_all(config: Config, horizon: float = 10.0, rates=RATES, progress: bool = True,
-            loop: LoopModel | None = None, plant: Arm | None = None) -> dict:
-    """Every simulation of the report: ``{(task, label): result}``.
-
-    For the paper preset: U-K and both PIDs on the three tasks plus the rate runs
-    ``{("rate", task, hz): ...}`` (the corrected-law rows are added by
-    :func:`build_report`). For any other config: the controllers of
-    :func:`controllers_for` on every task, and ``U-K (corrected fast law)`` for
-    the tasks on the paper's fast law; ``rates`` is not used. With a ``loop``
-    every run goes through it (no rate runs) and each task also gets the
-    :data:`STATELESS` row; ``plant`` is the arm simulated (default: the
-    config's). The progress bar shows only when ``progress`` is set and
-    standard error is a terminal.
-    """
-    from tqdm import tqdm
-
+def scenarios(config: Config, horizon: float = 10.0, rates=RATES, loop: LoopModel | None = None,
+              plant: Arm | None = None) -> dict[tuple, Scenario]:
+    """Every run of the report as a scenario: ``{(task, label): Scenario}`` (see :func:`run_all`)."""
     paper = is_paper_preset(config)
     if paper:
         jobs = [(task, label) for task in PAPER_TASKS for label in CONTROLLERS]
@@ -213,23 +201,42 @@ def run_all(config: Config, horizon: float = 10.0, rates=RATES, progress: bool =
             if loop is not None:
                 jobs.append((name, STATELESS))
     corrected = None
-    through = {"loop": loop, "plant": plant}
-    runs = {}
-    for job in tqdm(jobs, desc="report simulations", disable=not progress_enabled(progress)):
+    out = {}
+    for job in jobs:
         if job[0] == "rate":
             _, task, hz = job
-            runs[job] = simulate(config, task, "uk", rate=hz, horizon=horizon, output_dt=1e-4, plant=plant)
-        elif job[1] == CORRECTED:
-            corrected = corrected or corrected_config(config)
-            runs[job] = simulate(corrected, job[0], "uk", horizon=horizon, output_dt=1e-4, **through)
-        elif job[1] == STATELESS:
-            runs[job] = simulate(config, job[0], "uk", horizon=horizon, output_dt=1e-4, stateless=True, **through)
-        else:
-            task, label = job
+            out[job] = Scenario.of(config, task, rate=hz, horizon=horizon, output_dt=1e-4, plant=plant)
+            continue
+        task, label = job
+        base, controller, feedback = config, "uk", "motor"
+        if label == CORRECTED:
+            base = corrected = corrected or corrected_config(config)
+        elif label != STATELESS:
             controller, feedback = CONTROLLERS[label]
-            runs[job] = simulate(config, task, controller, horizon=horizon, pid_feedback=feedback, output_dt=1e-4,
-                                 **through)
-    return runs
+        out[job] = Scenario.of(base, task, controller, horizon=horizon, pid_feedback=feedback, output_dt=1e-4,
+                               loop=loop, plant=plant, stateless=label == STATELESS)
+    return out
+
+
+def run_all(config: Config, horizon: float = 10.0, rates=RATES, progress: bool = True,
+            loop: LoopModel | None = None, plant: Arm | None = None) -> dict:
+    """Every simulation of the report: ``{(task, label): result}``, the runs of :func:`scenarios`.
+
+    For the paper preset: U-K and both PIDs on the three tasks plus the rate runs
+    ``{("rate", task, hz): ...}`` (the corrected-law rows are added by
+    :func:`build_report`). For any other config: the controllers of
+    :func:`controllers_for` on every task, and ``U-K (corrected fast law)`` for
+    the tasks on the paper's fast law; ``rates`` is not used. With a ``loop``
+    every run goes through it (no rate runs) and each task also gets the
+    :data:`STATELESS` row; ``plant`` is the arm simulated (default: the
+    config's). The progress bar shows only when ``progress`` is set and
+    standard error is a terminal.
+    """
+    from tqdm import tqdm
+
+    planned = scenarios(config, horizon, rates, loop, plant)
+    return {key: simulate(sc) for key, sc in tqdm(planned.items(), desc="report simulations",
+                                                   disable=not progress_enabled(progress))}
 
 
 def corrected_config(config: Config) -> Config:
@@ -260,5 +267,5 @@ def run_corrected(config: Config, horizon: float = 10.0, loop: LoopModel | None 
     if "corrected" not in FAST_LAWS:
         return {}
     corrected = corrected_config(config)
-    return {(task, CORRECTED): simulate(corrected, task, "uk", horizon=horizon, output_dt=1e-4, loop=loop,
-                                        plant=plant) for task in PAPER_TASKS}
+    return {(task, CORRECTED): simulate(Scenario.of(corrected, task, horizon=horizon, output_dt=1e-4, loop=loop,
+                                                    plant=plant)) for task in PAPER_TASKS}
