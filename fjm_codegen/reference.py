@@ -23,63 +23,136 @@ from .config import Arm, PinvOptions, Task, state_symbols
 
 
 # ---------------------------------------------------------------- dynamics
+#
+# Every function here takes a leading batch axis (any leading shape, () for one
+# state) and broadcasts over it: ``q`` of shape (..., n) gives ``M`` of shape
+# (..., n, n). One state is a batch of one.
 
 
-def _unit(theta):
-    return np.array([np.sin(theta), -np.cos(theta)])
+def _payload(payload):
+    """``(mass, centre, inertia)`` as arrays (each () or a batch), or ``None``."""
+    if payload is None:
+        return None
+    m_p, c_p, i_p = (np.asarray(v, dtype=float) for v in payload)
+    return m_p, c_p, i_p
 
 
-def _unit_prime(theta):
-    return np.array([np.cos(theta), np.sin(theta)])
-
-
-def _cross(a, b) -> float:
-    return a[0] * b[1] - a[1] * b[0]
-
-
-def inverse_dynamics(arm: Arm, q, dq, ddq, gravity: bool = True, payload=None) -> np.ndarray:
+def inverse_dynamics(arm: Arm, q, dq, ddq, gravity=True, payload=None) -> np.ndarray:
     """Joint torques of the rigid links by recursive Newton-Euler (planar chain).
 
-    ``payload = (mass, centre, inertia)`` is a rigid body on the last link, its
-    centre ``centre`` m from the last joint along the link.
+    ``q``, ``dq``, ``ddq`` are (..., n) and broadcast together; ``gravity`` is a
+    bool or a weight per batch entry (0 or 1: gravity as a base acceleration
+    of ``weight * arm.gravity``). ``payload = (mass, centre, inertia)`` is a
+    rigid body on the last link, its centre ``centre`` m from the last joint
+    along the link; each may be a number or an array over the batch.
     """
     n = arm.n
-    theta, omega, alpha = np.cumsum(q), np.cumsum(dq), np.cumsum(ddq)
-    a_origin = np.array([0.0, arm.gravity if gravity else 0.0])  # gravity as base acceleration
-    a_com, r_com, r_next = [], [], []
+    q, dq, ddq = np.broadcast_arrays(*(np.asarray(v, dtype=float) for v in (q, dq, ddq)))
+    theta, omega, alpha = np.cumsum(q, axis=-1), np.cumsum(dq, axis=-1), np.cumsum(ddq, axis=-1)
+    lead = q.shape[:-1]
+    s, c = np.sin(theta), np.cos(theta)
+    ux, uy = s, -c  # unit vector along link i, and its derivative (c, s)
+    # gravity as base acceleration
+    ax = np.zeros(lead)
+    ay = np.broadcast_to(arm.gravity * np.asarray(gravity, dtype=float), lead) + 0.0
+    om2 = omega ** 2
+    # alpha up - omega^2 u, per link
+    ex = alpha * c - om2 * ux
+    ey = alpha * s - om2 * uy
+    acx, acy = [], []
     for i in range(n):
-        u, up = _unit(theta[i]), _unit_prime(theta[i])
-        r_com.append(arm.com[i] * u)
-        r_next.append(arm.length[i] * u)
-        a_com.append(a_origin + arm.com[i] * (alpha[i] * up - omega[i] ** 2 * u))
-        a_origin = a_origin + arm.length[i] * (alpha[i] * up - omega[i] ** 2 * u)
-    tau = np.zeros(n)
-    f_next, n_next = np.zeros(2), 0.0
+        acx.append(ax + arm.com[i] * ex[..., i])
+        acy.append(ay + arm.com[i] * ey[..., i])
+        ax = ax + arm.length[i] * ex[..., i]
+        ay = ay + arm.length[i] * ey[..., i]
+    payload = _payload(payload)
+    tau = np.empty(q.shape)
+    fx = fy = n_next = 0.0
     for i in reversed(range(n)):
-        f = arm.mass[i] * a_com[i] + f_next
-        moment = (n_next + arm.inertia[i] * alpha[i] + _cross(r_com[i], arm.mass[i] * a_com[i])
-                  + _cross(r_next[i], f_next))
+        m, ci, li = arm.mass[i], arm.com[i], arm.length[i]
+        max_, may = m * acx[i], m * acy[i]
+        f_x, f_y = max_ + fx, may + fy
+        moment = (n_next + arm.inertia[i] * alpha[..., i]
+                  + ((ci * ux[..., i]) * may - (ci * uy[..., i]) * max_)
+                  + ((li * ux[..., i]) * fy - (li * uy[..., i]) * fx))
         if payload is not None and i == n - 1:
-            m_p, c_p, i_p = (float(v) for v in payload)
-            u, up = _unit(theta[i]), _unit_prime(theta[i])
-            a_p = a_com[i] + (c_p - arm.com[i]) * (alpha[i] * up - omega[i] ** 2 * u)
-            f = f + m_p * a_p
-            moment = moment + i_p * alpha[i] + _cross(c_p * u, m_p * a_p)
-        tau[i] = moment
-        f_next, n_next = f, moment
+            m_p, c_p, i_p = payload
+            apx = acx[i] + (c_p - ci) * ex[..., i]
+            apy = acy[i] + (c_p - ci) * ey[..., i]
+            f_x = f_x + m_p * apx
+            f_y = f_y + m_p * apy
+            moment = moment + i_p * alpha[..., i] + ((c_p * ux[..., i]) * (m_p * apy) - (c_p * uy[..., i]) * (m_p * apx))
+        tau[..., i] = moment
+        fx, fy, n_next = f_x, f_y, moment
     return tau
 
 
-def mass_matrix(arm: Arm, q, payload=None) -> np.ndarray:
+@dataclass(frozen=True)
+class RigidBody:
+    """The rigid-body terms of the links at a batch of states (leading shape ``...``)."""
+
+    #: link mass matrix D(q) (payload included), (..., n, n); None when only the kinematics were asked for
+    M: np.ndarray | None
+    #: C(q, q') q' + G(q), (..., n); None when only the kinematics were asked for
+    h: np.ndarray | None
+    #: end-effector (tip) position, (..., 2)
+    tip: np.ndarray
+    #: its Jacobian d tip / d q, (..., 2, n)
+    jac: np.ndarray
+    #: J'(q, q') q', the velocity part of the tip acceleration, (..., 2)
+    jdot_dq: np.ndarray
+
+
+def rigid_body(arm: Arm, q, dq=None, payload=None, dynamics: bool = True) -> RigidBody:
+    """M, C q' + G, tip position, tip Jacobian and J' q' of the links at a batch of states.
+
+    The one place the reference takes the arm's rigid-body model from: the law
+    and the placement of states use nothing else. ``q`` and ``dq`` (``dq``
+    zero by default) are (..., n); ``payload`` as in :func:`inverse_dynamics`.
+    ``dynamics=False`` skips ``M`` and ``h`` (kinematics only). M and h come
+    from one vectorised Newton-Euler pass over n + 1 columns: unit
+    accelerations without gravity (the columns of M) and ``(q', 0)`` with it.
+    """
     n = arm.n
-    zero = np.zeros(n)
-    return np.column_stack([inverse_dynamics(arm, q, zero, np.eye(n)[j], gravity=False, payload=payload)
-                            for j in range(n)])
+    q = np.asarray(q, dtype=float)
+    dq = np.zeros_like(q) if dq is None else np.asarray(dq, dtype=float)
+    q, dq = np.broadcast_arrays(q, dq)
+    lead = q.shape[:-1]
+    M = h = None
+    if dynamics:
+        cols_q = np.broadcast_to(q[..., None, :], (*lead, n + 1, n))
+        cols_dq = np.concatenate([np.zeros((*lead, n, n)), dq[..., None, :]], axis=-2)
+        cols_ddq = np.broadcast_to(np.vstack([np.eye(n), np.zeros((1, n))]), (*lead, n + 1, n))
+        weight = np.concatenate([np.zeros(n), [1.0]])
+        pay = _payload(payload)
+        if pay is not None:
+            pay = tuple(v[..., None] for v in pay)
+        tau = inverse_dynamics(arm, cols_q, cols_dq, cols_ddq, gravity=weight, payload=pay)
+        M = np.swapaxes(tau[..., :n, :], -1, -2)
+        h = tau[..., n, :]
+    theta, omega = np.cumsum(q, axis=-1), np.cumsum(dq, axis=-1)
+    s, c = np.sin(theta), np.cos(theta)
+    length = np.asarray(arm.length, dtype=float)
+    lx, ly = length * s, length * (-c)  # l_i u_i
+    tip = np.stack([np.sum(lx, axis=-1), np.sum(ly, axis=-1)], axis=-1)
+    # column j of the Jacobian: sum over i >= j of l_i u_i'
+    px, py = length * c, length * s
+    jx = np.cumsum(px[..., ::-1], axis=-1)[..., ::-1]
+    jy = np.cumsum(py[..., ::-1], axis=-1)[..., ::-1]
+    jac = np.stack([jx, jy], axis=-2)
+    om2 = omega ** 2
+    jdot_dq = -np.stack([np.sum(om2 * lx, axis=-1), np.sum(om2 * ly, axis=-1)], axis=-1)
+    return RigidBody(M=M, h=h, tip=tip, jac=jac, jdot_dq=jdot_dq)
+
+
+def mass_matrix(arm: Arm, q, payload=None) -> np.ndarray:
+    """D(q), (..., n, n) (:func:`rigid_body`)."""
+    return rigid_body(arm, q, None, payload).M
 
 
 def bias(arm: Arm, q, dq, payload=None) -> np.ndarray:
-    """C(q, q') q' + G(q)."""
-    return inverse_dynamics(arm, q, dq, np.zeros(arm.n), gravity=True, payload=payload)
+    """C(q, q') q' + G(q), (..., n) (:func:`rigid_body`)."""
+    return rigid_body(arm, q, dq, payload).h
 
 
 def motor_friction(arm: Arm, w) -> np.ndarray:
@@ -95,30 +168,47 @@ def joint_damping(arm: Arm, dq_m, dq) -> np.ndarray:
 
 
 def end_effector(arm: Arm, q) -> np.ndarray:
-    theta = np.cumsum(q)
-    return sum(arm.length[i] * _unit(theta[i]) for i in range(arm.n))
+    """Tip position, (..., 2) (:func:`rigid_body`)."""
+    return rigid_body(arm, q, dynamics=False).tip
 
 
 def end_effector_jacobian(arm: Arm, q) -> np.ndarray:
-    theta = np.cumsum(q)
-    cols = []
-    for j in range(arm.n):
-        cols.append(sum(arm.length[i] * _unit_prime(theta[i]) for i in range(j, arm.n)))
-    return np.column_stack(cols)
+    """Tip Jacobian, (..., 2, n) (:func:`rigid_body`)."""
+    return rigid_body(arm, q, dynamics=False).jac
 
 
 def end_effector_bias(arm: Arm, q, dq) -> np.ndarray:
-    """The J'(q, q') q' part of the end-effector acceleration."""
-    theta, omega = np.cumsum(q), np.cumsum(dq)
-    return -sum(arm.length[i] * omega[i] ** 2 * _unit(theta[i]) for i in range(arm.n))
+    """The J'(q, q') q' part of the end-effector acceleration, (..., 2) (:func:`rigid_body`)."""
+    return rigid_body(arm, q, dq, dynamics=False).jdot_dq
 
 
 # ---------------------------------------------------------------- tasks
 
 
 def _lambdify(exprs, names):
+    """NumPy functions of sympy expressions, vectorised: ``f(*args) -> (..., len(exprs))``.
+
+    Each expression is lambdified on its own, so that a constant entry is
+    broadcast to the batch like the others.
+    """
     syms = [sp.Symbol(s, real=True) for s in names]
-    return sp.lambdify(syms, sp.Matrix(exprs), modules="numpy")
+    funcs = [sp.lambdify(syms, e, modules="numpy") for e in exprs]
+
+    def f(*args):
+        shape = np.broadcast_shapes(*(np.shape(a) for a in args))
+        return np.stack([np.broadcast_to(np.asarray(g(*args), dtype=float), shape) for g in funcs], axis=-1)
+
+    return f
+
+
+def _col(v) -> np.ndarray:
+    """A number or a batch (...,) as (..., 1), to scale rows of (..., n)."""
+    return np.asarray(v, dtype=float)[..., None]
+
+
+def _mv(A, x) -> np.ndarray:
+    """Matrix times vector over a batch: (..., m, n) @ (..., n) -> (..., m)."""
+    return (A @ np.asarray(x)[..., None])[..., 0]
 
 
 @dataclass
@@ -128,6 +218,9 @@ class ReferenceTask:
     A task with run-time inputs is evaluated at a given ``r`` (value, rate and
     acceleration of each input): the inputs are sympy functions of ``t`` while
     the derivatives are taken, then replaced by the slots of ``r``.
+
+    Every method takes a batch: ``t`` (...,), ``q`` and ``dq`` (..., n), ``r``
+    (..., n_r) broadcast together (one state is a batch of one).
     """
 
     arm: Arm
@@ -169,53 +262,74 @@ class ReferenceTask:
             phi = A1 * dq - sp.Matrix([of_time(e.sym) for e in task.c])
             A = phi.jacobian(dq)
             b = -(phi.jacobian(q) * dq + phi.diff(t))
+            self._m = phi.shape[0]
             self._raw = [_lambdify([to_slots(v) for v in M], self._names + self._signals) for M in (phi, A, b)]
         if task.S:
             self._S = _lambdify([e.sym for e in task.S], self._names + self._signals)
 
-    def _r(self, r) -> list[float]:
+    def _r(self, r) -> list[np.ndarray]:
+        """The slots of ``r`` (..., n_r) as a list of (...,) arrays."""
         if not self._signals:
             return []
         if r is None:
             raise ValueError(f"task {self.task.name} takes run-time inputs {', '.join(self.task.inputs)}: give r")
-        r = np.asarray(r, dtype=float).reshape(-1)
-        if r.size != len(self._signals):
-            raise ValueError(f"r must have {len(self._signals)} entries, got {r.size}")
-        return list(r)
+        r = np.asarray(r, dtype=float)
+        if r.ndim == 0 or r.shape[-1] != len(self._signals):
+            raise ValueError(f"r must have {len(self._signals)} entries, got {r.size if r.ndim < 2 else r.shape}")
+        return list(np.moveaxis(r, -1, 0))
 
     def _ref_at(self, t, r=None):
-        return [np.asarray(f(t, *self._r(r)), dtype=float).reshape(-1) for f in self._ref]
+        t = np.asarray(t, dtype=float)
+        return [f(t, *self._r(r)) for f in self._ref]
 
     def desired(self, t, r=None):
         """``(f, f', f'')`` of the task's reference at ``t`` (``q_d``, ``q_d'`` or ``p_d``); ``None`` for raw."""
         return self._ref_at(t, r) if self.task.kind != "raw" else None
 
-    def evaluate(self, t, q, dq, k, signals=None):
-        """Return ``(A, b, z, S)`` at time ``t``; ``k`` is the slow constraint gain, ``signals`` the task's ``r``."""
+    def evaluate(self, t, q, dq, k, signals=None, body: RigidBody | None = None):
+        """Return ``(A, b, z, S)`` at time ``t``; ``k`` is the slow constraint gain, ``signals`` the task's ``r``.
+
+        ``A`` is (..., m, n), the others (..., m) and (..., n). ``body`` may pass
+        the arm's :func:`rigid_body` at ``(q, q')`` in (an end-effector task needs its kinematics).
+        """
         arm, n, kind = self.arm, self.arm.n, self.task.kind
+        t = np.asarray(t, dtype=float)
+        q, dq = np.asarray(q, dtype=float), np.asarray(dq, dtype=float)
         extra = self._r(signals)
+        lead = np.broadcast_shapes(t.shape, q.shape[:-1], dq.shape[:-1], np.shape(k), *(e.shape for e in extra))
+        kk = _col(k)
         if kind == "joint_angle":
             r, dr, ddr = self._ref_at(t, signals)
-            A = np.eye(n)
-            z = dq - dr + k * (q - r)
-            b = ddr + k * (dr - dq)
+            A = np.broadcast_to(np.eye(n), (*lead, n, n))
+            z = dq - dr + kk * (q - r)
+            b = ddr + kk * (dr - dq)
         elif kind == "joint_velocity":
             r, dr, _ = self._ref_at(t, signals)
-            A = np.eye(n)
+            A = np.broadcast_to(np.eye(n), (*lead, n, n))
             z = dq - r
             b = dr
         elif kind == "end_effector":
             p, dp, ddp = self._ref_at(t, signals)
-            A = end_effector_jacobian(arm, q)
-            z = A @ dq - dp - k * (p - end_effector(arm, q))
-            b = ddp + k * (dp - A @ dq) - end_effector_bias(arm, q, dq)
+            if body is None:
+                body = rigid_body(arm, q, dq, dynamics=False)
+            A = body.jac
+            Adq = _mv(A, dq)
+            z = Adq - dp - kk * (p - body.tip)
+            b = ddp + kk * (dp - Adq) - body.jdot_dq
         else:
-            args = (t, *q, *dq, *extra)
-            z = np.asarray(self._raw[0](*args), dtype=float).reshape(-1)
-            m = z.size
-            A = np.asarray(self._raw[1](*args), dtype=float).reshape(m, n)
-            b = np.asarray(self._raw[2](*args), dtype=float).reshape(-1)
-        S = np.asarray(self._S(t, *q, *dq, *extra), dtype=float).reshape(-1) if self.task.S else np.zeros(n)
+            args = (t, *np.moveaxis(q, -1, 0), *np.moveaxis(dq, -1, 0), *extra)
+            z = self._raw[0](*args)
+            m = self._m
+            A = self._raw[1](*args).reshape(*z.shape[:-1], m, n)
+            b = self._raw[2](*args)
+        shape = (*np.broadcast_shapes(lead, z.shape[:-1]),)
+        A = np.broadcast_to(A, (*shape, *A.shape[-2:]))
+        b, z = np.broadcast_to(b, (*shape, b.shape[-1])), np.broadcast_to(z, (*shape, z.shape[-1]))
+        if self.task.S:
+            args = (t, *np.moveaxis(q, -1, 0), *np.moveaxis(dq, -1, 0), *extra)
+            S = np.broadcast_to(self._S(*args), (*shape, n))
+        else:
+            S = np.zeros((*shape, n))
         return A, b, z, S
 
 
@@ -223,14 +337,16 @@ class ReferenceTask:
 
 
 def _pinv(Phi: np.ndarray, options: PinvOptions) -> np.ndarray:
+    """Pseudo-inverse of (..., m, n) matrices."""
     if options.method == "svd":
         return np.linalg.pinv(Phi, rcond=options.rcond)
-    m = Phi.shape[0]
-    return Phi.T @ np.linalg.inv(Phi @ Phi.T + options.damping**2 * np.eye(m))
+    m = Phi.shape[-2]
+    PhiT = np.swapaxes(Phi, -1, -2)
+    return PhiT @ np.linalg.inv(Phi @ PhiT + options.damping**2 * np.eye(m))
 
 
 class ReferenceController:
-    """The paper's law, evaluated in NumPy.
+    """The paper's law, evaluated in NumPy, at one state or at a batch of them.
 
     Parameters
     ----------
@@ -241,6 +357,11 @@ class ReferenceController:
         :meth:`~fjm_codegen.config.Task.reference_layout` and
         :meth:`~fjm_codegen.config.Task.parameter_layout`); ``p`` defaults to the
         configured gains and no payload. :meth:`bind` gives the same law at other values.
+        Either may hold one row per state of a batch, ``(N, n_r)`` and ``(N, n_p)``:
+        the law is then evaluated at ``N`` states at once (``t`` (N,), ``x`` (N, 4 n)).
+
+    Every method takes a batch (leading axes, broadcast together; one state is a
+    batch of one) and returns arrays with the same leading axes.
     """
 
     def __init__(self, arm: Arm, task: Task, pinv: PinvOptions, r=None, p=None, _task: ReferenceTask | None = None):
@@ -249,13 +370,18 @@ class ReferenceController:
         self.J = np.diag(arm.motor_inertia)
         self.K = np.diag(arm.stiffness)
         self.B = np.eye(arm.n)
-        self.r = None if r is None else np.asarray(r, dtype=float).reshape(-1)
+        self.r = None if r is None else np.asarray(r, dtype=float)
+        if self.r is not None and self.r.ndim == 0:
+            self.r = self.r.reshape(1)
+        #: the gains; with ``p`` rows bound, ``k`` and ``C1`` are arrays over the batch
         self.slow_gains, self.fast_gains, self.payload = task.slow, task.fast, None
         if p is not None:
-            p = np.asarray(p, dtype=float).reshape(-1)
-            if p.size != task.n_p:
-                raise ValueError(f"p must have {task.n_p} entries, got {p.size}")
-            values = dict(zip(task.parameter_layout(), p))
+            p = np.asarray(p, dtype=float)
+            if p.ndim == 0:
+                p = p.reshape(1)
+            if p.shape[-1] != task.n_p:
+                raise ValueError(f"p must have {task.n_p} entries, got {p.shape[-1]}")
+            values = {name: p[..., i] for i, name in enumerate(task.parameter_layout())}
             if "gains" in task.runtime:
                 self.slow_gains = type(task.slow)(k=values["k_slow"], C1=values["C1_slow"])
                 self.fast_gains = type(task.fast)(k=values["k_fast"], C1=values["C1_fast"])
@@ -264,36 +390,47 @@ class ReferenceController:
         self.p = p
 
     def bind(self, r=None, p=None) -> "ReferenceController":
-        """The same law at run-time inputs ``r`` and parameters ``p`` (the task's sympy work is shared)."""
+        """The same law at run-time inputs ``r`` and parameters ``p`` (the task's sympy work is shared).
+
+        ``r`` (N, n_r) and ``p`` (N, n_p) bind one row to each state of a batch.
+        """
         return ReferenceController(self.arm, self.task, self.pinv, r, p, _task=self._task)
 
-    def constraint(self, t: float, q, dq, r=None):
-        """``(A, b, z, S)`` of the task at ``(t, q, q')`` with the slow gain k (``r``: the bound inputs by default)."""
-        return self._task.evaluate(t, q, dq, self.slow_gains.k, self.r if r is None else r)
+    def take(self, index) -> "ReferenceController":
+        """The law bound to the rows ``index`` of the bound ``r`` and ``p`` (itself when they are not rows)."""
+        r = self.r[index] if self.r is not None and self.r.ndim > 1 else self.r
+        p = self.p[index] if self.p is not None and self.p.ndim > 1 else self.p
+        return self if r is self.r and p is self.p else self.bind(r, p)
 
-    def desired(self, t: float):
+    def constraint(self, t, q, dq, r=None, body: RigidBody | None = None):
+        """``(A, b, z, S)`` of the task at ``(t, q, q')`` with the slow gain k (``r``: the bound inputs by default)."""
+        return self._task.evaluate(t, q, dq, self.slow_gains.k, self.r if r is None else r, body)
+
+    def desired(self, t):
         """The task's reference ``(f, f', f'')`` at ``t`` (``None`` for a raw task)."""
         return self._task.desired(t, self.r)
 
-    def slow(self, t: float, q, dq, r=None) -> dict[str, np.ndarray]:
+    def slow(self, t, q, dq, r=None) -> dict[str, np.ndarray]:
         """The slow law, eq. (43), and the slow torque ``e_s = B u_s - J q''_s``."""
         n, arm, slow = self.arm.n, self.arm, self.slow_gains
-        A, b, z, S = self.constraint(t, q, dq, r)
-        M = self.J + mass_matrix(arm, q, self.payload)
+        q, dq = np.asarray(q, dtype=float), np.asarray(dq, dtype=float)
+        body = rigid_body(arm, q, dq, self.payload)
+        A, b, z, S = self.constraint(t, q, dq, r, body)
+        M = self.J + body.M
         friction = motor_friction(arm, dq)  # on the slow manifold the motor turns at q'
-        h = bias(arm, q, dq, self.payload) + friction
-        Minv_B = np.linalg.solve(M, self.B)
-        Minv_h = np.linalg.solve(M, h)
+        h = body.h + friction
+        Minv_B = np.linalg.solve(M, np.broadcast_to(self.B, M.shape))
+        Minv_h = np.linalg.solve(M, h[..., None])[..., 0]
         Phi = A @ Minv_B
         P = _pinv(Phi, self.pinv)
-        tau_n = P @ (b + A @ Minv_h) + (np.eye(n) - P @ Phi) @ S
-        tau_s = slow.C1 * (P @ z)
+        tau_n = _mv(P, b + _mv(A, Minv_h)) + _mv(np.eye(n) - P @ Phi, S)
+        tau_s = _col(slow.C1) * _mv(P, z)
         u_s = tau_n + tau_s
-        qdd_s = Minv_B @ u_s - Minv_h
-        e_s = self.B @ u_s - self.J @ qdd_s - friction
+        qdd_s = _mv(Minv_B, u_s) - Minv_h
+        e_s = _mv(self.B, u_s) - _mv(self.J, qdd_s) - friction
         return {"u_s": u_s, "e_s": e_s, "z": z, "A": A, "b": b, "Phi": Phi}
 
-    def slow_torque_rate(self, t: float, q, dq, ddq, step: float = 1e-4) -> np.ndarray:
+    def slow_torque_rate(self, t, q, dq, ddq, step: float = 1e-4) -> np.ndarray:
         """d e_s / dt along (1, q', q'') by a fourth-order central difference.
 
         Used by the corrected fast law; independent of the AD in law.py. The
@@ -303,44 +440,48 @@ class ReferenceController:
         stencil differentiates exactly.
         """
         r = self.r
+        t = np.asarray(t, dtype=float)
+        q, dq, ddq = (np.asarray(v, dtype=float) for v in (q, dq, ddq))
 
         def shifted(s):  # the inputs moved by s along their own derivatives, jerk zero
             if r is None or r.size == 0:
                 return None
-            out = r.copy()
-            out[0::3] = r[0::3] + s * r[1::3] + 0.5 * s * s * r[2::3]
-            out[1::3] = r[1::3] + s * r[2::3]
+            out = np.array(np.broadcast_to(r, (*np.shape(s), r.shape[-1])))
+            s = _col(s)
+            out[..., 0::3] = r[..., 0::3] + s * r[..., 1::3] + 0.5 * s * s * r[..., 2::3]
+            out[..., 1::3] = r[..., 1::3] + s * r[..., 2::3]
             return out
 
         def at(s):
-            return self.slow(t + s, q + s * dq, dq + s * ddq, shifted(s))["e_s"]
+            return self.slow(t + s, q + _col(s) * dq, dq + _col(s) * ddq, shifted(s))["e_s"]
 
-        h = step / max(1.0, np.max(np.abs(dq)))
-        return (8 * (at(h) - at(-h)) - (at(2 * h) - at(-2 * h))) / (12 * h)
+        h = step / np.maximum(1.0, np.max(np.abs(dq), axis=-1))
+        return (8 * (at(h) - at(-h)) - (at(2 * h) - at(-2 * h))) / (12 * _col(h))
 
-    def parts(self, t: float, x, slow: dict[str, np.ndarray] | None = None) -> dict[str, np.ndarray]:
+    def parts(self, t, x, slow: dict[str, np.ndarray] | None = None) -> dict[str, np.ndarray]:
         """Every intermediate of the law at ``(t, x)``; ``slow`` may pass ``self.slow(t, q, q')`` in."""
         n, arm = self.arm.n, self.arm
         x = np.asarray(x, dtype=float)
-        q, dq, q_m, dq_m = x[:n], x[n:2 * n], x[2 * n:3 * n], x[3 * n:]
+        q, dq, q_m, dq_m = x[..., :n], x[..., n:2 * n], x[..., 2 * n:3 * n], x[..., 3 * n:]
         fast = self.fast_gains
         if slow is None:
             slow = self.slow(t, q, dq)
         u_s, e_s = slow["u_s"], slow["e_s"]
         # fast law, eq. (46)
-        e = self.K @ (q_m - q)
+        e = _mv(self.K, q_m - q)
         e_f = e - e_s
         mu = 1.0 / np.min(arm.stiffness)
         K_mu = mu * self.K
-        de = self.K @ (dq_m - dq)
+        de = _mv(self.K, dq_m - dq)
         if self.task.fast_law == "corrected":
-            ddq = np.linalg.solve(mass_matrix(arm, q, self.payload),
-                                  e + joint_damping(arm, dq_m, dq) - bias(arm, q, dq, self.payload))
+            body = rigid_body(arm, q, dq, self.payload)
+            ddq = np.linalg.solve(body.M, (e + joint_damping(arm, dq_m, dq) - body.h)[..., None])[..., 0]
             de = de - self.slow_torque_rate(t, q, dq, ddq)
         de_f = np.sqrt(mu) * de
         Jinv_Kmu = np.linalg.inv(self.J) @ K_mu
         P_f = _pinv(Jinv_Kmu @ self.B, self.pinv)
-        u_f = P_f @ (-fast.k * de_f + Jinv_Kmu @ e_f) + fast.C1 * (P_f @ (de_f + fast.k * e_f))
+        k_f, c1_f = _col(fast.k), _col(fast.C1)
+        u_f = _mv(P_f, -k_f * de_f + _mv(Jinv_Kmu, e_f)) + c1_f * _mv(P_f, de_f + k_f * e_f)
         # what the motor loses beyond the slow model's friction
         u_f = u_f + motor_friction(arm, dq_m) - motor_friction(arm, dq) + joint_damping(arm, dq_m, dq)
         u_raw = u_s + u_f
@@ -348,6 +489,6 @@ class ReferenceController:
         u = np.clip(u_raw, -limit, limit)
         return {**slow, "u": u, "u_raw": u_raw, "u_f": u_f, "e_f": e_f, "de_f": de_f}
 
-    def __call__(self, t: float, x) -> np.ndarray:
+    def __call__(self, t, x) -> np.ndarray:
         """Torques ``u`` (N m, clipped) at time ``t`` and state ``x``."""
         return self.parts(t, x)["u"]

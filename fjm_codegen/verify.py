@@ -27,7 +27,7 @@ import numpy as np
 
 from .config import Config
 from .harness import CompiledController
-from .reference import ReferenceController, bias, end_effector, end_effector_jacobian, mass_matrix
+from .reference import ReferenceController, rigid_body
 
 TOLERANCE = 1e-9
 #: The corrected fast law's reference differentiates e_s by finite differences
@@ -93,77 +93,115 @@ def torque_limits(arm) -> np.ndarray:
     return np.broadcast_to(np.asarray(arm.torque_limit, dtype=float), (arm.n,)).copy()
 
 
-def _task_angles(reference: ReferenceController, t: float, rng: np.random.Generator) -> np.ndarray:
-    """Link angles where the task puts the arm at ``t``: on ``q_d(t)``, on ``p_d(t)``, or anywhere."""
+def _task_angles(reference: ReferenceController, t: np.ndarray, rng: np.random.Generator) -> np.ndarray:
+    """Link angles (N, n) where the task puts the arm at times ``t`` (N,): on ``q_d(t)``, on ``p_d(t)``, or anywhere.
+
+    On ``p_d(t)`` by damped least-squares inverse kinematics from a random
+    pose, all states at once (each stops when its step falls below 1e-6 rad).
+    """
     arm, n, kind = reference.arm, reference.arm.n, reference.task.kind
+    count = len(t)
     if kind == "joint_angle":
-        return reference.desired(t)[0].copy()
-    if kind == "end_effector":  # damped least-squares inverse kinematics from a random pose
-        p = reference.desired(t)[0]
-        q = rng.uniform(-np.pi, np.pi, n)
+        return np.array(np.broadcast_to(reference.desired(t)[0], (count, n)))
+    if kind == "end_effector":
+        p = np.broadcast_to(reference.desired(t)[0], (count, 2))
+        q = rng.uniform(-np.pi, np.pi, (count, n))
         damping = 1e-4 * max(sum(arm.length), 1e-12) ** 2
+        active = np.arange(count)
         for _ in range(40):
-            jac = end_effector_jacobian(arm, q)
-            err = p - end_effector(arm, q)
-            step = jac.T @ np.linalg.solve(jac @ jac.T + damping * np.eye(2), err)
-            q = q + step * min(1.0, 0.5 / max(np.max(np.abs(step)), 1e-300))
-            if np.max(np.abs(step)) < 1e-6:  # the spread added next is far larger
+            body = rigid_body(arm, q[active], dynamics=False)
+            jac = body.jac
+            err = p[active] - body.tip
+            w = np.linalg.solve(jac @ np.swapaxes(jac, -1, -2) + damping * np.eye(2), err[..., None])
+            step = (np.swapaxes(jac, -1, -2) @ w)[..., 0]
+            size = np.max(np.abs(step), axis=-1)
+            q[active] += step * np.minimum(1.0, 0.5 / np.maximum(size, 1e-300))[:, None]
+            active = active[size >= 1e-6]  # the spread added next is far larger
+            if not active.size:
                 break
         return (q + np.pi) % (2 * np.pi) - np.pi
     if kind == "joint_velocity":  # q_d' fixes only the rates
-        return rng.uniform(-np.pi, np.pi, n)
-    return rng.uniform(-1.0, 1.0, n)  # raw: no position to aim at
+        return rng.uniform(-np.pi, np.pi, (count, n))
+    return rng.uniform(-1.0, 1.0, (count, n))  # raw: no position to aim at
 
 
 def _stretch(q: np.ndarray, rng: np.random.Generator) -> None:
-    """Make the second link stretched: exactly (a quarter of those with every angle zero) or nearly."""
-    if rng.random() < 0.5:
-        q[1] = 0.0
-        if rng.random() < 0.25:
-            q[:] = 0.0
-    else:
-        q[1] = rng.choice([-1, 1]) * 10 ** rng.uniform(-9, -3)
+    """Make the second link of each row stretched: exactly (a quarter of those with every angle zero) or nearly."""
+    count = q.shape[0]
+    exact = rng.random(count) < 0.5
+    zero = exact & (rng.random(count) < 0.25)
+    near = rng.choice([-1, 1], count) * 10 ** rng.uniform(-9, -3, count)
+    q[:, 1] = np.where(exact, 0.0, near)
+    q[zero] = 0.0
 
 
-def _near_manifold(reference: ReferenceController, t: float, rng: np.random.Generator, singular: bool):
-    """One state near the slow manifold (see :func:`sample_states`)."""
-    arm, n = reference.arm, reference.arm.n
+def _near_manifold(reference: ReferenceController, t: np.ndarray, rng: np.random.Generator,
+                   singular: np.ndarray) -> np.ndarray:
+    """States (N, 4 n) near the slow manifold at times ``t`` (N,), all at once (see :func:`sample_states`).
+
+    ``reference`` is the law, or the law bound to one row of ``r`` and ``p``
+    per state; ``singular`` (N,) marks the states whose second link is stretched.
+    """
+    arm, n, count = reference.arm, reference.arm.n, len(t)
     K, limit = np.asarray(arm.stiffness), torque_limits(arm)
     corrected = reference.task.fast_law == "corrected"
-    spread = 10 ** rng.uniform(np.log10(SPREAD_MIN), 0.0)
+    spread = 10 ** rng.uniform(np.log10(SPREAD_MIN), 0.0, count)
+    q, dq = np.zeros((count, n)), np.zeros((count, n))
+
+    def angles(rows):
+        ref = reference.take(rows)
+        qa = _task_angles(ref, t[rows], rng) + spread[rows, None] * rng.normal(0.0, 0.2, (len(rows), n))
+        stretched = np.flatnonzero(singular[rows])
+        if stretched.size:
+            qs = qa[stretched]
+            _stretch(qs, rng)
+            qa[stretched] = qs
+        return qa
+
+    todo = np.arange(count)
     for _ in range(4):  # shrink the spread while the slow torque alone exceeds the limit
-        while True:
-            q = _task_angles(reference, t, rng) + spread * rng.normal(0.0, 0.2, n)
-            if singular:
-                _stretch(q, rng)
-            if not corrected or np.linalg.cond(reference.slow(t, q, np.zeros(n))["Phi"]) <= MAX_COND_CORRECTED:
-                break
-        A, _, z0, _ = reference.constraint(t, q, np.zeros(n))
-        dq = np.linalg.pinv(A) @ (-z0)  # on the constraint (z = 0 for constraints linear in q')
-        dq *= min(1.0, MAX_RATE / max(np.max(np.abs(dq)), 1e-300))
-        dq += spread * rng.normal(0.0, 0.2, n)
-        slow = reference.slow(t, q, dq)
-        if np.all(np.abs(slow["u_s"]) < limit):
+        qa = angles(todo)
+        if corrected:  # redraw the poses where the reference's finite differences are not trusted
+            ill = np.arange(len(todo))
+            while ill.size:
+                zero = np.zeros((len(ill), n))
+                cond = np.linalg.cond(reference.take(todo[ill]).slow(t[todo[ill]], qa[ill], zero)["Phi"])
+                ill = ill[~(cond <= MAX_COND_CORRECTED)]
+                if ill.size:
+                    qa[ill] = angles(todo[ill])
+        ref = reference.take(todo)
+        A, _, z0, _ = ref.constraint(t[todo], qa, np.zeros((len(todo), n)))
+        dqa = (np.linalg.pinv(A) @ (-z0)[..., None])[..., 0]  # on the constraint (z = 0 for constraints linear in q')
+        dqa *= np.minimum(1.0, MAX_RATE / np.maximum(np.max(np.abs(dqa), axis=-1), 1e-300))[:, None]
+        dqa += spread[todo, None] * rng.normal(0.0, 0.2, (len(todo), n))
+        q[todo], dq[todo] = qa, dqa
+        within = np.all(np.abs(ref.slow(t[todo], qa, dqa)["u_s"]) < limit, axis=-1)
+        todo = todo[~within]
+        spread[todo] /= 4
+        if not todo.size:
             break
-        spread /= 4
+    slow = reference.slow(t, q, dq)
     e_s = slow["e_s"]
-    rate = np.zeros(n)  # deflection rate on the manifold: the corrected law's e_s'
+    rate = np.zeros((count, n))  # deflection rate on the manifold: the corrected law's e_s'
     if corrected:
-        ddq = np.linalg.solve(mass_matrix(arm, q, reference.payload), e_s - bias(arm, q, dq, reference.payload))
+        body = rigid_body(arm, q, dq, reference.payload)
+        ddq = np.linalg.solve(body.M, (e_s - body.h)[..., None])[..., 0]
         rate = reference.slow_torque_rate(t, q, dq, ddq)
-    e_f = spread * limit * rng.normal(0.0, 1.0, n)  # off the manifold: deflection and its rate
-    de_f = spread * limit * reference.fast_gains.k * rng.normal(0.0, 1.0, n)
+    scale = spread[:, None] * limit
+    e_f = scale * rng.normal(0.0, 1.0, (count, n))  # off the manifold: deflection and its rate
+    de_f = scale * np.asarray(reference.fast_gains.k, dtype=float)[..., None] * rng.normal(0.0, 1.0, (count, n))
 
     def state(f):
-        return np.concatenate([q, dq, q + (e_s + f * e_f) / K, dq + (rate + f * de_f) / K])
+        f = f[:, None]
+        return np.concatenate([q, dq, q + (e_s + f * e_f) / K, dq + (rate + f * de_f) / K], axis=-1)
 
     # The fast torque is linear in (e_f, e_f'): scale them so that u_s + u_f stays below the limit.
     u_s = slow["u_s"]
-    u_f = reference.parts(t, state(1.0), slow)["u_raw"] - u_s
+    u_f = reference.parts(t, state(np.ones(count)), slow)["u_raw"] - u_s
     with np.errstate(divide="ignore", invalid="ignore"):
         room = np.where(u_f != 0, (limit - np.sign(u_f) * u_s) / np.abs(u_f), np.inf)
-    f_max = float(np.min(room))
-    f = 1.0 if f_max > 1.0 else max(f_max, 0.0) * rng.uniform(0.1, 0.9)
+    f_max = np.min(room, axis=-1)
+    f = np.where(f_max > 1.0, 1.0, np.maximum(f_max, 0.0) * rng.uniform(0.1, 0.9, count))
     return state(f)
 
 
@@ -208,12 +246,17 @@ def sample_runtime(reference: ReferenceController, count: int, rng: np.random.Ge
     return r, p
 
 
-def sample_states(reference: ReferenceController, count: int, rng: np.random.Generator, bound=None):
+def sample_states(reference: ReferenceController, count: int, rng: np.random.Generator,
+                  bound: ReferenceController | None = None):
     """Draw ``count`` test states: returns ``(t, x, singular_mask)``.
 
     For a task with run-time inputs or parameters, draw them first with
-    :func:`sample_runtime` and pass ``reference`` bound to each state's
-    (:func:`sample_states_runtime` does both).
+    :func:`sample_runtime` and pass ``bound``, the reference bound to one row
+    of ``r`` and ``p`` per state (``reference.bind(r, p)``;
+    :func:`sample_states_runtime` does both).
+
+    The states are placed all at once, in NumPy arrays (the reference takes
+    batches), not one by one.
 
     ``t`` is uniform in [0, 20] s. Three families:
 
@@ -252,41 +295,48 @@ def sample_states(reference: ReferenceController, count: int, rng: np.random.Gen
     far = draw < FAR_SHARE
     singular = (draw >= FAR_SHARE) & (draw < FAR_SHARE + singular_share)
     x = np.zeros((count, 4 * n))
-    for i in range(count):
-        if far[i]:
-            q = rng.uniform(-np.pi, np.pi, n)
-            dq = rng.normal(0.0, 1.5, n)
-            x[i] = np.concatenate([q, dq, q + rng.normal(0.0, 1e-2, n), dq + rng.normal(0.0, 0.1, n)])
-        else:
-            x[i] = _near_manifold(reference if bound is None else bound[i], t[i], rng, singular[i])
+    rows = np.flatnonzero(far)
+    q = rng.uniform(-np.pi, np.pi, (rows.size, n))
+    dq = rng.normal(0.0, 1.5, (rows.size, n))
+    x[rows] = np.concatenate([q, dq, q + rng.normal(0.0, 1e-2, (rows.size, n)),
+                              dq + rng.normal(0.0, 0.1, (rows.size, n))], axis=-1)
+    rows = np.flatnonzero(~far)
+    if rows.size:
+        x[rows] = _near_manifold((reference if bound is None else bound).take(rows), t[rows], rng, singular[rows])
     return t, x, singular
 
 
 def sample_states_runtime(reference: ReferenceController, count: int, rng: np.random.Generator):
     """:func:`sample_runtime` then :func:`sample_states` at those values: ``(t, x, singular, r, p)``."""
     r, p = sample_runtime(reference, count, rng)
-    bound = [reference.bind(r[i], p[i] if reference.task.runtime else None) for i in range(count)]
+    bound = reference.bind(r, p if reference.task.runtime else None)
     t, x, singular = sample_states(reference, count, rng, bound)
     return t, x, singular, r, p
 
 
-def _kept_condition(Phi: np.ndarray, pinv) -> float:
-    """Condition number of the part of ``Phi`` its pseudo-inverse inverts.
+def _kept_condition(Phi: np.ndarray, pinv) -> np.ndarray:
+    """Condition number of the part of each ``Phi`` (..., m, n) its pseudo-inverse inverts, (...,).
 
     Moore-Penrose: the largest over the smallest singular value above the
     cutoff; damped least squares: the largest over max(smallest, damping).
     """
     sv = np.linalg.svd(Phi, compute_uv=False)
-    if sv[0] == 0:
-        return 1.0
-    if pinv.method == "svd":
-        return float(sv[0] / sv[sv > pinv.rcond * sv[0]].min())
-    return float(sv[0] / max(sv[-1], pinv.damping))
+    top = sv[..., 0]
+    with np.errstate(divide="ignore", invalid="ignore"):
+        if pinv.method == "svd":
+            kept = np.where(sv > pinv.rcond * top[..., None], sv, np.inf).min(axis=-1)
+            cond = top / kept
+        else:
+            cond = top / np.maximum(sv[..., -1], pinv.damping)
+    return np.where(top == 0, 1.0, cond)
 
 
 def compare(controller: CompiledController, reference: ReferenceController, t, x, singular,
             tolerance: float = TOLERANCE, raw_tolerance: float | None = None, r=None, p=None) -> VerifyResult:
-    """Compare at the states ``(t, x)`` (and run-time ``r``, ``p`` rows, for a controller that takes them)."""
+    """Compare at the states ``(t, x)`` (and run-time ``r``, ``p`` rows, for a controller that takes them).
+
+    The controller is called once for the whole batch, and so is the reference.
+    """
     raw = getattr(controller, "has_raw", False)
     task = reference.task
     rp = {}
@@ -300,22 +350,19 @@ def compare(controller: CompiledController, reference: ReferenceController, t, x
         status, u_c = controller.batch(t, x, **rp)
     limit = torque_limits(reference.arm)
     floor = 1e-3 * float(np.min(limit))
-    errors = np.zeros(len(t))
-    raw_errors = np.zeros(len(t))
-    raw_used = np.zeros(len(t))
-    unsaturated = np.zeros(len(t), dtype=bool)
-    for i in range(len(t)):
-        ref = reference.bind(r[i] if task.inputs else None, p[i] if task.runtime else None) if rp else reference
-        parts = ref.parts(t[i], x[i])
-        u_r = parts["u"]
-        scale = max(np.max(np.abs(u_r)), floor)
-        errors[i] = np.max(np.abs(u_c[i] - u_r)) / scale
-        unsaturated[i] = np.all(np.abs(parts["u_raw"]) < limit)
+    ref = reference.bind(rp.get("r"), rp.get("p")) if rp else reference
+    with np.errstate(all="ignore"):  # a non-finite torque counts as an infinite error below
+        parts = ref.parts(np.asarray(t, dtype=float), np.asarray(x, dtype=float))
+        u_r, u_raw_r = parts["u"], parts["u_raw"]
+        errors = np.max(np.abs(u_c - u_r), axis=-1) / np.maximum(np.max(np.abs(u_r), axis=-1), floor)
+        unsaturated = np.all(np.abs(u_raw_r) < limit, axis=-1)
+        raw_errors = np.zeros(len(t))
+        raw_used = np.zeros(len(t))
         if raw:
-            raw_scale = max(np.max(np.abs(parts["u_raw"])), floor)
-            raw_errors[i] = np.max(np.abs(u_raw_c[i] - parts["u_raw"])) / raw_scale
+            raw_scale = np.maximum(np.max(np.abs(u_raw_r), axis=-1), floor)
+            raw_errors = np.max(np.abs(u_raw_c - u_raw_r), axis=-1) / raw_scale
             cond = _kept_condition(parts["Phi"], reference.pinv)
-            raw_used[i] = raw_errors[i] / ((raw_tolerance or tolerance) + RAW_COND_FACTOR * np.finfo(float).eps * cond)
+            raw_used = raw_errors / ((raw_tolerance or tolerance) + RAW_COND_FACTOR * np.finfo(float).eps * cond)
     errors[~np.isfinite(errors)] = np.inf
     raw_errors[~np.isfinite(raw_errors)] = np.inf
     raw_used[~np.isfinite(raw_used)] = np.inf

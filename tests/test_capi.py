@@ -218,15 +218,17 @@ def test_per_joint_limits_in_law_header_and_c(tmp_path):
     rng = np.random.default_rng(8)
     t, x, singular = sample_states(ref, 2000, rng)
     # plus broad states with motor deflections of up to +-500 N m: both joints across their limits
-    q, dq = rng.uniform(-np.pi, np.pi, (1000, 2)), rng.uniform(-2.0, 2.0, (1000, 2))
-    broad = np.hstack([q, dq, q + rng.uniform(-0.05, 0.05, (1000, 2)), dq + rng.uniform(-2.0, 2.0, (1000, 2))])
-    t, x = np.concatenate([t, rng.uniform(0.0, 10.0, 1000)]), np.vstack([x, broad])
+    # (about one in a thousand has joint 1 clipped and joint 0 between the limits, so draw 8000)
+    q, dq = rng.uniform(-np.pi, np.pi, (8000, 2)), rng.uniform(-2.0, 2.0, (8000, 2))
+    broad = np.hstack([q, dq, q + rng.uniform(-0.05, 0.05, (8000, 2)), dq + rng.uniform(-2.0, 2.0, (8000, 2))])
+    t, x = np.concatenate([t, rng.uniform(0.0, 10.0, 8000)]), np.vstack([x, broad])
     status, u, u_raw = compiled.batch_raw(t, x)
     assert np.all(status == 0)
     assert np.abs(u[:, 0]).max() == 300.0 and np.abs(u[:, 1]).max() == 150.0
     # joint 1 is held at 150 while joint 0 is free between 150 and 300: a per-joint clip, not a common one
     assert np.any((np.abs(u[:, 1]) == 150.0) & (np.abs(u[:, 0]) > 150.0) & (np.abs(u[:, 0]) < 300.0))
-    errors = [_rel_err(u[i], ref(t[i], x[i]), cfg.arm.torque_limit) for i in range(len(t))]
+    u_ref = ref(t, x)  # the reference takes the batch at once
+    errors = [_rel_err(u[i], u_ref[i], cfg.arm.torque_limit) for i in range(len(t))]
     assert max(errors) <= TOLERANCE
     result = verify_controller(cfg, "ellipse", compiled, samples=500, seed=1)
     assert result.passed, result.summary()
