@@ -37,122 +37,132 @@ def _payload(payload):
     return m_p, c_p, i_p
 
 
-def inverse_dynamics(arm: Arm, q, dq, ddq, gravity=True, payload=None) -> np.ndarray:
-    """Joint torques of the rigid links by recursive Newton-Euler (planar chain).
-
-    ``q``, ``dq``, ``ddq`` are (..., n) and broadcast together; ``gravity`` is a
-    bool or a weight per batch entry (0 or 1: gravity as a base acceleration
-    of ``weight * arm.gravity``). ``payload = (mass, centre, inertia)`` is a
-    rigid body on the last link, its centre ``centre`` m from the last joint
-    along the link; each may be a number or an array over the batch.
-    """
+def _newton_euler(arm: Arm, s, c, omega, alpha, g, payload, shape) -> np.ndarray:
+    """The recursion of :func:`inverse_dynamics` on ``sin``/``cos`` of the absolute angles, their rates and
+    accelerations (all broadcasting to ``shape`` = (..., n)) and the base acceleration ``g`` (...,)."""
     n = arm.n
-    q, dq, ddq = np.broadcast_arrays(*(np.asarray(v, dtype=float) for v in (q, dq, ddq)))
-    theta, omega, alpha = np.cumsum(q, axis=-1), np.cumsum(dq, axis=-1), np.cumsum(ddq, axis=-1)
-    lead = q.shape[:-1]
-    s, c = np.sin(theta), np.cos(theta)
-    ux, uy = s, -c  # unit vector along link i, and its derivative (c, s)
-    # gravity as base acceleration
-    ax = np.zeros(lead)
-    ay = np.broadcast_to(arm.gravity * np.asarray(gravity, dtype=float), lead) + 0.0
     om2 = omega ** 2
-    # alpha up - omega^2 u, per link
-    ex = alpha * c - om2 * ux
-    ey = alpha * s - om2 * uy
+    # alpha u' - omega^2 u per link, with u = (sin, -cos) along the link and u' = (cos, sin)
+    ex = alpha * c - om2 * s
+    ey = alpha * s + om2 * c
+    ax, ay = 0.0, g  # gravity as base acceleration
     acx, acy = [], []
     for i in range(n):
-        acx.append(ax + arm.com[i] * ex[..., i])
-        acy.append(ay + arm.com[i] * ey[..., i])
-        ax = ax + arm.length[i] * ex[..., i]
-        ay = ay + arm.length[i] * ey[..., i]
-    payload = _payload(payload)
-    tau = np.empty(q.shape)
+        exi, eyi = ex[..., i], ey[..., i]
+        acx.append(ax + arm.com[i] * exi)
+        acy.append(ay + arm.com[i] * eyi)
+        ax = ax + arm.length[i] * exi
+        ay = ay + arm.length[i] * eyi
+    tau = np.empty(shape)
     fx = fy = n_next = 0.0
     for i in reversed(range(n)):
         m, ci, li = arm.mass[i], arm.com[i], arm.length[i]
+        si, mci = s[..., i], c[..., i]
         max_, may = m * acx[i], m * acy[i]
         f_x, f_y = max_ + fx, may + fy
-        moment = (n_next + arm.inertia[i] * alpha[..., i]
-                  + ((ci * ux[..., i]) * may - (ci * uy[..., i]) * max_)
-                  + ((li * ux[..., i]) * fy - (li * uy[..., i]) * fx))
+        # moment: n_next + I alpha + r_com x (m a_com) + r_next x f_next, r = (l sin, -l cos)
+        moment = n_next + arm.inertia[i] * alpha[..., i] + ((ci * si) * may + (ci * mci) * max_) \
+            + ((li * si) * fy + (li * mci) * fx)
         if payload is not None and i == n - 1:
             m_p, c_p, i_p = payload
             apx = acx[i] + (c_p - ci) * ex[..., i]
             apy = acy[i] + (c_p - ci) * ey[..., i]
             f_x = f_x + m_p * apx
             f_y = f_y + m_p * apy
-            moment = moment + i_p * alpha[..., i] + ((c_p * ux[..., i]) * (m_p * apy) - (c_p * uy[..., i]) * (m_p * apx))
+            moment = moment + i_p * alpha[..., i] + ((c_p * si) * (m_p * apy) + (c_p * mci) * (m_p * apx))
         tau[..., i] = moment
         fx, fy, n_next = f_x, f_y, moment
     return tau
+
+
+def inverse_dynamics(arm: Arm, q, dq, ddq, gravity=True, payload=None) -> np.ndarray:
+    """Joint torques of the rigid links by recursive Newton-Euler (planar chain).
+
+    ``q``, ``dq``, ``ddq`` are (..., n) and broadcast together. ``payload =
+    (mass, centre, inertia)`` is a rigid body on the last link, its centre
+    ``centre`` m from the last joint along the link; each may be a number or
+    an array over the batch.
+    """
+    q, dq, ddq = (np.asarray(v, dtype=float) for v in (q, dq, ddq))
+    shape = np.broadcast_shapes(q.shape, dq.shape, ddq.shape)
+    theta = np.add.accumulate(q, axis=-1)
+    omega, alpha = np.add.accumulate(dq, axis=-1), np.add.accumulate(ddq, axis=-1)
+    g = arm.gravity if gravity else 0.0
+    return _newton_euler(arm, np.sin(theta), np.cos(theta), omega, alpha, g, _payload(payload), shape)
 
 
 @dataclass(frozen=True)
 class RigidBody:
     """The rigid-body terms of the links at a batch of states (leading shape ``...``)."""
 
-    #: link mass matrix D(q) (payload included), (..., n, n); None when only the kinematics were asked for
+    #: link mass matrix D(q) (payload included), (..., n, n); None with ``dynamics=False``
     M: np.ndarray | None
-    #: C(q, q') q' + G(q), (..., n); None when only the kinematics were asked for
+    #: C(q, q') q' + G(q), (..., n); None with ``dynamics=False``
     h: np.ndarray | None
-    #: end-effector (tip) position, (..., 2)
-    tip: np.ndarray
-    #: its Jacobian d tip / d q, (..., 2, n)
-    jac: np.ndarray
-    #: J'(q, q') q', the velocity part of the tip acceleration, (..., 2)
-    jdot_dq: np.ndarray
+    #: end-effector (tip) position, (..., 2); None with ``kinematics=False``
+    tip: np.ndarray | None
+    #: its Jacobian d tip / d q, (..., 2, n); None with ``kinematics=False``
+    jac: np.ndarray | None
+    #: J'(q, q') q', the velocity part of the tip acceleration, (..., 2); None with ``kinematics=False``
+    jdot_dq: np.ndarray | None
 
 
-def rigid_body(arm: Arm, q, dq=None, payload=None, dynamics: bool = True) -> RigidBody:
+def rigid_body(arm: Arm, q, dq=None, payload=None, dynamics: bool = True, kinematics: bool = True) -> RigidBody:
     """M, C q' + G, tip position, tip Jacobian and J' q' of the links at a batch of states.
 
-    The one place the reference takes the arm's rigid-body model from: the law
-    and the placement of states use nothing else. ``q`` and ``dq`` (``dq``
-    zero by default) are (..., n); ``payload`` as in :func:`inverse_dynamics`.
-    ``dynamics=False`` skips ``M`` and ``h`` (kinematics only). M and h come
-    from one vectorised Newton-Euler pass over n + 1 columns: unit
-    accelerations without gravity (the columns of M) and ``(q', 0)`` with it.
+    The one place the reference takes the arm's rigid-body model from: the law,
+    the placement of states and the helpers below use nothing else. ``q`` and
+    ``dq`` (zero by default) are (..., n); ``payload`` as in
+    :func:`inverse_dynamics`. ``dynamics=False`` skips ``M`` and ``h``,
+    ``kinematics=False`` the tip terms. M and h come from one Newton-Euler pass
+    over n + 1 columns: unit link accelerations without gravity (the columns
+    of M), then ``(q', 0)`` with gravity (C q' + G).
     """
     n = arm.n
     q = np.asarray(q, dtype=float)
-    dq = np.zeros_like(q) if dq is None else np.asarray(dq, dtype=float)
-    q, dq = np.broadcast_arrays(q, dq)
+    dq = np.zeros(q.shape) if dq is None else np.asarray(dq, dtype=float)
+    if dq.shape != q.shape:
+        q, dq = np.broadcast_arrays(q, dq)
     lead = q.shape[:-1]
-    M = h = None
+    theta = np.add.accumulate(q, axis=-1)
+    omega = np.add.accumulate(dq, axis=-1)
+    s, c = np.sin(theta), np.cos(theta)
+    M = h = tip = jac = jdot_dq = None
     if dynamics:
-        cols_q = np.broadcast_to(q[..., None, :], (*lead, n + 1, n))
-        cols_dq = np.concatenate([np.zeros((*lead, n, n)), dq[..., None, :]], axis=-2)
-        cols_ddq = np.broadcast_to(np.vstack([np.eye(n), np.zeros((1, n))]), (*lead, n + 1, n))
-        weight = np.concatenate([np.zeros(n), [1.0]])
+        omega_cols = np.zeros((*lead, n + 1, n))
+        omega_cols[..., n, :] = omega
+        alpha_cols = np.vstack([np.triu(np.ones((n, n))), np.zeros((1, n))])  # cumulated unit accelerations
+        weight = np.zeros(n + 1)
+        weight[n] = arm.gravity
         pay = _payload(payload)
         if pay is not None:
             pay = tuple(v[..., None] for v in pay)
-        tau = inverse_dynamics(arm, cols_q, cols_dq, cols_ddq, gravity=weight, payload=pay)
+        tau = _newton_euler(arm, s[..., None, :], c[..., None, :], omega_cols, alpha_cols, weight, pay,
+                            (*lead, n + 1, n))
         M = np.swapaxes(tau[..., :n, :], -1, -2)
         h = tau[..., n, :]
-    theta, omega = np.cumsum(q, axis=-1), np.cumsum(dq, axis=-1)
-    s, c = np.sin(theta), np.cos(theta)
-    length = np.asarray(arm.length, dtype=float)
-    lx, ly = length * s, length * (-c)  # l_i u_i
-    tip = np.stack([np.sum(lx, axis=-1), np.sum(ly, axis=-1)], axis=-1)
-    # column j of the Jacobian: sum over i >= j of l_i u_i'
-    px, py = length * c, length * s
-    jx = np.cumsum(px[..., ::-1], axis=-1)[..., ::-1]
-    jy = np.cumsum(py[..., ::-1], axis=-1)[..., ::-1]
-    jac = np.stack([jx, jy], axis=-2)
-    om2 = omega ** 2
-    jdot_dq = -np.stack([np.sum(om2 * lx, axis=-1), np.sum(om2 * ly, axis=-1)], axis=-1)
+    if kinematics:
+        length = np.asarray(arm.length, dtype=float)
+        lx, ly = length * s, -(length * c)  # l_i u_i
+        om2 = omega ** 2
+        tip = np.empty((*lead, 2))
+        tip[..., 0], tip[..., 1] = lx.sum(axis=-1), ly.sum(axis=-1)
+        jac = np.empty((*lead, 2, n))  # column j: sum over i >= j of l_i u_i'
+        jac[..., 0, :] = np.add.accumulate((length * c)[..., ::-1], axis=-1)[..., ::-1]
+        jac[..., 1, :] = np.add.accumulate(lx[..., ::-1], axis=-1)[..., ::-1]
+        jdot_dq = np.empty((*lead, 2))
+        jdot_dq[..., 0], jdot_dq[..., 1] = -(om2 * lx).sum(axis=-1), -(om2 * ly).sum(axis=-1)
     return RigidBody(M=M, h=h, tip=tip, jac=jac, jdot_dq=jdot_dq)
 
 
 def mass_matrix(arm: Arm, q, payload=None) -> np.ndarray:
     """D(q), (..., n, n) (:func:`rigid_body`)."""
-    return rigid_body(arm, q, None, payload).M
+    return rigid_body(arm, q, None, payload, kinematics=False).M
 
 
 def bias(arm: Arm, q, dq, payload=None) -> np.ndarray:
     """C(q, q') q' + G(q), (..., n) (:func:`rigid_body`)."""
-    return rigid_body(arm, q, dq, payload).h
+    return rigid_body(arm, q, dq, payload, kinematics=False).h
 
 
 def motor_friction(arm: Arm, w) -> np.ndarray:
@@ -195,10 +205,24 @@ def _lambdify(exprs, names):
     funcs = [sp.lambdify(syms, e, modules="numpy") for e in exprs]
 
     def f(*args):
-        shape = np.broadcast_shapes(*(np.shape(a) for a in args))
-        return np.stack([np.broadcast_to(np.asarray(g(*args), dtype=float), shape) for g in funcs], axis=-1)
+        shape = _shape(args)
+        out = np.empty((*shape, len(funcs)))
+        for j, g in enumerate(funcs):
+            out[..., j] = g(*args)
+        return out
 
     return f
+
+
+def _shape(args) -> tuple[int, ...]:
+    """The broadcast shape of ``args``."""
+    return np.broadcast(*args).shape if 0 < len(args) <= 32 else np.broadcast_shapes(*(np.shape(a) for a in args))
+
+
+def _to(a: np.ndarray, lead: tuple[int, ...], core: int) -> np.ndarray:
+    """``a`` broadcast to ``lead`` plus its last ``core`` axes (itself if it has that shape)."""
+    shape = (*lead, *a.shape[a.ndim - core:])
+    return a if a.shape == shape else np.broadcast_to(a, shape)
 
 
 def _col(v) -> np.ndarray:
@@ -296,21 +320,21 @@ class ReferenceTask:
         t = np.asarray(t, dtype=float)
         q, dq = np.asarray(q, dtype=float), np.asarray(dq, dtype=float)
         extra = self._r(signals)
-        lead = np.broadcast_shapes(t.shape, q.shape[:-1], dq.shape[:-1], np.shape(k), *(e.shape for e in extra))
         kk = _col(k)
+        lead = _shape([t, q[..., 0], dq[..., 0], kk[..., 0], *extra])
         if kind == "joint_angle":
             r, dr, ddr = self._ref_at(t, signals)
-            A = np.broadcast_to(np.eye(n), (*lead, n, n))
+            A = np.eye(n)
             z = dq - dr + kk * (q - r)
             b = ddr + kk * (dr - dq)
         elif kind == "joint_velocity":
             r, dr, _ = self._ref_at(t, signals)
-            A = np.broadcast_to(np.eye(n), (*lead, n, n))
+            A = np.eye(n)
             z = dq - r
             b = dr
         elif kind == "end_effector":
             p, dp, ddp = self._ref_at(t, signals)
-            if body is None:
+            if body is None or body.jac is None:
                 body = rigid_body(arm, q, dq, dynamics=False)
             A = body.jac
             Adq = _mv(A, dq)
@@ -319,18 +343,14 @@ class ReferenceTask:
         else:
             args = (t, *np.moveaxis(q, -1, 0), *np.moveaxis(dq, -1, 0), *extra)
             z = self._raw[0](*args)
-            m = self._m
-            A = self._raw[1](*args).reshape(*z.shape[:-1], m, n)
+            A = self._raw[1](*args).reshape(*z.shape[:-1], self._m, n)
             b = self._raw[2](*args)
-        shape = (*np.broadcast_shapes(lead, z.shape[:-1]),)
-        A = np.broadcast_to(A, (*shape, *A.shape[-2:]))
-        b, z = np.broadcast_to(b, (*shape, b.shape[-1])), np.broadcast_to(z, (*shape, z.shape[-1]))
         if self.task.S:
             args = (t, *np.moveaxis(q, -1, 0), *np.moveaxis(dq, -1, 0), *extra)
-            S = np.broadcast_to(self._S(*args), (*shape, n))
+            S = self._S(*args)
         else:
-            S = np.zeros((*shape, n))
-        return A, b, z, S
+            S = np.zeros((*lead, n))
+        return _to(A, lead, 2), _to(b, lead, 1), _to(z, lead, 1), _to(S, lead, 1)
 
 
 # ---------------------------------------------------------------- the law
@@ -370,6 +390,10 @@ class ReferenceController:
         self.J = np.diag(arm.motor_inertia)
         self.K = np.diag(arm.stiffness)
         self.B = np.eye(arm.n)
+        # the fast system's matrices are constant: J^-1 K_mu and the pseudo-inverse of J^-1 K_mu B
+        self._mu = 1.0 / np.min(arm.stiffness)
+        self._Jinv_Kmu = np.linalg.inv(self.J) @ (self._mu * self.K)
+        self._P_f = _pinv(self._Jinv_Kmu @ self.B, pinv)
         self.r = None if r is None else np.asarray(r, dtype=float)
         if self.r is not None and self.r.ndim == 0:
             self.r = self.r.reshape(1)
@@ -419,7 +443,7 @@ class ReferenceController:
         M = self.J + body.M
         friction = motor_friction(arm, dq)  # on the slow manifold the motor turns at q'
         h = body.h + friction
-        Minv_B = np.linalg.solve(M, np.broadcast_to(self.B, M.shape))
+        Minv_B = np.linalg.solve(M, self.B)
         Minv_h = np.linalg.solve(M, h[..., None])[..., 0]
         Phi = A @ Minv_B
         P = _pinv(Phi, self.pinv)
@@ -470,16 +494,14 @@ class ReferenceController:
         # fast law, eq. (46)
         e = _mv(self.K, q_m - q)
         e_f = e - e_s
-        mu = 1.0 / np.min(arm.stiffness)
-        K_mu = mu * self.K
+        mu = self._mu
         de = _mv(self.K, dq_m - dq)
         if self.task.fast_law == "corrected":
             body = rigid_body(arm, q, dq, self.payload)
             ddq = np.linalg.solve(body.M, (e + joint_damping(arm, dq_m, dq) - body.h)[..., None])[..., 0]
             de = de - self.slow_torque_rate(t, q, dq, ddq)
         de_f = np.sqrt(mu) * de
-        Jinv_Kmu = np.linalg.inv(self.J) @ K_mu
-        P_f = _pinv(Jinv_Kmu @ self.B, self.pinv)
+        Jinv_Kmu, P_f = self._Jinv_Kmu, self._P_f
         k_f, c1_f = _col(fast.k), _col(fast.C1)
         u_f = _mv(P_f, -k_f * de_f + _mv(Jinv_Kmu, e_f)) + c1_f * _mv(P_f, de_f + k_f * e_f)
         # what the motor loses beyond the slow model's friction
