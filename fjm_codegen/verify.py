@@ -86,6 +86,21 @@ SPREAD_MIN = 1e-3
 MAX_RATE = 10.0
 #: The corrected law's reference is trusted only where cond(A M^-1 B) is at most this.
 MAX_COND_CORRECTED = 1e3
+#: States are placed and compared in batches of at most this many (memory stays bounded for any count).
+CHUNK = 20_000
+
+
+def _chunks(count: int, desc: str, progress: bool):
+    """Slices of at most :data:`CHUNK` rows covering ``range(count)``, with a progress bar on a terminal
+    when there is more than one."""
+    from tqdm import tqdm
+
+    from .progress import progress_enabled
+
+    starts = range(0, count, CHUNK)
+    show = progress_enabled(progress) and len(starts) > 1
+    for start in tqdm(starts, desc=desc, unit="batch", disable=not show):
+        yield slice(start, min(start + CHUNK, count))
 
 
 def torque_limits(arm) -> np.ndarray:
@@ -247,7 +262,7 @@ def sample_runtime(reference: ReferenceController, count: int, rng: np.random.Ge
 
 
 def sample_states(reference: ReferenceController, count: int, rng: np.random.Generator,
-                  bound: ReferenceController | None = None):
+                  bound: ReferenceController | None = None, progress: bool = False):
     """Draw ``count`` test states: returns ``(t, x, singular_mask)``.
 
     For a task with run-time inputs or parameters, draw them first with
@@ -255,8 +270,9 @@ def sample_states(reference: ReferenceController, count: int, rng: np.random.Gen
     of ``r`` and ``p`` per state (``reference.bind(r, p)``;
     :func:`sample_states_runtime` does both).
 
-    The states are placed all at once, in NumPy arrays (the reference takes
-    batches), not one by one.
+    The states are placed in batches of up to :data:`CHUNK` (the reference
+    takes arrays of states), not one by one; ``progress`` shows a bar on a
+    terminal when there is more than one batch.
 
     ``t`` is uniform in [0, 20] s. Three families:
 
@@ -300,17 +316,20 @@ def sample_states(reference: ReferenceController, count: int, rng: np.random.Gen
     dq = rng.normal(0.0, 1.5, (rows.size, n))
     x[rows] = np.concatenate([q, dq, q + rng.normal(0.0, 1e-2, (rows.size, n)),
                               dq + rng.normal(0.0, 0.1, (rows.size, n))], axis=-1)
-    rows = np.flatnonzero(~far)
-    if rows.size:
-        x[rows] = _near_manifold((reference if bound is None else bound).take(rows), t[rows], rng, singular[rows])
+    near = np.flatnonzero(~far)
+    law = reference if bound is None else bound
+    for part in _chunks(near.size, "placing states", progress):
+        rows = near[part]
+        x[rows] = _near_manifold(law.take(rows), t[rows], rng, singular[rows])
     return t, x, singular
 
 
-def sample_states_runtime(reference: ReferenceController, count: int, rng: np.random.Generator):
+def sample_states_runtime(reference: ReferenceController, count: int, rng: np.random.Generator,
+                          progress: bool = False):
     """:func:`sample_runtime` then :func:`sample_states` at those values: ``(t, x, singular, r, p)``."""
     r, p = sample_runtime(reference, count, rng)
     bound = reference.bind(r, p if reference.task.runtime else None)
-    t, x, singular = sample_states(reference, count, rng, bound)
+    t, x, singular = sample_states(reference, count, rng, bound, progress)
     return t, x, singular, r, p
 
 
@@ -332,10 +351,12 @@ def _kept_condition(Phi: np.ndarray, pinv) -> np.ndarray:
 
 
 def compare(controller: CompiledController, reference: ReferenceController, t, x, singular,
-            tolerance: float = TOLERANCE, raw_tolerance: float | None = None, r=None, p=None) -> VerifyResult:
+            tolerance: float = TOLERANCE, raw_tolerance: float | None = None, r=None, p=None,
+            progress: bool = False) -> VerifyResult:
     """Compare at the states ``(t, x)`` (and run-time ``r``, ``p`` rows, for a controller that takes them).
 
-    The controller is called once for the whole batch, and so is the reference.
+    The controller is called once for all states; the reference once per
+    batch of up to :data:`CHUNK` states.
     """
     raw = getattr(controller, "has_raw", False)
     task = reference.task
@@ -350,19 +371,25 @@ def compare(controller: CompiledController, reference: ReferenceController, t, x
         status, u_c = controller.batch(t, x, **rp)
     limit = torque_limits(reference.arm)
     floor = 1e-3 * float(np.min(limit))
-    ref = reference.bind(rp.get("r"), rp.get("p")) if rp else reference
-    with np.errstate(all="ignore"):  # a non-finite torque counts as an infinite error below
-        parts = ref.parts(np.asarray(t, dtype=float), np.asarray(x, dtype=float))
-        u_r, u_raw_r = parts["u"], parts["u_raw"]
-        errors = np.max(np.abs(u_c - u_r), axis=-1) / np.maximum(np.max(np.abs(u_r), axis=-1), floor)
-        unsaturated = np.all(np.abs(u_raw_r) < limit, axis=-1)
-        raw_errors = np.zeros(len(t))
-        raw_used = np.zeros(len(t))
-        if raw:
-            raw_scale = np.maximum(np.max(np.abs(u_raw_r), axis=-1), floor)
-            raw_errors = np.max(np.abs(u_raw_c - u_raw_r), axis=-1) / raw_scale
-            cond = _kept_condition(parts["Phi"], reference.pinv)
-            raw_used = raw_errors / ((raw_tolerance or tolerance) + RAW_COND_FACTOR * np.finfo(float).eps * cond)
+    law = reference.bind(rp.get("r"), rp.get("p")) if rp else reference
+    t, x = np.asarray(t, dtype=float), np.asarray(x, dtype=float)
+    errors = np.zeros(len(t))
+    raw_errors = np.zeros(len(t))
+    raw_used = np.zeros(len(t))
+    unsaturated = np.zeros(len(t), dtype=bool)
+    for part in _chunks(len(t), "comparing", progress):
+        rows = np.arange(len(t))[part]
+        with np.errstate(all="ignore"):  # a non-finite torque counts as an infinite error below
+            parts = law.take(rows).parts(t[part], x[part])
+            u_r, u_raw_r = parts["u"], parts["u_raw"]
+            errors[part] = np.max(np.abs(u_c[part] - u_r), axis=-1) / np.maximum(np.max(np.abs(u_r), axis=-1), floor)
+            unsaturated[part] = np.all(np.abs(u_raw_r) < limit, axis=-1)
+            if raw:
+                raw_scale = np.maximum(np.max(np.abs(u_raw_r), axis=-1), floor)
+                raw_errors[part] = np.max(np.abs(u_raw_c[part] - u_raw_r), axis=-1) / raw_scale
+                cond = _kept_condition(parts["Phi"], reference.pinv)
+                raw_used[part] = raw_errors[part] / ((raw_tolerance or tolerance)
+                                                     + RAW_COND_FACTOR * np.finfo(float).eps * cond)
     errors[~np.isfinite(errors)] = np.inf
     raw_errors[~np.isfinite(raw_errors)] = np.inf
     raw_used[~np.isfinite(raw_used)] = np.inf
@@ -381,11 +408,12 @@ def compare(controller: CompiledController, reference: ReferenceController, t, x
 
 
 def verify_controller(config: Config, task: str, controller: CompiledController, samples: int = 10_000,
-                      seed: int = 0, tolerance: float | None = None) -> VerifyResult:
+                      seed: int = 0, tolerance: float | None = None, progress: bool = True) -> VerifyResult:
     """Compare ``controller`` with the reference for ``task`` at ``samples`` states.
 
     ``tolerance`` defaults to :data:`TOLERANCE`, or :data:`TOLERANCE_CORRECTED`
-    for the corrected fast law.
+    for the corrected fast law. ``progress`` shows bars on a terminal when
+    there are more than :data:`CHUNK` states.
     """
     reference = ReferenceController(config.arm, config.task(task), config.pinv)
     if tolerance is None:
@@ -393,10 +421,10 @@ def verify_controller(config: Config, task: str, controller: CompiledController,
     raw_tolerance = RAW_TOLERANCE_CORRECTED if config.task(task).fast_law == "corrected" else None
     rng = np.random.default_rng([seed, samples, *task.encode()])
     if reference.task.inputs or reference.task.runtime:
-        t, x, singular, r, p = sample_states_runtime(reference, samples, rng)
-        return compare(controller, reference, t, x, singular, tolerance, raw_tolerance, r, p)
-    t, x, singular = sample_states(reference, samples, rng)
-    return compare(controller, reference, t, x, singular, tolerance, raw_tolerance)
+        t, x, singular, r, p = sample_states_runtime(reference, samples, rng, progress)
+        return compare(controller, reference, t, x, singular, tolerance, raw_tolerance, r, p, progress)
+    t, x, singular = sample_states(reference, samples, rng, progress=progress)
+    return compare(controller, reference, t, x, singular, tolerance, raw_tolerance, progress=progress)
 
 
 # ---------------------------------------------------------------- provenance of a generated controller

@@ -1,15 +1,22 @@
-"""Verification itself: its states test the law unclipped, and controllers generated from another config are named."""
+"""Verification itself: its states test the law unclipped, the batched reference is right, verify is fast,
+and controllers generated from another config are named."""
 import dataclasses
+import math
+import time
 import tomllib
+from pathlib import Path
 
 import numpy as np
 import pytest
 
 from fjm_codegen import cli, config, emit
 from fjm_codegen.harness import compile_emitted
-from fjm_codegen.reference import ReferenceController
-from fjm_codegen.verify import (FAR_SHARE, SINGULAR_SHARE, TOLERANCE, header_mismatches, sample_states,
-                                verify_controller)
+from fjm_codegen.reference import ReferenceController, rigid_body
+from fjm_codegen.verify import (FAR_SHARE, RAW_COND_FACTOR, SINGULAR_SHARE, TOLERANCE, TOLERANCE_CORRECTED,
+                                _kept_condition, _task_angles, header_mismatches, sample_runtime, sample_states,
+                                sample_states_runtime, verify_controller)
+
+ROOT = Path(__file__).resolve().parent.parent
 
 # A Spong-like single elastic joint: a 1 kg, 0.5 m rod, a light motor, a soft joint, a small motor.
 ONE_LINK = """
@@ -110,6 +117,253 @@ def test_per_joint_torque_limits_are_respected():
     _, _, _, _, parts = _families(cfg, "angle", count=300)
     unsaturated = [np.all(np.abs(p["u_raw"]) < limits) for p in parts]
     assert np.mean(unsaturated) >= 0.8
+
+
+# ---------------------------------------------------------------- the batched reference
+
+
+def _two_link_closed_form(arm, q, dq, payload):
+    """M, C q' + G, tip, tip Jacobian and J' q' of a two-link arm by the textbook formulas: no recursion and
+    no loop over links (angles from the downward vertical, gravity along -y); the payload is merged into
+    link 2 by the parallel-axis theorem."""
+    (m1, m2), (l1, l2), (c1, c2), (i1, i2), g = arm.mass, arm.length, arm.com, arm.inertia, arm.gravity
+    mp, cp, ip = payload
+    mass = m2 + mp
+    com = (m2 * c2 + mp * cp) / mass if mass > 0 else c2
+    inertia = i2 + m2 * (c2 - com) ** 2 + ip + mp * (cp - com) ** 2
+    m2, c2, i2 = mass, com, inertia
+    q1, q2 = q
+    w1, w2 = dq
+    cos2, sin2 = math.cos(q2), math.sin(q2)
+    d11 = m1 * c1 ** 2 + i1 + m2 * (l1 ** 2 + c2 ** 2 + 2 * l1 * c2 * cos2) + i2
+    d12 = m2 * (c2 ** 2 + l1 * c2 * cos2) + i2
+    d22 = m2 * c2 ** 2 + i2
+    hc = m2 * l1 * c2 * sin2
+    s1, s12, k1, k12 = math.sin(q1), math.sin(q1 + q2), math.cos(q1), math.cos(q1 + q2)
+    h = [-hc * (2 * w1 * w2 + w2 ** 2) + (m1 * c1 + m2 * l1) * g * s1 + m2 * c2 * g * s12,
+         hc * w1 ** 2 + m2 * c2 * g * s12]
+    tip = [l1 * s1 + l2 * s12, -l1 * k1 - l2 * k12]
+    jac = [[l1 * k1 + l2 * k12, l2 * k12], [l1 * s1 + l2 * s12, l2 * s12]]
+    jdot = [-l1 * s1 * w1 ** 2 - l2 * s12 * (w1 + w2) ** 2, l1 * k1 * w1 ** 2 + l2 * k12 * (w1 + w2) ** 2]
+    return {"M": [[d11, d12], [d12, d22]], "h": h, "tip": tip, "jac": jac, "jdot_dq": jdot}
+
+
+def _row_error(got, expected):
+    """Largest error of each row (state) relative to the row's largest entry (floor 1)."""
+    got, expected = np.asarray(got), np.asarray(expected)
+    axes = tuple(range(1, expected.ndim))
+    return np.max(np.abs(got - expected), axis=axes) / np.maximum(np.max(np.abs(expected), axis=axes), 1.0)
+
+
+def test_rigid_body_of_two_links_against_the_closed_form(paper):
+    """Every term of :func:`rigid_body` at 300 states at once, stretched poses and payloads included."""
+    rng = np.random.default_rng(11)
+    arms = [paper.arm]
+    for com_share in (0.0, 0.5, 1.0):  # centres of mass at either end of the links, too
+        length = rng.uniform(0.2, 1.0, 2)
+        arms.append(dataclasses.replace(paper.arm, mass=tuple(rng.uniform(0.5, 10, 2)), length=tuple(length),
+                                        com=tuple(com_share * length), inertia=tuple(rng.uniform(0.005, 1, 2)),
+                                        gravity=float(rng.choice([0.0, 9.81]))))
+    count = 300
+    for arm in arms:
+        q, dq = rng.uniform(-np.pi, np.pi, (count, 2)), rng.normal(0.0, 2.0, (count, 2))
+        q[:40, 1] = 0.0
+        payload = rng.uniform(0.0, 1.0, (count, 3)) * [2 * arm.mass[1], arm.length[1], arm.inertia[1]]
+        payload[:30] = 0.0
+        body = rigid_body(arm, q, dq, payload.T)
+        expected = [_two_link_closed_form(arm, q[i], dq[i], payload[i]) for i in range(count)]
+        for key in ("M", "h", "tip", "jac", "jdot_dq"):
+            error = _row_error(getattr(body, key), [e[key] for e in expected])
+            assert error.max() <= 1e-12, (arm, key, error.max())
+        # the arm alone: no payload is a payload of zero
+        bare = rigid_body(arm, q, dq)
+        assert _row_error(bare.M[:30], body.M[:30]).max() <= 1e-15
+
+
+@pytest.mark.parametrize("which", ["one_link", "three_link", "four_link"])
+def test_rigid_body_against_the_lagrangian(which):
+    """Newton-Euler over a batch against CasADi's Lagrangian (and AD of its tip) for 1, 3 and 4 links."""
+    import casadi as ca
+
+    from fjm_codegen.model import derive
+
+    path = config.preset_path("three_link") if which == "three_link" else ROOT / "tests" / "configs" / f"{which}.toml"
+    arm = config.load(path).arm
+    model = derive(arm)
+    n, count = arm.n, 200
+    tip = model.end_effector()
+    jac = ca.jacobian(tip, model.q)
+    f = ca.Function("f", [model.q, model.dq], [model.D, ca.mtimes(model.C, model.dq) + model.G, tip, jac,
+                                               ca.jtimes(ca.mtimes(jac, model.dq), model.q, model.dq)])
+    rng = np.random.default_rng(12)
+    q, dq = rng.uniform(-np.pi, np.pi, (count, n)), rng.normal(0.0, 2.0, (count, n))
+    q[:30, 1:] = 0.0  # stretched
+    body = rigid_body(arm, q, dq)
+    expected = [[np.array(v) for v in f(q[i], dq[i])] for i in range(count)]
+    for k, (key, tol) in enumerate([("M", 1e-12), ("h", 1e-11), ("tip", 1e-12), ("jac", 1e-12), ("jdot_dq", 1e-11)]):
+        exp = np.array([e[k].reshape(getattr(body, key).shape[1:]) for e in expected])
+        error = _row_error(getattr(body, key), exp)
+        assert error.max() <= tol, (which, key, error.max())
+
+
+def _paper_variant(**pinv):
+    cfg = CONFIGS["paper"]()
+    return dataclasses.replace(cfg, pinv=dataclasses.replace(cfg.pinv, **pinv))
+
+
+def _corrected():
+    cfg = CONFIGS["paper"]()
+    tasks = {k: dataclasses.replace(v, fast_law="corrected") for k, v in cfg.tasks.items()}
+    return dataclasses.replace(cfg, tasks=tasks)
+
+
+LAW_CONFIGS = {
+    **CONFIGS,
+    "runtime": lambda: config.load(ROOT / "examples" / "runtime.toml"),
+    "damped": lambda: _paper_variant(method="damped", damping=0.05),
+    "corrected": _corrected,
+}
+#: every task kind: joint angle / velocity, end effector (singular at q2 = 0), raw rows with S, a 1-link arm,
+#: run-time r with gains and payload, r alone, damped least squares, the corrected fast law
+LAW_CASES = [("paper", "angle"), ("paper", "velocity"), ("paper", "ellipse"), ("three_link", "circle"),
+             ("three_link", "level_tool"), ("one_link", "swing"), ("runtime", "track"), ("runtime", "joints"),
+             ("damped", "ellipse"), ("corrected", "angle"), ("corrected", "ellipse")]
+
+
+def _law_states(cfg, name, count, seed=4):
+    """``count`` verification states (all families) with their r and p rows, and the law bound to them."""
+    task = cfg.task(name)
+    ref = ReferenceController(cfg.arm, task, cfg.pinv)
+    rng = np.random.default_rng(seed)
+    if task.inputs or task.runtime:
+        t, x, singular, r, p = sample_states_runtime(ref, count, rng)
+        r, p = (r if task.inputs else None), (p if task.runtime else None)
+    else:
+        (t, x, singular), r, p = sample_states(ref, count, rng), None, None
+    return ref, t, x, singular, r, p
+
+
+@pytest.mark.parametrize("arm, name", LAW_CASES, ids=[f"{a}-{t}" for a, t in LAW_CASES])
+def test_batched_law_equals_the_law_state_by_state(arm, name):
+    """The law over a batch, row by row, is the law at each state alone (the per-state API, a batch of one).
+
+    A batch that mixed rows (a gain, an input or a payload of another state)
+    or broadcast a constant the wrong way would differ by far more than 1e-12.
+    """
+    cfg = LAW_CONFIGS[arm]()
+    ref, t, x, singular, r, p = _law_states(cfg, name, 200)
+    if cfg.arm.n >= 2 and cfg.task(name).fast_law == "paper":
+        assert singular.sum() >= 20
+    batch = ref.bind(r, p).parts(t, x) if (r is not None or p is not None) else ref.parts(t, x)
+    one = [(ref.bind(None if r is None else r[i], None if p is None else p[i]) if (r is not None or p is not None)
+            else ref).parts(t[i], x[i]) for i in range(len(t))]
+    for key in ("u", "u_raw", "u_s", "e_s", "z", "A", "Phi"):
+        error = _row_error(batch[key], [o[key] for o in one])
+        assert error.max() <= 1e-12, (key, error.max())
+
+
+def _casadi_law(cfg, name, t, x, r, p):
+    """``(u, u_raw)`` of the symbolic build (law.py) at every state, with the gains and payload of each row."""
+    from fjm_codegen.law import build_law
+    from fjm_codegen.model import derive
+
+    task = cfg.task(name)
+    build = build_law(derive(cfg.arm), task, cfg.pinv)
+    count = len(t)
+    gains = np.tile(build.gains(), (count, 1))
+    payload = np.zeros((count, 3))
+    if p is not None:
+        values = dict(zip(task.parameter_layout(), p.T))
+        if "gains" in task.runtime:
+            gains = np.stack([values[k] for k in ("k_slow", "C1_slow", "k_fast", "C1_fast")], axis=1)
+        if "payload" in task.runtime:
+            payload = np.stack([values[k] for k in ("payload_mass", "payload_com", "payload_inertia")], axis=1)
+    args = [t[None, :], x.T, gains.T]
+    if task.inputs:
+        args.append(r.T)
+    if build.payload is not None:
+        args.append(payload.T)
+    u, u_raw = build.parametric().map(count)(*args)
+    return np.array(u).T, np.array(u_raw).T
+
+
+#: batched reference against the symbolic build: observed up to 4.3e-12 (damped ellipse), else 1.5e-12
+LAW_TOLERANCE = 1e-11
+
+
+@pytest.mark.parametrize("arm, name", LAW_CASES, ids=[f"{a}-{t}" for a, t in LAW_CASES])
+def test_batched_law_against_the_symbolic_build(arm, name):
+    """The batched reference agrees with the CasADi law (AD, its own pseudo-inverse) at 200 states of each kind.
+
+    Tolerance: 1e-11 relative, plus RAW_COND_FACTOR eps cond(A M^-1 B) where the pseudo-inverse is
+    ill-conditioned (the verify budget); the corrected law's finite differences are good to 1e-8.
+    """
+    cfg = LAW_CONFIGS[arm]()
+    ref, t, x, singular, r, p = _law_states(cfg, name, 200)
+    law = ref.bind(r, p) if (r is not None or p is not None) else ref
+    parts = law.parts(t, x)
+    u, u_raw = _casadi_law(cfg, name, t, x, r, p)
+    corrected = cfg.task(name).fast_law == "corrected"
+    cond = _kept_condition(parts["Phi"], cfg.pinv)
+    allowed = (TOLERANCE_CORRECTED if corrected else LAW_TOLERANCE) + RAW_COND_FACTOR * np.finfo(float).eps * cond
+    floor = 1e-3 * min(np.atleast_1d(cfg.arm.torque_limit))
+    for got, exp in ((parts["u"], u), (parts["u_raw"], u_raw)):
+        error = np.max(np.abs(got - exp), axis=1) / np.maximum(np.max(np.abs(exp), axis=1), floor)
+        assert np.all(error <= allowed), (error.max(), np.max(error / allowed))
+
+
+def test_inverse_kinematics_of_a_batch_reaches_the_path(paper):
+    """The batched damped least squares puts every tip on p_d(t) (the ellipse, and run-time points)."""
+    ref = ReferenceController(paper.arm, paper.task("ellipse"), paper.pinv)
+    t = np.random.default_rng(1).uniform(0.0, 20.0, 2000)
+    q = _task_angles(ref, t, np.random.default_rng(2))
+    miss = np.linalg.norm(rigid_body(paper.arm, q, dynamics=False).tip - ref.desired(t)[0], axis=1)
+    assert miss.max() <= 1e-6, miss.max()
+    assert np.all(np.abs(q) <= np.pi)
+    runtime = config.load(ROOT / "examples" / "runtime.toml")
+    track = ReferenceController(runtime.arm, runtime.task("track"), runtime.pinv)
+    rng = np.random.default_rng(3)
+    r, p = sample_runtime(track, 2000, rng)
+    bound = track.bind(r, p)
+    q = _task_angles(bound, t, rng)
+    miss = np.linalg.norm(rigid_body(runtime.arm, q, dynamics=False).tip - r[:, [0, 3]], axis=1)
+    assert miss.max() <= 1e-6, miss.max()
+
+
+def test_run_time_rows_are_placed_with_their_own_inputs():
+    """Each state of a run-time task sits near the slow manifold of its own r and p, not of another row's:
+    the deflection near its e_s, the tip near its p_d and the link rates on its constraint (z small)."""
+    cfg = LAW_CONFIGS["runtime"]()
+    ref, t, x, singular, r, p = _law_states(cfg, "track", 600)
+    n, K, limit = 2, np.asarray(cfg.arm.stiffness), max(np.atleast_1d(cfg.arm.torque_limit))
+    q, dq = x[:, :n], x[:, n:2 * n]
+    slow = ref.bind(r, p).slow(t, q, dq)
+    near = np.max(np.abs(K * (x[:, 2 * n:3 * n] - q) - slow["e_s"]), axis=1) <= limit
+    assert near.mean() >= 1 - FAR_SHARE - 0.03
+    z = np.linalg.norm(slow["z"], axis=1)
+    other = np.linalg.norm(ref.bind(np.roll(r, 1, axis=0), p).slow(t, q, dq)["z"], axis=1)
+    assert np.median(z) < 0.2 < 1.0 < np.median(other), (np.median(z), np.median(other))
+
+
+def test_verify_on_the_command_line_is_fast(tmp_path, capsys):
+    """``verify`` places and compares 3000 states in well under 3 s of CPU (the per-state code took about 9 s).
+
+    CPU time of this process (the compiler runs as a child and is not counted), so that a busy machine
+    does not make the test fail.
+    """
+    out = tmp_path / "gen"
+    assert cli.main(["generate", "--out", str(out), "--task", "ellipse"]) == 0
+    capsys.readouterr()
+    start = time.process_time()
+    code = cli.main(["verify", "--dir", str(out), "--task", "ellipse", "--samples", "3000"])
+    used = time.process_time() - start
+    stdout = capsys.readouterr().out
+    assert code == 0, stdout
+    [line] = stdout.strip().splitlines()
+    assert line.startswith("PASS ellipse") and "states=3000" in line
+    unsaturated = int(line.split("unsaturated=")[1].split()[0])
+    assert unsaturated >= 0.9 * 3000, line
+    assert used < 3.0, f"verify of 3000 states used {used:.1f} s of CPU"
 
 
 # ---------------------------------------------------------------- the header against the config
