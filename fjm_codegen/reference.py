@@ -10,6 +10,14 @@ Run-time inputs are handled the same way: each input becomes a sympy function
 of time, so sympy's chain rule (not CasADi's) gives the task's derivatives in
 terms of the input's value, rate and acceleration. A run-time payload is one
 more rigid body in the Newton-Euler recursion of the last link.
+
+Everything takes batches: states along leading axes (``t`` (N,), ``x``
+(N, 4 n)), broadcast together, and returns arrays with the same leading
+axes; one state is a batch of one (leading shape ``()``), so there is one
+implementation for both. A controller bound to ``r`` (N, n_r) and ``p``
+(N, n_p) evaluates each state with its own row. The arm's rigid-body model
+enters through one function, :func:`rigid_body` (M, C q' + G, tip position,
+Jacobian, J' q').
 """
 
 from __future__ import annotations

@@ -15,6 +15,11 @@ nothing. A controller with ``fjm_<task>_control_raw`` is called through it,
 and its torques before the clip, ``u_raw``, are compared the same way (with
 ``u_raw`` in place of ``u``): the clip hides any error of the law at a
 saturated state, ``u_raw`` does not.
+
+Everything runs on arrays of states (batches of up to :data:`CHUNK`): the
+states are placed by the batched NumPy reference, the compiled controller is
+called once for all of them through its batch harness, and the reference
+evaluates the whole batch at once (``docs/verify.md`` has the time split).
 """
 
 from __future__ import annotations
