@@ -119,7 +119,7 @@ def rigid_body(arm: Arm, q, dq=None, payload=None, dynamics: bool = True, kinema
     """M, C q' + G, tip position, tip Jacobian and J' q' of the links at a batch of states.
 
     The one place the reference takes the arm's rigid-body model from: the law,
-    the placement of states and the helpers below use nothing else. ``q`` and
+    the placement of states and the functions below use nothing else. ``q`` and
     ``dq`` (zero by default) are (..., n); ``payload`` as in
     :func:`inverse_dynamics`. ``dynamics=False`` skips ``M`` and ``h``,
     ``kinematics=False`` the tip terms. M and h come from one Newton-Euler pass
