@@ -44,9 +44,9 @@ TOLERANCE_CORRECTED = 1e-8
 RAW_TOLERANCE_CORRECTED = 1e-7
 #: ``u_raw`` is not clipped, so near a singular pose it carries the full
 #: sensitivity of the pseudo-inverse: two correct implementations differ by
-#: about machine epsilon times cond(A M^-1 B) (at 10,000 ellipse states the C
-#: and the reference differed by up to 80 eps cond, at cond up to 1.6e9, where
-#: |u_raw| reaches 1e11 N m). Its tolerance at a state is therefore
+#: about machine epsilon times cond(A M^-1 B) (at the 10,000 ellipse states of
+#: ``fjm-codegen verify`` the C and the reference differ by up to 88 eps cond,
+#: at cond up to 1.6e9, where |u_raw| reaches 4e11 N m). Its tolerance at a state is therefore
 #: ``tolerance + RAW_COND_FACTOR * eps * cond``.
 RAW_COND_FACTOR = 1000.0
 
