@@ -163,8 +163,14 @@ def test_generated_c_agrees_with_reference(cases, state):
     x = np.concatenate([q, dq, q_m, dq + motor_rate])
     status, u = case.c(t, x)
     check_invariants(case, status, u)
-    assert status == 0
     parts = case.ref.parts(t, x)
+    if not np.all(np.abs(parts["u_raw"]) < 1e300):
+        # the law's own torque leaves the double range (an angle of 1e-308 rad next to a singular pose puts
+        # 1e308 in the pseudo-inverse): FJM_ERR_NONFINITE_OUTPUT with zero torque is the documented answer
+        event("u_raw beyond the double range")
+        assert status in (0, 2)
+        return
+    assert status == 0
     tol = tolerance(case, parts["Phi"])
     saturated = bool(np.any(np.abs(parts["u_raw"]) >= case.limit))
     event("saturated" if saturated else "unsaturated")
