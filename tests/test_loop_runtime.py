@@ -272,7 +272,7 @@ def test_bad_reference_csv_exits_2_naming_the_column(tmp_path, edit, column):
 
 @pytest.mark.parametrize("args, words", [
     (["--task", "track"], "--reference: task 'track' takes its reference at run time"),
-    (["--config", str(ROOT / "fjm_codegen" / "presets" / "paper.toml"), "--task", "ellipse", "--reference", "{csv}"],
+    (["--config", str(ROOT / "fjm_codegen" / "config" / "presets" / "paper.toml"), "--task", "ellipse", "--reference", "{csv}"],
      "--reference: task 'ellipse' has no run-time inputs"),
     (["--task", "track", "--reference", "{csv}", "--payload", "2,0.6"], "--payload: expected M,C,I"),
     (["--task", "track", "--reference", "{csv}", "--payload", "2,x,0"], "--payload: expected three numbers"),
