@@ -8,7 +8,6 @@ from pathlib import Path
 from fjm_codegen.cli.common import grid_scenario, values_may_be_negative
 from fjm_codegen.cli.sweep import _fast, _task, add_loop_options
 from fjm_codegen.config.schema import preset_path
-from fjm_codegen.design.tune import LOOP_HORIZON
 
 HELP_EPILOG = """\
 what is tuned:
@@ -99,6 +98,8 @@ def cmd_tune(args) -> int:
     if args.workers < 1:
         raise UsageError(f"--workers: must be at least 1, got {args.workers}")
     try:
+        from fjm_codegen.design.tune import LOOP_HORIZON
+
         horizon = args.horizon if args.horizon is not None else (LOOP_HORIZON if loop else 2.0)
         rho = args.torque_weight if args.torque_weight is not None else (0.0 if loop else 1.0)
         scenario = grid_scenario(cfg, task, horizon=horizon, rate=args.rate, fast=_fast(args, cfg, task),
