@@ -7,7 +7,7 @@ Runs, on the compiled closed loop (continuous control, horizon 2 s, torque weigh
 3. a fine log-spaced grid of the cost around the optimum, its minimum, and the cost across the diagonal.
 
     python3 benchmarks/tune_landscape.py                                  # the paper's arm
-    python3 benchmarks/tune_landscape.py --config tests/data/light_arm.toml
+    python3 benchmarks/tune_landscape.py --config tests/configs/light_arm.toml
 """
 import argparse
 
