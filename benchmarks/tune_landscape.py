@@ -28,7 +28,7 @@ def main():
     args = ap.parse_args()
     cfg = config.load(args.config) if args.config else config.load()
     fast = cfg.task(args.task).fast
-    prob = _Problem(cfg, args.task, 2.0, None, fast, None, 1.0, 0.1, 2)
+    prob = _Problem(Scenario.of(cfg, args.task, horizon=2.0, fast=fast), 1.0, 0.1, 2)
 
     rng = np.random.default_rng(1)
     k, c = np.exp(rng.uniform(np.log(0.5), np.log(50), 30)), np.exp(rng.uniform(0, np.log(1000), 30))

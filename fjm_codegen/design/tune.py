@@ -62,7 +62,7 @@ from pathlib import Path
 import numpy as np
 from scipy.optimize import minimize
 
-from fjm_codegen.config.schema import Arm, Config, Gains, LoopModel
+from fjm_codegen.config.schema import Config, Gains, LoopModel
 from fjm_codegen.design.closed_loop import METRICS, closed_loop
 from fjm_codegen.design.sweep import GRID_FIELDS
 from fjm_codegen.progress import progress_enabled
@@ -256,13 +256,29 @@ def _stability_text(e: Evaluation) -> str:
     return f"stability {e.stability:.3g}"
 
 
+@dataclass(frozen=True)
+class Search:
+    """The options of one tuning run, as :func:`tune` checked them (bounds as ``(lo, hi, lo, hi)`` boxes)."""
+
+    torque_weight: float
+    max_saturation: float
+    allow_worse_tracking: bool
+    box: tuple[float, float, float, float]  # k_lo, k_hi, C1_lo, C1_hi of the slow gains
+    fast_box: tuple[float, float, float, float] | None  # the fast gains' box (in a loop model)
+    grid: int
+    max_evaluations: int
+    workers: int = 2
+    progress: bool = False
+    search_fast_law: bool = True
+
+
 class _Problem:
-    def __init__(self, config: Config, task: str, horizon: float, rate, fast: Gains, step, torque_weight: float,
-                 max_saturation: float, workers: int, loop: LoopModel | None = None, plant: Arm | None = None,
+    def __init__(self, scenario: Scenario, torque_weight: float, max_saturation: float, workers: int,
                  progress: bool = False):
-        self.spec = Scenario.of(config, task, horizon=horizon, rate=None if loop else rate, step=step,
-                                fast=fast, loop=loop, plant=plant)
+        self.spec = scenario
         self.loop = closed_loop(self.spec)
+        config, task, horizon = scenario.config, scenario.task, scenario.horizon
+        loop, rate, fast = scenario.loop.model, scenario.sample_rate, scenario.fast_default
         task_obj = config.task(task)
         # the frozen-time linearisation judges stability, except in a loop model (it lacks the estimator and
         # the delay) and on a redundant arm (m < n constraint rows: it contains the self-motion the law
@@ -397,7 +413,7 @@ def tune(scenario: Scenario, *, torque_weight: float = 1.0, max_saturation: floa
     scenario.only(GRID_FIELDS, "the tuner")
     config, task, horizon = scenario.config, scenario.task, scenario.horizon
     rate, fast, step = scenario.loop.rate, scenario.fast_default, scenario.numerics.step
-    loop, plant = scenario.loop.model, scenario.plant.arm
+    loop = scenario.loop.model
     task_obj = config.task(task)
     if task_obj.kind == "joint_velocity":
         raise TuneError(f"task.{task}: a joint_velocity task has no slow gain k to tune")
@@ -431,22 +447,27 @@ def tune(scenario: Scenario, *, torque_weight: float = 1.0, max_saturation: floa
     fast = fast or task_obj.fast
     if step is not None and not (math.isfinite(step) and 0 < step <= horizon):
         raise TuneError(f"--step: must be positive and at most the horizon, got {step:g}")
+    search = Search(torque_weight, max_saturation, allow_worse_tracking, (k_lo, k_hi, c_lo, c_hi),
+                    (fk_lo, fk_hi, fc_lo, fc_hi) if loop is not None else None, grid, max_evaluations, workers,
+                    progress, search_fast_law)
+    scenario = scenario.replace(fast=fast)
     if loop is not None:
-        return _tune_in_loop(config, task, task_obj, fast, loop, plant, horizon, step, torque_weight,
-                             max_saturation, allow_worse_tracking, (k_lo, k_hi, c_lo, c_hi), grid, max_evaluations,
-                             workers, progress, search_fast_law, (fk_lo, fk_hi, fc_lo, fc_hi))
-    prob = _Problem(config, task, horizon, rate, fast, step, torque_weight, max_saturation, workers, loop, plant,
-                    progress)
+        return _tune_in_loop(scenario, task_obj, search)
+    prob = _Problem(scenario, torque_weight, max_saturation, workers, progress)
 
     try:
-        return _search(prob, config, task, task_obj, fast, rate, loop, horizon, torque_weight, max_saturation,
-                       allow_worse_tracking, k_lo, k_hi, c_lo, c_hi, grid, max_evaluations)
+        return _search(prob, scenario, task_obj, search)
     finally:
         prob.bar.close()
 
 
-def _search(prob, config, task, task_obj, fast, rate, loop, horizon, torque_weight, max_saturation,
-            allow_worse_tracking, k_lo, k_hi, c_lo, c_hi, grid, max_evaluations) -> TuneResult:
+def _search(prob: _Problem, scenario: Scenario, task_obj, search: Search) -> TuneResult:
+    """The slow gains ``(k, C1)``: the configured ones, a lattice, its diagonal, then Nelder-Mead."""
+    config, task, horizon, fast = scenario.config, scenario.task, scenario.horizon, scenario.fast_default
+    rate, loop = scenario.loop.rate, scenario.loop.model
+    torque_weight, max_saturation, allow_worse_tracking = (search.torque_weight, search.max_saturation,
+                                                           search.allow_worse_tracking)
+    (k_lo, k_hi, c_lo, c_hi), grid, max_evaluations = search.box, search.grid, search.max_evaluations
     # 0. the configured gains: a candidate (the result is never worse), and the tracking bound
     g = task_obj.slow
     configured = prob.evaluate(np.array([[g.k, g.C1]]))[0]
@@ -534,13 +555,17 @@ def loop_fast_bounds(config: Config, loop: LoopModel) -> tuple[tuple[float, floa
 LOOP_HORIZON = 4.0
 
 
-def _tune_in_loop(config, task, task_obj, fast, loop, plant, horizon, step, rho, max_saturation,
-                  allow_worse_tracking, box, grid, max_evaluations, workers, progress, search_fast_law, fast_box):
+def _tune_in_loop(scenario: Scenario, task_obj, search: Search) -> TuneResult:
     """All four gains in a loop model (see :func:`tune`)."""
     import dataclasses
 
-    k_lo, k_hi, c_lo, c_hi = box
-    fk_lo, fk_hi, fc_lo, fc_hi = fast_box
+    config, task, horizon, fast = scenario.config, scenario.task, scenario.horizon, scenario.fast_default
+    loop = scenario.loop.model
+    rho, max_saturation, allow_worse_tracking = search.torque_weight, search.max_saturation, search.allow_worse_tracking
+    grid, max_evaluations, workers = search.grid, search.max_evaluations, search.workers
+    progress, search_fast_law = search.progress, search.search_fast_law
+    k_lo, k_hi, c_lo, c_hi = search.box
+    fk_lo, fk_hi, fc_lo, fc_hi = search.fast_box
     laws = [task_obj.fast_law] + ([law for law in ("paper", "corrected") if law != task_obj.fast_law]
                                   if search_fast_law else [])
     g = task_obj.slow
@@ -549,7 +574,7 @@ def _tune_in_loop(config, task, task_obj, fast, loop, plant, horizon, step, rho,
     history: list[Evaluation] = []
     for law in laws:
         cfg = dataclasses.replace(config, tasks={**config.tasks, task: dataclasses.replace(task_obj, fast_law=law)})
-        prob = _Problem(cfg, task, horizon, None, fast, step, rho, max_saturation, workers, loop, plant, progress)
+        prob = _Problem(dataclasses.replace(scenario, config=cfg), rho, max_saturation, workers, progress)
         try:
             here = prob.evaluate(np.array([[g.k, g.C1, fast.k, fast.C1]]))[0]
             if configured is None:  # the config as given: the bound, and what the result must beat

@@ -401,6 +401,22 @@ def simulate(scenario: Scenario | Config, task: str | None = None, controller=No
     return run(sc)
 
 
+@dataclass
+class _Rows:
+    """What a run produced, before it is judged (:func:`_result`)."""
+
+    t: np.ndarray
+    y: np.ndarray
+    u: np.ndarray
+    status: np.ndarray
+    diverged_at: float | None
+    meas: np.ndarray | None = None
+    metrics: dict | None = None  # the engine's accumulators (sampled runs), else from the rows
+    substeps: int = 0
+    error: np.ndarray | None = None
+    comps: np.ndarray | None = None
+
+
 def run(sc: Scenario) -> SimulationResult:
     """The closed loop of ``sc``: the controller on the engine (or the NumPy reference), judged."""
     task_obj = sc.task_obj
@@ -415,15 +431,13 @@ def run(sc: Scenario) -> SimulationResult:
     if sc.numerics.backend == "c":
         eng, label = _engine(sc, task_obj)
         info["compile_time"] = time.perf_counter() - start
-        t, y, u, status, meas, metrics, substeps, diverged_at, table = _run_engine(sc, task_obj, eng, y0, info)
-        error, comps = eng.errors(t, y, reference=table)
+        rows, table = _run_engine(sc, task_obj, eng, y0, info)
+        rows.error, rows.comps = eng.errors(rows.t, rows.y, reference=table)
     else:
         label = _label(sc)
-        t, y, u, status, diverged_at = _run_numpy(sc, task_obj, y0, info)
-        meas, metrics, substeps = None, None, 0
-        error, comps = numpy_task_error(sc.config.arm, task_obj, t, y[:, :4 * n])
-    return _result(sc, task_obj, label, t, y, u, status, meas, metrics, substeps, diverged_at, error, comps,
-                   info, time.perf_counter() - start - info.get("compile_time", 0.0))
+        rows = _run_numpy(sc, task_obj, y0, info)
+        rows.error, rows.comps = numpy_task_error(sc.config.arm, task_obj, rows.t, rows.y[:, :4 * n])
+    return _result(sc, task_obj, label, rows, info, time.perf_counter() - start - info.get("compile_time", 0.0))
 
 
 def _check_scenario(sc: Scenario, task_obj: Task) -> None:
@@ -520,7 +534,7 @@ def _run_engine(sc: Scenario, task_obj: Task, eng: Engine, y0: np.ndarray, info:
             if after.any():
                 u[after], status[after] = eng.outputs(t[after], y[after], p=p_after, reference=table)
         info["nfev"] = nfev
-        return t, y, u, status, None, None, 0, diverged_at, table
+        return _Rows(t, y, u, status, diverged_at), table
     stride = 1 if sc.output.dt is None else max(1, int(round(sc.output.dt * rate)))
     switch = Switch(at=plant.payload_at, p=p_after, payload=plant.payload) if switching else None
     out = eng.run(y0, horizon=horizon, rate=rate, loop=sc.loop.model, substeps=num.substeps, theta=theta,
@@ -529,7 +543,8 @@ def _run_engine(sc: Scenario, task_obj: Task, eng: Engine, y0: np.ndarray, info:
                   reference=table, switch=switch)
     metrics = out["metrics"]
     diverged_at = metrics["diverged_at"] if metrics["diverged_at"] >= 0 else None
-    return out["t"], out["y"], out["u"], out["status"], out["meas"], metrics, out["substeps"], diverged_at, table
+    return _Rows(out["t"], out["y"], out["u"], out["status"], diverged_at, meas=out["meas"], metrics=metrics,
+                 substeps=out["substeps"]), table
 
 
 def _run_numpy(sc: Scenario, task_obj: Task, y0: np.ndarray, info: dict):
@@ -540,7 +555,7 @@ def _run_numpy(sc: Scenario, task_obj: Task, y0: np.ndarray, info: dict):
                              _pid_q0(sc) if c.kind == "pid" else None)
     if rate is not None:
         t, y, u, diverged = _numpy_sampled(cfg, ctrl, y0, horizon, rate, sc.output.dt, sc.output.progress)
-        return t, y, u, np.zeros(len(t), dtype=np.intc), (float(t[-1] + 1.0 / rate) if diverged else None)
+        return _Rows(t, y, u, np.zeros(len(t), dtype=np.intc), float(t[-1] + 1.0 / rate) if diverged else None)
     from tqdm import tqdm
 
     bar = tqdm(total=round(horizon, 6), disable=not progress_enabled(sc.output.progress), desc="numpy continuous",
@@ -557,15 +572,15 @@ def _run_numpy(sc: Scenario, task_obj: Task, y0: np.ndarray, info: dict):
         bar.close()
     u = np.array([ctrl(tt, yy)[0] for tt, yy in zip(t, y)]).reshape(len(t), n)
     info["nfev"] = nfev
-    return t, y, u, np.zeros(len(t), dtype=np.intc), diverged_at
+    return _Rows(t, y, u, np.zeros(len(t), dtype=np.intc), diverged_at)
 
 
-def _result(sc: Scenario, task_obj: Task, label, t, y, u, status, meas, metrics, substeps, diverged_at,
-            error, comps, info, wall) -> SimulationResult:
+def _result(sc: Scenario, task_obj: Task, label: str, rows: _Rows, info: dict, wall: float) -> SimulationResult:
     """The run's rows, metrics (from the engine, else from the rows) and verdict."""
     cfg, n, horizon, rate = sc.config, sc.config.arm.n, sc.horizon, sc.sample_rate
+    t, y, u, status, diverged_at, metrics = rows.t, rows.y, rows.u, rows.status, rows.diverged_at, rows.metrics
     if metrics is None:  # continuous runs and the NumPy backend: metrics from the rows
-        metrics = row_metrics(t, error, u, status, cfg.arm.torque_limit, default_windows(horizon), diverged_at,
+        metrics = row_metrics(t, rows.error, u, status, cfg.arm.torque_limit, default_windows(horizon), diverged_at,
                               horizon)
     if diverged_at is not None:  # the run stopped before its steady window: no steady error (as the sweep's CSV)
         metrics = {**metrics, **dict.fromkeys(("error_steady", "error_steady_early", "error_steady_late"), math.nan)}
@@ -575,11 +590,11 @@ def _result(sc: Scenario, task_obj: Task, label, t, y, u, status, meas, metrics,
         info["xi"] = y[:, 4 * n:]
     limits = np.broadcast_to(np.asarray(cfg.arm.torque_limit, dtype=float), (n,))
     return SimulationResult(
-        t=t, x=y[:, :4 * n], u=u, error=error, task_error=comps, status=np.asarray(status), task=sc.task,
+        t=t, x=y[:, :4 * n], u=u, error=rows.error, task_error=rows.comps, status=np.asarray(status), task=sc.task,
         task_kind=task_obj.kind, controller=label, backend=sc.numerics.backend, rate=rate, horizon=horizon,
-        torque_limit=tuple(limits.tolist()), substeps=(substeps or 0) if rate is not None else 0,
+        torque_limit=tuple(limits.tolist()), substeps=(rows.substeps or 0) if rate is not None else 0,
         diverged=diverged_at is not None, diverged_at=diverged_at, wall_time=wall, info=info,
-        verdict=verdict, metrics=metrics, meas=meas, loop=sc.loop.model, reach=reach,
+        verdict=verdict, metrics=metrics, meas=rows.meas, loop=sc.loop.model, reach=reach,
         reference=None if sc.reference is None else np.asarray(sc.reference(t)).reshape(len(t), task_obj.n_r),
         reference_names=task_obj.reference_layout() if sc.reference is not None else (), scenario=sc)
 
