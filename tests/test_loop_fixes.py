@@ -1,4 +1,4 @@
-"""Fixes from a user's trial of the loop: recovery after a dropout, the stateful controller's rate bound,
+"""The loop's edges: recovery after a dropout, the stateful controller's rate bound,
 the summary of a diverged run, negative values on the command line, a dropout outside the run.
 
 Every item is checked through the command line (``fjm_codegen.cli.main``, in process, so that the
