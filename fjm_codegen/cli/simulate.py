@@ -45,7 +45,7 @@ run-time inputs and payloads:
   never told (a note says so).
 
 summary line: TASK LABEL backend=B: VERDICT; ... where VERDICT is ok, saturated,
-lost or diverged (rules: fjm_codegen.sim.verdict; README, "Verdicts").
+lost or diverged (rules: fjm_codegen.sim.verdict; docs/verdicts.md).
 """
 
 

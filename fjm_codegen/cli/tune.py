@@ -1,4 +1,4 @@
-"""``fjm-codegen tune``: slow gains by a global-then-local search, written back as a config."""
+"""``fjm-codegen tune``: the gains (slow, or all four in a loop) by a global-then-local search, written back as a config."""
 
 from __future__ import annotations
 
