@@ -215,3 +215,11 @@ def test_diverged_flag():
     x_final = np.array([[0.0] * 8, [0.0] * 8, [0.0] * 8])
     loop = type("L", (), {})()
     assert cl.ClosedLoop.diverged(loop, metrics, x_final).tolist() == [False, True, True]
+
+
+def test_grid_loops_of_scenarios_with_other_default_gains_are_not_shared(paper):
+    """Two scenarios that differ only in their slow gains get grid loops whose default gains are their own."""
+    a = cl.closed_loop(Scenario.of(paper, "ellipse", horizon=0.05, gains=[2.0, -30.0, 10.0, -100.0]))
+    b = cl.closed_loop(Scenario.of(paper, "ellipse", horizon=0.05, gains=[7.0, -4.0, 10.0, -100.0]))
+    np.testing.assert_array_equal(a.gains, [2.0, -30.0, 10.0, -100.0])
+    np.testing.assert_array_equal(b.gains, [7.0, -4.0, 10.0, -100.0])

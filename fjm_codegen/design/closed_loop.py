@@ -93,8 +93,8 @@ def uncertain_plant(cfg: Config, plant: Arm | None = None) -> ca.Function:
 
 def grid_key(sc: Scenario) -> str:
     """What a compiled grid loop depends on: the fields of the scenario that the runs share."""
-    parts = (sc.config, sc.task, sc.horizon, sc.loop.rate, sc.loop.model, sc.numerics.step, sc.fast_default,
-             sc.x0, sc.plant.arm)
+    parts = (sc.config, sc.task, sc.horizon, sc.loop.rate, sc.loop.model, sc.numerics.step,
+             sc.controller.uk_gains(), sc.x0, sc.plant.arm)  # the gains: the defaults of the runs
     return hashlib.sha256(pickle.dumps(parts)).hexdigest()[:16]
 
 
