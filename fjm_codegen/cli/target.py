@@ -1,7 +1,8 @@
-"""``fjm-codegen target``: build controllers for a Cortex-M4F, run them under QEMU, report their size.
+"""``fjm-codegen target``: build controllers for a Cortex-M4F or M7, run them under QEMU, report their size.
 
 ``target run`` cross-compiles each controller, runs it at host-written states
-on QEMU's mps2-an386 and compares the torques with the NumPy reference (and
+on QEMU's mps2-an386 (``--cpu cortex-m7``: mps2-an500, with the
+double-precision FPU) and compares the torques with the NumPy reference (and
 with the host's build); ``target size`` prints the footprint. Exit code 1 if a
 controller fails its check. With ``--dir DIR`` the controllers are the files
 under ``DIR`` (as ``generate --out DIR`` wrote them), used exactly as they
@@ -36,6 +37,10 @@ from pathlib import Path
 from tqdm import tqdm
 
 from fjm_codegen.cli.common import values_may_be_negative
+
+#: ``--cpu`` values, the default first: the names of ``fjm_codegen.target.CPUS`` (not imported here, to keep
+#: the command line quick to start).
+CPU_NAMES = ("cortex-m4", "cortex-m7")
 
 
 def _check_tools():
@@ -128,17 +133,17 @@ def _loop_references(args, cfg, jobs, loop) -> dict:
     return refs
 
 
-def print_runtime_cost(checks, reps: int, states: int, seed: int) -> None:
+def print_runtime_cost(checks, reps: int, states: int, seed: int, cpu: str | None = None) -> None:
     """For float controllers that take r or p: their cost against the baked ellipse of the paper preset.
 
-    The baseline is measured in the same way, in the same firmware, now.
+    The baseline is measured in the same way, in the same firmware, on the same ``cpu``, now.
     """
     from fjm_codegen.target.checks import RUNTIME_COST_GOAL, baked_baseline
 
     runtime = [c for c in checks if c.cases.real == "float" and (c.cases.r.shape[1] or c.cases.p.shape[1])]
     if not runtime:
         return
-    base = baked_baseline(count=states, reps=reps, seed=seed)
+    base = baked_baseline(count=states, reps=reps, seed=seed, cpu=cpu)
     b = base.instructions.mean()
     print(f"baseline: the paper preset's baked ellipse, float: instructions/step mean={b:.0f} "
           f"({'PASS' if base.passed else 'FAIL'} on the target)")
@@ -178,6 +183,7 @@ def cmd_target(args) -> int:
     def emit(task, real):
         return emit_task(cfg, task, real) if loop is None else emit_loop_task(cfg, task, real, loop)
 
+    cpu = args.cpu
     failed = 0
     try:
         if args.action == "size":
@@ -187,7 +193,7 @@ def cmd_target(args) -> int:
                 keep = Path(args.keep) / f"{task}_{real}" if args.keep else None
                 built = emitted or emit(task, real)
                 entry = dict(entry=f"fjm_{built.stem}_step", keep=(f"fjm_{built.stem}_init",)) if loop else {}
-                fp = footprint(built, keep, **entry)
+                fp = footprint(built, keep, cpu=cpu, **entry)
                 print(f"{task:<12} {real:<6} {fp.text:>6} {fp.data:>5} {fp.bss:>4} {fp.linked_text:>11} "
                       f"{fp.linked_data:>11} {fp.stack:>6}  {'no' if fp.heap_free else 'YES'}   "
                       f"{'no' if fp.recursion_free else 'YES'}")
@@ -199,16 +205,16 @@ def cmd_target(args) -> int:
                 keep = Path(args.keep) / f"{task}_{real}" if args.keep else None
                 if loop is None:
                     check = check_on_target(cfg, task, real, count=args.states, reps=args.reps, seed=args.seed,
-                                            directory=keep, emitted=emitted)
+                                            directory=keep, emitted=emitted, cpu=cpu)
                 else:
                     check = check_steps_on_target(cfg, task, real, loop, count=args.states, reps=args.reps,
                                                   directory=keep, emitted=emitted, reference=refs.get(task),
-                                                  seed=args.seed)
+                                                  seed=args.seed, cpu=cpu)
                 print(check.summary())
                 failed += not check.passed
                 checks.append(check)
             if loop is None and args.cost_baseline:
-                print_runtime_cost(checks, args.reps, args.states, args.seed)
+                print_runtime_cost(checks, args.reps, args.states, args.seed, cpu)
     except TargetError as exc:
         print(f"fjm-codegen: target: {exc}", file=sys.stderr)
         return 1
@@ -221,11 +227,15 @@ def cmd_target(args) -> int:
 def register(subparsers, common):
     from fjm_codegen.cli.common import _positive_int
 
-    p = subparsers.add_parser("target", help="cross-compile for a Cortex-M4F, run under QEMU, report the footprint")
+    p = subparsers.add_parser("target", help="cross-compile for a Cortex-M4F or M7, run under QEMU, report the "
+                                             "footprint")
     p.add_argument("action", nargs="?", choices=("run", "size"), default="run",
                    help="run: check on QEMU against the reference (default); size: footprint")
     common(p)
     p.add_argument("--real", choices=("float", "double", "both"), default="both", help="arithmetic (default: both)")
+    p.add_argument("--cpu", choices=CPU_NAMES, default=CPU_NAMES[0],
+                   help="the core: cortex-m4 (Cortex-M4F, single-precision FPU, QEMU mps2-an386) or cortex-m7 "
+                        "(double-precision FPU fpv5-d16, QEMU mps2-an500) (default: cortex-m4)")
     p.add_argument("--states", type=_positive_int, default=48,
                    help="states per controller; with --loop, samples of the measured sequence (default: 48)")
     p.add_argument("--reps", type=_positive_int, default=8, help="timed calls per state (default: 8)")

@@ -1,10 +1,12 @@
-"""Stage: microcontroller targets. The Cortex-M4F target: cross-compilation, footprint, on-target runs under QEMU, costs.
+"""Stage: microcontroller targets. Cortex-M4F and Cortex-M7: cross-compilation, footprint, runs under QEMU, costs.
 
-Controllers are built with the GNU Arm toolchain for a Cortex-M4F
-(:data:`CPU_FLAGS`: single-precision FPU, hard-float ABI) and run on QEMU's
-``mps2-an386`` board inside a small firmware (``templates/firmware_*.j2``)
-that evaluates them at states the host writes into a generated table and
-prints the exact bits of every torque over semihosting.
+Controllers are built with the GNU Arm toolchain for a core of :data:`CPUS`:
+by default a Cortex-M4F (:data:`CPU_FLAGS`: single-precision FPU, hard-float
+ABI) on QEMU's ``mps2-an386`` board, or a Cortex-M7 with the double-precision
+FPU (:data:`CORTEX_M7`, ``-mfpu=fpv5-d16``) on ``mps2-an500``. They run inside
+a small firmware (``templates/firmware_*.j2``) that evaluates them at states
+the host writes into a generated table and prints the exact bits of every
+torque over semihosting.
 
 Instruction counts come from QEMU's ``-icount shift=0``, under which virtual
 time advances by one nanosecond per instruction: SysTick, clocked from the
@@ -61,6 +63,7 @@ from fjm_codegen.target.firmware import (
     build_firmware,
     parse_output,
     run_on_target,
+    write_image_files,
 )
 from fjm_codegen.target.steps import (
     STEP_DOUBLE_TOLERANCE,
@@ -80,7 +83,10 @@ from fjm_codegen.target.steps import (
 )
 from fjm_codegen.target.toolchain import (
     ARM_CC,
+    CORTEX_M4F,
+    CORTEX_M7,
     CPU_FLAGS,
+    CPUS,
     FLOAT_CFLAGS,
     HEAP_SYMBOLS,
     QEMU,
@@ -88,9 +94,11 @@ from fjm_codegen.target.toolchain import (
     QEMU_TIMEOUT,
     TARGET_CFLAGS,
     TOOLS,
+    Cpu,
     TargetError,
     compile_object,
     controller_cflags,
+    cpu_named,
     emit_task,
     load_emitted,
     missing_tools,

@@ -17,7 +17,7 @@ from fjm_codegen.target.cases import (
     unclipped_needed,
 )
 from fjm_codegen.target.firmware import TargetRun, run_on_target
-from fjm_codegen.target.toolchain import QEMU_TIMEOUT, TargetError, emit_task
+from fjm_codegen.target.toolchain import QEMU_TIMEOUT, CORTEX_M4F, Cpu, TargetError, cpu_named, emit_task
 
 
 @dataclass
@@ -83,7 +83,8 @@ class TargetCheck:
                   if n_err else "")
         runtime = f" r[{c.r.shape[1]}] p[{c.p.shape[1]}]" if c.r.shape[1] or c.p.shape[1] else ""
         insn = self.instructions
-        return (f"{'PASS' if self.passed else 'FAIL'} {r.task:<10} {r.real:<6} states={int(np.sum(c.valid))}"
+        cpu = "" if r.cpu == CORTEX_M4F.name else f"cpu={r.cpu} "
+        return (f"{'PASS' if self.passed else 'FAIL'} {r.task:<10} {r.real:<6} {cpu}states={int(np.sum(c.valid))}"
                 f"{runtime}{errors} {self.unclipped_text()} max_rel_err={self.max_error:.2e} "
                 f"budget_used={self.budget_used:.2f} "
                 f"host_diff={self.host_error:.1e} (identical {self.host_identical}/{len(r.u)}) "
@@ -93,11 +94,12 @@ class TargetCheck:
 
 def check_on_target(config: Config, task: str, real: str, count: int = 48, reps: int = 8, seed: int = 0,
                     directory: Path | None = None, timeout: float = QEMU_TIMEOUT,
-                    emitted: EmittedController | None = None) -> TargetCheck:
+                    emitted: EmittedController | None = None, cpu: str | Cpu | None = None) -> TargetCheck:
     """Emit ``task`` in ``real``, run it under QEMU at ``count`` states and compare (see :class:`TargetCheck`).
 
     ``emitted``, if given, is checked instead of a fresh emission (for
     instance files read by :func:`load_emitted`); its arithmetic must be ``real``.
+    ``cpu`` is the core (:data:`~fjm_codegen.target.toolchain.CPUS`; default the Cortex-M4F).
     """
     from fjm_codegen.codegen.harness import compile_emitted
 
@@ -106,7 +108,7 @@ def check_on_target(config: Config, task: str, real: str, count: int = 48, reps:
     elif emitted.real != real:
         raise ValueError(f"the controller is a {emitted.real} build, not {real}")
     cases = make_cases(config, task, real, count, seed)
-    run = run_on_target(emitted, cases, reps=reps, directory=directory, timeout=timeout)
+    run = run_on_target(emitted, cases, reps=reps, directory=directory, timeout=timeout, cpu=cpu_named(cpu))
     if len(run.u) != len(cases.t):
         raise TargetError(f"expected {len(cases.t)} cases, the target printed {len(run.u)}")
     _, u_host = compile_emitted(emitted).batch(cases.t, cases.x, r=cases.r, p=cases.p)
@@ -134,14 +136,15 @@ def _errors(cases: Cases, u: np.ndarray, u_host: np.ndarray) -> dict:
 RUNTIME_COST_GOAL = 1.15
 
 
-def baked_baseline(count: int = 48, reps: int = 8, seed: int = 0, timeout: float = QEMU_TIMEOUT) -> TargetCheck:
-    """The paper preset's ``ellipse`` task (its reference and gains baked in), float, checked on the target.
+def baked_baseline(count: int = 48, reps: int = 8, seed: int = 0, timeout: float = QEMU_TIMEOUT,
+                   cpu: str | Cpu | None = None) -> TargetCheck:
+    """The paper preset's ``ellipse`` task (its reference and gains baked in), float, checked on ``cpu``.
 
     The baseline against which :data:`RUNTIME_COST_GOAL` is measured.
     """
     from fjm_codegen.config.schema import load
 
-    return check_on_target(load(), "ellipse", "float", count=count, reps=reps, seed=seed, timeout=timeout)
+    return check_on_target(load(), "ellipse", "float", count=count, reps=reps, seed=seed, timeout=timeout, cpu=cpu)
 
 
 def check_float_on_host(config: Config, task: str, controller, count: int = 200,

@@ -15,12 +15,13 @@ from fjm_codegen.target.cases import Cases
 from fjm_codegen.target.firmware import _hex_literal, _runtime_sizes
 from fjm_codegen.target.toolchain import (
     ARM_CC,
-    CPU_FLAGS,
     HEAP_SYMBOLS,
+    Cpu,
     TargetError,
     _real_of,
     _run,
     compile_object,
+    cpu_named,
     write_sources,
 )
 
@@ -177,8 +178,8 @@ def worst_stack(graph: dict[str, set[str]], frame: dict[str, int], root: str) ->
 
 
 def footprint(emitted: EmittedController, directory: Path | None = None, entry: str | None = None,
-              keep: tuple[str, ...] = ()) -> Footprint:
-    """Cross-compile ``emitted`` and measure its memory (see :class:`Footprint`).
+              keep: tuple[str, ...] = (), cpu: str | Cpu | None = None) -> Footprint:
+    """Cross-compile ``emitted`` for ``cpu`` (default: the Cortex-M4F) and measure its memory (see :class:`Footprint`).
 
     ``entry`` is the function the image and the stack bound start from
     (default ``fjm_<stem>_control``); ``keep`` are further functions the image
@@ -187,13 +188,13 @@ def footprint(emitted: EmittedController, directory: Path | None = None, entry: 
     with tempfile.TemporaryDirectory(prefix="fjm-size-") as tmp:
         work = Path(directory or tmp)
         real = _real_of(emitted)
-        obj, warnings = compile_object(emitted, work)
+        obj, warnings = compile_object(emitted, work, cpu)
         text, data, bss = _size(obj)
         own = _stack_usage(obj.with_suffix(".su"))
         entry = entry or f"fjm_{emitted.stem}_control"
         image = work / f"fjm_{emitted.stem}_closure.elf"
         # only the controller and what it needs: the entry point is the control function
-        _run([ARM_CC, *CPU_FLAGS, "-nostartfiles", "-Wl,--gc-sections", f"-Wl,-e,{entry}",
+        _run([ARM_CC, *cpu_named(cpu).flags, "-nostartfiles", "-Wl,--gc-sections", f"-Wl,-e,{entry}",
               *(f"-Wl,--undefined={name}" for name in keep), obj, "-lm", "-o", image])
         ltext, ldata, lbss = _size(image)
         symbols = _run(["arm-none-eabi-nm", image]).stdout.split()

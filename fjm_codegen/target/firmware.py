@@ -15,13 +15,29 @@ from fjm_codegen.target.toolchain import (
     ARM_CC,
     FLOAT_CFLAGS,
     QEMU_TIMEOUT,
-    TARGET_CFLAGS,
+    Cpu,
     _real_of,
     _run,
     compile_object,
+    cpu_named,
     run_qemu,
     write_sources,
 )
+
+
+def write_image_files(directory: Path, cpu: str | Cpu | None = None) -> tuple[Path, Path]:
+    """Write the start-up code and the linker script of a test firmware for ``cpu``; returns both paths."""
+    cpu = cpu_named(cpu)
+    env = template_environment()
+    fields = dict(machine=cpu.machine, label=cpu.label, flash_origin=f"0x{cpu.flash[0]:08X}",
+                  flash_length=f"{cpu.flash[1] >> 20}M", ram_origin=f"0x{cpu.ram[0]:08X}",
+                  ram_length=f"{cpu.ram[1] >> 20}M",
+                  fpu="single and double precision" if cpu.double_fpu else "single precision")
+    startup = Path(directory) / "firmware_startup.c"
+    startup.write_text(env.get_template("firmware_startup.c.j2").render(**fields))
+    script = Path(directory) / "firmware.ld"
+    script.write_text(env.get_template("firmware.ld.j2").render(**fields))
+    return startup, script
 
 
 def _hex_literal(value: float, real: str) -> str:
@@ -48,6 +64,7 @@ class TargetRun:
     result_line: str
     instructions_per_tick: float
     output: str = field(repr=False, default="")
+    cpu: str = "cortex-m4"  #: the :class:`~fjm_codegen.target.toolchain.Cpu` it ran on
 
 
 def _runtime_sizes(emitted: EmittedController, cases: Cases) -> tuple[int, int]:
@@ -63,8 +80,11 @@ def _runtime_sizes(emitted: EmittedController, cases: Cases) -> tuple[int, int]:
 
 
 def build_firmware(emitted: EmittedController, cases: Cases, directory: Path, reps: int = 8,
-                   cal_spins: int = 20000, objects: list[Path] | None = None) -> Path:
-    """Cross-compile the controller and the test firmware for ``cases``; returns the ELF image.
+                   cal_spins: int = 20000, objects: list[Path] | None = None,
+                   cpu: str | Cpu | None = None) -> Path:
+    """Cross-compile the controller and the test firmware for ``cases`` and ``cpu``; returns the ELF image.
+
+    ``cpu`` is a :class:`~fjm_codegen.target.toolchain.Cpu` or its name (default: the Cortex-M4F).
 
     ``objects``, if given, replace the controller's own object: they must
     define ``fjm_<stem>_control`` with the API of ``emitted``'s header (used to
@@ -73,7 +93,7 @@ def build_firmware(emitted: EmittedController, cases: Cases, directory: Path, re
     directory = Path(directory)
     real = _real_of(emitted)
     if objects is None:
-        objects = [compile_object(emitted, directory)[0]]
+        objects = [compile_object(emitted, directory, cpu)[0]]
     else:
         write_sources(emitted, directory)
     env = template_environment()
@@ -88,12 +108,9 @@ def build_firmware(emitted: EmittedController, cases: Cases, directory: Path, re
     main.write_text(env.get_template("firmware_main.c.j2").render(
         name=emitted.stem, real=real, n=n, nx=nx, n_r=n_r, n_p=n_p, count=len(rows), reps=reps,
         cal_spins=cal_spins, cases=rows))
-    startup = directory / "firmware_startup.c"
-    startup.write_text(env.get_template("firmware_startup.c.j2").render())
-    script = directory / "firmware.ld"
-    script.write_text(env.get_template("firmware.ld.j2").render())
+    startup, script = write_image_files(directory, cpu)
     image = directory / f"fjm_{emitted.stem}_{real}.elf"
-    _run([ARM_CC, *TARGET_CFLAGS, *(FLOAT_CFLAGS if real == "float" else ()), f"-I{directory / emitted.task}",
+    _run([ARM_CC, *cpu_named(cpu).cflags, *(FLOAT_CFLAGS if real == "float" else ()), f"-I{directory / emitted.task}",
           "--specs=rdimon.specs", "-T", script, startup, main, *objects, "-lm", "-o", image])
     return image
 
@@ -126,13 +143,16 @@ def parse_output(output: str, task: str, real: str, reps: int) -> TargetRun:
 
 
 def run_on_target(emitted: EmittedController, cases: Cases, reps: int = 8, directory: Path | None = None,
-                  timeout: float = QEMU_TIMEOUT, objects: list[Path] | None = None) -> TargetRun:
-    """Build the firmware for ``cases``, run it under QEMU and parse what it printed."""
+                  timeout: float = QEMU_TIMEOUT, objects: list[Path] | None = None,
+                  cpu: str | Cpu | None = None) -> TargetRun:
+    """Build the firmware for ``cases`` and ``cpu`` (default: the Cortex-M4F), run it under QEMU, parse its output."""
     with tempfile.TemporaryDirectory(prefix="fjm-fw-") as tmp:
         work = Path(directory or tmp)
         work.mkdir(parents=True, exist_ok=True)
-        image = build_firmware(emitted, cases, work, reps=reps, objects=objects)
-        return parse_output(run_qemu(image, timeout), emitted.task, _real_of(emitted), reps)
+        image = build_firmware(emitted, cases, work, reps=reps, objects=objects, cpu=cpu)
+        run = parse_output(run_qemu(image, timeout, cpu), emitted.task, _real_of(emitted), reps)
+        run.cpu = cpu_named(cpu).name
+        return run
 
 from dataclasses import dataclass, field
 

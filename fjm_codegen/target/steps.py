@@ -23,16 +23,17 @@ from fjm_codegen.law.uk import build_law
 from fjm_codegen.model.planar import derive
 from fjm_codegen.target.cases import DOUBLE_HOST_TOLERANCE
 from fjm_codegen.target.cost import Footprint, footprint
-from fjm_codegen.target.firmware import _c_value, _decode, _hex_literal
+from fjm_codegen.target.firmware import _c_value, _decode, _hex_literal, write_image_files
 from fjm_codegen.target.toolchain import (
     ARM_CC,
     FLOAT_CFLAGS,
     QEMU_TIMEOUT,
-    TARGET_CFLAGS,
+    Cpu,
     TargetError,
     _real_of,
     _run,
     compile_object,
+    cpu_named,
     run_qemu,
     write_sources,
 )
@@ -256,6 +257,7 @@ class StepRun:
     passed: bool
     result_line: str
     output: str = field(repr=False, default="")
+    cpu: str = "cortex-m4"  #: the core it ran on (the host's run keeps the default)
 
 
 def _render_step_main(emitted: EmittedController, cases: StepCases, host: bool, reps: int = 8,
@@ -321,24 +323,20 @@ def run_steps_on_host(emitted: EmittedController, cases: StepCases, directory: P
 
 
 def build_step_firmware(emitted: EmittedController, cases: StepCases, expected, directory: Path,
-                        reps: int = 8) -> Path:
-    """Cross-compile the stateful controller and its test firmware; returns the ELF image.
+                        reps: int = 8, cpu: str | Cpu | None = None) -> Path:
+    """Cross-compile the stateful controller and its test firmware for ``cpu``; returns the ELF image.
 
     ``expected`` is ``(status, u, tol)`` per sample, against which the firmware
     gives its own verdict.
     """
     directory = Path(directory)
     real = _real_of(emitted)
-    obj = compile_object(emitted, directory)[0]
-    env = template_environment()
+    obj = compile_object(emitted, directory, cpu)[0]
     main = directory / "firmware_step_main.c"
     main.write_text(_render_step_main(emitted, cases, host=False, reps=reps, expected=expected))
-    startup = directory / "firmware_startup.c"
-    startup.write_text(env.get_template("firmware_startup.c.j2").render())
-    script = directory / "firmware.ld"
-    script.write_text(env.get_template("firmware.ld.j2").render())
+    startup, script = write_image_files(directory, cpu)
     image = directory / f"fjm_{emitted.stem}_{real}_step.elf"
-    _run([ARM_CC, *TARGET_CFLAGS, *(FLOAT_CFLAGS if real == "float" else ()), f"-I{directory / emitted.task}",
+    _run([ARM_CC, *cpu_named(cpu).cflags, *(FLOAT_CFLAGS if real == "float" else ()), f"-I{directory / emitted.task}",
           "--specs=rdimon.specs", "-T", script, startup, main, obj, "-lm", "-o", image])
     return image
 
@@ -423,7 +421,8 @@ class StepCheck:
     def summary(self) -> str:
         r, c = self.run, self.cases
         codes = ", ".join(f"{code}:{int(np.sum(r.status == code))}" for code in sorted(set(r.status.tolist())))
-        line = (f"{'PASS' if self.passed else 'FAIL'} {c.task:<10} {c.real:<6} loop={c.loop} steps={len(r.u)} "
+        cpu = "" if r.cpu == "cortex-m4" else f"cpu={r.cpu} "
+        line = (f"{'PASS' if self.passed else 'FAIL'} {c.task:<10} {c.real:<6} {cpu}loop={c.loop} steps={len(r.u)} "
                 f"(status {codes}) host_diff={self.host_error:.1e} (estimate {self.host_state_error:.1e}; "
                 f"identical {self.host_identical}/{len(r.u)}) ref_err={self.ref_error:.1e} "
                 f"(estimate {self.ref_state_error:.1e}; drift {self.drift:.1e}) "
@@ -449,14 +448,16 @@ class StepCheck:
 def check_steps_on_target(config: Config, task: str, real: str, loop: str, count: int = 48, reps: int = 8,
                           directory: Path | None = None, timeout: float = QEMU_TIMEOUT,
                           emitted: EmittedController | None = None, with_footprint: bool = True,
-                          reference=None, check_law: bool = True, seed: int = 0) -> StepCheck:
+                          reference=None, check_law: bool = True, seed: int = 0,
+                          cpu: str | Cpu | None = None) -> StepCheck:
     """Emit the stateful ``task`` for ``loop`` in ``real``, run it under QEMU over a measured sequence, compare.
 
     See :func:`make_step_cases` for the sequence (and ``reference``, the
     run-time inputs of a task that declares them) and :class:`StepCheck` for
     the verdict; ``emitted``, if given, is checked instead of a fresh emission.
     With ``check_law`` the same build's law is also checked at ``count``
-    sampled states (seeded by ``seed``), see :class:`StepCheck`.
+    sampled states (seeded by ``seed``), see :class:`StepCheck`. ``cpu`` is the
+    core (default: the Cortex-M4F).
     """
     if emitted is None:
         emitted = emit_loop_task(config, task, real, loop)
@@ -472,10 +473,12 @@ def check_steps_on_target(config: Config, task: str, real: str, loop: str, count
         scale = np.maximum(np.abs(host.u).max(axis=1), 1e-3 * max(config.arm.torque_limit))
         tol = (np.zeros_like(host.u) if real == "float"
                else DOUBLE_HOST_TOLERANCE * np.repeat(scale[:, None], host.u.shape[1], axis=1))
-        image = build_step_firmware(emitted, cases, (host.status, host.u, tol), work / "target", reps=reps)
-        run = parse_step_output(run_qemu(image, timeout), real, reps)
+        image = build_step_firmware(emitted, cases, (host.status, host.u, tol), work / "target", reps=reps,
+                                    cpu=cpu)
+        run = parse_step_output(run_qemu(image, timeout, cpu), real, reps)
+        run.cpu = cpu_named(cpu).name
         fp = footprint(emitted, work / "size", entry=f"fjm_{emitted.stem}_step",
-                       keep=(f"fjm_{emitted.stem}_init",)) if with_footprint else None
+                       keep=(f"fjm_{emitted.stem}_init",), cpu=cpu) if with_footprint else None
     if len(run.u) != len(cases.t) or len(host.u) != len(cases.t):
         raise TargetError(f"expected {len(cases.t)} steps, the target printed {len(run.u)}, the host {len(host.u)}")
     same = np.all(run.u == host.u, axis=1) & np.all(run.x == host.x, axis=1)
@@ -494,7 +497,8 @@ def check_steps_on_target(config: Config, task: str, real: str, loop: str, count
     law = None
     if check_law:
         law = check_on_target(config, task, real, count=count, reps=reps, seed=seed, timeout=timeout,
-                              directory=None if directory is None else Path(directory) / "law", emitted=emitted)
+                              directory=None if directory is None else Path(directory) / "law", emitted=emitted,
+                              cpu=cpu)
     return StepCheck(cases=cases, run=run, host=host,
                      host_error=float((np.abs(run.u - host.u).max(axis=1) / cases.scale).max()),
                      host_identical=int(np.sum(same)),

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import shutil
 import subprocess
+from dataclasses import dataclass
 from pathlib import Path
 
 from fjm_codegen.codegen.emit import EmittedController, emit_controller
@@ -33,9 +34,73 @@ TARGET_CFLAGS = (*CPU_FLAGS, "-Os", "-Wall", "-Wextra", "-Werror")
 FLOAT_CFLAGS = ("-Wdouble-promotion", "-Wfloat-conversion")
 
 
-#: QEMU command line (the image is appended).
-QEMU_ARGS = ("-M", "mps2-an386", "-cpu", "cortex-m4", "-nographic", "-monitor", "none", "-serial", "none",
-             "-semihosting-config", "enable=on,target=native", "-icount", "shift=0", "-kernel")
+_QEMU_COMMON = ("-nographic", "-monitor", "none", "-serial", "none",
+                "-semihosting-config", "enable=on,target=native", "-icount", "shift=0", "-kernel")
+
+
+#: QEMU command line of the Cortex-M4F (the image is appended).
+QEMU_ARGS = ("-M", "mps2-an386", "-cpu", "cortex-m4", *_QEMU_COMMON)
+
+
+@dataclass(frozen=True)
+class Cpu:
+    """A target core: compiler flags, the QEMU board that emulates it, and that board's memory.
+
+    ``flash`` and ``ram`` are ``(origin, length)`` of the two regions the test
+    firmware is linked into (``templates/firmware.ld.j2``): code and constants
+    at the flash origin with the vector table first, ``.data``, ``.bss`` and
+    the stack in RAM. Both boards below are QEMU MPS2 images whose 4 MB ZBT
+    SSRAM1 sits at 0 and whose 4 MB ZBT SSRAM 2&3 sits at 0x20000000.
+    """
+
+    name: str  #: the value of ``fjm-codegen target --cpu``
+    label: str  #: how reports name it
+    flags: tuple[str, ...]  #: -mcpu/-mthumb/-mfpu/-mfloat-abi
+    machine: str  #: QEMU's ``-M``
+    qemu_cpu: str  #: QEMU's ``-cpu``
+    flash: tuple[int, int]
+    ram: tuple[int, int]
+    double_fpu: bool  #: the FPU does double precision (otherwise double is software, libgcc)
+
+    @property
+    def cflags(self) -> tuple[str, ...]:
+        """Flags every controller must compile clean under for this core."""
+        return (*self.flags, "-Os", "-Wall", "-Wextra", "-Werror")
+
+    @property
+    def qemu_args(self) -> tuple[str, ...]:
+        """QEMU command line (the image is appended)."""
+        return ("-M", self.machine, "-cpu", self.qemu_cpu, *_QEMU_COMMON)
+
+
+_MPS2_FLASH = (0x00000000, 4 << 20)  # ZBT SSRAM1
+_MPS2_RAM = (0x20000000, 4 << 20)  # ZBT SSRAM 2&3
+
+
+#: The default core: a Cortex-M4F on QEMU's ``mps2-an386``.
+CORTEX_M4F = Cpu(name="cortex-m4", label="Cortex-M4F", flags=CPU_FLAGS, machine="mps2-an386", qemu_cpu="cortex-m4",
+                 flash=_MPS2_FLASH, ram=_MPS2_RAM, double_fpu=False)
+
+
+#: A Cortex-M7 with the double-precision FPU (FPv5-D16) on QEMU's ``mps2-an500``.
+CORTEX_M7 = Cpu(name="cortex-m7", label="Cortex-M7",
+                flags=("-mcpu=cortex-m7", "-mthumb", "-mfpu=fpv5-d16", "-mfloat-abi=hard"),
+                machine="mps2-an500", qemu_cpu="cortex-m7", flash=_MPS2_FLASH, ram=_MPS2_RAM, double_fpu=True)
+
+
+#: The cores ``fjm-codegen target --cpu`` takes, by name.
+CPUS = {cpu.name: cpu for cpu in (CORTEX_M4F, CORTEX_M7)}
+
+
+def cpu_named(name: str | Cpu | None) -> Cpu:
+    """The :class:`Cpu` called ``name`` (``None``: the Cortex-M4F); raises ``ValueError`` for an unknown one."""
+    if name is None:
+        return CORTEX_M4F
+    if isinstance(name, Cpu):
+        return name
+    if name not in CPUS:
+        raise ValueError(f"unknown cpu '{name}' (known: {', '.join(CPUS)})")
+    return CPUS[name]
 
 
 #: Every QEMU run is killed after this many seconds.
@@ -66,9 +131,9 @@ def _run(cmd: list[str], timeout: float | None = None, cwd: Path | None = None) 
     return proc
 
 
-def controller_cflags(real: str) -> tuple[str, ...]:
-    """All flags a generated controller is compiled with for the target."""
-    return (*TARGET_CFLAGS, *STRICT_CFLAGS, *(FLOAT_CFLAGS if real == "float" else ()))
+def controller_cflags(real: str, cpu: str | Cpu | None = None) -> tuple[str, ...]:
+    """All flags a generated controller is compiled with for the target (default: the Cortex-M4F)."""
+    return (*cpu_named(cpu).cflags, *STRICT_CFLAGS, *(FLOAT_CFLAGS if real == "float" else ()))
 
 
 def emit_task(config: Config, task: str, real: str) -> EmittedController:
@@ -126,23 +191,23 @@ def load_emitted(directory: Path, task: str, real: str | None = None) -> Emitted
     return EmittedController(task=task, files=files, n_instructions=0, work_size=0, real=info.real)
 
 
-def compile_object(emitted: EmittedController, directory: Path) -> tuple[Path, str]:
-    """Cross-compile the controller to an object file with :func:`controller_cflags`.
+def compile_object(emitted: EmittedController, directory: Path, cpu: str | Cpu | None = None) -> tuple[Path, str]:
+    """Cross-compile the controller for ``cpu`` (default: the Cortex-M4F) with :func:`controller_cflags`.
 
     Returns ``(object, compiler stderr)``; also writes the ``.su`` stack-usage
     file beside the object.
     """
     src = write_sources(emitted, directory)
     obj = Path(directory) / f"fjm_{emitted.stem}.o"
-    proc = _run([ARM_CC, *controller_cflags(_real_of(emitted)), "-ffunction-sections", "-fstack-usage",
+    proc = _run([ARM_CC, *controller_cflags(_real_of(emitted), cpu), "-ffunction-sections", "-fstack-usage",
                  "-c", src / f"fjm_{emitted.stem}.c", "-o", obj])
     return obj, proc.stderr
 
 
-def run_qemu(image: Path, timeout: float = QEMU_TIMEOUT) -> str:
-    """Run ``image`` on the emulated Cortex-M4F; returns what it printed."""
+def run_qemu(image: Path, timeout: float = QEMU_TIMEOUT, cpu: str | Cpu | None = None) -> str:
+    """Run ``image`` on the emulated ``cpu`` (default: the Cortex-M4F); returns what it printed."""
     try:
-        proc = subprocess.run([QEMU, *QEMU_ARGS, str(image)], capture_output=True, text=True, timeout=timeout,
+        proc = subprocess.run([QEMU, *cpu_named(cpu).qemu_args, str(image)], capture_output=True, text=True, timeout=timeout,
                               stdin=subprocess.DEVNULL)
     except subprocess.TimeoutExpired as exc:
         raise TargetError(f"QEMU did not finish within {timeout} s") from exc
