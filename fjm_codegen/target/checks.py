@@ -40,6 +40,8 @@ class TargetCheck:
     budget_used: float
     host_error: float
     host_identical: int
+    exact: TargetRun | None = None
+    exact_identical: int = 0
 
     @property
     def status_ok(self) -> bool:
@@ -65,8 +67,9 @@ class TargetCheck:
     def passed(self) -> bool:
         host_ok = (self.host_identical == len(self.cases.t) if self.cases.real == "float"
                    else self.host_error <= DOUBLE_HOST_TOLERANCE)
+        exact_ok = self.exact is None or (self.exact.passed and self.exact_identical == len(self.cases.t))
         return (self.run.passed and self.status_ok and self.budget_used <= 1.0 and host_ok
-                and self.enough_unclipped)
+                and self.enough_unclipped and exact_ok)
 
     def unclipped_text(self) -> str:
         valid = int(np.sum(self.cases.valid))
@@ -89,7 +92,14 @@ class TargetCheck:
                 f"budget_used={self.budget_used:.2f} "
                 f"host_diff={self.host_error:.1e} (identical {self.host_identical}/{len(r.u)}) "
                 f"instructions mean={insn.mean():.0f} max={insn.max():.0f} "
-                f"stack={r.stack_measured.max()} B")
+                f"stack={r.stack_measured.max()} B" + self.exact_text())
+
+    def exact_text(self) -> str:
+        """The bit-for-bit comparison with a shared sine and cosine (empty without one)."""
+        if self.exact is None:
+            return ""
+        return (f" bit_for_bit(shared sin/cos)={self.exact_identical}/{len(self.cases.t)}"
+                f"{'' if self.exact.passed else ' (FAIL against the reference)'}")
 
 
 def check_on_target(config: Config, task: str, real: str, count: int = 48, reps: int = 8, seed: int = 0,
@@ -108,11 +118,52 @@ def check_on_target(config: Config, task: str, real: str, count: int = 48, reps:
     elif emitted.real != real:
         raise ValueError(f"the controller is a {emitted.real} build, not {real}")
     cases = make_cases(config, task, real, count, seed)
-    run = run_on_target(emitted, cases, reps=reps, directory=directory, timeout=timeout, cpu=cpu_named(cpu))
+    cpu = cpu_named(cpu)
+    run = run_on_target(emitted, cases, reps=reps, directory=directory, timeout=timeout, cpu=cpu)
     if len(run.u) != len(cases.t):
         raise TargetError(f"expected {len(cases.t)} cases, the target printed {len(run.u)}")
     _, u_host = compile_emitted(emitted).batch(cases.t, cases.x, r=cases.r, p=cases.p)
-    return TargetCheck(cases=cases, run=run, **_errors(cases, run.u, u_host))
+    extra = {}
+    if cpu.double_fpu and emitted.real == "double":
+        exact, u_exact_host = shared_libm_runs(emitted, cases, cpu, timeout=timeout,
+                                               directory=None if directory is None else Path(directory) / "libm")
+        extra = dict(exact=exact, exact_identical=int(np.sum(np.all(exact.u == u_exact_host, axis=1))))
+    return TargetCheck(cases=cases, run=run, **_errors(cases, run.u, u_host), **extra)
+
+
+def shared_libm_runs(emitted: EmittedController, cases: Cases, cpu: str | Cpu | None = None,
+                     timeout: float = QEMU_TIMEOUT, directory: Path | None = None) -> tuple[TargetRun, np.ndarray]:
+    """The double controller on the target and on the host, both with the sine and cosine of the firmware's own.
+
+    The target's object is the controller compiled as for any run
+    (:func:`~fjm_codegen.target.toolchain.compile_object`), linked with
+    ``templates/firmware_libm.c.j2`` ahead of newlib's libm; the host's build is
+    the usual ``cc -O2`` one (:func:`~fjm_codegen.codegen.harness.compile_emitted`)
+    with the same file compiled in. Returns the target's run (one timed call
+    per state) and the host's torques at the same states.
+    """
+    import tempfile
+
+    from fjm_codegen.codegen.emit import template_environment
+    from fjm_codegen.codegen.harness import STRICT_CFLAGS, compile_emitted
+    from fjm_codegen.target.toolchain import ARM_CC, _run, compile_object
+
+    cpu = cpu_named(cpu)
+    with tempfile.TemporaryDirectory(prefix="fjm-libm-") as tmp:
+        work = Path(directory or tmp)
+        work.mkdir(parents=True, exist_ok=True)
+        libm = work / "firmware_libm.c"
+        libm.write_text(template_environment().get_template("firmware_libm.c.j2").render())
+        obj = compile_object(emitted, work, cpu)[0]
+        libm_obj = work / "firmware_libm.o"
+        _run([ARM_CC, *cpu.cflags, *STRICT_CFLAGS, "-c", libm, "-o", libm_obj])
+        run = run_on_target(emitted, cases, reps=1, directory=work / "firmware", timeout=timeout,
+                            objects=[obj, libm_obj], cpu=cpu)
+        _, u_host = compile_emitted(emitted, cflags=("-O2", str(libm))).batch(cases.t, cases.x, r=cases.r,
+                                                                               p=cases.p)
+    if len(run.u) != len(cases.t):
+        raise TargetError(f"expected {len(cases.t)} cases, the target printed {len(run.u)}")
+    return run, u_host
 
 
 def _errors(cases: Cases, u: np.ndarray, u_host: np.ndarray) -> dict:
