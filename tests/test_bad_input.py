@@ -693,6 +693,7 @@ SUBCOMMAND_CASES = [
     ("target_reps_zero", ["target", "--reps", "0"], "argument --reps: must be positive"),
     ("target_action_unknown", ["target", "flash"], "argument action: invalid choice: 'flash'"),
     ("target_real_unknown", ["target", "size", "--real", "half"], "argument --real: invalid choice: 'half'"),
+    ("target_cpu_unknown", ["target", "--cpu", "cortex-m9"], "argument --cpu: invalid choice: 'cortex-m9'"),
     ("target_dir_missing", ["target", "--dir", "no-such-dir"], "--dir: no-such-dir is not a directory"),
     ("target_dir_is_a_file", ["target", "--dir", "a_file"], "--dir: a_file is not a directory"),
     ("target_dir_without_controller", ["target", "--dir", "."], "--dir: no generated controller in . for the tasks"),
