@@ -1,4 +1,4 @@
-"""Per-step cost and footprint of every controller on the Cortex-M4F target and on the host.
+"""Per-step cost and footprint of every controller on a Cortex-M target (M4F or M7) and on the host.
 
 For each task of the config and each arithmetic (float, double):
 
@@ -27,6 +27,15 @@ Run from the repository root::
 
     python3 benchmarks/target_cost.py                          # print the table
     python3 benchmarks/target_cost.py --update-doc docs/target.md
+    python3 benchmarks/target_cost.py --cpu cortex-m7 --update-doc docs/target.md
+
+``--cpu`` picks the core (``fjm_codegen.target.CPUS``; default the Cortex-M4F
+on mps2-an386; ``cortex-m7`` is the double-precision Cortex-M7 on
+mps2-an500). For a core other than the M4F the table has one more column:
+how many states gave torques bit for bit those of the host's build (float:
+as built; double: both linked with the firmware's shared sine and cosine, see
+:func:`fjm_codegen.target.checks.shared_libm_runs`), and its block in the
+document is ``<!-- target-cost-<cpu>:begin -->`` ... ``end -->``.
 
 ``--update-doc`` replaces the block between ``<!-- target-cost:begin -->`` and
 ``<!-- target-cost:end -->`` in that file with the table. The state sample is
@@ -65,7 +74,7 @@ BEGIN, END = "<!-- target-cost:begin -->", "<!-- target-cost:end -->"
 _MATH = r"\b(sin|cos|tan|sqrt|fabs|fmin|fmax|exp|log|pow|atan2|asin|acos|atan)\("
 
 
-def casadi_controller(law, directory: Path, real: str, truly_float: bool) -> Path:
+def casadi_controller(law, directory: Path, real: str, truly_float: bool, cpu=target.CORTEX_M4F) -> Path:
     """CasADi's C for ``law`` plus an adapter to the fjm API, cross-compiled; returns the object."""
     f = law.function()
     name = law.task.name
@@ -104,13 +113,29 @@ int fjm_{stem}_control({real} t, const {real} x[], {real} u[])
     objects = []
     for c in (src, adapter):
         obj = c.with_suffix(".o")
-        subprocess.run([target.ARM_CC, *target.CPU_FLAGS, "-Os", "-std=c99", f"-I{directory / name}", "-c",
+        subprocess.run([target.ARM_CC, *cpu.flags, "-Os", "-std=c99", f"-I{directory / name}", "-c",
                         str(c), "-o", str(obj)], check=True, capture_output=True)
         objects.append(obj)
     return objects
 
 
-def measure(cfg, tasks, states, reps, baseline, progress=True):
+def short_name(cpu) -> str:
+    """``M4F``, ``M7``: how the table's columns name the core."""
+    return cpu.label.replace("Cortex-", "")
+
+
+def host_identical(emitted, cases, cpu, run) -> int:
+    """States whose torques on the target equal the host build's bit for bit (double: shared sin/cos)."""
+    from fjm_codegen.codegen.harness import compile_emitted
+
+    if emitted.real == "double":
+        run, u_host = target.checks.shared_libm_runs(emitted, cases, cpu)
+    else:
+        _, u_host = compile_emitted(emitted).batch(cases.t, cases.x, r=cases.r, p=cases.p)
+    return int((run.u == u_host).all(axis=1).sum())
+
+
+def measure(cfg, tasks, states, reps, baseline, progress=True, cpu=target.CORTEX_M4F):
     rows, base_rows = [], []
     jobs = [(task, real) for task in tasks for real in ("float", "double")]
     model = derive(cfg.arm)
@@ -118,11 +143,13 @@ def measure(cfg, tasks, states, reps, baseline, progress=True):
         for task, real in tqdm(jobs, desc="controllers", disable=not progress):
             emitted = target.emit_task(cfg, task, real)
             cases = target.make_cases(cfg, task, real, states)
-            run = target.run_on_target(emitted, cases, reps=reps)
-            fp = target.footprint(emitted)
+            run = target.run_on_target(emitted, cases, reps=reps, cpu=cpu)
+            fp = target.footprint(emitted, cpu=cpu)
             host = target.host_cost(emitted, cases)
+            same = None if cpu is target.CORTEX_M4F else host_identical(emitted, cases, cpu, run)
             rows.append(dict(task=task, real=real, mean=run.instructions.mean(), max=run.instructions.max(),
-                             passed=run.passed, fp=fp, stack_measured=int(run.stack_measured.max()), host=host))
+                             passed=run.passed, fp=fp, stack_measured=int(run.stack_measured.max()), host=host,
+                             same=same, count=len(cases.t)))
         if baseline and "ellipse" in tasks:
             for real, truly, label in (("double", False, "CasADi codegen, double"),
                                        ("float", False, "CasADi codegen, casadi_real=float"),
@@ -132,26 +159,26 @@ def measure(cfg, tasks, states, reps, baseline, progress=True):
                 cases = target.make_cases(cfg, "ellipse", real, states)
                 work = Path(tmp) / f"casadi_{real}_{truly}"
                 target.write_sources(emitted, work)
-                objects = casadi_controller(law, work, real, truly)
-                run = target.run_on_target(emitted, cases, reps=reps, objects=objects)
+                objects = casadi_controller(law, work, real, truly, cpu)
+                run = target.run_on_target(emitted, cases, reps=reps, objects=objects, cpu=cpu)
                 base_rows.append(dict(label=label, mean=run.instructions.mean(), max=run.instructions.max(),
                                       passed=run.passed))
     return rows, base_rows
 
 
-def measure_loops(cfg, tasks, steps, reps, progress=True):
+def measure_loops(cfg, tasks, steps, reps, progress=True, cpu=target.CORTEX_M4F):
     loops = [name for name, lm in cfg.loops.items() if not lm.ideal]
     jobs = [(loop, task, real) for loop in loops for task in tasks for real in ("float", "double")]
     rows = []
     for loop, task, real in tqdm(jobs, desc="stateful controllers", disable=not progress):
-        check = target.check_steps_on_target(cfg, task, real, loop, count=steps, reps=reps)
+        check = target.check_steps_on_target(cfg, task, real, loop, count=steps, reps=reps, cpu=cpu)
         rows.append(dict(loop=loop, task=task, real=real, check=check))
     return rows
 
 
-def loop_table(rows) -> str:
+def loop_table(rows, cpu=target.CORTEX_M4F) -> str:
     out = ["Stateful controllers (`generate --loop NAME`), per call of `fjm_<stem>_step`:", "",
-           "| controller | loop | real | M4F instructions/step, mean | max | on-target check | .text | .data | .bss "
+           f"| controller | loop | real | {short_name(cpu)} instructions/step, mean | max | on-target check | .text | .data | .bss "
            "| linked .text | stack, static / measured (B) |",
            "| --- | --- | --- | ---: | ---: | --- | ---: | ---: | ---: | ---: | ---: |"]
     for r in rows:
@@ -169,18 +196,21 @@ def loop_table(rows) -> str:
     return "\n".join(out)
 
 
-def table(rows, base_rows) -> str:
-    out = ["| controller | real | M4F instructions/step, mean | max | on-target check | .text | .data | .bss "
-           "| linked .text | stack, static / measured (B) | host instructions/step | host ns/step |",
-           "| --- | --- | ---: | ---: | --- | ---: | ---: | ---: | ---: | ---: | ---: | ---: |"]
+def table(rows, base_rows, cpu=target.CORTEX_M4F) -> str:
+    same = cpu is not target.CORTEX_M4F
+    out = [f"| controller | real | {short_name(cpu)} instructions/step, mean | max | on-target check | .text | "
+           ".data | .bss | linked .text | stack, static / measured (B) | host instructions/step | host ns/step |"
+           + (" bit for bit with the host |" if same else ""),
+           "| --- | --- | ---: | ---: | --- | ---: | ---: | ---: | ---: | ---: | ---: | ---: |" + (" ---: |" if same else "")]
     for r in rows:
         fp = r["fp"]
         out.append(f"| {r['task']} | {r['real']} | {r['mean']:.0f} | {r['max']:.0f} | "
                    f"{'PASS' if r['passed'] else 'FAIL'} | {fp.text} | {fp.data} | {fp.bss} | {fp.linked_text} | "
-                   f"{fp.stack} / {r['stack_measured']} | {r['host'].instructions:.0f} | {r['host'].ns:.0f} |")
+                   f"{fp.stack} / {r['stack_measured']} | {r['host'].instructions:.0f} | {r['host'].ns:.0f} |"
+                   + (f" {r['same']}/{r['count']} |" if same else ""))
     if base_rows:
         out += ["", "Same ellipse law, same states and firmware, as CasADi's code generator prints it:", "",
-                "| implementation | M4F instructions/step, mean | max | on-target check |",
+                f"| implementation | {short_name(cpu)} instructions/step, mean | max | on-target check |",
                 "| --- | ---: | ---: | --- |"]
         for b in base_rows:
             out.append(f"| {b['label']} | {b['mean']:.0f} | {b['max']:.0f} | {'PASS' if b['passed'] else 'FAIL'} |")
@@ -211,28 +241,33 @@ def main(argv=None) -> int:
     parser.add_argument("--no-baseline", action="store_true", help="skip the CasADi code-generator rows")
     parser.add_argument("--update-doc", help="markdown file whose target-cost block is replaced by the table")
     parser.add_argument("--csv", help="also write the per-controller figures as CSV (columns: see above)")
+    parser.add_argument("--cpu", choices=tuple(target.CPUS), default=target.CORTEX_M4F.name,
+                        help="the core (default: cortex-m4, the Cortex-M4F)")
     args = parser.parse_args(argv)
     missing = target.missing_tools()
     if missing:
         print(f"target_cost: {', '.join(missing)} not found", file=sys.stderr)
         return 2
     cfg = config_mod.load(args.config)
-    rows, base_rows = measure(cfg, list(cfg.tasks), args.states, args.reps, not args.no_baseline)
-    text = table(rows, base_rows)
+    cpu = target.cpu_named(args.cpu)
+    rows, base_rows = measure(cfg, list(cfg.tasks), args.states, args.reps, not args.no_baseline, cpu=cpu)
+    text = table(rows, base_rows, cpu)
     if not args.no_loops:
-        text += "\n\n" + loop_table(measure_loops(cfg, list(cfg.tasks), args.steps, args.reps))
+        text += "\n\n" + loop_table(measure_loops(cfg, list(cfg.tasks), args.steps, args.reps, cpu=cpu), cpu)
     print(text)
     if args.csv:
         write_csv(rows, Path(args.csv))
         print(f"wrote {args.csv}")
     if args.update_doc:
+        begin, end = (BEGIN, END) if cpu is target.CORTEX_M4F else (BEGIN.replace("target-cost", f"target-cost-{cpu.name}"),
+                                                                     END.replace("target-cost", f"target-cost-{cpu.name}"))
         path = Path(args.update_doc)
         doc = path.read_text(encoding="utf-8")
-        if BEGIN not in doc or END not in doc:
-            print(f"target_cost: {path} has no {BEGIN} ... {END} block", file=sys.stderr)
+        if begin not in doc or end not in doc:
+            print(f"target_cost: {path} has no {begin} ... {end} block", file=sys.stderr)
             return 2
-        head, rest = doc.split(BEGIN, 1)
-        path.write_text(f"{head}{BEGIN}\n{text}\n{END}{rest.split(END, 1)[1]}", encoding="utf-8")
+        head, rest = doc.split(begin, 1)
+        path.write_text(f"{head}{begin}\n{text}\n{end}{rest.split(end, 1)[1]}", encoding="utf-8")
         print(f"updated {path}")
     return 0
 

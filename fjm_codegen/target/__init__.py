@@ -48,6 +48,7 @@ from fjm_codegen.target.checks import (
     baked_baseline,
     check_float_on_host,
     check_on_target,
+    shared_libm_runs,
 )
 from fjm_codegen.target.cost import (
     Footprint,
