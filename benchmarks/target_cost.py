@@ -178,7 +178,8 @@ def measure_loops(cfg, tasks, steps, reps, progress=True, cpu=target.CORTEX_M4F)
 
 def loop_table(rows, cpu=target.CORTEX_M4F) -> str:
     out = ["Stateful controllers (`generate --loop NAME`), per call of `fjm_<stem>_step`:", "",
-           f"| controller | loop | real | {short_name(cpu)} instructions/step, mean | max | on-target check | .text | .data | .bss "
+           f"| controller | loop | real | {short_name(cpu)} instructions/step, mean | max | on-target check "
+           "| .text | .data | .bss "
            "| linked .text | stack, static / measured (B) |",
            "| --- | --- | --- | ---: | ---: | --- | ---: | ---: | ---: | ---: | ---: |"]
     for r in rows:
@@ -201,7 +202,8 @@ def table(rows, base_rows, cpu=target.CORTEX_M4F) -> str:
     out = [f"| controller | real | {short_name(cpu)} instructions/step, mean | max | on-target check | .text | "
            ".data | .bss | linked .text | stack, static / measured (B) | host instructions/step | host ns/step |"
            + (" bit for bit with the host |" if same else ""),
-           "| --- | --- | ---: | ---: | --- | ---: | ---: | ---: | ---: | ---: | ---: | ---: |" + (" ---: |" if same else "")]
+           "| --- | --- | ---: | ---: | --- | ---: | ---: | ---: | ---: | ---: | ---: | ---: |"
+           + (" ---: |" if same else "")]
     for r in rows:
         fp = r["fp"]
         out.append(f"| {r['task']} | {r['real']} | {r['mean']:.0f} | {r['max']:.0f} | "
@@ -259,8 +261,9 @@ def main(argv=None) -> int:
         write_csv(rows, Path(args.csv))
         print(f"wrote {args.csv}")
     if args.update_doc:
-        begin, end = (BEGIN, END) if cpu is target.CORTEX_M4F else (BEGIN.replace("target-cost", f"target-cost-{cpu.name}"),
-                                                                     END.replace("target-cost", f"target-cost-{cpu.name}"))
+        begin, end = BEGIN, END
+        if cpu is not target.CORTEX_M4F:
+            begin, end = (m.replace("target-cost", f"target-cost-{cpu.name}") for m in (BEGIN, END))
         path = Path(args.update_doc)
         doc = path.read_text(encoding="utf-8")
         if begin not in doc or end not in doc:

@@ -134,7 +134,8 @@ def main(argv=None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--out", type=Path, default=HERE / "panda.urdf",
                         help="where to put the URDF (default: panda.urdf beside this script and panda.toml)")
-    parser.add_argument("--tip", default="panda_hand", help="the tip frame whose chain is printed (default: panda_hand)")
+    parser.add_argument("--tip", default="panda_hand",
+                        help="the tip frame whose chain is printed (default: panda_hand)")
     parser.add_argument("--urdf", type=Path, default=None,
                         help="print the chain of this URDF instead of fetching the Panda's")
     args = parser.parse_args(argv)

@@ -207,8 +207,8 @@ def compile_object(emitted: EmittedController, directory: Path, cpu: str | Cpu |
 def run_qemu(image: Path, timeout: float = QEMU_TIMEOUT, cpu: str | Cpu | None = None) -> str:
     """Run ``image`` on the emulated ``cpu`` (default: the Cortex-M4F); returns what it printed."""
     try:
-        proc = subprocess.run([QEMU, *cpu_named(cpu).qemu_args, str(image)], capture_output=True, text=True, timeout=timeout,
-                              stdin=subprocess.DEVNULL)
+        proc = subprocess.run([QEMU, *cpu_named(cpu).qemu_args, str(image)], capture_output=True, text=True,
+                              timeout=timeout, stdin=subprocess.DEVNULL)
     except subprocess.TimeoutExpired as exc:
         raise TargetError(f"QEMU did not finish within {timeout} s") from exc
     out = proc.stdout
