@@ -56,6 +56,17 @@ def test_double_uses_the_double_fpu(ellipse_double, tmp_path):
     assert any(s.startswith("__aeabi_d") for s in m4.externals)  # the M4F does double in software
 
 
+def test_float_build_stays_single_precision(paper, tmp_path):
+    """The float build on the M7 compiles clean with the promotion warnings and uses no double at all."""
+    fp = target.footprint(target.emit_task(paper, "ellipse", "float"), tmp_path, cpu=M7)
+    assert fp.warnings == "" and fp.heap_free and fp.recursion_free
+    assert not any(s.startswith("__aeabi_d") for s in fp.externals), fp.externals
+    assert not {"sin", "cos", "sqrt", "fmin", "fmax"} & set(fp.externals), fp.externals
+    dis = subprocess.run(["arm-none-eabi-objdump", "-d", str(tmp_path / "fjm_ellipse_f.o")],
+                         capture_output=True, text=True, check=True).stdout
+    assert "vmul.f32" in dis and ".f64" not in dis
+
+
 def test_check_passes_bit_for_bit(m7_check):
     """Against the reference within 1e-9; bit for bit with the host when both use the same sin/cos."""
     c = m7_check
