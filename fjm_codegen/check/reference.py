@@ -22,6 +22,7 @@ Jacobian, J' q').
 
 from __future__ import annotations
 
+import functools
 from dataclasses import dataclass
 
 import numpy as np
@@ -112,6 +113,11 @@ class RigidBody:
     jac: np.ndarray | None
     #: J'(q, q') q', the velocity part of the tip acceleration, (..., 2); None with ``kinematics=False``
     jdot_dq: np.ndarray | None
+    #: URDF arms only (tip terms are then 3-D): the tip frame's orientation in the root frame (..., 3, 3),
+    #: its angular-velocity Jacobian (..., 3, n) and the velocity part of its angular acceleration (..., 3)
+    rot: np.ndarray | None = None
+    jac_ang: np.ndarray | None = None
+    jdot_ang: np.ndarray | None = None
 
 
 def rigid_body(arm: Arm, q, dq=None, payload=None, dynamics: bool = True, kinematics: bool = True) -> RigidBody:
@@ -130,6 +136,10 @@ def rigid_body(arm: Arm, q, dq=None, payload=None, dynamics: bool = True, kinema
     dq = np.zeros(q.shape) if dq is None else np.asarray(dq, dtype=float)
     if dq.shape != q.shape:
         q, dq = np.broadcast_arrays(q, dq)
+    if arm.spatial:
+        if payload is not None:
+            raise ValueError("a run-time payload needs a planar arm")
+        return _pinocchio_rigid_body(arm, q, dq, dynamics, kinematics)
     lead = q.shape[:-1]
     theta = np.add.accumulate(q, axis=-1)
     omega = np.add.accumulate(dq, axis=-1)
@@ -160,6 +170,107 @@ def rigid_body(arm: Arm, q, dq=None, payload=None, dynamics: bool = True, kinema
         jdot_dq = np.empty((*lead, 2))
         jdot_dq[..., 0], jdot_dq[..., 1] = -(om2 * lx).sum(axis=-1), -(om2 * ly).sum(axis=-1)
     return RigidBody(M=M, h=h, tip=tip, jac=jac, jdot_dq=jdot_dq)
+
+
+@functools.lru_cache(maxsize=8)
+def _pinocchio_model(urdf_path: str, tip: str, chain_joints: tuple[str, ...], gravity: tuple[float, ...]):
+    """Pinocchio's model of the URDF with the joints off the chain locked at zero, and the tip frame's id.
+
+    Returns ``(model, frame_id, layout)``, ``layout`` giving for each chain joint
+    its configuration index, its velocity index and whether it is stored as
+    ``(cos, sin)`` (Pinocchio's continuous joints).
+    """
+    try:
+        import pinocchio as pin
+    except ImportError:  # pragma: no cover - the [urdf] extra installs it
+        raise RuntimeError("the reference for a URDF arm needs Pinocchio: pip install 'fjm-codegen[urdf]'") from None
+    full = pin.buildModelFromUrdf(urdf_path)
+    keep = set(chain_joints)
+    locked = [i for i in range(1, full.njoints) if full.names[i] not in keep]
+    model = pin.buildReducedModel(full, locked, pin.neutral(full)) if locked else full
+    model.gravity.linear = np.asarray(gravity, dtype=float)
+    layout = []
+    for name in chain_joints:
+        jid = model.getJointId(name)
+        joint = model.joints[jid]
+        layout.append((joint.idx_q, joint.idx_v, joint.nq == 2))
+    if model.nv != len(chain_joints):
+        raise RuntimeError(f"Pinocchio's reduced model has {model.nv} velocities for {len(chain_joints)} joints")
+    return model, model.getFrameId(tip), tuple(layout)
+
+
+def _pinocchio_rigid_body(arm: Arm, q, dq, dynamics: bool, kinematics: bool) -> RigidBody:
+    """:func:`rigid_body` of a URDF arm, state by state, from Pinocchio (M by CRBA, C q' + G by RNEA,
+    the tip frame's placement, its Jacobian in the root-aligned frame and its classical acceleration at q'' = 0)."""
+    import pinocchio as pin
+
+    chain = arm.chain
+    model, frame, layout = _pinocchio_model(arm.urdf_path, chain.tip, tuple(j.name for j in chain.joints),
+                                            tuple(arm.gravity_vector))
+    data = model.createData()
+    n = arm.n
+    lead = q.shape[:-1]
+    qs, dqs = q.reshape(-1, n), dq.reshape(-1, n)
+    count = qs.shape[0]
+    M = np.empty((count, n, n)) if dynamics else None
+    h = np.empty((count, n)) if dynamics else None
+    if kinematics:
+        tip, rot = np.empty((count, 3)), np.empty((count, 3, 3))
+        jac, jac_ang = np.empty((count, 3, n)), np.empty((count, 3, n))
+        jdot, jdot_ang = np.empty((count, 3)), np.empty((count, 3))
+    vidx = [v for _, v, _ in layout]
+    world = pin.ReferenceFrame.LOCAL_WORLD_ALIGNED
+    zero = np.zeros(model.nv)
+    for k in range(count):
+        x = pin.neutral(model)
+        v = np.zeros(model.nv)
+        for i, (iq, iv, circle) in enumerate(layout):
+            if circle:
+                x[iq], x[iq + 1] = np.cos(qs[k, i]), np.sin(qs[k, i])
+            else:
+                x[iq] = qs[k, i]
+            v[iv] = dqs[k, i]
+        if dynamics:
+            full = pin.crba(model, data, x)
+            full = np.triu(full) + np.triu(full, 1).T  # crba fills the upper triangle
+            M[k] = full[np.ix_(vidx, vidx)]
+            h[k] = pin.nonLinearEffects(model, data, x, v)[vidx]
+        if kinematics:
+            pin.forwardKinematics(model, data, x, v, zero)
+            pin.updateFramePlacements(model, data)
+            placement = data.oMf[frame]
+            tip[k], rot[k] = placement.translation, placement.rotation
+            J = pin.computeFrameJacobian(model, data, x, frame, world)
+            jac[k], jac_ang[k] = J[:3, vidx], J[3:, vidx]
+            pin.forwardKinematics(model, data, x, v, zero)
+            acc = pin.getFrameClassicalAcceleration(model, data, frame, world)
+            jdot[k], jdot_ang[k] = acc.linear, acc.angular
+    shape = lambda a, core: None if a is None else a.reshape(*lead, *core)  # noqa: E731
+    if not kinematics:
+        return RigidBody(M=shape(M, (n, n)), h=shape(h, (n,)), tip=None, jac=None, jdot_dq=None)
+    return RigidBody(M=shape(M, (n, n)), h=shape(h, (n,)), tip=shape(tip, (3,)), jac=shape(jac, (3, n)),
+                     jdot_dq=shape(jdot, (3,)), rot=shape(rot, (3, 3)), jac_ang=shape(jac_ang, (3, n)),
+                     jdot_ang=shape(jdot_ang, (3,)))
+
+
+def tip_rows(task: Task, body: RigidBody, dq) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """``(p, J, J' q')`` of the quantities an end-effector task constrains, (..., m), (..., m, n), (..., m).
+
+    The tip coordinates ``x, y`` (and ``z`` with ``z_d``), then with a tool axis
+    ``a`` the root-frame direction ``d = R a``, whose rate is ``w x d``
+    (``w = J_w q'``) and whose acceleration at ``q'' = 0`` is ``(J_w' q') x d + w x (w x d)``.
+    """
+    rows = len(task.position_d)
+    p, J, Jdq = body.tip[..., :rows], body.jac[..., :rows, :], body.jdot_dq[..., :rows]
+    if task.tool_axis is None:
+        return p, J, Jdq
+    d = _mv(body.rot, np.asarray(task.tool_axis, dtype=float))
+    w = _mv(body.jac_ang, dq)
+    # d x (J_w column) = -(column x d): the Jacobian of d is -[d]x J_w
+    Jd = np.swapaxes(np.cross(np.swapaxes(body.jac_ang, -1, -2), d[..., None, :]), -1, -2)
+    Jd_dq = np.cross(body.jdot_ang, d) + np.cross(w, np.cross(w, d))
+    return (np.concatenate([p, d], axis=-1), np.concatenate([J, Jd], axis=-2),
+            np.concatenate([Jdq, Jd_dq], axis=-1))
 
 
 def mass_matrix(arm: Arm, q, payload=None) -> np.ndarray:
@@ -279,7 +390,7 @@ class ReferenceTask:
         elif task.kind == "joint_velocity":
             exprs = [e.sym for e in task.dq_d]
         elif task.kind == "end_effector":
-            exprs = [task.x_d.sym, task.y_d.sym]
+            exprs = [e.sym for e in task.position_d] + [e.sym for e in task.axis_d]
         else:
             exprs = None
         if exprs is not None:  # f(t), f'(t), f''(t) by sympy
@@ -343,10 +454,10 @@ class ReferenceTask:
             p, dp, ddp = self._ref_at(t, signals)
             if body is None or body.jac is None:
                 body = rigid_body(arm, q, dq, dynamics=False)
-            A = body.jac
+            tip, A, Adq_dot = tip_rows(self.task, body, dq)
             Adq = _mv(A, dq)
-            z = Adq - dp - kk * (p - body.tip)
-            b = ddp + kk * (dp - Adq) - body.jdot_dq
+            z = Adq - dp - kk * (p - tip)
+            b = ddp + kk * (dp - Adq) - Adq_dot
         else:
             args = (t, *np.moveaxis(q, -1, 0), *np.moveaxis(dq, -1, 0), *extra)
             z = self._raw[0](*args)

@@ -16,6 +16,7 @@ from importlib import resources
 from pathlib import Path
 
 from fjm_codegen.config.expressions import Expression, ExpressionError, parse
+from fjm_codegen.config.urdf import Chain, UrdfError, read_chain
 
 
 class ConfigError(ValueError):
@@ -62,6 +63,17 @@ class Arm:
     joint_damping: tuple[float, ...] = ()
     #: Rate (rad/s) that smooths the sign of the Coulomb friction.
     coulomb_smoothing: float = 1e-3
+    #: A URDF arm (``[arm] urdf = ...``): its chain from the root to the tip frame, else None (planar).
+    #: For a URDF arm ``mass`` holds each joint's carried mass, ``length`` the distances between joints
+    #: (:meth:`~fjm_codegen.config.urdf.Chain.lengths`), ``com`` and ``inertia`` the distance of each
+    #: centre of mass from its joint and a third of the inertia's trace: summaries, not the model.
+    chain: Chain | None = None
+    #: Gravity of a URDF arm as a vector in the root frame, m/s^2 (``gravity`` is then its norm).
+    gravity_vector: tuple[float, float, float] | None = None
+    #: The URDF file's name as the config gives it (``chain`` holds what it says).
+    urdf: str | None = None
+    #: The URDF file resolved (for the reference library that reads it again).
+    urdf_path: str | None = field(default=None, compare=False, repr=False)
 
     def __post_init__(self):
         for key in FRICTION_KEYS:  # absent: no friction (zeros)
@@ -81,6 +93,11 @@ class Arm:
     @property
     def n(self) -> int:
         return len(self.mass)
+
+    @property
+    def spatial(self) -> bool:
+        """Whether the arm is described by a URDF (a spatial chain) rather than planar links."""
+        return self.chain is not None
 
     @property
     def has_friction(self) -> bool:
@@ -122,7 +139,8 @@ class Task:
 
     Which expression fields are set depends on ``kind``:
     ``joint_angle`` uses ``q_d``; ``joint_velocity`` uses ``dq_d``;
-    ``end_effector`` uses ``x_d`` and ``y_d``; ``raw`` uses ``A`` and ``c``.
+    ``end_effector`` uses ``x_d`` and ``y_d`` (and on a URDF arm optionally
+    ``z_d``, and ``tool_axis`` with ``axis_d``); ``raw`` uses ``A`` and ``c``.
     ``S`` (optional, any kind) is the null-space torque of eq. (29).
     """
 
@@ -134,6 +152,11 @@ class Task:
     dq_d: tuple[Expression, ...] = ()
     x_d: Expression | None = None
     y_d: Expression | None = None
+    #: URDF arms: the tip's height in the root frame; without it the task constrains x and y only.
+    z_d: Expression | None = None
+    #: URDF arms: a unit vector in the tip frame whose direction in the root frame follows ``axis_d``.
+    tool_axis: tuple[float, float, float] | None = None
+    axis_d: tuple[Expression, ...] = ()
     A: tuple[tuple[Expression, ...], ...] = ()
     c: tuple[Expression, ...] = ()
     S: tuple[Expression, ...] = ()
@@ -169,10 +192,15 @@ class Task:
         return tuple(float(values[name]) for name in self.parameter_layout())
 
     @property
+    def position_d(self) -> tuple[Expression, ...]:
+        """The desired tip coordinates of an end-effector task: ``(x_d, y_d)`` or ``(x_d, y_d, z_d)``."""
+        return tuple(e for e in (self.x_d, self.y_d, self.z_d) if e is not None)
+
+    @property
     def m(self) -> int:
         """Number of constraint rows."""
         if self.kind == "end_effector":
-            return 2
+            return len(self.position_d) + (3 if self.tool_axis is not None else 0)
         if self.kind == "raw":
             return len(self.c)
         return len(self.q_d or self.dq_d)
@@ -330,12 +358,13 @@ def load(path: str | Path | None = None) -> Config:
         raise ConfigError(str(path), f"cannot read config file ({exc.__class__.__name__})") from None
     except tomllib.TOMLDecodeError as exc:
         raise ConfigError(str(path), f"not valid TOML: {exc}") from None
-    return from_dict(data, source=path.name)
+    return from_dict(data, source=path.name, base=path.parent)
 
 
-def from_dict(data: dict, source: str = "<dict>") -> Config:
+def from_dict(data: dict, source: str = "<dict>", base: str | Path | None = None) -> Config:
+    """Validate a parsed config; ``base`` is the directory a URDF path is relative to (default: the current one)."""
     _check_keys(data, {"arm", "task", "pinv", "loop", "excite"}, "")
-    arm = _arm(_table(data, "arm", ""))
+    arm = _arm(_table(data, "arm", ""), Path(base) if base is not None else Path("."))
     pinv = _pinv(data.get("pinv", {}))
     tasks_table = _table(data, "task", "")
     if not tasks_table:
@@ -347,7 +376,7 @@ def from_dict(data: dict, source: str = "<dict>") -> Config:
             raise ConfigError(where, "task names must be lower-case C identifiers (a-z, 0-9, _)")
         if not isinstance(table, dict):
             raise ConfigError(where, "must be a table")
-        tasks[name] = _task(name, table, arm.n, where)
+        tasks[name] = _task(name, table, arm.n, where, spatial=arm.spatial)
     loops_table = data.get("loop", {})
     if not isinstance(loops_table, dict):
         raise ConfigError("loop", "must be a table of [loop.NAME] tables")
@@ -491,7 +520,63 @@ def _number(value, where: str) -> float:
 _ARM_LISTS = ("mass", "length", "com", "inertia", "motor_inertia", "stiffness")
 
 
-def _arm(table: dict) -> Arm:
+#: Keys of a URDF arm's ``[arm]`` besides the friction keys, torque_limit and coulomb_smoothing.
+_URDF_KEYS = ("urdf", "tip", "gravity", "motor_inertia", "stiffness")
+
+
+def _urdf_arm(table: dict, base: Path) -> dict:
+    """The fields of a URDF arm: its chain, the per-joint lists checked against its length, gravity as a vector."""
+    for key in ("mass", "length", "com", "inertia"):
+        if key in table:
+            raise ConfigError(f"arm.{key}", "cannot be given with arm.urdf (the URDF gives the links' inertial data)")
+    _check_keys(table, set(_URDF_KEYS) | set(FRICTION_KEYS) | {"torque_limit", "coulomb_smoothing"}, "arm")
+    urdf = table["urdf"]
+    if not isinstance(urdf, str) or not urdf:
+        raise ConfigError("arm.urdf", f"must be the URDF file's path (relative to the config), got {urdf!r}")
+    tip = table.get("tip")
+    if tip is None:
+        raise ConfigError("arm.tip", "missing (the URDF link that ends the chain, such as the end-effector frame)")
+    if not isinstance(tip, str) or not tip:
+        raise ConfigError("arm.tip", f"must be a link name, got {tip!r}")
+    path = Path(urdf) if Path(urdf).is_absolute() else base / urdf
+    try:
+        chain = read_chain(path, tip)
+    except UrdfError as exc:
+        where = f"arm.urdf ({exc.where})" if exc.where != "arm.tip" else exc.where
+        raise ConfigError(where, str(exc)) from None
+    n = chain.n
+    lists = {}
+    for key in ("motor_inertia", "stiffness"):
+        where = f"arm.{key}"
+        if key not in table:
+            raise ConfigError(where, "missing")
+        values = table[key]
+        if not isinstance(values, list) or not values:
+            raise ConfigError(where, f"must be a non-empty list with one value per joint ({n} in the chain)")
+        if len(values) != n:
+            raise ConfigError(where, f"has {len(values)} values but the chain to '{tip}' has {n} joints")
+        lists[key] = tuple(_number(v, f"{where}[{i}]") for i, v in enumerate(values))
+        for i, v in enumerate(lists[key]):
+            if v <= 0:
+                raise ConfigError(f"{where}[{i}]", f"must be positive, got {v:g}")
+    gravity = table.get("gravity", [0.0, 0.0, -9.81])
+    if not isinstance(gravity, list) or len(gravity) != 3:
+        raise ConfigError("arm.gravity", f"must be 3 numbers (a vector in the root frame, m/s^2), got {gravity!r}")
+    vector = tuple(_number(v, f"arm.gravity[{i}]") for i, v in enumerate(gravity))
+    summaries = {
+        "mass": tuple(j.mass for j in chain.joints),
+        "length": chain.lengths(),
+        "com": tuple(math.hypot(*j.com) for j in chain.joints),
+        "inertia": tuple((j.inertia[0][0] + j.inertia[1][1] + j.inertia[2][2]) / 3.0 for j in chain.joints),
+    }
+    return {**summaries, **lists, "gravity": math.hypot(*vector), "gravity_vector": vector, "chain": chain,
+            "urdf": urdf, "urdf_path": str(path.resolve())}
+
+
+def _arm(table: dict, base: Path = Path(".")) -> Arm:
+    if "urdf" in table:
+        fields = _urdf_arm(table, base)
+        return _arm_rest(table, fields, fields["chain"].n, "the chain has")
     _check_keys(table, set(_ARM_LISTS) | set(FRICTION_KEYS) | {"gravity", "torque_limit", "coulomb_smoothing"},
                 "arm")
     lists = {}
@@ -514,9 +599,17 @@ def _arm(table: dict) -> Arm:
     for i, (c, l) in enumerate(zip(lists["com"], lists["length"])):
         if not 0 <= c <= l:
             raise ConfigError(f"arm.com[{i}]", f"centre of mass {c:g} m lies outside the link (0..{l:g} m)")
+    if isinstance(table.get("gravity"), list):
+        raise ConfigError("arm.gravity", "a planar arm takes one number (acting along -y); a gravity vector "
+                                         "needs a URDF arm (arm.urdf)")
     gravity = _number(table.get("gravity", 9.81), "arm.gravity")
     if gravity < 0:
         raise ConfigError("arm.gravity", "must be >= 0 (it acts along -y)")
+    return _arm_rest(table, {**lists, "gravity": gravity}, n, "arm.mass has")
+
+
+def _arm_rest(table: dict, fields: dict, n: int, counted: str) -> Arm:
+    """The keys every arm shares (friction, torque limit, smoothing), checked against ``n`` joints."""
     friction = {}
     for key in FRICTION_KEYS:
         if key not in table:
@@ -526,7 +619,7 @@ def _arm(table: dict) -> Arm:
         if not isinstance(values, list):
             raise ConfigError(where, f"must be a list with one value per link, got {values!r}")
         if len(values) != n:
-            raise ConfigError(where, f"has {len(values)} values but arm.mass has {n} (one per link)")
+            raise ConfigError(where, f"has {len(values)} values but {counted} {n} (one per link)")
         friction[key] = tuple(_number(v, f"{where}[{i}]") for i, v in enumerate(values))
         for i, v in enumerate(friction[key]):
             if v < 0:
@@ -534,16 +627,16 @@ def _arm(table: dict) -> Arm:
     smoothing = _number(table.get("coulomb_smoothing", 1e-3), "arm.coulomb_smoothing")
     if smoothing <= 0:
         raise ConfigError("arm.coulomb_smoothing", f"must be positive (rad/s), got {smoothing:g}")
-    return Arm(**lists, gravity=gravity, torque_limit=_torque_limit(table.get("torque_limit", 1000.0), n),
+    return Arm(**fields, torque_limit=_torque_limit(table.get("torque_limit", 1000.0), n, counted),
                coulomb_smoothing=smoothing, **friction)
 
 
-def _torque_limit(value, n: int) -> tuple[float, ...]:
+def _torque_limit(value, n: int, counted: str = "arm.mass has") -> tuple[float, ...]:
     """``arm.torque_limit``: one positive number for every joint, or a list of n of them."""
     where = "arm.torque_limit"
     if isinstance(value, list):
         if len(value) != n:
-            raise ConfigError(where, f"has {len(value)} values but arm.mass has {n} "
+            raise ConfigError(where, f"has {len(value)} values but {counted} {n} "
                                      "(give one number for every joint, or one per link)")
         limits = tuple(_number(v, f"{where}[{i}]") for i, v in enumerate(value))
         for i, v in enumerate(limits):
@@ -622,12 +715,20 @@ def state_symbols(n: int) -> set[str]:
     return {"t"} | {f"q{i + 1}" for i in range(n)} | {f"dq{i + 1}" for i in range(n)}
 
 
-def _task(name: str, table: dict, n: int, where: str) -> Task:
+#: Optional keys of an end-effector task on a URDF arm.
+_SPATIAL_FIELDS = {"z_d", "tool_axis", "axis_d"}
+
+
+def _task(name: str, table: dict, n: int, where: str, spatial: bool = False) -> Task:
     kind = table.get("kind")
     if kind not in TASK_KINDS:
         raise ConfigError(f"{where}.kind", "missing" if kind is None else _unknown(str(kind), TASK_KINDS, "kind"))
     fields = _KIND_FIELDS[kind]
-    _check_keys(table, fields | {"kind", "slow", "fast", "S", "fast_law", "inputs", "runtime"}, where)
+    optional = _SPATIAL_FIELDS if kind == "end_effector" else set()
+    if not spatial:
+        for key in sorted(optional & set(table)):
+            raise ConfigError(f"{where}.{key}", "needs a URDF arm (arm.urdf): a planar arm's tip moves in x and y")
+    _check_keys(table, fields | optional | {"kind", "slow", "fast", "S", "fast_law", "inputs", "runtime"}, where)
     for f in sorted(fields):
         if f not in table:
             raise ConfigError(f"{where}.{f}", f"missing (a {kind} task needs {', '.join(sorted(fields))})")
@@ -641,6 +742,9 @@ def _task(name: str, table: dict, n: int, where: str) -> Task:
         raise ConfigError(f"{where}.fast_law", _unknown(str(fast_law), FAST_LAWS, "fast law"))
     inputs = _inputs(table.get("inputs", []), f"{where}.inputs", n)
     runtime = _runtime(table.get("runtime", []), f"{where}.runtime")
+    if spatial and "payload" in runtime:
+        raise ConfigError(f"{where}.runtime", "a run-time payload needs a planar arm (on a URDF arm, "
+                                              "add the load to the tip link's inertial data)")
     time = {"t", *inputs}  # an input may stand wherever t may
     state = state_symbols(n) | set(inputs)
     kw: dict = {}
@@ -651,6 +755,9 @@ def _task(name: str, table: dict, n: int, where: str) -> Task:
     elif kind == "end_effector":
         kw["x_d"] = _expr(table["x_d"], f"{where}.x_d", time)
         kw["y_d"] = _expr(table["y_d"], f"{where}.y_d", time)
+        if "z_d" in table:
+            kw["z_d"] = _expr(table["z_d"], f"{where}.z_d", time)
+        kw.update(_tool_axis(table, where, time))
     else:
         c = _expr_list(table["c"], f"{where}.c", state, None)
         rows = table["A"]
@@ -662,6 +769,28 @@ def _task(name: str, table: dict, n: int, where: str) -> Task:
     if "S" in table:
         kw["S"] = _expr_list(table["S"], f"{where}.S", state, n)
     return Task(name=name, kind=kind, slow=slow, fast=fast, fast_law=fast_law, inputs=inputs, runtime=runtime, **kw)
+
+
+def _tool_axis(table: dict, where: str, time: set[str]) -> dict:
+    """``tool_axis`` (3 numbers, not all zero; normalised) and ``axis_d`` (3 expressions in t), given together."""
+    if ("tool_axis" in table) != ("axis_d" in table):
+        missing = "axis_d" if "tool_axis" in table else "tool_axis"
+        raise ConfigError(f"{where}.{missing}", "missing (tool_axis and axis_d are given together)")
+    if "tool_axis" not in table:
+        return {}
+    axis = table["tool_axis"]
+    if not isinstance(axis, list) or len(axis) != 3:
+        raise ConfigError(f"{where}.tool_axis", f"must be 3 numbers (a vector in the tip frame), got {axis!r}")
+    axis = tuple(_number(v, f"{where}.tool_axis[{i}]") for i, v in enumerate(axis))
+    norm = math.sqrt(sum(v * v for v in axis))
+    if not norm > 1e-9:
+        raise ConfigError(f"{where}.tool_axis", "has zero length (give a direction in the tip frame)")
+    value = table["axis_d"]
+    if not isinstance(value, list) or len(value) != 3:
+        raise ConfigError(f"{where}.axis_d", f"must be 3 expressions in t (a unit vector in the root frame), "
+                                             f"got {value!r}")
+    return {"tool_axis": tuple(v / norm for v in axis),
+            "axis_d": tuple(_expr(v, f"{where}.axis_d[{i}]", time) for i, v in enumerate(value))}
 
 
 def _inputs(value, where: str, n: int) -> tuple[str, ...]:

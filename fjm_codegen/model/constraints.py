@@ -1,6 +1,8 @@
 """Servo constraints: the first-order form (23) and, by AD, the second-order form (22).
 
-A task gives ``A1(q, q', t) q' = c(q, q', t)`` (eq. 23). Its violation is
+A task gives ``A1(q, q', t) q' = c(q, q', t)`` (eq. 23). An end-effector task
+constrains the tip's position (2-D, or 3-D with ``z_d`` on a URDF arm) and
+optionally a tool axis's direction (:func:`tip_quantities`). Its violation is
 ``phi = A1 q' - c``; differentiating ``phi`` along the motion gives
 
     (d phi / d q') q'' = -(d phi / d q) q' - d phi / d t      i.e.  A q'' = b  (eq. 22)
@@ -57,6 +59,15 @@ def total_time_derivative(expr: ca.SX, t: ca.SX, r: ca.SX | None = None) -> ca.S
     return out
 
 
+def tip_quantities(model: ArmModel, task: Task, q: ca.SX | None = None) -> ca.SX:
+    """What an end-effector task constrains: the tip's ``x, y`` (and ``z`` with ``z_d``) in the root frame,
+    then with a tool axis the root-frame direction of ``tool_axis`` (a URDF arm's tip frame)."""
+    p = model.end_effector(q)[:len(task.position_d)]
+    if task.tool_axis is not None:
+        p = ca.vertcat(p, model.tool_axis(task.tool_axis, q))
+    return p
+
+
 def servo_constraint(task: Task, model: ArmModel, t: ca.SX, k: ca.SX, r: ca.SX | None = None) -> ServoConstraint:
     """Build the constraint of ``task`` on ``model``; ``k`` is the slow gain (SX or float).
 
@@ -84,8 +95,8 @@ def servo_constraint(task: Task, model: ArmModel, t: ca.SX, k: ca.SX, r: ca.SX |
         A1 = ca.SX.eye(n)
         c = sx(task.dq_d)
     elif task.kind == "end_effector":  # p' = p_d' + k (p_d - p), eq. (58)
-        p = model.end_effector()
-        p_d = sx((task.x_d, task.y_d))
+        p = tip_quantities(model, task)
+        p_d = sx(task.position_d + task.axis_d)
         A1 = ca.jacobian(p, q)
         c = total_time_derivative(p_d, t, r) + k * (p_d - p)
     elif task.kind == "raw":

@@ -112,7 +112,7 @@ def combined_last_link(arm: Arm, mass: float, com: float, inertia: float) -> Arm
 
 
 def derive(arm: Arm, payload: ca.SX | None = None) -> ArmModel:
-    """Derive the symbolic model of ``arm`` from its Lagrangian.
+    """Derive the symbolic model of ``arm`` from its Lagrangian (a URDF arm: :func:`fjm_codegen.model.spatial.derive`).
 
     ``payload`` (SX of 3: mass, centre distance from the last joint along the
     last link, inertia about its centre) adds a rigid body fixed to the last
@@ -123,6 +123,10 @@ def derive(arm: Arm, payload: ca.SX | None = None) -> ArmModel:
     which keeps D in the compact form of eq. (6) rather than a sum of
     products of sines and cosines of absolute angles.
     """
+    if arm.spatial:  # a URDF arm: recursive Newton-Euler on its chain
+        from fjm_codegen.model.spatial import derive as derive_spatial
+
+        return derive_spatial(arm, payload)
     n = arm.n
     q = ca.SX.sym("q", n)
     dq = ca.SX.sym("dq", n)

@@ -43,10 +43,17 @@ def plant_function(arm: Arm, payload: bool = False) -> ca.Function:
     n = arm.n
     theta = ca.SX.sym("theta", len(UNCERTAIN) * n)
     scale = {name: [theta[j * n + i] for i in range(n)] for j, name in enumerate(UNCERTAIN)}
-    scaled = replace(arm, **{name: tuple(getattr(arm, name)[i] * scale[name][i] for i in range(n))
-                             for name in ("mass", "com", "inertia")})
     load = ca.SX.sym("payload", 3) if payload else None
-    model = derive(scaled, load)
+    if arm.spatial:  # each joint's carried mass, centre-of-mass offset and inertia tensor
+        from fjm_codegen.model.spatial import derive as derive_spatial
+
+        if payload:
+            raise ValueError("a run-time payload needs a planar arm")
+        model = derive_spatial(arm, scale=scale)
+    else:
+        scaled = replace(arm, **{name: tuple(getattr(arm, name)[i] * scale[name][i] for i in range(n))
+                                 for name in ("mass", "com", "inertia")})
+        model = derive(scaled, load)
     q, dq = model.q, model.dq
     q_m, dq_m = ca.SX.sym("q_m", n), ca.SX.sym("dq_m", n)
     u = ca.SX.sym("u", n)

@@ -164,7 +164,9 @@ def task_error_function(model: ArmModel, task: Task) -> ca.Function:
     elif task.kind == "joint_velocity":
         e = dq - ca.vertcat(*[to_casadi(v.sym, names) for v in task.dq_d])
     elif task.kind == "end_effector":
-        e = model.end_effector(q) - ca.vertcat(to_casadi(task.x_d.sym, names), to_casadi(task.y_d.sym, names))
+        # the tip's position error (a tool axis is not part of the reported error)
+        e = model.end_effector(q)[:len(task.position_d)] - ca.vertcat(*[to_casadi(v.sym, names)
+                                                                        for v in task.position_d])
     else:  # raw: the constraint violation A q' - c, built on this function's symbols
         t_raw = ca.SX.sym("t_raw")
         phi = servo_constraint(task, model, t_raw, 0.0, r).phi

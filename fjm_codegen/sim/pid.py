@@ -72,7 +72,7 @@ def check_task(task: Task) -> None:
 
 def n_outputs(task: Task, n: int) -> int:
     """Number of task outputs (and integral states) of the PID."""
-    return 2 if task.kind == "end_effector" else n
+    return len(task.position_d) if task.kind == "end_effector" else n
 
 
 def _time_symbol(exprs) -> sp.Symbol:
@@ -90,8 +90,8 @@ def reference_signals(task: Task, q0) -> tuple[list[sp.Expr], list[sp.Expr], sp.
         exprs = [e.sym for e in task.q_d]
         t = _time_symbol(task.q_d)
     elif task.kind == "end_effector":
-        exprs = [task.x_d.sym, task.y_d.sym]
-        t = _time_symbol((task.x_d, task.y_d))
+        exprs = [e.sym for e in task.position_d]
+        t = _time_symbol(task.position_d)
     else:  # joint_velocity: integrate the rate reference from the initial angles
         t = _time_symbol(task.dq_d)
         s = sp.Dummy("s", real=True)
@@ -143,7 +143,7 @@ def pid_function(model: ArmModel, task: Task, gains: PidGains | None = None, fee
     r = ca.vertcat(*[to_casadi(sp.sympify(e), names) for e in r_sym])
     dr = ca.vertcat(*[to_casadi(sp.sympify(e), names) for e in dr_sym])
     if task.kind == "end_effector":
-        y = model.end_effector(q)
+        y = model.end_effector(q)[:len(task.position_d)]
         A = ca.jacobian(y, q)
     else:
         y, A = q, ca.SX.eye(n)

@@ -1,0 +1,194 @@
+"""Symbolic model of a spatial elastic-joint arm read from a URDF, eqs (3)-(4) with 3-D links.
+
+The rigid-body part comes from the recursive Newton-Euler algorithm (RNEA) on
+the chain of :class:`fjm_codegen.config.urdf.Chain`, written in CasADi:
+
+- ``C(q, q') q' + G(q)`` is one RNEA pass at ``q'' = 0`` with the base
+  accelerating at ``-g`` (gravity as a base acceleration); ``G`` is the pass at
+  ``q' = 0``;
+- ``M(q)`` is ``n`` passes without gravity and rates, column ``j`` at
+  ``q'' = e_j`` (they share the kinematics: one rotation per joint);
+- ``C = 1/2 d(C q')/d q'``, exact since ``C q'`` is quadratic in ``q'``
+  (``C q'`` is what the law and the plant use; this ``C`` is not the
+  Christoffel form).
+
+The elastic joints and motors are those of :mod:`fjm_codegen.model.planar`
+(same ``J``, ``K``, ``B``, friction and damping). Joint ``i`` turns the frame of
+its child link about its unit ``axis`` (in that frame); the frame sits at the
+joint's fixed placement ``(R_i, p_i)`` in the previous joint's frame, so
+``x_prev = R_i Rot(axis_i, q_i) x + p_i``. The tip frame sits at the chain's
+fixed ``tip`` placement in the last joint's frame.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import casadi as ca
+import numpy as np
+
+from fjm_codegen.config.schema import Arm
+from fjm_codegen.config.urdf import Chain
+from fjm_codegen.model.planar import ArmModel
+
+
+@dataclass(frozen=True)
+class SpatialArmModel(ArmModel):
+    """:class:`~fjm_codegen.model.planar.ArmModel` of a URDF arm, with the tip frame's pose in the root frame."""
+
+    #: tip frame origin in the root frame (3,)
+    tip_position: ca.SX = None
+    #: tip frame orientation in the root frame (3 x 3: its columns are the tip axes)
+    tip_rotation: ca.SX = None
+
+    def end_effector(self, q: ca.SX | None = None) -> ca.SX:
+        """Tip frame origin ``[x, y, z]`` in the root frame (a planar task uses ``x, y``)."""
+        return self.tip_position if q is None else ca.substitute(self.tip_position, self.q, q)
+
+    def tool_axis(self, axis, q: ca.SX | None = None) -> ca.SX:
+        """The direction in the root frame of the unit vector ``axis`` fixed in the tip frame."""
+        v = ca.mtimes(self.tip_rotation, ca.DM(np.asarray(axis, dtype=float)))
+        return v if q is None else ca.substitute(v, self.q, q)
+
+
+def _skew(a) -> np.ndarray:
+    return np.array([[0.0, -a[2], a[1]], [a[2], 0.0, -a[0]], [-a[1], a[0], 0.0]])
+
+
+def axis_rotation(axis, angle: ca.SX) -> ca.SX:
+    """Rotation by ``angle`` about the unit ``axis`` (Rodrigues); exact elementary form for a coordinate axis."""
+    a = np.asarray(axis, dtype=float)
+    c, s = ca.cos(angle), ca.sin(angle)
+    nonzero = np.flatnonzero(a)
+    if len(nonzero) == 1 and abs(abs(a[nonzero[0]]) - 1.0) < 1e-15:
+        k = int(nonzero[0])
+        s = s if a[k] > 0 else -s
+        i, j = (k + 1) % 3, (k + 2) % 3
+        R = ca.SX.zeros(3, 3)
+        R[k, k] = 1
+        R[i, i], R[j, j] = c, c
+        R[i, j], R[j, i] = -s, s
+        return R
+    K = _skew(a)
+    return ca.DM.eye(3) * c + ca.DM(K) * s + ca.DM(np.outer(a, a)) * (1 - c)
+
+
+def _cross(a: ca.SX, b: ca.SX) -> ca.SX:
+    return ca.vertcat(a[1] * b[2] - a[2] * b[1], a[2] * b[0] - a[0] * b[2], a[0] * b[1] - a[1] * b[0])
+
+
+@dataclass(frozen=True)
+class _Bodies:
+    """The chain's numbers, possibly scaled by symbols (the plant's uncertain parameters)."""
+
+    mass: list
+    com: list  # SX (3,) per joint
+    inertia: list  # SX (3, 3) per joint
+
+
+def _bodies(chain: Chain, scale: dict | None) -> _Bodies:
+    mass, com, inertia = [], [], []
+    for i, j in enumerate(chain.joints):
+        f = {k: (scale[k][i] if scale else 1.0) for k in ("mass", "com", "inertia")}
+        mass.append(j.mass * f["mass"])
+        com.append(ca.DM(j.com) * f["com"])
+        inertia.append(ca.DM(np.asarray(j.inertia)) * f["inertia"])
+    return _Bodies(mass, com, inertia)
+
+
+def _kinematics(chain: Chain, q: ca.SX):
+    """Per joint: ``R`` (child to parent, with the joint turned) and ``p`` (child origin in the parent)."""
+    Rs, ps = [], []
+    for i, j in enumerate(chain.joints):
+        Rs.append(ca.mtimes(ca.DM(np.asarray(j.rotation)), axis_rotation(j.axis, q[i])))
+        ps.append(ca.DM(j.translation))
+    return Rs, ps
+
+
+def rnea(chain: Chain, bodies: _Bodies, Rs, ps, dq, ddq, base_acc) -> ca.SX:
+    """Joint torques by recursive Newton-Euler: ``M q'' + C q' q'`` plus gravity when ``base_acc = -g``.
+
+    ``dq`` may be None (at rest), and ``base_acc`` a 3-vector in the root frame or None (no gravity).
+    """
+    n = chain.n
+    axes = [ca.DM(j.axis) for j in chain.joints]
+    w = ca.SX.zeros(3)
+    dw = ca.SX.zeros(3)
+    a = ca.SX.zeros(3) if base_acc is None else ca.SX(ca.DM(base_acc))
+    forces, moments = [], []
+    for i in range(n):
+        Rt = Rs[i].T
+        p = ps[i]
+        a = ca.mtimes(Rt, a + _cross(dw, p) + _cross(w, _cross(w, p)))
+        w_prev = ca.mtimes(Rt, w)
+        dw = ca.mtimes(Rt, dw)
+        if dq is not None:
+            w = w_prev + axes[i] * dq[i]
+            dw = dw + _cross(w_prev, axes[i] * dq[i])
+        else:
+            w = w_prev
+        if ddq is not None:
+            dw = dw + axes[i] * ddq[i]
+        c, inertia, m = bodies.com[i], bodies.inertia[i], bodies.mass[i]
+        a_c = a + _cross(dw, c) + _cross(w, _cross(w, c))
+        F = m * a_c
+        N = ca.mtimes(inertia, dw) + _cross(w, ca.mtimes(inertia, w))
+        forces.append(F)
+        moments.append(N + _cross(c, F))
+    tau = [None] * n
+    f_next = ca.SX.zeros(3)
+    n_next = ca.SX.zeros(3)
+    for i in reversed(range(n)):
+        f = forces[i]
+        nn = moments[i]
+        if i + 1 < n:
+            Rf = ca.mtimes(Rs[i + 1], f_next)
+            f = f + Rf
+            nn = nn + ca.mtimes(Rs[i + 1], n_next) + _cross(ps[i + 1], Rf)
+        tau[i] = ca.dot(axes[i], nn)
+        f_next, n_next = f, nn
+    return ca.vertcat(*tau)
+
+
+def tip_pose(chain: Chain, Rs, ps) -> tuple[ca.SX, ca.SX]:
+    """Tip frame orientation and origin in the root frame."""
+    R = ca.SX.eye(3)
+    p = ca.SX.zeros(3)
+    for Ri, pi in zip(Rs, ps):
+        p = p + ca.mtimes(R, pi)
+        R = ca.mtimes(R, Ri)
+    p = p + ca.mtimes(R, ca.DM(chain.tip_translation))
+    R = ca.mtimes(R, ca.DM(np.asarray(chain.tip_rotation)))
+    return R, p
+
+
+def derive(arm: Arm, payload: ca.SX | None = None, scale: dict | None = None) -> SpatialArmModel:
+    """Derive the symbolic model of the URDF arm ``arm`` (``arm.chain``).
+
+    ``scale`` (optional) maps ``"mass"``, ``"com"`` and ``"inertia"`` to one factor
+    per joint (numbers or SX) that multiply each joint's carried mass, centre-of-mass
+    offset and inertia tensor (the plant's uncertain parameters). A run-time
+    payload is not supported on a URDF arm (the config refuses it).
+    """
+    if payload is not None:
+        raise ValueError("a run-time payload needs a planar arm")
+    chain = arm.chain
+    n = chain.n
+    q = ca.SX.sym("q", n)
+    dq = ca.SX.sym("dq", n)
+    bodies = _bodies(chain, scale)
+    Rs, ps = _kinematics(chain, q)
+    gravity = -np.asarray(arm.gravity_vector, dtype=float)
+    G = rnea(chain, bodies, Rs, ps, None, None, gravity)
+    h = rnea(chain, bodies, Rs, ps, dq, None, gravity)
+    cols = [rnea(chain, bodies, Rs, ps, None, ca.DM(np.eye(n)[:, j]), None) for j in range(n)]
+    D = ca.horzcat(*cols)
+    D = 0.5 * (D + D.T)  # exact symmetry (the columns' rounding differs)
+    Cdq = h - G
+    C = 0.5 * ca.jacobian(Cdq, dq)
+    R_tip, p_tip = tip_pose(chain, Rs, ps)
+    return SpatialArmModel(
+        arm=arm, q=q, dq=dq, D=D, C=C, G=G,
+        J=np.diag(arm.motor_inertia), K=np.diag(arm.stiffness), B=np.eye(n),
+        payload=None, tip_position=p_tip, tip_rotation=R_tip,
+    )
