@@ -30,7 +30,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from fjm_codegen.check.reference import ReferenceController, rigid_body
+from fjm_codegen.check.reference import ReferenceController, rigid_body, tip_rows
 from fjm_codegen.codegen.harness import CompiledController
 from fjm_codegen.config.schema import Config
 
@@ -124,15 +124,16 @@ def _task_angles(reference: ReferenceController, t: np.ndarray, rng: np.random.G
     if kind == "joint_angle":
         return np.array(np.broadcast_to(reference.desired(t)[0], (count, n)))
     if kind == "end_effector":
-        p = np.broadcast_to(reference.desired(t)[0], (count, 2))
+        m = reference.task.m
+        p = np.broadcast_to(reference.desired(t)[0], (count, m))
         q = rng.uniform(-np.pi, np.pi, (count, n))
         damping = 1e-4 * max(sum(arm.length), 1e-12) ** 2
         active = np.arange(count)
         for _ in range(40):
             body = rigid_body(arm, q[active], dynamics=False)
-            jac = body.jac
-            err = p[active] - body.tip
-            w = np.linalg.solve(jac @ np.swapaxes(jac, -1, -2) + damping * np.eye(2), err[..., None])
+            tip, jac, _ = tip_rows(reference.task, body, np.zeros((len(active), n)))
+            err = p[active] - tip
+            w = np.linalg.solve(jac @ np.swapaxes(jac, -1, -2) + damping * np.eye(m), err[..., None])
             step = (np.swapaxes(jac, -1, -2) @ w)[..., 0]
             size = np.max(np.abs(step), axis=-1)
             q[active] += step * np.minimum(1.0, 0.5 / np.maximum(size, 1e-300))[:, None]

@@ -27,7 +27,7 @@ CSV columns (--out):
   error              task error norm: ||q_link - q_d|| (rad, joint_angle),
                      ||q_link' - q_d'|| (rad/s, joint_velocity),
                      ||p - p_d|| (m, end_effector), ||A q' - c|| (raw)
-  ex, ey             end_effector tasks only: p - p_d, m
+  ex, ey             end_effector tasks only: p - p_d, m (and ez with z_d, URDF arms)
   meas_q_link_i      with --loop: link angle i as the controller measured it, rad
   meas_q_motor_i     with --loop: motor angle i as the controller measured it, rad
   r_<slot>           with --reference: the reference at t, one column per slot of r

@@ -16,8 +16,10 @@ joint's frame); and the placement of the tip frame in the last joint's frame.
 
 from __future__ import annotations
 
+import logging
 import math
 from dataclasses import dataclass
+from xml.etree import ElementTree
 from pathlib import Path
 
 import numpy as np
@@ -105,11 +107,24 @@ def read_chain(path: Path, tip: str) -> Chain:
     if not path.is_file():
         raise UrdfError(where, "URDF file does not exist")
     try:
+        root_tag = ElementTree.parse(path).getroot().tag
+    except ElementTree.ParseError as exc:
+        raise UrdfError(where, f"not XML ({exc})") from None
+    except (OSError, UnicodeDecodeError) as exc:
+        raise UrdfError(where, f"cannot read the URDF file ({exc.__class__.__name__})") from None
+    if root_tag != "robot":
+        raise UrdfError(where, f"not a URDF (its root element is <{root_tag}>, not <robot>)")
+    quiet = logging.getLogger("yourdfpy")
+    level = quiet.level
+    quiet.setLevel(logging.CRITICAL)  # its own reports of what it cannot read would be extra lines
+    try:
         robot = yourdfpy.URDF.load(str(path), load_meshes=False, build_scene_graph=False,
                                    build_collision_scene_graph=False, load_collision_meshes=False)
-    except Exception as exc:  # lxml raises its own errors for text that is not XML
-        raise UrdfError(where, f"not a readable URDF ({exc.__class__.__name__}: {str(exc).splitlines()[0][:120]})") \
-            from None
+    except Exception as exc:  # a <robot> whose contents the URDF schema does not allow
+        message = (str(exc).splitlines() or [""])[0][:120]
+        raise UrdfError(where, f"not a readable URDF ({exc.__class__.__name__}: {message})") from None
+    finally:
+        quiet.setLevel(level)
     links = {link.name: link for link in robot.robot.links}
     joints = list(robot.robot.joints)
     if not links:

@@ -220,7 +220,7 @@ class SimulationResult:
             cols += [f"{group}_{i + 1}" for i in range(n)]
         cols += [f"u_{i + 1}" for i in range(n)] + ["error"]
         if self.task_kind == "end_effector":
-            cols += ["ex", "ey"]
+            cols += ["ex", "ey", "ez"][:self.task_error.shape[1]]
         if self.loop is not None and self.meas is not None:
             cols += [f"meas_q_link_{i + 1}" for i in range(n)] + [f"meas_q_motor_{i + 1}" for i in range(n)]
         if self.reference is not None:
@@ -231,7 +231,7 @@ class SimulationResult:
         """The rows of the CSV as one array, in the order of :meth:`columns`."""
         parts = [self.t[:, None], self.x, self.u, self.error[:, None]]
         if self.task_kind == "end_effector":
-            parts.append(self.task_error[:, :2])
+            parts.append(self.task_error[:, :3])
         if self.loop is not None and self.meas is not None:
             parts.append(self.meas)
         if self.reference is not None:
@@ -244,7 +244,7 @@ class SimulationResult:
         Columns: ``t`` (s); ``q_link_i``, ``dq_link_i``, ``q_motor_i``,
         ``dq_motor_i`` (rad, rad/s) and ``u_i`` (N m) for links ``i = 1..n``;
         ``error`` (the task error norm, see :attr:`error`); for end-effector
-        tasks also ``ex``, ``ey`` (``p - p_d``, m); for runs through a loop
+        tasks also ``ex``, ``ey`` (``p - p_d``, m; and ``ez`` for a 3-D task on a URDF arm); for runs through a loop
         model also ``meas_q_link_i``, ``meas_q_motor_i`` (rad), the angles the
         controller measured at that sample; for a task with run-time inputs
         also ``r_<slot>`` for every slot of ``r`` (``r_px``, ``r_px_dot``,
@@ -313,7 +313,8 @@ def numpy_task_error(arm, task: Task, t, x) -> tuple[np.ndarray, np.ndarray]:
         elif task.kind == "joint_velocity":
             comps.append(dq - r)
         else:
-            comps.append(reference.end_effector(arm, q) - r)
+            rows = len(task.position_d)  # the tip's position error (a tool axis is not part of it)
+            comps.append(reference.end_effector(arm, q)[:rows] - r[:rows])
     m = len(task.c) if task.kind == "raw" else n_outputs(task, n)
     comps = np.array(comps, dtype=float).reshape(len(comps), m)
     return np.linalg.norm(comps, axis=1), comps
