@@ -41,7 +41,7 @@ def run(args) -> int:
 
     from fjm_codegen.cli.common import UsageError, _load_config, output_file
     from fjm_codegen.config.schema import ConfigError, from_dict, preset_path
-    from fjm_codegen.config.write import update_text, write_text
+    from fjm_codegen.config.write import relocate_urdf, update_text, write_text
     from fjm_codegen.ident.excite import ExciteError, design, excite_updates
 
     out = output_file(args.out, "--out")
@@ -58,9 +58,10 @@ def run(args) -> int:
             f"{result.period:g} s, condition number {result.cond:.4g}."]
     # the source config with the task added: its comments and layout are kept
     text = update_text(source.read_text(encoding="utf-8"), excite_updates(result, slow, fast), head)
+    text = relocate_urdf(text, source.parent, Path(out).parent)
     data = tomllib.loads(text)
     try:
-        from_dict(data, source=str(out))
+        from_dict(data, source=str(out), base=Path(out).parent)
     except ConfigError as exc:  # pragma: no cover - the design always gives a valid task
         raise UsageError(f"--out: the designed config does not load ({exc})") from None
     print(result.summary())

@@ -56,6 +56,9 @@ def run(args) -> int:
 
     out = output_file(args.out, "--out")
     cfg = _load_config(args)
+    if cfg.arm.spatial:
+        raise UsageError("--config: identification fits a planar arm's link masses, centres and inertias; "
+                         "a URDF arm's inertial data come from its URDF")
     source = Path(args.config) if args.config else preset_path("paper")
     try:
         log = read_log(args.log, cfg.arm.n, rate=args.rate, measured=args.measured)

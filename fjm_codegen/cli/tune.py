@@ -86,7 +86,7 @@ def cmd_tune(args) -> int:
         loop_and_plant,
         output_file,
     )
-    from fjm_codegen.config.write import write_text
+    from fjm_codegen.config.write import relocate_urdf, write_text
     from fjm_codegen.design.tune import TuneError, tune, tuned_config_text
 
     output_file(args.out, "--out", make_parent=True)
@@ -118,7 +118,7 @@ def cmd_tune(args) -> int:
     print(result.summary())
     out = Path(args.out)
     out.parent.mkdir(parents=True, exist_ok=True)
-    write_text(out, tuned_config_text(source, result))
+    write_text(out, relocate_urdf(tuned_config_text(source, result), Path(source).parent, out.parent))
     what = f"the stateful controller for the loop {args.loop}" if args.loop else "the C"
     print(f"{args.out}: config with the tuned gains; regenerate {what} with: {generate_command(args, task)}")
     if args.log:

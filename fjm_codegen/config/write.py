@@ -75,6 +75,25 @@ def update_config(src_path: str | os.PathLike, dst_path: str | os.PathLike,
     return write_text(dst_path, text)
 
 
+def relocate_urdf(text: str, src_dir: str | os.PathLike, dst_dir: str | os.PathLike) -> str:
+    """``text`` with a relative ``[arm] urdf`` rewritten for a config written in ``dst_dir`` instead of ``src_dir``.
+
+    A URDF path is relative to its config file; a config derived from another
+    and written elsewhere must still find the same URDF. Absolute paths and
+    configs without a URDF come back unchanged.
+    """
+    doc = tomlkit.parse(text)
+    arm = doc.get("arm")
+    if arm is None or not isinstance(arm.get("urdf"), str) or Path(arm["urdf"]).is_absolute():
+        return text
+    target = (Path(src_dir) / str(arm["urdf"])).resolve()
+    new = Path(os.path.relpath(target, Path(dst_dir).resolve())).as_posix()
+    if new == str(arm["urdf"]):
+        return text
+    arm["urdf"] = new
+    return tomlkit.dumps(doc)
+
+
 def write_text(dst_path: str | os.PathLike, text: str) -> Path:
     """Write ``text`` to ``dst_path`` by an atomic rename."""
     dst = Path(dst_path)

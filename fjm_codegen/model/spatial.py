@@ -29,17 +29,37 @@ import numpy as np
 
 from fjm_codegen.config.schema import Arm
 from fjm_codegen.config.urdf import Chain
-from fjm_codegen.model.planar import ArmModel
 
 
 @dataclass(frozen=True)
-class SpatialArmModel(ArmModel):
-    """:class:`~fjm_codegen.model.planar.ArmModel` of a URDF arm, with the tip frame's pose in the root frame."""
+class SpatialArmModel:
+    """The model of a URDF arm: the interface of :class:`fjm_codegen.model.planar.ArmModel`
+    (D, C, G in ``q``, ``dq``; J, K, B; ``end_effector``; ``functions``), with the tip frame's pose
+    in the root frame."""
 
+    arm: Arm
+    q: ca.SX
+    dq: ca.SX
+    D: ca.SX
+    C: ca.SX
+    G: ca.SX
+    J: np.ndarray
+    K: np.ndarray
+    B: np.ndarray
+    #: always None: a run-time payload needs a planar arm
+    payload: ca.SX | None = None
     #: tip frame origin in the root frame (3,)
     tip_position: ca.SX = None
     #: tip frame orientation in the root frame (3 x 3: its columns are the tip axes)
     tip_rotation: ca.SX = None
+
+    @property
+    def n(self) -> int:
+        return self.arm.n
+
+    def functions(self) -> ca.Function:
+        """``(q, dq) -> (D, C, G)`` as a CasADi Function, for inspection and tests."""
+        return ca.Function("arm", [self.q, self.dq], [self.D, self.C, self.G], ["q", "dq"], ["D", "C", "G"])
 
     def end_effector(self, q: ca.SX | None = None) -> ca.SX:
         """Tip frame origin ``[x, y, z]`` in the root frame (a planar task uses ``x, y``)."""

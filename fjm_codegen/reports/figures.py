@@ -306,16 +306,16 @@ def _path_figure(name, task, task_runs, arm):
     fig, ax = plt.subplots(figsize=(6.4, 6.8), layout="constrained")
     shown = []
     for label, r in task_runs:
-        p = np.array([end_effector(arm, q) for q in r.q_link[::10]])
+        p = np.array([end_effector(arm, q)[:2] for q in r.q_link[::10]])  # a URDF arm's tip: seen from above
         ax.plot(p[:, 0], p[:, 1], label=_generic_legend(label, r, task), **_style(label))
         if not r.diverged:
             shown.append(p)
     uk = dict(task_runs)["U-K"]
     stride = slice(None, None, 10)
-    p_uk = np.array([end_effector(arm, q) for q in uk.q_link[stride]])
+    p_uk = np.array([end_effector(arm, q)[:2] for q in uk.q_link[stride]])
     desired = p_uk - uk.task_error[stride, :2]  # p_d(t) = p - e, exactly
     ax.plot(desired[:, 0], desired[:, 1], label="desired path", **_style("reference"))
-    start = end_effector(arm, uk.q_link[0])
+    start = end_effector(arm, uk.q_link[0])[:2]
     ax.plot([start[0]], [start[1]], "ks", ms=5, label="start (arm hanging, q = 0)")
     shown += [desired, np.array([start])]
     pts = np.vstack(shown)

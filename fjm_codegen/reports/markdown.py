@@ -167,6 +167,17 @@ FIGURES = [
 ]
 
 
+def _urdf_arm_line(arm: Arm) -> str:
+    """The set-up line of a URDF arm: its file, chain and joints, and the drive parameters."""
+    chain = arm.chain
+    locked = f"; held at zero: {', '.join(chain.locked)}" if chain.locked else ""
+    return (f"- Arm: the URDF `{arm.urdf}`, chain {chain.root} to {chain.tip}, joints "
+            f"{', '.join(j.name for j in chain.joints)}{locked}; masses they carry "
+            f"{[round(m, 6) for m in arm.mass]} kg, J = {list(arm.motor_inertia)} kg m^2, "
+            f"K = {list(arm.stiffness)} N m/rad, gravity {list(arm.gravity_vector)} m/s^2 (root frame), "
+            f"torque limit {_limit_text(arm.torque_limit)} N m.")
+
+
 def _arm_text(arm: Arm) -> str:
     return (f"masses {list(arm.mass)} kg, lengths {list(arm.length)} m, J = {list(arm.motor_inertia)} kg m^2, "
             f"K = {list(arm.stiffness)} N m/rad")
@@ -337,7 +348,10 @@ def _task_definition(task) -> str:
     elif task.kind == "joint_velocity":
         text = "q_d' = [" + ", ".join(e.text for e in task.dq_d) + "]"
     elif task.kind == "end_effector":
-        text = f"x_d = {task.x_d.text}, y_d = {task.y_d.text}"
+        text = ", ".join(f"{k} = {e.text}" for k, e in zip(("x_d", "y_d", "z_d"), task.position_d))
+        if task.tool_axis is not None:
+            text += (f", tool axis {list(task.tool_axis)} along "
+                     f"[{', '.join(e.text for e in task.axis_d)}]")
     else:
         rows = "; ".join(", ".join(e.text for e in row) for row in task.A)
         text = f"A = [{rows}], c = [" + ", ".join(e.text for e in task.c) + "]"
@@ -364,6 +378,7 @@ def generic_markdown(table: dict, config: Config, command: str, horizon: float =
         "",
         "## Set-up",
         "",
+        _urdf_arm_line(arm) if arm.spatial else
         f"- Arm: masses {list(arm.mass)} kg, lengths {list(arm.length)} m, centres of mass {list(arm.com)} m, "
         f"inertias {list(arm.inertia)} kg m^2, J = {list(arm.motor_inertia)} kg m^2, "
         f"K = {list(arm.stiffness)} N m/rad, gravity {arm.gravity:g} m/s^2, torque limit {_limit_text(arm.torque_limit)} N m.",
