@@ -215,6 +215,9 @@ def check_reachability(arm: Arm, task: Task, window: tuple[float, float] = WINDO
     if task.kind != "end_effector":
         return Reach(task.name, task.kind, checked=False, reachable=True, first_exit=None, excess=0.0,
                      window=span, note="raw constraint: the workspace is not checked")
+    if arm.spatial:
+        return Reach(task.name, task.kind, checked=False, reachable=True, first_exit=None, excess=0.0,
+                     window=span, note="URDF arm: its workspace is not checked (the planar annulus does not apply)")
     if task.inputs:
         return Reach(task.name, task.kind, checked=False, reachable=True, first_exit=None, excess=0.0,
                      window=span, note=f"the reference comes at run time ({', '.join(task.inputs)}): "
