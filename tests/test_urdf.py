@@ -161,14 +161,33 @@ def test_generate_and_verify_a_urdf_arm(generated, capsys):
 
 
 def test_verify_catches_a_wrong_urdf(generated, tmp_path, capsys):
-    """The check can fail: the same controllers verified against a URDF whose j2 body is 1 % heavier."""
+    """The check can fail: one off-diagonal inertia of j2's link changed in the URDF (no summary in the header
+    moves) is named by the header's chain digest, and changes the reference's torques far beyond the tolerance."""
+    from fjm_codegen.check.reference import ReferenceController
+
     cfg = write_case(tmp_path, SPATIAL3, {})
-    text = (tmp_path / "spatial3.urdf").read_text().replace('<mass value="1.8"/>', '<mass value="1.818"/>')
-    (tmp_path / "spatial3.urdf").write_text(text)
+    text = (tmp_path / "spatial3.urdf").read_text()
+    assert text.count('ixy="0.0005"') == 1
+    (tmp_path / "spatial3.urdf").write_text(text.replace('ixy="0.0005"', 'ixy="0.0006"'))
     capsys.readouterr()
-    code = cli.main(["verify", "--config", str(cfg), "--dir", str(generated), "--task", "angle", "--samples", "300"])
-    out = capsys.readouterr()
-    assert code != 0, out.out
+    code = cli.main(["verify", "--config", str(cfg), "--dir", str(generated), "--task", "angle", "--samples", "100"])
+    err = capsys.readouterr().err
+    assert code == 1 and "URDF chain" in err, err
+    good, bad = schema.load(URDF / "spatial3.toml"), schema.load(cfg)
+    assert good.arm.mass == bad.arm.mass and good.arm.inertia == bad.arm.inertia  # the summaries agree
+    rng = np.random.default_rng(0)
+    x = np.concatenate([rng.uniform(-1, 1, (50, 3)), rng.uniform(-2, 2, (50, 3)), np.zeros((50, 6))], axis=1)
+    x[:, 6:9] = x[:, :3]
+    u_good = ReferenceController(good.arm, good.task("angle"), good.pinv).parts(0.5, x)["u_raw"]
+    u_bad = ReferenceController(bad.arm, bad.task("angle"), bad.pinv).parts(0.5, x)["u_raw"]
+    assert np.max(np.abs(u_good - u_bad) / np.maximum(1.0, np.abs(u_good))) > 1e-6
+
+
+def test_header_records_the_3d_task(generated):
+    header = (generated / "down" / "fjm_down.h").read_text()
+    assert "tool axis [0, 0, 1] along [0, sin(0.3), -cos(0.3)]" in header
+    assert "URDF arm spatial3.urdf: chain world to tool_frame, joints j1, j2, j3" in header
+    assert "z_d(t) = 0.6" in (generated / "point" / "fjm_point.h").read_text()
 
 
 def simulate_csv(argv, tmp_path: Path) -> list[dict]:

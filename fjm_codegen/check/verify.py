@@ -492,6 +492,11 @@ def _task_lines(task) -> dict[str, str]:
         lines["q_d'(t)"] = joined(task.dq_d)
     elif task.kind == "end_effector":
         lines["x_d(t)"] = f"{task.x_d.text}, y_d(t) = {task.y_d.text}"
+        if task.z_d is not None:
+            lines["x_d(t)"] += f", z_d(t) = {task.z_d.text}"
+        if task.tool_axis is not None:
+            lines["x_d(t)"] += (f"; tool axis [{', '.join(_fmt(v) for v in task.tool_axis)}] along "
+                                f"{joined(task.axis_d)}")
     else:
         for i, row in enumerate(task.A):
             lines[f"A[{i}]"] = f"{joined(row)}, c[{i}] = {task.c[i].text}"
@@ -547,6 +552,13 @@ def header_mismatches(header: str, config: Config, task_name: str) -> list[Misma
             if not _same_numbers(pair, [gains.k, gains.C1]):
                 out.append(Mismatch(f"{which} gains", f"{which} gains k = {_fmt(pair[0])}, C1 = {_fmt(pair[1])}",
                                     f"k = {_fmt(gains.k)}, C1 = {_fmt(gains.C1)}"))
+    m = re.search(r"URDF chain digest ([0-9a-f]{12})", text)
+    configured = arm.chain.digest() if arm.spatial else None
+    if m and m.group(1) != configured:
+        out.append(Mismatch("URDF chain", f"the URDF chain {m.group(1)}",
+                            f"chain {configured}" if configured else "a planar arm"))
+    elif m is None and configured:
+        out.append(Mismatch("URDF chain", "a planar arm", f"a URDF arm (chain {configured})"))
     m = re.search(r"fast law: (\w+)", text)
     if m and m.group(1) != task.fast_law:
         out.append(Mismatch("fast law", f"the {m.group(1)} fast law", f"the {task.fast_law} one"))

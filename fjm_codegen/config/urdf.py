@@ -82,6 +82,12 @@ class Chain:
     def n(self) -> int:
         return len(self.joints)
 
+    def digest(self) -> str:
+        """12 hex digits identifying the chain's numbers (a generated header records it; verify compares)."""
+        import hashlib
+
+        return hashlib.sha256(repr((self.joints, self.tip_rotation, self.tip_translation)).encode()).hexdigest()[:12]
+
     def lengths(self) -> tuple[float, ...]:
         """Distance from each joint to the next (to the tip for the last): the arm's reach is at most their sum."""
         out = [math.hypot(*j.translation) for j in self.joints[1:]]
