@@ -221,3 +221,31 @@ def test_simulate_a_urdf_arm_through_a_loop_model(capsys):
                      "--loop", "ideal"])
     out = capsys.readouterr().out
     assert code == 0 and "angle uk-loop (loop ideal)" in out and ": ok;" in out, out
+
+
+@pytest.mark.parametrize("argv, fragment", [
+    (["identify", "--log", "run.csv", "--out", "identified.toml"], "--config: identification fits a planar arm's"),
+    (["excite", "--out", "excite.toml"], "--config: an excitation is designed for identifying a planar arm's"),
+], ids=["urdf_identify", "urdf_excite"])
+def test_identification_refuses_a_urdf_arm(argv, fragment, tmp_path, capsys, monkeypatch):
+    monkeypatch.chdir(tmp_path)
+    (tmp_path / "run.csv").write_text("t,q_link_1\n0,0\n")
+    capsys.readouterr()
+    code = cli.main([argv[0], "--config", str(URDF / "spatial3.toml"), *argv[1:]])
+    err = capsys.readouterr().err
+    assert code == 2 and len(err.strip().splitlines()) == 1 and fragment in err, err
+    assert not (tmp_path / argv[-1]).exists()
+
+
+def test_a_derived_config_keeps_finding_its_urdf(tmp_path):
+    """tune and excite write a config elsewhere: the relative URDF path is rewritten so that it still loads."""
+    from fjm_codegen.config.write import relocate_urdf
+
+    out_dir = tmp_path / "deep" / "er"
+    out_dir.mkdir(parents=True)
+    text = relocate_urdf(SPATIAL3, URDF, out_dir)
+    (out_dir / "tuned.toml").write_text(text)
+    cfg = schema.load(out_dir / "tuned.toml")
+    assert Path(cfg.arm.urdf_path) == (URDF / "spatial3.urdf").resolve()
+    assert relocate_urdf(SPATIAL3, URDF, URDF) == SPATIAL3
+    assert relocate_urdf(PAPER, URDF, out_dir) == PAPER

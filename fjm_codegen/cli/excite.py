@@ -48,6 +48,9 @@ def run(args) -> int:
     slow = _gains_pair(args.slow_k, args.slow_c1, "slow")
     fast = _gains_pair(args.fast_k, args.fast_c1, "fast")
     cfg = _load_config(args)
+    if cfg.arm.spatial:
+        raise UsageError("--config: an excitation is designed for identifying a planar arm's link parameters; "
+                         "a URDF arm's inertial data come from its URDF")
     source = Path(args.config) if args.config else preset_path("paper")
     try:
         result = design(cfg, horizon=args.horizon, period=args.period, harmonics=args.harmonics,
