@@ -41,13 +41,16 @@ def run(args) -> int:
 
     from fjm_codegen.cli.common import UsageError, _load_config, output_file
     from fjm_codegen.config.schema import ConfigError, from_dict, preset_path
-    from fjm_codegen.config.write import update_text, write_text
+    from fjm_codegen.config.write import relocate_urdf, update_text, write_text
     from fjm_codegen.ident.excite import ExciteError, design, excite_updates
 
     out = output_file(args.out, "--out")
     slow = _gains_pair(args.slow_k, args.slow_c1, "slow")
     fast = _gains_pair(args.fast_k, args.fast_c1, "fast")
     cfg = _load_config(args)
+    if cfg.arm.spatial:
+        raise UsageError("--config: an excitation is designed for identifying a planar arm's link parameters; "
+                         "a URDF arm's inertial data come from its URDF")
     source = Path(args.config) if args.config else preset_path("paper")
     try:
         result = design(cfg, horizon=args.horizon, period=args.period, harmonics=args.harmonics,
@@ -58,9 +61,10 @@ def run(args) -> int:
             f"{result.period:g} s, condition number {result.cond:.4g}."]
     # the source config with the task added: its comments and layout are kept
     text = update_text(source.read_text(encoding="utf-8"), excite_updates(result, slow, fast), head)
+    text = relocate_urdf(text, source.parent, Path(out).parent)
     data = tomllib.loads(text)
     try:
-        from_dict(data, source=str(out))
+        from_dict(data, source=str(out), base=Path(out).parent)
     except ConfigError as exc:  # pragma: no cover - the design always gives a valid task
         raise UsageError(f"--out: the designed config does not load ({exc})") from None
     print(result.summary())
