@@ -11,13 +11,22 @@ so that ``X V = W`` with orthogonal columns ``w_k`` of norm ``sigma_k``. Then
 with ``f(s) = 1/s`` for kept singular values (Moore-Penrose) or
 ``f(s) = 1/(s + lambda^2)`` (damped least squares). No formula divides by a
 quantity that can be zero, so the emitted code needs no special cases.
+
+The law never needs the matrix ``pinv(Phi)`` itself, only its product with a
+few vectors: :func:`pinv_apply` forms that product from the same rotations
+(``sum_k f(sigma_k^2) w_k (v_k^T y)``), and for ``damped`` it solves the m x m
+system ``(Phi Phi^T + lambda^2 I) z = y`` by an LDL^T instead (the same matrix
+in exact arithmetic; ``Phi Phi^T + lambda^2 I`` is positive definite, so no
+SVD is needed).
 """
 
 from __future__ import annotations
 
 import casadi as ca
+import numpy as np
 
 from fjm_codegen.config.schema import PinvOptions
+from fjm_codegen.model.linalg import ldl_factor
 
 
 def default_sweeps(columns: int) -> int:
@@ -64,6 +73,70 @@ def _svd_columns(X: ca.SX, sweeps: int) -> tuple[list[list[ca.SX]], list[list[ca
     return Xl, Vl
 
 
+def _scaled(X: ca.SX) -> tuple[ca.SX, ca.SX]:
+    """``(X / sigma, sigma)`` with ``sigma`` the largest ``|entry|`` of ``X`` (1 for a zero matrix)."""
+    sigma = ca.fabs(X[0, 0])
+    for r in range(X.shape[0]):
+        for k in range(X.shape[1]):
+            if r or k:
+                sigma = ca.fmax(sigma, ca.fabs(X[r, k]))
+    sigma = sigma + (sigma == 0)  # a zero matrix stays zero
+    return X / sigma, sigma
+
+
+def constant_pseudo_inverse(Phi: np.ndarray, options: PinvOptions) -> np.ndarray:
+    """The pseudo-inverse of a constant matrix, in numbers, with the semantics of :func:`pseudo_inverse`.
+
+    Unrolling the Jacobi rotations on constants would fold to the same numbers
+    (to rounding) at a cost that grows as n^3 per sweep at build time.
+    """
+    Phi = np.asarray(Phi, dtype=float)
+    if options.method == "svd":
+        return np.linalg.pinv(Phi, rcond=options.rcond)
+    if options.method == "damped":
+        m = Phi.shape[0]
+        return Phi.T @ np.linalg.solve(Phi @ Phi.T + options.damping**2 * np.eye(m), np.eye(m))
+    raise ValueError(f"unknown pseudo-inverse method {options.method!r}")
+
+
+def pinv_apply(Phi: ca.SX, Y: ca.SX, options: PinvOptions) -> ca.SX:
+    """``pseudo_inverse(Phi, options) @ Y`` without forming the pseudo-inverse.
+
+    ``Phi`` is m x n, ``Y`` m x k. For a wide (or square) ``Phi`` the ``svd``
+    method runs the Jacobi rotations of :func:`pseudo_inverse` on the m columns
+    of ``Phi^T`` and applies ``sum_j f(sigma_j^2) w_j v_j^T`` to ``Y``; the
+    ``damped`` method solves ``(Phi Phi^T + lambda^2 I) Z = Y`` by an LDL^T of
+    that m x m matrix (positive definite for ``lambda > 0``) and returns
+    ``Phi^T Z``, both on ``Phi`` scaled by its largest entry as in
+    :func:`pseudo_inverse`. A tall ``Phi`` goes through :func:`pseudo_inverse`.
+    """
+    m, n = Phi.shape
+    if m > n:
+        return ca.mtimes(pseudo_inverse(Phi, options), Y)
+    X, sigma = _scaled(Phi.T)  # n x m
+    if options.method == "damped":
+        # Phi^T (Phi Phi^T + lam^2)^-1 = X^T (sigma X X^T + lam^2 / sigma)^-1 for Phi = sigma X
+        lam2 = options.damping * options.damping
+        G = sigma * ca.mtimes(X.T, X) + (lam2 / sigma) * ca.SX.eye(m)
+        return ca.mtimes(X, ldl_factor(G).solve(Y))
+    if options.method != "svd":
+        raise ValueError(f"unknown pseudo-inverse method {options.method!r}")
+    sweeps = options.sweeps or default_sweeps(m)
+    W, V = _svd_columns(X, sweeps)
+    s2 = [sum(W[r][k] * W[r][k] for r in range(n)) for k in range(m)]
+    s2max = s2[0]
+    for s in s2[1:]:
+        s2max = ca.fmax(s2max, s)
+    cut = options.rcond * options.rcond * s2max
+    weight = [(s > cut) / ((s + (s <= cut)) * sigma) for s in s2]
+    cols = []
+    for c in range(Y.shape[1]):
+        # coefficients weight_k v_k^T y, then sum_k coef_k w_k
+        coef = [weight[k] * sum(V[r][k] * Y[r, c] for r in range(m)) for k in range(m)]
+        cols.append(ca.vertcat(*[sum(coef[k] * W[r][k] for k in range(m)) for r in range(n)]))
+    return ca.horzcat(*cols)
+
+
 def pseudo_inverse(Phi: ca.SX, options: PinvOptions) -> ca.SX:
     """Pseudo-inverse of ``Phi`` (m x n) as SX, following ``options``.
 
@@ -79,13 +152,7 @@ def pseudo_inverse(Phi: ca.SX, options: PinvOptions) -> ca.SX:
     # Work on X / sigma, sigma its largest entry: the squares below would
     # overflow for entries beyond about 1e154 (and vanish below 1e-154), which
     # silently dropped the constraint. pinv(X) = pinv(X / sigma) / sigma.
-    sigma = ca.fabs(X[0, 0])
-    for r in range(X.shape[0]):
-        for k in range(cols):
-            if r or k:
-                sigma = ca.fmax(sigma, ca.fabs(X[r, k]))
-    sigma = sigma + (sigma == 0)  # a zero matrix stays zero
-    X = X / sigma
+    X, sigma = _scaled(X)
     sweeps = options.sweeps or default_sweeps(cols)
     W, V = _svd_columns(X, sweeps)
     s2 = [sum(W[r][k] * W[r][k] for r in range(X.shape[0])) for k in range(cols)]

@@ -14,13 +14,13 @@ import casadi as ca
 import numpy as np
 
 from fjm_codegen.config.schema import Arm, Config, Gains, PinvOptions, Task
-from fjm_codegen.law.pinv import pseudo_inverse
+from fjm_codegen.law.pinv import constant_pseudo_inverse, pinv_apply
 from fjm_codegen.model.constraints import (
     ServoConstraint,
     reference_rate,
     servo_constraint,
 )
-from fjm_codegen.model.linalg import spd_solve
+from fjm_codegen.model.linalg import abs_bound, ldl_factor, spd_solve
 from fjm_codegen.model.planar import ArmModel, derive, joint_damping, motor_friction
 
 GAIN_NAMES = ("k_slow", "C1_slow", "k_fast", "C1_fast")
@@ -180,6 +180,44 @@ def rate_guidance(arm: Arm, fast: Gains, bound: float = RATE_BOUND) -> RateGuida
     return RateGuidance(poles=(-fast.k / root, fast.C1 / root), mu=mu, bound=bound)
 
 
+#: How far below ``1 / rcond`` the bound on cond(Phi) must stay for :func:`invertible_task_matrix`.
+CUTOFF_MARGIN = 0.5
+
+
+def invertible_task_matrix(A: ca.SX, model: ArmModel, pinv: PinvOptions) -> ca.DM | None:
+    """``A^-1`` when ``pinv(A M^-1 B)`` is ``B^-1 M A^-1`` at every state, else ``None``.
+
+    That holds when ``A`` is constant (no symbol in it), square and invertible,
+    and the ``svd`` cutoff cannot act: cond(Phi) <= cond(A) cond(B) cond(M) and
+    cond(M) <= lambda_max(M) / lambda_min(J), since ``M = J + D(q)`` with ``D``
+    positive semidefinite; lambda_max(M) is bounded over all angles by
+    Gershgorin's rows of an interval enclosure of ``M(q)``
+    (:func:`~fjm_codegen.model.linalg.abs_bound`). The bound must stay
+    :data:`CUTOFF_MARGIN` below ``1 / rcond``. ``damped`` always damps, so it never
+    takes this path; nor does a mass matrix with further symbols (a run-time payload).
+    """
+    n = model.n
+    if pinv.method != "svd" or A.shape != (n, n) or ca.symvar(A) or model.payload is not None:
+        return None
+    A_num = np.array(ca.evalf(A), dtype=float)
+    B = np.asarray(model.B, dtype=float)
+    J = np.asarray(model.J, dtype=float)
+    M = ca.SX(model.J) + model.D
+    if not (set(str(s) for s in ca.symvar(M)) <= set(str(s) for s in ca.symvar(model.q))):
+        return None
+    cond_a, cond_b = np.linalg.cond(A_num), np.linalg.cond(B)
+    if not (np.isfinite(cond_a) and np.isfinite(cond_b)):
+        return None
+    bound = np.array(abs_bound(M, model.q)).reshape(n, n, order="F")
+    lam_max = float(np.max(bound.sum(axis=1)))
+    lam_min = float(np.min(np.linalg.eigvalsh(0.5 * (J + J.T))))
+    if not (np.isfinite(lam_max) and lam_min > 0):
+        return None
+    if cond_a * cond_b * lam_max / lam_min > CUTOFF_MARGIN / pinv.rcond:
+        return None
+    return ca.DM(np.linalg.inv(A_num))
+
+
 def build_law(model: ArmModel, task: Task, pinv: PinvOptions) -> LawBuild:
     """Assemble u = u_s + u_f for ``task`` on ``model``, clipped to the torque limit.
 
@@ -206,16 +244,32 @@ def build_law(model: ArmModel, task: Task, pinv: PinvOptions) -> LawBuild:
     # on the slow manifold q_m = q, so the slow system is M q'' + C q' + G + F(q') = B u.
     friction_s = motor_friction(model.arm, dq)
     h_s = h if friction_s is None else h + friction_s
-    Minv_B, Minv_h = ca.horzsplit(spd_solve(M, ca.horzcat(B, h_s)), [0, n, n + 1])
-    Phi = ca.mtimes(con.A, Minv_B)  # Phi1 Phi2 = A M^-1 B
-    P = pseudo_inverse(Phi, pinv)
-    b_bar = con.b + ca.mtimes(con.A, Minv_h)
-    tau_n = ca.mtimes(P, b_bar) + ca.mtimes(ca.SX.eye(n) - ca.mtimes(P, Phi), con.S)
-    tau_s = c1_s * ca.mtimes(P, con.phi)
-    u_s = tau_n + tau_s
+    # u_s = P b_bar + (I - P Phi) S + C1 P z = S + P (b_bar + C1 z - Phi S), P = pinv(Phi),
+    # Phi = A M^-1 B, b_bar = b + A M^-1 h: M is factored (LDL^T), never inverted (docs/law.md, "Cost").
+    A_inv = invertible_task_matrix(con.A, model, pinv)
+    if A_inv is not None:
+        # A constant, square and invertible: Phi is invertible at every state, with a condition
+        # number below 1 / rcond, so pinv(Phi) = B^-1 M A^-1 and S drops out (no null space).
+        B_inv = ca.DM(np.linalg.inv(model.B))
+        qdd_s = ca.mtimes(A_inv, con.b + c1_s * con.phi)  # the constraint's acceleration, A q'' = b + C1 z
+        u_s = ca.mtimes(B_inv, ca.mtimes(M, qdd_s) + h_s)
+        tau_s = c1_s * ca.mtimes(B_inv, ca.mtimes(M, ca.mtimes(A_inv, con.phi)))
+        tau_n = u_s - tau_s
+    else:
+        factor = ldl_factor(M)
+        Z = factor.solve(con.A.T)  # M^-1 A^T: m right-hand sides, not n
+        Phi = ca.mtimes(B.T, Z).T  # A M^-1 B
+        b_bar = con.b + ca.mtimes(Z.T, h_s)  # b + A M^-1 h
+        Phi_S = ca.mtimes(Phi, con.S)
+        P_w, P_n, P_z = ca.horzsplit(pinv_apply(Phi, ca.horzcat(b_bar + c1_s * con.phi - Phi_S, b_bar - Phi_S,
+                                                                 con.phi), pinv))
+        u_s = con.S + P_w
+        tau_n = con.S + P_n
+        tau_s = c1_s * P_z
+        qdd_s = factor.solve(ca.mtimes(B, u_s) - h_s)  # slow-system acceleration
 
     # ---- fast system (17) and its law (46): a constraint on the joint-torque error
-    qdd_s = ca.mtimes(Minv_B, u_s) - Minv_h  # slow-system acceleration
+    # ---- fast system (17) and its law (46): a constraint on the joint-torque error
     e = ca.mtimes(K, q_m - q)
     e_s = ca.mtimes(B, u_s) - ca.mtimes(J, qdd_s)
     if friction_s is not None:  # the motor loses F(q') on the way to the joint
@@ -239,8 +293,7 @@ def build_law(model: ArmModel, task: Task, pinv: PinvOptions) -> LawBuild:
         raise ValueError(f"unknown fast law {task.fast_law!r}")
     de_f = np.sqrt(mu) * de  # d e_f / d tau, tau = t / sqrt(mu)
     Jinv_Kmu = ca.DM(np.linalg.inv(model.J)) @ K_mu
-    Phi_f = ca.SX(Jinv_Kmu @ B)  # constant: its pseudo-inverse folds to numbers
-    P_f = pseudo_inverse(Phi_f, pinv)
+    P_f = ca.DM(constant_pseudo_inverse(np.array(Jinv_Kmu @ B), pinv))  # constant: computed in numbers
     z_f = de_f + k_f * e_f
     u_f = ca.mtimes(P_f, -k_f * de_f + ca.mtimes(ca.SX(Jinv_Kmu), e_f)) + c1_f * ca.mtimes(P_f, z_f)
     # The fast system of the paper has no friction: cancel what the motor feels

@@ -1,0 +1,135 @@
+"""The law's cheaper assembly: pseudo-inverse products, LDL^T, interval bounds, the square path.
+
+Each piece is compared with an independent NumPy computation: ``pinv_apply``
+with ``numpy.linalg.pinv(Phi) @ Y`` (ordinary and rank-deficient ``Phi``, both
+methods), ``abs_bound`` with sampled values, and the square-task path of the
+law (``pinv(A M^-1 B) = B^-1 M A^-1``) with the reference controller and with
+the general path of the same law.
+"""
+from dataclasses import replace
+
+import casadi as ca
+import numpy as np
+import pytest
+
+from fjm_codegen.check.reference import ReferenceController
+from fjm_codegen.config import schema
+from fjm_codegen.config.schema import PinvOptions
+from fjm_codegen.law.pinv import constant_pseudo_inverse, pinv_apply
+from fjm_codegen.law.uk import build_law, invertible_task_matrix
+from fjm_codegen.model.linalg import abs_bound, ldl_factor
+from fjm_codegen.model.planar import derive
+
+SHAPES = [(1, 3), (2, 2), (2, 5), (3, 3), (3, 2)]
+
+
+def _apply_function(shape, k, options):
+    Phi, Y = ca.SX.sym("Phi", *shape), ca.SX.sym("Y", shape[0], k)
+    return ca.Function("apply", [Phi, Y], [pinv_apply(Phi, Y, options)])
+
+
+def _reference(Phi, Y, options):
+    if options.method == "svd":
+        return np.linalg.pinv(Phi, rcond=options.rcond) @ Y
+    m = Phi.shape[0]
+    return Phi.T @ np.linalg.solve(Phi @ Phi.T + options.damping**2 * np.eye(m), Y)
+
+
+@pytest.mark.parametrize("method", ["svd", "damped"])
+@pytest.mark.parametrize("shape", SHAPES)
+def test_pinv_apply_matches_numpy(shape, method, rng):
+    options = PinvOptions(method=method, rcond=1e-10, damping=0.05)
+    f = _apply_function(shape, 2, options)
+    for trial in range(200):
+        Phi = rng.normal(size=shape) * 10 ** rng.uniform(-2, 2)
+        if trial % 4 == 1:  # rank one
+            Phi = np.outer(rng.normal(size=shape[0]), rng.normal(size=shape[1]))
+        elif trial % 4 == 2:  # a zero row, as the stretched arm's Jacobian
+            Phi[-1] = 0.0
+        Y = rng.normal(size=(shape[0], 2))
+        got, want = np.array(f(Phi, Y)), _reference(Phi, Y, options)
+        assert np.all(np.isfinite(got))
+        assert np.abs(got - want).max() <= 1e-9 * max(np.abs(want).max(), 1e-300) + 1e-300
+
+
+def test_pinv_apply_of_zero_matrix_is_zero():
+    f = _apply_function((2, 3), 1, PinvOptions())
+    assert np.abs(np.array(f(np.zeros((2, 3)), np.ones((2, 1))))).max() == 0
+
+
+@pytest.mark.parametrize("method", ["svd", "damped"])
+def test_constant_pseudo_inverse(method, rng):
+    options = PinvOptions(method=method, damping=0.1)
+    for shape in SHAPES:
+        Phi = rng.normal(size=shape)
+        np.testing.assert_allclose(constant_pseudo_inverse(Phi, options), _reference(Phi, np.eye(shape[0]), options),
+                                   rtol=1e-12, atol=1e-14)
+
+
+def test_ldl_factor_solves(rng):
+    n = 6
+    X = ca.SX.sym("X", n, n)
+    R = ca.SX.sym("R", n, 3)
+    f = ca.Function("solve", [X, R], [ldl_factor(X).solve(R)])
+    for _ in range(50):
+        G = rng.normal(size=(n, n))
+        M = G @ G.T + 0.1 * np.eye(n)
+        Rv = rng.normal(size=(n, 3))
+        np.testing.assert_allclose(np.array(f(M, Rv)), np.linalg.solve(M, Rv), rtol=1e-9, atol=1e-12)
+
+
+def test_abs_bound_encloses_samples(rng):
+    q = ca.SX.sym("q", 3)
+    expr = ca.vertcat(2 + ca.cos(q[1]) * ca.sin(q[0] + q[2]), 3 * ca.sin(q[0]) ** 2 - ca.cos(q[2]), q[0] * 0.5)
+    bound = abs_bound(expr, q)
+    assert bound[:2] == pytest.approx([3.0, 4.0])
+    assert bound[2] == np.inf
+    f = ca.Function("e", [q], [expr])
+    for _ in range(200):
+        v = np.abs(np.array(f(rng.uniform(-10, 10, 3))).ravel())
+        assert np.all(v[:2] <= np.array(bound[:2]))
+
+
+def _mass_matrix_bound_holds(cfg, rng):
+    model = derive(cfg.arm)
+    n = model.n
+    M = ca.Function("M", [model.q], [ca.SX(model.J) + model.D])
+    bound = np.array(abs_bound(ca.SX(model.J) + model.D, model.q)).reshape(n, n, order="F")
+    for _ in range(100):
+        Mv = np.array(M(rng.uniform(-np.pi, np.pi, n)))
+        assert np.all(np.abs(Mv) <= bound + 1e-12)
+        assert np.linalg.eigvalsh(Mv).max() <= bound.sum(axis=1).max()
+
+
+def test_mass_matrix_bound(rng):
+    _mass_matrix_bound_holds(schema.load(schema.preset_path("three_link")), rng)
+
+
+def test_joint_task_takes_the_square_path_and_agrees(rng):
+    cfg = schema.load(schema.preset_path("paper"))
+    model = derive(cfg.arm)
+    task = cfg.task("angle")
+    law = build_law(model, task, cfg.pinv)
+    assert invertible_task_matrix(law.constraint.A, model, cfg.pinv) is not None
+    # an rcond the condition bound cannot clear sends the same task down the general path
+    general_pinv = replace(cfg.pinv, rcond=0.5)
+    assert invertible_task_matrix(law.constraint.A, model, general_pinv) is None
+    assert invertible_task_matrix(law.constraint.A, model, replace(cfg.pinv, method="damped")) is None
+    square = law.diagnostics()
+    reference = ReferenceController(cfg.arm, task, cfg.pinv)
+    for _ in range(100):
+        t, x = rng.uniform(0, 10), rng.normal(size=4 * model.n)
+        got = square(t, x, law.gains(), )
+        names = list(law.parts)
+        parts = dict(zip(names, (np.array(v).ravel() for v in got)))
+        want = reference.parts(t, x)
+        for key in ("u_s", "e_s", "u_f"):
+            scale = max(np.abs(want[key]).max(), 1.0)
+            assert np.abs(parts[key] - want[key]).max() <= 1e-10 * scale, key
+
+
+def test_end_effector_task_takes_the_general_path():
+    cfg = schema.load(schema.preset_path("paper"))
+    model = derive(cfg.arm)
+    law = build_law(model, cfg.task("ellipse"), cfg.pinv)
+    assert invertible_task_matrix(law.constraint.A, model, cfg.pinv) is None
