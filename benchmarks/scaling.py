@@ -20,6 +20,7 @@ Run from the repository root::
     python3 benchmarks/scaling.py                # 2..7 links, both tasks
     python3 benchmarks/scaling.py --links 2 4    # a subset
     python3 benchmarks/scaling.py --csv scaling.csv
+    python3 benchmarks/scaling.py --fast-law corrected   # the corrected fast law (e_s' by AD)
 
 ``--csv PATH`` writes one row per controller with the columns ``arm``,
 ``links``, ``task``, ``rows`` (constraint rows m), ``c_source_bytes``,
@@ -46,8 +47,11 @@ from fjm_codegen.model.planar import derive
 STATES = 20
 
 
-def planar_arm(n: int) -> dict:
-    """The config (as a dict) of an n-link planar arm about 1 m long, with a joint and a tip task."""
+def planar_arm(n: int, fast_law: str = "paper") -> dict:
+    """The config (as a dict) of an n-link planar arm about 1 m long, with a joint and a tip task.
+
+    Both tasks use the fast law ``fast_law`` (``paper`` or ``corrected``).
+    """
     length = [round(1.0 / n, 4)] * n
     mass = [round(2.0 * (1.0 - 0.08 * i), 4) for i in range(n)]
     arm = dict(
@@ -59,6 +63,7 @@ def planar_arm(n: int) -> dict:
                  slow=dict(k=5.0, C1=-20.0), fast=dict(k=10.0, C1=-100.0))
     tip = dict(kind="end_effector", x_d="0.6 + 0.1*cos(t)", y_d="0.2 + 0.1*sin(t)",
                slow=dict(k=5.0, C1=-20.0), fast=dict(k=10.0, C1=-100.0))
+    joint["fast_law"] = tip["fast_law"] = fast_law
     if n > 2:  # a redundant arm needs a posture term in the null space
         tip["S"] = [f"-10*q{i + 1} - 2*dq{i + 1}" for i in range(n)]
     return dict(arm=arm, task=dict(joint=joint, tip=tip))
@@ -116,6 +121,7 @@ def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--links", type=int, nargs="+", default=list(range(2, 8)))
     parser.add_argument("--tasks", nargs="+", default=["joint", "tip"])
+    parser.add_argument("--fast-law", choices=["paper", "corrected"], default="paper")
     parser.add_argument("--no-urdf", action="store_true", help="skip the Panda row")
     parser.add_argument("--csv", type=Path)
     args = parser.parse_args(argv)
@@ -125,7 +131,7 @@ def main(argv: list[str] | None = None) -> int:
         return 2
     rows = []
     for n in tqdm(args.links, desc="arms"):
-        cfg = schema.from_dict(planar_arm(n), f"<planar {n}-link>")
+        cfg = schema.from_dict(planar_arm(n, args.fast_law), f"<planar {n}-link>")
         rows += measure(cfg, f"planar {n}-link", n, args.tasks)
     panda = None if args.no_urdf else urdf_config()
     if panda is not None:
