@@ -13,7 +13,8 @@ circle in front of the arm), it prints:
 - ``generate``: seconds to derive the arm, build the law and print both builds.
 
 A URDF arm (the Franka Panda) gets a row when the config loader knows
-``arm.urdf``; otherwise the script says so and skips it.
+``arm.urdf`` (``examples/panda/panda.toml``, or ``--urdf-config PATH``); otherwise
+the script says so and skips it.
 
 Run from the repository root::
 
@@ -94,14 +95,17 @@ def _rows(cfg: schema.Config, task: str, links: int) -> int:
     return links if spec.kind in ("joint_angle", "joint_velocity") else 2 if spec.kind == "end_effector" else -1
 
 
-def urdf_config() -> schema.Config | None:
-    """The Panda as a URDF arm, or ``None`` (with a message) when the loader has no ``arm.urdf``."""
+#: The Panda config of the URDF example, measured unless ``--urdf-config`` names another.
+PANDA_CONFIG = Path(__file__).resolve().parent.parent / "examples" / "panda" / "panda.toml"
+
+
+def urdf_config(path: Path = PANDA_CONFIG) -> schema.Config | None:
+    """The URDF arm of ``path``, or ``None`` (with a message) when the loader has no ``arm.urdf``."""
     arm = schema.Arm.__dataclass_fields__
     if "urdf" not in arm:
         print("Panda row skipped: this version's config loader does not read arm.urdf", file=sys.stderr)
         return None
-    try:  # a config shipped with the URDF example, when there is one
-        path = Path(__file__).resolve().parent.parent / "examples" / "panda" / "panda.toml"
+    try:
         return schema.load(path)
     except (OSError, schema.ConfigError) as exc:
         print(f"Panda row skipped: {exc}", file=sys.stderr)
@@ -123,6 +127,7 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--tasks", nargs="+", default=["joint", "tip"])
     parser.add_argument("--fast-law", choices=["paper", "corrected"], default="paper")
     parser.add_argument("--no-urdf", action="store_true", help="skip the Panda row")
+    parser.add_argument("--urdf-config", type=Path, default=PANDA_CONFIG, help="the URDF arm's config")
     parser.add_argument("--csv", type=Path)
     args = parser.parse_args(argv)
     missing = target.missing_tools()
@@ -133,7 +138,7 @@ def main(argv: list[str] | None = None) -> int:
     for n in tqdm(args.links, desc="arms"):
         cfg = schema.from_dict(planar_arm(n, args.fast_law), f"<planar {n}-link>")
         rows += measure(cfg, f"planar {n}-link", n, args.tasks)
-    panda = None if args.no_urdf else urdf_config()
+    panda = None if args.no_urdf else urdf_config(args.urdf_config)
     if panda is not None:
         rows += measure(panda, "Panda (URDF)", panda.arm.n, list(panda.tasks))
     print(table(rows))
