@@ -133,3 +133,13 @@ def test_end_effector_task_takes_the_general_path():
     model = derive(cfg.arm)
     law = build_law(model, cfg.task("ellipse"), cfg.pinv)
     assert invertible_task_matrix(law.constraint.A, model, cfg.pinv) is None
+    assert not law.inverse_path
+
+
+def test_header_says_which_path():
+    from fjm_codegen.codegen.emit import emit_all
+
+    cfg = schema.load(schema.preset_path("paper"))
+    headers = {c.task: c.header for c in emit_all(cfg, tasks=["angle", "ellipse"])}
+    assert "the slow law is inverse dynamics" in headers["angle"]
+    assert "the slow law is inverse dynamics" not in headers["ellipse"]

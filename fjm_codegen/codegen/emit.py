@@ -310,6 +310,7 @@ def emit_controller(law: LawBuild, real: str = "double", source: str = "", estim
         configured_rcond=configured_rcond, sincos_used=any("fjm_sincosf(" in line for line in body),
         rate=rate, min_rate_literal=c_literal(rate.min_rate, real), est=None, tunable=tunable,
         gain_literals=[c_literal(v, real) for v in law.gains()],
+        inverse_path=law.inverse_path,
         **_runtime_context(law, name.upper(), real),
     )
     rate_lines, warnings = [rate.summary()], []

@@ -49,6 +49,8 @@ class LawBuild:
     constraint: ServoConstraint
     r: ca.SX = None  # run-time inputs (0 x 1 without them)
     payload: ca.SX | None = None
+    #: Whether the slow law is inverse dynamics, ``pinv(A M^-1 B) = B^-1 M A^-1`` (:func:`invertible_task_matrix`).
+    inverse_path: bool = False
 
     @property
     def n(self) -> int:
@@ -317,7 +319,8 @@ def build_law(model: ArmModel, task: Task, pinv: PinvOptions) -> LawBuild:
     if u_fric is not None:
         parts["u_fric"] = u_fric
     return LawBuild(task=task, model=model, pinv=pinv, t=t, x=x, p=p, u=u, u_raw=u_raw,
-                    parts=parts, constraint=con, r=r, payload=model.payload)
+                    parts=parts, constraint=con, r=r, payload=model.payload,
+                    inverse_path=A_inv is not None)
 
 
 def build(config: Config, task_name: str, gains: tuple[Gains, Gains] | None = None) -> LawBuild:

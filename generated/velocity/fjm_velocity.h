@@ -21,7 +21,7 @@
  *   q_d'(t) = [-sin(t), cos(t)]
  *   slow gains k = 0, C1 = -20; fast gains k = 10, C1 = -100
  *   fast law: paper (eq. 46)
- *   pseudo-inverse: Moore-Penrose, rcond = 1e-10
+ *   pseudo-inverse: Moore-Penrose, rcond = 1e-10; A is constant, square and invertible and cond(A M^-1 B) is bounded below 1/rcond, so the slow law is inverse dynamics, (A M^-1 B)^+ = B^-1 M A^-1
  *   fast-loop poles: -1000, -10000 rad/s (-k/sqrt(mu) and C1/sqrt(mu) of the fast gains, mu = 1/min K = 0.0001)
  *   control rate: at least 10000 Hz, from |lambda_max| T <= 1 (T the control period)
  *
