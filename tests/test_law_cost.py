@@ -7,6 +7,7 @@ law (``pinv(A M^-1 B) = B^-1 M A^-1``) with the reference controller and with
 the general path of the same law.
 """
 from dataclasses import replace
+from pathlib import Path
 
 import casadi as ca
 import numpy as np
@@ -143,3 +144,21 @@ def test_header_says_which_path():
     headers = {c.task: c.header for c in emit_all(cfg, tasks=["angle", "ellipse"])}
     assert "the slow law is inverse dynamics" in headers["angle"]
     assert "the slow law is inverse dynamics" not in headers["ellipse"]
+
+
+@pytest.mark.parametrize("payload", [False, True])
+def test_inverse_dynamics_matches_the_lagrangian(payload, rng):
+    from fjm_codegen.model.planar import inverse_dynamics
+
+    for cfg in (schema.load(schema.preset_path("paper")), schema.load(Path(__file__).resolve().parent / "configs" / "four_link.toml")):
+        pl = ca.SX.sym("pl", 3) if payload else None
+        model = derive(cfg.arm, pl)
+        n = model.n
+        ddq = ca.SX.sym("ddq", n)
+        args = [model.q, model.dq, ddq] + ([pl] if payload else [])
+        f = ca.Function("f", args, [inverse_dynamics(model, ddq),
+                                    ca.mtimes(model.D, ddq) + ca.mtimes(model.C, model.dq) + model.G])
+        for _ in range(100):
+            values = [rng.normal(size=n) * 3 for _ in range(3)] + ([np.array([1.5, 0.1, 0.02])] if payload else [])
+            got, want = (np.array(v).ravel() for v in f(*values))
+            assert np.abs(got - want).max() <= 1e-12 * max(np.abs(want).max(), 1.0)

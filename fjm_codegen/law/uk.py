@@ -21,7 +21,7 @@ from fjm_codegen.model.constraints import (
     servo_constraint,
 )
 from fjm_codegen.model.linalg import abs_bound, ldl_factor, spd_solve
-from fjm_codegen.model.planar import ArmModel, derive, joint_damping, motor_friction
+from fjm_codegen.model.planar import ArmModel, derive, inverse_dynamics, joint_damping, motor_friction
 
 GAIN_NAMES = ("k_slow", "C1_slow", "k_fast", "C1_fast")
 
@@ -182,6 +182,13 @@ def rate_guidance(arm: Arm, fast: Gains, bound: float = RATE_BOUND) -> RateGuida
     return RateGuidance(poles=(-fast.k / root, fast.C1 / root), mu=mu, bound=bound)
 
 
+def rigid_torque(model: ArmModel, ddq: ca.SX) -> ca.SX:
+    """``D(q) q'' + C(q, q') q' + G(q)``: recursive Newton-Euler for a planar arm, else from the matrices."""
+    if isinstance(model, ArmModel):
+        return inverse_dynamics(model, ddq)
+    return ca.mtimes(model.D, ddq) + ca.mtimes(model.C, model.dq) + model.G
+
+
 #: How far below ``1 / rcond`` the bound on cond(Phi) must stay for :func:`invertible_task_matrix`.
 CUTOFF_MARGIN = 0.5
 
@@ -241,7 +248,7 @@ def build_law(model: ArmModel, task: Task, pinv: PinvOptions) -> LawBuild:
     # ---- slow system (16) and its law (43)
     con = servo_constraint(task, model, t, k_s, r if task.inputs else None)
     M = J + model.D
-    h = ca.mtimes(model.C, dq) + model.G
+    h = rigid_torque(model, ca.SX.zeros(n))  # C q' + G
     # Motor friction F and joint damping (docs/identification.md, "Friction in the law"):
     # on the slow manifold q_m = q, so the slow system is M q'' + C q' + G + F(q') = B u.
     friction_s = motor_friction(model.arm, dq)
@@ -254,7 +261,9 @@ def build_law(model: ArmModel, task: Task, pinv: PinvOptions) -> LawBuild:
         # number below 1 / rcond, so pinv(Phi) = B^-1 M A^-1 and S drops out (no null space).
         B_inv = ca.DM(np.linalg.inv(model.B))
         qdd_s = ca.mtimes(A_inv, con.b + c1_s * con.phi)  # the constraint's acceleration, A q'' = b + C1 z
-        u_s = ca.mtimes(B_inv, ca.mtimes(M, qdd_s) + h_s)
+        # M q'' + h = J q'' + (D q'' + C q' + G) + F(q'), the rigid part by the recursive form
+        u_s = ca.mtimes(B_inv, ca.mtimes(J, qdd_s) + rigid_torque(model, qdd_s)
+                        + (0 if friction_s is None else friction_s))
         tau_s = c1_s * ca.mtimes(B_inv, ca.mtimes(M, ca.mtimes(A_inv, con.phi)))
         tau_n = u_s - tau_s
     else:

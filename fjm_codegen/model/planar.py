@@ -179,3 +179,49 @@ def derive(arm: Arm, payload: ca.SX | None = None) -> ArmModel:
         B=np.eye(n),
         payload=payload,
     )
+
+
+def inverse_dynamics(model: ArmModel, ddq: ca.SX) -> ca.SX:
+    """``D(q) q'' + C(q, q') q' + G(q)`` of ``model`` by the recursive Newton-Euler algorithm.
+
+    The same quantity as the Lagrangian's matrices give (to rounding), in
+    O(n) operations and one sine and cosine per joint instead of O(n^3)
+    terms. Link ``i`` has its own frame, x along the link; frame 0 has x
+    pointing down (the angles are measured from the downward vertical), and
+    gravity enters as an upward acceleration of the base. A payload of the
+    model (mass, centre along the last link, inertia) rides on the last link.
+    """
+    arm, q, dq = model.arm, model.q, model.dq
+    n = arm.n
+    cs = [(ca.cos(q[i]), ca.sin(q[i])) for i in range(n)]
+    bodies = [[(arm.mass[i], arm.com[i], arm.inertia[i])] for i in range(n)]
+    if model.payload is not None:
+        bodies[-1].append((model.payload[0], model.payload[1], model.payload[2]))
+    omega, alpha, acc = ca.SX(0), ca.SX(0), (ca.SX(-arm.gravity), ca.SX(0))  # base: -g along "down"
+    frames = []
+    for i in range(n):
+        c, s = cs[i]
+        ax, ay = acc
+        origin = (c * ax + s * ay, c * ay - s * ax)  # the joint's acceleration in frame i
+        omega = omega + dq[i]
+        alpha = alpha + ddq[i]
+        w2 = omega * omega
+        frames.append((origin, w2, alpha))
+        acc = (origin[0] - w2 * arm.length[i], origin[1] + alpha * arm.length[i])
+    tau = [None] * n
+    force, moment = (ca.SX(0), ca.SX(0)), ca.SX(0)  # from link i + 1, in frame i + 1
+    for i in reversed(range(n)):
+        (ox, oy), w2, alpha = frames[i]
+        if i + 1 < n:  # the next link's force in this frame, applied at the tip
+            c, s = cs[i + 1]
+            fx, fy = c * force[0] - s * force[1], s * force[0] + c * force[1]
+            moment = moment + arm.length[i] * fy
+        else:
+            fx, fy = ca.SX(0), ca.SX(0)
+        for mass, com, inertia in bodies[i]:
+            mx, my = mass * (ox - w2 * com), mass * (oy + alpha * com)
+            fx, fy = fx + mx, fy + my
+            moment = moment + inertia * alpha + com * my
+        force = (fx, fy)
+        tau[i] = moment
+    return ca.vertcat(*tau)
