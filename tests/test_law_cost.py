@@ -162,3 +162,19 @@ def test_inverse_dynamics_matches_the_lagrangian(payload, rng):
             values = [rng.normal(size=n) * 3 for _ in range(3)] + ([np.array([1.5, 0.1, 0.02])] if payload else [])
             got, want = (np.array(v).ravel() for v in f(*values))
             assert np.abs(got - want).max() <= 1e-12 * max(np.abs(want).max(), 1.0)
+
+
+@pytest.mark.parametrize("payload", [False, True])
+def test_mass_matrix_matches_the_lagrangian(payload, rng):
+    from fjm_codegen.model.planar import mass_matrix
+
+    for cfg in (schema.load(schema.preset_path("paper")), schema.load(Path(__file__).resolve().parent / "configs"
+                                                                      / "four_link.toml")):
+        pl = ca.SX.sym("pl", 3) if payload else None
+        model = derive(cfg.arm, pl)
+        args = [model.q] + ([pl] if payload else [])
+        f = ca.Function("f", args, [mass_matrix(model), model.D])
+        for _ in range(100):
+            values = [rng.normal(size=model.n) * 3] + ([np.array([1.5, 0.1, 0.02])] if payload else [])
+            got, want = (np.array(v) for v in f(*values))
+            assert np.abs(got - want).max() <= 1e-12 * np.abs(want).max()

@@ -21,7 +21,14 @@ from fjm_codegen.model.constraints import (
     servo_constraint,
 )
 from fjm_codegen.model.linalg import abs_bound, ldl_factor, spd_solve
-from fjm_codegen.model.planar import ArmModel, derive, inverse_dynamics, joint_damping, motor_friction
+from fjm_codegen.model.planar import (
+    ArmModel,
+    derive,
+    inverse_dynamics,
+    joint_damping,
+    mass_matrix,
+    motor_friction,
+)
 
 GAIN_NAMES = ("k_slow", "C1_slow", "k_fast", "C1_fast")
 
@@ -182,11 +189,34 @@ def rate_guidance(arm: Arm, fast: Gains, bound: float = RATE_BOUND) -> RateGuida
     return RateGuidance(poles=(-fast.k / root, fast.C1 / root), mu=mu, bound=bound)
 
 
+def _operations(expr: ca.SX) -> int:
+    """Operations of ``expr`` once common subexpressions are merged."""
+    symbols = ca.symvar(expr)
+    return ca.Function("count", [ca.vertcat(*symbols)] if symbols else [], [ca.cse(ca.densify(expr))]).n_instructions()
+
+
+def _fewest_operations(*candidates: ca.SX) -> ca.SX:
+    """The candidate (equal quantities in other forms) with the fewest operations; the first on a tie."""
+    return min(candidates, key=_operations)
+
+
 def rigid_torque(model: ArmModel, ddq: ca.SX) -> ca.SX:
-    """``D(q) q'' + C(q, q') q' + G(q)``: recursive Newton-Euler for a planar arm, else from the matrices."""
-    if isinstance(model, ArmModel):
-        return inverse_dynamics(model, ddq)
-    return ca.mtimes(model.D, ddq) + ca.mtimes(model.C, model.dq) + model.G
+    """``D(q) q'' + C(q, q') q' + G(q)``: the cheaper of the matrices' form and the recursive one.
+
+    The recursive Newton-Euler form (:func:`~fjm_codegen.model.planar.inverse_dynamics`) is
+    O(n) where the matrices are O(n^3); for one or two links the matrices can be cheaper.
+    """
+    matrices = ca.mtimes(model.D, ddq) + ca.mtimes(model.C, model.dq) + model.G
+    if not isinstance(model, ArmModel):
+        return matrices
+    return _fewest_operations(matrices, inverse_dynamics(model, ddq))
+
+
+def rigid_mass_matrix(model: ArmModel) -> ca.SX:
+    """``D(q)``: the cheaper of the Lagrangian's and the composite-rigid-body form (:func:`mass_matrix`)."""
+    if not isinstance(model, ArmModel):
+        return model.D
+    return _fewest_operations(model.D, mass_matrix(model))
 
 
 #: How far below ``1 / rcond`` the bound on cond(Phi) must stay for :func:`invertible_task_matrix`.
@@ -247,7 +277,8 @@ def build_law(model: ArmModel, task: Task, pinv: PinvOptions) -> LawBuild:
 
     # ---- slow system (16) and its law (43)
     con = servo_constraint(task, model, t, k_s, r if task.inputs else None)
-    M = J + model.D
+    D = rigid_mass_matrix(model)
+    M = J + D
     h = rigid_torque(model, ca.SX.zeros(n))  # C q' + G
     # Motor friction F and joint damping (docs/identification.md, "Friction in the law"):
     # on the slow manifold q_m = q, so the slow system is M q'' + C q' + G + F(q') = B u.
@@ -294,7 +325,7 @@ def build_law(model: ArmModel, task: Task, pinv: PinvOptions) -> LawBuild:
         # along the actual motion follows by forward AD, with q'' from the full
         # link dynamics and the measured joint torque e: q'' = D^-1 (e - C q' - G).
         damping = joint_damping(model.arm, dq_m - dq)
-        ddq = spd_solve(model.D, e - h if damping is None else e + damping - h)
+        ddq = spd_solve(D, e - h if damping is None else e + damping - h)
         if task.inputs:  # the inputs move too: r' = [s', s'', 0] (the jerk is not known)
             de_s = ca.jtimes(e_s, ca.vertcat(t, q, dq, r), ca.vertcat(1, dq, ddq, reference_rate(r)))
         else:

@@ -225,3 +225,51 @@ def inverse_dynamics(model: ArmModel, ddq: ca.SX) -> ca.SX:
         force = (fx, fy)
         tau[i] = moment
     return ca.vertcat(*tau)
+
+
+def mass_matrix(model: ArmModel) -> ca.SX:
+    """``D(q)`` of ``model`` from the bodies' positions (composite rigid bodies), in O(n^2) operations.
+
+    For ``i <= j``, ``D_ij = sum_{k >= j} I_k + m_k (c_k - p_i) . (c_k - p_j)`` with
+    ``p_i`` the position of joint ``i`` and ``c_k`` the centre of body ``k``; the
+    sums over ``k`` are the composite mass, first moment and second moment of
+    the links from ``j`` outwards. The same matrix as the Lagrangian's (to rounding).
+    """
+    arm, q = model.arm, model.q
+    n = arm.n
+    bodies = [[(arm.mass[i], arm.com[i], arm.inertia[i])] for i in range(n)]
+    if model.payload is not None:
+        bodies[-1].append((model.payload[0], model.payload[1], model.payload[2]))
+    # unit vectors of the links, [sin theta, -cos theta], composed joint by joint
+    units, s_acc, c_acc = [], None, None
+    for i in range(n):
+        c, s = ca.cos(q[i]), ca.sin(q[i])
+        if i == 0:
+            s_acc, c_acc = s, c
+        else:
+            s_acc, c_acc = s_acc * c + c_acc * s, c_acc * c - s_acc * s
+        units.append((s_acc, -c_acc))
+    joints = [(ca.SX(0), ca.SX(0))]
+    for i in range(n - 1):
+        x, y = joints[-1]
+        joints.append((x + arm.length[i] * units[i][0], y + arm.length[i] * units[i][1]))
+    # composite mass, first moment (about the origin) and second moment of links j..n-1
+    mass, mx, my, second = ca.SX(0), ca.SX(0), ca.SX(0), ca.SX(0)
+    composite = [None] * n
+    for j in reversed(range(n)):
+        px, py = joints[j]
+        for m, com, inertia in bodies[j]:
+            cx, cy = px + com * units[j][0], py + com * units[j][1]
+            mass, mx, my = mass + m, mx + m * cx, my + m * cy
+            second = second + inertia + m * (cx * cx + cy * cy)
+        composite[j] = (mass, mx, my, second)
+    D = ca.SX.zeros(n, n)
+    for j in range(n):
+        mass, mx, my, second = composite[j]
+        pjx, pjy = joints[j]
+        for i in range(j + 1):
+            pix, piy = joints[i]
+            value = second - ((pix + pjx) * mx + (piy + pjy) * my) + (pix * pjx + piy * pjy) * mass
+            D[i, j] = value
+            D[j, i] = value
+    return D
