@@ -14,14 +14,21 @@ import casadi as ca
 import numpy as np
 
 from fjm_codegen.config.schema import Arm, Config, Gains, PinvOptions, Task
-from fjm_codegen.law.pinv import pseudo_inverse
+from fjm_codegen.law.pinv import constant_pseudo_inverse, pinv_apply
 from fjm_codegen.model.constraints import (
     ServoConstraint,
     reference_rate,
     servo_constraint,
 )
-from fjm_codegen.model.linalg import spd_solve
-from fjm_codegen.model.planar import ArmModel, derive, joint_damping, motor_friction
+from fjm_codegen.model.linalg import abs_bound, ldl_factor, spd_solve
+from fjm_codegen.model.planar import (
+    ArmModel,
+    derive,
+    inverse_dynamics,
+    joint_damping,
+    mass_matrix,
+    motor_friction,
+)
 
 GAIN_NAMES = ("k_slow", "C1_slow", "k_fast", "C1_fast")
 
@@ -49,6 +56,8 @@ class LawBuild:
     constraint: ServoConstraint
     r: ca.SX = None  # run-time inputs (0 x 1 without them)
     payload: ca.SX | None = None
+    #: Whether the slow law is inverse dynamics, ``pinv(A M^-1 B) = B^-1 M A^-1`` (:func:`invertible_task_matrix`).
+    inverse_path: bool = False
 
     @property
     def n(self) -> int:
@@ -180,6 +189,74 @@ def rate_guidance(arm: Arm, fast: Gains, bound: float = RATE_BOUND) -> RateGuida
     return RateGuidance(poles=(-fast.k / root, fast.C1 / root), mu=mu, bound=bound)
 
 
+def _operations(expr: ca.SX) -> int:
+    """Operations of ``expr`` once common subexpressions are merged."""
+    symbols = ca.symvar(expr)
+    return ca.Function("count", [ca.vertcat(*symbols)] if symbols else [], [ca.cse(ca.densify(expr))]).n_instructions()
+
+
+def _fewest_operations(*candidates: ca.SX) -> ca.SX:
+    """The candidate (equal quantities in other forms) with the fewest operations; the first on a tie."""
+    return min(candidates, key=_operations)
+
+
+def rigid_torque(model: ArmModel, ddq: ca.SX) -> ca.SX:
+    """``D(q) q'' + C(q, q') q' + G(q)``: the cheaper of the matrices' form and the recursive one.
+
+    The recursive Newton-Euler form (:func:`~fjm_codegen.model.planar.inverse_dynamics`) is
+    O(n) where the matrices are O(n^3); for one or two links the matrices can be cheaper.
+    """
+    matrices = ca.mtimes(model.D, ddq) + ca.mtimes(model.C, model.dq) + model.G
+    if not isinstance(model, ArmModel):
+        return matrices
+    return _fewest_operations(matrices, inverse_dynamics(model, ddq))
+
+
+def rigid_mass_matrix(model: ArmModel) -> ca.SX:
+    """``D(q)``: the cheaper of the Lagrangian's and the composite-rigid-body form (:func:`mass_matrix`)."""
+    if not isinstance(model, ArmModel):
+        return model.D
+    return _fewest_operations(model.D, mass_matrix(model))
+
+
+#: How far below ``1 / rcond`` the bound on cond(Phi) must stay for :func:`invertible_task_matrix`.
+CUTOFF_MARGIN = 0.5
+
+
+def invertible_task_matrix(A: ca.SX, model: ArmModel, pinv: PinvOptions) -> ca.DM | None:
+    """``A^-1`` when ``pinv(A M^-1 B)`` is ``B^-1 M A^-1`` at every state, else ``None``.
+
+    That holds when ``A`` is constant (no symbol in it), square and invertible,
+    and the ``svd`` cutoff cannot act: cond(Phi) <= cond(A) cond(B) cond(M) and
+    cond(M) <= lambda_max(M) / lambda_min(J), since ``M = J + D(q)`` with ``D``
+    positive semidefinite; lambda_max(M) is bounded over all angles by
+    Gershgorin's rows of an interval enclosure of ``M(q)``
+    (:func:`~fjm_codegen.model.linalg.abs_bound`). The bound must stay
+    :data:`CUTOFF_MARGIN` below ``1 / rcond``. ``damped`` always damps, so it never
+    takes this path; nor does a mass matrix with further symbols (a run-time payload).
+    """
+    n = model.n
+    if pinv.method != "svd" or A.shape != (n, n) or ca.symvar(A) or model.payload is not None:
+        return None
+    A_num = np.array(ca.evalf(A), dtype=float)
+    B = np.asarray(model.B, dtype=float)
+    J = np.asarray(model.J, dtype=float)
+    M = ca.SX(model.J) + model.D
+    if not (set(str(s) for s in ca.symvar(M)) <= set(str(s) for s in ca.symvar(model.q))):
+        return None
+    cond_a, cond_b = np.linalg.cond(A_num), np.linalg.cond(B)
+    if not (np.isfinite(cond_a) and np.isfinite(cond_b)):
+        return None
+    bound = np.array(abs_bound(M, model.q)).reshape(n, n, order="F")
+    lam_max = float(np.max(bound.sum(axis=1)))
+    lam_min = float(np.min(np.linalg.eigvalsh(0.5 * (J + J.T))))
+    if not (np.isfinite(lam_max) and lam_min > 0):
+        return None
+    if cond_a * cond_b * lam_max / lam_min > CUTOFF_MARGIN / pinv.rcond:
+        return None
+    return ca.DM(np.linalg.inv(A_num))
+
+
 def build_law(model: ArmModel, task: Task, pinv: PinvOptions) -> LawBuild:
     """Assemble u = u_s + u_f for ``task`` on ``model``, clipped to the torque limit.
 
@@ -200,22 +277,41 @@ def build_law(model: ArmModel, task: Task, pinv: PinvOptions) -> LawBuild:
 
     # ---- slow system (16) and its law (43)
     con = servo_constraint(task, model, t, k_s, r if task.inputs else None)
-    M = J + model.D
-    h = ca.mtimes(model.C, dq) + model.G
+    D = rigid_mass_matrix(model)
+    M = J + D
+    h = rigid_torque(model, ca.SX.zeros(n))  # C q' + G
     # Motor friction F and joint damping (docs/identification.md, "Friction in the law"):
     # on the slow manifold q_m = q, so the slow system is M q'' + C q' + G + F(q') = B u.
     friction_s = motor_friction(model.arm, dq)
     h_s = h if friction_s is None else h + friction_s
-    Minv_B, Minv_h = ca.horzsplit(spd_solve(M, ca.horzcat(B, h_s)), [0, n, n + 1])
-    Phi = ca.mtimes(con.A, Minv_B)  # Phi1 Phi2 = A M^-1 B
-    P = pseudo_inverse(Phi, pinv)
-    b_bar = con.b + ca.mtimes(con.A, Minv_h)
-    tau_n = ca.mtimes(P, b_bar) + ca.mtimes(ca.SX.eye(n) - ca.mtimes(P, Phi), con.S)
-    tau_s = c1_s * ca.mtimes(P, con.phi)
-    u_s = tau_n + tau_s
+    # u_s = P b_bar + (I - P Phi) S + C1 P z = S + P (b_bar + C1 z - Phi S), P = pinv(Phi),
+    # Phi = A M^-1 B, b_bar = b + A M^-1 h: M is factored (LDL^T), never inverted (docs/law.md, "Cost").
+    A_inv = invertible_task_matrix(con.A, model, pinv)
+    if A_inv is not None:
+        # A constant, square and invertible: Phi is invertible at every state, with a condition
+        # number below 1 / rcond, so pinv(Phi) = B^-1 M A^-1 and S drops out (no null space).
+        B_inv = ca.DM(np.linalg.inv(model.B))
+        qdd_s = ca.mtimes(A_inv, con.b + c1_s * con.phi)  # the constraint's acceleration, A q'' = b + C1 z
+        # M q'' + h = J q'' + (D q'' + C q' + G) + F(q'), the rigid part by the recursive form
+        u_s = ca.mtimes(B_inv, ca.mtimes(J, qdd_s) + rigid_torque(model, qdd_s)
+                        + (0 if friction_s is None else friction_s))
+        tau_s = c1_s * ca.mtimes(B_inv, ca.mtimes(M, ca.mtimes(A_inv, con.phi)))
+        tau_n = u_s - tau_s
+    else:
+        factor = ldl_factor(M)
+        Z = factor.solve(con.A.T)  # M^-1 A^T: m right-hand sides, not n
+        Phi = ca.mtimes(B.T, Z).T  # A M^-1 B
+        b_bar = con.b + ca.mtimes(Z.T, h_s)  # b + A M^-1 h
+        Phi_S = ca.mtimes(Phi, con.S)
+        P_w, P_n, P_z = ca.horzsplit(pinv_apply(Phi, ca.horzcat(b_bar + c1_s * con.phi - Phi_S, b_bar - Phi_S,
+                                                                 con.phi), pinv))
+        u_s = con.S + P_w
+        tau_n = con.S + P_n
+        tau_s = c1_s * P_z
+        qdd_s = factor.solve(ca.mtimes(B, u_s) - h_s)  # slow-system acceleration
 
     # ---- fast system (17) and its law (46): a constraint on the joint-torque error
-    qdd_s = ca.mtimes(Minv_B, u_s) - Minv_h  # slow-system acceleration
+    # ---- fast system (17) and its law (46): a constraint on the joint-torque error
     e = ca.mtimes(K, q_m - q)
     e_s = ca.mtimes(B, u_s) - ca.mtimes(J, qdd_s)
     if friction_s is not None:  # the motor loses F(q') on the way to the joint
@@ -229,7 +325,7 @@ def build_law(model: ArmModel, task: Task, pinv: PinvOptions) -> LawBuild:
         # along the actual motion follows by forward AD, with q'' from the full
         # link dynamics and the measured joint torque e: q'' = D^-1 (e - C q' - G).
         damping = joint_damping(model.arm, dq_m - dq)
-        ddq = spd_solve(model.D, e - h if damping is None else e + damping - h)
+        ddq = spd_solve(D, e - h if damping is None else e + damping - h)
         if task.inputs:  # the inputs move too: r' = [s', s'', 0] (the jerk is not known)
             de_s = ca.jtimes(e_s, ca.vertcat(t, q, dq, r), ca.vertcat(1, dq, ddq, reference_rate(r)))
         else:
@@ -239,8 +335,7 @@ def build_law(model: ArmModel, task: Task, pinv: PinvOptions) -> LawBuild:
         raise ValueError(f"unknown fast law {task.fast_law!r}")
     de_f = np.sqrt(mu) * de  # d e_f / d tau, tau = t / sqrt(mu)
     Jinv_Kmu = ca.DM(np.linalg.inv(model.J)) @ K_mu
-    Phi_f = ca.SX(Jinv_Kmu @ B)  # constant: its pseudo-inverse folds to numbers
-    P_f = pseudo_inverse(Phi_f, pinv)
+    P_f = ca.DM(constant_pseudo_inverse(np.array(Jinv_Kmu @ B), pinv))  # constant: computed in numbers
     z_f = de_f + k_f * e_f
     u_f = ca.mtimes(P_f, -k_f * de_f + ca.mtimes(ca.SX(Jinv_Kmu), e_f)) + c1_f * ca.mtimes(P_f, z_f)
     # The fast system of the paper has no friction: cancel what the motor feels
@@ -264,7 +359,8 @@ def build_law(model: ArmModel, task: Task, pinv: PinvOptions) -> LawBuild:
     if u_fric is not None:
         parts["u_fric"] = u_fric
     return LawBuild(task=task, model=model, pinv=pinv, t=t, x=x, p=p, u=u, u_raw=u_raw,
-                    parts=parts, constraint=con, r=r, payload=model.payload)
+                    parts=parts, constraint=con, r=r, payload=model.payload,
+                    inverse_path=A_inv is not None)
 
 
 def build(config: Config, task_name: str, gains: tuple[Gains, Gains] | None = None) -> LawBuild:
