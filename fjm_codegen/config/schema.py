@@ -180,6 +180,15 @@ class Task:
 
 VELOCITY_MODES = ("measured", "estimated")
 
+#: ``[loop.NAME] disturbance``: ``"estimated"`` augments the stateful controller's estimator with lumped
+#: random-walk disturbance torques (one link-side, one motor-side per joint) that the law compensates;
+#: ``"none"`` is the controller without them.
+DISTURBANCE_MODES = ("estimated", "none")
+
+#: Default ``[loop.NAME] disturbance_bandwidth`` (Hz): the rate of the slowest pole of the estimator's
+#: error dynamics once the disturbance states are added (see :mod:`fjm_codegen.law.estimator`).
+DISTURBANCE_BANDWIDTH = 5.0
+
 
 @dataclass(frozen=True)
 class LoopModel:
@@ -211,6 +220,17 @@ class LoopModel:
     max_coast : float
         For the stateful controller: the longest it coasts on its prediction
         without a usable measurement before it returns zero torque (s).
+    disturbance : {"estimated", "none"}
+        For the stateful controller: ``estimated`` (the default) estimates a
+        link-side and a motor-side disturbance torque per joint as random
+        walks and compensates them in the law (integral action against model
+        error, friction and payload); ``none`` does not.
+    disturbance_bandwidth : float
+        Bandwidth of the disturbance estimate (Hz): the random-walk intensity
+        of the disturbance states is chosen so that the slowest pole of the
+        estimator's error dynamics lies at ``2 pi disturbance_bandwidth`` rad/s.
+        Higher follows a changing disturbance faster, at the price of more
+        measurement noise in the torque.
     """
 
     name: str
@@ -225,6 +245,8 @@ class LoopModel:
     seed: int = 0
     max_rate: float = 100.0
     max_coast: float = 0.01
+    disturbance: str = "estimated"
+    disturbance_bandwidth: float = DISTURBANCE_BANDWIDTH
 
     def lsb(self, side: str) -> float:
         """Encoder quantum (rad) of ``side`` (``"link"`` or ``"motor"``); 0 when exact."""
@@ -250,6 +272,12 @@ class LoopModel:
         if self.torque_rate_limit:
             parts.append(f"torque rate limit {self.torque_rate_limit:g} N m/s")
         return ", ".join(parts)
+
+    def describe_disturbance(self) -> str:
+        """One line on the stateful controller's disturbance estimation."""
+        if self.disturbance == "none":
+            return "disturbance estimation off"
+        return f"disturbance estimated, bandwidth {self.disturbance_bandwidth:g} Hz"
 
 
 #: Defaults of the optional ``[excite]`` table: joint angle limit (rad, from the
@@ -395,7 +423,8 @@ MAX_RATE = 1e6
 
 def _loop(name: str, table: dict, where: str) -> LoopModel:
     _check_keys(table, {"rate", "delay", "link_encoder_bits", "motor_encoder_bits", "velocity", "noise",
-                        "torque_resolution", "torque_rate_limit", "seed", "max_rate", "max_coast"}, where)
+                        "torque_resolution", "torque_rate_limit", "seed", "max_rate", "max_coast", "disturbance",
+                        "disturbance_bandwidth"}, where)
     if "rate" not in table:
         raise ConfigError(f"{where}.rate", "missing (control rate in Hz)")
     rate = _number(table["rate"], f"{where}.rate")
@@ -435,8 +464,17 @@ def _loop(name: str, table: dict, where: str) -> LoopModel:
     max_coast = _number(table.get("max_coast", 0.01), f"{where}.max_coast")
     if not 0 < max_coast <= 1.0:
         raise ConfigError(f"{where}.max_coast", f"must lie in (0, 1] s, got {max_coast:g}")
+    disturbance = table.get("disturbance", "estimated")
+    if not isinstance(disturbance, str) or disturbance not in DISTURBANCE_MODES:
+        raise ConfigError(f"{where}.disturbance", f'must be "estimated" or "none", got {disturbance!r}')
+    bandwidth = _number(table.get("disturbance_bandwidth", DISTURBANCE_BANDWIDTH), f"{where}.disturbance_bandwidth")
+    if not 0 < bandwidth <= rate / 4:
+        raise ConfigError(f"{where}.disturbance_bandwidth",
+                          f"must be a positive bandwidth in Hz up to a quarter of the rate ({rate / 4:g}), "
+                          f"got {bandwidth:g}")
     return LoopModel(name=name, rate=rate, delay=delay, link_encoder_bits=link_bits, motor_encoder_bits=motor_bits,
-                     velocity=velocity, noise=noise, seed=seed, max_rate=max_rate, max_coast=max_coast, **optional)
+                     velocity=velocity, noise=noise, seed=seed, max_rate=max_rate, max_coast=max_coast,
+                     disturbance=disturbance, disturbance_bandwidth=bandwidth, **optional)
 
 
 # ---------------------------------------------------------------- pieces
