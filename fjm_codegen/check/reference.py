@@ -489,8 +489,14 @@ class ReferenceController:
         h = step / np.maximum(1.0, np.max(np.abs(dq), axis=-1))
         return (8 * (at(h) - at(-h)) - (at(2 * h) - at(-2 * h))) / (12 * _col(h))
 
-    def parts(self, t, x, slow: dict[str, np.ndarray] | None = None) -> dict[str, np.ndarray]:
-        """Every intermediate of the law at ``(t, x)``; ``slow`` may pass ``self.slow(t, q, q')`` in."""
+    def parts(self, t, x, slow: dict[str, np.ndarray] | None = None, disturbance=None) -> dict[str, np.ndarray]:
+        """Every intermediate of the law at ``(t, x)``; ``slow`` may pass ``self.slow(t, q, q')`` in.
+
+        ``disturbance = [d_link, d_motor]`` (2n, N m) are the lumped torques a stateful controller
+        estimates: on the slow manifold ``(D + J) q'' + C q' + G = u + d_m + d_l``, so the law takes
+        ``u_s = u_s,UK - d_m - d_l`` and the spring torque the slow motion needs, ``e_s = e_s,nominal - d_l``;
+        the link accelerations of the corrected fast law include ``d_l``.
+        """
         n, arm = self.arm.n, self.arm
         x = np.asarray(x, dtype=float)
         q, dq, q_m, dq_m = x[..., :n], x[..., n:2 * n], x[..., 2 * n:3 * n], x[..., 3 * n:]
@@ -498,6 +504,13 @@ class ReferenceController:
         if slow is None:
             slow = self.slow(t, q, dq)
         u_s, e_s = slow["u_s"], slow["e_s"]
+        d_l = np.zeros_like(q)
+        if disturbance is not None:
+            disturbance = np.asarray(disturbance, dtype=float)
+            d_l, d_m = disturbance[..., :n], disturbance[..., n:]
+            u_s = u_s - np.linalg.solve(self.B, (d_l + d_m)[..., None])[..., 0]
+            e_s = e_s - d_l
+            slow = {**slow, "u_s": u_s, "e_s": e_s}
         # fast law, eq. (46)
         e = _mv(self.K, q_m - q)
         e_f = e - e_s
@@ -505,7 +518,7 @@ class ReferenceController:
         de = _mv(self.K, dq_m - dq)
         if self.task.fast_law == "corrected":
             body = rigid_body(arm, q, dq, self.payload)
-            ddq = np.linalg.solve(body.M, (e + joint_damping(arm, dq_m, dq) - body.h)[..., None])[..., 0]
+            ddq = np.linalg.solve(body.M, (e + joint_damping(arm, dq_m, dq) + d_l - body.h)[..., None])[..., 0]
             de = de - self.slow_torque_rate(t, q, dq, ddq)
         de_f = np.sqrt(mu) * de
         Jinv_Kmu, P_f = self._Jinv_Kmu, self._P_f

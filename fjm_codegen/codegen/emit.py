@@ -290,11 +290,15 @@ def emit_controller(law: LawBuild, real: str = "double", source: str = "", estim
     if tunable and law.task.runtime:
         raise ValueError(f"task {law.task.name} already takes its run-time parameters in p[]")
     mcu = real == "float"  # float builds target an MCU's single-precision FPU: cheap sin/cos pairs, no fmin/fmax
+    # a stateful build that estimates disturbances prints the law with them as its last input d[]
+    law_d = estimator is not None and estimator.disturbance
     if tunable:
-        f = ca.Function("law_p", [law.t, law.x, law.p], list(ca.cse([ca.densify(law.u), ca.densify(law.u_raw)])))
-        body, work = print_body(f, ["t", "x", "p"], ["u", "u_raw"], real, mcu=mcu)
+        ins, outs = ([law.t, law.x, law.p, law.d], [law.u_d, law.u_raw_d]) if law_d else (
+            [law.t, law.x, law.p], [law.u, law.u_raw])
+        f = ca.Function("law_p", ins, list(ca.cse([ca.densify(v) for v in outs])))
+        body, work = print_body(f, ["t", "x", "p", "d"][:len(ins)], ["u", "u_raw"], real, mcu=mcu)
     else:
-        f = law.function()
+        f = law.function(disturbance=law_d)
         body, work = print_body(f, [f.name_in(i) for i in range(f.n_in())], ["u", "u_raw"], real, mcu=mcu)
     task_name = law.task.name
     name = controller_stem(task_name, real)
@@ -309,7 +313,7 @@ def emit_controller(law: LawBuild, real: str = "double", source: str = "", estim
         limit_literals=[c_literal(v, real) for v in limits], uniform_limit=len(set(limits)) == 1,
         configured_rcond=configured_rcond, sincos_used=any("fjm_sincosf(" in line for line in body),
         rate=rate, min_rate_literal=c_literal(rate.min_rate, real), est=None, tunable=tunable,
-        gain_literals=[c_literal(v, real) for v in law.gains()],
+        gain_literals=[c_literal(v, real) for v in law.gains()], law_d=law_d,
         **_runtime_context(law, name.upper(), real),
     )
     rate_lines, warnings = [rate.summary()], []
@@ -383,7 +387,7 @@ def _estimator_context(est, law: LawBuild, real: str, mcu: bool) -> dict:
 
     arm = law.model.arm
     payload = law.payload is not None
-    phi = step_function(arm, est.period, est.substeps, payload=payload)
+    phi = step_function(arm, est.period, est.substeps, payload=payload, disturbance=est.disturbance)
     body, work = print_body(phi, c_array_names(phi, ["x", "a", "pl"][:phi.n_in()]), ["x_next"], real, mcu=mcu)
     lit = lambda v: c_literal(float(v), real)  # noqa: E731
     loop = est.loop
@@ -401,6 +405,8 @@ def _estimator_context(est, law: LawBuild, real: str, mcu: bool) -> dict:
         lead=lit(loop.delay * est.period), rate=lit(loop.rate), payload=payload,
         payload_at=law.task.parameter_layout().index("payload_mass") if payload else None,
         step_rate=step_rate, step_min_rate_literal=c_literal(step_rate.min_rate, real),
+        disturbance=est.disturbance, disturbance_noise=est.disturbance_noise, nxe=est.nxe,
+        bandwidth_literal=c_literal(loop.disturbance_bandwidth, real),
     )
 
 

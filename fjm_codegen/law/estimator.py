@@ -30,6 +30,20 @@ Riccati solver) from:
 - process noise: a white disturbance torque of standard deviation
   ``torque_noise`` (N m) on every link and motor, standing for model error.
 
+With ``[loop.NAME] disturbance = "estimated"`` (the default) the state is
+augmented with ``d = [d_link, d_motor]``: one lumped disturbance torque per
+link and per motor, modelled as random walks. ``Phi`` carries ``d`` forward
+unchanged and applies it in the plant (a torque on the links, one added to the
+motor torque), and the law compensates it (:mod:`fjm_codegen.law.uk`). Both
+are observable since link and motor angles are measured: a steady model
+error, friction or payload shows up as a steady ``d``, which gives the
+controller integral action. The random walks' intensity ``q_d`` ((N m)^2/s on
+each) is chosen, by bisection on ``log q_d``, so that the estimate follows a
+step of any one disturbance torque (link or motor side, the arm at rest) to
+within ``1/e`` of it after ``1 / (2 pi disturbance_bandwidth)`` seconds and
+stays there: the bandwidth of a first-order estimate with that time
+constant.
+
 What it assumes: the model is the plant (parameters, no unmodelled friction),
 the applied torque is the commanded one (no drive rate limit or quantum in
 the model), the delay is a whole number of samples, and the arm stays near
@@ -87,8 +101,8 @@ class Estimator:
         Links.
     substeps : int
         RK4 steps of ``Phi`` per sample.
-    gain : ndarray (4n, ny)
-        ``L``.
+    gain : ndarray (nxe, ny)
+        ``L``; ``nxe`` is 4n, or 6n with the disturbance states.
     measured : tuple of int
         Indices into the state ``x`` of the ``ny`` measured quantities, in the
         order of ``y``: ``[q_link, q_motor]`` and, with measured rates, ``[dq_link, dq_motor]``.
@@ -101,6 +115,10 @@ class Estimator:
     torque_noise : float
     poles : ndarray
         Eigenvalues of ``(I - L C) A`` (the estimator's error dynamics, per sample).
+    disturbance : bool
+        Whether the state carries the disturbance states ``d`` (2n, after the 4n of the plant).
+    disturbance_noise : float
+        Their random-walk intensity ``q_d`` ((N m)^2/s); 0 without them.
     """
 
     loop: LoopModel
@@ -113,10 +131,22 @@ class Estimator:
     max_coast: int
     torque_noise: float
     poles: np.ndarray
+    disturbance: bool = False
+    disturbance_noise: float = 0.0
 
     @property
     def ny(self) -> int:
         return len(self.measured)
+
+    @property
+    def nxe(self) -> int:
+        """Length of the estimated state: 4n, plus 2n disturbance states."""
+        return (6 if self.disturbance else 4) * self.n
+
+    @property
+    def bandwidth(self) -> float:
+        """Rate of the slowest estimator pole, Hz."""
+        return 1.0 / (2 * math.pi * self.time_constant())
 
     @property
     def period(self) -> float:
@@ -128,17 +158,36 @@ class Estimator:
         return math.inf if mag >= 1 else -self.period / math.log(max(mag, 1e-300))
 
 
-def step_function(arm: Arm, period: float, substeps: int, payload: bool = False) -> ca.Function:
+def step_function(arm: Arm, period: float, substeps: int, payload: bool = False,
+                  disturbance: bool = False) -> ca.Function:
     """``(x, a[, payload]) -> x_next``: ``substeps`` RK4 steps over ``period`` of the nominal plant under torque ``a``.
 
     ``payload=True`` adds the input ``payload`` (mass, centre, inertia of a body
     on the last link, as in :func:`fjm_codegen.model.plant.plant_function`), so that
     the prediction uses the payload the controller is told at run time.
+    ``disturbance=True`` makes ``x`` 6n long: the plant's 4n and the
+    disturbance torques ``d = [d_link, d_motor]``, held constant over the step
+    and applied in the plant.
     """
     n = arm.n
-    plant = plant_function(arm, payload=payload)
     theta = ca.DM.ones(len(UNCERTAIN) * n)
-    x, a = ca.SX.sym("x", 4 * n), ca.SX.sym("a", n)
+    a = ca.SX.sym("a", n)
+    if disturbance:
+        plant = plant_function(arm, payload=payload, disturbance=True)
+        x = ca.SX.sym("x", 6 * n)
+        d = x[4 * n:]
+        load = ca.SX.sym("payload", 3) if payload else None
+        extra = [load] if payload else []
+
+        def f(v):
+            return ca.vertcat(plant(v[:4 * n], a, theta, *extra, d), ca.DM.zeros(2 * n))
+
+        z = _rk4(f, x, period / substeps, substeps)
+        if payload:
+            return ca.Function("predict", [x, a, load], [ca.cse(z)], ["x", "a", "payload"], ["x_next"])
+        return ca.Function("predict", [x, a], [ca.cse(z)], ["x", "a"], ["x_next"])
+    plant = plant_function(arm, payload=payload)
+    x = ca.SX.sym("x", 4 * n)
     if payload:
         load = ca.SX.sym("payload", 3)
         z = _rk4(lambda v: plant(v, a, theta, load), x, period / substeps, substeps)
@@ -172,14 +221,16 @@ def design(arm: Arm, loop: LoopModel, torque_noise: float = TORQUE_NOISE, max_ra
     n = arm.n
     T = 1.0 / loop.rate
     substeps = max(1, math.ceil(T / MAX_PREDICT_STEP - 1e-9))
-    phi = step_function(arm, T, substeps)
-    x, a = ca.SX.sym("x", 4 * n), ca.SX.sym("a", n)
+    disturbance = loop.disturbance == "estimated"
+    nxe = (6 if disturbance else 4) * n
+    phi = step_function(arm, T, substeps, disturbance=disturbance)
+    x, a = ca.SX.sym("x", nxe), ca.SX.sym("a", n)
     lin = ca.Function("lin", [x, a], [ca.jacobian(phi(x, a), x), ca.jacobian(phi(x, a), a)])
-    A, Ba = (np.array(m, dtype=float) for m in lin(np.zeros(4 * n), np.zeros(n)))
+    A, Ba = (np.array(m, dtype=float) for m in lin(np.zeros(nxe), np.zeros(n)))
     measured = tuple(range(n)) + tuple(range(2 * n, 3 * n))
     if loop.velocity == "measured":
         measured += tuple(range(n, 2 * n)) + tuple(range(3 * n, 4 * n))
-    C = np.zeros((len(measured), 4 * n))
+    C = np.zeros((len(measured), nxe))
     C[np.arange(len(measured)), measured] = 1.0
     angle_var = [loop.lsb("link") ** 2 / 12 + loop.noise ** 2] * n + [loop.lsb("motor") ** 2 / 12 + loop.noise ** 2] * n
     var = np.array(angle_var + [0.0] * (len(measured) - 2 * n))
@@ -187,18 +238,81 @@ def design(arm: Arm, loop: LoopModel, torque_noise: float = TORQUE_NOISE, max_ra
     # a disturbance torque on every link and motor: the motor side enters like the input, the link
     # side through the same period's response to a torque on the links (the input matrix of the link
     # rows, by the symmetry of the spring)
-    G = np.hstack([Ba, _link_input(arm, T, substeps)])
-    Q = torque_noise ** 2 * T * G @ G.T + 1e-18 * np.eye(4 * n)
-    P = solve_discrete_are(A.T, C.T, Q, R)
-    L = P @ C.T @ np.linalg.inv(C @ P @ C.T + R)
-    poles = np.linalg.eigvals((np.eye(4 * n) - L @ C) @ A)
+    G = np.hstack([Ba[:4 * n], _link_input(arm, T, substeps)])
+    Q = np.zeros((nxe, nxe))
+    Q[:4 * n, :4 * n] = torque_noise ** 2 * T * G @ G.T + 1e-18 * np.eye(4 * n)
+
+    def kalman(q_d):
+        Qd = Q.copy()
+        Qd[4 * n:, 4 * n:] = q_d * T * np.eye(nxe - 4 * n)
+        P = solve_discrete_are(A.T, C.T, Qd, R)
+        L = P @ C.T @ np.linalg.inv(C @ P @ C.T + R)
+        return L, np.linalg.eigvals((np.eye(nxe) - L @ C) @ A)
+
+    q_d = 0.0
+    if disturbance:
+        q_d = _bandwidth_noise(kalman, A, C, n, T, loop.disturbance_bandwidth)
+    L, poles = kalman(q_d)
     floor = np.array([max(4 * loop.lsb("link"), 6 * loop.noise, 1e-9)] * n
                      + [max(4 * loop.lsb("motor"), 6 * loop.noise, 1e-9)] * n
                      + [max(4 * loop.lsb("link") * loop.rate, 1e-6)] * (len(measured) - 2 * n))
     jump = np.array([max_rate * T] * (2 * n) + [max_rate] * (len(measured) - 2 * n))
     return Estimator(loop=loop, n=n, substeps=substeps, gain=L, measured=measured, max_jump=jump,
                      jump_floor=floor, max_coast=max(1, round(max_coast * loop.rate)), torque_noise=torque_noise,
-                     poles=poles)
+                     poles=poles, disturbance=disturbance, disturbance_noise=q_d)
+
+
+def disturbance_time_constant(L: np.ndarray, A: np.ndarray, C: np.ndarray, n: int, T: float,
+                              horizon: float) -> float:
+    """Time (s) after which the estimate of a unit step in any one disturbance torque stays within ``1/e`` of it.
+
+    The estimation error of the linearised estimator evolves as ``e_{k+1} = (I - L C) A e_k``; a step of
+    disturbance ``i`` not yet seen is the error ``e_0`` with 1 in that state. ``inf`` when some step is
+    not followed within ``horizon`` s.
+    """
+    nxe = A.shape[0]
+    F = (np.eye(nxe) - L @ C) @ A
+    lam, V = np.linalg.eig(F)
+    steps = max(2, math.ceil(horizon / T))
+    k = np.arange(steps + 1)
+    powers = lam[None, :] ** k[:, None]  # (steps+1, nxe)
+    Vinv = np.linalg.inv(V)
+    worst = 0
+    for i in range(4 * n, nxe):
+        coef = Vinv[:, i]
+        err = np.real((powers * coef[None, :]) @ V[i, :])  # the error in disturbance i itself
+        above = np.nonzero(np.abs(err) > math.exp(-1))[0]
+        last = int(above[-1]) + 1 if above.size else 0
+        if last > steps - 1:
+            return math.inf
+        worst = max(worst, last)
+    return worst * T
+
+
+def _bandwidth_noise(kalman, A, C, n: int, T: float, bandwidth: float) -> float:
+    """The random-walk intensity ``q_d`` whose Kalman gain follows a disturbance step with ``1 / (2 pi bandwidth)`` s.
+
+    The time constant (:func:`disturbance_time_constant`) falls as ``q_d`` grows; bisection on
+    ``log10 q_d`` over [-4, 14]. A bandwidth beyond what the largest intensity reaches gets that one.
+    """
+    target = 1.0 / (2 * math.pi * bandwidth)
+    horizon = 20 * target
+
+    def tau(log_q):
+        return disturbance_time_constant(kalman(10.0 ** log_q)[0], A, C, n, T, horizon)
+
+    lo, hi = -4.0, 14.0
+    if tau(hi) >= target:
+        return 10.0 ** hi
+    for _ in range(40):
+        mid = 0.5 * (lo + hi)
+        if tau(mid) > target:
+            lo = mid
+        else:
+            hi = mid
+        if hi - lo < 0.02:
+            break
+    return 10.0 ** hi
 
 
 def _link_input(arm: Arm, T: float, substeps: int) -> np.ndarray:

@@ -35,6 +35,13 @@ class LawBuild:
     acceleration of each input) and one with a run-time payload adds ``payload``
     (mass, centre, inertia; :func:`fjm_codegen.model.planar.derive`). ``u_raw`` is
     u_s + u_f before the torque limit, ``u`` after it.
+
+    ``d = [d_link, d_motor]`` (2n, N m) are lumped disturbance torques on the
+    links and the motors, as a stateful controller estimates them
+    (docs/real_loop.md, "Disturbance estimation"). ``u``, ``u_raw`` and ``parts``
+    are the law without them (``d = 0``, the expressions of the law as it was
+    before ``d`` existed); ``u_d`` and ``u_raw_d`` compensate ``d``, which
+    :meth:`function` takes as its last input with ``disturbance=True``.
     """
 
     task: Task
@@ -49,6 +56,9 @@ class LawBuild:
     constraint: ServoConstraint
     r: ca.SX = None  # run-time inputs (0 x 1 without them)
     payload: ca.SX | None = None
+    d: ca.SX | None = None  # [d_link, d_motor], 2n
+    u_d: ca.SX | None = None
+    u_raw_d: ca.SX | None = None
 
     @property
     def n(self) -> int:
@@ -96,21 +106,24 @@ class LawBuild:
         return ca.Function(f"{self.task.name}_law", [self.t, self.x, self.p, *syms], [self.u, self.u_raw],
                            ["t", "x", "p", *names], ["u", "u_raw"])
 
-    def function(self, gains: np.ndarray | None = None) -> ca.Function:
-        """``(t, x[, r][, p]) -> (u, u_raw)``: the emitted form.
+    def function(self, gains: np.ndarray | None = None, disturbance: bool = False) -> ca.Function:
+        """``(t, x[, r][, p][, d]) -> (u, u_raw)``: the emitted form.
 
         The gains are baked in (the configured ones by default) unless the task
         declares them run-time, and ``r`` / ``p`` are there when the task
         declares inputs / run-time parameters (``p`` in the layout of
         :meth:`~fjm_codegen.config.schema.Task.parameter_layout`). Common subexpressions
-        are merged.
+        are merged. ``disturbance=True`` adds the input ``d`` (2n: link-side,
+        then motor-side torques) that the law compensates.
         """
-        outs = [self.u, self.u_raw]
+        outs = [self.u_d, self.u_raw_d] if disturbance else [self.u, self.u_raw]
         if "gains" not in self.task.runtime:
             values = self.gains() if gains is None else np.asarray(gains, dtype=float)
             outs = [ca.substitute(e, self.p, ca.DM(values)) for e in outs]
         outs = ca.cse([ca.densify(e) for e in outs])
         syms, names = self._extra_inputs()
+        if disturbance:
+            syms, names = [*syms, self.d], [*names, "d"]
         return ca.Function(f"fjm_{self.task.name}", [self.t, self.x, *syms], outs, ["t", "x", *names],
                            ["u", "u_raw"])
 
@@ -212,14 +225,23 @@ def build_law(model: ArmModel, task: Task, pinv: PinvOptions) -> LawBuild:
     b_bar = con.b + ca.mtimes(con.A, Minv_h)
     tau_n = ca.mtimes(P, b_bar) + ca.mtimes(ca.SX.eye(n) - ca.mtimes(P, Phi), con.S)
     tau_s = c1_s * ca.mtimes(P, con.phi)
-    u_s = tau_n + tau_s
+    u_s_uk = tau_n + tau_s
+
+    # ---- lumped disturbances (docs/real_loop.md, "Disturbance estimation"): on the slow manifold
+    # (D + J) q'' + C q' + G = B u + d_m + d_l, so B u_s = B u_s,UK - d_m - d_l keeps the U-K motion, and the
+    # link side D q'' + C q' + G = e + d_l needs the spring torque e_s = e_s,nominal - d_l.
+    d = ca.SX.sym("d", 2 * n)
+    d_l, d_m = d[:n], d[n:]
+    B_inv = ca.DM(np.linalg.pinv(np.asarray(model.B, dtype=float)))
+    u_s = u_s_uk - ca.mtimes(B_inv, d_l + d_m)
 
     # ---- fast system (17) and its law (46): a constraint on the joint-torque error
-    qdd_s = ca.mtimes(Minv_B, u_s) - Minv_h  # slow-system acceleration
+    qdd_s = ca.mtimes(Minv_B, u_s_uk) - Minv_h  # slow-system acceleration (the U-K one)
     e = ca.mtimes(K, q_m - q)
-    e_s = ca.mtimes(B, u_s) - ca.mtimes(J, qdd_s)
+    e_s = ca.mtimes(B, u_s_uk) - ca.mtimes(J, qdd_s)
     if friction_s is not None:  # the motor loses F(q') on the way to the joint
         e_s = e_s - friction_s
+    e_s = e_s - d_l
     e_f = e - e_s
     mu = 1.0 / float(np.min(np.diag(model.K)))
     K_mu = mu * K
@@ -227,9 +249,10 @@ def build_law(model: ArmModel, task: Task, pinv: PinvOptions) -> LawBuild:
     if task.fast_law == "corrected":
         # The paper takes e_s' = 0 (note 1). e_s(t, q, q') is known, so its rate
         # along the actual motion follows by forward AD, with q'' from the full
-        # link dynamics and the measured joint torque e: q'' = D^-1 (e - C q' - G).
+        # link dynamics and the measured joint torque e: q'' = D^-1 (e + d_l - C q' - G). The
+        # disturbances are random walks to the controller: their rate is zero.
         damping = joint_damping(model.arm, dq_m - dq)
-        ddq = spd_solve(model.D, e - h if damping is None else e + damping - h)
+        ddq = spd_solve(model.D, (e + d_l - h) if damping is None else e + damping + d_l - h)
         if task.inputs:  # the inputs move too: r' = [s', s'', 0] (the jerk is not known)
             de_s = ca.jtimes(e_s, ca.vertcat(t, q, dq, r), ca.vertcat(1, dq, ddq, reference_rate(r)))
         else:
@@ -263,8 +286,12 @@ def build_law(model: ArmModel, task: Task, pinv: PinvOptions) -> LawBuild:
     }
     if u_fric is not None:
         parts["u_fric"] = u_fric
-    return LawBuild(task=task, model=model, pinv=pinv, t=t, x=x, p=p, u=u, u_raw=u_raw,
-                    parts=parts, constraint=con, r=r, payload=model.payload)
+    # the law without disturbances: d = 0 folded away
+    zero = ca.DM.zeros(2 * n)
+    without = lambda v: ca.substitute(v, d, zero)  # noqa: E731
+    parts = {k: without(v) for k, v in parts.items()}
+    return LawBuild(task=task, model=model, pinv=pinv, t=t, x=x, p=p, u=without(u), u_raw=without(u_raw),
+                    parts=parts, constraint=con, r=r, payload=model.payload, d=d, u_d=u, u_raw_d=u_raw)
 
 
 def build(config: Config, task_name: str, gains: tuple[Gains, Gains] | None = None) -> LawBuild:

@@ -22,7 +22,7 @@ from fjm_codegen.model.planar import ArmModel, derive, joint_damping, motor_fric
 UNCERTAIN = ("mass", "com", "inertia", "motor_inertia", "stiffness")
 
 
-def plant_function(arm: Arm, payload: bool = False) -> ca.Function:
+def plant_function(arm: Arm, payload: bool = False, disturbance: bool = False) -> ca.Function:
     """``(x, u, theta[, payload]) -> x'`` for ``x = [q_link, dq_link, q_motor, dq_motor]``.
 
     Link side: ``D q'' + C q' + G = K (q_m - q) + D_j (q_m' - q')``; motor side:
@@ -39,6 +39,11 @@ def plant_function(arm: Arm, payload: bool = False) -> ca.Function:
     kg m^2): a rigid body fixed to the last link, derived as symbols
     (:func:`fjm_codegen.model.planar.derive`; ``theta`` does not scale it). Without it
     the Function is the arm alone, exactly as before payloads existed.
+
+    ``disturbance=True`` adds the last input ``d`` (2n, N m): a torque
+    ``d[:n]`` on the links (added to the link side's right-hand side) and
+    ``d[n:]`` on the motors (added to ``u``), the lumped disturbances a
+    stateful controller estimates.
     """
     n = arm.n
     theta = ca.SX.sym("theta", len(UNCERTAIN) * n)
@@ -57,10 +62,19 @@ def plant_function(arm: Arm, payload: bool = False) -> ca.Function:
     damping = joint_damping(arm, dq_m - dq)
     if damping is not None:
         spring = spring + damping
-    ddq = spd_solve(model.D, spring - ca.mtimes(model.C, dq) - model.G)
+    d = ca.SX.sym("d", 2 * n) if disturbance else None
+    link = spring - ca.mtimes(model.C, dq) - model.G
+    if disturbance:
+        link, u_in = link + d[:n], u + d[n:]
+    ddq = spd_solve(model.D, link)
     friction = motor_friction(arm, dq_m)
-    ddq_m = (u - spring if friction is None else u - spring - friction) / J
+    u_m = u_in if disturbance else u
+    ddq_m = (u_m - spring if friction is None else u_m - spring - friction) / J
     dx = ca.cse(ca.vertcat(dq, ddq, dq_m, ddq_m))
+    if disturbance:
+        ins, names = [x, u, theta] + ([load] if payload else []) + [d], ["x", "u", "theta"] + (
+            ["payload"] if payload else []) + ["d"]
+        return ca.Function("plant", ins, [dx], names, ["dx"])
     if payload:
         return ca.Function("plant", [x, u, theta, load], [dx], ["x", "u", "theta", "payload"], ["dx"])
     return ca.Function("plant", [x, u, theta], [dx], ["x", "u", "theta"], ["dx"])

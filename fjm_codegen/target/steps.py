@@ -127,12 +127,12 @@ def reference_steps(config: Config, task: str, real: str, loop: str, x0, t, y, o
     est = design(config.arm, config.loop(loop))
     spec = config.task(task)
     with_payload = "payload" in spec.runtime
-    phi = step_function(config.arm, est.period, est.substeps, payload=with_payload)
+    phi = step_function(config.arm, est.period, est.substeps, payload=with_payload, disturbance=est.disturbance)
     base = ReferenceController(config.arm, spec, pinv_for(config.pinv, real))
     law = base
     at = spec.parameter_layout().index("payload_mass") if with_payload else 0
     n, delay, meas = config.arm.n, est.loop.delay, list(est.measured)
-    x = np.array(x0, dtype=float)
+    x = np.concatenate([np.array(x0, dtype=float), np.zeros(est.nxe - 4 * n)])
     a = np.zeros((delay + 1, n))
     y_last, since, started = x[meas].copy(), 0, False
     status, us, xs = [], [], []
@@ -148,7 +148,7 @@ def reference_steps(config: Config, task: str, real: str, loop: str, x0, t, y, o
                    else phi)
         xp = np.array(predict(x, a[0])).ravel() if started else x.copy()
         yk = np.asarray(y[k], dtype=float)
-        use = bool(np.all(np.isfinite(yk)) and np.all(np.abs(yk - y_last) <= est.max_jump * (since + 1)
+        use = bool(np.all(np.isfinite(yk)) and np.all(np.abs(yk - y_last) <= est.max_jump * (since + 2)
                                                            + est.jump_floor))
         if use and since > est.max_coast:  # the first sample after the torque was zeroed: restart from it
             x = xp.copy()
@@ -172,7 +172,7 @@ def reference_steps(config: Config, task: str, real: str, loop: str, x0, t, y, o
         if since > est.max_coast:
             code = 4
         if code == 0:
-            parts = law.parts(t[k] + delay * est.period, z)
+            parts = law.parts(t[k] + delay * est.period, z[:4 * n], disturbance=z[4 * n:] if est.disturbance else None)
             u = parts["u"] if np.all(np.isfinite(parts["u_raw"])) else np.zeros(n)
             code = 0 if np.all(np.isfinite(parts["u_raw"])) else 2
         if code == 0 and since > 0:
@@ -277,6 +277,8 @@ def _render_step_main(emitted: EmittedController, cases: StepCases, host: bool, 
         rows.append(row)
     return template_environment().get_template("firmware_step_main.c.j2").render(
         name=emitted.stem, real=real, n=info.n_links, nx=info.n_state, ny=ny, count=len(rows), reps=reps,
+        nxe=info.n_state + (2 * info.n_links if re.search(rf"#define FJM_{emitted.stem.upper()}_DISTURBANCE 1\b",
+                                                             emitted.header) else 0),
         n_r=info.n_r, n_p=info.n_p,
         cal_spins=cal_spins, host=host, x0=[_c_value(v, real) for v in cases.x0], cases=rows)
 
