@@ -139,6 +139,12 @@ def register(subparsers, common) -> None:
                         "no delay compensation) instead of the stateful one built for it")
     p.add_argument("--dropout", default=None, metavar="T,N",
                    help="with --loop: the N measurements from time T (s) on are not finite (an injected fault)")
+    p.add_argument("--delay", type=int, default=None, metavar="N",
+                   help="with --loop: the true delay (samples, 0 to 3) of the torque on its way to the plant; the "
+                        "controller stays built for the loop's delay (default: the loop's)")
+    p.add_argument("--delay-jitter", action="store_true",
+                   help="with --loop: the torque reaches the plant the loop's delay (or --delay) late, or one sample "
+                        "later, drawn at random each sample (seeded by the loop's seed)")
     p.add_argument("--horizon", type=_positive_float("seconds"), default=10.0, help="simulated time, s (default: 10)")
     p.add_argument("--pid-feedback", choices=("motor", "link"), default="motor",
                    help="angles the PID feeds back: motor (collocated, stable; default) or link (diverges)")
@@ -238,6 +244,7 @@ def run(args) -> int:
                   file=sys.stderr)
     if args.stateless and loop is None:
         raise UsageError("--stateless: needs --loop (without a loop the controller is the stateless one)")
+    _check_delay(args, loop)
     rate = args.rate
     if loop is not None and args.rate is None and args.output_dt is None and loop.rate * args.horizon > MAX_ROWS:
         raise UsageError(f"--output-dt: {args.horizon:g} s at {loop.rate:g} Hz gives more than {MAX_ROWS:.0e} rows")
@@ -314,11 +321,27 @@ def _signals(args, cfg, task):
     return reference, payload
 
 
+def _check_delay(args, loop) -> None:
+    """``--delay`` and ``--delay-jitter``: only with ``--loop``, the true delay within what the loop engine holds."""
+    from fjm_codegen.sim.loop import MAX_PLANT_DELAY
+
+    for flag, given in (("--delay", args.delay is not None), ("--delay-jitter", args.delay_jitter)):
+        if given and loop is None:
+            raise UsageError(f"{flag}: needs --loop (the delay is the loop's)")
+    if args.delay is not None:
+        top = MAX_PLANT_DELAY - (1 if args.delay_jitter else 0)
+        if not 0 <= args.delay <= top:
+            extra = " with --delay-jitter" if args.delay_jitter else ""
+            raise UsageError(f"--delay: must be a whole number of samples from 0 to {top}{extra}, got {args.delay}")
+
+
 def _run(args, cfg, name, controller, rate, loop, plant, dropout, reference=None, payload=None):
     from fjm_codegen.sim.simulate import simulate
+
+    delays = dict(plant_delay=args.delay, delay_jitter=args.delay_jitter)
 
     return simulate(cfg, name, controller, rate=rate, horizon=args.horizon, backend=args.backend,
                     pid_feedback=args.pid_feedback, substeps=args.substeps, output_dt=args.output_dt,
                     rtol=args.rtol, atol=args.atol, progress=args.backend == "numpy", loop=loop, plant=plant,
                     stateless=args.stateless, dropout=dropout, reference=reference, payload=payload,
-                    payload_at=args.payload_at, payload_told=not args.payload_untold)
+                    payload_at=args.payload_at, payload_told=not args.payload_untold, **delays)

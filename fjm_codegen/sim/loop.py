@@ -108,7 +108,10 @@ COASTING = 3
 #: Loop options passed to C, in order (see ``templates/loop_engine.c.j2``).
 OPTIONS = ("sampled", "period", "substeps", "periods", "delay", "lsb_link", "lsb_motor", "velocity_measured",
            "noise", "torque_resolution", "torque_rate_limit", "t_transient", "t_steady", "seed", "bound",
-           "stride", "dropout_start", "dropout_samples", "switch", "switch_at")
+           "stride", "dropout_start", "dropout_samples", "switch", "switch_at", "plant_delay", "delay_jitter")
+
+#: Largest true delay (samples) of the torque on its way to the plant (a loop's delay plus its jitter).
+MAX_PLANT_DELAY = 3
 
 _counter = itertools.count()
 _CACHE: dict[str, "Engine"] = {}
@@ -379,13 +382,16 @@ class Engine:
 
     def options(self, *, horizon: float, rate: float | None = None, loop: LoopModel | None = None,
                 step: float | None = None, substeps: int | None = None, windows: Windows | None = None,
-                stride: int = 0, seed: int | None = None, dropout: tuple[float, int] | None = None
-                ) -> tuple[np.ndarray, float, int]:
+                stride: int = 0, seed: int | None = None, dropout: tuple[float, int] | None = None,
+                plant_delay: int | None = None, delay_jitter: bool = False) -> tuple[np.ndarray, float, int]:
         """The C option vector of a run: ``(options, period, periods)``.
 
         A ``loop`` sets the rate and every loop effect; a bare ``rate`` is the
         ideal sampled loop (exact state, no delay); neither is continuous time
-        with RK4 steps of ``step`` s (required then).
+        with RK4 steps of ``step`` s (required then). ``plant_delay`` is the
+        true delay (samples) of the torque on its way to the plant when it
+        differs from the loop's (the controller keeps the loop's), and
+        ``delay_jitter`` adds one more sample of it at random, sample by sample.
         """
         if not (math.isfinite(horizon) and horizon > 0):
             raise ValueError(f"horizon must be a positive number of seconds, got {horizon!r}")
@@ -420,6 +426,17 @@ class Engine:
                          torque_resolution=loop.torque_resolution or 0.0,
                          torque_rate_limit=loop.torque_rate_limit or 0.0)
                 seed = loop.seed if seed is None else seed
+        if plant_delay is not None or delay_jitter:
+            if rate is None:
+                raise ValueError("a plant-side delay needs a sampled loop")
+            true_delay = int(o["delay"]) if plant_delay is None else plant_delay
+            top = MAX_PLANT_DELAY - (1 if delay_jitter else 0)
+            if isinstance(true_delay, bool) or int(true_delay) != true_delay or not 0 <= true_delay <= top:
+                raise ValueError(f"the plant's delay must be a whole number of samples from 0 to {top}, "
+                                 f"got {plant_delay!r}")
+            o.update(plant_delay=float(true_delay), delay_jitter=1.0 if delay_jitter else 0.0)
+        else:
+            o.update(plant_delay=o["delay"])
         windows = windows or default_windows(horizon)
         o.update(period=period, periods=float(periods), t_transient=windows.t_transient,
                  t_steady=windows.t_steady, seed=float(seed or 0), bound=DIVERGENCE_BOUND, stride=float(stride))

@@ -145,11 +145,19 @@ class Loop:
         A loop model (rate, delay, encoders, velocity source, noise, torque effects); it sets the rate.
     dropout : (float, int) or None
         ``(t0, count)``: the ``count`` measurements from ``t0`` on are not finite.
+    plant_delay : int or None
+        The true delay (samples, 0 to 3) with which the torque reaches the plant, when it differs from
+        the loop model's (which the controller is built for); None: the model's.
+    delay_jitter : bool
+        The torque reaches the plant ``plant_delay`` or ``plant_delay + 1`` samples late, drawn each
+        sample (probability 1/2, seeded by the loop's seed).
     """
 
     rate: float | None = None
     model: LoopModel | None = None
     dropout: tuple[float, int] | None = None
+    plant_delay: int | None = None
+    delay_jitter: bool = False
 
     @property
     def sample_rate(self) -> float | None:

@@ -539,6 +539,7 @@ def _run_engine(sc: Scenario, task_obj: Task, eng: Engine, y0: np.ndarray, info:
     switch = Switch(at=plant.payload_at, p=p_after, payload=plant.payload) if switching else None
     out = eng.run(y0, horizon=horizon, rate=rate, loop=sc.loop.model, substeps=num.substeps, theta=theta,
                   stride=stride, windows=default_windows(horizon), dropout=sc.loop.dropout,
+                  plant_delay=sc.loop.plant_delay, delay_jitter=sc.loop.delay_jitter,
                   p=p_before if switching else p_after, payload=load_before if switching else plant.payload,
                   reference=table, switch=switch)
     metrics = out["metrics"]
