@@ -323,6 +323,7 @@ def _signals(args, cfg, task):
 
 def _check_delay(args, loop) -> None:
     """``--delay`` and ``--delay-jitter``: only with ``--loop``, the true delay within what the loop engine holds."""
+    from fjm_codegen.cli.common import UsageError
     from fjm_codegen.sim.loop import MAX_PLANT_DELAY
 
     for flag, given in (("--delay", args.delay is not None), ("--delay-jitter", args.delay_jitter)):
