@@ -130,10 +130,23 @@ def test_generated_stateful_code_is_strict_c99_and_states_its_loop(tmp_path, rea
 
 
 def test_default_generation_is_unchanged_by_the_loop_feature(tmp_path):
-    """Without --loop the tree is today's (the committed generated/ is checked by generate --check too)."""
-    a, b = tmp_path / "a", tmp_path / "b"
+    """Without --loop the tree is today's (the committed generated/ is checked by generate --check too).
+
+    A loop build without disturbance estimation adds the stateful API after today's text; one with it
+    (the default) prints the law with the disturbances d[] as an input, which the stateless API sets to zero.
+    """
+    a, b, c = tmp_path / "a", tmp_path / "b", tmp_path / "c"
+    (tmp_path / "none").mkdir()
+    none = tmp_path / "none" / "paper.toml"  # the header names the config file
+    none.write_text(config.preset_path("paper").read_text().replace(
+        '[loop.fci]                  # a 1 kHz torque interface: 20-bit link and motor encoders, no rate sensors\n',
+        '[loop.fci]\ndisturbance = "none"\n'))
     assert cli("generate", "--out", a).returncode == 0
-    assert cli("generate", "--loop", "fci", "--out", b).returncode == 0
+    assert cli("generate", "--config", none, "--loop", "fci", "--out", b).returncode == 0
+    assert cli("generate", "--loop", "fci", "--out", c).returncode == 0
     text_a = (a / "ellipse" / "fjm_ellipse.c").read_text()
     text_b = (b / "ellipse" / "fjm_ellipse.c").read_text()
-    assert text_b.startswith(text_a.rstrip("\n")) and "fjm_ellipse_step(" not in text_a
+    text_c = (c / "ellipse" / "fjm_ellipse.c").read_text()
+    assert text_b.startswith(text_a.rstrip("\n"))
+    assert "fjm_ellipse_step(" not in text_a
+    assert "fjm_ellipse_no_disturbance, u_sat, u_unclipped);" in text_c and "z + 8, u_sat, u_raw);" in text_c

@@ -187,7 +187,7 @@ DISTURBANCE_MODES = ("estimated", "none")
 
 #: Default ``[loop.NAME] disturbance_bandwidth`` (Hz): the rate of the slowest pole of the estimator's
 #: error dynamics once the disturbance states are added (see :mod:`fjm_codegen.law.estimator`).
-DISTURBANCE_BANDWIDTH = 20.0
+DISTURBANCE_BANDWIDTH = 10.0
 
 
 @dataclass(frozen=True)

@@ -94,7 +94,8 @@ def uncertain_plant(cfg: Config, plant: Arm | None = None) -> ca.Function:
 def grid_key(sc: Scenario) -> str:
     """What a compiled grid loop depends on: the fields of the scenario that the runs share."""
     parts = (sc.config, sc.task, sc.horizon, sc.loop.rate, sc.loop.model, sc.numerics.step,
-             sc.controller.uk_gains(), sc.x0, sc.plant.arm)  # the gains: the defaults of the runs
+             sc.controller.uk_gains(), sc.x0, sc.plant.arm,  # the gains: the defaults of the runs
+             sc.loop.plant_delay, sc.loop.delay_jitter)
     return hashlib.sha256(pickle.dumps(parts)).hexdigest()[:16]
 
 
@@ -130,7 +131,10 @@ class ClosedLoop:
         sc = self.scenario
         if sc.sample_rate is None:
             return dict(step=self.step)
-        return dict(rate=None if sc.loop.model else sc.loop.rate, loop=sc.loop.model, substeps=self.substeps)
+        out = dict(rate=None if sc.loop.model else sc.loop.rate, loop=sc.loop.model, substeps=self.substeps)
+        if sc.loop.plant_delay is not None or sc.loop.delay_jitter:  # the plant's true delay (the engine's option)
+            out.update(plant_delay=sc.loop.plant_delay, delay_jitter=sc.loop.delay_jitter)
+        return out
 
     def evaluate(self, gains, theta=None, workers: int = 2) -> tuple[np.ndarray, np.ndarray]:
         """Run the closed loop at many points in compiled code.
