@@ -101,7 +101,8 @@ def test_a_plant_that_differs_from_the_model_is_never_gated(tuned, tmp_path):
     assert plant.mass == (8.8, 8.8)
     r = simulate(cfg, "ellipse", loop="fci", horizon=4.0, plant=plant)
     assert set(r.status.tolist()) == {0}
-    assert 1e-4 < float(np.max(r.error[r.t >= 2.0])) < 1e-2  # model error shows in the tracking, not the gate
+    # model error shows in the tracking (less with the disturbance estimate's integral action), not the gate
+    assert float(np.max(r.error[r.t >= 2.0])) < 1e-2
 
 
 @pytest.fixture(scope="module")
@@ -147,8 +148,15 @@ def test_the_first_sample_after_a_long_dropout_restarts_the_estimate(recorded):
     assert status[k_back] == 0 and set(status[k_back:].tolist()) == {0}
     meas = list(est.measured)
     np.testing.assert_array_equal(host.x[k_back, meas], y[k_back])  # the reset: the measured angles
-    np.testing.assert_allclose(host.x, x_ref, rtol=1e-9, atol=1e-9)
-    np.testing.assert_allclose(host.u, u_ref, rtol=1e-9, atol=1e-6)
+    # step by step from the build's own state: the estimate to rounding, the torque to the law's (the
+    # reference differentiates e_s by finite differences, the build by AD)
+    _, u_step, x_step = reference_steps(cfg, "ellipse", "double", "fci", x0, r.t, y, observed=(host.u, host.x))
+    np.testing.assert_allclose(host.x, x_step, rtol=1e-12, atol=1e-12)
+    np.testing.assert_allclose(host.u, u_step, rtol=1e-9, atol=1e-6)
+    # the whole sequence on its own: the disturbance estimate integrates those torque differences (2e-10
+    # of the torque per step) over 1,500 steps
+    np.testing.assert_allclose(host.x, x_ref, rtol=1e-5, atol=1e-5)
+    np.testing.assert_allclose(host.u, u_ref, rtol=1e-5, atol=1e-3)
 
 
 # ---------------------------------------------------------------- 3. the rate bound of the stateful controller

@@ -243,9 +243,17 @@ def design(arm: Arm, loop: LoopModel, torque_noise: float = TORQUE_NOISE, max_ra
     Q[:4 * n, :4 * n] = torque_noise ** 2 * T * G @ G.T + 1e-18 * np.eye(4 * n)
 
     def kalman(q_d):
-        Qd = Q.copy()
-        Qd[4 * n:, 4 * n:] = q_d * T * np.eye(nxe - 4 * n)
-        P = solve_discrete_are(A.T, C.T, Qd, R)
+        # SciPy's ordered QZ step can fail on an ill-conditioned pencil at an unlucky q_d; an intensity
+        # 0.1 % off is as good a design, and the pencil differs enough to reorder
+        for attempt in range(6):
+            Qd = Q.copy()
+            Qd[4 * n:, 4 * n:] = q_d * (1.001 ** attempt) * T * np.eye(nxe - 4 * n)
+            try:
+                P = solve_discrete_are(A.T, C.T, Qd, R)
+                break
+            except (ValueError, np.linalg.LinAlgError):
+                if attempt == 5:
+                    raise
         L = P @ C.T @ np.linalg.inv(C @ P @ C.T + R)
         return L, np.linalg.eigvals((np.eye(nxe) - L @ C) @ A)
 
@@ -293,7 +301,8 @@ def _bandwidth_noise(kalman, A, C, n: int, T: float, bandwidth: float) -> float:
     """The random-walk intensity ``q_d`` whose Kalman gain follows a disturbance step with ``1 / (2 pi bandwidth)`` s.
 
     The time constant (:func:`disturbance_time_constant`) falls as ``q_d`` grows; bisection on
-    ``log10 q_d`` over [-4, 14]. A bandwidth beyond what the largest intensity reaches gets that one.
+    ``log10 q_d`` over [-10, 14]. A bandwidth beyond what the largest intensity reaches gets that one
+    (the encoders bound how fast a disturbance can be told from noise).
     """
     target = 1.0 / (2 * math.pi * bandwidth)
     horizon = 20 * target
@@ -301,7 +310,7 @@ def _bandwidth_noise(kalman, A, C, n: int, T: float, bandwidth: float) -> float:
     def tau(log_q):
         return disturbance_time_constant(kalman(10.0 ** log_q)[0], A, C, n, T, horizon)
 
-    lo, hi = -4.0, 14.0
+    lo, hi = -10.0, 14.0
     if tau(hi) >= target:
         return 10.0 ** hi
     for _ in range(40):
