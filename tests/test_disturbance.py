@@ -208,3 +208,31 @@ def test_bad_disturbance_values_exit_2(body, fragment, tmp_path, monkeypatch, ca
     assert code == 2 and len(lines) == 1, err
     assert fragment in lines[0], lines
     assert not (tmp_path / "gen").exists()
+
+
+#: Gains with a slower fast loop (poles -200 and -100 rad/s) and a stiffer slow one, found by a grid with the
+#: plant's true delay 0, 1, 2 and jittering as the cost (benchmarks/disturbance.py, docs/real_loop.md).
+DELAY_TOLERANT = TUNED.replace('''slow = { k = 31.7, C1 = -529.0 }
+fast = { k = 12.4, C1 = -0.2 }''', '''slow = { k = 80.0, C1 = -30.0 }
+fast = { k = 2.0, C1 = -1.0 }''')
+
+
+@pytest.mark.parametrize("changes", [dict(plant_delay=0), dict(plant_delay=2), dict(delay_jitter=True)],
+                         ids=["delay_0", "delay_2", "jitter_1_2"])
+def test_the_delay_1_controller_keeps_control_at_delay_0_2_and_jitter(changes):
+    """Built for one sample of delay, run on a plant with none, two, or one-or-two drawn each sample."""
+    config = _config(DELAY_TOLERANT)
+    r = simulate(config, "ellipse", loop="fci", horizon=10.0, **changes)
+    assert r.verdict == "ok", r.verdict
+    assert r.metrics["bad_status"] == 0
+    assert r.metrics["error_steady"] <= 1e-4, r.metrics["error_steady"]  # measured 1.1e-5 m
+    assert set(np.unique(r.status).tolist()) <= {0}
+
+
+@pytest.mark.parametrize("bandwidth", [0.5, 25.0, 250.0])
+def test_every_bandwidth_up_to_a_quarter_of_the_rate_designs(bandwidth):
+    """The bisection and the Riccati solve hold over the whole accepted range (25 Hz once failed to reorder)."""
+    config = _config(TUNED, "estimated", bandwidth)
+    est = design(config.arm, config.loop("fci"))
+    assert np.all(np.isfinite(est.gain)) and 0 < est.disturbance_noise < np.inf
+    assert np.max(np.abs(est.poles)) < 1.0  # a stable estimator
