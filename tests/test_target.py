@@ -300,7 +300,7 @@ def test_stateful_check_fails_on_a_wrong_predictor(paper):
     emitted = target.emit_loop_task(paper, "ellipse", "double", "fci")
     rel = next(r for r in emitted.files if r.endswith(".c"))
     text = emitted.files[rel]
-    start = text.index("_predict(const double x[8]")
+    start = text.index("_predict(const double x[12]")  # the estimate: 8 states and 4 disturbances
     line = "    w[4] = 10000.0;\n"  # K of the paper's arm, the first time the predictor uses it
     at = text.index(line, start)
     emitted.files[rel] = text[:at] + line.replace("10000.0", "10100.0") + text[at + len(line):]
