@@ -53,6 +53,7 @@ prediction is the full nonlinear model).
 
 from __future__ import annotations
 
+import functools
 import math
 from dataclasses import dataclass
 
@@ -212,8 +213,16 @@ def design(arm: Arm, loop: LoopModel, torque_noise: float = TORQUE_NOISE, max_ra
            max_coast: float | None = None) -> Estimator:
     """The estimator of a controller for ``loop`` on ``arm`` (see the module docstring).
 
-    ``max_rate`` and ``max_coast`` default to the loop's (``[loop.NAME]`` keys of those names).
+    ``max_rate`` and ``max_coast`` default to the loop's (``[loop.NAME]`` keys of those names). Designs
+    are kept per process (the bandwidth's bisection solves some tens of Riccati equations); the gain and
+    poles of the returned estimator are read-only.
     """
+    return _design(arm, loop, float(torque_noise), max_rate, max_coast)
+
+
+@functools.lru_cache(maxsize=64)
+def _design(arm: Arm, loop: LoopModel, torque_noise: float, max_rate: float | None,
+            max_coast: float | None) -> Estimator:
     max_rate = loop.max_rate if max_rate is None else max_rate
     max_coast = loop.max_coast if max_coast is None else max_coast
     from scipy.linalg import solve_discrete_are
@@ -265,6 +274,8 @@ def design(arm: Arm, loop: LoopModel, torque_noise: float = TORQUE_NOISE, max_ra
                      + [max(4 * loop.lsb("motor"), 6 * loop.noise, 1e-9)] * n
                      + [max(4 * loop.lsb("link") * loop.rate, 1e-6)] * (len(measured) - 2 * n))
     jump = np.array([max_rate * T] * (2 * n) + [max_rate] * (len(measured) - 2 * n))
+    for array in (L, poles, floor, jump):
+        array.setflags(write=False)
     return Estimator(loop=loop, n=n, substeps=substeps, gain=L, measured=measured, max_jump=jump,
                      jump_floor=floor, max_coast=max(1, round(max_coast * loop.rate)), torque_noise=torque_noise,
                      poles=poles, disturbance=disturbance, disturbance_noise=q_d)
