@@ -60,7 +60,10 @@ def test_runs_that_ride_the_limit_or_diverge_are_not_ok(paper):
     assert r.verdict == "saturated"
     assert simulate(paper, "ellipse", loop="fci", horizon=4.0, stateless=True).verdict == "diverged"
     # the stateful controller built for the loop rides the limit instead: the paper's fast poles need 10 kHz
-    assert simulate(paper, "ellipse", loop="fci", horizon=4.0).verdict == "saturated"
+    # (with its disturbance estimate it also drifts off the ellipse, which the verdict names first)
+    stateful = simulate(paper, "ellipse", loop="fci", horizon=4.0)
+    assert stateful.verdict in ("saturated", "lost") and stateful.metrics["bad_status"] == 0
+    assert stateful.metrics["saturation_after"] > 0.9 * after
     assert simulate(paper, "ellipse", rate=10_000, horizon=4.0).verdict == "ok"
 
 
