@@ -264,7 +264,10 @@ def _design(arm: Arm, loop: LoopModel, torque_noise: float, max_rate: float | No
                 if attempt == 5:
                     raise
         L = P @ C.T @ np.linalg.inv(C @ P @ C.T + R)
-        return L, np.linalg.eigvals((np.eye(nxe) - L @ C) @ A)
+        poles = np.linalg.eigvals((np.eye(nxe) - L @ C) @ A)
+        if not (np.all(np.isfinite(L)) and np.max(np.abs(poles)) < 1.0):
+            raise np.linalg.LinAlgError(f"no stable estimator at the disturbance intensity {q_d:.3g}")
+        return L, poles
 
     q_d = 0.0
     if disturbance:
@@ -321,15 +324,28 @@ def _bandwidth_noise(kalman, A, C, n: int, T: float, bandwidth: float) -> float:
     def tau(log_q):
         return disturbance_time_constant(kalman(10.0 ** log_q)[0], A, C, n, T, horizon)
 
+    def solvable(log_q):
+        try:
+            kalman(10.0 ** log_q)
+        except np.linalg.LinAlgError:
+            return False
+        return True
+
+    # an intensity too large for the encoders' noise makes the Riccati equation too ill-conditioned to solve
+    # (exact channels, a rigid mode): the upper end is the largest intensity with a stable solution
     lo, hi = -10.0, 14.0
+    while not solvable(hi):
+        hi -= 1.0
+        if hi <= lo:
+            raise np.linalg.LinAlgError("no disturbance intensity gives a stable estimator")
     if tau(hi) >= target:
         return 10.0 ** hi
     for _ in range(40):
         mid = 0.5 * (lo + hi)
-        if tau(mid) > target:
-            lo = mid
-        else:
+        if not solvable(mid) or tau(mid) <= target:
             hi = mid
+        else:
+            lo = mid
         if hi - lo < 0.02:
             break
     return 10.0 ** hi
