@@ -36,7 +36,10 @@ def write_config(path, noise):
     text = config.preset_path("paper").read_text()
     text += (f'\n[task.excite]\nkind = "joint_angle"\nq_d = ["{q_d(0)}", "{q_d(1)}"]\n'
              'slow = { k = 5.0, C1 = -20.0 }\nfast = { k = 5.0, C1 = -5.0 }\n'
-             f"\n[loop.log]\nrate = 1000.0\nlink_encoder_bits = 20\nmotor_encoder_bits = 20\nnoise = {noise!r}\n")
+             f"\n[loop.log]\nrate = 1000.0\nlink_encoder_bits = 20\nmotor_encoder_bits = 20\nnoise = {noise!r}\n"
+             # the recording controller of these logs, as they were made: at 1e-4 rad a 10 Hz disturbance
+             # estimate puts that noise into the motor torque and the motors chatter through zero rate
+             'disturbance = "none"\n')
     path.write_text(text)
     return path
 

@@ -97,7 +97,9 @@ def test_identified_controller_tracks_like_the_true_one(loop_run):
     nominal = simulate(loop_run["excite"], **ellipse).metrics["error_steady"]
     assert ident.verdict == "ok"
     assert ident.metrics["error_steady"] <= 1.5 * ideal, (ident.metrics["error_steady"], ideal)
-    assert nominal > 10 * ideal, (nominal, ideal)
+    # the un-identified model is still clearly worse, though the stateful controller's disturbance estimate
+    # takes out part of its error (measured 4.3x the true model's; 10x and more without it)
+    assert nominal > 3 * ideal, (nominal, ideal)
 
 
 def _worst_D(a, b, rng):

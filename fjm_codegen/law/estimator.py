@@ -254,15 +254,17 @@ def _design(arm: Arm, loop: LoopModel, torque_noise: float, max_rate: float | No
     def kalman(q_d):
         # SciPy's ordered QZ step can fail on an ill-conditioned pencil at an unlucky q_d; an intensity
         # 0.1 % off is as good a design, and the pencil differs enough to reorder
-        for attempt in range(6):
-            Qd = Q.copy()
-            Qd[4 * n:, 4 * n:] = q_d * (1.001 ** attempt) * T * np.eye(nxe - 4 * n)
+        Qd = Q.copy()
+        Qd[4 * n:, 4 * n:] = q_d * T * np.eye(nxe - 4 * n)
+        P = None
+        for attempt in range(3):
             try:
-                P = solve_discrete_are(A.T, C.T, Qd, R)
+                P = solve_discrete_are(A.T, C.T, Qd * 1.001 ** attempt, R)
                 break
             except (ValueError, np.linalg.LinAlgError):
-                if attempt == 5:
-                    raise
+                pass
+        if P is None:  # a pencil SciPy cannot reorder: the same equation by structured doubling
+            P = _dare_doubling(A.T, C.T, Qd, R)
         L = P @ C.T @ np.linalg.inv(C @ P @ C.T + R)
         return L, np.linalg.eigvals((np.eye(nxe) - L @ C) @ A)
 
@@ -279,6 +281,30 @@ def _design(arm: Arm, loop: LoopModel, torque_noise: float, max_rate: float | No
     return Estimator(loop=loop, n=n, substeps=substeps, gain=L, measured=measured, max_jump=jump,
                      jump_floor=floor, max_coast=max(1, round(max_coast * loop.rate)), torque_noise=torque_noise,
                      poles=poles, disturbance=disturbance, disturbance_noise=q_d)
+
+
+def _dare_doubling(a: np.ndarray, b: np.ndarray, q: np.ndarray, r: np.ndarray, steps: int = 200) -> np.ndarray:
+    """``X = a^T X a - a^T X b (r + b^T X b)^-1 b^T X a + q`` by the structure-preserving doubling algorithm.
+
+    The form ``X = a^T X (I + G X)^-1 a + q`` with ``G = b r^-1 b^T``: ``A_{k+1} = A_k W^-1 A_k``,
+    ``G_{k+1} = G_k + A_k W^-1 G_k A_k^T``, ``H_{k+1} = H_k + A_k^T H_k W^-1 A_k`` with ``W = I + G_k H_k``,
+    ``H_0 = q``; ``H_k`` converges quadratically to ``X`` for a stabilisable, detectable pair.
+    """
+    size = a.shape[0]
+    Ak, Gk, Hk = a.copy(), b @ np.linalg.solve(r, b.T), q.copy()
+    eye = np.eye(size)
+    for _ in range(steps):
+        W = eye + Gk @ Hk
+        WA = np.linalg.solve(W, Ak)
+        WG = np.linalg.solve(W, Gk)
+        H_next = Hk + Ak.T @ Hk @ WA
+        Gk = Gk + Ak @ WG @ Ak.T
+        Ak = Ak @ WA
+        done = np.linalg.norm(H_next - Hk) <= 1e-14 * np.linalg.norm(H_next)
+        Hk = 0.5 * (H_next + H_next.T)
+        if done:
+            break
+    return Hk
 
 
 def disturbance_time_constant(L: np.ndarray, A: np.ndarray, C: np.ndarray, n: int, T: float,
