@@ -236,3 +236,22 @@ def test_every_bandwidth_up_to_a_quarter_of_the_rate_designs(bandwidth):
     est = design(config.arm, config.loop("fci"))
     assert np.all(np.isfinite(est.gain)) and 0 < est.disturbance_noise < np.inf
     assert np.max(np.abs(est.poles)) < 1.0  # a stable estimator
+
+
+def test_the_doubling_fallback_gives_the_riccati_gain(monkeypatch):
+    """Where SciPy's solver fails (an ill-conditioned pencil of an identified arm did), the structured
+    doubling gives the same gain: here both are computed and compared."""
+    from dataclasses import replace
+
+    import scipy.linalg
+
+    config = _config(TUNED)
+    direct = design(config.arm, config.loop("fci"))
+
+    def refuse(*args, **kwargs):
+        raise ValueError("Reordering of (A, B) failed")
+
+    monkeypatch.setattr(scipy.linalg, "solve_discrete_are", refuse)
+    doubled = design(config.arm, replace(config.loop("fci"), seed=7))  # another key: designed afresh
+    assert doubled.disturbance_noise == pytest.approx(direct.disturbance_noise, rel=1e-6)
+    np.testing.assert_allclose(doubled.gain, direct.gain, rtol=0, atol=1e-6 * np.max(np.abs(direct.gain)))
