@@ -249,3 +249,18 @@ def test_a_derived_config_keeps_finding_its_urdf(tmp_path):
     assert Path(cfg.arm.urdf_path) == (URDF / "spatial3.urdf").resolve()
     assert relocate_urdf(SPATIAL3, URDF, URDF) == SPATIAL3
     assert relocate_urdf(PAPER, URDF, out_dir) == PAPER
+
+
+def test_the_urdf_controller_refuses_non_finite_input(generated):
+    """A non-finite time or state gives an error status and zero torque; a good state gives status 0."""
+    from fjm_codegen.codegen.harness import CompiledController
+
+    ctl = CompiledController(generated / "down", cflags=("-O2", "-Wall", "-Wextra", "-Werror"))
+    x = np.concatenate([[0.2, 0.3, -0.2], np.zeros(9)])
+    x[6:9] = x[:3]
+    status, u = ctl(0.5, x)
+    assert status == 0 and np.all(np.isfinite(u)) and np.any(u != 0)
+    for t, bad in ((np.nan, x), (0.5, np.where(np.arange(12) == 4, np.inf, x)),
+                   (0.5, np.where(np.arange(12) == 10, np.nan, x))):
+        status, u = ctl(t, bad)
+        assert status != 0 and np.all(u == 0.0), (status, u)
