@@ -43,6 +43,10 @@ CASES = [
      "arm.urdf (sdf.urdf): not a URDF (its root element is <sdf>, not <robot>)"),
     ("urdf_empty_robot", edit('urdf          = "spatial3.urdf"', 'urdf = "empty.urdf"'),
      {"empty.urdf": '<?xml version="1.0"?>\n<robot name="empty"/>\n'}, "arm.urdf (empty.urdf): not a readable URDF"),
+    ("urdf_dangling_joint", edit('urdf          = "spatial3.urdf"', 'urdf = "dangling.urdf"'),
+     {"dangling.urdf": '<robot name="d"><link name="a"/><joint name="j" type="revolute"><parent link="a"/>'
+                       '<child link="b"/><axis xyz="0 0 1"/></joint></robot>\n'},
+     "arm.urdf (dangling.urdf): joint 'j' names the link 'b', which the URDF does not define"),
     ("urdf_no_tip", edit('tip           = "tool_frame"', 'tip = "gripper"'), {},
      "arm.tip: 'gripper' is no link of spatial3.urdf"),
     ("urdf_tip_missing", edit('tip           = "tool_frame"\n', ''), {}, "arm.tip: missing"),

@@ -135,6 +135,10 @@ def read_chain(path: Path, tip: str) -> Chain:
     joints = list(robot.robot.joints)
     if not links:
         raise UrdfError(where, "not a readable URDF (it has no links)")
+    for j in joints:
+        for end in (j.parent, j.child):
+            if end not in links:
+                raise UrdfError(where, f"joint '{j.name}' names the link '{end}', which the URDF does not define")
     if tip not in links:
         raise UrdfError("arm.tip", f"'{tip}' is no link of {where} (links: {', '.join(sorted(links))[:200]})")
     by_child = {j.child: j for j in joints}
