@@ -11,6 +11,10 @@ Prints, for the URDF arms of ``tests/urdf/`` (and the Franka Panda when the
   emitted C (the machine may be shared: compare ratios, not seconds).
 
     python3 benchmarks/urdf_arms.py [--states 200] [--no-generate]
+    python3 benchmarks/urdf_arms.py --write-panda panda.toml   # only write the Panda config used here
+
+The Panda config has the joint task and the 3-D circle with the tool axis
+down and a posture ``S``, and a 10 kHz exact-state ``[loop.ideal]``.
 """
 
 from __future__ import annotations
@@ -59,6 +63,9 @@ S = ["-10*q1 - 5*dq1", "-10*(q2 + 0.5) - 5*dq2", "-10*q3 - 5*dq3", "-10*(q4 + 2)
      "-10*(q6 - 1.5) - 5*dq6", "-10*(q7 - 0.8) - 5*dq7"]
 slow = {{ k = 5.0, C1 = -20.0 }}
 fast = {{ k = 10.0, C1 = -100.0 }}
+
+[loop.ideal]
+rate = 10000.0
 """
 
 
@@ -144,7 +151,7 @@ def generate_cost(name: str, config: Path) -> None:
             print(f"{name} task {task}: generate {wall:.1f} s wall, {size / 1024:.0f} KB of C")
 
 
-def panda_config(tmp: Path) -> Path | None:
+def panda_config(tmp: Path, name: str = "panda.toml") -> Path | None:
     try:
         dist = metadata.distribution("example-robot-data")
     except metadata.PackageNotFoundError:
@@ -152,7 +159,7 @@ def panda_config(tmp: Path) -> Path | None:
     urdf = Path(dist.locate_file("cmeel.prefix/share/example-robot-data/robots/panda_description/urdf/panda.urdf"))
     if not urdf.is_file():
         return None
-    path = tmp / "panda.toml"
+    path = tmp / name
     path.write_text(PANDA.format(urdf=urdf.as_posix()))
     return path
 
@@ -161,7 +168,12 @@ def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--states", type=int, default=200)
     parser.add_argument("--no-generate", action="store_true")
+    parser.add_argument("--write-panda", metavar="PATH", help="write the Panda config to PATH and stop")
     args = parser.parse_args()
+    if args.write_panda:
+        written = panda_config(Path(args.write_panda).parent, Path(args.write_panda).name)
+        print(f"wrote {args.write_panda}" if written else "example-robot-data is not installed")
+        return
     planar_equivalence(args.states)
     arms = [("spatial3", URDF / "spatial3.toml"), ("arm3", ROOT / "examples" / "urdf_arm" / "arm3.toml")]
     with tempfile.TemporaryDirectory() as tmp:
