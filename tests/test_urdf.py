@@ -268,3 +268,28 @@ def test_the_urdf_controller_refuses_non_finite_input(generated):
                    (0.5, np.where(np.arange(12) == 10, np.nan, x))):
         status, u = ctl(t, bad)
         assert status != 0 and np.all(u == 0.0), (status, u)
+
+
+def test_a_payload_on_a_urdf_arm_goes_into_its_urdf(tmp_path, capsys):
+    """--payload is refused on a URDF arm (exit 2, one line); a load added to the tip link's inertial data
+    in another config's URDF runs as --plant, and changes the run."""
+    capsys.readouterr()
+    code = cli.main(["simulate", "--config", str(URDF / "spatial3.toml"), "--task", "angle", "--horizon", "0.5",
+                     "--payload", "0.5,0.1,0.01"])
+    err = capsys.readouterr().err
+    assert code == 2 and len(err.strip().splitlines()) == 1 and "--payload: a payload on the last link needs a planar arm" in err
+    write_case(tmp_path, SPATIAL3, {})
+    urdf = (tmp_path / "spatial3.urdf").read_text()
+    (tmp_path / "spatial3.urdf").write_text(urdf.replace('<link name="tool_frame"/>', (
+        '<link name="tool_frame"><inertial><origin xyz="0 0 0.03"/><mass value="0.2"/>'
+        '<inertia ixx="0.001" ixy="0" ixz="0" iyy="0.001" iyz="0" izz="0.001"/></inertial></link>')))
+    plant = tmp_path / "loaded.toml"
+    plant.write_text(SPATIAL3)
+    assert schema.load(plant).arm.mass[-1] == pytest.approx(1.2)
+    base = simulate_csv(["simulate", "--config", str(URDF / "spatial3.toml"), "--task", "angle", "--horizon", "1"],
+                        tmp_path)
+    loaded = simulate_csv(["simulate", "--config", str(URDF / "spatial3.toml"), "--task", "angle", "--horizon", "1",
+                           "--plant", str(plant)], tmp_path)
+    q_base = np.array([float(base[-1][f"q_link_{i}"]) for i in (1, 2, 3)])
+    q_loaded = np.array([float(loaded[-1][f"q_link_{i}"]) for i in (1, 2, 3)])
+    assert 1e-6 < np.max(np.abs(q_base - q_loaded)) < 0.05

@@ -293,6 +293,9 @@ def _signals(args, cfg, task):
         if args.payload_untold:
             raise UsageError("--payload-untold: needs --payload M,C,I")
         return reference, None
+    if cfg.arm.spatial:
+        raise UsageError("--payload: a payload on the last link needs a planar arm (on a URDF arm, add the load "
+                         "to the tip link's inertial data, or simulate with --plant OTHER.toml)")
     if args.backend != "c":
         raise UsageError("--payload: runs on the compiled loop only (--backend c)")
     parts = args.payload.split(",")
