@@ -24,9 +24,7 @@ from fjm_codegen.model.linalg import abs_bound, ldl_factor, spd_solve
 from fjm_codegen.model.planar import (
     ArmModel,
     derive,
-    inverse_dynamics,
     joint_damping,
-    mass_matrix,
     motor_friction,
 )
 
@@ -220,16 +218,12 @@ def rigid_torque(model: ArmModel, ddq: ca.SX) -> ca.SX:
     O(n) where the matrices are O(n^3); for one or two links the matrices can be cheaper.
     """
     matrices = ca.mtimes(model.D, ddq) + ca.mtimes(model.C, model.dq) + model.G
-    if not isinstance(model, ArmModel):
-        return matrices
-    return _fewest_operations(matrices, inverse_dynamics(model, ddq))
+    return _fewest_operations(matrices, model.inverse_dynamics(ddq))
 
 
 def rigid_mass_matrix(model: ArmModel) -> ca.SX:
     """``D(q)``: the cheaper of the Lagrangian's and the composite-rigid-body form (:func:`mass_matrix`)."""
-    if not isinstance(model, ArmModel):
-        return model.D
-    return _fewest_operations(model.D, mass_matrix(model))
+    return _fewest_operations(model.D, model.mass_matrix())
 
 
 #: How far below ``1 / rcond`` the bound on cond(Phi) must stay for :func:`invertible_task_matrix`.
@@ -255,7 +249,7 @@ def invertible_task_matrix(A: ca.SX, model: ArmModel, pinv: PinvOptions) -> ca.D
     B = np.asarray(model.B, dtype=float)
     J = np.asarray(model.J, dtype=float)
     M = ca.SX(model.J) + model.D
-    if not (set(str(s) for s in ca.symvar(M)) <= set(str(s) for s in ca.symvar(model.q))):
+    if not ({str(s) for s in ca.symvar(M)} <= {str(s) for s in ca.symvar(model.q)}):
         return None
     cond_a, cond_b = np.linalg.cond(A_num), np.linalg.cond(B)
     if not (np.isfinite(cond_a) and np.isfinite(cond_b)):
@@ -382,7 +376,7 @@ def build_law(model: ArmModel, task: Task, pinv: PinvOptions) -> LawBuild:
         parts["u_fric"] = u_fric
     # the law without disturbances: d = 0 folded away
     zero = ca.DM.zeros(2 * n)
-    without = lambda v: ca.substitute(v, d, zero)  # noqa: E731
+    without = lambda v: ca.substitute(v, d, zero)
     parts = {k: without(v) for k, v in parts.items()}
     return LawBuild(task=task, model=model, pinv=pinv, t=t, x=x, p=p, u=without(u), u_raw=without(u_raw),
                     parts=parts, constraint=con, r=r, payload=model.payload, d=d, u_d=u, u_raw_d=u_raw,

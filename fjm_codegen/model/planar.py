@@ -47,6 +47,14 @@ class ArmModel:
         """``(q, dq) -> (D, C, G)`` as a CasADi Function, for inspection and tests."""
         return ca.Function("arm", [self.q, self.dq], [self.D, self.C, self.G], ["q", "dq"], ["D", "C", "G"])
 
+    def inverse_dynamics(self, ddq: ca.SX) -> ca.SX:
+        """``D(q) q'' + C(q, q') q' + G(q)`` by recursive Newton-Euler (:func:`inverse_dynamics`)."""
+        return inverse_dynamics(self, ddq)
+
+    def mass_matrix(self) -> ca.SX:
+        """``D(q)`` by composite rigid bodies (:func:`mass_matrix`)."""
+        return mass_matrix(self)
+
 
 def motor_friction(arm: Arm, dq_m: ca.SX) -> ca.SX | None:
     """Motor friction ``motor_viscous * dq_m + motor_coulomb * tanh(dq_m / coulomb_smoothing)``.

@@ -22,7 +22,7 @@ fixed ``tip`` placement in the last joint's frame.
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import casadi as ca
 import numpy as np
@@ -52,6 +52,9 @@ class SpatialArmModel:
     tip_position: ca.SX = None
     #: tip frame orientation in the root frame (3 x 3: its columns are the tip axes)
     tip_rotation: ca.SX = None
+    #: ``D q'' + C q' + G`` by recursive Newton-Euler in ``q``, ``dq`` and the symbol ``ddq_symbol``
+    rnea_torque: ca.SX = field(default=None, repr=False, compare=False)
+    ddq_symbol: ca.SX = field(default=None, repr=False, compare=False)
 
     @property
     def n(self) -> int:
@@ -60,6 +63,14 @@ class SpatialArmModel:
     def functions(self) -> ca.Function:
         """``(q, dq) -> (D, C, G)`` as a CasADi Function, for inspection and tests."""
         return ca.Function("arm", [self.q, self.dq], [self.D, self.C, self.G], ["q", "dq"], ["D", "C", "G"])
+
+    def inverse_dynamics(self, ddq: ca.SX) -> ca.SX:
+        """``D(q) q'' + C(q, q') q' + G(q)`` by one recursive Newton-Euler pass (O(n), no matrices)."""
+        return ca.substitute(self.rnea_torque, self.ddq_symbol, ddq)
+
+    def mass_matrix(self) -> ca.SX:
+        """``D(q)`` (the recursive passes' columns)."""
+        return self.D
 
     def end_effector(self, q: ca.SX | None = None) -> ca.SX:
         """Tip frame origin ``[x, y, z]`` in the root frame (a planar task uses ``x, y``)."""
@@ -207,8 +218,10 @@ def derive(arm: Arm, payload: ca.SX | None = None, scale: dict | None = None) ->
     Cdq = h - G
     C = 0.5 * ca.jacobian(Cdq, dq)
     R_tip, p_tip = tip_pose(chain, Rs, ps)
+    ddq = ca.SX.sym("ddq", n)
     return SpatialArmModel(
         arm=arm, q=q, dq=dq, D=D, C=C, G=G,
         J=np.diag(arm.motor_inertia), K=np.diag(arm.stiffness), B=np.eye(n),
         payload=None, tip_position=p_tip, tip_rotation=R_tip,
+        rnea_torque=rnea(chain, bodies, Rs, ps, dq, ddq, gravity), ddq_symbol=ddq,
     )
