@@ -193,9 +193,10 @@ def test_monte_carlo_statistics(paper):
     res = run_sweep(Scenario.of(paper, "ellipse", horizon=0.5), [5.0], [-20.0, -40.0], monte_carlo=4, uncertainty=0.1,
                     seed=7, progress=False)
     assert res.columns == COLUMNS + MC_COLUMNS
-    # the same perturbed plants, evaluated directly
-    rng = np.random.default_rng(7)
-    theta = 1.0 + 0.1 * rng.uniform(-1, 1, size=(4, 5 * paper.arm.n))
+    # the same perturbed plants, evaluated directly: plant samples 7..10, each from its own generator, the scale
+    # factors drawn first (parameter by parameter, link by link)
+    theta = np.array([1.0 + 0.1 * np.random.default_rng(s).uniform(-1, 1, size=(5, paper.arm.n)).ravel()
+                      for s in range(7, 11)])
     loop = cl.closed_loop(Scenario.of(paper, "ellipse", horizon=0.5, fast=paper.task("ellipse").fast))
     for i, c1 in enumerate((-20.0, -40.0)):
         err = loop.evaluate(np.tile([5.0, c1, 10.0, -100.0], (4, 1)), theta)[0][:, 0]

@@ -179,3 +179,25 @@ def grid_scenario(cfg, task: str, *, horizon: float, rate=None, fast=None, step=
                            loop=loop, plant=plant)
     except ScenarioError as exc:
         raise UsageError(exc.option()) from None
+
+
+def uncertainty_of(args, cfg):
+    """The :class:`~fjm_codegen.config.uncertainty.Uncertainty` of a run: the config's ``[uncertainty]``
+    table with every relative bound set to ``--uncertainty U`` when given; without the option the table as
+    it is, or every parameter within :data:`DEFAULT_UNCERTAINTY` when the config has none."""
+    from fjm_codegen.config.uncertainty import Uncertainty, UncertaintyError
+
+    base = cfg.uncertainty if cfg.uncertainty is not None else Uncertainty(cfg.arm.n)
+    value = getattr(args, "uncertainty", None)
+    if value is None:
+        return base if cfg.uncertainty is not None else base.with_relative(DEFAULT_UNCERTAINTY)
+    if not 0 <= value < 1:  # also nan
+        raise UsageError(f"--uncertainty: must lie in [0, 1), got {value:g}")
+    try:
+        return base.with_relative(value)
+    except UncertaintyError as exc:
+        raise UsageError(str(exc)) from None
+
+
+#: ``--uncertainty`` without an ``[uncertainty]`` table: every parameter within +/-10 %.
+DEFAULT_UNCERTAINTY = 0.1

@@ -63,12 +63,21 @@ def add_loop_options(p: argparse.ArgumentParser) -> None:
     p.add_argument("--workers", type=int, default=2, help="threads (default: 2)")
 
 
+def add_uncertainty_option(p) -> None:
+    """``--uncertainty U``: every relative bound of the plants' uncertainty ±U."""
+    p.add_argument("--uncertainty", type=float, default=None, metavar="U",
+                   help="every parameter of every link within +/-U (relative); friction, payload and encoder "
+                        "noise stay as the config's [uncertainty] table gives them (default: the table, or "
+                        "+/-0.1 without one)")
+
+
 def cmd_sweep(args) -> int:
     from fjm_codegen.cli.common import (
         UsageError,
         _load_config,
         loop_and_plant,
         output_file,
+        uncertainty_of,
     )
     from fjm_codegen.design.sweep import GridError, parse_grid, run_sweep
 
@@ -86,7 +95,7 @@ def cmd_sweep(args) -> int:
         scenario = grid_scenario(cfg, task, horizon=horizon, fast=_fast(args, cfg, task), rate=args.rate,
                                  step=args.step, loop=loop, plant=plant)
         result = run_sweep(scenario, k_values, c1_values, monte_carlo=args.monte_carlo,
-                           uncertainty=args.uncertainty, seed=args.seed, workers=args.workers,
+                           uncertainty=uncertainty_of(args, cfg), seed=args.seed, workers=args.workers,
                            scheduler=args.scheduler, progress=not args.quiet)
     except GridError as exc:
         raise UsageError(str(exc)) from None
@@ -126,9 +135,9 @@ def register(subparsers, common) -> None:
     p.add_argument("--plot", help="PNG heat map of the error (log colour scale)")
     p.add_argument("--scheduler", help="Dask scheduler address (tcp://HOST:PORT); default: run locally")
     p.add_argument("--monte-carlo", type=int, default=0, metavar="N",
-                   help="also run every point on N plants with perturbed parameters")
-    p.add_argument("--uncertainty", type=float, default=0.1,
-                   help="relative half-width of the uniform plant perturbation (default: 0.1)")
-    p.add_argument("--seed", type=int, default=0, help="seed of the plant perturbations")
+                   help="also run every point on N plants drawn from the config's [uncertainty] table")
+    add_uncertainty_option(p)
+    p.add_argument("--seed", type=int, default=0,
+                   help="first plant-sample number: the plants are SEED .. SEED+N-1 (simulate --plant-sample)")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
     p.set_defaults(func=cmd_sweep)

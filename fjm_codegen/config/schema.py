@@ -282,6 +282,8 @@ class Config:
     loops: dict[str, LoopModel] = field(default_factory=dict)
     #: ``[excite]``: limits of ``fjm-codegen excite`` (defaults when the table is absent).
     excite: ExciteLimits | None = None
+    #: ``[uncertainty]``: what the controller does not know (:mod:`fjm_codegen.config.uncertainty`), or None.
+    uncertainty: "Uncertainty | None" = None
 
     def excite_limits(self) -> ExciteLimits:
         """The ``[excite]`` limits, or the documented defaults."""
@@ -334,7 +336,7 @@ def load(path: str | Path | None = None) -> Config:
 
 
 def from_dict(data: dict, source: str = "<dict>") -> Config:
-    _check_keys(data, {"arm", "task", "pinv", "loop", "excite"}, "")
+    _check_keys(data, {"arm", "task", "pinv", "loop", "excite", "uncertainty"}, "")
     arm = _arm(_table(data, "arm", ""))
     pinv = _pinv(data.get("pinv", {}))
     tasks_table = _table(data, "task", "")
@@ -360,7 +362,14 @@ def from_dict(data: dict, source: str = "<dict>") -> Config:
             raise ConfigError(where, "must be a table")
         loops[name] = _loop(name, table, where)
     excite = _excite(data["excite"], arm) if "excite" in data else None
-    return Config(arm=arm, tasks=tasks, pinv=pinv, source=source, loops=loops, excite=excite)
+    from fjm_codegen.config.uncertainty import UncertaintyError, parse_uncertainty
+
+    try:
+        uncertainty = parse_uncertainty(data["uncertainty"], arm.n) if "uncertainty" in data else None
+    except UncertaintyError as exc:
+        raise ConfigError(exc.where, exc.reason) from None
+    return Config(arm=arm, tasks=tasks, pinv=pinv, source=source, loops=loops, excite=excite,
+                  uncertainty=uncertainty)
 
 
 def _excite(table, arm: Arm) -> ExciteLimits:

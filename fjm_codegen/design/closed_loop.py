@@ -126,13 +126,15 @@ class ClosedLoop:
             g[:] = (override[0].k, override[0].C1, override[1].k, override[1].C1)
         return g
 
-    def _options(self) -> dict:
+    def _options(self, seed: int | None = None, encoder_noise: float = 0.0) -> dict:
         sc = self.scenario
         if sc.sample_rate is None:
             return dict(step=self.step)
-        return dict(rate=None if sc.loop.model else sc.loop.rate, loop=sc.loop.model, substeps=self.substeps)
+        return dict(rate=None if sc.loop.model else sc.loop.rate, loop=run_loop(sc.loop.model, encoder_noise),
+                    substeps=self.substeps, seed=seed)
 
-    def evaluate(self, gains, theta=None, workers: int = 2) -> tuple[np.ndarray, np.ndarray]:
+    def evaluate(self, gains, theta=None, workers: int = 2, *, seed: int | None = None,
+                 encoder_noise: float = 0.0) -> tuple[np.ndarray, np.ndarray]:
         """Run the closed loop at many points in compiled code.
 
         Parameters
@@ -140,9 +142,15 @@ class ClosedLoop:
         gains : array (N, 4) or (4,)
             ``[k_slow, C1_slow, k_fast, C1_fast]`` per run.
         theta : array (N, n_theta) or (n_theta,), optional
-            Plant scale factors per run (default: the plant as configured).
+            Plant scale factors per run, optionally followed by unknown motor
+            friction (:func:`fjm_codegen.model.plant.full_theta`; default: the plant as configured).
         workers : int
             Threads that share the runs.
+        seed : int, optional
+            Noise seed of the first run (run ``i`` uses ``seed + i``; default: the loop model's).
+        encoder_noise : float
+            White noise (rad) on the measured angles on top of the loop model's; the controller is
+            still the one built for the loop model (see :func:`run_loop`).
 
         Returns
         -------
@@ -154,7 +162,7 @@ class ClosedLoop:
             raise ValueError("gains must have 4 columns: k_slow, C1_slow, k_fast, C1_fast")
         x0 = None if self.scenario.x0 is None else np.asarray(self.scenario.x0, dtype=float)
         return self.engine.batch(self._p(gains), theta, y0=x0, horizon=self.scenario.horizon, workers=workers,
-                                 **self._options())
+                                 **self._options(seed, encoder_noise))
 
     def _p(self, gains: np.ndarray) -> np.ndarray:
         """The engine's ``p`` for rows of gains: a law with a payload input is told none (zeros appended)."""
@@ -209,6 +217,19 @@ class ClosedLoop:
                 out = ca.jacobian(xk, b.x)
             self._cache["jacobian"] = ca.Function("stability_jacobian", [b.x, b.t, b.p], [out])
         return self._cache["jacobian"]
+
+
+def run_loop(loop: LoopModel | None, encoder_noise: float = 0.0) -> LoopModel | None:
+    """The loop model a run sees when its angles carry ``encoder_noise`` (rad) more white noise.
+
+    The two independent noises add as one of standard deviation ``sqrt(noise^2 + encoder_noise^2)``. Only the
+    run sees it: the controller stays the one built for ``loop``.
+    """
+    if loop is None or not encoder_noise:
+        return loop
+    import dataclasses
+
+    return dataclasses.replace(loop, noise=math.hypot(loop.noise, encoder_noise))
 
 
 def _rk4(f, t, x, h):

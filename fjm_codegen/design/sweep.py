@@ -20,7 +20,9 @@ import numpy as np
 from tqdm import tqdm
 
 from fjm_codegen.config.schema import Config, Gains
-from fjm_codegen.design.closed_loop import METRICS, UNCERTAIN, closed_loop
+from fjm_codegen.config.uncertainty import Uncertainty
+from fjm_codegen.design.closed_loop import METRICS, closed_loop
+from fjm_codegen.model.plant import full_theta, nominal_theta, sample_plants
 from fjm_codegen.progress import progress_enabled
 from fjm_codegen.sim.scenario import Scenario
 from fjm_codegen.sim.verdict import VERDICTS, classify_rows, reachability, task_scale
@@ -213,10 +215,26 @@ class SweepResult:
 # ---------------------------------------------------------------- running
 
 
-def _evaluate_chunk(spec: Scenario, gains: np.ndarray, theta: np.ndarray, workers: int):
-    """Evaluate one chunk of runs (also the task a Dask worker runs)."""
+def _evaluate_chunk(spec: Scenario, gains: np.ndarray, theta: np.ndarray, workers: int, seeds=None,
+                    encoder_noise: float = 0.0):
+    """Evaluate one chunk of runs (also the task a Dask worker runs).
+
+    With ``seeds`` (one noise seed per run) the chunk is run in pieces of consecutive seeds, since the engine
+    gives run ``i`` of a batch the seed ``seed + i``.
+    """
     loop = closed_loop(spec)
-    metrics, x_final = loop.evaluate(gains, theta, workers=workers)
+    if seeds is None:
+        metrics, x_final = loop.evaluate(gains, theta, workers=workers, encoder_noise=encoder_noise)
+        return metrics, loop.diverged(metrics, x_final)
+    seeds = np.asarray(seeds, dtype=np.int64)
+    breaks = np.flatnonzero(np.diff(seeds) != 1) + 1
+    metrics, x_final = [], []
+    for idx in np.split(np.arange(len(seeds)), breaks):
+        m, xf = loop.evaluate(gains[idx], theta[idx], workers=workers, seed=int(seeds[idx[0]]),
+                              encoder_noise=encoder_noise)
+        metrics.append(m)
+        x_final.append(xf)
+    metrics, x_final = np.vstack(metrics), np.vstack(x_final)
     return metrics, loop.diverged(metrics, x_final)
 
 
@@ -227,7 +245,8 @@ def _chunks(count: int, workers: int, target: int = 20) -> list[slice]:
 
 
 def evaluate_points(spec: Scenario, gains: np.ndarray, theta: np.ndarray | None = None, *, workers: int = 2,
-                    scheduler=None, progress: bool = True, desc: str = "runs") -> tuple[np.ndarray, np.ndarray]:
+                    scheduler=None, progress: bool = True, desc: str = "runs", seeds=None,
+                    encoder_noise: float = 0.0) -> tuple[np.ndarray, np.ndarray]:
     """Run the closed loop of ``spec`` at many points; returns ``(metrics, diverged)``.
 
     Parameters
@@ -235,7 +254,12 @@ def evaluate_points(spec: Scenario, gains: np.ndarray, theta: np.ndarray | None 
     gains : array (N, 4)
         ``[k_slow, C1_slow, k_fast, C1_fast]`` per run.
     theta : array (N, n_theta), optional
-        Plant scale factors (see :data:`fjm_codegen.design.closed_loop.UNCERTAIN`).
+        Plant scale factors (see :data:`fjm_codegen.design.closed_loop.UNCERTAIN`), optionally followed
+        by unknown motor friction (:func:`fjm_codegen.model.plant.full_theta`).
+    seeds : array (N,) of int, optional
+        Noise seed per run (:attr:`fjm_codegen.model.plant.PlantSamples.seeds`); default: the loop's.
+    encoder_noise : float
+        Extra white noise (rad) on the measured angles (see :func:`fjm_codegen.design.closed_loop.run_loop`).
     workers : int
         Threads per chunk (locally, and on each Dask worker).
     scheduler : str or distributed.Client, optional
@@ -246,8 +270,9 @@ def evaluate_points(spec: Scenario, gains: np.ndarray, theta: np.ndarray | None 
     """
     gains = np.atleast_2d(np.asarray(gains, dtype=float))
     count = gains.shape[0]
-    loop_theta = len(UNCERTAIN) * spec.config.arm.n
-    theta = np.ones((count, loop_theta)) if theta is None else np.asarray(theta, dtype=float)
+    n = spec.config.arm.n
+    theta = np.tile(nominal_theta(n), (count, 1)) if theta is None else full_theta(np.atleast_2d(theta), n)
+    seeds = None if seeds is None else np.asarray(seeds, dtype=np.int64)
     metrics = np.empty((count, len(METRICS)))
     diverged = np.empty(count, dtype=bool)
     slices = _chunks(count, workers)
@@ -256,7 +281,8 @@ def evaluate_points(spec: Scenario, gains: np.ndarray, theta: np.ndarray | None 
         if scheduler is None:
             closed_loop(spec)  # compile before the bar starts moving
             for sl in slices:
-                metrics[sl], diverged[sl] = _evaluate_chunk(spec, gains[sl], theta[sl], workers)
+                metrics[sl], diverged[sl] = _evaluate_chunk(spec, gains[sl], theta[sl], workers,
+                                                            None if seeds is None else seeds[sl], encoder_noise)
                 bar.update(sl.stop - sl.start)
         else:
             from distributed import Client, as_completed
@@ -269,7 +295,8 @@ def evaluate_points(spec: Scenario, gains: np.ndarray, theta: np.ndarray | None 
                 except (ValueError, OSError, TimeoutError) as exc:
                     raise GridError(f"--scheduler: cannot connect to {scheduler!r} ({exc})") from None
             try:
-                futures = {client.submit(_evaluate_chunk, spec, gains[sl], theta[sl], workers, pure=False): sl
+                futures = {client.submit(_evaluate_chunk, spec, gains[sl], theta[sl], workers,
+                                         None if seeds is None else seeds[sl], encoder_noise, pure=False): sl
                            for sl in slices}
                 for future in as_completed(futures):
                     sl = futures[future]
@@ -287,7 +314,8 @@ def evaluate_points(spec: Scenario, gains: np.ndarray, theta: np.ndarray | None 
 GRID_FIELDS = {"horizon", "rate", "loop", "plant", "step", "gains"}
 
 
-def run_sweep(scenario: Scenario, k_values, c1_values, *, monte_carlo: int = 0, uncertainty: float = 0.1,
+def run_sweep(scenario: Scenario, k_values, c1_values, *, monte_carlo: int = 0,
+              uncertainty: float | Uncertainty = 0.1,
               seed: int = 0, workers: int = 2, scheduler=None, progress: bool = True) -> SweepResult:
     """Sweep the slow gains of the scenario's task over the grid ``k_values x c1_values``.
 
@@ -301,15 +329,18 @@ def run_sweep(scenario: Scenario, k_values, c1_values, *, monte_carlo: int = 0, 
     k_values, c1_values : sequence of float
         Grid of the slow constraint gain (> 0) and violation gain (< 0).
     monte_carlo : int
-        If > 0, also run each grid point on this many plants whose parameters
-        (:data:`fjm_codegen.design.closed_loop.UNCERTAIN`, each link separately) are
-        scaled by independent factors uniform in ``[1 - uncertainty, 1 + uncertainty]``.
+        If > 0, also run each grid point on this many plants drawn by
+        :func:`fjm_codegen.model.plant.sample_plants` from ``uncertainty``
+        (parameters scaled per link, unknown motor friction, encoder noise).
         The controller keeps the nominal parameters. The same plants are used at
         every grid point.
-    uncertainty : float
-        Relative half-width of the perturbation, in [0, 1).
+    uncertainty : float or Uncertainty
+        The description of what the controller does not know
+        (:class:`fjm_codegen.config.uncertainty.Uncertainty`); a number ``U`` is
+        every parameter ``±U`` and nothing else.
     seed : int
-        Seed of the plant perturbations.
+        The first plant-sample number: the plants are samples ``seed`` to
+        ``seed + monte_carlo - 1`` (``simulate --plant-sample``).
     workers, scheduler, progress :
         See :func:`evaluate_points`.
     Raises
@@ -323,8 +354,12 @@ def run_sweep(scenario: Scenario, k_values, c1_values, *, monte_carlo: int = 0, 
     task_obj = config.task(task)
     k_values = np.atleast_1d(np.asarray(k_values, dtype=float))
     c1_values = np.atleast_1d(np.asarray(c1_values, dtype=float))
-    _check(k_values, c1_values, horizon, scenario.sample_rate, scenario.numerics.step, monte_carlo, uncertainty,
-           task_obj.kind)
+    if not isinstance(uncertainty, Uncertainty):
+        if not 0 <= uncertainty < 1:
+            raise GridError(f"--uncertainty: must lie in [0, 1), got {uncertainty:g}")
+        uncertainty = Uncertainty.relative(config.arm.n, uncertainty)
+    _check(k_values, c1_values, horizon, scenario.sample_rate, scenario.numerics.step, monte_carlo,
+           uncertainty.largest_relative, task_obj.kind)
     fast = scenario.fast_default or task_obj.fast
     if fast.k <= 0 or fast.C1 >= 0:
         raise GridError(f"--fast-k/--fast-c1: need k > 0 and C1 < 0, got k={fast.k:g}, C1={fast.C1:g}")
@@ -338,13 +373,13 @@ def run_sweep(scenario: Scenario, k_values, c1_values, *, monte_carlo: int = 0, 
     table = _table(kk, cc, metrics, diverged, judge)
     columns = COLUMNS
     if monte_carlo:
-        rng = np.random.default_rng(seed)
-        n_theta = len(UNCERTAIN) * config.arm.n
-        plants = 1.0 + uncertainty * rng.uniform(-1.0, 1.0, size=(monte_carlo, n_theta))
+        plants = sample_plants(uncertainty, monte_carlo, seed)
         mc_gains = np.repeat(gains, monte_carlo, axis=0)
-        mc_theta = np.tile(plants, (gains.shape[0], 1))
+        mc_theta = np.tile(plants.theta, (gains.shape[0], 1))
         mc_metrics, mc_div = evaluate_points(spec, mc_gains, mc_theta, workers=workers, scheduler=scheduler,
-                                             progress=progress, desc=f"monte-carlo {task}")
+                                             progress=progress, desc=f"monte-carlo {task}",
+                                             seeds=np.tile(plants.seeds, gains.shape[0]),
+                                             encoder_noise=plants.encoder_noise)
         err = np.where(mc_div, np.nan, mc_metrics[:, METRICS.index("error")]).reshape(-1, monte_carlo)
         table.update(_statistics(err))
         flagged = np.array([v != "ok" for v in judge(mc_metrics)]).reshape(-1, monte_carlo)
@@ -353,7 +388,8 @@ def run_sweep(scenario: Scenario, k_values, c1_values, *, monte_carlo: int = 0, 
     built = closed_loop(spec)
     return SweepResult(task=task, kind=task_obj.kind, horizon=float(horizon), k_values=k_values,
                        c1_values=c1_values, table=table, fast=fast, rate=spec.sample_rate, step=built.step,
-                       monte_carlo=monte_carlo, uncertainty=uncertainty if monte_carlo else 0.0, columns=columns,
+                       monte_carlo=monte_carlo, uncertainty=uncertainty.largest_relative if monte_carlo else 0.0,
+                       columns=columns,
                        loop=loop.name if loop else None)
 
 

@@ -3,26 +3,63 @@
 This is the system that is simulated: 4n states, never the reduced slow/fast
 models, which exist only inside the controller. Its parameters can be scaled
 by a vector ``theta`` (one factor per link for each entry of :data:`UNCERTAIN`),
-which Monte-Carlo runs use; ``theta = 1`` is the arm as configured. The plant
-may be a different arm from the one the controller was designed for
-(``--plant OTHER.toml``).
+which Monte-Carlo runs use; ``theta = 1`` is the arm as configured. With
+``unknown_friction=True`` (the loop engine's plant) ``theta`` carries after
+the scale factors the motor friction the controller does not know, one
+additive viscous and one Coulomb coefficient per joint (:data:`UNKNOWN`;
+:func:`nominal_theta` is the arm itself). The plant may be a different arm
+from the one the controller was designed for (``--plant OTHER.toml``).
+
+:func:`sample_plants` is the one sampler of perturbed plants: Monte-Carlo
+sweeps, the robust tuner, ``simulate --plant-sample`` and the robustness
+report all draw from it, driven by an
+:class:`~fjm_codegen.config.uncertainty.Uncertainty`.
 """
 
 from __future__ import annotations
 
-from dataclasses import replace
+from dataclasses import dataclass, replace
 
 import casadi as ca
+import numpy as np
 
 from fjm_codegen.config.schema import Arm
+from fjm_codegen.config.uncertainty import Uncertainty
 from fjm_codegen.model.linalg import spd_solve
 from fjm_codegen.model.planar import ArmModel, derive, joint_damping, motor_friction
 
 #: Plant parameters that ``theta`` scales, each with one factor per link, in this order.
 UNCERTAIN = ("mass", "com", "inertia", "motor_inertia", "stiffness")
+#: Motor friction the controller does not know, additive entries of ``theta`` after the scale factors (one per
+#: joint each, in this order): viscous (N m s/rad) and Coulomb (N m, smoothed as the arm's own).
+UNKNOWN = ("motor_viscous", "motor_coulomb")
 
 
-def plant_function(arm: Arm, payload: bool = False) -> ca.Function:
+def theta_size(n: int, unknown_friction: bool = True) -> int:
+    """Entries of ``theta`` for ``n`` links: the scale factors, and with ``unknown_friction`` the friction."""
+    return (len(UNCERTAIN) + (len(UNKNOWN) if unknown_friction else 0)) * n
+
+
+def nominal_theta(n: int, unknown_friction: bool = True) -> np.ndarray:
+    """``theta`` of the arm as configured: scale factors 1, unknown friction 0."""
+    return np.concatenate([np.ones(len(UNCERTAIN) * n), np.zeros(len(UNKNOWN) * n if unknown_friction else 0)])
+
+
+def full_theta(theta, n: int) -> np.ndarray:
+    """``theta`` rows with the unknown friction: rows of scale factors alone get zero friction appended.
+
+    ``theta`` is (len(UNCERTAIN) n,), (theta_size(n),) or rows of either; other sizes are a ValueError.
+    """
+    theta = np.asarray(theta, dtype=float)
+    short, full = theta_size(n, False), theta_size(n)
+    if theta.shape[-1] == short:
+        theta = np.concatenate([theta, np.zeros(theta.shape[:-1] + (full - short,))], axis=-1)
+    if theta.shape[-1] != full:
+        raise ValueError(f"theta must have {short} or {full} entries, got {theta.shape[-1]}")
+    return theta
+
+
+def plant_function(arm: Arm, payload: bool = False, unknown_friction: bool = False) -> ca.Function:
     """``(x, u, theta[, payload]) -> x'`` for ``x = [q_link, dq_link, q_motor, dq_motor]``.
 
     Link side: ``D q'' + C q' + G = K (q_m - q) + D_j (q_m' - q')``; motor side:
@@ -39,9 +76,13 @@ def plant_function(arm: Arm, payload: bool = False) -> ca.Function:
     kg m^2): a rigid body fixed to the last link, derived as symbols
     (:func:`fjm_codegen.model.planar.derive`; ``theta`` does not scale it). Without it
     the Function is the arm alone, exactly as before payloads existed.
+
+    ``unknown_friction=True`` appends to ``theta`` the motor friction of
+    :data:`UNKNOWN` (``2 n`` entries: viscous ``b_i``, then Coulomb ``f_i``),
+    added to the arm's own: ``b_i dq_m,i + f_i tanh(dq_m,i / coulomb_smoothing)``.
     """
     n = arm.n
-    theta = ca.SX.sym("theta", len(UNCERTAIN) * n)
+    theta = ca.SX.sym("theta", theta_size(n, unknown_friction))
     scale = {name: [theta[j * n + i] for i in range(n)] for j, name in enumerate(UNCERTAIN)}
     scaled = replace(arm, **{name: tuple(getattr(arm, name)[i] * scale[name][i] for i in range(n))
                              for name in ("mass", "com", "inertia")})
@@ -59,6 +100,10 @@ def plant_function(arm: Arm, payload: bool = False) -> ca.Function:
         spring = spring + damping
     ddq = spd_solve(model.D, spring - ca.mtimes(model.C, dq) - model.G)
     friction = motor_friction(arm, dq_m)
+    if unknown_friction:
+        base = len(UNCERTAIN) * n
+        extra = theta[base:base + n] * dq_m + theta[base + n:base + 2 * n] * ca.tanh(dq_m / arm.coulomb_smoothing)
+        friction = extra if friction is None else friction + extra
     ddq_m = (u - spring if friction is None else u - spring - friction) / J
     dx = ca.cse(ca.vertcat(dq, ddq, dq_m, ddq_m))
     if payload:
@@ -71,3 +116,67 @@ def plant_rhs(model: ArmModel) -> ca.Function:
     f = plant_function(model.arm)
     x, u = ca.SX.sym("x", 4 * model.n), ca.SX.sym("u", model.n)
     return ca.Function("plant", [x, u], [f(x, u, ca.DM.ones(len(UNCERTAIN) * model.n))], ["x", "u"], ["dx"])
+
+
+# ---------------------------------------------------------------- sampled plants
+
+
+@dataclass(frozen=True)
+class PlantSamples:
+    """Perturbed plants drawn by :func:`sample_plants`, one row each.
+
+    Attributes
+    ----------
+    seeds : array (N,) of int
+        The plant-sample number of each row (``simulate --plant-sample SEED`` runs that one plant); it is also
+        the seed of the row's encoder noise.
+    theta : array (N, theta_size(n))
+        Scale factors and unknown motor friction (:func:`plant_function` with ``unknown_friction=True``).
+    payload : array (N,)
+        Unknown point mass (kg) at the tip.
+    encoder_noise : float
+        White noise (rad) on every measured angle, on top of the loop's own.
+    """
+
+    seeds: np.ndarray
+    theta: np.ndarray
+    payload: np.ndarray
+    encoder_noise: float
+
+    def __len__(self) -> int:
+        return len(self.seeds)
+
+
+def sample_plant(uncertainty: Uncertainty, seed: int) -> tuple[np.ndarray, float]:
+    """Plant sample number ``seed``: ``(theta, payload mass)``, drawn from ``numpy.random.default_rng(seed)``.
+
+    Each parameter of :data:`UNCERTAIN` of link ``i`` is scaled by a factor uniform in ``[1 - b_i, 1 + b_i]``
+    (``b`` the bound of :class:`~fjm_codegen.config.uncertainty.Uncertainty`), each joint's unknown viscous and
+    Coulomb friction is uniform in its range, and the payload is uniform in its range. The numbers are drawn in
+    that order, always all of them, so a sample does not change when another bound does.
+    """
+    if seed < 0:
+        raise ValueError(f"plant sample numbers are >= 0, got {seed}")
+    n = uncertainty.n
+    rng = np.random.default_rng(int(seed))
+    unit = rng.uniform(-1.0, 1.0, size=(len(UNCERTAIN), n))
+    bounds = np.array([getattr(uncertainty, key) for key in UNCERTAIN])
+    scale = 1.0 + bounds * unit
+    friction = []
+    for key in UNKNOWN:
+        ranges = np.array(getattr(uncertainty, key))
+        friction.append(ranges[:, 0] + (ranges[:, 1] - ranges[:, 0]) * rng.uniform(0.0, 1.0, size=n))
+    lo, hi = uncertainty.payload
+    payload = lo + (hi - lo) * rng.uniform(0.0, 1.0)
+    return np.concatenate([scale.ravel(), *friction]), float(payload)
+
+
+def sample_plants(uncertainty: Uncertainty, count: int, seed: int = 0) -> PlantSamples:
+    """``count`` plants: the plant samples ``seed, seed + 1, ..., seed + count - 1`` (see :func:`sample_plant`)."""
+    if count < 0:
+        raise ValueError(f"count must be >= 0, got {count}")
+    seeds = np.arange(int(seed), int(seed) + int(count))
+    rows = [sample_plant(uncertainty, int(s)) for s in seeds]
+    theta = np.array([r[0] for r in rows]).reshape(len(rows), theta_size(uncertainty.n))
+    return PlantSamples(seeds=seeds, theta=theta, payload=np.array([r[1] for r in rows]),
+                        encoder_noise=uncertainty.encoder_noise)

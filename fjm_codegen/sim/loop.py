@@ -6,7 +6,8 @@ effect added here applies everywhere. An engine is the C text of
 ``templates/loop_engine.c.j2`` filled with three printed pieces:
 
 - the plant (:func:`fjm_codegen.model.plant.plant_function`: full 4n-state model,
-  parameters scaled by ``theta``; its arm may differ from the controller's);
+  parameters scaled by ``theta``, which also carries motor friction the
+  controller does not know; its arm may differ from the controller's);
 - a controller: a generated controller source (gains baked in, any ``real``),
   or a printed CasADi Function ``(t, x, xi, p[, r]) -> (u, dxi)`` such as the
   law with its gains (and payload) as the parameter ``p``
@@ -68,7 +69,7 @@ from fjm_codegen.config.expressions import to_casadi
 from fjm_codegen.config.schema import Arm, LoopModel, Task
 from fjm_codegen.model.constraints import servo_constraint
 from fjm_codegen.model.planar import ArmModel
-from fjm_codegen.model.plant import UNCERTAIN, plant_function
+from fjm_codegen.model.plant import full_theta, nominal_theta, plant_function, theta_size
 
 #: Largest RK4 sub-step (s) of the plant between samples. The plant alone is not
 #: stiff; its fastest modes are the joint oscillations near 300 rad/s for the
@@ -237,11 +238,11 @@ class Engine:
             raise ValueError("give exactly one of controller and source")
         n = plant_arm.n
         self.n, self.nx = n, 4 * n
-        self.n_theta = len(UNCERTAIN) * n
+        self.n_theta = theta_size(n)  # scale factors, unknown friction (rows without friction get zeros)
         self.payload = bool(payload)
         self._tmp = tempfile.TemporaryDirectory(prefix="fjm-loop-")
         build = Path(self._tmp.name)
-        plant_f = plant_function(plant_arm, payload=self.payload)
+        plant_f = plant_function(plant_arm, payload=self.payload, unknown_friction=True)
         plant_in = ["x", "u", "theta", "payload"] if self.payload else ["x", "u", "theta"]
         plant_body, plant_work = print_body(plant_f, c_array_names(plant_f, plant_in), ["dx"], "double")
         err_in = ["t", "x", "r"] if task_error.n_in() == 3 else ["t", "x"]
@@ -345,7 +346,7 @@ class Engine:
         return np.ascontiguousarray(np.concatenate([p, [0.0]]))
 
     def _theta(self, theta) -> np.ndarray:
-        theta = np.ones(self.n_theta) if theta is None else np.asarray(theta, dtype=float).reshape(-1)
+        theta = nominal_theta(self.n) if theta is None else full_theta(np.ravel(theta), self.n)
         if theta.size != self.n_theta:
             raise ValueError(f"theta must have {self.n_theta} entries, got {theta.size}")
         return np.ascontiguousarray(np.concatenate([theta, [0.0]]))
@@ -482,7 +483,7 @@ class Engine:
         count = p.shape[0]
         if p.shape[1] != self.np:
             raise ValueError(f"controller parameters must have {self.np} columns")
-        theta = np.ones((count, self.n_theta)) if theta is None else np.asarray(theta, dtype=float)
+        theta = nominal_theta(self.n) if theta is None else full_theta(np.atleast_2d(theta), self.n)
         theta = np.broadcast_to(np.atleast_2d(theta), (count, self.n_theta))
         pp = np.ascontiguousarray(np.hstack([p, np.zeros((count, 1))]))
         th = np.ascontiguousarray(np.hstack([theta, np.zeros((count, 1))]))
