@@ -44,6 +44,27 @@ written to --out is the input config with the task's tuned gains (and with
 --loop the fast law) replaced; the command printed last regenerates the C
 that was tuned (with --loop NAME the stateful controller for that loop).
 
+robust tuning (--monte-carlo N, needs --loop NAME): all four gains and the
+loop's disturbance bandwidth (within --bandwidth-bounds, default 0.5x to 8x
+the configured one, at most a quarter of the rate) for N plants drawn from the
+config's [uncertainty] table (--uncertainty U: every parameter +/-U; plant
+samples --seed .. --seed+N-1, each reproduced by simulate --plant-sample).
+Each run starts from rest and lasts --horizon (default 10 s); the cost is the
+--percentile (default 95) of the steady error, the largest task error over the
+second half of the run, over the plants. A controller is feasible when on every
+plant the verdict is ok, no controller call returns an error status and no
+torque rides the limit for more than --max-saturation s. Search: the
+configured controller; --grid bandwidths; a --grid x --grid lattice of the fast
+gains; one of the slow gains and its diagonal; Nelder-Mead over all four gains
+(--max-evaluations controllers, default 40); the bandwidths again. Every stage
+runs its controllers x plants as one batch on --workers threads, or on a Dask
+cluster with --scheduler tcp://HOST:PORT. The config written to --out has the
+task's gains and [loop.NAME] disturbance_bandwidth replaced.
+CSV columns of a robust --log: k, c1, k_fast, c1_fast, bandwidth (Hz), cost
+(the percentile's steady error, m; empty if infeasible), percentile_error,
+median, worst (m), peak_torque (N m), saturation_time (s), the largest over
+the plants; feasible (0/1); reason.
+
 CSV columns (--log): k, c1 (slow gains); k_fast, c1_fast (fast gains);
 cost (empty if infeasible); tracking, torque (the two terms, unweighted);
 error (at the horizon); saturation_time (s at the limit); stability (< 0:
@@ -97,6 +118,13 @@ def cmd_tune(args) -> int:
     source = Path(args.config) if args.config else preset_path("paper")
     if args.workers < 1:
         raise UsageError(f"--workers: must be at least 1, got {args.workers}")
+    if args.monte_carlo is not None:
+        return _robust(args, cfg, task, loop, plant, source)
+    for option in ("uncertainty", "percentile", "scheduler", "bandwidth_bounds", "seed"):
+        if getattr(args, option) is not None:
+            raise UsageError(f"--{option.replace('_', '-')}: only with --monte-carlo N (robust tuning)")
+    args.grid = 9 if args.grid is None else args.grid
+    args.max_evaluations = 150 if args.max_evaluations is None else args.max_evaluations
     try:
         from fjm_codegen.design.tune import LOOP_HORIZON
 
@@ -126,6 +154,51 @@ def cmd_tune(args) -> int:
     return 0
 
 
+def _robust(args, cfg, task, loop, plant, source) -> int:
+    """``tune --monte-carlo N``: the robust controller of a loop for an ensemble of plants."""
+    from fjm_codegen.cli.common import UsageError, uncertainty_of
+    from fjm_codegen.config.write import write_text
+    from fjm_codegen.design.sweep import GridError
+    from fjm_codegen.design.tune import ROBUST_HORIZON, TuneError, robust_config_text, robust_tune
+
+    if loop is None:
+        raise UsageError("--monte-carlo: robust tuning runs in a loop model: give --loop NAME")
+    if plant is not None:
+        raise UsageError("--plant: robust tuning samples its plants from [uncertainty]; leave --plant out")
+    if args.monte_carlo < 1:
+        raise UsageError(f"--monte-carlo: must be at least 1, got {args.monte_carlo}")
+    if args.torque_weight is not None or args.allow_worse_tracking:
+        raise UsageError("--torque-weight/--allow-worse-tracking: robust tuning's cost is a percentile of the "
+                         "steady error; leave them out")
+    uncertainty = uncertainty_of(args, cfg)
+    horizon = args.horizon if args.horizon is not None else ROBUST_HORIZON
+    try:
+        scenario = grid_scenario(cfg, task, horizon=horizon, fast=_fast(args, cfg, task), step=args.step, loop=loop)
+        result = robust_tune(
+            scenario, uncertainty, monte_carlo=args.monte_carlo,
+            percentile=95.0 if args.percentile is None else args.percentile, seed=args.seed or 0,
+            k_bounds=_bounds(args.k_bounds, "--k-bounds"), c1_bounds=_bounds(args.c1_bounds, "--c1-bounds"),
+            fast_k_bounds=None if args.fast_k_bounds is None else _bounds(args.fast_k_bounds, "--fast-k-bounds"),
+            fast_c1_bounds=None if args.fast_c1_bounds is None else _bounds(args.fast_c1_bounds, "--fast-c1-bounds"),
+            bandwidth_bounds=None if args.bandwidth_bounds is None else _bounds(args.bandwidth_bounds,
+                                                                                "--bandwidth-bounds"),
+            grid=4 if args.grid is None else args.grid,
+            max_evaluations=40 if args.max_evaluations is None else args.max_evaluations,
+            max_saturation=args.max_saturation, workers=args.workers, scheduler=args.scheduler,
+            progress=not args.quiet)
+    except (TuneError, GridError) as exc:
+        raise UsageError(str(exc)) from None
+    print(result.summary())
+    out = Path(args.out)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    write_text(out, robust_config_text(source, result))
+    print(f"{args.out}: config with the robust gains and bandwidth; regenerate the stateful controller for the "
+          f"loop {args.loop} with: {generate_command(args, task)}")
+    if args.log:
+        print(f"{result.to_csv(args.log)}: {len(result.history)} controllers (CSV)")
+    return 0
+
+
 def register(subparsers, common) -> None:
     p = subparsers.add_parser("tune", help="tune the slow gains k, C1 (with --loop all four gains) and write "
                                            "them back as a config",
@@ -151,9 +224,22 @@ def register(subparsers, common) -> None:
                         "2 sqrt(mu) rate / 100 : 2 sqrt(mu) rate, see below)")
     p.add_argument("--fast-c1-bounds", default=None,
                    help="with --loop: search range of the fast C1, LO:HI (default: the negatives of the fast k's)")
-    p.add_argument("--grid", type=int, default=9, help="lattice points per axis of the global stage (default: 9)")
-    p.add_argument("--max-evaluations", type=int, default=150,
-                   help="closed-loop runs of the local stage (default: 150)")
+    p.add_argument("--grid", type=int, default=None,
+                   help="lattice points per axis of the global stage (default: 9; robust: 4)")
+    p.add_argument("--max-evaluations", type=int, default=None,
+                   help="closed-loop runs of the local stage (default: 150; robust: 40 controllers)")
+    p.add_argument("--monte-carlo", type=int, default=None, metavar="N",
+                   help="robust tuning (with --loop): the cost is a percentile of the steady error over N plants "
+                        "drawn from [uncertainty] (see below)")
+    from fjm_codegen.cli.sweep import add_uncertainty_option
+
+    add_uncertainty_option(p)
+    p.add_argument("--percentile", type=float, default=None,
+                   help="robust: percentile of the steady error over the plants that is minimised (default: 95)")
+    p.add_argument("--seed", type=int, default=None, help="robust: first plant-sample number (default: 0)")
+    p.add_argument("--bandwidth-bounds", default=None,
+                   help="robust: range of the disturbance bandwidth in Hz, LO:HI (default: 0.5x to 8x the loop's)")
+    p.add_argument("--scheduler", help="robust: Dask scheduler address (tcp://HOST:PORT); default: run locally")
     p.add_argument("--out", default="tuned.toml", help="config to write (default: tuned.toml)")
     p.add_argument("--log", default=None, help="write every evaluation as CSV (columns below)")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
