@@ -163,6 +163,12 @@ def register(subparsers, common) -> None:
                    help="with --payload: the arm picks it up at T s (default: it carries it from the start)")
     p.add_argument("--payload-untold", action="store_true",
                    help="with --payload: the controller's p[] payload stays zero (it is not told)")
+    p.add_argument("--plant-sample", type=int, default=None, metavar="SEED",
+                   help="run plant sample SEED of the config's [uncertainty] (its parameters, unknown friction and "
+                        "encoder noise): member SEED-S of a sweep/tune --monte-carlo ensemble with --seed S")
+    from fjm_codegen.cli.sweep import add_uncertainty_option
+
+    add_uncertainty_option(p)
     p.add_argument("--out", default=None, help="write the trajectory as CSV (columns below)")
     p.add_argument("--plot", default=None, help="write a PNG of error, angles (or rates) and torques")
     values_may_be_negative(p)
@@ -242,8 +248,9 @@ def run(args) -> int:
     if loop is not None and args.rate is None and args.output_dt is None and loop.rate * args.horizon > MAX_ROWS:
         raise UsageError(f"--output-dt: {args.horizon:g} s at {loop.rate:g} Hz gives more than {MAX_ROWS:.0e} rows")
     reference, payload = _signals(args, cfg, task)
+    sample = _plant_sample(args, cfg, loop)
     # IntegrationGaveUp: exit 1, one line
-    result = _run(args, cfg, name, controller, rate, loop, plant, dropout, reference, payload)
+    result = _run(args, cfg, name, controller, rate, loop, plant, dropout, reference, payload, sample)
     if payload is not None:
         told = result.info["payload"]["told"]
         when = f"from t = {args.payload_at:g} s" if args.payload_at is not None else "from the start"
@@ -314,11 +321,40 @@ def _signals(args, cfg, task):
     return reference, payload
 
 
-def _run(args, cfg, name, controller, rate, loop, plant, dropout, reference=None, payload=None):
+def _plant_sample(args, cfg, loop) -> dict:
+    """The scenario fields of ``--plant-sample SEED``: the plant's ``theta``, its encoder noise and noise seed."""
+    import sys
+
+    from fjm_codegen.cli.common import PROG, UsageError, uncertainty_of
+
+    if args.plant_sample is None:
+        if args.uncertainty is not None:
+            raise UsageError("--uncertainty: only with --plant-sample SEED")
+        return {}
+    if args.plant_sample < 0:
+        raise UsageError(f"--plant-sample: plant sample numbers are >= 0, got {args.plant_sample}")
+    if args.backend != "c":
+        raise UsageError("--plant-sample: runs on the compiled loop only (--backend c)")
+    if args.plant is not None:
+        raise UsageError("--plant-sample: perturbs the config's own arm; leave --plant out")
+    uncertainty = uncertainty_of(args, cfg)
+    if uncertainty.payload[1] > 0:
+        raise UsageError("--plant-sample: [uncertainty] payload is not sampled; leave it out and give --payload")
+    from fjm_codegen.model.plant import sample_plant
+
+    theta, _ = sample_plant(uncertainty, args.plant_sample)
+    print(f"{PROG}: note: plant sample {args.plant_sample}: {uncertainty.describe()}", file=sys.stderr)
+    fields = dict(theta=tuple(theta.tolist()))
+    if loop is not None:
+        fields.update(encoder_noise=uncertainty.encoder_noise, noise_seed=args.plant_sample)
+    return fields
+
+
+def _run(args, cfg, name, controller, rate, loop, plant, dropout, reference=None, payload=None, sample=None):
     from fjm_codegen.sim.simulate import simulate
 
     return simulate(cfg, name, controller, rate=rate, horizon=args.horizon, backend=args.backend,
                     pid_feedback=args.pid_feedback, substeps=args.substeps, output_dt=args.output_dt,
                     rtol=args.rtol, atol=args.atol, progress=args.backend == "numpy", loop=loop, plant=plant,
                     stateless=args.stateless, dropout=dropout, reference=reference, payload=payload,
-                    payload_at=args.payload_at, payload_told=not args.payload_untold)
+                    payload_at=args.payload_at, payload_told=not args.payload_untold, **(sample or {}))

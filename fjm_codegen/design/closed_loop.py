@@ -58,7 +58,7 @@ from fjm_codegen.sim.loop import (
     law_controller,
     task_error_function,
 )
-from fjm_codegen.sim.scenario import Scenario
+from fjm_codegen.sim.scenario import Scenario, run_loop
 
 #: Largest step (s) used even for slow fast-gains; measured accuracy bound, see module docstring.
 MAX_STEP = 2e-4
@@ -150,7 +150,7 @@ class ClosedLoop:
             Noise seed of the first run (run ``i`` uses ``seed + i``; default: the loop model's).
         encoder_noise : float
             White noise (rad) on the measured angles on top of the loop model's; the controller is
-            still the one built for the loop model (see :func:`run_loop`).
+            still the one built for the loop model (see :meth:`fjm_codegen.sim.scenario.Loop.run_model`).
 
         Returns
         -------
@@ -217,19 +217,6 @@ class ClosedLoop:
                 out = ca.jacobian(xk, b.x)
             self._cache["jacobian"] = ca.Function("stability_jacobian", [b.x, b.t, b.p], [out])
         return self._cache["jacobian"]
-
-
-def run_loop(loop: LoopModel | None, encoder_noise: float = 0.0) -> LoopModel | None:
-    """The loop model a run sees when its angles carry ``encoder_noise`` (rad) more white noise.
-
-    The two independent noises add as one of standard deviation ``sqrt(noise^2 + encoder_noise^2)``. Only the
-    run sees it: the controller stays the one built for ``loop``.
-    """
-    if loop is None or not encoder_noise:
-        return loop
-    import dataclasses
-
-    return dataclasses.replace(loop, noise=math.hypot(loop.noise, encoder_noise))
 
 
 def _rk4(f, t, x, h):

@@ -360,6 +360,9 @@ def run_sweep(scenario: Scenario, k_values, c1_values, *, monte_carlo: int = 0,
         uncertainty = Uncertainty.relative(config.arm.n, uncertainty)
     _check(k_values, c1_values, horizon, scenario.sample_rate, scenario.numerics.step, monte_carlo,
            uncertainty.largest_relative, task_obj.kind)
+    if monte_carlo and uncertainty.payload[1] > 0:
+        raise GridError("uncertainty.payload: Monte-Carlo sweeps do not sample a tip payload; leave it out "
+                        "(simulate --payload runs one)")
     fast = scenario.fast_default or task_obj.fast
     if fast.k <= 0 or fast.C1 >= 0:
         raise GridError(f"--fast-k/--fast-c1: need k > 0 and C1 < 0, got k={fast.k:g}, C1={fast.C1:g}")

@@ -145,11 +145,24 @@ class Loop:
         A loop model (rate, delay, encoders, velocity source, noise, torque effects); it sets the rate.
     dropout : (float, int) or None
         ``(t0, count)``: the ``count`` measurements from ``t0`` on are not finite.
+    encoder_noise : float
+        White noise (rad) on every measured angle on top of the loop model's, which the controller is not built
+        for (an uncertain plant's, :class:`fjm_codegen.config.uncertainty.Uncertainty`).
+    noise_seed : int or None
+        Seed of the run's measurement noise (default: the loop model's ``seed``).
     """
 
     rate: float | None = None
     model: LoopModel | None = None
     dropout: tuple[float, int] | None = None
+    encoder_noise: float = 0.0
+    noise_seed: int | None = None
+
+    def run_model(self) -> LoopModel | None:
+        """The loop model as the run sees it: with :attr:`encoder_noise` added to its noise (the two independent
+        white noises as one of standard deviation ``hypot(noise, encoder_noise)``); the controller stays the
+        one built for :attr:`model`."""
+        return run_loop(self.model, self.encoder_noise)
 
     @property
     def sample_rate(self) -> float | None:
@@ -197,6 +210,13 @@ class Output:
 
     dt: float | None = None
     progress: bool = False
+
+
+def run_loop(loop: LoopModel | None, encoder_noise: float = 0.0) -> LoopModel | None:
+    """``loop`` with ``encoder_noise`` (rad) more white noise on its measured angles (see :meth:`Loop.run_model`)."""
+    if loop is None or not encoder_noise:
+        return loop
+    return dataclasses.replace(loop, noise=math.hypot(loop.noise, encoder_noise))
 
 
 def _keywords() -> dict[str, tuple[str | None, str]]:

@@ -537,7 +537,8 @@ def _run_engine(sc: Scenario, task_obj: Task, eng: Engine, y0: np.ndarray, info:
         return _Rows(t, y, u, status, diverged_at), table
     stride = 1 if sc.output.dt is None else max(1, int(round(sc.output.dt * rate)))
     switch = Switch(at=plant.payload_at, p=p_after, payload=plant.payload) if switching else None
-    out = eng.run(y0, horizon=horizon, rate=rate, loop=sc.loop.model, substeps=num.substeps, theta=theta,
+    out = eng.run(y0, horizon=horizon, rate=rate, loop=sc.loop.run_model(), seed=sc.loop.noise_seed,
+                  substeps=num.substeps, theta=theta,
                   stride=stride, windows=default_windows(horizon), dropout=sc.loop.dropout,
                   p=p_before if switching else p_after, payload=load_before if switching else plant.payload,
                   reference=table, switch=switch)
