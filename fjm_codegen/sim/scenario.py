@@ -150,11 +150,19 @@ class Loop:
         for (an uncertain plant's, :class:`fjm_codegen.config.uncertainty.Uncertainty`).
     noise_seed : int or None
         Seed of the run's measurement noise (default: the loop model's ``seed``).
+    plant_delay : int or None
+        The true delay (samples, 0 to 3) with which the torque reaches the plant, when it differs from
+        the loop model's (which the controller is built for); None: the model's.
+    delay_jitter : bool
+        The torque reaches the plant ``plant_delay`` or ``plant_delay + 1`` samples late, drawn each
+        sample (probability 1/2, seeded by the loop's seed).
     """
 
     rate: float | None = None
     model: LoopModel | None = None
     dropout: tuple[float, int] | None = None
+    plant_delay: int | None = None
+    delay_jitter: bool = False
     encoder_noise: float = 0.0
     noise_seed: int | None = None
 

@@ -540,6 +540,7 @@ def _run_engine(sc: Scenario, task_obj: Task, eng: Engine, y0: np.ndarray, info:
     out = eng.run(y0, horizon=horizon, rate=rate, loop=sc.loop.run_model(), seed=sc.loop.noise_seed,
                   substeps=num.substeps, theta=theta,
                   stride=stride, windows=default_windows(horizon), dropout=sc.loop.dropout,
+                  plant_delay=sc.loop.plant_delay, delay_jitter=sc.loop.delay_jitter,
                   p=p_before if switching else p_after, payload=load_before if switching else plant.payload,
                   reference=table, switch=switch)
     metrics = out["metrics"]
