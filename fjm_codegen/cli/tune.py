@@ -46,9 +46,10 @@ that was tuned (with --loop NAME the stateful controller for that loop).
 
 robust tuning (--monte-carlo N, needs --loop NAME): all four gains and the
 loop's disturbance bandwidth (within --bandwidth-bounds, default 0.5x to 8x
-the configured one, at most a quarter of the rate) for N plants drawn from the
-config's [uncertainty] table (--uncertainty U: every parameter +/-U; plant
-samples --seed .. --seed+N-1, each reproduced by simulate --plant-sample).
+the configured one, at most a quarter of the rate; --k-bounds default
+0.5:500) for N plants drawn from the config's [uncertainty] table
+(--uncertainty U: every parameter +/-U; plant samples --seed .. --seed+N-1,
+each reproduced by simulate --plant-sample).
 Each run starts from rest and lasts --horizon (default 10 s); the cost is the
 --percentile (default 95) of the steady error, the largest task error over the
 second half of the run, over the plants. A controller is feasible when on every
@@ -124,6 +125,7 @@ def cmd_tune(args) -> int:
         if getattr(args, option) is not None:
             raise UsageError(f"--{option.replace('_', '-')}: only with --monte-carlo N (robust tuning)")
     args.grid = 9 if args.grid is None else args.grid
+    args.k_bounds = args.k_bounds or "0.5:50"
     args.max_evaluations = 150 if args.max_evaluations is None else args.max_evaluations
     try:
         from fjm_codegen.design.tune import LOOP_HORIZON
@@ -154,6 +156,10 @@ def cmd_tune(args) -> int:
     return 0
 
 
+#: Default --k-bounds of robust tuning: a stiffer slow loop than the nominal tuner's range holds pays off there.
+ROBUST_K_BOUNDS = "0.5:500"
+
+
 def _robust(args, cfg, task, loop, plant, source) -> int:
     """``tune --monte-carlo N``: the robust controller of a loop for an ensemble of plants."""
     from fjm_codegen.cli.common import UsageError, uncertainty_of
@@ -177,7 +183,8 @@ def _robust(args, cfg, task, loop, plant, source) -> int:
         result = robust_tune(
             scenario, uncertainty, monte_carlo=args.monte_carlo,
             percentile=95.0 if args.percentile is None else args.percentile, seed=args.seed or 0,
-            k_bounds=_bounds(args.k_bounds, "--k-bounds"), c1_bounds=_bounds(args.c1_bounds, "--c1-bounds"),
+            k_bounds=_bounds(args.k_bounds or ROBUST_K_BOUNDS, "--k-bounds"),
+            c1_bounds=_bounds(args.c1_bounds, "--c1-bounds"),
             fast_k_bounds=None if args.fast_k_bounds is None else _bounds(args.fast_k_bounds, "--fast-k-bounds"),
             fast_c1_bounds=None if args.fast_c1_bounds is None else _bounds(args.fast_c1_bounds, "--fast-c1-bounds"),
             bandwidth_bounds=None if args.bandwidth_bounds is None else _bounds(args.bandwidth_bounds,
@@ -216,7 +223,8 @@ def register(subparsers, common) -> None:
                         "the configured ones (tracking term and error at the horizon)")
     p.add_argument("--max-saturation", type=float, default=0.1,
                    help="longest time in s with a torque at the limit (default: 0.1)")
-    p.add_argument("--k-bounds", default="0.5:50", help="search range of the slow k, LO:HI (default: 0.5:50)")
+    p.add_argument("--k-bounds", default=None,
+                   help="search range of the slow k, LO:HI (default: 0.5:50; robust: 0.5:500)")
     p.add_argument("--c1-bounds", default="-1000:-1",
                    help="search range of the slow C1, LO:HI (default: -1000:-1)")
     p.add_argument("--fast-k-bounds", default=None,

@@ -1,0 +1,77 @@
+"""Robust tuning: ``tune --loop NAME --monte-carlo N`` lowers the percentile of the steady error over sampled
+plants, writes a config that ``generate`` accepts, and the written controller does on those plants what the
+tuner said (re-run independently through the compiled stateful C with its gains compiled in).
+
+Kept small: three plants, 3 s runs, a 2-point lattice and a few Nelder-Mead steps.
+"""
+from __future__ import annotations
+
+import csv
+import re
+
+import numpy as np
+import pytest
+
+from fjm_codegen.cli import main as cli
+from fjm_codegen.config import load
+
+PLANTS, HORIZON = 3, 3.0
+
+
+@pytest.fixture(scope="module")
+def tuned(tmp_path_factory):
+    out = tmp_path_factory.mktemp("robust")
+    import contextlib
+    import io
+
+    buf = io.StringIO()
+    with contextlib.redirect_stdout(buf):
+        code = cli.main(["tune", "--task", "ellipse", "--loop", "fci", "--monte-carlo", str(PLANTS),
+                         "--uncertainty", "0.1", "--horizon", str(HORIZON), "--grid", "2", "--max-evaluations", "6",
+                         "--seed", "2", "--out", str(out / "robust.toml"), "--log", str(out / "robust.csv"),
+                         "--quiet"])
+    assert code == 0
+    return out, buf.getvalue()
+
+
+def test_robust_tune_improves_the_percentile_over_its_start(tuned):
+    out, text = tuned
+    rows = list(csv.DictReader((out / "robust.csv").open()))
+    first, costs = rows[0], [float(r["cost"]) for r in rows if r["feasible"] == "1"]
+    start = float(first["percentile_error"])  # the configured controller (the paper's gains)
+    assert (float(first["k"]), float(first["c1"]), float(first["k_fast"]), float(first["c1_fast"])) == \
+        (5.0, -20.0, 10.0, -100.0)
+    best = min(costs)
+    assert best < 0.1 * start, (best, start)
+    # the printed robust line is the best feasible row
+    got = float(re.search(r"robust: .*steady error p95 ([0-9.e+-]+) m", text).group(1))
+    assert got == pytest.approx(best, rel=1e-2)
+    # the percentile is of the plants' errors: p95 of 3 values lies between the median and the worst
+    row = min((r for r in rows if r["feasible"] == "1"), key=lambda r: float(r["cost"]))
+    assert float(row["median"]) <= float(row["cost"]) <= float(row["worst"])
+
+
+def test_written_config_generates_and_keeps_its_promise(tuned, tmp_path, capsys):
+    """generate accepts robust.toml; the generated controller (gains compiled in), run by simulate on plant
+    samples 2..4, gives the steady errors whose p95 the tuner printed."""
+    out, text = tuned
+    cfg = load(out / "robust.toml")
+    task, loop = cfg.task("ellipse"), cfg.loop("fci")
+    row = min((r for r in csv.DictReader((out / "robust.csv").open()) if r["feasible"] == "1"),
+              key=lambda r: float(r["cost"]))
+    assert task.slow.k == pytest.approx(float(row["k"]), rel=1e-5)
+    assert task.fast.C1 == pytest.approx(float(row["c1_fast"]), rel=1e-5)
+    assert loop.disturbance_bandwidth == pytest.approx(float(row["bandwidth"]), rel=1e-5)
+    assert cli.main(["generate", "--config", str(out / "robust.toml"), "--task", "ellipse", "--loop", "fci",
+                     "--out", str(tmp_path / "gen")]) == 0
+    assert (tmp_path / "gen" / "ellipse").is_dir()
+    errors = []
+    for k in range(2, 2 + PLANTS):
+        capsys.readouterr()
+        assert cli.main(["simulate", "--config", str(out / "robust.toml"), "--task", "ellipse", "--loop", "fci",
+                         "--horizon", str(HORIZON), "--plant-sample", str(k), "--uncertainty", "0.1"]) == 0
+        line = capsys.readouterr().out
+        assert ": ok;" in line, line
+        errors.append(float(re.search(r"steady max ([0-9.e+-]+) m", line).group(1)))
+    assert np.percentile(errors, 95) == pytest.approx(float(row["cost"]), rel=1e-2)
+    assert max(errors) == pytest.approx(float(row["worst"]), rel=1e-2)
