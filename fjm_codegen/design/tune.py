@@ -847,6 +847,14 @@ class _RobustProblem:
         points = np.atleast_2d(np.asarray(points, dtype=float))
         m, count = points.shape[0], len(self.plants)
         spec = self.scenario(bandwidth)
+        try:
+            closed_loop(spec)  # builds the stateful controller for this bandwidth
+        except (ValueError, np.linalg.LinAlgError) as exc:  # its estimator cannot be designed there
+            reason = f"no estimator at bandwidth {bandwidth:g} Hz ({str(exc).splitlines()[0][:80]})"
+            out = [RobustEvaluation(*map(float, g), bandwidth, math.inf, math.inf, math.inf, math.inf, math.nan,
+                                    math.nan, False, reason) for g in points]
+            self.history += out
+            return out
         metrics, diverged = evaluate_points(
             spec, np.repeat(points, count, axis=0), np.tile(self.plants.theta, (m, 1)), workers=self.workers,
             scheduler=self.scheduler, progress=False, seeds=np.tile(self.plants.seeds, m),

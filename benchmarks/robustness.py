@@ -1,0 +1,261 @@
+"""Robustness of the ellipse controllers for real loops: docs/robustness.md, its figure and its data.
+
+For each loop (``fci``, ``mcu``) three stateful controllers are built:
+
+- the paper's gains (slow k = 5, C1 = -20; fast k = 10, C1 = -100);
+- the nominal one: ``fjm-codegen tune --task ellipse --loop L`` (tuned on the
+  plant that is exactly the controller's model);
+- the robust one: ``fjm-codegen tune --task ellipse --loop L --monte-carlo T
+  --uncertainty 0.1`` (``T`` = ``--tune-plants``, plant samples 0 .. T-1).
+
+Each runs 10 s from rest on the paper preset's ``[uncertainty]`` ensemble
+(every m, c, I, J, K within +/-10 %, unknown motor friction, viscous in [0, 1]
+N m s/rad and Coulomb in [0, 2] N m per joint, 1e-5 rad encoder noise) drawn as
+plant samples 1000 .. 1000+N-1 (``--plants N``), which the robust tuner never
+saw; on the nominal plant; with the torque's true delay 0 and 2 samples and
+jittering between 1 and 2 (the controllers are built for 1); and with a 2 kg
+point payload picked up at the tip at 5 s that the controller is not told.
+Steady error = the largest end-effector error over 5-10 s; peak torque over
+the whole run (the start from rest) and after the first second.
+
+    python3 benchmarks/robustness.py [--plants 100] [--tune-plants 20] [--work DIR] [--out docs/robustness.md]
+
+``--work DIR`` keeps the tuned configs there and reuses them on the next run.
+"""
+
+from __future__ import annotations
+
+import argparse
+import contextlib
+import csv
+import io
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+
+from fjm_codegen import config
+from fjm_codegen.cli import main as cli
+from fjm_codegen.design.closed_loop import METRICS
+from fjm_codegen.design.sweep import evaluate_points
+from fjm_codegen.model.plant import sample_plants
+from fjm_codegen.sim.loop import COASTING
+from fjm_codegen.sim.scenario import Scenario
+from fjm_codegen.sim.simulate import simulate
+from fjm_codegen.sim.verdict import classify_rows, task_scale
+
+ROOT = Path(__file__).resolve().parents[1]
+LOOPS = ("fci", "mcu")
+CONTROLLERS = ("paper", "nominal", "robust")
+LABELS = {"paper": "paper's gains", "nominal": "nominal `tune --loop`", "robust": "robust `tune --monte-carlo`"}
+#: First plant-sample number of the evaluation ensemble (the robust tuner uses 0 .. tune-plants - 1).
+EVAL_SEED = 1000
+HORIZON = 10.0
+#: CSV columns, one row per controller and plant (docs/robustness.md repeats them).
+COLUMNS = ("loop", "controller", "plant_sample", "error_steady", "peak_torque", "peak_torque_after",
+           "verdict", "bad_status")
+
+
+def log(text: str) -> None:
+    print(text, file=sys.stderr, flush=True)
+
+
+def tuned(work: Path, loop: str, kind: str, tune_plants: int) -> tuple[Path, float]:
+    """The config of the ``kind`` controller for ``loop``: tuned by the command line unless already in ``work``."""
+    path = work / f"{kind}_{loop}.toml"
+    if kind == "paper":
+        return config.preset_path("paper"), 0.0
+    if path.exists():
+        log(f"{loop} {kind}: reusing {path.name}")
+        return path, float("nan")
+    argv = ["tune", "--task", "ellipse", "--loop", loop, "--out", str(path), "--quiet"]
+    if kind == "robust":
+        argv += ["--monte-carlo", str(tune_plants), "--uncertainty", "0.1"]
+    log(f"{loop} {kind}: fjm-codegen {' '.join(argv[:-3] + argv[-1:])} ...")
+    start = time.perf_counter()
+    with contextlib.redirect_stdout(io.StringIO()) as out:
+        code = cli.main(argv)
+    if code != 0:
+        raise SystemExit(f"tune failed ({code}): {out.getvalue()}")
+    return path, time.perf_counter() - start
+
+
+def ensemble(cfg, loop: str, plants) -> dict[str, np.ndarray]:
+    task = cfg.task("ellipse")
+    gains = [task.slow.k, task.slow.C1, task.fast.k, task.fast.C1]
+    sc = Scenario.of(cfg, "ellipse", loop=loop, horizon=HORIZON)
+    m, div = evaluate_points(sc, np.tile(gains, (len(plants), 1)), plants.theta, seeds=plants.seeds,
+                             encoder_noise=plants.encoder_noise, progress=False, desc=f"{loop} ensemble")
+    verdicts = classify_rows(m, METRICS, HORIZON, task_scale(cfg.arm, task), True)
+    col = {name: m[:, i] for i, name in enumerate(METRICS)}
+    return dict(error_steady=np.where(div, np.inf, col["error_steady"]), peak_torque=col["peak_torque"],
+                peak_torque_after=col["peak_torque_after"], verdict=np.array(verdicts, dtype=object),
+                bad_status=col["bad_status"])
+
+
+def single(cfg, loop: str, **changes) -> dict:
+    run = simulate(cfg, "ellipse", loop=cfg.loop(loop), horizon=HORIZON, **changes)
+    bad = int(np.sum((run.status != 0) & (run.status != COASTING)))
+    late = run.t >= 8.0
+    return dict(verdict=run.verdict, steady=run.metrics["error_steady"], late=float(np.max(run.error[late])),
+                peak=float(np.max(np.abs(run.u))), peak_after=float(np.max(np.abs(run.u[run.t >= 1.0]))), bad=bad)
+
+
+def fmt(v: float) -> str:
+    return "inf" if not np.isfinite(v) else f"{v:.2g}" if v >= 100 else f"{v:.2e}".replace("e-0", "e-")
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--plants", type=int, default=100, help="plants of the evaluation ensemble (default: 100)")
+    parser.add_argument("--tune-plants", type=int, default=20, help="plants the robust tuner uses (default: 20)")
+    parser.add_argument("--work", default=None, help="directory that keeps (and reuses) the tuned configs")
+    parser.add_argument("--out", default="docs/robustness.md", help="page to write (default: docs/robustness.md)")
+    args = parser.parse_args()
+    start = time.perf_counter()
+    work = Path(args.work) if args.work else Path(tempfile.mkdtemp(prefix="robustness-"))
+    work.mkdir(parents=True, exist_ok=True)
+    out = ROOT / args.out if not Path(args.out).is_absolute() else Path(args.out)
+    base = config.load()
+    plants = sample_plants(base.uncertainty, args.plants, EVAL_SEED)
+    rows, table, extra, tune_times, gains = [], [], [], {}, {}
+    data: dict = {}
+    arm_tip = base.arm.length[-1]
+    for loop in LOOPS:
+        for kind in CONTROLLERS:
+            path, seconds = tuned(work, loop, kind, args.tune_plants)
+            tune_times[(loop, kind)] = seconds
+            cfg = config.load(path)
+            t, lm = cfg.task("ellipse"), cfg.loop(loop)
+            gains[(loop, kind)] = (f"k={t.slow.k:.4g}, C1={t.slow.C1:.4g}; fast k={t.fast.k:.4g}, "
+                                   f"C1={t.fast.C1:.4g} ({t.fast_law}); {lm.describe_disturbance()}")
+            log(f"{loop} {kind}: {args.plants} plants ...")
+            e = ensemble(cfg, loop, plants)
+            data[(loop, kind)] = e
+            for i, s in enumerate(plants.seeds):
+                rows.append([loop, kind, int(s), f"{e['error_steady'][i]:.6g}", f"{e['peak_torque'][i]:.6g}",
+                             f"{e['peak_torque_after'][i]:.6g}", e["verdict"][i], int(e["bad_status"][i])])
+            nominal = single(cfg, loop)
+            err = e["error_steady"]
+            bad = {v: int(np.sum(e["verdict"] == v)) for v in ("saturated", "lost", "diverged")}
+            table.append((loop, kind, np.percentile(err, 95), np.max(err), np.max(e["peak_torque"]),
+                          np.max(e["peak_torque_after"]), nominal, bad, int(np.sum(e["bad_status"] > 0))))
+            delays = {"delay 0": single(cfg, loop, plant_delay=0), "delay 2": single(cfg, loop, plant_delay=2),
+                      "jitter 1-2": single(cfg, loop, plant_delay=1, delay_jitter=True)}
+            payload = single(cfg, loop, payload=(2.0, arm_tip, 0.0), payload_at=5.0, payload_told=False)
+            extra.append((loop, kind, delays, payload))
+    elapsed = time.perf_counter() - start
+    csv_path = out.with_suffix(".csv")
+    with csv_path.open("w", newline="") as fh:
+        writer = csv.writer(fh)
+        writer.writerow(COLUMNS)
+        writer.writerows(rows)
+    png = out.with_suffix(".png")
+    figure(data, png, args.plants)
+    out.write_text(page(args, table, extra, tune_times, gains, elapsed, csv_path.name, png.name), encoding="utf-8")
+    log(f"wrote {out}, {csv_path.name}, {png.name} in {elapsed:.0f} s")
+
+
+def figure(data, path: Path, plants: int) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, axes = plt.subplots(1, len(LOOPS), figsize=(10, 4), sharey=True)
+    for ax, loop in zip(axes, LOOPS):
+        values = [np.clip(data[(loop, k)]["error_steady"], 1e-8, 10.0) for k in CONTROLLERS]
+        ax.boxplot(values, whis=(0, 100))
+        ax.set_xticks([1, 2, 3], ["paper", "nominal", "robust"])
+        for j, v in enumerate(values):
+            ax.plot(np.full(len(v), j + 1) + np.random.default_rng(j).uniform(-0.15, 0.15, len(v)), v, ".",
+                    ms=3, alpha=0.5)
+        ax.set_yscale("log")
+        ax.set_title(f"loop {loop}: {plants} plants")
+        ax.grid(True, which="both", alpha=0.3)
+    axes[0].set_ylabel("steady error, max over 5-10 s (m)")
+    fig.suptitle("ellipse, 10 s from rest: m, c, I, J, K within ±10 %, unknown friction, 1e-5 rad noise",
+                 fontsize=10)
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+
+
+def page(args, table, extra, tune_times, gains, elapsed, csv_name, png_name) -> str:
+    lines = [
+        "# Robustness on the real loops",
+        "",
+        "<!-- written by python3 benchmarks/robustness.py, do not edit -->",
+        "",
+        "The ellipse task, 10 s from rest, through the `fci` (1 kHz, 20-bit encoders) and `mcu` (10 kHz, 17-bit)",
+        "loop models, each with one sample of delay. The plants are the paper preset's `[uncertainty]` table",
+        "([config.md](config.md#uncertainty)): every m, c, I per link and J, K per joint uniform within ±10 %,",
+        "motor friction the controller is not told (viscous uniform in [0, 1] N m s/rad and Coulomb in [0, 2] N m",
+        f"per joint) and 1e-5 rad of white noise on every measured angle. {args.plants} plants, the plant samples",
+        f"{EVAL_SEED} to {EVAL_SEED + args.plants - 1}, none of which the robust tuner saw (it tunes on samples 0",
+        f"to {args.tune_plants - 1}); any of them runs alone with",
+        "`fjm-codegen simulate --config C.toml --task ellipse --loop L --plant-sample SEED`.",
+        "",
+        "Steady error: the largest end-effector error over 5-10 s. Peak torque: the largest over the ensemble, over",
+        "the whole run (the start from rest hanging down, 0.6 m off the ellipse, rides the 1000 N m limit) and",
+        "after the first second.",
+        "",
+        "| loop | controller | ensemble p95 | ensemble worst | peak torque (after 1 s) | nominal plant | "
+        "not ok on the ensemble |",
+        "| --- | --- | --- | --- | --- | --- | --- |",
+    ]
+    for loop, kind, p95, worst, peak, peak_after, nominal, bad, status in table:
+        flags = ", ".join(f"{v} {k}" for k, v in bad.items() if v) or "none"
+        if status:
+            flags += f"; error status on {status}"
+        lines.append(f"| `{loop}` | {LABELS[kind]} | {fmt(p95)} m | {fmt(worst)} m | {peak:.4g} N m "
+                     f"({peak_after:.4g} N m) | {fmt(nominal['steady'])} m ({nominal['verdict']}) | {flags} |")
+    lines += [
+        "",
+        "The goals: `fci` p95 ≤ 2e-5 m, worst ≤ 5e-5 m; `mcu` p95 ≤ 5e-5 m, worst ≤ 1e-4 m; peak torque ≤ 150 N m;",
+        "nominal plant ≤ 3e-6 m; no plant lost or diverged.",
+        "",
+        "Delay and payload, on the nominal plant: the controllers are built for a delay of one sample; the torque",
+        "reaches the plant 0 or 2 samples late, or 1 or 2 at random from sample to sample (`simulate --delay`,",
+        "`--delay-jitter`). Payload: a 2 kg point mass picked up at the tip at 5 s, not told to the controller",
+        "(`simulate --payload 2,0.6,0 --payload-at 5 --payload-untold`); its error is the largest over 8-10 s.",
+        "",
+        "| loop | controller | delay 0 | delay 2 | jitter 1-2 | untold 2 kg payload at 5 s |",
+        "| --- | --- | --- | --- | --- | --- |",
+    ]
+
+    def cell(r):
+        status = f", {r['bad']} error status" if r["bad"] else ""
+        return f"{r['verdict']}, {fmt(r['steady'])} m{status}"
+
+    for loop, kind, delays, payload in extra:
+        lines.append(f"| `{loop}` | {LABELS[kind]} | {cell(delays['delay 0'])} | {cell(delays['delay 2'])} | "
+                     f"{cell(delays['jitter 1-2'])} | {payload['verdict']}, {fmt(payload['late'])} m |")
+    lines += ["", "Goals: delay 0, delay 2 and jitter: verdict ok, steady error ≤ 1e-4 m, no error status;",
+              "payload ≤ 2e-5 m in `fci`.", "", "The controllers:", ""]
+    for (loop, kind), text in gains.items():
+        t = tune_times[(loop, kind)]
+        took = "" if kind == "paper" else (" (tuned earlier, reused)" if not np.isfinite(t) else
+                                           f" (tuned in {t:.0f} s)")
+        lines.append(f"- `{loop}`, {LABELS[kind]}: {text}{took}")
+    lines += [
+        "",
+        f"![steady error over the ensemble per controller]({png_name})",
+        "",
+        f"Data: [{csv_name}]({csv_name}), one row per loop, controller and plant: `loop`, `controller` (paper,",
+        "nominal, robust), `plant_sample` (the `--plant-sample` number), `error_steady` (m, max over 5-10 s; inf",
+        "if the run diverged), `peak_torque` (N m, whole run), `peak_torque_after` (N m, after 1 s), `verdict`",
+        "(ok, saturated, lost, diverged; [verdicts.md](verdicts.md)), `bad_status` (controller calls that",
+        "returned an error status).",
+        "",
+        f"Regenerate: `python3 benchmarks/robustness.py --plants {args.plants}` ({elapsed / 60:.0f} min on two",
+        "cores, the four tuning runs included).",
+        "",
+    ]
+    return "\n".join(lines)
+
+
+if __name__ == "__main__":
+    main()
