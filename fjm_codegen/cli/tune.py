@@ -57,11 +57,12 @@ plant the verdict is ok, no controller call returns an error status and no
 torque rides the limit for more than --max-saturation s. Search: the
 configured controller; --grid bandwidths; a --grid x --grid lattice of the fast
 gains; one of the slow gains and its diagonal; Nelder-Mead over all four gains
-(--max-evaluations controllers, default 40); the bandwidths again. Every stage
+(--max-evaluations controllers, default 40); the bandwidths again; all of it
+for both fast laws unless --fast-law is given. Every stage
 runs its controllers x plants as one batch on --workers threads, or on a Dask
 cluster with --scheduler tcp://HOST:PORT. The config written to --out has the
 task's gains and [loop.NAME] disturbance_bandwidth replaced.
-CSV columns of a robust --log: k, c1, k_fast, c1_fast, bandwidth (Hz), cost
+CSV columns of a robust --log: k, c1, k_fast, c1_fast, fast_law, bandwidth (Hz), cost
 (the percentile's steady error, m; empty if infeasible), percentile_error,
 median, worst (m), peak_torque (N m), saturation_time (s), the largest over
 the plants; feasible (0/1); reason.
@@ -192,7 +193,7 @@ def _robust(args, cfg, task, loop, plant, source) -> int:
             grid=4 if args.grid is None else args.grid,
             max_evaluations=40 if args.max_evaluations is None else args.max_evaluations,
             max_saturation=args.max_saturation, workers=args.workers, scheduler=args.scheduler,
-            progress=not args.quiet)
+            progress=not args.quiet, search_fast_law=args.fast_law is None)
     except (TuneError, GridError) as exc:
         raise UsageError(str(exc)) from None
     print(result.summary())

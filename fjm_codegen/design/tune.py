@@ -736,6 +736,7 @@ class RobustEvaluation:
     saturation_time: float
     feasible: bool
     reason: str = ""
+    fast_law: str = "paper"
 
     def gains(self) -> tuple[float, float, float, float]:
         return self.k, self.C1, self.k_fast, self.C1_fast
@@ -769,11 +770,11 @@ class RobustResult:
                 if values.get(bd.gain) is not None and bd.edge(values[bd.gain])]
 
     #: Columns of :meth:`to_csv`.
-    CSV_COLUMNS = ("k", "c1", "k_fast", "c1_fast", "bandwidth", "cost", "percentile_error", "median", "worst",
-                   "peak_torque", "saturation_time", "feasible", "reason")
+    CSV_COLUMNS = ("k", "c1", "k_fast", "c1_fast", "fast_law", "bandwidth", "cost", "percentile_error", "median",
+                   "worst", "peak_torque", "saturation_time", "feasible", "reason")
 
     def to_csv(self, path) -> Path:
-        """Every evaluation: the gains ``k``, ``c1``, ``k_fast``, ``c1_fast``; ``bandwidth`` (Hz, empty without
+        """Every evaluation: the gains ``k``, ``c1``, ``k_fast``, ``c1_fast``; ``fast_law``; ``bandwidth`` (Hz, empty without
         disturbance estimation); ``cost`` (the percentile's steady error, m; empty if infeasible);
         ``percentile_error``, ``median``, ``worst`` (steady errors over the plants, m); ``peak_torque`` (N m)
         and ``saturation_time`` (s), the largest over the plants; ``feasible`` (0/1); ``reason``."""
@@ -782,7 +783,7 @@ class RobustResult:
             writer = csv.writer(fh)
             writer.writerow(self.CSV_COLUMNS)
             for e in self.history:
-                writer.writerow([f"{e.k:.10g}", f"{e.C1:.10g}", f"{e.k_fast:.10g}", f"{e.C1_fast:.10g}",
+                writer.writerow([f"{e.k:.10g}", f"{e.C1:.10g}", f"{e.k_fast:.10g}", f"{e.C1_fast:.10g}", e.fast_law,
                                  "" if e.bandwidth is None else f"{e.bandwidth:.10g}",
                                  f"{e.cost:.10g}" if e.feasible else "", f"{e.percentile_error:.10g}",
                                  f"{e.median:.10g}", f"{e.worst:.10g}", f"{e.peak_torque:.10g}",
@@ -794,14 +795,15 @@ class RobustResult:
 
         def line(label, e):
             bw = "" if e.bandwidth is None else f" bandwidth {e.bandwidth:.4g} Hz"
-            text = (f"{label:>10}: k={e.k:.4g} C1={e.C1:.4g} fast k={e.k_fast:.4g} C1={e.C1_fast:.4g}{bw}  "
+            text = (f"{label:>10}: k={e.k:.4g} C1={e.C1:.4g} fast k={e.k_fast:.4g} C1={e.C1_fast:.4g} "
+                    f"({e.fast_law} fast law){bw}  "
                     f"steady error {p} {e.percentile_error:.3g} m, median {e.median:.3g}, worst {e.worst:.3g}, "
                     f"peak torque {e.peak_torque:.4g} N m")
             return text if e.feasible else f"{text}  INFEASIBLE: {e.reason}"
 
         nominal = self.nominal
         return "\n".join([
-            f"robust tune of task '{self.task}' in loop {self.loop} ({self.fast_law} fast law): {self.plants} plants "
+            f"robust tune of task '{self.task}' in loop {self.loop}: {self.plants} plants "
             f"({self.uncertainty}; plant samples {self.seed}..{self.seed + self.plants - 1}), {self.horizon:g} s "
             f"runs from rest, cost = {p} of the steady error (max over {self.horizon / 2:g}-{self.horizon:g} s), "
             f"{len(self.history)} controllers evaluated",
@@ -820,6 +822,7 @@ class _RobustProblem:
     def __init__(self, scenario: Scenario, plants, percentile: float, max_saturation: float, workers: int,
                  scheduler, progress: bool):
         self.base, self.plants, self.q = scenario, plants, percentile
+        self.law = scenario.config.task(scenario.task).fast_law
         self.max_sat, self.workers, self.scheduler = max_saturation, workers, scheduler
         self.history: list[RobustEvaluation] = []
         task_obj = scenario.config.task(scenario.task)
@@ -852,7 +855,7 @@ class _RobustProblem:
         except (ValueError, np.linalg.LinAlgError) as exc:  # its estimator cannot be designed there
             reason = f"no estimator at bandwidth {bandwidth:g} Hz ({str(exc).splitlines()[0][:80]})"
             out = [RobustEvaluation(*map(float, g), bandwidth, math.inf, math.inf, math.inf, math.inf, math.nan,
-                                    math.nan, False, reason) for g in points]
+                                    math.nan, False, reason, self.law) for g in points]
             self.history += out
             return out
         metrics, diverged = evaluate_points(
@@ -881,7 +884,8 @@ class _RobustProblem:
             q = float(np.percentile(finite, self.q)) if np.all(np.isfinite(finite)) else math.inf
             out.append(RobustEvaluation(*map(float, g), bandwidth, math.inf if reason else q, q,
                                         float(np.median(finite)), float(np.max(finite)),
-                                        float(np.max(rows[:, _I["peak_torque"]])), sat, not reason, reason))
+                                        float(np.max(rows[:, _I["peak_torque"]])), sat, not reason, reason,
+                                        self.law))
         self.history += out
         return out
 
@@ -889,7 +893,8 @@ class _RobustProblem:
 def robust_tune(scenario: Scenario, uncertainty, *, monte_carlo: int = 20, percentile: float = 95.0, seed: int = 0,
                 k_bounds=(0.5, 50.0), c1_bounds=(-1000.0, -1.0), fast_k_bounds=None, fast_c1_bounds=None,
                 bandwidth_bounds=None, grid: int = 4, max_evaluations: int = 40, max_saturation: float = 0.1,
-                workers: int = 2, scheduler=None, progress: bool = False) -> RobustResult:
+                workers: int = 2, scheduler=None, progress: bool = False,
+                search_fast_law: bool = True) -> RobustResult:
     """Tune all four gains and the disturbance bandwidth of a loop's stateful controller for an ensemble.
 
     Parameters
@@ -917,6 +922,8 @@ def robust_tune(scenario: Scenario, uncertainty, *, monte_carlo: int = 20, perce
         Longest time (s) with a torque at the limit on any plant.
     workers, scheduler, progress :
         Threads per batch; a Dask scheduler address or Client (as ``sweep``); a progress bar.
+    search_fast_law : bool
+        Run the search for both fast laws and keep the better (else the task's law only).
 
     Notes
     -----
@@ -924,8 +931,8 @@ def robust_tune(scenario: Scenario, uncertainty, *, monte_carlo: int = 20, perce
     an error status and no plant rides the torque limit for longer than ``max_saturation``. The search: the
     configured controller; the bandwidths (``grid`` log-spaced over the range, configured gains); the fast gains
     on a ``grid x grid`` lattice; the slow gains on a lattice and the diagonal ``k = -C1``; Nelder-Mead over all
-    four gains in log coordinates; a last pass over the bandwidths with the tuned gains. The result never costs
-    more than the configured controller. Every stage runs its controllers x plants as one batch of runs.
+    four gains in log coordinates; a last pass over the bandwidths with the tuned gains; all of it for each fast
+    law (``search_fast_law``). The result never costs more than the configured controller. Every stage runs its controllers x plants as one batch of runs.
     """
     scenario.only(GRID_FIELDS, "the tuner")
     model = scenario.loop.model
@@ -971,68 +978,82 @@ def robust_tune(scenario: Scenario, uncertainty, *, monte_carlo: int = 20, perce
     fast = scenario.fast_default or task_obj.fast
     scenario = scenario.replace(fast=fast)
     plants = sample_plants(uncertainty, monte_carlo, seed)
-    prob = _RobustProblem(scenario, plants, percentile, max_saturation, workers, scheduler, progress)
+    import dataclasses
+
+    laws = [task_obj.fast_law] + ([law for law in ("paper", "corrected") if law != task_obj.fast_law]
+                                  if search_fast_law else [])
     by_cost = lambda e: e.cost  # noqa: E731
     g = task_obj.slow
-    try:
-        configured = prob.evaluate([[g.k, g.C1, fast.k, fast.C1]], bw0)[0]
-        best = configured
-        # 1. the disturbance bandwidth, configured gains
-        for bw in bandwidths:
-            if bw != bw0:
-                best = min([best, *prob.evaluate([configured.gains()], bw)], key=by_cost)
-        bw = best.bandwidth
-        # 2. fast gains, slow as they are; 3. slow gains with the best fast ones
-        fa_k = np.exp(np.linspace(math.log(fk_lo), math.log(fk_hi), grid))
-        fa_c = -np.exp(np.linspace(math.log(-fc_hi), math.log(-fc_lo), grid))
-        best = min([best, *prob.evaluate([[best.k, best.C1, kf, cf] for kf in fa_k for cf in fa_c], bw)],
-                   key=by_cost)
-        lo = np.array([math.log(k_lo), math.log(-c_hi), math.log(fk_lo), math.log(-fc_hi)])
-        hi = np.array([math.log(k_hi), math.log(-c_lo), math.log(fk_hi), math.log(-fc_lo)])
-        axes = [np.linspace(lo[i], hi[i], grid) for i in range(2)]
-        pts = [(math.exp(a), -math.exp(b)) for a in axes[0] for b in axes[1]]
-        d_lo, d_hi = max(lo[0], lo[1]), min(hi[0], hi[1])
-        if d_lo < d_hi:
-            pts += [(math.exp(d), -math.exp(d)) for d in np.linspace(d_lo, d_hi, grid)]
-        best = min([best, *prob.evaluate([[k, c, best.k_fast, best.C1_fast] for k, c in pts], bw)], key=by_cost)
-        # 4. all four gains, Nelder-Mead in log coordinates
-        if best.feasible and max_evaluations:
-            cache: dict = {}
+    outcomes, history, first = [], [], None
+    for law in laws:
+        cfg_law = dataclasses.replace(config, tasks={**config.tasks, task: dataclasses.replace(task_obj,
+                                                                                               fast_law=law)})
+        prob = _RobustProblem(dataclasses.replace(scenario, config=cfg_law), plants, percentile, max_saturation,
+                              workers, scheduler, progress)
+        try:
+            configured = prob.evaluate([[g.k, g.C1, fast.k, fast.C1]], bw0)[0]
+            best = configured
+            # 1. the disturbance bandwidth, configured gains
+            for bw in bandwidths:
+                if bw != bw0:
+                    best = min([best, *prob.evaluate([configured.gains()], bw)], key=by_cost)
+            bw = best.bandwidth
+            # 2. fast gains, slow as they are; 3. slow gains with the best fast ones
+            fa_k = np.exp(np.linspace(math.log(fk_lo), math.log(fk_hi), grid))
+            fa_c = -np.exp(np.linspace(math.log(-fc_hi), math.log(-fc_lo), grid))
+            best = min([best, *prob.evaluate([[best.k, best.C1, kf, cf] for kf in fa_k for cf in fa_c], bw)],
+                       key=by_cost)
+            lo = np.array([math.log(k_lo), math.log(-c_hi), math.log(fk_lo), math.log(-fc_hi)])
+            hi = np.array([math.log(k_hi), math.log(-c_lo), math.log(fk_hi), math.log(-fc_lo)])
+            axes = [np.linspace(lo[i], hi[i], grid) for i in range(2)]
+            pts = [(math.exp(a), -math.exp(b)) for a in axes[0] for b in axes[1]]
+            d_lo, d_hi = max(lo[0], lo[1]), min(hi[0], hi[1])
+            if d_lo < d_hi:
+                pts += [(math.exp(d), -math.exp(d)) for d in np.linspace(d_lo, d_hi, grid)]
+            best = min([best, *prob.evaluate([[k, c, best.k_fast, best.C1_fast] for k, c in pts], bw)], key=by_cost)
+            # 4. all four gains, Nelder-Mead in log coordinates
+            if best.feasible and max_evaluations:
+                cache: dict = {}
 
-            def gains_of(z):
-                z = np.clip(z, lo, hi)
-                return [math.exp(z[0]), -math.exp(z[1]), math.exp(z[2]), -math.exp(z[3])]
+                def gains_of(z):
+                    z = np.clip(z, lo, hi)
+                    return [math.exp(z[0]), -math.exp(z[1]), math.exp(z[2]), -math.exp(z[3])]
 
-            def cost(z):
-                key = tuple(round(float(v), 10) for v in np.clip(z, lo, hi))
-                if key not in cache:
-                    cache[key] = prob.evaluate([gains_of(z)], bw)[0]
-                return cache[key].cost if cache[key].feasible else 1e300
+                def cost(z):
+                    key = tuple(round(float(v), 10) for v in np.clip(z, lo, hi))
+                    if key not in cache:
+                        cache[key] = prob.evaluate([gains_of(z)], bw)[0]
+                    return cache[key].cost if cache[key].feasible else 1e300
 
-            z0 = np.clip([math.log(best.k), math.log(-best.C1), math.log(best.k_fast), math.log(-best.C1_fast)],
-                         lo, hi)
-            step = (hi - lo) / (grid - 1) / 2
-            simplex = np.array([z0] + [np.clip(z0 + step * np.eye(4)[i], lo, hi) for i in range(4)])
-            minimize(cost, z0, method="Nelder-Mead", bounds=list(zip(lo, hi)),
-                     options={"initial_simplex": simplex, "maxfev": max_evaluations, "xatol": 1e-3,
-                              "fatol": 1e-12})
-            best = min([best, *cache.values()], key=by_cost)
-        # 5. the bandwidths again, with the tuned gains
-        if estimated:
-            for other in bandwidths:
-                if other != best.bandwidth:
-                    best = min([best, *prob.evaluate([best.gains()], other)], key=by_cost)
-    finally:
-        prob.bar.close()
+                z0 = np.clip([math.log(best.k), math.log(-best.C1), math.log(best.k_fast), math.log(-best.C1_fast)],
+                             lo, hi)
+                step = (hi - lo) / (grid - 1) / 2
+                simplex = np.array([z0] + [np.clip(z0 + step * np.eye(4)[i], lo, hi) for i in range(4)])
+                minimize(cost, z0, method="Nelder-Mead", bounds=list(zip(lo, hi)),
+                         options={"initial_simplex": simplex, "maxfev": max_evaluations, "xatol": 1e-3,
+                                  "fatol": 1e-12})
+                best = min([best, *cache.values()], key=by_cost)
+            # 5. the bandwidths again, with the tuned gains
+            if estimated:
+                for other in bandwidths:
+                    if other != best.bandwidth:
+                        best = min([best, *prob.evaluate([best.gains()], other)], key=by_cost)
+        finally:
+            prob.bar.close()
+        history += prob.history
+        first = first or configured
+        outcomes.append((best, law, prob))
+    best, law, prob = min(outcomes, key=lambda o: o[0].cost)
+    configured = first
     if not best.feasible:
-        reasons = "; ".join(sorted({e.reason for e in prob.history if not e.feasible}))
+        reasons = "; ".join(sorted({e.reason for e in history if not e.feasible}))
         raise TuneError(f"no controller in the box is feasible on every plant ({reasons})")
     nominal_loop = closed_loop(prob.scenario(best.bandwidth))
     m, _ = nominal_loop.evaluate(np.array([best.gains()]), workers=1)
     return RobustResult(task=task, loop=model.name, best=best, configured=configured,
                         nominal=dict(zip(METRICS, m[0].tolist())), plants=monte_carlo, percentile=percentile,
                         horizon=scenario.horizon, uncertainty=uncertainty.describe(), seed=seed,
-                        history=tuple(prob.history), fast_law=task_obj.fast_law,
+                        history=tuple(history), fast_law=law,
                         bounds=(*_slow_bounds(k_lo, k_hi, c_lo, c_hi),
                                 Bound("fast k", "--fast-k-bounds", fk_lo, fk_hi),
                                 Bound("fast C1", "--fast-c1-bounds", fc_lo, fc_hi),
@@ -1047,6 +1068,8 @@ def robust_config_text(source: str | Path, result: RobustResult) -> str:
     e, c = result.best, result.configured
     updates = {f"task.{result.task}": {"slow": {"k": float(f"{e.k:.6g}"), "C1": float(f"{e.C1:.6g}")},
                                        "fast": {"k": float(f"{e.k_fast:.6g}"), "C1": float(f"{e.C1_fast:.6g}")}}}
+    if result.fast_law != tomllib.loads(text)["task"][result.task].get("fast_law", "paper"):
+        updates[f"task.{result.task}"]["fast_law"] = result.fast_law
     if e.bandwidth is not None:
         updates[f"loop.{result.loop}"] = {"disturbance_bandwidth": float(f"{e.bandwidth:.6g}")}
     p = f"p{result.percentile:g}"
