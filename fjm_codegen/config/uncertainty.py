@@ -146,7 +146,8 @@ def parse_uncertainty(table, n: int, where: str = "uncertainty") -> Uncertainty:
     ------
     UncertaintyError
         Naming the field (the config loader passes it on as a ConfigError):
-        an unknown key, a bound that is negative, 1 or more or not finite, a list with the wrong number of entries, a friction or
+        an unknown key, a bound that is negative, 1 or more or not finite, a
+        list with the wrong number of entries, a friction or
         payload range that is not ``[lo, hi]`` with ``0 <= lo <= hi``, or
         negative noise.
     """

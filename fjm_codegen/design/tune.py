@@ -774,7 +774,8 @@ class RobustResult:
                    "worst", "peak_torque", "saturation_time", "feasible", "reason")
 
     def to_csv(self, path) -> Path:
-        """Every evaluation: the gains ``k``, ``c1``, ``k_fast``, ``c1_fast``; ``fast_law``; ``bandwidth`` (Hz, empty without
+        """Every evaluation: the gains ``k``, ``c1``, ``k_fast``, ``c1_fast``; ``fast_law``; ``bandwidth`` (Hz,
+        empty without
         disturbance estimation); ``cost`` (the percentile's steady error, m; empty if infeasible);
         ``percentile_error``, ``median``, ``worst`` (steady errors over the plants, m); ``peak_torque`` (N m)
         and ``saturation_time`` (s), the largest over the plants; ``feasible`` (0/1); ``reason``."""
@@ -932,7 +933,8 @@ def robust_tune(scenario: Scenario, uncertainty, *, monte_carlo: int = 20, perce
     configured controller; the bandwidths (``grid`` log-spaced over the range, configured gains); the fast gains
     on a ``grid x grid`` lattice; the slow gains on a lattice and the diagonal ``k = -C1``; Nelder-Mead over all
     four gains in log coordinates; a last pass over the bandwidths with the tuned gains; all of it for each fast
-    law (``search_fast_law``). The result never costs more than the configured controller. Every stage runs its controllers x plants as one batch of runs.
+    law (``search_fast_law``). The result never costs more than the configured controller. Every stage runs its
+    controllers x plants as one batch of runs.
     """
     scenario.only(GRID_FIELDS, "the tuner")
     model = scenario.loop.model
