@@ -75,3 +75,20 @@ def test_written_config_generates_and_keeps_its_promise(tuned, tmp_path, capsys)
         errors.append(float(re.search(r"steady max ([0-9.e+-]+) m", line).group(1)))
     assert np.percentile(errors, 95) == pytest.approx(float(row["cost"]), rel=1e-2)
     assert max(errors) == pytest.approx(float(row["worst"]), rel=1e-2)
+
+
+def test_on_a_dask_cluster_the_robust_tune_is_the_local_one():
+    """--scheduler: the ensemble runs as Dask tasks (plant seeds and noise kept): every candidate costs the same."""
+    distributed = pytest.importorskip("distributed")
+    from fjm_codegen.design.tune import robust_tune
+    from fjm_codegen.sim.scenario import Scenario
+
+    cfg = load()
+    kwargs = dict(monte_carlo=2, grid=2, max_evaluations=0, search_fast_law=False, bandwidth_bounds=(20.0, 20.0))
+    sc = Scenario.of(cfg, "ellipse", loop="fci", horizon=HORIZON)
+    local = robust_tune(sc, cfg.uncertainty, **kwargs)
+    with distributed.LocalCluster(n_workers=1, threads_per_worker=1, processes=False,
+                                  dashboard_address=None) as cluster:
+        remote = robust_tune(sc, cfg.uncertainty, scheduler=cluster.scheduler_address, **kwargs)
+    assert [e.percentile_error for e in remote.history] == [e.percentile_error for e in local.history]
+    assert remote.best == local.best and len(local.history) > 5
