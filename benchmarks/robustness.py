@@ -53,6 +53,8 @@ LABELS = {"paper": "paper's gains", "nominal": "nominal `tune --loop`", "robust"
 #: First plant-sample number of the evaluation ensemble (the robust tuner uses 0 .. tune-plants - 1).
 EVAL_SEED = 1000
 HORIZON = 10.0
+#: The tuning runs this invocation made (the others were reused from ``--work``).
+TUNED_NOW: list[tuple[str, str]] = []
 #: CSV columns, one row per controller and plant (docs/robustness.md repeats them).
 COLUMNS = ("loop", "controller", "plant_sample", "error_steady", "peak_torque", "peak_torque_after",
            "verdict", "bad_status")
@@ -69,7 +71,8 @@ def tuned(work: Path, loop: str, kind: str, tune_plants: int) -> tuple[Path, flo
         return config.preset_path("paper"), 0.0
     if path.exists():
         log(f"{loop} {kind}: reusing {path.name}")
-        return path, float("nan")
+        timed = path.with_suffix(".seconds")  # the wall time of the tuning run, when it was recorded
+        return path, float(timed.read_text()) if timed.exists() else float("nan")
     argv = ["tune", "--task", "ellipse", "--loop", loop, "--out", str(path), "--quiet"]
     if kind == "robust":
         argv += ["--monte-carlo", str(tune_plants), "--uncertainty", "0.1"]
@@ -79,7 +82,10 @@ def tuned(work: Path, loop: str, kind: str, tune_plants: int) -> tuple[Path, flo
         code = cli.main(argv)
     if code != 0:
         raise SystemExit(f"tune failed ({code}): {out.getvalue()}")
-    return path, time.perf_counter() - start
+    seconds = time.perf_counter() - start
+    TUNED_NOW.append((loop, kind))
+    path.with_suffix(".seconds").write_text(f"{seconds:.1f}\n")
+    return path, seconds
 
 
 def ensemble(cfg, loop: str, plants) -> dict[str, np.ndarray]:
@@ -184,6 +190,7 @@ def figure(data, path: Path, plants: int) -> None:
 
 
 def page(args, table, extra, tune_times, gains, elapsed, csv_name, png_name) -> str:
+    reused = len(TUNED_NOW) < len(LOOPS) * (len(CONTROLLERS) - 1)
     lines = [
         "# Robustness on the real loops",
         "",
@@ -237,8 +244,8 @@ def page(args, table, extra, tune_times, gains, elapsed, csv_name, png_name) -> 
               "payload ≤ 2e-5 m in `fci`.", "", "The controllers:", ""]
     for (loop, kind), text in gains.items():
         t = tune_times[(loop, kind)]
-        took = "" if kind == "paper" else (" (tuned earlier, reused)" if not np.isfinite(t) else
-                                           f" (tuned in {t:.0f} s)")
+        took = "" if kind == "paper" else (" (tuning time not recorded)" if not np.isfinite(t) else
+                                           f" (tuned in {t / 60:.1f} min of wall time)")
         lines.append(f"- `{loop}`, {LABELS[kind]}: {text}{took}")
     lines += [
         "",
@@ -250,8 +257,9 @@ def page(args, table, extra, tune_times, gains, elapsed, csv_name, png_name) -> 
         "(ok, saturated, lost, diverged; [verdicts.md](verdicts.md)), `bad_status` (controller calls that",
         "returned an error status).",
         "",
-        f"Regenerate: `python3 benchmarks/robustness.py --plants {args.plants}` ({elapsed / 60:.0f} min on two",
-        "cores, the four tuning runs included).",
+        f"Regenerate: `python3 benchmarks/robustness.py --plants {args.plants}`: the tuning runs, then the",
+        f"evaluation ({elapsed / 60:.0f} min of wall time for this page on two cores shared with other work, "
+        f"{'the tuned configs it found in `--work` reused' if reused else 'the tuning runs included'}).",
         "",
     ]
     return "\n".join(lines)
