@@ -53,6 +53,8 @@ LABELS = {"paper": "paper's gains", "nominal": "nominal `tune --loop`", "robust"
 #: First plant-sample number of the evaluation ensemble (the robust tuner uses 0 .. tune-plants - 1).
 EVAL_SEED = 1000
 HORIZON = 10.0
+#: ``--no-tune``: a controller without its config in ``--work`` is left out instead of tuned.
+NO_TUNE = False
 #: The tuning runs this invocation made (the others were reused from ``--work``).
 TUNED_NOW: list[tuple[str, str]] = []
 #: CSV columns, one row per controller and plant (docs/robustness.md repeats them).
@@ -69,6 +71,9 @@ def tuned(work: Path, loop: str, kind: str, tune_plants: int) -> tuple[Path, flo
     path = work / f"{kind}_{loop}.toml"
     if kind == "paper":
         return config.preset_path("paper"), 0.0
+    if not path.exists() and NO_TUNE:
+        log(f"{loop} {kind}: no {path.name} in --work: left out (--no-tune)")
+        return None, float("nan")
     if path.exists():
         log(f"{loop} {kind}: reusing {path.name}")
         timed = path.with_suffix(".seconds")  # the wall time of the tuning run, when it was recorded
@@ -119,7 +124,11 @@ def main() -> None:
     parser.add_argument("--tune-plants", type=int, default=20, help="plants the robust tuner uses (default: 20)")
     parser.add_argument("--work", default=None, help="directory that keeps (and reuses) the tuned configs")
     parser.add_argument("--out", default="docs/robustness.md", help="page to write (default: docs/robustness.md)")
+    parser.add_argument("--no-tune", action="store_true",
+                        help="leave out a controller whose config is not in --work instead of tuning it")
     args = parser.parse_args()
+    global NO_TUNE
+    NO_TUNE = args.no_tune
     start = time.perf_counter()
     work = Path(args.work) if args.work else Path(tempfile.mkdtemp(prefix="robustness-"))
     work.mkdir(parents=True, exist_ok=True)
@@ -128,10 +137,14 @@ def main() -> None:
     plants = sample_plants(base.uncertainty, args.plants, EVAL_SEED)
     rows, table, extra, tune_times, gains = [], [], [], {}, {}
     data: dict = {}
+    missing: list[tuple[str, str]] = []
     arm_tip = base.arm.length[-1]
     for loop in LOOPS:
         for kind in CONTROLLERS:
             path, seconds = tuned(work, loop, kind, args.tune_plants)
+            if path is None:
+                missing.append((loop, kind))
+                continue
             tune_times[(loop, kind)] = seconds
             cfg = config.load(path)
             t, lm = cfg.task("ellipse"), cfg.loop(loop)
@@ -160,7 +173,11 @@ def main() -> None:
         writer.writerows(rows)
     png = out.with_suffix(".png")
     figure(data, png, args.plants)
-    out.write_text(page(args, table, extra, tune_times, gains, elapsed, csv_path.name, png.name), encoding="utf-8")
+    text = page(args, table, extra, tune_times, gains, elapsed, csv_path.name, png.name)
+    if missing:
+        text += ("\nNot measured in this run (no tuned config in `--work`, `--no-tune`): "
+                 + ", ".join(f"`{loop}` {LABELS[kind]}" for loop, kind in missing) + ".\n")
+    out.write_text(text, encoding="utf-8")
     log(f"wrote {out}, {csv_path.name}, {png.name} in {elapsed:.0f} s")
 
 
@@ -172,9 +189,10 @@ def figure(data, path: Path, plants: int) -> None:
 
     fig, axes = plt.subplots(1, len(LOOPS), figsize=(10, 4), sharey=True)
     for ax, loop in zip(axes, LOOPS):
-        values = [np.clip(data[(loop, k)]["error_steady"], 1e-8, 10.0) for k in CONTROLLERS]
+        kinds = [k for k in CONTROLLERS if (loop, k) in data]
+        values = [np.clip(data[(loop, k)]["error_steady"], 1e-8, 10.0) for k in kinds]
         ax.boxplot(values, whis=(0, 100))
-        ax.set_xticks([1, 2, 3], ["paper", "nominal", "robust"])
+        ax.set_xticks(range(1, len(kinds) + 1), kinds)
         for j, v in enumerate(values):
             ax.plot(np.full(len(v), j + 1) + np.random.default_rng(j).uniform(-0.15, 0.15, len(v)), v, ".",
                     ms=3, alpha=0.5)
