@@ -53,6 +53,7 @@ prediction is the full nonlinear model).
 
 from __future__ import annotations
 
+import functools
 import math
 from dataclasses import dataclass
 
@@ -212,8 +213,16 @@ def design(arm: Arm, loop: LoopModel, torque_noise: float = TORQUE_NOISE, max_ra
            max_coast: float | None = None) -> Estimator:
     """The estimator of a controller for ``loop`` on ``arm`` (see the module docstring).
 
-    ``max_rate`` and ``max_coast`` default to the loop's (``[loop.NAME]`` keys of those names).
+    ``max_rate`` and ``max_coast`` default to the loop's (``[loop.NAME]`` keys of those names). Designs
+    are kept per process (the bandwidth's bisection solves some tens of Riccati equations); the gain and
+    poles of the returned estimator are read-only.
     """
+    return _design(arm, loop, float(torque_noise), max_rate, max_coast)
+
+
+@functools.lru_cache(maxsize=64)
+def _design(arm: Arm, loop: LoopModel, torque_noise: float, max_rate: float | None,
+            max_coast: float | None) -> Estimator:
     max_rate = loop.max_rate if max_rate is None else max_rate
     max_coast = loop.max_coast if max_coast is None else max_coast
     from scipy.linalg import solve_discrete_are
@@ -243,9 +252,19 @@ def design(arm: Arm, loop: LoopModel, torque_noise: float = TORQUE_NOISE, max_ra
     Q[:4 * n, :4 * n] = torque_noise ** 2 * T * G @ G.T + 1e-18 * np.eye(4 * n)
 
     def kalman(q_d):
+        # SciPy's ordered QZ step can fail on an ill-conditioned pencil at an unlucky q_d; an intensity
+        # 0.1 % off is as good a design, and the pencil differs enough to reorder
         Qd = Q.copy()
         Qd[4 * n:, 4 * n:] = q_d * T * np.eye(nxe - 4 * n)
-        P = solve_discrete_are(A.T, C.T, Qd, R)
+        P = None
+        for attempt in range(3):
+            try:
+                P = solve_discrete_are(A.T, C.T, Qd * 1.001 ** attempt, R)
+                break
+            except (ValueError, np.linalg.LinAlgError):
+                pass
+        if P is None:  # a pencil SciPy cannot reorder: the same equation by structured doubling
+            P = _dare_doubling(A.T, C.T, Qd, R)
         L = P @ C.T @ np.linalg.inv(C @ P @ C.T + R)
         return L, np.linalg.eigvals((np.eye(nxe) - L @ C) @ A)
 
@@ -257,9 +276,35 @@ def design(arm: Arm, loop: LoopModel, torque_noise: float = TORQUE_NOISE, max_ra
                      + [max(4 * loop.lsb("motor"), 6 * loop.noise, 1e-9)] * n
                      + [max(4 * loop.lsb("link") * loop.rate, 1e-6)] * (len(measured) - 2 * n))
     jump = np.array([max_rate * T] * (2 * n) + [max_rate] * (len(measured) - 2 * n))
+    for array in (L, poles, floor, jump):
+        array.setflags(write=False)
     return Estimator(loop=loop, n=n, substeps=substeps, gain=L, measured=measured, max_jump=jump,
                      jump_floor=floor, max_coast=max(1, round(max_coast * loop.rate)), torque_noise=torque_noise,
                      poles=poles, disturbance=disturbance, disturbance_noise=q_d)
+
+
+def _dare_doubling(a: np.ndarray, b: np.ndarray, q: np.ndarray, r: np.ndarray, steps: int = 200) -> np.ndarray:
+    """``X = a^T X a - a^T X b (r + b^T X b)^-1 b^T X a + q`` by the structure-preserving doubling algorithm.
+
+    The form ``X = a^T X (I + G X)^-1 a + q`` with ``G = b r^-1 b^T``: ``A_{k+1} = A_k W^-1 A_k``,
+    ``G_{k+1} = G_k + A_k W^-1 G_k A_k^T``, ``H_{k+1} = H_k + A_k^T H_k W^-1 A_k`` with ``W = I + G_k H_k``,
+    ``H_0 = q``; ``H_k`` converges quadratically to ``X`` for a stabilisable, detectable pair.
+    """
+    size = a.shape[0]
+    Ak, Gk, Hk = a.copy(), b @ np.linalg.solve(r, b.T), q.copy()
+    eye = np.eye(size)
+    for _ in range(steps):
+        W = eye + Gk @ Hk
+        WA = np.linalg.solve(W, Ak)
+        WG = np.linalg.solve(W, Gk)
+        H_next = Hk + Ak.T @ Hk @ WA
+        Gk = Gk + Ak @ WG @ Ak.T
+        Ak = Ak @ WA
+        done = np.linalg.norm(H_next - Hk) <= 1e-14 * np.linalg.norm(H_next)
+        Hk = 0.5 * (H_next + H_next.T)
+        if done:
+            break
+    return Hk
 
 
 def disturbance_time_constant(L: np.ndarray, A: np.ndarray, C: np.ndarray, n: int, T: float,
@@ -293,7 +338,8 @@ def _bandwidth_noise(kalman, A, C, n: int, T: float, bandwidth: float) -> float:
     """The random-walk intensity ``q_d`` whose Kalman gain follows a disturbance step with ``1 / (2 pi bandwidth)`` s.
 
     The time constant (:func:`disturbance_time_constant`) falls as ``q_d`` grows; bisection on
-    ``log10 q_d`` over [-4, 14]. A bandwidth beyond what the largest intensity reaches gets that one.
+    ``log10 q_d`` over [-10, 14]. A bandwidth beyond what the largest intensity reaches gets that one
+    (the encoders bound how fast a disturbance can be told from noise).
     """
     target = 1.0 / (2 * math.pi * bandwidth)
     horizon = 20 * target
@@ -301,7 +347,7 @@ def _bandwidth_noise(kalman, A, C, n: int, T: float, bandwidth: float) -> float:
     def tau(log_q):
         return disturbance_time_constant(kalman(10.0 ** log_q)[0], A, C, n, T, horizon)
 
-    lo, hi = -4.0, 14.0
+    lo, hi = -10.0, 14.0
     if tau(hi) >= target:
         return 10.0 ** hi
     for _ in range(40):
