@@ -58,7 +58,7 @@ from fjm_codegen.sim.loop import (
     law_controller,
     task_error_function,
 )
-from fjm_codegen.sim.scenario import Scenario
+from fjm_codegen.sim.scenario import Scenario, run_loop
 
 #: Largest step (s) used even for slow fast-gains; measured accuracy bound, see module docstring.
 MAX_STEP = 2e-4
@@ -127,16 +127,18 @@ class ClosedLoop:
             g[:] = (override[0].k, override[0].C1, override[1].k, override[1].C1)
         return g
 
-    def _options(self) -> dict:
+    def _options(self, seed: int | None = None, encoder_noise: float = 0.0) -> dict:
         sc = self.scenario
         if sc.sample_rate is None:
             return dict(step=self.step)
-        out = dict(rate=None if sc.loop.model else sc.loop.rate, loop=sc.loop.model, substeps=self.substeps)
+        out = dict(rate=None if sc.loop.model else sc.loop.rate, loop=run_loop(sc.loop.model, encoder_noise),
+                   substeps=self.substeps, seed=seed)
         if sc.loop.plant_delay is not None or sc.loop.delay_jitter:  # the plant's true delay (the engine's option)
             out.update(plant_delay=sc.loop.plant_delay, delay_jitter=sc.loop.delay_jitter)
         return out
 
-    def evaluate(self, gains, theta=None, workers: int = 2) -> tuple[np.ndarray, np.ndarray]:
+    def evaluate(self, gains, theta=None, workers: int = 2, *, seed: int | None = None,
+                 encoder_noise: float = 0.0) -> tuple[np.ndarray, np.ndarray]:
         """Run the closed loop at many points in compiled code.
 
         Parameters
@@ -144,9 +146,15 @@ class ClosedLoop:
         gains : array (N, 4) or (4,)
             ``[k_slow, C1_slow, k_fast, C1_fast]`` per run.
         theta : array (N, n_theta) or (n_theta,), optional
-            Plant scale factors per run (default: the plant as configured).
+            Plant scale factors per run, optionally followed by unknown motor
+            friction (:func:`fjm_codegen.model.plant.full_theta`; default: the plant as configured).
         workers : int
             Threads that share the runs.
+        seed : int, optional
+            Noise seed of the first run (run ``i`` uses ``seed + i``; default: the loop model's).
+        encoder_noise : float
+            White noise (rad) on the measured angles on top of the loop model's; the controller is
+            still the one built for the loop model (see :meth:`fjm_codegen.sim.scenario.Loop.run_model`).
 
         Returns
         -------
@@ -158,7 +166,7 @@ class ClosedLoop:
             raise ValueError("gains must have 4 columns: k_slow, C1_slow, k_fast, C1_fast")
         x0 = None if self.scenario.x0 is None else np.asarray(self.scenario.x0, dtype=float)
         return self.engine.batch(self._p(gains), theta, y0=x0, horizon=self.scenario.horizon, workers=workers,
-                                 **self._options())
+                                 **self._options(seed, encoder_noise))
 
     def _p(self, gains: np.ndarray) -> np.ndarray:
         """The engine's ``p`` for rows of gains: a law with a payload input is told none (zeros appended)."""
