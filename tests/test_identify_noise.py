@@ -227,14 +227,24 @@ def test_written_config_keeps_the_source_and_changes_only_the_identified_values(
     changed = {"mass", "com", "inertia", "motor_inertia", "stiffness", "motor_viscous", "motor_coulomb",
                "joint_damping"}
     src_lines, out_lines = src.splitlines(), body.splitlines()
+
+    def tables(lines):  # the TOML table each line is in ("arm", "uncertainty", ...)
+        out, current = [], ""
+        for line in lines:
+            if line.strip().startswith("[") and "=" not in line:
+                current = line.strip().strip("[]").strip()
+            out.append(current)
+        return out
+
+    src_tables, out_tables = tables(src_lines), tables(out_lines)
     for tag, i1, i2, j1, j2 in difflib.SequenceMatcher(a=src_lines, b=out_lines, autojunk=False).get_opcodes():
         if tag == "equal":
             continue
-        for line in src_lines[i1:i2] + out_lines[j1:j2]:
-            assert line.split("=")[0].strip() in changed, (tag, line)
-    for old in src_lines:  # a replaced value keeps its key's alignment and trailing comment
-        key = old.split("=")[0].strip()
-        if key in changed and "#" in old:
-            new = next(line for line in out_lines if line.split("=")[0].strip() == key)
-            assert new.split("=")[0] == old.split("=")[0] and new.endswith(old[old.index("#"):]), (old, new)
+        for line, table in zip(src_lines[i1:i2] + out_lines[j1:j2], src_tables[i1:i2] + out_tables[j1:j2]):
+            assert table == "arm" and line.split("=")[0].strip() in changed, (tag, table, line)
+        if tag == "replace":  # a replaced value keeps its key's alignment and trailing comment
+            assert i2 - i1 == j2 - j1, (src_lines[i1:i2], out_lines[j1:j2])
+            for old, new in zip(src_lines[i1:i2], out_lines[j1:j2]):
+                comment = old[old.index("#"):] if "#" in old else ""
+                assert new.split("=")[0] == old.split("=")[0] and new.endswith(comment), (old, new)
     assert config.load(tmp_path / "id.toml").arm.n == 2

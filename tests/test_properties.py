@@ -236,7 +236,7 @@ def test_scaling_a_constraint_row_changes_nothing(paper, scale):
     def controller(s: str):
         task = {"kind": "raw", "A": [[s, "0"]], "c": [f"{s}*(-4*(q1 - sin(t)))"], "S": ["0", "-dq2"],
                 "slow": {"k": 4.0, "C1": -20.0}, "fast": {"k": 10.0, "C1": -100.0}}
-        arm = {k: list(v) if isinstance(v, tuple) else v for k, v in vars(paper.arm).items()}
+        arm = {k: list(v) if isinstance(v, tuple) else v for k, v in vars(paper.arm).items() if v is not None}
         cfg = config.from_dict({"arm": arm, "task": {"row": task}})
         [emitted] = emit.emit_all(cfg)
         return compile_emitted(emitted), ReferenceController(cfg.arm, cfg.task("row"), cfg.pinv)
