@@ -417,20 +417,12 @@ def tune(scenario: Scenario, *, torque_weight: float = 1.0, max_saturation: floa
     task_obj = config.task(task)
     if task_obj.kind == "joint_velocity":
         raise TuneError(f"task.{task}: a joint_velocity task has no slow gain k to tune")
-    (k_lo, k_hi), (c_lo, c_hi) = map(float, k_bounds), map(float, c1_bounds)
-    if not 0 < k_lo < k_hi or not c_lo < c_hi < 0:
-        raise TuneError(f"bounds: need 0 < k_lo < k_hi and C1_lo < C1_hi < 0, got k {k_bounds}, C1 {c1_bounds}")
+    k_lo, k_hi, c_lo, c_hi = _slow_box(k_bounds, c1_bounds)
     if loop is None and (fast_k_bounds is not None or fast_c1_bounds is not None):
         raise TuneError("--fast-k-bounds/--fast-c1-bounds: only with --loop NAME (without a loop model the fast "
                         "gains are fixed: set them with --fast-k, --fast-c1)")
     if loop is not None:
-        default_k, default_c = loop_fast_bounds(config, loop)
-        fk_lo, fk_hi = map(float, fast_k_bounds or default_k)
-        fc_lo, fc_hi = map(float, fast_c1_bounds or default_c)
-        if not 0 < fk_lo < fk_hi:
-            raise TuneError(f"--fast-k-bounds: need 0 < LO < HI, got {fk_lo:g}:{fk_hi:g}")
-        if not fc_lo < fc_hi < 0:
-            raise TuneError(f"--fast-c1-bounds: need LO < HI < 0, got {fc_lo:g}:{fc_hi:g}")
+        fk_lo, fk_hi, fc_lo, fc_hi = _fast_box(config, loop, fast_k_bounds, fast_c1_bounds)
     if not (math.isfinite(horizon) and horizon > 0):
         raise TuneError(f"--horizon: must be a positive number of seconds, got {horizon:g}")
     if loop is not None:
@@ -529,6 +521,26 @@ def _search(prob: _Problem, scenario: Scenario, task_obj, search: Search) -> Tun
                       fast=fast, fast_law=task_obj.fast_law, tracking_bound=bound, history=tuple(prob.history),
                       loop=loop.name if loop else None, bounds=_slow_bounds(k_lo, k_hi, c_lo, c_hi),
                       stability_check=prob.stability_check)
+
+
+def _slow_box(k_bounds, c1_bounds) -> tuple[float, float, float, float]:
+    """``(k_lo, k_hi, C1_lo, C1_hi)`` of the slow gains' search, checked."""
+    (k_lo, k_hi), (c_lo, c_hi) = map(float, k_bounds), map(float, c1_bounds)
+    if not 0 < k_lo < k_hi or not c_lo < c_hi < 0:
+        raise TuneError(f"bounds: need 0 < k_lo < k_hi and C1_lo < C1_hi < 0, got k {k_bounds}, C1 {c1_bounds}")
+    return k_lo, k_hi, c_lo, c_hi
+
+
+def _fast_box(config, loop, fast_k_bounds, fast_c1_bounds) -> tuple[float, float, float, float]:
+    """``(k_lo, k_hi, C1_lo, C1_hi)`` of the fast gains' search in ``loop``, checked (defaults from the loop)."""
+    default_k, default_c = loop_fast_bounds(config, loop)
+    fk_lo, fk_hi = map(float, fast_k_bounds or default_k)
+    fc_lo, fc_hi = map(float, fast_c1_bounds or default_c)
+    if not 0 < fk_lo < fk_hi:
+        raise TuneError(f"--fast-k-bounds: need 0 < LO < HI, got {fk_lo:g}:{fk_hi:g}")
+    if not fc_lo < fc_hi < 0:
+        raise TuneError(f"--fast-c1-bounds: need LO < HI < 0, got {fc_lo:g}:{fc_hi:g}")
+    return fk_lo, fk_hi, fc_lo, fc_hi
 
 
 def _slow_bounds(k_lo, k_hi, c_lo, c_hi) -> tuple[Bound, Bound]:
@@ -953,16 +965,8 @@ def robust_tune(scenario: Scenario, uncertainty, *, monte_carlo: int = 20, perce
     task_obj = config.task(task)
     if task_obj.kind == "joint_velocity":
         raise TuneError(f"task.{task}: a joint_velocity task has no slow gain k to tune")
-    (k_lo, k_hi), (c_lo, c_hi) = map(float, k_bounds), map(float, c1_bounds)
-    if not 0 < k_lo < k_hi or not c_lo < c_hi < 0:
-        raise TuneError(f"bounds: need 0 < k_lo < k_hi and C1_lo < C1_hi < 0, got k {k_bounds}, C1 {c1_bounds}")
-    default_k, default_c = loop_fast_bounds(config, model)
-    fk_lo, fk_hi = map(float, fast_k_bounds or default_k)
-    fc_lo, fc_hi = map(float, fast_c1_bounds or default_c)
-    if not 0 < fk_lo < fk_hi:
-        raise TuneError(f"--fast-k-bounds: need 0 < LO < HI, got {fk_lo:g}:{fk_hi:g}")
-    if not fc_lo < fc_hi < 0:
-        raise TuneError(f"--fast-c1-bounds: need LO < HI < 0, got {fc_lo:g}:{fc_hi:g}")
+    k_lo, k_hi, c_lo, c_hi = _slow_box(k_bounds, c1_bounds)
+    fk_lo, fk_hi, fc_lo, fc_hi = _fast_box(config, model, fast_k_bounds, fast_c1_bounds)
     estimated = getattr(model, "disturbance", "none") != "none"
     bw0 = float(model.disturbance_bandwidth) if estimated else None
     if estimated:
