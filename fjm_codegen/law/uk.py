@@ -305,13 +305,20 @@ def build_law(model: ArmModel, task: Task, pinv: PinvOptions) -> LawBuild:
         tau_s = c1_s * ca.mtimes(B_inv, ca.mtimes(M, ca.mtimes(A_inv, con.phi)))
         tau_n = u_s_uk - tau_s
     else:
+        A_c, b_c, phi = con.A, con.b, con.phi
+        if con.range_basis is not None:
+            # Phi = T T^T Phi (T: orthonormal columns holding A's range), so pinv(Phi) y = pinv(T^T Phi) T^T y:
+            # the rows T^T A, T^T b, T^T z give the same law with fewer rows and the same singular values
+            # (docs/law.md, "Cost")
+            T = con.range_basis
+            A_c, b_c, phi = ca.mtimes(T.T, A_c), ca.mtimes(T.T, b_c), ca.mtimes(T.T, phi)
         factor = ldl_factor(M)
-        Z = factor.solve(con.A.T)  # M^-1 A^T: m right-hand sides, not n
+        Z = factor.solve(A_c.T)  # M^-1 A^T: m right-hand sides, not n
         Phi = ca.mtimes(B.T, Z).T  # A M^-1 B
-        b_bar = con.b + ca.mtimes(Z.T, h_s)  # b + A M^-1 h
+        b_bar = b_c + ca.mtimes(Z.T, h_s)  # b + A M^-1 h
         Phi_S = ca.mtimes(Phi, con.S)
-        P_w, P_n, P_z = ca.horzsplit(pinv_apply(Phi, ca.horzcat(b_bar + c1_s * con.phi - Phi_S, b_bar - Phi_S,
-                                                                 con.phi), pinv))
+        Y = ca.horzcat(b_bar + c1_s * phi - Phi_S, b_bar - Phi_S, phi)
+        P_w, P_n, P_z = ca.horzsplit(pinv_apply(Phi, Y, pinv))
         u_s_uk = con.S + P_w
         tau_n = con.S + P_n
         tau_s = c1_s * P_z

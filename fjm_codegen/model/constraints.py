@@ -21,6 +21,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import casadi as ca
+import numpy as np
 
 from fjm_codegen.config.expressions import to_casadi
 from fjm_codegen.config.schema import Task
@@ -37,6 +38,8 @@ class ServoConstraint:
     A: ca.SX  # acceleration-level matrix of eq. (22)
     b: ca.SX
     S: ca.SX  # null-space torque of eq. (29)
+    #: m x r with orthonormal columns whose span holds the range of ``A`` (r < m), or None (the whole space)
+    range_basis: ca.SX | None = None
 
     @property
     def m(self) -> int:
@@ -66,6 +69,32 @@ def tip_quantities(model: ArmModel, task: Task, q: ca.SX | None = None) -> ca.SX
     if task.tool_axis is not None:
         p = ca.vertcat(p, model.tool_axis(task.tool_axis, q))
     return p
+
+
+def axis_complement(axis) -> np.ndarray:
+    """Two orthonormal vectors (columns, 3 x 2) perpendicular to ``axis``, in numbers."""
+    a = np.asarray(axis, dtype=float)
+    a = a / np.linalg.norm(a)
+    e = np.zeros(3)
+    e[int(np.argmin(np.abs(a)))] = 1.0
+    b1 = e - np.dot(e, a) * a
+    b1 = b1 / np.linalg.norm(b1)
+    return np.column_stack([b1, np.cross(a, b1)])
+
+
+def tool_axis_range_basis(model: ArmModel, task: Task) -> ca.SX:
+    """A basis of the rows an end-effector task with a tool axis can reach (``m x (m - 1)``).
+
+    The tool axis ``v = R a`` keeps its length, so ``v^T dv/dq = 0``: its three rows
+    of ``A`` lie in the plane perpendicular to ``v``, which the tip frame spans with
+    ``R b1, R b2`` (``b1, b2`` perpendicular to ``a``). The position rows are kept whole.
+    """
+    k = len(task.position_d)
+    plane = ca.mtimes(model.tip_rotation, ca.DM(axis_complement(task.tool_axis)))  # 3 x 2
+    T = ca.SX.zeros(k + 3, k + 2)
+    T[:k, :k] = ca.SX.eye(k)
+    T[k:, k:] = plane
+    return T
 
 
 def servo_constraint(task: Task, model: ArmModel, t: ca.SX, k: ca.SX, r: ca.SX | None = None) -> ServoConstraint:
@@ -107,6 +136,10 @@ def servo_constraint(task: Task, model: ArmModel, t: ca.SX, k: ca.SX, r: ca.SX |
 
     phi = ca.mtimes(A1, dq) - c
     A = ca.jacobian(phi, dq)
-    b = -(ca.mtimes(ca.jacobian(phi, q), dq) + total_time_derivative(phi, t, r))
+    # (d phi / d q) q' by one forward sweep (a directional derivative), not the full Jacobian
+    b = -(ca.jtimes(phi, q, dq) + total_time_derivative(phi, t, r))
     S = sx(task.S) if task.S else ca.SX.zeros(n)
-    return ServoConstraint(A1=A1, c=c, phi=phi, A=A, b=b, S=S)
+    basis = None
+    if task.kind == "end_effector" and task.tool_axis is not None:
+        basis = tool_axis_range_basis(model, task)
+    return ServoConstraint(A1=A1, c=c, phi=phi, A=A, b=b, S=S, range_basis=basis)
