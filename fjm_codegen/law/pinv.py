@@ -33,13 +33,16 @@ def default_sweeps(columns: int) -> int:
     """Jacobi sweeps that reach double precision for ``columns`` columns.
 
     Two columns need one rotation in exact arithmetic; a second sweep removes
-    the rounding left by the first. Larger problems converge quadratically.
+    the rounding left by the first. Larger problems converge quadratically:
+    ``columns + 2`` sweeps leave two sweeps beyond the last one a 7 x 5 task
+    matrix of a 7-joint arm needs to agree with an SVD to 1e-10 (measured
+    with ``verify``, singular states included).
     """
     if columns <= 1:
         return 0
     if columns == 2:
         return 2
-    return 4 + columns
+    return 2 + columns
 
 
 def _rotate(X: list[list[ca.SX]], V: list[list[ca.SX]], i: int, j: int) -> None:
