@@ -92,7 +92,11 @@ def measure(cfg: schema.Config, label: str, links: int, tasks: list[str]) -> lis
 
 def _rows(cfg: schema.Config, task: str, links: int) -> int:
     spec = cfg.task(task)
-    return links if spec.kind in ("joint_angle", "joint_velocity") else 2 if spec.kind == "end_effector" else -1
+    if spec.kind in ("joint_angle", "joint_velocity"):
+        return links
+    if spec.kind == "end_effector":  # the tip's position rows, then three of a tool axis
+        return len(spec.position_d) + (3 if spec.tool_axis is not None else 0)
+    return -1
 
 
 #: The Panda config of the URDF example, measured unless ``--urdf-config`` names another.

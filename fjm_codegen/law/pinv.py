@@ -65,6 +65,40 @@ def _rotate(X: list[list[ca.SX]], V: list[list[ca.SX]], i: int, j: int) -> None:
             r[j] = s * ri + c * rj
 
 
+def _svd_apply(X: ca.SX, Y: ca.SX, sweeps: int) -> tuple[list[list[ca.SX]], list[list[ca.SX]]]:
+    """The rotations of :func:`_svd_columns` on ``X``, applied to the columns of ``Y`` (``V^T Y``) instead of
+    accumulating ``V``.
+
+    Within a sweep the squared column norms are carried, not recomputed: a rotation
+    of tangent ``t`` that zeroes ``gamma`` leaves ``alpha - t gamma`` and
+    ``beta + t gamma`` (exact identities); each sweep starts from fresh norms.
+    """
+    rows, cols = X.shape
+    Xl = [[X[r, k] for k in range(cols)] for r in range(rows)]
+    Yl = [[Y[r, k] for k in range(Y.shape[1])] for r in range(Y.shape[0])]
+    for _ in range(sweeps):
+        norms = [sum(x[k] * x[k] for x in Xl) for k in range(cols)]
+        for i in range(cols):
+            for j in range(i + 1, cols):
+                alpha, beta = norms[i], norms[j]
+                gamma = sum(x[i] * x[j] for x in Xl)
+                d = beta - alpha
+                sign_d = ca.if_else(d >= 0, 1.0, -1.0)
+                denom = ca.fabs(d) + ca.sqrt(d * d + 4 * gamma * gamma)
+                t = 2 * gamma * sign_d / (denom + (denom == 0))
+                c = 1 / ca.sqrt(1 + t * t)
+                s = c * t
+                norms[i], norms[j] = alpha - t * gamma, beta + t * gamma
+                for r in Xl:
+                    ri, rj = r[i], r[j]
+                    r[i] = c * ri - s * rj
+                    r[j] = s * ri + c * rj
+                yi, yj = Yl[i], Yl[j]
+                Yl[i] = [c * a - s * b for a, b in zip(yi, yj)]
+                Yl[j] = [s * a + c * b for a, b in zip(yi, yj)]
+    return Xl, Yl
+
+
 def _svd_columns(X: ca.SX, sweeps: int) -> tuple[list[list[ca.SX]], list[list[ca.SX]]]:
     rows, cols = X.shape
     Xl = [[X[r, k] for k in range(cols)] for r in range(rows)]
@@ -125,7 +159,7 @@ def pinv_apply(Phi: ca.SX, Y: ca.SX, options: PinvOptions) -> ca.SX:
     if options.method != "svd":
         raise ValueError(f"unknown pseudo-inverse method {options.method!r}")
     sweeps = options.sweeps or default_sweeps(m)
-    W, V = _svd_columns(X, sweeps)
+    W, VtY = _svd_apply(X, Y, sweeps)  # VtY[k][c] = v_k^T y_c
     s2 = [sum(W[r][k] * W[r][k] for r in range(n)) for k in range(m)]
     s2max = s2[0]
     for s in s2[1:]:
@@ -135,7 +169,7 @@ def pinv_apply(Phi: ca.SX, Y: ca.SX, options: PinvOptions) -> ca.SX:
     cols = []
     for c in range(Y.shape[1]):
         # coefficients weight_k v_k^T y, then sum_k coef_k w_k
-        coef = [weight[k] * sum(V[r][k] * Y[r, c] for r in range(m)) for k in range(m)]
+        coef = [weight[k] * VtY[k][c] for k in range(m)]
         cols.append(ca.vertcat(*[sum(coef[k] * W[r][k] for k in range(m)) for r in range(n)]))
     return ca.horzcat(*cols)
 
