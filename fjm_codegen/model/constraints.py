@@ -128,13 +128,16 @@ def servo_constraint(task: Task, model: ArmModel, t: ca.SX, k: ca.SX, r: ca.SX |
         p_d = sx(task.position_d + task.axis_d)
         A1 = ca.jacobian(p, q)
         c = total_time_derivative(p_d, t, r) + k * (p_d - p)
+        A1_dq = ca.jtimes(p, q, dq)  # J q' by one forward sweep: then b's (d phi/dq) q' is forward over forward
     elif task.kind == "raw":
         A1 = ca.vertcat(*[ca.horzcat(*[to_casadi(e.sym, names) for e in row]) for row in task.A])
         c = sx(task.c)
     else:  # config validation makes this unreachable
         raise ValueError(f"unknown task kind {task.kind!r}")
 
-    phi = ca.mtimes(A1, dq) - c
+    if task.kind != "end_effector":
+        A1_dq = ca.mtimes(A1, dq)
+    phi = A1_dq - c
     A = ca.jacobian(phi, dq)
     # (d phi / d q) q' by one forward sweep (a directional derivative), not the full Jacobian
     b = -(ca.jtimes(phi, q, dq) + total_time_derivative(phi, t, r))
