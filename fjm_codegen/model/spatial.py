@@ -181,6 +181,51 @@ def rnea(chain: Chain, bodies: _Bodies, Rs, ps, dq, ddq, base_acc) -> ca.SX:
     return ca.vertcat(*tau)
 
 
+def _skew_sx(a) -> ca.SX:
+    return ca.vertcat(ca.horzcat(0, -a[2], a[1]), ca.horzcat(a[2], 0, -a[0]), ca.horzcat(-a[1], a[0], 0))
+
+
+def crba(chain: Chain, bodies: _Bodies, Rs, ps) -> ca.SX:
+    """``M(q)`` by the composite-rigid-body algorithm (O(n^2), symmetric by construction).
+
+    Composite ``i`` (links ``i..n-1``) is kept in joint ``i``'s frame as its mass,
+    first moment ``h`` and rotational inertia ``I_o`` about the frame's origin; a
+    child's moves in by ``h' = R h + m p`` and
+    ``I_o' = R I_o R^T - m [p]^2 - [p][R h] - [R h][p]`` (``[.]`` the cross-product
+    matrix). A unit rate of joint ``i`` gives the composite the force
+    ``a_i x h`` and moment ``I_o a_i``, carried to the root as in the backward
+    Newton-Euler pass; ``M[k, i]`` is the moment about joint ``k``'s axis.
+    """
+    n = chain.n
+    axes = [ca.DM(j.axis) for j in chain.joints]
+    mass, first, rot = [None] * n, [None] * n, [None] * n
+    for i in reversed(range(n)):
+        m, c, inertia = bodies.mass[i], ca.SX(bodies.com[i]), ca.SX(bodies.inertia[i])
+        h = m * c
+        cx = _skew_sx(c)
+        I_o = inertia - m * ca.mtimes(cx, cx)
+        if i + 1 < n:
+            R, p = Rs[i + 1], ca.SX(ps[i + 1])
+            Rh = ca.mtimes(R, first[i + 1])
+            px, Rhx = _skew_sx(p), _skew_sx(Rh)
+            m_c = mass[i + 1]
+            I_o = (I_o + ca.mtimes(ca.mtimes(R, rot[i + 1]), R.T) - m_c * ca.mtimes(px, px)
+                   - ca.mtimes(px, Rhx) - ca.mtimes(Rhx, px))
+            h = h + Rh + m_c * p
+            m = m + m_c
+        mass[i], first[i], rot[i] = m, h, I_o
+    D = ca.SX.zeros(n, n)
+    for i in range(n):
+        F = _cross(axes[i], first[i])
+        N = ca.mtimes(rot[i], axes[i])
+        D[i, i] = ca.dot(axes[i], N)
+        for k in reversed(range(i)):
+            F = ca.mtimes(Rs[k + 1], F)
+            N = ca.mtimes(Rs[k + 1], N) + _cross(ca.SX(ps[k + 1]), F)
+            D[k, i] = D[i, k] = ca.dot(axes[k], N)
+    return D
+
+
 def tip_pose(chain: Chain, Rs, ps) -> tuple[ca.SX, ca.SX]:
     """Tip frame orientation and origin in the root frame."""
     R = ca.SX.eye(3)
@@ -212,9 +257,7 @@ def derive(arm: Arm, payload: ca.SX | None = None, scale: dict | None = None) ->
     gravity = -np.asarray(arm.gravity_vector, dtype=float)
     G = rnea(chain, bodies, Rs, ps, None, None, gravity)
     h = rnea(chain, bodies, Rs, ps, dq, None, gravity)
-    cols = [rnea(chain, bodies, Rs, ps, None, ca.DM(np.eye(n)[:, j]), None) for j in range(n)]
-    D = ca.horzcat(*cols)
-    D = 0.5 * (D + D.T)  # exact symmetry (the columns' rounding differs)
+    D = crba(chain, bodies, Rs, ps)
     Cdq = h - G
     C = 0.5 * ca.jacobian(Cdq, dq)
     R_tip, p_tip = tip_pose(chain, Rs, ps)
