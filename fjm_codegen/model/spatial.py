@@ -6,8 +6,8 @@ the chain of :class:`fjm_codegen.config.urdf.Chain`, written in CasADi:
 - ``C(q, q') q' + G(q)`` is one RNEA pass at ``q'' = 0`` with the base
   accelerating at ``-g`` (gravity as a base acceleration); ``G`` is the pass at
   ``q' = 0``;
-- ``M(q)`` is ``n`` passes without gravity and rates, column ``j`` at
-  ``q'' = e_j`` (they share the kinematics: one rotation per joint);
+- ``M(q)`` comes from the composite-rigid-body algorithm (:func:`crba`),
+  sharing the kinematics (one rotation per joint);
 - ``C = 1/2 d(C q')/d q'``, exact since ``C q'`` is quadratic in ``q'``
   (``C q'`` is what the law and the plant use; this ``C`` is not the
   Christoffel form).
