@@ -99,6 +99,44 @@ def _svd_apply(X: ca.SX, Y: ca.SX, sweeps: int) -> tuple[list[list[ca.SX]], list
     return Xl, Yl
 
 
+def _householder(X: ca.SX) -> tuple[list[list[ca.SX]], list[tuple[int, list[ca.SX], ca.SX]]]:
+    """``X = Q [R; 0]`` for a tall ``X`` (n x m, n > m) by Householder reflections, unrolled.
+
+    Returns ``R`` (m x m, upper triangular, as rows) and the reflections
+    ``(k, v, beta)``, ``H_k = I - beta v v^T`` on rows ``k..n-1``, ``Q = H_0 ... H_{m-1}``.
+    A zero column gives ``beta = 0`` (``H_k = I``), so nothing divides by zero.
+    """
+    n, m = X.shape
+    Xl = [[X[r, k] for k in range(m)] for r in range(n)]
+    reflections = []
+    for k in range(m):
+        x = [Xl[r][k] for r in range(k, n)]
+        norm = ca.sqrt(sum(e * e for e in x))
+        sign = ca.if_else(x[0] >= 0, 1.0, -1.0)
+        v = [x[0] + sign * norm] + x[1:]
+        vtv = sum(e * e for e in v)
+        beta = 2 / (vtv + (vtv == 0))
+        for c in range(k + 1, m):
+            w = beta * sum(v[r] * Xl[k + r][c] for r in range(len(v)))
+            for r in range(len(v)):
+                Xl[k + r][c] = Xl[k + r][c] - w * v[r]
+        Xl[k][k] = ca.if_else(vtv == 0, x[0], -sign * norm)
+        for r in range(k + 1, n):
+            Xl[r][k] = ca.SX(0)
+        reflections.append((k, v, beta))
+    return [row[:] for row in Xl[:m]], reflections
+
+
+def _apply_q(reflections, z: list[ca.SX], n: int) -> list[ca.SX]:
+    """``Q [z; 0]`` for the reflections of :func:`_householder` (``len(z) = m``)."""
+    u = list(z) + [ca.SX(0)] * (n - len(z))
+    for k, v, beta in reversed(reflections):
+        w = beta * sum(v[r] * u[k + r] for r in range(len(v)))
+        for r in range(len(v)):
+            u[k + r] = u[k + r] - w * v[r]
+    return u
+
+
 def _svd_columns(X: ca.SX, sweeps: int) -> tuple[list[list[ca.SX]], list[list[ca.SX]]]:
     rows, cols = X.shape
     Xl = [[X[r, k] for k in range(cols)] for r in range(rows)]
@@ -159,8 +197,18 @@ def pinv_apply(Phi: ca.SX, Y: ca.SX, options: PinvOptions) -> ca.SX:
     if options.method != "svd":
         raise ValueError(f"unknown pseudo-inverse method {options.method!r}")
     sweeps = options.sweeps or default_sweeps(m)
+    reflections = None
+    if n > m >= 3:
+        # X = Q [R; 0]: the rotations act on the m rows of R, not the n of X (same singular values),
+        # and pinv(X^T) = Q [pinv(R^T); 0]
+        R, reflections = _householder(X)
+        X = ca.SX(m, m)
+        for i in range(m):
+            for k in range(m):
+                X[i, k] = R[i][k]
+    rows = X.shape[0]
     W, VtY = _svd_apply(X, Y, sweeps)  # VtY[k][c] = v_k^T y_c
-    s2 = [sum(W[r][k] * W[r][k] for r in range(n)) for k in range(m)]
+    s2 = [sum(W[r][k] * W[r][k] for r in range(rows)) for k in range(m)]
     s2max = s2[0]
     for s in s2[1:]:
         s2max = ca.fmax(s2max, s)
@@ -170,7 +218,10 @@ def pinv_apply(Phi: ca.SX, Y: ca.SX, options: PinvOptions) -> ca.SX:
     for c in range(Y.shape[1]):
         # coefficients weight_k v_k^T y, then sum_k coef_k w_k
         coef = [weight[k] * VtY[k][c] for k in range(m)]
-        cols.append(ca.vertcat(*[sum(coef[k] * W[r][k] for k in range(m)) for r in range(n)]))
+        col = [sum(coef[k] * W[r][k] for k in range(m)) for r in range(rows)]
+        if reflections is not None:
+            col = _apply_q(reflections, col, n)
+        cols.append(ca.vertcat(*col))
     return ca.horzcat(*cols)
 
 
