@@ -97,6 +97,29 @@ def tool_axis_range_basis(model: ArmModel, task: Task) -> ca.SX:
     return T
 
 
+def tip_rates(model, task: Task, motion) -> tuple[ca.SX, ca.SX, ca.SX]:
+    """``A1``, ``A1 q'`` and ``A1' q'`` of an end-effector task from the tip's recursion (a URDF arm).
+
+    Rows are the tip position's ``x, y[, z]``, then with a tool axis ``v`` its rate
+    ``omega x v`` (``A1 = -[v] J_w``) and ``alpha x v + omega x (omega x v)``.
+    """
+    k = len(task.position_d)
+    A1, A1_dq, A1_rate = motion.J_v[:k, :], ca.mtimes(motion.J_v[:k, :], model.dq), motion.a_bias[:k]
+    if task.tool_axis is not None:
+        v = model.tool_axis(task.tool_axis)
+        w = motion.omega
+        vx = ca.vertcat(ca.horzcat(0, -v[2], v[1]), ca.horzcat(v[2], 0, -v[0]), ca.horzcat(-v[1], v[0], 0))
+        v_dot = _cross(w, v)
+        A1 = ca.vertcat(A1, -ca.mtimes(vx, motion.J_w))
+        A1_dq = ca.vertcat(A1_dq, v_dot)
+        A1_rate = ca.vertcat(A1_rate, _cross(motion.alpha_bias, v) + _cross(w, v_dot))
+    return A1, A1_dq, A1_rate
+
+
+def _cross(a: ca.SX, b: ca.SX) -> ca.SX:
+    return ca.vertcat(a[1] * b[2] - a[2] * b[1], a[2] * b[0] - a[0] * b[2], a[0] * b[1] - a[1] * b[0])
+
+
 def servo_constraint(task: Task, model: ArmModel, t: ca.SX, k: ca.SX, r: ca.SX | None = None) -> ServoConstraint:
     """Build the constraint of ``task`` on ``model``; ``k`` is the slow gain (SX or float).
 
@@ -116,6 +139,8 @@ def servo_constraint(task: Task, model: ArmModel, t: ca.SX, k: ca.SX, r: ca.SX |
     def sx(exprs) -> ca.SX:
         return ca.vertcat(*[to_casadi(e.sym, names) for e in exprs])
 
+    A1_rate = None  # J' q' when the model gives it (else by AD)
+
     if task.kind == "joint_angle":  # (q' - q_d') + k (q - q_d) = 0, eq. (48)
         q_d = sx(task.q_d)
         A1 = ca.SX.eye(n)
@@ -126,9 +151,13 @@ def servo_constraint(task: Task, model: ArmModel, t: ca.SX, k: ca.SX, r: ca.SX |
     elif task.kind == "end_effector":  # p' = p_d' + k (p_d - p), eq. (58)
         p = tip_quantities(model, task)
         p_d = sx(task.position_d + task.axis_d)
-        A1 = ca.jacobian(p, q)
         c = total_time_derivative(p_d, t, r) + k * (p_d - p)
-        A1_dq = ca.jtimes(p, q, dq)  # J q' by one forward sweep: then b's (d phi/dq) q' is forward over forward
+        motion = getattr(model, "tip", None)
+        if motion is not None:  # a URDF arm: J, J q' and J' q' from the kinematic recursion, O(n)
+            A1, A1_dq, A1_rate = tip_rates(model, task, motion)
+        else:
+            A1 = ca.jacobian(p, q)
+            A1_dq = ca.jtimes(p, q, dq)  # J q' by one forward sweep: b's (d phi/dq) q' is forward over forward
     elif task.kind == "raw":
         A1 = ca.vertcat(*[ca.horzcat(*[to_casadi(e.sym, names) for e in row]) for row in task.A])
         c = sx(task.c)
@@ -139,8 +168,10 @@ def servo_constraint(task: Task, model: ArmModel, t: ca.SX, k: ca.SX, r: ca.SX |
         A1_dq = ca.mtimes(A1, dq)
     phi = A1_dq - c
     A = ca.jacobian(phi, dq)
-    # (d phi / d q) q' by one forward sweep (a directional derivative), not the full Jacobian
-    b = -(ca.jtimes(phi, q, dq) + total_time_derivative(phi, t, r))
+    if A1_rate is not None:  # (d phi/dq) q' = J' q' - (dc/dq) q', with J' q' known
+        b = -(A1_rate - ca.jtimes(c, q, dq) + total_time_derivative(phi, t, r))
+    else:  # (d phi / d q) q' by one forward sweep (a directional derivative), not the full Jacobian
+        b = -(ca.jtimes(phi, q, dq) + total_time_derivative(phi, t, r))
     S = sx(task.S) if task.S else ca.SX.zeros(n)
     basis = None
     if task.kind == "end_effector" and task.tool_axis is not None:

@@ -52,6 +52,8 @@ class SpatialArmModel:
     tip_position: ca.SX = None
     #: tip frame orientation in the root frame (3 x 3: its columns are the tip axes)
     tip_rotation: ca.SX = None
+    #: the tip's motion by the kinematic recursion (:func:`tip_motion`): Jacobian, rates and bias accelerations
+    tip: "TipMotion" = field(default=None, repr=False, compare=False)
     #: ``D q'' + C q' + G`` by recursive Newton-Euler in ``q``, ``dq`` and the symbol ``ddq_symbol``
     rnea_torque: ca.SX = field(default=None, repr=False, compare=False)
     ddq_symbol: ca.SX = field(default=None, repr=False, compare=False)
@@ -226,6 +228,55 @@ def crba(chain: Chain, bodies: _Bodies, Rs, ps) -> ca.SX:
     return D
 
 
+@dataclass(frozen=True)
+class TipMotion:
+    """The tip frame's motion in the root frame, from the kinematic recursion.
+
+    ``J_v`` and ``J_w`` (3 x n) map ``q'`` to the tip origin's velocity and the
+    frame's angular velocity ``omega``; ``a_bias`` and ``alpha_bias`` are the
+    origin's and the frame's accelerations at ``q'' = 0`` (``J_v' q'`` and ``J_w' q'``).
+    """
+
+    J_v: ca.SX
+    J_w: ca.SX
+    omega: ca.SX
+    a_bias: ca.SX
+    alpha_bias: ca.SX
+
+
+def tip_motion(chain: Chain, Rs, ps, dq: ca.SX) -> TipMotion:
+    """The tip's Jacobian and bias accelerations by one forward pass in the root frame (O(n)).
+
+    Joint ``i``'s axis ``z_i`` and the offset ``r_i`` to its frame are fixed in
+    the previous frame, so they turn at ``omega_{i-1}``:
+    ``omega_i = omega_{i-1} + z_i q_i'``,
+    ``alpha_i = alpha_{i-1} + omega_{i-1} x z_i q_i'`` and
+    ``a_i = a_{i-1} + alpha_{i-1} x r_i + omega_{i-1} x (omega_{i-1} x r_i)`` at ``q'' = 0``;
+    the Jacobian's column ``i`` is ``z_i x (p_tip - o_i)`` over ``z_i``.
+    """
+    W = ca.SX.eye(3)
+    o = ca.SX.zeros(3)
+    w, alpha, a = ca.SX.zeros(3), ca.SX.zeros(3), ca.SX.zeros(3)
+    zs, origins = [], []
+    for i, j in enumerate(chain.joints):
+        r = ca.mtimes(W, ca.DM(ps[i]))
+        W_fixed = ca.mtimes(W, ca.DM(np.asarray(j.rotation)))
+        z = ca.mtimes(W_fixed, ca.DM(j.axis))
+        a = a + _cross(alpha, r) + _cross(w, _cross(w, r))
+        o = o + r
+        alpha = alpha + _cross(w, z * dq[i])
+        w = w + z * dq[i]
+        W = ca.mtimes(W, Rs[i])
+        zs.append(z)
+        origins.append(o)
+    r = ca.mtimes(W, ca.DM(chain.tip_translation))
+    a = a + _cross(alpha, r) + _cross(w, _cross(w, r))
+    p_tip = o + r
+    J_v = ca.horzcat(*[_cross(z, p_tip - oi) for z, oi in zip(zs, origins)])
+    J_w = ca.horzcat(*zs)
+    return TipMotion(J_v=J_v, J_w=J_w, omega=w, a_bias=a, alpha_bias=alpha)
+
+
 def tip_pose(chain: Chain, Rs, ps) -> tuple[ca.SX, ca.SX]:
     """Tip frame orientation and origin in the root frame."""
     R = ca.SX.eye(3)
@@ -265,6 +316,6 @@ def derive(arm: Arm, payload: ca.SX | None = None, scale: dict | None = None) ->
     return SpatialArmModel(
         arm=arm, q=q, dq=dq, D=D, C=C, G=G,
         J=np.diag(arm.motor_inertia), K=np.diag(arm.stiffness), B=np.eye(n),
-        payload=None, tip_position=p_tip, tip_rotation=R_tip,
+        payload=None, tip_position=p_tip, tip_rotation=R_tip, tip=tip_motion(chain, Rs, ps, dq),
         rnea_torque=rnea(chain, bodies, Rs, ps, dq, ddq, gravity), ddq_symbol=ddq,
     )
