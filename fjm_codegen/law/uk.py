@@ -317,9 +317,10 @@ def build_law(model: ArmModel, task: Task, pinv: PinvOptions) -> LawBuild:
         Phi = ca.mtimes(B.T, Z).T  # A M^-1 B
         b_bar = b_c + ca.mtimes(Z.T, h_s)  # b + A M^-1 h
         Phi_S = ca.mtimes(Phi, con.S)
-        # pinv(Phi) is linear: P (b_bar + C1 z - Phi S) = P (b_bar - Phi S) + C1 P z, two right-hand sides
-        P_n, P_z = ca.horzsplit(pinv_apply(Phi, ca.horzcat(b_bar - Phi_S, phi), pinv))
-        P_w = P_n + c1_s * P_z
+        # the torque needs the first column only (the others are diagnostics: tau_n, tau_s), so the
+        # emitted law turns one right-hand side
+        P_w, P_n, P_z = ca.horzsplit(pinv_apply(Phi, ca.horzcat(b_bar + c1_s * phi - Phi_S, b_bar - Phi_S, phi),
+                                                pinv))
         u_s_uk = con.S + P_w
         tau_n = con.S + P_n
         tau_s = c1_s * P_z
