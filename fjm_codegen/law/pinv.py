@@ -206,6 +206,22 @@ def pinv_apply(Phi: ca.SX, Y: ca.SX, options: PinvOptions) -> ca.SX:
         for i in range(m):
             for k in range(m):
                 X[i, k] = R[i][k]
+        if not options.sweeps:
+            sweeps = default_sweeps(m) - 1
+        # R^T = Q2 R2: pinv(R^T) = pinv(R2) Q2^T, and R2^T's columns are closer to orthogonal
+        # (QR preconditioning of the Jacobi SVD): one sweep fewer reaches the same accuracy
+        R2, refl2 = _householder(X.T)
+        Yl = [[Y[r, c] for c in range(Y.shape[1])] for r in range(m)]
+        for k, v, beta in refl2:
+            for c in range(Y.shape[1]):
+                w = beta * sum(v[r] * Yl[k + r][c] for r in range(len(v)))
+                for r in range(len(v)):
+                    Yl[k + r][c] = Yl[k + r][c] - w * v[r]
+        Y = ca.vertcat(*[ca.horzcat(*row) for row in Yl])
+        X = ca.SX(m, m)
+        for i in range(m):
+            for k in range(m):
+                X[k, i] = R2[i][k]
     rows = X.shape[0]
     W, VtY = _svd_apply(X, Y, sweeps)  # VtY[k][c] = v_k^T y_c
     s2 = [sum(W[r][k] * W[r][k] for r in range(rows)) for k in range(m)]
