@@ -45,6 +45,18 @@ def default_sweeps(columns: int) -> int:
     return 2 + columns
 
 
+def preconditioned_sweeps(columns: int) -> int:
+    """Jacobi sweeps after the QR preconditioning of :func:`pinv_apply` (three or more columns).
+
+    ``columns`` sweeps: on 5 x 7 matrices of ranks 0 to 5, singular values spread
+    to 1e-9 or clustered, ``columns - 1`` sweeps already agree with
+    ``numpy.linalg.pinv`` to 5e-9 and ``columns`` sweeps to the same digits as
+    ``columns + 2`` without the preconditioning (quadratic convergence: one sweep
+    of margin).
+    """
+    return columns
+
+
 def _rotate(X: list[list[ca.SX]], V: list[list[ca.SX]], i: int, j: int) -> None:
     """One Jacobi rotation making columns i and j of X orthogonal (in place)."""
     alpha = sum(x[i] * x[i] for x in X)
@@ -83,7 +95,7 @@ def _svd_apply(X: ca.SX, Y: ca.SX, sweeps: int) -> tuple[list[list[ca.SX]], list
                 alpha, beta = norms[i], norms[j]
                 gamma = sum(x[i] * x[j] for x in Xl)
                 d = beta - alpha
-                sign_d = ca.if_else(d >= 0, 1.0, -1.0)
+                sign_d = 2 * (d >= 0) - 1  # +-1, as the if_else of _rotate
                 denom = ca.fabs(d) + ca.sqrt(d * d + 4 * gamma * gamma)
                 t = 2 * gamma * sign_d / (denom + (denom == 0))
                 c = 1 / ca.sqrt(1 + t * t)
@@ -207,9 +219,9 @@ def pinv_apply(Phi: ca.SX, Y: ca.SX, options: PinvOptions) -> ca.SX:
             for k in range(m):
                 X[i, k] = R[i][k]
         if not options.sweeps:
-            sweeps = default_sweeps(m) - 1
+            sweeps = preconditioned_sweeps(m)
         # R^T = Q2 R2: pinv(R^T) = pinv(R2) Q2^T, and R2^T's columns are closer to orthogonal
-        # (QR preconditioning of the Jacobi SVD): one sweep fewer reaches the same accuracy
+        # (QR preconditioning of the Jacobi SVD): fewer sweeps reach the same accuracy
         R2, refl2 = _householder(X.T)
         Yl = [[Y[r, c] for c in range(Y.shape[1])] for r in range(m)]
         for k, v, beta in refl2:
