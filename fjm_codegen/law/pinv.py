@@ -34,9 +34,9 @@ def default_sweeps(columns: int) -> int:
 
     Two columns need one rotation in exact arithmetic; a second sweep removes
     the rounding left by the first. Larger problems converge quadratically:
-    ``columns + 2`` sweeps leave two sweeps beyond the last one a 7 x 5 task
-    matrix of a 7-joint arm needs to agree with an SVD to 1e-10 (measured
-    with ``verify``, singular states included).
+    ``columns + 2`` sweeps leave one sweep beyond the ``columns + 1`` a 7 x 5
+    task matrix of a 7-joint arm needs to agree with an SVD to 1e-10 (measured
+    with ``verify``, singular states included; ``columns`` sweeps do not).
     """
     if columns <= 1:
         return 0
