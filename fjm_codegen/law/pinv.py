@@ -33,13 +33,28 @@ def default_sweeps(columns: int) -> int:
     """Jacobi sweeps that reach double precision for ``columns`` columns.
 
     Two columns need one rotation in exact arithmetic; a second sweep removes
-    the rounding left by the first. Larger problems converge quadratically.
+    the rounding left by the first. Larger problems converge quadratically:
+    ``columns + 2`` sweeps leave one sweep beyond the ``columns + 1`` a 7 x 5
+    task matrix of a 7-joint arm needs to agree with an SVD to 1e-10 (measured
+    with ``verify``, singular states included; ``columns`` sweeps do not).
     """
     if columns <= 1:
         return 0
     if columns == 2:
         return 2
-    return 4 + columns
+    return 2 + columns
+
+
+def preconditioned_sweeps(columns: int) -> int:
+    """Jacobi sweeps after the QR preconditioning of :func:`pinv_apply` (three or more columns).
+
+    ``columns`` sweeps: on 5 x 7 matrices of ranks 0 to 5, singular values spread
+    to 1e-9 or clustered, ``columns - 1`` sweeps already agree with
+    ``numpy.linalg.pinv`` to 5e-9 and ``columns`` sweeps to the same digits as
+    ``columns + 2`` without the preconditioning (quadratic convergence: one sweep
+    of margin).
+    """
+    return columns
 
 
 def _rotate(X: list[list[ca.SX]], V: list[list[ca.SX]], i: int, j: int) -> None:
@@ -60,6 +75,78 @@ def _rotate(X: list[list[ca.SX]], V: list[list[ca.SX]], i: int, j: int) -> None:
             ri, rj = r[i], r[j]
             r[i] = c * ri - s * rj
             r[j] = s * ri + c * rj
+
+
+def _svd_apply(X: ca.SX, Y: ca.SX, sweeps: int) -> tuple[list[list[ca.SX]], list[list[ca.SX]]]:
+    """The rotations of :func:`_svd_columns` on ``X``, applied to the columns of ``Y`` (``V^T Y``) instead of
+    accumulating ``V``.
+
+    Within a sweep the squared column norms are carried, not recomputed: a rotation
+    of tangent ``t`` that zeroes ``gamma`` leaves ``alpha - t gamma`` and
+    ``beta + t gamma`` (exact identities); each sweep starts from fresh norms.
+    """
+    rows, cols = X.shape
+    Xl = [[X[r, k] for k in range(cols)] for r in range(rows)]
+    Yl = [[Y[r, k] for k in range(Y.shape[1])] for r in range(Y.shape[0])]
+    for _ in range(sweeps):
+        norms = [sum(x[k] * x[k] for x in Xl) for k in range(cols)]
+        for i in range(cols):
+            for j in range(i + 1, cols):
+                alpha, beta = norms[i], norms[j]
+                gamma = sum(x[i] * x[j] for x in Xl)
+                d = beta - alpha
+                sign_d = 2 * (d >= 0) - 1  # +-1, as the if_else of _rotate
+                denom = ca.fabs(d) + ca.sqrt(d * d + 4 * gamma * gamma)
+                t = 2 * gamma * sign_d / (denom + (denom == 0))
+                c = 1 / ca.sqrt(1 + t * t)
+                s = c * t
+                norms[i], norms[j] = alpha - t * gamma, beta + t * gamma
+                for r in Xl:
+                    ri, rj = r[i], r[j]
+                    r[i] = c * ri - s * rj
+                    r[j] = s * ri + c * rj
+                yi, yj = Yl[i], Yl[j]
+                Yl[i] = [c * a - s * b for a, b in zip(yi, yj)]
+                Yl[j] = [s * a + c * b for a, b in zip(yi, yj)]
+    return Xl, Yl
+
+
+def _householder(X: ca.SX) -> tuple[list[list[ca.SX]], list[tuple[int, list[ca.SX], ca.SX]]]:
+    """``X = Q [R; 0]`` for a tall ``X`` (n x m, n > m) by Householder reflections, unrolled.
+
+    Returns ``R`` (m x m, upper triangular, as rows) and the reflections
+    ``(k, v, beta)``, ``H_k = I - beta v v^T`` on rows ``k..n-1``, ``Q = H_0 ... H_{m-1}``.
+    A zero column gives ``beta = 0`` (``H_k = I``), so nothing divides by zero.
+    """
+    n, m = X.shape
+    Xl = [[X[r, k] for k in range(m)] for r in range(n)]
+    reflections = []
+    for k in range(m):
+        x = [Xl[r][k] for r in range(k, n)]
+        norm = ca.sqrt(sum(e * e for e in x))
+        sign = ca.if_else(x[0] >= 0, 1.0, -1.0)
+        v = [x[0] + sign * norm] + x[1:]
+        vtv = sum(e * e for e in v)
+        beta = 2 / (vtv + (vtv == 0))
+        for c in range(k + 1, m):
+            w = beta * sum(v[r] * Xl[k + r][c] for r in range(len(v)))
+            for r in range(len(v)):
+                Xl[k + r][c] = Xl[k + r][c] - w * v[r]
+        Xl[k][k] = ca.if_else(vtv == 0, x[0], -sign * norm)
+        for r in range(k + 1, n):
+            Xl[r][k] = ca.SX(0)
+        reflections.append((k, v, beta))
+    return [row[:] for row in Xl[:m]], reflections
+
+
+def _apply_q(reflections, z: list[ca.SX], n: int) -> list[ca.SX]:
+    """``Q [z; 0]`` for the reflections of :func:`_householder` (``len(z) = m``)."""
+    u = list(z) + [ca.SX(0)] * (n - len(z))
+    for k, v, beta in reversed(reflections):
+        w = beta * sum(v[r] * u[k + r] for r in range(len(v)))
+        for r in range(len(v)):
+            u[k + r] = u[k + r] - w * v[r]
+    return u
 
 
 def _svd_columns(X: ca.SX, sweeps: int) -> tuple[list[list[ca.SX]], list[list[ca.SX]]]:
@@ -122,8 +209,34 @@ def pinv_apply(Phi: ca.SX, Y: ca.SX, options: PinvOptions) -> ca.SX:
     if options.method != "svd":
         raise ValueError(f"unknown pseudo-inverse method {options.method!r}")
     sweeps = options.sweeps or default_sweeps(m)
-    W, V = _svd_columns(X, sweeps)
-    s2 = [sum(W[r][k] * W[r][k] for r in range(n)) for k in range(m)]
+    reflections = None
+    if n > m >= 3:
+        # X = Q [R; 0]: the rotations act on the m rows of R, not the n of X (same singular values),
+        # and pinv(X^T) = Q [pinv(R^T); 0]
+        R, reflections = _householder(X)
+        X = ca.SX(m, m)
+        for i in range(m):
+            for k in range(m):
+                X[i, k] = R[i][k]
+        if not options.sweeps:
+            sweeps = preconditioned_sweeps(m)
+        # R^T = Q2 R2: pinv(R^T) = pinv(R2) Q2^T, and R2^T's columns are closer to orthogonal
+        # (QR preconditioning of the Jacobi SVD): fewer sweeps reach the same accuracy
+        R2, refl2 = _householder(X.T)
+        Yl = [[Y[r, c] for c in range(Y.shape[1])] for r in range(m)]
+        for k, v, beta in refl2:
+            for c in range(Y.shape[1]):
+                w = beta * sum(v[r] * Yl[k + r][c] for r in range(len(v)))
+                for r in range(len(v)):
+                    Yl[k + r][c] = Yl[k + r][c] - w * v[r]
+        Y = ca.vertcat(*[ca.horzcat(*row) for row in Yl])
+        X = ca.SX(m, m)
+        for i in range(m):
+            for k in range(m):
+                X[k, i] = R2[i][k]
+    rows = X.shape[0]
+    W, VtY = _svd_apply(X, Y, sweeps)  # VtY[k][c] = v_k^T y_c
+    s2 = [sum(W[r][k] * W[r][k] for r in range(rows)) for k in range(m)]
     s2max = s2[0]
     for s in s2[1:]:
         s2max = ca.fmax(s2max, s)
@@ -132,8 +245,11 @@ def pinv_apply(Phi: ca.SX, Y: ca.SX, options: PinvOptions) -> ca.SX:
     cols = []
     for c in range(Y.shape[1]):
         # coefficients weight_k v_k^T y, then sum_k coef_k w_k
-        coef = [weight[k] * sum(V[r][k] * Y[r, c] for r in range(m)) for k in range(m)]
-        cols.append(ca.vertcat(*[sum(coef[k] * W[r][k] for k in range(m)) for r in range(n)]))
+        coef = [weight[k] * VtY[k][c] for k in range(m)]
+        col = [sum(coef[k] * W[r][k] for k in range(m)) for r in range(rows)]
+        if reflections is not None:
+            col = _apply_q(reflections, col, n)
+        cols.append(ca.vertcat(*col))
     return ca.horzcat(*cols)
 
 

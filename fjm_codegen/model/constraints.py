@@ -21,6 +21,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import casadi as ca
+import numpy as np
 
 from fjm_codegen.config.expressions import to_casadi
 from fjm_codegen.config.schema import Task
@@ -37,6 +38,8 @@ class ServoConstraint:
     A: ca.SX  # acceleration-level matrix of eq. (22)
     b: ca.SX
     S: ca.SX  # null-space torque of eq. (29)
+    #: m x r with orthonormal columns whose span holds the range of ``A`` (r < m), or None (the whole space)
+    range_basis: ca.SX | None = None
 
     @property
     def m(self) -> int:
@@ -68,6 +71,55 @@ def tip_quantities(model: ArmModel, task: Task, q: ca.SX | None = None) -> ca.SX
     return p
 
 
+def axis_complement(axis) -> np.ndarray:
+    """Two orthonormal vectors (columns, 3 x 2) perpendicular to ``axis``, in numbers."""
+    a = np.asarray(axis, dtype=float)
+    a = a / np.linalg.norm(a)
+    e = np.zeros(3)
+    e[int(np.argmin(np.abs(a)))] = 1.0
+    b1 = e - np.dot(e, a) * a
+    b1 = b1 / np.linalg.norm(b1)
+    return np.column_stack([b1, np.cross(a, b1)])
+
+
+def tool_axis_range_basis(model: ArmModel, task: Task) -> ca.SX:
+    """A basis of the rows an end-effector task with a tool axis can reach (``m x (m - 1)``).
+
+    The tool axis ``v = R a`` keeps its length, so ``v^T dv/dq = 0``: its three rows
+    of ``A`` lie in the plane perpendicular to ``v``, which the tip frame spans with
+    ``R b1, R b2`` (``b1, b2`` perpendicular to ``a``). The position rows are kept whole.
+    """
+    k = len(task.position_d)
+    plane = ca.mtimes(model.tip_rotation, ca.DM(axis_complement(task.tool_axis)))  # 3 x 2
+    T = ca.SX.zeros(k + 3, k + 2)
+    T[:k, :k] = ca.SX.eye(k)
+    T[k:, k:] = plane
+    return T
+
+
+def tip_rates(model, task: Task, motion) -> tuple[ca.SX, ca.SX, ca.SX]:
+    """``A1``, ``A1 q'`` and ``A1' q'`` of an end-effector task from the tip's recursion (a URDF arm).
+
+    Rows are the tip position's ``x, y[, z]``, then with a tool axis ``v`` its rate
+    ``omega x v`` (``A1 = -[v] J_w``) and ``alpha x v + omega x (omega x v)``.
+    """
+    k = len(task.position_d)
+    A1, A1_dq, A1_rate = motion.J_v[:k, :], ca.mtimes(motion.J_v[:k, :], model.dq), motion.a_bias[:k]
+    if task.tool_axis is not None:
+        v = model.tool_axis(task.tool_axis)
+        w = motion.omega
+        vx = ca.vertcat(ca.horzcat(0, -v[2], v[1]), ca.horzcat(v[2], 0, -v[0]), ca.horzcat(-v[1], v[0], 0))
+        v_dot = _cross(w, v)
+        A1 = ca.vertcat(A1, -ca.mtimes(vx, motion.J_w))
+        A1_dq = ca.vertcat(A1_dq, v_dot)
+        A1_rate = ca.vertcat(A1_rate, _cross(motion.alpha_bias, v) + _cross(w, v_dot))
+    return A1, A1_dq, A1_rate
+
+
+def _cross(a: ca.SX, b: ca.SX) -> ca.SX:
+    return ca.vertcat(a[1] * b[2] - a[2] * b[1], a[2] * b[0] - a[0] * b[2], a[0] * b[1] - a[1] * b[0])
+
+
 def servo_constraint(task: Task, model: ArmModel, t: ca.SX, k: ca.SX, r: ca.SX | None = None) -> ServoConstraint:
     """Build the constraint of ``task`` on ``model``; ``k`` is the slow gain (SX or float).
 
@@ -87,6 +139,8 @@ def servo_constraint(task: Task, model: ArmModel, t: ca.SX, k: ca.SX, r: ca.SX |
     def sx(exprs) -> ca.SX:
         return ca.vertcat(*[to_casadi(e.sym, names) for e in exprs])
 
+    A1_rate = None  # J' q' when the model gives it (else by AD)
+
     if task.kind == "joint_angle":  # (q' - q_d') + k (q - q_d) = 0, eq. (48)
         q_d = sx(task.q_d)
         A1 = ca.SX.eye(n)
@@ -97,16 +151,29 @@ def servo_constraint(task: Task, model: ArmModel, t: ca.SX, k: ca.SX, r: ca.SX |
     elif task.kind == "end_effector":  # p' = p_d' + k (p_d - p), eq. (58)
         p = tip_quantities(model, task)
         p_d = sx(task.position_d + task.axis_d)
-        A1 = ca.jacobian(p, q)
         c = total_time_derivative(p_d, t, r) + k * (p_d - p)
+        motion = getattr(model, "tip", None)
+        if motion is not None:  # a URDF arm: J, J q' and J' q' from the kinematic recursion, O(n)
+            A1, A1_dq, A1_rate = tip_rates(model, task, motion)
+        else:
+            A1 = ca.jacobian(p, q)
+            A1_dq = ca.jtimes(p, q, dq)  # J q' by one forward sweep: b's (d phi/dq) q' is forward over forward
     elif task.kind == "raw":
         A1 = ca.vertcat(*[ca.horzcat(*[to_casadi(e.sym, names) for e in row]) for row in task.A])
         c = sx(task.c)
     else:  # config validation makes this unreachable
         raise ValueError(f"unknown task kind {task.kind!r}")
 
-    phi = ca.mtimes(A1, dq) - c
+    if task.kind != "end_effector":
+        A1_dq = ca.mtimes(A1, dq)
+    phi = A1_dq - c
     A = ca.jacobian(phi, dq)
-    b = -(ca.mtimes(ca.jacobian(phi, q), dq) + total_time_derivative(phi, t, r))
+    if A1_rate is not None:  # (d phi/dq) q' = J' q' - (dc/dq) q', with J' q' known
+        b = -(A1_rate - ca.jtimes(c, q, dq) + total_time_derivative(phi, t, r))
+    else:  # (d phi / d q) q' by one forward sweep (a directional derivative), not the full Jacobian
+        b = -(ca.jtimes(phi, q, dq) + total_time_derivative(phi, t, r))
     S = sx(task.S) if task.S else ca.SX.zeros(n)
-    return ServoConstraint(A1=A1, c=c, phi=phi, A=A, b=b, S=S)
+    basis = None
+    if task.kind == "end_effector" and task.tool_axis is not None:
+        basis = tool_axis_range_basis(model, task)
+    return ServoConstraint(A1=A1, c=c, phi=phi, A=A, b=b, S=S, range_basis=basis)

@@ -6,8 +6,8 @@ the chain of :class:`fjm_codegen.config.urdf.Chain`, written in CasADi:
 - ``C(q, q') q' + G(q)`` is one RNEA pass at ``q'' = 0`` with the base
   accelerating at ``-g`` (gravity as a base acceleration); ``G`` is the pass at
   ``q' = 0``;
-- ``M(q)`` is ``n`` passes without gravity and rates, column ``j`` at
-  ``q'' = e_j`` (they share the kinematics: one rotation per joint);
+- ``M(q)`` comes from the composite-rigid-body algorithm (:func:`crba`),
+  sharing the kinematics (one rotation per joint);
 - ``C = 1/2 d(C q')/d q'``, exact since ``C q'`` is quadratic in ``q'``
   (``C q'`` is what the law and the plant use; this ``C`` is not the
   Christoffel form).
@@ -42,6 +42,8 @@ class SpatialArmModel(ArmModel):
     tip_position: ca.SX = None
     #: tip frame orientation in the root frame (3 x 3: its columns are the tip axes)
     tip_rotation: ca.SX = None
+    #: the tip's motion by the kinematic recursion (:func:`tip_motion`): Jacobian, rates and bias accelerations
+    tip: "TipMotion" = field(default=None, repr=False, compare=False)
     #: ``D q'' + C q' + G`` by recursive Newton-Euler in ``q``, ``dq`` and the symbol ``ddq_symbol``
     rnea_torque: ca.SX = field(default=None, repr=False, compare=False)
     ddq_symbol: ca.SX = field(default=None, repr=False, compare=False)
@@ -163,6 +165,100 @@ def rnea(chain: Chain, bodies: _Bodies, Rs, ps, dq, ddq, base_acc) -> ca.SX:
     return ca.vertcat(*tau)
 
 
+def _skew_sx(a) -> ca.SX:
+    return ca.vertcat(ca.horzcat(0, -a[2], a[1]), ca.horzcat(a[2], 0, -a[0]), ca.horzcat(-a[1], a[0], 0))
+
+
+def crba(chain: Chain, bodies: _Bodies, Rs, ps) -> ca.SX:
+    """``M(q)`` by the composite-rigid-body algorithm (O(n^2), symmetric by construction).
+
+    Composite ``i`` (links ``i..n-1``) is kept in joint ``i``'s frame as its mass,
+    first moment ``h`` and rotational inertia ``I_o`` about the frame's origin; a
+    child's moves in by ``h' = R h + m p`` and
+    ``I_o' = R I_o R^T - m [p]^2 - [p][R h] - [R h][p]`` (``[.]`` the cross-product
+    matrix). A unit rate of joint ``i`` gives the composite the force
+    ``a_i x h`` and moment ``I_o a_i``, carried to the root as in the backward
+    Newton-Euler pass; ``M[k, i]`` is the moment about joint ``k``'s axis.
+    """
+    n = chain.n
+    axes = [ca.DM(j.axis) for j in chain.joints]
+    mass, first, rot = [None] * n, [None] * n, [None] * n
+    for i in reversed(range(n)):
+        m, c, inertia = bodies.mass[i], ca.SX(bodies.com[i]), ca.SX(bodies.inertia[i])
+        h = m * c
+        cx = _skew_sx(c)
+        I_o = inertia - m * ca.mtimes(cx, cx)
+        if i + 1 < n:
+            R, p = Rs[i + 1], ca.SX(ps[i + 1])
+            Rh = ca.mtimes(R, first[i + 1])
+            px, Rhx = _skew_sx(p), _skew_sx(Rh)
+            m_c = mass[i + 1]
+            I_o = (I_o + ca.mtimes(ca.mtimes(R, rot[i + 1]), R.T) - m_c * ca.mtimes(px, px)
+                   - ca.mtimes(px, Rhx) - ca.mtimes(Rhx, px))
+            h = h + Rh + m_c * p
+            m = m + m_c
+        mass[i], first[i], rot[i] = m, h, I_o
+    D = ca.SX.zeros(n, n)
+    for i in range(n):
+        F = _cross(axes[i], first[i])
+        N = ca.mtimes(rot[i], axes[i])
+        D[i, i] = ca.dot(axes[i], N)
+        for k in reversed(range(i)):
+            F = ca.mtimes(Rs[k + 1], F)
+            N = ca.mtimes(Rs[k + 1], N) + _cross(ca.SX(ps[k + 1]), F)
+            D[k, i] = D[i, k] = ca.dot(axes[k], N)
+    return D
+
+
+@dataclass(frozen=True)
+class TipMotion:
+    """The tip frame's motion in the root frame, from the kinematic recursion.
+
+    ``J_v`` and ``J_w`` (3 x n) map ``q'`` to the tip origin's velocity and the
+    frame's angular velocity ``omega``; ``a_bias`` and ``alpha_bias`` are the
+    origin's and the frame's accelerations at ``q'' = 0`` (``J_v' q'`` and ``J_w' q'``).
+    """
+
+    J_v: ca.SX
+    J_w: ca.SX
+    omega: ca.SX
+    a_bias: ca.SX
+    alpha_bias: ca.SX
+
+
+def tip_motion(chain: Chain, Rs, ps, dq: ca.SX) -> TipMotion:
+    """The tip's Jacobian and bias accelerations by one forward pass in the root frame (O(n)).
+
+    Joint ``i``'s axis ``z_i`` and the offset ``r_i`` to its frame are fixed in
+    the previous frame, so they turn at ``omega_{i-1}``:
+    ``omega_i = omega_{i-1} + z_i q_i'``,
+    ``alpha_i = alpha_{i-1} + omega_{i-1} x z_i q_i'`` and
+    ``a_i = a_{i-1} + alpha_{i-1} x r_i + omega_{i-1} x (omega_{i-1} x r_i)`` at ``q'' = 0``;
+    the Jacobian's column ``i`` is ``z_i x (p_tip - o_i)`` over ``z_i``.
+    """
+    W = ca.SX.eye(3)
+    o = ca.SX.zeros(3)
+    w, alpha, a = ca.SX.zeros(3), ca.SX.zeros(3), ca.SX.zeros(3)
+    zs, origins = [], []
+    for i, j in enumerate(chain.joints):
+        r = ca.mtimes(W, ca.DM(ps[i]))
+        W_fixed = ca.mtimes(W, ca.DM(np.asarray(j.rotation)))
+        z = ca.mtimes(W_fixed, ca.DM(j.axis))
+        a = a + _cross(alpha, r) + _cross(w, _cross(w, r))
+        o = o + r
+        alpha = alpha + _cross(w, z * dq[i])
+        w = w + z * dq[i]
+        W = ca.mtimes(W, Rs[i])
+        zs.append(z)
+        origins.append(o)
+    r = ca.mtimes(W, ca.DM(chain.tip_translation))
+    a = a + _cross(alpha, r) + _cross(w, _cross(w, r))
+    p_tip = o + r
+    J_v = ca.horzcat(*[_cross(z, p_tip - oi) for z, oi in zip(zs, origins)])
+    J_w = ca.horzcat(*zs)
+    return TipMotion(J_v=J_v, J_w=J_w, omega=w, a_bias=a, alpha_bias=alpha)
+
+
 def tip_pose(chain: Chain, Rs, ps) -> tuple[ca.SX, ca.SX]:
     """Tip frame orientation and origin in the root frame."""
     R = ca.SX.eye(3)
@@ -194,9 +290,7 @@ def derive(arm: Arm, payload: ca.SX | None = None, scale: dict | None = None) ->
     gravity = -np.asarray(arm.gravity_vector, dtype=float)
     G = rnea(chain, bodies, Rs, ps, None, None, gravity)
     h = rnea(chain, bodies, Rs, ps, dq, None, gravity)
-    cols = [rnea(chain, bodies, Rs, ps, None, ca.DM(np.eye(n)[:, j]), None) for j in range(n)]
-    D = ca.horzcat(*cols)
-    D = 0.5 * (D + D.T)  # exact symmetry (the columns' rounding differs)
+    D = crba(chain, bodies, Rs, ps)
     Cdq = h - G
     C = 0.5 * ca.jacobian(Cdq, dq)
     R_tip, p_tip = tip_pose(chain, Rs, ps)
@@ -204,6 +298,6 @@ def derive(arm: Arm, payload: ca.SX | None = None, scale: dict | None = None) ->
     return SpatialArmModel(
         arm=arm, q=q, dq=dq, D=D, C=C, G=G,
         J=np.diag(arm.motor_inertia), K=np.diag(arm.stiffness), B=np.eye(n),
-        payload=None, tip_position=p_tip, tip_rotation=R_tip,
+        payload=None, tip_position=p_tip, tip_rotation=R_tip, tip=tip_motion(chain, Rs, ps, dq),
         rnea_torque=rnea(chain, bodies, Rs, ps, dq, ddq, gravity), ddq_symbol=ddq,
     )
