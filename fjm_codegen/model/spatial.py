@@ -53,7 +53,7 @@ class SpatialArmModel(ArmModel):
         return ca.substitute(self.rnea_torque, self.ddq_symbol, ddq)
 
     def mass_matrix(self) -> ca.SX:
-        """``D(q)`` (the recursive passes' columns)."""
+        """``D(q)`` by composite rigid bodies (:func:`crba`)."""
         return self.D
 
     def end_effector(self, q: ca.SX | None = None) -> ca.SX:
