@@ -148,7 +148,7 @@ def test_fpu_enable_and_board_matter(paper, ellipse_double, tmp_path):
 
 
 def test_stateful_step_on_the_m7(paper):
-    """The stateful double step for [loop.fci] on the M7: within 1e-12 of the host, statuses as the reference."""
+    """The stateful double step for [loop.fci] on the M7: within DOUBLE_HOST_TOLERANCE of the host, statuses as the reference."""
     check = target.check_steps_on_target(paper, "ellipse", "double", "fci", count=16, reps=2, cpu=M7,
                                          with_footprint=False, check_law=False)
     assert check.passed, check.summary()

@@ -24,8 +24,11 @@ FLOAT_BUDGET_FACTOR = 8.0
 DOUBLE_TOLERANCE = TOLERANCE
 
 
-#: Double builds on the target against the host's double build (relative to the torque scale).
-DOUBLE_HOST_TOLERANCE = 1e-12
+#: Double builds on the target against the host's double build (relative to the torque scale). The two
+#: libms' ``sin``/``cos`` differ in the last bit, and the law amplifies that by its conditioning: the
+#: Franka Panda's 3-D circle with the tool axis differs by 1.2e-12 where the planar tasks stay below
+#: 1e-13. Bit-for-bit agreement is checked separately, with one shared sine and cosine (Cortex-M7).
+DOUBLE_HOST_TOLERANCE = 1e-10
 
 
 #: States whose singular-value ratio lies within this factor of the pseudo-inverse
