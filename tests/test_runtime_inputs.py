@@ -23,6 +23,8 @@ from fjm_codegen.check.verify import sample_states
 ROOT = Path(__file__).resolve().parent.parent
 RUNTIME = ROOT / "examples" / "runtime.toml"
 TOL = 1e-12
+#: a stateful step through r against the built-in reference, over a whole run (relative to the torque limit)
+STEP_TOL = 1e-11
 COUNT = 400
 
 
@@ -327,7 +329,9 @@ def test_stateful_ellipse_through_r_equals_builtin(runtime_cfg, paper, tmp_path)
     st, u = run_track(x0, t, y, r, p)
     st0, u0 = run_ellipse(x0, t, y)
     assert np.array_equal(st, st0) and np.all(st == 0)
-    assert _rel(u, u0, runtime_cfg.arm.torque_limit) <= TOL
+    # the same law in another order of operations: its rounding enters the estimate, whose disturbance
+    # states integrate it over the 2000 samples
+    assert _rel(u, u0, runtime_cfg.arm.torque_limit) <= STEP_TOL
     _, u_late = run_track(x0, t, y, np.array([_ellipse_r(tk) for tk in t]), p)
     assert _rel(u_late, u0, runtime_cfg.arm.torque_limit) > 1e-6  # r at t, not t + delay T, is another reference
 

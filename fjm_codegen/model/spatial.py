@@ -29,15 +29,26 @@ import numpy as np
 
 from fjm_codegen.config.schema import Arm
 from fjm_codegen.config.urdf import Chain
-from fjm_codegen.model.planar import ArmModel
 
 
 @dataclass(frozen=True)
-class SpatialArmModel(ArmModel):
-    """The model of a URDF arm: a :class:`fjm_codegen.model.planar.ArmModel` (D, C, G in ``q``, ``dq``;
-    J, K, B; ``functions``) with the tip frame's pose in the root frame. ``payload`` is always None: a
-    run-time payload needs a planar arm."""
+class SpatialArmModel:
+    """The model of a URDF arm: the interface of :class:`fjm_codegen.model.planar.ArmModel` (D, C, G in
+    ``q``, ``dq``; J, K, B; ``inverse_dynamics``, ``mass_matrix``, ``end_effector``, ``functions``), with
+    the tip frame's pose in the root frame. (Not a subclass: the planar module hands URDF arms to this
+    one, and imports do not go back.)"""
 
+    arm: Arm
+    q: ca.SX
+    dq: ca.SX
+    D: ca.SX
+    C: ca.SX
+    G: ca.SX
+    J: np.ndarray
+    K: np.ndarray
+    B: np.ndarray
+    #: always None: a run-time payload needs a planar arm
+    payload: ca.SX | None = None
     #: tip frame origin in the root frame (3,)
     tip_position: ca.SX = None
     #: tip frame orientation in the root frame (3 x 3: its columns are the tip axes)
@@ -47,6 +58,14 @@ class SpatialArmModel(ArmModel):
     #: ``D q'' + C q' + G`` by recursive Newton-Euler in ``q``, ``dq`` and the symbol ``ddq_symbol``
     rnea_torque: ca.SX = field(default=None, repr=False, compare=False)
     ddq_symbol: ca.SX = field(default=None, repr=False, compare=False)
+
+    @property
+    def n(self) -> int:
+        return self.arm.n
+
+    def functions(self) -> ca.Function:
+        """``(q, dq) -> (D, C, G)`` as a CasADi Function, for inspection and tests."""
+        return ca.Function("arm", [self.q, self.dq], [self.D, self.C, self.G], ["q", "dq"], ["D", "C", "G"])
 
     def inverse_dynamics(self, ddq: ca.SX) -> ca.SX:
         """``D(q) q'' + C(q, q') q' + G(q)`` by one recursive Newton-Euler pass (O(n), no matrices)."""
