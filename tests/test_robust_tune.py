@@ -80,7 +80,7 @@ def test_written_config_generates_and_keeps_its_promise(tuned, tmp_path, capsys)
 def test_on_a_dask_cluster_the_robust_tune_is_the_local_one():
     """--scheduler: the ensemble runs as Dask tasks (plant seeds and noise kept): every candidate costs the same."""
     distributed = pytest.importorskip("distributed")
-    from fjm_codegen.design.tune import robust_tune
+    from fjm_codegen.design.robust import robust_tune
     from fjm_codegen.sim.scenario import Scenario
 
     cfg = load()

@@ -166,7 +166,8 @@ def _robust(args, cfg, task, loop, plant, source) -> int:
     from fjm_codegen.cli.common import UsageError, uncertainty_of
     from fjm_codegen.config.write import write_text
     from fjm_codegen.design.sweep import GridError
-    from fjm_codegen.design.tune import ROBUST_HORIZON, TuneError, robust_config_text, robust_tune
+    from fjm_codegen.design.robust import ROBUST_HORIZON, robust_config_text, robust_tune
+    from fjm_codegen.design.tune import TuneError
 
     if loop is None:
         raise UsageError("--monte-carlo: robust tuning runs in a loop model: give --loop NAME")

@@ -1,0 +1,401 @@
+"""Robust tuning: all four gains and the disturbance bandwidth of a loop's stateful controller, for a
+high percentile of the tracking error over an ensemble of sampled plants (``tune --monte-carlo N``).
+
+The plants come from the config's ``[uncertainty]`` (:func:`fjm_codegen.model.plant.sample_plants`, the
+sampler ``sweep --monte-carlo`` uses); every candidate runs through the one loop engine
+(:func:`fjm_codegen.design.closed_loop.closed_loop`), in batches on its threads or on a Dask cluster. The
+nominal tuner (:mod:`fjm_codegen.design.tune`) gives the bounds checks and the result's vocabulary.
+"""
+
+from __future__ import annotations
+
+import csv
+import math
+import tomllib
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+from scipy.optimize import minimize
+
+from fjm_codegen.design.closed_loop import METRICS, closed_loop
+from fjm_codegen.design.sweep import GRID_FIELDS
+from fjm_codegen.design.tune import (
+    _I,
+    Bound,
+    TuneError,
+    _fast_box,
+    _slow_bounds,
+    _slow_box,
+)
+from fjm_codegen.progress import progress_enabled
+from fjm_codegen.sim.scenario import Scenario
+from fjm_codegen.sim.verdict import classify, reachability, task_scale
+
+#: Default horizon (s) of the robust tuner: 10 s runs from rest, the steady error the max over 5-10 s.
+ROBUST_HORIZON = 10.0
+#: Default range of the disturbance bandwidth, as factors of the loop's configured one (``grid`` log-spaced values).
+BANDWIDTH_FACTORS = (0.5, 8.0)
+
+
+@dataclass(frozen=True)
+class RobustEvaluation:
+    """One controller (gains and disturbance bandwidth) over the ensemble of sampled plants.
+
+    ``cost`` is the ``percentile``-th percentile of the steady error (``error_steady``: the largest task error
+    over the second half of each run) over the plants, inf if infeasible; ``worst``, ``median`` are of the same
+    errors; ``peak_torque`` and ``saturation_time`` are the largest over the plants.
+    """
+
+    k: float
+    C1: float
+    k_fast: float
+    C1_fast: float
+    bandwidth: float | None  # disturbance bandwidth (Hz); None: the loop estimates no disturbance
+    cost: float
+    percentile_error: float
+    median: float
+    worst: float
+    peak_torque: float
+    saturation_time: float
+    feasible: bool
+    reason: str = ""
+    fast_law: str = "paper"
+
+    def gains(self) -> tuple[float, float, float, float]:
+        return self.k, self.C1, self.k_fast, self.C1_fast
+
+
+@dataclass(frozen=True)
+class RobustResult:
+    """The robust gains and bandwidth, the configured controller for comparison, and the search."""
+
+    task: str
+    loop: str
+    best: RobustEvaluation
+    configured: RobustEvaluation
+    nominal: dict  # metrics of the best controller on the nominal plant (keys of METRICS)
+    plants: int
+    percentile: float
+    horizon: float
+    uncertainty: str  # Uncertainty.describe()
+    seed: int
+    history: tuple[RobustEvaluation, ...] = ()
+    fast_law: str = "paper"
+    #: the box searched: slow k, C1, fast k, C1 and (with disturbance estimation) the bandwidth
+    bounds: tuple[Bound, ...] = ()
+
+    def edges(self) -> list[str]:
+        """Notes on tuned values that lie on an edge of their range (within 1 %): the best may lie beyond."""
+        e = self.best
+        values = {"k": e.k, "C1": e.C1, "fast k": e.k_fast, "fast C1": e.C1_fast, "bandwidth": e.bandwidth}
+        return [f"{bd.gain}={values[bd.gain]:.4g} is on the {bd.edge(values[bd.gain])} edge of {bd.option} "
+                f"[{bd.lo:g}, {bd.hi:g}]" for bd in self.bounds
+                if values.get(bd.gain) is not None and bd.edge(values[bd.gain])]
+
+    #: Columns of :meth:`to_csv`.
+    CSV_COLUMNS = ("k", "c1", "k_fast", "c1_fast", "fast_law", "bandwidth", "cost", "percentile_error", "median",
+                   "worst", "peak_torque", "saturation_time", "feasible", "reason")
+
+    def to_csv(self, path) -> Path:
+        """Every evaluation: the gains ``k``, ``c1``, ``k_fast``, ``c1_fast``; ``fast_law``; ``bandwidth`` (Hz,
+        empty without
+        disturbance estimation); ``cost`` (the percentile's steady error, m; empty if infeasible);
+        ``percentile_error``, ``median``, ``worst`` (steady errors over the plants, m); ``peak_torque`` (N m)
+        and ``saturation_time`` (s), the largest over the plants; ``feasible`` (0/1); ``reason``."""
+        path = Path(path)
+        with path.open("w", newline="") as fh:
+            writer = csv.writer(fh)
+            writer.writerow(self.CSV_COLUMNS)
+            for e in self.history:
+                writer.writerow([f"{e.k:.10g}", f"{e.C1:.10g}", f"{e.k_fast:.10g}", f"{e.C1_fast:.10g}", e.fast_law,
+                                 "" if e.bandwidth is None else f"{e.bandwidth:.10g}",
+                                 f"{e.cost:.10g}" if e.feasible else "", f"{e.percentile_error:.10g}",
+                                 f"{e.median:.10g}", f"{e.worst:.10g}", f"{e.peak_torque:.10g}",
+                                 f"{e.saturation_time:.10g}", int(e.feasible), e.reason])
+        return path
+
+    def summary(self) -> str:
+        p = f"p{self.percentile:g}"
+
+        def line(label, e):
+            bw = "" if e.bandwidth is None else f" bandwidth {e.bandwidth:.4g} Hz"
+            text = (f"{label:>10}: k={e.k:.4g} C1={e.C1:.4g} fast k={e.k_fast:.4g} C1={e.C1_fast:.4g} "
+                    f"({e.fast_law} fast law){bw}  "
+                    f"steady error {p} {e.percentile_error:.3g} m, median {e.median:.3g}, worst {e.worst:.3g}, "
+                    f"peak torque {e.peak_torque:.4g} N m")
+            return text if e.feasible else f"{text}  INFEASIBLE: {e.reason}"
+
+        nominal = self.nominal
+        return "\n".join([
+            f"robust tune of task '{self.task}' in loop {self.loop}: {self.plants} plants "
+            f"({self.uncertainty}; plant samples {self.seed}..{self.seed + self.plants - 1}), {self.horizon:g} s "
+            f"runs from rest, cost = {p} of the steady error (max over {self.horizon / 2:g}-{self.horizon:g} s), "
+            f"{len(self.history)} controllers evaluated",
+            line("configured", self.configured),
+            line("robust", self.best),
+            f"{'nominal':>10}: the robust controller on the nominal plant: steady error "
+            f"{nominal['error_steady']:.3g} m, peak torque {nominal['peak_torque']:.4g} N m "
+            f"({nominal['peak_torque_after']:.4g} N m after the start-up transient)",
+            *(f"note: {note}: the best may lie beyond it" for note in self.edges()),
+        ])
+
+
+class _RobustProblem:
+    """Evaluates controllers over the ensemble; one compiled loop per disturbance bandwidth."""
+
+    def __init__(self, scenario: Scenario, plants, percentile: float, max_saturation: float, workers: int,
+                 scheduler, progress: bool):
+        self.base, self.plants, self.q = scenario, plants, percentile
+        self.law = scenario.config.task(scenario.task).fast_law
+        self.max_sat, self.workers, self.scheduler = max_saturation, workers, scheduler
+        self.history: list[RobustEvaluation] = []
+        task_obj = scenario.config.task(scenario.task)
+        reach = reachability(scenario.config.arm, task_obj, scenario.horizon)
+        self._judge = (task_scale(scenario.config.arm, task_obj), reach is None or reach.reachable)
+        from tqdm import tqdm
+
+        self.bar = tqdm(desc=f"robust tune {scenario.task}", unit="run", disable=not progress_enabled(progress),
+                        leave=False)
+
+    def scenario(self, bandwidth: float | None) -> Scenario:
+        import dataclasses
+
+        model = self.base.loop.model
+        if bandwidth is None or getattr(model, "disturbance", "none") == "none":
+            return self.base
+        new = dataclasses.replace(model, disturbance_bandwidth=bandwidth)
+        cfg = dataclasses.replace(self.base.config, loops={**self.base.config.loops, model.name: new})
+        return dataclasses.replace(self.base, config=cfg).replace(loop=new)
+
+    def evaluate(self, points, bandwidth: float | None) -> list[RobustEvaluation]:
+        """Controllers ``points`` (M, 4) at one bandwidth, every one over every plant (one batch of runs)."""
+        from fjm_codegen.design.sweep import evaluate_points
+
+        points = np.atleast_2d(np.asarray(points, dtype=float))
+        m, count = points.shape[0], len(self.plants)
+        spec = self.scenario(bandwidth)
+        try:
+            closed_loop(spec)  # builds the stateful controller for this bandwidth
+        except (ValueError, np.linalg.LinAlgError) as exc:  # its estimator cannot be designed there
+            reason = f"no estimator at bandwidth {bandwidth:g} Hz ({str(exc).splitlines()[0][:80]})"
+            out = [RobustEvaluation(*map(float, g), bandwidth, math.inf, math.inf, math.inf, math.inf, math.nan,
+                                    math.nan, False, reason, self.law) for g in points]
+            self.history += out
+            return out
+        metrics, diverged = evaluate_points(
+            spec, np.repeat(points, count, axis=0), np.tile(self.plants.theta, (m, 1)), workers=self.workers,
+            scheduler=self.scheduler, progress=False, seeds=np.tile(self.plants.seeds, m),
+            encoder_noise=self.plants.encoder_noise)
+        self.bar.update(m * count)
+        out = []
+        horizon = self.base.horizon
+        for i, g in enumerate(points):
+            rows, div = metrics[i * count:(i + 1) * count], diverged[i * count:(i + 1) * count]
+            err = rows[:, _I["error_steady"]]
+            verdicts = [classify(dict(zip(METRICS, r)), horizon, *self._judge) for r in rows]
+            sat = float(np.max(rows[:, _I["saturation_time"]]))
+            reason = ""
+            if div.any():
+                reason = f"{int(div.sum())} of {count} plants diverged"
+            elif any(v != "ok" for v in verdicts):
+                bad = sorted({v for v in verdicts if v != "ok"})
+                reason = f"{sum(v != 'ok' for v in verdicts)} of {count} plants {'/'.join(bad)}"
+            elif np.any(rows[:, _I["bad_status"]] > 0):
+                reason = f"error status on {int(np.sum(rows[:, _I['bad_status']] > 0))} of {count} plants"
+            elif sat > self.max_sat:
+                reason = f"at the torque limit for {sat:.3g} s > {self.max_sat:g} s"
+            finite = np.where(np.isfinite(err), err, np.inf)
+            q = float(np.percentile(finite, self.q)) if np.all(np.isfinite(finite)) else math.inf
+            out.append(RobustEvaluation(*map(float, g), bandwidth, math.inf if reason else q, q,
+                                        float(np.median(finite)), float(np.max(finite)),
+                                        float(np.max(rows[:, _I["peak_torque"]])), sat, not reason, reason,
+                                        self.law))
+        self.history += out
+        return out
+
+
+def robust_tune(scenario: Scenario, uncertainty, *, monte_carlo: int = 20, percentile: float = 95.0, seed: int = 0,
+                k_bounds=(0.5, 50.0), c1_bounds=(-1000.0, -1.0), fast_k_bounds=None, fast_c1_bounds=None,
+                bandwidth_bounds=None, grid: int = 4, max_evaluations: int = 40, max_saturation: float = 0.1,
+                workers: int = 2, scheduler=None, progress: bool = False,
+                search_fast_law: bool = True) -> RobustResult:
+    """Tune all four gains and the disturbance bandwidth of a loop's stateful controller for an ensemble.
+
+    Parameters
+    ----------
+    scenario : Scenario
+        Config, task, loop model (required), horizon (10 s is the documented choice) and RK4 step.
+    uncertainty : Uncertainty
+        What the plants may be (:class:`fjm_codegen.config.uncertainty.Uncertainty`); the plants are the samples
+        ``seed .. seed + monte_carlo - 1`` of :func:`fjm_codegen.model.plant.sample_plants`.
+    monte_carlo : int
+        Number of plants (>= 1).
+    percentile : float
+        The cost is this percentile (0-100) of the steady error over the plants.
+    k_bounds, c1_bounds, fast_k_bounds, fast_c1_bounds :
+        Search boxes, as in :func:`tune` (fast defaults: :func:`loop_fast_bounds`).
+    bandwidth_bounds : (float, float), optional
+        Range (Hz) of the disturbance bandwidth; default: the loop's configured one times
+        :data:`BANDWIDTH_FACTORS`, at most a quarter of the rate. Ignored
+        when the loop estimates no disturbance.
+    grid : int
+        Lattice points per axis of the coarse stages.
+    max_evaluations : int
+        Controllers evaluated by the local (Nelder-Mead) stage.
+    max_saturation : float
+        Longest time (s) with a torque at the limit on any plant.
+    workers, scheduler, progress :
+        Threads per batch; a Dask scheduler address or Client (as ``sweep``); a progress bar.
+    search_fast_law : bool
+        Run the search for both fast laws and keep the better (else the task's law only).
+
+    Notes
+    -----
+    A controller is feasible when no plant diverges, every plant's verdict is ``ok``, no controller call returns
+    an error status and no plant rides the torque limit for longer than ``max_saturation``. The search: the
+    configured controller; the bandwidths (``grid`` log-spaced over the range, configured gains); the fast gains
+    on a ``grid x grid`` lattice; the slow gains on a lattice and the diagonal ``k = -C1``; Nelder-Mead over all
+    four gains in log coordinates; a last pass over the bandwidths with the tuned gains; all of it for each fast
+    law (``search_fast_law``). The result never costs more than the configured controller. Every stage runs its
+    controllers x plants as one batch of runs.
+    """
+    scenario.only(GRID_FIELDS, "the tuner")
+    model = scenario.loop.model
+    if model is None:
+        raise TuneError("--monte-carlo: robust tuning runs in a loop model: give --loop NAME")
+    if monte_carlo < 1:
+        raise TuneError(f"--monte-carlo: must be at least 1, got {monte_carlo}")
+    if not 0 < percentile <= 100:
+        raise TuneError(f"--percentile: must lie in (0, 100], got {percentile:g}")
+    if grid < 2 or max_evaluations < 0:
+        raise TuneError("--grid must be >= 2 and --max-evaluations >= 0")
+    if uncertainty.payload[1] > 0:
+        raise TuneError("uncertainty.payload: the robust tuner does not yet sample a tip payload; "
+                        "leave it out (the robustness report runs the payload step separately)")
+    config, task = scenario.config, scenario.task
+    task_obj = config.task(task)
+    if task_obj.kind == "joint_velocity":
+        raise TuneError(f"task.{task}: a joint_velocity task has no slow gain k to tune")
+    k_lo, k_hi, c_lo, c_hi = _slow_box(k_bounds, c1_bounds)
+    fk_lo, fk_hi, fc_lo, fc_hi = _fast_box(config, model, fast_k_bounds, fast_c1_bounds)
+    estimated = getattr(model, "disturbance", "none") != "none"
+    bw0 = float(model.disturbance_bandwidth) if estimated else None
+    if estimated:
+        b_lo, b_hi = map(float, bandwidth_bounds or (bw0 * BANDWIDTH_FACTORS[0],
+                                                     min(bw0 * BANDWIDTH_FACTORS[-1], model.rate / 4)))
+        if not (math.isfinite(b_lo) and math.isfinite(b_hi) and 0 < b_lo <= b_hi <= model.rate / 4):
+            raise TuneError(f"--bandwidth-bounds: need 0 < LO <= HI <= a quarter of the rate ({model.rate / 4:g} Hz), "
+                            f"got {b_lo:g}:{b_hi:g}")
+        bandwidths = sorted({float(f"{v:.4g}") for v in np.exp(np.linspace(math.log(b_lo), math.log(b_hi),
+                                                                            max(grid, 2)))} | {bw0})
+    else:
+        bandwidths = [None]
+    from fjm_codegen.model.plant import sample_plants
+
+    fast = scenario.fast_default or task_obj.fast
+    scenario = scenario.replace(fast=fast)
+    plants = sample_plants(uncertainty, monte_carlo, seed)
+    import dataclasses
+
+    laws = [task_obj.fast_law] + ([law for law in ("paper", "corrected") if law != task_obj.fast_law]
+                                  if search_fast_law else [])
+    by_cost = lambda e: e.cost  # noqa: E731
+    g = task_obj.slow
+    outcomes, history, first = [], [], None
+    for law in laws:
+        cfg_law = dataclasses.replace(config, tasks={**config.tasks, task: dataclasses.replace(task_obj,
+                                                                                               fast_law=law)})
+        prob = _RobustProblem(dataclasses.replace(scenario, config=cfg_law), plants, percentile, max_saturation,
+                              workers, scheduler, progress)
+        try:
+            configured = prob.evaluate([[g.k, g.C1, fast.k, fast.C1]], bw0)[0]
+            best = configured
+            # 1. the disturbance bandwidth, configured gains
+            for bw in bandwidths:
+                if bw != bw0:
+                    best = min([best, *prob.evaluate([configured.gains()], bw)], key=by_cost)
+            bw = best.bandwidth
+            # 2. fast gains, slow as they are; 3. slow gains with the best fast ones
+            fa_k = np.exp(np.linspace(math.log(fk_lo), math.log(fk_hi), grid))
+            fa_c = -np.exp(np.linspace(math.log(-fc_hi), math.log(-fc_lo), grid))
+            best = min([best, *prob.evaluate([[best.k, best.C1, kf, cf] for kf in fa_k for cf in fa_c], bw)],
+                       key=by_cost)
+            lo = np.array([math.log(k_lo), math.log(-c_hi), math.log(fk_lo), math.log(-fc_hi)])
+            hi = np.array([math.log(k_hi), math.log(-c_lo), math.log(fk_hi), math.log(-fc_lo)])
+            axes = [np.linspace(lo[i], hi[i], grid) for i in range(2)]
+            pts = [(math.exp(a), -math.exp(b)) for a in axes[0] for b in axes[1]]
+            d_lo, d_hi = max(lo[0], lo[1]), min(hi[0], hi[1])
+            if d_lo < d_hi:
+                pts += [(math.exp(d), -math.exp(d)) for d in np.linspace(d_lo, d_hi, grid)]
+            best = min([best, *prob.evaluate([[k, c, best.k_fast, best.C1_fast] for k, c in pts], bw)], key=by_cost)
+            # 4. all four gains, Nelder-Mead in log coordinates
+            if best.feasible and max_evaluations:
+                cache: dict = {}
+
+                def gains_of(z):
+                    z = np.clip(z, lo, hi)
+                    return [math.exp(z[0]), -math.exp(z[1]), math.exp(z[2]), -math.exp(z[3])]
+
+                def cost(z):
+                    key = tuple(round(float(v), 10) for v in np.clip(z, lo, hi))
+                    if key not in cache:
+                        cache[key] = prob.evaluate([gains_of(z)], bw)[0]
+                    return cache[key].cost if cache[key].feasible else 1e300
+
+                z0 = np.clip([math.log(best.k), math.log(-best.C1), math.log(best.k_fast), math.log(-best.C1_fast)],
+                             lo, hi)
+                step = (hi - lo) / (grid - 1) / 2
+                simplex = np.array([z0] + [np.clip(z0 + step * np.eye(4)[i], lo, hi) for i in range(4)])
+                minimize(cost, z0, method="Nelder-Mead", bounds=list(zip(lo, hi)),
+                         options={"initial_simplex": simplex, "maxfev": max_evaluations, "xatol": 1e-3,
+                                  "fatol": 1e-12})
+                best = min([best, *cache.values()], key=by_cost)
+            # 5. the bandwidths again, with the tuned gains
+            if estimated:
+                for other in bandwidths:
+                    if other != best.bandwidth:
+                        best = min([best, *prob.evaluate([best.gains()], other)], key=by_cost)
+        finally:
+            prob.bar.close()
+        history += prob.history
+        first = first or configured
+        outcomes.append((best, law, prob))
+    best, law, prob = min(outcomes, key=lambda o: o[0].cost)
+    configured = first
+    if not best.feasible:
+        reasons = "; ".join(sorted({e.reason for e in history if not e.feasible}))
+        raise TuneError(f"no controller in the box is feasible on every plant ({reasons})")
+    nominal_loop = closed_loop(prob.scenario(best.bandwidth))
+    m, _ = nominal_loop.evaluate(np.array([best.gains()]), workers=1)
+    return RobustResult(task=task, loop=model.name, best=best, configured=configured,
+                        nominal=dict(zip(METRICS, m[0].tolist())), plants=monte_carlo, percentile=percentile,
+                        horizon=scenario.horizon, uncertainty=uncertainty.describe(), seed=seed,
+                        history=tuple(history), fast_law=law,
+                        bounds=(*_slow_bounds(k_lo, k_hi, c_lo, c_hi),
+                                Bound("fast k", "--fast-k-bounds", fk_lo, fk_hi),
+                                Bound("fast C1", "--fast-c1-bounds", fc_lo, fc_hi),
+                                *([Bound("bandwidth", "--bandwidth-bounds", b_lo, b_hi)] if estimated else [])))
+
+
+def robust_config_text(source: str | Path, result: RobustResult) -> str:
+    """The TOML of ``source`` with the robust gains in the task and the bandwidth in ``[loop.NAME]``."""
+    from fjm_codegen.config.write import update_text
+
+    text = Path(source).read_text(encoding="utf-8")
+    e, c = result.best, result.configured
+    updates = {f"task.{result.task}": {"slow": {"k": float(f"{e.k:.6g}"), "C1": float(f"{e.C1:.6g}")},
+                                       "fast": {"k": float(f"{e.k_fast:.6g}"), "C1": float(f"{e.C1_fast:.6g}")}}}
+    if result.fast_law != tomllib.loads(text)["task"][result.task].get("fast_law", "paper"):
+        updates[f"task.{result.task}"]["fast_law"] = result.fast_law
+    if e.bandwidth is not None:
+        updates[f"loop.{result.loop}"] = {"disturbance_bandwidth": float(f"{e.bandwidth:.6g}")}
+    p = f"p{result.percentile:g}"
+    head = [
+        f"# Gains of task '{result.task}' and disturbance bandwidth of loop '{result.loop}' tuned by fjm-codegen tune",
+        f"# for {result.plants} plants ({result.uncertainty}), {result.horizon:g} s runs: steady error {p} "
+        f"{e.percentile_error:.3g} m, worst {e.worst:.3g} m",
+        f"# (configured: {p} {c.percentile_error:.3g} m, worst {c.worst:.3g} m); "
+        f"nominal plant {result.nominal['error_steady']:.3g} m.",
+    ]
+    return update_text(text, updates, head)
