@@ -204,3 +204,18 @@ def test_panda_agrees_with_pinocchio(tmp_path):
     assert cfg.arm.n == 7
     assert set(cfg.arm.chain.locked) == {"panda_finger_joint1", "panda_finger_joint2"}
     check_against_pinocchio(cfg, 30, 4)
+
+
+def test_exact_rotation_removes_only_the_rounding_of_quarter_turns():
+    """A URDF quarter turn's 6e-17 entries become exact zeros (CasADi then folds their products away);
+    any other rotation is left as it is."""
+    from fjm_codegen.model.spatial import SNAP, exact_rotation
+
+    quarter = pin.rpy.rpyToMatrix(np.pi / 2, 0.0, -np.pi / 2)
+    assert np.count_nonzero(np.abs(quarter) < 1e-15) > np.count_nonzero(quarter == 0)  # rounding present
+    snapped = exact_rotation(quarter)
+    assert set(np.unique(snapped)) <= {-1.0, 0.0, 1.0}
+    assert np.max(np.abs(snapped - quarter)) <= SNAP
+    np.testing.assert_array_equal(snapped @ snapped.T, np.eye(3))
+    general = pin.rpy.rpyToMatrix(0.3, -1.1, 2.0)
+    np.testing.assert_array_equal(exact_rotation(general), general)

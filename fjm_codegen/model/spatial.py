@@ -85,6 +85,27 @@ class SpatialArmModel:
         return v if q is None else ca.substitute(v, self.q, q)
 
 
+#: A fixed rotation's entry this close to 0 or +-1 is taken as exactly that (:func:`exact_rotation`).
+SNAP = 1e-15
+
+
+def exact_rotation(R) -> np.ndarray:
+    """A fixed rotation in numbers with the rounding of its quarter turns removed.
+
+    A URDF's ``rpy = "-1.5708 0 0"``-style quarter turns come out of the sines and
+    cosines as entries of about ``6e-17`` where the rotation has an exact 0 (and
+    ``1 - 1e-16`` for 1). Kept, they make every product with them an operation in the
+    emitted code (CasADi folds multiplications by exact 0 and 1); the snapped matrix
+    differs from the URDF's by less than :data:`SNAP` per entry, far below the
+    torques' 1e-9 tolerance.
+    """
+    R = np.array(R, dtype=float)
+    R[np.abs(R) <= SNAP] = 0.0
+    unit = np.abs(np.abs(R) - 1.0) <= SNAP
+    R[unit] = np.sign(R[unit])
+    return R
+
+
 def _skew(a) -> np.ndarray:
     return np.array([[0.0, -a[2], a[1]], [a[2], 0.0, -a[0]], [-a[1], a[0], 0.0]])
 
@@ -134,7 +155,7 @@ def _kinematics(chain: Chain, q: ca.SX):
     """Per joint: ``R`` (child to parent, with the joint turned) and ``p`` (child origin in the parent)."""
     Rs, ps = [], []
     for i, j in enumerate(chain.joints):
-        Rs.append(ca.mtimes(ca.DM(np.asarray(j.rotation)), axis_rotation(j.axis, q[i])))
+        Rs.append(ca.mtimes(ca.DM(exact_rotation(j.rotation)), axis_rotation(j.axis, q[i])))
         ps.append(ca.DM(j.translation))
     return Rs, ps
 
@@ -261,7 +282,7 @@ def tip_motion(chain: Chain, Rs, ps, dq: ca.SX) -> TipMotion:
     zs, origins = [], []
     for i, j in enumerate(chain.joints):
         r = ca.mtimes(W, ca.DM(ps[i]))
-        W_fixed = ca.mtimes(W, ca.DM(np.asarray(j.rotation)))
+        W_fixed = ca.mtimes(W, ca.DM(exact_rotation(j.rotation)))
         z = ca.mtimes(W_fixed, ca.DM(j.axis))
         a = a + _cross(alpha, r) + _cross(w, _cross(w, r))
         o = o + r
@@ -286,7 +307,7 @@ def tip_pose(chain: Chain, Rs, ps) -> tuple[ca.SX, ca.SX]:
         p = p + ca.mtimes(R, pi)
         R = ca.mtimes(R, Ri)
     p = p + ca.mtimes(R, ca.DM(chain.tip_translation))
-    R = ca.mtimes(R, ca.DM(np.asarray(chain.tip_rotation)))
+    R = ca.mtimes(R, ca.DM(exact_rotation(chain.tip_rotation)))
     return R, p
 
 
