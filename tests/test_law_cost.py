@@ -53,6 +53,89 @@ def test_pinv_apply_matches_numpy(shape, method, rng):
         assert np.abs(got - want).max() <= 1e-9 * max(np.abs(want).max(), 1e-300) + 1e-300
 
 
+#: Wide shapes with three or more rows: the Householder-preconditioned path with the Gram solve.
+QR_SHAPES = [(3, 4), (4, 6), (5, 7), (6, 7)]
+
+
+def _with_singular_values(rng, shape, s):
+    m, n = shape
+    U, _ = np.linalg.qr(rng.normal(size=(m, m)))
+    V, _ = np.linalg.qr(rng.normal(size=(n, n)))
+    S = np.zeros(shape)
+    S[np.arange(m), np.arange(m)] = s
+    return U @ S @ V.T
+
+
+def _kept_condition(Phi, rcond):
+    sv = np.linalg.svd(Phi, compute_uv=False)
+    kept = sv[sv > rcond * sv[0]]
+    return sv[0] / kept.min() if kept.size else 1.0
+
+
+@pytest.mark.parametrize("shape", QR_SHAPES)
+def test_preconditioned_pinv_apply_matches_numpy(shape, rng):
+    """``pinv_apply`` on the QR-preconditioned path against ``numpy.linalg.pinv(Phi, rcond) @ Y``.
+
+    Families: singular values spread to 1e-9, clustered within 1e-6, of ranks 0 to m (exact zeros), and two
+    of them below 1e-6; half of them with rows scaled by up to 10^+-1.5 (as a task's position and axis rows)
+    and the whole by 10^+-3. Any two SVDs differ by about eps * cond(Phi) (cond over the kept singular values),
+    so the bound is ``max(1e-12, 200 eps cond)`` relative to the largest entry; at cond <= 1e6 that is within
+    the 1e-9 of ``verify``.
+    """
+    options = PinvOptions(method="svd", rcond=1e-10)
+    f = _apply_function(shape, 2, options)
+    m = shape[0]
+    eps = np.finfo(float).eps
+    for trial in range(400):
+        kind = trial % 4
+        if kind == 0:
+            s = 10 ** rng.uniform(-9, 0, m)
+        elif kind == 1:
+            s = 1 + 1e-6 * rng.normal(size=m)
+        elif kind == 2:
+            s = np.where(np.arange(m) < rng.integers(0, m + 1), 1.0, 0.0) * 10 ** rng.uniform(-1, 0, m)
+            rng.shuffle(s)
+        else:
+            s = np.r_[10 ** rng.uniform(-1, 0, m - 2), 10 ** rng.uniform(-9, -6, 2)]
+        Phi = _with_singular_values(rng, shape, s)
+        if trial % 8 < 4:
+            Phi = np.diag(10 ** rng.uniform(-1.5, 1.5, m)) @ Phi
+        Phi *= 10 ** rng.uniform(-3, 3)
+        Y = rng.normal(size=(m, 2))
+        got, want = np.array(f(Phi, Y)), np.linalg.pinv(Phi, rcond=options.rcond) @ Y
+        assert np.all(np.isfinite(got))
+        bound = max(1e-12, 200 * eps * _kept_condition(Phi, options.rcond))
+        assert np.abs(got - want).max() <= bound * max(np.abs(want).max(), 1e-300), (trial, kind)
+
+
+def test_householder_qr_matches_numpy(rng):
+    """``_householder``: ``Q [R; 0] = X`` with ``Q`` orthogonal and ``R`` upper triangular, ``|R|`` as
+    ``numpy.linalg.qr``'s (signs may differ), within 1e-13 relative; a zero column gives an exact zero."""
+    from fjm_codegen.law.pinv import _apply_q, _householder
+
+    n, m = 7, 5
+    X = ca.SX.sym("X", n, m)
+    R, reflections = _householder(X)
+    Z = ca.SX.sym("Z", m, m)
+    QZ = ca.horzcat(*[ca.vertcat(*_apply_q(reflections, [Z[i, c] for i in range(m)], n)) for c in range(m)])
+    f = ca.Function("qr", [X, Z], [ca.vertcat(*[ca.horzcat(*row) for row in R]), QZ])
+    for trial in range(100):
+        Xv = rng.normal(size=(n, m)) * 10 ** rng.uniform(-3, 3)
+        if trial % 5 == 1:
+            Xv[:, 2] = 0.0
+        Rv = np.array(f(Xv, np.eye(m))[0])
+        QR = np.array(f(Xv, Rv)[1])  # Q [R; 0]
+        Q = np.array(f(Xv, np.eye(m))[1])  # the first m columns of Q
+        scale = np.abs(Xv).max()
+        assert np.abs(np.tril(Rv, -1)).max() == 0
+        assert np.abs(QR - Xv).max() <= 1e-13 * scale
+        assert np.abs(Q.T @ Q - np.eye(m)).max() <= 1e-13
+        np.testing.assert_allclose(np.abs(np.diag(Rv)), np.abs(np.diag(np.linalg.qr(Xv, mode="r"))),
+                                   rtol=1e-12, atol=1e-13 * scale)
+        if trial % 5 == 1:
+            assert Rv[2, 2] == 0.0
+
+
 def test_pinv_apply_of_zero_matrix_is_zero():
     f = _apply_function((2, 3), 1, PinvOptions())
     assert np.abs(np.array(f(np.zeros((2, 3)), np.ones((2, 1))))).max() == 0

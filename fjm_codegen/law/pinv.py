@@ -17,7 +17,11 @@ few vectors: :func:`pinv_apply` forms that product from the same rotations
 (``sum_k f(sigma_k^2) w_k (v_k^T y)``), and for ``damped`` it solves the m x m
 system ``(Phi Phi^T + lambda^2 I) z = y`` by an LDL^T instead (the same matrix
 in exact arithmetic; ``Phi Phi^T + lambda^2 I`` is positive definite, so no
-SVD is needed).
+SVD is needed). From three rows on, two Householder QRs precondition the
+rotations, and a few sweeps only bring the columns close to orthogonal: the
+product is then ``W_K (W_K^T W_K)^-1 (V^T y)_K`` on the kept columns ``K``, exact
+for any ``W`` and accurate once ``W_K^T W_K`` is well conditioned after scaling
+to a unit diagonal (:func:`preconditioned_sweeps`).
 """
 
 from __future__ import annotations
@@ -48,13 +52,32 @@ def default_sweeps(columns: int) -> int:
 def preconditioned_sweeps(columns: int) -> int:
     """Jacobi sweeps after the QR preconditioning of :func:`pinv_apply` (three or more columns).
 
-    ``columns`` sweeps: on 5 x 7 matrices of ranks 0 to 5, singular values spread
-    to 1e-9 or clustered, ``columns - 1`` sweeps already agree with
-    ``numpy.linalg.pinv`` to 5e-9 and ``columns`` sweeps to the same digits as
-    ``columns + 2`` without the preconditioning (quadratic convergence: one sweep
-    of margin).
+    After these sweeps the kept columns ``w_k`` are close enough to orthogonal
+    for the Gram solve that ends :func:`pinv_apply` to be well conditioned once
+    scaled to a unit diagonal: on ``columns x (columns + 1..2)`` matrices of full and
+    deficient rank, singular values spread to 1e-9, clustered to 1e-6, rows scaled by up to
+    1e+-1.5, and at the 10,000 verification states of the Franka Panda's 3-D circle
+    (5 x 7), the largest cosine between two kept columns was
+
+    ======= ======== ======== ========
+    columns 2 sweeps 3 sweeps 4 sweeps
+    ======= ======== ======== ========
+    3       7e-4     1e-12
+    4       8e-3     2e-6
+    5       0.57     0.018
+    6       0.35     8e-4
+    8       0.56     0.20     6e-6
+    ======= ======== ======== ========
+
+    The count is the first with a cosine below ``1 / (2 (columns - 1))``, where the
+    scaled Gram matrix is diagonally dominant with a margin of 2 (Gershgorin:
+    its eigenvalues lie in [1/2, 3/2], so its LDL^T has no small pivot).
     """
-    return columns
+    if columns <= 4:
+        return 2
+    if columns <= 7:
+        return 3
+    return max(4, columns // 2)
 
 
 def _rotate(X: list[list[ca.SX]], V: list[list[ca.SX]], i: int, j: int) -> None:
@@ -196,6 +219,14 @@ def pinv_apply(Phi: ca.SX, Y: ca.SX, options: PinvOptions) -> ca.SX:
     that m x m matrix (positive definite for ``lambda > 0``) and returns
     ``Phi^T Z``, both on ``Phi`` scaled by its largest entry as in
     :func:`pseudo_inverse`. A tall ``Phi`` goes through :func:`pseudo_inverse`.
+
+    With three or more rows and more columns than rows, ``X = Q [R; 0]`` and
+    ``R^T = Q2 R2`` (Householder) first, the rotations run on ``R2^T`` for
+    :func:`preconditioned_sweeps`, and the result is the Gram solve on the kept
+    columns: ``W_K (W_K^T W_K)^-1 (V^T y)_K`` by an LDL^T of the m x m Gram matrix,
+    the dropped columns (``|w_k|^2 <= rcond^2 max |w|^2``, the cutoff of
+    ``numpy.linalg.pinv``) masked out. Rotations to full convergence would make
+    ``W_K^T W_K`` diagonal; the solve makes the result exact without it.
     """
     m, n = Phi.shape
     if m > n:
@@ -241,14 +272,31 @@ def pinv_apply(Phi: ca.SX, Y: ca.SX, options: PinvOptions) -> ca.SX:
     for s in s2[1:]:
         s2max = ca.fmax(s2max, s)
     cut = options.rcond * options.rcond * s2max
+    if reflections is not None:
+        # Phi / sigma = V W^T, so on the kept columns K pinv(Phi) y = W_K (W_K^T W_K)^-1 (V^T y)_K / sigma
+        # exactly, orthogonal or not: the sweeps only have to make W_K^T W_K well conditioned once
+        # scaled to a unit diagonal (preconditioned_sweeps), not diagonal. A dropped column k
+        # (|w_k|^2 <= cut) gets the row and column of the identity (up to |w_k|^2) and no right-hand side.
+        keep = [s > cut for s in s2]
+        G = ca.SX(m, m)
+        for i in range(m):
+            G[i, i] = s2[i] + (s2[i] <= cut)
+            for k in range(i):
+                G[i, k] = keep[i] * keep[k] * sum(W[r][i] * W[r][k] for r in range(rows))
+        factor = ldl_factor(G)
+        cols = []
+        for c in range(Y.shape[1]):
+            coef = factor.solve(ca.vertcat(*[keep[k] * VtY[k][c] for k in range(m)]))
+            coef = [coef[k] / sigma for k in range(m)]
+            col = [sum(coef[k] * W[r][k] for k in range(m)) for r in range(rows)]
+            cols.append(ca.vertcat(*_apply_q(reflections, col, n)))
+        return ca.horzcat(*cols)
     weight = [(s > cut) / ((s + (s <= cut)) * sigma) for s in s2]
     cols = []
     for c in range(Y.shape[1]):
         # coefficients weight_k v_k^T y, then sum_k coef_k w_k
         coef = [weight[k] * VtY[k][c] for k in range(m)]
         col = [sum(coef[k] * W[r][k] for k in range(m)) for r in range(rows)]
-        if reflections is not None:
-            col = _apply_q(reflections, col, n)
         cols.append(ca.vertcat(*col))
     return ca.horzcat(*cols)
 
