@@ -261,3 +261,35 @@ def test_mass_matrix_matches_the_lagrangian(payload, rng):
             values = [rng.normal(size=model.n) * 3] + ([np.array([1.5, 0.1, 0.02])] if payload else [])
             got, want = (np.array(v) for v in f(*values))
             assert np.abs(got - want).max() <= 1e-12 * np.abs(want).max()
+
+
+def test_panda_circle_agrees_with_the_pinocchio_reference(tmp_path):
+    """examples/panda's 3-D circle (5 rows after the tool axis's reduction: the QR-preconditioned pseudo-inverse
+    with its Gram solve, on a URDF with exact quarter turns), compiled, against the Pinocchio-based reference at
+    1,000 verification states, a fifth of them stretched: within verify's 1e-9, before the clip within its
+    budget."""
+    import shutil
+    import subprocess
+    import sys
+
+    from fjm_codegen.check.verify import verify_controller
+    from fjm_codegen.codegen.emit import emit_controller
+    from fjm_codegen.codegen.harness import compile_emitted
+
+    import importlib.metadata
+
+    pytest.importorskip("pinocchio")
+    try:
+        importlib.metadata.distribution("example-robot-data")
+    except importlib.metadata.PackageNotFoundError:
+        pytest.skip("needs the panda extra (pip install '.[panda]')")
+    example = Path(__file__).resolve().parent.parent / "examples" / "panda"
+    shutil.copy(example / "panda.toml", tmp_path / "panda.toml")
+    subprocess.run([sys.executable, str(example / "fetch_urdf.py"), "--out", str(tmp_path / "panda.urdf")],
+                   check=True, capture_output=True)
+    cfg = schema.load(tmp_path / "panda.toml")
+    law = build_law(derive(cfg.arm), cfg.task("circle"), cfg.pinv)
+    assert law.constraint.range_basis is not None and not law.inverse_path
+    result = verify_controller(cfg, "circle", compile_emitted(emit_controller(law)), samples=1000, seed=3,
+                               progress=False)
+    assert result.passed and result.singular >= 150, result.summary()
