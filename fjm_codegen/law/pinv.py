@@ -59,19 +59,25 @@ def preconditioned_sweeps(columns: int) -> int:
     1e+-1.5, and at the 10,000 verification states of the Franka Panda's 3-D circle
     (5 x 7), the largest cosine between two kept columns was
 
-    ======= ======== ======== ========
-    columns 2 sweeps 3 sweeps 4 sweeps
-    ======= ======== ======== ========
+    ======= ======== ======== ======== ========
+    columns 2 sweeps 3 sweeps 4 sweeps 5 sweeps
+    ======= ======== ======== ======== ========
     3       7e-4     1e-12
     4       8e-3     2e-6
     5       0.57     0.018
     6       0.35     8e-4
+    7       0.66     5e-4     9e-7
     8       0.56     0.20     6e-6
-    ======= ======== ======== ========
+    10                        2e-3     7e-8
+    12                                 3e-7
+    ======= ======== ======== ======== ========
 
     The count is the first with a cosine below ``1 / (2 (columns - 1))``, where the
     scaled Gram matrix is diagonally dominant with a margin of 2 (Gershgorin:
-    its eigenvalues lie in [1/2, 3/2], so its LDL^T has no small pivot).
+    its eigenvalues lie in [1/2, 3/2], so its LDL^T has no small pivot);
+    from 8 columns on, ``columns // 2`` meets it up to 12 (with a sweep to spare from 10). The
+    product itself was already as accurate as ``numpy.linalg.pinv`` (within 100
+    ``eps cond``) after one sweep on these matrices.
     """
     if columns <= 4:
         return 2
