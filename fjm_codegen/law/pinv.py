@@ -279,10 +279,11 @@ def pinv_apply(Phi: ca.SX, Y: ca.SX, options: PinvOptions) -> ca.SX:
         s2max = ca.fmax(s2max, s)
     cut = options.rcond * options.rcond * s2max
     if reflections is not None:
-        # Phi / sigma = V W^T, so on the kept columns K pinv(Phi) y = W_K (W_K^T W_K)^-1 (V^T y)_K / sigma
-        # exactly, orthogonal or not: the sweeps only have to make W_K^T W_K well conditioned once
-        # scaled to a unit diagonal (preconditioned_sweeps), not diagonal. A dropped column k
-        # (|w_k|^2 <= cut) gets the row and column of the identity (up to |w_k|^2) and no right-hand side.
+        # X = R2^T turned by the rotations V is W, so R2 = V W^T and on the kept columns K
+        # pinv(R2) y = W_K (W_K^T W_K)^-1 (V^T y)_K exactly (y here already Q2^T y), orthogonal or not: the
+        # sweeps only have to make W_K^T W_K well conditioned once scaled to a unit diagonal
+        # (preconditioned_sweeps), not diagonal. A dropped column k (|w_k|^2 <= cut) gets the row and column
+        # of the identity (1 + |w_k|^2 on the diagonal) and no right-hand side.
         keep = [s > cut for s in s2]
         G = ca.SX(m, m)
         for i in range(m):
