@@ -27,6 +27,7 @@ from fjm_codegen.model.plant import UNCERTAIN, plant_function
 pin = pytest.importorskip("pinocchio")
 
 URDF = Path(__file__).parent / "urdf"
+PANDA_EXAMPLE = Path(__file__).resolve().parent.parent / "examples" / "panda"
 TOL = 1e-12
 
 
@@ -165,41 +166,26 @@ def test_plant_scale_factors_scale_the_chain():
     assert rel(heavy[n:2 * n], spring_half) <= 1e-12
 
 
-def _panda_urdf() -> Path | None:
-    """The Panda's URDF shipped by the example-robot-data package, or None when it is not installed."""
-    from importlib import metadata
+def panda_example():
+    """The example's ``fetch_urdf.py`` as a module (it puts ``examples/panda/panda.toml`` beside the URDF)."""
+    import importlib.util
+    import sys
 
-    try:
-        dist = metadata.distribution("example-robot-data")
-    except metadata.PackageNotFoundError:
-        return None
-    path = Path(dist.locate_file("cmeel.prefix/share/example-robot-data/robots/panda_description/urdf/panda.urdf"))
-    return path if path.is_file() else None
-
-
-PANDA = """
-[arm]
-urdf = "{urdf}"
-tip = "panda_hand"
-motor_inertia = [0.4, 0.4, 0.3, 0.3, 0.1, 0.1, 0.1]
-stiffness = [1.5e4, 1.5e4, 1e4, 1e4, 5e3, 5e3, 5e3]
-torque_limit = [87.0, 87.0, 87.0, 87.0, 12.0, 12.0, 12.0]
-gravity = [0.0, 0.0, -9.81]
-
-[task.angle]
-kind = "joint_angle"
-q_d = ["0", "-0.5", "0", "-2", "0", "1.5", "0.8"]
-slow = {{ k = 5.0, C1 = -20.0 }}
-fast = {{ k = 10.0, C1 = -100.0 }}
-"""
+    name = "panda_fetch_urdf"
+    if name not in sys.modules:
+        spec = importlib.util.spec_from_file_location(name, PANDA_EXAMPLE / "fetch_urdf.py")
+        module = importlib.util.module_from_spec(spec)
+        sys.modules[name] = module  # before running it: its dataclass looks its module up
+        spec.loader.exec_module(module)
+    return sys.modules[name]
 
 
 def test_panda_agrees_with_pinocchio(tmp_path):
-    urdf = _panda_urdf()
-    if urdf is None:
+    example = panda_example()
+    try:
+        cfg_path = example.panda_config(tmp_path)  # examples/panda/panda.toml, the one Panda config
+    except example.FetchError:
         pytest.skip("example_robot_data is not installed (pip install example-robot-data)")
-    cfg_path = tmp_path / "panda.toml"
-    cfg_path.write_text(PANDA.format(urdf=urdf.as_posix()))
     cfg = schema.load(cfg_path)
     assert cfg.arm.n == 7
     assert set(cfg.arm.chain.locked) == {"panda_finger_joint1", "panda_finger_joint2"}

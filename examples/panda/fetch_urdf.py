@@ -130,6 +130,20 @@ def fetch(out: Path) -> tuple[Path, bool]:
     return source, True
 
 
+def panda_config(directory: Path) -> Path:
+    """Put ``panda.toml`` (the config beside this script) and the package's URDF into ``directory``.
+
+    Returns the path of the config there, which loads as is (its ``urdf = "panda.urdf"`` is relative to it).
+    This is how the tests and the benchmarks get the one Panda config; raises :class:`FetchError` when the
+    package is not installed.
+    """
+    directory = Path(directory)
+    fetch(directory / "panda.urdf")
+    config = directory / "panda.toml"
+    shutil.copyfile(HERE / "panda.toml", config)
+    return config
+
+
 def main(argv=None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--out", type=Path, default=HERE / "panda.urdf",

@@ -111,6 +111,13 @@ OPTIONS = ("sampled", "period", "substeps", "periods", "delay", "lsb_link", "lsb
            "noise", "torque_resolution", "torque_rate_limit", "t_transient", "t_steady", "seed", "bound",
            "stride", "dropout_start", "dropout_samples", "switch", "switch_at", "plant_delay", "delay_jitter")
 
+#: Optimisation of a generated controller's own translation unit in an engine. The controller is called
+#: once per sample and the plant (compiled at ``-O2`` in the engine's unit) tens of times, so the run time
+#: is the plant's; GCC's register allocation grows badly with the size of one straight-line function (a
+#: 7-joint stateful controller: about 1 MB of C, 20 s at ``-O2``, 3 s at ``-O0``). The optimisation
+#: level does not change a result: ISO C mode (no contraction into FMA) on the same SSE2 arithmetic.
+CONTROLLER_OPT = "-O0"
+
 #: Largest true delay (samples) of the torque on its way to the plant (a loop's delay plus its jitter).
 MAX_PLANT_DELAY = 3
 
@@ -266,6 +273,7 @@ class Engine:
                    src_r=False, src_p=False)
         ctrl_nr = 0
         include_dir = build
+        controller_source = None
         if source is not None:
             directory, emitted = (None, source) if isinstance(source, EmittedController) else (Path(source), None)
             if emitted is not None:
@@ -289,8 +297,9 @@ class Engine:
                 raise ValueError(f"controller {name} is for {n_links} links, the arm has {n}")
             self.real, self.ni = real, 0
             ctrl_nr, self.np = info.n_r, info.n_p
-            ctx.update(include=f"fjm_{name}.c", control_call=f"fjm_{name}_control", real=real,
+            ctx.update(include=f"fjm_{name}.h", control_call=f"fjm_{name}_control", real=real,
                        src_r=ctrl_nr > 0, src_p=self.np > 0)
+            controller_source = directory / f"fjm_{name}.c"
             self.stateful = f"int fjm_{name}_step(" in header
             if self.stateful:
                 self.delay = int(re.search(rf"#define FJM_{name.upper()}_DELAY (\d+)", header).group(1))
@@ -319,11 +328,7 @@ class Engine:
         src = build / "fjm_loop.c"
         src.write_text(text, encoding="utf-8")
         self.library = build / f"libfjm_loop_{os.getpid()}_{next(_counter)}.so"
-        cmd = [*compiler(), *STRICT_CFLAGS, "-O2", "-fPIC", "-shared", "-pthread", f"-I{include_dir}", str(src),
-               "-o", str(self.library), "-lm"]
-        proc = subprocess.run(cmd, capture_output=True, text=True)
-        if proc.returncode != 0:
-            raise CompileError(f"{' '.join(cmd)}\n{proc.stderr}")
+        _compile_and_link(build, src, controller_source, include_dir, self.library)
         self.source_text = text
         lib = ctypes.CDLL(str(self.library))
         dp, ip = ctypes.POINTER(ctypes.c_double), ctypes.POINTER(ctypes.c_int)
@@ -566,6 +571,33 @@ class Engine:
         self._errors(len(t), t.ctypes.data_as(dp), y.ctypes.data_as(dp), head.ctypes.data_as(dp),
                      ref_rows.ctypes.data_as(dp), err.ctypes.data_as(dp), comps.ctypes.data_as(dp))
         return err, comps
+
+
+def _compile_and_link(build: Path, engine_source: Path, controller_source: Path | None, include_dir: Path,
+                      library: Path) -> None:
+    """Compile the engine and (if given) the controller as two units, at once, and link ``library``.
+
+    Raises :class:`~fjm_codegen.codegen.harness.CompileError` with the failing command and its messages.
+    """
+    cc = [*compiler(), *STRICT_CFLAGS, "-fPIC", f"-I{include_dir}"]
+    jobs = [(cc + ["-O2", "-pthread", "-c", str(engine_source), "-o", str(build / "fjm_loop.o")],
+             build / "fjm_loop.o")]
+    if controller_source is not None:
+        jobs.append((cc + [CONTROLLER_OPT, "-c", str(controller_source), "-o", str(build / "fjm_controller.o")],
+                     build / "fjm_controller.o"))
+    procs = [(cmd, subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True))
+             for cmd, _ in jobs]
+    failed = []
+    for cmd, proc in procs:
+        _, err = proc.communicate()
+        if proc.returncode != 0:
+            failed.append(f"{' '.join(cmd)}\n{err}")
+    if failed:
+        raise CompileError("\n".join(failed))
+    cmd = [*compiler(), "-shared", "-pthread", *(str(obj) for _, obj in jobs), "-o", str(library), "-lm"]
+    proc = subprocess.run(cmd, capture_output=True, text=True)
+    if proc.returncode != 0:
+        raise CompileError(f"{' '.join(cmd)}\n{proc.stderr}")
 
 
 def default_windows(horizon: float) -> Windows:
