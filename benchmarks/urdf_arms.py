@@ -10,21 +10,26 @@ Prints, for the URDF arms of ``tests/urdf/`` (and the Franka Panda when the
 - the wall time of ``fjm-codegen generate`` per task and the size of the
   emitted C (the machine may be shared: compare ratios, not seconds).
 
-    python3 benchmarks/urdf_arms.py [--states 200] [--no-generate]
-    python3 benchmarks/urdf_arms.py --write-panda panda.toml   # only write the Panda config used here
+- the wall time of ``fjm-codegen simulate --task circle --loop fci --horizon 10``
+  of the Panda, and the same stages timed one by one in this process (config,
+  law, estimator design, C emission, engine compile, the run).
 
-The Panda config has the joint task and the 3-D circle with the tool axis
-down and a posture ``S``, and a 10 kHz exact-state ``[loop.ideal]``.
+    python3 benchmarks/urdf_arms.py [--states 200] [--no-generate]
+    python3 benchmarks/urdf_arms.py --loop-only [--config tuned.toml]   # only the loop's wall time
+
+The Panda config is ``examples/panda/panda.toml`` (its URDF from
+``example-robot-data``): the joint task and the 3-D circle with the tool axis
+down and a posture ``S``, with its ``[loop.ideal]`` and ``[loop.fci]``.
 """
 
 from __future__ import annotations
 
 import argparse
+import importlib.util
 import subprocess
 import sys
 import tempfile
 import time
-from importlib import metadata
 from pathlib import Path
 
 import casadi as ca
@@ -37,36 +42,7 @@ from fjm_codegen.model.plant import UNCERTAIN, plant_function
 
 ROOT = Path(__file__).resolve().parent.parent
 URDF = ROOT / "tests" / "urdf"
-PANDA = """
-[arm]
-urdf = "{urdf}"
-tip = "panda_hand"
-motor_inertia = [0.4, 0.4, 0.3, 0.3, 0.1, 0.1, 0.1]
-stiffness = [1.5e4, 1.5e4, 1e4, 1e4, 5e3, 5e3, 5e3]
-torque_limit = [87.0, 87.0, 87.0, 87.0, 12.0, 12.0, 12.0]
-gravity = [0.0, 0.0, -9.81]
-
-[task.angle]
-kind = "joint_angle"
-q_d = ["0", "-0.5", "0", "-2", "0", "1.5", "0.8"]
-slow = {{ k = 5.0, C1 = -20.0 }}
-fast = {{ k = 10.0, C1 = -100.0 }}
-
-[task.circle]
-kind = "end_effector"
-x_d = "0.45 + 0.1*cos(t)"
-y_d = "0.1*sin(t)"
-z_d = "0.5"
-tool_axis = [0.0, 0.0, 1.0]
-axis_d = ["0", "0", "-1"]
-S = ["-10*q1 - 5*dq1", "-10*(q2 + 0.5) - 5*dq2", "-10*q3 - 5*dq3", "-10*(q4 + 2) - 5*dq4", "-10*q5 - 5*dq5",
-     "-10*(q6 - 1.5) - 5*dq6", "-10*(q7 - 0.8) - 5*dq7"]
-slow = {{ k = 5.0, C1 = -20.0 }}
-fast = {{ k = 10.0, C1 = -100.0 }}
-
-[loop.ideal]
-rate = 10000.0
-"""
+PANDA_EXAMPLE = ROOT / "examples" / "panda"
 
 
 def rel(a, b) -> float:
@@ -151,28 +127,102 @@ def generate_cost(name: str, config: Path) -> None:
             print(f"{name} task {task}: generate {wall:.1f} s wall, {size / 1024:.0f} KB of C")
 
 
-def panda_config(tmp: Path, name: str = "panda.toml") -> Path | None:
+def panda_config(tmp: Path) -> Path | None:
+    """``examples/panda/panda.toml`` with its URDF in ``tmp`` (None without ``example-robot-data``)."""
+    spec = importlib.util.spec_from_file_location("panda_fetch_urdf", PANDA_EXAMPLE / "fetch_urdf.py")
+    module = importlib.util.module_from_spec(spec)
+    sys.modules[spec.name] = module  # before running it: its dataclass looks its module up
+    spec.loader.exec_module(module)
     try:
-        dist = metadata.distribution("example-robot-data")
-    except metadata.PackageNotFoundError:
+        return module.panda_config(tmp)
+    except module.FetchError:
         return None
-    urdf = Path(dist.locate_file("cmeel.prefix/share/example-robot-data/robots/panda_description/urdf/panda.urdf"))
-    if not urdf.is_file():
-        return None
-    path = tmp / name
-    path.write_text(PANDA.format(urdf=urdf.as_posix()))
-    return path
+
+
+def loop_wall(config: Path, task: str, loop: str, horizon: float):
+    """Wall time of ``fjm-codegen simulate --loop`` as a user runs it, and where it goes, stage by stage."""
+    cmd = [sys.executable, "-m", "fjm_codegen", "simulate", "--config", str(config), "--task", task,
+           "--loop", loop, "--horizon", f"{horizon:g}"]
+    start = time.perf_counter()
+    done = subprocess.run(cmd, check=True, capture_output=True, text=True)
+    wall = time.perf_counter() - start
+    summary = done.stdout.strip().splitlines()[0] if done.stdout.strip() else ""
+    print(f"panda simulate --task {task} --loop {loop} --horizon {horizon:g}: {wall:.1f} s wall ({summary})")
+    # the same stages in this process: config, law + estimator + C, engine compile, the run
+    from fjm_codegen.codegen.emit import emit_controller
+    from fjm_codegen.law.estimator import design
+    from fjm_codegen.law.uk import build_law
+    from fjm_codegen.sim import loop as loop_engine
+    from fjm_codegen.sim.loop import Engine, task_error_function
+
+    stages = []
+    t0 = time.perf_counter()
+    cfg = schema.load(config)
+    stages.append(("config", time.perf_counter() - t0))
+    t0 = time.perf_counter()
+    model, task_obj, model_loop = planar.derive(cfg.arm), cfg.tasks[task], cfg.loops[loop]
+    law = build_law(model, task_obj, cfg.pinv)
+    stages.append(("law", time.perf_counter() - t0))
+    t0 = time.perf_counter()
+    estimator = design(cfg.arm, model_loop)
+    stages.append(("estimator", time.perf_counter() - t0))
+    t0 = time.perf_counter()
+    emitted = emit_controller(law, "double", cfg.source, estimator=estimator)
+    stages.append(("emit C", time.perf_counter() - t0))
+    t0 = time.perf_counter()
+    eng = Engine(cfg.arm, task_error_function(model, task_obj), source=emitted, task=task)
+    stages.append((f"compile (controller at {loop_engine.CONTROLLER_OPT}, engine at -O2, in parallel)",
+                   time.perf_counter() - t0))
+    t0 = time.perf_counter()
+    nominal = eng.run(np.zeros(eng.ny), horizon=horizon, loop=model_loop)
+    stages.append(("run", time.perf_counter() - t0))
+    print("  stages in one process: " + ", ".join(f"{name} {sec:.1f} s" for name, sec in stages))
+    return eng, model_loop, nominal["metrics"]
+
+
+def ensemble(eng, model_loop, nominal: dict, horizon: float, count: int, bound: float) -> None:
+    """Steady error (max over the second half) of the nominal plant beside ``count`` perturbed plants.
+
+    The plants are samples ``0 .. count-1`` of :func:`fjm_codegen.model.plant.sample_plants` with every
+    parameter within ``+/-bound`` (``simulate --plant-sample K --uncertainty BOUND`` runs plant K alone).
+    """
+    from fjm_codegen.config.uncertainty import Uncertainty
+    from fjm_codegen.model.plant import sample_plants
+    from fjm_codegen.sim.loop import METRICS
+
+    plants = sample_plants(Uncertainty.relative(eng.n, bound), count)
+    start = time.perf_counter()
+    metrics, _ = eng.batch(np.zeros((count, 0)), plants.theta, horizon=horizon, loop=model_loop)
+    wall = time.perf_counter() - start
+    steady = metrics[:, METRICS.index("error_steady")]
+    diverged = metrics[:, METRICS.index("diverged_at")] >= 0
+    peak = metrics[:, METRICS.index("peak_torque_after")]
+    print(f"  steady error over [{horizon / 2:g}, {horizon:g}] s: nominal {nominal['error_steady']:.3g} m "
+          f"(peak after the transient {nominal['peak_torque_after']:.3g} N m); {count} plants +/-{100 * bound:g} %: "
+          f"p95 {np.percentile(steady, 95):.3g} m, worst {steady.max():.3g} m, peak {peak.max():.3g} N m, "
+          f"{int(diverged.sum())} diverged ({wall:.0f} s wall)")
 
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--states", type=int, default=200)
     parser.add_argument("--no-generate", action="store_true")
-    parser.add_argument("--write-panda", metavar="PATH", help="write the Panda config to PATH and stop")
+    parser.add_argument("--loop-only", action="store_true",
+                        help="only the Panda's simulate --loop fci wall time (and its stages)")
+    parser.add_argument("--config", type=Path, default=None,
+                        help="with --loop-only: a Panda config (e.g. one tune --loop fci wrote); default: the example's")
+    parser.add_argument("--horizon", type=float, default=10.0, help="simulated time of the loop run, s")
+    parser.add_argument("--plants", type=int, default=8, help="perturbed plants of the loop's ensemble")
+    parser.add_argument("--uncertainty", type=float, default=0.1,
+                        help="relative bound of every parameter of the ensemble's plants")
     args = parser.parse_args()
-    if args.write_panda:
-        written = panda_config(Path(args.write_panda).parent, Path(args.write_panda).name)
-        print(f"wrote {args.write_panda}" if written else "example-robot-data is not installed")
+    if args.loop_only:
+        with tempfile.TemporaryDirectory() as tmp:
+            config = args.config or panda_config(Path(tmp))
+            if config is None:
+                print("panda: skipped (pip install example-robot-data)")
+                return
+            ensemble(*loop_wall(config, "circle", "fci", args.horizon), args.horizon, args.plants, args.uncertainty)
         return
     planar_equivalence(args.states)
     arms = [("spatial3", URDF / "spatial3.toml"), ("arm3", ROOT / "examples" / "urdf_arm" / "arm3.toml")]
@@ -187,6 +237,8 @@ def main() -> None:
         if not args.no_generate:
             for name, path in arms:
                 generate_cost(name, path)
+        if panda is not None:
+            ensemble(*loop_wall(panda, "circle", "fci", args.horizon), args.horizon, args.plants, args.uncertainty)
 
 
 if __name__ == "__main__":
