@@ -210,7 +210,7 @@ def main() -> None:
     parser.add_argument("--loop-only", action="store_true",
                         help="only the Panda's simulate --loop fci wall time (and its stages)")
     parser.add_argument("--config", type=Path, default=None,
-                        help="with --loop-only: a Panda config (e.g. one tune --loop fci wrote); default: the example's")
+                        help="with --loop-only: a Panda config (one tune --loop fci wrote); default: the example's")
     parser.add_argument("--horizon", type=float, default=10.0, help="simulated time of the loop run, s")
     parser.add_argument("--plants", type=int, default=8, help="perturbed plants of the loop's ensemble")
     parser.add_argument("--uncertainty", type=float, default=0.1,

@@ -10,9 +10,9 @@ effect added here applies everywhere. An engine is the C text of
   controller does not know; its arm may differ from the controller's);
 - a controller: a generated controller source (gains baked in, any ``real``;
   compiled as a unit of its own at :data:`CONTROLLER_OPT`, at the same time as
-  the engine's unit, and linked with it), or a printed CasADi Function ``(t, x, xi, p[, r]) -> (u, dxi)`` such as the
-  law with its gains (and payload) as the parameter ``p``
-  (:func:`law_controller`) or the PID baseline;
+  the engine's unit, and linked with it), or a printed CasADi Function
+  ``(t, x, xi, p[, r]) -> (u, dxi)`` such as the law with its gains (and
+  payload) as the parameter ``p`` (:func:`law_controller`) or the PID baseline;
 - the task error ``(t, x[, r]) -> (norm, components)``.
 
 A task with run-time inputs gets its reference ``r(t)`` from a table (start
