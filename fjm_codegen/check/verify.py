@@ -89,8 +89,13 @@ SINGULAR_SHARE = 0.20
 SPREAD_MIN = 1e-3
 #: Link rates placed on the constraint are scaled down to at most this (rad/s).
 MAX_RATE = 10.0
-#: The corrected law's reference is trusted only where cond(A M^-1 B) is at most this.
+#: The corrected law's reference is trusted only where cond(A M^-1 B) is at most this; the
+#: condition is taken over the singular values above ``STRUCTURAL_RANK_RTOL`` of the largest, so
+#: that rows dependent by construction (a tool axis's three components have rank 2) do not count.
 MAX_COND_CORRECTED = 1e3
+STRUCTURAL_RANK_RTOL = 1e-10
+#: Redraws of ill-conditioned poses for the corrected law before giving up with an error.
+MAX_REDRAWS = 200
 #: States are placed and compared in batches of at most this many (memory stays bounded for any count).
 CHUNK = 20_000
 
@@ -146,6 +151,20 @@ def _task_angles(reference: ReferenceController, t: np.ndarray, rng: np.random.G
     return rng.uniform(-1.0, 1.0, (count, n))  # raw: no position to aim at
 
 
+def kept_condition(Phi: np.ndarray) -> np.ndarray:
+    """cond of each ``Phi`` (..., m, n) over its singular values above :data:`STRUCTURAL_RANK_RTOL` of the largest.
+
+    A task whose rows are dependent by construction has structural zeros
+    (about 1e-16 of the largest) that ``np.linalg.cond`` would count as an
+    infinite condition at every pose.
+    """
+    s = np.linalg.svd(Phi, compute_uv=False)
+    top = s[..., :1]
+    kept = np.where(s > STRUCTURAL_RANK_RTOL * top, s, np.inf)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        return np.where(top[..., 0] > 0, top[..., 0] / np.min(kept, axis=-1), np.inf)
+
+
 def _stretch(q: np.ndarray, rng: np.random.Generator) -> None:
     """Make the second link of each row stretched: exactly (a quarter of those with every angle zero) or nearly."""
     count = q.shape[0]
@@ -184,12 +203,16 @@ def _near_manifold(reference: ReferenceController, t: np.ndarray, rng: np.random
         qa = angles(todo)
         if corrected:  # redraw the poses where the reference's finite differences are not trusted
             ill = np.arange(len(todo))
-            while ill.size:
+            for _ in range(MAX_REDRAWS):
                 zero = np.zeros((len(ill), n))
-                cond = np.linalg.cond(reference.take(todo[ill]).slow(t[todo[ill]], qa[ill], zero)["Phi"])
+                cond = kept_condition(reference.take(todo[ill]).slow(t[todo[ill]], qa[ill], zero)["Phi"])
                 ill = ill[~(cond <= MAX_COND_CORRECTED)]
-                if ill.size:
-                    qa[ill] = angles(todo[ill])
+                if not ill.size:
+                    break
+                qa[ill] = angles(todo[ill])
+            else:
+                raise RuntimeError(f"{len(ill)} state(s) found no pose with cond(A M^-1 B) <= "
+                                   f"{MAX_COND_CORRECTED:g} in {MAX_REDRAWS} draws")
         ref = reference.take(todo)
         A, _, z0, _ = ref.constraint(t[todo], qa, np.zeros((len(todo), n)))
         dqa = (np.linalg.pinv(A) @ (-z0)[..., None])[..., 0]  # on the constraint (z = 0 for constraints linear in q')
@@ -307,7 +330,8 @@ def sample_states(reference: ReferenceController, count: int, rng: np.random.Gen
     The states are placed with the NumPy reference only, never with the
     symbolic build under test. For the corrected fast law, whose reference
     differentiates e_s by finite differences, no singular states are drawn
-    and near-manifold states with ``cond(A M^-1 B) > 1e3`` are redrawn.
+    and near-manifold states with ``cond(A M^-1 B) > 1e3`` (over its singular values above 1e-10
+    of the largest: see :func:`kept_condition`) are redrawn.
     """
     n = reference.arm.n
     corrected = reference.task.fast_law == "corrected"
