@@ -80,15 +80,18 @@ def test_written_config_generates_and_keeps_its_promise(tuned, tmp_path, capsys)
 def test_on_a_dask_cluster_the_robust_tune_is_the_local_one():
     """--scheduler: the ensemble runs as Dask tasks (plant seeds and noise kept): every candidate costs the same."""
     distributed = pytest.importorskip("distributed")
-    from fjm_codegen.design.robust import robust_tune
+    import dataclasses
+
+    from fjm_codegen.design.robust import RobustSearch, robust_tune
     from fjm_codegen.sim.scenario import Scenario
 
     cfg = load()
-    kwargs = dict(monte_carlo=2, grid=2, max_evaluations=0, search_fast_law=False, bandwidth_bounds=(20.0, 20.0))
+    search = RobustSearch(monte_carlo=2, grid=2, max_evaluations=0, search_fast_law=False,
+                          bandwidth_bounds=(20.0, 20.0))
     sc = Scenario.of(cfg, "ellipse", loop="fci", horizon=HORIZON)
-    local = robust_tune(sc, cfg.uncertainty, **kwargs)
+    local = robust_tune(sc, cfg.uncertainty, search)
     with distributed.LocalCluster(n_workers=1, threads_per_worker=1, processes=False,
                                   dashboard_address=None) as cluster:
-        remote = robust_tune(sc, cfg.uncertainty, scheduler=cluster.scheduler_address, **kwargs)
+        remote = robust_tune(sc, cfg.uncertainty, dataclasses.replace(search, scheduler=cluster.scheduler_address))
     assert [e.percentile_error for e in remote.history] == [e.percentile_error for e in local.history]
     assert remote.best == local.best and len(local.history) > 5

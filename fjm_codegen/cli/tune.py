@@ -166,7 +166,7 @@ def _robust(args, cfg, task, loop, plant, source) -> int:
     from fjm_codegen.cli.common import UsageError, uncertainty_of
     from fjm_codegen.config.write import write_text
     from fjm_codegen.design.sweep import GridError
-    from fjm_codegen.design.robust import ROBUST_HORIZON, robust_config_text, robust_tune
+    from fjm_codegen.design.robust import ROBUST_HORIZON, RobustSearch, robust_config_text, robust_tune
     from fjm_codegen.design.tune import TuneError
 
     if loop is None:
@@ -182,10 +182,9 @@ def _robust(args, cfg, task, loop, plant, source) -> int:
     horizon = args.horizon if args.horizon is not None else ROBUST_HORIZON
     try:
         scenario = grid_scenario(cfg, task, horizon=horizon, fast=_fast(args, cfg, task), step=args.step, loop=loop)
-        result = robust_tune(
-            scenario, uncertainty, monte_carlo=args.monte_carlo,
-            percentile=95.0 if args.percentile is None else args.percentile, seed=args.seed or 0,
-            k_bounds=_bounds(args.k_bounds or ROBUST_K_BOUNDS, "--k-bounds"),
+        search = RobustSearch(
+            monte_carlo=args.monte_carlo, percentile=95.0 if args.percentile is None else args.percentile,
+            seed=args.seed or 0, k_bounds=_bounds(args.k_bounds or ROBUST_K_BOUNDS, "--k-bounds"),
             c1_bounds=_bounds(args.c1_bounds, "--c1-bounds"),
             fast_k_bounds=None if args.fast_k_bounds is None else _bounds(args.fast_k_bounds, "--fast-k-bounds"),
             fast_c1_bounds=None if args.fast_c1_bounds is None else _bounds(args.fast_c1_bounds, "--fast-c1-bounds"),
@@ -195,6 +194,7 @@ def _robust(args, cfg, task, loop, plant, source) -> int:
             max_evaluations=40 if args.max_evaluations is None else args.max_evaluations,
             max_saturation=args.max_saturation, workers=args.workers, scheduler=args.scheduler,
             progress=not args.quiet, search_fast_law=args.fast_law is None)
+        result = robust_tune(scenario, uncertainty, search)
     except (TuneError, GridError) as exc:
         raise UsageError(str(exc)) from None
     print(result.summary())

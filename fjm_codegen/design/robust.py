@@ -215,11 +215,61 @@ class _RobustProblem:
         return out
 
 
-def robust_tune(scenario: Scenario, uncertainty, *, monte_carlo: int = 20, percentile: float = 95.0, seed: int = 0,
-                k_bounds=(0.5, 50.0), c1_bounds=(-1000.0, -1.0), fast_k_bounds=None, fast_c1_bounds=None,
-                bandwidth_bounds=None, grid: int = 4, max_evaluations: int = 40, max_saturation: float = 0.1,
-                workers: int = 2, scheduler=None, progress: bool = False,
-                search_fast_law: bool = True) -> RobustResult:
+@dataclass(frozen=True)
+class RobustSearch:
+    """The options of one robust tuning run (``tune --monte-carlo N``); :func:`robust_tune` checks them.
+
+    Attributes
+    ----------
+    monte_carlo : int
+        Number of plants (>= 1): the plant samples ``seed .. seed + monte_carlo - 1`` of
+        :func:`fjm_codegen.model.plant.sample_plants`.
+    percentile : float
+        The cost is this percentile (0-100] of the steady error over the plants.
+    seed : int
+        The first plant-sample number.
+    k_bounds, c1_bounds : (float, float)
+        Search box of the slow gains, as in :func:`fjm_codegen.design.tune.tune`.
+    fast_k_bounds, fast_c1_bounds : (float, float), optional
+        Search box of the fast gains; default: :func:`fjm_codegen.design.tune.loop_fast_bounds`.
+    bandwidth_bounds : (float, float), optional
+        Range (Hz) of the disturbance bandwidth; default: the loop's configured one times
+        :data:`BANDWIDTH_FACTORS`, at most a quarter of the rate. Ignored when the loop estimates no
+        disturbance.
+    grid : int
+        Lattice points per axis of the coarse stages (>= 2).
+    max_evaluations : int
+        Controllers evaluated by the local (Nelder-Mead) stage (>= 0).
+    max_saturation : float
+        Longest time (s) with a torque at the limit on any plant.
+    workers : int
+        Threads per batch (locally, and on each Dask worker).
+    scheduler : str or distributed.Client, optional
+        A Dask scheduler address (``tcp://HOST:PORT``) or Client, as ``sweep``; default: run locally.
+    progress : bool
+        Show a progress bar.
+    search_fast_law : bool
+        Run the search for both fast laws and keep the better (else the task's law only).
+    """
+
+    monte_carlo: int = 20
+    percentile: float = 95.0
+    seed: int = 0
+    k_bounds: tuple[float, float] = (0.5, 50.0)
+    c1_bounds: tuple[float, float] = (-1000.0, -1.0)
+    fast_k_bounds: tuple[float, float] | None = None
+    fast_c1_bounds: tuple[float, float] | None = None
+    bandwidth_bounds: tuple[float, float] | None = None
+    grid: int = 4
+    max_evaluations: int = 40
+    max_saturation: float = 0.1
+    workers: int = 2
+    scheduler: object = None
+    progress: bool = False
+    search_fast_law: bool = True
+
+
+def robust_tune(scenario: Scenario, uncertainty, search: RobustSearch = RobustSearch()) -> RobustResult:
     """Tune all four gains and the disturbance bandwidth of a loop's stateful controller for an ensemble.
 
     Parameters
@@ -227,28 +277,14 @@ def robust_tune(scenario: Scenario, uncertainty, *, monte_carlo: int = 20, perce
     scenario : Scenario
         Config, task, loop model (required), horizon (10 s is the documented choice) and RK4 step.
     uncertainty : Uncertainty
-        What the plants may be (:class:`fjm_codegen.config.uncertainty.Uncertainty`); the plants are the samples
-        ``seed .. seed + monte_carlo - 1`` of :func:`fjm_codegen.model.plant.sample_plants`.
-    monte_carlo : int
-        Number of plants (>= 1).
-    percentile : float
-        The cost is this percentile (0-100) of the steady error over the plants.
-    k_bounds, c1_bounds, fast_k_bounds, fast_c1_bounds :
-        Search boxes, as in :func:`tune` (fast defaults: :func:`loop_fast_bounds`).
-    bandwidth_bounds : (float, float), optional
-        Range (Hz) of the disturbance bandwidth; default: the loop's configured one times
-        :data:`BANDWIDTH_FACTORS`, at most a quarter of the rate. Ignored
-        when the loop estimates no disturbance.
-    grid : int
-        Lattice points per axis of the coarse stages.
-    max_evaluations : int
-        Controllers evaluated by the local (Nelder-Mead) stage.
-    max_saturation : float
-        Longest time (s) with a torque at the limit on any plant.
-    workers, scheduler, progress :
-        Threads per batch; a Dask scheduler address or Client (as ``sweep``); a progress bar.
-    search_fast_law : bool
-        Run the search for both fast laws and keep the better (else the task's law only).
+        What the plants may be (:class:`fjm_codegen.config.uncertainty.Uncertainty`).
+    search : RobustSearch
+        The ensemble's size and seed, the cost's percentile, the search boxes and effort, where it runs.
+
+    Raises
+    ------
+    TuneError
+        A bad option (the message names it), or no feasible controller in the box.
 
     Notes
     -----
@@ -260,6 +296,12 @@ def robust_tune(scenario: Scenario, uncertainty, *, monte_carlo: int = 20, perce
     law (``search_fast_law``). The result never costs more than the configured controller. Every stage runs its
     controllers x plants as one batch of runs.
     """
+    monte_carlo, percentile, seed, grid = search.monte_carlo, search.percentile, search.seed, search.grid
+    max_evaluations, max_saturation = search.max_evaluations, search.max_saturation
+    workers, scheduler, progress, search_fast_law = (search.workers, search.scheduler, search.progress,
+                                                     search.search_fast_law)
+    k_bounds, c1_bounds, fast_k_bounds, fast_c1_bounds, bandwidth_bounds = (
+        search.k_bounds, search.c1_bounds, search.fast_k_bounds, search.fast_c1_bounds, search.bandwidth_bounds)
     scenario.only(GRID_FIELDS, "the tuner")
     model = scenario.loop.model
     if model is None:
