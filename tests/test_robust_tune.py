@@ -2,7 +2,8 @@
 plants, writes a config that ``generate`` accepts, and the written controller does on those plants what the
 tuner said (re-run independently through the compiled stateful C with its gains compiled in).
 
-Kept small: three plants, 3 s runs, a 2-point lattice and a few Nelder-Mead steps.
+Kept small: three plants, 3 s runs, a 2-point lattice and a few Nelder-Mead steps; the delay cases' bound on
+the steady error is :data:`DELAY_ERROR` (the 3 s runs are still settling over 1.5-3 s).
 """
 from __future__ import annotations
 
@@ -15,7 +16,7 @@ import pytest
 from fjm_codegen.cli import main as cli
 from fjm_codegen.config import load
 
-PLANTS, HORIZON = 3, 3.0
+PLANTS, HORIZON, DELAY_ERROR = 3, 3.0, 5e-3
 
 
 @pytest.fixture(scope="module")
@@ -28,8 +29,8 @@ def tuned(tmp_path_factory):
     with contextlib.redirect_stdout(buf):
         code = cli.main(["tune", "--task", "ellipse", "--loop", "fci", "--monte-carlo", str(PLANTS),
                          "--uncertainty", "0.1", "--horizon", str(HORIZON), "--grid", "2", "--max-evaluations", "6",
-                         "--seed", "2", "--out", str(out / "robust.toml"), "--log", str(out / "robust.csv"),
-                         "--quiet"])
+                         "--seed", "2", "--delay-error", str(DELAY_ERROR), "--out", str(out / "robust.toml"),
+                         "--log", str(out / "robust.csv"), "--quiet"])
     assert code == 0
     return out, buf.getvalue()
 
@@ -77,8 +78,33 @@ def test_written_config_generates_and_keeps_its_promise(tuned, tmp_path, capsys)
     assert max(errors) == pytest.approx(float(row["worst"]), rel=1e-2)
 
 
+def test_delay_cases_reject_candidates_and_the_written_controller_passes_them(tuned, capsys):
+    """Every feasible candidate kept ok within DELAY_ERROR with the true delay 0, 2 and jittering 1-2; some were
+    rejected for a delay case alone; and the written controller, run by simulate with those delays on the
+    nominal plant, is ok with no error status and its steady errors within the largest the tuner recorded."""
+    out, text = tuned
+    rows = list(csv.DictReader((out / "robust.csv").open()))
+    feasible = [r for r in rows if r["feasible"] == "1"]
+    assert feasible and all(float(r["delay_worst"]) <= DELAY_ERROR for r in feasible)
+    rejected = [r for r in rows if r["reason"].startswith("delay ")]
+    assert rejected and all(r["delay_worst"] and float(r["delay_worst"]) > DELAY_ERROR or "steady error" not in
+                            r["reason"] for r in rejected), rejected
+    assert re.search(r"delays: .*true delay of 0, 2, 1-2 \(jitter\) samples \(built for 1\)", text), text
+    row = min(feasible, key=lambda r: float(r["cost"]))
+    errors = []
+    for flags in (["--delay", "0"], ["--delay", "2"], ["--delay", "1", "--delay-jitter"]):
+        capsys.readouterr()
+        assert cli.main(["simulate", "--config", str(out / "robust.toml"), "--task", "ellipse", "--loop", "fci",
+                         "--horizon", str(HORIZON), *flags]) == 0
+        line = capsys.readouterr().out
+        assert ": ok;" in line, (flags, line)
+        errors.append(float(re.search(r"steady max ([0-9.e+-]+) m", line).group(1)))
+    assert max(errors) <= float(row["delay_worst"]) * (1 + 1e-6), (errors, row["delay_worst"])
+
+
 def test_on_a_dask_cluster_the_robust_tune_is_the_local_one():
-    """--scheduler: the ensemble runs as Dask tasks (plant seeds and noise kept): every candidate costs the same."""
+    """--scheduler: the ensemble and the delay cases run as Dask tasks (plant seeds and noise kept): every candidate
+    costs the same."""
     distributed = pytest.importorskip("distributed")
     import dataclasses
 
@@ -87,11 +113,12 @@ def test_on_a_dask_cluster_the_robust_tune_is_the_local_one():
 
     cfg = load()
     search = RobustSearch(monte_carlo=2, grid=2, max_evaluations=0, search_fast_law=False,
-                          bandwidth_bounds=(20.0, 20.0))
+                          bandwidth_bounds=(20.0, 20.0), delay_error=1e-2)
     sc = Scenario.of(cfg, "ellipse", loop="fci", horizon=HORIZON)
     local = robust_tune(sc, cfg.uncertainty, search)
     with distributed.LocalCluster(n_workers=1, threads_per_worker=1, processes=False,
                                   dashboard_address=None) as cluster:
         remote = robust_tune(sc, cfg.uncertainty, dataclasses.replace(search, scheduler=cluster.scheduler_address))
     assert [e.percentile_error for e in remote.history] == [e.percentile_error for e in local.history]
+    assert [e.delay_worst for e in remote.history] == [e.delay_worst for e in local.history]
     assert remote.best == local.best and len(local.history) > 5

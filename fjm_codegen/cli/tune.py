@@ -54,7 +54,12 @@ Each run starts from rest and lasts --horizon (default 10 s); the cost is the
 --percentile (default 95) of the steady error, the largest task error over the
 second half of the run, over the plants. A controller is feasible when on every
 plant the verdict is ok, no controller call returns an error status and no
-torque rides the limit for more than --max-saturation s. Search: the
+torque rides the limit for more than --max-saturation s, and, with the torque's
+true delay one sample shorter, one longer and jittering between the built
+delay and one more (the controller built for the loop's delay), on the
+nominal plant and the first --delay-plants plants (default 1): the verdict
+ok, no error status and a steady error of at most --delay-error (default
+1e-4; --no-delay-cases: not judged). Search: the
 configured controller; --grid bandwidths; a --grid x --grid lattice of the fast
 gains; one of the slow gains and its diagonal; Nelder-Mead over all four gains
 (--max-evaluations controllers, default 40); the bandwidths again; all of it
@@ -65,7 +70,8 @@ task's gains and [loop.NAME] disturbance_bandwidth replaced.
 CSV columns of a robust --log: k, c1, k_fast, c1_fast, fast_law, bandwidth (Hz), cost
 (the percentile's steady error, m; empty if infeasible), percentile_error,
 median, worst (m), peak_torque (N m), saturation_time (s), the largest over
-the plants; feasible (0/1); reason.
+the plants; delay_worst (m, the largest steady error of the delay cases,
+empty when they did not run); feasible (0/1); reason.
 
 CSV columns (--log): k, c1 (slow gains); k_fast, c1_fast (fast gains);
 cost (empty if infeasible); tracking, torque (the two terms, unweighted);
@@ -122,6 +128,8 @@ def cmd_tune(args) -> int:
         raise UsageError(f"--workers: must be at least 1, got {args.workers}")
     if args.monte_carlo is not None:
         return _robust(args, cfg, task, loop, plant, source)
+    if args.no_delay_cases or args.delay_plants != 1 or args.delay_error is not None:
+        raise UsageError("--delay-plants/--delay-error/--no-delay-cases: only with --monte-carlo N (robust tuning)")
     for option in ("uncertainty", "percentile", "scheduler", "bandwidth_bounds", "seed"):
         if getattr(args, option) is not None:
             raise UsageError(f"--{option.replace('_', '-')}: only with --monte-carlo N (robust tuning)")
@@ -166,7 +174,13 @@ def _robust(args, cfg, task, loop, plant, source) -> int:
     from fjm_codegen.cli.common import UsageError, uncertainty_of
     from fjm_codegen.config.write import write_text
     from fjm_codegen.design.sweep import GridError
-    from fjm_codegen.design.robust import ROBUST_HORIZON, RobustSearch, robust_config_text, robust_tune
+    from fjm_codegen.design.robust import (
+        DELAY_ERROR,
+        ROBUST_HORIZON,
+        RobustSearch,
+        robust_config_text,
+        robust_tune,
+    )
     from fjm_codegen.design.tune import TuneError
 
     if loop is None:
@@ -193,7 +207,9 @@ def _robust(args, cfg, task, loop, plant, source) -> int:
             grid=4 if args.grid is None else args.grid,
             max_evaluations=40 if args.max_evaluations is None else args.max_evaluations,
             max_saturation=args.max_saturation, workers=args.workers, scheduler=args.scheduler,
-            progress=not args.quiet, search_fast_law=args.fast_law is None)
+            progress=not args.quiet, search_fast_law=args.fast_law is None,
+            delay_cases=() if args.no_delay_cases else None, delay_plants=args.delay_plants,
+            delay_error=DELAY_ERROR if args.delay_error is None else args.delay_error)
         result = robust_tune(scenario, uncertainty, search)
     except (TuneError, GridError) as exc:
         raise UsageError(str(exc)) from None
@@ -249,6 +265,12 @@ def register(subparsers, common) -> None:
     p.add_argument("--seed", type=int, default=None, help="robust: first plant-sample number (default: 0)")
     p.add_argument("--bandwidth-bounds", default=None,
                    help="robust: range of the disturbance bandwidth in Hz, LO:HI (default: 0.5x to 8x the loop's)")
+    p.add_argument("--delay-plants", type=int, default=1, metavar="K",
+                   help="robust: the delay cases run on the nominal plant and the first K plants (default: 1)")
+    p.add_argument("--delay-error", type=float, default=None, metavar="E",
+                   help="robust: largest steady error of a delay case, in the task's units (default: 1e-4)")
+    p.add_argument("--no-delay-cases", action="store_true",
+                   help="robust: do not judge the controllers with the true delay off the built one")
     p.add_argument("--scheduler", help="robust: Dask scheduler address (tcp://HOST:PORT); default: run locally")
     p.add_argument("--out", default="tuned.toml", help="config to write (default: tuned.toml)")
     p.add_argument("--log", default=None, help="write every evaluation as CSV (columns below)")

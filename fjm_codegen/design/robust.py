@@ -36,6 +36,8 @@ from fjm_codegen.sim.verdict import classify, reachability, task_scale
 ROBUST_HORIZON = 10.0
 #: Default range of the disturbance bandwidth, as factors of the loop's configured one (``grid`` log-spaced values).
 BANDWIDTH_FACTORS = (0.5, 8.0)
+#: Default largest steady error (m) of a delay case (:attr:`RobustSearch.delay_error`).
+DELAY_ERROR = 1e-4
 
 
 @dataclass(frozen=True)
@@ -61,6 +63,8 @@ class RobustEvaluation:
     feasible: bool
     reason: str = ""
     fast_law: str = "paper"
+    #: the largest steady error over the delay cases (:attr:`RobustSearch.delay_cases`); nan when none ran
+    delay_worst: float = math.nan
 
     def gains(self) -> tuple[float, float, float, float]:
         return self.k, self.C1, self.k_fast, self.C1_fast
@@ -84,6 +88,11 @@ class RobustResult:
     fast_law: str = "paper"
     #: the box searched: slow k, C1, fast k, C1 and (with disturbance estimation) the bandwidth
     bounds: tuple[Bound, ...] = ()
+    #: the delay cases every feasible controller passed, ((true delay, jitter), ...), and on how many of the
+    #: ensemble's plants besides the nominal one they ran
+    delay_cases: tuple[tuple[int, bool], ...] = ()
+    delay_plants: int = 0
+    delay_built: int = 0  # the delay (samples) the controller is built for
 
     def edges(self) -> list[str]:
         """Notes on tuned values that lie on an edge of their range (within 1 %): the best may lie beyond."""
@@ -95,14 +104,15 @@ class RobustResult:
 
     #: Columns of :meth:`to_csv`.
     CSV_COLUMNS = ("k", "c1", "k_fast", "c1_fast", "fast_law", "bandwidth", "cost", "percentile_error", "median",
-                   "worst", "peak_torque", "saturation_time", "feasible", "reason")
+                   "worst", "peak_torque", "saturation_time", "delay_worst", "feasible", "reason")
 
     def to_csv(self, path) -> Path:
         """Every evaluation: the gains ``k``, ``c1``, ``k_fast``, ``c1_fast``; ``fast_law``; ``bandwidth`` (Hz,
         empty without
         disturbance estimation); ``cost`` (the percentile's steady error, m; empty if infeasible);
         ``percentile_error``, ``median``, ``worst`` (steady errors over the plants, m); ``peak_torque`` (N m)
-        and ``saturation_time`` (s), the largest over the plants; ``feasible`` (0/1); ``reason``."""
+        and ``saturation_time`` (s), the largest over the plants; ``delay_worst`` (m, the largest steady error of
+        the delay cases; empty when none ran); ``feasible`` (0/1); ``reason``."""
         path = Path(path)
         with path.open("w", newline="") as fh:
             writer = csv.writer(fh)
@@ -112,7 +122,9 @@ class RobustResult:
                                  "" if e.bandwidth is None else f"{e.bandwidth:.10g}",
                                  f"{e.cost:.10g}" if e.feasible else "", f"{e.percentile_error:.10g}",
                                  f"{e.median:.10g}", f"{e.worst:.10g}", f"{e.peak_torque:.10g}",
-                                 f"{e.saturation_time:.10g}", int(e.feasible), e.reason])
+                                 f"{e.saturation_time:.10g}",
+                                 "" if math.isnan(e.delay_worst) else f"{e.delay_worst:.10g}", int(e.feasible),
+                                 e.reason])
         return path
 
     def summary(self) -> str:
@@ -137,16 +149,25 @@ class RobustResult:
             f"{'nominal':>10}: the robust controller on the nominal plant: steady error "
             f"{nominal['error_steady']:.3g} m, peak torque {nominal['peak_torque']:.4g} N m "
             f"({nominal['peak_torque_after']:.4g} N m after the start-up transient)",
+            *([self.delay_text()] if self.delay_cases else []),
             *(f"note: {note}: the best may lie beyond it" for note in self.edges()),
         ])
+
+    def delay_text(self) -> str:
+        """The delay cases of the robust controller, one line."""
+        cases = ", ".join(f"{d}-{d + 1} (jitter)" if j else f"{d}" for d, j in self.delay_cases)
+        return (f"{'delays':>10}: the robust controller with a true delay of {cases} samples (built for "
+                f"{self.delay_built}) on the nominal plant and {self.delay_plants} of the plants: ok, no error "
+                f"status, steady error at most {self.best.delay_worst:.3g} m")
 
 
 class _RobustProblem:
     """Evaluates controllers over the ensemble; one compiled loop per disturbance bandwidth."""
 
     def __init__(self, scenario: Scenario, plants, percentile: float, max_saturation: float, workers: int,
-                 scheduler, progress: bool):
+                 scheduler, progress: bool, delay_cases=(), delay_plants: int = 0, delay_error: float | None = None):
         self.base, self.plants, self.q = scenario, plants, percentile
+        self.delay_cases, self.delay_plants, self.delay_error = tuple(delay_cases), delay_plants, delay_error
         self.law = scenario.config.task(scenario.task).fast_law
         self.max_sat, self.workers, self.scheduler = max_saturation, workers, scheduler
         self.history: list[RobustEvaluation] = []
@@ -211,7 +232,59 @@ class _RobustProblem:
                                         float(np.median(finite)), float(np.max(finite)),
                                         float(np.max(rows[:, _I["peak_torque"]])), sat, not reason, reason,
                                         self.law))
+        out = self._delays(spec, points, out)
         self.history += out
+        return out
+
+    def _delays(self, spec: Scenario, points: np.ndarray, out: list[RobustEvaluation]) -> list[RobustEvaluation]:
+        """The controllers still feasible, run with the torque's true delay off the built one
+        (:attr:`RobustSearch.delay_cases`) on the nominal plant and the first ``delay_plants`` of the ensemble;
+        a non-ok verdict, an error status or a steady error above ``delay_error`` in any case rejects one."""
+        import dataclasses
+
+        from fjm_codegen.design.sweep import evaluate_points
+        from fjm_codegen.model.plant import nominal_theta
+
+        alive = [i for i, e in enumerate(out) if e.feasible]
+        if not self.delay_cases or not alive:
+            return out
+        pts = points[alive]
+        m, n = len(alive), self.base.config.arm.n
+        count = min(self.delay_plants, len(self.plants.seeds))
+        groups = [(nominal_theta(n)[None, :], None, 0.0)]  # the nominal plant, the loop's own noise
+        if count:
+            groups.append((self.plants.theta[:count], self.plants.seeds[:count], self.plants.encoder_noise))
+        worst = np.zeros(m)
+        reasons = [""] * m
+        for delay, jitter in self.delay_cases:
+            label = f"delay {delay}" + (f"-{delay + 1} (jitter)" if jitter else "")
+            case = spec.replace(plant_delay=delay, delay_jitter=jitter)
+            for theta, seeds, noise in groups:
+                k = theta.shape[0]
+                metrics, diverged = evaluate_points(
+                    case, np.repeat(pts, k, axis=0), np.tile(theta, (m, 1)), workers=self.workers,
+                    scheduler=self.scheduler, progress=False, encoder_noise=noise,
+                    seeds=None if seeds is None else np.tile(seeds, m))
+                self.bar.update(m * k)
+                for j in range(m):
+                    rows, div = metrics[j * k:(j + 1) * k], diverged[j * k:(j + 1) * k]
+                    err = np.where(div, np.inf, rows[:, _I["error_steady"]])
+                    worst[j] = max(worst[j], float(np.max(err)))
+                    if reasons[j]:
+                        continue
+                    verdicts = [classify(dict(zip(METRICS, r)), self.base.horizon, *self._judge) for r in rows]
+                    if div.any() or any(v != "ok" for v in verdicts):
+                        bad = sorted({"diverged" if d else v for v, d in zip(verdicts, div) if d or v != "ok"})
+                        reasons[j] = f"{label}: {'/'.join(bad)}"
+                    elif np.any(rows[:, _I["bad_status"]] > 0):
+                        reasons[j] = f"{label}: error status"
+                    elif self.delay_error is not None and np.max(err) > self.delay_error:
+                        reasons[j] = f"{label}: steady error {np.max(err):.3g} > {self.delay_error:g}"
+        out = list(out)
+        for j, i in enumerate(alive):
+            e = out[i]
+            out[i] = dataclasses.replace(e, delay_worst=worst[j], feasible=not reasons[j],
+                                         cost=math.inf if reasons[j] else e.cost, reason=reasons[j])
         return out
 
 
@@ -250,6 +323,15 @@ class RobustSearch:
         Show a progress bar.
     search_fast_law : bool
         Run the search for both fast laws and keep the better (else the task's law only).
+    delay_cases : tuple of (int, bool), optional
+        The torque's true delay (samples) and whether it jitters to one more, sample by sample, in the runs
+        that judge delay tolerance; default (None): :func:`default_delay_cases` of the loop (its delay minus
+        one and plus one, and jitter between it and one more); ``()``: none.
+    delay_plants : int
+        The delay cases run on the nominal plant and on this many of the ensemble's first plants.
+    delay_error : float, optional
+        Largest steady error (task units: m for an end-effector task) allowed in a delay case; None: the
+        verdict alone judges.
     """
 
     monte_carlo: int = 20
@@ -267,6 +349,20 @@ class RobustSearch:
     scheduler: object = None
     progress: bool = False
     search_fast_law: bool = True
+    delay_cases: tuple[tuple[int, bool], ...] | None = None
+    delay_plants: int = 1
+    delay_error: float | None = DELAY_ERROR
+
+
+def default_delay_cases(delay: int) -> tuple[tuple[int, bool], ...]:
+    """The delay cases of a controller built for ``delay`` samples: ``delay - 1`` (when >= 0), ``delay + 1``,
+    and jitter between ``delay`` and ``delay + 1``, as far as the loop engine holds them."""
+    from fjm_codegen.sim.loop import MAX_PLANT_DELAY
+
+    cases = [(delay - 1, False)] if delay >= 1 else []
+    if delay + 1 <= MAX_PLANT_DELAY:
+        cases += [(delay + 1, False), (delay, True)]
+    return tuple(cases)
 
 
 def robust_tune(scenario: Scenario, uncertainty, search: RobustSearch = RobustSearch()) -> RobustResult:
@@ -289,7 +385,10 @@ def robust_tune(scenario: Scenario, uncertainty, search: RobustSearch = RobustSe
     Notes
     -----
     A controller is feasible when no plant diverges, every plant's verdict is ``ok``, no controller call returns
-    an error status and no plant rides the torque limit for longer than ``max_saturation``. The search: the
+    an error status and no plant rides the torque limit for longer than ``max_saturation``; and, run with the
+    true delays of ``delay_cases`` on the nominal plant and ``delay_plants`` of the ensemble, none diverges,
+    every verdict is ``ok``, no call returns an error status and no steady error exceeds ``delay_error``. The
+    search: the
     configured controller; the bandwidths (``grid`` log-spaced over the range, configured gains); the fast gains
     on a ``grid x grid`` lattice; the slow gains on a lattice and the diagonal ``k = -C1``; Nelder-Mead over all
     four gains in log coordinates; a last pass over the bandwidths with the tuned gains; all of it for each fast
@@ -312,6 +411,17 @@ def robust_tune(scenario: Scenario, uncertainty, search: RobustSearch = RobustSe
         raise TuneError(f"--percentile: must lie in (0, 100], got {percentile:g}")
     if grid < 2 or max_evaluations < 0:
         raise TuneError("--grid must be >= 2 and --max-evaluations >= 0")
+    if search.delay_plants < 0:
+        raise TuneError(f"--delay-plants: must be >= 0, got {search.delay_plants}")
+    if search.delay_error is not None and not search.delay_error > 0:
+        raise TuneError(f"--delay-error: must be > 0, got {search.delay_error:g}")
+    delay_cases = default_delay_cases(model.delay) if search.delay_cases is None else tuple(search.delay_cases)
+    from fjm_codegen.sim.loop import MAX_PLANT_DELAY
+
+    for delay, jitter in delay_cases:
+        if not 0 <= delay <= MAX_PLANT_DELAY - (1 if jitter else 0):
+            raise TuneError(f"delay_cases: a true delay of {delay} samples{' with jitter' if jitter else ''} is "
+                            f"outside what the loop engine holds (0 to {MAX_PLANT_DELAY})")
     if uncertainty.payload[1] > 0:
         raise TuneError("uncertainty.payload: the robust tuner does not yet sample a tip payload; "
                         "leave it out (the robustness report runs the payload step separately)")
@@ -349,7 +459,7 @@ def robust_tune(scenario: Scenario, uncertainty, search: RobustSearch = RobustSe
         cfg_law = dataclasses.replace(config, tasks={**config.tasks, task: dataclasses.replace(task_obj,
                                                                                                fast_law=law)})
         prob = _RobustProblem(dataclasses.replace(scenario, config=cfg_law), plants, percentile, max_saturation,
-                              workers, scheduler, progress)
+                              workers, scheduler, progress, delay_cases, search.delay_plants, search.delay_error)
         try:
             configured = prob.evaluate([[g.k, g.C1, fast.k, fast.C1]], bw0)[0]
             best = configured
@@ -408,6 +518,7 @@ def robust_tune(scenario: Scenario, uncertainty, search: RobustSearch = RobustSe
     if not best.feasible:
         reasons = "; ".join(sorted({e.reason for e in history if not e.feasible}))
         raise TuneError(f"no controller in the box is feasible on every plant ({reasons})")
+    ran = min(search.delay_plants, monte_carlo)
     nominal_loop = closed_loop(prob.scenario(best.bandwidth))
     m, _ = nominal_loop.evaluate(np.array([best.gains()]), workers=1)
     return RobustResult(task=task, loop=model.name, best=best, configured=configured,
@@ -417,7 +528,8 @@ def robust_tune(scenario: Scenario, uncertainty, search: RobustSearch = RobustSe
                         bounds=(*_slow_bounds(k_lo, k_hi, c_lo, c_hi),
                                 Bound("fast k", "--fast-k-bounds", fk_lo, fk_hi),
                                 Bound("fast C1", "--fast-c1-bounds", fc_lo, fc_hi),
-                                *([Bound("bandwidth", "--bandwidth-bounds", b_lo, b_hi)] if estimated else [])))
+                                *([Bound("bandwidth", "--bandwidth-bounds", b_lo, b_hi)] if estimated else [])),
+                        delay_cases=delay_cases, delay_plants=ran, delay_built=model.delay)
 
 
 def robust_config_text(source: str | Path, result: RobustResult) -> str:
