@@ -38,6 +38,9 @@ ROBUST_HORIZON = 10.0
 BANDWIDTH_FACTORS = (0.5, 8.0)
 #: Default largest steady error (m) of a delay case (:attr:`RobustSearch.delay_error`).
 DELAY_ERROR = 1e-4
+#: Nelder-Mead's cost of a controller that only the delay cases' error bound rejects: this plus how far
+#: beyond the bound it is (feasible costs, steady errors, lie far below it).
+PENALTY = 1e3
 
 
 @dataclass(frozen=True)
@@ -65,6 +68,9 @@ class RobustEvaluation:
     fast_law: str = "paper"
     #: the largest steady error over the delay cases (:attr:`RobustSearch.delay_cases`); nan when none ran
     delay_worst: float = math.nan
+    #: how far from feasible: 0 when feasible; the delay cases' largest steady error over the bound when that
+    #: alone rejects it (> 1; the search moves down it towards feasible controllers); inf otherwise
+    violation: float = 0.0
 
     def gains(self) -> tuple[float, float, float, float]:
         return self.k, self.C1, self.k_fast, self.C1_fast
@@ -201,7 +207,7 @@ class _RobustProblem:
         except (ValueError, np.linalg.LinAlgError) as exc:  # its estimator cannot be designed there
             reason = f"no estimator at bandwidth {bandwidth:g} Hz ({str(exc).splitlines()[0][:80]})"
             out = [RobustEvaluation(*map(float, g), bandwidth, math.inf, math.inf, math.inf, math.inf, math.nan,
-                                    math.nan, False, reason, self.law) for g in points]
+                                    math.nan, False, reason, self.law, violation=math.inf) for g in points]
             self.history += out
             return out
         metrics, diverged = evaluate_points(
@@ -231,7 +237,7 @@ class _RobustProblem:
             out.append(RobustEvaluation(*map(float, g), bandwidth, math.inf if reason else q, q,
                                         float(np.median(finite)), float(np.max(finite)),
                                         float(np.max(rows[:, _I["peak_torque"]])), sat, not reason, reason,
-                                        self.law))
+                                        self.law, violation=math.inf if reason else 0.0))
         out = self._delays(spec, points, out)
         self.history += out
         return out
@@ -256,6 +262,7 @@ class _RobustProblem:
             groups.append((self.plants.theta[:count], self.plants.seeds[:count], self.plants.encoder_noise))
         worst = np.zeros(m)
         reasons = [""] * m
+        graded = [True] * m  # rejected, if at all, by the steady-error bound alone
         for delay, jitter in self.delay_cases:
             label = f"delay {delay}" + (f"-{delay + 1} (jitter)" if jitter else "")
             case = spec.replace(plant_delay=delay, delay_jitter=jitter)
@@ -275,16 +282,18 @@ class _RobustProblem:
                     verdicts = [classify(dict(zip(METRICS, r)), self.base.horizon, *self._judge) for r in rows]
                     if div.any() or any(v != "ok" for v in verdicts):
                         bad = sorted({"diverged" if d else v for v, d in zip(verdicts, div) if d or v != "ok"})
-                        reasons[j] = f"{label}: {'/'.join(bad)}"
+                        reasons[j], graded[j] = f"{label}: {'/'.join(bad)}", False
                     elif np.any(rows[:, _I["bad_status"]] > 0):
-                        reasons[j] = f"{label}: error status"
+                        reasons[j], graded[j] = f"{label}: error status", False
                     elif self.delay_error is not None and np.max(err) > self.delay_error:
                         reasons[j] = f"{label}: steady error {np.max(err):.3g} > {self.delay_error:g}"
         out = list(out)
         for j, i in enumerate(alive):
             e = out[i]
+            violation = 0.0 if not reasons[j] else worst[j] / self.delay_error if graded[j] else math.inf
             out[i] = dataclasses.replace(e, delay_worst=worst[j], feasible=not reasons[j],
-                                         cost=math.inf if reasons[j] else e.cost, reason=reasons[j])
+                                         cost=math.inf if reasons[j] else e.cost, reason=reasons[j],
+                                         violation=violation)
         return out
 
 
@@ -452,7 +461,8 @@ def robust_tune(scenario: Scenario, uncertainty, search: RobustSearch = RobustSe
 
     laws = [task_obj.fast_law] + ([law for law in ("paper", "corrected") if law != task_obj.fast_law]
                                   if search_fast_law else [])
-    by_cost = lambda e: e.cost  # noqa: E731
+    # feasible controllers by cost; before any is found, the ones nearest to the delay cases' bound
+    by_cost = lambda e: (e.violation, e.cost)  # noqa: E731
     g = task_obj.slow
     outcomes, history, first = [], [], None
     for law in laws:
@@ -482,7 +492,7 @@ def robust_tune(scenario: Scenario, uncertainty, search: RobustSearch = RobustSe
                 pts += [(math.exp(d), -math.exp(d)) for d in np.linspace(d_lo, d_hi, grid)]
             best = min([best, *prob.evaluate([[k, c, best.k_fast, best.C1_fast] for k, c in pts], bw)], key=by_cost)
             # 4. all four gains, Nelder-Mead in log coordinates
-            if best.feasible and max_evaluations:
+            if math.isfinite(best.violation) and max_evaluations:
                 cache: dict = {}
 
                 def gains_of(z):
@@ -493,7 +503,10 @@ def robust_tune(scenario: Scenario, uncertainty, search: RobustSearch = RobustSe
                     key = tuple(round(float(v), 10) for v in np.clip(z, lo, hi))
                     if key not in cache:
                         cache[key] = prob.evaluate([gains_of(z)], bw)[0]
-                    return cache[key].cost if cache[key].feasible else 1e300
+                    e = cache[key]
+                    # a controller rejected by the delay cases' error bound alone costs more than any feasible
+                    # one and less the nearer it comes to the bound: the simplex can walk into the feasible set
+                    return e.cost if e.feasible else PENALTY + e.violation if math.isfinite(e.violation) else 1e300
 
                 z0 = np.clip([math.log(best.k), math.log(-best.C1), math.log(best.k_fast), math.log(-best.C1_fast)],
                              lo, hi)
@@ -513,7 +526,7 @@ def robust_tune(scenario: Scenario, uncertainty, search: RobustSearch = RobustSe
         history += prob.history
         first = first or configured
         outcomes.append((best, law, prob))
-    best, law, prob = min(outcomes, key=lambda o: o[0].cost)
+    best, law, prob = min(outcomes, key=lambda o: by_cost(o[0]))
     configured = first
     if not best.feasible:
         reasons = "; ".join(sorted({e.reason for e in history if not e.feasible}))
