@@ -17,7 +17,14 @@ Then the build at the default bandwidth with the plant's true delay 0 and 2 samp
 and jittering between 1 and 2, on the nominal plant (``simulate --delay``,
 ``--delay-jitter``).
 
+``--limits`` prints instead what limits the steady error: two gain sets (the robust
+tuner's, paper fast law; the loop-tuned one above, corrected fast law) at
+several bandwidths, each on the nominal plant without and with 1e-5 rad of
+encoder noise, with both masses +10 % alone, and with the motor friction
+alone (no encoder noise on those).
+
     python3 benchmarks/disturbance.py [--plants 10] [--uncertainty 0.1] [--bandwidths 5,10,20,40]
+    python3 benchmarks/disturbance.py --limits [--bandwidths 10,20,40]
 """
 
 from __future__ import annotations
@@ -49,6 +56,33 @@ fast = { k = 2.0, C1 = -1.0 }
 """
 
 
+#: The robust tuner's fci gains (``tune --task ellipse --loop fci --monte-carlo 20 --uncertainty 0.1``,
+#: before its delay cases; docs/robustness.md), paper fast law.
+ROBUST = """
+slow = { k = 41.88, C1 = -148.4 }
+fast = { k = 2.031, C1 = -8.566 }
+"""
+
+
+def limits(bandwidths: list[float]) -> None:
+    """The steady error split by cause: the gains' own floor, encoder noise, mass error, friction."""
+    print("| gains | bandwidth (Hz) | nominal, no noise (m) | nominal, 1e-5 rad noise (m) | masses +10 % (m) "
+          "| friction (m) | peak after 1 s, noise (N m) |")
+    print("| --- | ---: | ---: | ---: | ---: | ---: | ---: |")
+    for name, gains in (("robust (paper fast law)", ROBUST), ("loop-tuned (corrected fast law)", TUNED)):
+        for b in bandwidths:
+            cfg = tuned_config("estimated", b, gains=gains)
+            arm = cfg.arm
+            heavy = replace(arm, mass=tuple(1.1 * m for m in arm.mass))
+            rough = replace(arm, motor_viscous=(0.5,) * arm.n, motor_coulomb=(1.0,) * arm.n)
+            nom = figures(simulate(cfg, "ellipse", loop="fci", horizon=10.0))
+            noisy = figures(simulate(cfg, "ellipse", loop="fci", horizon=10.0, encoder_noise=1e-5, noise_seed=1))
+            mass = figures(simulate(cfg, "ellipse", loop="fci", horizon=10.0, plant=heavy))
+            fric = figures(simulate(cfg, "ellipse", loop="fci", horizon=10.0, plant=rough))
+            print(f"| {name} | {b:g} | {nom[0]:.3g} | {noisy[0]:.3g} | {mass[0]:.3g} | {fric[0]:.3g} "
+                  f"| {noisy[1]:.4g} |")
+
+
 def tuned_config(disturbance: str = "estimated", bandwidth: float | None = None, gains: str = TUNED):
     text = config.preset_path("paper").read_text()
     old = 'y_d  = "-0.6*cos(t)"\nslow = { k = 5.0, C1 = -20.0 }\nfast = { k = 10.0, C1 = -100.0 }\n'
@@ -72,7 +106,11 @@ def main() -> None:
     parser.add_argument("--uncertainty", type=float, default=0.1)
     parser.add_argument("--bandwidths", default="5,10,20,40")
     parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--limits", action="store_true", help="print what limits the steady error instead")
     args = parser.parse_args()
+    if args.limits:
+        limits([float(b) for b in (args.bandwidths if args.bandwidths != "5,10,20,40" else "10,20,40").split(",")])
+        return
     rng = np.random.default_rng(args.seed)
     n = 2
     thetas = 1.0 + args.uncertainty * rng.uniform(-1.0, 1.0, size=(args.plants, len(UNCERTAIN) * n))

@@ -55,11 +55,15 @@ EVAL_SEED = 1000
 HORIZON = 10.0
 #: ``--no-tune``: a controller without its config in ``--work`` is left out instead of tuned.
 NO_TUNE = False
+#: Search options of the robust tuning per loop (beyond ``--monte-carlo T --uncertainty 0.1``).
+ROBUST_OPTIONS: dict[str, list[str]] = {}
 #: The tuning runs this invocation made (the others were reused from ``--work``).
 TUNED_NOW: list[tuple[str, str]] = []
 #: CSV columns, one row per controller and plant (docs/robustness.md repeats them).
 COLUMNS = ("loop", "controller", "plant_sample", "error_steady", "peak_torque", "peak_torque_after",
            "verdict", "bad_status")
+#: The peak-torque goal (N m): the nominal run reports when the torque last exceeded it.
+PEAK_GOAL = 150.0
 
 
 def log(text: str) -> None:
@@ -80,7 +84,7 @@ def tuned(work: Path, loop: str, kind: str, tune_plants: int) -> tuple[Path, flo
         return path, float(timed.read_text()) if timed.exists() else float("nan")
     argv = ["tune", "--task", "ellipse", "--loop", loop, "--out", str(path), "--quiet"]
     if kind == "robust":
-        argv += ["--monte-carlo", str(tune_plants), "--uncertainty", "0.1"]
+        argv += ["--monte-carlo", str(tune_plants), "--uncertainty", "0.1", *ROBUST_OPTIONS.get(loop, [])]
     log(f"{loop} {kind}: fjm-codegen {' '.join(argv[:-3] + argv[-1:])} ...")
     start = time.perf_counter()
     with contextlib.redirect_stdout(io.StringIO()) as out:
@@ -110,8 +114,13 @@ def single(cfg, loop: str, **changes) -> dict:
     run = simulate(cfg, "ellipse", loop=cfg.loop(loop), horizon=HORIZON, **changes)
     bad = int(np.sum((run.status != 0) & (run.status != COASTING)))
     late = run.t >= 8.0
+    size = np.max(np.abs(run.u), axis=1)
+    above = np.nonzero(size > PEAK_GOAL)[0]
+    limit = np.any(np.abs(run.u) >= np.asarray(cfg.arm.torque_limit, dtype=float) * (1 - 1e-9), axis=1)
     return dict(verdict=run.verdict, steady=run.metrics["error_steady"], late=float(np.max(run.error[late])),
-                peak=float(np.max(np.abs(run.u))), peak_after=float(np.max(np.abs(run.u[run.t >= 1.0]))), bad=bad)
+                peak=float(np.max(size)), peak_after=float(np.max(size[run.t >= 1.0])), bad=bad,
+                above_until=float(run.t[above[-1]]) if above.size else 0.0, above=int(above.size),
+                at_limit=int(np.sum(limit)), peak_steady=float(np.max(size[run.t >= HORIZON / 2])))
 
 
 def fmt(v: float) -> str:
@@ -223,9 +232,8 @@ def page(args, table, extra, tune_times, gains, elapsed, csv_name, png_name) -> 
         f"to {args.tune_plants - 1}); any of them runs alone with",
         "`fjm-codegen simulate --config C.toml --task ellipse --loop L --plant-sample SEED`.",
         "",
-        "Steady error: the largest end-effector error over 5-10 s. Peak torque: the largest over the ensemble, over",
-        "the whole run (the start from rest hanging down, 0.6 m off the ellipse, rides the 1000 N m limit) and",
-        "after the first second.",
+        "Steady error: the largest end-effector error over 5-10 s. Peak torque: the largest commanded |u_i| over",
+        "the joints, the plants of the ensemble and the whole run, and the same after the first second.",
         "",
         "| loop | controller | ensemble p95 | ensemble worst | peak torque (after 1 s) | nominal plant | "
         "not ok on the ensemble |",
@@ -237,6 +245,25 @@ def page(args, table, extra, tune_times, gains, elapsed, csv_name, png_name) -> 
             flags += f"; error status on {status}"
         lines.append(f"| `{loop}` | {LABELS[kind]} | {fmt(p95)} m | {fmt(worst)} m | {peak:.4g} N m "
                      f"({peak_after:.4g} N m) | {fmt(nominal['steady'])} m ({nominal['verdict']}) | {flags} |")
+    start_only = [f"`{loop}` {LABELS[kind]}" for loop, kind, *_, nominal, _b, _s in table
+                  if nominal["above_until"] < 1.0]
+    lines += [
+        "",
+        f"Where the peak is, on the nominal plant: the torque is above {PEAK_GOAL:g} N m only in the first second "
+        f"for {', '.join(start_only) if start_only else 'none of them'}.",
+        "Each run starts from rest hanging straight down, 0.6 m below the ellipse's first point; the straight arm is a",
+        "singular pose of the end-effector task (the tip cannot move radially to first order), so the law pulls",
+        "the arm off it with a burst at the torque limit. After that the torque is the tracking torque plus what",
+        "the estimate carries of the encoder noise (the ensemble's peak after 1 s above).",
+        "",
+        f"| loop | controller | samples above {PEAK_GOAL:g} N m (at the limit) | the last one at | "
+        f"peak after 1 s | peak over 5-10 s |",
+        "| --- | --- | --- | --- | --- | --- |",
+    ]
+    for loop, kind, *_, nominal, _bad, _status in table:
+        lines.append(f"| `{loop}` | {LABELS[kind]} | {nominal['above']} ({nominal['at_limit']}) | "
+                     f"{nominal['above_until']:.3f} s | {nominal['peak_after']:.4g} N m | "
+                     f"{nominal['peak_steady']:.4g} N m |")
     lines += [
         "",
         "The goals: `fci` p95 ≤ 2e-5 m, worst ≤ 5e-5 m; `mcu` p95 ≤ 5e-5 m, worst ≤ 1e-4 m; peak torque ≤ 150 N m;",
@@ -259,7 +286,11 @@ def page(args, table, extra, tune_times, gains, elapsed, csv_name, png_name) -> 
         lines.append(f"| `{loop}` | {LABELS[kind]} | {cell(delays['delay 0'])} | {cell(delays['delay 2'])} | "
                      f"{cell(delays['jitter 1-2'])} | {payload['verdict']}, {fmt(payload['late'])} m |")
     lines += ["", "Goals: delay 0, delay 2 and jitter: verdict ok, steady error ≤ 1e-4 m, no error status;",
-              "payload ≤ 2e-5 m in `fci`.", "", "The controllers:", ""]
+              "payload ≤ 2e-5 m in `fci`. The robust tuner runs these three delay cases on the nominal plant and",
+              "on the first of its plants for every candidate that passes the ensemble, and rejects one that is not",
+              "ok, returns an error status or leaves a steady error above 1e-4 m in any of them",
+              "([sweep.md](sweep.md#robust-tuning-tune---loop-name---monte-carlo-n)); the nominal tuner does not.",
+              "", "The controllers:", ""]
     for (loop, kind), text in gains.items():
         t = tune_times[(loop, kind)]
         took = "" if kind == "paper" else (" (tuning time not recorded)" if not np.isfinite(t) else
