@@ -1,12 +1,15 @@
 """Robustness of the ellipse controllers for real loops: docs/robustness.md, its figure and its data.
 
-For each loop (``fci``, ``mcu``) three stateful controllers are built:
+For each loop (``fci``, ``mcu``) these stateful controllers are built:
 
 - the paper's gains (slow k = 5, C1 = -20; fast k = 10, C1 = -100);
 - the nominal one: ``fjm-codegen tune --task ellipse --loop L`` (tuned on the
   plant that is exactly the controller's model);
 - the robust one: ``fjm-codegen tune --task ellipse --loop L --monte-carlo T
-  --uncertainty 0.1`` (``T`` = ``--tune-plants``, plant samples 0 .. T-1).
+  --uncertainty 0.1`` (``T`` = ``--tune-plants``, plant samples 0 .. T-1), which
+  also keeps the controller ``ok`` with the true delay 0, 2 and jittering 1-2;
+- in ``fci`` also the robust one without those delay cases (``--no-delay-cases``),
+  to show what they cost there.
 
 Each runs 10 s from rest on the paper preset's ``[uncertainty]`` ensemble
 (every m, c, I, J, K within +/-10 %, unknown motor friction, viscous in [0, 1]
@@ -48,8 +51,11 @@ from fjm_codegen.sim.verdict import classify_rows, task_scale
 
 ROOT = Path(__file__).resolve().parents[1]
 LOOPS = ("fci", "mcu")
-CONTROLLERS = ("paper", "nominal", "robust")
-LABELS = {"paper": "paper's gains", "nominal": "nominal `tune --loop`", "robust": "robust `tune --monte-carlo`"}
+CONTROLLERS = ("paper", "nominal", "robust_no_delay", "robust")
+LABELS = {"paper": "paper's gains", "nominal": "nominal `tune --loop`",
+          "robust_no_delay": "robust `tune --monte-carlo --no-delay-cases`", "robust": "robust `tune --monte-carlo`"}
+#: The controllers per loop: in ``fci`` also the robust tuner without its delay cases (the price of them there).
+LOOP_CONTROLLERS = {"fci": CONTROLLERS, "mcu": ("paper", "nominal", "robust")}
 #: First plant-sample number of the evaluation ensemble (the robust tuner uses 0 .. tune-plants - 1).
 EVAL_SEED = 1000
 HORIZON = 10.0
@@ -83,8 +89,10 @@ def tuned(work: Path, loop: str, kind: str, tune_plants: int) -> tuple[Path, flo
         timed = path.with_suffix(".seconds")  # the wall time of the tuning run, when it was recorded
         return path, float(timed.read_text()) if timed.exists() else float("nan")
     argv = ["tune", "--task", "ellipse", "--loop", loop, "--out", str(path), "--quiet"]
-    if kind == "robust":
+    if kind.startswith("robust"):
         argv += ["--monte-carlo", str(tune_plants), "--uncertainty", "0.1", *ROBUST_OPTIONS.get(loop, [])]
+    if kind == "robust_no_delay":
+        argv += ["--no-delay-cases"]
     log(f"{loop} {kind}: fjm-codegen {' '.join(argv[:-3] + argv[-1:])} ...")
     start = time.perf_counter()
     with contextlib.redirect_stdout(io.StringIO()) as out:
@@ -144,17 +152,20 @@ def main() -> None:
     out = ROOT / args.out if not Path(args.out).is_absolute() else Path(args.out)
     base = config.load()
     plants = sample_plants(base.uncertainty, args.plants, EVAL_SEED)
-    rows, table, extra, tune_times, gains = [], [], [], {}, {}
+    rows, table, extra, tune_times, gains, origins = [], [], [], {}, {}, {}
     data: dict = {}
     missing: list[tuple[str, str]] = []
     arm_tip = base.arm.length[-1]
     for loop in LOOPS:
-        for kind in CONTROLLERS:
+        for kind in LOOP_CONTROLLERS[loop]:
             path, seconds = tuned(work, loop, kind, args.tune_plants)
             if path is None:
                 missing.append((loop, kind))
                 continue
             tune_times[(loop, kind)] = seconds
+            head = path.read_text(encoding="utf-8").splitlines()[:2] if kind != "paper" else []
+            if head and head[0].startswith("#") and "earlier" in head[0]:  # a config kept from an earlier tuner
+                origins[(loop, kind)] = ": " + " ".join(h.lstrip("# ").strip() for h in head if h.startswith("#"))
             cfg = config.load(path)
             t, lm = cfg.task("ellipse"), cfg.loop(loop)
             gains[(loop, kind)] = (f"k={t.slow.k:.4g}, C1={t.slow.C1:.4g}; fast k={t.fast.k:.4g}, "
@@ -182,7 +193,7 @@ def main() -> None:
         writer.writerows(rows)
     png = out.with_suffix(".png")
     figure(data, png, args.plants)
-    text = page(args, table, extra, tune_times, gains, elapsed, csv_path.name, png.name)
+    text = page(args, table, extra, tune_times, gains, elapsed, csv_path.name, png.name, origins)
     if missing:
         text += ("\nNot measured in this run (no tuned config in `--work`, `--no-tune`): "
                  + ", ".join(f"`{loop}` {LABELS[kind]}" for loop, kind in missing) + ".\n")
@@ -216,8 +227,8 @@ def figure(data, path: Path, plants: int) -> None:
     plt.close(fig)
 
 
-def page(args, table, extra, tune_times, gains, elapsed, csv_name, png_name) -> str:
-    reused = len(TUNED_NOW) < len(LOOPS) * (len(CONTROLLERS) - 1)
+def page(args, table, extra, tune_times, gains, elapsed, csv_name, png_name, origins) -> str:
+    reused = len(TUNED_NOW) < sum(len(LOOP_CONTROLLERS[loop]) - 1 for loop in LOOPS)
     lines = [
         "# Robustness on the real loops",
         "",
@@ -293,15 +304,15 @@ def page(args, table, extra, tune_times, gains, elapsed, csv_name, png_name) -> 
               "", "The controllers:", ""]
     for (loop, kind), text in gains.items():
         t = tune_times[(loop, kind)]
-        took = "" if kind == "paper" else (" (tuning time not recorded)" if not np.isfinite(t) else
-                                           f" (tuned in {t / 60:.1f} min of wall time)")
+        took = "" if kind == "paper" else (f" (reused, tuning time not recorded{origins.get((loop, kind), '')})"
+                                           if not np.isfinite(t) else f" (tuned in {t / 60:.1f} min of wall time)")
         lines.append(f"- `{loop}`, {LABELS[kind]}: {text}{took}")
     lines += [
         "",
         f"![steady error over the ensemble per controller]({png_name})",
         "",
         f"Data: [{csv_name}]({csv_name}), one row per loop, controller and plant: `loop`, `controller` (paper,",
-        "nominal, robust), `plant_sample` (the `--plant-sample` number), `error_steady` (m, max over 5-10 s; inf",
+        "nominal, robust_no_delay, robust), `plant_sample` (the `--plant-sample` number), `error_steady` (m, max over 5-10 s; inf",
         "if the run diverged), `peak_torque` (N m, whole run), `peak_torque_after` (N m, after 1 s), `verdict`",
         "(ok, saturated, lost, diverged; [verdicts.md](verdicts.md)), `bad_status` (controller calls that",
         "returned an error status).",

@@ -9,6 +9,10 @@ Bounds stated here, from the goals (docs/robustness.md): on every plant the verd
 call returns an error status, the steady error (max over 5-10 s) is at most :data:`WORST` and the ensemble's
 p95 at most :data:`P95`; and the robust controller beats the one tuned on the nominal plant (p95, worst, median).
 The same checks fail for the robust gains built with ``disturbance = "none"`` (no integral action).
+
+The robust tuner with its delay cases finds other gains: ``ok`` with the torque's true delay 0, 2 and
+jittering 1-2 on the nominal plant, a steady error of at most :data:`DELAY_ERROR` there and no error status,
+which the gains above (tuned without them) are not; on the ensemble they pay for it (:data:`DELAY_WORST`).
 """
 
 from __future__ import annotations
@@ -38,6 +42,15 @@ ROBUST = dict(ellipse='''x_d  = "0.3*sin(t)"
 y_d  = "-0.6*cos(t)"
 slow = { k = 41.88, C1 = -148.4 }
 fast = { k = 2.031, C1 = -8.566 }''', loop='velocity = "estimated"\ndisturbance_bandwidth = 20.0\n\n[loop.mcu]')
+#: Gains of the same command with the delay cases (the default now).
+DELAY_ROBUST = dict(ellipse='''x_d  = "0.3*sin(t)"
+y_d  = "-0.6*cos(t)"
+slow = { k = 48.7053, C1 = -89.9834 }
+fast = { k = 1.64844, C1 = -4.17404 }''', loop=_FCI)
+#: The delay cases' bound on the steady error (m), the goal's.
+DELAY_ERROR = 1e-4
+#: Largest steady error on any plant of the ensemble for the delay-tolerant gains (m).
+DELAY_WORST = 2e-4
 #: Gains of ``tune --task ellipse --loop fci`` (tuned on the nominal plant).
 NOMINAL = dict(ellipse='''x_d  = "0.3*sin(t)"
 y_d  = "-0.6*cos(t)"
@@ -115,3 +128,26 @@ def test_without_disturbance_estimation_the_same_checks_fail(runs):
     failures = _failures(runs["robust, no estimation"])
     assert any(f.startswith("worst") for f in failures), failures
     assert np.min(runs["robust, no estimation"]["error"]) > 10 * np.max(runs["robust"]["error"])
+
+
+def _delays(cfg) -> dict:
+    """Verdict, steady error and error-status count on the nominal plant with the true delay 0, 2, 1-2."""
+    out = {}
+    for name, changes in (("0", dict(plant_delay=0)), ("2", dict(plant_delay=2)),
+                          ("jitter 1-2", dict(plant_delay=1, delay_jitter=True))):
+        run = simulate(cfg, "ellipse", loop="fci", horizon=HORIZON, **changes)
+        bad = int(np.sum((run.status != 0) & (run.status != COASTING)))
+        out[name] = (run.verdict, run.metrics["error_steady"], bad)
+    return out
+
+
+def test_the_delay_tolerant_robust_controller_keeps_control_at_every_delay(tmp_path):
+    tolerant = _config(tmp_path, "tolerant", DELAY_ROBUST)
+    for name, (verdict, error, bad) in _delays(tolerant).items():
+        assert verdict == "ok" and error <= DELAY_ERROR and bad == 0, (name, verdict, error, bad)
+    result = _ensemble(tolerant)
+    assert all(v == "ok" for v in result["verdict"]) and not any(result["bad"]), result
+    assert np.max(result["error"]) <= DELAY_WORST, result["error"]
+    # the gains tuned without the delay cases do not keep it
+    fast = _delays(_config(tmp_path, "robust", ROBUST))
+    assert any(v != "ok" or e > DELAY_ERROR for v, e, _ in fast.values()), fast
