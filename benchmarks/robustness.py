@@ -131,6 +131,36 @@ def single(cfg, loop: str, **changes) -> dict:
                 at_limit=int(np.sum(limit)), peak_steady=float(np.max(size[run.t >= HORIZON / 2])))
 
 
+#: A lead-in onto the ellipse from the hanging pose (tip at (0, -1.2) m, at rest): the reference starts there
+#: with zero rate and blends onto the path within about 2 s (exp(-8) at 2 s).
+LEAD_IN = ('x_d  = "0.3*sin(t)*(1 - exp(-(t/1.0)**3))"', 'y_d  = "-0.6*cos(t) - 0.6*exp(-(t/1.0)**3)"')
+#: The start variants: (label, [(old line, new line), ...]) on the config text.
+START_VARIANTS = (
+    ("as tuned", []),
+    ("lead-in from the hanging pose", [('x_d  = "0.3*sin(t)"', LEAD_IN[0]), ('y_d  = "-0.6*cos(t)"', LEAD_IN[1])]),
+    ("lead-in, damped pseudo-inverse (damping 0.05)", [
+        ('x_d  = "0.3*sin(t)"', LEAD_IN[0]), ('y_d  = "-0.6*cos(t)"', LEAD_IN[1]),
+        ('method = "svd"', 'method = "damped"'), ("damping = 1e-2", "damping = 0.05")]),
+)
+
+
+def start_remedies(path: Path, loop: str, work: Path) -> list[tuple[str, dict]]:
+    """The robust controller on the nominal plant with config-level changes to its start (:data:`START_VARIANTS`)."""
+    out = []
+    text = path.read_text(encoding="utf-8")
+    for i, (label, changes) in enumerate(START_VARIANTS):
+        new = text
+        for old, line in changes:
+            if new.count(old) != 1:
+                raise SystemExit(f"{path}: expected one line {old!r} to change for the start variant {label!r}")
+            new = new.replace(old, line)
+        variant = work / f"start_{loop}_{i}.toml"
+        variant.write_text(new, encoding="utf-8")
+        run = single(config.load(variant), loop)
+        out.append((label, run))
+    return out
+
+
 def fmt(v: float) -> str:
     return "inf" if not np.isfinite(v) else f"{v:.2g}" if v >= 100 else f"{v:.2e}".replace("e-0", "e-")
 
@@ -152,7 +182,7 @@ def main() -> None:
     out = ROOT / args.out if not Path(args.out).is_absolute() else Path(args.out)
     base = config.load()
     plants = sample_plants(base.uncertainty, args.plants, EVAL_SEED)
-    rows, table, extra, tune_times, gains, origins = [], [], [], {}, {}, {}
+    rows, table, extra, tune_times, gains, origins, starts = [], [], [], {}, {}, {}, []
     data: dict = {}
     missing: list[tuple[str, str]] = []
     arm_tip = base.arm.length[-1]
@@ -185,6 +215,8 @@ def main() -> None:
                       "jitter 1-2": single(cfg, loop, plant_delay=1, delay_jitter=True)}
             payload = single(cfg, loop, payload=(2.0, arm_tip, 0.0), payload_at=5.0, payload_told=False)
             extra.append((loop, kind, delays, payload))
+            if kind == "robust":
+                starts.append((loop, start_remedies(path, loop, work)))
     elapsed = time.perf_counter() - start
     csv_path = out.with_suffix(".csv")
     with csv_path.open("w", newline="") as fh:
@@ -193,7 +225,7 @@ def main() -> None:
         writer.writerows(rows)
     png = out.with_suffix(".png")
     figure(data, png, args.plants)
-    text = page(args, table, extra, tune_times, gains, elapsed, csv_path.name, png.name, origins)
+    text = page(args, table, extra, tune_times, gains, elapsed, csv_path.name, png.name, origins, starts)
     if missing:
         text += ("\nNot measured in this run (no tuned config in `--work`, `--no-tune`): "
                  + ", ".join(f"`{loop}` {LABELS[kind]}" for loop, kind in missing) + ".\n")
@@ -227,7 +259,7 @@ def figure(data, path: Path, plants: int) -> None:
     plt.close(fig)
 
 
-def page(args, table, extra, tune_times, gains, elapsed, csv_name, png_name, origins) -> str:
+def page(args, table, extra, tune_times, gains, elapsed, csv_name, png_name, origins, starts) -> str:
     reused = len(TUNED_NOW) < sum(len(LOOP_CONTROLLERS[loop]) - 1 for loop in LOOPS)
     lines = [
         "# Robustness on the real loops",
@@ -277,6 +309,24 @@ def page(args, table, extra, tune_times, gains, elapsed, csv_name, png_name, ori
                      f"{nominal['peak_steady']:.4g} N m |")
     lines += [
         "",
+        "Changes a user could make to the start, on the robust controller and the nominal plant: a reference that",
+        "starts at the hanging tip with zero rate and blends onto the ellipse (`x_d = \"0.3*sin(t)*(1 -",
+        "exp(-(t/1.0)**3))\"`, `y_d = \"-0.6*cos(t) - 0.6*exp(-(t/1.0)**3)\"`, on the path within 0.2 mm at",
+        "2 s and 1e-12 m at 3 s), and that with the damped pseudo-inverse.",
+        " ".join(["The tip must still leave the straight pose radially, which the law can ask of the elbow only",
+                  "once it has bent:", "one of them brings the peak under the goal." if any(
+                      r["peak"] <= PEAK_GOAL for _, v in starts for _, r in v) else
+                  f"none of them brings the peak under {PEAK_GOAL:g} N m."]),
+        "",
+        f"| loop | start | peak torque | samples above {PEAK_GOAL:g} N m | the last one at | steady error |",
+        "| --- | --- | --- | --- | --- | --- |",
+    ]
+    for loop, variants in starts:
+        for label, r in variants:
+            lines.append(f"| `{loop}` | {label} | {r['peak']:.4g} N m | {r['above']} | {r['above_until']:.3f} s | "
+                         f"{fmt(r['steady'])} m ({r['verdict']}) |")
+    lines += [
+        "",
         "The goals: `fci` p95 ≤ 2e-5 m, worst ≤ 5e-5 m; `mcu` p95 ≤ 5e-5 m, worst ≤ 1e-4 m; peak torque ≤ 150 N m;",
         "nominal plant ≤ 3e-6 m; no plant lost or diverged.",
         "",
@@ -312,10 +362,10 @@ def page(args, table, extra, tune_times, gains, elapsed, csv_name, png_name, ori
         f"![steady error over the ensemble per controller]({png_name})",
         "",
         f"Data: [{csv_name}]({csv_name}), one row per loop, controller and plant: `loop`, `controller` (paper,",
-        "nominal, robust_no_delay, robust), `plant_sample` (the `--plant-sample` number), `error_steady` (m, max over 5-10 s; inf",
-        "if the run diverged), `peak_torque` (N m, whole run), `peak_torque_after` (N m, after 1 s), `verdict`",
-        "(ok, saturated, lost, diverged; [verdicts.md](verdicts.md)), `bad_status` (controller calls that",
-        "returned an error status).",
+        "nominal, robust_no_delay, robust), `plant_sample` (the `--plant-sample` number), `error_steady` (m, max",
+        "over 5-10 s; inf if the run diverged), `peak_torque` (N m, whole run), `peak_torque_after` (N m, after",
+        "1 s), `verdict` (ok, saturated, lost, diverged; [verdicts.md](verdicts.md)), `bad_status` (controller",
+        "calls that returned an error status).",
         "",
         f"Regenerate: `python3 benchmarks/robustness.py --plants {args.plants}`: the tuning runs, then the",
         f"evaluation ({elapsed / 60:.0f} min of wall time for this page on two cores shared with other work, "
