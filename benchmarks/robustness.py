@@ -182,7 +182,7 @@ def main() -> None:
     out = ROOT / args.out if not Path(args.out).is_absolute() else Path(args.out)
     base = config.load()
     plants = sample_plants(base.uncertainty, args.plants, EVAL_SEED)
-    rows, table, extra, tune_times, gains, origins, starts = [], [], [], {}, {}, {}, []
+    rows, table, extra, tune_times, gains, starts = [], [], [], {}, {}, []
     data: dict = {}
     missing: list[tuple[str, str]] = []
     arm_tip = base.arm.length[-1]
@@ -193,9 +193,6 @@ def main() -> None:
                 missing.append((loop, kind))
                 continue
             tune_times[(loop, kind)] = seconds
-            head = path.read_text(encoding="utf-8").splitlines()[:2] if kind != "paper" else []
-            if head and head[0].startswith("#") and "earlier" in head[0]:  # a config kept from an earlier tuner
-                origins[(loop, kind)] = ": " + " ".join(h.lstrip("# ").strip() for h in head if h.startswith("#"))
             cfg = config.load(path)
             t, lm = cfg.task("ellipse"), cfg.loop(loop)
             gains[(loop, kind)] = (f"k={t.slow.k:.4g}, C1={t.slow.C1:.4g}; fast k={t.fast.k:.4g}, "
@@ -225,7 +222,7 @@ def main() -> None:
         writer.writerows(rows)
     png = out.with_suffix(".png")
     figure(data, png, args.plants)
-    text = page(args, table, extra, tune_times, gains, elapsed, csv_path.name, png.name, origins, starts)
+    text = page(args, table, extra, tune_times, gains, elapsed, csv_path.name, png.name, starts)
     if missing:
         text += ("\nNot measured in this run (no tuned config in `--work`, `--no-tune`): "
                  + ", ".join(f"`{loop}` {LABELS[kind]}" for loop, kind in missing) + ".\n")
@@ -259,7 +256,7 @@ def figure(data, path: Path, plants: int) -> None:
     plt.close(fig)
 
 
-def page(args, table, extra, tune_times, gains, elapsed, csv_name, png_name, origins, starts) -> str:
+def page(args, table, extra, tune_times, gains, elapsed, csv_name, png_name, starts) -> str:
     reused = len(TUNED_NOW) < sum(len(LOOP_CONTROLLERS[loop]) - 1 for loop in LOOPS)
     lines = [
         "# Robustness on the real loops",
@@ -354,8 +351,8 @@ def page(args, table, extra, tune_times, gains, elapsed, csv_name, png_name, ori
               "", "The controllers:", ""]
     for (loop, kind), text in gains.items():
         t = tune_times[(loop, kind)]
-        took = "" if kind == "paper" else (f" (reused, tuning time not recorded{origins.get((loop, kind), '')})"
-                                           if not np.isfinite(t) else f" (tuned in {t / 60:.1f} min of wall time)")
+        took = "" if kind == "paper" else (" (tuning time not recorded)" if not np.isfinite(t) else
+                                           f" (tuned in {t / 60:.1f} min of wall time)")
         lines.append(f"- `{loop}`, {LABELS[kind]}: {text}{took}")
     lines += [
         "",
