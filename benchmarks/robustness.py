@@ -1,12 +1,15 @@
 """Robustness of the ellipse controllers for real loops: docs/robustness.md, its figure and its data.
 
-For each loop (``fci``, ``mcu``) three stateful controllers are built:
+For each loop (``fci``, ``mcu``) these stateful controllers are built:
 
 - the paper's gains (slow k = 5, C1 = -20; fast k = 10, C1 = -100);
 - the nominal one: ``fjm-codegen tune --task ellipse --loop L`` (tuned on the
   plant that is exactly the controller's model);
 - the robust one: ``fjm-codegen tune --task ellipse --loop L --monte-carlo T
-  --uncertainty 0.1`` (``T`` = ``--tune-plants``, plant samples 0 .. T-1).
+  --uncertainty 0.1`` (``T`` = ``--tune-plants``, plant samples 0 .. T-1), which
+  also keeps the controller ``ok`` with the true delay 0, 2 and jittering 1-2;
+- in ``fci`` also the robust one without those delay cases (``--no-delay-cases``),
+  to show what they cost there.
 
 Each runs 10 s from rest on the paper preset's ``[uncertainty]`` ensemble
 (every m, c, I, J, K within +/-10 %, unknown motor friction, viscous in [0, 1]
@@ -48,18 +51,25 @@ from fjm_codegen.sim.verdict import classify_rows, task_scale
 
 ROOT = Path(__file__).resolve().parents[1]
 LOOPS = ("fci", "mcu")
-CONTROLLERS = ("paper", "nominal", "robust")
-LABELS = {"paper": "paper's gains", "nominal": "nominal `tune --loop`", "robust": "robust `tune --monte-carlo`"}
+CONTROLLERS = ("paper", "nominal", "robust_no_delay", "robust")
+LABELS = {"paper": "paper's gains", "nominal": "nominal `tune --loop`",
+          "robust_no_delay": "robust `tune --monte-carlo --no-delay-cases`", "robust": "robust `tune --monte-carlo`"}
+#: The controllers per loop: in ``fci`` also the robust tuner without its delay cases (the price of them there).
+LOOP_CONTROLLERS = {"fci": CONTROLLERS, "mcu": ("paper", "nominal", "robust")}
 #: First plant-sample number of the evaluation ensemble (the robust tuner uses 0 .. tune-plants - 1).
 EVAL_SEED = 1000
 HORIZON = 10.0
 #: ``--no-tune``: a controller without its config in ``--work`` is left out instead of tuned.
 NO_TUNE = False
+#: Search options of the robust tuning per loop (beyond ``--monte-carlo T --uncertainty 0.1``).
+ROBUST_OPTIONS: dict[str, list[str]] = {}
 #: The tuning runs this invocation made (the others were reused from ``--work``).
 TUNED_NOW: list[tuple[str, str]] = []
 #: CSV columns, one row per controller and plant (docs/robustness.md repeats them).
 COLUMNS = ("loop", "controller", "plant_sample", "error_steady", "peak_torque", "peak_torque_after",
            "verdict", "bad_status")
+#: The peak-torque goal (N m): the nominal run reports when the torque last exceeded it.
+PEAK_GOAL = 150.0
 
 
 def log(text: str) -> None:
@@ -79,8 +89,10 @@ def tuned(work: Path, loop: str, kind: str, tune_plants: int) -> tuple[Path, flo
         timed = path.with_suffix(".seconds")  # the wall time of the tuning run, when it was recorded
         return path, float(timed.read_text()) if timed.exists() else float("nan")
     argv = ["tune", "--task", "ellipse", "--loop", loop, "--out", str(path), "--quiet"]
-    if kind == "robust":
-        argv += ["--monte-carlo", str(tune_plants), "--uncertainty", "0.1"]
+    if kind.startswith("robust"):
+        argv += ["--monte-carlo", str(tune_plants), "--uncertainty", "0.1", *ROBUST_OPTIONS.get(loop, [])]
+    if kind == "robust_no_delay":
+        argv += ["--no-delay-cases"]
     log(f"{loop} {kind}: fjm-codegen {' '.join(argv[:-3] + argv[-1:])} ...")
     start = time.perf_counter()
     with contextlib.redirect_stdout(io.StringIO()) as out:
@@ -110,8 +122,43 @@ def single(cfg, loop: str, **changes) -> dict:
     run = simulate(cfg, "ellipse", loop=cfg.loop(loop), horizon=HORIZON, **changes)
     bad = int(np.sum((run.status != 0) & (run.status != COASTING)))
     late = run.t >= 8.0
+    size = np.max(np.abs(run.u), axis=1)
+    above = np.nonzero(size > PEAK_GOAL)[0]
+    limit = np.any(np.abs(run.u) >= np.asarray(cfg.arm.torque_limit, dtype=float) * (1 - 1e-9), axis=1)
     return dict(verdict=run.verdict, steady=run.metrics["error_steady"], late=float(np.max(run.error[late])),
-                peak=float(np.max(np.abs(run.u))), peak_after=float(np.max(np.abs(run.u[run.t >= 1.0]))), bad=bad)
+                peak=float(np.max(size)), peak_after=float(np.max(size[run.t >= 1.0])), bad=bad,
+                above_until=float(run.t[above[-1]]) if above.size else 0.0, above=int(above.size),
+                at_limit=int(np.sum(limit)), peak_steady=float(np.max(size[run.t >= HORIZON / 2])))
+
+
+#: A lead-in onto the ellipse from the hanging pose (tip at (0, -1.2) m, at rest): the reference starts there
+#: with zero rate and blends onto the path within about 2 s (exp(-8) at 2 s).
+LEAD_IN = ('x_d  = "0.3*sin(t)*(1 - exp(-(t/1.0)**3))"', 'y_d  = "-0.6*cos(t) - 0.6*exp(-(t/1.0)**3)"')
+#: The start variants: (label, [(old line, new line), ...]) on the config text.
+START_VARIANTS = (
+    ("as tuned", []),
+    ("lead-in from the hanging pose", [('x_d  = "0.3*sin(t)"', LEAD_IN[0]), ('y_d  = "-0.6*cos(t)"', LEAD_IN[1])]),
+    ("lead-in, damped pseudo-inverse (damping 0.05)", [
+        ('x_d  = "0.3*sin(t)"', LEAD_IN[0]), ('y_d  = "-0.6*cos(t)"', LEAD_IN[1]),
+        ('method = "svd"', 'method = "damped"'), ("damping = 1e-2", "damping = 0.05")]),
+)
+
+
+def start_remedies(path: Path, loop: str, work: Path) -> list[tuple[str, dict]]:
+    """The robust controller on the nominal plant with config-level changes to its start (:data:`START_VARIANTS`)."""
+    out = []
+    text = path.read_text(encoding="utf-8")
+    for i, (label, changes) in enumerate(START_VARIANTS):
+        new = text
+        for old, line in changes:
+            if new.count(old) != 1:
+                raise SystemExit(f"{path}: expected one line {old!r} to change for the start variant {label!r}")
+            new = new.replace(old, line)
+        variant = work / f"start_{loop}_{i}.toml"
+        variant.write_text(new, encoding="utf-8")
+        run = single(config.load(variant), loop)
+        out.append((label, run))
+    return out
 
 
 def fmt(v: float) -> str:
@@ -135,12 +182,12 @@ def main() -> None:
     out = ROOT / args.out if not Path(args.out).is_absolute() else Path(args.out)
     base = config.load()
     plants = sample_plants(base.uncertainty, args.plants, EVAL_SEED)
-    rows, table, extra, tune_times, gains = [], [], [], {}, {}
+    rows, table, extra, tune_times, gains, starts = [], [], [], {}, {}, []
     data: dict = {}
     missing: list[tuple[str, str]] = []
     arm_tip = base.arm.length[-1]
     for loop in LOOPS:
-        for kind in CONTROLLERS:
+        for kind in LOOP_CONTROLLERS[loop]:
             path, seconds = tuned(work, loop, kind, args.tune_plants)
             if path is None:
                 missing.append((loop, kind))
@@ -165,6 +212,8 @@ def main() -> None:
                       "jitter 1-2": single(cfg, loop, plant_delay=1, delay_jitter=True)}
             payload = single(cfg, loop, payload=(2.0, arm_tip, 0.0), payload_at=5.0, payload_told=False)
             extra.append((loop, kind, delays, payload))
+            if kind == "robust":
+                starts.append((loop, start_remedies(path, loop, work)))
     elapsed = time.perf_counter() - start
     csv_path = out.with_suffix(".csv")
     with csv_path.open("w", newline="") as fh:
@@ -173,7 +222,7 @@ def main() -> None:
         writer.writerows(rows)
     png = out.with_suffix(".png")
     figure(data, png, args.plants)
-    text = page(args, table, extra, tune_times, gains, elapsed, csv_path.name, png.name)
+    text = page(args, table, extra, tune_times, gains, elapsed, csv_path.name, png.name, starts)
     if missing:
         text += ("\nNot measured in this run (no tuned config in `--work`, `--no-tune`): "
                  + ", ".join(f"`{loop}` {LABELS[kind]}" for loop, kind in missing) + ".\n")
@@ -207,8 +256,8 @@ def figure(data, path: Path, plants: int) -> None:
     plt.close(fig)
 
 
-def page(args, table, extra, tune_times, gains, elapsed, csv_name, png_name) -> str:
-    reused = len(TUNED_NOW) < len(LOOPS) * (len(CONTROLLERS) - 1)
+def page(args, table, extra, tune_times, gains, elapsed, csv_name, png_name, starts) -> str:
+    reused = len(TUNED_NOW) < sum(len(LOOP_CONTROLLERS[loop]) - 1 for loop in LOOPS)
     lines = [
         "# Robustness on the real loops",
         "",
@@ -223,9 +272,8 @@ def page(args, table, extra, tune_times, gains, elapsed, csv_name, png_name) -> 
         f"to {args.tune_plants - 1}); any of them runs alone with",
         "`fjm-codegen simulate --config C.toml --task ellipse --loop L --plant-sample SEED`.",
         "",
-        "Steady error: the largest end-effector error over 5-10 s. Peak torque: the largest over the ensemble, over",
-        "the whole run (the start from rest hanging down, 0.6 m off the ellipse, rides the 1000 N m limit) and",
-        "after the first second.",
+        "Steady error: the largest end-effector error over 5-10 s. Peak torque: the largest commanded |u_i| over",
+        "the joints, the plants of the ensemble and the whole run, and the same after the first second.",
         "",
         "| loop | controller | ensemble p95 | ensemble worst | peak torque (after 1 s) | nominal plant | "
         "not ok on the ensemble |",
@@ -237,6 +285,43 @@ def page(args, table, extra, tune_times, gains, elapsed, csv_name, png_name) -> 
             flags += f"; error status on {status}"
         lines.append(f"| `{loop}` | {LABELS[kind]} | {fmt(p95)} m | {fmt(worst)} m | {peak:.4g} N m "
                      f"({peak_after:.4g} N m) | {fmt(nominal['steady'])} m ({nominal['verdict']}) | {flags} |")
+    start_only = [f"`{loop}` {LABELS[kind]}" for loop, kind, *_, nominal, _b, _s in table
+                  if nominal["above_until"] < 1.0]
+    lines += [
+        "",
+        f"Where the peak is, on the nominal plant: the torque is above {PEAK_GOAL:g} N m only in the first second "
+        f"for {', '.join(start_only) if start_only else 'none of them'}.",
+        "Each run starts from rest hanging straight down, 0.6 m below the ellipse's first point; the straight arm is a",
+        "singular pose of the end-effector task (the tip cannot move radially to first order), so the law pulls",
+        "the arm off it with a burst at the torque limit. After that the torque is the tracking torque plus what",
+        "the estimate carries of the encoder noise (the ensemble's peak after 1 s above).",
+        "",
+        f"| loop | controller | samples above {PEAK_GOAL:g} N m (at the limit) | the last one at | "
+        f"peak after 1 s | peak over 5-10 s |",
+        "| --- | --- | --- | --- | --- | --- |",
+    ]
+    for loop, kind, *_, nominal, _bad, _status in table:
+        lines.append(f"| `{loop}` | {LABELS[kind]} | {nominal['above']} ({nominal['at_limit']}) | "
+                     f"{nominal['above_until']:.3f} s | {nominal['peak_after']:.4g} N m | "
+                     f"{nominal['peak_steady']:.4g} N m |")
+    lines += [
+        "",
+        "Changes a user could make to the start, on the robust controller and the nominal plant: a reference that",
+        "starts at the hanging tip with zero rate and blends onto the ellipse (`x_d = \"0.3*sin(t)*(1 -",
+        "exp(-(t/1.0)**3))\"`, `y_d = \"-0.6*cos(t) - 0.6*exp(-(t/1.0)**3)\"`, on the path within 0.2 mm at",
+        "2 s and 1e-12 m at 3 s), and that with the damped pseudo-inverse.",
+        " ".join(["The tip must still leave the straight pose radially, which the law can ask of the elbow only",
+                  "once it has bent:", "one of them brings the peak under the goal." if any(
+                      r["peak"] <= PEAK_GOAL for _, v in starts for _, r in v) else
+                  f"none of them brings the peak under {PEAK_GOAL:g} N m."]),
+        "",
+        f"| loop | start | peak torque | samples above {PEAK_GOAL:g} N m | the last one at | steady error |",
+        "| --- | --- | --- | --- | --- | --- |",
+    ]
+    for loop, variants in starts:
+        for label, r in variants:
+            lines.append(f"| `{loop}` | {label} | {r['peak']:.4g} N m | {r['above']} | {r['above_until']:.3f} s | "
+                         f"{fmt(r['steady'])} m ({r['verdict']}) |")
     lines += [
         "",
         "The goals: `fci` p95 ≤ 2e-5 m, worst ≤ 5e-5 m; `mcu` p95 ≤ 5e-5 m, worst ≤ 1e-4 m; peak torque ≤ 150 N m;",
@@ -259,7 +344,11 @@ def page(args, table, extra, tune_times, gains, elapsed, csv_name, png_name) -> 
         lines.append(f"| `{loop}` | {LABELS[kind]} | {cell(delays['delay 0'])} | {cell(delays['delay 2'])} | "
                      f"{cell(delays['jitter 1-2'])} | {payload['verdict']}, {fmt(payload['late'])} m |")
     lines += ["", "Goals: delay 0, delay 2 and jitter: verdict ok, steady error ≤ 1e-4 m, no error status;",
-              "payload ≤ 2e-5 m in `fci`.", "", "The controllers:", ""]
+              "payload ≤ 2e-5 m in `fci`. The robust tuner runs these three delay cases on the nominal plant and",
+              "on the first of its plants for every candidate that passes the ensemble, and rejects one that is not",
+              "ok, returns an error status or leaves a steady error above 1e-4 m in any of them",
+              "([sweep.md](sweep.md#robust-tuning-tune---loop-name---monte-carlo-n)); the nominal tuner does not.",
+              "", "The controllers:", ""]
     for (loop, kind), text in gains.items():
         t = tune_times[(loop, kind)]
         took = "" if kind == "paper" else (" (tuning time not recorded)" if not np.isfinite(t) else
@@ -270,10 +359,10 @@ def page(args, table, extra, tune_times, gains, elapsed, csv_name, png_name) -> 
         f"![steady error over the ensemble per controller]({png_name})",
         "",
         f"Data: [{csv_name}]({csv_name}), one row per loop, controller and plant: `loop`, `controller` (paper,",
-        "nominal, robust), `plant_sample` (the `--plant-sample` number), `error_steady` (m, max over 5-10 s; inf",
-        "if the run diverged), `peak_torque` (N m, whole run), `peak_torque_after` (N m, after 1 s), `verdict`",
-        "(ok, saturated, lost, diverged; [verdicts.md](verdicts.md)), `bad_status` (controller calls that",
-        "returned an error status).",
+        "nominal, robust_no_delay, robust), `plant_sample` (the `--plant-sample` number), `error_steady` (m, max",
+        "over 5-10 s; inf if the run diverged), `peak_torque` (N m, whole run), `peak_torque_after` (N m, after",
+        "1 s), `verdict` (ok, saturated, lost, diverged; [verdicts.md](verdicts.md)), `bad_status` (controller",
+        "calls that returned an error status).",
         "",
         f"Regenerate: `python3 benchmarks/robustness.py --plants {args.plants}`: the tuning runs, then the",
         f"evaluation ({elapsed / 60:.0f} min of wall time for this page on two cores shared with other work, "

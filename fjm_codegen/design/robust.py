@@ -36,6 +36,11 @@ from fjm_codegen.sim.verdict import classify, reachability, task_scale
 ROBUST_HORIZON = 10.0
 #: Default range of the disturbance bandwidth, as factors of the loop's configured one (``grid`` log-spaced values).
 BANDWIDTH_FACTORS = (0.5, 8.0)
+#: Default largest steady error (m) of a delay case (:attr:`RobustSearch.delay_error`).
+DELAY_ERROR = 1e-4
+#: Nelder-Mead's cost of a controller that only the delay cases' error bound rejects: this plus how far
+#: beyond the bound it is (feasible costs, steady errors, lie far below it).
+PENALTY = 1e3
 
 
 @dataclass(frozen=True)
@@ -61,6 +66,11 @@ class RobustEvaluation:
     feasible: bool
     reason: str = ""
     fast_law: str = "paper"
+    #: the largest steady error over the delay cases (:attr:`RobustSearch.delay_cases`); nan when none ran
+    delay_worst: float = math.nan
+    #: how far from feasible: 0 when feasible; the delay cases' largest steady error over the bound when that
+    #: alone rejects it (> 1; the search moves down it towards feasible controllers); inf otherwise
+    violation: float = 0.0
 
     def gains(self) -> tuple[float, float, float, float]:
         return self.k, self.C1, self.k_fast, self.C1_fast
@@ -84,6 +94,11 @@ class RobustResult:
     fast_law: str = "paper"
     #: the box searched: slow k, C1, fast k, C1 and (with disturbance estimation) the bandwidth
     bounds: tuple[Bound, ...] = ()
+    #: the delay cases every feasible controller passed, ((true delay, jitter), ...), and on how many of the
+    #: ensemble's plants besides the nominal one they ran
+    delay_cases: tuple[tuple[int, bool], ...] = ()
+    delay_plants: int = 0
+    delay_built: int = 0  # the delay (samples) the controller is built for
 
     def edges(self) -> list[str]:
         """Notes on tuned values that lie on an edge of their range (within 1 %): the best may lie beyond."""
@@ -95,14 +110,15 @@ class RobustResult:
 
     #: Columns of :meth:`to_csv`.
     CSV_COLUMNS = ("k", "c1", "k_fast", "c1_fast", "fast_law", "bandwidth", "cost", "percentile_error", "median",
-                   "worst", "peak_torque", "saturation_time", "feasible", "reason")
+                   "worst", "peak_torque", "saturation_time", "delay_worst", "feasible", "reason")
 
     def to_csv(self, path) -> Path:
         """Every evaluation: the gains ``k``, ``c1``, ``k_fast``, ``c1_fast``; ``fast_law``; ``bandwidth`` (Hz,
         empty without
         disturbance estimation); ``cost`` (the percentile's steady error, m; empty if infeasible);
         ``percentile_error``, ``median``, ``worst`` (steady errors over the plants, m); ``peak_torque`` (N m)
-        and ``saturation_time`` (s), the largest over the plants; ``feasible`` (0/1); ``reason``."""
+        and ``saturation_time`` (s), the largest over the plants; ``delay_worst`` (m, the largest steady error of
+        the delay cases; empty when none ran); ``feasible`` (0/1); ``reason``."""
         path = Path(path)
         with path.open("w", newline="") as fh:
             writer = csv.writer(fh)
@@ -112,7 +128,9 @@ class RobustResult:
                                  "" if e.bandwidth is None else f"{e.bandwidth:.10g}",
                                  f"{e.cost:.10g}" if e.feasible else "", f"{e.percentile_error:.10g}",
                                  f"{e.median:.10g}", f"{e.worst:.10g}", f"{e.peak_torque:.10g}",
-                                 f"{e.saturation_time:.10g}", int(e.feasible), e.reason])
+                                 f"{e.saturation_time:.10g}",
+                                 "" if math.isnan(e.delay_worst) else f"{e.delay_worst:.10g}", int(e.feasible),
+                                 e.reason])
         return path
 
     def summary(self) -> str:
@@ -137,16 +155,25 @@ class RobustResult:
             f"{'nominal':>10}: the robust controller on the nominal plant: steady error "
             f"{nominal['error_steady']:.3g} m, peak torque {nominal['peak_torque']:.4g} N m "
             f"({nominal['peak_torque_after']:.4g} N m after the start-up transient)",
+            *([self.delay_text()] if self.delay_cases else []),
             *(f"note: {note}: the best may lie beyond it" for note in self.edges()),
         ])
+
+    def delay_text(self) -> str:
+        """The delay cases of the robust controller, one line."""
+        cases = ", ".join(f"{d}-{d + 1} (jitter)" if j else f"{d}" for d, j in self.delay_cases)
+        return (f"{'delays':>10}: the robust controller with a true delay of {cases} samples (built for "
+                f"{self.delay_built}) on the nominal plant and {self.delay_plants} of the plants: ok, no error "
+                f"status, steady error at most {self.best.delay_worst:.3g} m")
 
 
 class _RobustProblem:
     """Evaluates controllers over the ensemble; one compiled loop per disturbance bandwidth."""
 
     def __init__(self, scenario: Scenario, plants, percentile: float, max_saturation: float, workers: int,
-                 scheduler, progress: bool):
+                 scheduler, progress: bool, delay_cases=(), delay_plants: int = 0, delay_error: float | None = None):
         self.base, self.plants, self.q = scenario, plants, percentile
+        self.delay_cases, self.delay_plants, self.delay_error = tuple(delay_cases), delay_plants, delay_error
         self.law = scenario.config.task(scenario.task).fast_law
         self.max_sat, self.workers, self.scheduler = max_saturation, workers, scheduler
         self.history: list[RobustEvaluation] = []
@@ -180,7 +207,7 @@ class _RobustProblem:
         except (ValueError, np.linalg.LinAlgError) as exc:  # its estimator cannot be designed there
             reason = f"no estimator at bandwidth {bandwidth:g} Hz ({str(exc).splitlines()[0][:80]})"
             out = [RobustEvaluation(*map(float, g), bandwidth, math.inf, math.inf, math.inf, math.inf, math.nan,
-                                    math.nan, False, reason, self.law) for g in points]
+                                    math.nan, False, reason, self.law, violation=math.inf) for g in points]
             self.history += out
             return out
         metrics, diverged = evaluate_points(
@@ -210,16 +237,144 @@ class _RobustProblem:
             out.append(RobustEvaluation(*map(float, g), bandwidth, math.inf if reason else q, q,
                                         float(np.median(finite)), float(np.max(finite)),
                                         float(np.max(rows[:, _I["peak_torque"]])), sat, not reason, reason,
-                                        self.law))
+                                        self.law, violation=math.inf if reason else 0.0))
+        out = self._delays(spec, points, out)
         self.history += out
         return out
 
+    def _delays(self, spec: Scenario, points: np.ndarray, out: list[RobustEvaluation]) -> list[RobustEvaluation]:
+        """The controllers still feasible, run with the torque's true delay off the built one
+        (:attr:`RobustSearch.delay_cases`) on the nominal plant and the first ``delay_plants`` of the ensemble;
+        a non-ok verdict, an error status or a steady error above ``delay_error`` in any case rejects one."""
+        import dataclasses
 
-def robust_tune(scenario: Scenario, uncertainty, *, monte_carlo: int = 20, percentile: float = 95.0, seed: int = 0,
-                k_bounds=(0.5, 50.0), c1_bounds=(-1000.0, -1.0), fast_k_bounds=None, fast_c1_bounds=None,
-                bandwidth_bounds=None, grid: int = 4, max_evaluations: int = 40, max_saturation: float = 0.1,
-                workers: int = 2, scheduler=None, progress: bool = False,
-                search_fast_law: bool = True) -> RobustResult:
+        from fjm_codegen.design.sweep import evaluate_points
+        from fjm_codegen.model.plant import nominal_theta
+
+        alive = [i for i, e in enumerate(out) if e.feasible]
+        if not self.delay_cases or not alive:
+            return out
+        pts = points[alive]
+        m, n = len(alive), self.base.config.arm.n
+        count = min(self.delay_plants, len(self.plants.seeds))
+        groups = [(nominal_theta(n)[None, :], None, 0.0)]  # the nominal plant, the loop's own noise
+        if count:
+            groups.append((self.plants.theta[:count], self.plants.seeds[:count], self.plants.encoder_noise))
+        worst = np.zeros(m)
+        reasons = [""] * m
+        graded = [True] * m  # rejected, if at all, by the steady-error bound alone
+        for delay, jitter in self.delay_cases:
+            label = f"delay {delay}" + (f"-{delay + 1} (jitter)" if jitter else "")
+            case = spec.replace(plant_delay=delay, delay_jitter=jitter)
+            for theta, seeds, noise in groups:
+                k = theta.shape[0]
+                metrics, diverged = evaluate_points(
+                    case, np.repeat(pts, k, axis=0), np.tile(theta, (m, 1)), workers=self.workers,
+                    scheduler=self.scheduler, progress=False, encoder_noise=noise,
+                    seeds=None if seeds is None else np.tile(seeds, m))
+                self.bar.update(m * k)
+                for j in range(m):
+                    rows, div = metrics[j * k:(j + 1) * k], diverged[j * k:(j + 1) * k]
+                    err = np.where(div, np.inf, rows[:, _I["error_steady"]])
+                    worst[j] = max(worst[j], float(np.max(err)))
+                    if reasons[j]:
+                        continue
+                    verdicts = [classify(dict(zip(METRICS, r)), self.base.horizon, *self._judge) for r in rows]
+                    if div.any() or any(v != "ok" for v in verdicts):
+                        bad = sorted({"diverged" if d else v for v, d in zip(verdicts, div) if d or v != "ok"})
+                        reasons[j], graded[j] = f"{label}: {'/'.join(bad)}", False
+                    elif np.any(rows[:, _I["bad_status"]] > 0):
+                        reasons[j], graded[j] = f"{label}: error status", False
+                    elif self.delay_error is not None and np.max(err) > self.delay_error:
+                        reasons[j] = f"{label}: steady error {np.max(err):.3g} > {self.delay_error:g}"
+        out = list(out)
+        for j, i in enumerate(alive):
+            e = out[i]
+            violation = 0.0 if not reasons[j] else worst[j] / self.delay_error if graded[j] else math.inf
+            out[i] = dataclasses.replace(e, delay_worst=worst[j], feasible=not reasons[j],
+                                         cost=math.inf if reasons[j] else e.cost, reason=reasons[j],
+                                         violation=violation)
+        return out
+
+
+@dataclass(frozen=True)
+class RobustSearch:
+    """The options of one robust tuning run (``tune --monte-carlo N``); :func:`robust_tune` checks them.
+
+    Attributes
+    ----------
+    monte_carlo : int
+        Number of plants (>= 1): the plant samples ``seed .. seed + monte_carlo - 1`` of
+        :func:`fjm_codegen.model.plant.sample_plants`.
+    percentile : float
+        The cost is this percentile (0-100] of the steady error over the plants.
+    seed : int
+        The first plant-sample number.
+    k_bounds, c1_bounds : (float, float)
+        Search box of the slow gains, as in :func:`fjm_codegen.design.tune.tune`.
+    fast_k_bounds, fast_c1_bounds : (float, float), optional
+        Search box of the fast gains; default: :func:`fjm_codegen.design.tune.loop_fast_bounds`.
+    bandwidth_bounds : (float, float), optional
+        Range (Hz) of the disturbance bandwidth; default: the loop's configured one times
+        :data:`BANDWIDTH_FACTORS`, at most a quarter of the rate. Ignored when the loop estimates no
+        disturbance.
+    grid : int
+        Lattice points per axis of the coarse stages (>= 2).
+    max_evaluations : int
+        Controllers evaluated by the local (Nelder-Mead) stage (>= 0).
+    max_saturation : float
+        Longest time (s) with a torque at the limit on any plant.
+    workers : int
+        Threads per batch (locally, and on each Dask worker).
+    scheduler : str or distributed.Client, optional
+        A Dask scheduler address (``tcp://HOST:PORT``) or Client, as ``sweep``; default: run locally.
+    progress : bool
+        Show a progress bar.
+    search_fast_law : bool
+        Run the search for both fast laws and keep the better (else the task's law only).
+    delay_cases : tuple of (int, bool), optional
+        The torque's true delay (samples) and whether it jitters to one more, sample by sample, in the runs
+        that judge delay tolerance; default (None): :func:`default_delay_cases` of the loop (its delay minus
+        one and plus one, and jitter between it and one more); ``()``: none.
+    delay_plants : int
+        The delay cases run on the nominal plant and on this many of the ensemble's first plants.
+    delay_error : float, optional
+        Largest steady error (task units: m for an end-effector task) allowed in a delay case; None: the
+        verdict alone judges.
+    """
+
+    monte_carlo: int = 20
+    percentile: float = 95.0
+    seed: int = 0
+    k_bounds: tuple[float, float] = (0.5, 50.0)
+    c1_bounds: tuple[float, float] = (-1000.0, -1.0)
+    fast_k_bounds: tuple[float, float] | None = None
+    fast_c1_bounds: tuple[float, float] | None = None
+    bandwidth_bounds: tuple[float, float] | None = None
+    grid: int = 4
+    max_evaluations: int = 40
+    max_saturation: float = 0.1
+    workers: int = 2
+    scheduler: object = None
+    progress: bool = False
+    search_fast_law: bool = True
+    delay_cases: tuple[tuple[int, bool], ...] | None = None
+    delay_plants: int = 1
+    delay_error: float | None = DELAY_ERROR
+
+
+def default_delay_cases(delay: int) -> tuple[tuple[int, bool], ...]:
+    """The delay cases of a controller built for ``delay`` samples: ``delay - 1`` (when >= 0), ``delay + 1``,
+    and jitter between ``delay`` and ``delay + 1``, as far as the loop engine holds them."""
+    from fjm_codegen.sim.loop import MAX_PLANT_DELAY
+
+    cases = [(delay - 1, False)] if delay >= 1 else []
+    if delay + 1 <= MAX_PLANT_DELAY:
+        cases += [(delay + 1, False), (delay, True)]
+    return tuple(cases)
+
+
+def robust_tune(scenario: Scenario, uncertainty, search: RobustSearch = RobustSearch()) -> RobustResult:
     """Tune all four gains and the disturbance bandwidth of a loop's stateful controller for an ensemble.
 
     Parameters
@@ -227,39 +382,34 @@ def robust_tune(scenario: Scenario, uncertainty, *, monte_carlo: int = 20, perce
     scenario : Scenario
         Config, task, loop model (required), horizon (10 s is the documented choice) and RK4 step.
     uncertainty : Uncertainty
-        What the plants may be (:class:`fjm_codegen.config.uncertainty.Uncertainty`); the plants are the samples
-        ``seed .. seed + monte_carlo - 1`` of :func:`fjm_codegen.model.plant.sample_plants`.
-    monte_carlo : int
-        Number of plants (>= 1).
-    percentile : float
-        The cost is this percentile (0-100) of the steady error over the plants.
-    k_bounds, c1_bounds, fast_k_bounds, fast_c1_bounds :
-        Search boxes, as in :func:`tune` (fast defaults: :func:`loop_fast_bounds`).
-    bandwidth_bounds : (float, float), optional
-        Range (Hz) of the disturbance bandwidth; default: the loop's configured one times
-        :data:`BANDWIDTH_FACTORS`, at most a quarter of the rate. Ignored
-        when the loop estimates no disturbance.
-    grid : int
-        Lattice points per axis of the coarse stages.
-    max_evaluations : int
-        Controllers evaluated by the local (Nelder-Mead) stage.
-    max_saturation : float
-        Longest time (s) with a torque at the limit on any plant.
-    workers, scheduler, progress :
-        Threads per batch; a Dask scheduler address or Client (as ``sweep``); a progress bar.
-    search_fast_law : bool
-        Run the search for both fast laws and keep the better (else the task's law only).
+        What the plants may be (:class:`fjm_codegen.config.uncertainty.Uncertainty`).
+    search : RobustSearch
+        The ensemble's size and seed, the cost's percentile, the search boxes and effort, where it runs.
+
+    Raises
+    ------
+    TuneError
+        A bad option (the message names it), or no feasible controller in the box.
 
     Notes
     -----
     A controller is feasible when no plant diverges, every plant's verdict is ``ok``, no controller call returns
-    an error status and no plant rides the torque limit for longer than ``max_saturation``. The search: the
+    an error status and no plant rides the torque limit for longer than ``max_saturation``; and, run with the
+    true delays of ``delay_cases`` on the nominal plant and ``delay_plants`` of the ensemble, none diverges,
+    every verdict is ``ok``, no call returns an error status and no steady error exceeds ``delay_error``. The
+    search: the
     configured controller; the bandwidths (``grid`` log-spaced over the range, configured gains); the fast gains
     on a ``grid x grid`` lattice; the slow gains on a lattice and the diagonal ``k = -C1``; Nelder-Mead over all
     four gains in log coordinates; a last pass over the bandwidths with the tuned gains; all of it for each fast
     law (``search_fast_law``). The result never costs more than the configured controller. Every stage runs its
     controllers x plants as one batch of runs.
     """
+    monte_carlo, percentile, seed, grid = search.monte_carlo, search.percentile, search.seed, search.grid
+    max_evaluations, max_saturation = search.max_evaluations, search.max_saturation
+    workers, scheduler, progress, search_fast_law = (search.workers, search.scheduler, search.progress,
+                                                     search.search_fast_law)
+    k_bounds, c1_bounds, fast_k_bounds, fast_c1_bounds, bandwidth_bounds = (
+        search.k_bounds, search.c1_bounds, search.fast_k_bounds, search.fast_c1_bounds, search.bandwidth_bounds)
     scenario.only(GRID_FIELDS, "the tuner")
     model = scenario.loop.model
     if model is None:
@@ -270,6 +420,17 @@ def robust_tune(scenario: Scenario, uncertainty, *, monte_carlo: int = 20, perce
         raise TuneError(f"--percentile: must lie in (0, 100], got {percentile:g}")
     if grid < 2 or max_evaluations < 0:
         raise TuneError("--grid must be >= 2 and --max-evaluations >= 0")
+    if search.delay_plants < 0:
+        raise TuneError(f"--delay-plants: must be >= 0, got {search.delay_plants}")
+    if search.delay_error is not None and not search.delay_error > 0:
+        raise TuneError(f"--delay-error: must be > 0, got {search.delay_error:g}")
+    delay_cases = default_delay_cases(model.delay) if search.delay_cases is None else tuple(search.delay_cases)
+    from fjm_codegen.sim.loop import MAX_PLANT_DELAY
+
+    for delay, jitter in delay_cases:
+        if not 0 <= delay <= MAX_PLANT_DELAY - (1 if jitter else 0):
+            raise TuneError(f"delay_cases: a true delay of {delay} samples{' with jitter' if jitter else ''} is "
+                            f"outside what the loop engine holds (0 to {MAX_PLANT_DELAY})")
     if uncertainty.payload[1] > 0:
         raise TuneError("uncertainty.payload: the robust tuner does not yet sample a tip payload; "
                         "leave it out (the robustness report runs the payload step separately)")
@@ -300,14 +461,15 @@ def robust_tune(scenario: Scenario, uncertainty, *, monte_carlo: int = 20, perce
 
     laws = [task_obj.fast_law] + ([law for law in ("paper", "corrected") if law != task_obj.fast_law]
                                   if search_fast_law else [])
-    by_cost = lambda e: e.cost  # noqa: E731
+    # feasible controllers by cost; before any is found, the ones nearest to the delay cases' bound
+    by_cost = lambda e: (e.violation, e.cost)  # noqa: E731
     g = task_obj.slow
     outcomes, history, first = [], [], None
     for law in laws:
         cfg_law = dataclasses.replace(config, tasks={**config.tasks, task: dataclasses.replace(task_obj,
                                                                                                fast_law=law)})
         prob = _RobustProblem(dataclasses.replace(scenario, config=cfg_law), plants, percentile, max_saturation,
-                              workers, scheduler, progress)
+                              workers, scheduler, progress, delay_cases, search.delay_plants, search.delay_error)
         try:
             configured = prob.evaluate([[g.k, g.C1, fast.k, fast.C1]], bw0)[0]
             best = configured
@@ -330,7 +492,7 @@ def robust_tune(scenario: Scenario, uncertainty, *, monte_carlo: int = 20, perce
                 pts += [(math.exp(d), -math.exp(d)) for d in np.linspace(d_lo, d_hi, grid)]
             best = min([best, *prob.evaluate([[k, c, best.k_fast, best.C1_fast] for k, c in pts], bw)], key=by_cost)
             # 4. all four gains, Nelder-Mead in log coordinates
-            if best.feasible and max_evaluations:
+            if math.isfinite(best.violation) and max_evaluations:
                 cache: dict = {}
 
                 def gains_of(z):
@@ -341,7 +503,10 @@ def robust_tune(scenario: Scenario, uncertainty, *, monte_carlo: int = 20, perce
                     key = tuple(round(float(v), 10) for v in np.clip(z, lo, hi))
                     if key not in cache:
                         cache[key] = prob.evaluate([gains_of(z)], bw)[0]
-                    return cache[key].cost if cache[key].feasible else 1e300
+                    e = cache[key]
+                    # a controller rejected by the delay cases' error bound alone costs more than any feasible
+                    # one and less the nearer it comes to the bound: the simplex can walk into the feasible set
+                    return e.cost if e.feasible else PENALTY + e.violation if math.isfinite(e.violation) else 1e300
 
                 z0 = np.clip([math.log(best.k), math.log(-best.C1), math.log(best.k_fast), math.log(-best.C1_fast)],
                              lo, hi)
@@ -361,11 +526,12 @@ def robust_tune(scenario: Scenario, uncertainty, *, monte_carlo: int = 20, perce
         history += prob.history
         first = first or configured
         outcomes.append((best, law, prob))
-    best, law, prob = min(outcomes, key=lambda o: o[0].cost)
+    best, law, prob = min(outcomes, key=lambda o: by_cost(o[0]))
     configured = first
     if not best.feasible:
         reasons = "; ".join(sorted({e.reason for e in history if not e.feasible}))
         raise TuneError(f"no controller in the box is feasible on every plant ({reasons})")
+    ran = min(search.delay_plants, monte_carlo)
     nominal_loop = closed_loop(prob.scenario(best.bandwidth))
     m, _ = nominal_loop.evaluate(np.array([best.gains()]), workers=1)
     return RobustResult(task=task, loop=model.name, best=best, configured=configured,
@@ -375,7 +541,8 @@ def robust_tune(scenario: Scenario, uncertainty, *, monte_carlo: int = 20, perce
                         bounds=(*_slow_bounds(k_lo, k_hi, c_lo, c_hi),
                                 Bound("fast k", "--fast-k-bounds", fk_lo, fk_hi),
                                 Bound("fast C1", "--fast-c1-bounds", fc_lo, fc_hi),
-                                *([Bound("bandwidth", "--bandwidth-bounds", b_lo, b_hi)] if estimated else [])))
+                                *([Bound("bandwidth", "--bandwidth-bounds", b_lo, b_hi)] if estimated else [])),
+                        delay_cases=delay_cases, delay_plants=ran, delay_built=model.delay)
 
 
 def robust_config_text(source: str | Path, result: RobustResult) -> str:
