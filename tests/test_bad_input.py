@@ -778,6 +778,10 @@ LOOP_CASES = [
      "loop.x.disturbance_bandwidth: must be a positive bandwidth in Hz up to a quarter of the rate (250), got 400"),
     ("loop_disturbance_bandwidth_text", with_loop('rate = 1000.0\ndisturbance_bandwidth = "5 Hz"'), "x",
      "loop.x.disturbance_bandwidth: must be a number, got '5 Hz'"),
+    ("loop_predictor_unknown", with_loop('rate = 1000.0\npredictor = "euler"'), "x",
+     "loop.x.predictor: must be \"rk4\" or \"frozen\", got 'euler'"),
+    ("loop_predictor_number", with_loop("rate = 1000.0\npredictor = 4"), "x",
+     "loop.x.predictor: must be \"rk4\" or \"frozen\", got 4"),
     ("loop_name_unknown", None, "x", "--loop: unknown loop 'x' (known: fci, ideal, mcu)"),
     ("loop_name_typo", None, "fcii", "--loop: unknown loop 'fcii' (did you mean 'fci'?)"),
 ]

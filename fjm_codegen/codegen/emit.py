@@ -388,7 +388,8 @@ def _estimator_context(est, law: LawBuild, real: str, mcu: bool) -> dict:
 
     arm = law.model.arm
     payload = law.payload is not None
-    phi = step_function(arm, est.period, est.substeps, payload=payload, disturbance=est.disturbance)
+    phi = step_function(arm, est.period, est.substeps, payload=payload, disturbance=est.disturbance,
+                        predictor=est.loop.predictor)
     body, work = print_body(phi, c_array_names(phi, ["x", "a", "pl"][:phi.n_in()]), ["x_next"], real, mcu=mcu)
     lit = lambda v: c_literal(float(v), real)  # noqa: E731
     loop = est.loop
@@ -401,6 +402,7 @@ def _estimator_context(est, law: LawBuild, real: str, mcu: bool) -> dict:
         max_rate=float(est.max_jump[0]) * loop.rate, floor_link=float(est.jump_floor[0]),
         floor_motor=float(est.jump_floor[est.n]),
         substeps=est.substeps,
+        frozen_note=", rigid-body terms held over each" if loop.predictor == "frozen" else "",
         torque_noise=est.torque_noise, time_constant=est.time_constant(),
         pole_max=float(np.max(np.abs(est.poles))), lsb_link=loop.lsb("link"), lsb_motor=loop.lsb("motor"),
         lead=lit(loop.delay * est.period), rate=lit(loop.rate), payload=payload,

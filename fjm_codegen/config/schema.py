@@ -213,6 +213,12 @@ VELOCITY_MODES = ("measured", "estimated")
 #: ``"none"`` is the controller without them.
 DISTURBANCE_MODES = ("estimated", "none")
 
+#: ``[loop.NAME] predictor``: how the stateful controller's predictor integrates the plant over a period.
+#: ``"rk4"`` evaluates the whole plant at each of RK4's four stages; ``"frozen"`` evaluates the rigid-body
+#: terms (mass matrix, its factor, Coriolis and gravity) once, at the start of each RK4 step, and the elastic
+#: joints, motors and friction at every stage: about a quarter of the cost for a many-joint arm.
+PREDICTORS = ("rk4", "frozen")
+
 #: Default ``[loop.NAME] disturbance_bandwidth`` (Hz): the rate of the slowest pole of the estimator's
 #: error dynamics once the disturbance states are added (see :mod:`fjm_codegen.law.estimator`).
 DISTURBANCE_BANDWIDTH = 10.0
@@ -259,6 +265,10 @@ class LoopModel:
         estimator's error dynamics lies at ``2 pi disturbance_bandwidth`` rad/s.
         Higher follows a changing disturbance faster, at the price of more
         measurement noise in the torque.
+    predictor : {"rk4", "frozen"}
+        How the stateful controller's predictor integrates the plant over a
+        period (:data:`PREDICTORS`): the whole plant at each RK4 stage, or the
+        rigid-body terms frozen at the start of each RK4 step.
     """
 
     name: str
@@ -275,6 +285,7 @@ class LoopModel:
     max_coast: float = 0.01
     disturbance: str = "estimated"
     disturbance_bandwidth: float = DISTURBANCE_BANDWIDTH
+    predictor: str = "rk4"
 
     def lsb(self, side: str) -> float:
         """Encoder quantum (rad) of ``side`` (``"link"`` or ``"motor"``); 0 when exact."""
@@ -462,7 +473,7 @@ MAX_RATE = 1e6
 def _loop(name: str, table: dict, where: str) -> LoopModel:
     _check_keys(table, {"rate", "delay", "link_encoder_bits", "motor_encoder_bits", "velocity", "noise",
                         "torque_resolution", "torque_rate_limit", "seed", "max_rate", "max_coast", "disturbance",
-                        "disturbance_bandwidth"}, where)
+                        "disturbance_bandwidth", "predictor"}, where)
     if "rate" not in table:
         raise ConfigError(f"{where}.rate", "missing (control rate in Hz)")
     rate = _number(table["rate"], f"{where}.rate")
@@ -510,9 +521,12 @@ def _loop(name: str, table: dict, where: str) -> LoopModel:
         raise ConfigError(f"{where}.disturbance_bandwidth",
                           f"must be a positive bandwidth in Hz up to a quarter of the rate ({rate / 4:g}), "
                           f"got {bandwidth:g}")
+    predictor = table.get("predictor", "rk4")
+    if not isinstance(predictor, str) or predictor not in PREDICTORS:
+        raise ConfigError(f"{where}.predictor", f'must be "rk4" or "frozen", got {predictor!r}')
     return LoopModel(name=name, rate=rate, delay=delay, link_encoder_bits=link_bits, motor_encoder_bits=motor_bits,
                      velocity=velocity, noise=noise, seed=seed, max_rate=max_rate, max_coast=max_coast,
-                     disturbance=disturbance, disturbance_bandwidth=bandwidth, **optional)
+                     disturbance=disturbance, disturbance_bandwidth=bandwidth, predictor=predictor, **optional)
 
 
 # ---------------------------------------------------------------- pieces

@@ -17,7 +17,8 @@ and its torque acts ``delay`` samples later. At the sample ``t_k`` it
 
 ``Phi`` is one classical RK4 step (or a few) of the same symbolic plant the
 simulations run (:func:`fjm_codegen.model.plant.plant_function`, at the arm's nominal
-parameters), and everything above is printed as straight-line C from the same
+parameters; with ``[loop.NAME] predictor = "frozen"`` its rigid-body terms are
+taken at the start of each RK4 step and held over the four stages), and everything above is printed as straight-line C from the same
 CasADi build as the law.
 
 The gain ``L`` is the steady-state Kalman gain of the linearisation of ``Phi``
@@ -160,7 +161,7 @@ class Estimator:
 
 
 def step_function(arm: Arm, period: float, substeps: int, payload: bool = False,
-                  disturbance: bool = False) -> ca.Function:
+                  disturbance: bool = False, predictor: str = "rk4") -> ca.Function:
     """``(x, a[, payload]) -> x_next``: ``substeps`` RK4 steps over ``period`` of the nominal plant under torque ``a``.
 
     ``payload=True`` adds the input ``payload`` (mass, centre, inertia of a body
@@ -168,33 +169,33 @@ def step_function(arm: Arm, period: float, substeps: int, payload: bool = False,
     the prediction uses the payload the controller is told at run time.
     ``disturbance=True`` makes ``x`` 6n long: the plant's 4n and the
     disturbance torques ``d = [d_link, d_motor]``, held constant over the step
-    and applied in the plant.
+    and applied in the plant. ``predictor="frozen"`` takes the rigid-body terms
+    (mass matrix, its factor, Coriolis and gravity) at the start of each RK4
+    step and holds them over its four stages (``plant_function(frozen=True)``).
     """
     n = arm.n
     theta = ca.DM.ones(len(UNCERTAIN) * n)
     a = ca.SX.sym("a", n)
-    if disturbance:
-        plant = plant_function(arm, payload=payload, disturbance=True)
-        x = ca.SX.sym("x", 6 * n)
-        d = x[4 * n:]
-        load = ca.SX.sym("payload", 3) if payload else None
-        extra = [load] if payload else []
+    frozen = predictor == "frozen"
+    plant = plant_function(arm, payload=payload, disturbance=disturbance, frozen=frozen)
+    x = ca.SX.sym("x", (6 if disturbance else 4) * n)
+    load = ca.SX.sym("payload", 3) if payload else None
+    extra = [load] if payload else []
+    h = period / substeps
+    z = x
+    for _ in range(substeps):
+        start = [z[:2 * n]] if frozen else []
+        if disturbance:
+            d = z[4 * n:]
 
-        def f(v):
-            return ca.vertcat(plant(v[:4 * n], a, theta, *extra, d), ca.DM.zeros(2 * n))
-
-        z = _rk4(f, x, period / substeps, substeps)
-        if payload:
-            return ca.Function("predict", [x, a, load], [ca.cse(z)], ["x", "a", "payload"], ["x_next"])
-        return ca.Function("predict", [x, a], [ca.cse(z)], ["x", "a"], ["x_next"])
-    plant = plant_function(arm, payload=payload)
-    x = ca.SX.sym("x", 4 * n)
-    if payload:
-        load = ca.SX.sym("payload", 3)
-        z = _rk4(lambda v: plant(v, a, theta, load), x, period / substeps, substeps)
-        return ca.Function("predict", [x, a, load], [ca.cse(z)], ["x", "a", "payload"], ["x_next"])
-    z = _rk4(lambda v: plant(v, a, theta), x, period / substeps, substeps)
-    return ca.Function("predict", [x, a], [ca.cse(z)], ["x", "a"], ["x_next"])
+            def f(v, d=d, start=start):
+                return ca.vertcat(plant(v[:4 * n], a, theta, *extra, d, *start), ca.DM.zeros(2 * n))
+        else:
+            def f(v, start=start):
+                return plant(v, a, theta, *extra, *start)
+        z = _rk4(f, z, h, 1)
+    ins, names = [x, a] + extra, ["x", "a"] + (["payload"] if payload else [])
+    return ca.Function("predict", ins, [ca.cse(z)], names, ["x_next"])
 
 
 def _rk4(f, x, h: float, steps: int):
@@ -232,7 +233,7 @@ def _design(arm: Arm, loop: LoopModel, torque_noise: float, max_rate: float | No
     substeps = max(1, math.ceil(T / MAX_PREDICT_STEP - 1e-9))
     disturbance = loop.disturbance == "estimated"
     nxe = (6 if disturbance else 4) * n
-    phi = step_function(arm, T, substeps, disturbance=disturbance)
+    phi = step_function(arm, T, substeps, disturbance=disturbance, predictor=loop.predictor)
     x, a = ca.SX.sym("x", nxe), ca.SX.sym("a", n)
     lin = ca.Function("lin", [x, a], [ca.jacobian(phi(x, a), x), ca.jacobian(phi(x, a), a)])
     A, Ba = (np.array(m, dtype=float) for m in lin(np.zeros(nxe), np.zeros(n)))

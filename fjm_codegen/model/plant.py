@@ -60,7 +60,7 @@ def full_theta(theta, n: int) -> np.ndarray:
 
 
 def plant_function(arm: Arm, payload: bool = False, unknown_friction: bool = False,
-                   disturbance: bool = False) -> ca.Function:
+                   disturbance: bool = False, frozen: bool = False) -> ca.Function:
     """``(x, u, theta[, payload]) -> x'`` for ``x = [q_link, dq_link, q_motor, dq_motor]``.
 
     Link side: ``D q'' + C q' + G = K (q_m - q) + D_j (q_m' - q')``; motor side:
@@ -86,6 +86,13 @@ def plant_function(arm: Arm, payload: bool = False, unknown_friction: bool = Fal
     ``d[:n]`` on the links (added to the link side's right-hand side) and
     ``d[n:]`` on the motors (added to ``u``), the lumped disturbances a
     stateful controller estimates.
+
+    ``frozen=True`` adds the last input ``x0`` (2n: link angles and rates) at
+    which the rigid-body terms are taken: ``D(q0) q'' = K (q_m - q) + D_j (q_m'
+    - q') - C(q0, q0') q0' - G(q0)``, the elastic joints, motors and friction
+    at ``x`` itself. With ``x0`` equal to the link part of ``x`` it is the
+    plant above; a predictor that holds ``x0`` over a step evaluates the mass
+    matrix, its factor and the bias once instead of at every stage.
     """
     n = arm.n
     theta = ca.SX.sym("theta", theta_size(n, unknown_friction))
@@ -102,6 +109,10 @@ def plant_function(arm: Arm, payload: bool = False, unknown_friction: bool = Fal
                                  for name in ("mass", "com", "inertia")})
         model = derive(scaled, load)
     q, dq = model.q, model.dq
+    x0 = None
+    if frozen:  # the rigid-body terms at x0 = (model.q, model.dq); the state's own link part is new
+        x0 = ca.vertcat(q, dq)
+        q, dq = ca.SX.sym("q_s", n), ca.SX.sym("dq_s", n)
     q_m, dq_m = ca.SX.sym("q_m", n), ca.SX.sym("dq_m", n)
     u = ca.SX.sym("u", n)
     x = ca.vertcat(q, dq, q_m, dq_m)
@@ -112,7 +123,7 @@ def plant_function(arm: Arm, payload: bool = False, unknown_friction: bool = Fal
     if damping is not None:
         spring = spring + damping
     d = ca.SX.sym("d", 2 * n) if disturbance else None
-    link = spring - ca.mtimes(model.C, dq) - model.G
+    link = spring - ca.mtimes(model.C, model.dq) - model.G
     if disturbance:
         link, u_in = link + d[:n], u + d[n:]
     ddq = spd_solve(model.D, link)
@@ -124,6 +135,10 @@ def plant_function(arm: Arm, payload: bool = False, unknown_friction: bool = Fal
     u_m = u_in if disturbance else u
     ddq_m = (u_m - spring if friction is None else u_m - spring - friction) / J
     dx = ca.cse(ca.vertcat(dq, ddq, dq_m, ddq_m))
+    if frozen:
+        ins = [x, u, theta] + ([load] if payload else []) + ([d] if disturbance else []) + [x0]
+        names = ["x", "u", "theta"] + (["payload"] if payload else []) + (["d"] if disturbance else []) + ["x0"]
+        return ca.Function("plant", ins, [dx], names, ["dx"])
     if disturbance:
         ins, names = [x, u, theta] + ([load] if payload else []) + [d], ["x", "u", "theta"] + (
             ["payload"] if payload else []) + ["d"]

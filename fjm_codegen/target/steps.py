@@ -128,7 +128,8 @@ def reference_steps(config: Config, task: str, real: str, loop: str, x0, t, y, o
     est = design(config.arm, config.loop(loop))
     spec = config.task(task)
     with_payload = "payload" in spec.runtime
-    phi = step_function(config.arm, est.period, est.substeps, payload=with_payload, disturbance=est.disturbance)
+    phi = step_function(config.arm, est.period, est.substeps, payload=with_payload, disturbance=est.disturbance,
+                         predictor=est.loop.predictor)
     base = ReferenceController(config.arm, spec, pinv_for(config.pinv, real))
     law = base
     at = spec.parameter_layout().index("payload_mass") if with_payload else 0
