@@ -252,6 +252,7 @@ def _design(arm: Arm, loop: LoopModel, torque_noise: float, max_rate: float | No
     Q = np.zeros((nxe, nxe))
     Q[:4 * n, :4 * n] = torque_noise ** 2 * T * G @ G.T + 1e-18 * np.eye(4 * n)
 
+    @functools.lru_cache(maxsize=None)  # the bisection asks for some intensities twice (solvable, then tau)
     def kalman(q_d):
         # SciPy's ordered QZ step can fail on an ill-conditioned pencil at an unlucky q_d; an intensity
         # 0.1 % off is as good a design, and the pencil differs enough to reorder
@@ -324,7 +325,11 @@ def disturbance_time_constant(L: np.ndarray, A: np.ndarray, C: np.ndarray, n: in
     lam, V = np.linalg.eig(F)
     steps = max(2, math.ceil(horizon / T))
     k = np.arange(steps + 1)
-    powers = lam[None, :] ** k[:, None]  # (steps+1, nxe)
+    # lam^k by running products: numpy's complex power is a slow path, and k <= steps keeps the rounding
+    # within about steps * eps of it
+    powers = np.empty((steps + 1, nxe), dtype=complex)  # (steps+1, nxe)
+    powers[0] = 1.0
+    np.cumprod(np.broadcast_to(lam, (steps, nxe)), axis=0, out=powers[1:])
     Vinv = np.linalg.inv(V)
     worst = 0
     for i in range(4 * n, nxe):
