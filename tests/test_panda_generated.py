@@ -11,20 +11,15 @@ import subprocess
 import sys
 from pathlib import Path
 
-import pytest
 
-from test_spatial import panda_example
+from test_spatial import panda_config_or_skip
 
 ROOT = Path(__file__).resolve().parent.parent
 GENERATED = ROOT / "examples" / "panda" / "generated"
 
 
 def test_committed_panda_controllers_are_not_stale(tmp_path):
-    example = panda_example()
-    try:
-        config = example.panda_config(tmp_path)
-    except example.FetchError:
-        pytest.skip("example_robot_data is not installed (pip install example-robot-data)")
+    config = panda_config_or_skip(tmp_path)
     assert sorted(p.relative_to(GENERATED).as_posix() for p in GENERATED.rglob("*") if p.is_file()) == [
         "circle/fjm_circle.c", "circle/fjm_circle.h", "joints/fjm_joints.c", "joints/fjm_joints.h"]
     run = subprocess.run([sys.executable, "-m", "fjm_codegen", "generate", "--config", str(config),

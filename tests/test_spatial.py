@@ -180,13 +180,17 @@ def panda_example():
     return sys.modules[name]
 
 
-def test_panda_agrees_with_pinocchio(tmp_path):
+def panda_config_or_skip(directory) -> Path:
+    """examples/panda/panda.toml (the one Panda config) beside the installed URDF in ``directory``; skip without it."""
     example = panda_example()
     try:
-        cfg_path = example.panda_config(tmp_path)  # examples/panda/panda.toml, the one Panda config
+        return example.panda_config(directory)
     except example.FetchError:
         pytest.skip("example_robot_data is not installed (pip install example-robot-data)")
-    cfg = schema.load(cfg_path)
+
+
+def test_panda_agrees_with_pinocchio(tmp_path):
+    cfg = schema.load(panda_config_or_skip(tmp_path))
     assert cfg.arm.n == 7
     assert set(cfg.arm.chain.locked) == {"panda_finger_joint1", "panda_finger_joint2"}
     check_against_pinocchio(cfg, 30, 4)

@@ -104,13 +104,9 @@ def test_sampled_plants_of_a_spatial_urdf_arm_match_pinocchio():
 
 
 def test_sampled_plants_of_the_panda_match_pinocchio(tmp_path):
-    from test_spatial import panda_example
+    from test_spatial import panda_config_or_skip
 
-    example = panda_example()
-    try:
-        config = example.panda_config(tmp_path)
-    except example.FetchError:
-        pytest.skip("example_robot_data is not installed (pip install example-robot-data)")
+    config = panda_config_or_skip(tmp_path)
     check_sampled_plants(schema.load(config), count=3, states=5, seed=11)
 
 

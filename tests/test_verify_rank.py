@@ -11,11 +11,10 @@ import subprocess
 import sys
 
 import numpy as np
-import pytest
 
 from fjm_codegen.check.verify import kept_condition
 
-from test_spatial import panda_example
+from test_spatial import panda_config_or_skip
 
 
 def _with_singular_values(s, m, n, rng):
@@ -38,11 +37,7 @@ def test_kept_condition_skips_structural_zeros_only():
 
 
 def test_panda_circle_corrected_law_verifies(tmp_path):
-    example = panda_example()
-    try:
-        config = example.panda_config(tmp_path)
-    except example.FetchError:
-        pytest.skip("example_robot_data is not installed (pip install example-robot-data)")
+    config = panda_config_or_skip(tmp_path)
     out = tmp_path / "gen"
     for args in (["generate", "--out", str(out)], ["verify", "--dir", str(out), "--samples", "40"]):
         run = subprocess.run([sys.executable, "-m", "fjm_codegen", *args, "--config", str(config),
