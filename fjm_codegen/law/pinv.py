@@ -106,13 +106,17 @@ def _rotate(X: list[list[ca.SX]], V: list[list[ca.SX]], i: int, j: int) -> None:
             r[j] = s * ri + c * rj
 
 
-def _svd_apply(X: ca.SX, Y: ca.SX, sweeps: int) -> tuple[list[list[ca.SX]], list[list[ca.SX]]]:
+def _svd_apply(X: ca.SX, Y: ca.SX, sweeps: int,
+               frozen: list | None = None) -> tuple[list[list[ca.SX]], list[list[ca.SX]]]:
     """The rotations of :func:`_svd_columns` on ``X``, applied to the columns of ``Y`` (``V^T Y``) instead of
     accumulating ``V``.
 
     Within a sweep the squared column norms are carried, not recomputed: a rotation
     of tangent ``t`` that zeroes ``gamma`` leaves ``alpha - t gamma`` and
     ``beta + t gamma`` (exact identities); each sweep starts from fresh norms.
+
+    ``frozen``, a list, makes each rotation's cosine and sine fresh symbols and
+    appends ``(symbol, expression)`` to it (see :func:`pinv_apply`).
     """
     rows, cols = X.shape
     Xl = [[X[r, k] for k in range(cols)] for r in range(rows)]
@@ -130,6 +134,11 @@ def _svd_apply(X: ca.SX, Y: ca.SX, sweeps: int) -> tuple[list[list[ca.SX]], list
                 c = 1 / ca.sqrt(1 + t * t)
                 s = c * t
                 norms[i], norms[j] = alpha - t * gamma, beta + t * gamma
+                if frozen is not None:
+                    k = len(frozen)
+                    c_sym, s_sym = ca.SX.sym(f"rot_c{k}"), ca.SX.sym(f"rot_s{k + 1}")
+                    frozen += [(c_sym, c), (s_sym, s)]
+                    c, s = c_sym, s_sym
                 for r in Xl:
                     ri, rj = r[i], r[j]
                     r[i] = c * ri - s * rj
@@ -215,7 +224,7 @@ def constant_pseudo_inverse(Phi: np.ndarray, options: PinvOptions) -> np.ndarray
     raise ValueError(f"unknown pseudo-inverse method {options.method!r}")
 
 
-def pinv_apply(Phi: ca.SX, Y: ca.SX, options: PinvOptions) -> ca.SX:
+def pinv_apply(Phi: ca.SX, Y: ca.SX, options: PinvOptions, frozen: list | None = None) -> ca.SX:
     """``pseudo_inverse(Phi, options) @ Y`` without forming the pseudo-inverse.
 
     ``Phi`` is m x n, ``Y`` m x k. For a wide (or square) ``Phi`` the ``svd``
@@ -233,6 +242,13 @@ def pinv_apply(Phi: ca.SX, Y: ca.SX, options: PinvOptions) -> ca.SX:
     the dropped columns (``|w_k|^2 <= rcond^2 max |w|^2``, the cutoff of
     ``numpy.linalg.pinv``) masked out. Rotations to full convergence would make
     ``W_K^T W_K`` diagonal; the solve makes the result exact without it.
+
+    Since that result does not depend on the rotations (any orthogonal ``V``
+    gives it, with every column kept), its derivative does not need theirs:
+    with ``frozen`` a list, the rotations' cosines and sines of this path are
+    fresh symbols, appended to ``frozen`` as ``(symbol, expression)`` pairs, so
+    that a forward derivative taken before :func:`resolve_frozen` holds them
+    constant. Other paths ignore ``frozen``.
     """
     m, n = Phi.shape
     if m > n:
@@ -272,7 +288,7 @@ def pinv_apply(Phi: ca.SX, Y: ca.SX, options: PinvOptions) -> ca.SX:
             for k in range(m):
                 X[k, i] = R2[i][k]
     rows = X.shape[0]
-    W, VtY = _svd_apply(X, Y, sweeps)  # VtY[k][c] = v_k^T y_c
+    W, VtY = _svd_apply(X, Y, sweeps, frozen if reflections is not None else None)  # VtY[k][c] = v_k^T y_c
     s2 = [sum(W[r][k] * W[r][k] for r in range(rows)) for k in range(m)]
     s2max = s2[0]
     for s in s2[1:]:
@@ -306,6 +322,24 @@ def pinv_apply(Phi: ca.SX, Y: ca.SX, options: PinvOptions) -> ca.SX:
         col = [sum(coef[k] * W[r][k] for k in range(m)) for r in range(rows)]
         cols.append(ca.vertcat(*col))
     return ca.horzcat(*cols)
+
+
+def resolve_frozen(outputs: list[ca.SX], frozen: list) -> list[ca.SX]:
+    """``outputs`` with the symbols of ``frozen`` (:func:`pinv_apply`) replaced by their expressions.
+
+    Each expression may hold the symbols made before it (a rotation acts on columns the earlier
+    ones turned); they are resolved in order, then substituted in all outputs at once (shared
+    subexpressions stay shared).
+    """
+    if not frozen:
+        return outputs
+    syms, resolved = [], []
+    for sym, expr in frozen:
+        if syms:
+            expr = ca.substitute([expr], [ca.vertcat(*syms)], [ca.vertcat(*resolved)])[0]
+        syms.append(sym)
+        resolved.append(expr)
+    return ca.substitute(outputs, [ca.vertcat(*syms)], [ca.vertcat(*resolved)])
 
 
 def pseudo_inverse(Phi: ca.SX, options: PinvOptions) -> ca.SX:

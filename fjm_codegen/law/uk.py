@@ -14,7 +14,7 @@ import casadi as ca
 import numpy as np
 
 from fjm_codegen.config.schema import Arm, Config, Gains, PinvOptions, Task
-from fjm_codegen.law.pinv import constant_pseudo_inverse, pinv_apply
+from fjm_codegen.law.pinv import constant_pseudo_inverse, pinv_apply, resolve_frozen
 from fjm_codegen.model.constraints import (
     ServoConstraint,
     reference_rate,
@@ -294,6 +294,7 @@ def build_law(model: ArmModel, task: Task, pinv: PinvOptions) -> LawBuild:
     # u_s = P b_bar + (I - P Phi) S + C1 P z = S + P (b_bar + C1 z - Phi S), P = pinv(Phi),
     # Phi = A M^-1 B, b_bar = b + A M^-1 h: M is factored (LDL^T), never inverted (docs/law.md, "Cost").
     A_inv = invertible_task_matrix(con.A, model, pinv)
+    frozen = None
     if A_inv is not None:
         # A constant, square and invertible: Phi is invertible at every state, with a condition
         # number below 1 / rcond, so pinv(Phi) = B^-1 M A^-1 and S drops out (no null space).
@@ -319,8 +320,11 @@ def build_law(model: ArmModel, task: Task, pinv: PinvOptions) -> LawBuild:
         Phi_S = ca.mtimes(Phi, con.S)
         # the torque needs the first column only (the others are diagnostics: tau_n, tau_s), so the
         # emitted law turns one right-hand side
+        # the corrected law differentiates the result, which does not depend on the rotations: their
+        # cosines and sines are held as symbols through the derivative (pinv_apply), then resolved
+        frozen = [] if task.fast_law == "corrected" else None
         P_w, P_n, P_z = ca.horzsplit(pinv_apply(Phi, ca.horzcat(b_bar + c1_s * phi - Phi_S, b_bar - Phi_S, phi),
-                                                pinv))
+                                                pinv, frozen))
         u_s_uk = con.S + P_w
         tau_n = con.S + P_n
         tau_s = c1_s * P_z
@@ -383,6 +387,11 @@ def build_law(model: ArmModel, task: Task, pinv: PinvOptions) -> LawBuild:
     }
     if u_fric is not None:
         parts["u_fric"] = u_fric
+    if frozen:
+        names = list(parts)
+        resolved = resolve_frozen([u, u_raw] + [parts[k] for k in names], frozen)
+        u, u_raw = resolved[0], resolved[1]
+        parts = dict(zip(names, resolved[2:]))
     # the law without disturbances: d = 0 folded away
     zero = ca.DM.zeros(2 * n)
     without = lambda v: ca.substitute(v, d, zero)
