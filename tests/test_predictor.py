@@ -7,6 +7,7 @@ RK4 step is compared with 50 RK4 steps of the exact plant (the reference).
 """
 from __future__ import annotations
 
+import dataclasses
 from pathlib import Path
 
 import numpy as np
@@ -64,8 +65,6 @@ def test_frozen_step_stays_within_a_twentieth_of_a_20_bit_count_on_the_paper_arm
 
 def test_frozen_predictor_is_what_the_estimator_designs_with():
     cfg = schema.load()
-    import dataclasses
-
     loop = dataclasses.replace(cfg.loop("fci"), predictor="frozen")
     est = design(cfg.arm, loop)
     assert est.loop.predictor == "frozen"

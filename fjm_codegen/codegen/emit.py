@@ -384,12 +384,11 @@ def _runtime_context(law: LawBuild, NAME: str, real: str) -> dict:
 
 def _estimator_context(est, law: LawBuild, real: str, mcu: bool) -> dict:
     """Template values of the stateful API: predictor body, gain table, limits of the measurement check."""
-    from fjm_codegen.law.estimator import SINCE_MAX, STEP_RATE_BOUND, step_function
+    from fjm_codegen.law.estimator import SINCE_MAX, STEP_RATE_BOUND
 
     arm = law.model.arm
     payload = law.payload is not None
-    phi = step_function(arm, est.period, est.substeps, payload=payload, disturbance=est.disturbance,
-                        predictor=est.loop.predictor)
+    phi = est.predictor(arm, payload=payload)
     body, work = print_body(phi, c_array_names(phi, ["x", "a", "pl"][:phi.n_in()]), ["x_next"], real, mcu=mcu)
     lit = lambda v: c_literal(float(v), real)  # noqa: E731
     loop = est.loop

@@ -154,6 +154,12 @@ class Estimator:
     def period(self) -> float:
         return 1.0 / self.loop.rate
 
+    def predictor(self, arm: Arm, payload: bool = False) -> ca.Function:
+        """The controller's ``Phi`` for ``arm``: :func:`step_function` over one period with this estimator's
+        substeps, disturbance states and ``[loop.NAME] predictor``."""
+        return step_function(arm, self.period, self.substeps, payload=payload, disturbance=self.disturbance,
+                             predictor=self.loop.predictor)
+
     def time_constant(self) -> float:
         """Slowest estimator error time constant (s), from the per-sample poles."""
         mag = float(np.max(np.abs(self.poles)))
@@ -324,7 +330,6 @@ def disturbance_time_constant(L: np.ndarray, A: np.ndarray, C: np.ndarray, n: in
     F = (np.eye(nxe) - L @ C) @ A
     lam, V = np.linalg.eig(F)
     steps = max(2, math.ceil(horizon / T))
-    k = np.arange(steps + 1)
     # lam^k by running products: numpy's complex power is a slow path, and k <= steps keeps the rounding
     # within about steps * eps of it
     powers = np.empty((steps + 1, nxe), dtype=complex)  # (steps+1, nxe)

@@ -135,8 +135,8 @@ def _svd_apply(X: ca.SX, Y: ca.SX, sweeps: int,
                 s = c * t
                 norms[i], norms[j] = alpha - t * gamma, beta + t * gamma
                 if frozen is not None:
-                    k = len(frozen)
-                    c_sym, s_sym = ca.SX.sym(f"rot_c{k}"), ca.SX.sym(f"rot_s{k + 1}")
+                    k = len(frozen) // 2
+                    c_sym, s_sym = ca.SX.sym(f"rot_c{k}"), ca.SX.sym(f"rot_s{k}")
                     frozen += [(c_sym, c), (s_sym, s)]
                     c, s = c_sym, s_sym
                 for r in Xl:

@@ -122,14 +122,13 @@ def reference_steps(config: Config, task: str, real: str, loop: str, x0, t, y, o
     ``real`` build), the measurement check and coasting as documented in the
     generated header.
     """
-    from fjm_codegen.law.estimator import SINCE_MAX, design, step_function
+    from fjm_codegen.law.estimator import SINCE_MAX, design
     from fjm_codegen.sim.loop import COASTING
 
     est = design(config.arm, config.loop(loop))
     spec = config.task(task)
     with_payload = "payload" in spec.runtime
-    phi = step_function(config.arm, est.period, est.substeps, payload=with_payload, disturbance=est.disturbance,
-                         predictor=est.loop.predictor)
+    phi = est.predictor(config.arm, payload=with_payload)
     base = ReferenceController(config.arm, spec, pinv_for(config.pinv, real))
     law = base
     at = spec.parameter_layout().index("payload_mass") if with_payload else 0
