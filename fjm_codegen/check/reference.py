@@ -353,6 +353,21 @@ def _mv(A, x) -> np.ndarray:
     return (A @ np.asarray(x)[..., None])[..., 0]
 
 
+def _approach(k, e, de, speed):
+    """The feedback ``g(e)`` of a servo constraint and its rate ``(dg/de) e'``, (..., m) each.
+
+    ``g = k e`` (eqs 48, 58), or with ``approach_speed = V``: ``g = k e / s`` with
+    ``s = sqrt(1 + k^2 |e|^2 / V^2)``, whose Jacobian is ``(k / s) (I - (k^2 / (V^2 s^2)) e e^T)``.
+    """
+    e, de = np.asarray(e, dtype=float), np.asarray(de, dtype=float)
+    if speed is None:
+        return k * e, k * de
+    a = (k / speed) ** 2
+    s2 = 1.0 + a * np.sum(e * e, axis=-1, keepdims=True)
+    s = np.sqrt(s2)
+    return k * e / s, (k / s) * (de - (a / s2) * e * np.sum(e * de, axis=-1, keepdims=True))
+
+
 @dataclass
 class ReferenceTask:
     """A task evaluated numerically: ``(A, b, z)`` of eqs (22), (23), (31) and S.
@@ -443,8 +458,9 @@ class ReferenceTask:
         if kind == "joint_angle":
             r, dr, ddr = self._ref_at(t, signals)
             A = np.eye(n)
-            z = dq - dr + kk * (q - r)
-            b = ddr + kk * (dr - dq)
+            g, dg = _approach(kk, r - q, dr - dq, self.task.approach_speed)
+            z = dq - dr - g
+            b = ddr + dg
         elif kind == "joint_velocity":
             r, dr, _ = self._ref_at(t, signals)
             A = np.eye(n)
@@ -456,8 +472,13 @@ class ReferenceTask:
                 body = rigid_body(arm, q, dq, dynamics=False)
             tip, A, Adq_dot = tip_rows(self.task, body, dq)
             Adq = _mv(A, dq)
-            z = Adq - dp - kk * (p - tip)
-            b = ddp + kk * (dp - Adq) - Adq_dot
+            rows = len(self.task.position_d)
+            g, dg = _approach(kk, (p - tip)[..., :rows], (dp - Adq)[..., :rows], self.task.approach_speed)
+            if p.shape[-1] > rows:  # a tool axis's rows keep k e
+                g = np.concatenate([g, kk * (p - tip)[..., rows:]], axis=-1)
+                dg = np.concatenate([dg, kk * (dp - Adq)[..., rows:]], axis=-1)
+            z = Adq - dp - g
+            b = ddp + dg - Adq_dot
         else:
             args = (t, *np.moveaxis(q, -1, 0), *np.moveaxis(dq, -1, 0), *extra)
             z = self._raw[0](*args)
@@ -476,6 +497,16 @@ class ReferenceTask:
 
 def _pinv(Phi: np.ndarray, options: PinvOptions) -> np.ndarray:
     """Pseudo-inverse of (..., m, n) matrices."""
+    if options.method == "svd" and options.singular_damping:
+        # damped near a singularity: sigma / (sigma^2 + lambda(sigma)^2) below the band, Moore-Penrose above
+        U, sv, Vt = np.linalg.svd(Phi, full_matrices=False)
+        top = sv[..., :1]
+        lam = options.singular_damping * top * np.maximum(0.0, 1.0 - (sv / (options.singular_band * top
+                                                                              + (top == 0))) ** 2)
+        keep = sv > options.rcond * top
+        inv = np.zeros_like(sv)
+        np.divide(sv, sv * sv + lam * lam, out=inv, where=keep)
+        return np.swapaxes(Vt, -1, -2) @ (inv[..., :, None] * np.swapaxes(U, -1, -2))
     if options.method == "svd":
         return np.linalg.pinv(Phi, rcond=options.rcond)
     m = Phi.shape[-2]
@@ -566,7 +597,11 @@ class ReferenceController:
         Phi = A @ Minv_B
         P = _pinv(Phi, self.pinv)
         tau_n = _mv(P, b + _mv(A, Minv_h)) + _mv(np.eye(n) - P @ Phi, S)
-        tau_s = _col(slow.C1) * _mv(P, z)
+        c1z = _col(slow.C1) * z
+        if self.task.approach_acceleration is not None:  # |C1 z| bounded by the approach acceleration
+            c1z = c1z / np.sqrt(1.0 + np.sum(c1z * c1z, axis=-1, keepdims=True)
+                                / self.task.approach_acceleration ** 2)
+        tau_s = _mv(P, c1z)
         u_s = tau_n + tau_s
         qdd_s = _mv(Minv_B, u_s) - Minv_h
         e_s = _mv(self.B, u_s) - _mv(self.J, qdd_s) - friction

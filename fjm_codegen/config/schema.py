@@ -131,6 +131,11 @@ class PinvOptions:
     rcond: float = 1e-10
     damping: float = 1e-2
     sweeps: int = 0  # Jacobi sweeps; 0 picks a default from the matrix size
+    #: ``svd`` only: damping near a singularity (0: none). A singular value ``sigma < singular_band * sigma_max``
+    #: is inverted as ``sigma / (sigma^2 + lambda^2)`` with ``lambda = singular_damping * sigma_max *
+    #: (1 - (sigma / (singular_band * sigma_max))^2)``, which vanishes with its slope at the band's edge.
+    singular_damping: float = 0.0
+    singular_band: float = 0.0
 
 
 @dataclass(frozen=True)
@@ -166,6 +171,12 @@ class Task:
     inputs: tuple[str, ...] = ()
     #: Run-time parameters (``runtime = [...]``), a subset of :data:`RUNTIME_GROUPS` in that order.
     runtime: tuple[str, ...] = ()
+    #: ``approach_speed = V`` (end_effector: m/s, joint_angle: rad/s): the feedback ``k e`` of the servo
+    #: constraint becomes ``k e / sqrt(1 + (k |e| / V)^2)``, bounded by V far from the path; None: eq. (58)/(48).
+    approach_speed: float | None = None
+    #: ``approach_acceleration = a`` (m/s^2, rad/s^2): the violation's feedback ``C1 z`` of the slow law becomes
+    #: ``C1 z / sqrt(1 + (|C1 z| / a)^2)``; None: eq. (43) as published.
+    approach_acceleration: float | None = None
 
     @property
     def n_r(self) -> int:
@@ -418,6 +429,12 @@ def from_dict(data: dict, source: str = "<dict>", base: str | Path | None = None
         if not isinstance(table, dict):
             raise ConfigError(where, "must be a table")
         tasks[name] = _task(name, table, arm.n, where, spatial=arm.spatial)
+    if pinv.singular_damping:
+        for name, task in tasks.items():
+            rows = task.m - (1 if task.tool_axis is not None else 0)  # a tool axis's rows lose one (law.md)
+            if arm.n > rows >= 3:
+                raise ConfigError("pinv.singular_damping", f"acts on tasks of at most 2 rows (their singular "
+                                                           f"values are exact); task.{name} has {rows}")
     loops_table = data.get("loop", {})
     if not isinstance(loops_table, dict):
         raise ConfigError("loop", "must be a table of [loop.NAME] tables")
@@ -715,7 +732,7 @@ def _torque_limit(value, n: int, counted: str = "arm.mass has") -> tuple[float, 
 def _pinv(table) -> PinvOptions:
     if not isinstance(table, dict):
         raise ConfigError("pinv", "must be a table")
-    _check_keys(table, {"method", "rcond", "damping", "sweeps"}, "pinv")
+    _check_keys(table, {"method", "rcond", "damping", "sweeps", "singular_damping", "singular_band"}, "pinv")
     method = table.get("method", "svd")
     if method not in PINV_METHODS:
         raise ConfigError("pinv.method", _unknown(str(method), PINV_METHODS, "method"))
@@ -728,7 +745,25 @@ def _pinv(table) -> PinvOptions:
     sweeps = table.get("sweeps", 0)
     if isinstance(sweeps, bool) or not isinstance(sweeps, int) or not 0 <= sweeps <= 30:
         raise ConfigError("pinv.sweeps", "must be an integer in 0..30 (0 = automatic)")
-    return PinvOptions(method=method, rcond=rcond, damping=damping, sweeps=sweeps)
+    singular = {}
+    if "singular_damping" in table or "singular_band" in table:
+        if method != "svd":
+            key = "singular_damping" if "singular_damping" in table else "singular_band"
+            raise ConfigError(f"pinv.{key}", "damps the svd method near a singularity; "
+                                             "\"damped\" already damps everywhere")
+        lam = _number(table.get("singular_damping", SINGULAR_DAMPING), "pinv.singular_damping")
+        if not 0 < lam <= 1:
+            raise ConfigError("pinv.singular_damping", f"must lie in (0, 1] (a fraction of sigma_max), got {lam:g}")
+        band = _number(table.get("singular_band", SINGULAR_BAND), "pinv.singular_band")
+        if not rcond < band < 1:
+            raise ConfigError("pinv.singular_band", f"must lie in (rcond, 1) (a fraction of sigma_max), got {band:g}")
+        singular = {"singular_damping": lam, "singular_band": band}
+    return PinvOptions(method=method, rcond=rcond, damping=damping, sweeps=sweeps, **singular)
+
+
+#: Defaults of ``[pinv] singular_damping`` and ``singular_band`` when only the other one is given.
+SINGULAR_DAMPING = 0.1
+SINGULAR_BAND = 0.15
 
 
 def _gains(table, where: str, needs_k: bool) -> Gains:
@@ -789,7 +824,8 @@ def _task(name: str, table: dict, n: int, where: str, spatial: bool = False) -> 
     if not spatial:
         for key in sorted(optional & set(table)):
             raise ConfigError(f"{where}.{key}", "needs a URDF arm (arm.urdf): a planar arm's tip moves in x and y")
-    _check_keys(table, fields | optional | {"kind", "slow", "fast", "S", "fast_law", "inputs", "runtime"}, where)
+    _check_keys(table, fields | optional | {"kind", "slow", "fast", "S", "fast_law", "inputs", "runtime",
+                                            "approach_speed", "approach_acceleration"}, where)
     for f in sorted(fields):
         if f not in table:
             raise ConfigError(f"{where}.{f}", f"missing (a {kind} task needs {', '.join(sorted(fields))})")
@@ -829,7 +865,30 @@ def _task(name: str, table: dict, n: int, where: str, spatial: bool = False) -> 
         kw["c"] = c
     if "S" in table:
         kw["S"] = _expr_list(table["S"], f"{where}.S", state, n)
+    if "approach_speed" in table:
+        kw["approach_speed"] = _approach_speed(table["approach_speed"], f"{where}.approach_speed", kind)
+    if "approach_acceleration" in table:
+        kw["approach_acceleration"] = _approach_speed(table["approach_acceleration"],
+                                                      f"{where}.approach_acceleration", kind, per_second=True)
     return Task(name=name, kind=kind, slow=slow, fast=fast, fast_law=fast_law, inputs=inputs, runtime=runtime, **kw)
+
+
+#: Task kinds whose servo constraint has a feedback ``k e`` that ``approach_speed`` bounds, with its unit.
+APPROACH_KINDS = {"end_effector": "m/s", "joint_angle": "rad/s"}
+
+
+def _approach_speed(value, where: str, kind: str, per_second: bool = False) -> float:
+    """``approach_speed = V`` (or ``approach_acceleration``, ``per_second``): a positive number, on a task
+    whose constraint has a feedback ``k e``."""
+    if kind not in APPROACH_KINDS:
+        raise ConfigError(where, f"a {kind} task has no feedback k e to bound (only "
+                                 f"{' and '.join(APPROACH_KINDS)} tasks take it)")
+    speed = _number(value, where)
+    if not speed > 0:
+        unit = APPROACH_KINDS[kind] + ("^2" if per_second else "")
+        raise ConfigError(where, f"must be a positive {'acceleration' if per_second else 'speed'} in {unit}, "
+                                 f"got {speed:g}")
+    return speed
 
 
 def _tool_axis(table: dict, where: str, time: set[str]) -> dict:

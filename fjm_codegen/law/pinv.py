@@ -209,6 +209,26 @@ def _scaled(X: ca.SX) -> tuple[ca.SX, ca.SX]:
     return X / sigma, sigma
 
 
+def _weights(s2: list, s2max, cut, sigma, options: PinvOptions) -> list:
+    """``f(sigma_k^2) / sigma`` of the ``svd`` method for the squared column norms ``s2`` (of ``X / sigma``).
+
+    Moore-Penrose: ``1 / s`` where ``s > cut``, else 0. With ``singular_damping`` (``lambda0``) and
+    ``singular_band`` (``beta``), ``1 / (s + lambda^2)`` with ``lambda^2 = lambda0^2 s_max (1 - s / (beta^2
+    s_max))^2`` below the band's edge ``s < beta^2 s_max`` and 0 above it (zero with its slope at the edge):
+    the singular values of ``sigma_k >= beta sigma_max`` are inverted exactly. No denominator can be zero.
+    """
+    if not options.singular_damping:
+        return [(s > cut) / ((s + (s <= cut)) * sigma) for s in s2]
+    edge = options.singular_band * options.singular_band * s2max
+    lam2_0 = options.singular_damping * options.singular_damping * s2max
+    out = []
+    for s in s2:
+        gap = 1 - s / (edge + (edge == 0))
+        lam2 = lam2_0 * gap * gap * (s < edge)
+        out.append((s > cut) / ((s + lam2 + (s <= cut)) * sigma))
+    return out
+
+
 def constant_pseudo_inverse(Phi: np.ndarray, options: PinvOptions) -> np.ndarray:
     """The pseudo-inverse of a constant matrix, in numbers, with the semantics of :func:`pseudo_inverse`.
 
@@ -216,6 +236,14 @@ def constant_pseudo_inverse(Phi: np.ndarray, options: PinvOptions) -> np.ndarray
     (to rounding) at a cost that grows as n^3 per sweep at build time.
     """
     Phi = np.asarray(Phi, dtype=float)
+    if options.method == "svd" and options.singular_damping:
+        U, sv, Vt = np.linalg.svd(Phi, full_matrices=False)
+        top = sv[0] if sv.size else 0.0
+        kept = sv > options.rcond * top
+        edge = options.singular_band * top
+        lam = options.singular_damping * top * np.clip(1 - (sv / edge) ** 2, 0, None) if top else 0 * sv
+        inv = np.where(kept, sv / np.where(kept, sv * sv + lam * lam, 1.0), 0.0)
+        return (Vt.T * inv) @ U.T
     if options.method == "svd":
         return np.linalg.pinv(Phi, rcond=options.rcond)
     if options.method == "damped":
@@ -314,7 +342,7 @@ def pinv_apply(Phi: ca.SX, Y: ca.SX, options: PinvOptions, frozen: list | None =
             col = [sum(coef[k] * W[r][k] for k in range(m)) for r in range(rows)]
             cols.append(ca.vertcat(*_apply_q(reflections, col, n)))
         return ca.horzcat(*cols)
-    weight = [(s > cut) / ((s + (s <= cut)) * sigma) for s in s2]
+    weight = _weights(s2, s2max, cut, sigma, options)
     cols = []
     for c in range(Y.shape[1]):
         # coefficients weight_k v_k^T y, then sum_k coef_k w_k
@@ -367,7 +395,7 @@ def pseudo_inverse(Phi: ca.SX, options: PinvOptions) -> ca.SX:
             s2max = ca.fmax(s2max, s)
         cut = options.rcond * options.rcond * s2max
         # 1/s where s > cut, else 0; the denominator is never zero
-        weight = [(s > cut) / ((s + (s <= cut)) * sigma) for s in s2]
+        weight = _weights(s2, s2max, cut, sigma, options)
     elif options.method == "damped":
         # sigma w / (sigma^2 s + lambda^2), without forming sigma^2
         lam2 = options.damping * options.damping

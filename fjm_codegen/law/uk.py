@@ -230,6 +230,15 @@ def rigid_mass_matrix(model: ArmModel) -> ca.SX:
 CUTOFF_MARGIN = 0.5
 
 
+def violation_feedback(c1, z: ca.SX, acceleration: float | None) -> ca.SX:
+    """The slow law's feedback on the violation: ``C1 z`` (eq. 43), or with ``approach_acceleration = a``
+    ``C1 z / sqrt(1 + (|C1 z| / a)^2)``: the same to first order near ``z = 0``, never longer than ``a``."""
+    c1z = c1 * z
+    if acceleration is None:
+        return c1z
+    return c1z / ca.sqrt(1 + ca.dot(c1z, c1z) / (float(acceleration) ** 2))
+
+
 def invertible_task_matrix(A: ca.SX, model: ArmModel, pinv: PinvOptions) -> ca.DM | None:
     """``A^-1`` when ``pinv(A M^-1 B)`` is ``B^-1 M A^-1`` at every state, else ``None``.
 
@@ -261,6 +270,8 @@ def invertible_task_matrix(A: ca.SX, model: ArmModel, pinv: PinvOptions) -> ca.D
         return None
     if cond_a * cond_b * lam_max / lam_min > CUTOFF_MARGIN / pinv.rcond:
         return None
+    if pinv.singular_damping and cond_a * cond_b * lam_max / lam_min >= 1 / pinv.singular_band:
+        return None  # the damping near a singularity could act: only the general path has it
     return ca.DM(np.linalg.inv(A_num))
 
 
@@ -299,11 +310,15 @@ def build_law(model: ArmModel, task: Task, pinv: PinvOptions) -> LawBuild:
         # A constant, square and invertible: Phi is invertible at every state, with a condition
         # number below 1 / rcond, so pinv(Phi) = B^-1 M A^-1 and S drops out (no null space).
         B_inv = ca.DM(np.linalg.inv(model.B))
-        qdd_s = ca.mtimes(A_inv, con.b + c1_s * con.phi)  # the constraint's acceleration, A q'' = b + C1 z
+        c1z = violation_feedback(c1_s, con.phi, task.approach_acceleration)
+        qdd_s = ca.mtimes(A_inv, con.b + c1z)  # the constraint's acceleration, A q'' = b + C1 z
         # M q'' + h = J q'' + (D q'' + C q' + G) + F(q'), the rigid part by the recursive form
         u_s_uk = ca.mtimes(B_inv, ca.mtimes(J, qdd_s) + rigid_torque(model, qdd_s)
                            + (0 if friction_s is None else friction_s))
-        tau_s = c1_s * ca.mtimes(B_inv, ca.mtimes(M, ca.mtimes(A_inv, con.phi)))
+        if task.approach_acceleration is None:
+            tau_s = c1_s * ca.mtimes(B_inv, ca.mtimes(M, ca.mtimes(A_inv, con.phi)))
+        else:
+            tau_s = ca.mtimes(B_inv, ca.mtimes(M, ca.mtimes(A_inv, c1z)))
         tau_n = u_s_uk - tau_s
     else:
         A_c, b_c, phi = con.A, con.b, con.phi
@@ -323,11 +338,18 @@ def build_law(model: ArmModel, task: Task, pinv: PinvOptions) -> LawBuild:
         # the corrected law differentiates the result, which does not depend on the rotations: their
         # cosines and sines are held as symbols through the derivative (pinv_apply), then resolved
         frozen = [] if task.fast_law == "corrected" else None
-        P_w, P_n, P_z = ca.horzsplit(pinv_apply(Phi, ca.horzcat(b_bar + c1_s * phi - Phi_S, b_bar - Phi_S, phi),
-                                                pinv, frozen))
+        if task.approach_acceleration is None:
+            P_w, P_n, P_z = ca.horzsplit(pinv_apply(Phi, ca.horzcat(b_bar + c1_s * phi - Phi_S, b_bar - Phi_S,
+                                                                    phi), pinv, frozen))
+            tau_s = c1_s * P_z
+        else:  # C1 z bounded (docs/law.md, "Approach from far off the path")
+            c1z = violation_feedback(c1_s, con.phi, task.approach_acceleration)  # |z| over all the task's rows
+            if con.range_basis is not None:
+                c1z = ca.mtimes(con.range_basis.T, c1z)
+            P_w, P_n, tau_s = ca.horzsplit(pinv_apply(Phi, ca.horzcat(b_bar + c1z - Phi_S, b_bar - Phi_S, c1z),
+                                                      pinv, frozen))
         u_s_uk = con.S + P_w
         tau_n = con.S + P_n
-        tau_s = c1_s * P_z
         qdd_s = factor.solve(ca.mtimes(B, u_s_uk) - h_s)  # slow-system acceleration (the U-K one)
 
     # ---- lumped disturbances (docs/real_loop.md, "Disturbance estimation"): on the slow manifold

@@ -14,6 +14,12 @@ A task with run-time inputs (``inputs = ["px", ...]``) gets the symbol vector
 ``r = [px, px', px'', ...]``; ``d/dt`` is then the total derivative
 ``d/dt = d/dt|_r + (d/dr) r'`` with ``r' = [px', px'', 0, ...]`` (the signal's
 jerk is not an input), again by AD (:func:`total_time_derivative`).
+
+With ``approach_speed = V`` an end-effector or joint-angle task's feedback
+``k e`` (``e = p_d - p`` or ``q_d - q``) becomes the smooth saturation
+:func:`bounded_feedback`, ``k e / sqrt(1 + (k |e| / V)^2)``: the same to first
+order near the path, never faster than ``V`` far from it. It is part of ``c``,
+so ``b`` follows by the same AD.
 """
 
 from __future__ import annotations
@@ -60,6 +66,20 @@ def total_time_derivative(expr: ca.SX, t: ca.SX, r: ca.SX | None = None) -> ca.S
     if r is not None and r.numel():
         out = out + ca.jtimes(expr, r, reference_rate(r))
     return out
+
+
+def bounded_feedback(k, e: ca.SX, speed: float | None) -> ca.SX:
+    """The servo constraint's feedback on the error ``e``: ``k e``, or with ``speed = V``
+    ``k e / sqrt(1 + (k |e| / V)^2)`` (``|e|`` the Euclidean norm of ``e``).
+
+    The saturation keeps the direction of ``e``; its length ``k |e| / sqrt(1 + (k |e| / V)^2)`` is
+    below both ``k |e|`` and ``V``, and ``k e (1 - (k |e| / V)^2 / 2 + ...)`` near ``e = 0``. It is
+    smooth everywhere (the root's argument is at least 1), so ``b`` takes its derivatives by AD.
+    """
+    if speed is None:
+        return k * e
+    ke = k * e
+    return ke / ca.sqrt(1 + ca.dot(ke, ke) / (float(speed) ** 2))
 
 
 def tip_quantities(model: ArmModel, task: Task, q: ca.SX | None = None) -> ca.SX:
@@ -144,14 +164,25 @@ def servo_constraint(task: Task, model: ArmModel, t: ca.SX, k: ca.SX, r: ca.SX |
     if task.kind == "joint_angle":  # (q' - q_d') + k (q - q_d) = 0, eq. (48)
         q_d = sx(task.q_d)
         A1 = ca.SX.eye(n)
-        c = total_time_derivative(q_d, t, r) - k * (q - q_d)
+        if task.approach_speed is None:
+            c = total_time_derivative(q_d, t, r) - k * (q - q_d)
+        else:  # the feedback bounded by approach_speed (rad/s)
+            c = total_time_derivative(q_d, t, r) + bounded_feedback(k, q_d - q, task.approach_speed)
     elif task.kind == "joint_velocity":  # q' = q_d', eq. (55)
         A1 = ca.SX.eye(n)
         c = sx(task.dq_d)
     elif task.kind == "end_effector":  # p' = p_d' + k (p_d - p), eq. (58)
         p = tip_quantities(model, task)
         p_d = sx(task.position_d + task.axis_d)
-        c = total_time_derivative(p_d, t, r) + k * (p_d - p)
+        if task.approach_speed is None:
+            c = total_time_derivative(p_d, t, r) + k * (p_d - p)
+        else:  # the tip's feedback bounded by approach_speed (m/s); a tool axis's rows keep k e
+            rows = len(task.position_d)
+            e = p_d - p
+            feedback = bounded_feedback(k, e[:rows], task.approach_speed)
+            if e.numel() > rows:
+                feedback = ca.vertcat(feedback, k * e[rows:])
+            c = total_time_derivative(p_d, t, r) + feedback
         motion = getattr(model, "tip", None)
         if motion is not None:  # a URDF arm: J, J q' and J' q' from the kinematic recursion, O(n)
             A1, A1_dq, A1_rate = tip_rates(model, task, motion)
