@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+import math
 from pathlib import Path
 
 from fjm_codegen.cli.common import grid_scenario, values_may_be_negative
@@ -67,6 +68,13 @@ for both fast laws unless --fast-law is given. Every stage
 runs its controllers x plants as one batch on --workers threads, or on a Dask
 cluster with --scheduler tcp://HOST:PORT. The config written to --out has the
 task's gains and [loop.NAME] disturbance_bandwidth replaced.
+Start-up shaping (unless --no-start-shaping): every candidate runs, and the
+config written gets, the task's approach_speed (default 1 m/s) and
+approach_acceleration (default 10 m/s^2) and [pinv] singular_damping 0.1
+below singular_band 0.15 (the task's and [pinv]'s own values where set), so
+that a start far off the path or at a singular pose costs no torque burst
+(docs/law.md). --torque-bound N_M makes a controller whose commanded torque
+exceeds N_M anywhere in any run infeasible.
 CSV columns of a robust --log: k, c1, k_fast, c1_fast, fast_law, bandwidth (Hz), cost
 (the percentile's steady error, m; empty if infeasible), percentile_error,
 median, worst (m), peak_torque (N m), saturation_time (s), the largest over
@@ -130,6 +138,8 @@ def cmd_tune(args) -> int:
         return _robust(args, cfg, task, loop, plant, source)
     if args.no_delay_cases or args.delay_plants != 1 or args.delay_error is not None:
         raise UsageError("--delay-plants/--delay-error/--no-delay-cases: only with --monte-carlo N (robust tuning)")
+    if args.torque_bound is not None or args.no_start_shaping:
+        raise UsageError("--torque-bound/--no-start-shaping: only with --monte-carlo N (robust tuning)")
     for option in ("uncertainty", "percentile", "scheduler", "bandwidth_bounds", "seed"):
         if getattr(args, option) is not None:
             raise UsageError(f"--{option.replace('_', '-')}: only with --monte-carlo N (robust tuning)")
@@ -178,6 +188,7 @@ def _robust(args, cfg, task, loop, plant, source) -> int:
         DELAY_ERROR,
         ROBUST_HORIZON,
         RobustSearch,
+        StartShaping,
         robust_config_text,
         robust_tune,
     )
@@ -194,6 +205,9 @@ def _robust(args, cfg, task, loop, plant, source) -> int:
                          "steady error; leave them out")
     uncertainty = uncertainty_of(args, cfg)
     horizon = args.horizon if args.horizon is not None else ROBUST_HORIZON
+    if args.torque_bound is not None and not (math.isfinite(args.torque_bound) and args.torque_bound > 0):
+        raise UsageError(f"--torque-bound: must be a positive number of N m, got {args.torque_bound:g}")
+    start = None if args.no_start_shaping else StartShaping.of(cfg.task(task), cfg.pinv)
     try:
         scenario = grid_scenario(cfg, task, horizon=horizon, fast=_fast(args, cfg, task), step=args.step, loop=loop)
         search = RobustSearch(
@@ -209,7 +223,8 @@ def _robust(args, cfg, task, loop, plant, source) -> int:
             max_saturation=args.max_saturation, workers=args.workers, scheduler=args.scheduler,
             progress=not args.quiet, search_fast_law=args.fast_law is None,
             delay_cases=() if args.no_delay_cases else None, delay_plants=args.delay_plants,
-            delay_error=DELAY_ERROR if args.delay_error is None else args.delay_error)
+            delay_error=DELAY_ERROR if args.delay_error is None else args.delay_error,
+            torque_bound=args.torque_bound, start=start)
         result = robust_tune(scenario, uncertainty, search)
     except (TuneError, GridError) as exc:
         raise UsageError(str(exc)) from None
@@ -271,6 +286,12 @@ def register(subparsers, common) -> None:
                    help="robust: largest steady error of a delay case, in the task's units (default: 1e-4)")
     p.add_argument("--no-delay-cases", action="store_true",
                    help="robust: do not judge the controllers with the true delay off the built one")
+    p.add_argument("--torque-bound", type=float, default=None, metavar="N_M",
+                   help="robust: reject a controller whose commanded torque exceeds N_M on any plant or delay case, "
+                        "over the whole run (default: not judged)")
+    p.add_argument("--no-start-shaping", action="store_true",
+                   help="robust: tune the task's law as configured, without the approach speed, acceleration and "
+                        "the damping near a singularity that are otherwise added (see below)")
     p.add_argument("--scheduler", help="robust: Dask scheduler address (tcp://HOST:PORT); default: run locally")
     p.add_argument("--out", default="tuned.toml", help="config to write (default: tuned.toml)")
     p.add_argument("--log", default=None, help="write every evaluation as CSV (columns below)")

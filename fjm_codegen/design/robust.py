@@ -12,6 +12,7 @@ from __future__ import annotations
 import csv
 import math
 import tomllib
+import dataclasses
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -38,9 +39,48 @@ ROBUST_HORIZON = 10.0
 BANDWIDTH_FACTORS = (0.5, 8.0)
 #: Default largest steady error (m) of a delay case (:attr:`RobustSearch.delay_error`).
 DELAY_ERROR = 1e-4
+#: Defaults of the start-up shaping the robust tuner puts into the task and ``[pinv]`` (:class:`StartShaping`).
+APPROACH_SPEED = 1.0
+APPROACH_ACCELERATION = 10.0
 #: Nelder-Mead's cost of a controller that only the delay cases' error bound rejects: this plus how far
 #: beyond the bound it is (feasible costs, steady errors, lie far below it).
 PENALTY = 1e3
+
+
+@dataclass(frozen=True)
+class StartShaping:
+    """How the tuned controller leaves a start far off the path: the task's ``approach_speed`` and
+    ``approach_acceleration`` and ``[pinv] singular_damping`` below ``singular_band`` (docs/law.md, "Approach
+    from far off the path"), for every candidate and in the config written."""
+
+    approach_speed: float = APPROACH_SPEED
+    approach_acceleration: float = APPROACH_ACCELERATION
+    singular_damping: float = 0.1
+    singular_band: float = 0.15
+
+    @classmethod
+    def of(cls, task, pinv) -> "StartShaping":
+        """The task's and ``[pinv]``'s own values where configured, the defaults elsewhere."""
+        from fjm_codegen.config.schema import SINGULAR_BAND, SINGULAR_DAMPING
+
+        return cls(approach_speed=task.approach_speed or APPROACH_SPEED,
+                   approach_acceleration=task.approach_acceleration or APPROACH_ACCELERATION,
+                   singular_damping=pinv.singular_damping or SINGULAR_DAMPING,
+                   singular_band=pinv.singular_band or SINGULAR_BAND)
+
+    def apply(self, config, task: str):
+        """``config`` with this shaping in ``task`` and ``[pinv]``."""
+        import dataclasses
+
+        t = dataclasses.replace(config.task(task), approach_speed=self.approach_speed,
+                                approach_acceleration=self.approach_acceleration)
+        pinv = dataclasses.replace(config.pinv, singular_damping=self.singular_damping,
+                                   singular_band=self.singular_band)
+        return dataclasses.replace(config, tasks={**config.tasks, task: t}, pinv=pinv)
+
+    def describe(self, unit: str = "m") -> str:
+        return (f"approach speed {self.approach_speed:g} {unit}/s, acceleration {self.approach_acceleration:g} "
+                f"{unit}/s^2, damping {self.singular_damping:g} below {self.singular_band:g} sigma_max")
 
 
 @dataclass(frozen=True)
@@ -99,6 +139,9 @@ class RobustResult:
     delay_cases: tuple[tuple[int, bool], ...] = ()
     delay_plants: int = 0
     delay_built: int = 0  # the delay (samples) the controller is built for
+    #: the start-up shaping every candidate ran with and the config gets (None: the task's law as configured)
+    start: StartShaping | None = None
+    torque_bound: float | None = None  # the largest peak torque (N m) a feasible controller had
 
     def edges(self) -> list[str]:
         """Notes on tuned values that lie on an edge of their range (within 1 %): the best may lie beyond."""
@@ -156,6 +199,9 @@ class RobustResult:
             f"{nominal['error_steady']:.3g} m, peak torque {nominal['peak_torque']:.4g} N m "
             f"({nominal['peak_torque_after']:.4g} N m after the start-up transient)",
             *([self.delay_text()] if self.delay_cases else []),
+            *([f"{'start':>10}: {self.start.describe()}"] if self.start is not None else []),
+            *([f"{'torque':>10}: every run's peak torque at most {self.torque_bound:g} N m"]
+              if self.torque_bound is not None else []),
             *(f"note: {note}: the best may lie beyond it" for note in self.edges()),
         ])
 
@@ -171,8 +217,10 @@ class _RobustProblem:
     """Evaluates controllers over the ensemble; one compiled loop per disturbance bandwidth."""
 
     def __init__(self, scenario: Scenario, plants, percentile: float, max_saturation: float, workers: int,
-                 scheduler, progress: bool, delay_cases=(), delay_plants: int = 0, delay_error: float | None = None):
+                 scheduler, progress: bool, delay_cases=(), delay_plants: int = 0, delay_error: float | None = None,
+                 torque_bound: float | None = None):
         self.base, self.plants, self.q = scenario, plants, percentile
+        self.torque_bound = torque_bound
         self.delay_cases, self.delay_plants, self.delay_error = tuple(delay_cases), delay_plants, delay_error
         self.law = scenario.config.task(scenario.task).fast_law
         self.max_sat, self.workers, self.scheduler = max_saturation, workers, scheduler
@@ -232,12 +280,16 @@ class _RobustProblem:
                 reason = f"error status on {int(np.sum(rows[:, _I['bad_status']] > 0))} of {count} plants"
             elif sat > self.max_sat:
                 reason = f"at the torque limit for {sat:.3g} s > {self.max_sat:g} s"
+            peak = float(np.max(rows[:, _I["peak_torque"]]))
+            violation = math.inf if reason else 0.0
+            if not reason and self.torque_bound is not None and peak > self.torque_bound:
+                # graded, as the delay cases' error bound: the search can walk down the peak
+                reason, violation = f"peak torque {peak:.4g} N m > {self.torque_bound:g} N m", peak / self.torque_bound
             finite = np.where(np.isfinite(err), err, np.inf)
             q = float(np.percentile(finite, self.q)) if np.all(np.isfinite(finite)) else math.inf
             out.append(RobustEvaluation(*map(float, g), bandwidth, math.inf if reason else q, q,
-                                        float(np.median(finite)), float(np.max(finite)),
-                                        float(np.max(rows[:, _I["peak_torque"]])), sat, not reason, reason,
-                                        self.law, violation=math.inf if reason else 0.0))
+                                        float(np.median(finite)), float(np.max(finite)), peak, sat, not reason,
+                                        reason, self.law, violation=violation))
         out = self._delays(spec, points, out)
         self.history += out
         return out
@@ -261,6 +313,7 @@ class _RobustProblem:
         if count:
             groups.append((self.plants.theta[:count], self.plants.seeds[:count], self.plants.encoder_noise))
         worst = np.zeros(m)
+        peaks = np.array([out[i].peak_torque for i in alive], dtype=float)
         reasons = [""] * m
         graded = [True] * m  # rejected, if at all, by the steady-error bound alone
         for delay, jitter in self.delay_cases:
@@ -277,6 +330,7 @@ class _RobustProblem:
                     rows, div = metrics[j * k:(j + 1) * k], diverged[j * k:(j + 1) * k]
                     err = np.where(div, np.inf, rows[:, _I["error_steady"]])
                     worst[j] = max(worst[j], float(np.max(err)))
+                    peaks[j] = max(peaks[j], float(np.max(rows[:, _I["peak_torque"]])))
                     if reasons[j]:
                         continue
                     verdicts = [classify(dict(zip(METRICS, r)), self.base.horizon, *self._judge) for r in rows]
@@ -287,11 +341,15 @@ class _RobustProblem:
                         reasons[j], graded[j] = f"{label}: error status", False
                     elif self.delay_error is not None and np.max(err) > self.delay_error:
                         reasons[j] = f"{label}: steady error {np.max(err):.3g} > {self.delay_error:g}"
+                    elif self.torque_bound is not None and peaks[j] > self.torque_bound:
+                        reasons[j] = f"{label}: peak torque {peaks[j]:.4g} N m > {self.torque_bound:g} N m"
         out = list(out)
         for j, i in enumerate(alive):
             e = out[i]
-            violation = 0.0 if not reasons[j] else worst[j] / self.delay_error if graded[j] else math.inf
-            out[i] = dataclasses.replace(e, delay_worst=worst[j], feasible=not reasons[j],
+            grades = [worst[j] / self.delay_error if self.delay_error is not None else 0.0,
+                      peaks[j] / self.torque_bound if self.torque_bound is not None else 0.0]
+            violation = 0.0 if not reasons[j] else max(grades) if graded[j] else math.inf
+            out[i] = dataclasses.replace(e, delay_worst=worst[j], peak_torque=float(peaks[j]), feasible=not reasons[j],
                                          cost=math.inf if reasons[j] else e.cost, reason=reasons[j],
                                          violation=violation)
         return out
@@ -341,6 +399,13 @@ class RobustSearch:
     delay_error : float, optional
         Largest steady error (task units: m for an end-effector task) allowed in a delay case; None: the
         verdict alone judges.
+    torque_bound : float, optional
+        Largest commanded torque (N m, any joint, the whole run) on any plant and in any delay case; a
+        candidate above it is infeasible (graded by how far above, so the search can walk down to it).
+        None: not judged.
+    start : StartShaping, optional
+        The start-up shaping every candidate runs with and the written config gets; None: the task as
+        configured.
     """
 
     monte_carlo: int = 20
@@ -361,6 +426,8 @@ class RobustSearch:
     delay_cases: tuple[tuple[int, bool], ...] | None = None
     delay_plants: int = 1
     delay_error: float | None = DELAY_ERROR
+    torque_bound: float | None = None
+    start: StartShaping | None = None
 
 
 def default_delay_cases(delay: int) -> tuple[tuple[int, bool], ...]:
@@ -424,6 +491,8 @@ def robust_tune(scenario: Scenario, uncertainty, search: RobustSearch = RobustSe
         raise TuneError(f"--delay-plants: must be >= 0, got {search.delay_plants}")
     if search.delay_error is not None and not search.delay_error > 0:
         raise TuneError(f"--delay-error: must be > 0, got {search.delay_error:g}")
+    if search.torque_bound is not None and not (math.isfinite(search.torque_bound) and search.torque_bound > 0):
+        raise TuneError(f"--torque-bound: must be a positive number of N m, got {search.torque_bound:g}")
     delay_cases = default_delay_cases(model.delay) if search.delay_cases is None else tuple(search.delay_cases)
     from fjm_codegen.sim.loop import MAX_PLANT_DELAY
 
@@ -438,6 +507,18 @@ def robust_tune(scenario: Scenario, uncertainty, search: RobustSearch = RobustSe
     task_obj = config.task(task)
     if task_obj.kind == "joint_velocity":
         raise TuneError(f"task.{task}: a joint_velocity task has no slow gain k to tune")
+    if search.start is not None:
+        from fjm_codegen.config.schema import APPROACH_KINDS
+
+        if task_obj.kind not in APPROACH_KINDS:
+            raise TuneError(f"task.{task}: a {task_obj.kind} task takes no start-up shaping; give --no-start-shaping")
+        rows = task_obj.m - (1 if task_obj.tool_axis is not None else 0)
+        if config.pinv.method != "svd" or config.arm.n > rows >= 3:
+            raise TuneError(f"task.{task}: the start-up shaping's damping needs [pinv] method = \"svd\" and a task "
+                            f"of at most 2 rows; give --no-start-shaping")
+        config = search.start.apply(config, task)
+        task_obj = config.task(task)
+        scenario = dataclasses.replace(scenario, config=config)
     k_lo, k_hi, c_lo, c_hi = _slow_box(k_bounds, c1_bounds)
     fk_lo, fk_hi, fc_lo, fc_hi = _fast_box(config, model, fast_k_bounds, fast_c1_bounds)
     estimated = getattr(model, "disturbance", "none") != "none"
@@ -457,7 +538,6 @@ def robust_tune(scenario: Scenario, uncertainty, search: RobustSearch = RobustSe
     fast = scenario.fast_default or task_obj.fast
     scenario = scenario.replace(fast=fast)
     plants = sample_plants(uncertainty, monte_carlo, seed)
-    import dataclasses
 
     laws = [task_obj.fast_law] + ([law for law in ("paper", "corrected") if law != task_obj.fast_law]
                                   if search_fast_law else [])
@@ -469,7 +549,8 @@ def robust_tune(scenario: Scenario, uncertainty, search: RobustSearch = RobustSe
         cfg_law = dataclasses.replace(config, tasks={**config.tasks, task: dataclasses.replace(task_obj,
                                                                                                fast_law=law)})
         prob = _RobustProblem(dataclasses.replace(scenario, config=cfg_law), plants, percentile, max_saturation,
-                              workers, scheduler, progress, delay_cases, search.delay_plants, search.delay_error)
+                              workers, scheduler, progress, delay_cases, search.delay_plants, search.delay_error,
+                              search.torque_bound)
         try:
             configured = prob.evaluate([[g.k, g.C1, fast.k, fast.C1]], bw0)[0]
             best = configured
@@ -542,7 +623,8 @@ def robust_tune(scenario: Scenario, uncertainty, search: RobustSearch = RobustSe
                                 Bound("fast k", "--fast-k-bounds", fk_lo, fk_hi),
                                 Bound("fast C1", "--fast-c1-bounds", fc_lo, fc_hi),
                                 *([Bound("bandwidth", "--bandwidth-bounds", b_lo, b_hi)] if estimated else [])),
-                        delay_cases=delay_cases, delay_plants=ran, delay_built=model.delay)
+                        delay_cases=delay_cases, delay_plants=ran, delay_built=model.delay, start=search.start,
+                        torque_bound=search.torque_bound)
 
 
 def robust_config_text(source: str | Path, result: RobustResult) -> str:
@@ -557,6 +639,11 @@ def robust_config_text(source: str | Path, result: RobustResult) -> str:
         updates[f"task.{result.task}"]["fast_law"] = result.fast_law
     if e.bandwidth is not None:
         updates[f"loop.{result.loop}"] = {"disturbance_bandwidth": float(f"{e.bandwidth:.6g}")}
+    if result.start is not None:
+        updates[f"task.{result.task}"].update(approach_speed=result.start.approach_speed,
+                                              approach_acceleration=result.start.approach_acceleration)
+        updates["pinv"] = {"singular_damping": result.start.singular_damping,
+                           "singular_band": result.start.singular_band}
     p = f"p{result.percentile:g}"
     head = [
         f"# Gains of task '{result.task}' and disturbance bandwidth of loop '{result.loop}' tuned by fjm-codegen tune",
