@@ -633,12 +633,12 @@ def robust_config_text(source: str | Path, result: RobustResult) -> str:
 
     text = Path(source).read_text(encoding="utf-8")
     e, c = result.best, result.configured
-    updates = {f"task.{result.task}": {"slow": {"k": float(f"{e.k:.6g}"), "C1": float(f"{e.C1:.6g}")},
-                                       "fast": {"k": float(f"{e.k_fast:.6g}"), "C1": float(f"{e.C1_fast:.6g}")}}}
+    updates = {f"task.{result.task}": {"slow": {"k": float(f"{e.k:.10g}"), "C1": float(f"{e.C1:.10g}")},
+                                       "fast": {"k": float(f"{e.k_fast:.10g}"), "C1": float(f"{e.C1_fast:.10g}")}}}
     if result.fast_law != tomllib.loads(text)["task"][result.task].get("fast_law", "paper"):
         updates[f"task.{result.task}"]["fast_law"] = result.fast_law
     if e.bandwidth is not None:
-        updates[f"loop.{result.loop}"] = {"disturbance_bandwidth": float(f"{e.bandwidth:.6g}")}
+        updates[f"loop.{result.loop}"] = {"disturbance_bandwidth": float(f"{e.bandwidth:.10g}")}
     if result.start is not None:
         updates[f"task.{result.task}"].update(approach_speed=result.start.approach_speed,
                                               approach_acceleration=result.start.approach_acceleration)
