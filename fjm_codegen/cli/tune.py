@@ -73,8 +73,9 @@ config written gets, the task's approach_speed (default 1 m/s) and
 approach_acceleration (default 10 m/s^2) and [pinv] singular_damping 0.1
 below singular_band 0.15 (the task's and [pinv]'s own values where set), so
 that a start far off the path or at a singular pose costs no torque burst
-(docs/law.md). --torque-bound N_M makes a controller whose commanded torque
-exceeds N_M anywhere in any run infeasible.
+(docs/law.md). A controller whose commanded torque exceeds --torque-bound
+N_M anywhere in any run is infeasible (default: 15 % of the smallest
+[arm] torque_limit, 150 N m on the paper's arm; none: not judged).
 CSV columns of a robust --log: k, c1, k_fast, c1_fast, fast_law, bandwidth (Hz), cost
 (the percentile's steady error, m; empty if infeasible), percentile_error,
 median, worst (m), peak_torque (N m), saturation_time (s), the largest over
@@ -179,6 +180,28 @@ def cmd_tune(args) -> int:
 ROBUST_K_BOUNDS = "0.5:500"
 
 
+#: Default --torque-bound of robust tuning, as a fraction of the smallest [arm] torque_limit (150 N m of 1000).
+TORQUE_BOUND_FRACTION = 0.15
+
+
+def _torque_bound(text: str | None, cfg) -> float | None:
+    """``--torque-bound``: N m, ``none`` (not judged), or by default :data:`TORQUE_BOUND_FRACTION` of the
+    smallest torque limit."""
+    from fjm_codegen.cli.common import UsageError
+
+    if text is None:
+        return TORQUE_BOUND_FRACTION * min(cfg.arm.torque_limit)
+    if text.strip().lower() == "none":
+        return None
+    try:
+        value = float(text)
+    except ValueError:
+        raise UsageError(f"--torque-bound: must be a positive number of N m or none, got {text!r}") from None
+    if not (math.isfinite(value) and value > 0):
+        raise UsageError(f"--torque-bound: must be a positive number of N m or none, got {text}")
+    return value
+
+
 def _robust(args, cfg, task, loop, plant, source) -> int:
     """``tune --monte-carlo N``: the robust controller of a loop for an ensemble of plants."""
     from fjm_codegen.cli.common import UsageError, uncertainty_of
@@ -205,8 +228,7 @@ def _robust(args, cfg, task, loop, plant, source) -> int:
                          "steady error; leave them out")
     uncertainty = uncertainty_of(args, cfg)
     horizon = args.horizon if args.horizon is not None else ROBUST_HORIZON
-    if args.torque_bound is not None and not (math.isfinite(args.torque_bound) and args.torque_bound > 0):
-        raise UsageError(f"--torque-bound: must be a positive number of N m, got {args.torque_bound:g}")
+    torque_bound = _torque_bound(args.torque_bound, cfg)
     start = None if args.no_start_shaping else StartShaping.of(cfg.task(task), cfg.pinv)
     try:
         scenario = grid_scenario(cfg, task, horizon=horizon, fast=_fast(args, cfg, task), step=args.step, loop=loop)
@@ -224,7 +246,7 @@ def _robust(args, cfg, task, loop, plant, source) -> int:
             progress=not args.quiet, search_fast_law=args.fast_law is None,
             delay_cases=() if args.no_delay_cases else None, delay_plants=args.delay_plants,
             delay_error=DELAY_ERROR if args.delay_error is None else args.delay_error,
-            torque_bound=args.torque_bound, start=start)
+            torque_bound=torque_bound, start=start)
         result = robust_tune(scenario, uncertainty, search)
     except (TuneError, GridError) as exc:
         raise UsageError(str(exc)) from None
@@ -286,9 +308,10 @@ def register(subparsers, common) -> None:
                    help="robust: largest steady error of a delay case, in the task's units (default: 1e-4)")
     p.add_argument("--no-delay-cases", action="store_true",
                    help="robust: do not judge the controllers with the true delay off the built one")
-    p.add_argument("--torque-bound", type=float, default=None, metavar="N_M",
+    p.add_argument("--torque-bound", default=None, metavar="N_M",
                    help="robust: reject a controller whose commanded torque exceeds N_M on any plant or delay case, "
-                        "over the whole run (default: not judged)")
+                        "over the whole run; none: not judged (default: 15 %% of the smallest torque limit, "
+                        "150 N m on the paper's arm)")
     p.add_argument("--no-start-shaping", action="store_true",
                    help="robust: tune the task's law as configured, without the approach speed, acceleration and "
                         "the damping near a singularity that are otherwise added (see below)")
