@@ -154,6 +154,21 @@ def test_verify_passes_with_the_shaping(tmp_path, capsys):
     assert "PASS ellipse" in capsys.readouterr().out
 
 
+@pytest.mark.parametrize("pinv, inverse", [("", True), (DAMPING, False)])
+def test_verify_passes_on_a_joint_task(pinv, inverse, tmp_path, capsys):
+    """The joint-angle task with both approach keys: on the inverse-dynamics path (A = I, no damping) and, with
+    the damping near a singularity, on the general path; the compiled C against the reference."""
+    cfg = tmp_path / "c.toml"
+    cfg.write_text(edit(angle="approach_speed = 0.5\napproach_acceleration = 3.0\n", pinv=pinv))
+    out = tmp_path / "gen"
+    assert cli.main(["generate", "--config", str(cfg), "--task", "angle", "--out", str(out)]) == 0
+    header = next((out / "angle").glob("*.h")).read_text()
+    assert ("the slow law is inverse dynamics" in header) == inverse
+    assert "approach speed 0.5 rad/s" in header and "approach acceleration 3 rad/s^2" in header
+    assert cli.main(["verify", "--config", str(cfg), "--task", "angle", "--dir", str(out), "--samples", "2000"]) == 0
+    assert "PASS angle" in capsys.readouterr().out
+
+
 # ---------------------------------------------------------------- the compiled controller from the hanging start
 
 
