@@ -78,8 +78,8 @@ N_M anywhere in any run is infeasible (default: 15 % of the smallest
 [arm] torque_limit, 150 N m on the paper's arm; none: not judged).
 CSV columns of a robust --log: k, c1, k_fast, c1_fast, fast_law, bandwidth (Hz), cost
 (the percentile's steady error, m; empty if infeasible), percentile_error,
-median, worst (m), peak_torque (N m), saturation_time (s), the largest over
-the plants; delay_worst (m, the largest steady error of the delay cases,
+median, worst (m), peak_torque (N m, also over the delay cases),
+saturation_time (s), the largest over the plants; delay_worst (m, the largest steady error of the delay cases,
 empty when they did not run); feasible (0/1); reason.
 
 CSV columns (--log): k, c1 (slow gains); k_fast, c1_fast (fast gains);

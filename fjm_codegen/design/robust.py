@@ -10,9 +10,9 @@ nominal tuner (:mod:`fjm_codegen.design.tune`) gives the bounds checks and the r
 from __future__ import annotations
 
 import csv
+import dataclasses
 import math
 import tomllib
-import dataclasses
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -57,6 +57,7 @@ class StartShaping:
     approach_acceleration: float = APPROACH_ACCELERATION
     singular_damping: float = 0.1
     singular_band: float = 0.15
+    unit: str = "m"  # of the task's error: m (end_effector), rad (joint_angle)
 
     @classmethod
     def of(cls, task, pinv) -> "StartShaping":
@@ -66,7 +67,8 @@ class StartShaping:
         return cls(approach_speed=task.approach_speed or APPROACH_SPEED,
                    approach_acceleration=task.approach_acceleration or APPROACH_ACCELERATION,
                    singular_damping=pinv.singular_damping or SINGULAR_DAMPING,
-                   singular_band=pinv.singular_band or SINGULAR_BAND)
+                   singular_band=pinv.singular_band or SINGULAR_BAND,
+                   unit="m" if task.kind == "end_effector" else "rad")
 
     def apply(self, config, task: str):
         """``config`` with this shaping in ``task`` and ``[pinv]``."""
@@ -78,9 +80,11 @@ class StartShaping:
                                    singular_band=self.singular_band)
         return dataclasses.replace(config, tasks={**config.tasks, task: t}, pinv=pinv)
 
-    def describe(self, unit: str = "m") -> str:
-        return (f"approach speed {self.approach_speed:g} {unit}/s, acceleration {self.approach_acceleration:g} "
-                f"{unit}/s^2, damping {self.singular_damping:g} below {self.singular_band:g} sigma_max")
+    def describe(self) -> str:
+        """One line: the four values with their units."""
+        return (f"approach speed {self.approach_speed:g} {self.unit}/s, acceleration "
+                f"{self.approach_acceleration:g} {self.unit}/s^2, damping {self.singular_damping:g} below "
+                f"{self.singular_band:g} sigma_max")
 
 
 @dataclass(frozen=True)
@@ -89,7 +93,8 @@ class RobustEvaluation:
 
     ``cost`` is the ``percentile``-th percentile of the steady error (``error_steady``: the largest task error
     over the second half of each run) over the plants, inf if infeasible; ``worst``, ``median`` are of the same
-    errors; ``peak_torque`` and ``saturation_time`` are the largest over the plants.
+    errors; ``peak_torque`` (the largest commanded torque) and ``saturation_time`` are the largest over the
+    plants, ``peak_torque`` also over the delay cases when they ran.
     """
 
     k: float
@@ -141,7 +146,7 @@ class RobustResult:
     delay_built: int = 0  # the delay (samples) the controller is built for
     #: the start-up shaping every candidate ran with and the config gets (None: the task's law as configured)
     start: StartShaping | None = None
-    torque_bound: float | None = None  # the largest peak torque (N m) a feasible controller had
+    torque_bound: float | None = None  # the largest peak torque (N m) a feasible controller may command
 
     def edges(self) -> list[str]:
         """Notes on tuned values that lie on an edge of their range (within 1 %): the best may lie beyond."""
@@ -159,8 +164,8 @@ class RobustResult:
         """Every evaluation: the gains ``k``, ``c1``, ``k_fast``, ``c1_fast``; ``fast_law``; ``bandwidth`` (Hz,
         empty without
         disturbance estimation); ``cost`` (the percentile's steady error, m; empty if infeasible);
-        ``percentile_error``, ``median``, ``worst`` (steady errors over the plants, m); ``peak_torque`` (N m)
-        and ``saturation_time`` (s), the largest over the plants; ``delay_worst`` (m, the largest steady error of
+        ``percentile_error``, ``median``, ``worst`` (steady errors over the plants, m); ``peak_torque`` (N m,
+        also over the delay cases) and ``saturation_time`` (s), the largest over the plants; ``delay_worst`` (m, the largest steady error of
         the delay cases; empty when none ran); ``feasible`` (0/1); ``reason``."""
         path = Path(path)
         with path.open("w", newline="") as fh:
@@ -349,9 +354,9 @@ class _RobustProblem:
             grades = [worst[j] / self.delay_error if self.delay_error is not None else 0.0,
                       peaks[j] / self.torque_bound if self.torque_bound is not None else 0.0]
             violation = 0.0 if not reasons[j] else max(grades) if graded[j] else math.inf
-            out[i] = dataclasses.replace(e, delay_worst=worst[j], peak_torque=float(peaks[j]), feasible=not reasons[j],
-                                         cost=math.inf if reasons[j] else e.cost, reason=reasons[j],
-                                         violation=violation)
+            out[i] = dataclasses.replace(e, delay_worst=worst[j], peak_torque=float(peaks[j]),
+                                         feasible=not reasons[j], cost=math.inf if reasons[j] else e.cost,
+                                         reason=reasons[j], violation=violation)
         return out
 
 
