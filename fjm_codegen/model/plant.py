@@ -18,6 +18,7 @@ report all draw from it, driven by an
 
 from __future__ import annotations
 
+import functools
 from dataclasses import dataclass, replace
 
 import casadi as ca
@@ -59,6 +60,29 @@ def full_theta(theta, n: int) -> np.ndarray:
     return theta
 
 
+@functools.lru_cache(maxsize=16)
+def _rigid_terms(arm: Arm, payload: bool) -> ca.Function:
+    """``(q, dq, theta[, payload]) -> (D, C q', G)`` of ``arm`` with its rigid-body parameters scaled by ``theta``.
+
+    Derived once per arm (and payload option) and shared by every plant Function built from it.
+    """
+    n = arm.n
+    theta = ca.SX.sym("theta", len(UNCERTAIN) * n)
+    scale = {name: [theta[j * n + i] for i in range(n)] for j, name in enumerate(UNCERTAIN)}
+    load = ca.SX.sym("payload", 3) if payload else None
+    if arm.spatial:  # each joint's carried mass, centre-of-mass offset and inertia tensor
+        from fjm_codegen.model.spatial import derive as derive_spatial
+
+        model = derive_spatial(arm, scale=scale)
+    else:
+        scaled = replace(arm, **{name: tuple(getattr(arm, name)[i] * scale[name][i] for i in range(n))
+                                 for name in ("mass", "com", "inertia")})
+        model = derive(scaled, load)
+    ins = [model.q, model.dq, theta] + ([load] if payload else [])
+    return ca.Function("rigid", ins, [model.D, ca.mtimes(model.C, model.dq), model.G])
+
+
+@functools.lru_cache(maxsize=32)
 def plant_function(arm: Arm, payload: bool = False, unknown_friction: bool = False,
                    disturbance: bool = False, frozen: bool = False) -> ca.Function:
     """``(x, u, theta[, payload]) -> x'`` for ``x = [q_link, dq_link, q_motor, dq_motor]``.
@@ -93,25 +117,22 @@ def plant_function(arm: Arm, payload: bool = False, unknown_friction: bool = Fal
     at ``x`` itself. With ``x0`` equal to the link part of ``x`` it is the
     plant above; a predictor that holds ``x0`` over a step evaluates the mass
     matrix, its factor and the bias once instead of at every stage.
+
+    Each (arm, options) is derived once per process: later calls return the same Function.
     """
     n = arm.n
     theta = ca.SX.sym("theta", theta_size(n, unknown_friction))
     scale = {name: [theta[j * n + i] for i in range(n)] for j, name in enumerate(UNCERTAIN)}
     load = ca.SX.sym("payload", 3) if payload else None
-    if arm.spatial:  # each joint's carried mass, centre-of-mass offset and inertia tensor
-        from fjm_codegen.model.spatial import derive as derive_spatial
-
-        if payload:
-            raise ValueError("a run-time payload needs a planar arm")
-        model = derive_spatial(arm, scale=scale)
-    else:
-        scaled = replace(arm, **{name: tuple(getattr(arm, name)[i] * scale[name][i] for i in range(n))
-                                 for name in ("mass", "com", "inertia")})
-        model = derive(scaled, load)
-    q, dq = model.q, model.dq
+    if arm.spatial and payload:
+        raise ValueError("a run-time payload needs a planar arm")
+    rigid = _rigid_terms(arm, payload)
+    q0, dq0 = ca.SX.sym("q", n), ca.SX.sym("dq", n)
+    D, coriolis, gravity = rigid(q0, dq0, theta[:len(UNCERTAIN) * n], *([load] if payload else []))
+    q, dq = q0, dq0
     x0 = None
-    if frozen:  # the rigid-body terms at x0 = (model.q, model.dq); the state's own link part is new
-        x0 = ca.vertcat(q, dq)
+    if frozen:  # the rigid-body terms at x0 = (q0, dq0); the state's own link part is new
+        x0 = ca.vertcat(q0, dq0)
         q, dq = ca.SX.sym("q_s", n), ca.SX.sym("dq_s", n)
     q_m, dq_m = ca.SX.sym("q_m", n), ca.SX.sym("dq_m", n)
     u = ca.SX.sym("u", n)
@@ -123,10 +144,10 @@ def plant_function(arm: Arm, payload: bool = False, unknown_friction: bool = Fal
     if damping is not None:
         spring = spring + damping
     d = ca.SX.sym("d", 2 * n) if disturbance else None
-    link = spring - ca.mtimes(model.C, model.dq) - model.G
+    link = spring - coriolis - gravity
     if disturbance:
         link, u_in = link + d[:n], u + d[n:]
-    ddq = spd_solve(model.D, link)
+    ddq = spd_solve(D, link)
     friction = motor_friction(arm, dq_m)
     if unknown_friction:
         base = len(UNCERTAIN) * n

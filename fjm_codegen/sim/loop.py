@@ -59,6 +59,7 @@ from pathlib import Path
 import casadi as ca
 import numpy as np
 
+from fjm_codegen.codegen import build_cache
 from fjm_codegen.codegen.emit import (
     EmittedController,
     c_array_names,
@@ -578,16 +579,38 @@ def _compile_and_link(build: Path, engine_source: Path, controller_source: Path 
                       library: Path) -> None:
     """Compile the engine and (if given) the controller as two units, at once, and link ``library``.
 
-    Raises :class:`~fjm_codegen.codegen.harness.CompileError` with the failing command and its messages.
+    A unit whose object is in the build cache (:mod:`fjm_codegen.codegen.build_cache`) is not compiled
+    again. Raises :class:`~fjm_codegen.codegen.harness.CompileError` with the failing command and its messages.
     """
-    cc = [*compiler(), *STRICT_CFLAGS, "-fPIC", f"-I{include_dir}"]
-    jobs = [(cc + ["-O2", "-pthread", "-c", str(engine_source), "-o", str(build / "fjm_loop.o")],
-             build / "fjm_loop.o")]
+    cc = tuple(compiler())
+    base = (*STRICT_CFLAGS, "-fPIC")
+    units = [(base + ("-O2", "-pthread"), engine_source, build / "fjm_loop.o")]
     if controller_source is not None:
-        jobs.append((cc + [CONTROLLER_OPT, "-c", str(controller_source), "-o", str(build / "fjm_controller.o")],
-                     build / "fjm_controller.o"))
-    procs = [(cmd, subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True))
-             for cmd, _ in jobs]
+        units.append((base + (CONTROLLER_OPT,), controller_source, build / "fjm_controller.o"))
+    keys = [build_cache.unit_key(cc, flags, source, include_dir) for flags, source, _ in units]
+    hits = [build_cache.lookup(key, obj) for key, (_, _, obj) in zip(keys, units)]
+    try:
+        _compile_units(cc, include_dir, [u for u, hit in zip(units, hits) if not hit])
+        for key, (_, _, obj), hit in zip(keys, units, hits):
+            if not hit:
+                build_cache.store(key, obj)
+        _link(cc, [obj for _, _, obj in units], library)
+    except CompileError:
+        if not any(hits):
+            raise
+        for key, hit in zip(keys, hits):  # a stored object that does not link: build everything afresh
+            if hit:
+                build_cache.forget(key)
+        _compile_units(cc, include_dir, units)
+        _link(cc, [obj for _, _, obj in units], library)
+
+
+def _compile_units(cc: tuple[str, ...], include_dir: Path, units) -> None:
+    """Compile ``units`` (flags, source, object) at the same time."""
+    procs = []
+    for flags, source, obj in units:
+        cmd = [*cc, *flags, f"-I{include_dir}", "-c", str(source), "-o", str(obj)]
+        procs.append((cmd, subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)))
     failed = []
     for cmd, proc in procs:
         _, err = proc.communicate()
@@ -595,7 +618,10 @@ def _compile_and_link(build: Path, engine_source: Path, controller_source: Path 
             failed.append(f"{' '.join(cmd)}\n{err}")
     if failed:
         raise CompileError("\n".join(failed))
-    cmd = [*compiler(), "-shared", "-pthread", *(str(obj) for _, obj in jobs), "-o", str(library), "-lm"]
+
+
+def _link(cc: tuple[str, ...], objects: list[Path], library: Path) -> None:
+    cmd = [*cc, "-shared", "-pthread", *(str(obj) for obj in objects), "-o", str(library), "-lm"]
     proc = subprocess.run(cmd, capture_output=True, text=True)
     if proc.returncode != 0:
         raise CompileError(f"{' '.join(cmd)}\n{proc.stderr}")
