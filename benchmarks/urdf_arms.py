@@ -11,8 +11,10 @@ Prints, for the URDF arms of ``tests/urdf/`` (and the Franka Panda when the
   emitted C (the machine may be shared: compare ratios, not seconds).
 
 - the wall time of ``fjm-codegen simulate --task circle --loop fci --horizon 10``
-  of the Panda, and the same stages timed one by one in this process (config,
-  law, estimator design, C emission, engine compile, the run).
+  of the Panda: a first run with an empty build cache, the same command again
+  (the engine's objects from the cache) and with the cache off; then the same
+  stages timed one by one in this process (config, law, estimator design, C
+  emission, engine compile, the run).
 
     python3 benchmarks/urdf_arms.py [--states 200] [--no-generate]
     python3 benchmarks/urdf_arms.py --loop-only [--config tuned.toml]   # only the loop's wall time
@@ -26,6 +28,7 @@ from __future__ import annotations
 
 import argparse
 import importlib.util
+import os
 import subprocess
 import sys
 import tempfile
@@ -143,11 +146,18 @@ def loop_wall(config: Path, task: str, loop: str, horizon: float):
     """Wall time of ``fjm-codegen simulate --loop`` as a user runs it, and where it goes, stage by stage."""
     cmd = [sys.executable, "-m", "fjm_codegen", "simulate", "--config", str(config), "--task", task,
            "--loop", loop, "--horizon", f"{horizon:g}"]
-    start = time.perf_counter()
-    done = subprocess.run(cmd, check=True, capture_output=True, text=True)
-    wall = time.perf_counter() - start
+    with tempfile.TemporaryDirectory() as store:
+        walls = {}
+        # a first run (nothing compiled yet: an empty build cache), then the same command again (the cache's objects)
+        for name, cache in (("first run", store), ("second run", store), ("cache off", "off")):
+            start = time.perf_counter()
+            done = subprocess.run(cmd, check=True, capture_output=True, text=True,
+                                  env={**os.environ, "FJM_CODEGEN_CACHE": cache})
+            walls[name] = time.perf_counter() - start
     summary = done.stdout.strip().splitlines()[0] if done.stdout.strip() else ""
-    print(f"panda simulate --task {task} --loop {loop} --horizon {horizon:g}: {wall:.1f} s wall ({summary})")
+    print(f"panda simulate --task {task} --loop {loop} --horizon {horizon:g}: "
+          + ", ".join(f"{name} {sec:.1f} s wall" for name, sec in walls.items())
+          + f" (second / first {walls['second run'] / walls['first run']:.2f}; {summary})")
     # the same stages in this process: config, law + estimator + C, engine compile, the run
     from fjm_codegen.codegen.emit import emit_controller
     from fjm_codegen.law.estimator import design
@@ -170,7 +180,13 @@ def loop_wall(config: Path, task: str, loop: str, horizon: float):
     emitted = emit_controller(law, "double", cfg.source, estimator=estimator)
     stages.append(("emit C", time.perf_counter() - t0))
     t0 = time.perf_counter()
+    saved = os.environ.get("FJM_CODEGEN_CACHE")
+    os.environ["FJM_CODEGEN_CACHE"] = "off"  # the compile itself, not the cache
     eng = Engine(cfg.arm, task_error_function(model, task_obj), source=emitted, task=task)
+    if saved is None:
+        del os.environ["FJM_CODEGEN_CACHE"]
+    else:
+        os.environ["FJM_CODEGEN_CACHE"] = saved
     stages.append((f"compile (controller at {loop_engine.CONTROLLER_OPT}, engine at -O2, in parallel)",
                    time.perf_counter() - t0))
     t0 = time.perf_counter()
