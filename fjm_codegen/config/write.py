@@ -3,8 +3,9 @@
 ``fjm-codegen excite``, ``identify`` (and ``tune``) write the user's config back with a few values
 replaced or a table added. :func:`update_text` does that on the TOML text with :mod:`tomlkit`, which
 keeps every comment, blank line, key order and alignment of the source: a key that is replaced keeps
-its place and its trailing comment, a new key is appended to its table, a new table to the end of
-its parent's tables (or of the file).
+its place and its trailing comment, a new key is put after its table's last key (before the comments
+that end the table and lead into the next one), a new table at the end of its parent's tables (or of
+the file).
 
 ``updates`` maps a table, as a dotted path (``"arm"``, ``"task.excite"``), to the keys to set in it.
 A value may be a number, a string, a list of them, or a dict (written as an inline table, as the
@@ -45,6 +46,23 @@ def _table(doc, path: str):
     return node
 
 
+def _set(table, key: str, value) -> None:
+    """``table[key] = value``; a new key goes after the table's last key, before the comments and blank
+    lines that end it (those introduce what follows in the file, such as the next table)."""
+    body = table.value.body if isinstance(table, Table) else None
+    if key in table or not body:
+        table[key] = value
+        return
+    last = max((i for i, (k, _) in enumerate(body) if k is not None), default=-1)
+    if last == len(body) - 1:
+        table[key] = value
+        return
+    try:
+        table.value._insert_at(last + 1, key, value)
+    except (AttributeError, TypeError, ValueError):  # a tomlkit without it: append, as TOML allows
+        table[key] = value
+
+
 def update_text(text: str, updates: Mapping[str, Mapping[str, object]], header: Iterable[str] = ()) -> str:
     """``text`` (TOML) with the keys of ``updates`` set, and ``header`` comment lines put on top.
 
@@ -56,7 +74,7 @@ def update_text(text: str, updates: Mapping[str, Mapping[str, object]], header: 
         table = _table(doc, path)
         new_table = len(table) == 0
         for key, value in values.items():
-            table[key] = _value(value)
+            _set(table, key, _value(value))
         if new_table and isinstance(table, Table):
             table.add(tomlkit.nl())
     out = tomlkit.dumps(doc)
