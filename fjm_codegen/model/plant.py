@@ -61,7 +61,7 @@ def full_theta(theta, n: int) -> np.ndarray:
 
 
 @functools.lru_cache(maxsize=16)
-def _rigid_terms(arm: Arm, payload: bool) -> ca.Function:
+def rigid_terms(arm: Arm, payload: bool = False) -> ca.Function:
     """``(q, dq, theta[, payload]) -> (D, C q', G)`` of ``arm`` with its rigid-body parameters scaled by ``theta``.
 
     Derived once per arm (and payload option) and shared by every plant Function built from it.
@@ -126,7 +126,7 @@ def plant_function(arm: Arm, payload: bool = False, unknown_friction: bool = Fal
     load = ca.SX.sym("payload", 3) if payload else None
     if arm.spatial and payload:
         raise ValueError("a run-time payload needs a planar arm")
-    rigid = _rigid_terms(arm, payload)
+    rigid = rigid_terms(arm, payload)
     q0, dq0 = ca.SX.sym("q", n), ca.SX.sym("dq", n)
     D, coriolis, gravity = rigid(q0, dq0, theta[:len(UNCERTAIN) * n], *([load] if payload else []))
     q, dq = q0, dq0
