@@ -213,6 +213,12 @@ VELOCITY_MODES = ("measured", "estimated")
 #: ``"none"`` is the controller without them.
 DISTURBANCE_MODES = ("estimated", "none")
 
+#: ``[loop.NAME] disturbance_model``: how the estimator models each disturbance torque between samples.
+#: ``"constant"``: a random walk (its rate is zero to the controller); ``"ramp"``: an integrated random walk
+#: (the estimate also carries the disturbance's rate, so a disturbance that changes steadily, as model error
+#: along a trajectory does, is followed without a lag).
+DISTURBANCE_MODELS = ("constant", "ramp")
+
 #: ``[loop.NAME] predictor``: how the stateful controller's predictor integrates the plant over a period.
 #: ``"rk4"`` evaluates the whole plant at each of RK4's four stages; ``"frozen"`` evaluates the rigid-body
 #: terms (mass matrix, its factor, Coriolis and gravity) once, at the start of each RK4 step, and the elastic
@@ -286,6 +292,8 @@ class LoopModel:
     disturbance: str = "estimated"
     disturbance_bandwidth: float = DISTURBANCE_BANDWIDTH
     predictor: str = "rk4"
+    disturbance_model: str = "constant"
+    estimator_pose: tuple[float, ...] | None = None
 
     def lsb(self, side: str) -> float:
         """Encoder quantum (rad) of ``side`` (``"link"`` or ``"motor"``); 0 when exact."""
@@ -428,7 +436,7 @@ def from_dict(data: dict, source: str = "<dict>", base: str | Path | None = None
             raise ConfigError(where, "loop names must be lower-case identifiers (a-z, 0-9, _)")
         if not isinstance(table, dict):
             raise ConfigError(where, "must be a table")
-        loops[name] = _loop(name, table, where)
+        loops[name] = _loop(name, table, where, arm.n)
     excite = _excite(data["excite"], arm) if "excite" in data else None
     from fjm_codegen.config.uncertainty import UncertaintyError, parse_uncertainty
 
@@ -470,10 +478,10 @@ def _excite(table, arm: Arm) -> ExciteLimits:
 MAX_RATE = 1e6
 
 
-def _loop(name: str, table: dict, where: str) -> LoopModel:
+def _loop(name: str, table: dict, where: str, n_links: int) -> LoopModel:
     _check_keys(table, {"rate", "delay", "link_encoder_bits", "motor_encoder_bits", "velocity", "noise",
                         "torque_resolution", "torque_rate_limit", "seed", "max_rate", "max_coast", "disturbance",
-                        "disturbance_bandwidth", "predictor"}, where)
+                        "disturbance_bandwidth", "predictor", "disturbance_model", "estimator_pose"}, where)
     if "rate" not in table:
         raise ConfigError(f"{where}.rate", "missing (control rate in Hz)")
     rate = _number(table["rate"], f"{where}.rate")
@@ -524,9 +532,20 @@ def _loop(name: str, table: dict, where: str) -> LoopModel:
     predictor = table.get("predictor", "rk4")
     if not isinstance(predictor, str) or predictor not in PREDICTORS:
         raise ConfigError(f"{where}.predictor", f'must be "rk4" or "frozen", got {predictor!r}')
+    disturbance_model = table.get("disturbance_model", "constant")
+    if not isinstance(disturbance_model, str) or disturbance_model not in DISTURBANCE_MODELS:
+        raise ConfigError(f"{where}.disturbance_model", f'must be "constant" or "ramp", got {disturbance_model!r}')
+    if "estimator_pose" in table:
+        pose = table["estimator_pose"]
+        if (not isinstance(pose, list) or len(pose) != n_links
+                or not all(isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v) for v in pose)):
+            raise ConfigError(f"{where}.estimator_pose",
+                              f"must be a list of {n_links} finite link angles (rad), got {pose!r}")
+        optional["estimator_pose"] = tuple(float(v) for v in pose)
     return LoopModel(name=name, rate=rate, delay=delay, link_encoder_bits=link_bits, motor_encoder_bits=motor_bits,
                      velocity=velocity, noise=noise, seed=seed, max_rate=max_rate, max_coast=max_coast,
-                     disturbance=disturbance, disturbance_bandwidth=bandwidth, predictor=predictor, **optional)
+                     disturbance=disturbance, disturbance_bandwidth=bandwidth, predictor=predictor,
+                     disturbance_model=disturbance_model, **optional)
 
 
 # ---------------------------------------------------------------- pieces

@@ -22,7 +22,8 @@ taken at the start of each RK4 step and held over the four stages), and everythi
 CasADi build as the law.
 
 The gain ``L`` is the steady-state Kalman gain of the linearisation of ``Phi``
-at the arm hanging at rest, designed offline (SciPy's discrete algebraic
+at the arm at rest in the pose ``[loop.NAME] estimator_pose`` (link angles;
+default: hanging straight down), designed offline (SciPy's discrete algebraic
 Riccati solver) from:
 
 - measurement noise: the encoders' quantisation ``LSB^2 / 12`` plus the
@@ -135,6 +136,7 @@ class Estimator:
     poles: np.ndarray
     disturbance: bool = False
     disturbance_noise: float = 0.0
+    disturbance_rate: bool = False
 
     @property
     def ny(self) -> int:
@@ -142,8 +144,8 @@ class Estimator:
 
     @property
     def nxe(self) -> int:
-        """Length of the estimated state: 4n, plus 2n disturbance states."""
-        return (6 if self.disturbance else 4) * self.n
+        """Length of the estimated state: 4n, plus 2n disturbance states, plus 2n of their rates."""
+        return state_size(self.n, self.disturbance, self.disturbance_rate)
 
     @property
     def bandwidth(self) -> float:
@@ -158,7 +160,7 @@ class Estimator:
         """The controller's ``Phi`` for ``arm``: :func:`step_function` over one period with this estimator's
         substeps, disturbance states and ``[loop.NAME] predictor``."""
         return step_function(arm, self.period, self.substeps, payload=payload, disturbance=self.disturbance,
-                             predictor=self.loop.predictor)
+                             predictor=self.loop.predictor, disturbance_rate=self.disturbance_rate)
 
     def time_constant(self) -> float:
         """Slowest estimator error time constant (s), from the per-sample poles."""
@@ -166,8 +168,13 @@ class Estimator:
         return math.inf if mag >= 1 else -self.period / math.log(max(mag, 1e-300))
 
 
+def state_size(n: int, disturbance: bool, disturbance_rate: bool = False) -> int:
+    """Entries of the estimate: the plant's 4n, the disturbances' 2n, and with ``disturbance_rate`` their 2n rates."""
+    return (4 + (2 if disturbance else 0) + (2 if disturbance and disturbance_rate else 0)) * n
+
+
 def step_function(arm: Arm, period: float, substeps: int, payload: bool = False,
-                  disturbance: bool = False, predictor: str = "rk4") -> ca.Function:
+                  disturbance: bool = False, predictor: str = "rk4", disturbance_rate: bool = False) -> ca.Function:
     """``(x, a[, payload]) -> x_next``: ``substeps`` RK4 steps over ``period`` of the nominal plant under torque ``a``.
 
     ``payload=True`` adds the input ``payload`` (mass, centre, inertia of a body
@@ -178,20 +185,26 @@ def step_function(arm: Arm, period: float, substeps: int, payload: bool = False,
     and applied in the plant. ``predictor="frozen"`` takes the rigid-body terms
     (mass matrix, its factor, Coriolis and gravity) at the start of each RK4
     step and holds them over its four stages (``plant_function(frozen=True)``).
+    ``disturbance_rate=True`` (with ``disturbance``) makes ``x`` 8n long: the disturbances follow their
+    rates ``d' = x[6n:8n]``, held constant (an integrated random walk), through the RK4 stages.
     """
     n = arm.n
     theta = ca.DM.ones(len(UNCERTAIN) * n)
     a = ca.SX.sym("a", n)
     frozen = predictor == "frozen"
     plant = plant_function(arm, payload=payload, disturbance=disturbance, frozen=frozen)
-    x = ca.SX.sym("x", (6 if disturbance else 4) * n)
+    x = ca.SX.sym("x", state_size(n, disturbance, disturbance_rate))
     load = ca.SX.sym("payload", 3) if payload else None
     extra = [load] if payload else []
     h = period / substeps
     z = x
     for _ in range(substeps):
         start = [z[:2 * n]] if frozen else []
-        if disturbance:
+        if disturbance and disturbance_rate:
+            def f(v, start=start):
+                return ca.vertcat(plant(v[:4 * n], a, theta, *extra, v[4 * n:6 * n], *start), v[6 * n:],
+                                  ca.DM.zeros(2 * n))
+        elif disturbance:
             d = z[4 * n:]
 
             def f(v, d=d, start=start):
@@ -238,11 +251,16 @@ def _design(arm: Arm, loop: LoopModel, torque_noise: float, max_rate: float | No
     T = 1.0 / loop.rate
     substeps = max(1, math.ceil(T / MAX_PREDICT_STEP - 1e-9))
     disturbance = loop.disturbance == "estimated"
-    nxe = (6 if disturbance else 4) * n
-    phi = step_function(arm, T, substeps, disturbance=disturbance, predictor=loop.predictor)
+    rate = disturbance and loop.disturbance_model == "ramp"
+    nxe = state_size(n, disturbance, rate)
+    phi = step_function(arm, T, substeps, disturbance=disturbance, predictor=loop.predictor, disturbance_rate=rate)
     x, a = ca.SX.sym("x", nxe), ca.SX.sym("a", n)
     lin = ca.Function("lin", [x, a], [ca.jacobian(phi(x, a), x), ca.jacobian(phi(x, a), a)])
-    A, Ba = (np.array(m, dtype=float) for m in lin(np.zeros(nxe), np.zeros(n)))
+    # the linearisation: at rest in the loop's estimator_pose (link and motor angles; default hanging)
+    pose = np.zeros(n) if loop.estimator_pose is None else np.asarray(loop.estimator_pose, dtype=float)
+    x_lin = np.zeros(nxe)
+    x_lin[:n], x_lin[2 * n:3 * n] = pose, pose
+    A, Ba = (np.array(m, dtype=float) for m in lin(x_lin, np.zeros(n)))
     measured = tuple(range(n)) + tuple(range(2 * n, 3 * n))
     if loop.velocity == "measured":
         measured += tuple(range(n, 2 * n)) + tuple(range(3 * n, 4 * n))
@@ -254,7 +272,7 @@ def _design(arm: Arm, loop: LoopModel, torque_noise: float, max_rate: float | No
     # a disturbance torque on every link and motor: the motor side enters like the input, the link
     # side through the same period's response to a torque on the links (the input matrix of the link
     # rows, by the symmetry of the spring)
-    G = np.hstack([Ba[:4 * n], _link_input(arm, T, substeps)])
+    G = np.hstack([Ba[:4 * n], _link_input(arm, T, substeps, pose)])
     Q = np.zeros((nxe, nxe))
     Q[:4 * n, :4 * n] = torque_noise ** 2 * T * G @ G.T + 1e-18 * np.eye(4 * n)
 
@@ -263,7 +281,11 @@ def _design(arm: Arm, loop: LoopModel, torque_noise: float, max_rate: float | No
         # SciPy's ordered QZ step can fail on an ill-conditioned pencil at an unlucky q_d; an intensity
         # 0.1 % off is as good a design, and the pencil differs enough to reorder
         Qd = Q.copy()
-        Qd[4 * n:, 4 * n:] = q_d * T * np.eye(nxe - 4 * n)
+        if rate:  # the intensity drives the rates; the disturbances themselves only by their rates
+            Qd[6 * n:, 6 * n:] = q_d * T * np.eye(2 * n)
+            Qd[4 * n:6 * n, 4 * n:6 * n] = 1e-18 * np.eye(2 * n)
+        else:
+            Qd[4 * n:, 4 * n:] = q_d * T * np.eye(nxe - 4 * n)
         P = None
         for attempt in range(3):
             try:
@@ -291,7 +313,7 @@ def _design(arm: Arm, loop: LoopModel, torque_noise: float, max_rate: float | No
         array.setflags(write=False)
     return Estimator(loop=loop, n=n, substeps=substeps, gain=L, measured=measured, max_jump=jump,
                      jump_floor=floor, max_coast=max(1, round(max_coast * loop.rate)), torque_noise=torque_noise,
-                     poles=poles, disturbance=disturbance, disturbance_noise=q_d)
+                     poles=poles, disturbance=disturbance, disturbance_noise=q_d, disturbance_rate=rate)
 
 
 def _dare_doubling(a: np.ndarray, b: np.ndarray, q: np.ndarray, r: np.ndarray, steps: int = 200) -> np.ndarray:
@@ -337,7 +359,7 @@ def disturbance_time_constant(L: np.ndarray, A: np.ndarray, C: np.ndarray, n: in
     np.cumprod(np.broadcast_to(lam, (steps, nxe)), axis=0, out=powers[1:])
     Vinv = np.linalg.inv(V)
     worst = 0
-    for i in range(4 * n, nxe):
+    for i in range(4 * n, 6 * n):  # the disturbances (not their rates, when the estimate carries them)
         coef = Vinv[:, i]
         err = np.real((powers * coef[None, :]) @ V[i, :])  # the error in disturbance i itself
         above = np.nonzero(np.abs(err) > math.exp(-1))[0]
@@ -388,13 +410,14 @@ def _bandwidth_noise(kalman, A, C, n: int, T: float, bandwidth: float) -> float:
     return 10.0 ** hi
 
 
-def _link_input(arm: Arm, T: float, substeps: int) -> np.ndarray:
-    """Response of one period to a torque on the links (at the rest state), 4n x n."""
+def _link_input(arm: Arm, T: float, substeps: int, pose=None) -> np.ndarray:
+    """Response of one period to a torque on the links (at rest in ``pose``, default hanging), 4n x n."""
     n = arm.n
     plant = plant_function(arm)
     theta = ca.DM.ones(len(UNCERTAIN) * n)
     x, w = ca.SX.sym("x", 4 * n), ca.SX.sym("w", n)
-    inv_mass = _inv_mass(arm)
+    pose = np.zeros(n) if pose is None else np.asarray(pose, dtype=float)
+    inv_mass = _inv_mass(arm, pose)
 
     def f(z):
         dz = plant(z, ca.DM.zeros(n), theta)
@@ -403,12 +426,65 @@ def _link_input(arm: Arm, T: float, substeps: int) -> np.ndarray:
 
     z = _rk4(f, x, T / substeps, substeps)
     jac = ca.Function("jw", [x, w], [ca.jacobian(z, w)])
-    return np.array(jac(np.zeros(4 * n), np.zeros(n)), dtype=float)
+    x0 = np.concatenate([pose, np.zeros(n), pose, np.zeros(n)])
+    return np.array(jac(x0, np.zeros(n)), dtype=float)
 
 
-def _inv_mass(arm: Arm) -> ca.DM:
+def _inv_mass(arm: Arm, pose) -> ca.DM:
     from fjm_codegen.model.planar import derive
 
     model = derive(arm)
-    D = ca.Function("D", [model.q], [model.D])(ca.DM.zeros(arm.n))
+    D = ca.Function("D", [model.q], [model.D])(ca.DM(pose))
     return ca.DM(np.linalg.inv(np.array(D, dtype=float)))
+
+
+def error_radius(est: Estimator, arm: Arm, poses) -> np.ndarray:
+    """Spectral radius of the estimator's error dynamics ``(I - L C) A(pose)`` at rest in each of ``poses``.
+
+    ``A(pose)`` is the linearisation of the controller's ``Phi`` at the arm at rest with link and motor angles
+    ``pose`` (rows of n link angles). Below 1 the fixed gain ``L`` is a stable estimator there; the nearer to 1,
+    the slower its slowest error mode (and so the disturbance estimate) at that pose.
+    """
+    n = arm.n
+    phi = est.predictor(arm)
+    x, a = ca.SX.sym("x", est.nxe), ca.SX.sym("a", n)
+    jac = ca.Function("error_jacobian", [x, a], [ca.jacobian(phi(x, a), x)])
+    C = np.zeros((est.ny, est.nxe))
+    C[np.arange(est.ny), est.measured] = 1.0
+    F = np.eye(est.nxe) - est.gain @ C
+    out = []
+    for pose in np.atleast_2d(np.asarray(poses, dtype=float)):
+        x0 = np.zeros(est.nxe)
+        x0[:n], x0[2 * n:3 * n] = pose, pose
+        A = np.array(jac(x0, np.zeros(n)), dtype=float)
+        out.append(float(np.max(np.abs(np.linalg.eigvals(F @ A)))))
+    return np.array(out)
+
+
+def choose_pose(arm: Arm, loop: LoopModel, path, candidates: int = 8) -> tuple[tuple[float, ...], float]:
+    """The ``estimator_pose`` for a task whose link angles run through ``path`` (rows of n angles).
+
+    Each of ``candidates`` poses spread over the path is a design; each is judged by its worst
+    :func:`error_radius` over 24 poses of the path. The design with the smallest worst radius among those
+    that are also stable at the hanging pose (where the runs start; any design if none is) is returned,
+    with that radius.
+    """
+    import dataclasses
+
+    path = np.atleast_2d(np.asarray(path, dtype=float))
+    judged = path[np.linspace(0, len(path) - 1, min(len(path), 24)).astype(int)]
+    picks = path[np.linspace(0, len(path) - 1, min(len(path), candidates)).astype(int)]
+    rest = np.zeros((1, arm.n))
+    scored = []
+    for pose in picks:
+        pose = tuple(float(f"{v:.4g}") for v in pose)
+        try:
+            est = design(arm, dataclasses.replace(loop, estimator_pose=pose))
+        except np.linalg.LinAlgError:
+            continue
+        scored.append((float(error_radius(est, arm, rest)[0]) >= 1.0, float(np.max(error_radius(est, arm, judged))),
+                       pose))
+    if not scored:
+        raise np.linalg.LinAlgError("no pose of the path gives a stable estimator")
+    _, radius, pose = min(scored)
+    return pose, radius

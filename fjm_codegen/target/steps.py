@@ -173,7 +173,7 @@ def reference_steps(config: Config, task: str, real: str, loop: str, x0, t, y, o
         if since > est.max_coast:
             code = 4
         if code == 0:
-            parts = law.parts(t[k] + delay * est.period, z[:4 * n], disturbance=z[4 * n:] if est.disturbance else None)
+            parts = law.parts(t[k] + delay * est.period, z[:4 * n], disturbance=z[4 * n:6 * n] if est.disturbance else None)
             u = parts["u"] if np.all(np.isfinite(parts["u_raw"])) else np.zeros(n)
             code = 0 if np.all(np.isfinite(parts["u_raw"])) else 2
         if code == 0 and since > 0:
@@ -280,7 +280,9 @@ def _render_step_main(emitted: EmittedController, cases: StepCases, host: bool, 
     return template_environment().get_template("firmware_step_main.c.j2").render(
         name=emitted.stem, real=real, n=info.n_links, nx=info.n_state, ny=ny, count=len(rows), reps=reps,
         nxe=info.n_state + (2 * info.n_links if re.search(rf"#define FJM_{emitted.stem.upper()}_DISTURBANCE 1\b",
-                                                             emitted.header) else 0),
+                                                             emitted.header) else 0)
+        + (2 * info.n_links if re.search(rf"#define FJM_{emitted.stem.upper()}_DISTURBANCE_RATE 1\b",
+                                         emitted.header) else 0),
         n_r=info.n_r, n_p=info.n_p,
         cal_spins=cal_spins, host=host, x0=[_c_value(v, real) for v in cases.x0], cases=rows)
 
