@@ -99,6 +99,10 @@ class RobustResult:
     delay_cases: tuple[tuple[int, bool], ...] = ()
     delay_plants: int = 0
     delay_built: int = 0  # the delay (samples) the controller is built for
+    #: the link angles the estimator's gain is designed at ([loop.NAME] estimator_pose; None: hanging at rest),
+    #: and whether the tuner chose it from the task's path (:func:`task_pose`)
+    estimator_pose: tuple[float, ...] | None = None
+    pose_chosen: bool = False
 
     def edges(self) -> list[str]:
         """Notes on tuned values that lie on an edge of their range (within 1 %): the best may lie beyond."""
@@ -156,6 +160,8 @@ class RobustResult:
             f"{nominal['error_steady']:.3g} m, peak torque {nominal['peak_torque']:.4g} N m "
             f"({nominal['peak_torque_after']:.4g} N m after the start-up transient)",
             *([self.delay_text()] if self.delay_cases else []),
+            *([f"{'estimator':>10}: gain designed at the link angles {list(self.estimator_pose)} rad"
+               + (" (chosen from the task's path)" if self.pose_chosen else "")] if self.estimator_pose else []),
             *(f"note: {note}: the best may lie beyond it" for note in self.edges()),
         ])
 
@@ -332,6 +338,9 @@ class RobustSearch:
         Show a progress bar.
     search_fast_law : bool
         Run the search for both fast laws and keep the better (else the task's law only).
+    choose_pose : bool
+        When the loop names no ``estimator_pose``, run the search also with the estimator designed at a pose
+        of the task's path (:func:`task_pose`) and keep the better; the tuned config names that pose.
     delay_cases : tuple of (int, bool), optional
         The torque's true delay (samples) and whether it jitters to one more, sample by sample, in the runs
         that judge delay tolerance; default (None): :func:`default_delay_cases` of the loop (its delay minus
@@ -358,6 +367,7 @@ class RobustSearch:
     scheduler: object = None
     progress: bool = False
     search_fast_law: bool = True
+    choose_pose: bool = True
     delay_cases: tuple[tuple[int, bool], ...] | None = None
     delay_plants: int = 1
     delay_error: float | None = DELAY_ERROR
@@ -372,6 +382,28 @@ def default_delay_cases(delay: int) -> tuple[tuple[int, bool], ...]:
     if delay + 1 <= MAX_PLANT_DELAY:
         cases += [(delay + 1, False), (delay, True)]
     return tuple(cases)
+
+
+def task_pose(scenario: Scenario, model, gains) -> tuple[float, ...] | None:
+    """Link angles to design the loop's estimator at: :func:`fjm_codegen.law.estimator.choose_pose` over the
+    path of the task's second half, from one run of the law with ``gains`` on the nominal plant with the
+    exact state (no loop; the path the task asks for, not one through the loop's noise). None when that run
+    does not track (its steady error above a tenth of the task's scale) or no pose gives a stable estimator.
+    """
+    from fjm_codegen.law.estimator import choose_pose
+
+    free = scenario.replace(loop=None, rate=None)
+    run = closed_loop(free).trajectory(np.asarray(gains, dtype=float))
+    task_obj = scenario.config.task(scenario.task)
+    scale = task_scale(scenario.config.arm, task_obj)
+    if not run["metrics"]["error_steady"] <= 0.1 * scale:
+        return None
+    n = scenario.config.arm.n
+    path = run["y"][run["t"] >= scenario.horizon / 2, :n]
+    try:
+        return choose_pose(scenario.config.arm, model, path)[0]
+    except np.linalg.LinAlgError:
+        return None
 
 
 def robust_tune(scenario: Scenario, uncertainty, search: RobustSearch = RobustSearch()) -> RobustResult:
@@ -401,7 +433,8 @@ def robust_tune(scenario: Scenario, uncertainty, search: RobustSearch = RobustSe
     configured controller; the bandwidths (``grid`` log-spaced over the range, configured gains); the fast gains
     on a ``grid x grid`` lattice; the slow gains on a lattice and the diagonal ``k = -C1``; Nelder-Mead over all
     four gains in log coordinates; a last pass over the bandwidths with the tuned gains; all of it for each fast
-    law (``search_fast_law``). The result never costs more than the configured controller. Every stage runs its
+    law (``search_fast_law``), and for each estimator pose (``choose_pose``). The result never costs more than the
+    configured controller. Every stage runs its
     controllers x plants as one batch of runs.
     """
     monte_carlo, percentile, seed, grid = search.monte_carlo, search.percentile, search.seed, search.grid
@@ -456,8 +489,16 @@ def robust_tune(scenario: Scenario, uncertainty, search: RobustSearch = RobustSe
 
     fast = scenario.fast_default or task_obj.fast
     scenario = scenario.replace(fast=fast)
-    plants = sample_plants(uncertainty, monte_carlo, seed)
     import dataclasses
+
+    # the estimator's design pose: the loop's, and when it names none, a pose of the task's path besides
+    # the hanging one (each searched in full; the better is kept)
+    variants = [(model.estimator_pose, False)]
+    if search.choose_pose and model.estimator_pose is None:
+        pose = task_pose(scenario, model, [task_obj.slow.k, task_obj.slow.C1, fast.k, fast.C1])
+        if pose is not None:
+            variants.append((pose, True))
+    plants = sample_plants(uncertainty, monte_carlo, seed)
 
     laws = [task_obj.fast_law] + ([law for law in ("paper", "corrected") if law != task_obj.fast_law]
                                   if search_fast_law else [])
@@ -465,11 +506,14 @@ def robust_tune(scenario: Scenario, uncertainty, search: RobustSearch = RobustSe
     by_cost = lambda e: (e.violation, e.cost)  # noqa: E731
     g = task_obj.slow
     outcomes, history, first = [], [], None
-    for law in laws:
+    for (pose, chosen), law in [(v, law) for v in variants for law in laws]:
+        model_v = dataclasses.replace(model, estimator_pose=pose)
         cfg_law = dataclasses.replace(config, tasks={**config.tasks, task: dataclasses.replace(task_obj,
-                                                                                               fast_law=law)})
-        prob = _RobustProblem(dataclasses.replace(scenario, config=cfg_law), plants, percentile, max_saturation,
-                              workers, scheduler, progress, delay_cases, search.delay_plants, search.delay_error)
+                                                                                               fast_law=law)},
+                                      loops={**config.loops, model.name: model_v})
+        prob = _RobustProblem(dataclasses.replace(scenario, config=cfg_law).replace(loop=model_v), plants,
+                              percentile, max_saturation, workers, scheduler, progress, delay_cases,
+                              search.delay_plants, search.delay_error)
         try:
             configured = prob.evaluate([[g.k, g.C1, fast.k, fast.C1]], bw0)[0]
             best = configured
@@ -525,8 +569,8 @@ def robust_tune(scenario: Scenario, uncertainty, search: RobustSearch = RobustSe
             prob.bar.close()
         history += prob.history
         first = first or configured
-        outcomes.append((best, law, prob))
-    best, law, prob = min(outcomes, key=lambda o: by_cost(o[0]))
+        outcomes.append((best, law, prob, pose, chosen))
+    best, law, prob, pose, chosen = min(outcomes, key=lambda o: by_cost(o[0]))
     configured = first
     if not best.feasible:
         reasons = "; ".join(sorted({e.reason for e in history if not e.feasible}))
@@ -542,7 +586,8 @@ def robust_tune(scenario: Scenario, uncertainty, search: RobustSearch = RobustSe
                                 Bound("fast k", "--fast-k-bounds", fk_lo, fk_hi),
                                 Bound("fast C1", "--fast-c1-bounds", fc_lo, fc_hi),
                                 *([Bound("bandwidth", "--bandwidth-bounds", b_lo, b_hi)] if estimated else [])),
-                        delay_cases=delay_cases, delay_plants=ran, delay_built=model.delay)
+                        delay_cases=delay_cases, delay_plants=ran, delay_built=model.delay,
+                        estimator_pose=pose, pose_chosen=chosen)
 
 
 def robust_config_text(source: str | Path, result: RobustResult) -> str:
@@ -557,6 +602,8 @@ def robust_config_text(source: str | Path, result: RobustResult) -> str:
         updates[f"task.{result.task}"]["fast_law"] = result.fast_law
     if e.bandwidth is not None:
         updates[f"loop.{result.loop}"] = {"disturbance_bandwidth": float(f"{e.bandwidth:.6g}")}
+    if result.pose_chosen:
+        updates.setdefault(f"loop.{result.loop}", {})["estimator_pose"] = [float(v) for v in result.estimator_pose]
     p = f"p{result.percentile:g}"
     head = [
         f"# Gains of task '{result.task}' and disturbance bandwidth of loop '{result.loop}' tuned by fjm-codegen tune",

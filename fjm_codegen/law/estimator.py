@@ -477,7 +477,7 @@ def choose_pose(arm: Arm, loop: LoopModel, path, candidates: int = 8) -> tuple[t
     rest = np.zeros((1, arm.n))
     scored = []
     for pose in picks:
-        pose = tuple(float(f"{v:.4g}") for v in pose)
+        pose = tuple(float(f"{v:.4g}") for v in np.arctan2(np.sin(pose), np.cos(pose)))  # revolute: within a turn
         try:
             est = design(arm, dataclasses.replace(loop, estimator_pose=pose))
         except np.linalg.LinAlgError:

@@ -1,0 +1,168 @@
+"""The estimator's design pose (``[loop.NAME] estimator_pose``) and the ramp disturbance model.
+
+The stateful controller's Kalman gain is fixed: designed on one linearisation. The ellipse runs with the
+elbow bent by 2.1 to 2.6 rad, far from the hanging pose; a gain designed there estimates the state and the
+disturbances faster along the path. Checked against an independent finite-difference linearisation, and
+through the compiled stateful C in the loop on a few sampled plants. Bad values of both keys exit 2 with
+one line naming the field (docs/bad_input.md lists them).
+"""
+from __future__ import annotations
+
+import dataclasses
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from fjm_codegen.cli import main as cli
+from fjm_codegen.config.schema import load, preset_path
+from fjm_codegen.design.closed_loop import METRICS
+from fjm_codegen.design.sweep import evaluate_points
+from fjm_codegen.law.estimator import design, error_radius, step_function
+from fjm_codegen.model.plant import nominal_theta, sample_plants
+from fjm_codegen.sim.scenario import Scenario
+
+ROOT = Path(__file__).resolve().parent.parent
+PAPER = preset_path("paper").read_text()
+
+#: gains of the ellipse in fci tuned on an ensemble without the delay cases (corrected fast law)
+GAINS = dict(k=61.2146, C1=-58.6905, k_fast=5.38694, C1_fast=-4.61604)
+#: a pose of the ellipse's path (link angles, rad)
+PATH_POSE = (0.259, 2.637)
+
+
+def with_loop(body: str) -> str:
+    return PAPER + f"\n[loop.x]\nrate = 1000.0\n{body}\n"
+
+
+BAD = [
+    ("loop_estimator_pose_short", with_loop("estimator_pose = [0.5]"),
+     "loop.x.estimator_pose: must be a list of 2 finite link angles (rad), got [0.5]"),
+    ("loop_estimator_pose_text", with_loop('estimator_pose = ["a", 1.0]'),
+     "loop.x.estimator_pose: must be a list of 2 finite link angles (rad), got ['a', 1.0]"),
+    ("loop_estimator_pose_nan", with_loop("estimator_pose = [nan, 2.0]"),
+     "loop.x.estimator_pose: must be a list of 2 finite link angles (rad), got [nan, 2.0]"),
+    ("loop_estimator_pose_number", with_loop("estimator_pose = 2.3"),
+     "loop.x.estimator_pose: must be a list of 2 finite link angles (rad), got 2.3"),
+    ("loop_estimator_pose_bool", with_loop("estimator_pose = [true, 2.0]"),
+     "loop.x.estimator_pose: must be a list of 2 finite link angles (rad), got [True, 2.0]"),
+    ("loop_disturbance_model_unknown", with_loop('disturbance_model = "parabola"'),
+     "loop.x.disturbance_model: must be \"constant\" or \"ramp\", got 'parabola'"),
+    ("loop_disturbance_model_number", with_loop("disturbance_model = 2"),
+     "loop.x.disturbance_model: must be \"constant\" or \"ramp\", got 2"),
+]
+
+
+@pytest.mark.parametrize("case, text, fragment", BAD, ids=[c[0] for c in BAD])
+def test_bad_values_exit_2_with_one_line(case, text, fragment, tmp_path, monkeypatch, capsys):
+    monkeypatch.chdir(tmp_path)
+    cfg = tmp_path / "bad.toml"
+    cfg.write_text(text, encoding="utf-8")
+    capsys.readouterr()
+    code = cli.main(["simulate", "--config", str(cfg), "--task", "ellipse", "--loop", "x", "--horizon", "0.01",
+                     "--out", "run.csv"])
+    lines = capsys.readouterr().err.strip().splitlines()
+    assert code == 2 and len(lines) == 1, lines
+    assert lines[0] == f"fjm-codegen: error: {fragment}"
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["bad.toml"]
+
+
+def test_docs_list_every_case():
+    doc = (ROOT / "docs" / "bad_input.md").read_text()
+    for case, _, text in BAD:
+        row = next((line for line in doc.splitlines() if line.startswith(f"| `{case}` |")), None)
+        assert row is not None, case
+        assert text in row, (case, row)
+
+
+def _paper_fci(**changes):
+    cfg = load(None)
+    return cfg, dataclasses.replace(cfg.loop("fci"), **changes)
+
+
+def _fd_jacobian(phi, x0, n, h=1e-6):
+    """Central differences of ``phi(x, 0)`` in ``x`` (the independent linearisation)."""
+    cols = []
+    for i in range(len(x0)):
+        e = np.zeros(len(x0))
+        e[i] = h
+        cols.append((np.array(phi(x0 + e, np.zeros(n))).ravel() - np.array(phi(x0 - e, np.zeros(n))).ravel()) / (2 * h))
+    return np.array(cols).T
+
+
+def test_a_gain_designed_on_the_path_is_faster_along_it():
+    """Spectral radius of (I - L C) A along the ellipse's path, A by finite differences: the design at a pose
+    of the path beats the hanging one at every pose of the path, and is still stable hanging."""
+    cfg, loop = _paper_fci(disturbance_bandwidth=30.0)
+    n = cfg.arm.n
+    rest = design(cfg.arm, loop)
+    bent = design(cfg.arm, dataclasses.replace(loop, estimator_pose=PATH_POSE))
+    path = [(0.0, 2.09), (1.0, 2.3), (2.5, 2.64), (-2.0, 2.2)]
+
+    def radius(est, pose):
+        phi = est.predictor(cfg.arm)
+        x0 = np.zeros(est.nxe)
+        x0[:n], x0[2 * n:3 * n] = pose, pose
+        A = _fd_jacobian(phi, x0, n)
+        C = np.zeros((est.ny, est.nxe))
+        C[np.arange(est.ny), est.measured] = 1.0
+        return float(np.max(np.abs(np.linalg.eigvals((np.eye(est.nxe) - est.gain @ C) @ A))))
+
+    r_rest = np.array([radius(rest, p) for p in path])
+    r_bent = np.array([radius(bent, p) for p in path])
+    assert np.all(r_bent < r_rest - 0.05), (r_rest, r_bent)  # e.g. 0.97 -> 0.80
+    assert radius(bent, (0.0, 0.0)) < 1.0
+    # error_radius (CasADi's Jacobian) agrees with the finite differences
+    np.testing.assert_allclose(error_radius(bent, cfg.arm, path), r_bent, atol=2e-4)  # h = 1e-6 differences
+
+
+def test_ramp_model_carries_the_rates_of_the_disturbances():
+    """With disturbance_model = "ramp" the estimate is 8n long and one period moves each disturbance by its
+    rate times the period, exactly (the rate is constant over the period; RK4 integrates it exactly)."""
+    cfg, loop = _paper_fci(disturbance_model="ramp")
+    n = cfg.arm.n
+    est = design(cfg.arm, loop)
+    assert est.nxe == 8 * n and est.disturbance_rate
+    phi = step_function(cfg.arm, 1e-3, 1, disturbance=True, disturbance_rate=True)
+    x = np.zeros(8 * n)
+    x[4 * n:6 * n] = [1.0, -2.0, 0.5, 3.0]
+    x[6 * n:] = [10.0, 20.0, -30.0, 40.0]
+    out = np.array(phi(x, np.zeros(n))).ravel()
+    np.testing.assert_allclose(out[4 * n:6 * n], x[4 * n:6 * n] + 1e-3 * x[6 * n:], rtol=0, atol=1e-12)
+    np.testing.assert_array_equal(out[6 * n:], x[6 * n:])
+
+
+def _ensemble(path: Path, plants: int):
+    """Steady errors (m) of the compiled stateful controller in fci: nominal plant, then sampled plants."""
+    cfg = load(path)
+    sc = Scenario.of(cfg, "ellipse", loop="fci", horizon=10.0)
+    g = np.array([GAINS["k"], GAINS["C1"], GAINS["k_fast"], GAINS["C1_fast"]])
+    n = cfg.arm.n
+    nominal, _ = evaluate_points(sc, g[None, :], nominal_theta(n)[None, :], workers=2, progress=False)
+    P = sample_plants(cfg.uncertainty, plants, 1000)
+    m, div = evaluate_points(sc, np.tile(g, (plants, 1)), P.theta, workers=2, progress=False, seeds=P.seeds,
+                             encoder_noise=P.encoder_noise)
+    assert not div.any()
+    i = METRICS.index("error_steady")
+    return float(nominal[0, i]), m[:, i]
+
+
+def _config(tmp_path: Path, pose) -> Path:
+    text = PAPER.replace('y_d  = "-0.6*cos(t)"\n', 'y_d  = "-0.6*cos(t)"\nfast_law = "corrected"\n', 1)
+    extra = "disturbance_bandwidth = 31.75\n" + (f"estimator_pose = [{pose[0]}, {pose[1]}]\n" if pose else "")
+    text = text.replace('velocity = "estimated"\n\n[loop.mcu]', f'velocity = "estimated"\n{extra}\n[loop.mcu]', 1)
+    assert "fast_law" in text and "disturbance_bandwidth" in text
+    path = tmp_path / ("bent.toml" if pose else "rest.toml")
+    path.write_text(text, encoding="utf-8")
+    return path
+
+
+def test_compiled_controller_designed_on_the_path_tracks_the_ensemble_better(tmp_path):
+    """The compiled stateful C through the fci loop on the nominal plant and 4 sampled plants (unknown
+    friction, 1e-5 rad noise): designed on the path, the worst steady error falls below 3e-5 m (hanging: about
+    4e-5) and the nominal one stays within 3e-6 m."""
+    nominal_rest, rest = _ensemble(_config(tmp_path, None), 4)
+    nominal_bent, bent = _ensemble(_config(tmp_path, PATH_POSE), 4)
+    assert nominal_bent <= 3e-6, nominal_bent
+    assert bent.max() < 3e-5, bent
+    assert bent.max() < 0.8 * rest.max(), (rest, bent)
