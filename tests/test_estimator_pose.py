@@ -166,3 +166,37 @@ def test_compiled_controller_designed_on_the_path_tracks_the_ensemble_better(tmp
     assert nominal_bent <= 3e-6, nominal_bent
     assert bent.max() < 3e-5, bent
     assert bent.max() < 0.8 * rest.max(), (rest, bent)
+
+
+def test_ramp_model_compiled_through_the_loop(tmp_path, capsys):
+    """generate --loop fci with disturbance_model = "ramp" states it in the header (8n estimate), and the
+    compiled stateful C tracks the ellipse through the fci loop on a sampled plant; hanging, its fixed gain is
+    unstable on the path and the run is lost."""
+    text = PAPER.replace('velocity = "estimated"\n\n[loop.mcu]',
+                         'velocity = "estimated"\ndisturbance_model = "ramp"\ndisturbance_bandwidth = 5.0\n'
+                         'estimator_pose = [0.259, 2.637]\n\n[loop.mcu]', 1)
+    assert 'disturbance_model = "ramp"' in text
+    cfg = tmp_path / "ramp.toml"
+    cfg.write_text(text, encoding="utf-8")
+    assert cli.main(["generate", "--config", str(cfg), "--task", "ellipse", "--loop", "fci",
+                     "--out", str(tmp_path / "gen")]) == 0
+    header = (tmp_path / "gen" / "ellipse" / "fjm_ellipse.h").read_text()
+    assert "#define FJM_ELLIPSE_DISTURBANCE_RATE 1" in header
+    assert "x[16]" in header and "[0.259, 2.637] rad ([loop] estimator_pose)" in header
+    cfg_obj = load(cfg)
+    g = np.array([GAINS["k"], GAINS["C1"], GAINS["k_fast"], GAINS["C1_fast"]])
+    i = METRICS.index("error_steady")
+    P = sample_plants(cfg_obj.uncertainty, 1, 1000)
+    import dataclasses as dc
+
+    corrected = dc.replace(cfg_obj, tasks={**cfg_obj.tasks, "ellipse": dc.replace(cfg_obj.task("ellipse"),
+                                                                                  fast_law="corrected")})
+    sc = Scenario.of(corrected, "ellipse", loop="fci", horizon=10.0)
+    m, div = evaluate_points(sc, g[None, :], P.theta, workers=1, progress=False, seeds=P.seeds,
+                             encoder_noise=P.encoder_noise)
+    assert not div[0] and m[0, i] < 5e-5, m[0, i]  # 2.7e-5 m p95 over 20 such plants
+    hanging = dc.replace(corrected, loops={**corrected.loops, "fci": dc.replace(corrected.loop("fci"),
+                                                                                 estimator_pose=None)})
+    m, div = evaluate_points(Scenario.of(hanging, "ellipse", loop="fci", horizon=10.0), g[None, :], P.theta,
+                             workers=1, progress=False, seeds=P.seeds, encoder_noise=P.encoder_noise)
+    assert div[0] or m[0, i] > 0.1, m[0, i]
