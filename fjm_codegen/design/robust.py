@@ -384,6 +384,33 @@ def default_delay_cases(delay: int) -> tuple[tuple[int, bool], ...]:
     return tuple(cases)
 
 
+#: Rounds of :func:`_refine_bandwidth`: each halves the log-interval around the best bandwidth.
+REFINE_ROUNDS = 3
+
+
+def _refine_bandwidth(prob: _RobustProblem, best: RobustEvaluation, bandwidths, by_cost) -> RobustEvaluation:
+    """The best controller's gains at bandwidths between its own and its neighbours on the grid: the
+    geometric midpoints on either side, then around the better of the three, :data:`REFINE_ROUNDS` times."""
+    if best.bandwidth is None or not math.isfinite(best.violation):
+        return best
+    grid = sorted(bandwidths)
+    i = grid.index(best.bandwidth) if best.bandwidth in grid else None
+    if i is None:
+        return best
+    lo = grid[i - 1] if i > 0 else grid[0]
+    hi = grid[i + 1] if i + 1 < len(grid) else grid[-1]
+    step_lo, step_hi = math.log(best.bandwidth / lo) / 2, math.log(hi / best.bandwidth) / 2
+    for _ in range(REFINE_ROUNDS):
+        centre = best.bandwidth
+        tried = [float(f"{centre * math.exp(-step_lo):.4g}"), float(f"{centre * math.exp(step_hi):.4g}")]
+        for bw in tried:
+            if bw != centre:
+                best = min([best, *prob.evaluate([best.gains()], bw)], key=by_cost)
+        step_lo, step_hi = (step_lo / 2, step_hi / 2) if best.bandwidth == centre else (
+            (step_lo / 2, step_lo / 2) if best.bandwidth < centre else (step_hi / 2, step_hi / 2))
+    return best
+
+
 def task_pose(scenario: Scenario, model, gains) -> tuple[float, ...] | None:
     """Link angles to design the loop's estimator at: :func:`fjm_codegen.law.estimator.choose_pose` over the
     path of the task's second half, from one run of the law with ``gains`` on the nominal plant with the
@@ -432,7 +459,8 @@ def robust_tune(scenario: Scenario, uncertainty, search: RobustSearch = RobustSe
     search: the
     configured controller; the bandwidths (``grid`` log-spaced over the range, configured gains); the fast gains
     on a ``grid x grid`` lattice; the slow gains on a lattice and the diagonal ``k = -C1``; Nelder-Mead over all
-    four gains in log coordinates; a last pass over the bandwidths with the tuned gains; all of it for each fast
+    four gains in log coordinates; a last pass over the bandwidths with the tuned gains, refined between the best
+    and its neighbours (:func:`_refine_bandwidth`); all of it for each fast
     law (``search_fast_law``), and for each estimator pose (``choose_pose``). The result never costs more than the
     configured controller. Every stage runs its
     controllers x plants as one batch of runs.
@@ -560,11 +588,12 @@ def robust_tune(scenario: Scenario, uncertainty, search: RobustSearch = RobustSe
                          options={"initial_simplex": simplex, "maxfev": max_evaluations, "xatol": 1e-3,
                                   "fatol": 1e-12})
                 best = min([best, *cache.values()], key=by_cost)
-            # 5. the bandwidths again, with the tuned gains
+            # 5. the bandwidths again, with the tuned gains, then between the best one and its neighbours
             if estimated:
                 for other in bandwidths:
                     if other != best.bandwidth:
                         best = min([best, *prob.evaluate([best.gains()], other)], key=by_cost)
+                best = _refine_bandwidth(prob, best, bandwidths, by_cost)
         finally:
             prob.bar.close()
         history += prob.history
