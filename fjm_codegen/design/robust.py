@@ -147,6 +147,10 @@ class RobustResult:
     #: the start-up shaping every candidate ran with and the config gets (None: the task's law as configured)
     start: StartShaping | None = None
     torque_bound: float | None = None  # the largest peak torque (N m) a feasible controller may command
+    #: the link angles the estimator's gain is designed at ([loop.NAME] estimator_pose; None: hanging at rest),
+    #: and whether the tuner chose it from the task's path (:func:`task_pose`)
+    estimator_pose: tuple[float, ...] | None = None
+    pose_chosen: bool = False
 
     def edges(self) -> list[str]:
         """Notes on tuned values that lie on an edge of their range (within 1 %): the best may lie beyond."""
@@ -207,6 +211,8 @@ class RobustResult:
             *([f"{'start':>10}: {self.start.describe()}"] if self.start is not None else []),
             *([f"{'torque':>10}: every run's peak torque at most {self.torque_bound:g} N m"]
               if self.torque_bound is not None else []),
+            *([f"{'estimator':>10}: gain designed at the link angles {list(self.estimator_pose)} rad"
+               + (" (chosen from the task's path)" if self.pose_chosen else "")] if self.estimator_pose else []),
             *(f"note: {note}: the best may lie beyond it" for note in self.edges()),
         ])
 
@@ -395,6 +401,9 @@ class RobustSearch:
         Show a progress bar.
     search_fast_law : bool
         Run the search for both fast laws and keep the better (else the task's law only).
+    choose_pose : bool
+        When the loop names no ``estimator_pose``, run the search also with the estimator designed at a pose
+        of the task's path (:func:`task_pose`) and keep the better; the tuned config names that pose.
     delay_cases : tuple of (int, bool), optional
         The torque's true delay (samples) and whether it jitters to one more, sample by sample, in the runs
         that judge delay tolerance; default (None): :func:`default_delay_cases` of the loop (its delay minus
@@ -428,6 +437,7 @@ class RobustSearch:
     scheduler: object = None
     progress: bool = False
     search_fast_law: bool = True
+    choose_pose: bool = True
     delay_cases: tuple[tuple[int, bool], ...] | None = None
     delay_plants: int = 1
     delay_error: float | None = DELAY_ERROR
@@ -444,6 +454,55 @@ def default_delay_cases(delay: int) -> tuple[tuple[int, bool], ...]:
     if delay + 1 <= MAX_PLANT_DELAY:
         cases += [(delay + 1, False), (delay, True)]
     return tuple(cases)
+
+
+#: Rounds of :func:`_refine_bandwidth`: each halves the log-interval around the best bandwidth.
+REFINE_ROUNDS = 3
+
+
+def _refine_bandwidth(prob: _RobustProblem, best: RobustEvaluation, bandwidths, by_cost) -> RobustEvaluation:
+    """The best controller's gains at bandwidths between its own and its neighbours on the grid: the
+    geometric midpoints on either side, then around the better of the three, :data:`REFINE_ROUNDS` times."""
+    if best.bandwidth is None or not math.isfinite(best.violation):
+        return best
+    grid = sorted(bandwidths)
+    i = grid.index(best.bandwidth) if best.bandwidth in grid else None
+    if i is None:
+        return best
+    lo = grid[i - 1] if i > 0 else grid[0]
+    hi = grid[i + 1] if i + 1 < len(grid) else grid[-1]
+    step_lo, step_hi = math.log(best.bandwidth / lo) / 2, math.log(hi / best.bandwidth) / 2
+    for _ in range(REFINE_ROUNDS):
+        centre = best.bandwidth
+        tried = [float(f"{centre * math.exp(-step_lo):.4g}"), float(f"{centre * math.exp(step_hi):.4g}")]
+        for bw in tried:
+            if bw != centre:
+                best = min([best, *prob.evaluate([best.gains()], bw)], key=by_cost)
+        step_lo, step_hi = (step_lo / 2, step_hi / 2) if best.bandwidth == centre else (
+            (step_lo / 2, step_lo / 2) if best.bandwidth < centre else (step_hi / 2, step_hi / 2))
+    return best
+
+
+def task_pose(scenario: Scenario, model, gains) -> tuple[float, ...] | None:
+    """Link angles to design the loop's estimator at: :func:`fjm_codegen.law.estimator.choose_pose` over the
+    path of the task's second half, from one run of the law with ``gains`` on the nominal plant with the
+    exact state (no loop; the path the task asks for, not one through the loop's noise). None when that run
+    does not track (its steady error above a tenth of the task's scale) or no pose gives a stable estimator.
+    """
+    from fjm_codegen.law.estimator import choose_pose
+
+    free = scenario.replace(loop=None, rate=None)
+    run = closed_loop(free).trajectory(np.asarray(gains, dtype=float))
+    task_obj = scenario.config.task(scenario.task)
+    scale = task_scale(scenario.config.arm, task_obj)
+    if not run["metrics"]["error_steady"] <= 0.1 * scale:
+        return None
+    n = scenario.config.arm.n
+    path = run["y"][run["t"] >= scenario.horizon / 2, :n]
+    try:
+        return choose_pose(scenario.config.arm, model, path)[0]
+    except np.linalg.LinAlgError:
+        return None
 
 
 def robust_tune(scenario: Scenario, uncertainty, search: RobustSearch = RobustSearch()) -> RobustResult:
@@ -472,8 +531,10 @@ def robust_tune(scenario: Scenario, uncertainty, search: RobustSearch = RobustSe
     search: the
     configured controller; the bandwidths (``grid`` log-spaced over the range, configured gains); the fast gains
     on a ``grid x grid`` lattice; the slow gains on a lattice and the diagonal ``k = -C1``; Nelder-Mead over all
-    four gains in log coordinates; a last pass over the bandwidths with the tuned gains; all of it for each fast
-    law (``search_fast_law``). The result never costs more than the configured controller. Every stage runs its
+    four gains in log coordinates; a last pass over the bandwidths with the tuned gains, refined between the best
+    and its neighbours (:func:`_refine_bandwidth`); all of it for each fast
+    law (``search_fast_law``), and for each estimator pose (``choose_pose``). The result never costs more than the
+    configured controller. Every stage runs its
     controllers x plants as one batch of runs.
     """
     monte_carlo, percentile, seed, grid = search.monte_carlo, search.percentile, search.seed, search.grid
@@ -542,6 +603,14 @@ def robust_tune(scenario: Scenario, uncertainty, search: RobustSearch = RobustSe
 
     fast = scenario.fast_default or task_obj.fast
     scenario = scenario.replace(fast=fast)
+
+    # the estimator's design pose: the loop's, and when it names none, a pose of the task's path besides
+    # the hanging one (each searched in full; the better is kept)
+    variants = [(model.estimator_pose, False)]
+    if search.choose_pose and model.estimator_pose is None:
+        pose = task_pose(scenario, model, [task_obj.slow.k, task_obj.slow.C1, fast.k, fast.C1])
+        if pose is not None:
+            variants.append((pose, True))
     plants = sample_plants(uncertainty, monte_carlo, seed)
 
     laws = [task_obj.fast_law] + ([law for law in ("paper", "corrected") if law != task_obj.fast_law]
@@ -550,12 +619,14 @@ def robust_tune(scenario: Scenario, uncertainty, search: RobustSearch = RobustSe
     by_cost = lambda e: (e.violation, e.cost)  # noqa: E731
     g = task_obj.slow
     outcomes, history, first = [], [], None
-    for law in laws:
+    for (pose, chosen), law in [(v, law) for v in variants for law in laws]:
+        model_v = dataclasses.replace(model, estimator_pose=pose)
         cfg_law = dataclasses.replace(config, tasks={**config.tasks, task: dataclasses.replace(task_obj,
-                                                                                               fast_law=law)})
-        prob = _RobustProblem(dataclasses.replace(scenario, config=cfg_law), plants, percentile, max_saturation,
-                              workers, scheduler, progress, delay_cases, search.delay_plants, search.delay_error,
-                              search.torque_bound)
+                                                                                               fast_law=law)},
+                                      loops={**config.loops, model.name: model_v})
+        prob = _RobustProblem(dataclasses.replace(scenario, config=cfg_law).replace(loop=model_v), plants,
+                              percentile, max_saturation, workers, scheduler, progress, delay_cases,
+                              search.delay_plants, search.delay_error, search.torque_bound)
         try:
             configured = prob.evaluate([[g.k, g.C1, fast.k, fast.C1]], bw0)[0]
             best = configured
@@ -602,17 +673,18 @@ def robust_tune(scenario: Scenario, uncertainty, search: RobustSearch = RobustSe
                          options={"initial_simplex": simplex, "maxfev": max_evaluations, "xatol": 1e-3,
                                   "fatol": 1e-12})
                 best = min([best, *cache.values()], key=by_cost)
-            # 5. the bandwidths again, with the tuned gains
+            # 5. the bandwidths again, with the tuned gains, then between the best one and its neighbours
             if estimated:
                 for other in bandwidths:
                     if other != best.bandwidth:
                         best = min([best, *prob.evaluate([best.gains()], other)], key=by_cost)
+                best = _refine_bandwidth(prob, best, bandwidths, by_cost)
         finally:
             prob.bar.close()
         history += prob.history
         first = first or configured
-        outcomes.append((best, law, prob))
-    best, law, prob = min(outcomes, key=lambda o: by_cost(o[0]))
+        outcomes.append((best, law, prob, pose, chosen))
+    best, law, prob, pose, chosen = min(outcomes, key=lambda o: by_cost(o[0]))
     configured = first
     if not best.feasible:
         reasons = "; ".join(sorted({e.reason for e in history if not e.feasible}))
@@ -628,7 +700,8 @@ def robust_tune(scenario: Scenario, uncertainty, search: RobustSearch = RobustSe
                                 Bound("fast k", "--fast-k-bounds", fk_lo, fk_hi),
                                 Bound("fast C1", "--fast-c1-bounds", fc_lo, fc_hi),
                                 *([Bound("bandwidth", "--bandwidth-bounds", b_lo, b_hi)] if estimated else [])),
-                        delay_cases=delay_cases, delay_plants=ran, delay_built=model.delay, start=search.start,
+                        delay_cases=delay_cases, delay_plants=ran, delay_built=model.delay,
+                        estimator_pose=pose, pose_chosen=chosen, start=search.start,
                         torque_bound=search.torque_bound)
 
 
@@ -644,6 +717,8 @@ def robust_config_text(source: str | Path, result: RobustResult) -> str:
         updates[f"task.{result.task}"]["fast_law"] = result.fast_law
     if e.bandwidth is not None:
         updates[f"loop.{result.loop}"] = {"disturbance_bandwidth": float(f"{e.bandwidth:.10g}")}
+    if result.pose_chosen:
+        updates.setdefault(f"loop.{result.loop}", {})["estimator_pose"] = [float(v) for v in result.estimator_pose]
     if result.start is not None:
         updates[f"task.{result.task}"].update(approach_speed=result.start.approach_speed,
                                               approach_acceleration=result.start.approach_acceleration)
