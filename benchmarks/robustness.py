@@ -131,33 +131,23 @@ def single(cfg, loop: str, **changes) -> dict:
                 at_limit=int(np.sum(limit)), peak_steady=float(np.max(size[run.t >= HORIZON / 2])))
 
 
-#: A lead-in onto the ellipse from the hanging pose (tip at (0, -1.2) m, at rest): the reference starts there
-#: with zero rate and blends onto the path within about 2 s (exp(-8) at 2 s).
-LEAD_IN = ('x_d  = "0.3*sin(t)*(1 - exp(-(t/1.0)**3))"', 'y_d  = "-0.6*cos(t) - 0.6*exp(-(t/1.0)**3)"')
-#: The start variants: (label, [(old line, new line), ...]) on the config text.
-START_VARIANTS = (
-    ("as tuned", []),
-    ("lead-in from the hanging pose", [('x_d  = "0.3*sin(t)"', LEAD_IN[0]), ('y_d  = "-0.6*cos(t)"', LEAD_IN[1])]),
-    ("lead-in, damped pseudo-inverse (damping 0.05)", [
-        ('x_d  = "0.3*sin(t)"', LEAD_IN[0]), ('y_d  = "-0.6*cos(t)"', LEAD_IN[1]),
-        ('method = "svd"', 'method = "damped"'), ("damping = 1e-2", "damping = 0.05")]),
-)
+#: The start-up shaping keys ``tune --monte-carlo`` writes ([law.md](law.md#approach-from-far-off-the-path)).
+SHAPING_KEYS = ("approach_speed", "approach_acceleration", "singular_damping", "singular_band")
+#: The start variants on the robust controller: (label, keep the shaping).
+START_VARIANTS = (("as tuned, with the start-up shaping", True), ("the same gains without the shaping", False))
 
 
 def start_remedies(path: Path, loop: str, work: Path) -> list[tuple[str, dict]]:
-    """The robust controller on the nominal plant with config-level changes to its start (:data:`START_VARIANTS`)."""
+    """The robust controller on the nominal plant with and without its start-up shaping (:data:`START_VARIANTS`)."""
     out = []
     text = path.read_text(encoding="utf-8")
-    for i, (label, changes) in enumerate(START_VARIANTS):
-        new = text
-        for old, line in changes:
-            if new.count(old) != 1:
-                raise SystemExit(f"{path}: expected one line {old!r} to change for the start variant {label!r}")
-            new = new.replace(old, line)
+    for i, (label, keep) in enumerate(START_VARIANTS):
+        lines = text.splitlines()
+        if not keep:
+            lines = [line for line in lines if line.split("=")[0].strip() not in SHAPING_KEYS]
         variant = work / f"start_{loop}_{i}.toml"
-        variant.write_text(new, encoding="utf-8")
-        run = single(config.load(variant), loop)
-        out.append((label, run))
+        variant.write_text("\n".join(lines) + "\n", encoding="utf-8")
+        out.append((label, single(config.load(variant), loop)))
     return out
 
 
@@ -292,9 +282,12 @@ def page(args, table, extra, tune_times, gains, elapsed, csv_name, png_name, sta
         f"Where the peak is, on the nominal plant: the torque is above {PEAK_GOAL:g} N m only in the first second "
         f"for {', '.join(start_only) if start_only else 'none of them'}.",
         "Each run starts from rest hanging straight down, 0.6 m below the ellipse's first point; the straight arm is a",
-        "singular pose of the end-effector task (the tip cannot move radially to first order), so the law pulls",
-        "the arm off it with a burst at the torque limit. After that the torque is the tracking torque plus what",
-        "the estimate carries of the encoder noise (the ensemble's peak after 1 s above).",
+        "singular pose of the end-effector task (the tip cannot move radially to first order). The law of the paper",
+        "pulls the arm off it with a burst at the torque limit; the robust tuner's controllers carry the start-up",
+        "shaping of [law.md](law.md#approach-from-far-off-the-path) (a bounded approach speed and acceleration in",
+        "the servo constraint, damping of the pseudo-inverse only near the singularity), which removes the burst.",
+        "After the start the torque is the tracking torque plus what the estimate carries of the encoder noise",
+        "(the ensemble's peak after 1 s above).",
         "",
         f"| loop | controller | samples above {PEAK_GOAL:g} N m (at the limit) | the last one at | "
         f"peak after 1 s | peak over 5-10 s |",
@@ -306,14 +299,8 @@ def page(args, table, extra, tune_times, gains, elapsed, csv_name, png_name, sta
                      f"{nominal['peak_steady']:.4g} N m |")
     lines += [
         "",
-        "Changes a user could make to the start, on the robust controller and the nominal plant: a reference that",
-        "starts at the hanging tip with zero rate and blends onto the ellipse (`x_d = \"0.3*sin(t)*(1 -",
-        "exp(-(t/1.0)**3))\"`, `y_d = \"-0.6*cos(t) - 0.6*exp(-(t/1.0)**3)\"`, on the path within 0.2 mm at",
-        "2 s and 1e-12 m at 3 s), and that with the damped pseudo-inverse.",
-        " ".join(["The tip must still leave the straight pose radially, which the law can ask of the elbow only",
-                  "once it has bent:", "one of them brings the peak under the goal." if any(
-                      r["peak"] <= PEAK_GOAL for _, v in starts for _, r in v) else
-                  f"none of them brings the peak under {PEAK_GOAL:g} N m."]),
+        "The robust controllers on the nominal plant with and without their start-up shaping (the same gains,",
+        "the shaping's keys removed from the config):",
         "",
         f"| loop | start | peak torque | samples above {PEAK_GOAL:g} N m | the last one at | steady error |",
         "| --- | --- | --- | --- | --- | --- |",
