@@ -107,6 +107,8 @@ def test_off_writes_nothing(ellipse, tmp_path, monkeypatch):
     assert list(tmp_path.iterdir()) == []
     monkeypatch.delenv("FJM_CODEGEN_CACHE")
     assert build_cache.cache_dir() == tmp_path / "fjm-codegen"
+    monkeypatch.setenv("FJM_CODEGEN_CACHE", "")  # empty: the default, not the working directory
+    assert build_cache.cache_dir() == tmp_path / "fjm-codegen"
 
 
 def test_store_keeps_the_most_recent(tmp_path, monkeypatch):

@@ -9,7 +9,7 @@ process) links the stored objects instead.
 - The key is the SHA-256 of the compiler's identity (``$CC --version`` and
   ``-dumpmachine``), its flags, the unit's text and the text of every header
   in its include directory. Paths of the build directory do not enter it.
-- The store is ``$FJM_CODEGEN_CACHE`` if set, else ``$XDG_CACHE_HOME/fjm-codegen``
+- The store is ``$FJM_CODEGEN_CACHE`` if set and not empty, else ``$XDG_CACHE_HOME/fjm-codegen``
   (``~/.cache/fjm-codegen``). ``FJM_CODEGEN_CACHE=off`` turns it off.
 - Entries are written to a temporary name and renamed, so concurrent processes
   never read half an object. The store keeps the :data:`MAX_ENTRIES` most
@@ -37,9 +37,9 @@ OFF = ("off", "0", "no", "false")
 
 def cache_dir() -> Path | None:
     """The store's directory, or None when the cache is off."""
-    value = os.environ.get("FJM_CODEGEN_CACHE")
-    if value is not None:
-        return None if value.strip().lower() in OFF else Path(value).expanduser()
+    value = os.environ.get("FJM_CODEGEN_CACHE", "").strip()
+    if value:
+        return None if value.lower() in OFF else Path(value).expanduser()
     base = os.environ.get("XDG_CACHE_HOME") or os.path.join(os.path.expanduser("~"), ".cache")
     return Path(base) / "fjm-codegen"
 
