@@ -151,6 +151,11 @@ def start_remedies(path: Path, loop: str, work: Path) -> list[tuple[str, dict]]:
     return out
 
 
+def _last(run: dict) -> str:
+    """When the torque was last above the goal: a time, or a dash when it never was."""
+    return f"{run['above_until']:.3f} s" if run["above"] else "–"
+
+
 def fmt(v: float) -> str:
     return "inf" if not np.isfinite(v) else f"{v:.2g}" if v >= 100 else f"{v:.2e}".replace("e-0", "e-")
 
@@ -276,7 +281,7 @@ def page(args, table, extra, tune_times, gains, elapsed, csv_name, png_name, sta
         lines.append(f"| `{loop}` | {LABELS[kind]} | {fmt(p95)} m | {fmt(worst)} m | {peak:.4g} N m "
                      f"({peak_after:.4g} N m) | {fmt(nominal['steady'])} m ({nominal['verdict']}) | {flags} |")
     start_only = [f"`{loop}` {LABELS[kind]}" for loop, kind, *_, nominal, _b, _s in table
-                  if nominal["above_until"] < 1.0]
+                  if 0 < nominal["above"] and nominal["above_until"] < 1.0]
     lines += [
         "",
         f"Where the peak is, on the nominal plant: the torque is above {PEAK_GOAL:g} N m only in the first second "
@@ -295,7 +300,7 @@ def page(args, table, extra, tune_times, gains, elapsed, csv_name, png_name, sta
     ]
     for loop, kind, *_, nominal, _bad, _status in table:
         lines.append(f"| `{loop}` | {LABELS[kind]} | {nominal['above']} ({nominal['at_limit']}) | "
-                     f"{nominal['above_until']:.3f} s | {nominal['peak_after']:.4g} N m | "
+                     f"{_last(nominal)} | {nominal['peak_after']:.4g} N m | "
                      f"{nominal['peak_steady']:.4g} N m |")
     lines += [
         "",
@@ -307,7 +312,7 @@ def page(args, table, extra, tune_times, gains, elapsed, csv_name, png_name, sta
     ]
     for loop, variants in starts:
         for label, r in variants:
-            lines.append(f"| `{loop}` | {label} | {r['peak']:.4g} N m | {r['above']} | {r['above_until']:.3f} s | "
+            lines.append(f"| `{loop}` | {label} | {r['peak']:.4g} N m | {r['above']} | {_last(r)} | "
                          f"{fmt(r['steady'])} m ({r['verdict']}) |")
     lines += [
         "",
