@@ -29,6 +29,7 @@ the whole run (the start from rest) and after the first second.
 from __future__ import annotations
 
 import argparse
+import math
 import contextlib
 import csv
 import io
@@ -125,10 +126,13 @@ def single(cfg, loop: str, **changes) -> dict:
     size = np.max(np.abs(run.u), axis=1)
     above = np.nonzero(size > PEAK_GOAL)[0]
     limit = np.any(np.abs(run.u) >= np.asarray(cfg.arm.torque_limit, dtype=float) * (1 - 1e-9), axis=1)
-    return dict(verdict=run.verdict, steady=run.metrics["error_steady"], late=float(np.max(run.error[late])),
-                peak=float(np.max(size)), peak_after=float(np.max(size[run.t >= 1.0])), bad=bad,
+    def most(values) -> float:  # inf over a window a run that stopped diverging never reached
+        return float(np.max(values)) if values.size else math.inf
+
+    return dict(verdict=run.verdict, steady=run.metrics["error_steady"], late=most(run.error[late]),
+                peak=float(np.max(size)), peak_after=most(size[run.t >= 1.0]), bad=bad,
                 above_until=float(run.t[above[-1]]) if above.size else 0.0, above=int(above.size),
-                at_limit=int(np.sum(limit)), peak_steady=float(np.max(size[run.t >= HORIZON / 2])))
+                at_limit=int(np.sum(limit)), peak_steady=most(size[run.t >= HORIZON / 2]))
 
 
 #: The start-up shaping keys ``tune --monte-carlo`` writes ([law.md](law.md#approach-from-far-off-the-path)).
