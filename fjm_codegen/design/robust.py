@@ -227,21 +227,22 @@ class RobustResult:
 class _RobustProblem:
     """Evaluates controllers over the ensemble; one compiled loop per disturbance bandwidth."""
 
-    def __init__(self, scenario: Scenario, plants, percentile: float, max_saturation: float, workers: int,
-                 scheduler, progress: bool, delay_cases=(), delay_plants: int = 0, delay_error: float | None = None,
-                 torque_bound: float | None = None):
-        self.base, self.plants, self.q = scenario, plants, percentile
-        self.torque_bound = torque_bound
-        self.delay_cases, self.delay_plants, self.delay_error = tuple(delay_cases), delay_plants, delay_error
+    def __init__(self, scenario: Scenario, plants, search: RobustSearch, delay_cases=()):
+        """``search`` gives the cost's percentile and bounds and where the runs go; ``delay_cases`` are its
+        delay cases resolved for the loop (:func:`default_delay_cases`)."""
+        self.base, self.plants, self.q = scenario, plants, search.percentile
+        self.torque_bound = search.torque_bound
+        self.delay_cases = tuple(delay_cases)
+        self.delay_plants, self.delay_error = search.delay_plants, search.delay_error
         self.law = scenario.config.task(scenario.task).fast_law
-        self.max_sat, self.workers, self.scheduler = max_saturation, workers, scheduler
+        self.max_sat, self.workers, self.scheduler = search.max_saturation, search.workers, search.scheduler
         self.history: list[RobustEvaluation] = []
         task_obj = scenario.config.task(scenario.task)
         reach = reachability(scenario.config.arm, task_obj, scenario.horizon)
         self._judge = (task_scale(scenario.config.arm, task_obj), reach is None or reach.reachable)
         from tqdm import tqdm
 
-        self.bar = tqdm(desc=f"robust tune {scenario.task}", unit="run", disable=not progress_enabled(progress),
+        self.bar = tqdm(desc=f"robust tune {scenario.task}", unit="run", disable=not progress_enabled(search.progress),
                         leave=False)
 
     def scenario(self, bandwidth: float | None) -> Scenario:
@@ -538,9 +539,7 @@ def robust_tune(scenario: Scenario, uncertainty, search: RobustSearch = RobustSe
     controllers x plants as one batch of runs.
     """
     monte_carlo, percentile, seed, grid = search.monte_carlo, search.percentile, search.seed, search.grid
-    max_evaluations, max_saturation = search.max_evaluations, search.max_saturation
-    workers, scheduler, progress, search_fast_law = (search.workers, search.scheduler, search.progress,
-                                                     search.search_fast_law)
+    max_evaluations, search_fast_law = search.max_evaluations, search.search_fast_law
     k_bounds, c1_bounds, fast_k_bounds, fast_c1_bounds, bandwidth_bounds = (
         search.k_bounds, search.c1_bounds, search.fast_k_bounds, search.fast_c1_bounds, search.bandwidth_bounds)
     scenario.only(GRID_FIELDS, "the tuner")
@@ -625,8 +624,7 @@ def robust_tune(scenario: Scenario, uncertainty, search: RobustSearch = RobustSe
                                                                                                fast_law=law)},
                                       loops={**config.loops, model.name: model_v})
         prob = _RobustProblem(dataclasses.replace(scenario, config=cfg_law).replace(loop=model_v), plants,
-                              percentile, max_saturation, workers, scheduler, progress, delay_cases,
-                              search.delay_plants, search.delay_error, search.torque_bound)
+                              search, delay_cases)
         try:
             configured = prob.evaluate([[g.k, g.C1, fast.k, fast.C1]], bw0)[0]
             best = configured
