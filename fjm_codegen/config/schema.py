@@ -240,6 +240,10 @@ PREDICTORS = ("rk4", "frozen")
 #: error dynamics once the disturbance states are added (see :mod:`fjm_codegen.law.estimator`).
 DISTURBANCE_BANDWIDTH = 10.0
 
+#: Default ``[loop.NAME] process_noise`` (N m): the standard deviation of the white torque on every link and
+#: motor that the estimator's gain is designed for (see :mod:`fjm_codegen.law.estimator`).
+PROCESS_NOISE = 1.0
+
 
 @dataclass(frozen=True)
 class LoopModel:
@@ -286,6 +290,13 @@ class LoopModel:
         How the stateful controller's predictor integrates the plant over a
         period (:data:`PREDICTORS`): the whole plant at each RK4 stage, or the
         rigid-body terms frozen at the start of each RK4 step.
+    process_noise : float
+        For the stateful controller: the standard deviation (N m) of the white
+        torque on every link and motor, standing for model error, that the
+        estimator's Kalman gain is designed for. Larger trusts the encoders
+        more than the model's prediction (a faster state estimate, which also
+        follows a torque that reaches the arm a sample early or late); smaller
+        filters more of the encoders' noise and quantisation.
     """
 
     name: str
@@ -305,6 +316,7 @@ class LoopModel:
     predictor: str = "rk4"
     disturbance_model: str = "constant"
     estimator_pose: tuple[float, ...] | None = None
+    process_noise: float = PROCESS_NOISE
 
     def lsb(self, side: str) -> float:
         """Encoder quantum (rad) of ``side`` (``"link"`` or ``"motor"``); 0 when exact."""
@@ -335,7 +347,8 @@ class LoopModel:
         """One line on the stateful controller's disturbance estimation."""
         if self.disturbance == "none":
             return "disturbance estimation off"
-        return f"disturbance estimated, bandwidth {self.disturbance_bandwidth:g} Hz"
+        text = f"disturbance estimated, bandwidth {self.disturbance_bandwidth:g} Hz"
+        return text if self.process_noise == PROCESS_NOISE else f"{text}, process noise {self.process_noise:g} N m"
 
 
 #: Defaults of the optional ``[excite]`` table: joint angle limit (rad, from the
@@ -498,7 +511,8 @@ MAX_RATE = 1e6
 def _loop(name: str, table: dict, where: str, n_links: int) -> LoopModel:
     _check_keys(table, {"rate", "delay", "link_encoder_bits", "motor_encoder_bits", "velocity", "noise",
                         "torque_resolution", "torque_rate_limit", "seed", "max_rate", "max_coast", "disturbance",
-                        "disturbance_bandwidth", "predictor", "disturbance_model", "estimator_pose"}, where)
+                        "disturbance_bandwidth", "predictor", "disturbance_model", "estimator_pose",
+                        "process_noise"}, where)
     if "rate" not in table:
         raise ConfigError(f"{where}.rate", "missing (control rate in Hz)")
     rate = _number(table["rate"], f"{where}.rate")
@@ -559,6 +573,11 @@ def _loop(name: str, table: dict, where: str, n_links: int) -> LoopModel:
             raise ConfigError(f"{where}.estimator_pose",
                               f"must be a list of {n_links} finite link angles (rad), got {pose!r}")
         optional["estimator_pose"] = tuple(float(v) for v in pose)
+    process_noise = _number(table.get("process_noise", PROCESS_NOISE), f"{where}.process_noise")
+    if not 0 < process_noise <= 1e6:
+        raise ConfigError(f"{where}.process_noise",
+                          f"must be a positive torque (N m, standard deviation) up to 1e6, got {process_noise:g}")
+    optional["process_noise"] = process_noise
     return LoopModel(name=name, rate=rate, delay=delay, link_encoder_bits=link_bits, motor_encoder_bits=motor_bits,
                      velocity=velocity, noise=noise, seed=seed, max_rate=max_rate, max_coast=max_coast,
                      disturbance=disturbance, disturbance_bandwidth=bandwidth, predictor=predictor,

@@ -30,7 +30,11 @@ Riccati solver) from:
   loop's white noise ``noise^2``, per measured angle (rates, when measured,
   are exact: a small floor);
 - process noise: a white disturbance torque of standard deviation
-  ``torque_noise`` (N m) on every link and motor, standing for model error.
+  ``torque_noise`` (N m; ``[loop.NAME] process_noise``, default 1) on every
+  link and motor, standing for model error. Larger moves the state estimate
+  faster towards what the encoders say; this also keeps it with the arm when
+  the torque reaches the arm a sample earlier or later than the controller was
+  built for, which a model-trusting estimate takes for a disturbance torque.
 
 With ``[loop.NAME] disturbance = "estimated"`` (the default) the state is
 augmented with ``d = [d_link, d_motor]``: one lumped disturbance torque per
@@ -62,7 +66,7 @@ from dataclasses import dataclass
 import casadi as ca
 import numpy as np
 
-from fjm_codegen.config.schema import Arm, LoopModel
+from fjm_codegen.config.schema import PROCESS_NOISE, Arm, LoopModel
 from fjm_codegen.model.plant import UNCERTAIN, plant_function
 
 #: Largest RK4 step (s) of the predictor: one step per sample up to 1 kHz. At
@@ -70,8 +74,8 @@ from fjm_codegen.model.plant import UNCERTAIN, plant_function
 #: is accurate to about (omega h)^5 / 120 = 1e-5 of the mode per step.
 MAX_PREDICT_STEP = 1e-3
 
-#: Default standard deviation (N m) of the disturbance torque the gain is designed for.
-TORQUE_NOISE = 1.0
+#: Default standard deviation (N m) of the disturbance torque the gain is designed for (``[loop.NAME] process_noise``).
+TORQUE_NOISE = PROCESS_NOISE
 
 #: Measurement noise floor (rad or rad/s) for exact channels, so that the Riccati equation stays regular.
 NOISE_FLOOR = 1e-9
@@ -229,14 +233,16 @@ def _rk4(f, x, h: float, steps: int):
     return z
 
 
-def design(arm: Arm, loop: LoopModel, torque_noise: float = TORQUE_NOISE, max_rate: float | None = None,
+def design(arm: Arm, loop: LoopModel, torque_noise: float | None = None, max_rate: float | None = None,
            max_coast: float | None = None) -> Estimator:
     """The estimator of a controller for ``loop`` on ``arm`` (see the module docstring).
 
-    ``max_rate`` and ``max_coast`` default to the loop's (``[loop.NAME]`` keys of those names). Designs
+    ``torque_noise``, ``max_rate`` and ``max_coast`` default to the loop's (``process_noise``, ``max_rate``,
+    ``max_coast``: the ``[loop.NAME]`` keys). Designs
     are kept per process (the bandwidth's bisection solves some tens of Riccati equations); the gain and
     poles of the returned estimator are read-only.
     """
+    torque_noise = loop.process_noise if torque_noise is None else torque_noise
     return _design(arm, loop, float(torque_noise), max_rate, max_coast)
 
 
