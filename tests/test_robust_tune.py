@@ -63,6 +63,7 @@ def test_written_config_generates_and_keeps_its_promise(tuned, tmp_path, capsys)
     assert task.slow.k == pytest.approx(float(row["k"]), rel=1e-5)
     assert task.fast.C1 == pytest.approx(float(row["c1_fast"]), rel=1e-5)
     assert loop.disturbance_bandwidth == pytest.approx(float(row["bandwidth"]), rel=1e-5)
+    assert loop.process_noise == pytest.approx(float(row["process_noise"]), rel=1e-5)
     assert cli.main(["generate", "--config", str(out / "robust.toml"), "--task", "ellipse", "--loop", "fci",
                      "--out", str(tmp_path / "gen")]) == 0
     assert (tmp_path / "gen" / "ellipse").is_dir()

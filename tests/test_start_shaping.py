@@ -286,9 +286,15 @@ def test_bad_config(case, text, message, tmp_path, capsys):
 
 BAD_OPTIONS = [
     ("tune_torque_bound_zero", ["tune", "--loop", "fci", "--monte-carlo", "2", "--torque-bound", "0"],
-     "--torque-bound: must be a positive number of N m or none, got 0"),
+     "--torque-bound: must be a positive number of N m, a share of each joint's limit such as 15%, or none, got 0"),
     ("tune_torque_bound_nan", ["tune", "--loop", "fci", "--monte-carlo", "2", "--torque-bound", "nan"],
-     "--torque-bound: must be a positive number of N m or none, got nan"),
+     "--torque-bound: must be a positive number of N m, a share of each joint's limit such as 15%, or none, got nan"),
+    ("tune_torque_bound_share_above_100", ["tune", "--loop", "fci", "--monte-carlo", "2", "--torque-bound", "150%"],
+     "--torque-bound: must be a positive number of N m, a share of each joint's limit such as 15%, or none, got 150%"),
+    ("tune_torque_bound_share_zero", ["tune", "--loop", "fci", "--monte-carlo", "2", "--torque-bound", "0%"],
+     "--torque-bound: must be a positive number of N m, a share of each joint's limit such as 15%, or none, got 0%"),
+    ("tune_torque_bound_text", ["tune", "--loop", "fci", "--monte-carlo", "2", "--torque-bound", "lots"],
+     "--torque-bound: must be a positive number of N m, a share of each joint's limit such as 15%, or none, got 'lots'"),
     ("tune_torque_bound_without_monte_carlo", ["tune", "--loop", "fci", "--torque-bound", "150"],
      "--torque-bound/--no-start-shaping: only with --monte-carlo N (robust tuning)"),
     ("tune_no_start_shaping_without_monte_carlo", ["tune", "--loop", "fci", "--no-start-shaping"],

@@ -45,10 +45,11 @@ written to --out is the input config with the task's tuned gains (and with
 --loop the fast law) replaced; the command printed last regenerates the C
 that was tuned (with --loop NAME the stateful controller for that loop).
 
-robust tuning (--monte-carlo N, needs --loop NAME): all four gains and the
+robust tuning (--monte-carlo N, needs --loop NAME): all four gains, the
 loop's disturbance bandwidth (within --bandwidth-bounds, default 0.5x to 8x
-the configured one, at most a quarter of the rate; --k-bounds default
-0.5:500) for N plants drawn from the config's [uncertainty] table
+the configured one, at most a quarter of the rate) and its estimator's process
+noise (within --process-noise-bounds, default 0.1x to 30x the configured one;
+--k-bounds default 0.5:500) for N plants drawn from the config's [uncertainty] table
 (--uncertainty U: every parameter +/-U; plant samples --seed .. --seed+N-1,
 each reproduced by simulate --plant-sample).
 Each run starts from rest and lasts --horizon (default 10 s); the cost is the
@@ -74,8 +75,8 @@ approach_acceleration (default 10 m/s^2) and [pinv] singular_damping 0.1
 below singular_band 0.15 (the task's and [pinv]'s own values where set), so
 that a start far off the path or at a singular pose costs no torque burst
 (docs/law.md). A controller whose commanded torque exceeds --torque-bound
-N_M anywhere in any run is infeasible (default: 15 % of the smallest
-[arm] torque_limit, 150 N m on the paper's arm; none: not judged).
+(N_M N m, or P% of each joint's own [arm] torque_limit) anywhere in any run
+is infeasible (default: 15%, 150 N m on the paper's arm; none: not judged).
 CSV columns of a robust --log: k, c1, k_fast, c1_fast, fast_law, bandwidth (Hz), cost
 (the percentile's steady error, m; empty if infeasible), percentile_error,
 median, worst (m), peak_torque (N m, also over the delay cases),
@@ -141,7 +142,7 @@ def cmd_tune(args) -> int:
         raise UsageError("--delay-plants/--delay-error/--no-delay-cases: only with --monte-carlo N (robust tuning)")
     if args.torque_bound is not None or args.no_start_shaping:
         raise UsageError("--torque-bound/--no-start-shaping: only with --monte-carlo N (robust tuning)")
-    for option in ("uncertainty", "percentile", "scheduler", "bandwidth_bounds", "seed"):
+    for option in ("uncertainty", "percentile", "scheduler", "bandwidth_bounds", "process_noise_bounds", "seed"):
         if getattr(args, option) is not None:
             raise UsageError(f"--{option.replace('_', '-')}: only with --monte-carlo N (robust tuning)")
     args.grid = 9 if args.grid is None else args.grid
@@ -180,26 +181,30 @@ def cmd_tune(args) -> int:
 ROBUST_K_BOUNDS = "0.5:500"
 
 
-#: Default --torque-bound of robust tuning, as a fraction of the smallest [arm] torque_limit (150 N m of 1000).
+#: Default --torque-bound of robust tuning, as a share of each joint's [arm] torque_limit (150 N m of 1000).
 TORQUE_BOUND_FRACTION = 0.15
 
 
-def _torque_bound(text: str | None, cfg) -> float | None:
-    """``--torque-bound``: N m, ``none`` (not judged), or by default :data:`TORQUE_BOUND_FRACTION` of the
-    smallest torque limit."""
+def _torque_bound(text: str | None):
+    """``--torque-bound``: N m on every joint, ``P%`` of each joint's own torque limit, ``none`` (not judged);
+    by default :data:`TORQUE_BOUND_FRACTION` of each joint's limit."""
     from fjm_codegen.cli.common import UsageError
+    from fjm_codegen.design.robust import TorqueBound
 
     if text is None:
-        return TORQUE_BOUND_FRACTION * min(cfg.arm.torque_limit)
-    if text.strip().lower() == "none":
+        return TorqueBound(TORQUE_BOUND_FRACTION, share=True)
+    text = text.strip()
+    if text.lower() == "none":
         return None
+    share = text.endswith("%")
+    reason = "must be a positive number of N m, a share of each joint's limit such as 15%, or none"
     try:
-        value = float(text)
+        value = float(text[:-1] if share else text)
     except ValueError:
-        raise UsageError(f"--torque-bound: must be a positive number of N m or none, got {text!r}") from None
-    if not (math.isfinite(value) and value > 0):
-        raise UsageError(f"--torque-bound: must be a positive number of N m or none, got {text}")
-    return value
+        raise UsageError(f"--torque-bound: {reason}, got {text!r}") from None
+    if not (math.isfinite(value) and value > 0) or (share and value > 100):
+        raise UsageError(f"--torque-bound: {reason}, got {text}")
+    return TorqueBound(value / 100 if share else value, share=share)
 
 
 def _robust(args, cfg, task, loop, plant, source) -> int:
@@ -228,7 +233,7 @@ def _robust(args, cfg, task, loop, plant, source) -> int:
                          "steady error; leave them out")
     uncertainty = uncertainty_of(args, cfg)
     horizon = args.horizon if args.horizon is not None else ROBUST_HORIZON
-    torque_bound = _torque_bound(args.torque_bound, cfg)
+    torque_bound = _torque_bound(args.torque_bound)
     start = None if args.no_start_shaping else StartShaping.of(cfg.task(task), cfg.pinv)
     try:
         scenario = grid_scenario(cfg, task, horizon=horizon, fast=_fast(args, cfg, task), step=args.step, loop=loop)
@@ -240,6 +245,8 @@ def _robust(args, cfg, task, loop, plant, source) -> int:
             fast_c1_bounds=None if args.fast_c1_bounds is None else _bounds(args.fast_c1_bounds, "--fast-c1-bounds"),
             bandwidth_bounds=None if args.bandwidth_bounds is None else _bounds(args.bandwidth_bounds,
                                                                                 "--bandwidth-bounds"),
+            process_noise_bounds=None if args.process_noise_bounds is None else _bounds(
+                args.process_noise_bounds, "--process-noise-bounds"),
             grid=4 if args.grid is None else args.grid,
             max_evaluations=40 if args.max_evaluations is None else args.max_evaluations,
             max_saturation=args.max_saturation, workers=args.workers, scheduler=args.scheduler,
@@ -302,16 +309,19 @@ def register(subparsers, common) -> None:
     p.add_argument("--seed", type=int, default=None, help="robust: first plant-sample number (default: 0)")
     p.add_argument("--bandwidth-bounds", default=None,
                    help="robust: range of the disturbance bandwidth in Hz, LO:HI (default: 0.5x to 8x the loop's)")
+    p.add_argument("--process-noise-bounds", default=None,
+                   help="robust: range of the estimator's process noise in N m, LO:HI (default: 0.1x to 30x the "
+                        "loop's process_noise)")
     p.add_argument("--delay-plants", type=int, default=1, metavar="K",
                    help="robust: the delay cases run on the nominal plant and the first K plants (default: 1)")
     p.add_argument("--delay-error", type=float, default=None, metavar="E",
                    help="robust: largest steady error of a delay case, in the task's units (default: 1e-4)")
     p.add_argument("--no-delay-cases", action="store_true",
                    help="robust: do not judge the controllers with the true delay off the built one")
-    p.add_argument("--torque-bound", default=None, metavar="N_M",
-                   help="robust: reject a controller whose commanded torque exceeds N_M on any plant or delay case, "
-                        "over the whole run; none: not judged (default: 15 %% of the smallest torque limit, "
-                        "150 N m on the paper's arm)")
+    p.add_argument("--torque-bound", default=None, metavar="N_M|P%",
+                   help="robust: reject a controller whose commanded torque exceeds N_M N m, or P %% of its joint's "
+                        "own torque limit, on any joint, plant or delay case over the whole run; none: not judged "
+                        "(default: 15%%, 150 N m on the paper's arm)")
     p.add_argument("--no-start-shaping", action="store_true",
                    help="robust: tune the task's law as configured, without the approach speed, acceleration and "
                         "the damping near a singularity that are otherwise added (see below)")

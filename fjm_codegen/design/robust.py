@@ -37,6 +37,10 @@ from fjm_codegen.sim.verdict import classify, reachability, task_scale
 ROBUST_HORIZON = 10.0
 #: Default range of the disturbance bandwidth, as factors of the loop's configured one (``grid`` log-spaced values).
 BANDWIDTH_FACTORS = (0.5, 8.0)
+#: Default range of the estimator's process noise (``[loop.NAME] process_noise``) the robust tuner searches:
+#: the loop's configured value times these. Above 1 the state estimate follows the encoders faster and keeps
+#: up with a torque that reaches the arm a sample off; below 1 it filters more of their noise.
+PROCESS_NOISE_FACTORS = (0.1, 30.0)
 #: Default largest steady error (m) of a delay case (:attr:`RobustSearch.delay_error`).
 DELAY_ERROR = 1e-4
 #: Defaults of the start-up shaping the robust tuner puts into the task and ``[pinv]`` (:class:`StartShaping`).
@@ -88,6 +92,34 @@ class StartShaping:
 
 
 @dataclass(frozen=True)
+class TorqueBound:
+    """The largest torque a feasible controller may command, in any run, on every joint: ``value`` N m, or with
+    ``share`` that fraction of the joint's own ``[arm] torque_limit`` (the bound of an arm whose joints differ).
+
+    ``metric`` names the loop engine's metric it judges (``peak_torque`` or ``peak_torque_share``).
+    """
+
+    value: float
+    share: bool = False
+
+    def __post_init__(self):
+        if not (math.isfinite(self.value) and self.value > 0) or (self.share and self.value > 1):
+            raise TuneError(f"--torque-bound: must be a positive number of N m or a share in (0, 100] %, got "
+                            f"{self.value * 100 if self.share else self.value:g}{' %' if self.share else ''}")
+
+    @property
+    def metric(self) -> str:
+        return "peak_torque_share" if self.share else "peak_torque"
+
+    def text(self, peak: float) -> str:
+        """A peak of :attr:`metric` in the bound's unit."""
+        return f"{peak * 100:.4g} % of its joint's limit" if self.share else f"{peak:.4g} N m"
+
+    def describe(self) -> str:
+        return f"{self.value * 100:g} % of each joint's torque limit" if self.share else f"{self.value:g} N m"
+
+
+@dataclass(frozen=True)
 class RobustEvaluation:
     """One controller (gains and disturbance bandwidth) over the ensemble of sampled plants.
 
@@ -113,6 +145,10 @@ class RobustEvaluation:
     fast_law: str = "paper"
     #: the largest steady error over the delay cases (:attr:`RobustSearch.delay_cases`); nan when none ran
     delay_worst: float = math.nan
+    #: the estimator's process noise (N m, ``[loop.NAME] process_noise``) the controller ran with
+    process_noise: float | None = None
+    #: the largest commanded |u_i| / limit_i over the plants (and the delay cases when they ran)
+    peak_share: float = math.nan
     #: how far from feasible: 0 when feasible; the delay cases' largest steady error over the bound when that
     #: alone rejects it (> 1; the search moves down it towards feasible controllers); inf otherwise
     violation: float = 0.0
@@ -146,7 +182,7 @@ class RobustResult:
     delay_built: int = 0  # the delay (samples) the controller is built for
     #: the start-up shaping every candidate ran with and the config gets (None: the task's law as configured)
     start: StartShaping | None = None
-    torque_bound: float | None = None  # the largest peak torque (N m) a feasible controller may command
+    torque_bound: TorqueBound | None = None  # the largest torque a feasible controller may command
     #: the link angles the estimator's gain is designed at ([loop.NAME] estimator_pose; None: hanging at rest),
     #: and whether the tuner chose it from the task's path (:func:`task_pose`)
     estimator_pose: tuple[float, ...] | None = None
@@ -155,19 +191,20 @@ class RobustResult:
     def edges(self) -> list[str]:
         """Notes on tuned values that lie on an edge of their range (within 1 %): the best may lie beyond."""
         e = self.best
-        values = {"k": e.k, "C1": e.C1, "fast k": e.k_fast, "fast C1": e.C1_fast, "bandwidth": e.bandwidth}
+        values = {"k": e.k, "C1": e.C1, "fast k": e.k_fast, "fast C1": e.C1_fast, "bandwidth": e.bandwidth,
+                  "process noise": e.process_noise}
         return [f"{bd.gain}={values[bd.gain]:.4g} is on the {bd.edge(values[bd.gain])} edge of {bd.option} "
                 f"[{bd.lo:g}, {bd.hi:g}]" for bd in self.bounds
                 if values.get(bd.gain) is not None and bd.edge(values[bd.gain])]
 
     #: Columns of :meth:`to_csv`.
-    CSV_COLUMNS = ("k", "c1", "k_fast", "c1_fast", "fast_law", "bandwidth", "cost", "percentile_error", "median",
+    CSV_COLUMNS = ("k", "c1", "k_fast", "c1_fast", "fast_law", "bandwidth", "process_noise", "cost", "percentile_error", "median",
                    "worst", "peak_torque", "saturation_time", "delay_worst", "feasible", "reason")
 
     def to_csv(self, path) -> Path:
         """Every evaluation: the gains ``k``, ``c1``, ``k_fast``, ``c1_fast``; ``fast_law``; ``bandwidth`` (Hz,
         empty without
-        disturbance estimation); ``cost`` (the percentile's steady error, m; empty if infeasible);
+        disturbance estimation); ``process_noise`` (N m, the estimator's); ``cost`` (the percentile's steady error, m; empty if infeasible);
         ``percentile_error``, ``median``, ``worst`` (steady errors over the plants, m); ``peak_torque`` (N m,
         also over the delay cases) and ``saturation_time`` (s), the largest over the plants; ``delay_worst`` (m, the largest steady error of
         the delay cases; empty when none ran); ``feasible`` (0/1); ``reason``."""
@@ -178,6 +215,7 @@ class RobustResult:
             for e in self.history:
                 writer.writerow([f"{e.k:.10g}", f"{e.C1:.10g}", f"{e.k_fast:.10g}", f"{e.C1_fast:.10g}", e.fast_law,
                                  "" if e.bandwidth is None else f"{e.bandwidth:.10g}",
+                                 "" if e.process_noise is None else f"{e.process_noise:.10g}",
                                  f"{e.cost:.10g}" if e.feasible else "", f"{e.percentile_error:.10g}",
                                  f"{e.median:.10g}", f"{e.worst:.10g}", f"{e.peak_torque:.10g}",
                                  f"{e.saturation_time:.10g}",
@@ -190,6 +228,7 @@ class RobustResult:
 
         def line(label, e):
             bw = "" if e.bandwidth is None else f" bandwidth {e.bandwidth:.4g} Hz"
+            bw += "" if e.process_noise is None else f" process noise {e.process_noise:.4g} N m"
             text = (f"{label:>10}: k={e.k:.4g} C1={e.C1:.4g} fast k={e.k_fast:.4g} C1={e.C1_fast:.4g} "
                     f"({e.fast_law} fast law){bw}  "
                     f"steady error {p} {e.percentile_error:.3g} m, median {e.median:.3g}, worst {e.worst:.3g}, "
@@ -209,7 +248,7 @@ class RobustResult:
             f"({nominal['peak_torque_after']:.4g} N m after the start-up transient)",
             *([self.delay_text()] if self.delay_cases else []),
             *([f"{'start':>10}: {self.start.describe()}"] if self.start is not None else []),
-            *([f"{'torque':>10}: every run's peak torque at most {self.torque_bound:g} N m"]
+            *([f"{'torque':>10}: every run's peak torque at most {self.torque_bound.describe()}"]
               if self.torque_bound is not None else []),
             *([f"{'estimator':>10}: gain designed at the link angles {list(self.estimator_pose)} rad"
                + (" (chosen from the task's path)" if self.pose_chosen else "")] if self.estimator_pose else []),
@@ -225,13 +264,14 @@ class RobustResult:
 
 
 class _RobustProblem:
-    """Evaluates controllers over the ensemble; one compiled loop per disturbance bandwidth."""
+    """Evaluates controllers over the ensemble; one compiled loop per disturbance bandwidth and process noise."""
 
     def __init__(self, scenario: Scenario, plants, search: RobustSearch, delay_cases=()):
         """``search`` gives the cost's percentile and bounds and where the runs go; ``delay_cases`` are its
         delay cases resolved for the loop (:func:`default_delay_cases`)."""
         self.base, self.plants, self.q = scenario, plants, search.percentile
         self.torque_bound = search.torque_bound
+        self._peak_metric = None if self.torque_bound is None else self.torque_bound.metric
         self.delay_cases = tuple(delay_cases)
         self.delay_plants, self.delay_error = search.delay_plants, search.delay_error
         self.law = scenario.config.task(scenario.task).fast_law
@@ -245,29 +285,39 @@ class _RobustProblem:
         self.bar = tqdm(desc=f"robust tune {scenario.task}", unit="run", disable=not progress_enabled(search.progress),
                         leave=False)
 
-    def scenario(self, bandwidth: float | None) -> Scenario:
+    def scenario(self, bandwidth: float | None, noise: float | None = None) -> Scenario:
+        """The base scenario with the loop's ``disturbance_bandwidth`` and ``process_noise`` set (None: as is)."""
         import dataclasses
 
         model = self.base.loop.model
-        if bandwidth is None or getattr(model, "disturbance", "none") == "none":
+        changes = {}
+        if bandwidth is not None and getattr(model, "disturbance", "none") != "none":
+            changes["disturbance_bandwidth"] = bandwidth
+        if noise is not None and noise != model.process_noise:
+            changes["process_noise"] = noise
+        if not changes:
             return self.base
-        new = dataclasses.replace(model, disturbance_bandwidth=bandwidth)
+        new = dataclasses.replace(model, **changes)
         cfg = dataclasses.replace(self.base.config, loops={**self.base.config.loops, model.name: new})
         return dataclasses.replace(self.base, config=cfg).replace(loop=new)
 
-    def evaluate(self, points, bandwidth: float | None) -> list[RobustEvaluation]:
-        """Controllers ``points`` (M, 4) at one bandwidth, every one over every plant (one batch of runs)."""
+    def evaluate(self, points, bandwidth: float | None, noise: float | None = None) -> list[RobustEvaluation]:
+        """Controllers ``points`` (M, 4) at one bandwidth and process noise (None: the loop's), every one over
+        every plant (one batch of runs)."""
         from fjm_codegen.design.sweep import evaluate_points
 
         points = np.atleast_2d(np.asarray(points, dtype=float))
         m, count = points.shape[0], len(self.plants)
-        spec = self.scenario(bandwidth)
+        noise = float(self.base.loop.model.process_noise if noise is None else noise)
+        spec = self.scenario(bandwidth, noise)
         try:
             closed_loop(spec)  # builds the stateful controller for this bandwidth
         except (ValueError, np.linalg.LinAlgError) as exc:  # its estimator cannot be designed there
-            reason = f"no estimator at bandwidth {bandwidth:g} Hz ({str(exc).splitlines()[0][:80]})"
+            reason = (f"no estimator at bandwidth {bandwidth:g} Hz, process noise {noise:g} N m "
+                      f"({str(exc).splitlines()[0][:80]})")
             out = [RobustEvaluation(*map(float, g), bandwidth, math.inf, math.inf, math.inf, math.inf, math.nan,
-                                    math.nan, False, reason, self.law, violation=math.inf) for g in points]
+                                    math.nan, False, reason, self.law, violation=math.inf, process_noise=noise)
+                   for g in points]
             self.history += out
             return out
         metrics, diverged = evaluate_points(
@@ -293,15 +343,19 @@ class _RobustProblem:
             elif sat > self.max_sat:
                 reason = f"at the torque limit for {sat:.3g} s > {self.max_sat:g} s"
             peak = float(np.max(rows[:, _I["peak_torque"]]))
+            share = float(np.max(rows[:, _I["peak_torque_share"]]))
             violation = math.inf if reason else 0.0
-            if not reason and self.torque_bound is not None and peak > self.torque_bound:
+            bound = self.torque_bound
+            judged = None if bound is None else share if bound.share else peak
+            if not reason and bound is not None and judged > bound.value:
                 # graded, as the delay cases' error bound: the search can walk down the peak
-                reason, violation = f"peak torque {peak:.4g} N m > {self.torque_bound:g} N m", peak / self.torque_bound
+                reason, violation = f"peak torque {bound.text(judged)} > {bound.describe()}", judged / bound.value
             finite = np.where(np.isfinite(err), err, np.inf)
             q = float(np.percentile(finite, self.q)) if np.all(np.isfinite(finite)) else math.inf
             out.append(RobustEvaluation(*map(float, g), bandwidth, math.inf if reason else q, q,
                                         float(np.median(finite)), float(np.max(finite)), peak, sat, not reason,
-                                        reason, self.law, violation=violation))
+                                        reason, self.law, violation=violation, process_noise=noise,
+                                        peak_share=share))
         out = self._delays(spec, points, out)
         self.history += out
         return out
@@ -326,6 +380,9 @@ class _RobustProblem:
             groups.append((self.plants.theta[:count], self.plants.seeds[:count], self.plants.encoder_noise))
         worst = np.zeros(m)
         peaks = np.array([out[i].peak_torque for i in alive], dtype=float)
+        shares = np.array([out[i].peak_share for i in alive], dtype=float)
+        bound = self.torque_bound
+        judged = lambda j: shares[j] if bound.share else peaks[j]  # noqa: E731
         reasons = [""] * m
         graded = [True] * m  # rejected, if at all, by the steady-error bound alone
         for delay, jitter in self.delay_cases:
@@ -343,6 +400,7 @@ class _RobustProblem:
                     err = np.where(div, np.inf, rows[:, _I["error_steady"]])
                     worst[j] = max(worst[j], float(np.max(err)))
                     peaks[j] = max(peaks[j], float(np.max(rows[:, _I["peak_torque"]])))
+                    shares[j] = max(shares[j], float(np.max(rows[:, _I["peak_torque_share"]])))
                     if reasons[j]:
                         continue
                     verdicts = [classify(dict(zip(METRICS, r)), self.base.horizon, *self._judge) for r in rows]
@@ -353,15 +411,16 @@ class _RobustProblem:
                         reasons[j], graded[j] = f"{label}: error status", False
                     elif self.delay_error is not None and np.max(err) > self.delay_error:
                         reasons[j] = f"{label}: steady error {np.max(err):.3g} > {self.delay_error:g}"
-                    elif self.torque_bound is not None and peaks[j] > self.torque_bound:
-                        reasons[j] = f"{label}: peak torque {peaks[j]:.4g} N m > {self.torque_bound:g} N m"
+                    elif bound is not None and judged(j) > bound.value:
+                        reasons[j] = f"{label}: peak torque {bound.text(judged(j))} > {bound.describe()}"
         out = list(out)
         for j, i in enumerate(alive):
             e = out[i]
             grades = [worst[j] / self.delay_error if self.delay_error is not None else 0.0,
-                      peaks[j] / self.torque_bound if self.torque_bound is not None else 0.0]
+                      judged(j) / bound.value if bound is not None else 0.0]
             violation = 0.0 if not reasons[j] else max(grades) if graded[j] else math.inf
             out[i] = dataclasses.replace(e, delay_worst=worst[j], peak_torque=float(peaks[j]),
+                                         peak_share=float(shares[j]),
                                          feasible=not reasons[j], cost=math.inf if reasons[j] else e.cost,
                                          reason=reasons[j], violation=violation)
         return out
@@ -388,6 +447,10 @@ class RobustSearch:
         Range (Hz) of the disturbance bandwidth; default: the loop's configured one times
         :data:`BANDWIDTH_FACTORS`, at most a quarter of the rate. Ignored when the loop estimates no
         disturbance.
+    process_noise_bounds : (float, float), optional
+        Range (N m) of the estimator's process noise (``[loop.NAME] process_noise``); default: the loop's
+        configured one times :data:`PROCESS_NOISE_FACTORS`; ``grid`` values log-spaced over it, besides the
+        configured one, are searched with every bandwidth.
     grid : int
         Lattice points per axis of the coarse stages (>= 2).
     max_evaluations : int
@@ -414,10 +477,10 @@ class RobustSearch:
     delay_error : float, optional
         Largest steady error (task units: m for an end-effector task) allowed in a delay case; None: the
         verdict alone judges.
-    torque_bound : float, optional
-        Largest commanded torque (N m, any joint, the whole run) on any plant and in any delay case; a
-        candidate above it is infeasible (graded by how far above, so the search can walk down to it).
-        None: not judged.
+    torque_bound : TorqueBound or float, optional
+        Largest commanded torque (the whole run, on every joint: N m, or a share of the joint's own limit) on
+        any plant and in any delay case; a candidate above it is infeasible (graded by how far above, so the
+        search can walk down to it). A number is N m. None: not judged.
     start : StartShaping, optional
         The start-up shaping every candidate runs with and the written config gets; None: the task as
         configured.
@@ -431,6 +494,7 @@ class RobustSearch:
     fast_k_bounds: tuple[float, float] | None = None
     fast_c1_bounds: tuple[float, float] | None = None
     bandwidth_bounds: tuple[float, float] | None = None
+    process_noise_bounds: tuple[float, float] | None = None
     grid: int = 4
     max_evaluations: int = 40
     max_saturation: float = 0.1
@@ -442,8 +506,12 @@ class RobustSearch:
     delay_cases: tuple[tuple[int, bool], ...] | None = None
     delay_plants: int = 1
     delay_error: float | None = DELAY_ERROR
-    torque_bound: float | None = None
+    torque_bound: TorqueBound | None = None
     start: StartShaping | None = None
+
+    def __post_init__(self):
+        if self.torque_bound is not None and not isinstance(self.torque_bound, TorqueBound):
+            object.__setattr__(self, "torque_bound", TorqueBound(float(self.torque_bound)))
 
 
 def default_delay_cases(delay: int) -> tuple[tuple[int, bool], ...]:
@@ -463,7 +531,8 @@ REFINE_ROUNDS = 3
 
 def _refine_bandwidth(prob: _RobustProblem, best: RobustEvaluation, bandwidths, by_cost) -> RobustEvaluation:
     """The best controller's gains at bandwidths between its own and its neighbours on the grid: the
-    geometric midpoints on either side, then around the better of the three, :data:`REFINE_ROUNDS` times."""
+    geometric midpoints on either side, then around the better of the three, :data:`REFINE_ROUNDS` times
+    (at the best one's process noise)."""
     if best.bandwidth is None or not math.isfinite(best.violation):
         return best
     grid = sorted(bandwidths)
@@ -478,7 +547,7 @@ def _refine_bandwidth(prob: _RobustProblem, best: RobustEvaluation, bandwidths, 
         tried = [float(f"{centre * math.exp(-step_lo):.4g}"), float(f"{centre * math.exp(step_hi):.4g}")]
         for bw in tried:
             if bw != centre:
-                best = min([best, *prob.evaluate([best.gains()], bw)], key=by_cost)
+                best = min([best, *prob.evaluate([best.gains()], bw, best.process_noise)], key=by_cost)
         step_lo, step_hi = (step_lo / 2, step_hi / 2) if best.bandwidth == centre else (
             (step_lo / 2, step_lo / 2) if best.bandwidth < centre else (step_hi / 2, step_hi / 2))
     return best
@@ -507,7 +576,8 @@ def task_pose(scenario: Scenario, model, gains) -> tuple[float, ...] | None:
 
 
 def robust_tune(scenario: Scenario, uncertainty, search: RobustSearch = RobustSearch()) -> RobustResult:
-    """Tune all four gains and the disturbance bandwidth of a loop's stateful controller for an ensemble.
+    """Tune all four gains, the disturbance bandwidth and the estimator's process noise of a loop's stateful
+    controller for an ensemble.
 
     Parameters
     ----------
@@ -530,9 +600,10 @@ def robust_tune(scenario: Scenario, uncertainty, search: RobustSearch = RobustSe
     true delays of ``delay_cases`` on the nominal plant and ``delay_plants`` of the ensemble, none diverges,
     every verdict is ``ok``, no call returns an error status and no steady error exceeds ``delay_error``. The
     search: the
-    configured controller; the bandwidths (``grid`` log-spaced over the range, configured gains); the fast gains
+    configured controller; the bandwidths and process noises (``grid`` of each log-spaced over its range, every
+    pair, configured gains); the fast gains
     on a ``grid x grid`` lattice; the slow gains on a lattice and the diagonal ``k = -C1``; Nelder-Mead over all
-    four gains in log coordinates; a last pass over the bandwidths with the tuned gains, refined between the best
+    four gains in log coordinates; a last pass over the pairs with the tuned gains, the bandwidth refined between the best
     and its neighbours (:func:`_refine_bandwidth`); all of it for each fast
     law (``search_fast_law``), and for each estimator pose (``choose_pose``). The result never costs more than the
     configured controller. Every stage runs its
@@ -556,8 +627,6 @@ def robust_tune(scenario: Scenario, uncertainty, search: RobustSearch = RobustSe
         raise TuneError(f"--delay-plants: must be >= 0, got {search.delay_plants}")
     if search.delay_error is not None and not search.delay_error > 0:
         raise TuneError(f"--delay-error: must be > 0, got {search.delay_error:g}")
-    if search.torque_bound is not None and not (math.isfinite(search.torque_bound) and search.torque_bound > 0):
-        raise TuneError(f"--torque-bound: must be a positive number of N m, got {search.torque_bound:g}")
     delay_cases = default_delay_cases(model.delay) if search.delay_cases is None else tuple(search.delay_cases)
     from fjm_codegen.sim.loop import MAX_PLANT_DELAY
 
@@ -598,6 +667,14 @@ def robust_tune(scenario: Scenario, uncertainty, search: RobustSearch = RobustSe
                                                                             max(grid, 2)))} | {bw0})
     else:
         bandwidths = [None]
+    pn0 = float(model.process_noise)
+    p_lo, p_hi = map(float, search.process_noise_bounds or (pn0 * PROCESS_NOISE_FACTORS[0],
+                                                            pn0 * PROCESS_NOISE_FACTORS[-1]))
+    if not (math.isfinite(p_lo) and math.isfinite(p_hi) and 0 < p_lo <= p_hi <= 1e6):
+        raise TuneError(f"--process-noise-bounds: need 0 < LO <= HI <= 1e6 N m, got {p_lo:g}:{p_hi:g}")
+    noises = sorted({float(f"{v:.4g}") for v in np.exp(np.linspace(math.log(p_lo), math.log(p_hi),
+                                                                    max(grid, 2)))} | {pn0})
+    settings = [(bw, pn) for bw in bandwidths for pn in noises]
     from fjm_codegen.model.plant import sample_plants
 
     fast = scenario.fast_default or task_obj.fast
@@ -626,17 +703,17 @@ def robust_tune(scenario: Scenario, uncertainty, search: RobustSearch = RobustSe
         prob = _RobustProblem(dataclasses.replace(scenario, config=cfg_law).replace(loop=model_v), plants,
                               search, delay_cases)
         try:
-            configured = prob.evaluate([[g.k, g.C1, fast.k, fast.C1]], bw0)[0]
+            configured = prob.evaluate([[g.k, g.C1, fast.k, fast.C1]], bw0, pn0)[0]
             best = configured
-            # 1. the disturbance bandwidth, configured gains
-            for bw in bandwidths:
-                if bw != bw0:
-                    best = min([best, *prob.evaluate([configured.gains()], bw)], key=by_cost)
-            bw = best.bandwidth
+            # 1. the disturbance bandwidth and the process noise, configured gains
+            for bw, pn in settings:
+                if (bw, pn) != (bw0, pn0):
+                    best = min([best, *prob.evaluate([configured.gains()], bw, pn)], key=by_cost)
+            bw, pn = best.bandwidth, best.process_noise
             # 2. fast gains, slow as they are; 3. slow gains with the best fast ones
             fa_k = np.exp(np.linspace(math.log(fk_lo), math.log(fk_hi), grid))
             fa_c = -np.exp(np.linspace(math.log(-fc_hi), math.log(-fc_lo), grid))
-            best = min([best, *prob.evaluate([[best.k, best.C1, kf, cf] for kf in fa_k for cf in fa_c], bw)],
+            best = min([best, *prob.evaluate([[best.k, best.C1, kf, cf] for kf in fa_k for cf in fa_c], bw, pn)],
                        key=by_cost)
             lo = np.array([math.log(k_lo), math.log(-c_hi), math.log(fk_lo), math.log(-fc_hi)])
             hi = np.array([math.log(k_hi), math.log(-c_lo), math.log(fk_hi), math.log(-fc_lo)])
@@ -645,7 +722,8 @@ def robust_tune(scenario: Scenario, uncertainty, search: RobustSearch = RobustSe
             d_lo, d_hi = max(lo[0], lo[1]), min(hi[0], hi[1])
             if d_lo < d_hi:
                 pts += [(math.exp(d), -math.exp(d)) for d in np.linspace(d_lo, d_hi, grid)]
-            best = min([best, *prob.evaluate([[k, c, best.k_fast, best.C1_fast] for k, c in pts], bw)], key=by_cost)
+            best = min([best, *prob.evaluate([[k, c, best.k_fast, best.C1_fast] for k, c in pts], bw, pn)],
+                       key=by_cost)
             # 4. all four gains, Nelder-Mead in log coordinates
             if math.isfinite(best.violation) and max_evaluations:
                 cache: dict = {}
@@ -657,7 +735,7 @@ def robust_tune(scenario: Scenario, uncertainty, search: RobustSearch = RobustSe
                 def cost(z):
                     key = tuple(round(float(v), 10) for v in np.clip(z, lo, hi))
                     if key not in cache:
-                        cache[key] = prob.evaluate([gains_of(z)], bw)[0]
+                        cache[key] = prob.evaluate([gains_of(z)], bw, pn)[0]
                     e = cache[key]
                     # a controller rejected by the delay cases' error bound alone costs more than any feasible
                     # one and less the nearer it comes to the bound: the simplex can walk into the feasible set
@@ -671,11 +749,12 @@ def robust_tune(scenario: Scenario, uncertainty, search: RobustSearch = RobustSe
                          options={"initial_simplex": simplex, "maxfev": max_evaluations, "xatol": 1e-3,
                                   "fatol": 1e-12})
                 best = min([best, *cache.values()], key=by_cost)
-            # 5. the bandwidths again, with the tuned gains, then between the best one and its neighbours
+            # 5. the bandwidths and process noises again, with the tuned gains, then bandwidths between the best
+            # one and its neighbours
+            for other in settings:
+                if other != (best.bandwidth, best.process_noise):
+                    best = min([best, *prob.evaluate([best.gains()], *other)], key=by_cost)
             if estimated:
-                for other in bandwidths:
-                    if other != best.bandwidth:
-                        best = min([best, *prob.evaluate([best.gains()], other)], key=by_cost)
                 best = _refine_bandwidth(prob, best, bandwidths, by_cost)
         finally:
             prob.bar.close()
@@ -688,7 +767,7 @@ def robust_tune(scenario: Scenario, uncertainty, search: RobustSearch = RobustSe
         reasons = "; ".join(sorted({e.reason for e in history if not e.feasible}))
         raise TuneError(f"no controller in the box is feasible on every plant ({reasons})")
     ran = min(search.delay_plants, monte_carlo)
-    nominal_loop = closed_loop(prob.scenario(best.bandwidth))
+    nominal_loop = closed_loop(prob.scenario(best.bandwidth, best.process_noise))
     m, _ = nominal_loop.evaluate(np.array([best.gains()]), workers=1)
     return RobustResult(task=task, loop=model.name, best=best, configured=configured,
                         nominal=dict(zip(METRICS, m[0].tolist())), plants=monte_carlo, percentile=percentile,
@@ -697,7 +776,8 @@ def robust_tune(scenario: Scenario, uncertainty, search: RobustSearch = RobustSe
                         bounds=(*_slow_bounds(k_lo, k_hi, c_lo, c_hi),
                                 Bound("fast k", "--fast-k-bounds", fk_lo, fk_hi),
                                 Bound("fast C1", "--fast-c1-bounds", fc_lo, fc_hi),
-                                *([Bound("bandwidth", "--bandwidth-bounds", b_lo, b_hi)] if estimated else [])),
+                                *([Bound("bandwidth", "--bandwidth-bounds", b_lo, b_hi)] if estimated else []),
+                                Bound("process noise", "--process-noise-bounds", p_lo, p_hi)),
                         delay_cases=delay_cases, delay_plants=ran, delay_built=model.delay,
                         estimator_pose=pose, pose_chosen=chosen, start=search.start,
                         torque_bound=search.torque_bound)
@@ -715,6 +795,8 @@ def robust_config_text(source: str | Path, result: RobustResult) -> str:
         updates[f"task.{result.task}"]["fast_law"] = result.fast_law
     if e.bandwidth is not None:
         updates[f"loop.{result.loop}"] = {"disturbance_bandwidth": float(f"{e.bandwidth:.10g}")}
+    if e.process_noise is not None and e.process_noise != c.process_noise:
+        updates.setdefault(f"loop.{result.loop}", {})["process_noise"] = float(f"{e.process_noise:.10g}")
     if result.pose_chosen:
         updates.setdefault(f"loop.{result.loop}", {})["estimator_pose"] = [float(v) for v in result.estimator_pose]
     if result.start is not None:

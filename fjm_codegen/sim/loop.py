@@ -100,10 +100,11 @@ DIVERGENCE_BOUND = 1e3
 #: - ``diverged_at``: time the run stopped diverging, -1 if it did not;
 #: - ``bad_status``: number of controller calls that returned an error status;
 #: - ``error_max``: largest error norm over the run;
-#: - ``ise_after``, ``torque_cost_after``: ``ise`` and ``torque_cost`` over ``t >= t_transient``.
+#: - ``ise_after``, ``torque_cost_after``: ``ise`` and ``torque_cost`` over ``t >= t_transient``;
+#: - ``peak_torque_share``: largest ``|u_i| / limit_i`` (the commanded torque as a share of its joint's limit).
 METRICS = ("error", "ise", "torque_cost", "peak_torque", "saturation_time", "max_state", "saturation_after",
            "peak_torque_after", "error_steady", "error_steady_early", "error_steady_late", "diverged_at",
-           "bad_status", "error_max", "ise_after", "torque_cost_after")
+           "bad_status", "error_max", "ise_after", "torque_cost_after", "peak_torque_share")
 
 #: Status of a stateful controller that did not use a measurement but computed its torque: not an error.
 COASTING = 3

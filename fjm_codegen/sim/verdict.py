@@ -120,6 +120,7 @@ def row_metrics(t, error, u, status, limits, windows, diverged_at, horizon: floa
         "error_max": top(np.ones(len(t), bool)),
         "ise_after": float(np.sum((dt * error ** 2)[after])),
         "torque_cost_after": float(np.sum((dt[:, None] * (u / limits) ** 2)[after])),
+        "peak_torque_share": float(np.max(u / limits)) if len(t) else 0.0,
     }
 
 
