@@ -127,3 +127,22 @@ def test_cc_environment_variable_is_honoured(monkeypatch, paper):
     monkeypatch.setenv("CC", "definitely-not-a-compiler")
     with pytest.raises((FileNotFoundError, OSError)):
         compile_emitted(emit.emit_all(paper, tasks=["angle"])[0])
+
+
+def test_a_checkout_renders_its_own_templates(tmp_path):
+    """A second checkout run from its own directory (the package on ``PYTHONPATH``, an editable install of
+    another checkout also present) renders the templates beside its package, not the installed ones."""
+    import shutil
+    import sys
+
+    other = tmp_path / "checkout"
+    shutil.copytree(ROOT / "fjm_codegen", other / "fjm_codegen", ignore=shutil.ignore_patterns("__pycache__"))
+    shutil.copytree(ROOT / "templates", other / "templates", ignore=shutil.ignore_patterns("__pycache__"))
+    code = ("import fjm_codegen.codegen.emit as e; env = e.template_environment(); "
+            "print(env.get_template('controller.c.j2').filename)")
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True, cwd=tmp_path,
+                         env={**os.environ, "PYTHONPATH": str(other)})
+    assert Path(out.stdout.strip()) == other / "templates" / "controller.c.j2", out.stdout
+    # and this checkout's own
+    assert Path(emit.template_environment().get_template("controller.c.j2").filename) == \
+        ROOT / "templates" / "controller.c.j2"

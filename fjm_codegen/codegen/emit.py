@@ -201,7 +201,7 @@ def template_environment() -> jinja2.Environment:
     """Jinja2 environment over the packaged templates (checkout or installed wheel)."""
     # A checkout's own templates come first: an installed (or editable) copy of
     # the package elsewhere must not supply the templates of this source tree.
-    checkout = Path(__file__).resolve().parent.parent / "templates"
+    checkout = Path(__file__).resolve().parents[2] / "templates"  # <checkout>/fjm_codegen/codegen/emit.py
     if (checkout / "controller.h.j2").is_file():
         loader = jinja2.FileSystemLoader(str(checkout))
     else:
