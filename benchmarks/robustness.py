@@ -44,6 +44,7 @@ from fjm_codegen import config
 from fjm_codegen.cli import main as cli
 from fjm_codegen.design.closed_loop import METRICS
 from fjm_codegen.design.sweep import evaluate_points
+from fjm_codegen.config.uncertainty import FRICTION, RELATIVE
 from fjm_codegen.model.plant import sample_plants
 from fjm_codegen.sim.loop import COASTING
 from fjm_codegen.sim.scenario import Scenario
@@ -71,6 +72,10 @@ COLUMNS = ("loop", "controller", "plant_sample", "error_steady", "peak_torque", 
            "verdict", "bad_status")
 #: The peak-torque goal (N m): the nominal run reports when the torque last exceeded it.
 PEAK_GOAL = 150.0
+#: The ensemble's sources of error, one at a time (the others off, each plant's draws unchanged): label, the
+#: ``[uncertainty]`` fields kept.
+SOURCES = (("model parameters (m, c, I, J, K)", RELATIVE), ("unknown motor friction", FRICTION),
+           ("encoder noise", ("encoder_noise",)))
 
 
 def log(text: str) -> None:
@@ -141,6 +146,26 @@ SHAPING_KEYS = ("approach_speed", "approach_acceleration", "singular_damping", "
 START_VARIANTS = (("as tuned, with the start-up shaping", True), ("the same gains without the shaping", False))
 
 
+def only(uncertainty, keep):
+    """``uncertainty`` with every source but the fields ``keep`` switched off."""
+    import dataclasses
+
+    off = {key: (0.0,) * uncertainty.n for key in RELATIVE if key not in keep}
+    off.update({key: ((0.0, 0.0),) * uncertainty.n for key in FRICTION if key not in keep})
+    if "encoder_noise" not in keep:
+        off["encoder_noise"] = 0.0
+    return dataclasses.replace(uncertainty, **off)
+
+
+def sources(cfg, loop: str, count: int) -> list[tuple[str, float, float]]:
+    """The controller on the ensemble's plants with one source of error at a time: (label, p95, worst)."""
+    out = []
+    for label, keep in SOURCES:
+        err = ensemble(cfg, loop, sample_plants(only(cfg.uncertainty, keep), count, EVAL_SEED))["error_steady"]
+        out.append((label, float(np.percentile(err, 95)), float(np.max(err))))
+    return out
+
+
 def start_remedies(path: Path, loop: str, work: Path) -> list[tuple[str, dict]]:
     """The robust controller on the nominal plant with and without its start-up shaping (:data:`START_VARIANTS`)."""
     out = []
@@ -181,7 +206,7 @@ def main() -> None:
     out = ROOT / args.out if not Path(args.out).is_absolute() else Path(args.out)
     base = config.load()
     plants = sample_plants(base.uncertainty, args.plants, EVAL_SEED)
-    rows, table, extra, tune_times, gains, starts = [], [], [], {}, {}, []
+    rows, table, extra, tune_times, gains, starts, split = [], [], [], {}, {}, [], []
     data: dict = {}
     missing: list[tuple[str, str]] = []
     arm_tip = base.arm.length[-1]
@@ -213,6 +238,9 @@ def main() -> None:
             extra.append((loop, kind, delays, payload))
             if kind == "robust":
                 starts.append((loop, start_remedies(path, loop, work)))
+            if kind.startswith("robust"):
+                log(f"{loop} {kind}: {args.plants} plants per source of error ...")
+                split.append((loop, kind, sources(cfg, loop, args.plants)))
     elapsed = time.perf_counter() - start
     csv_path = out.with_suffix(".csv")
     with csv_path.open("w", newline="") as fh:
@@ -221,7 +249,7 @@ def main() -> None:
         writer.writerows(rows)
     png = out.with_suffix(".png")
     figure(data, png, args.plants)
-    text = page(args, table, extra, tune_times, gains, elapsed, csv_path.name, png.name, starts)
+    text = page(args, table, extra, tune_times, gains, elapsed, csv_path.name, png.name, starts, split)
     if missing:
         text += ("\nNot measured in this run (no tuned config in `--work`, `--no-tune`): "
                  + ", ".join(f"`{loop}` {LABELS[kind]}" for loop, kind in missing) + ".\n")
@@ -255,7 +283,7 @@ def figure(data, path: Path, plants: int) -> None:
     plt.close(fig)
 
 
-def page(args, table, extra, tune_times, gains, elapsed, csv_name, png_name, starts) -> str:
+def page(args, table, extra, tune_times, gains, elapsed, csv_name, png_name, starts, split) -> str:
     reused = len(TUNED_NOW) < sum(len(LOOP_CONTROLLERS[loop]) - 1 for loop in LOOPS)
     lines = [
         "# Robustness on the real loops",
@@ -318,6 +346,17 @@ def page(args, table, extra, tune_times, gains, elapsed, csv_name, png_name, sta
         for label, r in variants:
             lines.append(f"| `{loop}` | {label} | {r['peak']:.4g} N m | {r['above']} | {_last(r)} | "
                          f"{fmt(r['steady'])} m ({r['verdict']}) |")
+    lines += [
+        "",
+        "What the robust controllers' ensemble error is made of: the same plants with one source of error at a",
+        "time, the others switched off (each plant's draws of the source kept):",
+        "",
+        "| loop | controller | source | ensemble p95 | ensemble worst |",
+        "| --- | --- | --- | --- | --- |",
+    ]
+    for loop, kind, parts in split:
+        for label, p95, worst in parts:
+            lines.append(f"| `{loop}` | {LABELS[kind]} | {label} | {fmt(p95)} m | {fmt(worst)} m |")
     lines += [
         "",
         "The goals: `fci` p95 ≤ 2e-5 m, worst ≤ 5e-5 m; `mcu` p95 ≤ 5e-5 m, worst ≤ 1e-4 m; peak torque ≤ 150 N m;",

@@ -297,6 +297,13 @@ class LoopModel:
         more than the model's prediction (a faster state estimate, which also
         follows a torque that reaches the arm a sample early or late); smaller
         filters more of the encoders' noise and quantisation.
+    motor_disturbance_scale : float
+        For the stateful controller with disturbance estimation: the motor-side
+        disturbances' random-walk intensity relative to the link side's. 1 (the
+        default) models both alike; above 1 the motor-side estimate (unknown
+        motor friction, drive torque error) is faster than the link side's,
+        whose estimate carries most of the encoders' noise. The bandwidth
+        stays that of the slowest disturbance estimate.
     """
 
     name: str
@@ -317,6 +324,7 @@ class LoopModel:
     disturbance_model: str = "constant"
     estimator_pose: tuple[float, ...] | None = None
     process_noise: float = PROCESS_NOISE
+    motor_disturbance_scale: float = 1.0
 
     def lsb(self, side: str) -> float:
         """Encoder quantum (rad) of ``side`` (``"link"`` or ``"motor"``); 0 when exact."""
@@ -348,6 +356,8 @@ class LoopModel:
         if self.disturbance == "none":
             return "disturbance estimation off"
         text = f"disturbance estimated, bandwidth {self.disturbance_bandwidth:g} Hz"
+        if self.motor_disturbance_scale != 1.0:
+            text += f", motor side x{self.motor_disturbance_scale:g}"
         return text if self.process_noise == PROCESS_NOISE else f"{text}, process noise {self.process_noise:g} N m"
 
 
@@ -512,7 +522,7 @@ def _loop(name: str, table: dict, where: str, n_links: int) -> LoopModel:
     _check_keys(table, {"rate", "delay", "link_encoder_bits", "motor_encoder_bits", "velocity", "noise",
                         "torque_resolution", "torque_rate_limit", "seed", "max_rate", "max_coast", "disturbance",
                         "disturbance_bandwidth", "predictor", "disturbance_model", "estimator_pose",
-                        "process_noise"}, where)
+                        "process_noise", "motor_disturbance_scale"}, where)
     if "rate" not in table:
         raise ConfigError(f"{where}.rate", "missing (control rate in Hz)")
     rate = _number(table["rate"], f"{where}.rate")
@@ -578,6 +588,11 @@ def _loop(name: str, table: dict, where: str, n_links: int) -> LoopModel:
         raise ConfigError(f"{where}.process_noise",
                           f"must be a positive torque (N m, standard deviation) up to 1e6, got {process_noise:g}")
     optional["process_noise"] = process_noise
+    scale = _number(table.get("motor_disturbance_scale", 1.0), f"{where}.motor_disturbance_scale")
+    if not 1e-6 <= scale <= 1e6:
+        raise ConfigError(f"{where}.motor_disturbance_scale",
+                          f"must lie in [1e-6, 1e6] (the motor side's intensity over the link side's), got {scale:g}")
+    optional["motor_disturbance_scale"] = scale
     return LoopModel(name=name, rate=rate, delay=delay, link_encoder_bits=link_bits, motor_encoder_bits=motor_bits,
                      velocity=velocity, noise=noise, seed=seed, max_rate=max_rate, max_coast=max_coast,
                      disturbance=disturbance, disturbance_bandwidth=bandwidth, predictor=predictor,

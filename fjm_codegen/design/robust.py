@@ -41,6 +41,9 @@ BANDWIDTH_FACTORS = (0.5, 8.0)
 #: the loop's configured value times these. Above 1 the state estimate follows the encoders faster and keeps
 #: up with a torque that reaches the arm a sample off; below 1 it filters more of their noise.
 PROCESS_NOISE_FACTORS = (0.1, 30.0)
+#: Motor-side disturbance intensities (``[loop.NAME] motor_disturbance_scale``) the robust tuner tries with the
+#: tuned gains, as multiples of the configured one: a faster motor-side estimate follows unknown friction.
+MOTOR_SCALE_FACTORS = (1.0, 10.0, 30.0)
 #: Default largest steady error (m) of a delay case (:attr:`RobustSearch.delay_error`).
 DELAY_ERROR = 1e-4
 #: Defaults of the start-up shaping the robust tuner puts into the task and ``[pinv]`` (:class:`StartShaping`).
@@ -147,6 +150,8 @@ class RobustEvaluation:
     delay_worst: float = math.nan
     #: the estimator's process noise (N m, ``[loop.NAME] process_noise``) the controller ran with
     process_noise: float | None = None
+    #: the motor-side disturbance intensity over the link side's (``[loop.NAME] motor_disturbance_scale``)
+    motor_scale: float | None = None
     #: the largest commanded |u_i| / limit_i over the plants (and the delay cases when they ran)
     peak_share: float = math.nan
     #: how far from feasible: 0 when feasible; the delay cases' largest steady error over the bound when that
@@ -192,19 +197,20 @@ class RobustResult:
         """Notes on tuned values that lie on an edge of their range (within 1 %): the best may lie beyond."""
         e = self.best
         values = {"k": e.k, "C1": e.C1, "fast k": e.k_fast, "fast C1": e.C1_fast, "bandwidth": e.bandwidth,
-                  "process noise": e.process_noise}
+                  "process noise": e.process_noise, "motor scale": e.motor_scale}
         return [f"{bd.gain}={values[bd.gain]:.4g} is on the {bd.edge(values[bd.gain])} edge of {bd.option} "
                 f"[{bd.lo:g}, {bd.hi:g}]" for bd in self.bounds
                 if values.get(bd.gain) is not None and bd.edge(values[bd.gain])]
 
     #: Columns of :meth:`to_csv`.
-    CSV_COLUMNS = ("k", "c1", "k_fast", "c1_fast", "fast_law", "bandwidth", "process_noise", "cost", "percentile_error", "median",
+    CSV_COLUMNS = ("k", "c1", "k_fast", "c1_fast", "fast_law", "bandwidth", "process_noise", "motor_scale", "cost", "percentile_error", "median",
                    "worst", "peak_torque", "saturation_time", "delay_worst", "feasible", "reason")
 
     def to_csv(self, path) -> Path:
         """Every evaluation: the gains ``k``, ``c1``, ``k_fast``, ``c1_fast``; ``fast_law``; ``bandwidth`` (Hz,
         empty without
-        disturbance estimation); ``process_noise`` (N m, the estimator's); ``cost`` (the percentile's steady error, m; empty if infeasible);
+        disturbance estimation); ``process_noise`` (N m, the estimator's); ``motor_scale`` (the motor-side
+        disturbance intensity over the link side's); ``cost`` (the percentile's steady error, m; empty if infeasible);
         ``percentile_error``, ``median``, ``worst`` (steady errors over the plants, m); ``peak_torque`` (N m,
         also over the delay cases) and ``saturation_time`` (s), the largest over the plants; ``delay_worst`` (m, the largest steady error of
         the delay cases; empty when none ran); ``feasible`` (0/1); ``reason``."""
@@ -216,6 +222,7 @@ class RobustResult:
                 writer.writerow([f"{e.k:.10g}", f"{e.C1:.10g}", f"{e.k_fast:.10g}", f"{e.C1_fast:.10g}", e.fast_law,
                                  "" if e.bandwidth is None else f"{e.bandwidth:.10g}",
                                  "" if e.process_noise is None else f"{e.process_noise:.10g}",
+                                 "" if e.motor_scale is None else f"{e.motor_scale:.10g}",
                                  f"{e.cost:.10g}" if e.feasible else "", f"{e.percentile_error:.10g}",
                                  f"{e.median:.10g}", f"{e.worst:.10g}", f"{e.peak_torque:.10g}",
                                  f"{e.saturation_time:.10g}",
@@ -229,6 +236,7 @@ class RobustResult:
         def line(label, e):
             bw = "" if e.bandwidth is None else f" bandwidth {e.bandwidth:.4g} Hz"
             bw += "" if e.process_noise is None else f" process noise {e.process_noise:.4g} N m"
+            bw += "" if e.motor_scale in (None, 1.0) else f" motor side x{e.motor_scale:.4g}"
             text = (f"{label:>10}: k={e.k:.4g} C1={e.C1:.4g} fast k={e.k_fast:.4g} C1={e.C1_fast:.4g} "
                     f"({e.fast_law} fast law){bw}  "
                     f"steady error {p} {e.percentile_error:.3g} m, median {e.median:.3g}, worst {e.worst:.3g}, "
@@ -285,8 +293,9 @@ class _RobustProblem:
         self.bar = tqdm(desc=f"robust tune {scenario.task}", unit="run", disable=not progress_enabled(search.progress),
                         leave=False)
 
-    def scenario(self, bandwidth: float | None, noise: float | None = None) -> Scenario:
-        """The base scenario with the loop's ``disturbance_bandwidth`` and ``process_noise`` set (None: as is)."""
+    def scenario(self, bandwidth: float | None, noise: float | None = None, scale: float | None = None) -> Scenario:
+        """The base scenario with the loop's ``disturbance_bandwidth``, ``process_noise`` and
+        ``motor_disturbance_scale`` set (None: as is)."""
         import dataclasses
 
         model = self.base.loop.model
@@ -295,28 +304,33 @@ class _RobustProblem:
             changes["disturbance_bandwidth"] = bandwidth
         if noise is not None and noise != model.process_noise:
             changes["process_noise"] = noise
+        if scale is not None and scale != model.motor_disturbance_scale:
+            changes["motor_disturbance_scale"] = scale
         if not changes:
             return self.base
         new = dataclasses.replace(model, **changes)
         cfg = dataclasses.replace(self.base.config, loops={**self.base.config.loops, model.name: new})
         return dataclasses.replace(self.base, config=cfg).replace(loop=new)
 
-    def evaluate(self, points, bandwidth: float | None, noise: float | None = None) -> list[RobustEvaluation]:
-        """Controllers ``points`` (M, 4) at one bandwidth and process noise (None: the loop's), every one over
-        every plant (one batch of runs)."""
+    def evaluate(self, points, bandwidth: float | None, noise: float | None = None,
+                 scale: float | None = None) -> list[RobustEvaluation]:
+        """Controllers ``points`` (M, 4) at one bandwidth, process noise and motor-side scale (None: the loop's),
+        every one over every plant (one batch of runs)."""
         from fjm_codegen.design.sweep import evaluate_points
 
         points = np.atleast_2d(np.asarray(points, dtype=float))
         m, count = points.shape[0], len(self.plants)
         noise = float(self.base.loop.model.process_noise if noise is None else noise)
-        spec = self.scenario(bandwidth, noise)
+        scale = float(self.base.loop.model.motor_disturbance_scale if scale is None else scale)
+        spec = self.scenario(bandwidth, noise, scale)
         try:
             closed_loop(spec)  # builds the stateful controller for this bandwidth
         except (ValueError, np.linalg.LinAlgError) as exc:  # its estimator cannot be designed there
             reason = (f"no estimator at bandwidth {bandwidth:g} Hz, process noise {noise:g} N m "
                       f"({str(exc).splitlines()[0][:80]})")
             out = [RobustEvaluation(*map(float, g), bandwidth, math.inf, math.inf, math.inf, math.inf, math.nan,
-                                    math.nan, False, reason, self.law, violation=math.inf, process_noise=noise)
+                                    math.nan, False, reason, self.law, violation=math.inf, process_noise=noise,
+                                    motor_scale=scale)
                    for g in points]
             self.history += out
             return out
@@ -355,7 +369,7 @@ class _RobustProblem:
             out.append(RobustEvaluation(*map(float, g), bandwidth, math.inf if reason else q, q,
                                         float(np.median(finite)), float(np.max(finite)), peak, sat, not reason,
                                         reason, self.law, violation=violation, process_noise=noise,
-                                        peak_share=share))
+                                        motor_scale=scale, peak_share=share))
         out = self._delays(spec, points, out)
         self.history += out
         return out
@@ -451,6 +465,10 @@ class RobustSearch:
         Range (N m) of the estimator's process noise (``[loop.NAME] process_noise``); default: the loop's
         configured one times :data:`PROCESS_NOISE_FACTORS`; ``grid`` values log-spaced over it, besides the
         configured one, are searched with every bandwidth.
+    motor_scales : tuple of float, optional
+        The motor-side disturbance intensities over the link side's (``[loop.NAME] motor_disturbance_scale``)
+        tried with the tuned gains, besides the configured one; default: the configured one times
+        :data:`MOTOR_SCALE_FACTORS`. ``(configured,)`` tries none other.
     grid : int
         Lattice points per axis of the coarse stages (>= 2).
     max_evaluations : int
@@ -495,6 +513,7 @@ class RobustSearch:
     fast_c1_bounds: tuple[float, float] | None = None
     bandwidth_bounds: tuple[float, float] | None = None
     process_noise_bounds: tuple[float, float] | None = None
+    motor_scales: tuple[float, ...] | None = None
     grid: int = 4
     max_evaluations: int = 40
     max_saturation: float = 0.1
@@ -547,10 +566,41 @@ def _refine_bandwidth(prob: _RobustProblem, best: RobustEvaluation, bandwidths, 
         tried = [float(f"{centre * math.exp(-step_lo):.4g}"), float(f"{centre * math.exp(step_hi):.4g}")]
         for bw in tried:
             if bw != centre:
-                best = min([best, *prob.evaluate([best.gains()], bw, best.process_noise)], key=by_cost)
+                best = min([best, *prob.evaluate([best.gains()], bw, best.process_noise, best.motor_scale)],
+                           key=by_cost)
         step_lo, step_hi = (step_lo / 2, step_hi / 2) if best.bandwidth == centre else (
             (step_lo / 2, step_lo / 2) if best.bandwidth < centre else (step_hi / 2, step_hi / 2))
     return best
+
+
+def _nelder_mead(prob: _RobustProblem, best: RobustEvaluation, lo, hi, grid: int, budget: int,
+                 by_cost) -> RobustEvaluation:
+    """All four gains from ``best``'s by bounded Nelder-Mead in log coordinates (at most ``budget`` controllers),
+    at ``best``'s bandwidth, process noise and motor-side scale; the best of ``best`` and those tried."""
+    if not (math.isfinite(best.violation) and budget):
+        return best
+    setting = (best.bandwidth, best.process_noise, best.motor_scale)
+    cache: dict = {}
+
+    def gains_of(z):
+        z = np.clip(z, lo, hi)
+        return [math.exp(z[0]), -math.exp(z[1]), math.exp(z[2]), -math.exp(z[3])]
+
+    def cost(z):
+        key = tuple(round(float(v), 10) for v in np.clip(z, lo, hi))
+        if key not in cache:
+            cache[key] = prob.evaluate([gains_of(z)], *setting)[0]
+        e = cache[key]
+        # a controller rejected by the delay cases' error bound alone costs more than any feasible one and less
+        # the nearer it comes to the bound: the simplex can walk into the feasible set
+        return e.cost if e.feasible else PENALTY + e.violation if math.isfinite(e.violation) else 1e300
+
+    z0 = np.clip([math.log(best.k), math.log(-best.C1), math.log(best.k_fast), math.log(-best.C1_fast)], lo, hi)
+    step = (hi - lo) / (grid - 1) / 2
+    simplex = np.array([z0] + [np.clip(z0 + step * np.eye(4)[i], lo, hi) for i in range(4)])
+    minimize(cost, z0, method="Nelder-Mead", bounds=list(zip(lo, hi)),
+             options={"initial_simplex": simplex, "maxfev": budget, "xatol": 1e-3, "fatol": 1e-12})
+    return min([best, *cache.values()], key=by_cost)
 
 
 def task_pose(scenario: Scenario, model, gains) -> tuple[float, ...] | None:
@@ -675,6 +725,11 @@ def robust_tune(scenario: Scenario, uncertainty, search: RobustSearch = RobustSe
     noises = sorted({float(f"{v:.4g}") for v in np.exp(np.linspace(math.log(p_lo), math.log(p_hi),
                                                                     max(grid, 2)))} | {pn0})
     settings = [(bw, pn) for bw in bandwidths for pn in noises]
+    sc0 = float(model.motor_disturbance_scale)
+    scales = sorted({float(f"{sc0 * f:.4g}") for f in MOTOR_SCALE_FACTORS} if search.motor_scales is None
+                    else {float(v) for v in search.motor_scales} | {sc0})
+    if not all(1e-6 <= v <= 1e6 for v in scales):
+        raise TuneError(f"motor_scales: each must lie in [1e-6, 1e6], got {scales}")
     from fjm_codegen.model.plant import sample_plants
 
     fast = scenario.fast_default or task_obj.fast
@@ -725,35 +780,21 @@ def robust_tune(scenario: Scenario, uncertainty, search: RobustSearch = RobustSe
             best = min([best, *prob.evaluate([[k, c, best.k_fast, best.C1_fast] for k, c in pts], bw, pn)],
                        key=by_cost)
             # 4. all four gains, Nelder-Mead in log coordinates
-            if math.isfinite(best.violation) and max_evaluations:
-                cache: dict = {}
-
-                def gains_of(z):
-                    z = np.clip(z, lo, hi)
-                    return [math.exp(z[0]), -math.exp(z[1]), math.exp(z[2]), -math.exp(z[3])]
-
-                def cost(z):
-                    key = tuple(round(float(v), 10) for v in np.clip(z, lo, hi))
-                    if key not in cache:
-                        cache[key] = prob.evaluate([gains_of(z)], bw, pn)[0]
-                    e = cache[key]
-                    # a controller rejected by the delay cases' error bound alone costs more than any feasible
-                    # one and less the nearer it comes to the bound: the simplex can walk into the feasible set
-                    return e.cost if e.feasible else PENALTY + e.violation if math.isfinite(e.violation) else 1e300
-
-                z0 = np.clip([math.log(best.k), math.log(-best.C1), math.log(best.k_fast), math.log(-best.C1_fast)],
-                             lo, hi)
-                step = (hi - lo) / (grid - 1) / 2
-                simplex = np.array([z0] + [np.clip(z0 + step * np.eye(4)[i], lo, hi) for i in range(4)])
-                minimize(cost, z0, method="Nelder-Mead", bounds=list(zip(lo, hi)),
-                         options={"initial_simplex": simplex, "maxfev": max_evaluations, "xatol": 1e-3,
-                                  "fatol": 1e-12})
-                best = min([best, *cache.values()], key=by_cost)
-            # 5. the bandwidths and process noises again, with the tuned gains, then bandwidths between the best
-            # one and its neighbours
+            best = _nelder_mead(prob, best, lo, hi, grid, max_evaluations, by_cost)
+            # 5. the bandwidths and process noises again, with the tuned gains; the motor-side scales with each
+            # process noise at the best bandwidth, and when that moves the estimator, Nelder-Mead once more there
+            # (half the budget); then bandwidths between the best one and its neighbours
             for other in settings:
                 if other != (best.bandwidth, best.process_noise):
-                    best = min([best, *prob.evaluate([best.gains()], *other)], key=by_cost)
+                    best = min([best, *prob.evaluate([best.gains()], *other, best.motor_scale)], key=by_cost)
+            if estimated and len(scales) > 1:
+                before = best.motor_scale
+                for sc in scales:
+                    for pn in noises:
+                        if sc != before:
+                            best = min([best, *prob.evaluate([best.gains()], best.bandwidth, pn, sc)], key=by_cost)
+                if best.motor_scale != before:
+                    best = _nelder_mead(prob, best, lo, hi, grid, max_evaluations // 2, by_cost)
             if estimated:
                 best = _refine_bandwidth(prob, best, bandwidths, by_cost)
         finally:
@@ -767,7 +808,7 @@ def robust_tune(scenario: Scenario, uncertainty, search: RobustSearch = RobustSe
         reasons = "; ".join(sorted({e.reason for e in history if not e.feasible}))
         raise TuneError(f"no controller in the box is feasible on every plant ({reasons})")
     ran = min(search.delay_plants, monte_carlo)
-    nominal_loop = closed_loop(prob.scenario(best.bandwidth, best.process_noise))
+    nominal_loop = closed_loop(prob.scenario(best.bandwidth, best.process_noise, best.motor_scale))
     m, _ = nominal_loop.evaluate(np.array([best.gains()]), workers=1)
     return RobustResult(task=task, loop=model.name, best=best, configured=configured,
                         nominal=dict(zip(METRICS, m[0].tolist())), plants=monte_carlo, percentile=percentile,
@@ -797,6 +838,8 @@ def robust_config_text(source: str | Path, result: RobustResult) -> str:
         updates[f"loop.{result.loop}"] = {"disturbance_bandwidth": float(f"{e.bandwidth:.10g}")}
     if e.process_noise is not None and e.process_noise != c.process_noise:
         updates.setdefault(f"loop.{result.loop}", {})["process_noise"] = float(f"{e.process_noise:.10g}")
+    if e.motor_scale is not None and e.motor_scale != c.motor_scale:
+        updates.setdefault(f"loop.{result.loop}", {})["motor_disturbance_scale"] = float(f"{e.motor_scale:.10g}")
     if result.pose_chosen:
         updates.setdefault(f"loop.{result.loop}", {})["estimator_pose"] = [float(v) for v in result.estimator_pose]
     if result.start is not None:

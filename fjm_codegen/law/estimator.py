@@ -44,7 +44,7 @@ motor torque), and the law compensates it (:mod:`fjm_codegen.law.uk`). Both
 are observable since link and motor angles are measured: a steady model
 error, friction or payload shows up as a steady ``d``, which gives the
 controller integral action. The random walks' intensity ``q_d`` ((N m)^2/s on
-each) is chosen, by bisection on ``log q_d``, so that the estimate follows a
+each link-side one, ``motor_disturbance_scale`` times that on each motor-side one) is chosen, by bisection on ``log q_d``, so that the estimate follows a
 step of any one disturbance torque (link or motor side, the arm at rest) to
 within ``1/e`` of it after ``1 / (2 pi disturbance_bandwidth)`` seconds and
 stays there: the bandwidth of a first-order estimate with that time
@@ -141,6 +141,9 @@ class Estimator:
     disturbance: bool = False
     disturbance_noise: float = 0.0
     disturbance_rate: bool = False
+    #: time (s) the estimate takes to follow a step of a link-side and of a motor-side disturbance to within 1/e
+    #: (:func:`disturbance_time_constant` per side); nan without disturbance states
+    side_time_constants: tuple[float, float] = (math.nan, math.nan)
 
     @property
     def ny(self) -> int:
@@ -287,11 +290,12 @@ def _design(arm: Arm, loop: LoopModel, torque_noise: float, max_rate: float | No
         # SciPy's ordered QZ step can fail on an ill-conditioned pencil at an unlucky q_d; an intensity
         # 0.1 % off is as good a design, and the pencil differs enough to reorder
         Qd = Q.copy()
+        side = np.repeat([1.0, loop.motor_disturbance_scale], n)  # link-side, then motor-side disturbances
         if rate:  # the intensity drives the rates; the disturbances themselves only by their rates
-            Qd[6 * n:, 6 * n:] = q_d * T * np.eye(2 * n)
+            Qd[6 * n:, 6 * n:] = q_d * T * np.diag(side)
             Qd[4 * n:6 * n, 4 * n:6 * n] = 1e-18 * np.eye(2 * n)
-        else:
-            Qd[4 * n:, 4 * n:] = q_d * T * np.eye(nxe - 4 * n)
+        elif disturbance:
+            Qd[4 * n:, 4 * n:] = q_d * T * np.diag(side)
         P = None
         for attempt in range(3):
             try:
@@ -311,6 +315,10 @@ def _design(arm: Arm, loop: LoopModel, torque_noise: float, max_rate: float | No
     if disturbance:
         q_d = _bandwidth_noise(kalman, A, C, n, T, loop.disturbance_bandwidth)
     L, poles = kalman(q_d)
+    sides = (math.nan, math.nan)
+    if disturbance:
+        horizon = 20.0 / (2 * math.pi * loop.disturbance_bandwidth)
+        sides = tuple(disturbance_time_constant(L, A, C, n, T, horizon, side) for side in ("link", "motor"))
     floor = np.array([max(4 * loop.lsb("link"), 6 * loop.noise, 1e-9)] * n
                      + [max(4 * loop.lsb("motor"), 6 * loop.noise, 1e-9)] * n
                      + [max(4 * loop.lsb("link") * loop.rate, 1e-6)] * (len(measured) - 2 * n))
@@ -319,7 +327,8 @@ def _design(arm: Arm, loop: LoopModel, torque_noise: float, max_rate: float | No
         array.setflags(write=False)
     return Estimator(loop=loop, n=n, substeps=substeps, gain=L, measured=measured, max_jump=jump,
                      jump_floor=floor, max_coast=max(1, round(max_coast * loop.rate)), torque_noise=torque_noise,
-                     poles=poles, disturbance=disturbance, disturbance_noise=q_d, disturbance_rate=rate)
+                     poles=poles, disturbance=disturbance, disturbance_noise=q_d, disturbance_rate=rate,
+                     side_time_constants=sides)
 
 
 def _dare_doubling(a: np.ndarray, b: np.ndarray, q: np.ndarray, r: np.ndarray, steps: int = 200) -> np.ndarray:
@@ -347,8 +356,10 @@ def _dare_doubling(a: np.ndarray, b: np.ndarray, q: np.ndarray, r: np.ndarray, s
 
 
 def disturbance_time_constant(L: np.ndarray, A: np.ndarray, C: np.ndarray, n: int, T: float,
-                              horizon: float) -> float:
+                              horizon: float, sides: str = "both") -> float:
     """Time (s) after which the estimate of a unit step in any one disturbance torque stays within ``1/e`` of it.
+
+    ``sides``: ``"both"``, or only the ``"link"`` or ``"motor"`` side's disturbances.
 
     The estimation error of the linearised estimator evolves as ``e_{k+1} = (I - L C) A e_k``; a step of
     disturbance ``i`` not yet seen is the error ``e_0`` with 1 in that state. ``inf`` when some step is
@@ -365,7 +376,8 @@ def disturbance_time_constant(L: np.ndarray, A: np.ndarray, C: np.ndarray, n: in
     np.cumprod(np.broadcast_to(lam, (steps, nxe)), axis=0, out=powers[1:])
     Vinv = np.linalg.inv(V)
     worst = 0
-    for i in range(4 * n, 6 * n):  # the disturbances (not their rates, when the estimate carries them)
+    first, last = {"both": (4 * n, 6 * n), "link": (4 * n, 5 * n), "motor": (5 * n, 6 * n)}[sides]
+    for i in range(first, last):  # the disturbances (not their rates, when the estimate carries them)
         coef = Vinv[:, i]
         err = np.real((powers * coef[None, :]) @ V[i, :])  # the error in disturbance i itself
         above = np.nonzero(np.abs(err) > math.exp(-1))[0]
