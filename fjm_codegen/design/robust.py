@@ -781,12 +781,15 @@ def robust_tune(scenario: Scenario, uncertainty, search: RobustSearch = RobustSe
                        key=by_cost)
             # 4. all four gains, Nelder-Mead in log coordinates
             best = _nelder_mead(prob, best, lo, hi, grid, max_evaluations, by_cost)
-            # 5. the bandwidths and process noises again, with the tuned gains; the motor-side scales with each
-            # process noise at the best bandwidth, and when that moves the estimator, Nelder-Mead once more there
-            # (half the budget); then bandwidths between the best one and its neighbours
+            # 5. the bandwidths and process noises again, with the tuned gains, and bandwidths between the best
+            # one and its neighbours; then the motor-side scales with each process noise at that bandwidth, and
+            # when that moves the estimator, Nelder-Mead once more there (half the budget) and the bandwidths
+            # refined again
             for other in settings:
                 if other != (best.bandwidth, best.process_noise):
                     best = min([best, *prob.evaluate([best.gains()], *other, best.motor_scale)], key=by_cost)
+            if estimated:
+                best = _refine_bandwidth(prob, best, bandwidths, by_cost)
             if estimated and len(scales) > 1:
                 before = best.motor_scale
                 for sc in scales:
@@ -795,8 +798,7 @@ def robust_tune(scenario: Scenario, uncertainty, search: RobustSearch = RobustSe
                             best = min([best, *prob.evaluate([best.gains()], best.bandwidth, pn, sc)], key=by_cost)
                 if best.motor_scale != before:
                     best = _nelder_mead(prob, best, lo, hi, grid, max_evaluations // 2, by_cost)
-            if estimated:
-                best = _refine_bandwidth(prob, best, bandwidths, by_cost)
+                    best = _refine_bandwidth(prob, best, sorted(set(bandwidths) | {best.bandwidth}), by_cost)
         finally:
             prob.bar.close()
         history += prob.history
