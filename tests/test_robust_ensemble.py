@@ -12,7 +12,8 @@ The same checks fail for the robust gains built with ``disturbance = "none"`` (n
 
 The robust tuner with its delay cases finds other gains: ``ok`` with the torque's true delay 0, 2 and
 jittering 1-2 on the nominal plant, a steady error of at most :data:`DELAY_ERROR` there and no error status,
-which the gains above (tuned without them) are not; on the ensemble they pay for it (:data:`DELAY_WORST`).
+which the gains above (tuned without them) are not; on the ensemble they pay for it, within the worst-plant
+goal still (:data:`DELAY_WORST`).
 """
 
 from __future__ import annotations
@@ -21,6 +22,7 @@ import numpy as np
 import pytest
 
 from fjm_codegen.config.schema import load, preset_path
+from fjm_codegen.design.robust import StartShaping
 from fjm_codegen.model.plant import sample_plants
 from fjm_codegen.sim.loop import COASTING
 from fjm_codegen.sim.simulate import simulate
@@ -28,8 +30,8 @@ from fjm_codegen.sim.simulate import simulate
 PLANTS, FIRST, HORIZON = 8, 1000, 10.0
 #: Largest steady error on any plant (m): the fci row's worst-plant goal.
 WORST = 5e-5
-#: p95 of the steady error over the plants (m); the goal is 2e-5, these gains reach 4e-5 on 100 plants.
-P95 = 4.5e-5
+#: p95 of the steady error over the plants (m): the fci row's goal (these gains: 1.6e-5 on these 8 plants).
+P95 = 2e-5
 
 _ELLIPSE = '''x_d  = "0.3*sin(t)"
 y_d  = "-0.6*cos(t)"
@@ -37,20 +39,36 @@ slow = { k = 5.0, C1 = -20.0 }
 fast = { k = 10.0, C1 = -100.0 }'''
 _FCI = 'velocity = "estimated"\n\n[loop.mcu]'
 
-#: Gains of ``tune --task ellipse --loop fci --monte-carlo 20 --uncertainty 0.1`` (docs/robustness.md).
+#: Gains and estimator of ``tune --task ellipse --loop fci --monte-carlo 20 --uncertainty 0.1 --no-delay-cases``
+#: (docs/robustness.md), run with the start-up shaping that tune writes.
 ROBUST = dict(ellipse='''x_d  = "0.3*sin(t)"
 y_d  = "-0.6*cos(t)"
-slow = { k = 41.88, C1 = -148.4 }
-fast = { k = 2.031, C1 = -8.566 }''', loop='velocity = "estimated"\ndisturbance_bandwidth = 20.0\n\n[loop.mcu]')
-#: Gains of the same command with the delay cases (the default now).
+fast_law = "corrected"
+slow = { k = 78.80895677, C1 = -538.9138982 }
+fast = { k = 13.69943618, C1 = -2.975266393 }''', loop='''velocity = "estimated"
+disturbance_bandwidth = 8.5
+process_noise = 0.6694
+motor_disturbance_scale = 30.0
+estimator_pose = [0.2587, 2.637]
+
+[loop.mcu]''', shaping=True)
+#: Gains and estimator of the same command with its delay cases (the default).
 DELAY_ROBUST = dict(ellipse='''x_d  = "0.3*sin(t)"
 y_d  = "-0.6*cos(t)"
-slow = { k = 48.7053, C1 = -89.9834 }
-fast = { k = 1.64844, C1 = -4.17404 }''', loop=_FCI)
+fast_law = "corrected"
+slow = { k = 47.24370448, C1 = -325.340056 }
+fast = { k = 1.338884703, C1 = -1.205278503 }''', loop='''velocity = "estimated"
+disturbance_bandwidth = 20.59
+process_noise = 30.0
+motor_disturbance_scale = 10.0
+estimator_pose = [0.2587, 2.637]
+
+[loop.mcu]''', shaping=True)
 #: The delay cases' bound on the steady error (m), the goal's.
 DELAY_ERROR = 1e-4
-#: Largest steady error on any plant of the ensemble for the delay-tolerant gains (m).
-DELAY_WORST = 2e-4
+#: Largest steady error on any plant of the ensemble for the delay-tolerant gains (m): the worst-plant goal
+#: (these gains: 3.0e-5 on these 8 plants).
+DELAY_WORST = 5e-5
 #: Gains of ``tune --task ellipse --loop fci`` (tuned on the nominal plant).
 NOMINAL = dict(ellipse='''x_d  = "0.3*sin(t)"
 y_d  = "-0.6*cos(t)"
@@ -67,7 +85,10 @@ def _config(tmp_path, name: str, gains: dict, disturbance: str | None = None):
         loop = loop.replace('velocity = "estimated"\n', f'velocity = "estimated"\ndisturbance = "{disturbance}"\n')
     path = tmp_path / f"{name}.toml"
     path.write_text(text.replace(_ELLIPSE, gains["ellipse"]).replace(_FCI, loop), encoding="utf-8")
-    return load(path)
+    cfg = load(path)
+    if gains.get("shaping"):
+        cfg = StartShaping.of(cfg.task("ellipse"), cfg.pinv).apply(cfg, "ellipse")
+    return cfg
 
 
 def _ensemble(cfg) -> dict:
