@@ -68,7 +68,8 @@ gains; one of the slow gains and its diagonal; Nelder-Mead over all four gains
 for both fast laws unless --fast-law is given. Every stage
 runs its controllers x plants as one batch on --workers threads, or on a Dask
 cluster with --scheduler tcp://HOST:PORT. The config written to --out has the
-task's gains and [loop.NAME] disturbance_bandwidth replaced.
+task's gains and [loop.NAME] disturbance_bandwidth replaced (and process_noise,
+motor_disturbance_scale where the tuned ones differ from the input's).
 Start-up shaping (unless --no-start-shaping): every candidate runs, and the
 config written gets, the task's approach_speed (default 1 m/s) and
 approach_acceleration (default 10 m/s^2) and [pinv] singular_damping 0.1
@@ -77,8 +78,9 @@ that a start far off the path or at a singular pose costs no torque burst
 (docs/law.md). A controller whose commanded torque exceeds --torque-bound
 (N_M N m, or P% of each joint's own [arm] torque_limit) anywhere in any run
 is infeasible (default: 15%, 150 N m on the paper's arm; none: not judged).
-CSV columns of a robust --log: k, c1, k_fast, c1_fast, fast_law, bandwidth (Hz), cost
-(the percentile's steady error, m; empty if infeasible), percentile_error,
+CSV columns of a robust --log: k, c1, k_fast, c1_fast, fast_law, bandwidth (Hz),
+process_noise (N m), motor_scale (the motor-side disturbance intensity over the
+link side's), cost (the percentile's steady error, m; empty if infeasible), percentile_error,
 median, worst (m), peak_torque (N m, also over the delay cases),
 saturation_time (s), the largest over the plants; delay_worst (m, the largest steady error of the delay cases,
 empty when they did not run); feasible (0/1); reason.
