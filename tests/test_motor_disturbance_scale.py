@@ -7,18 +7,17 @@ from __future__ import annotations
 
 import dataclasses
 
-import casadi as ca
 import numpy as np
 import pytest
-from scipy.linalg import solve_discrete_are
 
 from fjm_codegen.cli import main as cli
 from fjm_codegen.config.schema import Gains, load, preset_path
 from fjm_codegen.config.uncertainty import RELATIVE
 from fjm_codegen.design.robust import StartShaping
-from fjm_codegen.law.estimator import _link_input, design, step_function
+from fjm_codegen.law.estimator import design
 from fjm_codegen.model.plant import sample_plants
 from fjm_codegen.sim.simulate import simulate
+from kalman_check import kalman_gain
 
 POSE = (0.259, 2.637)
 
@@ -41,23 +40,7 @@ def test_gain_is_the_kalman_gain_with_the_motor_side_scaled():
         cfg = _config(scale)
         arm, loop = cfg.arm, cfg.loop("fci")
         est = design(arm, loop)
-        n, T = arm.n, 1.0 / loop.rate
-        phi = step_function(arm, T, 1, disturbance=True)
-        x, a = ca.SX.sym("x", 6 * n), ca.SX.sym("a", n)
-        x0 = np.zeros(6 * n)
-        x0[:n], x0[2 * n:3 * n] = POSE, POSE
-        A = np.array(ca.Function("A", [x, a], [ca.jacobian(phi(x, a), x)])(x0, np.zeros(n)))
-        Ba = np.array(ca.Function("B", [x, a], [ca.jacobian(phi(x, a), a)])(x0, np.zeros(n)))
-        G = np.hstack([Ba[:4 * n], _link_input(arm, T, 1, POSE)])
-        Q = np.zeros((6 * n, 6 * n))
-        Q[:4 * n, :4 * n] = loop.process_noise ** 2 * T * G @ G.T + 1e-18 * np.eye(4 * n)
-        Q[4 * n:, 4 * n:] = est.disturbance_noise * T * np.diag([1.0] * n + [scale] * n)
-        C = np.zeros((2 * n, 6 * n))
-        C[np.arange(2 * n), list(range(n)) + list(range(2 * n, 3 * n))] = 1.0
-        R = np.diag([loop.lsb("link") ** 2 / 12 + loop.noise ** 2] * n
-                    + [loop.lsb("motor") ** 2 / 12 + loop.noise ** 2] * n)
-        P = solve_discrete_are(A.T, C.T, Q, R)
-        L = P @ C.T @ np.linalg.inv(C @ P @ C.T + R)
+        L = kalman_gain(arm, loop, POSE, est.disturbance_noise)
         np.testing.assert_allclose(est.gain, L, rtol=1e-5, atol=1e-8 * np.max(np.abs(L)))
 
 

@@ -9,16 +9,15 @@ from __future__ import annotations
 
 import dataclasses
 
-import casadi as ca
 import numpy as np
 import pytest
-from scipy.linalg import solve_discrete_are
 
 from fjm_codegen.cli import main as cli
 from fjm_codegen.config.schema import Gains, load, preset_path
 from fjm_codegen.design.robust import StartShaping
-from fjm_codegen.law.estimator import design, step_function
+from fjm_codegen.law.estimator import design
 from fjm_codegen.sim.simulate import simulate
+from kalman_check import kalman_gain
 
 #: Gains of a delay-tolerant robust fci tune (corrected fast law, with the tuner's start-up shaping), the
 #: estimator designed on the path.
@@ -38,29 +37,12 @@ def _config(process_noise: float, disturbance: str = "estimated", bandwidth: flo
 
 def test_gain_is_the_kalman_gain_for_that_process_noise():
     """Without disturbance states the gain is the steady Kalman gain of the period's linearisation at the pose,
-    for a white torque of ``process_noise`` N m on every link and motor; recomputed here from the step function
-    (the link torque's input matrix by differentiating a step with an added link torque)."""
+    for a white torque of ``process_noise`` N m on every link and motor (:func:`kalman_check.kalman_gain`)."""
     for noise in (1.0, 10.0):
         cfg = _config(noise, disturbance="none")
         arm, loop = cfg.arm, cfg.loop("fci")
         est = design(arm, loop)
-        n, T = arm.n, 1.0 / loop.rate
-        phi = step_function(arm, T, 1)
-        x, a = ca.SX.sym("x", 4 * n), ca.SX.sym("a", n)
-        x0 = np.concatenate([POSE, np.zeros(n), POSE, np.zeros(n)])
-        A = np.array(ca.Function("A", [x, a], [ca.jacobian(phi(x, a), x)])(x0, np.zeros(n)))
-        Ba = np.array(ca.Function("B", [x, a], [ca.jacobian(phi(x, a), a)])(x0, np.zeros(n)))
-        # a link torque enters through the period's response to it (the module's own helper: the link rows)
-        from fjm_codegen.law.estimator import _link_input
-
-        G = np.hstack([Ba, _link_input(arm, T, 1, POSE)])
-        Q = noise ** 2 * T * G @ G.T + 1e-18 * np.eye(4 * n)
-        C = np.zeros((2 * n, 4 * n))
-        C[np.arange(2 * n), list(range(n)) + list(range(2 * n, 3 * n))] = 1.0
-        R = np.diag([loop.lsb("link") ** 2 / 12 + loop.noise ** 2] * n
-                    + [loop.lsb("motor") ** 2 / 12 + loop.noise ** 2] * n)
-        P = solve_discrete_are(A.T, C.T, Q, R)
-        L = P @ C.T @ np.linalg.inv(C @ P @ C.T + R)
+        L = kalman_gain(arm, loop, POSE)
         np.testing.assert_allclose(est.gain, L, rtol=1e-6, atol=1e-9 * np.max(np.abs(L)))
         assert est.torque_noise == noise
     # more process noise: the estimate moves further towards each measured angle
