@@ -77,3 +77,41 @@ def test_simulate_cli_takes_the_fast_law(tmp_path):
     bad = subprocess.run([sys.executable, "-m", "fjm_codegen", "simulate", "--task", "velocity", "--fast-law",
                           "fancy"], capture_output=True, text=True)
     assert bad.returncode == 2 and len(bad.stderr.strip().splitlines()) == 1
+
+
+def test_slow_torque_rate_next_to_the_cutoff(paper):
+    """Near the stretched arm a singular value of Phi crosses ``rcond sigma_max`` (the float build's 1e-4), where
+    the law jumps. At a state 1 % of the ratio below the cutoff, moving towards it, the reference's stencil must
+    give the rate on the state's own side: the generated law's (AD, by CasADi) within 1e-7, both joints; a
+    stencil across the jump was off by 250 N m/s on joint 1 of a 1 kHz step (-10.2 expected)."""
+    import casadi as ca
+
+    from fjm_codegen.law.uk import build_law
+    from fjm_codegen.model.planar import derive
+
+    name = "ellipse"
+    pinv = dataclasses.replace(paper.pinv, rcond=1e-4)
+    cfg = dataclasses.replace(corrected(paper, name), pinv=pinv)
+    ref = ReferenceController(cfg.arm, cfg.task(name), pinv)
+    t, dq, q1 = 0.7, np.array([0.3, 1.0]), 0.1
+
+    def ratio(q2):
+        sv = np.linalg.svd(ref.slow(t, np.array([q1, q2]), dq)["Phi"], compute_uv=False)
+        return sv[-1] / sv[0]
+
+    lo, hi = 0.0, 0.1  # ratio(0) = 0 < 0.99e-4 < ratio(0.1)
+    for _ in range(60):
+        mid = 0.5 * (lo + hi)
+        lo, hi = (mid, hi) if ratio(mid) < 0.99e-4 else (lo, mid)
+    q = np.array([q1, lo])
+    ddq = np.array([-3.0, 11.0])
+    rate = ref.slow_torque_rate(t, q, dq, ddq)
+    assert ratio(lo + 2e-4 * dq[1]) > 1e-4  # the plain stencil (+-2e-4 s) would cross the cutoff
+
+    law = build_law(derive(cfg.arm), cfg.task(name), pinv)
+    e_s = ca.substitute(law.parts["e_s"], law.p, ca.DM(law.gains()))
+    q_s, dq_s = law.x[:2], law.x[2:4]
+    rate_ad = ca.jtimes(e_s, ca.vertcat(law.t, q_s, dq_s), ca.vertcat(1, dq_s, ca.DM(ddq)))
+    f = ca.Function("rate", [law.t, law.x], [rate_ad])
+    expected = np.array(f(t, np.r_[q, dq, q, dq])).ravel()
+    np.testing.assert_allclose(rate, expected, rtol=1e-7, atol=1e-7 * np.abs(expected).max())

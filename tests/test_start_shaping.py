@@ -154,6 +154,29 @@ def test_verify_passes_with_the_shaping(tmp_path, capsys):
     assert "PASS ellipse" in capsys.readouterr().out
 
 
+#: The delay-tolerant robust fci controller of docs/robustness.md: the corrected fast law, whose slow-torque
+#: rate passes through the shaping; with these gains ``C1 z`` bends within 1e-3 rad of q.
+CORRECTED_GAINS = ("slow = { k = 5.0, C1 = -20.0 }\nfast = { k = 10.0, C1 = -100.0 }\n",
+                   "slow = { k = 47.24370448, C1 = -325.340056 }\nfast = { k = 1.338884703, C1 = -1.205278503 }\n"
+                   'fast_law = "corrected"\n')
+
+
+def test_verify_passes_with_the_shaping_and_the_corrected_law(tmp_path, capsys):
+    """The corrected law differentiates e_s through the shaping: the compiled C's rate (AD) against the
+    reference's (a stencil with the feedback held, plus the shaping's derivative written out), 1e-8 relative.
+    A stencil through the shaping itself disagreed by 7 (relative) at these gains."""
+    i = PAPER.index("[task.ellipse]")
+    text = edit(SHAPING, DAMPING, text=PAPER[:i] + PAPER[i:].replace(*CORRECTED_GAINS, 1))
+    assert 'fast_law = "corrected"' in text
+    cfg = tmp_path / "c.toml"
+    cfg.write_text(text)
+    out = tmp_path / "gen"
+    assert cli.main(["generate", "--config", str(cfg), "--task", "ellipse", "--out", str(out)]) == 0
+    assert cli.main(["verify", "--config", str(cfg), "--task", "ellipse", "--dir", str(out),
+                     "--samples", "2000"]) == 0
+    assert "PASS ellipse" in capsys.readouterr().out
+
+
 @pytest.mark.parametrize("pinv, inverse", [("", True), (DAMPING, False)])
 def test_verify_passes_on_a_joint_task(pinv, inverse, tmp_path, capsys):
     """The joint-angle task with both approach keys: on the inverse-dynamics path (A = I, no damping) and, with

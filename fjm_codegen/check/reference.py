@@ -514,6 +514,19 @@ def _pinv(Phi: np.ndarray, options: PinvOptions) -> np.ndarray:
     return PhiT @ np.linalg.inv(Phi @ PhiT + options.damping**2 * np.eye(m))
 
 
+#: How often :meth:`ReferenceController.slow_torque_rate` shrinks a stencil that straddles the cutoff.
+STRADDLE_SHRINKS = 8
+
+
+def _kept(Phi: np.ndarray, options: PinvOptions) -> np.ndarray:
+    """How many singular values of each ``Phi`` the ``svd`` pseudo-inverse keeps (``sigma > rcond sigma_max``);
+    the law jumps where this changes. The ``damped`` method keeps them all."""
+    sv = np.linalg.svd(Phi, compute_uv=False)
+    if options.method != "svd":
+        return np.full(sv.shape[:-1], sv.shape[-1])
+    return np.sum(sv > options.rcond * sv[..., :1], axis=-1)
+
+
 class ReferenceController:
     """The paper's law, evaluated in NumPy, at one state or at a batch of them.
 
@@ -583,8 +596,13 @@ class ReferenceController:
         """The task's reference ``(f, f', f'')`` at ``t`` (``None`` for a raw task)."""
         return self._task.desired(t, self.r)
 
-    def slow(self, t, q, dq, r=None) -> dict[str, np.ndarray]:
-        """The slow law, eq. (43), and the slow torque ``e_s = B u_s - J q''_s``."""
+    def slow(self, t, q, dq, r=None, feedback=None) -> dict[str, np.ndarray]:
+        """The slow law, eq. (43), and the slow torque ``e_s = B u_s - J q''_s``.
+
+        ``feedback`` replaces the violation feedback ``C1 z`` (shaped by the approach
+        acceleration): u_s is linear in it (:meth:`slow_torque_rate`). The result's
+        ``"feedback"`` is the one used.
+        """
         n, arm, slow = self.arm.n, self.arm, self.slow_gains
         q, dq = np.asarray(q, dtype=float), np.asarray(dq, dtype=float)
         body = rigid_body(arm, q, dq, self.payload)
@@ -597,15 +615,27 @@ class ReferenceController:
         Phi = A @ Minv_B
         P = _pinv(Phi, self.pinv)
         tau_n = _mv(P, b + _mv(A, Minv_h)) + _mv(np.eye(n) - P @ Phi, S)
-        c1z = _col(slow.C1) * z
-        if self.task.approach_acceleration is not None:  # |C1 z| bounded by the approach acceleration
-            c1z = c1z / np.sqrt(1.0 + np.sum(c1z * c1z, axis=-1, keepdims=True)
-                                / self.task.approach_acceleration ** 2)
+        c1z = self.violation_feedback(z) if feedback is None else feedback
         tau_s = _mv(P, c1z)
         u_s = tau_n + tau_s
         qdd_s = _mv(Minv_B, u_s) - Minv_h
         e_s = _mv(self.B, u_s) - _mv(self.J, qdd_s) - friction
-        return {"u_s": u_s, "e_s": e_s, "z": z, "A": A, "b": b, "Phi": Phi}
+        return {"u_s": u_s, "e_s": e_s, "z": z, "A": A, "b": b, "Phi": Phi, "feedback": c1z,
+                "kept": _kept(Phi, self.pinv)}
+
+    def violation_feedback(self, z, dz=None):
+        """``C1 z``, or ``v / sqrt(1 + |v|^2 / a^2)`` of ``v = C1 z`` with ``approach_acceleration = a``;
+        with ``dz``, the feedback's rate along it instead (the derivative written out)."""
+        c1 = _col(self.slow_gains.C1)
+        a = self.task.approach_acceleration
+        v = c1 * z
+        if dz is None:
+            return v if a is None else v / np.sqrt(1.0 + np.sum(v * v, axis=-1, keepdims=True) / a ** 2)
+        dv = c1 * dz
+        if a is None:
+            return dv
+        scale = np.sqrt(1.0 + np.sum(v * v, axis=-1, keepdims=True) / a ** 2)
+        return dv / scale - v * np.sum(v * dv, axis=-1, keepdims=True) / (a ** 2 * scale ** 3)
 
     def slow_torque_rate(self, t, q, dq, ddq, step: float = 1e-4) -> np.ndarray:
         """d e_s / dt along (1, q', q'') by a fourth-order central difference.
@@ -613,8 +643,19 @@ class ReferenceController:
         Used by the corrected fast law; independent of the AD in law.py. The
         step balances truncation (~step^4) against rounding (~eps/step). It is
         shrunk for fast motions so that no angle moves by more than ``step``;
-        it is not shrunk for large q'': e_s is quadratic in q', which the
-        stencil differentiates exactly.
+        it is not shrunk for large q'': with the violation feedback ``w`` held, e_s
+        is quadratic in q', which the stencil differentiates exactly. The
+        feedback's own part, ``(d e_s / d w) w'``, is exact too: e_s is linear in
+        ``w``, and ``w'`` is the shaping's derivative written out, times the rate of
+        z (linear in q') by the same stencil. A stencil through the shaping
+        itself would need steps small enough for ``C1 z`` to move by much less
+        than the approach acceleration, and would lose the digits to rounding.
+
+        The ``svd`` pseudo-inverse's cutoff makes the law jump where a singular
+        value of Phi crosses ``rcond sigma_max``; a stencil that straddles the
+        crossing is shrunk by 8, up to :data:`STRADDLE_SHRINKS` times, so that
+        the rate is the one on the state's own side (as the derivative of the
+        generated code is).
         """
         r = self.r
         t = np.asarray(t, dtype=float)
@@ -629,11 +670,27 @@ class ReferenceController:
             out[..., 1::3] = r[..., 1::3] + s * r[..., 2::3]
             return out
 
+        here = self.slow(t, q, dq, r)
+        w = here["feedback"]
+
         def at(s):
-            return self.slow(t + s, q + _col(s) * dq, dq + _col(s) * ddq, shifted(s))["e_s"]
+            return self.slow(t + s, q + _col(s) * dq, dq + _col(s) * ddq, shifted(s), feedback=w)
 
         h = step / np.maximum(1.0, np.max(np.abs(dq), axis=-1))
-        return (8 * (at(h) - at(-h)) - (at(2 * h) - at(-2 * h))) / (12 * _col(h))
+        for _ in range(STRADDLE_SHRINKS + 1):
+            points = {j: at(j * h) for j in (-2, -1, 1, 2)}
+            straddles = np.any([p["kept"] != here["kept"] for p in points.values()], axis=0)
+            if not np.any(straddles):
+                break
+            h = np.where(straddles, h / 8, h)
+        stencil = {key: (8 * (points[1][key] - points[-1][key]) - (points[2][key] - points[-2][key])) / (12 * _col(h))
+                   for key in ("e_s", "z")}
+        dw = self.violation_feedback(here["z"], stencil["z"])
+        # linear in w: one central difference of any size is exact up to rounding
+        size = np.linalg.norm(dw, axis=-1, keepdims=True)
+        eps = (np.linalg.norm(w, axis=-1, keepdims=True) + 1.0) / np.where(size > 0, size, 1.0)
+        moved = lambda sign: self.slow(t, q, dq, r, feedback=w + sign * eps * dw)["e_s"]
+        return stencil["e_s"] + (moved(1) - moved(-1)) / (2 * eps)
 
     def parts(self, t, x, slow: dict[str, np.ndarray] | None = None, disturbance=None) -> dict[str, np.ndarray]:
         """Every intermediate of the law at ``(t, x)``; ``slow`` may pass ``self.slow(t, q, q')`` in.
