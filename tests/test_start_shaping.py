@@ -154,20 +154,25 @@ def test_verify_passes_with_the_shaping(tmp_path, capsys):
     assert "PASS ellipse" in capsys.readouterr().out
 
 
-#: The delay-tolerant robust fci controller of docs/robustness.md: the corrected fast law, whose slow-torque
-#: rate passes through the shaping; with these gains ``C1 z`` bends within 1e-3 rad of q.
-CORRECTED_GAINS = ("slow = { k = 5.0, C1 = -20.0 }\nfast = { k = 10.0, C1 = -100.0 }\n",
-                   "slow = { k = 47.24370448, C1 = -325.340056 }\nfast = { k = 1.338884703, C1 = -1.205278503 }\n"
-                   'fast_law = "corrected"\n')
+PAPER_GAINS = "slow = { k = 5.0, C1 = -20.0 }\nfast = { k = 10.0, C1 = -100.0 }\n"
+#: The robust controllers of docs/robustness.md (corrected fast law): with these gains ``C1 z`` bends within
+#: 1e-3 rad of q, and their verification disagreed by 7 (fci) and 1.4e-4 (mcu) relative when the reference
+#: took the slow-torque rate by a stencil through the shaping.
+TUNED = {
+    "fci": "slow = { k = 47.24370448, C1 = -325.340056 }\nfast = { k = 1.338884703, C1 = -1.205278503 }\n",
+    "mcu": "slow = { k = 119.9026884, C1 = -562.0928953 }\nfast = { k = 13.17592199, C1 = -6.558066096 }\n",
+}
 
 
-def test_verify_passes_with_the_shaping_and_the_corrected_law(tmp_path, capsys):
+@pytest.mark.parametrize("loop", sorted(TUNED))
+def test_verify_passes_with_the_shaping_and_the_corrected_law(loop, tmp_path, capsys):
     """The corrected law differentiates e_s through the shaping: the compiled C's rate (AD) against the
-    reference's (a stencil with the feedback held, plus the shaping's derivative written out), 1e-8 relative.
-    A stencil through the shaping itself disagreed by 7 (relative) at these gains."""
+    reference's (stencils with the feedback held, the shaping's derivative written out, z' = A q'' - b),
+    1e-8 relative."""
     i = PAPER.index("[task.ellipse]")
-    text = edit(SHAPING, DAMPING, text=PAPER[:i] + PAPER[i:].replace(*CORRECTED_GAINS, 1))
-    assert 'fast_law = "corrected"' in text
+    tuned = TUNED[loop] + 'fast_law = "corrected"\n'
+    text = edit(SHAPING, DAMPING, text=PAPER[:i] + PAPER[i:].replace(PAPER_GAINS, tuned, 1))
+    assert tuned in text
     cfg = tmp_path / "c.toml"
     cfg.write_text(text)
     out = tmp_path / "gen"

@@ -516,6 +516,11 @@ def _pinv(Phi: np.ndarray, options: PinvOptions) -> np.ndarray:
 
 #: How often :meth:`ReferenceController.slow_torque_rate` shrinks a stencil that straddles the cutoff.
 STRADDLE_SHRINKS = 8
+#: :meth:`ReferenceController.slow_torque_rate` takes its stencil at ``RATE_LEVELS`` steps, each
+#: ``RATE_SHRINK`` times the one before, and keeps the level that differs least from the one before
+#: (truncation falls as the step^4, rounding grows as 1 / step).
+RATE_LEVELS = 4
+RATE_SHRINK = 4.0
 
 
 def _kept(Phi: np.ndarray, options: PinvOptions) -> np.ndarray:
@@ -637,19 +642,34 @@ class ReferenceController:
         scale = np.sqrt(1.0 + np.sum(v * v, axis=-1, keepdims=True) / a ** 2)
         return dv / scale - v * np.sum(v * dv, axis=-1, keepdims=True) / (a ** 2 * scale ** 3)
 
-    def slow_torque_rate(self, t, q, dq, ddq, step: float = 1e-4) -> np.ndarray:
-        """d e_s / dt along (1, q', q'') by a fourth-order central difference.
+    def slow_torque_rate(self, t, q, dq, ddq, step: float = 1e-4, with_error: bool = False):
+        """d e_s / dt along (1, q', q''); independent of the AD in law.py.
 
-        Used by the corrected fast law; independent of the AD in law.py. The
-        step balances truncation (~step^4) against rounding (~eps/step). It is
-        shrunk for fast motions so that no angle moves by more than ``step``;
-        it is not shrunk for large q'': with the violation feedback ``w`` held, e_s
-        is quadratic in q', which the stencil differentiates exactly. The
-        feedback's own part, ``(d e_s / d w) w'``, is exact too: e_s is linear in
-        ``w``, and ``w'`` is the shaping's derivative written out, times the rate of
-        z (linear in q') by the same stencil. A stencil through the shaping
-        itself would need steps small enough for ``C1 z`` to move by much less
-        than the approach acceleration, and would lose the digits to rounding.
+        e_s depends on (t, q, q') directly and through the violation feedback
+        ``w`` (``C1 z``, shaped by the approach acceleration), so the rate is
+        taken in three parts, each as exactly as it can be:
+
+        - along (1, q', 0) with ``w`` held, by a fourth-order central
+          difference, the inputs moved along their own derivatives (jerk zero);
+        - along (0, 0, q'') with ``w`` held: e_s is quadratic in q' there, so a
+          central difference of any size is exact up to rounding (it moves q'
+          by as much as q' is);
+        - through ``w``: e_s is linear in it, likewise exact, and ``w' = (dw/dz) z'``
+          with the shaping's derivative written out and ``z' = A q'' - b``, the
+          constraint's second-order form (22): no difference at all. A stencil
+          through ``z`` would lose its digits: the pseudo-inverse near a
+          singularity and the gain ``C1`` multiply z's rounding.
+
+        The stencil's step balances truncation (~step^4) against rounding
+        (~eps/step); it is shrunk for fast motions so that no angle moves by
+        more than ``step``, and taken at :data:`RATE_LEVELS` steps. Each state
+        keeps the level that differs least from the one before, and that
+        difference is its error estimate, returned per joint with
+        ``with_error`` (``(rate, error)``): large slow gains make e_s bend within
+        ``1 / |C1|`` s of the motion, where no step is both short enough for
+        the truncation and long enough for the law's own rounding, and the
+        estimate says how far the rate can be trusted (:meth:`parts`,
+        ``"u_uncertainty"``).
 
         The ``svd`` pseudo-inverse's cutoff makes the law jump where a singular
         value of Phi crosses ``rcond sigma_max``; a stencil that straddles the
@@ -674,23 +694,38 @@ class ReferenceController:
         w = here["feedback"]
 
         def at(s):
-            return self.slow(t + s, q + _col(s) * dq, dq + _col(s) * ddq, shifted(s), feedback=w)
+            return self.slow(t + s, q + _col(s) * dq, dq, shifted(s), feedback=w)
+
+        def motion(h):
+            for _ in range(STRADDLE_SHRINKS + 1):
+                points = {j: at(j * h) for j in (-2, -1, 1, 2)}
+                straddles = np.any([p["kept"] != here["kept"] for p in points.values()], axis=0)
+                if not np.any(straddles):
+                    break
+                h = np.where(straddles, h / 8, h)
+            return (8 * (points[1]["e_s"] - points[-1]["e_s"]) - (points[2]["e_s"] - points[-2]["e_s"])) / (12 * _col(h))
 
         h = step / np.maximum(1.0, np.max(np.abs(dq), axis=-1))
-        for _ in range(STRADDLE_SHRINKS + 1):
-            points = {j: at(j * h) for j in (-2, -1, 1, 2)}
-            straddles = np.any([p["kept"] != here["kept"] for p in points.values()], axis=0)
-            if not np.any(straddles):
-                break
-            h = np.where(straddles, h / 8, h)
-        stencil = {key: (8 * (points[1][key] - points[-1][key]) - (points[2][key] - points[-2][key])) / (12 * _col(h))
-                   for key in ("e_s", "z")}
-        dw = self.violation_feedback(here["z"], stencil["z"])
-        # linear in w: one central difference of any size is exact up to rounding
-        size = np.linalg.norm(dw, axis=-1, keepdims=True)
-        eps = (np.linalg.norm(w, axis=-1, keepdims=True) + 1.0) / np.where(size > 0, size, 1.0)
-        moved = lambda sign: self.slow(t, q, dq, r, feedback=w + sign * eps * dw)["e_s"]
-        return stencil["e_s"] + (moved(1) - moved(-1)) / (2 * eps)
+        levels = np.stack([motion(h / RATE_SHRINK ** j) for j in range(RATE_LEVELS)])
+        errors = np.max(np.abs(np.diff(levels, axis=0)), axis=-1)  # errors[j]: level j + 1 against level j
+        best = np.argmin(errors, axis=0)
+        error = np.min(errors, axis=0)
+        de_s = np.take_along_axis(levels[1:], best[None, ..., None], axis=0)[0]
+
+        def exact(move, size):  # a central difference of a function linear or quadratic along ``move``
+            eps = size / np.where(np.linalg.norm(move, axis=-1, keepdims=True) > 0,
+                                  np.linalg.norm(move, axis=-1, keepdims=True), 1.0)
+            return lambda f: (f(eps * move) - f(-eps * move)) / (2 * eps)
+
+        along_rates = exact(ddq, np.maximum(1.0, np.linalg.norm(dq, axis=-1, keepdims=True)))
+        de_s = de_s + along_rates(lambda v: self.slow(t, q, dq + v, r, feedback=w)["e_s"])
+        dz = _mv(here["A"], ddq) - here["b"]
+        dw = self.violation_feedback(here["z"], dz)
+        along_w = exact(dw, np.linalg.norm(w, axis=-1, keepdims=True) + 1.0)
+        de_s = de_s + along_w(lambda v: self.slow(t, q, dq, r, feedback=w + v)["e_s"])
+        if with_error:
+            return de_s, np.broadcast_to(error[..., None], de_s.shape)
+        return de_s
 
     def parts(self, t, x, slow: dict[str, np.ndarray] | None = None, disturbance=None) -> dict[str, np.ndarray]:
         """Every intermediate of the law at ``(t, x)``; ``slow`` may pass ``self.slow(t, q, q')`` in.
@@ -699,6 +734,10 @@ class ReferenceController:
         estimates: on the slow manifold ``(D + J) q'' + C q' + G = u + d_m + d_l``, so the law takes
         ``u_s = u_s,UK - d_m - d_l`` and the spring torque the slow motion needs, ``e_s = e_s,nominal - d_l``;
         the link accelerations of the corrected fast law include ``d_l``.
+
+        ``"u_uncertainty"`` (N m per joint) is how far the torques can be trusted: the error estimate
+        of the corrected law's slow-torque rate (:meth:`slow_torque_rate`) carried through the fast
+        law; zero for the paper's fast law.
         """
         n, arm = self.arm.n, self.arm
         x = np.asarray(x, dtype=float)
@@ -719,20 +758,24 @@ class ReferenceController:
         e_f = e - e_s
         mu = self._mu
         de = _mv(self.K, dq_m - dq)
+        k_f, c1_f = _col(fast.k), _col(fast.C1)
+        Jinv_Kmu, P_f = self._Jinv_Kmu, self._P_f
+        uncertainty = np.zeros_like(q)
         if self.task.fast_law == "corrected":
             body = rigid_body(arm, q, dq, self.payload)
             ddq = np.linalg.solve(body.M, (e + joint_damping(arm, dq_m, dq) + d_l - body.h)[..., None])[..., 0]
-            de = de - self.slow_torque_rate(t, q, dq, ddq)
+            rate, rate_error = self.slow_torque_rate(t, q, dq, ddq, with_error=True)
+            de = de - rate
+            # u_f = P_f ((C1_f - k_f) sqrt(mu) de + ...): the rate's error estimate carried to the torques
+            uncertainty = np.sqrt(mu) * _mv(np.abs(P_f), np.abs(c1_f - k_f) * rate_error)
         de_f = np.sqrt(mu) * de
-        Jinv_Kmu, P_f = self._Jinv_Kmu, self._P_f
-        k_f, c1_f = _col(fast.k), _col(fast.C1)
         u_f = _mv(P_f, -k_f * de_f + _mv(Jinv_Kmu, e_f)) + c1_f * _mv(P_f, de_f + k_f * e_f)
         # what the motor loses beyond the slow model's friction
         u_f = u_f + motor_friction(arm, dq_m) - motor_friction(arm, dq) + joint_damping(arm, dq_m, dq)
         u_raw = u_s + u_f
         limit = np.asarray(arm.torque_limit, dtype=float)  # per joint
         u = np.clip(u_raw, -limit, limit)
-        return {**slow, "u": u, "u_raw": u_raw, "u_f": u_f, "e_f": e_f, "de_f": de_f}
+        return {**slow, "u": u, "u_raw": u_raw, "u_f": u_f, "e_f": e_f, "de_f": de_f, "u_uncertainty": uncertainty}
 
     def __call__(self, t, x) -> np.ndarray:
         """Torques ``u`` (N m, clipped) at time ``t`` and state ``x``."""

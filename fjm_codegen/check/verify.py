@@ -412,11 +412,14 @@ def compare(controller: CompiledController, reference: ReferenceController, t, x
         with np.errstate(all="ignore"):  # a non-finite torque counts as an infinite error below
             parts = law.take(rows).parts(t[part], x[part])
             u_r, u_raw_r = parts["u"], parts["u_raw"]
-            errors[part] = np.max(np.abs(u_c[part] - u_r), axis=-1) / np.maximum(np.max(np.abs(u_r), axis=-1), floor)
+            # what the reference itself cannot resolve (the corrected law's rate, see ReferenceController.parts)
+            unsure = parts["u_uncertainty"]
+            beyond = lambda d: np.maximum(np.abs(d) - unsure, 0.0)
+            errors[part] = np.max(beyond(u_c[part] - u_r), axis=-1) / np.maximum(np.max(np.abs(u_r), axis=-1), floor)
             unsaturated[part] = np.all(np.abs(u_raw_r) < limit, axis=-1)
             if raw:
                 raw_scale = np.maximum(np.max(np.abs(u_raw_r), axis=-1), floor)
-                raw_errors[part] = np.max(np.abs(u_raw_c[part] - u_raw_r), axis=-1) / raw_scale
+                raw_errors[part] = np.max(beyond(u_raw_c[part] - u_raw_r), axis=-1) / raw_scale
                 cond = _kept_condition(parts["Phi"], reference.pinv)
                 raw_used[part] = raw_errors[part] / ((raw_tolerance or tolerance)
                                                      + RAW_COND_FACTOR * np.finfo(float).eps * cond)

@@ -238,12 +238,15 @@ def make_cases(config: Config, task: str, real: str, count: int, seed: int = 0) 
     def rounded(a):
         return a.astype(dtype).astype(float)
 
-    u_ref = np.array([bound[i](t[i], x[i]) for i in range(len(t))])
+    parts = [bound[i].parts(t[i], x[i]) for i in range(len(t))]
+    u_ref = np.array([part["u"] for part in parts])
     scale = np.maximum(np.abs(u_ref).max(axis=1), 1e-3 * max(config.arm.torque_limit))
     if real == "float":
         tol = np.array([float_budget(bound[i], t[i], x[i], r[i], p[i]) for i in range(len(t))])
     else:
         tol = DOUBLE_TOLERANCE * np.repeat(scale[:, None], config.arm.n, axis=1)
+    # plus what the reference cannot resolve itself (the corrected law's rate, ReferenceController.parts)
+    tol = tol + np.array([part["u_uncertainty"] for part in parts])
     status = np.zeros(len(t), dtype=int)
     if runtime:  # the error cases: at the first state, one bad entry each
         extra = []
