@@ -111,6 +111,18 @@ def tuned(work: Path, loop: str, kind: str, tune_plants: int) -> tuple[Path, flo
     return path, seconds
 
 
+def verified(path: Path, loop: str) -> str:
+    """``generate --loop`` and ``verify`` of the controller in ``path``: the verify line of the ellipse."""
+    with tempfile.TemporaryDirectory(prefix="robustness-gen-") as tmp, \
+            contextlib.redirect_stdout(io.StringIO()) as out:
+        code = cli.main(["generate", "--config", str(path), "--task", "ellipse", "--loop", loop, "--out", tmp])
+        if code == 0:
+            code = cli.main(["verify", "--config", str(path), "--task", "ellipse", "--dir", tmp])
+    line = next((row for row in out.getvalue().splitlines() if row.startswith(("PASS", "FAIL"))), "")
+    words = dict(w.split("=", 1) for w in line.split() if "=" in w)
+    return f"{line[:4] or 'FAIL'} (max_rel_err {words.get('max_rel_err', '?')}, exit {code})"
+
+
 def ensemble(cfg, loop: str, plants) -> dict[str, np.ndarray]:
     task = cfg.task("ellipse")
     gains = [task.slow.k, task.slow.C1, task.fast.k, task.fast.C1]
@@ -220,7 +232,8 @@ def main() -> None:
             cfg = config.load(path)
             t, lm = cfg.task("ellipse"), cfg.loop(loop)
             gains[(loop, kind)] = (f"k={t.slow.k:.4g}, C1={t.slow.C1:.4g}; fast k={t.fast.k:.4g}, "
-                                   f"C1={t.fast.C1:.4g} ({t.fast_law}); {lm.describe_disturbance()}")
+                                   f"C1={t.fast.C1:.4g} ({t.fast_law}); {lm.describe_disturbance()}; "
+                                   f"`verify` {verified(path, loop)}")
             log(f"{loop} {kind}: {args.plants} plants ...")
             e = ensemble(cfg, loop, plants)
             data[(loop, kind)] = e

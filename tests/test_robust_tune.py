@@ -53,8 +53,8 @@ def test_robust_tune_improves_the_percentile_over_its_start(tuned):
 
 
 def test_written_config_generates_and_keeps_its_promise(tuned, tmp_path, capsys):
-    """generate accepts robust.toml; the generated controller (gains compiled in), run by simulate on plant
-    samples 2..4, gives the steady errors whose p95 the tuner printed."""
+    """generate accepts robust.toml and verify passes it; the generated controller (gains compiled in), run by
+    simulate on plant samples 2..4, gives the steady errors whose p95 the tuner printed."""
     out, text = tuned
     cfg = load(out / "robust.toml")
     task, loop = cfg.task("ellipse"), cfg.loop("fci")
@@ -67,6 +67,11 @@ def test_written_config_generates_and_keeps_its_promise(tuned, tmp_path, capsys)
     assert cli.main(["generate", "--config", str(out / "robust.toml"), "--task", "ellipse", "--loop", "fci",
                      "--out", str(tmp_path / "gen")]) == 0
     assert (tmp_path / "gen" / "ellipse").is_dir()
+    # the tuned gains (and the shaping the tuner writes) against the independent reference
+    capsys.readouterr()
+    assert cli.main(["verify", "--config", str(out / "robust.toml"), "--task", "ellipse", "--dir",
+                     str(tmp_path / "gen"), "--samples", "2000"]) == 0
+    assert "PASS ellipse" in capsys.readouterr().out
     errors = []
     for k in range(2, 2 + PLANTS):
         capsys.readouterr()
