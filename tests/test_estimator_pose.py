@@ -205,14 +205,15 @@ def test_ramp_model_compiled_through_the_loop(tmp_path, capsys):
 def test_the_robust_tuner_takes_its_pose_from_the_task_path_and_writes_it(tmp_path):
     """task_pose: a pose of the ellipse's path (elbow within the 2.09-2.64 rad it runs through, angles within a
     turn); the written config names it and loads with it."""
-    from fjm_codegen.design.robust import RobustEvaluation, RobustResult, robust_config_text, task_pose
+    from fjm_codegen.design.robust import (EstimatorSetting, RobustEvaluation, RobustResult, robust_config_text,
+                                           task_pose)
 
     cfg = load(None)
     sc = Scenario.of(cfg, "ellipse", loop="fci", horizon=10.0)
     pose = task_pose(sc, sc.loop.model, [5.0, -20.0, 10.0, -100.0])
     assert pose is not None and 2.08 <= pose[1] <= 2.65 and all(abs(v) <= np.pi for v in pose), pose
-    e = RobustEvaluation(61.2, -58.7, 5.39, -4.62, 31.75, 1e-5, 1e-5, 1e-5, 1e-5, 100.0, 0.0, True,
-                         fast_law="corrected")
+    e = RobustEvaluation(61.2, -58.7, 5.39, -4.62, EstimatorSetting(31.75, 1.0), 1e-5, 1e-5, 1e-5, 1e-5, 100.0,
+                         0.0, True, fast_law="corrected")
     result = RobustResult(task="ellipse", loop="fci", best=e, configured=e, nominal={"error_steady": 1e-6},
                           plants=1, percentile=95.0, horizon=10.0, uncertainty="u", seed=0, fast_law="corrected",
                           estimator_pose=pose, pose_chosen=True)

@@ -85,11 +85,11 @@ def test_header_states_the_motor_side(tmp_path):
 
 @pytest.mark.parametrize("scale", [1.0, 10.0])
 def test_the_robust_config_writer_names_a_scale_off_the_configured(scale, tmp_path):
-    from fjm_codegen.design.robust import RobustEvaluation, RobustResult, robust_config_text
+    from fjm_codegen.design.robust import EstimatorSetting, RobustEvaluation, RobustResult, robust_config_text
 
     def ev(s):
-        return RobustEvaluation(1.0, -2.0, 3.0, -4.0, 10.0, 1e-5, 1e-5, 1e-5, 1e-5, 100.0, 0.0, True,
-                                fast_law="corrected", process_noise=1.0, motor_scale=s)
+        return RobustEvaluation(1.0, -2.0, 3.0, -4.0, EstimatorSetting(10.0, 1.0, s), 1e-5, 1e-5, 1e-5, 1e-5, 100.0,
+                                0.0, True, fast_law="corrected")
 
     result = RobustResult(task="ellipse", loop="fci", best=ev(scale), configured=ev(1.0),
                           nominal={"error_steady": 1e-6}, plants=2, percentile=95.0, horizon=10.0,

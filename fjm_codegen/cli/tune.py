@@ -191,7 +191,7 @@ def _torque_bound(text: str | None):
     """``--torque-bound``: N m on every joint, ``P%`` of each joint's own torque limit, ``none`` (not judged);
     by default :data:`TORQUE_BOUND_FRACTION` of each joint's limit."""
     from fjm_codegen.cli.common import UsageError
-    from fjm_codegen.design.robust import TorqueBound
+    from fjm_codegen.design.robust_options import TorqueBound
 
     if text is None:
         return TorqueBound(TORQUE_BOUND_FRACTION, share=True)
@@ -214,14 +214,8 @@ def _robust(args, cfg, task, loop, plant, source) -> int:
     from fjm_codegen.cli.common import UsageError, uncertainty_of
     from fjm_codegen.config.write import write_text
     from fjm_codegen.design.sweep import GridError
-    from fjm_codegen.design.robust import (
-        DELAY_ERROR,
-        ROBUST_HORIZON,
-        RobustSearch,
-        StartShaping,
-        robust_config_text,
-        robust_tune,
-    )
+    from fjm_codegen.design.robust import robust_config_text, robust_tune
+    from fjm_codegen.design.robust_options import DELAY_ERROR, ROBUST_HORIZON, RobustSearch, StartShaping
     from fjm_codegen.design.tune import TuneError
 
     if loop is None:

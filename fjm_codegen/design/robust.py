@@ -4,7 +4,8 @@ high percentile of the tracking error over an ensemble of sampled plants (``tune
 The plants come from the config's ``[uncertainty]`` (:func:`fjm_codegen.model.plant.sample_plants`, the
 sampler ``sweep --monte-carlo`` uses); every candidate runs through the one loop engine
 (:func:`fjm_codegen.design.closed_loop.closed_loop`), in batches on its threads or on a Dask cluster. The
-nominal tuner (:mod:`fjm_codegen.design.tune`) gives the bounds checks and the result's vocabulary.
+nominal tuner (:mod:`fjm_codegen.design.tune`) gives the bounds checks and the result's vocabulary; the
+options are value objects of :mod:`fjm_codegen.design.robust_options`, imported here.
 """
 
 from __future__ import annotations
@@ -29,102 +30,39 @@ from fjm_codegen.design.tune import (
     _slow_bounds,
     _slow_box,
 )
+from fjm_codegen.design.robust_options import (  # the options are part of this module's API (__all__)
+    APPROACH_ACCELERATION,
+    APPROACH_SPEED,
+    BANDWIDTH_FACTORS,
+    DELAY_ERROR,
+    MOTOR_SCALE_FACTORS,
+    PROCESS_NOISE_FACTORS,
+    ROBUST_HORIZON,
+    EstimatorSetting,
+    RobustSearch,
+    StartShaping,
+    TorqueBound,
+    default_delay_cases,
+)
 from fjm_codegen.progress import progress_enabled
 from fjm_codegen.sim.scenario import Scenario
 from fjm_codegen.sim.verdict import classify, reachability, task_scale
 
-#: Default horizon (s) of the robust tuner: 10 s runs from rest, the steady error the max over 5-10 s.
-ROBUST_HORIZON = 10.0
-#: Default range of the disturbance bandwidth, as factors of the loop's configured one (``grid`` log-spaced values).
-BANDWIDTH_FACTORS = (0.5, 8.0)
-#: Default range of the estimator's process noise (``[loop.NAME] process_noise``) the robust tuner searches:
-#: the loop's configured value times these. Above 1 the state estimate follows the encoders faster and keeps
-#: up with a torque that reaches the arm a sample off; below 1 it filters more of their noise.
-PROCESS_NOISE_FACTORS = (0.1, 30.0)
-#: Motor-side disturbance intensities (``[loop.NAME] motor_disturbance_scale``) the robust tuner tries with the
-#: tuned gains, as multiples of the configured one: a faster motor-side estimate follows unknown friction.
-MOTOR_SCALE_FACTORS = (1.0, 10.0, 30.0)
-#: Default largest steady error (m) of a delay case (:attr:`RobustSearch.delay_error`).
-DELAY_ERROR = 1e-4
-#: Defaults of the start-up shaping the robust tuner puts into the task and ``[pinv]`` (:class:`StartShaping`).
-APPROACH_SPEED = 1.0
-APPROACH_ACCELERATION = 10.0
 #: Nelder-Mead's cost of a controller that only the delay cases' error bound rejects: this plus how far
 #: beyond the bound it is (feasible costs, steady errors, lie far below it).
 PENALTY = 1e3
 
-
-@dataclass(frozen=True)
-class StartShaping:
-    """How the tuned controller leaves a start far off the path: the task's ``approach_speed`` and
-    ``approach_acceleration`` and ``[pinv] singular_damping`` below ``singular_band`` (docs/law.md, "Approach
-    from far off the path"), for every candidate and in the config written."""
-
-    approach_speed: float = APPROACH_SPEED
-    approach_acceleration: float = APPROACH_ACCELERATION
-    singular_damping: float = 0.1
-    singular_band: float = 0.15
-    unit: str = "m"  # of the task's error: m (end_effector), rad (joint_angle)
-
-    @classmethod
-    def of(cls, task, pinv) -> "StartShaping":
-        """The task's and ``[pinv]``'s own values where configured, the defaults elsewhere."""
-        from fjm_codegen.config.schema import SINGULAR_BAND, SINGULAR_DAMPING
-
-        return cls(approach_speed=task.approach_speed or APPROACH_SPEED,
-                   approach_acceleration=task.approach_acceleration or APPROACH_ACCELERATION,
-                   singular_damping=pinv.singular_damping or SINGULAR_DAMPING,
-                   singular_band=pinv.singular_band or SINGULAR_BAND,
-                   unit="m" if task.kind == "end_effector" else "rad")
-
-    def apply(self, config, task: str):
-        """``config`` with this shaping in ``task`` and ``[pinv]``."""
-        import dataclasses
-
-        t = dataclasses.replace(config.task(task), approach_speed=self.approach_speed,
-                                approach_acceleration=self.approach_acceleration)
-        pinv = dataclasses.replace(config.pinv, singular_damping=self.singular_damping,
-                                   singular_band=self.singular_band)
-        return dataclasses.replace(config, tasks={**config.tasks, task: t}, pinv=pinv)
-
-    def describe(self) -> str:
-        """One line: the four values with their units."""
-        return (f"approach speed {self.approach_speed:g} {self.unit}/s, acceleration "
-                f"{self.approach_acceleration:g} {self.unit}/s^2, damping {self.singular_damping:g} below "
-                f"{self.singular_band:g} sigma_max")
-
-
-@dataclass(frozen=True)
-class TorqueBound:
-    """The largest torque a feasible controller may command, in any run, on every joint: ``value`` N m, or with
-    ``share`` that fraction of the joint's own ``[arm] torque_limit`` (the bound of an arm whose joints differ).
-
-    ``metric`` names the loop engine's metric it judges (``peak_torque`` or ``peak_torque_share``).
-    """
-
-    value: float
-    share: bool = False
-
-    def __post_init__(self):
-        if not (math.isfinite(self.value) and self.value > 0) or (self.share and self.value > 1):
-            raise TuneError(f"--torque-bound: must be a positive number of N m or a share in (0, 100] %, got "
-                            f"{self.value * 100 if self.share else self.value:g}{' %' if self.share else ''}")
-
-    @property
-    def metric(self) -> str:
-        return "peak_torque_share" if self.share else "peak_torque"
-
-    def text(self, peak: float) -> str:
-        """A peak of :attr:`metric` in the bound's unit."""
-        return f"{peak * 100:.4g} % of its joint's limit" if self.share else f"{peak:.4g} N m"
-
-    def describe(self) -> str:
-        return f"{self.value * 100:g} % of each joint's torque limit" if self.share else f"{self.value:g} N m"
+__all__ = [
+    "APPROACH_ACCELERATION", "APPROACH_SPEED", "BANDWIDTH_FACTORS", "DELAY_ERROR", "MOTOR_SCALE_FACTORS", "PENALTY",
+    "PROCESS_NOISE_FACTORS", "REFINE_ROUNDS", "ROBUST_HORIZON", "EstimatorSetting", "RobustEvaluation",
+    "RobustResult", "RobustSearch", "StartShaping", "TorqueBound", "default_delay_cases", "robust_config_text",
+    "robust_tune", "task_pose",
+]
 
 
 @dataclass(frozen=True)
 class RobustEvaluation:
-    """One controller (gains and disturbance bandwidth) over the ensemble of sampled plants.
+    """One controller (gains and :class:`EstimatorSetting`) over the ensemble of sampled plants.
 
     ``cost`` is the ``percentile``-th percentile of the steady error (``error_steady``: the largest task error
     over the second half of each run) over the plants, inf if infeasible; ``worst``, ``median`` are of the same
@@ -136,7 +74,7 @@ class RobustEvaluation:
     C1: float
     k_fast: float
     C1_fast: float
-    bandwidth: float | None  # disturbance bandwidth (Hz); None: the loop estimates no disturbance
+    setting: EstimatorSetting  # the estimator's bandwidth, process noise and motor-side scale it ran with
     cost: float
     percentile_error: float
     median: float
@@ -148,10 +86,6 @@ class RobustEvaluation:
     fast_law: str = "paper"
     #: the largest steady error over the delay cases (:attr:`RobustSearch.delay_cases`); nan when none ran
     delay_worst: float = math.nan
-    #: the estimator's process noise (N m, ``[loop.NAME] process_noise``) the controller ran with
-    process_noise: float | None = None
-    #: the motor-side disturbance intensity over the link side's (``[loop.NAME] motor_disturbance_scale``)
-    motor_scale: float | None = None
     #: the largest commanded |u_i| / limit_i over the plants (and the delay cases when they ran)
     peak_share: float = math.nan
     #: how far from feasible: 0 when feasible; the delay cases' largest steady error over the bound when that
@@ -160,6 +94,21 @@ class RobustEvaluation:
 
     def gains(self) -> tuple[float, float, float, float]:
         return self.k, self.C1, self.k_fast, self.C1_fast
+
+    @property
+    def bandwidth(self) -> float | None:
+        """The disturbance bandwidth (Hz); None: the loop estimates no disturbance."""
+        return self.setting.bandwidth
+
+    @property
+    def process_noise(self) -> float:
+        """The estimator's process noise (N m, ``[loop.NAME] process_noise``)."""
+        return self.setting.process_noise
+
+    @property
+    def motor_scale(self) -> float:
+        """The motor-side disturbance intensity over the link side's (``[loop.NAME] motor_disturbance_scale``)."""
+        return self.setting.motor_scale
 
 
 @dataclass(frozen=True)
@@ -221,8 +170,7 @@ class RobustResult:
             for e in self.history:
                 writer.writerow([f"{e.k:.10g}", f"{e.C1:.10g}", f"{e.k_fast:.10g}", f"{e.C1_fast:.10g}", e.fast_law,
                                  "" if e.bandwidth is None else f"{e.bandwidth:.10g}",
-                                 "" if e.process_noise is None else f"{e.process_noise:.10g}",
-                                 "" if e.motor_scale is None else f"{e.motor_scale:.10g}",
+                                 f"{e.process_noise:.10g}", f"{e.motor_scale:.10g}",
                                  f"{e.cost:.10g}" if e.feasible else "", f"{e.percentile_error:.10g}",
                                  f"{e.median:.10g}", f"{e.worst:.10g}", f"{e.peak_torque:.10g}",
                                  f"{e.saturation_time:.10g}",
@@ -234,11 +182,8 @@ class RobustResult:
         p = f"p{self.percentile:g}"
 
         def line(label, e):
-            bw = "" if e.bandwidth is None else f" bandwidth {e.bandwidth:.4g} Hz"
-            bw += "" if e.process_noise is None else f" process noise {e.process_noise:.4g} N m"
-            bw += "" if e.motor_scale in (None, 1.0) else f" motor side x{e.motor_scale:.4g}"
             text = (f"{label:>10}: k={e.k:.4g} C1={e.C1:.4g} fast k={e.k_fast:.4g} C1={e.C1_fast:.4g} "
-                    f"({e.fast_law} fast law){bw}  "
+                    f"({e.fast_law} fast law){e.setting.describe()}  "
                     f"steady error {p} {e.percentile_error:.3g} m, median {e.median:.3g}, worst {e.worst:.3g}, "
                     f"peak torque {e.peak_torque:.4g} N m")
             return text if e.feasible else f"{text}  INFEASIBLE: {e.reason}"
@@ -293,44 +238,30 @@ class _RobustProblem:
         self.bar = tqdm(desc=f"robust tune {scenario.task}", unit="run", disable=not progress_enabled(search.progress),
                         leave=False)
 
-    def scenario(self, bandwidth: float | None, noise: float | None = None, scale: float | None = None) -> Scenario:
-        """The base scenario with the loop's ``disturbance_bandwidth``, ``process_noise`` and
-        ``motor_disturbance_scale`` set (None: as is)."""
-        import dataclasses
-
+    def scenario(self, setting: EstimatorSetting) -> Scenario:
+        """The base scenario with the loop's estimator set to ``setting``."""
         model = self.base.loop.model
-        changes = {}
-        if bandwidth is not None and getattr(model, "disturbance", "none") != "none":
-            changes["disturbance_bandwidth"] = bandwidth
-        if noise is not None and noise != model.process_noise:
-            changes["process_noise"] = noise
-        if scale is not None and scale != model.motor_disturbance_scale:
-            changes["motor_disturbance_scale"] = scale
-        if not changes:
+        new = setting.on(model)
+        if new is model:
             return self.base
-        new = dataclasses.replace(model, **changes)
         cfg = dataclasses.replace(self.base.config, loops={**self.base.config.loops, model.name: new})
         return dataclasses.replace(self.base, config=cfg).replace(loop=new)
 
-    def evaluate(self, points, bandwidth: float | None, noise: float | None = None,
-                 scale: float | None = None) -> list[RobustEvaluation]:
-        """Controllers ``points`` (M, 4) at one bandwidth, process noise and motor-side scale (None: the loop's),
-        every one over every plant (one batch of runs)."""
+    def evaluate(self, points, setting: EstimatorSetting | None = None) -> list[RobustEvaluation]:
+        """Controllers ``points`` (M, 4) at one estimator ``setting`` (None: the loop's), every one over every
+        plant (one batch of runs)."""
         from fjm_codegen.design.sweep import evaluate_points
 
         points = np.atleast_2d(np.asarray(points, dtype=float))
         m, count = points.shape[0], len(self.plants)
-        noise = float(self.base.loop.model.process_noise if noise is None else noise)
-        scale = float(self.base.loop.model.motor_disturbance_scale if scale is None else scale)
-        spec = self.scenario(bandwidth, noise, scale)
+        setting = EstimatorSetting.of(self.base.loop.model) if setting is None else setting
+        spec = self.scenario(setting)
         try:
-            closed_loop(spec)  # builds the stateful controller for this bandwidth
+            closed_loop(spec)  # builds the stateful controller for this setting
         except (ValueError, np.linalg.LinAlgError) as exc:  # its estimator cannot be designed there
-            reason = (f"no estimator at bandwidth {bandwidth:g} Hz, process noise {noise:g} N m "
-                      f"({str(exc).splitlines()[0][:80]})")
-            out = [RobustEvaluation(*map(float, g), bandwidth, math.inf, math.inf, math.inf, math.inf, math.nan,
-                                    math.nan, False, reason, self.law, violation=math.inf, process_noise=noise,
-                                    motor_scale=scale)
+            reason = f"no estimator at{setting.describe()} ({str(exc).splitlines()[0][:80]})"
+            out = [RobustEvaluation(*map(float, g), setting, math.inf, math.inf, math.inf, math.inf, math.nan,
+                                    math.nan, False, reason, self.law, violation=math.inf)
                    for g in points]
             self.history += out
             return out
@@ -366,10 +297,9 @@ class _RobustProblem:
                 reason, violation = f"peak torque {bound.text(judged)} > {bound.describe()}", judged / bound.value
             finite = np.where(np.isfinite(err), err, np.inf)
             q = float(np.percentile(finite, self.q)) if np.all(np.isfinite(finite)) else math.inf
-            out.append(RobustEvaluation(*map(float, g), bandwidth, math.inf if reason else q, q,
+            out.append(RobustEvaluation(*map(float, g), setting, math.inf if reason else q, q,
                                         float(np.median(finite)), float(np.max(finite)), peak, sat, not reason,
-                                        reason, self.law, violation=violation, process_noise=noise,
-                                        motor_scale=scale, peak_share=share))
+                                        reason, self.law, violation=violation, peak_share=share))
         out = self._delays(spec, points, out)
         self.history += out
         return out
@@ -440,110 +370,6 @@ class _RobustProblem:
         return out
 
 
-@dataclass(frozen=True)
-class RobustSearch:
-    """The options of one robust tuning run (``tune --monte-carlo N``); :func:`robust_tune` checks them.
-
-    Attributes
-    ----------
-    monte_carlo : int
-        Number of plants (>= 1): the plant samples ``seed .. seed + monte_carlo - 1`` of
-        :func:`fjm_codegen.model.plant.sample_plants`.
-    percentile : float
-        The cost is this percentile (0-100] of the steady error over the plants.
-    seed : int
-        The first plant-sample number.
-    k_bounds, c1_bounds : (float, float)
-        Search box of the slow gains, as in :func:`fjm_codegen.design.tune.tune`.
-    fast_k_bounds, fast_c1_bounds : (float, float), optional
-        Search box of the fast gains; default: :func:`fjm_codegen.design.tune.loop_fast_bounds`.
-    bandwidth_bounds : (float, float), optional
-        Range (Hz) of the disturbance bandwidth; default: the loop's configured one times
-        :data:`BANDWIDTH_FACTORS`, at most a quarter of the rate. Ignored when the loop estimates no
-        disturbance.
-    process_noise_bounds : (float, float), optional
-        Range (N m) of the estimator's process noise (``[loop.NAME] process_noise``); default: the loop's
-        configured one times :data:`PROCESS_NOISE_FACTORS`; ``grid`` values log-spaced over it, besides the
-        configured one, are searched with every bandwidth.
-    motor_scales : tuple of float, optional
-        The motor-side disturbance intensities over the link side's (``[loop.NAME] motor_disturbance_scale``)
-        tried with the tuned gains, besides the configured one; default: the configured one times
-        :data:`MOTOR_SCALE_FACTORS`. ``(configured,)`` tries none other.
-    grid : int
-        Lattice points per axis of the coarse stages (>= 2).
-    max_evaluations : int
-        Controllers evaluated by the local (Nelder-Mead) stage (>= 0).
-    max_saturation : float
-        Longest time (s) with a torque at the limit on any plant.
-    workers : int
-        Threads per batch (locally, and on each Dask worker).
-    scheduler : str or distributed.Client, optional
-        A Dask scheduler address (``tcp://HOST:PORT``) or Client, as ``sweep``; default: run locally.
-    progress : bool
-        Show a progress bar.
-    search_fast_law : bool
-        Run the search for both fast laws and keep the better (else the task's law only).
-    choose_pose : bool
-        When the loop names no ``estimator_pose``, run the search also with the estimator designed at a pose
-        of the task's path (:func:`task_pose`) and keep the better; the tuned config names that pose.
-    delay_cases : tuple of (int, bool), optional
-        The torque's true delay (samples) and whether it jitters to one more, sample by sample, in the runs
-        that judge delay tolerance; default (None): :func:`default_delay_cases` of the loop (its delay minus
-        one and plus one, and jitter between it and one more); ``()``: none.
-    delay_plants : int
-        The delay cases run on the nominal plant and on this many of the ensemble's first plants.
-    delay_error : float, optional
-        Largest steady error (task units: m for an end-effector task) allowed in a delay case; None: the
-        verdict alone judges.
-    torque_bound : TorqueBound or float, optional
-        Largest commanded torque (the whole run, on every joint: N m, or a share of the joint's own limit) on
-        any plant and in any delay case; a candidate above it is infeasible (graded by how far above, so the
-        search can walk down to it). A number is N m. None: not judged.
-    start : StartShaping, optional
-        The start-up shaping every candidate runs with and the written config gets; None: the task as
-        configured.
-    """
-
-    monte_carlo: int = 20
-    percentile: float = 95.0
-    seed: int = 0
-    k_bounds: tuple[float, float] = (0.5, 50.0)
-    c1_bounds: tuple[float, float] = (-1000.0, -1.0)
-    fast_k_bounds: tuple[float, float] | None = None
-    fast_c1_bounds: tuple[float, float] | None = None
-    bandwidth_bounds: tuple[float, float] | None = None
-    process_noise_bounds: tuple[float, float] | None = None
-    motor_scales: tuple[float, ...] | None = None
-    grid: int = 4
-    max_evaluations: int = 40
-    max_saturation: float = 0.1
-    workers: int = 2
-    scheduler: object = None
-    progress: bool = False
-    search_fast_law: bool = True
-    choose_pose: bool = True
-    delay_cases: tuple[tuple[int, bool], ...] | None = None
-    delay_plants: int = 1
-    delay_error: float | None = DELAY_ERROR
-    torque_bound: TorqueBound | None = None
-    start: StartShaping | None = None
-
-    def __post_init__(self):
-        if self.torque_bound is not None and not isinstance(self.torque_bound, TorqueBound):
-            object.__setattr__(self, "torque_bound", TorqueBound(float(self.torque_bound)))
-
-
-def default_delay_cases(delay: int) -> tuple[tuple[int, bool], ...]:
-    """The delay cases of a controller built for ``delay`` samples: ``delay - 1`` (when >= 0), ``delay + 1``,
-    and jitter between ``delay`` and ``delay + 1``, as far as the loop engine holds them."""
-    from fjm_codegen.sim.loop import MAX_PLANT_DELAY
-
-    cases = [(delay - 1, False)] if delay >= 1 else []
-    if delay + 1 <= MAX_PLANT_DELAY:
-        cases += [(delay + 1, False), (delay, True)]
-    return tuple(cases)
-
-
 #: Rounds of :func:`_refine_bandwidth`: each halves the log-interval around the best bandwidth.
 REFINE_ROUNDS = 3
 
@@ -566,8 +392,7 @@ def _refine_bandwidth(prob: _RobustProblem, best: RobustEvaluation, bandwidths, 
         tried = [float(f"{centre * math.exp(-step_lo):.4g}"), float(f"{centre * math.exp(step_hi):.4g}")]
         for bw in tried:
             if bw != centre:
-                best = min([best, *prob.evaluate([best.gains()], bw, best.process_noise, best.motor_scale)],
-                           key=by_cost)
+                best = min([best, *prob.evaluate([best.gains()], best.setting.but(bandwidth=bw))], key=by_cost)
         step_lo, step_hi = (step_lo / 2, step_hi / 2) if best.bandwidth == centre else (
             (step_lo / 2, step_lo / 2) if best.bandwidth < centre else (step_hi / 2, step_hi / 2))
     return best
@@ -579,7 +404,7 @@ def _nelder_mead(prob: _RobustProblem, best: RobustEvaluation, lo, hi, grid: int
     at ``best``'s bandwidth, process noise and motor-side scale; the best of ``best`` and those tried."""
     if not (math.isfinite(best.violation) and budget):
         return best
-    setting = (best.bandwidth, best.process_noise, best.motor_scale)
+    setting = best.setting
     cache: dict = {}
 
     def gains_of(z):
@@ -589,7 +414,7 @@ def _nelder_mead(prob: _RobustProblem, best: RobustEvaluation, lo, hi, grid: int
     def cost(z):
         key = tuple(round(float(v), 10) for v in np.clip(z, lo, hi))
         if key not in cache:
-            cache[key] = prob.evaluate([gains_of(z)], *setting)[0]
+            cache[key] = prob.evaluate([gains_of(z)], setting)[0]
         e = cache[key]
         # a controller rejected by the delay cases' error bound alone costs more than any feasible one and less
         # the nearer it comes to the bound: the simplex can walk into the feasible set
@@ -724,8 +549,9 @@ def robust_tune(scenario: Scenario, uncertainty, search: RobustSearch = RobustSe
         raise TuneError(f"--process-noise-bounds: need 0 < LO <= HI <= 1e6 N m, got {p_lo:g}:{p_hi:g}")
     noises = sorted({float(f"{v:.4g}") for v in np.exp(np.linspace(math.log(p_lo), math.log(p_hi),
                                                                     max(grid, 2)))} | {pn0})
-    settings = [(bw, pn) for bw in bandwidths for pn in noises]
-    sc0 = float(model.motor_disturbance_scale)
+    setting0 = EstimatorSetting.of(model)
+    settings = [setting0.but(bandwidth=bw, process_noise=pn) for bw in bandwidths for pn in noises]
+    sc0 = setting0.motor_scale
     scales = sorted({float(f"{sc0 * f:.4g}") for f in MOTOR_SCALE_FACTORS} if search.motor_scales is None
                     else {float(v) for v in search.motor_scales} | {sc0})
     if not all(1e-6 <= v <= 1e6 for v in scales):
@@ -758,17 +584,17 @@ def robust_tune(scenario: Scenario, uncertainty, search: RobustSearch = RobustSe
         prob = _RobustProblem(dataclasses.replace(scenario, config=cfg_law).replace(loop=model_v), plants,
                               search, delay_cases)
         try:
-            configured = prob.evaluate([[g.k, g.C1, fast.k, fast.C1]], bw0, pn0)[0]
+            configured = prob.evaluate([[g.k, g.C1, fast.k, fast.C1]], setting0)[0]
             best = configured
             # 1. the disturbance bandwidth and the process noise, configured gains
-            for bw, pn in settings:
-                if (bw, pn) != (bw0, pn0):
-                    best = min([best, *prob.evaluate([configured.gains()], bw, pn)], key=by_cost)
-            bw, pn = best.bandwidth, best.process_noise
+            for other in settings:
+                if other != setting0:
+                    best = min([best, *prob.evaluate([configured.gains()], other)], key=by_cost)
+            at = best.setting
             # 2. fast gains, slow as they are; 3. slow gains with the best fast ones
             fa_k = np.exp(np.linspace(math.log(fk_lo), math.log(fk_hi), grid))
             fa_c = -np.exp(np.linspace(math.log(-fc_hi), math.log(-fc_lo), grid))
-            best = min([best, *prob.evaluate([[best.k, best.C1, kf, cf] for kf in fa_k for cf in fa_c], bw, pn)],
+            best = min([best, *prob.evaluate([[best.k, best.C1, kf, cf] for kf in fa_k for cf in fa_c], at)],
                        key=by_cost)
             lo = np.array([math.log(k_lo), math.log(-c_hi), math.log(fk_lo), math.log(-fc_hi)])
             hi = np.array([math.log(k_hi), math.log(-c_lo), math.log(fk_hi), math.log(-fc_lo)])
@@ -777,7 +603,7 @@ def robust_tune(scenario: Scenario, uncertainty, search: RobustSearch = RobustSe
             d_lo, d_hi = max(lo[0], lo[1]), min(hi[0], hi[1])
             if d_lo < d_hi:
                 pts += [(math.exp(d), -math.exp(d)) for d in np.linspace(d_lo, d_hi, grid)]
-            best = min([best, *prob.evaluate([[k, c, best.k_fast, best.C1_fast] for k, c in pts], bw, pn)],
+            best = min([best, *prob.evaluate([[k, c, best.k_fast, best.C1_fast] for k, c in pts], at)],
                        key=by_cost)
             # 4. all four gains, Nelder-Mead in log coordinates
             best = _nelder_mead(prob, best, lo, hi, grid, max_evaluations, by_cost)
@@ -786,8 +612,9 @@ def robust_tune(scenario: Scenario, uncertainty, search: RobustSearch = RobustSe
             # when that moves the estimator, Nelder-Mead once more there (half the budget) and the bandwidths
             # refined again
             for other in settings:
-                if other != (best.bandwidth, best.process_noise):
-                    best = min([best, *prob.evaluate([best.gains()], *other, best.motor_scale)], key=by_cost)
+                other = other.but(motor_scale=best.motor_scale)
+                if other != best.setting:
+                    best = min([best, *prob.evaluate([best.gains()], other)], key=by_cost)
             if estimated:
                 best = _refine_bandwidth(prob, best, bandwidths, by_cost)
             if estimated and len(scales) > 1:
@@ -795,7 +622,8 @@ def robust_tune(scenario: Scenario, uncertainty, search: RobustSearch = RobustSe
                 for sc in scales:
                     for pn in noises:
                         if sc != before:
-                            best = min([best, *prob.evaluate([best.gains()], best.bandwidth, pn, sc)], key=by_cost)
+                            other = best.setting.but(process_noise=pn, motor_scale=sc)
+                            best = min([best, *prob.evaluate([best.gains()], other)], key=by_cost)
                 if best.motor_scale != before:
                     best = _nelder_mead(prob, best, lo, hi, grid, max_evaluations // 2, by_cost)
                     best = _refine_bandwidth(prob, best, sorted(set(bandwidths) | {best.bandwidth}), by_cost)
@@ -810,7 +638,7 @@ def robust_tune(scenario: Scenario, uncertainty, search: RobustSearch = RobustSe
         reasons = "; ".join(sorted({e.reason for e in history if not e.feasible}))
         raise TuneError(f"no controller in the box is feasible on every plant ({reasons})")
     ran = min(search.delay_plants, monte_carlo)
-    nominal_loop = closed_loop(prob.scenario(best.bandwidth, best.process_noise, best.motor_scale))
+    nominal_loop = closed_loop(prob.scenario(best.setting))
     m, _ = nominal_loop.evaluate(np.array([best.gains()]), workers=1)
     return RobustResult(task=task, loop=model.name, best=best, configured=configured,
                         nominal=dict(zip(METRICS, m[0].tolist())), plants=monte_carlo, percentile=percentile,
@@ -836,12 +664,8 @@ def robust_config_text(source: str | Path, result: RobustResult) -> str:
                                        "fast": {"k": float(f"{e.k_fast:.10g}"), "C1": float(f"{e.C1_fast:.10g}")}}}
     if result.fast_law != tomllib.loads(text)["task"][result.task].get("fast_law", "paper"):
         updates[f"task.{result.task}"]["fast_law"] = result.fast_law
-    if e.bandwidth is not None:
-        updates[f"loop.{result.loop}"] = {"disturbance_bandwidth": float(f"{e.bandwidth:.10g}")}
-    if e.process_noise is not None and e.process_noise != c.process_noise:
-        updates.setdefault(f"loop.{result.loop}", {})["process_noise"] = float(f"{e.process_noise:.10g}")
-    if e.motor_scale is not None and e.motor_scale != c.motor_scale:
-        updates.setdefault(f"loop.{result.loop}", {})["motor_disturbance_scale"] = float(f"{e.motor_scale:.10g}")
+    if e.setting.loop_keys(c.setting):
+        updates[f"loop.{result.loop}"] = e.setting.loop_keys(c.setting)
     if result.pose_chosen:
         updates.setdefault(f"loop.{result.loop}", {})["estimator_pose"] = [float(v) for v in result.estimator_pose]
     if result.start is not None:
