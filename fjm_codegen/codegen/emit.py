@@ -384,7 +384,7 @@ def _runtime_context(law: LawBuild, NAME: str, real: str) -> dict:
 
 def _estimator_context(est, law: LawBuild, real: str, mcu: bool) -> dict:
     """Template values of the stateful API: predictor body, gain table, limits of the measurement check."""
-    from fjm_codegen.law.estimator import SINCE_MAX, STEP_RATE_BOUND
+    from fjm_codegen.law.estimator import SINCE_MAX, STEP_RATE_BOUND, predictor_smoothing
 
     arm = law.model.arm
     payload = law.payload is not None
@@ -411,6 +411,8 @@ def _estimator_context(est, law: LawBuild, real: str, mcu: bool) -> dict:
         disturbance_rate=est.disturbance_rate, motor_scale=loop.motor_disturbance_scale,
         side_ms=[1000 * v for v in est.side_time_constants],
         bandwidth_literal=c_literal(loop.disturbance_bandwidth, real),
+        coulomb=any(arm.motor_coulomb), coulomb_smoothing=arm.coulomb_smoothing,
+        predictor_smoothing=predictor_smoothing(arm, est.period / est.substeps),
     )
 
 

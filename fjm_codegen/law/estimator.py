@@ -59,6 +59,7 @@ prediction is the full nonlinear model).
 
 from __future__ import annotations
 
+import dataclasses
 import functools
 import math
 from dataclasses import dataclass
@@ -175,6 +176,22 @@ class Estimator:
         return math.inf if mag >= 1 else -self.period / math.log(max(mag, 1e-300))
 
 
+def predictor_smoothing(arm: Arm, step: float) -> float:
+    """The Coulomb smoothing (rad/s) of the predictor's friction for RK4 steps of ``step`` seconds.
+
+    ``f_c tanh(q_m' / s)`` has the slope ``f_c / s`` at rest, which decays a motor's rate at
+    ``f_c / (s J)`` per second: with the arm's ``coulomb_smoothing`` of 1e-3 rad/s and 1 N m on a
+    0.135 kg m^2 rotor that is 7400 /s, far beyond the about 2.8 / step an explicit RK4 step holds, and the
+    prediction grows without bound within a few samples. The predictor takes ``s`` no smaller than
+    ``max_i f_c,i step / J_i`` (the decay over a step at most 1, in RK4's stable region with margin);
+    beyond a few ``s`` of rate the two frictions are the same, so a prediction that holds differs from the
+    plant's only while a motor turns slower than that. The arm's own smoothing when it is larger, or when
+    the arm has no Coulomb friction.
+    """
+    need = [f * step / j for f, j in zip(arm.motor_coulomb, arm.motor_inertia) if f]
+    return max([arm.coulomb_smoothing, *need])
+
+
 def state_size(n: int, disturbance: bool, disturbance_rate: bool = False) -> int:
     """Entries of the estimate: the plant's 4n, the disturbances' 2n, and with ``disturbance_rate`` their 2n rates."""
     return (4 + (2 if disturbance else 0) + (2 if disturbance and disturbance_rate else 0)) * n
@@ -194,16 +211,19 @@ def step_function(arm: Arm, period: float, substeps: int, payload: bool = False,
     step and holds them over its four stages (``plant_function(frozen=True)``).
     ``disturbance_rate=True`` (with ``disturbance``) makes ``x`` 8n long: the disturbances follow their
     rates ``d' = x[6n:8n]``, held constant (an integrated random walk), through the RK4 stages.
+    The motor friction's Coulomb part is smoothed as :func:`predictor_smoothing` of the RK4 step.
     """
     n = arm.n
     theta = ca.DM.ones(len(UNCERTAIN) * n)
     a = ca.SX.sym("a", n)
     frozen = predictor == "frozen"
+    h = period / substeps
+    # a Coulomb friction too stiff for the RK4 step would make the prediction diverge (predictor_smoothing)
+    arm = dataclasses.replace(arm, coulomb_smoothing=predictor_smoothing(arm, h))
     plant = plant_function(arm, payload=payload, disturbance=disturbance, frozen=frozen)
     x = ca.SX.sym("x", state_size(n, disturbance, disturbance_rate))
     load = ca.SX.sym("payload", 3) if payload else None
     extra = [load] if payload else []
-    h = period / substeps
     z = x
     for _ in range(substeps):
         start = [z[:2 * n]] if frozen else []
@@ -262,7 +282,12 @@ def _design(arm: Arm, loop: LoopModel, torque_noise: float, max_rate: float | No
     disturbance = loop.disturbance == "estimated"
     rate = disturbance and loop.disturbance_model == "ramp"
     nxe = state_size(n, disturbance, rate)
-    phi = step_function(arm, T, substeps, disturbance=disturbance, predictor=loop.predictor, disturbance_rate=rate)
+    # the gain is designed without the Coulomb friction: at rest its smoothed slope looks like a stiff
+    # damper that vanishes as soon as a motor turns (predictor_smoothing), and a gain that leans on it
+    # lets the estimate run away in motion
+    no_coulomb = dataclasses.replace(arm, motor_coulomb=(0.0,) * n)
+    phi = step_function(no_coulomb, T, substeps, disturbance=disturbance, predictor=loop.predictor,
+                        disturbance_rate=rate)
     x, a = ca.SX.sym("x", nxe), ca.SX.sym("a", n)
     lin = ca.Function("lin", [x, a], [ca.jacobian(phi(x, a), x), ca.jacobian(phi(x, a), a)])
     # the linearisation: at rest in the loop's estimator_pose (link and motor angles; default hanging)
@@ -281,7 +306,7 @@ def _design(arm: Arm, loop: LoopModel, torque_noise: float, max_rate: float | No
     # a disturbance torque on every link and motor: the motor side enters like the input, the link
     # side through the same period's response to a torque on the links (the input matrix of the link
     # rows, by the symmetry of the spring)
-    G = np.hstack([Ba[:4 * n], _link_input(arm, T, substeps, pose)])
+    G = np.hstack([Ba[:4 * n], _link_input(no_coulomb, T, substeps, pose)])
     Q = np.zeros((nxe, nxe))
     Q[:4 * n, :4 * n] = torque_noise ** 2 * T * G @ G.T + 1e-18 * np.eye(4 * n)
 
