@@ -178,6 +178,29 @@ def sources(cfg, loop: str, count: int) -> list[tuple[str, float, float]]:
     return out
 
 
+#: Variants of the robust ``mcu`` controller that show what its nominal-plant error is made of: (label, loop keys).
+MCU_VARIANTS = (
+    ("as tuned", {}),
+    ("link-side disturbance bandwidth 2 Hz", {"disturbance_bandwidth": 2.0}),
+    ("no disturbance estimate", {"disturbance": "none"}),
+    ("20-bit link encoder", {"link_encoder_bits": 20}),
+    ("20-bit link and motor encoders", {"link_encoder_bits": 20, "motor_encoder_bits": 20}),
+)
+
+
+def nominal_limits(cfg, loop: str, plants) -> list[tuple[str, float, float, float]]:
+    """The controller with each of :data:`MCU_VARIANTS`' loop changes: (label, nominal, ensemble p95, worst)."""
+    import dataclasses
+
+    out = []
+    for label, keys in MCU_VARIANTS:
+        model = dataclasses.replace(cfg.loop(loop), **keys)
+        variant = dataclasses.replace(cfg, loops={**cfg.loops, loop: model})
+        err = ensemble(variant, loop, plants)["error_steady"]
+        out.append((label, single(variant, loop)["steady"], float(np.percentile(err, 95)), float(np.max(err))))
+    return out
+
+
 def start_remedies(path: Path, loop: str, work: Path) -> list[tuple[str, dict]]:
     """The robust controller on the nominal plant with and without its start-up shaping (:data:`START_VARIANTS`)."""
     out = []
@@ -218,7 +241,7 @@ def main() -> None:
     out = ROOT / args.out if not Path(args.out).is_absolute() else Path(args.out)
     base = config.load()
     plants = sample_plants(base.uncertainty, args.plants, EVAL_SEED)
-    rows, table, extra, tune_times, gains, starts, split = [], [], [], {}, {}, [], []
+    rows, table, extra, tune_times, gains, starts, split, limits = [], [], [], {}, {}, [], [], []
     data: dict = {}
     missing: list[tuple[str, str]] = []
     arm_tip = base.arm.length[-1]
@@ -254,6 +277,9 @@ def main() -> None:
             if kind.startswith("robust"):
                 log(f"{loop} {kind}: {args.plants} plants per source of error ...")
                 split.append((loop, kind, sources(cfg, loop, args.plants)))
+            if (loop, kind) == ("mcu", "robust"):
+                log(f"{loop} {kind}: what the nominal plant's error is made of ...")
+                limits = nominal_limits(cfg, loop, plants)
     elapsed = time.perf_counter() - start
     csv_path = out.with_suffix(".csv")
     with csv_path.open("w", newline="") as fh:
@@ -262,7 +288,7 @@ def main() -> None:
         writer.writerows(rows)
     png = out.with_suffix(".png")
     figure(data, png, args.plants)
-    text = page(args, table, extra, tune_times, gains, elapsed, csv_path.name, png.name, starts, split)
+    text = page(args, table, extra, tune_times, gains, elapsed, csv_path.name, png.name, starts, split, limits)
     if missing:
         text += ("\nNot measured in this run (no tuned config in `--work`, `--no-tune`): "
                  + ", ".join(f"`{loop}` {LABELS[kind]}" for loop, kind in missing) + ".\n")
@@ -296,7 +322,7 @@ def figure(data, path: Path, plants: int) -> None:
     plt.close(fig)
 
 
-def page(args, table, extra, tune_times, gains, elapsed, csv_name, png_name, starts, split) -> str:
+def page(args, table, extra, tune_times, gains, elapsed, csv_name, png_name, starts, split, limits) -> str:
     reused = len(TUNED_NOW) < sum(len(LOOP_CONTROLLERS[loop]) - 1 for loop in LOOPS)
     lines = [
         "# Robustness on the real loops",
@@ -370,6 +396,19 @@ def page(args, table, extra, tune_times, gains, elapsed, csv_name, png_name, sta
     for loop, kind, parts in split:
         for label, p95, worst in parts:
             lines.append(f"| `{loop}` | {LABELS[kind]} | {label} | {fmt(p95)} m | {fmt(worst)} m |")
+    if limits:
+        lines += [
+            "",
+            "What the robust `mcu` controller's nominal-plant error is made of: the same gains with one change to the",
+            "loop at a time. The 17-bit link encoder's steps pass through the link-side disturbance estimate into",
+            "the torque; a slower estimate filters them but follows the ensemble's model error worse, and without",
+            "the estimate the ensemble's error is that of a controller without integral action:",
+            "",
+            "| loop change | nominal plant | ensemble p95 | ensemble worst |",
+            "| --- | --- | --- | --- |",
+        ]
+        for label, nominal, p95, worst in limits:
+            lines.append(f"| {label} | {fmt(nominal)} m | {fmt(p95)} m | {fmt(worst)} m |")
     lines += [
         "",
         "The goals: `fci` p95 ≤ 2e-5 m, worst ≤ 5e-5 m; `mcu` p95 ≤ 5e-5 m, worst ≤ 1e-4 m; peak torque ≤ 150 N m;",
