@@ -21,6 +21,7 @@ from fjm_codegen.design.sweep import evaluate_points
 from fjm_codegen.law.estimator import design, error_radius, step_function
 from fjm_codegen.model.plant import nominal_theta, sample_plants
 from fjm_codegen.sim.scenario import Scenario
+from fjm_codegen.sim.simulate import simulate
 
 ROOT = Path(__file__).resolve().parent.parent
 PAPER = preset_path("paper").read_text()
@@ -47,9 +48,9 @@ BAD = [
     ("loop_estimator_pose_bool", with_loop("estimator_pose = [true, 2.0]"),
      "loop.x.estimator_pose: must be a list of 2 finite link angles (rad), got [True, 2.0]"),
     ("loop_disturbance_model_unknown", with_loop('disturbance_model = "parabola"'),
-     "loop.x.disturbance_model: must be \"constant\" or \"ramp\", got 'parabola'"),
+     "loop.x.disturbance_model: must be \"constant\", \"ramp\" or \"link_ramp\", got 'parabola'"),
     ("loop_disturbance_model_number", with_loop("disturbance_model = 2"),
-     "loop.x.disturbance_model: must be \"constant\" or \"ramp\", got 2"),
+     "loop.x.disturbance_model: must be \"constant\", \"ramp\" or \"link_ramp\", got 2"),
 ]
 
 
@@ -130,6 +131,34 @@ def test_ramp_model_carries_the_rates_of_the_disturbances():
     out = np.array(phi(x, np.zeros(n))).ravel()
     np.testing.assert_allclose(out[4 * n:6 * n], x[4 * n:6 * n] + 1e-3 * x[6 * n:], rtol=0, atol=1e-12)
     np.testing.assert_array_equal(out[6 * n:], x[6 * n:])
+
+
+def test_link_ramp_model_carries_the_link_sides_rates_only():
+    """With disturbance_model = "link_ramp" the estimate is 7n long: one period moves each link-side disturbance
+    by its rate times the period, exactly, and holds the motor-side ones; the Kalman gain drives the link side
+    through its rates, the motor side directly, with the intensity the "constant" model gives it at the same
+    bandwidth times motor_disturbance_scale (so the motor side follows a step as fast as on that model)."""
+    cfg, loop = _paper_fci(disturbance_model="link_ramp", disturbance_bandwidth=10.0)
+    n = cfg.arm.n
+    est = design(cfg.arm, loop)
+    assert est.nxe == 7 * n and est.disturbance_rate and est.rate_sides == 1
+    phi = step_function(cfg.arm, 1e-3, 1, disturbance=True, disturbance_rate=True, rate_sides=1)
+    x = np.zeros(7 * n)
+    x[4 * n:6 * n] = [1.0, -2.0, 0.5, 3.0]
+    x[6 * n:] = [10.0, 20.0]
+    out = np.array(phi(x, np.zeros(n))).ravel()
+    np.testing.assert_allclose(out[4 * n:5 * n], x[4 * n:5 * n] + 1e-3 * x[6 * n:], rtol=0, atol=1e-12)
+    np.testing.assert_allclose(out[5 * n:6 * n], x[5 * n:6 * n], rtol=0, atol=1e-12)  # the motor side held
+    np.testing.assert_array_equal(out[6 * n:], x[6 * n:])
+    assert np.max(np.abs(est.poles)) < 1.0
+    # both sides follow a step (finite time constants), the link side at the configured bandwidth
+    link, motor = est.side_time_constants
+    assert 0 < link <= 1.05 / (2 * np.pi * 10.0) and 0 < motor < np.inf, est.side_time_constants
+    constant = design(cfg.arm, dataclasses.replace(loop, disturbance_model="constant"))
+    assert motor == pytest.approx(constant.side_time_constants[1], abs=1.5e-3)  # within a sample or so
+    # a larger motor-side scale follows the motor side faster and leaves the link side as it is
+    faster = design(cfg.arm, dataclasses.replace(loop, motor_disturbance_scale=30.0))
+    assert faster.side_time_constants[1] < motor and faster.side_time_constants[0] == pytest.approx(link, abs=1e-3)
 
 
 def _ensemble(path: Path, plants: int):
@@ -221,3 +250,48 @@ def test_the_robust_tuner_takes_its_pose_from_the_task_path_and_writes_it(tmp_pa
     out.write_text(robust_config_text(preset_path("paper"), result), encoding="utf-8")
     loaded = load(out).loop("fci")
     assert loaded.estimator_pose == pytest.approx(pose) and loaded.disturbance_bandwidth == 31.75
+
+
+def _robust_fci(**loop_changes):
+    """The delay-tolerant robust fci controller of docs/robustness.md (gains, start-up shaping, estimator
+    pose, process noise) with ``loop_changes`` made to its loop."""
+    from fjm_codegen.config.schema import Gains
+    from fjm_codegen.design.robust_options import StartShaping
+
+    cfg = load(None)
+    task = dataclasses.replace(cfg.task("ellipse"), fast_law="corrected", slow=Gains(47.24370448, -325.340056),
+                               fast=Gains(1.338884703, -1.205278503))
+    cfg = dataclasses.replace(cfg, tasks={**cfg.tasks, "ellipse": task})
+    cfg = StartShaping.of(task, cfg.pinv).apply(cfg, "ellipse")
+    loop = dataclasses.replace(cfg.loop("fci"), disturbance_bandwidth=20.59, process_noise=30.0,
+                               motor_disturbance_scale=10.0, estimator_pose=(0.2587, 2.637))
+    loop = dataclasses.replace(loop, **loop_changes)
+    return dataclasses.replace(cfg, loops={**cfg.loops, "fci": loop})
+
+
+def test_link_ramp_follows_an_untold_payload_within_the_goal(tmp_path):
+    """An untold 2 kg point payload picked up at the tip at 5 s, the error over 8-10 s (the issue's goal: 2e-5 m in
+    fci): the robust controller's random walks leave 3.1e-5 m; the link side as ramps (bandwidth 10 Hz, the motor
+    side 100x) 7.2e-6 m, with every delay case still ok. The header states the model and the 7n estimate."""
+    from fjm_codegen.codegen.emit import emit_all
+
+    runs = {}
+    for label, changes in (("constant", {}), ("link_ramp", dict(disturbance_model="link_ramp",
+                                                                  disturbance_bandwidth=10.0,
+                                                                  motor_disturbance_scale=100.0))):
+        cfg = _robust_fci(**changes)
+        pay = simulate(cfg, "ellipse", loop=cfg.loop("fci"), horizon=10.0, payload=(2.0, 0.6, 0.0), payload_at=5.0,
+                       payload_told=False)
+        late = pay.error[pay.t >= 8.0].max()
+        delays = [simulate(cfg, "ellipse", loop=cfg.loop("fci"), horizon=10.0, plant_delay=d, delay_jitter=j)
+                  for d, j in ((0, False), (2, False), (1, True))]
+        runs[label] = (late, delays, cfg)
+    assert runs["constant"][0] > 2e-5, runs["constant"][0]
+    late, delays, cfg = runs["link_ramp"]
+    assert late <= 2e-5, late
+    for run in delays:
+        assert run.verdict == "ok" and run.metrics["error_steady"] <= 1e-4 and np.all(run.status == 0)
+    [controller] = emit_all(cfg, tasks=["ellipse"], loop="fci")
+    header = controller.files["ellipse/fjm_ellipse.h"]
+    assert 'model "link_ramp"' in header and "x[14]" in header
+    assert "#define FJM_ELLIPSE_DISTURBANCE_RATES 2" in header

@@ -408,7 +408,7 @@ def _estimator_context(est, law: LawBuild, real: str, mcu: bool) -> dict:
         payload_at=law.task.parameter_layout().index("payload_mass") if payload else None,
         step_rate=step_rate, step_min_rate_literal=c_literal(step_rate.min_rate, real),
         disturbance=est.disturbance, disturbance_noise=est.disturbance_noise, nxe=est.nxe,
-        disturbance_rate=est.disturbance_rate, motor_scale=loop.motor_disturbance_scale,
+        disturbance_rate=est.disturbance_rate, rate_sides=est.rate_sides, motor_scale=loop.motor_disturbance_scale,
         side_ms=[1000 * v for v in est.side_time_constants],
         bandwidth_literal=c_literal(loop.disturbance_bandwidth, real),
         coulomb=any(arm.motor_coulomb), coulomb_smoothing=arm.coulomb_smoothing,

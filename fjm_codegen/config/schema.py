@@ -227,8 +227,10 @@ DISTURBANCE_MODES = ("estimated", "none")
 #: ``[loop.NAME] disturbance_model``: how the estimator models each disturbance torque between samples.
 #: ``"constant"``: a random walk (its rate is zero to the controller); ``"ramp"``: an integrated random walk
 #: (the estimate also carries the disturbance's rate, so a disturbance that changes steadily, as model error
-#: along a trajectory does, is followed without a lag).
-DISTURBANCE_MODELS = ("constant", "ramp")
+#: along a trajectory does, is followed without a lag); ``"link_ramp"``: the link side's disturbances ramps,
+#: the motor side's random walks (model error and payload act on the links and change smoothly along the
+#: path; unknown motor friction steps where a motor turns round).
+DISTURBANCE_MODELS = ("constant", "ramp", "link_ramp")
 
 #: ``[loop.NAME] predictor``: how the stateful controller's predictor integrates the plant over a period.
 #: ``"rk4"`` evaluates the whole plant at each of RK4's four stages; ``"frozen"`` evaluates the rigid-body
@@ -575,7 +577,8 @@ def _loop(name: str, table: dict, where: str, n_links: int) -> LoopModel:
         raise ConfigError(f"{where}.predictor", f'must be "rk4" or "frozen", got {predictor!r}')
     disturbance_model = table.get("disturbance_model", "constant")
     if not isinstance(disturbance_model, str) or disturbance_model not in DISTURBANCE_MODELS:
-        raise ConfigError(f"{where}.disturbance_model", f'must be "constant" or "ramp", got {disturbance_model!r}')
+        raise ConfigError(f"{where}.disturbance_model",
+                          f'must be "constant", "ramp" or "link_ramp", got {disturbance_model!r}')
     if "estimator_pose" in table:
         pose = table["estimator_pose"]
         if (not isinstance(pose, list) or len(pose) != n_links

@@ -142,6 +142,9 @@ class Estimator:
     disturbance: bool = False
     disturbance_noise: float = 0.0
     disturbance_rate: bool = False
+    #: sides whose disturbances carry rates: 2 (link and motor, ``disturbance_model = "ramp"``) or 1 (the link
+    #: side only, ``"link_ramp"``: the motor side stays a random walk)
+    rate_sides: int = 2
     #: time (s) the estimate takes to follow a step of a link-side and of a motor-side disturbance to within 1/e
     #: (:func:`disturbance_time_constant` per side); nan without disturbance states
     side_time_constants: tuple[float, float] = (math.nan, math.nan)
@@ -153,7 +156,7 @@ class Estimator:
     @property
     def nxe(self) -> int:
         """Length of the estimated state: 4n, plus 2n disturbance states, plus 2n of their rates."""
-        return state_size(self.n, self.disturbance, self.disturbance_rate)
+        return state_size(self.n, self.disturbance, self.disturbance_rate, self.rate_sides)
 
     @property
     def bandwidth(self) -> float:
@@ -168,7 +171,8 @@ class Estimator:
         """The controller's ``Phi`` for ``arm``: :func:`step_function` over one period with this estimator's
         substeps, disturbance states and ``[loop.NAME] predictor``."""
         return step_function(arm, self.period, self.substeps, payload=payload, disturbance=self.disturbance,
-                             predictor=self.loop.predictor, disturbance_rate=self.disturbance_rate)
+                             predictor=self.loop.predictor, disturbance_rate=self.disturbance_rate,
+                             rate_sides=self.rate_sides)
 
     def time_constant(self) -> float:
         """Slowest estimator error time constant (s), from the per-sample poles."""
@@ -192,13 +196,15 @@ def predictor_smoothing(arm: Arm, step: float) -> float:
     return max([arm.coulomb_smoothing, *need])
 
 
-def state_size(n: int, disturbance: bool, disturbance_rate: bool = False) -> int:
-    """Entries of the estimate: the plant's 4n, the disturbances' 2n, and with ``disturbance_rate`` their 2n rates."""
-    return (4 + (2 if disturbance else 0) + (2 if disturbance and disturbance_rate else 0)) * n
+def state_size(n: int, disturbance: bool, disturbance_rate: bool = False, rate_sides: int = 2) -> int:
+    """Entries of the estimate: the plant's 4n, the disturbances' 2n, and with ``disturbance_rate`` the rates of
+    ``rate_sides`` of them (2: both sides, 2n; 1: the link side, n)."""
+    return (4 + (2 if disturbance else 0) + (rate_sides if disturbance and disturbance_rate else 0)) * n
 
 
 def step_function(arm: Arm, period: float, substeps: int, payload: bool = False,
-                  disturbance: bool = False, predictor: str = "rk4", disturbance_rate: bool = False) -> ca.Function:
+                  disturbance: bool = False, predictor: str = "rk4", disturbance_rate: bool = False,
+                  rate_sides: int = 2) -> ca.Function:
     """``(x, a[, payload]) -> x_next``: ``substeps`` RK4 steps over ``period`` of the nominal plant under torque ``a``.
 
     ``payload=True`` adds the input ``payload`` (mass, centre, inertia of a body
@@ -221,7 +227,7 @@ def step_function(arm: Arm, period: float, substeps: int, payload: bool = False,
     # a Coulomb friction too stiff for the RK4 step would make the prediction diverge (predictor_smoothing)
     arm = dataclasses.replace(arm, coulomb_smoothing=predictor_smoothing(arm, h))
     plant = plant_function(arm, payload=payload, disturbance=disturbance, frozen=frozen)
-    x = ca.SX.sym("x", state_size(n, disturbance, disturbance_rate))
+    x = ca.SX.sym("x", state_size(n, disturbance, disturbance_rate, rate_sides))
     load = ca.SX.sym("payload", 3) if payload else None
     extra = [load] if payload else []
     z = x
@@ -229,8 +235,9 @@ def step_function(arm: Arm, period: float, substeps: int, payload: bool = False,
         start = [z[:2 * n]] if frozen else []
         if disturbance and disturbance_rate:
             def f(v, start=start):
-                return ca.vertcat(plant(v[:4 * n], a, theta, *extra, v[4 * n:6 * n], *start), v[6 * n:],
-                                  ca.DM.zeros(2 * n))
+                rates = v[6 * n:] if rate_sides == 2 else ca.vertcat(v[6 * n:], ca.DM.zeros(n))
+                return ca.vertcat(plant(v[:4 * n], a, theta, *extra, v[4 * n:6 * n], *start), rates,
+                                  ca.DM.zeros(rate_sides * n))
         elif disturbance:
             d = z[4 * n:]
 
@@ -280,14 +287,15 @@ def _design(arm: Arm, loop: LoopModel, torque_noise: float, max_rate: float | No
     T = 1.0 / loop.rate
     substeps = max(1, math.ceil(T / MAX_PREDICT_STEP - 1e-9))
     disturbance = loop.disturbance == "estimated"
-    rate = disturbance and loop.disturbance_model == "ramp"
-    nxe = state_size(n, disturbance, rate)
+    rate = disturbance and loop.disturbance_model in ("ramp", "link_ramp")
+    rate_sides = 1 if loop.disturbance_model == "link_ramp" else 2
+    nxe = state_size(n, disturbance, rate, rate_sides)
     # the gain is designed without the Coulomb friction: at rest its smoothed slope looks like a stiff
     # damper that vanishes as soon as a motor turns (predictor_smoothing), and a gain that leans on it
     # lets the estimate run away in motion
     no_coulomb = dataclasses.replace(arm, motor_coulomb=(0.0,) * n)
     phi = step_function(no_coulomb, T, substeps, disturbance=disturbance, predictor=loop.predictor,
-                        disturbance_rate=rate)
+                        disturbance_rate=rate, rate_sides=rate_sides)
     x, a = ca.SX.sym("x", nxe), ca.SX.sym("a", n)
     lin = ca.Function("lin", [x, a], [ca.jacobian(phi(x, a), x), ca.jacobian(phi(x, a), a)])
     # the linearisation: at rest in the loop's estimator_pose (link and motor angles; default hanging)
@@ -310,13 +318,25 @@ def _design(arm: Arm, loop: LoopModel, torque_noise: float, max_rate: float | No
     Q = np.zeros((nxe, nxe))
     Q[:4 * n, :4 * n] = torque_noise ** 2 * T * G @ G.T + 1e-18 * np.eye(4 * n)
 
+    motor_walk = 0.0
+    if rate and rate_sides == 1:
+        # the motor side's random walks: the intensity the "constant" model gives them at this bandwidth,
+        # times motor_disturbance_scale, so that the scale means on both models what it means on one
+        constant = dataclasses.replace(loop, disturbance_model="constant", motor_disturbance_scale=1.0)
+        motor_walk = _design(arm, constant, torque_noise, max_rate, max_coast).disturbance_noise \
+            * loop.motor_disturbance_scale
+
     @functools.lru_cache(maxsize=None)  # the bisection asks for some intensities twice (solvable, then tau)
     def kalman(q_d):
         # SciPy's ordered QZ step can fail on an ill-conditioned pencil at an unlucky q_d; an intensity
         # 0.1 % off is as good a design, and the pencil differs enough to reorder
         Qd = Q.copy()
         side = np.repeat([1.0, loop.motor_disturbance_scale], n)  # link-side, then motor-side disturbances
-        if rate:  # the intensity drives the rates; the disturbances themselves only by their rates
+        if rate and rate_sides == 1:  # the link side's rates and the motor side's random walks
+            Qd[6 * n:, 6 * n:] = q_d * T * np.eye(n)
+            Qd[4 * n:5 * n, 4 * n:5 * n] = 1e-18 * np.eye(n)
+            Qd[5 * n:6 * n, 5 * n:6 * n] = motor_walk * T * np.eye(n)
+        elif rate:  # the intensity drives the rates; the disturbances themselves only by their rates
             Qd[6 * n:, 6 * n:] = q_d * T * np.diag(side)
             Qd[4 * n:6 * n, 4 * n:6 * n] = 1e-18 * np.eye(2 * n)
         elif disturbance:
@@ -353,6 +373,7 @@ def _design(arm: Arm, loop: LoopModel, torque_noise: float, max_rate: float | No
     return Estimator(loop=loop, n=n, substeps=substeps, gain=L, measured=measured, max_jump=jump,
                      jump_floor=floor, max_coast=max(1, round(max_coast * loop.rate)), torque_noise=torque_noise,
                      poles=poles, disturbance=disturbance, disturbance_noise=q_d, disturbance_rate=rate,
+                     rate_sides=rate_sides,
                      side_time_constants=sides)
 
 

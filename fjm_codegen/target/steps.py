@@ -277,12 +277,13 @@ def _render_step_main(emitted: EmittedController, cases: StepCases, host: bool, 
             row.update(status=int(status[k]), u_ref=[_hex_literal(v, "double") for v in u[k]],
                        tol=[_hex_literal(v, "double") for v in tol[k]])
         rows.append(row)
+    stem = emitted.stem.upper()
+    rates = re.search(rf"#define FJM_{stem}_DISTURBANCE_RATES (\d+)\b", emitted.header)
+    nxe = (info.n_state + (2 * info.n_links if re.search(rf"#define FJM_{stem}_DISTURBANCE 1\b", emitted.header) else 0)
+           + (int(rates.group(1)) if rates else 0))
     return template_environment().get_template("firmware_step_main.c.j2").render(
         name=emitted.stem, real=real, n=info.n_links, nx=info.n_state, ny=ny, count=len(rows), reps=reps,
-        nxe=info.n_state + (2 * info.n_links if re.search(rf"#define FJM_{emitted.stem.upper()}_DISTURBANCE 1\b",
-                                                             emitted.header) else 0)
-        + (2 * info.n_links if re.search(rf"#define FJM_{emitted.stem.upper()}_DISTURBANCE_RATE 1\b",
-                                         emitted.header) else 0),
+        nxe=nxe,
         n_r=info.n_r, n_p=info.n_p,
         cal_spins=cal_spins, host=host, x0=[_c_value(v, real) for v in cases.x0], cases=rows)
 
