@@ -9,7 +9,9 @@ For each loop (``fci``, ``mcu``) these stateful controllers are built:
   --uncertainty 0.1`` (``T`` = ``--tune-plants``, plant samples 0 .. T-1), which
   also keeps the controller ``ok`` with the true delay 0, 2 and jittering 1-2;
 - in ``fci`` also the robust one without those delay cases (``--no-delay-cases``),
-  to show what they cost there.
+  to show what they cost there, and the robust one tuned on a loop whose
+  link-side disturbances are ramps (``disturbance_model = "link_ramp"``, the
+  tuning started from :data:`LINK_RAMP`).
 
 Each runs 10 s from rest on the paper preset's ``[uncertainty]`` ensemble
 (every m, c, I, J, K within +/-10 %, unknown motor friction, viscous in [0, 1]
@@ -53,11 +55,16 @@ from fjm_codegen.sim.verdict import classify_rows, task_scale
 
 ROOT = Path(__file__).resolve().parents[1]
 LOOPS = ("fci", "mcu")
-CONTROLLERS = ("paper", "nominal", "robust_no_delay", "robust")
+CONTROLLERS = ("paper", "nominal", "robust_no_delay", "robust", "robust_link_ramp")
 LABELS = {"paper": "paper's gains", "nominal": "nominal `tune --loop`",
-          "robust_no_delay": "robust `tune --monte-carlo --no-delay-cases`", "robust": "robust `tune --monte-carlo`"}
-#: The controllers per loop: in ``fci`` also the robust tuner without its delay cases (the price of them there).
+          "robust_no_delay": "robust `tune --monte-carlo --no-delay-cases`", "robust": "robust `tune --monte-carlo`",
+          "robust_link_ramp": "robust `tune --monte-carlo`, `link_ramp`"}
+#: The controllers per loop: in ``fci`` also the robust tuner without its delay cases (the price of them there)
+#: and the robust tuner on a loop whose link-side disturbances are ramps (:data:`LINK_RAMP`).
 LOOP_CONTROLLERS = {"fci": CONTROLLERS, "mcu": ("paper", "nominal", "robust")}
+#: The ``[loop.NAME]`` keys the ``robust_link_ramp`` tuning starts from (the preset's loop otherwise).
+LINK_RAMP = {"disturbance_model": "link_ramp", "disturbance_bandwidth": 10.0, "motor_disturbance_scale": 30.0,
+             "process_noise": 30.0}
 #: First plant-sample number of the evaluation ensemble (the robust tuner uses 0 .. tune-plants - 1).
 EVAL_SEED = 1000
 HORIZON = 10.0
@@ -95,6 +102,13 @@ def tuned(work: Path, loop: str, kind: str, tune_plants: int) -> tuple[Path, flo
         timed = path.with_suffix(".seconds")  # the wall time of the tuning run, when it was recorded
         return path, float(timed.read_text()) if timed.exists() else float("nan")
     argv = ["tune", "--task", "ellipse", "--loop", loop, "--out", str(path), "--quiet"]
+    if kind == "robust_link_ramp":
+        from fjm_codegen.config.write import update_text
+
+        start = work / f"link_ramp_start_{loop}.toml"
+        start.write_text(update_text(config.preset_path("paper").read_text(encoding="utf-8"),
+                                     {f"loop.{loop}": LINK_RAMP}), encoding="utf-8")
+        argv += ["--config", str(start)]
     if kind.startswith("robust"):
         argv += ["--monte-carlo", str(tune_plants), "--uncertainty", "0.1", *ROBUST_OPTIONS.get(loop, [])]
     if kind == "robust_no_delay":
