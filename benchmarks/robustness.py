@@ -59,6 +59,8 @@ CONTROLLERS = ("paper", "nominal", "robust_no_delay", "robust", "robust_link_ram
 LABELS = {"paper": "paper's gains", "nominal": "nominal `tune --loop`",
           "robust_no_delay": "robust `tune --monte-carlo --no-delay-cases`", "robust": "robust `tune --monte-carlo`",
           "robust_link_ramp": "robust `tune --monte-carlo`, `link_ramp`"}
+#: The figure's labels of the controllers whose names are long.
+TICKS = {"robust_no_delay": "robust,\nno delay cases", "robust_link_ramp": "robust,\nlink_ramp"}
 #: The controllers per loop: in ``fci`` also the robust tuner without its delay cases (the price of them there)
 #: and the robust tuner on a loop whose link-side disturbances are ramps (:data:`LINK_RAMP`).
 LOOP_CONTROLLERS = {"fci": CONTROLLERS, "mcu": ("paper", "nominal", "robust")}
@@ -321,7 +323,7 @@ def figure(data, path: Path, plants: int) -> None:
         kinds = [k for k in CONTROLLERS if (loop, k) in data]
         values = [np.clip(data[(loop, k)]["error_steady"], 1e-8, 10.0) for k in kinds]
         ax.boxplot(values, whis=(0, 100))
-        ax.set_xticks(range(1, len(kinds) + 1), kinds)
+        ax.set_xticks(range(1, len(kinds) + 1), [TICKS.get(k, k) for k in kinds])
         for j, v in enumerate(values):
             ax.plot(np.full(len(v), j + 1) + np.random.default_rng(j).uniform(-0.15, 0.15, len(v)), v, ".",
                     ms=3, alpha=0.5)
@@ -460,7 +462,7 @@ def page(args, table, extra, tune_times, gains, elapsed, csv_name, png_name, sta
         f"![steady error over the ensemble per controller]({png_name})",
         "",
         f"Data: [{csv_name}]({csv_name}), one row per loop, controller and plant: `loop`, `controller` (paper,",
-        "nominal, robust_no_delay, robust), `plant_sample` (the `--plant-sample` number), `error_steady` (m, max",
+        "nominal, robust_no_delay, robust, robust_link_ramp), `plant_sample` (the `--plant-sample` number), `error_steady` (m, max",
         "over 5-10 s; inf if the run diverged), `peak_torque` (N m, whole run), `peak_torque_after` (N m, after",
         "1 s), `verdict` (ok, saturated, lost, diverged; [verdicts.md](verdicts.md)), `bad_status` (controller",
         "calls that returned an error status).",

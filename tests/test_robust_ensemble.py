@@ -13,7 +13,8 @@ The same checks fail for the robust gains built with ``disturbance = "none"`` (n
 The robust tuner with its delay cases finds other gains: ``ok`` with the torque's true delay 0, 2 and
 jittering 1-2 on the nominal plant, a steady error of at most :data:`DELAY_ERROR` there and no error status,
 which the gains above (tuned without them) are not; on the ensemble they pay for it, within the worst-plant
-goal still (:data:`DELAY_WORST`).
+goal still (:data:`DELAY_WORST`). Tuned on a loop whose link-side disturbances are ramps (``link_ramp``), the
+delay-tolerant controller also meets the nominal-plant and untold-payload goals.
 """
 
 from __future__ import annotations
@@ -22,7 +23,7 @@ import numpy as np
 import pytest
 
 from fjm_codegen.config.schema import load, preset_path
-from fjm_codegen.design.robust import StartShaping
+from fjm_codegen.design.robust_options import StartShaping
 from fjm_codegen.model.plant import sample_plants
 from fjm_codegen.sim.loop import COASTING
 from fjm_codegen.sim.simulate import simulate
@@ -172,3 +173,42 @@ def test_the_delay_tolerant_robust_controller_keeps_control_at_every_delay(tmp_p
     # the gains tuned without the delay cases do not keep it
     fast = _delays(_config(tmp_path, "robust", ROBUST))
     assert any(v != "ok" or e > DELAY_ERROR for v, e, _ in fast.values()), fast
+
+
+#: Gains and estimator of the same command on a loop whose link-side disturbances are ramps
+#: (``disturbance_model = "link_ramp"``, the tuning started from 10 Hz, motor side x30, 30 N m; docs/robustness.md).
+LINK_RAMP = dict(ellipse='''x_d  = "0.3*sin(t)"
+y_d  = "-0.6*cos(t)"
+fast_law = "corrected"
+slow = { k = 69.64610271, C1 = -419.350487 }
+fast = { k = 0.8602476871, C1 = -1.526735235 }''', loop='''velocity = "estimated"
+disturbance_model = "link_ramp"
+disturbance_bandwidth = 11.22
+motor_disturbance_scale = 30.0
+process_noise = 30.0
+estimator_pose = [2.341, 2.228]
+
+[loop.mcu]''', shaping=True)
+#: The nominal plant's goal (m) and the untold payload's (m, the error over 8-10 s after 2 kg at the tip at 5 s).
+NOMINAL_GOAL, PAYLOAD_GOAL = 3e-6, 2e-5
+
+
+def test_the_link_ramp_controller_meets_the_nominal_and_payload_goals_and_keeps_every_delay(tmp_path):
+    """The link-side ramps: the nominal plant within 3e-6 m (2.5e-6 m measured) and the untold payload within
+    2e-5 m (4.2e-6 m), which the random-walk controller with its delay cases misses (4.2e-6 and 3.1e-5 m);
+    every delay case ok within 1e-4 m; on the ensemble every plant ok within the worst-plant goal (3.8e-5 m
+    measured on these plants; p95 3.5e-5 m, above the 2e-5 m goal)."""
+    ramp, walk = _config(tmp_path, "link_ramp", LINK_RAMP), _config(tmp_path, "walk", DELAY_ROBUST)
+    payload = dict(payload=(2.0, 0.6, 0.0), payload_at=5.0, payload_told=False)
+    figures = {}
+    for name, cfg in (("link_ramp", ramp), ("walk", walk)):
+        nominal = simulate(cfg, "ellipse", loop="fci", horizon=HORIZON)
+        late = simulate(cfg, "ellipse", loop="fci", horizon=HORIZON, **payload)
+        figures[name] = (nominal.metrics["error_steady"], float(np.max(late.error[late.t >= 8.0])))
+    assert figures["link_ramp"][0] <= NOMINAL_GOAL and figures["link_ramp"][1] <= PAYLOAD_GOAL, figures
+    assert figures["walk"][0] > NOMINAL_GOAL and figures["walk"][1] > PAYLOAD_GOAL, figures
+    for name, (verdict, error, bad) in _delays(ramp).items():
+        assert verdict == "ok" and error <= DELAY_ERROR and bad == 0, (name, verdict, error, bad)
+    result = _ensemble(ramp)
+    assert all(v == "ok" for v in result["verdict"]) and not any(result["bad"]), result
+    assert np.max(result["error"]) <= DELAY_WORST, result["error"]

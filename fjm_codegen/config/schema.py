@@ -358,6 +358,8 @@ class LoopModel:
         if self.disturbance == "none":
             return "disturbance estimation off"
         text = f"disturbance estimated, bandwidth {self.disturbance_bandwidth:g} Hz"
+        if self.disturbance_model != "constant":
+            text += {"ramp": ", as ramps", "link_ramp": ", the link side's as ramps"}[self.disturbance_model]
         if self.motor_disturbance_scale != 1.0:
             text += f", motor side x{self.motor_disturbance_scale:g}"
         return text if self.process_noise == PROCESS_NOISE else f"{text}, process noise {self.process_noise:g} N m"
