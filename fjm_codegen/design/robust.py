@@ -517,14 +517,7 @@ def robust_tune(scenario: Scenario, uncertainty, search: RobustSearch = RobustSe
     if task_obj.kind == "joint_velocity":
         raise TuneError(f"task.{task}: a joint_velocity task has no slow gain k to tune")
     if search.start is not None:
-        from fjm_codegen.config.schema import APPROACH_KINDS
-
-        if task_obj.kind not in APPROACH_KINDS:
-            raise TuneError(f"task.{task}: a {task_obj.kind} task takes no start-up shaping; give --no-start-shaping")
-        rows = task_obj.m - (1 if task_obj.tool_axis is not None else 0)
-        if config.pinv.method != "svd" or config.arm.n > rows >= 3:
-            raise TuneError(f"task.{task}: the start-up shaping's damping needs [pinv] method = \"svd\" and a task "
-                            f"of at most 2 rows; give --no-start-shaping")
+        search.start.check(config, task)
         config = search.start.apply(config, task)
         task_obj = config.task(task)
         scenario = dataclasses.replace(scenario, config=config)
@@ -669,10 +662,9 @@ def robust_config_text(source: str | Path, result: RobustResult) -> str:
     if result.pose_chosen:
         updates.setdefault(f"loop.{result.loop}", {})["estimator_pose"] = [float(v) for v in result.estimator_pose]
     if result.start is not None:
-        updates[f"task.{result.task}"].update(approach_speed=result.start.approach_speed,
-                                              approach_acceleration=result.start.approach_acceleration)
-        updates["pinv"] = {"singular_damping": result.start.singular_damping,
-                           "singular_band": result.start.singular_band}
+        shaping = result.start.config_updates(result.task)
+        updates[f"task.{result.task}"].update(shaping[f"task.{result.task}"])
+        updates["pinv"] = shaping["pinv"]
     p = f"p{result.percentile:g}"
     head = [
         f"# Gains of task '{result.task}' and disturbance bandwidth of loop '{result.loop}' tuned by fjm-codegen tune",

@@ -62,6 +62,25 @@ class StartShaping:
                                    singular_band=self.singular_band)
         return dataclasses.replace(config, tasks={**config.tasks, task: t}, pinv=pinv)
 
+    def check(self, config, task: str) -> None:
+        """Raise :class:`~fjm_codegen.design.tune.TuneError` when ``task`` of ``config`` cannot take the shaping
+        (the message names the task and says to give ``--no-start-shaping``)."""
+        from fjm_codegen.config.schema import APPROACH_KINDS
+
+        task_obj = config.task(task)
+        if task_obj.kind not in APPROACH_KINDS:
+            raise TuneError(f"task.{task}: a {task_obj.kind} task takes no start-up shaping; give --no-start-shaping")
+        rows = task_obj.m - (1 if task_obj.tool_axis is not None else 0)
+        if config.pinv.method != "svd" or config.arm.n > rows >= 3:
+            raise TuneError(f"task.{task}: the start-up shaping's damping needs [pinv] method = \"svd\" and a task "
+                            f"of at most 2 rows; give --no-start-shaping")
+
+    def config_updates(self, task: str) -> dict:
+        """The keys a written config gets (:func:`fjm_codegen.config.write.update_text`'s ``updates``)."""
+        return {f"task.{task}": {"approach_speed": self.approach_speed,
+                                 "approach_acceleration": self.approach_acceleration},
+                "pinv": {"singular_damping": self.singular_damping, "singular_band": self.singular_band}}
+
     def describe(self) -> str:
         """One line: the four values with their units."""
         return (f"approach speed {self.approach_speed:g} {self.unit}/s, acceleration "
