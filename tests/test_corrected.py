@@ -115,3 +115,36 @@ def test_slow_torque_rate_next_to_the_cutoff(paper):
     f = ca.Function("rate", [law.t, law.x], [rate_ad])
     expected = np.array(f(t, np.r_[q, dq, q, dq])).ravel()
     np.testing.assert_allclose(rate, expected, rtol=1e-7, atol=1e-7 * np.abs(expected).max())
+
+
+def test_slow_torque_rate_through_coulomb_friction():
+    """A redundant task (the three-link preset's circle) with motor friction at the default smoothing of 1e-3 rad/s:
+    the friction does not cancel out of e_s there, and its Coulomb part bends within 1e-3 rad/s of q' = 0. The
+    reference's rate (F' written out, the rest by stencils) against the generated law's (AD, by CasADi) within
+    1e-7 relative at rates near zero and away from it; and the compiled C verifies at 300 states (the reference
+    disagreed by 4.3 relative with a stencil through the friction)."""
+    import casadi as ca
+
+    from fjm_codegen.config import schema as config
+    from fjm_codegen.law.uk import build_law
+    from fjm_codegen.model.planar import derive
+
+    three = config.load(config.preset_path("three_link"))
+    arm = dataclasses.replace(three.arm, motor_coulomb=(1.0,) * 3, motor_viscous=(0.5,) * 3)
+    task = dataclasses.replace(three.task("circle"), fast_law="corrected")
+    ref = ReferenceController(arm, task, three.pinv)
+    law = build_law(derive(arm), task, three.pinv)
+    e_s = ca.substitute(law.parts["e_s"], law.p, ca.DM(law.gains()))
+    q_s, dq_s, ddq_s = law.x[:3], law.x[3:6], ca.SX.sym("ddq", 3)
+    rate = ca.Function("rate", [law.t, law.x, ddq_s],
+                       [ca.jtimes(e_s, ca.vertcat(law.t, q_s, dq_s), ca.vertcat(1, dq_s, ddq_s))])
+    q, ddq, t = np.array([0.2, 1.0, 0.5]), np.array([-3.0, 11.0, 2.0]), 0.7
+    for dq in ([0.3, 1.0, -0.4], [5e-4, 2.0, 0.1], [-2e-4, 3e-4, 1e-3]):
+        dq = np.array(dq)
+        expected = np.array(rate(t, np.r_[q, dq, q, dq], ddq)).ravel()
+        np.testing.assert_allclose(ref.slow_torque_rate(t, q, dq, ddq), expected, rtol=1e-7,
+                                   atol=1e-7 * np.abs(expected).max())
+    cfg = dataclasses.replace(three, arm=arm, tasks={"circle": task})
+    [controller] = emit.emit_all(cfg)
+    result = verify_controller(cfg, "circle", compile_emitted(controller), samples=300, seed=3)
+    assert result.passed, result.summary()

@@ -180,6 +180,15 @@ def test_verify_passes_with_the_shaping_and_the_corrected_law(loop, tmp_path, ca
     assert cli.main(["verify", "--config", str(cfg), "--task", "ellipse", "--dir", str(out),
                      "--samples", "2000"]) == 0
     assert "PASS ellipse" in capsys.readouterr().out
+    # verify allows the reference's own error estimate on top of its tolerance: not a wide door here
+    from fjm_codegen.check.verify import sample_states
+
+    config = from_dict(tomllib.loads(text))
+    ref = reference.ReferenceController(config.arm, config.task("ellipse"), config.pinv)
+    t, x, _ = sample_states(ref, 2000, np.random.default_rng(5), progress=False)
+    parts = ref.parts(t, x)
+    scale = np.maximum(np.max(np.abs(parts["u_raw"]), axis=-1), 1.0)
+    assert np.max(np.max(parts["u_uncertainty"], axis=-1) / scale) < 1e-8
 
 
 @pytest.mark.parametrize("pinv, inverse", [("", True), (DAMPING, False)])

@@ -290,6 +290,14 @@ def motor_friction(arm: Arm, w) -> np.ndarray:
             + np.asarray(arm.motor_coulomb) * np.tanh(w / arm.coulomb_smoothing))
 
 
+def motor_friction_rate(arm: Arm, w, dw) -> np.ndarray:
+    """The rate of :func:`motor_friction` when the rates ``w`` move at ``dw``:
+    ``(b_v + f_c (1 - tanh^2(w / s)) / s) dw`` (N m/s)."""
+    w, dw = np.asarray(w, dtype=float), np.asarray(dw, dtype=float)
+    s = arm.coulomb_smoothing
+    return (np.asarray(arm.motor_viscous) + np.asarray(arm.motor_coulomb) * (1.0 - np.tanh(w / s) ** 2) / s) * dw
+
+
 def joint_damping(arm: Arm, dq_m, dq) -> np.ndarray:
     """Joint damping torque ``d_j (q_m' - q')`` (N m), acting on link and motor alike."""
     return np.asarray(arm.joint_damping) * (np.asarray(dq_m, dtype=float) - np.asarray(dq, dtype=float))
@@ -601,19 +609,19 @@ class ReferenceController:
         """The task's reference ``(f, f', f'')`` at ``t`` (``None`` for a raw task)."""
         return self._task.desired(t, self.r)
 
-    def slow(self, t, q, dq, r=None, feedback=None) -> dict[str, np.ndarray]:
+    def slow(self, t, q, dq, r=None, feedback=None, friction=None) -> dict[str, np.ndarray]:
         """The slow law, eq. (43), and the slow torque ``e_s = B u_s - J q''_s``.
 
         ``feedback`` replaces the violation feedback ``C1 z`` (shaped by the approach
-        acceleration): u_s is linear in it (:meth:`slow_torque_rate`). The result's
-        ``"feedback"`` is the one used.
+        acceleration) and ``friction`` the motor friction ``F(q')``: e_s is linear in
+        each (:meth:`slow_torque_rate`). The result's ``"feedback"`` is the one used.
         """
         n, arm, slow = self.arm.n, self.arm, self.slow_gains
         q, dq = np.asarray(q, dtype=float), np.asarray(dq, dtype=float)
         body = rigid_body(arm, q, dq, self.payload)
         A, b, z, S = self.constraint(t, q, dq, r, body)
         M = self.J + body.M
-        friction = motor_friction(arm, dq)  # on the slow manifold the motor turns at q'
+        friction = motor_friction(arm, dq) if friction is None else friction  # on the slow manifold q_m' = q'
         h = body.h + friction
         Minv_B = np.linalg.solve(M, self.B)
         Minv_h = np.linalg.solve(M, h[..., None])[..., 0]
@@ -625,8 +633,7 @@ class ReferenceController:
         u_s = tau_n + tau_s
         qdd_s = _mv(Minv_B, u_s) - Minv_h
         e_s = _mv(self.B, u_s) - _mv(self.J, qdd_s) - friction
-        return {"u_s": u_s, "e_s": e_s, "z": z, "A": A, "b": b, "Phi": Phi, "feedback": c1z,
-                "kept": _kept(Phi, self.pinv)}
+        return {"u_s": u_s, "e_s": e_s, "z": z, "A": A, "b": b, "Phi": Phi, "feedback": c1z}
 
     def violation_feedback(self, z, dz=None):
         """``C1 z``, or ``v / sqrt(1 + |v|^2 / a^2)`` of ``v = C1 z`` with ``approach_acceleration = a``;
@@ -645,20 +652,23 @@ class ReferenceController:
     def slow_torque_rate(self, t, q, dq, ddq, step: float = 1e-4, with_error: bool = False):
         """d e_s / dt along (1, q', q''); independent of the AD in law.py.
 
-        e_s depends on (t, q, q') directly and through the violation feedback
-        ``w`` (``C1 z``, shaped by the approach acceleration), so the rate is
-        taken in three parts, each as exactly as it can be:
+        e_s depends on (t, q, q') directly, through the violation feedback ``w``
+        (``C1 z``, shaped by the approach acceleration) and through the motor friction
+        ``F(q')`` (its Coulomb part a ``tanh`` of q'), so the rate is taken in parts,
+        each as exactly as it can be:
 
-        - along (1, q', 0) with ``w`` held, by a fourth-order central
+        - along (1, q', 0) with ``w`` and ``F`` held, by a fourth-order central
           difference, the inputs moved along their own derivatives (jerk zero);
-        - along (0, 0, q'') with ``w`` held: e_s is quadratic in q' there, so a
-          central difference of any size is exact up to rounding (it moves q'
+        - along (0, 0, q'') with ``w`` and ``F`` held: e_s is quadratic in q' there,
+          so a central difference of any size is exact up to rounding (it moves q'
           by as much as q' is);
-        - through ``w``: e_s is linear in it, likewise exact, and ``w' = (dw/dz) z'``
-          with the shaping's derivative written out and ``z' = A q'' - b``, the
-          constraint's second-order form (22): no difference at all. A stencil
-          through ``z`` would lose its digits: the pseudo-inverse near a
-          singularity and the gain ``C1`` multiply z's rounding.
+        - through ``w`` and through ``F``: e_s is linear in each, likewise exact, with
+          ``w' = (dw/dz) z'`` (the shaping's derivative written out, ``z' = A q'' - b``
+          from the constraint's second-order form (22)) and ``F' = (b_v + f_c (1 -
+          tanh^2(q'/s)) / s) q''`` (:func:`motor_friction_rate`): no difference at
+          all. A stencil through ``z`` would lose its digits (the pseudo-inverse near
+          a singularity and the gain ``C1`` multiply z's rounding), and one through
+          the Coulomb friction its accuracy (it bends within ``s`` of q' = 0).
 
         The stencil's step balances truncation (~step^4) against rounding
         (~eps/step); it is shrunk for fast motions so that no angle moves by
@@ -692,14 +702,17 @@ class ReferenceController:
 
         here = self.slow(t, q, dq, r)
         w = here["feedback"]
+        friction = motor_friction(self.arm, dq)
 
         def at(s):
-            return self.slow(t + s, q + _col(s) * dq, dq, shifted(s), feedback=w)
+            return self.slow(t + s, q + _col(s) * dq, dq, shifted(s), feedback=w, friction=friction)
+
+        kept = _kept(here["Phi"], self.pinv)
 
         def motion(h):
             for _ in range(STRADDLE_SHRINKS + 1):
                 points = {j: at(j * h) for j in (-2, -1, 1, 2)}
-                straddles = np.any([p["kept"] != here["kept"] for p in points.values()], axis=0)
+                straddles = np.any([_kept(p["Phi"], self.pinv) != kept for p in points.values()], axis=0)
                 if not np.any(straddles):
                     break
                 h = np.where(straddles, h / 8, h)
@@ -718,11 +731,15 @@ class ReferenceController:
             return lambda f: (f(eps * move) - f(-eps * move)) / (2 * eps)
 
         along_rates = exact(ddq, np.maximum(1.0, np.linalg.norm(dq, axis=-1, keepdims=True)))
-        de_s = de_s + along_rates(lambda v: self.slow(t, q, dq + v, r, feedback=w)["e_s"])
+        de_s = de_s + along_rates(lambda v: self.slow(t, q, dq + v, r, feedback=w, friction=friction)["e_s"])
         dz = _mv(here["A"], ddq) - here["b"]
         dw = self.violation_feedback(here["z"], dz)
         along_w = exact(dw, np.linalg.norm(w, axis=-1, keepdims=True) + 1.0)
-        de_s = de_s + along_w(lambda v: self.slow(t, q, dq, r, feedback=w + v)["e_s"])
+        de_s = de_s + along_w(lambda v: self.slow(t, q, dq, r, feedback=w + v, friction=friction)["e_s"])
+        d_friction = motor_friction_rate(self.arm, dq, ddq)
+        if np.any(d_friction):
+            along_f = exact(d_friction, np.linalg.norm(friction, axis=-1, keepdims=True) + 1.0)
+            de_s = de_s + along_f(lambda v: self.slow(t, q, dq, r, feedback=w, friction=friction + v)["e_s"])
         if with_error:
             return de_s, np.broadcast_to(error[..., None], de_s.shape)
         return de_s

@@ -110,7 +110,7 @@ class Estimator:
     substeps : int
         RK4 steps of ``Phi`` per sample.
     gain : ndarray (nxe, ny)
-        ``L``; ``nxe`` is 4n, or 6n with the disturbance states.
+        ``L``; ``nxe`` is 4n, 6n with the disturbance states, and 8n or 7n with their rates (:func:`state_size`).
     measured : tuple of int
         Indices into the state ``x`` of the ``ny`` measured quantities, in the
         order of ``y``: ``[q_link, q_motor]`` and, with measured rates, ``[dq_link, dq_motor]``.
@@ -145,6 +145,8 @@ class Estimator:
     #: sides whose disturbances carry rates: 2 (link and motor, ``disturbance_model = "ramp"``) or 1 (the link
     #: side only, ``"link_ramp"``: the motor side stays a random walk)
     rate_sides: int = 2
+    #: with ``"link_ramp"``, the motor side's random-walk intensity ((N m)^2/s); 0 otherwise
+    motor_noise: float = 0.0
     #: time (s) the estimate takes to follow a step of a link-side and of a motor-side disturbance to within 1/e
     #: (:func:`disturbance_time_constant` per side); nan without disturbance states
     side_time_constants: tuple[float, float] = (math.nan, math.nan)
@@ -155,7 +157,7 @@ class Estimator:
 
     @property
     def nxe(self) -> int:
-        """Length of the estimated state: 4n, plus 2n disturbance states, plus 2n of their rates."""
+        """Length of the estimated state: 4n, plus 2n disturbance states, plus the rates of 2n or n of them."""
         return state_size(self.n, self.disturbance, self.disturbance_rate, self.rate_sides)
 
     @property
@@ -216,7 +218,8 @@ def step_function(arm: Arm, period: float, substeps: int, payload: bool = False,
     (mass matrix, its factor, Coriolis and gravity) at the start of each RK4
     step and holds them over its four stages (``plant_function(frozen=True)``).
     ``disturbance_rate=True`` (with ``disturbance``) makes ``x`` 8n long: the disturbances follow their
-    rates ``d' = x[6n:8n]``, held constant (an integrated random walk), through the RK4 stages.
+    rates ``d' = x[6n:8n]``, held constant (an integrated random walk), through the RK4 stages; with
+    ``rate_sides=1`` only the link side's (``x`` 7n long, ``d_l' = x[6n:7n]``), the motor side's held.
     The motor friction's Coulomb part is smoothed as :func:`predictor_smoothing` of the RK4 step.
     """
     n = arm.n
@@ -358,7 +361,9 @@ def _design(arm: Arm, loop: LoopModel, torque_noise: float, max_rate: float | No
 
     q_d = 0.0
     if disturbance:
-        q_d = _bandwidth_noise(kalman, A, C, n, T, loop.disturbance_bandwidth)
+        # with link_ramp the motor side's intensity is set apart (motor_walk): the bisection sets the link side's
+        q_d = _bandwidth_noise(kalman, A, C, n, T, loop.disturbance_bandwidth,
+                               "link" if rate and rate_sides == 1 else "both")
     L, poles = kalman(q_d)
     sides = (math.nan, math.nan)
     if disturbance:
@@ -373,7 +378,7 @@ def _design(arm: Arm, loop: LoopModel, torque_noise: float, max_rate: float | No
     return Estimator(loop=loop, n=n, substeps=substeps, gain=L, measured=measured, max_jump=jump,
                      jump_floor=floor, max_coast=max(1, round(max_coast * loop.rate)), torque_noise=torque_noise,
                      poles=poles, disturbance=disturbance, disturbance_noise=q_d, disturbance_rate=rate,
-                     rate_sides=rate_sides,
+                     rate_sides=rate_sides, motor_noise=motor_walk,
                      side_time_constants=sides)
 
 
@@ -434,7 +439,7 @@ def disturbance_time_constant(L: np.ndarray, A: np.ndarray, C: np.ndarray, n: in
     return worst * T
 
 
-def _bandwidth_noise(kalman, A, C, n: int, T: float, bandwidth: float) -> float:
+def _bandwidth_noise(kalman, A, C, n: int, T: float, bandwidth: float, sides: str = "both") -> float:
     """The random-walk intensity ``q_d`` whose Kalman gain follows a disturbance step with ``1 / (2 pi bandwidth)`` s.
 
     The time constant (:func:`disturbance_time_constant`) falls as ``q_d`` grows; bisection on
@@ -445,7 +450,7 @@ def _bandwidth_noise(kalman, A, C, n: int, T: float, bandwidth: float) -> float:
     horizon = 20 * target
 
     def tau(log_q):
-        return disturbance_time_constant(kalman(10.0 ** log_q)[0], A, C, n, T, horizon)
+        return disturbance_time_constant(kalman(10.0 ** log_q)[0], A, C, n, T, horizon, sides)
 
     def solvable(log_q):
         try:
