@@ -128,3 +128,27 @@ def test_on_a_dask_cluster_the_robust_tune_is_the_local_one():
     assert [e.percentile_error for e in remote.history] == [e.percentile_error for e in local.history]
     assert [e.delay_worst for e in remote.history] == [e.delay_worst for e in local.history]
     assert remote.best == local.best and len(local.history) > 5
+
+
+def test_the_disturbance_model_is_searched_and_written(tmp_path, capsys):
+    """--disturbance-models: the whole search runs with each model (here link_ramp alone, on the preset's
+    constant loop): every logged controller ran with it, and the written config names it and loads with it.
+    Kept tiny: one plant, 2 s runs, a 2-point lattice, two Nelder-Mead steps, the corrected law only."""
+    from fjm_codegen.config.schema import preset_path
+    from fjm_codegen.config.write import update_text
+
+    start = tmp_path / "start.toml"  # an estimator designed on the path: hanging, the ramps' gain loses the arm
+    start.write_text(update_text(preset_path("paper").read_text(encoding="utf-8"),
+                                 {"loop.fci": {"estimator_pose": [0.2587, 2.637], "process_noise": 30.0,
+                                               "motor_disturbance_scale": 30.0}}), encoding="utf-8")
+    out = tmp_path / "lr.toml"
+    code = cli.main(["tune", "--config", str(start), "--task", "ellipse", "--loop", "fci", "--monte-carlo", "1",
+                     "--uncertainty", "0.1",
+                     "--horizon", "2", "--grid", "2", "--max-evaluations", "2", "--no-delay-cases",
+                     "--fast-law", "corrected", "--disturbance-models", "link_ramp", "--out", str(out),
+                     "--log", str(tmp_path / "lr.csv"), "--quiet"])
+    assert code == 0
+    rows = list(csv.DictReader((tmp_path / "lr.csv").open()))
+    assert rows and {r["disturbance_model"] for r in rows} == {"link_ramp"}
+    assert load(out).loop("fci").disturbance_model == "link_ramp"
+    assert "model link_ramp" in capsys.readouterr().out

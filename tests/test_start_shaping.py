@@ -336,6 +336,11 @@ BAD_OPTIONS = [
      "--torque-bound/--no-start-shaping: only with --monte-carlo N (robust tuning)"),
     ("tune_no_start_shaping_without_monte_carlo", ["tune", "--loop", "fci", "--no-start-shaping"],
      "--torque-bound/--no-start-shaping: only with --monte-carlo N (robust tuning)"),
+    ("tune_disturbance_models_unknown", ["tune", "--loop", "fci", "--monte-carlo", "2", "--disturbance-models",
+                                         "constant,parabola"],
+     "--disturbance-models: each must be one of constant, ramp, link_ramp, got 'parabola'"),
+    ("tune_disturbance_models_without_monte_carlo", ["tune", "--loop", "fci", "--disturbance-models", "link_ramp"],
+     "--disturbance-models: only with --monte-carlo N (robust tuning)"),
 ]
 
 

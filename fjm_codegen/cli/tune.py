@@ -78,7 +78,11 @@ that a start far off the path or at a singular pose costs no torque burst
 (docs/law.md). A controller whose commanded torque exceeds --torque-bound
 (N_M N m, or P% of each joint's own [arm] torque_limit) anywhere in any run
 is infeasible (default: 15%, 150 N m on the paper's arm; none: not judged).
-CSV columns of a robust --log: k, c1, k_fast, c1_fast, fast_law, bandwidth (Hz),
+With --disturbance-models M1,M2 the whole search runs for each of the loop's
+disturbance models (docs/real_loop.md: "constant" random walks, "ramp",
+"link_ramp": the link side's as ramps), and the better controller's model is
+written to [loop.NAME] disturbance_model when it differs.
+CSV columns of a robust --log: k, c1, k_fast, c1_fast, fast_law, disturbance_model, bandwidth (Hz),
 process_noise (N m), motor_scale (the motor-side disturbance intensity over the
 link side's), cost (the percentile's steady error, m; empty if infeasible), percentile_error,
 median, worst (m), peak_torque (N m, also over the delay cases),
@@ -144,7 +148,8 @@ def cmd_tune(args) -> int:
         raise UsageError("--delay-plants/--delay-error/--no-delay-cases: only with --monte-carlo N (robust tuning)")
     if args.torque_bound is not None or args.no_start_shaping:
         raise UsageError("--torque-bound/--no-start-shaping: only with --monte-carlo N (robust tuning)")
-    for option in ("uncertainty", "percentile", "scheduler", "bandwidth_bounds", "process_noise_bounds", "seed"):
+    for option in ("uncertainty", "percentile", "scheduler", "bandwidth_bounds", "process_noise_bounds", "seed",
+                   "disturbance_models"):
         if getattr(args, option) is not None:
             raise UsageError(f"--{option.replace('_', '-')}: only with --monte-carlo N (robust tuning)")
     args.grid = 9 if args.grid is None else args.grid
@@ -249,7 +254,9 @@ def _robust(args, cfg, task, loop, plant, source) -> int:
             progress=not args.quiet, search_fast_law=args.fast_law is None,
             delay_cases=() if args.no_delay_cases else None, delay_plants=args.delay_plants,
             delay_error=DELAY_ERROR if args.delay_error is None else args.delay_error,
-            torque_bound=torque_bound, start=start)
+            torque_bound=torque_bound, start=start,
+            disturbance_models=None if args.disturbance_models is None else tuple(
+                m.strip() for m in args.disturbance_models.split(",") if m.strip()))
         result = robust_tune(scenario, uncertainty, search)
     except (TuneError, GridError) as exc:
         raise UsageError(str(exc)) from None
@@ -321,6 +328,9 @@ def register(subparsers, common) -> None:
     p.add_argument("--no-start-shaping", action="store_true",
                    help="robust: tune the task's law as configured, without the approach speed, acceleration and "
                         "the damping near a singularity that are otherwise added (see below)")
+    p.add_argument("--disturbance-models", default=None, metavar="M1,M2",
+                   help="robust: the estimator's disturbance models to search, each in full, the better written "
+                        "(constant, ramp, link_ramp; for example constant,link_ramp); default: the loop's own")
     p.add_argument("--scheduler", help="robust: Dask scheduler address (tcp://HOST:PORT); default: run locally")
     p.add_argument("--out", default="tuned.toml", help="config to write (default: tuned.toml)")
     p.add_argument("--log", default=None, help="write every evaluation as CSV (columns below)")

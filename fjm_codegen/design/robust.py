@@ -152,11 +152,13 @@ class RobustResult:
                 if values.get(bd.gain) is not None and bd.edge(values[bd.gain])]
 
     #: Columns of :meth:`to_csv`.
-    CSV_COLUMNS = ("k", "c1", "k_fast", "c1_fast", "fast_law", "bandwidth", "process_noise", "motor_scale", "cost", "percentile_error", "median",
-                   "worst", "peak_torque", "saturation_time", "delay_worst", "feasible", "reason")
+    CSV_COLUMNS = ("k", "c1", "k_fast", "c1_fast", "fast_law", "disturbance_model", "bandwidth", "process_noise",
+                   "motor_scale", "cost", "percentile_error", "median", "worst", "peak_torque", "saturation_time",
+                   "delay_worst", "feasible", "reason")
 
     def to_csv(self, path) -> Path:
-        """Every evaluation: the gains ``k``, ``c1``, ``k_fast``, ``c1_fast``; ``fast_law``; ``bandwidth`` (Hz,
+        """Every evaluation: the gains ``k``, ``c1``, ``k_fast``, ``c1_fast``; ``fast_law``; ``disturbance_model``
+        (``[loop.NAME] disturbance_model``); ``bandwidth`` (Hz,
         empty without
         disturbance estimation); ``process_noise`` (N m, the estimator's); ``motor_scale`` (the motor-side
         disturbance intensity over the link side's); ``cost`` (the percentile's steady error, m; empty if infeasible);
@@ -169,7 +171,7 @@ class RobustResult:
             writer.writerow(self.CSV_COLUMNS)
             for e in self.history:
                 writer.writerow([f"{e.k:.10g}", f"{e.C1:.10g}", f"{e.k_fast:.10g}", f"{e.C1_fast:.10g}", e.fast_law,
-                                 "" if e.bandwidth is None else f"{e.bandwidth:.10g}",
+                                 e.setting.model, "" if e.bandwidth is None else f"{e.bandwidth:.10g}",
                                  f"{e.process_noise:.10g}", f"{e.motor_scale:.10g}",
                                  f"{e.cost:.10g}" if e.feasible else "", f"{e.percentile_error:.10g}",
                                  f"{e.median:.10g}", f"{e.worst:.10g}", f"{e.peak_torque:.10g}",
@@ -565,23 +567,37 @@ def robust_tune(scenario: Scenario, uncertainty, search: RobustSearch = RobustSe
 
     laws = [task_obj.fast_law] + ([law for law in ("paper", "corrected") if law != task_obj.fast_law]
                                   if search_fast_law else [])
+    # the disturbance models searched, the loop's own first when it is among them
+    from fjm_codegen.config.schema import DISTURBANCE_MODELS
+
+    models = list(dict.fromkeys(search.disturbance_models or (model.disturbance_model,)))
+    if model.disturbance_model in models:
+        models.remove(model.disturbance_model)
+        models.insert(0, model.disturbance_model)
+    for m in models:
+        if m not in DISTURBANCE_MODELS:
+            raise TuneError(f"--disturbance-models: each must be one of {', '.join(DISTURBANCE_MODELS)}, got {m!r}")
+    if not estimated and models != [model.disturbance_model]:
+        raise TuneError("--disturbance-models: the loop estimates no disturbance (disturbance = \"none\")")
     # feasible controllers by cost; before any is found, the ones nearest to the delay cases' bound
     by_cost = lambda e: (e.violation, e.cost)  # noqa: E731
     g = task_obj.slow
     outcomes, history, first = [], [], None
-    for (pose, chosen), law in [(v, law) for v in variants for law in laws]:
-        model_v = dataclasses.replace(model, estimator_pose=pose)
+    for kind, (pose, chosen), law in [(m, v, law) for m in models for v in variants for law in laws]:
+        model_v = dataclasses.replace(model, estimator_pose=pose, disturbance_model=kind)
+        start_setting = setting0.but(model=kind)
         cfg_law = dataclasses.replace(config, tasks={**config.tasks, task: dataclasses.replace(task_obj,
                                                                                                fast_law=law)},
                                       loops={**config.loops, model.name: model_v})
         prob = _RobustProblem(dataclasses.replace(scenario, config=cfg_law).replace(loop=model_v), plants,
                               search, delay_cases)
         try:
-            configured = prob.evaluate([[g.k, g.C1, fast.k, fast.C1]], setting0)[0]
+            configured = prob.evaluate([[g.k, g.C1, fast.k, fast.C1]], start_setting)[0]
             best = configured
             # 1. the disturbance bandwidth and the process noise, configured gains
             for other in settings:
-                if other != setting0:
+                other = other.but(model=kind)
+                if other != start_setting:
                     best = min([best, *prob.evaluate([configured.gains()], other)], key=by_cost)
             at = best.setting
             # 2. fast gains, slow as they are; 3. slow gains with the best fast ones
@@ -605,7 +621,7 @@ def robust_tune(scenario: Scenario, uncertainty, search: RobustSearch = RobustSe
             # when that moves the estimator, Nelder-Mead once more there (half the budget) and the bandwidths
             # refined again
             for other in settings:
-                other = other.but(motor_scale=best.motor_scale)
+                other = other.but(motor_scale=best.motor_scale, model=kind)
                 if other != best.setting:
                     best = min([best, *prob.evaluate([best.gains()], other)], key=by_cost)
             if estimated:
@@ -657,8 +673,14 @@ def robust_config_text(source: str | Path, result: RobustResult) -> str:
                                        "fast": {"k": float(f"{e.k_fast:.10g}"), "C1": float(f"{e.C1_fast:.10g}")}}}
     if result.fast_law != tomllib.loads(text)["task"][result.task].get("fast_law", "paper"):
         updates[f"task.{result.task}"]["fast_law"] = result.fast_law
-    if e.setting.loop_keys(c.setting):
-        updates[f"loop.{result.loop}"] = e.setting.loop_keys(c.setting)
+    keys = e.setting.loop_keys(c.setting)
+    # the model as against the source's loop (the configured controller ran with the first model searched)
+    source_model = tomllib.loads(text).get("loop", {}).get(result.loop, {}).get("disturbance_model", "constant")
+    keys.pop("disturbance_model", None)
+    if e.setting.model != source_model:
+        keys["disturbance_model"] = e.setting.model
+    if keys:
+        updates[f"loop.{result.loop}"] = keys
     if result.pose_chosen:
         updates.setdefault(f"loop.{result.loop}", {})["estimator_pose"] = [float(v) for v in result.estimator_pose]
     if result.start is not None:

@@ -120,18 +120,21 @@ class TorqueBound:
 class EstimatorSetting:
     """What the robust tuner searches of a loop's estimator besides the gains: the disturbance ``bandwidth``
     (Hz, ``[loop.NAME] disturbance_bandwidth``; None when the loop estimates no disturbance), the
-    ``process_noise`` (N m) and the motor-side ``motor_scale`` (``motor_disturbance_scale``)."""
+    ``process_noise`` (N m), the motor-side ``motor_scale`` (``motor_disturbance_scale``) and the disturbance
+    ``model`` (``disturbance_model``)."""
 
     bandwidth: float | None
     process_noise: float
     motor_scale: float = 1.0
+    #: ``[loop.NAME] disturbance_model``: "constant", "ramp" or "link_ramp"
+    model: str = "constant"
 
     @classmethod
     def of(cls, model) -> "EstimatorSetting":
         """The loop model's own."""
         estimated = getattr(model, "disturbance", "none") != "none"
         return cls(float(model.disturbance_bandwidth) if estimated else None, float(model.process_noise),
-                   float(model.motor_disturbance_scale))
+                   float(model.motor_disturbance_scale), model.disturbance_model)
 
     def but(self, **changes) -> "EstimatorSetting":
         """This setting with ``changes`` (field names) made."""
@@ -147,6 +150,8 @@ class EstimatorSetting:
             changes["process_noise"] = self.process_noise
         if self.motor_scale != model.motor_disturbance_scale:
             changes["motor_disturbance_scale"] = self.motor_scale
+        if self.model != model.disturbance_model:
+            changes["disturbance_model"] = self.model
         return dataclasses.replace(model, **changes) if changes else model
 
     def loop_keys(self, configured: "EstimatorSetting") -> dict:
@@ -159,11 +164,14 @@ class EstimatorSetting:
             keys["process_noise"] = float(f"{self.process_noise:.10g}")
         if self.motor_scale != configured.motor_scale:
             keys["motor_disturbance_scale"] = float(f"{self.motor_scale:.10g}")
+        if self.model != configured.model:
+            keys["disturbance_model"] = self.model
         return keys
 
     def describe(self) -> str:
         """`` bandwidth B Hz process noise P N m[ motor side xS]`` (empty parts left out)."""
-        text = "" if self.bandwidth is None else f" bandwidth {self.bandwidth:.4g} Hz"
+        text = "" if self.model == "constant" else f" model {self.model}"
+        text += "" if self.bandwidth is None else f" bandwidth {self.bandwidth:.4g} Hz"
         text += f" process noise {self.process_noise:.4g} N m"
         return text + ("" if self.motor_scale == 1.0 else f" motor side x{self.motor_scale:.4g}")
 
@@ -230,6 +238,9 @@ class RobustSearch:
     start : StartShaping, optional
         The start-up shaping every candidate runs with and the written config gets; None: the task as
         configured.
+    disturbance_models : tuple of str, optional
+        The estimator's disturbance models (``[loop.NAME] disturbance_model``) to search, each in full; the
+        better is kept and written. None: the loop's own.
     """
 
     monte_carlo: int = 20
@@ -255,6 +266,7 @@ class RobustSearch:
     delay_error: float | None = DELAY_ERROR
     torque_bound: TorqueBound | None = None
     start: StartShaping | None = None
+    disturbance_models: tuple[str, ...] | None = None
 
     def __post_init__(self):
         if self.torque_bound is not None and not isinstance(self.torque_bound, TorqueBound):
