@@ -1,5 +1,6 @@
 """The steady Kalman gain of a stateful controller's estimator, written out for the tests from SciPy's Riccati
-solver and the controller's own step function (not from ``fjm_codegen.law.estimator.design``)."""
+solver and the controller's own step function (not from ``fjm_codegen.law.estimator.design``); and the preset
+with keys added to its ``[loop.fci]``, generated for that loop, as the estimator's tests write it."""
 from __future__ import annotations
 
 import casadi as ca
@@ -7,6 +8,28 @@ import numpy as np
 from scipy.linalg import solve_discrete_are
 
 from fjm_codegen.law.estimator import _link_input, step_function
+
+_FCI_END = 'velocity = "estimated"\n\n[loop.mcu]'
+
+
+def fci_config(tmp_path, name: str, lines: str):
+    """The paper preset with ``lines`` (TOML, newline-terminated) added to ``[loop.fci]``, written to ``tmp_path``."""
+    from fjm_codegen.config.schema import preset_path
+
+    text = preset_path("paper").read_text(encoding="utf-8")
+    assert text.count(_FCI_END) == 1
+    path = tmp_path / f"{name}.toml"
+    path.write_text(text.replace(_FCI_END, f'velocity = "estimated"\n{lines}\n[loop.mcu]', 1), encoding="utf-8")
+    return path
+
+
+def fci_header(tmp_path, path) -> str:
+    """``generate --loop fci`` of the ellipse in ``path``: the header's text."""
+    from fjm_codegen.cli import main as cli
+
+    assert cli.main(["generate", "--config", str(path), "--task", "ellipse", "--loop", "fci",
+                     "--out", str(tmp_path / "gen")]) == 0
+    return (tmp_path / "gen" / "ellipse" / "fjm_ellipse.h").read_text()
 
 
 def kalman_gain(arm, loop, pose, disturbance_noise: float | None = None) -> np.ndarray:

@@ -10,14 +10,13 @@ import dataclasses
 import numpy as np
 import pytest
 
-from fjm_codegen.cli import main as cli
 from fjm_codegen.config.schema import Gains, load, preset_path
 from fjm_codegen.config.uncertainty import RELATIVE
 from fjm_codegen.design.robust import StartShaping
 from fjm_codegen.law.estimator import design
 from fjm_codegen.model.plant import sample_plants
 from fjm_codegen.sim.simulate import simulate
-from kalman_check import kalman_gain
+from kalman_check import fci_config, fci_header, kalman_gain
 
 POSE = (0.259, 2.637)
 
@@ -70,15 +69,9 @@ def test_a_faster_motor_side_follows_unknown_friction():
 
 
 def test_header_states_the_motor_side(tmp_path):
-    text = preset_path("paper").read_text(encoding="utf-8")
-    text = text.replace('velocity = "estimated"\n\n[loop.mcu]', 'velocity = "estimated"\nmotor_disturbance_scale = 10.0'
-                        '\n\n[loop.mcu]', 1)
-    path = tmp_path / "scale.toml"
-    path.write_text(text, encoding="utf-8")
+    path = fci_config(tmp_path, "scale", "motor_disturbance_scale = 10.0\n")
     assert load(path).loop("fci").motor_disturbance_scale == 10.0
-    assert cli.main(["generate", "--config", str(path), "--task", "ellipse", "--loop", "fci",
-                     "--out", str(tmp_path / "gen")]) == 0
-    header = (tmp_path / "gen" / "ellipse" / "fjm_ellipse.h").read_text()
+    header = fci_header(tmp_path, path)
     assert "The motor-side intensity is 10 times the link side's ([loop] motor_disturbance_scale)" in header
     assert load(path).loop("fci").describe_disturbance().endswith("motor side x10")
 

@@ -12,12 +12,11 @@ import dataclasses
 import numpy as np
 import pytest
 
-from fjm_codegen.cli import main as cli
 from fjm_codegen.config.schema import Gains, load, preset_path
 from fjm_codegen.design.robust import StartShaping
 from fjm_codegen.law.estimator import design
 from fjm_codegen.sim.simulate import simulate
-from kalman_check import kalman_gain
+from kalman_check import fci_config, fci_header, kalman_gain
 
 #: Gains of a delay-tolerant robust fci tune (corrected fast law, with the tuner's start-up shaping), the
 #: estimator designed on the path.
@@ -65,16 +64,9 @@ def test_more_process_noise_keeps_a_late_torque_on_the_path():
 
 
 def test_header_states_the_process_noise(tmp_path):
-    text = preset_path("paper").read_text(encoding="utf-8")
-    text = text.replace('velocity = "estimated"\n\n[loop.mcu]', 'velocity = "estimated"\nprocess_noise = 12.5\n\n'
-                        '[loop.mcu]', 1)
-    assert "process_noise = 12.5" in text
-    path = tmp_path / "noise.toml"
-    path.write_text(text, encoding="utf-8")
+    path = fci_config(tmp_path, "noise", "process_noise = 12.5\n")
     assert load(path).loop("fci").process_noise == 12.5
-    assert cli.main(["generate", "--config", str(path), "--task", "ellipse", "--loop", "fci",
-                     "--out", str(tmp_path / "gen")]) == 0
-    header = (tmp_path / "gen" / "ellipse" / "fjm_ellipse.h").read_text()
+    header = fci_header(tmp_path, path)
     assert "a disturbance torque of 12.5 N m ([loop] process_noise)" in header
 
 

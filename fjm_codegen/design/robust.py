@@ -671,14 +671,12 @@ def robust_config_text(source: str | Path, result: RobustResult) -> str:
     e, c = result.best, result.configured
     updates = {f"task.{result.task}": {"slow": {"k": float(f"{e.k:.10g}"), "C1": float(f"{e.C1:.10g}")},
                                        "fast": {"k": float(f"{e.k_fast:.10g}"), "C1": float(f"{e.C1_fast:.10g}")}}}
-    if result.fast_law != tomllib.loads(text)["task"][result.task].get("fast_law", "paper"):
+    table = tomllib.loads(text)
+    if result.fast_law != table["task"][result.task].get("fast_law", "paper"):
         updates[f"task.{result.task}"]["fast_law"] = result.fast_law
-    keys = e.setting.loop_keys(c.setting)
-    # the model as against the source's loop (the configured controller ran with the first model searched)
-    source_model = tomllib.loads(text).get("loop", {}).get(result.loop, {}).get("disturbance_model", "constant")
-    keys.pop("disturbance_model", None)
-    if e.setting.model != source_model:
-        keys["disturbance_model"] = e.setting.model
+    # against the source's loop: the configured controller ran with the first model searched, not the source's
+    source_model = table.get("loop", {}).get(result.loop, {}).get("disturbance_model", "constant")
+    keys = e.setting.loop_keys(c.setting.but(model=source_model))
     if keys:
         updates[f"loop.{result.loop}"] = keys
     if result.pose_chosen:
