@@ -38,6 +38,7 @@ import io
 import sys
 import tempfile
 import time
+from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
@@ -85,6 +86,19 @@ PEAK_GOAL = 150.0
 #: ``[uncertainty]`` fields kept.
 SOURCES = (("model parameters (m, c, I, J, K)", RELATIVE), ("unknown motor friction", FRICTION),
            ("encoder noise", ("encoder_noise",)))
+
+
+@dataclass
+class Measured:
+    """What one run of this script measured, per loop and controller, for :func:`page`."""
+
+    table: list = field(default_factory=list)  # (loop, kind, p95, worst, peak, peak after 1 s, nominal run, bad, status)
+    extra: list = field(default_factory=list)  # (loop, kind, delay runs, payload run)
+    tune_times: dict = field(default_factory=dict)  # (loop, kind) -> s of wall time of its tuning
+    gains: dict = field(default_factory=dict)  # (loop, kind) -> one line: gains, estimator, verify
+    starts: list = field(default_factory=list)  # (loop, start_remedies(...))
+    split: list = field(default_factory=list)  # (loop, kind, sources(...))
+    limits: list = field(default_factory=list)  # nominal_limits(...) of the robust mcu controller
 
 
 def log(text: str) -> None:
@@ -257,7 +271,7 @@ def main() -> None:
     out = ROOT / args.out if not Path(args.out).is_absolute() else Path(args.out)
     base = config.load()
     plants = sample_plants(base.uncertainty, args.plants, EVAL_SEED)
-    rows, table, extra, tune_times, gains, starts, split, limits = [], [], [], {}, {}, [], [], []
+    rows, got = [], Measured()
     data: dict = {}
     missing: list[tuple[str, str]] = []
     arm_tip = base.arm.length[-1]
@@ -267,10 +281,10 @@ def main() -> None:
             if path is None:
                 missing.append((loop, kind))
                 continue
-            tune_times[(loop, kind)] = seconds
+            got.tune_times[(loop, kind)] = seconds
             cfg = config.load(path)
             t, lm = cfg.task("ellipse"), cfg.loop(loop)
-            gains[(loop, kind)] = (f"k={t.slow.k:.4g}, C1={t.slow.C1:.4g}; fast k={t.fast.k:.4g}, "
+            got.gains[(loop, kind)] = (f"k={t.slow.k:.4g}, C1={t.slow.C1:.4g}; fast k={t.fast.k:.4g}, "
                                    f"C1={t.fast.C1:.4g} ({t.fast_law}); {lm.describe_disturbance()}; "
                                    f"`verify` {verified(path, loop)}")
             log(f"{loop} {kind}: {args.plants} plants ...")
@@ -282,20 +296,20 @@ def main() -> None:
             nominal = single(cfg, loop)
             err = e["error_steady"]
             bad = {v: int(np.sum(e["verdict"] == v)) for v in ("saturated", "lost", "diverged")}
-            table.append((loop, kind, np.percentile(err, 95), np.max(err), np.max(e["peak_torque"]),
+            got.table.append((loop, kind, np.percentile(err, 95), np.max(err), np.max(e["peak_torque"]),
                           np.max(e["peak_torque_after"]), nominal, bad, int(np.sum(e["bad_status"] > 0))))
             delays = {"delay 0": single(cfg, loop, plant_delay=0), "delay 2": single(cfg, loop, plant_delay=2),
                       "jitter 1-2": single(cfg, loop, plant_delay=1, delay_jitter=True)}
             payload = single(cfg, loop, payload=(2.0, arm_tip, 0.0), payload_at=5.0, payload_told=False)
-            extra.append((loop, kind, delays, payload))
+            got.extra.append((loop, kind, delays, payload))
             if kind == "robust":
-                starts.append((loop, start_remedies(path, loop, work)))
+                got.starts.append((loop, start_remedies(path, loop, work)))
             if kind.startswith("robust"):
                 log(f"{loop} {kind}: {args.plants} plants per source of error ...")
-                split.append((loop, kind, sources(cfg, loop, args.plants)))
+                got.split.append((loop, kind, sources(cfg, loop, args.plants)))
             if (loop, kind) == ("mcu", "robust"):
                 log(f"{loop} {kind}: what the nominal plant's error is made of ...")
-                limits = nominal_limits(cfg, loop, plants)
+                got.limits = nominal_limits(cfg, loop, plants)
     elapsed = time.perf_counter() - start
     csv_path = out.with_suffix(".csv")
     with csv_path.open("w", newline="") as fh:
@@ -304,7 +318,7 @@ def main() -> None:
         writer.writerows(rows)
     png = out.with_suffix(".png")
     figure(data, png, args.plants)
-    text = page(args, table, extra, tune_times, gains, elapsed, csv_path.name, png.name, starts, split, limits)
+    text = page(args, got, elapsed, csv_path.name, png.name)
     if missing:
         text += ("\nNot measured in this run (no tuned config in `--work`, `--no-tune`): "
                  + ", ".join(f"`{loop}` {LABELS[kind]}" for loop, kind in missing) + ".\n")
@@ -338,7 +352,9 @@ def figure(data, path: Path, plants: int) -> None:
     plt.close(fig)
 
 
-def page(args, table, extra, tune_times, gains, elapsed, csv_name, png_name, starts, split, limits) -> str:
+def page(args, got: Measured, elapsed, csv_name, png_name) -> str:
+    table, extra, tune_times, gains = got.table, got.extra, got.tune_times, got.gains
+    starts, split, limits = got.starts, got.split, got.limits
     reused = len(TUNED_NOW) < sum(len(LOOP_CONTROLLERS[loop]) - 1 for loop in LOOPS)
     lines = [
         "# Robustness on the real loops",
