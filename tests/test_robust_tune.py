@@ -152,3 +152,30 @@ def test_the_disturbance_model_is_searched_and_written(tmp_path, capsys):
     assert rows and {r["disturbance_model"] for r in rows} == {"link_ramp"}
     assert load(out).loop("fci").disturbance_model == "link_ramp"
     assert "model link_ramp" in capsys.readouterr().out
+
+
+def test_a_later_disturbance_model_starts_from_the_best_controller_so_far():
+    """--disturbance-models constant,link_ramp: the loop's own model is searched first from the configured
+    gains, then link_ramp once, and its first controller is the best random-walk one (gains, bandwidth,
+    process noise, motor-side scale), not the configured one; the result is the best of both. Tiny: one
+    plant, 2 s runs, a 2-point lattice, two Nelder-Mead steps, the task's fast law only, no pose search."""
+    from fjm_codegen.design.robust import RobustSearch, StartShaping, robust_tune
+    from fjm_codegen.sim.scenario import Scenario
+
+    cfg = load()
+    search = RobustSearch(monte_carlo=1, grid=2, max_evaluations=2, search_fast_law=False, choose_pose=False,
+                          delay_cases=(), disturbance_models=("link_ramp", "constant"),
+                          start=StartShaping.of(cfg.task("ellipse"), cfg.pinv))
+    sc = Scenario.of(cfg, "ellipse", loop="fci", horizon=2.0)
+    result = robust_tune(sc, cfg.uncertainty, search)
+    kinds = [e.setting.model for e in result.history]
+    switch = kinds.index("link_ramp")
+    assert set(kinds[:switch]) == {"constant"} and set(kinds[switch:]) == {"link_ramp"}
+    walks = result.history[:switch]
+    best_walk = min(walks, key=lambda e: (e.violation, e.cost))
+    start = result.history[switch]
+    configured = (cfg.task("ellipse").slow.k, cfg.task("ellipse").slow.C1)
+    assert best_walk.gains()[:2] != configured  # the search moved, so the check below can fail
+    assert start.gains() == best_walk.gains()
+    assert start.setting == best_walk.setting.but(model="link_ramp")
+    assert result.best == min(result.history, key=lambda e: (e.violation, e.cost))

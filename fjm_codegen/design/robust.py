@@ -482,8 +482,9 @@ def robust_tune(scenario: Scenario, uncertainty, search: RobustSearch = RobustSe
     on a ``grid x grid`` lattice; the slow gains on a lattice and the diagonal ``k = -C1``; Nelder-Mead over all
     four gains in log coordinates; a last pass over the pairs with the tuned gains, the bandwidth refined between the best
     and its neighbours (:func:`_refine_bandwidth`); all of it for each fast
-    law (``search_fast_law``), and for each estimator pose (``choose_pose``). The result never costs more than the
-    configured controller. Every stage runs its
+    law (``search_fast_law``), and for each estimator pose (``choose_pose``); then the same stages once for each
+    further disturbance model of ``search.disturbance_models``, started from the best controller so far (its
+    gains, estimator setting, pose and fast law). The result never costs more than the configured controller. Every stage runs its
     controllers x plants as one batch of runs.
     """
     monte_carlo, percentile, seed, grid = search.monte_carlo, search.percentile, search.seed, search.grid
@@ -583,20 +584,28 @@ def robust_tune(scenario: Scenario, uncertainty, search: RobustSearch = RobustSe
     by_cost = lambda e: (e.violation, e.cost)  # noqa: E731
     g = task_obj.slow
     outcomes, history, first = [], [], None
-    for kind, (pose, chosen), law in [(m, v, law) for m in models for v in variants for law in laws]:
+    # the first model: every estimator pose and fast law from the configured gains; each later model once,
+    # from the best controller so far (its gains, estimator setting, pose and law), in the same boxes
+    runs = [(models[0], v, law, None) for v in variants for law in laws] + [(m, None, None, True) for m in models[1:]]
+    for kind, variant, law, continued in runs:
+        if continued:
+            so_far, law, _, pose, chosen = min(outcomes, key=lambda o: by_cost(o[0]))
+            start_gains, start_setting = list(so_far.gains()), so_far.setting.but(model=kind)
+        else:
+            (pose, chosen), start_gains = variant, [g.k, g.C1, fast.k, fast.C1]
+            start_setting = setting0.but(model=kind)
         model_v = dataclasses.replace(model, estimator_pose=pose, disturbance_model=kind)
-        start_setting = setting0.but(model=kind)
         cfg_law = dataclasses.replace(config, tasks={**config.tasks, task: dataclasses.replace(task_obj,
                                                                                                fast_law=law)},
                                       loops={**config.loops, model.name: model_v})
         prob = _RobustProblem(dataclasses.replace(scenario, config=cfg_law).replace(loop=model_v), plants,
                               search, delay_cases)
         try:
-            configured = prob.evaluate([[g.k, g.C1, fast.k, fast.C1]], start_setting)[0]
+            configured = prob.evaluate([start_gains], start_setting)[0]
             best = configured
-            # 1. the disturbance bandwidth and the process noise, configured gains
+            # 1. the disturbance bandwidth and the process noise, the start's gains (and motor-side scale)
             for other in settings:
-                other = other.but(model=kind)
+                other = other.but(model=kind, motor_scale=start_setting.motor_scale)
                 if other != start_setting:
                     best = min([best, *prob.evaluate([configured.gains()], other)], key=by_cost)
             at = best.setting
@@ -639,7 +648,7 @@ def robust_tune(scenario: Scenario, uncertainty, search: RobustSearch = RobustSe
         finally:
             prob.bar.close()
         history += prob.history
-        first = first or configured
+        first = first or configured  # the configured controller (the first run's start)
         outcomes.append((best, law, prob, pose, chosen))
     best, law, prob, pose, chosen = min(outcomes, key=lambda o: by_cost(o[0]))
     configured = first

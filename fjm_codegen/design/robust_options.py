@@ -239,8 +239,9 @@ class RobustSearch:
         The start-up shaping every candidate runs with and the written config gets; None: the task as
         configured.
     disturbance_models : tuple of str, optional
-        The estimator's disturbance models (``[loop.NAME] disturbance_model``) to search, each in full; the
-        better is kept and written. None: the loop's own.
+        The estimator's disturbance models (``[loop.NAME] disturbance_model``) to search: the loop's own (when
+        among them) first, from the configured controller; each other one from the best controller so far, in
+        the same boxes. The best is kept and written. None: the loop's own.
     """
 
     monte_carlo: int = 20
