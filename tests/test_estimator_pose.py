@@ -253,8 +253,8 @@ def test_the_robust_tuner_takes_its_pose_from_the_task_path_and_writes_it(tmp_pa
 
 
 def _robust_fci(**loop_changes):
-    """The delay-tolerant robust fci controller of docs/robustness.md (gains, start-up shaping, estimator
-    pose, process noise) with ``loop_changes`` made to its loop."""
+    """The delay-tolerant random-walk robust fci controller of docs/robustness.md (``--disturbance-models
+    constant``: gains, start-up shaping, estimator pose, process noise) with ``loop_changes`` made to its loop."""
     from fjm_codegen.config.schema import Gains
     from fjm_codegen.design.robust_options import StartShaping
 

@@ -18,7 +18,8 @@ import pytest
 from fjm_codegen.law.estimator import design, predictor_smoothing, step_function
 from fjm_codegen.sim.simulate import simulate
 
-#: The delay-tolerant robust fci controller of docs/robustness.md (corrected fast law).
+#: The delay-tolerant random-walk robust fci controller of docs/robustness.md (``--disturbance-models constant``,
+#: corrected fast law).
 TUNED = dict(slow=(47.24370448, -325.340056), fast=(1.338884703, -1.205278503))
 
 

@@ -40,8 +40,8 @@ slow = { k = 5.0, C1 = -20.0 }
 fast = { k = 10.0, C1 = -100.0 }'''
 _FCI = 'velocity = "estimated"\n\n[loop.mcu]'
 
-#: Gains and estimator of ``tune --task ellipse --loop fci --monte-carlo 20 --uncertainty 0.1 --no-delay-cases``
-#: (docs/robustness.md), run with the start-up shaping that tune writes.
+#: Gains and estimator of ``tune --task ellipse --loop fci --monte-carlo 20 --uncertainty 0.1 --no-delay-cases
+#: --disturbance-models constant`` (docs/robustness.md), run with the start-up shaping that tune writes.
 ROBUST = dict(ellipse='''x_d  = "0.3*sin(t)"
 y_d  = "-0.6*cos(t)"
 fast_law = "corrected"
@@ -53,7 +53,7 @@ motor_disturbance_scale = 30.0
 estimator_pose = [0.2587, 2.637]
 
 [loop.mcu]''', shaping=True)
-#: Gains and estimator of the same command with its delay cases (the default).
+#: Gains and estimator of the same command with its delay cases (the default), random walks alone.
 DELAY_ROBUST = dict(ellipse='''x_d  = "0.3*sin(t)"
 y_d  = "-0.6*cos(t)"
 fast_law = "corrected"
@@ -175,7 +175,7 @@ def test_the_delay_tolerant_robust_controller_keeps_control_at_every_delay(tmp_p
     assert any(v != "ok" or e > DELAY_ERROR for v, e, _ in fast.values()), fast
 
 
-#: Gains and estimator of the same command on a loop whose link-side disturbances are ramps
+#: Gains and estimator of the robust tuner on a loop whose link-side disturbances are ramps
 #: (``disturbance_model = "link_ramp"``, the tuning started from 10 Hz, motor side x30, 30 N m; docs/robustness.md).
 LINK_RAMP = dict(ellipse='''x_d  = "0.3*sin(t)"
 y_d  = "-0.6*cos(t)"

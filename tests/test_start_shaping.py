@@ -155,7 +155,8 @@ def test_verify_passes_with_the_shaping(tmp_path, capsys):
 
 
 PAPER_GAINS = "slow = { k = 5.0, C1 = -20.0 }\nfast = { k = 10.0, C1 = -100.0 }\n"
-#: The robust controllers of docs/robustness.md (corrected fast law): with these gains ``C1 z`` bends within
+#: The random-walk robust controllers of docs/robustness.md (``--disturbance-models constant``, corrected fast
+#: law): with these gains ``C1 z`` bends within
 #: 1e-3 rad of q, and their verification disagreed by 7 (fci) and 1.4e-4 (mcu) relative when the reference
 #: took the slow-torque rate by a stencil through the shaping.
 TUNED = {

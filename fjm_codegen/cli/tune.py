@@ -78,12 +78,12 @@ that a start far off the path or at a singular pose costs no torque burst
 (docs/law.md). A controller whose commanded torque exceeds --torque-bound
 (N_M N m, or P% of each joint's own [arm] torque_limit) anywhere in any run
 is infeasible (default: 15%, 150 N m on the paper's arm; none: not judged).
-With --disturbance-models M1,M2 the search runs for each of the loop's
-disturbance models (docs/real_loop.md: "constant" random walks, "ramp",
-"link_ramp": the link side's as ramps): the loop's own first, from the
-configured controller, then each other one from the best controller so far;
-the best controller's model is written to [loop.NAME] disturbance_model when
-it differs.
+The search runs for each of the estimator's disturbance models of
+--disturbance-models M1,M2 (docs/real_loop.md: "constant" random walks,
+"ramp", "link_ramp": the link side's as ramps; default: the loop's own, then
+link_ramp): the loop's own first, from the configured controller, then each
+other one once, from the best controller so far; the best controller's model
+is written to [loop.NAME] disturbance_model when it differs.
 CSV columns of a robust --log: k, c1, k_fast, c1_fast, fast_law, disturbance_model, bandwidth (Hz),
 process_noise (N m), motor_scale (the motor-side disturbance intensity over the
 link side's), cost (the percentile's steady error, m; empty if infeasible), percentile_error,
@@ -333,7 +333,7 @@ def register(subparsers, common) -> None:
     p.add_argument("--disturbance-models", default=None, metavar="M1,M2",
                    help="robust: the estimator's disturbance models to search, each after the first from the best so far, "
                         "the best written "
-                        "(constant, ramp, link_ramp; for example constant,link_ramp); default: the loop's own")
+                        "(constant, ramp, link_ramp); default: the loop's own, then link_ramp")
     p.add_argument("--scheduler", help="robust: Dask scheduler address (tcp://HOST:PORT); default: run locally")
     p.add_argument("--out", default="tuned.toml", help="config to write (default: tuned.toml)")
     p.add_argument("--log", default=None, help="write every evaluation as CSV (columns below)")

@@ -35,6 +35,7 @@ from fjm_codegen.design.robust_options import (  # the options are part of this 
     APPROACH_SPEED,
     BANDWIDTH_FACTORS,
     DELAY_ERROR,
+    FOLLOWING_DISTURBANCE_MODELS,
     MOTOR_SCALE_FACTORS,
     PROCESS_NOISE_FACTORS,
     ROBUST_HORIZON,
@@ -53,7 +54,8 @@ from fjm_codegen.sim.verdict import classify, reachability, task_scale
 PENALTY = 1e3
 
 __all__ = [
-    "APPROACH_ACCELERATION", "APPROACH_SPEED", "BANDWIDTH_FACTORS", "DELAY_ERROR", "MOTOR_SCALE_FACTORS", "PENALTY",
+    "APPROACH_ACCELERATION", "APPROACH_SPEED", "BANDWIDTH_FACTORS", "DELAY_ERROR", "FOLLOWING_DISTURBANCE_MODELS",
+    "MOTOR_SCALE_FACTORS", "PENALTY",
     "PROCESS_NOISE_FACTORS", "REFINE_ROUNDS", "ROBUST_HORIZON", "EstimatorSetting", "RobustEvaluation",
     "RobustResult", "RobustSearch", "StartShaping", "TorqueBound", "default_delay_cases", "robust_config_text",
     "robust_tune", "task_pose",
@@ -571,7 +573,8 @@ def robust_tune(scenario: Scenario, uncertainty, search: RobustSearch = RobustSe
     # the disturbance models searched, the loop's own first when it is among them
     from fjm_codegen.config.schema import DISTURBANCE_MODELS
 
-    models = list(dict.fromkeys(search.disturbance_models or (model.disturbance_model,)))
+    default = (model.disturbance_model, *(FOLLOWING_DISTURBANCE_MODELS if estimated else ()))
+    models = list(dict.fromkeys(search.disturbance_models or default))
     if model.disturbance_model in models:
         models.remove(model.disturbance_model)
         models.insert(0, model.disturbance_model)

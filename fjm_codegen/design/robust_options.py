@@ -23,6 +23,10 @@ PROCESS_NOISE_FACTORS = (0.1, 30.0)
 #: Motor-side disturbance intensities (``[loop.NAME] motor_disturbance_scale``) the robust tuner tries with the
 #: tuned gains, as multiples of the configured one: a faster motor-side estimate follows unknown friction.
 MOTOR_SCALE_FACTORS = (1.0, 10.0, 30.0)
+#: The disturbance models (``[loop.NAME] disturbance_model``) the robust tuner searches after the loop's own
+#: by default, each from the best controller so far (:attr:`RobustSearch.disturbance_models`): the link side's
+#: as ramps, which follows model error and a payload along the path better than random walks do.
+FOLLOWING_DISTURBANCE_MODELS = ("link_ramp",)
 #: Default largest steady error (m) of a delay case (:attr:`RobustSearch.delay_error`).
 DELAY_ERROR = 1e-4
 #: Defaults of the start-up shaping the robust tuner puts into the task and ``[pinv]`` (:class:`StartShaping`).
@@ -241,7 +245,8 @@ class RobustSearch:
     disturbance_models : tuple of str, optional
         The estimator's disturbance models (``[loop.NAME] disturbance_model``) to search: the loop's own (when
         among them) first, from the configured controller; each other one from the best controller so far, in
-        the same boxes. The best is kept and written. None: the loop's own.
+        the same boxes. The best is kept and written. None: the loop's own, then
+        :data:`FOLLOWING_DISTURBANCE_MODELS` (when the loop estimates disturbances).
     """
 
     monte_carlo: int = 20
