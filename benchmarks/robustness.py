@@ -7,11 +7,13 @@ For each loop (``fci``, ``mcu``) these stateful controllers are built:
   plant that is exactly the controller's model);
 - the robust one: ``fjm-codegen tune --task ellipse --loop L --monte-carlo T
   --uncertainty 0.1`` (``T`` = ``--tune-plants``, plant samples 0 .. T-1), which
-  also keeps the controller ``ok`` with the true delay 0, 2 and jittering 1-2;
-- in ``fci`` also the robust one without those delay cases (``--no-delay-cases``),
-  to show what they cost there, and the robust one tuned on a loop whose
-  link-side disturbances are ramps (``disturbance_model = "link_ramp"``, the
-  tuning started from :data:`LINK_RAMP`).
+  also keeps the controller ``ok`` with the true delay 0, 2 and jittering 1-2 and
+  searches the loop's own disturbance model (random walks) and then ``link_ramp``;
+- the same with the random walks alone (``--disturbance-models constant``);
+- in ``fci`` also the robust one without those delay cases (``--no-delay-cases``,
+  random walks alone), to show what they cost there, and the robust one tuned on
+  a loop whose link-side disturbances are ramps (``disturbance_model =
+  "link_ramp"``, the tuning started from :data:`LINK_RAMP`).
 
 Each runs 10 s from rest on the paper preset's ``[uncertainty]`` ensemble
 (every m, c, I, J, K within +/-10 %, unknown motor friction, viscous in [0, 1]
@@ -56,15 +58,21 @@ from fjm_codegen.sim.verdict import classify_rows, task_scale
 
 ROOT = Path(__file__).resolve().parents[1]
 LOOPS = ("fci", "mcu")
-CONTROLLERS = ("paper", "nominal", "robust_no_delay", "robust", "robust_link_ramp")
+CONTROLLERS = ("paper", "nominal", "robust_no_delay", "robust", "robust_constant", "robust_link_ramp")
 LABELS = {"paper": "paper's gains", "nominal": "nominal `tune --loop`",
-          "robust_no_delay": "robust `tune --monte-carlo --no-delay-cases`", "robust": "robust `tune --monte-carlo`",
-          "robust_link_ramp": "robust `tune --monte-carlo`, `link_ramp`"}
+          "robust_no_delay": "robust `tune --monte-carlo --no-delay-cases --disturbance-models constant`",
+          "robust": "robust `tune --monte-carlo`",
+          "robust_constant": "robust `tune --monte-carlo --disturbance-models constant`",
+          "robust_link_ramp": "robust `tune --monte-carlo`, from a `link_ramp` loop"}
 #: The figure's labels of the controllers whose names are long.
-TICKS = {"robust_no_delay": "robust,\nno delay cases", "robust_link_ramp": "robust,\nlink_ramp"}
+TICKS = {"robust_no_delay": "robust,\nno delay cases", "robust_constant": "robust,\nrandom walks",
+         "robust_link_ramp": "robust, from\nlink_ramp"}
 #: The controllers per loop: in ``fci`` also the robust tuner without its delay cases (the price of them there)
 #: and the robust tuner on a loop whose link-side disturbances are ramps (:data:`LINK_RAMP`).
-LOOP_CONTROLLERS = {"fci": CONTROLLERS, "mcu": ("paper", "nominal", "robust")}
+LOOP_CONTROLLERS = {"fci": CONTROLLERS, "mcu": ("paper", "nominal", "robust", "robust_constant")}
+#: The robust controllers, in order, whose start-up shaping and (in ``mcu``) nominal-plant error the page takes
+#: apart: the first of them that was measured in each loop.
+TAKEN_APART = ("robust", "robust_constant")
 #: The ``[loop.NAME]`` keys the ``robust_link_ramp`` tuning starts from (the preset's loop otherwise).
 LINK_RAMP = {"disturbance_model": "link_ramp", "disturbance_bandwidth": 10.0, "motor_disturbance_scale": 30.0,
              "process_noise": 30.0}
@@ -96,9 +104,10 @@ class Measured:
     extra: list = field(default_factory=list)  # (loop, kind, delay runs, payload run)
     tune_times: dict = field(default_factory=dict)  # (loop, kind) -> s of wall time of its tuning
     gains: dict = field(default_factory=dict)  # (loop, kind) -> one line: gains, estimator, verify
-    starts: list = field(default_factory=list)  # (loop, start_remedies(...))
+    starts: list = field(default_factory=list)  # (loop, kind, start_remedies(...))
     split: list = field(default_factory=list)  # (loop, kind, sources(...))
-    limits: list = field(default_factory=list)  # nominal_limits(...) of the robust mcu controller
+    limits: list = field(default_factory=list)  # nominal_limits(...) of a robust mcu controller
+    limits_of: str = ""  # its kind
 
 
 def log(text: str) -> None:
@@ -129,6 +138,8 @@ def tuned(work: Path, loop: str, kind: str, tune_plants: int) -> tuple[Path, flo
         argv += ["--monte-carlo", str(tune_plants), "--uncertainty", "0.1", *ROBUST_OPTIONS.get(loop, [])]
     if kind == "robust_no_delay":
         argv += ["--no-delay-cases"]
+    if kind in ("robust_no_delay", "robust_constant"):
+        argv += ["--disturbance-models", "constant"]
     log(f"{loop} {kind}: fjm-codegen {' '.join(argv[:-3] + argv[-1:])} ...")
     start = time.perf_counter()
     with contextlib.redirect_stdout(io.StringIO()) as out:
@@ -302,14 +313,15 @@ def main() -> None:
                       "jitter 1-2": single(cfg, loop, plant_delay=1, delay_jitter=True)}
             payload = single(cfg, loop, payload=(2.0, arm_tip, 0.0), payload_at=5.0, payload_told=False)
             got.extra.append((loop, kind, delays, payload))
-            if kind == "robust":
-                got.starts.append((loop, start_remedies(path, loop, work)))
+            apart = kind in TAKEN_APART and loop not in {s[0] for s in got.starts}
+            if apart:
+                got.starts.append((loop, kind, start_remedies(path, loop, work)))
             if kind.startswith("robust"):
                 log(f"{loop} {kind}: {args.plants} plants per source of error ...")
                 got.split.append((loop, kind, sources(cfg, loop, args.plants)))
-            if (loop, kind) == ("mcu", "robust"):
+            if apart and loop == "mcu":
                 log(f"{loop} {kind}: what the nominal plant's error is made of ...")
-                got.limits = nominal_limits(cfg, loop, plants)
+                got.limits, got.limits_of = nominal_limits(cfg, loop, plants), kind
     elapsed = time.perf_counter() - start
     csv_path = out.with_suffix(".csv")
     with csv_path.open("w", newline="") as fh:
@@ -410,12 +422,12 @@ def page(args, got: Measured, elapsed, csv_name, png_name) -> str:
         "The robust controllers on the nominal plant with and without their start-up shaping (the same gains,",
         "the shaping's keys removed from the config):",
         "",
-        f"| loop | start | peak torque | samples above {PEAK_GOAL:g} N m | the last one at | steady error |",
-        "| --- | --- | --- | --- | --- | --- |",
+        f"| loop | controller | start | peak torque | samples above {PEAK_GOAL:g} N m | the last one at | steady error |",
+        "| --- | --- | --- | --- | --- | --- | --- |",
     ]
-    for loop, variants in starts:
+    for loop, kind, variants in starts:
         for label, r in variants:
-            lines.append(f"| `{loop}` | {label} | {r['peak']:.4g} N m | {r['above']} | {_last(r)} | "
+            lines.append(f"| `{loop}` | {LABELS[kind]} | {label} | {r['peak']:.4g} N m | {r['above']} | {_last(r)} | "
                          f"{fmt(r['steady'])} m ({r['verdict']}) |")
     lines += [
         "",
@@ -431,10 +443,10 @@ def page(args, got: Measured, elapsed, csv_name, png_name) -> str:
     if limits:
         lines += [
             "",
-            "What the robust `mcu` controller's nominal-plant error is made of: the same gains with one change to the",
-            "loop at a time. The 17-bit link encoder's steps pass through the link-side disturbance estimate into",
-            "the torque; a slower estimate filters them but follows the ensemble's model error worse, and without",
-            "the estimate the ensemble's error is that of a controller without integral action:",
+            f"What the `mcu` {LABELS[got.limits_of]} controller's nominal-plant error is made of: the same gains",
+            "with one change to the loop at a time. The 17-bit link encoder's steps pass through the link-side",
+            "disturbance estimate into the torque; a slower estimate filters them but follows the ensemble's model error",
+            "worse, and without the estimate the ensemble's error is that of a controller without integral action:",
             "",
             "| loop change | nominal plant | ensemble p95 | ensemble worst |",
             "| --- | --- | --- | --- |",
@@ -478,7 +490,7 @@ def page(args, got: Measured, elapsed, csv_name, png_name) -> str:
         f"![steady error over the ensemble per controller]({png_name})",
         "",
         f"Data: [{csv_name}]({csv_name}), one row per loop, controller and plant: `loop`, `controller` (paper,",
-        "nominal, robust_no_delay, robust, robust_link_ramp), `plant_sample` (the `--plant-sample` number), `error_steady` (m, max",
+        "nominal, robust_no_delay, robust, robust_constant, robust_link_ramp), `plant_sample` (the `--plant-sample` number), `error_steady` (m, max",
         "over 5-10 s; inf if the run diverged), `peak_torque` (N m, whole run), `peak_torque_after` (N m, after",
         "1 s), `verdict` (ok, saturated, lost, diverged; [verdicts.md](verdicts.md)), `bad_status` (controller",
         "calls that returned an error status).",
