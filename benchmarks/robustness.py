@@ -422,7 +422,8 @@ def page(args, got: Measured, elapsed, csv_name, png_name) -> str:
         "The robust controllers on the nominal plant with and without their start-up shaping (the same gains,",
         "the shaping's keys removed from the config):",
         "",
-        f"| loop | controller | start | peak torque | samples above {PEAK_GOAL:g} N m | the last one at | steady error |",
+        f"| loop | controller | start | peak torque | samples above {PEAK_GOAL:g} N m | the last one at "
+        "| steady error |",
         "| --- | --- | --- | --- | --- | --- | --- |",
     ]
     for loop, kind, variants in starts:
@@ -445,7 +446,8 @@ def page(args, got: Measured, elapsed, csv_name, png_name) -> str:
             "",
             f"What the `mcu` {LABELS[got.limits_of]} controller's nominal-plant error is made of: the same gains",
             "with one change to the loop at a time. The 17-bit link encoder's steps pass through the link-side",
-            "disturbance estimate into the torque; a slower estimate filters them but follows the ensemble's model error",
+            "disturbance estimate into the torque; a slower estimate filters them but follows the ensemble's model "
+            "error",
             "worse, and without the estimate the ensemble's error is that of a controller without integral action:",
             "",
             "| loop change | nominal plant | ensemble p95 | ensemble worst |",

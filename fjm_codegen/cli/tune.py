@@ -331,9 +331,8 @@ def register(subparsers, common) -> None:
                    help="robust: tune the task's law as configured, without the approach speed, acceleration and "
                         "the damping near a singularity that are otherwise added (see below)")
     p.add_argument("--disturbance-models", default=None, metavar="M1,M2",
-                   help="robust: the estimator's disturbance models to search, each after the first from the best so far, "
-                        "the best written "
-                        "(constant, ramp, link_ramp); default: the loop's own, then link_ramp")
+                   help="robust: the estimator's disturbance models to search, each after the first from the best "
+                        "so far, the best written (constant, ramp, link_ramp); default: the loop's own, then link_ramp")
     p.add_argument("--scheduler", help="robust: Dask scheduler address (tcp://HOST:PORT); default: run locally")
     p.add_argument("--out", default="tuned.toml", help="config to write (default: tuned.toml)")
     p.add_argument("--log", default=None, help="write every evaluation as CSV (columns below)")

@@ -486,8 +486,8 @@ def robust_tune(scenario: Scenario, uncertainty, search: RobustSearch = RobustSe
     and its neighbours (:func:`_refine_bandwidth`); all of it for each fast
     law (``search_fast_law``), and for each estimator pose (``choose_pose``); then the same stages once for each
     further disturbance model of ``search.disturbance_models``, started from the best controller so far (its
-    gains, estimator setting, pose and fast law). The result never costs more than the configured controller. Every stage runs its
-    controllers x plants as one batch of runs.
+    gains, estimator setting, pose and fast law). The result never costs more than the configured controller.
+    Every stage runs its controllers x plants as one batch of runs.
     """
     monte_carlo, percentile, seed, grid = search.monte_carlo, search.percentile, search.seed, search.grid
     max_evaluations, search_fast_law = search.max_evaluations, search.search_fast_law
@@ -589,9 +589,9 @@ def robust_tune(scenario: Scenario, uncertainty, search: RobustSearch = RobustSe
     outcomes, history, first = [], [], None
     # the first model: every estimator pose and fast law from the configured gains; each later model once,
     # from the best controller so far (its gains, estimator setting, pose and law), in the same boxes
-    runs = [(models[0], v, law, None) for v in variants for law in laws] + [(m, None, None, True) for m in models[1:]]
-    for kind, variant, law, continued in runs:
-        if continued:
+    runs = [(models[0], v, law) for v in variants for law in laws] + [(m, None, None) for m in models[1:]]
+    for kind, variant, law in runs:
+        if variant is None:
             so_far, law, _, pose, chosen = min(outcomes, key=lambda o: by_cost(o[0]))
             start_gains, start_setting = list(so_far.gains()), so_far.setting.but(model=kind)
         else:
