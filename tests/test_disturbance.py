@@ -196,7 +196,12 @@ def test_bad_delay_options(argv, fragment, tmp_path, monkeypatch, capsys):
     ('disturbance = "on"', 'loop.fci.disturbance: must be "estimated" or "none", got \'on\''),
     ("disturbance_bandwidth = 0.0", "loop.fci.disturbance_bandwidth: must be a positive bandwidth in Hz"),
     ("disturbance_bandwidth = -inf", "loop.fci.disturbance_bandwidth: must be finite"),
-], ids=["mode_unknown", "bandwidth_zero", "bandwidth_minus_inf"])
+    ('friction = "coulomb"', 'loop.fci.friction: must be "adapted" or "none", got \'coulomb\''),
+    ('disturbance = "none"\nfriction = "adapted"', 'loop.fci.friction: "adapted" needs disturbance = "estimated"'),
+    ("friction_speed = 0.0", "loop.fci.friction_speed: must be a positive motor rate (rad/s)"),
+    ("friction_window = 0.001", "loop.fci.friction_window: must be a time constant (s) from two periods"),
+], ids=["mode_unknown", "bandwidth_zero", "bandwidth_minus_inf", "friction_unknown", "friction_without_estimate",
+        "friction_speed_zero", "friction_window_one_period"])
 def test_bad_disturbance_values_exit_2(body, fragment, tmp_path, monkeypatch, capsys):
     monkeypatch.chdir(tmp_path)
     cfg = tmp_path / "bad.toml"

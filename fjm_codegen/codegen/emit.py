@@ -9,6 +9,7 @@ keeps literals, math functions and the API in this project's hands.
 from __future__ import annotations
 
 import difflib
+import math
 import os
 import tempfile
 from dataclasses import dataclass, replace
@@ -309,6 +310,7 @@ def emit_controller(law: LawBuild, real: str = "double", source: str = "", estim
         name=name, NAME=name.upper(), task_name=task_name, real=real, n=arm.n, nx=4 * arm.n, body=body,
         work=work, n_instructions=f.n_instructions(), source=source, task=task, arm=arm, pinv=law.pinv,
         fmt=_fmt, fmt_list=lambda vs: ", ".join(_fmt(v) for v in vs), zero=c_literal(0.0, real),
+        one=c_literal(1.0, real),
         m=law.constraint.m, limit_literal=c_literal(max(limits), real),
         limit_literals=[c_literal(v, real) for v in limits], uniform_limit=len(set(limits)) == 1,
         configured_rcond=configured_rcond, sincos_used=any("fjm_sincosf(" in line for line in body),
@@ -412,6 +414,10 @@ def _estimator_context(est, law: LawBuild, real: str, mcu: bool) -> dict:
         motor_scale=loop.motor_disturbance_scale,
         side_ms=[1000 * v for v in est.side_time_constants],
         bandwidth_literal=c_literal(loop.disturbance_bandwidth, real),
+        friction=est.disturbance and loop.friction == "adapted",
+        friction_speed=lit(1.0 / loop.friction_speed),
+        friction_pass=lit(est.period / loop.friction_window),
+        friction_gain=lit(math.log(2.0) / (2.0 * loop.friction_window) * est.period),
         coulomb=any(arm.motor_coulomb), coulomb_smoothing=arm.coulomb_smoothing,
         predictor_smoothing=predictor_smoothing(arm, est.period / est.substeps),
     )

@@ -232,6 +232,17 @@ DISTURBANCE_MODES = ("estimated", "none")
 #: path; unknown motor friction steps where a motor turns round).
 DISTURBANCE_MODELS = ("constant", "ramp", "link_ramp")
 
+#: ``[loop.NAME] friction``: ``"adapted"`` splits the stateful controller's motor-side disturbance estimate into an
+#: offset, a Coulomb and a viscous friction, fitted online to the motor rate's regressor, and steps the estimate
+#: by the fitted Coulomb friction where a motor's rate changes sign (the disturbance's random walk follows such a
+#: step only with a lag); ``"none"`` leaves the random walk alone. Needs ``disturbance = "estimated"``.
+FRICTION_MODES = ("adapted", "none")
+
+#: Defaults of ``[loop.NAME] friction_speed`` (rad/s: the motor rate over which the Coulomb regressor goes from
+#: -1 to 1) and ``friction_window`` (s: the high-pass time constant of the online fit).
+FRICTION_SPEED = 0.01
+FRICTION_WINDOW = 0.05
+
 #: ``[loop.NAME] predictor``: how the stateful controller's predictor integrates the plant over a period.
 #: ``"rk4"`` evaluates the whole plant at each of RK4's four stages; ``"frozen"`` evaluates the rigid-body
 #: terms (mass matrix, its factor, Coriolis and gravity) once, at the start of each RK4 step, and the elastic
@@ -306,6 +317,17 @@ class LoopModel:
         motor friction, drive torque error) is faster than the link side's,
         whose estimate carries most of the encoders' noise. The bandwidth
         stays that of the slowest disturbance estimate.
+    friction : {"adapted", "none"}
+        For the stateful controller with disturbance estimation (:data:`FRICTION_MODES`): ``adapted`` steps
+        the motor-side disturbance estimate by ``f_c`` times the change of ``sigma(q_m')`` (unknown Coulomb
+        friction followed where a motor turns round, not after it), ``f_c`` fitted online to the estimate's
+        steps; ``none`` (the default) does not.
+    friction_speed : float
+        Motor rate (rad/s) at which the Coulomb regressor ``sigma`` (``q_m' / friction_speed`` clipped to
+        [-1, 1]) reaches 1.
+    friction_window : float
+        High-pass time constant (s) of the online fit: the estimate and ``sigma`` are compared over about
+        this long around each turn of a motor.
     """
 
     name: str
@@ -327,6 +349,9 @@ class LoopModel:
     estimator_pose: tuple[float, ...] | None = None
     process_noise: float = PROCESS_NOISE
     motor_disturbance_scale: float = 1.0
+    friction: str = "none"
+    friction_speed: float = FRICTION_SPEED
+    friction_window: float = FRICTION_WINDOW
 
     def lsb(self, side: str) -> float:
         """Encoder quantum (rad) of ``side`` (``"link"`` or ``"motor"``); 0 when exact."""
@@ -362,6 +387,8 @@ class LoopModel:
             text += {"ramp": ", as ramps", "link_ramp": ", the link side's as ramps"}[self.disturbance_model]
         if self.motor_disturbance_scale != 1.0:
             text += f", motor side x{self.motor_disturbance_scale:g}"
+        if self.friction == "adapted":
+            text += f", Coulomb friction adapted ({self.friction_speed:g} rad/s, {self.friction_window:g} s)"
         return text if self.process_noise == PROCESS_NOISE else f"{text}, process noise {self.process_noise:g} N m"
 
 
@@ -526,7 +553,8 @@ def _loop(name: str, table: dict, where: str, n_links: int) -> LoopModel:
     _check_keys(table, {"rate", "delay", "link_encoder_bits", "motor_encoder_bits", "velocity", "noise",
                         "torque_resolution", "torque_rate_limit", "seed", "max_rate", "max_coast", "disturbance",
                         "disturbance_bandwidth", "predictor", "disturbance_model", "estimator_pose",
-                        "process_noise", "motor_disturbance_scale"}, where)
+                        "process_noise", "motor_disturbance_scale", "friction", "friction_speed",
+                        "friction_window"}, where)
     if "rate" not in table:
         raise ConfigError(f"{where}.rate", "missing (control rate in Hz)")
     rate = _number(table["rate"], f"{where}.rate")
@@ -598,6 +626,22 @@ def _loop(name: str, table: dict, where: str, n_links: int) -> LoopModel:
         raise ConfigError(f"{where}.motor_disturbance_scale",
                           f"must lie in [1e-6, 1e6] (the motor side's intensity over the link side's), got {scale:g}")
     optional["motor_disturbance_scale"] = scale
+    friction = table.get("friction", "none")
+    if not isinstance(friction, str) or friction not in FRICTION_MODES:
+        raise ConfigError(f"{where}.friction", f'must be "adapted" or "none", got {friction!r}')
+    if friction == "adapted" and disturbance != "estimated":
+        raise ConfigError(f"{where}.friction", '"adapted" needs disturbance = "estimated" (it splits the '
+                                               "motor-side disturbance estimate)")
+    optional["friction"] = friction
+    speed = _number(table.get("friction_speed", FRICTION_SPEED), f"{where}.friction_speed")
+    if not 0 < speed <= 1e3:
+        raise ConfigError(f"{where}.friction_speed", f"must be a positive motor rate (rad/s) up to 1e3, got {speed:g}")
+    optional["friction_speed"] = speed
+    window = _number(table.get("friction_window", FRICTION_WINDOW), f"{where}.friction_window")
+    if not 2.0 / rate <= window <= 10.0:
+        raise ConfigError(f"{where}.friction_window",
+                          f"must be a time constant (s) from two periods ({2.0 / rate:g} s) to 10 s, got {window:g}")
+    optional["friction_window"] = window
     return LoopModel(name=name, rate=rate, delay=delay, link_encoder_bits=link_bits, motor_encoder_bits=motor_bits,
                      velocity=velocity, noise=noise, seed=seed, max_rate=max_rate, max_coast=max_coast,
                      disturbance=disturbance, disturbance_bandwidth=bandwidth, predictor=predictor,
