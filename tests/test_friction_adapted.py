@@ -93,7 +93,7 @@ def test_the_adaptation_follows_untold_coulomb_friction(errors):
 
 def test_the_adaptation_costs_nothing_where_there_is_no_coulomb_friction(errors):
     """The nominal plant, viscous friction alone (which the random walk follows) and a model error without
-    friction: at most 25 % worse (2.82 against 3.25e-6 m, 3.21 against 3.19e-6 m, 2.51 against 2.84e-6 m). A fit
+    friction: at most 25 % worse (2.82 against 2.78e-6 m, 3.21 against 3.59e-6 m, 2.51 against 2.63e-6 m). A fit
     of the estimate's levels (``w + f_c sigma + f_v q_m'``) took the part of a motor-side model error that
     correlates with the rate's sign for friction, and stepped the estimate where the disturbance is smooth
     (1.9e-5 m on MODEL_ERROR)."""

@@ -151,7 +151,44 @@ def test_the_disturbance_model_is_searched_and_written(tmp_path, capsys):
     rows = list(csv.DictReader((tmp_path / "lr.csv").open()))
     assert rows and {r["disturbance_model"] for r in rows} == {"link_ramp"}
     assert load(out).loop("fci").disturbance_model == "link_ramp"
-    assert "model link_ramp" in capsys.readouterr().out
+    # the ensemble has unknown Coulomb friction: every candidate fitted it, and the config says so
+    assert load(out).loop("fci").friction == "adapted"
+    summary = capsys.readouterr().out
+    assert "model link_ramp" in summary and "friction adapted" in summary
+    assert load(start).loop("fci").friction == "none"
+
+
+@pytest.mark.parametrize("requested, coulomb, disturbance, expected", [
+    (None, (0.0, 2.0), "estimated", "adapted"),   # unknown Coulomb friction: fitted
+    (None, (0.0, 0.0), "estimated", "none"),      # none in the ensemble: the loop's own
+    ("none", (0.0, 2.0), "estimated", "none"),    # --friction none
+    (None, (0.0, 2.0), "none", "none"),           # no disturbance estimate to split
+    ("adapted", (0.0, 0.0), "estimated", "adapted"),
+], ids=["coulomb", "no_coulomb", "asked_none", "no_estimate", "asked_adapted"])
+def test_the_candidates_friction(requested, coulomb, disturbance, expected):
+    import dataclasses
+
+    from fjm_codegen.design.robust_options import candidate_friction
+
+    cfg = load()
+    model = dataclasses.replace(cfg.loop("fci"), disturbance=disturbance)
+    unc = dataclasses.replace(cfg.uncertainty, motor_coulomb=(coulomb, coulomb))
+    assert candidate_friction(requested, model, unc) == expected
+
+
+def test_friction_adapted_without_a_disturbance_estimate_exits_2(tmp_path, capsys):
+    from fjm_codegen.config.schema import preset_path
+    from fjm_codegen.config.write import update_text
+
+    start = tmp_path / "none.toml"
+    start.write_text(update_text(preset_path("paper").read_text(encoding="utf-8"),
+                                 {"loop.fci": {"disturbance": "none"}}), encoding="utf-8")
+    capsys.readouterr()
+    code = cli.main(["tune", "--config", str(start), "--task", "ellipse", "--loop", "fci", "--monte-carlo", "1",
+                     "--uncertainty", "0.1", "--friction", "adapted", "--out", str(tmp_path / "out.toml"), "--quiet"])
+    err = capsys.readouterr().err.strip().splitlines()
+    assert code == 2 and len(err) == 1 and "--friction adapted" in err[0], err
+    assert not (tmp_path / "out.toml").exists()
 
 
 def test_a_later_disturbance_model_starts_from_the_best_controller_so_far():

@@ -83,7 +83,10 @@ The search runs for each of the estimator's disturbance models of
 "ramp", "link_ramp": the link side's as ramps; default: the loop's own, then
 link_ramp): the loop's own first, from the configured controller, then each
 other one once, from the best controller so far; the best controller's model
-is written to [loop.NAME] disturbance_model when it differs.
+is written to [loop.NAME] disturbance_model when it differs. With --friction
+adapted (the default when the loop estimates disturbances and the ensemble has
+unknown Coulomb friction) every candidate fits the motors' Coulomb friction
+online (docs/real_loop.md), and the config gets [loop.NAME] friction = "adapted".
 CSV columns of a robust --log: k, c1, k_fast, c1_fast, fast_law, disturbance_model, bandwidth (Hz),
 process_noise (N m), motor_scale (the motor-side disturbance intensity over the
 link side's), cost (the percentile's steady error, m; empty if infeasible), percentile_error,
@@ -151,7 +154,7 @@ def cmd_tune(args) -> int:
     if args.torque_bound is not None or args.no_start_shaping:
         raise UsageError("--torque-bound/--no-start-shaping: only with --monte-carlo N (robust tuning)")
     for option in ("uncertainty", "percentile", "scheduler", "bandwidth_bounds", "process_noise_bounds", "seed",
-                   "disturbance_models"):
+                   "disturbance_models", "friction"):
         if getattr(args, option) is not None:
             raise UsageError(f"--{option.replace('_', '-')}: only with --monte-carlo N (robust tuning)")
     args.grid = 9 if args.grid is None else args.grid
@@ -258,7 +261,8 @@ def _robust(args, cfg, task, loop, plant, source) -> int:
             delay_error=DELAY_ERROR if args.delay_error is None else args.delay_error,
             torque_bound=torque_bound, start=start,
             disturbance_models=None if args.disturbance_models is None else tuple(
-                m.strip() for m in args.disturbance_models.split(",") if m.strip()))
+                m.strip() for m in args.disturbance_models.split(",") if m.strip()),
+            friction=args.friction)
         result = robust_tune(scenario, uncertainty, search)
     except (TuneError, GridError) as exc:
         raise UsageError(str(exc)) from None
@@ -333,6 +337,9 @@ def register(subparsers, common) -> None:
     p.add_argument("--disturbance-models", default=None, metavar="M1,M2",
                    help="robust: the estimator's disturbance models to search, each after the first from the best "
                         "so far, the best written (constant, ramp, link_ramp); default: the loop's own, then link_ramp")
+    p.add_argument("--friction", default=None, choices=("adapted", "none"),
+                   help="robust: the motor friction of every candidate ([loop.NAME] friction); default: adapted "
+                        "when the loop estimates disturbances and the ensemble has unknown Coulomb friction")
     p.add_argument("--scheduler", help="robust: Dask scheduler address (tcp://HOST:PORT); default: run locally")
     p.add_argument("--out", default="tuned.toml", help="config to write (default: tuned.toml)")
     p.add_argument("--log", default=None, help="write every evaluation as CSV (columns below)")

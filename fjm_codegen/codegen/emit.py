@@ -384,6 +384,11 @@ def _runtime_context(law: LawBuild, NAME: str, real: str) -> dict:
                 runtime_checks=[p["check"] for p in params if p["check"]])
 
 
+#: The largest Coulomb friction the stateful controller fits per motor (``[loop.NAME] friction = "adapted"``), as a
+#: share of the joint's torque limit: a bound on a fit that a lost arm's motion could drive anywhere.
+FRICTION_MAX_SHARE = 0.05
+
+
 def _estimator_context(est, law: LawBuild, real: str, mcu: bool) -> dict:
     """Template values of the stateful API: predictor body, gain table, limits of the measurement check."""
     from fjm_codegen.law.estimator import SINCE_MAX, STEP_RATE_BOUND, predictor_smoothing
@@ -418,6 +423,9 @@ def _estimator_context(est, law: LawBuild, real: str, mcu: bool) -> dict:
         friction_speed=lit(1.0 / loop.friction_speed),
         friction_pass=lit(est.period / loop.friction_window),
         friction_gain=lit(math.log(2.0) / (2.0 * loop.friction_window) * est.period),
+        friction_share=f"{FRICTION_MAX_SHARE:g}",
+        friction_max=[lit(FRICTION_MAX_SHARE * v) for v in np.broadcast_to(np.asarray(arm.torque_limit, float),
+                                                                           (arm.n,))],
         coulomb=any(arm.motor_coulomb), coulomb_smoothing=arm.coulomb_smoothing,
         predictor_smoothing=predictor_smoothing(arm, est.period / est.substeps),
     )

@@ -43,6 +43,7 @@ from fjm_codegen.design.robust_options import (  # the options are part of this 
     RobustSearch,
     StartShaping,
     TorqueBound,
+    candidate_friction,
     default_delay_cases,
 )
 from fjm_codegen.progress import progress_enabled
@@ -548,6 +549,13 @@ def robust_tune(scenario: Scenario, uncertainty, search: RobustSearch = RobustSe
     noises = sorted({float(f"{v:.4g}") for v in np.exp(np.linspace(math.log(p_lo), math.log(p_hi),
                                                                     max(grid, 2)))} | {pn0})
     setting0 = EstimatorSetting.of(model)
+    from fjm_codegen.config.schema import FRICTION_MODES
+
+    if search.friction is not None and search.friction not in FRICTION_MODES:
+        raise TuneError(f"--friction: must be one of {', '.join(FRICTION_MODES)}, got {search.friction!r}")
+    if search.friction == "adapted" and not estimated:
+        raise TuneError('--friction adapted: the loop estimates no disturbance (disturbance = "none")')
+    setting0 = setting0.but(friction=candidate_friction(search.friction, model, uncertainty))
     settings = [setting0.but(bandwidth=bw, process_noise=pn) for bw in bandwidths for pn in noises]
     sc0 = setting0.motor_scale
     scales = sorted({float(f"{sc0 * f:.4g}") for f in MOTOR_SCALE_FACTORS} if search.motor_scales is None
@@ -687,8 +695,9 @@ def robust_config_text(source: str | Path, result: RobustResult) -> str:
     if result.fast_law != table["task"][result.task].get("fast_law", "paper"):
         updates[f"task.{result.task}"]["fast_law"] = result.fast_law
     # against the source's loop: the configured controller ran with the first model searched, not the source's
-    source_model = table.get("loop", {}).get(result.loop, {}).get("disturbance_model", "constant")
-    keys = e.setting.loop_keys(c.setting.but(model=source_model))
+    source_loop = table.get("loop", {}).get(result.loop, {})
+    keys = e.setting.loop_keys(c.setting.but(model=source_loop.get("disturbance_model", "constant"),
+                                             friction=source_loop.get("friction", "none")))
     if keys:
         updates[f"loop.{result.loop}"] = keys
     if result.pose_chosen:

@@ -124,21 +124,23 @@ class TorqueBound:
 class EstimatorSetting:
     """What the robust tuner searches of a loop's estimator besides the gains: the disturbance ``bandwidth``
     (Hz, ``[loop.NAME] disturbance_bandwidth``; None when the loop estimates no disturbance), the
-    ``process_noise`` (N m), the motor-side ``motor_scale`` (``motor_disturbance_scale``) and the disturbance
-    ``model`` (``disturbance_model``)."""
+    ``process_noise`` (N m), the motor-side ``motor_scale`` (``motor_disturbance_scale``), the disturbance
+    ``model`` (``disturbance_model``) and the motor ``friction`` (``friction``: "adapted" or "none")."""
 
     bandwidth: float | None
     process_noise: float
     motor_scale: float = 1.0
     #: ``[loop.NAME] disturbance_model``: "constant", "ramp" or "link_ramp"
     model: str = "constant"
+    #: ``[loop.NAME] friction``: "adapted" or "none"
+    friction: str = "none"
 
     @classmethod
     def of(cls, model) -> "EstimatorSetting":
         """The loop model's own."""
         estimated = getattr(model, "disturbance", "none") != "none"
         return cls(float(model.disturbance_bandwidth) if estimated else None, float(model.process_noise),
-                   float(model.motor_disturbance_scale), model.disturbance_model)
+                   float(model.motor_disturbance_scale), model.disturbance_model, model.friction)
 
     def but(self, **changes) -> "EstimatorSetting":
         """This setting with ``changes`` (field names) made."""
@@ -156,6 +158,8 @@ class EstimatorSetting:
             changes["motor_disturbance_scale"] = self.motor_scale
         if self.model != model.disturbance_model:
             changes["disturbance_model"] = self.model
+        if self.friction != model.friction:
+            changes["friction"] = self.friction
         return dataclasses.replace(model, **changes) if changes else model
 
     def loop_keys(self, configured: "EstimatorSetting") -> dict:
@@ -170,6 +174,8 @@ class EstimatorSetting:
             keys["motor_disturbance_scale"] = float(f"{self.motor_scale:.10g}")
         if self.model != configured.model:
             keys["disturbance_model"] = self.model
+        if self.friction != configured.friction:
+            keys["friction"] = self.friction
         return keys
 
     def describe(self) -> str:
@@ -177,7 +183,8 @@ class EstimatorSetting:
         text = "" if self.model == "constant" else f" model {self.model}"
         text += "" if self.bandwidth is None else f" bandwidth {self.bandwidth:.4g} Hz"
         text += f" process noise {self.process_noise:.4g} N m"
-        return text + ("" if self.motor_scale == 1.0 else f" motor side x{self.motor_scale:.4g}")
+        text += "" if self.motor_scale == 1.0 else f" motor side x{self.motor_scale:.4g}"
+        return text + ("" if self.friction == "none" else f" friction {self.friction}")
 
 
 @dataclass(frozen=True)
@@ -247,6 +254,9 @@ class RobustSearch:
         among them) first, from the configured controller; each other one from the best controller so far, in
         the same boxes. The best is kept and written. None: the loop's own, then
         :data:`FOLLOWING_DISTURBANCE_MODELS` (when the loop estimates disturbances).
+    friction : {"adapted", "none"}, optional
+        The motor friction every candidate runs with (``[loop.NAME] friction``). None: ``"adapted"`` when the
+        loop estimates disturbances and the ensemble has unknown Coulomb friction, else the loop's own.
     """
 
     monte_carlo: int = 20
@@ -273,10 +283,22 @@ class RobustSearch:
     torque_bound: TorqueBound | None = None
     start: StartShaping | None = None
     disturbance_models: tuple[str, ...] | None = None
+    friction: str | None = None
 
     def __post_init__(self):
         if self.torque_bound is not None and not isinstance(self.torque_bound, TorqueBound):
             object.__setattr__(self, "torque_bound", TorqueBound(float(self.torque_bound)))
+
+
+def candidate_friction(requested: str | None, model, uncertainty) -> str:
+    """The ``[loop.NAME] friction`` every robust candidate runs with: ``requested`` ("adapted" or "none") when given,
+    else ``"adapted"`` when ``model`` (a loop model) estimates disturbances and ``uncertainty`` has unknown Coulomb
+    friction (some range above zero), else the loop's own."""
+    if requested is not None:
+        return requested
+    estimated = getattr(model, "disturbance", "none") != "none"
+    unknown_coulomb = any(hi > 0 for _, hi in uncertainty.motor_coulomb)
+    return "adapted" if estimated and unknown_coulomb else model.friction
 
 
 def default_delay_cases(delay: int) -> tuple[tuple[int, bool], ...]:
