@@ -116,3 +116,38 @@ def test_the_loop_model_describes_it(tmp_path):
     cfg = _config(tmp_path, "adapted")
     assert "Coulomb friction adapted (0.01 rad/s, 0.05 s)" in cfg.loop("fci").describe_disturbance()
     assert dataclasses.replace(cfg.loop("fci"), friction="none").describe_disturbance().count("Coulomb") == 0
+
+
+def test_the_c_step_matches_its_python_mirror_with_the_fit(tmp_path):
+    """The generated C step and its independent Python mirror (fjm_codegen.target.steps.reference_steps, the
+    check ``fjm-codegen target`` runs on the MCU) on the host, on the measurements of a 3 s run with 2 N m of
+    Coulomb friction per motor, where the motors turn round: every status equal; the estimate (which carries
+    the fit's steps) and the torque equal to rounding, step by step from the build's own state and over the
+    whole sequence. The mirror without the fit (``friction = "none"``) misses the build's disturbance
+    estimate by the fitted friction (0.1 N m or more)."""
+    from fjm_codegen.codegen.emit import emit_controller
+    from fjm_codegen.law.estimator import design
+    from fjm_codegen.law.uk import build_law
+    from fjm_codegen.model.planar import derive
+    from fjm_codegen.target.steps import StepCases, reference_steps, run_steps_on_host
+
+    cfg = _config(tmp_path, "adapted")
+    run = simulate(cfg, "ellipse", loop="fci", horizon=3.0, theta=_theta(0.0, 2.0))
+    y, t = run.meas, run.t
+    est = design(cfg.arm, cfg.loop("fci"))
+    emitted = emit_controller(build_law(derive(cfg.arm), cfg.task("ellipse"), cfg.pinv), "double", cfg.source,
+                              estimator=est)
+    x0 = np.zeros(4 * cfg.arm.n)
+    status, u_ref, x_ref = reference_steps(cfg, "ellipse", "double", "fci", x0, t, y)
+    scale = np.maximum(np.abs(u_ref).max(axis=1), 1.0)
+    host = run_steps_on_host(emitted, StepCases("ellipse", "double", "fci", x0, t, y, status, u_ref, x_ref, scale))
+    assert host.status.tolist() == status.tolist()
+    _, u_step, x_step = reference_steps(cfg, "ellipse", "double", "fci", x0, t, y, observed=(host.u, host.x))
+    np.testing.assert_allclose(host.x, x_step, rtol=1e-9, atol=1e-9)
+    np.testing.assert_allclose(host.u, u_step, rtol=1e-9, atol=1e-6)
+    np.testing.assert_allclose(host.x, x_ref, rtol=1e-5, atol=1e-5)
+    np.testing.assert_allclose(host.u, u_ref, rtol=1e-5, atol=1e-3)
+    n = cfg.arm.n
+    plain = dataclasses.replace(cfg, loops={**cfg.loops, "fci": dataclasses.replace(cfg.loop("fci"), friction="none")})
+    _, _, x_plain = reference_steps(plain, "ellipse", "double", "fci", x0, t, y, observed=(host.u, host.x))
+    assert np.max(np.abs(x_plain[:, 5 * n:6 * n] - host.x[:, 5 * n:6 * n])) > 0.1

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import math
+
 import re
 import tempfile
 from dataclasses import dataclass, field
@@ -136,6 +138,20 @@ def reference_steps(config: Config, task: str, real: str, loop: str, x0, t, y, o
     x = np.concatenate([np.array(x0, dtype=float), np.zeros(est.nxe - 4 * n)])
     a = np.zeros((delay + 1, n))
     y_last, since, started = x[meas].copy(), 0, False
+    # [loop] friction = "adapted" (the header's "Coulomb friction adapted"): per motor the fitted Coulomb friction,
+    # the low-passed regressor and motor-side disturbance, and the regressor the disturbance carries
+    friction = est.disturbance and est.loop.friction == "adapted"
+    if friction:
+        from fjm_codegen.codegen.emit import FRICTION_MAX_SHARE
+        from fjm_codegen.check.verify import torque_limits
+
+        f_c, sigma_lp, d_lp, sigma = (np.zeros(n) for _ in range(4))
+        f_max = FRICTION_MAX_SHARE * torque_limits(config.arm)
+        window, speed = est.loop.friction_window, est.loop.friction_speed
+        fit_gain, fit_pass = math.log(2.0) / (2.0 * window) * est.period, est.period / window
+
+        def regressor(rates):
+            return np.clip(rates / speed, -1.0, 1.0)
     status, us, xs = [], [], []
     for k in range(len(t)):
         if observed is not None and k > 0:
@@ -143,6 +159,8 @@ def reference_steps(config: Config, task: str, real: str, loop: str, x0, t, y, o
             x = np.array(x_obs[k - 1], dtype=float)
             a = np.array([u_obs[k - 1 - delay + j] if k - 1 - delay + j >= 0 else np.zeros(n)
                           for j in range(delay + 1)], dtype=float)
+            if friction:  # the regressor the build's disturbance carries: its motor rates' (the step leaves them)
+                sigma = regressor(x[3 * n:4 * n])
         if spec.inputs or spec.runtime:
             law = base.bind(r[k] if spec.inputs else None, p[k] if spec.runtime else None)
         predict = ((lambda v, w, load=np.asarray(p[k][at:at + 3], dtype=float): phi(v, w, load)) if with_payload
@@ -162,9 +180,22 @@ def reference_steps(config: Config, task: str, real: str, loop: str, x0, t, y, o
             x = xp
             since = min(since + 1, SINCE_MAX)
         started = True
+        if friction:  # the disturbance steps where the regressor moves; the fit moves with a measurement used
+            s_now = regressor(x[3 * n:4 * n])
+            x[5 * n:6 * n] -= f_c * (s_now - sigma)
+            sigma = s_now
+            s_h, d_h = sigma - sigma_lp, x[5 * n:6 * n] - d_lp
+            e = d_h + f_c * s_h
+            fits = np.isfinite(e) & use
+            moved = f_c - fit_gain * s_h * e
+            f_c = np.where(fits, np.where(moved > 0, np.minimum(moved, f_max), 0.0), f_c)
+            sigma_lp = np.where(fits, sigma_lp + fit_pass * s_h, sigma_lp)
+            d_lp = np.where(fits, d_lp + fit_pass * d_h, d_lp)
         z = x.copy()
         for j in range(1, delay + 1):
             z = np.array(predict(z, a[j])).ravel()
+        if friction and delay:  # the law's disturbance carries the regressor at the predicted motor rates
+            z[5 * n:6 * n] -= f_c * (regressor(z[3 * n:4 * n]) - sigma)
         code, u = 0, np.zeros(n)
         if not np.isfinite(t[k]):
             code = 1
