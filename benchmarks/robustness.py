@@ -8,12 +8,14 @@ For each loop (``fci``, ``mcu``) these stateful controllers are built:
 - the robust one: ``fjm-codegen tune --task ellipse --loop L --monte-carlo T
   --uncertainty 0.1`` (``T`` = ``--tune-plants``, plant samples 0 .. T-1), which
   also keeps the controller ``ok`` with the true delay 0, 2 and jittering 1-2 and
-  searches the loop's own disturbance model (random walks) and then ``link_ramp``;
-- the same with the random walks alone (``--disturbance-models constant``);
+  searches the loop's own disturbance model (random walks) and then ``link_ramp``,
+  every candidate fitting the motors' Coulomb friction online (``[loop.NAME] friction = "adapted"``);
+- the same without the friction fit (``--friction none``), and in ``fci`` also with the random walks alone
+  (``--disturbance-models constant --friction none``);
 - in ``fci`` also the robust one without those delay cases (``--no-delay-cases``,
-  random walks alone), to show what they cost there, and the robust one tuned on
+  random walks alone, no friction fit), to show what they cost there, and the robust one tuned on
   a loop whose link-side disturbances are ramps (``disturbance_model =
-  "link_ramp"``, the tuning started from :data:`LINK_RAMP`).
+  "link_ramp"``, the tuning started from :data:`LINK_RAMP`, no friction fit).
 
 Each runs 10 s from rest on the paper preset's ``[uncertainty]`` ensemble
 (every m, c, I, J, K within +/-10 %, unknown motor friction, viscous in [0, 1]
@@ -58,21 +60,24 @@ from fjm_codegen.sim.verdict import classify_rows, task_scale
 
 ROOT = Path(__file__).resolve().parents[1]
 LOOPS = ("fci", "mcu")
-CONTROLLERS = ("paper", "nominal", "robust_no_delay", "robust", "robust_constant", "robust_link_ramp")
+CONTROLLERS = ("paper", "nominal", "robust_no_delay", "robust", "robust_no_friction", "robust_constant",
+               "robust_link_ramp")
 LABELS = {"paper": "paper's gains", "nominal": "nominal `tune --loop`",
-          "robust_no_delay": "robust `tune --monte-carlo --no-delay-cases --disturbance-models constant`",
+          "robust_no_delay": "robust `tune --monte-carlo --no-delay-cases --disturbance-models constant "
+                             "--friction none`",
           "robust": "robust `tune --monte-carlo`",
-          "robust_constant": "robust `tune --monte-carlo --disturbance-models constant`",
-          "robust_link_ramp": "robust `tune --monte-carlo`, from a `link_ramp` loop"}
+          "robust_no_friction": "robust `tune --monte-carlo --friction none`",
+          "robust_constant": "robust `tune --monte-carlo --disturbance-models constant --friction none`",
+          "robust_link_ramp": "robust `tune --monte-carlo --friction none`, from a `link_ramp` loop"}
 #: The figure's labels of the controllers whose names are long.
-TICKS = {"robust_no_delay": "robust,\nno delay cases", "robust_constant": "robust,\nrandom walks",
-         "robust_link_ramp": "robust, from\nlink_ramp"}
+TICKS = {"robust_no_delay": "robust,\nno delay cases", "robust_no_friction": "robust,\nno friction fit",
+         "robust_constant": "robust,\nrandom walks", "robust_link_ramp": "robust, from\nlink_ramp"}
 #: The controllers per loop: in ``fci`` also the robust tuner without its delay cases (the price of them there)
 #: and the robust tuner on a loop whose link-side disturbances are ramps (:data:`LINK_RAMP`).
-LOOP_CONTROLLERS = {"fci": CONTROLLERS, "mcu": ("paper", "nominal", "robust", "robust_constant")}
+LOOP_CONTROLLERS = {"fci": CONTROLLERS, "mcu": ("paper", "nominal", "robust", "robust_no_friction")}
 #: The robust controllers, in order, whose start-up shaping and (in ``mcu``) nominal-plant error the page takes
 #: apart: the first of them that was measured in each loop.
-TAKEN_APART = ("robust", "robust_constant")
+TAKEN_APART = ("robust", "robust_no_friction")
 #: The ``[loop.NAME]`` keys the ``robust_link_ramp`` tuning starts from (the preset's loop otherwise).
 LINK_RAMP = {"disturbance_model": "link_ramp", "disturbance_bandwidth": 10.0, "motor_disturbance_scale": 30.0,
              "process_noise": 30.0}
@@ -140,6 +145,8 @@ def tuned(work: Path, loop: str, kind: str, tune_plants: int) -> tuple[Path, flo
         argv += ["--no-delay-cases"]
     if kind in ("robust_no_delay", "robust_constant"):
         argv += ["--disturbance-models", "constant"]
+    if kind.startswith("robust") and kind != "robust":
+        argv += ["--friction", "none"]
     log(f"{loop} {kind}: fjm-codegen {' '.join(argv[:-3] + argv[-1:])} ...")
     start = time.perf_counter()
     with contextlib.redirect_stdout(io.StringIO()) as out:
@@ -492,7 +499,8 @@ def page(args, got: Measured, elapsed, csv_name, png_name) -> str:
         f"![steady error over the ensemble per controller]({png_name})",
         "",
         f"Data: [{csv_name}]({csv_name}), one row per loop, controller and plant: `loop`, `controller` (paper,",
-        "nominal, robust_no_delay, robust, robust_constant, robust_link_ramp), `plant_sample` (the `--plant-sample` number), `error_steady` (m, max",
+        "nominal, robust_no_delay, robust, robust_no_friction, robust_constant, robust_link_ramp), `plant_sample`",
+        "(the `--plant-sample` number), `error_steady` (m, max",
         "over 5-10 s; inf if the run diverged), `peak_torque` (N m, whole run), `peak_torque_after` (N m, after",
         "1 s), `verdict` (ok, saturated, lost, diverged; [verdicts.md](verdicts.md)), `bad_status` (controller",
         "calls that returned an error status).",
