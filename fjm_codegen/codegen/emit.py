@@ -9,7 +9,6 @@ keeps literals, math functions and the API in this project's hands.
 from __future__ import annotations
 
 import difflib
-import math
 import os
 import tempfile
 from dataclasses import dataclass, replace
@@ -384,14 +383,10 @@ def _runtime_context(law: LawBuild, NAME: str, real: str) -> dict:
                 runtime_checks=[p["check"] for p in params if p["check"]])
 
 
-#: The largest Coulomb friction the stateful controller fits per motor (``[loop.NAME] friction = "adapted"``), as a
-#: share of the joint's torque limit: a bound on a fit that a lost arm's motion could drive anywhere.
-FRICTION_MAX_SHARE = 0.05
-
-
 def _estimator_context(est, law: LawBuild, real: str, mcu: bool) -> dict:
     """Template values of the stateful API: predictor body, gain table, limits of the measurement check."""
-    from fjm_codegen.law.estimator import SINCE_MAX, STEP_RATE_BOUND, predictor_smoothing
+    from fjm_codegen.law.estimator import (FRICTION_MAX_SHARE, SINCE_MAX, STEP_RATE_BOUND, friction_fit_rates,
+                                           predictor_smoothing)
 
     arm = law.model.arm
     payload = law.payload is not None
@@ -400,6 +395,7 @@ def _estimator_context(est, law: LawBuild, real: str, mcu: bool) -> dict:
     lit = lambda v: c_literal(float(v), real)  # noqa: E731
     loop = est.loop
     step_rate = rate_guidance(arm, law.task.fast, bound=STEP_RATE_BOUND)
+    fit_gain, fit_pass = friction_fit_rates(loop, est.period)
     return dict(
         loop=loop, body=body, work=max(1, work), n_instructions=phi.n_instructions(), ny=est.ny,
         delay=loop.delay, period=lit(est.period), measured=list(est.measured),
@@ -421,8 +417,7 @@ def _estimator_context(est, law: LawBuild, real: str, mcu: bool) -> dict:
         bandwidth_literal=c_literal(loop.disturbance_bandwidth, real),
         friction=est.disturbance and loop.friction == "adapted",
         friction_speed=lit(1.0 / loop.friction_speed),
-        friction_pass=lit(est.period / loop.friction_window),
-        friction_gain=lit(math.log(2.0) / (2.0 * loop.friction_window) * est.period),
+        friction_pass=lit(fit_pass), friction_gain=lit(fit_gain),
         friction_share=f"{FRICTION_MAX_SHARE:g}",
         friction_max=[lit(FRICTION_MAX_SHARE * v) for v in np.broadcast_to(np.asarray(arm.torque_limit, float),
                                                                            (arm.n,))],

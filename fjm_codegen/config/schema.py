@@ -232,10 +232,10 @@ DISTURBANCE_MODES = ("estimated", "none")
 #: path; unknown motor friction steps where a motor turns round).
 DISTURBANCE_MODELS = ("constant", "ramp", "link_ramp")
 
-#: ``[loop.NAME] friction``: ``"adapted"`` splits the stateful controller's motor-side disturbance estimate into an
-#: offset, a Coulomb and a viscous friction, fitted online to the motor rate's regressor, and steps the estimate
-#: by the fitted Coulomb friction where a motor's rate changes sign (the disturbance's random walk follows such a
-#: step only with a lag); ``"none"`` leaves the random walk alone. Needs ``disturbance = "estimated"``.
+#: ``[loop.NAME] friction``: ``"adapted"`` steps the stateful controller's motor-side disturbance estimate by a
+#: Coulomb friction where a motor's rate changes sign (the disturbance's random walk follows such a step only with a
+#: lag), the friction fitted online to the estimate's own steps at each turn; ``"none"`` leaves the random walk
+#: alone. Needs ``disturbance = "estimated"``.
 FRICTION_MODES = ("adapted", "none")
 
 #: Defaults of ``[loop.NAME] friction_speed`` (rad/s: the motor rate over which the Coulomb regressor goes from

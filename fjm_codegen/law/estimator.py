@@ -91,6 +91,18 @@ NOISE_FLOOR = 1e-9
 #: explicit-Euler limit of a held torque). 1.5 keeps a factor 1.33 in rate to that edge.
 STEP_RATE_BOUND = 1.5
 
+#: The largest Coulomb friction the stateful controller fits per motor (``[loop.NAME] friction = "adapted"``), as a
+#: share of the joint's torque limit: a bound on a fit that a lost arm's motion could drive anywhere.
+FRICTION_MAX_SHARE = 0.05
+
+
+def friction_fit_rates(loop: LoopModel, period: float) -> tuple[float, float]:
+    """``(gain, pass)`` per sample of the online Coulomb-friction fit (``[loop.NAME] friction = "adapted"``): the LMS
+    gain ``ln 2 / (2 friction_window) T``, which halves the fit's error at each turn of a motor (the high-passed
+    regressor's ``integral s_h^2 dt`` is ``2 friction_window`` there), and the low-passes' ``T / friction_window``."""
+    return math.log(2.0) / (2.0 * loop.friction_window) * period, period / loop.friction_window
+
+
 #: The count of periods since the last measurement used saturates here (a C ``long`` has at least 32 bits):
 #: at 10 kHz that is 2.5 days, after which the allowed jump (``max_rate`` times the elapsed time) has long
 #: exceeded any angle.

@@ -2,8 +2,6 @@
 
 from __future__ import annotations
 
-import math
-
 import re
 import tempfile
 from dataclasses import dataclass, field
@@ -142,13 +140,13 @@ def reference_steps(config: Config, task: str, real: str, loop: str, x0, t, y, o
     # the low-passed regressor and motor-side disturbance, and the regressor the disturbance carries
     friction = est.disturbance and est.loop.friction == "adapted"
     if friction:
-        from fjm_codegen.codegen.emit import FRICTION_MAX_SHARE
         from fjm_codegen.check.verify import torque_limits
+        from fjm_codegen.law.estimator import FRICTION_MAX_SHARE, friction_fit_rates
 
         f_c, sigma_lp, d_lp, sigma = (np.zeros(n) for _ in range(4))
         f_max = FRICTION_MAX_SHARE * torque_limits(config.arm)
-        window, speed = est.loop.friction_window, est.loop.friction_speed
-        fit_gain, fit_pass = math.log(2.0) / (2.0 * window) * est.period, est.period / window
+        speed = est.loop.friction_speed
+        fit_gain, fit_pass = friction_fit_rates(est.loop, est.period)
 
         def regressor(rates):
             return np.clip(rates / speed, -1.0, 1.0)
