@@ -145,14 +145,23 @@ def test_the_disturbance_model_is_searched_and_written(tmp_path, capsys):
     code = cli.main(["tune", "--config", str(start), "--task", "ellipse", "--loop", "fci", "--monte-carlo", "1",
                      "--uncertainty", "0.1",
                      "--horizon", "2", "--grid", "2", "--max-evaluations", "2", "--no-delay-cases",
-                     "--fast-law", "corrected", "--disturbance-models", "link_ramp", "--out", str(out),
-                     "--log", str(tmp_path / "lr.csv"), "--quiet"])
+                     "--fast-law", "corrected", "--disturbance-models", "link_ramp", "--friction-windows", "0.1,0.4",
+                     "--out", str(out), "--log", str(tmp_path / "lr.csv"), "--quiet"])
     assert code == 0
     rows = list(csv.DictReader((tmp_path / "lr.csv").open()))
     assert rows and {r["disturbance_model"] for r in rows} == {"link_ramp"}
     assert load(out).loop("fci").disturbance_model == "link_ramp"
     # the ensemble has unknown Coulomb friction: every candidate fitted it, and the config says so
     assert load(out).loop("fci").friction == "adapted"
+    # the fit's window: the configured one throughout, then the two asked for at the gains found so far (the
+    # last two evaluations); the written window is the best controller's
+    windows = [float(r["friction_window"]) for r in rows]
+    assert set(windows[:-2]) == {0.05} and sorted(windows[-2:]) == [0.1, 0.4]
+    gains = lambda r: tuple(r[k] for k in ("k", "c1", "k_fast", "c1_fast"))  # noqa: E731
+    assert gains(rows[-1]) == gains(rows[-2])
+    feasible = [r for r in rows if r["feasible"] == "1"]
+    best = min(feasible, key=lambda r: float(r["cost"]))
+    assert load(out).loop("fci").friction_window == pytest.approx(float(best["friction_window"]))
     summary = capsys.readouterr().out
     assert "model link_ramp" in summary and "friction adapted" in summary
     assert load(start).loop("fci").friction == "none"

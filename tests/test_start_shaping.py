@@ -342,6 +342,15 @@ BAD_OPTIONS = [
      "--disturbance-models: each must be one of constant, ramp, link_ramp, got 'parabola'"),
     ("tune_disturbance_models_without_monte_carlo", ["tune", "--loop", "fci", "--disturbance-models", "link_ramp"],
      "--disturbance-models: only with --monte-carlo N (robust tuning)"),
+    ("tune_friction_windows_short", ["tune", "--loop", "fci", "--monte-carlo", "2", "--friction-windows",
+                                     "0.1,0.001"],
+     "--friction-windows: each must lie in [0.002, 10] s (two periods to 10 s), got 0.001"),
+    ("tune_friction_windows_text", ["tune", "--loop", "fci", "--monte-carlo", "2", "--friction-windows", "0.1,x"],
+     "--friction-windows: expected W1,W2 (s), got '0.1,x'"),
+    ("tune_friction_windows_nan", ["tune", "--loop", "fci", "--monte-carlo", "2", "--friction-windows", "nan"],
+     "--friction-windows: expected finite windows W1,W2 (s), got 'nan'"),
+    ("tune_friction_windows_without_monte_carlo", ["tune", "--loop", "fci", "--friction-windows", "0.1"],
+     "--friction-windows: only with --monte-carlo N (robust tuning)"),
 ]
 
 

@@ -86,10 +86,13 @@ other one once, from the best controller so far; the best controller's model
 is written to [loop.NAME] disturbance_model when it differs. With --friction
 adapted (the default when the loop estimates disturbances and the ensemble has
 unknown Coulomb friction) every candidate fits the motors' Coulomb friction
-online (docs/real_loop.md), and the config gets [loop.NAME] friction = "adapted".
+online (docs/real_loop.md), and the config gets [loop.NAME] friction = "adapted";
+the fit's window is then tried at the tuned gains at --friction-windows W1,W2
+(s; default: the configured friction_window times 0.5, 1, 2, 3, 4 and 8), and
+written to [loop.NAME] friction_window when another one is better.
 CSV columns of a robust --log: k, c1, k_fast, c1_fast, fast_law, disturbance_model, bandwidth (Hz),
 process_noise (N m), motor_scale (the motor-side disturbance intensity over the
-link side's), cost (the percentile's steady error, m; empty if infeasible), percentile_error,
+link side's), friction_window (s, the Coulomb-friction fit's; empty when not fitted), cost (the percentile's steady error, m; empty if infeasible), percentile_error,
 median, worst (m), peak_torque (N m, also over the delay cases),
 saturation_time (s), the largest over the plants; delay_worst (m, the largest steady error of the delay cases,
 empty when they did not run); feasible (0/1); reason.
@@ -154,7 +157,7 @@ def cmd_tune(args) -> int:
     if args.torque_bound is not None or args.no_start_shaping:
         raise UsageError("--torque-bound/--no-start-shaping: only with --monte-carlo N (robust tuning)")
     for option in ("uncertainty", "percentile", "scheduler", "bandwidth_bounds", "process_noise_bounds", "seed",
-                   "disturbance_models", "friction"):
+                   "disturbance_models", "friction", "friction_windows"):
         if getattr(args, option) is not None:
             raise UsageError(f"--{option.replace('_', '-')}: only with --monte-carlo N (robust tuning)")
     args.grid = 9 if args.grid is None else args.grid
@@ -195,6 +198,21 @@ ROBUST_K_BOUNDS = "0.5:500"
 
 #: Default --torque-bound of robust tuning, as a share of each joint's [arm] torque_limit (150 N m of 1000).
 TORQUE_BOUND_FRACTION = 0.15
+
+
+def _windows(text: str | None) -> tuple[float, ...] | None:
+    """``--friction-windows W1,W2``: the windows (s), or None."""
+    from fjm_codegen.cli.common import UsageError
+
+    if text is None:
+        return None
+    try:
+        values = tuple(float(v) for v in text.split(",") if v.strip())
+    except ValueError:
+        raise UsageError(f"--friction-windows: expected W1,W2 (s), got {text!r}") from None
+    if not values or not all(math.isfinite(v) for v in values):
+        raise UsageError(f"--friction-windows: expected finite windows W1,W2 (s), got {text!r}")
+    return values
 
 
 def _torque_bound(text: str | None):
@@ -262,7 +280,7 @@ def _robust(args, cfg, task, loop, plant, source) -> int:
             torque_bound=torque_bound, start=start,
             disturbance_models=None if args.disturbance_models is None else tuple(
                 m.strip() for m in args.disturbance_models.split(",") if m.strip()),
-            friction=args.friction)
+            friction=args.friction, friction_windows=_windows(args.friction_windows))
         result = robust_tune(scenario, uncertainty, search)
     except (TuneError, GridError) as exc:
         raise UsageError(str(exc)) from None
@@ -340,6 +358,9 @@ def register(subparsers, common) -> None:
     p.add_argument("--friction", default=None, choices=("adapted", "none"),
                    help="robust: the motor friction of every candidate ([loop.NAME] friction); default: adapted "
                         "when the loop estimates disturbances and the ensemble has unknown Coulomb friction")
+    p.add_argument("--friction-windows", default=None, metavar="W1,W2",
+                   help="robust, with the friction fitted: the fit's windows (s) tried at the tuned gains besides "
+                        "the configured one (default: the configured friction_window times 0.5, 1, 2, 3, 4, 8)")
     p.add_argument("--scheduler", help="robust: Dask scheduler address (tcp://HOST:PORT); default: run locally")
     p.add_argument("--out", default="tuned.toml", help="config to write (default: tuned.toml)")
     p.add_argument("--log", default=None, help="write every evaluation as CSV (columns below)")

@@ -36,6 +36,7 @@ from fjm_codegen.design.robust_options import (  # the options are part of this 
     BANDWIDTH_FACTORS,
     DELAY_ERROR,
     FOLLOWING_DISTURBANCE_MODELS,
+    FRICTION_WINDOW_FACTORS,
     MOTOR_SCALE_FACTORS,
     PROCESS_NOISE_FACTORS,
     ROBUST_HORIZON,
@@ -56,7 +57,7 @@ PENALTY = 1e3
 
 __all__ = [
     "APPROACH_ACCELERATION", "APPROACH_SPEED", "BANDWIDTH_FACTORS", "DELAY_ERROR", "FOLLOWING_DISTURBANCE_MODELS",
-    "MOTOR_SCALE_FACTORS", "PENALTY",
+    "FRICTION_WINDOW_FACTORS", "MOTOR_SCALE_FACTORS", "PENALTY",
     "PROCESS_NOISE_FACTORS", "REFINE_ROUNDS", "ROBUST_HORIZON", "EstimatorSetting", "RobustEvaluation",
     "RobustResult", "RobustSearch", "StartShaping", "TorqueBound", "default_delay_cases", "robust_config_text",
     "robust_tune", "task_pose",
@@ -156,7 +157,7 @@ class RobustResult:
 
     #: Columns of :meth:`to_csv`.
     CSV_COLUMNS = ("k", "c1", "k_fast", "c1_fast", "fast_law", "disturbance_model", "bandwidth", "process_noise",
-                   "motor_scale", "cost", "percentile_error", "median", "worst", "peak_torque", "saturation_time",
+                   "motor_scale", "friction_window", "cost", "percentile_error", "median", "worst", "peak_torque", "saturation_time",
                    "delay_worst", "feasible", "reason")
 
     def to_csv(self, path) -> Path:
@@ -164,7 +165,8 @@ class RobustResult:
         (``[loop.NAME] disturbance_model``); ``bandwidth`` (Hz,
         empty without
         disturbance estimation); ``process_noise`` (N m, the estimator's); ``motor_scale`` (the motor-side
-        disturbance intensity over the link side's); ``cost`` (the percentile's steady error, m; empty if infeasible);
+        disturbance intensity over the link side's); ``friction_window`` (s, the online Coulomb-friction fit's
+        window; empty when the friction is not fitted); ``cost`` (the percentile's steady error, m; empty if infeasible);
         ``percentile_error``, ``median``, ``worst`` (steady errors over the plants, m); ``peak_torque`` (N m,
         also over the delay cases) and ``saturation_time`` (s), the largest over the plants; ``delay_worst`` (m, the largest steady error of
         the delay cases; empty when none ran); ``feasible`` (0/1); ``reason``."""
@@ -176,6 +178,7 @@ class RobustResult:
                 writer.writerow([f"{e.k:.10g}", f"{e.C1:.10g}", f"{e.k_fast:.10g}", f"{e.C1_fast:.10g}", e.fast_law,
                                  e.setting.model, "" if e.bandwidth is None else f"{e.bandwidth:.10g}",
                                  f"{e.process_noise:.10g}", f"{e.motor_scale:.10g}",
+                                 f"{e.setting.friction_window:.10g}" if e.setting.friction == "adapted" else "",
                                  f"{e.cost:.10g}" if e.feasible else "", f"{e.percentile_error:.10g}",
                                  f"{e.median:.10g}", f"{e.worst:.10g}", f"{e.peak_torque:.10g}",
                                  f"{e.saturation_time:.10g}",
@@ -556,6 +559,13 @@ def robust_tune(scenario: Scenario, uncertainty, search: RobustSearch = RobustSe
     if search.friction == "adapted" and not estimated:
         raise TuneError('--friction adapted: the loop estimates no disturbance (disturbance = "none")')
     setting0 = setting0.but(friction=candidate_friction(search.friction, model, uncertainty))
+    w0 = setting0.friction_window
+    windows = sorted({float(f"{w0 * f:.4g}") for f in FRICTION_WINDOW_FACTORS} if search.friction_windows is None
+                     else {float(v) for v in search.friction_windows} | {w0})
+    bad = [v for v in windows if not 2.0 / model.rate <= v <= 10]
+    if bad:
+        raise TuneError(f"--friction-windows: each must lie in [{2.0 / model.rate:g}, 10] s (two periods to "
+                        f"10 s), got {', '.join(f'{v:g}' for v in bad)}")
     settings = [setting0.but(bandwidth=bw, process_noise=pn) for bw in bandwidths for pn in noises]
     sc0 = setting0.motor_scale
     scales = sorted({float(f"{sc0 * f:.4g}") for f in MOTOR_SCALE_FACTORS} if search.motor_scales is None
@@ -656,6 +666,11 @@ def robust_tune(scenario: Scenario, uncertainty, search: RobustSearch = RobustSe
                 if best.motor_scale != before:
                     best = _nelder_mead(prob, best, lo, hi, grid, max_evaluations // 2, by_cost)
                     best = _refine_bandwidth(prob, best, sorted(set(bandwidths) | {best.bandwidth}), by_cost)
+            # 6. with the friction fitted, the fit's window with the tuned gains and estimator
+            if best.setting.friction == "adapted" and len(windows) > 1:
+                others = [best.setting.but(friction_window=w) for w in windows if w != best.setting.friction_window]
+                for other in others:
+                    best = min([best, *prob.evaluate([best.gains()], other)], key=by_cost)
         finally:
             prob.bar.close()
         history += prob.history

@@ -10,6 +10,7 @@ import dataclasses
 import math
 from dataclasses import dataclass
 
+from fjm_codegen.config.schema import FRICTION_WINDOW
 from fjm_codegen.design.tune import TuneError
 
 #: Default horizon (s) of the robust tuner: 10 s runs from rest, the steady error the max over 5-10 s.
@@ -27,6 +28,10 @@ MOTOR_SCALE_FACTORS = (1.0, 10.0, 30.0)
 #: by default, each from the best controller so far (:attr:`RobustSearch.disturbance_models`): the link side's
 #: as ramps, which follows model error and a payload along the path better than random walks do.
 FOLLOWING_DISTURBANCE_MODELS = ("link_ramp",)
+#: Windows of the online Coulomb-friction fit (``[loop.NAME] friction_window``) the robust tuner tries with the
+#: tuned gains when the candidates fit the friction, as multiples of the configured one: a longer window
+#: averages more of the encoders' noise out of the fit, a shorter one learns the friction in fewer turns.
+FRICTION_WINDOW_FACTORS = (0.5, 1.0, 2.0, 3.0, 4.0, 8.0)
 #: Default largest steady error (m) of a delay case (:attr:`RobustSearch.delay_error`).
 DELAY_ERROR = 1e-4
 #: Defaults of the start-up shaping the robust tuner puts into the task and ``[pinv]`` (:class:`StartShaping`).
@@ -125,7 +130,8 @@ class EstimatorSetting:
     """What the robust tuner searches of a loop's estimator besides the gains: the disturbance ``bandwidth``
     (Hz, ``[loop.NAME] disturbance_bandwidth``; None when the loop estimates no disturbance), the
     ``process_noise`` (N m), the motor-side ``motor_scale`` (``motor_disturbance_scale``), the disturbance
-    ``model`` (``disturbance_model``) and the motor ``friction`` (``friction``: "adapted" or "none")."""
+    ``model`` (``disturbance_model``), the motor ``friction`` (``friction``: "adapted" or "none") and the
+    window of its online fit (``friction_window``, s)."""
 
     bandwidth: float | None
     process_noise: float
@@ -134,13 +140,16 @@ class EstimatorSetting:
     model: str = "constant"
     #: ``[loop.NAME] friction``: "adapted" or "none"
     friction: str = "none"
+    #: ``[loop.NAME] friction_window`` (s), used when ``friction`` is "adapted"
+    friction_window: float = FRICTION_WINDOW
 
     @classmethod
     def of(cls, model) -> "EstimatorSetting":
         """The loop model's own."""
         estimated = getattr(model, "disturbance", "none") != "none"
         return cls(float(model.disturbance_bandwidth) if estimated else None, float(model.process_noise),
-                   float(model.motor_disturbance_scale), model.disturbance_model, model.friction)
+                   float(model.motor_disturbance_scale), model.disturbance_model, model.friction,
+                   float(model.friction_window))
 
     def but(self, **changes) -> "EstimatorSetting":
         """This setting with ``changes`` (field names) made."""
@@ -160,6 +169,8 @@ class EstimatorSetting:
             changes["disturbance_model"] = self.model
         if self.friction != model.friction:
             changes["friction"] = self.friction
+        if self.friction_window != model.friction_window:
+            changes["friction_window"] = self.friction_window
         return dataclasses.replace(model, **changes) if changes else model
 
     def loop_keys(self, configured: "EstimatorSetting") -> dict:
@@ -176,6 +187,8 @@ class EstimatorSetting:
             keys["disturbance_model"] = self.model
         if self.friction != configured.friction:
             keys["friction"] = self.friction
+        if self.friction == "adapted" and self.friction_window != configured.friction_window:
+            keys["friction_window"] = float(f"{self.friction_window:.10g}")
         return keys
 
     def describe(self) -> str:
@@ -184,7 +197,11 @@ class EstimatorSetting:
         text += "" if self.bandwidth is None else f" bandwidth {self.bandwidth:.4g} Hz"
         text += f" process noise {self.process_noise:.4g} N m"
         text += "" if self.motor_scale == 1.0 else f" motor side x{self.motor_scale:.4g}"
-        return text + ("" if self.friction == "none" else f" friction {self.friction}")
+        if self.friction == "adapted":
+            text += f" friction adapted (window {self.friction_window:.4g} s)"
+        elif self.friction != "none":
+            text += f" friction {self.friction}"
+        return text
 
 
 @dataclass(frozen=True)
@@ -257,6 +274,9 @@ class RobustSearch:
     friction : {"adapted", "none"}, optional
         The motor friction every candidate runs with (``[loop.NAME] friction``). None: ``"adapted"`` when the
         loop estimates disturbances and the ensemble has unknown Coulomb friction, else the loop's own.
+    friction_windows : tuple of float, optional
+        With the friction fitted, the fit's windows (s, ``[loop.NAME] friction_window``) tried with the tuned
+        gains, besides the configured one. None: the configured window times :data:`FRICTION_WINDOW_FACTORS`.
     """
 
     monte_carlo: int = 20
@@ -284,6 +304,7 @@ class RobustSearch:
     start: StartShaping | None = None
     disturbance_models: tuple[str, ...] | None = None
     friction: str | None = None
+    friction_windows: tuple[float, ...] | None = None
 
     def __post_init__(self):
         if self.torque_bound is not None and not isinstance(self.torque_bound, TorqueBound):
