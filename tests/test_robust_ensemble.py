@@ -2,8 +2,9 @@
 
 Eight plants of the paper preset's ``[uncertainty]`` (every m, c, I, J, K within +/-10 %, unknown motor
 friction, 1e-5 rad of encoder noise), the plant samples 1000..1007 of the robustness page (none of which a
-robust tuner at its default seed saw). Each runs 10 s from rest, as ``simulate --plant-sample SEED`` would:
-the generated controller (gains compiled in) on the loop engine, the plant perturbed by the engine itself.
+robust tuner at its default seed saw). Each runs 10 s from rest: the generated controller (gains compiled in)
+on the loop engine, the plant perturbed by the engine itself (``simulate --plant-sample SEED`` runs the same
+plant with the ensemble's print of the controller, its gains as run-time parameters).
 
 Bounds stated here, from the goals (docs/robustness.md): on every plant the verdict is ``ok``, no controller
 call returns an error status, the steady error (max over 5-10 s) is at most :data:`WORST` and the ensemble's
@@ -93,7 +94,7 @@ def _config(tmp_path, name: str, gains: dict, disturbance: str | None = None):
 
 
 def _ensemble(cfg) -> dict:
-    """Steady errors, verdicts and error-status counts of the plants, each run as ``--plant-sample`` runs it."""
+    """Steady errors, verdicts and error-status counts of the plants, each run with the generated controller."""
     plants = sample_plants(cfg.uncertainty, PLANTS, FIRST)
     out = {"error": [], "verdict": [], "bad": []}
     for theta, seed in zip(plants.theta, plants.seeds):

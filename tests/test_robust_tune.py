@@ -53,8 +53,8 @@ def test_robust_tune_improves_the_percentile_over_its_start(tuned):
 
 
 def test_written_config_generates_and_keeps_its_promise(tuned, tmp_path, capsys):
-    """generate accepts robust.toml and verify passes it; the generated controller (gains compiled in), run by
-    simulate on plant samples 2..4, gives the steady errors whose p95 the tuner printed."""
+    """generate accepts robust.toml and verify passes it; simulate --plant-sample on plant samples 2..4 gives the
+    steady errors whose p95 the tuner printed."""
     out, text = tuned
     cfg = load(out / "robust.toml")
     task, loop = cfg.task("ellipse"), cfg.loop("fci")

@@ -9,7 +9,6 @@ writes are driven through the command line; every bad value exits 2 with one lin
 from __future__ import annotations
 
 import csv
-import dataclasses
 import tomllib
 from pathlib import Path
 

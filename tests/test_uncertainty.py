@@ -229,13 +229,53 @@ def test_plant_sample_reproduces_the_ensemble_member(tmp_path, capsys):
                          "--horizon", "1", "--plant-sample", str(k)]) == 0
         out = capsys.readouterr().out
         got = float(re.search(r"steady max ([0-9.e+-]+) m", out).group(1))
-        # the printed 4 digits; the runs agree to 1e-6 (the generated controller has its gains compiled in)
-        assert got == pytest.approx(steady[k - 4], rel=1e-3)
+        assert got == pytest.approx(steady[k - 4], rel=1e-3)  # the printed 4 digits
     from fjm_codegen.sim.simulate import simulate
 
     tuned = cfg.with_gains("ellipse", Gains(30.0, -15.0), Gains(5.0, -5.0))
-    r = simulate(tuned, "ellipse", loop=cfg.loop("fci"), horizon=1.0, theta=tuple(samples.theta[2]),
-                 encoder_noise=samples.encoder_noise, noise_seed=int(samples.seeds[2]))
+    member = dict(loop=cfg.loop("fci"), horizon=1.0, theta=tuple(samples.theta[2]),
+                  encoder_noise=samples.encoder_noise, noise_seed=int(samples.seeds[2]))
+    # --plant-sample's run: the controller printed with its gains as run-time parameters, as the ensemble runs
+    # it: the same run
+    exact = simulate(tuned, "ellipse", runtime_gains=True, **member)
+    assert exact.metrics["error_steady"] == pytest.approx(steady[2], rel=1e-12)
+    # the generated controller (gains compiled in) rounds differently: close on these 20-bit encoders
+    r = simulate(tuned, "ellipse", **member)
     assert r.metrics["error_steady"] == pytest.approx(steady[2], rel=1e-6)
     other = simulate(tuned, "ellipse", loop=cfg.loop("fci"), horizon=1.0, theta=tuple(samples.theta[2]))
     assert other.metrics["error_steady"] != pytest.approx(steady[2], rel=1e-6)  # the noise is part of it
+
+
+def test_plant_sample_repeats_the_ensemble_member_on_coarse_encoders(tmp_path, capsys):
+    """On the 17-bit mcu loop the print of the gains changes which encoder steps a run sees: simulate
+    --plant-sample runs the controller as the ensemble does (gains as run-time parameters), and gives the
+    ensemble member's steady error to the printed digits; the API's ``runtime_gains`` to 1e-12."""
+    from fjm_codegen.config.write import update_text
+    from fjm_codegen.design.closed_loop import METRICS
+    from fjm_codegen.design.sweep import evaluate_points
+    from fjm_codegen.sim.scenario import Scenario
+    from fjm_codegen.sim.simulate import simulate
+
+    cfg_path = tmp_path / "mcu.toml"  # the robust mcu gains and estimator of docs/robustness.md
+    cfg_path.write_text(update_text(PAPER, {
+        "task.ellipse": {"slow": {"k": 119.9026884, "C1": -562.0928953},
+                         "fast": {"k": 13.17592199, "C1": -6.558066096}, "fast_law": "corrected"},
+        "loop.mcu": {"disturbance_bandwidth": 10.0, "motor_disturbance_scale": 30.0,
+                     "estimator_pose": [0.2587, 2.637]}}))
+    cfg = load(cfg_path)
+    samples = plant.sample_plants(cfg.uncertainty, 1, seed=1000)
+    task = cfg.task("ellipse")
+    gains = [task.slow.k, task.slow.C1, task.fast.k, task.fast.C1]
+    m, div = evaluate_points(Scenario.of(cfg, "ellipse", loop="mcu", horizon=3.0), np.array([gains]),
+                             samples.theta, seeds=samples.seeds, encoder_noise=samples.encoder_noise,
+                             progress=False)
+    assert not div.any()
+    steady = float(m[0, METRICS.index("error_steady")])
+    capsys.readouterr()
+    assert cli.main(["simulate", "--config", str(cfg_path), "--task", "ellipse", "--loop", "mcu",
+                     "--horizon", "3", "--plant-sample", "1000"]) == 0
+    got = float(re.search(r"steady max ([0-9.e+-]+) m", capsys.readouterr().out).group(1))
+    assert got == pytest.approx(steady, rel=1e-3)
+    run = simulate(cfg, "ellipse", loop="mcu", horizon=3.0, theta=tuple(samples.theta[0]),
+                   encoder_noise=samples.encoder_noise, noise_seed=1000, runtime_gains=True)
+    assert run.metrics["error_steady"] == pytest.approx(steady, rel=1e-12)

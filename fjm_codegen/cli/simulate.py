@@ -171,7 +171,8 @@ def register(subparsers, common) -> None:
                    help="with --payload: the controller's p[] payload stays zero (it is not told)")
     p.add_argument("--plant-sample", type=int, default=None, metavar="SEED",
                    help="run plant sample SEED of the config's [uncertainty] (its parameters, unknown friction and "
-                        "encoder noise): member SEED-S of a sweep/tune --monte-carlo ensemble with --seed S")
+                        "encoder noise): member SEED-S of a sweep/tune --monte-carlo ensemble with --seed S, run "
+                        "as the ensemble runs it (the stateful controller with its gains as run-time parameters)")
     from fjm_codegen.cli.sweep import add_uncertainty_option
 
     add_uncertainty_option(p)
@@ -255,7 +256,7 @@ def run(args) -> int:
     if loop is not None and args.rate is None and args.output_dt is None and loop.rate * args.horizon > MAX_ROWS:
         raise UsageError(f"--output-dt: {args.horizon:g} s at {loop.rate:g} Hz gives more than {MAX_ROWS:.0e} rows")
     reference, payload = _signals(args, cfg, task)
-    sample = _plant_sample(args, cfg, loop)
+    sample = _plant_sample(args, cfg, loop, name, controller)
     # IntegrationGaveUp: exit 1, one line
     result = _run(args, cfg, name, controller, rate, loop, plant, dropout, reference, payload, sample)
     if payload is not None:
@@ -331,8 +332,11 @@ def _signals(args, cfg, task):
     return reference, payload
 
 
-def _plant_sample(args, cfg, loop) -> dict:
-    """The scenario fields of ``--plant-sample SEED``: the plant's ``theta``, its encoder noise and noise seed."""
+def _plant_sample(args, cfg, loop, task: str, controller) -> dict:
+    """The scenario fields of ``--plant-sample SEED``: the plant's ``theta``, its encoder noise and noise seed,
+    and for the stateful U-K controller of a task without run-time inputs its gains as run-time parameters (the
+    print the ensembles of ``sweep``/``tune --monte-carlo`` and benchmarks/robustness.py run, so that the run
+    repeats its ensemble member exactly)."""
     import sys
 
     from fjm_codegen.cli.common import PROG, UsageError, uncertainty_of
@@ -357,6 +361,9 @@ def _plant_sample(args, cfg, loop) -> dict:
     fields = dict(theta=tuple(theta.tolist()))
     if loop is not None:
         fields.update(encoder_noise=uncertainty.encoder_noise, noise_seed=args.plant_sample)
+        task_obj = cfg.task(task)
+        if controller == "uk" and not args.stateless and not task_obj.runtime and not task_obj.inputs:
+            fields.update(runtime_gains=True)
     return fields
 
 

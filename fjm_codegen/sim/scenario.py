@@ -100,6 +100,11 @@ class Controller:
     stateless : bool
         Through a loop model: run the stateless controller (rates by backward
         differences, no delay compensation) instead of the stateful one.
+    runtime_gains : bool
+        The stateful U-K controller printed with its gains as run-time parameters, as the batch runs of
+        sweeps, tuning and ensembles run it (:func:`fjm_codegen.design.closed_loop.law_engine`), instead of
+        compiled in as ``generate --loop`` emits it. The two prints round differently, and encoder
+        quantisation can carry that to other encoder steps; with this a run repeats a batch run exactly.
     """
 
     kind: str = "uk"
@@ -107,6 +112,7 @@ class Controller:
     pid_feedback: str = "motor"
     build: Any = None
     stateless: bool = False
+    runtime_gains: bool = False
 
     @classmethod
     def of(cls, controller: Any = "uk", **fields) -> "Controller":

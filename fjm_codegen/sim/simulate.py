@@ -331,11 +331,24 @@ def _task_error_cached(arm, task: Task) -> ca.Function:
 
 
 @functools.lru_cache(maxsize=64)
-def _emit_loop_cached(arm, task: Task, pinv, source: str, loop: LoopModel) -> EmittedController:
+def _emit_loop_cached(arm, task: Task, pinv, source: str, loop: LoopModel,
+                      tunable: bool = False) -> EmittedController:
     from fjm_codegen.law.estimator import design
 
     return emit_controller(build_law(_derive_cached(arm), task, pinv), "double", source,
-                           estimator=design(arm, loop))
+                           estimator=design(arm, loop), tunable=tunable)
+
+
+def _runtime_gains(sc: Scenario, task_obj: Task) -> bool:
+    """Whether the run's stateful controller takes its gains as run-time parameters (``runtime_gains``)."""
+    if not sc.controller.runtime_gains:
+        return False
+    if not sc.stateful:
+        raise ValueError("runtime_gains: the stateful U-K controller through a loop model only")
+    if task_obj.runtime or task_obj.inputs:
+        raise ValueError(f"runtime_gains: task {task_obj.name} takes run-time parameters or inputs; its batch "
+                         f"runs do not go through a loop model")
+    return True
 
 
 @functools.lru_cache(maxsize=64)
@@ -491,7 +504,8 @@ def _engine(sc: Scenario, task_obj: Task) -> tuple[Engine, str]:
         return engine(key, lambda: Engine(plant_arm, err_f, controller=f_pid, limits=limits, label=label,
                                           task=sc.task, payload=bool(loaded))), label
     if c.kind == "uk":
-        emitted = (_emit_loop_cached(cfg.arm, task_obj, cfg.pinv, cfg.source, sc.loop.model) if sc.stateful
+        emitted = (_emit_loop_cached(cfg.arm, task_obj, cfg.pinv, cfg.source, sc.loop.model,
+                                     tunable=_runtime_gains(sc, task_obj)) if sc.stateful
                    else _emit_cached(cfg.arm, task_obj, cfg.pinv, cfg.source))
     else:
         emitted = c.build
@@ -510,7 +524,10 @@ def _run_engine(sc: Scenario, task_obj: Task, eng: Engine, y0: np.ndarray, info:
     """The scenario on the compiled engine: sampled (one C call) or continuous (SciPy on the engine's rhs)."""
     plant, num = sc.plant, sc.numerics
     rate, horizon, theta = sc.sample_rate, sc.horizon, plant.theta
-    p_before, p_after = _runtime_p(eng, task_obj, plant.payload, plant.payload_told)
+    if sc.stateful and _runtime_gains(sc, task_obj):  # the gains as p, as the batch runs pass them
+        p_before = p_after = np.array([task_obj.slow.k, task_obj.slow.C1, task_obj.fast.k, task_obj.fast.C1])
+    else:
+        p_before, p_after = _runtime_p(eng, task_obj, plant.payload, plant.payload_told)
     table = _reference_table(sc.reference, horizon, rate, sc.loop.model, eng)
     if sc.reference is not None:
         info["reference"] = dict(t_start=sc.reference.t_start, t_end=sc.reference.t_end,
