@@ -233,6 +233,9 @@ MCU_VARIANTS = (
     ("no disturbance estimate", {"disturbance": "none"}),
     ("20-bit link encoder", {"link_encoder_bits": 20}),
     ("20-bit link and motor encoders", {"link_encoder_bits": 20, "motor_encoder_bits": 20}),
+    # the same variance as the 17-bit steps, LSB^2 / 12, but white: what the steps' correlation costs
+    ("the 17-bit steps replaced by white noise of their variance (1.38e-5 rad)",
+     {"link_encoder_bits": None, "motor_encoder_bits": None, "noise": 2 * math.pi / 2 ** 17 / math.sqrt(12)}),
 )
 
 
@@ -459,7 +462,10 @@ def page(args, got: Measured, elapsed, csv_name, png_name) -> str:
             "with one change to the loop at a time. The 17-bit link encoder's steps pass through the link-side",
             "disturbance estimate into the torque; a slower estimate filters them but follows the ensemble's model "
             "error",
-            "worse, and without the estimate the ensemble's error is that of a controller without integral action:",
+            "worse, and without the estimate the ensemble's error is that of a controller without integral action.",
+            "The estimator is designed for the steps' variance as white noise; white noise of that variance (the",
+            "last row: exact encoders, the same estimator) costs less than the steps do, because where a link moves",
+            "slowly the encoder stays in one step for many samples and its error does not average out:",
             "",
             "| loop change | nominal plant | ensemble p95 | ensemble worst |",
             "| --- | --- | --- | --- |",
