@@ -111,6 +111,7 @@ class Measured:
     gains: dict = field(default_factory=dict)  # (loop, kind) -> one line: gains, estimator, verify
     starts: list = field(default_factory=list)  # (loop, kind, start_remedies(...))
     split: list = field(default_factory=list)  # (loop, kind, sources(...))
+    generated: list = field(default_factory=list)  # (loop, kind, generated_ensemble(...))
     limits: list = field(default_factory=list)  # nominal_limits(...) of a robust mcu controller
     limits_of: str = ""  # its kind
 
@@ -182,6 +183,19 @@ def ensemble(cfg, loop: str, plants) -> dict[str, np.ndarray]:
     return dict(error_steady=np.where(div, np.inf, col["error_steady"]), peak_torque=col["peak_torque"],
                 peak_torque_after=col["peak_torque_after"], verdict=np.array(verdicts, dtype=object),
                 bad_status=col["bad_status"])
+
+
+def generated_ensemble(cfg, loop: str, plants) -> dict:
+    """The controller ``generate --loop`` writes (gains compiled in) on the plants, one ``simulate`` run each:
+    steady errors, and how many plants are not ``ok`` or saw an error status."""
+    err, notok, bad = [], 0, 0
+    for theta, seed in zip(plants.theta, plants.seeds):
+        run = simulate(cfg, "ellipse", loop=cfg.loop(loop), horizon=HORIZON, theta=tuple(theta.tolist()),
+                       encoder_noise=plants.encoder_noise, noise_seed=int(seed))
+        err.append(run.metrics["error_steady"] if run.verdict != "diverged" else math.inf)
+        notok += run.verdict != "ok"
+        bad += bool(np.any((run.status != 0) & (run.status != COASTING)))
+    return dict(error_steady=np.array(err), notok=notok, bad=bad)
 
 
 def single(cfg, loop: str, **changes) -> dict:
@@ -326,6 +340,9 @@ def main() -> None:
             apart = kind in TAKEN_APART and loop not in {s[0] for s in got.starts}
             if apart:
                 got.starts.append((loop, kind, start_remedies(path, loop, work)))
+            if kind == "robust" or (kind in TAKEN_APART and loop not in {g[0] for g in got.generated}):
+                log(f"{loop} {kind}: the generated controller on {args.plants} plants ...")
+                got.generated.append((loop, kind, generated_ensemble(cfg, loop, plants)))
             if kind.startswith("robust"):
                 log(f"{loop} {kind}: {args.plants} plants per source of error ...")
                 got.split.append((loop, kind, sources(cfg, loop, args.plants)))
@@ -394,7 +411,8 @@ def page(args, got: Measured, elapsed, csv_name, png_name) -> str:
         "here: the ensemble runs on the batch engine with the gains as run-time parameters, and `--plant-sample`",
         "runs that print of the controller. The controller `generate` writes has its gains compiled in; it",
         "rounds differently, and the encoders' quantisation turns that into other encoder steps, so its steady",
-        "error on a plant differs from the figure here by a few percent (`simulate` without `--plant-sample`).",
+        "error on a plant differs from the figure here (`simulate` without `--plant-sample`; the table after the",
+        "next one compares the two over the ensemble).",
         "",
         "Steady error: the largest end-effector error over 5-10 s. Peak torque: the largest commanded |u_i| over",
         "the joints, the plants of the ensemble and the whole run, and the same after the first second.",
@@ -409,6 +427,25 @@ def page(args, got: Measured, elapsed, csv_name, png_name) -> str:
             flags += f"; error status on {status}"
         lines.append(f"| `{loop}` | {LABELS[kind]} | {fmt(p95)} m | {fmt(worst)} m | {peak:.4g} N m "
                      f"({peak_after:.4g} N m) | {fmt(nominal['steady'])} m ({nominal['verdict']}) | {flags} |")
+    if got.generated:
+        lines += [
+            "",
+            "The controllers `generate --loop` writes have their gains compiled in. The same robust controllers so",
+            "printed, run by `simulate` on the same plants (their parameters, friction and noise through the API,",
+            "as `tests/test_robust_ensemble.py` runs them): the print rounds differently from the batch engine's,",
+            "and the encoders' quantisation turns that into other encoder steps (the two runs of a plant agree to",
+            "1e-10 for the first seconds, until one encoder reading falls the other way). A single plant's steady",
+            "error then moves by up to a third either way; the ensemble's p95 and worst by less:",
+            "",
+            "| loop | controller | ensemble p95: batch / generated | ensemble worst: batch / generated | "
+            "not ok or error status (generated) |",
+            "| --- | --- | --- | --- | --- |",
+        ]
+        batch = {(r[0], r[1]): r for r in table}
+        for loop, kind, g in got.generated:
+            b, err = batch[(loop, kind)], g["error_steady"]
+            lines.append(f"| `{loop}` | {LABELS[kind]} | {fmt(b[2])} / {fmt(np.percentile(err, 95))} m | "
+                         f"{fmt(b[3])} / {fmt(np.max(err))} m | {g['notok']} / {g['bad']} |")
     start_only = [f"`{loop}` {LABELS[kind]}" for loop, kind, *_, nominal, _b, _s in table
                   if 0 < nominal["above"] and nominal["above_until"] < 1.0]
     lines += [
