@@ -371,12 +371,15 @@ def figure(data, path: Path, plants: int) -> None:
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    fig, axes = plt.subplots(1, len(LOOPS), figsize=(10, 4), sharey=True)
+    counts = [sum((loop, k) in data for k in CONTROLLERS) for loop in LOOPS]
+    fig, axes = plt.subplots(1, len(LOOPS), figsize=(12, 4.6), sharey=True,
+                             gridspec_kw=dict(width_ratios=[max(c, 1) for c in counts]))
     for ax, loop in zip(axes, LOOPS):
         kinds = [k for k in CONTROLLERS if (loop, k) in data]
         values = [np.clip(data[(loop, k)]["error_steady"], 1e-8, 10.0) for k in kinds]
         ax.boxplot(values, whis=(0, 100))
-        ax.set_xticks(range(1, len(kinds) + 1), [TICKS.get(k, k) for k in kinds])
+        ax.set_xticks(range(1, len(kinds) + 1), [TICKS.get(k, k) for k in kinds], rotation=30, ha="right",
+                      fontsize=9)
         for j, v in enumerate(values):
             ax.plot(np.full(len(v), j + 1) + np.random.default_rng(j).uniform(-0.15, 0.15, len(v)), v, ".",
                     ms=3, alpha=0.5)
