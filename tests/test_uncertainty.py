@@ -279,3 +279,5 @@ def test_plant_sample_repeats_the_ensemble_member_on_coarse_encoders(tmp_path, c
     run = simulate(cfg, "ellipse", loop="mcu", horizon=3.0, theta=tuple(samples.theta[0]),
                    encoder_noise=samples.encoder_noise, noise_seed=1000, runtime_gains=True)
     assert run.metrics["error_steady"] == pytest.approx(steady, rel=1e-12)
+    with pytest.raises(ValueError, match="runtime_gains: the stateful U-K controller"):
+        simulate(cfg, "ellipse", loop="mcu", horizon=0.01, stateless=True, runtime_gains=True)

@@ -457,6 +457,8 @@ def run(sc: Scenario) -> SimulationResult:
 def _check_scenario(sc: Scenario, task_obj: Task) -> None:
     """What a scenario's groups cannot say alone: combinations that this runner does not take."""
     c, backend = sc.controller, sc.numerics.backend
+    if c.runtime_gains:
+        _runtime_gains(sc, task_obj)  # the stateful U-K controller of a task without run-time inputs only
     if backend != "c":
         if sc.reference is not None or sc.plant.payload is not None:
             raise ValueError("a task with run-time inputs and a payload run on the compiled loop (backend='c') only")
