@@ -243,6 +243,11 @@ FRICTION_MODES = ("adapted", "none")
 FRICTION_SPEED = 0.01
 FRICTION_WINDOW = 0.05
 
+
+def friction_window_range(rate: float) -> tuple[float, float]:
+    """The ``friction_window`` values (s) a loop at ``rate`` Hz takes: from two periods to 10 s."""
+    return 2.0 / rate, 10.0
+
 #: ``[loop.NAME] predictor``: how the stateful controller's predictor integrates the plant over a period.
 #: ``"rk4"`` evaluates the whole plant at each of RK4's four stages; ``"frozen"`` evaluates the rigid-body
 #: terms (mass matrix, its factor, Coriolis and gravity) once, at the start of each RK4 step, and the elastic
@@ -638,9 +643,10 @@ def _loop(name: str, table: dict, where: str, n_links: int) -> LoopModel:
         raise ConfigError(f"{where}.friction_speed", f"must be a positive motor rate (rad/s) up to 1e3, got {speed:g}")
     optional["friction_speed"] = speed
     window = _number(table.get("friction_window", FRICTION_WINDOW), f"{where}.friction_window")
-    if not 2.0 / rate <= window <= 10.0:
+    lo, hi = friction_window_range(rate)
+    if not lo <= window <= hi:
         raise ConfigError(f"{where}.friction_window",
-                          f"must be a time constant (s) from two periods ({2.0 / rate:g} s) to 10 s, got {window:g}")
+                          f"must be a time constant (s) from two periods ({lo:g} s) to {hi:g} s, got {window:g}")
     optional["friction_window"] = window
     return LoopModel(name=name, rate=rate, delay=delay, link_encoder_bits=link_bits, motor_encoder_bits=motor_bits,
                      velocity=velocity, noise=noise, seed=seed, max_rate=max_rate, max_coast=max_coast,

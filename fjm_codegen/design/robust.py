@@ -157,8 +157,8 @@ class RobustResult:
 
     #: Columns of :meth:`to_csv`.
     CSV_COLUMNS = ("k", "c1", "k_fast", "c1_fast", "fast_law", "disturbance_model", "bandwidth", "process_noise",
-                   "motor_scale", "friction_window", "cost", "percentile_error", "median", "worst", "peak_torque", "saturation_time",
-                   "delay_worst", "feasible", "reason")
+                   "motor_scale", "friction_window", "cost", "percentile_error", "median", "worst", "peak_torque",
+                   "saturation_time", "delay_worst", "feasible", "reason")
 
     def to_csv(self, path) -> Path:
         """Every evaluation: the gains ``k``, ``c1``, ``k_fast``, ``c1_fast``; ``fast_law``; ``disturbance_model``
@@ -552,7 +552,7 @@ def robust_tune(scenario: Scenario, uncertainty, search: RobustSearch = RobustSe
     noises = sorted({float(f"{v:.4g}") for v in np.exp(np.linspace(math.log(p_lo), math.log(p_hi),
                                                                     max(grid, 2)))} | {pn0})
     setting0 = EstimatorSetting.of(model)
-    from fjm_codegen.config.schema import FRICTION_MODES
+    from fjm_codegen.config.schema import FRICTION_MODES, friction_window_range
 
     if search.friction is not None and search.friction not in FRICTION_MODES:
         raise TuneError(f"--friction: must be one of {', '.join(FRICTION_MODES)}, got {search.friction!r}")
@@ -562,10 +562,11 @@ def robust_tune(scenario: Scenario, uncertainty, search: RobustSearch = RobustSe
     w0 = setting0.friction_window
     windows = sorted({float(f"{w0 * f:.4g}") for f in FRICTION_WINDOW_FACTORS} if search.friction_windows is None
                      else {float(v) for v in search.friction_windows} | {w0})
-    bad = [v for v in windows if not 2.0 / model.rate <= v <= 10]
+    w_lo, w_hi = friction_window_range(model.rate)
+    bad = [v for v in windows if not w_lo <= v <= w_hi]
     if bad:
-        raise TuneError(f"--friction-windows: each must lie in [{2.0 / model.rate:g}, 10] s (two periods to "
-                        f"10 s), got {', '.join(f'{v:g}' for v in bad)}")
+        raise TuneError(f"--friction-windows: each must lie in [{w_lo:g}, {w_hi:g}] s (two periods to "
+                        f"{w_hi:g} s), got {', '.join(f'{v:g}' for v in bad)}")
     settings = [setting0.but(bandwidth=bw, process_noise=pn) for bw in bandwidths for pn in noises]
     sc0 = setting0.motor_scale
     scales = sorted({float(f"{sc0 * f:.4g}") for f in MOTOR_SCALE_FACTORS} if search.motor_scales is None

@@ -339,16 +339,13 @@ def _emit_loop_cached(arm, task: Task, pinv, source: str, loop: LoopModel,
                            estimator=design(arm, loop), tunable=tunable)
 
 
-def _runtime_gains(sc: Scenario, task_obj: Task) -> bool:
-    """Whether the run's stateful controller takes its gains as run-time parameters (``runtime_gains``)."""
-    if not sc.controller.runtime_gains:
-        return False
+def _check_runtime_gains(sc: Scenario, task_obj: Task) -> None:
+    """``runtime_gains`` is for the stateful U-K controller of a task without run-time inputs (the batch runs')."""
     if not sc.stateful:
         raise ValueError("runtime_gains: the stateful U-K controller through a loop model only")
     if task_obj.runtime or task_obj.inputs:
         raise ValueError(f"runtime_gains: task {task_obj.name} takes run-time parameters or inputs; its batch "
                          f"runs do not go through a loop model")
-    return True
 
 
 @functools.lru_cache(maxsize=64)
@@ -458,7 +455,7 @@ def _check_scenario(sc: Scenario, task_obj: Task) -> None:
     """What a scenario's groups cannot say alone: combinations that this runner does not take."""
     c, backend = sc.controller, sc.numerics.backend
     if c.runtime_gains:
-        _runtime_gains(sc, task_obj)  # the stateful U-K controller of a task without run-time inputs only
+        _check_runtime_gains(sc, task_obj)
     if backend != "c":
         if sc.reference is not None or sc.plant.payload is not None:
             raise ValueError("a task with run-time inputs and a payload run on the compiled loop (backend='c') only")
@@ -507,7 +504,7 @@ def _engine(sc: Scenario, task_obj: Task) -> tuple[Engine, str]:
                                           task=sc.task, payload=bool(loaded))), label
     if c.kind == "uk":
         emitted = (_emit_loop_cached(cfg.arm, task_obj, cfg.pinv, cfg.source, sc.loop.model,
-                                     tunable=_runtime_gains(sc, task_obj)) if sc.stateful
+                                     tunable=c.runtime_gains) if sc.stateful
                    else _emit_cached(cfg.arm, task_obj, cfg.pinv, cfg.source))
     else:
         emitted = c.build
@@ -526,7 +523,7 @@ def _run_engine(sc: Scenario, task_obj: Task, eng: Engine, y0: np.ndarray, info:
     """The scenario on the compiled engine: sampled (one C call) or continuous (SciPy on the engine's rhs)."""
     plant, num = sc.plant, sc.numerics
     rate, horizon, theta = sc.sample_rate, sc.horizon, plant.theta
-    if sc.stateful and _runtime_gains(sc, task_obj):  # the gains as p, as the batch runs pass them
+    if sc.controller.runtime_gains:  # the gains as p, as the batch runs pass them (checked by _check_scenario)
         p_before = p_after = np.array([task_obj.slow.k, task_obj.slow.C1, task_obj.fast.k, task_obj.fast.C1])
     else:
         p_before, p_after = _runtime_p(eng, task_obj, plant.payload, plant.payload_told)
