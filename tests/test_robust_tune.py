@@ -17,6 +17,15 @@ from fjm_codegen.cli import main as cli
 from fjm_codegen.config import load
 
 PLANTS, HORIZON, DELAY_ERROR = 3, 3.0, 5e-3
+#: The nominal plant's bound the tuner ranks by (its default, ``--nominal-error``; m).
+NOMINAL_ERROR = 3e-6
+
+
+def _written(rows):
+    """The feasible row the tuner writes: those that keep the nominal plant within NOMINAL_ERROR first, by cost;
+    then by how far above it (``nominal_error / NOMINAL_ERROR - 1``), by cost."""
+    feasible = [r for r in rows if r["feasible"] == "1"]
+    return min(feasible, key=lambda r: (max(0.0, float(r["nominal_error"]) / NOMINAL_ERROR - 1), float(r["cost"])))
 
 
 @pytest.fixture(scope="module")
@@ -44,11 +53,17 @@ def test_robust_tune_improves_the_percentile_over_its_start(tuned):
         (5.0, -20.0, 10.0, -100.0)
     best = min(costs)
     assert best < 0.1 * start, (best, start)
-    # the printed robust line is the best feasible row
+    # the printed robust line is the feasible row the ranking puts first (3 s runs: none reaches the nominal
+    # plant's bound, so the nearest to it), and the summary says none does
+    row = _written(rows)
     got = float(re.search(r"robust: .*steady error p95 ([0-9.e+-]+) m", text).group(1))
-    assert got == pytest.approx(best, rel=1e-2)
+    assert got == pytest.approx(float(row["cost"]), rel=1e-2)
+    assert float(row["nominal_error"]) > NOMINAL_ERROR
+    assert f"note: no controller kept the nominal plant within {NOMINAL_ERROR:g}" in text
+    assert re.search(r"nominal: the robust controller on the nominal plant: steady error ([0-9.e+-]+) m", text)
+    nominal = float(re.search(r"nominal: .*steady error ([0-9.e+-]+) m", text).group(1))
+    assert nominal == pytest.approx(float(row["nominal_error"]), rel=1e-2)
     # the percentile is of the plants' errors: p95 of 3 values lies between the median and the worst
-    row = min((r for r in rows if r["feasible"] == "1"), key=lambda r: float(r["cost"]))
     assert float(row["median"]) <= float(row["cost"]) <= float(row["worst"])
 
 
@@ -58,8 +73,7 @@ def test_written_config_generates_and_keeps_its_promise(tuned, tmp_path, capsys)
     out, text = tuned
     cfg = load(out / "robust.toml")
     task, loop = cfg.task("ellipse"), cfg.loop("fci")
-    row = min((r for r in csv.DictReader((out / "robust.csv").open()) if r["feasible"] == "1"),
-              key=lambda r: float(r["cost"]))
+    row = _written(list(csv.DictReader((out / "robust.csv").open())))
     assert task.slow.k == pytest.approx(float(row["k"]), rel=1e-5)
     assert task.fast.C1 == pytest.approx(float(row["c1_fast"]), rel=1e-5)
     assert loop.disturbance_bandwidth == pytest.approx(float(row["bandwidth"]), rel=1e-5)
@@ -96,7 +110,7 @@ def test_delay_cases_reject_candidates_and_the_written_controller_passes_them(tu
     assert rejected and all(r["delay_worst"] and float(r["delay_worst"]) > DELAY_ERROR or "steady error" not in
                             r["reason"] for r in rejected), rejected
     assert re.search(r"delays: .*true delay of 0, 2, 1-2 \(jitter\) samples \(built for 1\)", text), text
-    row = min(feasible, key=lambda r: float(r["cost"]))
+    row = _written(rows)
     errors = []
     for flags in (["--delay", "0"], ["--delay", "2"], ["--delay", "1", "--delay-jitter"]):
         capsys.readouterr()
@@ -146,7 +160,7 @@ def test_the_disturbance_model_is_searched_and_written(tmp_path, capsys):
                      "--uncertainty", "0.1",
                      "--horizon", "2", "--grid", "2", "--max-evaluations", "2", "--no-delay-cases",
                      "--fast-law", "corrected", "--disturbance-models", "link_ramp", "--friction-windows", "0.1,0.4",
-                     "--out", str(out), "--log", str(tmp_path / "lr.csv"), "--quiet"])
+                     "--deadzones", "0", "--nominal-error", "inf", "--out", str(out), "--log", str(tmp_path / "lr.csv"), "--quiet"])
     assert code == 0
     rows = list(csv.DictReader((tmp_path / "lr.csv").open()))
     assert rows and {r["disturbance_model"] for r in rows} == {"link_ramp"}
@@ -218,10 +232,11 @@ def test_a_later_disturbance_model_starts_from_the_best_controller_so_far():
     switch = kinds.index("link_ramp")
     assert set(kinds[:switch]) == {"constant"} and set(kinds[switch:]) == {"link_ramp"}
     walks = result.history[:switch]
-    best_walk = min(walks, key=lambda e: (e.violation, e.cost))
+    rank = lambda e: (e.violation, e.nominal_excess, e.cost)  # noqa: E731
+    best_walk = min(walks, key=rank)
     start = result.history[switch]
     configured = (cfg.task("ellipse").slow.k, cfg.task("ellipse").slow.C1)
     assert best_walk.gains()[:2] != configured  # the search moved, so the check below can fail
     assert start.gains() == best_walk.gains()
     assert start.setting == best_walk.setting.but(model="link_ramp")
-    assert result.best == min(result.history, key=lambda e: (e.violation, e.cost))
+    assert result.best == min(result.history, key=rank)

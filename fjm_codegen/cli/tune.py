@@ -46,7 +46,7 @@ written to --out is the input config with the task's tuned gains (and with
 that was tuned (with --loop NAME the stateful controller for that loop).
 
 robust tuning (--monte-carlo N, needs --loop NAME): all four gains, the
-loop's disturbance bandwidth (within --bandwidth-bounds, default 0.5x to 8x
+loop's disturbance bandwidth (within --bandwidth-bounds, default 0.25x to 8x
 the configured one, at most a quarter of the rate) and its estimator's process
 noise (within --process-noise-bounds, default 0.1x to 30x the configured one;
 --k-bounds default 0.5:500) for N plants drawn from the config's [uncertainty] table
@@ -61,7 +61,11 @@ true delay one sample shorter, one longer and jittering between the built
 delay and one more (the controller built for the loop's delay), on the
 nominal plant and the first --delay-plants plants (default 1): the verdict
 ok, no error status and a steady error of at most --delay-error (default
-1e-4; --no-delay-cases: not judged). Search: the
+1e-4; --no-delay-cases: not judged). Among the feasible controllers those
+that keep the nominal plant, at the built delay, within --nominal-error
+(default 3e-6, in the task's units; inf: not judged) rank first, the others
+after them by how far above it they are; the summary says when none does.
+Search: the
 configured controller; --grid bandwidths; a --grid x --grid lattice of the fast
 gains; one of the slow gains and its diagonal; Nelder-Mead over all four gains
 (--max-evaluations controllers, default 40); the bandwidths again; all of it
@@ -89,13 +93,19 @@ unknown Coulomb friction) every candidate fits the motors' Coulomb friction
 online (docs/real_loop.md), and the config gets [loop.NAME] friction = "adapted";
 the fit's window is then tried at the tuned gains at --friction-windows W1,W2
 (s; default: the configured friction_window times 0.5, 1, 2, 3, 4 and 8), and
-written to [loop.NAME] friction_window when another one is better.
+written to [loop.NAME] friction_window when another one is better. With
+quantised encoders, last, the residuals' dead zone ([loop.NAME]
+measurement_deadzone, docs/real_loop.md) is tried at --deadzones D1,D2
+(encoder steps; default 0, 0.2 and 0.3), each with every bandwidth of the
+grid, then Nelder-Mead there once more when that moved the estimator.
 CSV columns of a robust --log: k, c1, k_fast, c1_fast, fast_law, disturbance_model, bandwidth (Hz),
 process_noise (N m), motor_scale (the motor-side disturbance intensity over the
-link side's), friction_window (s, the Coulomb-friction fit's; empty when not fitted), cost (the percentile's steady error, m; empty if infeasible), percentile_error,
+link side's), friction_window (s, the Coulomb-friction fit's; empty when not fitted), deadzone (encoder
+steps), cost (the percentile's steady error, m; empty if infeasible), percentile_error,
 median, worst (m), peak_torque (N m, also over the delay cases),
 saturation_time (s), the largest over the plants; delay_worst (m, the largest steady error of the delay cases,
-empty when they did not run); feasible (0/1); reason.
+empty when they did not run); nominal_error (m, the nominal plant's at the built delay; empty when not run);
+feasible (0/1); reason.
 
 CSV columns (--log): k, c1 (slow gains); k_fast, c1_fast (fast gains);
 cost (empty if infeasible); tracking, torque (the two terms, unweighted);
@@ -157,7 +167,7 @@ def cmd_tune(args) -> int:
     if args.torque_bound is not None or args.no_start_shaping:
         raise UsageError("--torque-bound/--no-start-shaping: only with --monte-carlo N (robust tuning)")
     for option in ("uncertainty", "percentile", "scheduler", "bandwidth_bounds", "process_noise_bounds", "seed",
-                   "disturbance_models", "friction", "friction_windows"):
+                   "disturbance_models", "friction", "friction_windows", "deadzones", "nominal_error"):
         if getattr(args, option) is not None:
             raise UsageError(f"--{option.replace('_', '-')}: only with --monte-carlo N (robust tuning)")
     args.grid = 9 if args.grid is None else args.grid
@@ -200,8 +210,9 @@ ROBUST_K_BOUNDS = "0.5:500"
 TORQUE_BOUND_FRACTION = 0.15
 
 
-def _windows(text: str | None) -> tuple[float, ...] | None:
-    """``--friction-windows W1,W2``: the windows (s), or None."""
+def _values(text: str | None, option: str, noun: str, form: str) -> tuple[float, ...] | None:
+    """``--OPTION V1,V2``: the finite numbers, or None; the error names them as ``noun`` (``windows``) in ``form``
+    (``W1,W2 (s)``)."""
     from fjm_codegen.cli.common import UsageError
 
     if text is None:
@@ -209,10 +220,19 @@ def _windows(text: str | None) -> tuple[float, ...] | None:
     try:
         values = tuple(float(v) for v in text.split(",") if v.strip())
     except ValueError:
-        raise UsageError(f"--friction-windows: expected W1,W2 (s), got {text!r}") from None
+        raise UsageError(f"{option}: expected {form}, got {text!r}") from None
     if not values or not all(math.isfinite(v) for v in values):
-        raise UsageError(f"--friction-windows: expected finite windows W1,W2 (s), got {text!r}")
+        raise UsageError(f"{option}: expected finite {noun} {form}, got {text!r}")
     return values
+
+
+def _nominal_error(value: float | None) -> float | None:
+    """``--nominal-error E``: the bound, None for ``inf`` (not judged); default :data:`NOMINAL_ERROR`."""
+    from fjm_codegen.design.robust import NOMINAL_ERROR
+
+    if value is None:
+        return NOMINAL_ERROR
+    return None if value == math.inf else value
 
 
 def _torque_bound(text: str | None):
@@ -280,7 +300,10 @@ def _robust(args, cfg, task, loop, plant, source) -> int:
             torque_bound=torque_bound, start=start,
             disturbance_models=None if args.disturbance_models is None else tuple(
                 m.strip() for m in args.disturbance_models.split(",") if m.strip()),
-            friction=args.friction, friction_windows=_windows(args.friction_windows))
+            friction=args.friction,
+            friction_windows=_values(args.friction_windows, "--friction-windows", "windows", "W1,W2 (s)"),
+            deadzones=_values(args.deadzones, "--deadzones", "dead zones", "D1,D2 (encoder steps)"),
+            nominal_error=_nominal_error(args.nominal_error))
         result = robust_tune(scenario, uncertainty, search)
     except (TuneError, GridError) as exc:
         raise UsageError(str(exc)) from None
@@ -335,7 +358,7 @@ def register(subparsers, common) -> None:
                    help="robust: percentile of the steady error over the plants that is minimised (default: 95)")
     p.add_argument("--seed", type=int, default=None, help="robust: first plant-sample number (default: 0)")
     p.add_argument("--bandwidth-bounds", default=None,
-                   help="robust: range of the disturbance bandwidth in Hz, LO:HI (default: 0.5x to 8x the loop's)")
+                   help="robust: range of the disturbance bandwidth in Hz, LO:HI (default: 0.25x to 8x the loop's)")
     p.add_argument("--process-noise-bounds", default=None,
                    help="robust: range of the estimator's process noise in N m, LO:HI (default: 0.1x to 30x the "
                         "loop's process_noise)")
@@ -361,6 +384,12 @@ def register(subparsers, common) -> None:
     p.add_argument("--friction-windows", default=None, metavar="W1,W2",
                    help="robust, with the friction fitted: the fit's windows (s) tried at the tuned gains besides "
                         "the configured one (default: the configured friction_window times 0.5, 1, 2, 3, 4, 8)")
+    p.add_argument("--deadzones", default=None, metavar="D1,D2",
+                   help="robust, with quantised encoders: the residuals' dead zones (encoder steps, [0, 0.5)) tried "
+                        "at the tuned gains with every bandwidth besides the configured one (default: 0, 0.2, 0.3)")
+    p.add_argument("--nominal-error", type=float, default=None, metavar="E",
+                   help="robust: bound on the nominal plant's steady error at the built delay, in the task's units: "
+                        "a candidate above it ranks after every one within it (default: 3e-6; inf: not judged)")
     p.add_argument("--scheduler", help="robust: Dask scheduler address (tcp://HOST:PORT); default: run locally")
     p.add_argument("--out", default="tuned.toml", help="config to write (default: tuned.toml)")
     p.add_argument("--log", default=None, help="write every evaluation as CSV (columns below)")

@@ -401,6 +401,7 @@ def _estimator_context(est, law: LawBuild, real: str, mcu: bool) -> dict:
         delay=loop.delay, period=lit(est.period), measured=list(est.measured),
         gain=[[lit(v) for v in row] for row in est.gain], max_jump=[lit(v) for v in est.max_jump],
         jump_floor=[lit(v) for v in est.jump_floor], max_coast=est.max_coast, since_max=SINCE_MAX,
+        deadzone=[lit(v) for v in est.deadzone], deadzone_steps=f"{loop.measurement_deadzone:g}",
         max_rate=float(est.max_jump[0]) * loop.rate, floor_link=float(est.jump_floor[0]),
         floor_motor=float(est.jump_floor[est.n]),
         substeps=est.substeps,

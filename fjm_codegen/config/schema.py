@@ -244,6 +244,12 @@ FRICTION_SPEED = 0.01
 FRICTION_WINDOW = 0.05
 
 
+#: ``[loop.NAME] measurement_deadzone`` takes values (encoder steps) in ``[0, MEASUREMENT_DEADZONE_MAX)``: the true
+#: angle of a rounded reading lies within half a step of it, so a larger dead zone would discard residuals the
+#: reading does tell.
+MEASUREMENT_DEADZONE_MAX = 0.5
+
+
 def friction_window_range(rate: float) -> tuple[float, float]:
     """The ``friction_window`` values (s) a loop at ``rate`` Hz takes: from two periods to 10 s."""
     return 2.0 / rate, 10.0
@@ -333,6 +339,12 @@ class LoopModel:
     friction_window : float
         High-pass time constant (s) of the online fit: the estimate and ``sigma`` are compared over about
         this long around each turn of a motor.
+    measurement_deadzone : float
+        For the stateful controller: a dead zone on each encoder's residual, in steps of that encoder
+        (0, the default, to :data:`MEASUREMENT_DEADZONE_MAX`, exclusive). A residual within it corrects
+        nothing, a larger one corrects by what lies beyond it: the reading of a rounding encoder tells the
+        angle to within half a step, and the estimate then stops chasing the steps while a joint moves slowly.
+        Channels without quantisation (exact encoders, measured rates) have none.
     """
 
     name: str
@@ -357,6 +369,7 @@ class LoopModel:
     friction: str = "none"
     friction_speed: float = FRICTION_SPEED
     friction_window: float = FRICTION_WINDOW
+    measurement_deadzone: float = 0.0
 
     def lsb(self, side: str) -> float:
         """Encoder quantum (rad) of ``side`` (``"link"`` or ``"motor"``); 0 when exact."""
@@ -385,8 +398,9 @@ class LoopModel:
 
     def describe_disturbance(self) -> str:
         """One line on the stateful controller's disturbance estimation."""
+        zone = f", encoder dead zone {self.measurement_deadzone:g} steps" if self.measurement_deadzone else ""
         if self.disturbance == "none":
-            return "disturbance estimation off"
+            return "disturbance estimation off" + zone
         text = f"disturbance estimated, bandwidth {self.disturbance_bandwidth:g} Hz"
         if self.disturbance_model != "constant":
             text += {"ramp": ", as ramps", "link_ramp": ", the link side's as ramps"}[self.disturbance_model]
@@ -394,6 +408,7 @@ class LoopModel:
             text += f", motor side x{self.motor_disturbance_scale:g}"
         if self.friction == "adapted":
             text += f", Coulomb friction adapted ({self.friction_speed:g} rad/s, {self.friction_window:g} s)"
+        text += zone
         return text if self.process_noise == PROCESS_NOISE else f"{text}, process noise {self.process_noise:g} N m"
 
 
@@ -559,7 +574,7 @@ def _loop(name: str, table: dict, where: str, n_links: int) -> LoopModel:
                         "torque_resolution", "torque_rate_limit", "seed", "max_rate", "max_coast", "disturbance",
                         "disturbance_bandwidth", "predictor", "disturbance_model", "estimator_pose",
                         "process_noise", "motor_disturbance_scale", "friction", "friction_speed",
-                        "friction_window"}, where)
+                        "friction_window", "measurement_deadzone"}, where)
     if "rate" not in table:
         raise ConfigError(f"{where}.rate", "missing (control rate in Hz)")
     rate = _number(table["rate"], f"{where}.rate")
@@ -648,6 +663,15 @@ def _loop(name: str, table: dict, where: str, n_links: int) -> LoopModel:
         raise ConfigError(f"{where}.friction_window",
                           f"must be a time constant (s) from two periods ({lo:g} s) to {hi:g} s, got {window:g}")
     optional["friction_window"] = window
+    deadzone = _number(table.get("measurement_deadzone", 0.0), f"{where}.measurement_deadzone")
+    if not 0 <= deadzone < MEASUREMENT_DEADZONE_MAX:
+        raise ConfigError(f"{where}.measurement_deadzone",
+                          f"must lie in [0, {MEASUREMENT_DEADZONE_MAX:g}) encoder steps, got {deadzone:g}")
+    if deadzone and link_bits is None and motor_bits is None:
+        raise ConfigError(f"{where}.measurement_deadzone",
+                          "needs a quantised encoder (link_encoder_bits or motor_encoder_bits): it is in encoder "
+                          f"steps, got {deadzone:g} with exact angles")
+    optional["measurement_deadzone"] = deadzone
     return LoopModel(name=name, rate=rate, delay=delay, link_encoder_bits=link_bits, motor_encoder_bits=motor_bits,
                      velocity=velocity, noise=noise, seed=seed, max_rate=max_rate, max_coast=max_coast,
                      disturbance=disturbance, disturbance_bandwidth=bandwidth, predictor=predictor,

@@ -34,10 +34,12 @@ from fjm_codegen.design.robust_options import (  # the options are part of this 
     APPROACH_ACCELERATION,
     APPROACH_SPEED,
     BANDWIDTH_FACTORS,
+    DEADZONES,
     DELAY_ERROR,
     FOLLOWING_DISTURBANCE_MODELS,
     FRICTION_WINDOW_FACTORS,
     MOTOR_SCALE_FACTORS,
+    NOMINAL_ERROR,
     PROCESS_NOISE_FACTORS,
     ROBUST_HORIZON,
     EstimatorSetting,
@@ -54,10 +56,14 @@ from fjm_codegen.sim.verdict import classify, reachability, task_scale
 #: Nelder-Mead's cost of a controller that only the delay cases' error bound rejects: this plus how far
 #: beyond the bound it is (feasible costs, steady errors, lie far below it).
 PENALTY = 1e3
+#: Nelder-Mead's cost of a feasible controller above the nominal plant's bound: this plus how far above (in
+#: bounds, capped below ``PENALTY``): more than any controller within the bound, less than any infeasible one.
+NOMINAL_RANK = 1.0
 
 __all__ = [
-    "APPROACH_ACCELERATION", "APPROACH_SPEED", "BANDWIDTH_FACTORS", "DELAY_ERROR", "FOLLOWING_DISTURBANCE_MODELS",
-    "FRICTION_WINDOW_FACTORS", "MOTOR_SCALE_FACTORS", "PENALTY",
+    "APPROACH_ACCELERATION", "APPROACH_SPEED", "BANDWIDTH_FACTORS", "DEADZONES", "DELAY_ERROR",
+    "FOLLOWING_DISTURBANCE_MODELS", "FRICTION_WINDOW_FACTORS", "MOTOR_SCALE_FACTORS", "NOMINAL_ERROR", "NOMINAL_RANK",
+    "PENALTY",
     "PROCESS_NOISE_FACTORS", "REFINE_ROUNDS", "ROBUST_HORIZON", "EstimatorSetting", "RobustEvaluation",
     "RobustResult", "RobustSearch", "StartShaping", "TorqueBound", "default_delay_cases", "robust_config_text",
     "robust_tune", "task_pose",
@@ -95,6 +101,10 @@ class RobustEvaluation:
     #: how far from feasible: 0 when feasible; the delay cases' largest steady error over the bound when that
     #: alone rejects it (> 1; the search moves down it towards feasible controllers); inf otherwise
     violation: float = 0.0
+    #: the nominal plant's steady error at the built delay (:attr:`RobustSearch.nominal_error`); nan when not run
+    nominal_error: float = math.nan
+    #: how far above the nominal plant's bound, in bounds (``nominal_error / bound - 1``); 0 within it or unjudged
+    nominal_excess: float = 0.0
 
     def gains(self) -> tuple[float, float, float, float]:
         return self.k, self.C1, self.k_fast, self.C1_fast
@@ -145,6 +155,13 @@ class RobustResult:
     #: and whether the tuner chose it from the task's path (:func:`task_pose`)
     estimator_pose: tuple[float, ...] | None = None
     pose_chosen: bool = False
+    #: the bound on the nominal plant's steady error that ranked the candidates (None: not judged)
+    nominal_bound: float | None = None
+
+    @property
+    def nominal_met(self) -> bool | None:
+        """Whether the best controller keeps the nominal plant within :attr:`nominal_bound` (None: not judged)."""
+        return None if self.nominal_bound is None else self.best.nominal_excess == 0
 
     def edges(self) -> list[str]:
         """Notes on tuned values that lie on an edge of their range (within 1 %): the best may lie beyond."""
@@ -157,8 +174,8 @@ class RobustResult:
 
     #: Columns of :meth:`to_csv`.
     CSV_COLUMNS = ("k", "c1", "k_fast", "c1_fast", "fast_law", "disturbance_model", "bandwidth", "process_noise",
-                   "motor_scale", "friction_window", "cost", "percentile_error", "median", "worst", "peak_torque",
-                   "saturation_time", "delay_worst", "feasible", "reason")
+                   "motor_scale", "friction_window", "deadzone", "cost", "percentile_error", "median", "worst",
+                   "peak_torque", "saturation_time", "delay_worst", "nominal_error", "feasible", "reason")
 
     def to_csv(self, path) -> Path:
         """Every evaluation: the gains ``k``, ``c1``, ``k_fast``, ``c1_fast``; ``fast_law``; ``disturbance_model``
@@ -166,10 +183,11 @@ class RobustResult:
         empty without
         disturbance estimation); ``process_noise`` (N m, the estimator's); ``motor_scale`` (the motor-side
         disturbance intensity over the link side's); ``friction_window`` (s, the online Coulomb-friction fit's
-        window; empty when the friction is not fitted); ``cost`` (the percentile's steady error, m; empty if infeasible);
+        window; empty when the friction is not fitted); ``deadzone`` (encoder steps, the residuals' dead zone); ``cost`` (the percentile's steady error, m; empty if infeasible);
         ``percentile_error``, ``median``, ``worst`` (steady errors over the plants, m); ``peak_torque`` (N m,
         also over the delay cases) and ``saturation_time`` (s), the largest over the plants; ``delay_worst`` (m, the largest steady error of
-        the delay cases; empty when none ran); ``feasible`` (0/1); ``reason``."""
+        the delay cases; empty when none ran); ``nominal_error`` (m, the nominal plant's steady error at the built
+        delay; empty when not run); ``feasible`` (0/1); ``reason``."""
         path = Path(path)
         with path.open("w", newline="") as fh:
             writer = csv.writer(fh)
@@ -179,10 +197,12 @@ class RobustResult:
                                  e.setting.model, "" if e.bandwidth is None else f"{e.bandwidth:.10g}",
                                  f"{e.process_noise:.10g}", f"{e.motor_scale:.10g}",
                                  f"{e.setting.friction_window:.10g}" if e.setting.friction == "adapted" else "",
+                                 f"{e.setting.deadzone:.10g}",
                                  f"{e.cost:.10g}" if e.feasible else "", f"{e.percentile_error:.10g}",
                                  f"{e.median:.10g}", f"{e.worst:.10g}", f"{e.peak_torque:.10g}",
                                  f"{e.saturation_time:.10g}",
-                                 "" if math.isnan(e.delay_worst) else f"{e.delay_worst:.10g}", int(e.feasible),
+                                 "" if math.isnan(e.delay_worst) else f"{e.delay_worst:.10g}",
+                                 "" if math.isnan(e.nominal_error) else f"{e.nominal_error:.10g}", int(e.feasible),
                                  e.reason])
         return path
 
@@ -213,6 +233,9 @@ class RobustResult:
               if self.torque_bound is not None else []),
             *([f"{'estimator':>10}: gain designed at the link angles {list(self.estimator_pose)} rad"
                + (" (chosen from the task's path)" if self.pose_chosen else "")] if self.estimator_pose else []),
+            *([f"note: no controller kept the nominal plant within {self.nominal_bound:g} (the nominal-plant "
+               f"bound, --nominal-error): the best one has {self.best.nominal_error:.3g}"]
+              if self.nominal_met is False else []),
             *(f"note: {note}: the best may lie beyond it" for note in self.edges()),
         ])
 
@@ -235,6 +258,7 @@ class _RobustProblem:
         self._peak_metric = None if self.torque_bound is None else self.torque_bound.metric
         self.delay_cases = tuple(delay_cases)
         self.delay_plants, self.delay_error = search.delay_plants, search.delay_error
+        self.nominal_bound = search.nominal_error
         self.law = scenario.config.task(scenario.task).fast_law
         self.max_sat, self.workers, self.scheduler = search.max_saturation, search.workers, search.scheduler
         self.history: list[RobustEvaluation] = []
@@ -309,7 +333,36 @@ class _RobustProblem:
                                         float(np.median(finite)), float(np.max(finite)), peak, sat, not reason,
                                         reason, self.law, violation=violation, peak_share=share))
         out = self._delays(spec, points, out)
+        out = self._nominal(spec, points, out)
         self.history += out
+        return out
+
+    def _nominal(self, spec: Scenario, points: np.ndarray, out: list[RobustEvaluation]) -> list[RobustEvaluation]:
+        """The controllers still feasible on the nominal plant at the built delay (the loop's own noise), judged
+        against :attr:`RobustSearch.nominal_error`: the error and how far above the bound it is; a run that is
+        not ``ok`` there rejects the controller."""
+        from fjm_codegen.design.sweep import evaluate_points
+        from fjm_codegen.model.plant import nominal_theta
+
+        alive = [i for i, e in enumerate(out) if e.feasible]
+        if self.nominal_bound is None or not alive:
+            return out
+        n = self.base.config.arm.n
+        metrics, diverged = evaluate_points(spec, points[alive], np.tile(nominal_theta(n)[None, :], (len(alive), 1)),
+                                            workers=self.workers, scheduler=self.scheduler, progress=False)
+        self.bar.update(len(alive))
+        out = list(out)
+        for j, i in enumerate(alive):
+            row = metrics[j]
+            err = math.inf if diverged[j] else float(row[_I["error_steady"]])
+            verdict = "diverged" if diverged[j] else classify(dict(zip(METRICS, row)), self.base.horizon, *self._judge)
+            if verdict != "ok" or row[_I["bad_status"]] > 0:
+                why = verdict if verdict != "ok" else "error status"
+                out[i] = dataclasses.replace(out[i], nominal_error=err, feasible=False, cost=math.inf,
+                                             reason=f"nominal plant: {why}", violation=math.inf)
+                continue
+            excess = max(0.0, err / self.nominal_bound - 1.0)
+            out[i] = dataclasses.replace(out[i], nominal_error=err, nominal_excess=excess)
         return out
 
     def _delays(self, spec: Scenario, points: np.ndarray, out: list[RobustEvaluation]) -> list[RobustEvaluation]:
@@ -425,8 +478,11 @@ def _nelder_mead(prob: _RobustProblem, best: RobustEvaluation, lo, hi, grid: int
             cache[key] = prob.evaluate([gains_of(z)], setting)[0]
         e = cache[key]
         # a controller rejected by the delay cases' error bound alone costs more than any feasible one and less
-        # the nearer it comes to the bound: the simplex can walk into the feasible set
-        return e.cost if e.feasible else PENALTY + e.violation if math.isfinite(e.violation) else 1e300
+        # the nearer it comes to the bound: the simplex can walk into the feasible set; one above the nominal
+        # plant's bound costs more than any within it, the less the nearer it comes
+        if e.feasible:
+            return e.cost if not e.nominal_excess else NOMINAL_RANK + min(e.nominal_excess, PENALTY / 2)
+        return PENALTY + e.violation if math.isfinite(e.violation) else 1e300
 
     z0 = np.clip([math.log(best.k), math.log(-best.C1), math.log(best.k_fast), math.log(-best.C1_fast)], lo, hi)
     step = (hi - lo) / (grid - 1) / 2
@@ -511,6 +567,8 @@ def robust_tune(scenario: Scenario, uncertainty, search: RobustSearch = RobustSe
         raise TuneError(f"--delay-plants: must be >= 0, got {search.delay_plants}")
     if search.delay_error is not None and not search.delay_error > 0:
         raise TuneError(f"--delay-error: must be > 0, got {search.delay_error:g}")
+    if search.nominal_error is not None and not search.nominal_error > 0:
+        raise TuneError(f"--nominal-error: must be > 0 (inf: not judged), got {search.nominal_error:g}")
     delay_cases = default_delay_cases(model.delay) if search.delay_cases is None else tuple(search.delay_cases)
     from fjm_codegen.sim.loop import MAX_PLANT_DELAY
 
@@ -567,6 +625,16 @@ def robust_tune(scenario: Scenario, uncertainty, search: RobustSearch = RobustSe
     if bad:
         raise TuneError(f"--friction-windows: each must lie in [{w_lo:g}, {w_hi:g}] s (two periods to "
                         f"{w_hi:g} s), got {', '.join(f'{v:g}' for v in bad)}")
+    from fjm_codegen.config.schema import MEASUREMENT_DEADZONE_MAX
+
+    quantised = model.link_encoder_bits is not None or model.motor_encoder_bits is not None
+    z0 = setting0.deadzone
+    zones = sorted(({float(v) for v in (DEADZONES if search.deadzones is None else search.deadzones)} | {z0})
+                   if quantised else {z0})
+    bad = [v for v in zones if not 0 <= v < MEASUREMENT_DEADZONE_MAX]
+    if bad:
+        raise TuneError(f"--deadzones: each must lie in [0, {MEASUREMENT_DEADZONE_MAX:g}) encoder steps, got "
+                        f"{', '.join(f'{v:g}' for v in bad)}")
     settings = [setting0.but(bandwidth=bw, process_noise=pn) for bw in bandwidths for pn in noises]
     sc0 = setting0.motor_scale
     scales = sorted({float(f"{sc0 * f:.4g}") for f in MOTOR_SCALE_FACTORS} if search.motor_scales is None
@@ -602,8 +670,9 @@ def robust_tune(scenario: Scenario, uncertainty, search: RobustSearch = RobustSe
             raise TuneError(f"--disturbance-models: each must be one of {', '.join(DISTURBANCE_MODELS)}, got {m!r}")
     if not estimated and models != [model.disturbance_model]:
         raise TuneError("--disturbance-models: the loop estimates no disturbance (disturbance = \"none\")")
-    # feasible controllers by cost; before any is found, the ones nearest to the delay cases' bound
-    by_cost = lambda e: (e.violation, e.cost)  # noqa: E731
+    # feasible controllers within the nominal plant's bound by cost, then the feasible ones nearest to that bound;
+    # before any is feasible, the ones nearest to the delay cases' bound
+    by_cost = lambda e: (e.violation, e.nominal_excess, e.cost)  # noqa: E731
     g = task_obj.slow
     outcomes, history, first = [], [], None
     # the first model: every estimator pose and fast law from the configured gains; each later model once,
@@ -672,6 +741,20 @@ def robust_tune(scenario: Scenario, uncertainty, search: RobustSearch = RobustSe
                 others = [best.setting.but(friction_window=w) for w in windows if w != best.setting.friction_window]
                 for other in others:
                     best = min([best, *prob.evaluate([best.gains()], other)], key=by_cost)
+            # 7. with quantised encoders, the residuals' dead zones with the tuned gains, each with every bandwidth
+            # of the grid; when that moves the estimator, Nelder-Mead once more there (half the budget) and the
+            # bandwidth refined
+            if len(zones) > 1:
+                before = best.setting
+                for zone in zones:
+                    for bw in (bandwidths if estimated else [before.bandwidth]):
+                        other = before.but(deadzone=zone, bandwidth=bw)
+                        if other != before:
+                            best = min([best, *prob.evaluate([best.gains()], other)], key=by_cost)
+                if best.setting != before:
+                    best = _nelder_mead(prob, best, lo, hi, grid, max_evaluations // 2, by_cost)
+                    if estimated:
+                        best = _refine_bandwidth(prob, best, sorted(set(bandwidths) | {best.bandwidth}), by_cost)
         finally:
             prob.bar.close()
         history += prob.history
@@ -696,7 +779,7 @@ def robust_tune(scenario: Scenario, uncertainty, search: RobustSearch = RobustSe
                                 Bound("process noise", "--process-noise-bounds", p_lo, p_hi)),
                         delay_cases=delay_cases, delay_plants=ran, delay_built=model.delay,
                         estimator_pose=pose, pose_chosen=chosen, start=search.start,
-                        torque_bound=search.torque_bound)
+                        torque_bound=search.torque_bound, nominal_bound=search.nominal_error)
 
 
 def robust_config_text(source: str | Path, result: RobustResult) -> str:

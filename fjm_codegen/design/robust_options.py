@@ -16,7 +16,7 @@ from fjm_codegen.design.tune import TuneError
 #: Default horizon (s) of the robust tuner: 10 s runs from rest, the steady error the max over 5-10 s.
 ROBUST_HORIZON = 10.0
 #: Default range of the disturbance bandwidth, as factors of the loop's configured one (``grid`` log-spaced values).
-BANDWIDTH_FACTORS = (0.5, 8.0)
+BANDWIDTH_FACTORS = (0.25, 8.0)
 #: Default range of the estimator's process noise (``[loop.NAME] process_noise``) the robust tuner searches:
 #: the loop's configured value times these. Above 1 the state estimate follows the encoders faster and keeps
 #: up with a torque that reaches the arm a sample off; below 1 it filters more of their noise.
@@ -34,6 +34,15 @@ FOLLOWING_DISTURBANCE_MODELS = ("link_ramp",)
 FRICTION_WINDOW_FACTORS = (0.5, 1.0, 2.0, 3.0, 4.0, 8.0)
 #: Default largest steady error (m) of a delay case (:attr:`RobustSearch.delay_error`).
 DELAY_ERROR = 1e-4
+#: Default bound (m) on the steady error of the nominal plant, at the delay the controller is built for
+#: (:attr:`RobustSearch.nominal_error`): the ensemble's percentile is the cost, and this keeps what the model
+#: itself gets from being traded away for it.
+NOMINAL_ERROR = 3e-6
+#: Dead zones of the encoders' residuals (``[loop.NAME] measurement_deadzone``, encoder steps) the robust tuner
+#: tries with the tuned gains when the loop's encoders are quantised, each with every bandwidth of the grid: a
+#: dead zone keeps the estimate from chasing the encoder's steps, which lets a faster disturbance estimate pass
+#: less of them into the torque.
+DEADZONES = (0.0, 0.2, 0.3)
 #: Defaults of the start-up shaping the robust tuner puts into the task and ``[pinv]`` (:class:`StartShaping`).
 APPROACH_SPEED = 1.0
 APPROACH_ACCELERATION = 10.0
@@ -130,8 +139,9 @@ class EstimatorSetting:
     """What the robust tuner searches of a loop's estimator besides the gains: the disturbance ``bandwidth``
     (Hz, ``[loop.NAME] disturbance_bandwidth``; None when the loop estimates no disturbance), the
     ``process_noise`` (N m), the motor-side ``motor_scale`` (``motor_disturbance_scale``), the disturbance
-    ``model`` (``disturbance_model``), the motor ``friction`` (``friction``: "adapted" or "none") and the
-    window of its online fit (``friction_window``, s)."""
+    ``model`` (``disturbance_model``), the motor ``friction`` (``friction``: "adapted" or "none"), the
+    window of its online fit (``friction_window``, s) and the encoders' ``deadzone``
+    (``measurement_deadzone``, encoder steps)."""
 
     bandwidth: float | None
     process_noise: float
@@ -142,6 +152,8 @@ class EstimatorSetting:
     friction: str = "none"
     #: ``[loop.NAME] friction_window`` (s), used when ``friction`` is "adapted"
     friction_window: float = FRICTION_WINDOW
+    #: ``[loop.NAME] measurement_deadzone`` (encoder steps)
+    deadzone: float = 0.0
 
     @classmethod
     def of(cls, model) -> "EstimatorSetting":
@@ -149,7 +161,7 @@ class EstimatorSetting:
         estimated = getattr(model, "disturbance", "none") != "none"
         return cls(float(model.disturbance_bandwidth) if estimated else None, float(model.process_noise),
                    float(model.motor_disturbance_scale), model.disturbance_model, model.friction,
-                   float(model.friction_window))
+                   float(model.friction_window), float(model.measurement_deadzone))
 
     def but(self, **changes) -> "EstimatorSetting":
         """This setting with ``changes`` (field names) made."""
@@ -171,6 +183,8 @@ class EstimatorSetting:
             changes["friction"] = self.friction
         if self.friction_window != model.friction_window:
             changes["friction_window"] = self.friction_window
+        if self.deadzone != model.measurement_deadzone:
+            changes["measurement_deadzone"] = self.deadzone
         return dataclasses.replace(model, **changes) if changes else model
 
     def loop_keys(self, configured: "EstimatorSetting") -> dict:
@@ -189,6 +203,8 @@ class EstimatorSetting:
             keys["friction"] = self.friction
         if self.friction == "adapted" and self.friction_window != configured.friction_window:
             keys["friction_window"] = float(f"{self.friction_window:.10g}")
+        if self.deadzone != configured.deadzone:
+            keys["measurement_deadzone"] = float(f"{self.deadzone:.10g}")
         return keys
 
     def describe(self) -> str:
@@ -201,6 +217,8 @@ class EstimatorSetting:
             text += f" friction adapted (window {self.friction_window:.4g} s)"
         elif self.friction != "none":
             text += f" friction {self.friction}"
+        if self.deadzone:
+            text += f" encoder dead zone {self.deadzone:.4g} steps"
         return text
 
 
@@ -277,6 +295,14 @@ class RobustSearch:
     friction_windows : tuple of float, optional
         With the friction fitted, the fit's windows (s, ``[loop.NAME] friction_window``) tried with the tuned
         gains, besides the configured one. None: the configured window times :data:`FRICTION_WINDOW_FACTORS`.
+    nominal_error : float, optional
+        Bound (task units) on the nominal plant's steady error at the built delay. A candidate above it ranks
+        after every one within it (among those, by how far above), so the search moves towards it; the result
+        says when no candidate met it. None: the nominal plant does not rank candidates.
+    deadzones : tuple of float, optional
+        The encoders' residual dead zones (``[loop.NAME] measurement_deadzone``, encoder steps) tried with the
+        tuned gains, each with every bandwidth of the grid, when the loop has a quantised encoder; besides the
+        configured one. None: :data:`DEADZONES`. ``()``: the configured one alone.
     """
 
     monte_carlo: int = 20
@@ -305,6 +331,8 @@ class RobustSearch:
     disturbance_models: tuple[str, ...] | None = None
     friction: str | None = None
     friction_windows: tuple[float, ...] | None = None
+    nominal_error: float | None = NOMINAL_ERROR
+    deadzones: tuple[float, ...] | None = None
 
     def __post_init__(self):
         if self.torque_bound is not None and not isinstance(self.torque_bound, TorqueBound):

@@ -9,7 +9,9 @@ and its torque acts ``delay`` samples later. At the sample ``t_k`` it
 2. corrects the prediction with the measurement:
    ``x_k = x_k^- + L (y_k - C x_k^-)``, ``C`` selecting the measured
    quantities (a measurement that is not finite, or that jumps further than
-   the arm can move, is not used: the estimate coasts on ``x_k^-``);
+   the arm can move, is not used: the estimate coasts on ``x_k^-``); with
+   ``[loop.NAME] measurement_deadzone`` each encoder's residual first loses a
+   dead zone of that many of its steps (:attr:`Estimator.deadzone`);
 3. predicts ahead to when its torque will act, through the torques already
    committed for the next ``delay`` periods:
    ``z = Phi(... Phi(x_k, a_k) ..., a_{k+delay-1})``;
@@ -162,6 +164,10 @@ class Estimator:
     #: time (s) the estimate takes to follow a step of a link-side and of a motor-side disturbance to within 1/e
     #: (:func:`disturbance_time_constant` per side); nan without disturbance states
     side_time_constants: tuple[float, float] = (math.nan, math.nan)
+    #: per measured quantity, the dead zone of its residual (rad; ``[loop.NAME] measurement_deadzone`` times the
+    #: encoder's step, 0 on exact channels): ``x = x_prior + L dz(y - C x_prior)``, ``dz(r) = sign(r) max(|r| - w, 0)``;
+    #: empty: none
+    deadzone: tuple[float, ...] = ()
 
     @property
     def ny(self) -> int:
@@ -385,13 +391,16 @@ def _design(arm: Arm, loop: LoopModel, torque_noise: float, max_rate: float | No
                      + [max(4 * loop.lsb("motor"), 6 * loop.noise, 1e-9)] * n
                      + [max(4 * loop.lsb("link") * loop.rate, 1e-6)] * (len(measured) - 2 * n))
     jump = np.array([max_rate * T] * (2 * n) + [max_rate] * (len(measured) - 2 * n))
+    zone = loop.measurement_deadzone
+    deadzone = (tuple([zone * loop.lsb("link")] * n + [zone * loop.lsb("motor")] * n + [0.0] * (len(measured) - 2 * n))
+                if zone else ())
     for array in (L, poles, floor, jump):
         array.setflags(write=False)
     return Estimator(loop=loop, n=n, substeps=substeps, gain=L, measured=measured, max_jump=jump,
                      jump_floor=floor, max_coast=max(1, round(max_coast * loop.rate)), torque_noise=torque_noise,
                      poles=poles, disturbance=disturbance, disturbance_noise=q_d, disturbance_rate=rate,
                      rate_sides=rate_sides, motor_noise=motor_walk,
-                     side_time_constants=sides)
+                     side_time_constants=sides, deadzone=deadzone)
 
 
 def _dare_doubling(a: np.ndarray, b: np.ndarray, q: np.ndarray, r: np.ndarray, steps: int = 200) -> np.ndarray:

@@ -172,7 +172,10 @@ def reference_steps(config: Config, task: str, real: str, loop: str, x0, t, y, o
             x[meas] = yk
             y_last, since = yk.copy(), 0
         elif use:
-            x = xp + est.gain @ (yk - xp[meas])
+            res = yk - xp[meas]
+            if est.deadzone:  # [loop] measurement_deadzone: what lies beyond the dead zone corrects
+                res = np.sign(res) * np.maximum(np.abs(res) - np.asarray(est.deadzone), 0.0)
+            x = xp + est.gain @ res
             y_last, since = yk.copy(), 0
         else:
             x = xp
