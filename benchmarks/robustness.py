@@ -29,7 +29,10 @@ the whole run (the start from rest) and after the first second.
 
     python3 benchmarks/robustness.py [--plants 100] [--tune-plants 20] [--work DIR] [--out docs/robustness.md]
 
-``--work DIR`` keeps the tuned configs there and reuses them on the next run.
+``--work DIR`` (default: :data:`CONFIGS`, committed: the tuned configs this page was made from) keeps the
+tuned configs and reuses them: a controller whose config is there is evaluated as it is, one whose config is
+missing is tuned first and written there (with a ``.seconds`` file of the tuning's wall time). An empty
+``--work`` tunes every controller again (some hours on two cores).
 """
 
 from __future__ import annotations
@@ -59,6 +62,9 @@ from fjm_codegen.sim.simulate import simulate
 from fjm_codegen.sim.verdict import classify_rows, task_scale
 
 ROOT = Path(__file__).resolve().parents[1]
+#: The tuned configs of the page (``--work``'s default): ``KIND_LOOP.toml``, and ``KIND_LOOP.seconds`` the wall time
+#: of the tuning run that wrote it.
+CONFIGS = ROOT / "benchmarks" / "robustness_configs"
 LOOPS = ("fci", "mcu")
 CONTROLLERS = ("paper", "nominal", "robust_no_delay", "robust", "robust_no_friction", "robust_constant",
                "robust_link_ramp")
@@ -248,6 +254,7 @@ MCU_VARIANTS = (
     ("20-bit link encoder", {"link_encoder_bits": 20}),
     ("20-bit link and motor encoders", {"link_encoder_bits": 20, "motor_encoder_bits": 20}),
     # the same variance as the 17-bit steps, LSB^2 / 12, but white: what the steps' correlation costs
+    ("no encoder dead zone", {"measurement_deadzone": 0.0}),
     ("the 17-bit steps replaced by white noise of their variance (1.38e-5 rad)",
      {"link_encoder_bits": None, "motor_encoder_bits": None, "noise": 2 * math.pi / 2 ** 17 / math.sqrt(12)}),
 )
@@ -293,7 +300,9 @@ def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--plants", type=int, default=100, help="plants of the evaluation ensemble (default: 100)")
     parser.add_argument("--tune-plants", type=int, default=20, help="plants the robust tuner uses (default: 20)")
-    parser.add_argument("--work", default=None, help="directory that keeps (and reuses) the tuned configs")
+    parser.add_argument("--work", default=str(CONFIGS),
+                        help="directory that keeps (and reuses) the tuned configs (default: benchmarks/robustness_configs, "
+                             "the page's own)")
     parser.add_argument("--out", default="docs/robustness.md", help="page to write (default: docs/robustness.md)")
     parser.add_argument("--no-tune", action="store_true",
                         help="leave out a controller whose config is not in --work instead of tuning it")
@@ -301,7 +310,7 @@ def main() -> None:
     global NO_TUNE
     NO_TUNE = args.no_tune
     start = time.perf_counter()
-    work = Path(args.work) if args.work else Path(tempfile.mkdtemp(prefix="robustness-"))
+    work = Path(args.work)
     work.mkdir(parents=True, exist_ok=True)
     out = ROOT / args.out if not Path(args.out).is_absolute() else Path(args.out)
     base = config.load()
@@ -555,9 +564,10 @@ def page(args, got: Measured, elapsed, csv_name, png_name) -> str:
         "1 s), `verdict` (ok, saturated, lost, diverged; [verdicts.md](verdicts.md)), `bad_status` (controller",
         "calls that returned an error status).",
         "",
-        f"Regenerate: `python3 benchmarks/robustness.py --plants {args.plants}`: the tuning runs, then the",
-        f"evaluation ({elapsed / 60:.0f} min of wall time for this page on two cores shared with other work, "
-        f"{'the tuned configs it found in `--work` reused' if reused else 'the tuning runs included'}).",
+        f"Regenerate: `python3 benchmarks/robustness.py --plants {args.plants}`: the evaluation of the tuned configs",
+        "in `benchmarks/robustness_configs/` (each tuned by the command of its row; `--work EMPTY_DIR` tunes them",
+        f"all again first). This page took {elapsed / 60:.0f} min of wall time on two cores shared with other work"
+        f"{', the tuned configs reused' if reused else ', the tuning runs included'}.",
         "",
     ]
     return "\n".join(lines)
