@@ -227,7 +227,7 @@ def test_the_robust_tuner_tries_the_zones_at_every_bandwidth_and_ranks_by_the_no
     tuned gains run with the 0.3-step zone at every bandwidth of the grid; every feasible candidate carries its
     nominal-plant error, and that of the best equals the result's own nominal run (another path through the
     loop engine); the best is the first by (violation, excess over the nominal bound, cost), and with no
-    candidate within the default bound (2 s runs are still settling) the summary says so. The written config
+    candidate within the bound of 3e-6 m (2 s runs are still settling) the summary says so. The written config
     carries the best zone."""
     from fjm_codegen.design.robust import (BANDWIDTH_FACTORS, NOMINAL_ERROR, RobustSearch, robust_config_text,
                                            robust_tune)
@@ -236,7 +236,8 @@ def test_the_robust_tuner_tries_the_zones_at_every_bandwidth_and_ranks_by_the_no
     cfg = load()
     search = RobustSearch(monte_carlo=1, grid=2, max_evaluations=2, search_fast_law=False, choose_pose=False,
                           delay_cases=(), disturbance_models=("constant",), deadzones=(0.0, 0.3),
-                          friction_windows=(0.1,), start=StartShaping.of(cfg.task("ellipse"), cfg.pinv))
+                          friction_windows=(0.1,), nominal_error=NOMINAL_ERROR,
+                          start=StartShaping.of(cfg.task("ellipse"), cfg.pinv))
     result = robust_tune(Scenario.of(cfg, "ellipse", loop="fci", horizon=2.0), cfg.uncertainty, search)
     history = result.history
     zoned = [e for e in history if e.setting.deadzone == 0.3]

@@ -17,15 +17,11 @@ from fjm_codegen.cli import main as cli
 from fjm_codegen.config import load
 
 PLANTS, HORIZON, DELAY_ERROR = 3, 3.0, 5e-3
-#: The nominal plant's bound the tuner ranks by (its default, ``--nominal-error``; m).
-NOMINAL_ERROR = 3e-6
 
 
 def _written(rows):
-    """The feasible row the tuner writes: those that keep the nominal plant within NOMINAL_ERROR first, by cost;
-    then by how far above it (``nominal_error / NOMINAL_ERROR - 1``), by cost."""
-    feasible = [r for r in rows if r["feasible"] == "1"]
-    return min(feasible, key=lambda r: (max(0.0, float(r["nominal_error"]) / NOMINAL_ERROR - 1), float(r["cost"])))
+    """The feasible row the tuner writes: the cheapest (no --nominal-error: the nominal plant does not rank)."""
+    return min((r for r in rows if r["feasible"] == "1"), key=lambda r: float(r["cost"]))
 
 
 @pytest.fixture(scope="module")
@@ -53,16 +49,11 @@ def test_robust_tune_improves_the_percentile_over_its_start(tuned):
         (5.0, -20.0, 10.0, -100.0)
     best = min(costs)
     assert best < 0.1 * start, (best, start)
-    # the printed robust line is the feasible row the ranking puts first (3 s runs: none reaches the nominal
-    # plant's bound, so the nearest to it), and the summary says none does
+    # the printed robust line is the best feasible row; without --nominal-error no candidate ran the nominal plant
     row = _written(rows)
     got = float(re.search(r"robust: .*steady error p95 ([0-9.e+-]+) m", text).group(1))
     assert got == pytest.approx(float(row["cost"]), rel=1e-2)
-    assert float(row["nominal_error"]) > NOMINAL_ERROR
-    assert f"note: no controller kept the nominal plant within {NOMINAL_ERROR:g}" in text
-    assert re.search(r"nominal: the robust controller on the nominal plant: steady error ([0-9.e+-]+) m", text)
-    nominal = float(re.search(r"nominal: .*steady error ([0-9.e+-]+) m", text).group(1))
-    assert nominal == pytest.approx(float(row["nominal_error"]), rel=1e-2)
+    assert all(r["nominal_error"] == "" for r in rows) and "no controller kept the nominal plant" not in text
     # the percentile is of the plants' errors: p95 of 3 values lies between the median and the worst
     assert float(row["median"]) <= float(row["cost"]) <= float(row["worst"])
 
@@ -160,7 +151,7 @@ def test_the_disturbance_model_is_searched_and_written(tmp_path, capsys):
                      "--uncertainty", "0.1",
                      "--horizon", "2", "--grid", "2", "--max-evaluations", "2", "--no-delay-cases",
                      "--fast-law", "corrected", "--disturbance-models", "link_ramp", "--friction-windows", "0.1,0.4",
-                     "--deadzones", "0", "--nominal-error", "inf", "--out", str(out), "--log", str(tmp_path / "lr.csv"), "--quiet"])
+                     "--deadzones", "0", "--out", str(out), "--log", str(tmp_path / "lr.csv"), "--quiet"])
     assert code == 0
     rows = list(csv.DictReader((tmp_path / "lr.csv").open()))
     assert rows and {r["disturbance_model"] for r in rows} == {"link_ramp"}

@@ -63,8 +63,8 @@ nominal plant and the first --delay-plants plants (default 1): the verdict
 ok, no error status and a steady error of at most --delay-error (default
 1e-4; --no-delay-cases: not judged). Among the feasible controllers those
 that keep the nominal plant, at the built delay, within --nominal-error
-(default 3e-6, in the task's units; inf: not judged) rank first, the others
-after them by how far above it they are; the summary says when none does.
+(in the task's units; default: not judged) rank first, the others after
+them by how far above it they are; the summary says when none does.
 Search: the
 configured controller; --grid bandwidths; a --grid x --grid lattice of the fast
 gains; one of the slow gains and its diagonal; Nelder-Mead over all four gains
@@ -227,12 +227,8 @@ def _values(text: str | None, option: str, noun: str, form: str) -> tuple[float,
 
 
 def _nominal_error(value: float | None) -> float | None:
-    """``--nominal-error E``: the bound, None for ``inf`` (not judged); default :data:`NOMINAL_ERROR`."""
-    from fjm_codegen.design.robust import NOMINAL_ERROR
-
-    if value is None:
-        return NOMINAL_ERROR
-    return None if value == math.inf else value
+    """``--nominal-error E``: the bound; None when not given or ``inf`` (not judged)."""
+    return None if value is None or value == math.inf else value
 
 
 def _torque_bound(text: str | None):
@@ -389,7 +385,7 @@ def register(subparsers, common) -> None:
                         "at the tuned gains with every bandwidth besides the configured one (default: 0, 0.2, 0.3)")
     p.add_argument("--nominal-error", type=float, default=None, metavar="E",
                    help="robust: bound on the nominal plant's steady error at the built delay, in the task's units: "
-                        "a candidate above it ranks after every one within it (default: 3e-6; inf: not judged)")
+                        "a candidate above it ranks after every one within it (default: not judged)")
     p.add_argument("--scheduler", help="robust: Dask scheduler address (tcp://HOST:PORT); default: run locally")
     p.add_argument("--out", default="tuned.toml", help="config to write (default: tuned.toml)")
     p.add_argument("--log", default=None, help="write every evaluation as CSV (columns below)")

@@ -34,9 +34,8 @@ FOLLOWING_DISTURBANCE_MODELS = ("link_ramp",)
 FRICTION_WINDOW_FACTORS = (0.5, 1.0, 2.0, 3.0, 4.0, 8.0)
 #: Default largest steady error (m) of a delay case (:attr:`RobustSearch.delay_error`).
 DELAY_ERROR = 1e-4
-#: Default bound (m) on the steady error of the nominal plant, at the delay the controller is built for
-#: (:attr:`RobustSearch.nominal_error`): the ensemble's percentile is the cost, and this keeps what the model
-#: itself gets from being traded away for it.
+#: A bound (m) on the steady error of the nominal plant at the built delay for ``tune --nominal-error``
+#: (:attr:`RobustSearch.nominal_error`; off by default): the nominal-plant goal of docs/robustness.md.
 NOMINAL_ERROR = 3e-6
 #: Dead zones of the encoders' residuals (``[loop.NAME] measurement_deadzone``, encoder steps) the robust tuner
 #: tries with the tuned gains when the loop's encoders are quantised, each with every bandwidth of the grid: a
@@ -298,7 +297,8 @@ class RobustSearch:
     nominal_error : float, optional
         Bound (task units) on the nominal plant's steady error at the built delay. A candidate above it ranks
         after every one within it (among those, by how far above), so the search moves towards it; the result
-        says when no candidate met it. None: the nominal plant does not rank candidates.
+        says when no candidate met it. None (the default): the nominal plant does not rank candidates. The ranking
+        is strict: in ``mcu`` with 3e-6 m it gave up the ensemble for the bound (docs/sweep.md).
     deadzones : tuple of float, optional
         The encoders' residual dead zones (``[loop.NAME] measurement_deadzone``, encoder steps) tried with the
         tuned gains, each with every bandwidth of the grid, when the loop has a quantised encoder; besides the
@@ -331,7 +331,7 @@ class RobustSearch:
     disturbance_models: tuple[str, ...] | None = None
     friction: str | None = None
     friction_windows: tuple[float, ...] | None = None
-    nominal_error: float | None = NOMINAL_ERROR
+    nominal_error: float | None = None
     deadzones: tuple[float, ...] | None = None
 
     def __post_init__(self):
