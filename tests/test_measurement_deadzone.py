@@ -221,23 +221,19 @@ def test_every_case_is_listed_in_bad_input_md():
     assert f"{len(BAD_CONFIG)} config cases and {len(BAD_OPTIONS)} option cases" in section
 
 
-def test_the_robust_tuner_tries_the_zones_at_every_bandwidth_and_ranks_by_the_nominal_plant(tmp_path):
+def test_the_robust_tuner_tries_the_zones_at_every_bandwidth(tmp_path):
     """A tiny robust search (one plant, 2 s runs, a 2-point lattice, two Nelder-Mead steps, one fast law and
     model, no pose search or delay cases) with ``deadzones=(0, 0.3)``: after the friction fit's windows, the
-    tuned gains run with the 0.3-step zone at every bandwidth of the grid; every feasible candidate carries its
-    nominal-plant error, and that of the best equals the result's own nominal run (another path through the
-    loop engine); the best is the first by (violation, excess over the nominal bound, cost), and with no
-    candidate within the bound of 3e-6 m (2 s runs are still settling) the summary says so. The written config
-    carries the best zone."""
-    from fjm_codegen.design.robust import (BANDWIDTH_FACTORS, NOMINAL_ERROR, RobustSearch, robust_config_text,
-                                           robust_tune)
+    tuned gains run with the 0.3-step zone at every bandwidth of the grid; without ``nominal_error`` no
+    candidate runs the nominal plant and the best is the cheapest feasible one. The written config carries the
+    best zone."""
+    from fjm_codegen.design.robust import BANDWIDTH_FACTORS, RobustSearch, robust_config_text, robust_tune
     from fjm_codegen.sim.scenario import Scenario
 
     cfg = load()
     search = RobustSearch(monte_carlo=1, grid=2, max_evaluations=2, search_fast_law=False, choose_pose=False,
                           delay_cases=(), disturbance_models=("constant",), deadzones=(0.0, 0.3),
-                          friction_windows=(0.1,), nominal_error=NOMINAL_ERROR,
-                          start=StartShaping.of(cfg.task("ellipse"), cfg.pinv))
+                          friction_windows=(0.1,), start=StartShaping.of(cfg.task("ellipse"), cfg.pinv))
     result = robust_tune(Scenario.of(cfg, "ellipse", loop="fci", horizon=2.0), cfg.uncertainty, search)
     history = result.history
     zoned = [e for e in history if e.setting.deadzone == 0.3]
@@ -246,13 +242,9 @@ def test_the_robust_tuner_tries_the_zones_at_every_bandwidth_and_ranks_by_the_no
     # the grid of a 2-point lattice: the configured 10 Hz and the ends of BANDWIDTH_FACTORS (a quarter to 8 times)
     bw0 = cfg.loop("fci").disturbance_bandwidth
     assert {e.bandwidth for e in zoned} >= {bw0 * BANDWIDTH_FACTORS[0], bw0, bw0 * BANDWIDTH_FACTORS[1]}
-    feasible = [e for e in history if e.feasible]
-    assert feasible and all(math.isfinite(e.nominal_error) for e in feasible)
-    for e in feasible:
-        assert e.nominal_excess == pytest.approx(max(0.0, e.nominal_error / NOMINAL_ERROR - 1), rel=1e-12)
-    assert result.best == min(history, key=lambda e: (e.violation, e.nominal_excess, e.cost))
-    assert result.best.nominal_error == pytest.approx(result.nominal["error_steady"], rel=1e-9)
-    assert result.nominal_met is False and "no controller kept the nominal plant within 3e-06" in result.summary()
+    assert all(math.isnan(e.nominal_error) and e.nominal_excess == 0 for e in history)
+    assert result.best == min((e for e in history if e.feasible), key=lambda e: e.cost)
+    assert result.nominal_met is None and "nominal plant within" not in result.summary()
     written = tmp_path / "robust.toml"
     written.write_text(robust_config_text(preset_path("paper"), result), encoding="utf-8")
     assert load(written).loop("fci").measurement_deadzone == result.best.setting.deadzone

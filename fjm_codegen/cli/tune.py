@@ -61,10 +61,14 @@ true delay one sample shorter, one longer and jittering between the built
 delay and one more (the controller built for the loop's delay), on the
 nominal plant and the first --delay-plants plants (default 1): the verdict
 ok, no error status and a steady error of at most --delay-error (default
-1e-4; --no-delay-cases: not judged). Among the feasible controllers those
-that keep the nominal plant, at the built delay, within --nominal-error
-(in the task's units; default: not judged) rank first, the others after
-them by how far above it they are; the summary says when none does.
+1e-4; --no-delay-cases: not judged). With --nominal-error E (in the task's
+units; default: not judged) a last stage judges the nominal plant at the
+built delay (the median of 5 runs, 4 of them with 1e-7 rad more noise on
+the angles): when the cheapest controller found is above E, it searches
+from there (lower bandwidths with each dead zone, the motor-side scales
+and process noises, then the gains) for the cheapest one within E and
+keeps it; when none is, it keeps the cheapest and the summary gives the
+closest.
 Search: the
 configured controller; --grid bandwidths; a --grid x --grid lattice of the fast
 gains; one of the slow gains and its diagonal; Nelder-Mead over all four gains
@@ -384,8 +388,9 @@ def register(subparsers, common) -> None:
                    help="robust, with quantised encoders: the residuals' dead zones (encoder steps, [0, 0.5)) tried "
                         "at the tuned gains with every bandwidth besides the configured one (default: 0, 0.2, 0.3)")
     p.add_argument("--nominal-error", type=float, default=None, metavar="E",
-                   help="robust: bound on the nominal plant's steady error at the built delay, in the task's units: "
-                        "a candidate above it ranks after every one within it (default: not judged)")
+                   help="robust: bound on the nominal plant's steady error at the built delay (the median of 5 "
+                        "runs), in the task's units: a last stage searches from the cheapest controller for the "
+                        "cheapest one within it (default: not judged)")
     p.add_argument("--scheduler", help="robust: Dask scheduler address (tcp://HOST:PORT); default: run locally")
     p.add_argument("--out", default="tuned.toml", help="config to write (default: tuned.toml)")
     p.add_argument("--log", default=None, help="write every evaluation as CSV (columns below)")

@@ -39,7 +39,10 @@ from fjm_codegen.design.robust_options import (  # the options are part of this 
     FOLLOWING_DISTURBANCE_MODELS,
     FRICTION_WINDOW_FACTORS,
     MOTOR_SCALE_FACTORS,
+    NOMINAL_DITHER,
+    NOMINAL_DRAWS,
     NOMINAL_ERROR,
+    NOMINAL_SEED,
     PROCESS_NOISE_FACTORS,
     ROBUST_HORIZON,
     EstimatorSetting,
@@ -62,8 +65,9 @@ NOMINAL_RANK = 1.0
 
 __all__ = [
     "APPROACH_ACCELERATION", "APPROACH_SPEED", "BANDWIDTH_FACTORS", "DEADZONES", "DELAY_ERROR",
-    "FOLLOWING_DISTURBANCE_MODELS", "FRICTION_WINDOW_FACTORS", "MOTOR_SCALE_FACTORS", "NOMINAL_ERROR", "NOMINAL_RANK",
-    "PENALTY",
+    "FOLLOWING_DISTURBANCE_MODELS", "FRICTION_WINDOW_FACTORS", "MOTOR_SCALE_FACTORS", "NOMINAL_DITHER", "NOMINAL_DRAWS",
+    "NOMINAL_ERROR", "NOMINAL_RANK", "NOMINAL_SEED",
+    "NOMINAL_LADDER", "PENALTY",
     "PROCESS_NOISE_FACTORS", "REFINE_ROUNDS", "ROBUST_HORIZON", "EstimatorSetting", "RobustEvaluation",
     "RobustResult", "RobustSearch", "StartShaping", "TorqueBound", "default_delay_cases", "robust_config_text",
     "robust_tune", "task_pose",
@@ -155,8 +159,11 @@ class RobustResult:
     #: and whether the tuner chose it from the task's path (:func:`task_pose`)
     estimator_pose: tuple[float, ...] | None = None
     pose_chosen: bool = False
-    #: the bound on the nominal plant's steady error that ranked the candidates (None: not judged)
+    #: the bound on the nominal plant's steady error (the median of NOMINAL_DRAWS runs) of the last stage (None:
+    #: not judged), the cheapest controller that stage started from, and the closest to the bound it found
     nominal_bound: float | None = None
+    cheapest: RobustEvaluation | None = None
+    nominal_closest: RobustEvaluation | None = None
 
     @property
     def nominal_met(self) -> bool | None:
@@ -233,11 +240,26 @@ class RobustResult:
               if self.torque_bound is not None else []),
             *([f"{'estimator':>10}: gain designed at the link angles {list(self.estimator_pose)} rad"
                + (" (chosen from the task's path)" if self.pose_chosen else "")] if self.estimator_pose else []),
-            *([f"note: no controller kept the nominal plant within {self.nominal_bound:g} (the nominal-plant "
-               f"bound, --nominal-error): the best one has {self.best.nominal_error:.3g}"]
-              if self.nominal_met is False else []),
+            *([self.nominal_text()] if self.nominal_bound is not None else []),
             *(f"note: {note}: the best may lie beyond it" for note in self.edges()),
         ])
+
+    def nominal_text(self) -> str:
+        """What the last stage (``--nominal-error``) found, one line."""
+        p, bound, e = f"p{self.percentile:g}", self.nominal_bound, self.best
+        runs = f"the median of {NOMINAL_DRAWS} runs"
+        if not self.nominal_met:
+            c = self.nominal_closest or e
+            return (f"note: no controller kept the nominal plant within {bound:g} ({runs}, --nominal-error): the "
+                    f"closest found from the cheapest one, k={c.k:.4g} C1={c.C1:.4g} fast k={c.k_fast:.4g} "
+                    f"C1={c.C1_fast:.4g}{c.setting.describe()}, has {c.nominal_error:.3g} there at a {p} of "
+                    f"{c.percentile_error:.3g}; the cheapest one ({e.nominal_error:.3g}) is kept")
+        c = self.cheapest
+        if c is None or c.gains() == e.gains() and c.setting == e.setting:
+            return f"{'nominal':>10}: {runs} of the nominal plant {e.nominal_error:.3g}, within {bound:g}"
+        return (f"{'nominal':>10}: {runs} of the nominal plant {e.nominal_error:.3g}, within {bound:g}; the "
+                f"cheapest controller found (k={c.k:.4g} C1={c.C1:.4g} fast k={c.k_fast:.4g} C1={c.C1_fast:.4g}"
+                f"{c.setting.describe()}, {p} {c.percentile_error:.3g}) was above it")
 
     def delay_text(self) -> str:
         """The delay cases of the robust controller, one line."""
@@ -250,15 +272,16 @@ class RobustResult:
 class _RobustProblem:
     """Evaluates controllers over the ensemble; one compiled loop per disturbance bandwidth and process noise."""
 
-    def __init__(self, scenario: Scenario, plants, search: RobustSearch, delay_cases=()):
+    def __init__(self, scenario: Scenario, plants, search: RobustSearch, delay_cases=(), nominal_bound=None):
         """``search`` gives the cost's percentile and bounds and where the runs go; ``delay_cases`` are its
-        delay cases resolved for the loop (:func:`default_delay_cases`)."""
+        delay cases resolved for the loop (:func:`default_delay_cases`); ``nominal_bound``, when given, is judged
+        on the nominal plant (the last stage's problem, :func:`_nominal_stage`)."""
         self.base, self.plants, self.q = scenario, plants, search.percentile
         self.torque_bound = search.torque_bound
         self._peak_metric = None if self.torque_bound is None else self.torque_bound.metric
         self.delay_cases = tuple(delay_cases)
         self.delay_plants, self.delay_error = search.delay_plants, search.delay_error
-        self.nominal_bound = search.nominal_error
+        self.nominal_bound = nominal_bound
         self.law = scenario.config.task(scenario.task).fast_law
         self.max_sat, self.workers, self.scheduler = search.max_saturation, search.workers, search.scheduler
         self.history: list[RobustEvaluation] = []
@@ -338,26 +361,37 @@ class _RobustProblem:
         return out
 
     def _nominal(self, spec: Scenario, points: np.ndarray, out: list[RobustEvaluation]) -> list[RobustEvaluation]:
-        """The controllers still feasible on the nominal plant at the built delay (the loop's own noise), judged
-        against :attr:`RobustSearch.nominal_error`: the error and how far above the bound it is; a run that is
-        not ``ok`` there rejects the controller."""
+        """The controllers still feasible on the nominal plant at the built delay, judged against
+        :attr:`nominal_bound`: the median steady error of :data:`NOMINAL_DRAWS` runs (the loop's own measurement,
+        then :data:`NOMINAL_DITHER` more) and how far above the bound it is; a run that is not ``ok`` rejects the
+        controller."""
         from fjm_codegen.design.sweep import evaluate_points
         from fjm_codegen.model.plant import nominal_theta
 
         alive = [i for i, e in enumerate(out) if e.feasible]
         if self.nominal_bound is None or not alive:
             return out
-        n = self.base.config.arm.n
-        metrics, diverged = evaluate_points(spec, points[alive], np.tile(nominal_theta(n)[None, :], (len(alive), 1)),
-                                            workers=self.workers, scheduler=self.scheduler, progress=False)
-        self.bar.update(len(alive))
+        m, n, extra = len(alive), self.base.config.arm.n, NOMINAL_DRAWS - 1
+        theta = nominal_theta(n)[None, :]
+        runs = [evaluate_points(spec, points[alive], np.tile(theta, (m, 1)), workers=self.workers,
+                                scheduler=self.scheduler, progress=False)]
+        if extra:
+            seeds = np.arange(NOMINAL_SEED, NOMINAL_SEED + extra)
+            runs.append(evaluate_points(spec, np.repeat(points[alive], extra, axis=0), np.tile(theta, (m * extra, 1)),
+                                        workers=self.workers, scheduler=self.scheduler, progress=False,
+                                        seeds=np.tile(seeds, m), encoder_noise=NOMINAL_DITHER))
+        self.bar.update(m * NOMINAL_DRAWS)
         out = list(out)
         for j, i in enumerate(alive):
-            row = metrics[j]
-            err = math.inf if diverged[j] else float(row[_I["error_steady"]])
-            verdict = "diverged" if diverged[j] else classify(dict(zip(METRICS, row)), self.base.horizon, *self._judge)
-            if verdict != "ok" or row[_I["bad_status"]] > 0:
-                why = verdict if verdict != "ok" else "error status"
+            rows = [runs[0][0][j], *(runs[1][0][j * extra:(j + 1) * extra] if extra else [])]
+            div = [runs[0][1][j], *(runs[1][1][j * extra:(j + 1) * extra] if extra else [])]
+            errs = [math.inf if d else float(r[_I["error_steady"]]) for r, d in zip(rows, div)]
+            verdicts = ["diverged" if d else classify(dict(zip(METRICS, r)), self.base.horizon, *self._judge)
+                        for r, d in zip(rows, div)]
+            err = float(np.median(errs))
+            bad = sorted({v for v in verdicts if v != "ok"})
+            if bad or any(r[_I["bad_status"]] > 0 for r in rows):
+                why = "/".join(bad) if bad else "error status"
                 out[i] = dataclasses.replace(out[i], nominal_error=err, feasible=False, cost=math.inf,
                                              reason=f"nominal plant: {why}", violation=math.inf)
                 continue
@@ -492,6 +526,46 @@ def _nelder_mead(prob: _RobustProblem, best: RobustEvaluation, lo, hi, grid: int
     return min([best, *cache.values()], key=by_cost)
 
 
+#: Bandwidths of the last stage (``--nominal-error``, :func:`_nominal_stage`): this many log-spaced from the
+#: bottom of the searched range to the cheapest controller's own.
+NOMINAL_LADDER = 8
+
+
+def _nominal_stage(prob: _RobustProblem, start: RobustEvaluation, *, lo, hi, grid: int, budget: int, b_lo,
+                   zones, scales, noises) -> tuple[RobustEvaluation, RobustEvaluation]:
+    """The last stage of a search with a bound on the nominal plant (``prob.nominal_bound``), from ``start``, the
+    cheapest controller found: when it is above the bound, its gains at :data:`NOMINAL_LADDER` bandwidths from
+    ``b_lo`` up to its own, each with every dead zone of ``zones``; the motor-side ``scales`` with each process
+    noise of ``noises`` at the best of those; Nelder-Mead over the gains there (half the ``budget``) and the
+    bandwidth refined, all ranked by (violation, excess over the bound, cost). Returns the controller to keep
+    (the cheapest within the bound, else ``start`` as judged here) and the closest to the bound found."""
+    by_bound = lambda e: (e.violation, e.nominal_excess, e.cost)  # noqa: E731
+    first = prob.evaluate([start.gains()], start.setting)[0]
+    if not first.feasible or first.nominal_excess == 0:
+        return first, first
+    best, bw0 = first, first.bandwidth
+    ladder = [None] if bw0 is None else sorted(
+        {float(f"{v:.4g}") for v in np.exp(np.linspace(math.log(min(b_lo, bw0)), math.log(bw0), NOMINAL_LADDER))}
+        | {bw0})
+    for bw in ladder:
+        for zone in zones:
+            other = first.setting.but(bandwidth=bw, deadzone=zone)
+            if other != first.setting:
+                best = min([best, *prob.evaluate([first.gains()], other)], key=by_bound)
+    at = best.setting
+    for sc in scales:
+        for pn in noises:
+            other = at.but(motor_scale=sc, process_noise=pn)
+            if other != at:
+                best = min([best, *prob.evaluate([best.gains()], other)], key=by_bound)
+    best = _nelder_mead(prob, best, lo, hi, grid, budget // 2, by_bound)
+    if bw0 is not None:
+        best = _refine_bandwidth(prob, best, sorted(set(ladder) | {best.bandwidth}), by_bound)
+    if best.feasible and best.nominal_excess == 0:
+        return best, best
+    return first, best
+
+
 def task_pose(scenario: Scenario, model, gains) -> tuple[float, ...] | None:
     """Link angles to design the loop's estimator at: :func:`fjm_codegen.law.estimator.choose_pose` over the
     path of the task's second half, from one run of the law with ``gains`` on the nominal plant with the
@@ -546,7 +620,8 @@ def robust_tune(scenario: Scenario, uncertainty, search: RobustSearch = RobustSe
     and its neighbours (:func:`_refine_bandwidth`); all of it for each fast
     law (``search_fast_law``), and for each estimator pose (``choose_pose``); then the same stages once for each
     further disturbance model of ``search.disturbance_models``, started from the best controller so far (its
-    gains, estimator setting, pose and fast law). The result never costs more than the configured controller.
+    gains, estimator setting, pose and fast law); with ``search.nominal_error``, a last stage from the cheapest
+    controller towards the nominal plant's bound (:func:`_nominal_stage`). The result never costs more than the configured controller.
     Every stage runs its controllers x plants as one batch of runs.
     """
     monte_carlo, percentile, seed, grid = search.monte_carlo, search.percentile, search.seed, search.grid
@@ -765,6 +840,18 @@ def robust_tune(scenario: Scenario, uncertainty, search: RobustSearch = RobustSe
     if not best.feasible:
         reasons = "; ".join(sorted({e.reason for e in history if not e.feasible}))
         raise TuneError(f"no controller in the box is feasible on every plant ({reasons})")
+    # 8. with a bound on the nominal plant, the cheapest controller within it found from the cheapest one
+    cheapest, closest = best, None
+    if search.nominal_error is not None:
+        stage = _RobustProblem(prob.base, plants, search, delay_cases, nominal_bound=search.nominal_error)
+        try:
+            best, closest = _nominal_stage(stage, best, lo=lo, hi=hi, grid=grid, budget=max_evaluations,
+                                           b_lo=b_lo if estimated else None, zones=zones, scales=scales,
+                                           noises=noises)
+        finally:
+            stage.bar.close()
+        history += stage.history
+        cheapest = stage.history[0]  # the cheapest controller, judged on the nominal plant
     ran = min(search.delay_plants, monte_carlo)
     nominal_loop = closed_loop(prob.scenario(best.setting))
     m, _ = nominal_loop.evaluate(np.array([best.gains()]), workers=1)
@@ -779,7 +866,8 @@ def robust_tune(scenario: Scenario, uncertainty, search: RobustSearch = RobustSe
                                 Bound("process noise", "--process-noise-bounds", p_lo, p_hi)),
                         delay_cases=delay_cases, delay_plants=ran, delay_built=model.delay,
                         estimator_pose=pose, pose_chosen=chosen, start=search.start,
-                        torque_bound=search.torque_bound, nominal_bound=search.nominal_error)
+                        torque_bound=search.torque_bound, nominal_bound=search.nominal_error,
+                        cheapest=cheapest, nominal_closest=closest)
 
 
 def robust_config_text(source: str | Path, result: RobustResult) -> str:

@@ -37,6 +37,16 @@ DELAY_ERROR = 1e-4
 #: A bound (m) on the steady error of the nominal plant at the built delay for ``tune --nominal-error``
 #: (:attr:`RobustSearch.nominal_error`; off by default): the nominal-plant goal of docs/robustness.md.
 NOMINAL_ERROR = 3e-6
+#: Runs of the nominal plant that judge ``--nominal-error``: the one with the loop's own measurement and this
+#: many minus one with :data:`NOMINAL_DITHER` more on every angle (noise seeds :data:`NOMINAL_SEED` on); their
+#: median is judged. With quantised encoders one run's error is partly luck (which way the steps fall), and a
+#: search on one run finds the lucky gains (docs/sweep.md).
+NOMINAL_DRAWS = 5
+#: White noise (rad) on the angles of the nominal plant's further runs: a hundredth of a 17-bit step, which moves
+#: where the steps fall and nothing else.
+NOMINAL_DITHER = 1e-7
+#: The noise seed of the nominal plant's first dithered run (the same for every candidate).
+NOMINAL_SEED = 1000
 #: Dead zones of the encoders' residuals (``[loop.NAME] measurement_deadzone``, encoder steps) the robust tuner
 #: tries with the tuned gains when the loop's encoders are quantised, each with every bandwidth of the grid: a
 #: dead zone keeps the estimate from chasing the encoder's steps, which lets a faster disturbance estimate pass
@@ -295,10 +305,12 @@ class RobustSearch:
         With the friction fitted, the fit's windows (s, ``[loop.NAME] friction_window``) tried with the tuned
         gains, besides the configured one. None: the configured window times :data:`FRICTION_WINDOW_FACTORS`.
     nominal_error : float, optional
-        Bound (task units) on the nominal plant's steady error at the built delay. A candidate above it ranks
-        after every one within it (among those, by how far above), so the search moves towards it; the result
-        says when no candidate met it. None (the default): the nominal plant does not rank candidates. The ranking
-        is strict: in ``mcu`` with 3e-6 m it gave up the ensemble for the bound (docs/sweep.md).
+        Bound (task units) on the nominal plant's steady error at the built delay: the median of
+        :data:`NOMINAL_DRAWS` runs. It does not rank the search; a last stage starts from the cheapest controller
+        found and, when that is above the bound, searches the estimator (bandwidths up to its own, each dead zone,
+        the motor-side scales and process noises) and then the gains for the cheapest one within it, which is
+        kept; when none is within it the cheapest controller is kept and the summary gives the closest. None (the
+        default): not judged.
     deadzones : tuple of float, optional
         The encoders' residual dead zones (``[loop.NAME] measurement_deadzone``, encoder steps) tried with the
         tuned gains, each with every bandwidth of the grid, when the loop has a quantised encoder; besides the
