@@ -108,7 +108,8 @@ link side's), friction_window (s, the Coulomb-friction fit's; empty when not fit
 steps), cost (the percentile's steady error, m; empty if infeasible), percentile_error,
 median, worst (m), peak_torque (N m, also over the delay cases),
 saturation_time (s), the largest over the plants; delay_worst (m, the largest steady error of the delay cases,
-empty when they did not run); nominal_error (m, the nominal plant's at the built delay; empty when not run);
+empty when they did not run); nominal_error (m, the nominal plant's at the built delay, the median of 5 runs;
+empty but for --nominal-error's last stage);
 feasible (0/1); reason.
 
 CSV columns (--log): k, c1 (slow gains); k_fast, c1_fast (fast gains);

@@ -105,7 +105,8 @@ class RobustEvaluation:
     #: how far from feasible: 0 when feasible; the delay cases' largest steady error over the bound when that
     #: alone rejects it (> 1; the search moves down it towards feasible controllers); inf otherwise
     violation: float = 0.0
-    #: the nominal plant's steady error at the built delay (:attr:`RobustSearch.nominal_error`); nan when not run
+    #: the nominal plant's steady error at the built delay, the median of NOMINAL_DRAWS runs (the last stage of
+    #: :attr:`RobustSearch.nominal_error`); nan when not run
     nominal_error: float = math.nan
     #: how far above the nominal plant's bound, in bounds (``nominal_error / bound - 1``); 0 within it or unjudged
     nominal_excess: float = 0.0
@@ -194,7 +195,7 @@ class RobustResult:
         ``percentile_error``, ``median``, ``worst`` (steady errors over the plants, m); ``peak_torque`` (N m,
         also over the delay cases) and ``saturation_time`` (s), the largest over the plants; ``delay_worst`` (m, the largest steady error of
         the delay cases; empty when none ran); ``nominal_error`` (m, the nominal plant's steady error at the built
-        delay; empty when not run); ``feasible`` (0/1); ``reason``."""
+        delay, the median of NOMINAL_DRAWS runs; only the last stage's candidates); ``feasible`` (0/1); ``reason``."""
         path = Path(path)
         with path.open("w", newline="") as fh:
             writer = csv.writer(fh)
