@@ -26,7 +26,6 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
-import math
 import sys
 import tempfile
 import time
@@ -39,11 +38,9 @@ from fjm_codegen.config.schema import load, preset_path
 from fjm_codegen.config.uncertainty import FRICTION, RELATIVE
 from fjm_codegen.config.write import update_text
 from fjm_codegen.design.closed_loop import METRICS
-from fjm_codegen.design.robust import (BANDWIDTH_FACTORS, DEADZONES, DELAY_ERROR, MOTOR_SCALE_FACTORS,
-                                       PROCESS_NOISE_FACTORS, EstimatorSetting, RobustSearch, TorqueBound,
+from fjm_codegen.design.robust import (DELAY_ERROR, EstimatorSetting, RobustSearch, SearchBoxes, TorqueBound,
                                        _nominal_stage, _RobustProblem, default_delay_cases)
 from fjm_codegen.design.sweep import evaluate_points
-from fjm_codegen.design.tune import _fast_box, _slow_box
 from fjm_codegen.model.plant import nominal_theta, sample_plants
 from fjm_codegen.sim.scenario import Scenario
 from robustness import single  # the robustness page's run of a generated controller
@@ -75,15 +72,7 @@ def main() -> None:
     search = RobustSearch(k_bounds=tuple(map(float, ROBUST_K_BOUNDS.split(":"))), progress=True,
                           delay_error=DELAY_ERROR, torque_bound=TorqueBound(TORQUE_BOUND_FRACTION, share=True),
                           nominal_error=args.bound)
-    k_lo, k_hi, c_lo, c_hi = _slow_box(search.k_bounds, search.c1_bounds)
-    fk_lo, fk_hi, fc_lo, fc_hi = _fast_box(cfg, model, None, None)
-    lo = np.array([math.log(k_lo), math.log(-c_hi), math.log(fk_lo), math.log(-fc_hi)])
-    hi = np.array([math.log(k_hi), math.log(-c_lo), math.log(fk_hi), math.log(-fc_lo)])
-    pn0, sc0 = float(source.process_noise), float(source.motor_disturbance_scale)
-    noises = sorted({float(f"{v:.4g}") for v in np.exp(np.linspace(*np.log(np.multiply(pn0, PROCESS_NOISE_FACTORS)),
-                                                                    search.grid))} | {model.process_noise})
-    scales = sorted({float(f"{sc0 * f:.4g}") for f in MOTOR_SCALE_FACTORS} | {model.motor_disturbance_scale})
-    zones = sorted(set(DEADZONES) | {model.measurement_deadzone})
+    boxes = SearchBoxes.of(cfg, model, search, centre=source)
     plants = sample_plants(cfg.uncertainty, search.monte_carlo, search.seed)
     g = cfg.task(task)
     gains = [g.slow.k, g.slow.C1, g.fast.k, g.fast.C1]
@@ -95,9 +84,7 @@ def main() -> None:
         sys.exit(f"{args.config}: the config's controller is infeasible on the tuning plants: {start.reason}")
     stage = _RobustProblem(base, plants, search, default_delay_cases(model.delay), nominal_bound=args.bound)
     try:
-        kept, closest = _nominal_stage(stage, start, lo=lo, hi=hi, grid=search.grid, budget=search.max_evaluations,
-                                       b_lo=float(source.disturbance_bandwidth) * BANDWIDTH_FACTORS[0],
-                                       zones=zones, scales=scales, noises=noises)
+        kept, closest = _nominal_stage(stage, start, boxes, search.max_evaluations)
     finally:
         stage.bar.close()
     seconds = time.perf_counter() - start_time

@@ -69,7 +69,8 @@ __all__ = [
     "NOMINAL_ERROR", "NOMINAL_RANK", "NOMINAL_SEED",
     "NOMINAL_LADDER", "PENALTY",
     "PROCESS_NOISE_FACTORS", "REFINE_ROUNDS", "ROBUST_HORIZON", "EstimatorSetting", "RobustEvaluation",
-    "RobustResult", "RobustSearch", "StartShaping", "TorqueBound", "default_delay_cases", "robust_config_text",
+    "RobustResult", "RobustSearch", "SearchBoxes", "StartShaping", "TorqueBound", "default_delay_cases",
+    "robust_config_text",
     "robust_tune", "task_pose",
 ]
 
@@ -270,6 +271,140 @@ class RobustResult:
                 f"status, steady error at most {self.best.delay_worst:.3g} m")
 
 
+def _log_grid(lo: float, hi: float, count: int, extra) -> tuple[float, ...]:
+    """``count`` values log-spaced over ``[lo, hi]`` (4 significant digits) and ``extra``, sorted, unique."""
+    return tuple(sorted({float(f"{v:.4g}") for v in np.exp(np.linspace(math.log(lo), math.log(hi), max(count, 2)))}
+                        | set(extra)))
+
+
+@dataclass(frozen=True)
+class SearchBoxes:
+    """What the robust tuner searches, checked: the gains' box and the estimator's values.
+
+    Built by :meth:`of` from a loop model and :class:`RobustSearch`; every stage of :func:`robust_tune` (and a
+    stage run alone, as ``benchmarks/nominal_stage.py`` does) reads its boxes from one of these.
+
+    Attributes
+    ----------
+    k, c1, fast_k, fast_c1 : (float, float)
+        The slow and fast gains' ranges (``C1`` negative).
+    grid : int
+        Lattice points per axis of the coarse stages.
+    bandwidth_range : (float, float) or None
+        The disturbance bandwidth's range (Hz); None when the loop estimates no disturbance.
+    bandwidths : tuple of float
+        ``grid`` bandwidths log-spaced over the range and the configured one; ``(None,)`` without disturbances.
+    noise_range : (float, float)
+        The process noise's range (N m).
+    noises : tuple of float
+        ``grid`` process noises log-spaced over the range and the configured one.
+    scales : tuple of float
+        The motor-side scales tried (``motor_disturbance_scale``).
+    windows : tuple of float
+        The friction fit's windows tried (s).
+    zones : tuple of float
+        The residuals' dead zones tried (encoder steps); the configured one alone without quantised encoders.
+    """
+
+    k: tuple[float, float]
+    c1: tuple[float, float]
+    fast_k: tuple[float, float]
+    fast_c1: tuple[float, float]
+    grid: int
+    bandwidth_range: tuple[float, float] | None
+    bandwidths: tuple
+    noise_range: tuple[float, float]
+    noises: tuple[float, ...]
+    scales: tuple[float, ...]
+    windows: tuple[float, ...]
+    zones: tuple[float, ...]
+
+    @classmethod
+    def of(cls, config, model, search: RobustSearch, centre=None) -> "SearchBoxes":
+        """The boxes of ``search`` for the loop ``model`` (a loop model of ``config``).
+
+        The default ranges are centred on ``centre``'s configured values (a loop model; default ``model``: the
+        tuner's case; a tuned config's stage is centred on the preset's loop), and ``model``'s own values are
+        always among those tried. Raises :class:`TuneError` naming the option when a box is bad.
+        """
+        from fjm_codegen.config.schema import MEASUREMENT_DEADZONE_MAX, friction_window_range
+
+        centre = model if centre is None else centre
+        k_lo, k_hi, c_lo, c_hi = _slow_box(search.k_bounds, search.c1_bounds)
+        fk_lo, fk_hi, fc_lo, fc_hi = _fast_box(config, model, search.fast_k_bounds, search.fast_c1_bounds)
+        grid = search.grid
+        estimated = getattr(model, "disturbance", "none") != "none"
+        if estimated:
+            bw0 = float(centre.disturbance_bandwidth)
+            b_lo, b_hi = map(float, search.bandwidth_bounds or (bw0 * BANDWIDTH_FACTORS[0],
+                                                                min(bw0 * BANDWIDTH_FACTORS[-1], model.rate / 4)))
+            if not (math.isfinite(b_lo) and math.isfinite(b_hi) and 0 < b_lo <= b_hi <= model.rate / 4):
+                raise TuneError(f"--bandwidth-bounds: need 0 < LO <= HI <= a quarter of the rate "
+                                f"({model.rate / 4:g} Hz), got {b_lo:g}:{b_hi:g}")
+            bandwidth_range = (b_lo, b_hi)
+            bandwidths = _log_grid(b_lo, b_hi, grid, {float(model.disturbance_bandwidth)})
+        else:
+            bandwidth_range, bandwidths = None, (None,)
+        pn0 = float(centre.process_noise)
+        p_lo, p_hi = map(float, search.process_noise_bounds or (pn0 * PROCESS_NOISE_FACTORS[0],
+                                                                pn0 * PROCESS_NOISE_FACTORS[-1]))
+        if not (math.isfinite(p_lo) and math.isfinite(p_hi) and 0 < p_lo <= p_hi <= 1e6):
+            raise TuneError(f"--process-noise-bounds: need 0 < LO <= HI <= 1e6 N m, got {p_lo:g}:{p_hi:g}")
+        noises = _log_grid(p_lo, p_hi, grid, {float(model.process_noise)})
+        w0, w_own = float(centre.friction_window), float(model.friction_window)
+        windows = tuple(sorted(({float(f"{w0 * f:.4g}") for f in FRICTION_WINDOW_FACTORS}
+                                if search.friction_windows is None else {float(v) for v in search.friction_windows})
+                               | {w_own}))
+        w_lo, w_hi = friction_window_range(model.rate)
+        bad = [v for v in windows if not w_lo <= v <= w_hi]
+        if bad:
+            raise TuneError(f"--friction-windows: each must lie in [{w_lo:g}, {w_hi:g}] s (two periods to "
+                            f"{w_hi:g} s), got {', '.join(f'{v:g}' for v in bad)}")
+        quantised = model.link_encoder_bits is not None or model.motor_encoder_bits is not None
+        z_own = float(model.measurement_deadzone)
+        zones = tuple(sorted(({float(v) for v in (DEADZONES if search.deadzones is None else search.deadzones)}
+                              | {z_own}) if quantised else {z_own}))
+        bad = [v for v in zones if not 0 <= v < MEASUREMENT_DEADZONE_MAX]
+        if bad:
+            raise TuneError(f"--deadzones: each must lie in [0, {MEASUREMENT_DEADZONE_MAX:g}) encoder steps, got "
+                            f"{', '.join(f'{v:g}' for v in bad)}")
+        sc0 = float(centre.motor_disturbance_scale)
+        scales = tuple(sorted(({float(f"{sc0 * f:.4g}") for f in MOTOR_SCALE_FACTORS} if search.motor_scales is None
+                               else {float(v) for v in search.motor_scales}) | {float(model.motor_disturbance_scale)}))
+        if not all(1e-6 <= v <= 1e6 for v in scales):
+            raise TuneError(f"motor_scales: each must lie in [1e-6, 1e6], got {list(scales)}")
+        return cls((k_lo, k_hi), (c_lo, c_hi), (fk_lo, fk_hi), (fc_lo, fc_hi), grid, bandwidth_range, bandwidths,
+                   (p_lo, p_hi), noises, scales, windows, zones)
+
+    @property
+    def estimated(self) -> bool:
+        """Whether the loop estimates disturbances (a bandwidth is searched)."""
+        return self.bandwidth_range is not None
+
+    @property
+    def lo(self) -> np.ndarray:
+        """The gains' box in Nelder-Mead's log coordinates ``(log k, log -C1, log k_fast, log -C1_fast)``: low."""
+        return np.array([math.log(self.k[0]), math.log(-self.c1[1]), math.log(self.fast_k[0]),
+                         math.log(-self.fast_c1[1])])
+
+    @property
+    def hi(self) -> np.ndarray:
+        """The same, high."""
+        return np.array([math.log(self.k[1]), math.log(-self.c1[0]), math.log(self.fast_k[1]),
+                         math.log(-self.fast_c1[0])])
+
+    def settings(self, start: EstimatorSetting) -> list[EstimatorSetting]:
+        """``start`` at every bandwidth and process noise pair of the grid."""
+        return [start.but(bandwidth=bw, process_noise=pn) for bw in self.bandwidths for pn in self.noises]
+
+    def bounds(self) -> tuple[Bound, ...]:
+        """The ranges as :class:`fjm_codegen.design.tune.Bound` (the summary's notes on edges)."""
+        return (*_slow_bounds(*self.k, *self.c1), Bound("fast k", "--fast-k-bounds", *self.fast_k),
+                Bound("fast C1", "--fast-c1-bounds", *self.fast_c1),
+                *([Bound("bandwidth", "--bandwidth-bounds", *self.bandwidth_range)] if self.estimated else []),
+                Bound("process noise", "--process-noise-bounds", *self.noise_range))
+
+
 class _RobustProblem:
     """Evaluates controllers over the ensemble; one compiled loop per disturbance bandwidth and process noise."""
 
@@ -286,6 +421,7 @@ class _RobustProblem:
         self.law = scenario.config.task(scenario.task).fast_law
         self.max_sat, self.workers, self.scheduler = search.max_saturation, search.workers, search.scheduler
         self.history: list[RobustEvaluation] = []
+        self._seen: dict = {}  # (gains, setting) -> its evaluation
         task_obj = scenario.config.task(scenario.task)
         reach = reachability(scenario.config.arm, task_obj, scenario.horizon)
         self._judge = (task_scale(scenario.config.arm, task_obj), reach is None or reach.reachable)
@@ -305,12 +441,22 @@ class _RobustProblem:
 
     def evaluate(self, points, setting: EstimatorSetting | None = None) -> list[RobustEvaluation]:
         """Controllers ``points`` (M, 4) at one estimator ``setting`` (None: the loop's), every one over every
-        plant (one batch of runs)."""
+        plant (one batch of runs). A controller this problem has already run (the same gains and setting) is
+        not run again: its evaluation is returned, and :attr:`history` holds each controller once."""
+        points = np.atleast_2d(np.asarray(points, dtype=float))
+        setting = EstimatorSetting.of(self.base.loop.model) if setting is None else setting
+        keys = [(tuple(map(float, g)), setting) for g in points]
+        new = list(dict.fromkeys(k for k in keys if k not in self._seen))
+        if new:
+            for key, e in zip(new, self._run(np.array([k[0] for k in new]), setting)):
+                self._seen[key] = e
+        return [self._seen[k] for k in keys]
+
+    def _run(self, points: np.ndarray, setting: EstimatorSetting) -> list[RobustEvaluation]:
+        """:meth:`evaluate` of controllers not run before."""
         from fjm_codegen.design.sweep import evaluate_points
 
-        points = np.atleast_2d(np.asarray(points, dtype=float))
         m, count = points.shape[0], len(self.plants)
-        setting = EstimatorSetting.of(self.base.loop.model) if setting is None else setting
         spec = self.scenario(setting)
         try:
             closed_loop(spec)  # builds the stateful controller for this setting
@@ -527,17 +673,112 @@ def _nelder_mead(prob: _RobustProblem, best: RobustEvaluation, lo, hi, grid: int
     return min([best, *cache.values()], key=by_cost)
 
 
+def _settings_pass(prob: _RobustProblem, best: RobustEvaluation, boxes: SearchBoxes, by_cost) -> RobustEvaluation:
+    """``best``'s gains at every bandwidth and process noise pair of ``boxes`` (the rest of its setting kept)."""
+    start, gains = best.setting, best.gains()
+    for other in boxes.settings(start):
+        if other != start:
+            best = min([best, *prob.evaluate([gains], other)], key=by_cost)
+    return best
+
+
+def _gains_stage(prob: _RobustProblem, best: RobustEvaluation, boxes: SearchBoxes, budget: int,
+                 by_cost) -> RobustEvaluation:
+    """The gains at ``best``'s setting: the fast ones on a ``grid x grid`` lattice (slow ones as they are), the
+    slow ones on a lattice and the diagonal ``k = -C1`` (the best fast ones), then Nelder-Mead over all four
+    (:func:`_nelder_mead`, ``budget`` controllers)."""
+    at, grid = best.setting, boxes.grid
+    (fk_lo, fk_hi), (fc_lo, fc_hi) = boxes.fast_k, boxes.fast_c1
+    fa_k = np.exp(np.linspace(math.log(fk_lo), math.log(fk_hi), grid))
+    fa_c = -np.exp(np.linspace(math.log(-fc_hi), math.log(-fc_lo), grid))
+    best = min([best, *prob.evaluate([[best.k, best.C1, kf, cf] for kf in fa_k for cf in fa_c], at)], key=by_cost)
+    lo, hi = boxes.lo, boxes.hi
+    axes = [np.linspace(lo[i], hi[i], grid) for i in range(2)]
+    pts = [(math.exp(a), -math.exp(b)) for a in axes[0] for b in axes[1]]
+    d_lo, d_hi = max(lo[0], lo[1]), min(hi[0], hi[1])
+    if d_lo < d_hi:
+        pts += [(math.exp(d), -math.exp(d)) for d in np.linspace(d_lo, d_hi, grid)]
+    best = min([best, *prob.evaluate([[k, c, best.k_fast, best.C1_fast] for k, c in pts], at)], key=by_cost)
+    return _nelder_mead(prob, best, lo, hi, grid, budget, by_cost)
+
+
+def _estimator_stage(prob: _RobustProblem, best: RobustEvaluation, boxes: SearchBoxes, budget: int,
+                     by_cost) -> RobustEvaluation:
+    """With the tuned gains: every bandwidth and process noise pair again, the bandwidth refined between the best
+    and its neighbours (:func:`_refine_bandwidth`); then the motor-side scales with each process noise at that
+    bandwidth, and when that moves the estimator, Nelder-Mead once more there (half the ``budget``) and the
+    bandwidth refined again."""
+    best = _settings_pass(prob, best, boxes, by_cost)
+    if not boxes.estimated:
+        return best
+    best = _refine_bandwidth(prob, best, boxes.bandwidths, by_cost)
+    if len(boxes.scales) < 2:
+        return best
+    before = best.motor_scale
+    for sc in boxes.scales:
+        for pn in boxes.noises:
+            if sc != before:
+                best = min([best, *prob.evaluate([best.gains()], best.setting.but(process_noise=pn, motor_scale=sc))],
+                           key=by_cost)
+    if best.motor_scale != before:
+        best = _nelder_mead(prob, best, boxes.lo, boxes.hi, boxes.grid, budget // 2, by_cost)
+        best = _refine_bandwidth(prob, best, sorted(set(boxes.bandwidths) | {best.bandwidth}), by_cost)
+    return best
+
+
+def _window_stage(prob: _RobustProblem, best: RobustEvaluation, boxes: SearchBoxes, by_cost) -> RobustEvaluation:
+    """With the friction fitted, the fit's windows with the tuned gains and estimator."""
+    if best.setting.friction != "adapted":
+        return best
+    start = best.setting
+    for w in boxes.windows:
+        if w != start.friction_window:
+            best = min([best, *prob.evaluate([best.gains()], start.but(friction_window=w))], key=by_cost)
+    return best
+
+
+def _deadzone_stage(prob: _RobustProblem, best: RobustEvaluation, boxes: SearchBoxes, budget: int,
+                    by_cost) -> RobustEvaluation:
+    """With quantised encoders, the residuals' dead zones with the tuned gains, each at every bandwidth of the
+    grid; when that moves the estimator, Nelder-Mead once more there (half the ``budget``) and the bandwidth
+    refined."""
+    if len(boxes.zones) < 2:
+        return best
+    before = best.setting
+    for zone in boxes.zones:
+        for bw in (boxes.bandwidths if boxes.estimated else [before.bandwidth]):
+            other = before.but(deadzone=zone, bandwidth=bw)
+            if other != before:
+                best = min([best, *prob.evaluate([best.gains()], other)], key=by_cost)
+    if best.setting != before:
+        best = _nelder_mead(prob, best, boxes.lo, boxes.hi, boxes.grid, budget // 2, by_cost)
+        if boxes.estimated:
+            best = _refine_bandwidth(prob, best, sorted(set(boxes.bandwidths) | {best.bandwidth}), by_cost)
+    return best
+
+
+def _search(prob: _RobustProblem, start: RobustEvaluation, boxes: SearchBoxes, budget: int,
+            by_cost) -> RobustEvaluation:
+    """Stages 1-7 of :func:`robust_tune` from ``start`` (an evaluated controller) in one problem: the estimator
+    at the start's gains, the gains, the estimator again, the friction fit's window, the dead zones."""
+    best = _settings_pass(prob, start, boxes, by_cost)  # 1
+    best = _gains_stage(prob, best, boxes, budget, by_cost)  # 2-4
+    best = _estimator_stage(prob, best, boxes, budget, by_cost)  # 5
+    best = _window_stage(prob, best, boxes, by_cost)  # 6
+    return _deadzone_stage(prob, best, boxes, budget, by_cost)  # 7
+
+
 #: Bandwidths of the last stage (``--nominal-error``, :func:`_nominal_stage`): this many log-spaced from the
 #: bottom of the searched range to the cheapest controller's own.
 NOMINAL_LADDER = 8
 
 
-def _nominal_stage(prob: _RobustProblem, start: RobustEvaluation, *, lo, hi, grid: int, budget: int, b_lo,
-                   zones, scales, noises) -> tuple[RobustEvaluation, RobustEvaluation]:
+def _nominal_stage(prob: _RobustProblem, start: RobustEvaluation, boxes: SearchBoxes,
+                   budget: int) -> tuple[RobustEvaluation, RobustEvaluation]:
     """The last stage of a search with a bound on the nominal plant (``prob.nominal_bound``), from ``start``, the
     cheapest controller found: when it is above the bound, its gains at :data:`NOMINAL_LADDER` bandwidths from
-    ``b_lo`` up to its own, each with every dead zone of ``zones``; the motor-side ``scales`` with each process
-    noise of ``noises`` at the best of those; Nelder-Mead over the gains there (half the ``budget``) and the
+    the bottom of ``boxes``' range up to its own, each with every dead zone of ``boxes``; the motor-side scales
+    with each process noise at the best of those; Nelder-Mead over the gains there (half the ``budget``) and the
     bandwidth refined, all ranked by (violation, excess over the bound, cost). Returns the controller to keep
     (the cheapest within the bound, else ``start`` as judged here) and the closest to the bound found."""
     by_bound = lambda e: (e.violation, e.nominal_excess, e.cost)  # noqa: E731
@@ -545,21 +786,22 @@ def _nominal_stage(prob: _RobustProblem, start: RobustEvaluation, *, lo, hi, gri
     if not first.feasible or first.nominal_excess == 0:
         return first, first
     best, bw0 = first, first.bandwidth
+    b_lo = boxes.bandwidth_range[0] if boxes.estimated else bw0
     ladder = [None] if bw0 is None else sorted(
         {float(f"{v:.4g}") for v in np.exp(np.linspace(math.log(min(b_lo, bw0)), math.log(bw0), NOMINAL_LADDER))}
         | {bw0})
     for bw in ladder:
-        for zone in zones:
+        for zone in boxes.zones:
             other = first.setting.but(bandwidth=bw, deadzone=zone)
             if other != first.setting:
                 best = min([best, *prob.evaluate([first.gains()], other)], key=by_bound)
     at = best.setting
-    for sc in scales:
-        for pn in noises:
+    for sc in boxes.scales:
+        for pn in boxes.noises:
             other = at.but(motor_scale=sc, process_noise=pn)
             if other != at:
                 best = min([best, *prob.evaluate([best.gains()], other)], key=by_bound)
-    best = _nelder_mead(prob, best, lo, hi, grid, budget // 2, by_bound)
+    best = _nelder_mead(prob, best, boxes.lo, boxes.hi, boxes.grid, budget // 2, by_bound)
     if bw0 is not None:
         best = _refine_bandwidth(prob, best, sorted(set(ladder) | {best.bandwidth}), by_bound)
     if best.feasible and best.nominal_excess == 0:
@@ -589,6 +831,53 @@ def task_pose(scenario: Scenario, model, gains) -> tuple[float, ...] | None:
         return None
 
 
+def _check_search(search: RobustSearch, model) -> tuple[tuple[int, bool], ...]:
+    """Raises :class:`TuneError` naming the first bad option of ``search`` for the loop ``model``; returns the
+    delay cases resolved for the loop."""
+    from fjm_codegen.config.schema import DISTURBANCE_MODELS, FRICTION_MODES
+    from fjm_codegen.sim.loop import MAX_PLANT_DELAY
+
+    if search.monte_carlo < 1:
+        raise TuneError(f"--monte-carlo: must be at least 1, got {search.monte_carlo}")
+    if not 0 < search.percentile <= 100:
+        raise TuneError(f"--percentile: must lie in (0, 100], got {search.percentile:g}")
+    if search.grid < 2 or search.max_evaluations < 0:
+        raise TuneError("--grid must be >= 2 and --max-evaluations >= 0")
+    if search.delay_plants < 0:
+        raise TuneError(f"--delay-plants: must be >= 0, got {search.delay_plants}")
+    if search.delay_error is not None and not search.delay_error > 0:
+        raise TuneError(f"--delay-error: must be > 0, got {search.delay_error:g}")
+    if search.nominal_error is not None and not search.nominal_error > 0:
+        raise TuneError(f"--nominal-error: must be > 0 (inf: not judged), got {search.nominal_error:g}")
+    delay_cases = default_delay_cases(model.delay) if search.delay_cases is None else tuple(search.delay_cases)
+    for delay, jitter in delay_cases:
+        if not 0 <= delay <= MAX_PLANT_DELAY - (1 if jitter else 0):
+            raise TuneError(f"delay_cases: a true delay of {delay} samples{' with jitter' if jitter else ''} is "
+                            f"outside what the loop engine holds (0 to {MAX_PLANT_DELAY})")
+    estimated = getattr(model, "disturbance", "none") != "none"
+    if search.friction is not None and search.friction not in FRICTION_MODES:
+        raise TuneError(f"--friction: must be one of {', '.join(FRICTION_MODES)}, got {search.friction!r}")
+    if search.friction == "adapted" and not estimated:
+        raise TuneError('--friction adapted: the loop estimates no disturbance (disturbance = "none")')
+    for m in search.disturbance_models or ():
+        if m not in DISTURBANCE_MODELS:
+            raise TuneError(f"--disturbance-models: each must be one of {', '.join(DISTURBANCE_MODELS)}, got {m!r}")
+    return delay_cases
+
+
+def _disturbance_models(search: RobustSearch, model) -> list[str]:
+    """The disturbance models searched, the loop's own first when it is among them."""
+    estimated = getattr(model, "disturbance", "none") != "none"
+    default = (model.disturbance_model, *(FOLLOWING_DISTURBANCE_MODELS if estimated else ()))
+    models = list(dict.fromkeys(search.disturbance_models or default))
+    if model.disturbance_model in models:
+        models.remove(model.disturbance_model)
+        models.insert(0, model.disturbance_model)
+    if not estimated and models != [model.disturbance_model]:
+        raise TuneError("--disturbance-models: the loop estimates no disturbance (disturbance = \"none\")")
+    return models
+
+
 def robust_tune(scenario: Scenario, uncertainty, search: RobustSearch = RobustSearch()) -> RobustResult:
     """Tune all four gains, the disturbance bandwidth and the estimator's process noise of a loop's stateful
     controller for an ensemble.
@@ -612,46 +901,26 @@ def robust_tune(scenario: Scenario, uncertainty, search: RobustSearch = RobustSe
     A controller is feasible when no plant diverges, every plant's verdict is ``ok``, no controller call returns
     an error status and no plant rides the torque limit for longer than ``max_saturation``; and, run with the
     true delays of ``delay_cases`` on the nominal plant and ``delay_plants`` of the ensemble, none diverges,
-    every verdict is ``ok``, no call returns an error status and no steady error exceeds ``delay_error``. The
-    search: the
-    configured controller; the bandwidths and process noises (``grid`` of each log-spaced over its range, every
-    pair, configured gains); the fast gains
-    on a ``grid x grid`` lattice; the slow gains on a lattice and the diagonal ``k = -C1``; Nelder-Mead over all
-    four gains in log coordinates; a last pass over the pairs with the tuned gains, the bandwidth refined between the best
-    and its neighbours (:func:`_refine_bandwidth`); all of it for each fast
-    law (``search_fast_law``), and for each estimator pose (``choose_pose``); then the same stages once for each
-    further disturbance model of ``search.disturbance_models``, started from the best controller so far (its
-    gains, estimator setting, pose and fast law); with ``search.nominal_error``, a last stage from the cheapest
-    controller towards the nominal plant's bound (:func:`_nominal_stage`). The result never costs more than the configured controller.
-    Every stage runs its controllers x plants as one batch of runs.
+    every verdict is ``ok``, no call returns an error status and no steady error exceeds ``delay_error``.
+
+    The boxes are a :class:`SearchBoxes`. The search (:func:`_search`), in one problem per estimator pose and
+    fast law: the configured controller; the bandwidths and process noises (``grid`` of each log-spaced over its
+    range, every pair, configured gains); the fast gains on a ``grid x grid`` lattice; the slow gains on a
+    lattice and the diagonal ``k = -C1``; Nelder-Mead over all four gains in log coordinates; a last pass over
+    the pairs with the tuned gains, the bandwidth refined between the best and its neighbours
+    (:func:`_refine_bandwidth`), and the motor-side scales; the friction fit's windows; the dead zones. The
+    fast laws are both searched with ``search_fast_law``, the estimator poses with ``choose_pose``; then the same
+    stages once for each further disturbance model of ``search.disturbance_models``, started from the best
+    controller so far (its gains, estimator setting, pose and fast law). With ``search.nominal_error``, a last
+    stage from the cheapest controller towards the nominal plant's bound (:func:`_nominal_stage`). The result
+    never costs more than the configured controller. Every stage runs its controllers x plants as one batch of
+    runs, and no controller runs twice in one problem.
     """
-    monte_carlo, percentile, seed, grid = search.monte_carlo, search.percentile, search.seed, search.grid
-    max_evaluations, search_fast_law = search.max_evaluations, search.search_fast_law
-    k_bounds, c1_bounds, fast_k_bounds, fast_c1_bounds, bandwidth_bounds = (
-        search.k_bounds, search.c1_bounds, search.fast_k_bounds, search.fast_c1_bounds, search.bandwidth_bounds)
     scenario.only(GRID_FIELDS, "the tuner")
     model = scenario.loop.model
     if model is None:
         raise TuneError("--monte-carlo: robust tuning runs in a loop model: give --loop NAME")
-    if monte_carlo < 1:
-        raise TuneError(f"--monte-carlo: must be at least 1, got {monte_carlo}")
-    if not 0 < percentile <= 100:
-        raise TuneError(f"--percentile: must lie in (0, 100], got {percentile:g}")
-    if grid < 2 or max_evaluations < 0:
-        raise TuneError("--grid must be >= 2 and --max-evaluations >= 0")
-    if search.delay_plants < 0:
-        raise TuneError(f"--delay-plants: must be >= 0, got {search.delay_plants}")
-    if search.delay_error is not None and not search.delay_error > 0:
-        raise TuneError(f"--delay-error: must be > 0, got {search.delay_error:g}")
-    if search.nominal_error is not None and not search.nominal_error > 0:
-        raise TuneError(f"--nominal-error: must be > 0 (inf: not judged), got {search.nominal_error:g}")
-    delay_cases = default_delay_cases(model.delay) if search.delay_cases is None else tuple(search.delay_cases)
-    from fjm_codegen.sim.loop import MAX_PLANT_DELAY
-
-    for delay, jitter in delay_cases:
-        if not 0 <= delay <= MAX_PLANT_DELAY - (1 if jitter else 0):
-            raise TuneError(f"delay_cases: a true delay of {delay} samples{' with jitter' if jitter else ''} is "
-                            f"outside what the loop engine holds (0 to {MAX_PLANT_DELAY})")
+    delay_cases = _check_search(search, model)
     if uncertainty.payload[1] > 0:
         raise TuneError("uncertainty.payload: the robust tuner does not yet sample a tip payload; "
                         "leave it out (the robustness report runs the payload step separately)")
@@ -664,59 +933,8 @@ def robust_tune(scenario: Scenario, uncertainty, search: RobustSearch = RobustSe
         config = search.start.apply(config, task)
         task_obj = config.task(task)
         scenario = dataclasses.replace(scenario, config=config)
-    k_lo, k_hi, c_lo, c_hi = _slow_box(k_bounds, c1_bounds)
-    fk_lo, fk_hi, fc_lo, fc_hi = _fast_box(config, model, fast_k_bounds, fast_c1_bounds)
-    estimated = getattr(model, "disturbance", "none") != "none"
-    bw0 = float(model.disturbance_bandwidth) if estimated else None
-    if estimated:
-        b_lo, b_hi = map(float, bandwidth_bounds or (bw0 * BANDWIDTH_FACTORS[0],
-                                                     min(bw0 * BANDWIDTH_FACTORS[-1], model.rate / 4)))
-        if not (math.isfinite(b_lo) and math.isfinite(b_hi) and 0 < b_lo <= b_hi <= model.rate / 4):
-            raise TuneError(f"--bandwidth-bounds: need 0 < LO <= HI <= a quarter of the rate ({model.rate / 4:g} Hz), "
-                            f"got {b_lo:g}:{b_hi:g}")
-        bandwidths = sorted({float(f"{v:.4g}") for v in np.exp(np.linspace(math.log(b_lo), math.log(b_hi),
-                                                                            max(grid, 2)))} | {bw0})
-    else:
-        bandwidths = [None]
-    pn0 = float(model.process_noise)
-    p_lo, p_hi = map(float, search.process_noise_bounds or (pn0 * PROCESS_NOISE_FACTORS[0],
-                                                            pn0 * PROCESS_NOISE_FACTORS[-1]))
-    if not (math.isfinite(p_lo) and math.isfinite(p_hi) and 0 < p_lo <= p_hi <= 1e6):
-        raise TuneError(f"--process-noise-bounds: need 0 < LO <= HI <= 1e6 N m, got {p_lo:g}:{p_hi:g}")
-    noises = sorted({float(f"{v:.4g}") for v in np.exp(np.linspace(math.log(p_lo), math.log(p_hi),
-                                                                    max(grid, 2)))} | {pn0})
-    setting0 = EstimatorSetting.of(model)
-    from fjm_codegen.config.schema import FRICTION_MODES, friction_window_range
-
-    if search.friction is not None and search.friction not in FRICTION_MODES:
-        raise TuneError(f"--friction: must be one of {', '.join(FRICTION_MODES)}, got {search.friction!r}")
-    if search.friction == "adapted" and not estimated:
-        raise TuneError('--friction adapted: the loop estimates no disturbance (disturbance = "none")')
-    setting0 = setting0.but(friction=candidate_friction(search.friction, model, uncertainty))
-    w0 = setting0.friction_window
-    windows = sorted({float(f"{w0 * f:.4g}") for f in FRICTION_WINDOW_FACTORS} if search.friction_windows is None
-                     else {float(v) for v in search.friction_windows} | {w0})
-    w_lo, w_hi = friction_window_range(model.rate)
-    bad = [v for v in windows if not w_lo <= v <= w_hi]
-    if bad:
-        raise TuneError(f"--friction-windows: each must lie in [{w_lo:g}, {w_hi:g}] s (two periods to "
-                        f"{w_hi:g} s), got {', '.join(f'{v:g}' for v in bad)}")
-    from fjm_codegen.config.schema import MEASUREMENT_DEADZONE_MAX
-
-    quantised = model.link_encoder_bits is not None or model.motor_encoder_bits is not None
-    z0 = setting0.deadzone
-    zones = sorted(({float(v) for v in (DEADZONES if search.deadzones is None else search.deadzones)} | {z0})
-                   if quantised else {z0})
-    bad = [v for v in zones if not 0 <= v < MEASUREMENT_DEADZONE_MAX]
-    if bad:
-        raise TuneError(f"--deadzones: each must lie in [0, {MEASUREMENT_DEADZONE_MAX:g}) encoder steps, got "
-                        f"{', '.join(f'{v:g}' for v in bad)}")
-    settings = [setting0.but(bandwidth=bw, process_noise=pn) for bw in bandwidths for pn in noises]
-    sc0 = setting0.motor_scale
-    scales = sorted({float(f"{sc0 * f:.4g}") for f in MOTOR_SCALE_FACTORS} if search.motor_scales is None
-                    else {float(v) for v in search.motor_scales} | {sc0})
-    if not all(1e-6 <= v <= 1e6 for v in scales):
-        raise TuneError(f"motor_scales: each must lie in [1e-6, 1e6], got {scales}")
+    boxes = SearchBoxes.of(config, model, search)
+    setting0 = EstimatorSetting.of(model).but(friction=candidate_friction(search.friction, model, uncertainty))
     from fjm_codegen.model.plant import sample_plants
 
     fast = scenario.fast_default or task_obj.fast
@@ -729,23 +947,10 @@ def robust_tune(scenario: Scenario, uncertainty, search: RobustSearch = RobustSe
         pose = task_pose(scenario, model, [task_obj.slow.k, task_obj.slow.C1, fast.k, fast.C1])
         if pose is not None:
             variants.append((pose, True))
-    plants = sample_plants(uncertainty, monte_carlo, seed)
-
+    plants = sample_plants(uncertainty, search.monte_carlo, search.seed)
     laws = [task_obj.fast_law] + ([law for law in ("paper", "corrected") if law != task_obj.fast_law]
-                                  if search_fast_law else [])
-    # the disturbance models searched, the loop's own first when it is among them
-    from fjm_codegen.config.schema import DISTURBANCE_MODELS
-
-    default = (model.disturbance_model, *(FOLLOWING_DISTURBANCE_MODELS if estimated else ()))
-    models = list(dict.fromkeys(search.disturbance_models or default))
-    if model.disturbance_model in models:
-        models.remove(model.disturbance_model)
-        models.insert(0, model.disturbance_model)
-    for m in models:
-        if m not in DISTURBANCE_MODELS:
-            raise TuneError(f"--disturbance-models: each must be one of {', '.join(DISTURBANCE_MODELS)}, got {m!r}")
-    if not estimated and models != [model.disturbance_model]:
-        raise TuneError("--disturbance-models: the loop estimates no disturbance (disturbance = \"none\")")
+                                  if search.search_fast_law else [])
+    models = _disturbance_models(search, model)
     # feasible controllers within the nominal plant's bound by cost, then the feasible ones nearest to that bound;
     # before any is feasible, the ones nearest to the delay cases' bound
     by_cost = lambda e: (e.violation, e.nominal_excess, e.cost)  # noqa: E731
@@ -769,75 +974,13 @@ def robust_tune(scenario: Scenario, uncertainty, search: RobustSearch = RobustSe
                               search, delay_cases)
         try:
             configured = prob.evaluate([start_gains], start_setting)[0]
-            best = configured
-            # 1. the disturbance bandwidth and the process noise, the start's gains (and motor-side scale)
-            for other in settings:
-                other = other.but(model=kind, motor_scale=start_setting.motor_scale)
-                if other != start_setting:
-                    best = min([best, *prob.evaluate([configured.gains()], other)], key=by_cost)
-            at = best.setting
-            # 2. fast gains, slow as they are; 3. slow gains with the best fast ones
-            fa_k = np.exp(np.linspace(math.log(fk_lo), math.log(fk_hi), grid))
-            fa_c = -np.exp(np.linspace(math.log(-fc_hi), math.log(-fc_lo), grid))
-            best = min([best, *prob.evaluate([[best.k, best.C1, kf, cf] for kf in fa_k for cf in fa_c], at)],
-                       key=by_cost)
-            lo = np.array([math.log(k_lo), math.log(-c_hi), math.log(fk_lo), math.log(-fc_hi)])
-            hi = np.array([math.log(k_hi), math.log(-c_lo), math.log(fk_hi), math.log(-fc_lo)])
-            axes = [np.linspace(lo[i], hi[i], grid) for i in range(2)]
-            pts = [(math.exp(a), -math.exp(b)) for a in axes[0] for b in axes[1]]
-            d_lo, d_hi = max(lo[0], lo[1]), min(hi[0], hi[1])
-            if d_lo < d_hi:
-                pts += [(math.exp(d), -math.exp(d)) for d in np.linspace(d_lo, d_hi, grid)]
-            best = min([best, *prob.evaluate([[k, c, best.k_fast, best.C1_fast] for k, c in pts], at)],
-                       key=by_cost)
-            # 4. all four gains, Nelder-Mead in log coordinates
-            best = _nelder_mead(prob, best, lo, hi, grid, max_evaluations, by_cost)
-            # 5. the bandwidths and process noises again, with the tuned gains, and bandwidths between the best
-            # one and its neighbours; then the motor-side scales with each process noise at that bandwidth, and
-            # when that moves the estimator, Nelder-Mead once more there (half the budget) and the bandwidths
-            # refined again
-            for other in settings:
-                other = other.but(motor_scale=best.motor_scale, model=kind)
-                if other != best.setting:
-                    best = min([best, *prob.evaluate([best.gains()], other)], key=by_cost)
-            if estimated:
-                best = _refine_bandwidth(prob, best, bandwidths, by_cost)
-            if estimated and len(scales) > 1:
-                before = best.motor_scale
-                for sc in scales:
-                    for pn in noises:
-                        if sc != before:
-                            other = best.setting.but(process_noise=pn, motor_scale=sc)
-                            best = min([best, *prob.evaluate([best.gains()], other)], key=by_cost)
-                if best.motor_scale != before:
-                    best = _nelder_mead(prob, best, lo, hi, grid, max_evaluations // 2, by_cost)
-                    best = _refine_bandwidth(prob, best, sorted(set(bandwidths) | {best.bandwidth}), by_cost)
-            # 6. with the friction fitted, the fit's window with the tuned gains and estimator
-            if best.setting.friction == "adapted" and len(windows) > 1:
-                others = [best.setting.but(friction_window=w) for w in windows if w != best.setting.friction_window]
-                for other in others:
-                    best = min([best, *prob.evaluate([best.gains()], other)], key=by_cost)
-            # 7. with quantised encoders, the residuals' dead zones with the tuned gains, each with every bandwidth
-            # of the grid; when that moves the estimator, Nelder-Mead once more there (half the budget) and the
-            # bandwidth refined
-            if len(zones) > 1:
-                before = best.setting
-                for zone in zones:
-                    for bw in (bandwidths if estimated else [before.bandwidth]):
-                        other = before.but(deadzone=zone, bandwidth=bw)
-                        if other != before:
-                            best = min([best, *prob.evaluate([best.gains()], other)], key=by_cost)
-                if best.setting != before:
-                    best = _nelder_mead(prob, best, lo, hi, grid, max_evaluations // 2, by_cost)
-                    if estimated:
-                        best = _refine_bandwidth(prob, best, sorted(set(bandwidths) | {best.bandwidth}), by_cost)
+            best = _search(prob, configured, boxes, search.max_evaluations, by_cost)
         finally:
             prob.bar.close()
         history += prob.history
         first = first or configured  # the configured controller (the first run's start)
         outcomes.append((best, law, prob, pose, chosen))
     best, law, prob, pose, chosen = min(outcomes, key=lambda o: by_cost(o[0]))
-    configured = first
     if not best.feasible:
         reasons = "; ".join(sorted({e.reason for e in history if not e.feasible}))
         raise TuneError(f"no controller in the box is feasible on every plant ({reasons})")
@@ -846,27 +989,19 @@ def robust_tune(scenario: Scenario, uncertainty, search: RobustSearch = RobustSe
     if search.nominal_error is not None:
         stage = _RobustProblem(prob.base, plants, search, delay_cases, nominal_bound=search.nominal_error)
         try:
-            best, closest = _nominal_stage(stage, best, lo=lo, hi=hi, grid=grid, budget=max_evaluations,
-                                           b_lo=b_lo if estimated else None, zones=zones, scales=scales,
-                                           noises=noises)
+            best, closest = _nominal_stage(stage, best, boxes, search.max_evaluations)
         finally:
             stage.bar.close()
         history += stage.history
         cheapest = stage.history[0]  # the cheapest controller, judged on the nominal plant
-    ran = min(search.delay_plants, monte_carlo)
     nominal_loop = closed_loop(prob.scenario(best.setting))
     m, _ = nominal_loop.evaluate(np.array([best.gains()]), workers=1)
-    return RobustResult(task=task, loop=model.name, best=best, configured=configured,
-                        nominal=dict(zip(METRICS, m[0].tolist())), plants=monte_carlo, percentile=percentile,
-                        horizon=scenario.horizon, uncertainty=uncertainty.describe(), seed=seed,
-                        history=tuple(history), fast_law=law,
-                        bounds=(*_slow_bounds(k_lo, k_hi, c_lo, c_hi),
-                                Bound("fast k", "--fast-k-bounds", fk_lo, fk_hi),
-                                Bound("fast C1", "--fast-c1-bounds", fc_lo, fc_hi),
-                                *([Bound("bandwidth", "--bandwidth-bounds", b_lo, b_hi)] if estimated else []),
-                                Bound("process noise", "--process-noise-bounds", p_lo, p_hi)),
-                        delay_cases=delay_cases, delay_plants=ran, delay_built=model.delay,
-                        estimator_pose=pose, pose_chosen=chosen, start=search.start,
+    return RobustResult(task=task, loop=model.name, best=best, configured=first,
+                        nominal=dict(zip(METRICS, m[0].tolist())), plants=search.monte_carlo,
+                        percentile=search.percentile, horizon=scenario.horizon, uncertainty=uncertainty.describe(),
+                        seed=search.seed, history=tuple(history), fast_law=law, bounds=boxes.bounds(),
+                        delay_cases=delay_cases, delay_plants=min(search.delay_plants, search.monte_carlo),
+                        delay_built=model.delay, estimator_pose=pose, pose_chosen=chosen, start=search.start,
                         torque_bound=search.torque_bound, nominal_bound=search.nominal_error,
                         cheapest=cheapest, nominal_closest=closest)
 
