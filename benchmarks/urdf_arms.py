@@ -187,7 +187,9 @@ def loop_wall(config: Path, task: str, loop: str, horizon: float):
         del os.environ["FJM_CODEGEN_CACHE"]
     else:
         os.environ["FJM_CODEGEN_CACHE"] = saved
-    stages.append((f"compile (controller at {loop_engine.CONTROLLER_OPT}, engine at -O2, in parallel)",
+    c_size = max(len(text.encode()) for path, text in emitted.files.items() if path.endswith(".c"))
+    opt = loop_engine.controller_opt(c_size)
+    stages.append((f"compile (controller at {opt}, engine at -O2, in parallel)",
                    time.perf_counter() - t0))
     t0 = time.perf_counter()
     nominal = eng.run(np.zeros(eng.ny), horizon=horizon, loop=model_loop)

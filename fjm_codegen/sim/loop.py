@@ -9,7 +9,7 @@ effect added here applies everywhere. An engine is the C text of
   parameters scaled by ``theta``, which also carries motor friction the
   controller does not know; its arm may differ from the controller's);
 - a controller: a generated controller source (gains baked in, any ``real``;
-  compiled as a unit of its own at :data:`CONTROLLER_OPT`, at the same time as
+  compiled as a unit of its own at :func:`controller_opt`, at the same time as
   the engine's unit, and linked with it), or a printed CasADi Function
   ``(t, x, xi, p[, r]) -> (u, dxi)`` such as the law with its gains (and
   payload) as the parameter ``p`` (:func:`law_controller`) or the PID baseline;
@@ -114,12 +114,27 @@ OPTIONS = ("sampled", "period", "substeps", "periods", "delay", "lsb_link", "lsb
            "noise", "torque_resolution", "torque_rate_limit", "t_transient", "t_steady", "seed", "bound",
            "stride", "dropout_start", "dropout_samples", "switch", "switch_at", "plant_delay", "delay_jitter")
 
-#: Optimisation of a generated controller's own translation unit in an engine. The controller is called
-#: once per sample and the plant (compiled at ``-O2`` in the engine's unit) tens of times, so the run time
-#: is the plant's; GCC's register allocation grows badly with the size of one straight-line function (a
-#: 7-joint stateful controller: about 1 MB of C, 20 s at ``-O2``, 3 s at ``-O0``). The optimisation
-#: level does not change a result: ISO C mode (no contraction into FMA) on the same SSE2 arithmetic.
+#: Optimisation of a generated controller's own translation unit in an engine, when its source is larger than
+#: :data:`CONTROLLER_OPT_LIMIT`. GCC's register allocation grows badly with the size of one straight-line
+#: function (a 7-joint stateful controller: about 1 MB of C, 20 s at ``-O2``, 3 s at ``-O0``), and there the
+#: run time is the plant's (compiled at ``-O2`` in the engine's unit, called tens of times per sample). The
+#: optimisation level does not change a result: ISO C mode (no contraction into FMA) on the same SSE2
+#: arithmetic.
 CONTROLLER_OPT = "-O0"
+
+#: Optimisation of a controller's unit whose source is at most :data:`CONTROLLER_OPT_LIMIT` bytes. A small
+#: stateful controller's estimator and predictor are a good part of a run: the paper's arm in ``mcu`` (49 kB
+#: of C with run-time gains) runs a 10 s ellipse about 2x faster at ``-O2`` than at ``-O0`` (0.22 against
+#: 0.44 s on one thread) and builds no slower (``benchmarks/robust_run_speed.py``).
+CONTROLLER_OPT_SMALL = "-O2"
+
+#: Size (bytes of C) up to which a controller's unit is compiled at :data:`CONTROLLER_OPT_SMALL`.
+CONTROLLER_OPT_LIMIT = 200_000
+
+
+def controller_opt(size: int) -> str:
+    """The optimisation flag of a generated controller's unit of ``size`` bytes of C."""
+    return CONTROLLER_OPT_SMALL if size <= CONTROLLER_OPT_LIMIT else CONTROLLER_OPT
 
 #: Largest true delay (samples) of the torque on its way to the plant (a loop's delay plus its jitter).
 MAX_PLANT_DELAY = 3
@@ -587,7 +602,8 @@ def _compile_and_link(build: Path, engine_source: Path, controller_source: Path 
     base = (*STRICT_CFLAGS, "-fPIC")
     units = [(base + ("-O2", "-pthread"), engine_source, build / "fjm_loop.o")]
     if controller_source is not None:
-        units.append((base + (CONTROLLER_OPT,), controller_source, build / "fjm_controller.o"))
+        units.append((base + (controller_opt(controller_source.stat().st_size),), controller_source,
+                      build / "fjm_controller.o"))
     keys = [build_cache.unit_key(cc, flags, source, include_dir) for flags, source, _ in units]
     hits = [build_cache.lookup(key, obj) for key, (_, _, obj) in zip(keys, units)]
     try:
