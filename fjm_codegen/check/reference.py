@@ -616,7 +616,7 @@ class ReferenceController:
         acceleration) and ``friction`` the motor friction ``F(q')``: e_s is linear in
         each (:meth:`slow_torque_rate`). The result's ``"feedback"`` is the one used.
         """
-        n, arm, slow = self.arm.n, self.arm, self.slow_gains
+        n, arm = self.arm.n, self.arm
         q, dq = np.asarray(q, dtype=float), np.asarray(dq, dtype=float)
         body = rigid_body(arm, q, dq, self.payload)
         A, b, z, S = self.constraint(t, q, dq, r, body)

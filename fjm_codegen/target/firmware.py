@@ -154,11 +154,6 @@ def run_on_target(emitted: EmittedController, cases: Cases, reps: int = 8, direc
         run.cpu = cpu_named(cpu).name
         return run
 
-from dataclasses import dataclass, field
-
-from fjm_codegen.target.firmware import _decode, _hex_literal
-from fjm_codegen.target.toolchain import QEMU_TIMEOUT
-
 
 def _c_value(value: float, real: str) -> str:
     """An exact C literal of ``value``, non-finite values included."""
