@@ -200,8 +200,13 @@ def test_bad_delay_options(argv, fragment, tmp_path, monkeypatch, capsys):
     ('disturbance = "none"\nfriction = "adapted"', 'loop.fci.friction: "adapted" needs disturbance = "estimated"'),
     ("friction_speed = 0.0", "loop.fci.friction_speed: must be a positive motor rate (rad/s)"),
     ("friction_window = 0.001", "loop.fci.friction_window: must be a time constant (s) from two periods"),
+    ('inertial = "fitted"', 'loop.fci.inertial: must be "adapted" or "none", got \'fitted\''),
+    ('disturbance = "none"\ninertial = "adapted"', 'loop.fci.inertial: "adapted" needs disturbance = "estimated"'),
+    ("inertial_window = 0", "loop.fci.inertial_window: must be a time constant (s) from two periods"),
+    ("inertial_window = 1e3", "loop.fci.inertial_window: must be a time constant (s) from two periods"),
 ], ids=["mode_unknown", "bandwidth_zero", "bandwidth_minus_inf", "friction_unknown", "friction_without_estimate",
-        "friction_speed_zero", "friction_window_one_period"])
+        "friction_speed_zero", "friction_window_one_period", "inertial_unknown", "inertial_without_estimate",
+        "inertial_window_zero", "inertial_window_long"])
 def test_bad_disturbance_values_exit_2(body, fragment, tmp_path, monkeypatch, capsys):
     monkeypatch.chdir(tmp_path)
     cfg = tmp_path / "bad.toml"

@@ -424,7 +424,27 @@ def _estimator_context(est, law: LawBuild, real: str, mcu: bool) -> dict:
                                                                            (arm.n,))],
         coulomb=any(arm.motor_coulomb), coulomb_smoothing=arm.coulomb_smoothing,
         predictor_smoothing=predictor_smoothing(arm, est.period / est.substeps),
+        **_inertial_context(est, arm, real, mcu),
     )
+
+
+def _inertial_context(est, arm, real: str, mcu: bool) -> dict:
+    """Template values of the link inertial parameters' fit (``[loop.NAME] inertial = "adapted"``)."""
+    from fjm_codegen.ident.regressor import base_parameters, standard_parameters
+    from fjm_codegen.law.estimator import INERTIAL_FLOOR, INERTIAL_MAX_SHARE, inertial_fit_rates, inertial_regressor
+
+    if not (est.disturbance and est.loop.inertial == "adapted"):
+        return dict(inertial=False)
+    lit = lambda v: c_literal(float(v), real)  # noqa: E731
+    reg = inertial_regressor(arm, est.nxe)
+    body, work = print_body(reg, ["x"], ["Y"], real, mcu=mcu)
+    base = base_parameters(arm)
+    gain, fit_pass = inertial_fit_rates(est.loop, est.period)
+    return dict(inertial=True, n_base=len(base.independent), regressor_body=body, regressor_work=max(1, work),
+                regressor_instructions=reg.n_instructions(), inertial_gain=lit(gain), inertial_pass=lit(fit_pass),
+                inertial_floor=lit(INERTIAL_FLOOR), inertial_share=f"{INERTIAL_MAX_SHARE:g}",
+                theta_max=[lit(INERTIAL_MAX_SHARE * abs(v)) for v in base.of(standard_parameters(arm))],
+                base_names="; ".join(base.names), base_units=", ".join(base.units))
 
 
 def emit_all(config: Config, real: str = "double", tasks: list[str] | None = None,

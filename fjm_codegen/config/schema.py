@@ -238,6 +238,19 @@ DISTURBANCE_MODELS = ("constant", "ramp", "link_ramp")
 #: alone. Needs ``disturbance = "estimated"``.
 FRICTION_MODES = ("adapted", "none")
 
+#: ``[loop.NAME] inertial``: ``"adapted"`` carries the stateful controller's link-side disturbance estimate along the
+#: regressor of the link dynamics in their base parameters (mass, first moment and inertia of each link, as
+#: identification groups them), ``d_link = Y(q, q', q'') theta``: the estimate steps by the regressor's change
+#: times ``theta`` at each sample, and ``theta`` (the model's error in the base parameters) is fitted online to the
+#: estimate. A wrong mass or inertia then shows up as a disturbance that follows the path without the random walk's
+#: lag. ``"none"`` (the default) leaves the random walk alone. Needs ``disturbance = "estimated"`` and a planar arm.
+INERTIAL_MODES = ("adapted", "none")
+
+#: Default ``[loop.NAME] inertial_window`` (s): the high-pass time constant of the online fit and the time constant
+#: of its gain (the fit moves ``1/e`` of the way to the estimate's least-squares parameters in about this long
+#: when the path excites them all).
+INERTIAL_WINDOW = 1.0
+
 #: Defaults of ``[loop.NAME] friction_speed`` (rad/s: the motor rate over which the Coulomb regressor goes from
 #: -1 to 1) and ``friction_window`` (s: the high-pass time constant of the online fit).
 FRICTION_SPEED = 0.01
@@ -370,6 +383,8 @@ class LoopModel:
     friction_speed: float = FRICTION_SPEED
     friction_window: float = FRICTION_WINDOW
     measurement_deadzone: float = 0.0
+    inertial: str = "none"
+    inertial_window: float = INERTIAL_WINDOW
 
     def lsb(self, side: str) -> float:
         """Encoder quantum (rad) of ``side`` (``"link"`` or ``"motor"``); 0 when exact."""
@@ -408,6 +423,8 @@ class LoopModel:
             text += f", motor side x{self.motor_disturbance_scale:g}"
         if self.friction == "adapted":
             text += f", Coulomb friction adapted ({self.friction_speed:g} rad/s, {self.friction_window:g} s)"
+        if self.inertial == "adapted":
+            text += f", link inertial parameters adapted ({self.inertial_window:g} s)"
         text += zone
         return text if self.process_noise == PROCESS_NOISE else f"{text}, process noise {self.process_noise:g} N m"
 
@@ -528,6 +545,9 @@ def from_dict(data: dict, source: str = "<dict>", base: str | Path | None = None
         if not isinstance(table, dict):
             raise ConfigError(where, "must be a table")
         loops[name] = _loop(name, table, where, arm.n)
+        if loops[name].inertial == "adapted" and arm.spatial:
+            raise ConfigError(f"{where}.inertial", '"adapted" needs a planar arm (its regressor is that of the '
+                                                   "planar link dynamics); this arm is spatial")
     excite = _excite(data["excite"], arm) if "excite" in data else None
     from fjm_codegen.config.uncertainty import UncertaintyError, parse_uncertainty
 
@@ -574,7 +594,7 @@ def _loop(name: str, table: dict, where: str, n_links: int) -> LoopModel:
                         "torque_resolution", "torque_rate_limit", "seed", "max_rate", "max_coast", "disturbance",
                         "disturbance_bandwidth", "predictor", "disturbance_model", "estimator_pose",
                         "process_noise", "motor_disturbance_scale", "friction", "friction_speed",
-                        "friction_window", "measurement_deadzone"}, where)
+                        "friction_window", "measurement_deadzone", "inertial", "inertial_window"}, where)
     if "rate" not in table:
         raise ConfigError(f"{where}.rate", "missing (control rate in Hz)")
     rate = _number(table["rate"], f"{where}.rate")
@@ -672,6 +692,18 @@ def _loop(name: str, table: dict, where: str, n_links: int) -> LoopModel:
                           "needs a quantised encoder (link_encoder_bits or motor_encoder_bits): it is in encoder "
                           f"steps, got {deadzone:g} with exact angles")
     optional["measurement_deadzone"] = deadzone
+    inertial = table.get("inertial", "none")
+    if not isinstance(inertial, str) or inertial not in INERTIAL_MODES:
+        raise ConfigError(f"{where}.inertial", f'must be "adapted" or "none", got {inertial!r}')
+    if inertial == "adapted" and disturbance != "estimated":
+        raise ConfigError(f"{where}.inertial", '"adapted" needs disturbance = "estimated" (it carries the '
+                                               "link-side disturbance estimate)")
+    optional["inertial"] = inertial
+    window = _number(table.get("inertial_window", INERTIAL_WINDOW), f"{where}.inertial_window")
+    if not lo <= window <= hi:
+        raise ConfigError(f"{where}.inertial_window",
+                          f"must be a time constant (s) from two periods ({lo:g} s) to {hi:g} s, got {window:g}")
+    optional["inertial_window"] = window
     return LoopModel(name=name, rate=rate, delay=delay, link_encoder_bits=link_bits, motor_encoder_bits=motor_bits,
                      velocity=velocity, noise=noise, seed=seed, max_rate=max_rate, max_coast=max_coast,
                      disturbance=disturbance, disturbance_bandwidth=bandwidth, predictor=predictor,

@@ -105,6 +105,49 @@ def friction_fit_rates(loop: LoopModel, period: float) -> tuple[float, float]:
     return math.log(2.0) / (2.0 * loop.friction_window) * period, period / loop.friction_window
 
 
+#: The largest error of each base parameter of the link dynamics the stateful controller fits (``[loop.NAME]
+#: inertial = "adapted"``), as a share of its nominal value: a bound on a fit that a lost arm's motion could drive
+#: anywhere, wide enough for any error identification would leave.
+INERTIAL_MAX_SHARE = 0.5
+
+#: Added to the squared norm of the high-passed regressor that normalises the fit's step ((N m)^2 per unit of the
+#: base parameters squared): the fit stands still while the arm does, rather than dividing by nothing.
+INERTIAL_FLOOR = 1e-6
+
+
+def inertial_fit_rates(loop: LoopModel, period: float) -> tuple[float, float]:
+    """``(gain, pass)`` per sample of the online fit of the link inertial parameters (``[loop.NAME] inertial =
+    "adapted"``): the normalised-LMS gain ``T / inertial_window`` (its step is divided by the low-passed squared
+    norm of the high-passed regressor, so the fit's time constant is about the window whatever the regressor's
+    scale) and the low-passes' ``T / inertial_window``."""
+    return period / loop.inertial_window, period / loop.inertial_window
+
+
+@functools.lru_cache(maxsize=16)
+def inertial_regressor(arm: Arm, nxe: int) -> ca.Function:
+    """``x -> Y`` (n x p, column-major): the regressor of the nominal link dynamics in their base parameters at the
+    estimate ``x`` (``nxe`` entries: the plant's 4n, then ``d = [d_link, d_motor]`` and any rates).
+
+    ``Y`` is the Jacobian of ``D(q) q'' + C(q, q') q' + G(q)`` with respect to the base parameters
+    (:func:`fjm_codegen.ident.regressor.base_parameters`), taken by AD, at the link acceleration the nominal plant
+    gives ``x`` under its link-side disturbance (``q''`` does not depend on the motor torque). A model whose base
+    parameters are off by ``delta`` sees ``d_link = -Y delta`` on the links: ``[loop.NAME] inertial = "adapted"``
+    fits ``theta = -delta`` with ``d_link = Y theta``. Planar arms.
+    """
+    from fjm_codegen.ident.regressor import _link_jacobian, base_parameters, standard_parameters
+
+    n = arm.n
+    x = ca.SX.sym("x", nxe)
+    plant = plant_function(arm, disturbance=True)
+    xdot = plant(x[:4 * n], ca.DM.zeros(n), ca.DM.ones(len(UNCERTAIN) * n), x[4 * n:6 * n])
+    ddq = xdot[n:2 * n]
+    jac = _link_jacobian(arm)
+    y_std = jac(x[:n], x[n:2 * n], ddq, standard_parameters(arm))
+    y = y_std[:, list(base_parameters(arm).independent)]
+    return ca.Function("inertial_regressor", [x], [ca.cse(ca.densify(ca.reshape(y, n * y.shape[1], 1)))], ["x"],
+                       ["Y"])
+
+
 #: The count of periods since the last measurement used saturates here (a C ``long`` has at least 32 bits):
 #: at 10 kHz that is 2.5 days, after which the allowed jump (``max_rate`` times the elapsed time) has long
 #: exceeded any angle.

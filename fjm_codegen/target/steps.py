@@ -150,6 +150,22 @@ def reference_steps(config: Config, task: str, real: str, loop: str, x0, t, y, o
 
         def regressor(rates):
             return np.clip(rates / speed, -1.0, 1.0)
+    # [loop] inertial = "adapted" (the header's "Link inertial parameters adapted"): the fitted base-parameter error
+    # theta (d_link = Y theta), the regressor the link-side disturbances carry, its low-pass and the disturbances'
+    inertial = est.disturbance and est.loop.inertial == "adapted"
+    if inertial:
+        from fjm_codegen.ident.regressor import base_parameters, standard_parameters
+        from fjm_codegen.law.estimator import (INERTIAL_FLOOR, INERTIAL_MAX_SHARE, inertial_fit_rates,
+                                               inertial_regressor)
+
+        reg = inertial_regressor(config.arm, est.nxe)
+        theta_max = INERTIAL_MAX_SHARE * np.abs(base_parameters(config.arm).of(standard_parameters(config.arm)))
+        theta = np.zeros(theta_max.size)
+        fit_gain_l, fit_pass_l = inertial_fit_rates(est.loop, est.period)
+        y_reg = y_lp = dl_lp = None
+
+        def link_regressor(v):  # n x p
+            return np.array(reg(v)).reshape(theta.size, n).T
     status, us, xs = [], [], []
     for k in range(len(t)):
         if observed is not None and k > 0:
@@ -192,6 +208,17 @@ def reference_steps(config: Config, task: str, real: str, loop: str, x0, t, y, o
             f_c = np.where(fits, np.where(moved > 0, np.minimum(moved, f_max), 0.0), f_c)
             sigma_lp = np.where(fits, sigma_lp + fit_pass * s_h, sigma_lp)
             d_lp = np.where(fits, d_lp + fit_pass * d_h, d_lp)
+        if inertial:  # the link-side disturbance steps with the regressor; the fit moves with a measurement used
+            y_now = link_regressor(x)
+            if y_reg is None:
+                y_reg, y_lp, dl_lp = y_now.copy(), y_now.copy(), x[4 * n:5 * n].copy()
+            x[4 * n:5 * n] += (y_now - y_reg) @ theta
+            y_reg = y_now
+            y_h, dl_h = y_now - y_lp, x[4 * n:5 * n] - dl_lp
+            e, norm = dl_h - y_h @ theta, float(np.sum(y_h * y_h))
+            if use and np.all(np.isfinite(e)) and np.isfinite(norm):
+                theta = np.clip(theta + fit_gain_l * (y_h.T @ e) / (norm + INERTIAL_FLOOR), -theta_max, theta_max)
+                y_lp, dl_lp = y_lp + fit_pass_l * y_h, dl_lp + fit_pass_l * dl_h
         z = x.copy()
         for j in range(1, delay + 1):
             z = np.array(predict(z, a[j])).ravel()
