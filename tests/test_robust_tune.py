@@ -151,7 +151,8 @@ def test_the_disturbance_model_is_searched_and_written(tmp_path, capsys):
                      "--uncertainty", "0.1",
                      "--horizon", "2", "--grid", "2", "--max-evaluations", "2", "--no-delay-cases",
                      "--fast-law", "corrected", "--disturbance-models", "link_ramp", "--friction-windows", "0.1,0.4",
-                     "--deadzones", "0", "--out", str(out), "--log", str(tmp_path / "lr.csv"), "--quiet"])
+                     "--deadzones", "0", "--inertial", "none", "--out", str(out), "--log", str(tmp_path / "lr.csv"),
+                     "--quiet"])
     assert code == 0
     rows = list(csv.DictReader((tmp_path / "lr.csv").open()))
     assert rows and {r["disturbance_model"] for r in rows} == {"link_ramp"}

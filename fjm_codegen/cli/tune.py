@@ -101,11 +101,14 @@ written to [loop.NAME] friction_window when another one is better. With
 quantised encoders, last, the residuals' dead zone ([loop.NAME]
 measurement_deadzone, docs/real_loop.md) is tried at --deadzones D1,D2
 (encoder steps; default 0, 0.2 and 0.3), each with every bandwidth of the
-grid, then Nelder-Mead there once more when that moved the estimator.
+grid, then Nelder-Mead there once more when that moved the estimator. Before
+the dead zones, on a planar arm, the online fit of the link inertial parameters
+([loop.NAME] inertial = "adapted", docs/real_loop.md) is tried on and off
+(--inertial M1,M2), then Nelder-Mead there once more when that moved it.
 CSV columns of a robust --log: k, c1, k_fast, c1_fast, fast_law, disturbance_model, bandwidth (Hz),
 process_noise (N m), motor_scale (the motor-side disturbance intensity over the
 link side's), friction_window (s, the Coulomb-friction fit's; empty when not fitted), deadzone (encoder
-steps), cost (the percentile's steady error, m; empty if infeasible), percentile_error,
+steps), inertial (adapted or none: the link inertial parameters' online fit), cost (the percentile's steady error, m; empty if infeasible), percentile_error,
 median, worst (m), peak_torque (N m, also over the delay cases),
 saturation_time (s), the largest over the plants; delay_worst (m, the largest steady error of the delay cases,
 empty when they did not run); nominal_error (m, the nominal plant's at the built delay, the median of 5 runs;
@@ -172,7 +175,7 @@ def cmd_tune(args) -> int:
     if args.torque_bound is not None or args.no_start_shaping:
         raise UsageError("--torque-bound/--no-start-shaping: only with --monte-carlo N (robust tuning)")
     for option in ("uncertainty", "percentile", "scheduler", "bandwidth_bounds", "process_noise_bounds", "seed",
-                   "disturbance_models", "friction", "friction_windows", "deadzones", "nominal_error"):
+                   "disturbance_models", "friction", "friction_windows", "deadzones", "nominal_error", "inertial"):
         if getattr(args, option) is not None:
             raise UsageError(f"--{option.replace('_', '-')}: only with --monte-carlo N (robust tuning)")
     args.grid = 9 if args.grid is None else args.grid
@@ -304,6 +307,7 @@ def _robust(args, cfg, task, loop, plant, source) -> int:
             friction=args.friction,
             friction_windows=_values(args.friction_windows, "--friction-windows", "windows", "W1,W2 (s)"),
             deadzones=_values(args.deadzones, "--deadzones", "dead zones", "D1,D2 (encoder steps)"),
+            inertial=None if args.inertial is None else tuple(m.strip() for m in args.inertial.split(",") if m.strip()),
             nominal_error=_nominal_error(args.nominal_error))
         result = robust_tune(scenario, uncertainty, search)
     except (TuneError, GridError) as exc:
@@ -388,6 +392,10 @@ def register(subparsers, common) -> None:
     p.add_argument("--deadzones", default=None, metavar="D1,D2",
                    help="robust, with quantised encoders: the residuals' dead zones (encoder steps, [0, 0.5)) tried "
                         "at the tuned gains with every bandwidth besides the configured one (default: 0, 0.2, 0.3)")
+    p.add_argument("--inertial", default=None, metavar="M1,M2",
+                   help="robust: the online fit of the link inertial parameters ([loop.NAME] inertial: adapted, "
+                        "none) tried at the tuned gains besides the configured one (default: both on a planar arm "
+                        "when the loop estimates disturbances)")
     p.add_argument("--nominal-error", type=float, default=None, metavar="E",
                    help="robust: bound on the nominal plant's steady error at the built delay (the median of 5 "
                         "runs), in the task's units: a last stage searches from the cheapest controller for the "

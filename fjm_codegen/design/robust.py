@@ -183,7 +183,7 @@ class RobustResult:
 
     #: Columns of :meth:`to_csv`.
     CSV_COLUMNS = ("k", "c1", "k_fast", "c1_fast", "fast_law", "disturbance_model", "bandwidth", "process_noise",
-                   "motor_scale", "friction_window", "deadzone", "cost", "percentile_error", "median", "worst",
+                   "motor_scale", "friction_window", "deadzone", "inertial", "cost", "percentile_error", "median", "worst",
                    "peak_torque", "saturation_time", "delay_worst", "nominal_error", "feasible", "reason")
 
     def to_csv(self, path) -> Path:
@@ -192,7 +192,8 @@ class RobustResult:
         empty without
         disturbance estimation); ``process_noise`` (N m, the estimator's); ``motor_scale`` (the motor-side
         disturbance intensity over the link side's); ``friction_window`` (s, the online Coulomb-friction fit's
-        window; empty when the friction is not fitted); ``deadzone`` (encoder steps, the residuals' dead zone); ``cost`` (the percentile's steady error, m; empty if infeasible);
+        window; empty when the friction is not fitted); ``deadzone`` (encoder steps, the residuals' dead zone); ``inertial`` ("adapted" when the link inertial
+        parameters are fitted online, else "none"); ``cost`` (the percentile's steady error, m; empty if infeasible);
         ``percentile_error``, ``median``, ``worst`` (steady errors over the plants, m); ``peak_torque`` (N m,
         also over the delay cases) and ``saturation_time`` (s), the largest over the plants; ``delay_worst`` (m, the largest steady error of
         the delay cases; empty when none ran); ``nominal_error`` (m, the nominal plant's steady error at the built
@@ -206,7 +207,7 @@ class RobustResult:
                                  e.setting.model, "" if e.bandwidth is None else f"{e.bandwidth:.10g}",
                                  f"{e.process_noise:.10g}", f"{e.motor_scale:.10g}",
                                  f"{e.setting.friction_window:.10g}" if e.setting.friction == "adapted" else "",
-                                 f"{e.setting.deadzone:.10g}",
+                                 f"{e.setting.deadzone:.10g}", e.setting.inertial,
                                  f"{e.cost:.10g}" if e.feasible else "", f"{e.percentile_error:.10g}",
                                  f"{e.median:.10g}", f"{e.worst:.10g}", f"{e.peak_torque:.10g}",
                                  f"{e.saturation_time:.10g}",
@@ -304,6 +305,8 @@ class SearchBoxes:
         The friction fit's windows tried (s).
     zones : tuple of float
         The residuals' dead zones tried (encoder steps); the configured one alone without quantised encoders.
+    inertial : tuple of str
+        The online fits of the link inertial parameters tried (``[loop.NAME] inertial``).
     """
 
     k: tuple[float, float]
@@ -318,6 +321,7 @@ class SearchBoxes:
     scales: tuple[float, ...]
     windows: tuple[float, ...]
     zones: tuple[float, ...]
+    inertial: tuple[str, ...] = ("none",)
 
     @classmethod
     def of(cls, config, model, search: RobustSearch, centre=None) -> "SearchBoxes":
@@ -373,8 +377,20 @@ class SearchBoxes:
                                else {float(v) for v in search.motor_scales}) | {float(model.motor_disturbance_scale)}))
         if not all(1e-6 <= v <= 1e6 for v in scales):
             raise TuneError(f"motor_scales: each must lie in [1e-6, 1e6], got {list(scales)}")
+        from fjm_codegen.config.schema import INERTIAL_MODES
+
+        own = model.inertial
+        if search.inertial is None:
+            inertial = ("none", "adapted") if estimated and not config.arm.spatial else (own,)
+        else:
+            inertial = tuple(dict.fromkeys((own, *search.inertial)))
+        bad = [m for m in inertial if m not in INERTIAL_MODES]
+        if bad:
+            raise TuneError(f"--inertial: each must be one of {', '.join(INERTIAL_MODES)}, got {bad[0]!r}")
+        if "adapted" in inertial and not (estimated and not config.arm.spatial):
+            raise TuneError('--inertial adapted: needs a loop that estimates disturbances and a planar arm')
         return cls((k_lo, k_hi), (c_lo, c_hi), (fk_lo, fk_hi), (fc_lo, fc_hi), grid, bandwidth_range, bandwidths,
-                   (p_lo, p_hi), noises, scales, windows, zones)
+                   (p_lo, p_hi), noises, scales, windows, zones, tuple(sorted(inertial)))
 
     @property
     def estimated(self) -> bool:
@@ -737,6 +753,21 @@ def _window_stage(prob: _RobustProblem, best: RobustEvaluation, boxes: SearchBox
     return best
 
 
+def _inertial_stage(prob: _RobustProblem, best: RobustEvaluation, boxes: SearchBoxes, budget: int,
+                    by_cost) -> RobustEvaluation:
+    """The online fit of the link inertial parameters on (or off) with the tuned gains and estimator; when that
+    moves the estimator, Nelder-Mead once more there (half the ``budget``) and the bandwidth refined."""
+    before = best.setting
+    for mode in boxes.inertial:
+        if mode != before.inertial:
+            best = min([best, *prob.evaluate([best.gains()], before.but(inertial=mode))], key=by_cost)
+    if best.setting != before:
+        best = _nelder_mead(prob, best, boxes.lo, boxes.hi, boxes.grid, budget // 2, by_cost)
+        if boxes.estimated:
+            best = _refine_bandwidth(prob, best, sorted(set(boxes.bandwidths) | {best.bandwidth}), by_cost)
+    return best
+
+
 def _deadzone_stage(prob: _RobustProblem, best: RobustEvaluation, boxes: SearchBoxes, budget: int,
                     by_cost) -> RobustEvaluation:
     """With quantised encoders, the residuals' dead zones with the tuned gains, each at every bandwidth of the
@@ -760,11 +791,13 @@ def _deadzone_stage(prob: _RobustProblem, best: RobustEvaluation, boxes: SearchB
 def _search(prob: _RobustProblem, start: RobustEvaluation, boxes: SearchBoxes, budget: int,
             by_cost) -> RobustEvaluation:
     """Stages 1-7 of :func:`robust_tune` from ``start`` (an evaluated controller) in one problem: the estimator
-    at the start's gains, the gains, the estimator again, the friction fit's window, the dead zones."""
+    at the start's gains, the gains, the estimator again, the friction fit's window, the fit of the link inertial
+    parameters, the dead zones."""
     best = _settings_pass(prob, start, boxes, by_cost)  # 1
     best = _gains_stage(prob, best, boxes, budget, by_cost)  # 2-4
     best = _estimator_stage(prob, best, boxes, budget, by_cost)  # 5
     best = _window_stage(prob, best, boxes, by_cost)  # 6
+    best = _inertial_stage(prob, best, boxes, budget, by_cost)  # 6b
     return _deadzone_stage(prob, best, boxes, budget, by_cost)  # 7
 
 
@@ -908,7 +941,8 @@ def robust_tune(scenario: Scenario, uncertainty, search: RobustSearch = RobustSe
     range, every pair, configured gains); the fast gains on a ``grid x grid`` lattice; the slow gains on a
     lattice and the diagonal ``k = -C1``; Nelder-Mead over all four gains in log coordinates; a last pass over
     the pairs with the tuned gains, the bandwidth refined between the best and its neighbours
-    (:func:`_refine_bandwidth`), and the motor-side scales; the friction fit's windows; the dead zones. The
+    (:func:`_refine_bandwidth`), and the motor-side scales; the friction fit's windows; the online fit of the link
+    inertial parameters on and off; the dead zones. The
     fast laws are both searched with ``search_fast_law``, the estimator poses with ``choose_pose``; then the same
     stages once for each further disturbance model of ``search.disturbance_models``, started from the best
     controller so far (its gains, estimator setting, pose and fast law). With ``search.nominal_error``, a last

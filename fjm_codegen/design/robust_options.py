@@ -10,7 +10,7 @@ import dataclasses
 import math
 from dataclasses import dataclass
 
-from fjm_codegen.config.schema import FRICTION_WINDOW
+from fjm_codegen.config.schema import FRICTION_WINDOW, INERTIAL_WINDOW
 from fjm_codegen.design.tune import TuneError
 
 #: Default horizon (s) of the robust tuner: 10 s runs from rest, the steady error the max over 5-10 s.
@@ -149,8 +149,9 @@ class EstimatorSetting:
     (Hz, ``[loop.NAME] disturbance_bandwidth``; None when the loop estimates no disturbance), the
     ``process_noise`` (N m), the motor-side ``motor_scale`` (``motor_disturbance_scale``), the disturbance
     ``model`` (``disturbance_model``), the motor ``friction`` (``friction``: "adapted" or "none"), the
-    window of its online fit (``friction_window``, s) and the encoders' ``deadzone``
-    (``measurement_deadzone``, encoder steps)."""
+    window of its online fit (``friction_window``, s), the encoders' ``deadzone``
+    (``measurement_deadzone``, encoder steps) and the online fit of the link inertial parameters (``inertial``,
+    ``inertial_window``)."""
 
     bandwidth: float | None
     process_noise: float
@@ -163,6 +164,10 @@ class EstimatorSetting:
     friction_window: float = FRICTION_WINDOW
     #: ``[loop.NAME] measurement_deadzone`` (encoder steps)
     deadzone: float = 0.0
+    #: ``[loop.NAME] inertial``: "adapted" (the link inertial parameters fitted online) or "none"
+    inertial: str = "none"
+    #: ``[loop.NAME] inertial_window`` (s), used when ``inertial`` is "adapted"
+    inertial_window: float = INERTIAL_WINDOW
 
     @classmethod
     def of(cls, model) -> "EstimatorSetting":
@@ -170,7 +175,8 @@ class EstimatorSetting:
         estimated = getattr(model, "disturbance", "none") != "none"
         return cls(float(model.disturbance_bandwidth) if estimated else None, float(model.process_noise),
                    float(model.motor_disturbance_scale), model.disturbance_model, model.friction,
-                   float(model.friction_window), float(model.measurement_deadzone))
+                   float(model.friction_window), float(model.measurement_deadzone), model.inertial,
+                   float(model.inertial_window))
 
     def but(self, **changes) -> "EstimatorSetting":
         """This setting with ``changes`` (field names) made."""
@@ -194,6 +200,10 @@ class EstimatorSetting:
             changes["friction_window"] = self.friction_window
         if self.deadzone != model.measurement_deadzone:
             changes["measurement_deadzone"] = self.deadzone
+        if self.inertial != model.inertial:
+            changes["inertial"] = self.inertial
+        if self.inertial_window != model.inertial_window:
+            changes["inertial_window"] = self.inertial_window
         return dataclasses.replace(model, **changes) if changes else model
 
     def loop_keys(self, configured: "EstimatorSetting") -> dict:
@@ -214,6 +224,10 @@ class EstimatorSetting:
             keys["friction_window"] = float(f"{self.friction_window:.10g}")
         if self.deadzone != configured.deadzone:
             keys["measurement_deadzone"] = float(f"{self.deadzone:.10g}")
+        if self.inertial != configured.inertial:
+            keys["inertial"] = self.inertial
+        if self.inertial == "adapted" and self.inertial_window != configured.inertial_window:
+            keys["inertial_window"] = float(f"{self.inertial_window:.10g}")
         return keys
 
     def describe(self) -> str:
@@ -228,6 +242,8 @@ class EstimatorSetting:
             text += f" friction {self.friction}"
         if self.deadzone:
             text += f" encoder dead zone {self.deadzone:.4g} steps"
+        if self.inertial == "adapted":
+            text += f" link inertial adapted (window {self.inertial_window:.4g} s)"
         return text
 
 
@@ -315,6 +331,10 @@ class RobustSearch:
         The encoders' residual dead zones (``[loop.NAME] measurement_deadzone``, encoder steps) tried with the
         tuned gains, each with every bandwidth of the grid, when the loop has a quantised encoder; besides the
         configured one. None: :data:`DEADZONES`. ``()``: the configured one alone.
+    inertial : tuple of str, optional
+        The online fit of the link inertial parameters (``[loop.NAME] inertial``: "adapted", "none") tried with
+        the tuned gains and estimator, besides the configured one, when the loop estimates disturbances.
+        None: both on a planar arm, the configured one on a spatial arm. ``()``: the configured one alone.
     """
 
     monte_carlo: int = 20
@@ -345,6 +365,7 @@ class RobustSearch:
     friction_windows: tuple[float, ...] | None = None
     nominal_error: float | None = None
     deadzones: tuple[float, ...] | None = None
+    inertial: tuple[str, ...] | None = None
 
     def __post_init__(self):
         if self.torque_bound is not None and not isinstance(self.torque_bound, TorqueBound):
