@@ -66,7 +66,7 @@ def test_the_regressor_times_the_base_parameter_error_is_what_the_wrong_arm_puts
     and ``Y`` there; for an arm with other masses, centres of mass and inertias, ``Y (beta_nominal - beta_true)``
     equals ``(D_nom q'' + h_nom) - (D_true q'' + h_true)`` to 1e-9 relative."""
     from fjm_codegen.check.reference import joint_damping, rigid_body
-    from fjm_codegen.ident.regressor import base_parameters, standard_parameters
+    from fjm_codegen.model.base_parameters import base_parameters, standard_parameters
     from fjm_codegen.law.estimator import inertial_regressor
 
     arm = load().arm

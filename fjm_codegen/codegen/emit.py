@@ -430,7 +430,7 @@ def _estimator_context(est, law: LawBuild, real: str, mcu: bool) -> dict:
 
 def _inertial_context(est, arm, real: str, mcu: bool) -> dict:
     """Template values of the link inertial parameters' fit (``[loop.NAME] inertial = "adapted"``)."""
-    from fjm_codegen.ident.regressor import base_parameters, standard_parameters
+    from fjm_codegen.model.base_parameters import base_parameters, standard_parameters
     from fjm_codegen.law.estimator import INERTIAL_FLOOR, INERTIAL_MAX_SHARE, inertial_fit_rates, inertial_regressor
 
     if not (est.disturbance and est.loop.inertial == "adapted"):

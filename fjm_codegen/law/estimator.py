@@ -129,12 +129,12 @@ def inertial_regressor(arm: Arm, nxe: int) -> ca.Function:
     estimate ``x`` (``nxe`` entries: the plant's 4n, then ``d = [d_link, d_motor]`` and any rates).
 
     ``Y`` is the Jacobian of ``D(q) q'' + C(q, q') q' + G(q)`` with respect to the base parameters
-    (:func:`fjm_codegen.ident.regressor.base_parameters`), taken by AD, at the link acceleration the nominal plant
+    (:func:`fjm_codegen.model.base_parameters.base_parameters`), taken by AD, at the link acceleration the nominal plant
     gives ``x`` under its link-side disturbance (``q''`` does not depend on the motor torque). A model whose base
     parameters are off by ``delta`` sees ``d_link = -Y delta`` on the links: ``[loop.NAME] inertial = "adapted"``
     fits ``theta = -delta`` with ``d_link = Y theta``. Planar arms.
     """
-    from fjm_codegen.ident.regressor import _link_jacobian, base_parameters, standard_parameters
+    from fjm_codegen.model.base_parameters import _link_jacobian, base_parameters, standard_parameters
 
     n = arm.n
     x = ca.SX.sym("x", nxe)

@@ -154,7 +154,7 @@ def reference_steps(config: Config, task: str, real: str, loop: str, x0, t, y, o
     # theta (d_link = Y theta), the regressor the link-side disturbances carry, its low-pass and the disturbances'
     inertial = est.disturbance and est.loop.inertial == "adapted"
     if inertial:
-        from fjm_codegen.ident.regressor import base_parameters, standard_parameters
+        from fjm_codegen.model.base_parameters import base_parameters, standard_parameters
         from fjm_codegen.law.estimator import (INERTIAL_FLOOR, INERTIAL_MAX_SHARE, inertial_fit_rates,
                                                inertial_regressor)
 
