@@ -666,23 +666,13 @@ def _loop(name: str, table: dict, where: str, n_links: int) -> LoopModel:
         raise ConfigError(f"{where}.motor_disturbance_scale",
                           f"must lie in [1e-6, 1e6] (the motor side's intensity over the link side's), got {scale:g}")
     optional["motor_disturbance_scale"] = scale
-    friction = table.get("friction", "none")
-    if not isinstance(friction, str) or friction not in FRICTION_MODES:
-        raise ConfigError(f"{where}.friction", f'must be "adapted" or "none", got {friction!r}')
-    if friction == "adapted" and disturbance != "estimated":
-        raise ConfigError(f"{where}.friction", '"adapted" needs disturbance = "estimated" (it splits the '
-                                               "motor-side disturbance estimate)")
-    optional["friction"] = friction
+    optional["friction"] = _fit_mode(table, "friction", disturbance, "it splits the motor-side disturbance estimate",
+                                     where)
     speed = _number(table.get("friction_speed", FRICTION_SPEED), f"{where}.friction_speed")
     if not 0 < speed <= 1e3:
         raise ConfigError(f"{where}.friction_speed", f"must be a positive motor rate (rad/s) up to 1e3, got {speed:g}")
     optional["friction_speed"] = speed
-    window = _number(table.get("friction_window", FRICTION_WINDOW), f"{where}.friction_window")
-    lo, hi = friction_window_range(rate)
-    if not lo <= window <= hi:
-        raise ConfigError(f"{where}.friction_window",
-                          f"must be a time constant (s) from two periods ({lo:g} s) to {hi:g} s, got {window:g}")
-    optional["friction_window"] = window
+    optional["friction_window"] = _fit_window(table, "friction_window", FRICTION_WINDOW, rate, where)
     deadzone = _number(table.get("measurement_deadzone", 0.0), f"{where}.measurement_deadzone")
     if not 0 <= deadzone < MEASUREMENT_DEADZONE_MAX:
         raise ConfigError(f"{where}.measurement_deadzone",
@@ -692,22 +682,34 @@ def _loop(name: str, table: dict, where: str, n_links: int) -> LoopModel:
                           "needs a quantised encoder (link_encoder_bits or motor_encoder_bits): it is in encoder "
                           f"steps, got {deadzone:g} with exact angles")
     optional["measurement_deadzone"] = deadzone
-    inertial = table.get("inertial", "none")
-    if not isinstance(inertial, str) or inertial not in INERTIAL_MODES:
-        raise ConfigError(f"{where}.inertial", f'must be "adapted" or "none", got {inertial!r}')
-    if inertial == "adapted" and disturbance != "estimated":
-        raise ConfigError(f"{where}.inertial", '"adapted" needs disturbance = "estimated" (it carries the '
-                                               "link-side disturbance estimate)")
-    optional["inertial"] = inertial
-    window = _number(table.get("inertial_window", INERTIAL_WINDOW), f"{where}.inertial_window")
-    if not lo <= window <= hi:
-        raise ConfigError(f"{where}.inertial_window",
-                          f"must be a time constant (s) from two periods ({lo:g} s) to {hi:g} s, got {window:g}")
-    optional["inertial_window"] = window
+    optional["inertial"] = _fit_mode(table, "inertial", disturbance, "it carries the link-side disturbance estimate",
+                                     where)
+    optional["inertial_window"] = _fit_window(table, "inertial_window", INERTIAL_WINDOW, rate, where)
     return LoopModel(name=name, rate=rate, delay=delay, link_encoder_bits=link_bits, motor_encoder_bits=motor_bits,
                      velocity=velocity, noise=noise, seed=seed, max_rate=max_rate, max_coast=max_coast,
                      disturbance=disturbance, disturbance_bandwidth=bandwidth, predictor=predictor,
                      disturbance_model=disturbance_model, **optional)
+
+
+def _fit_mode(table: dict, key: str, disturbance: str, why: str, where: str) -> str:
+    """An online fit's ``[loop.NAME]`` mode (``friction``, ``inertial``): "adapted" or "none" (the default);
+    "adapted" needs the disturbance estimate, ``why`` says what it does with it."""
+    mode = table.get(key, "none")
+    if not isinstance(mode, str) or mode not in ("adapted", "none"):
+        raise ConfigError(f"{where}.{key}", f'must be "adapted" or "none", got {mode!r}')
+    if mode == "adapted" and disturbance != "estimated":
+        raise ConfigError(f"{where}.{key}", f'"adapted" needs disturbance = "estimated" ({why})')
+    return mode
+
+
+def _fit_window(table: dict, key: str, default: float, rate: float, where: str) -> float:
+    """An online fit's time constant (s, ``friction_window``, ``inertial_window``): two periods to 10 s."""
+    window = _number(table.get(key, default), f"{where}.{key}")
+    lo, hi = friction_window_range(rate)
+    if not lo <= window <= hi:
+        raise ConfigError(f"{where}.{key}",
+                          f"must be a time constant (s) from two periods ({lo:g} s) to {hi:g} s, got {window:g}")
+    return window
 
 
 # ---------------------------------------------------------------- pieces

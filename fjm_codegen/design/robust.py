@@ -736,8 +736,17 @@ def _estimator_stage(prob: _RobustProblem, best: RobustEvaluation, boxes: Search
             if sc != before:
                 best = min([best, *prob.evaluate([best.gains()], best.setting.but(process_noise=pn, motor_scale=sc))],
                            key=by_cost)
-    if best.motor_scale != before:
-        best = _nelder_mead(prob, best, boxes.lo, boxes.hi, boxes.grid, budget // 2, by_cost)
+    return _retune(prob, best, best.setting.but(motor_scale=before), boxes, budget, by_cost)
+
+
+def _retune(prob: _RobustProblem, best: RobustEvaluation, before: EstimatorSetting, boxes: SearchBoxes, budget: int,
+            by_cost) -> RobustEvaluation:
+    """When a stage moved the estimator off ``before``: Nelder-Mead over the gains once more there (half the
+    ``budget``) and the bandwidth refined; else ``best`` as it is."""
+    if best.setting == before:
+        return best
+    best = _nelder_mead(prob, best, boxes.lo, boxes.hi, boxes.grid, budget // 2, by_cost)
+    if boxes.estimated:
         best = _refine_bandwidth(prob, best, sorted(set(boxes.bandwidths) | {best.bandwidth}), by_cost)
     return best
 
@@ -761,11 +770,7 @@ def _inertial_stage(prob: _RobustProblem, best: RobustEvaluation, boxes: SearchB
     for mode in boxes.inertial:
         if mode != before.inertial:
             best = min([best, *prob.evaluate([best.gains()], before.but(inertial=mode))], key=by_cost)
-    if best.setting != before:
-        best = _nelder_mead(prob, best, boxes.lo, boxes.hi, boxes.grid, budget // 2, by_cost)
-        if boxes.estimated:
-            best = _refine_bandwidth(prob, best, sorted(set(boxes.bandwidths) | {best.bandwidth}), by_cost)
-    return best
+    return _retune(prob, best, before, boxes, budget, by_cost)
 
 
 def _deadzone_stage(prob: _RobustProblem, best: RobustEvaluation, boxes: SearchBoxes, budget: int,
@@ -781,11 +786,7 @@ def _deadzone_stage(prob: _RobustProblem, best: RobustEvaluation, boxes: SearchB
             other = before.but(deadzone=zone, bandwidth=bw)
             if other != before:
                 best = min([best, *prob.evaluate([best.gains()], other)], key=by_cost)
-    if best.setting != before:
-        best = _nelder_mead(prob, best, boxes.lo, boxes.hi, boxes.grid, budget // 2, by_cost)
-        if boxes.estimated:
-            best = _refine_bandwidth(prob, best, sorted(set(boxes.bandwidths) | {best.bandwidth}), by_cost)
-    return best
+    return _retune(prob, best, before, boxes, budget, by_cost)
 
 
 def _search(prob: _RobustProblem, start: RobustEvaluation, boxes: SearchBoxes, budget: int,
