@@ -140,3 +140,43 @@ def test_a_bound_between_keeps_the_cheapest_controller_within_it(unmet):
     assert met.best == min(within, key=lambda e: e.cost)
     assert met.best.cost >= stage_met[0].cost  # no cheaper than the cheapest controller of the search
     assert "was above it" in met.summary()
+
+
+def test_the_stage_tries_each_disturbance_model_and_the_inertial_fits_at_the_cheapests_gains(unmet):
+    """Run alone from the tiny search's cheapest controller (``constant``), with a bound at half its nominal
+    error, in boxes naming both disturbance models: the
+    stage runs the start's gains with each model at every bandwidth of its ladder and every dead zone, then the
+    best of those with each inertial fit; what it keeps is the cheapest feasible controller within the bound
+    of all it ran, and the closest is the feasible one of least excess."""
+    from fjm_codegen.config.schema import preset_path
+    from fjm_codegen.design.robust import NOMINAL_LADDER, RobustSearch, SearchBoxes, _nominal_stage, _RobustProblem
+    from fjm_codegen.model.plant import sample_plants
+    from fjm_codegen.sim.scenario import Scenario
+
+    cfg = load()
+    cfg = StartShaping.of(cfg.task("ellipse"), cfg.pinv).apply(cfg, "ellipse")
+    base = Scenario.of(cfg, "ellipse", loop="fci", horizon=2.0)
+    model = base.loop.model
+    search = RobustSearch(progress=False, delay_cases=(), grid=2, deadzones=(0.0, 0.3), motor_scales=(1.0,),
+                          bandwidth_bounds=BANDWIDTHS)
+    boxes = SearchBoxes.of(load(preset_path("paper")), model, search)
+    assert boxes.models == ("constant", "link_ramp") and boxes.inertial == ("adapted", "none")
+    plants = sample_plants(cfg.uncertainty, 1, 0)
+    cheapest = _split(unmet)[1][0]
+    assert cheapest.setting.model == "constant" and cheapest.setting.inertial == "none"
+    prob = _RobustProblem(base, plants, search, nominal_bound=cheapest.nominal_error / 2)
+    start = prob.evaluate([cheapest.gains()], cheapest.setting)[0]
+    assert start.feasible and start.nominal_excess > 0
+    kept, closest = _nominal_stage(prob, start, boxes, budget=4)
+    ran = {(e.setting.model, e.bandwidth, e.setting.deadzone) for e in prob.history if e.gains() == start.gains()}
+    ladder = {e.bandwidth for e in prob.history if e.gains() == start.gains() and e.setting.model == "link_ramp"}
+    assert len(ladder) == NOMINAL_LADDER and min(ladder) == pytest.approx(BANDWIDTHS[0], rel=1e-3)
+    assert ran >= {(m, bw, z) for m in boxes.models for bw in ladder for z in boxes.zones}
+    assert {e.setting.inertial for e in prob.history} == {"none", "adapted"}
+    feasible = [e for e in prob.history if e.feasible]
+    within = [e for e in feasible if e.nominal_excess == 0]
+    if within:
+        assert kept == min(within, key=lambda e: e.cost)
+    else:
+        assert kept.gains() == start.gains() and kept.setting == start.setting
+    assert closest.nominal_excess == min(e.nominal_excess for e in feasible)

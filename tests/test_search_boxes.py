@@ -83,6 +83,22 @@ def test_the_boxes_centre_on_the_centre_and_keep_the_models_own_values():
                                                    "--fast-c1-bounds", "--bandwidth-bounds", "--process-noise-bounds"]
 
 
+def test_the_boxes_name_the_disturbance_models_the_loops_own_first():
+    """The models searched (and tried by the last stage, :func:`_nominal_stage`): by default the centre's and
+    the following ones, the loop's own first; ``--disturbance-models`` alone when given; the loop's own alone
+    when it estimates no disturbance."""
+    preset = load(preset_path("paper"))
+    centre = preset.loop("mcu")
+    assert centre.disturbance_model == "constant"
+    assert SearchBoxes.of(preset, centre, RobustSearch()).models == ("constant", "link_ramp")
+    tuned = dataclasses.replace(centre, disturbance_model="link_ramp")
+    assert SearchBoxes.of(preset, tuned, RobustSearch(), centre=centre).models == ("link_ramp", "constant")
+    assert SearchBoxes.of(preset, tuned, RobustSearch()).models == ("link_ramp",)
+    assert SearchBoxes.of(preset, centre, RobustSearch(disturbance_models=("link_ramp",))).models == ("link_ramp",)
+    off = dataclasses.replace(centre, disturbance="none")
+    assert SearchBoxes.of(preset, off, RobustSearch()).models == ("constant",)
+
+
 @pytest.mark.parametrize("change, option", [
     (dict(deadzones=(0.9,)), "--deadzones"),
     (dict(bandwidth_bounds=(1.0, 1e5)), "--bandwidth-bounds"),

@@ -307,6 +307,8 @@ class SearchBoxes:
         The residuals' dead zones tried (encoder steps); the configured one alone without quantised encoders.
     inertial : tuple of str
         The online fits of the link inertial parameters tried (``[loop.NAME] inertial``).
+    models : tuple of str
+        The disturbance models searched (``--disturbance-models``), the loop's own first.
     """
 
     k: tuple[float, float]
@@ -322,6 +324,7 @@ class SearchBoxes:
     windows: tuple[float, ...]
     zones: tuple[float, ...]
     inertial: tuple[str, ...] = ("none",)
+    models: tuple[str, ...] = ("constant",)
 
     @classmethod
     def of(cls, config, model, search: RobustSearch, centre=None) -> "SearchBoxes":
@@ -390,7 +393,8 @@ class SearchBoxes:
         if "adapted" in inertial and not (estimated and not config.arm.spatial):
             raise TuneError('--inertial adapted: needs a loop that estimates disturbances and a planar arm')
         return cls((k_lo, k_hi), (c_lo, c_hi), (fk_lo, fk_hi), (fc_lo, fc_hi), grid, bandwidth_range, bandwidths,
-                   (p_lo, p_hi), noises, scales, windows, zones, tuple(sorted(inertial)))
+                   (p_lo, p_hi), noises, scales, windows, zones, tuple(sorted(inertial)),
+                   tuple(_disturbance_models(search, model, centre)))
 
     @property
     def estimated(self) -> bool:
@@ -810,11 +814,16 @@ NOMINAL_LADDER = 8
 def _nominal_stage(prob: _RobustProblem, start: RobustEvaluation, boxes: SearchBoxes,
                    budget: int) -> tuple[RobustEvaluation, RobustEvaluation]:
     """The last stage of a search with a bound on the nominal plant (``prob.nominal_bound``), from ``start``, the
-    cheapest controller found: when it is above the bound, its gains at :data:`NOMINAL_LADDER` bandwidths from
-    the bottom of ``boxes``' range up to its own, each with every dead zone of ``boxes``; the motor-side scales
-    with each process noise at the best of those; Nelder-Mead over the gains there (half the ``budget``) and the
-    bandwidth refined, all ranked by (violation, excess over the bound, cost). Returns the controller to keep
-    (the cheapest within the bound, else ``start`` as judged here) and the closest to the bound found."""
+    cheapest controller found: when it is above the bound, its gains with each disturbance model of ``boxes``
+    at :data:`NOMINAL_LADDER` bandwidths from the bottom of ``boxes``' range up to its own, each with every dead
+    zone of ``boxes``; the motor-side scales with each process noise and each online inertial fit at the best of
+    those; Nelder-Mead over the gains there (half the ``budget``) and the bandwidth refined, all ranked by
+    (violation, excess over the bound, cost). Returns the controller to keep (the cheapest within the bound, else
+    ``start`` as judged here) and the closest to the bound found.
+
+    The disturbance model is searched here because it sets what the encoders' steps cost the nominal plant: a
+    ``link_ramp`` estimator, which also tracks the disturbance's rate, passes more of the quantisation to the
+    torque than a ``constant`` one at the same bandwidth and process noise."""
     by_bound = lambda e: (e.violation, e.nominal_excess, e.cost)  # noqa: E731
     first = prob.evaluate([start.gains()], start.setting)[0]
     if not first.feasible or first.nominal_excess == 0:
@@ -824,17 +833,20 @@ def _nominal_stage(prob: _RobustProblem, start: RobustEvaluation, boxes: SearchB
     ladder = [None] if bw0 is None else sorted(
         {float(f"{v:.4g}") for v in np.exp(np.linspace(math.log(min(b_lo, bw0)), math.log(bw0), NOMINAL_LADDER))}
         | {bw0})
-    for bw in ladder:
-        for zone in boxes.zones:
-            other = first.setting.but(bandwidth=bw, deadzone=zone)
-            if other != first.setting:
-                best = min([best, *prob.evaluate([first.gains()], other)], key=by_bound)
+    models = dict.fromkeys((first.setting.model, *boxes.models)) if boxes.estimated else (first.setting.model,)
+    for kind in models:
+        for bw in ladder:
+            for zone in boxes.zones:
+                other = first.setting.but(model=kind, bandwidth=bw, deadzone=zone)
+                if other != first.setting:
+                    best = min([best, *prob.evaluate([first.gains()], other)], key=by_bound)
     at = best.setting
     for sc in boxes.scales:
         for pn in boxes.noises:
-            other = at.but(motor_scale=sc, process_noise=pn)
-            if other != at:
-                best = min([best, *prob.evaluate([best.gains()], other)], key=by_bound)
+            for fit in dict.fromkeys((at.inertial, *boxes.inertial)):
+                other = at.but(motor_scale=sc, process_noise=pn, inertial=fit)
+                if other != at:
+                    best = min([best, *prob.evaluate([best.gains()], other)], key=by_bound)
     best = _nelder_mead(prob, best, boxes.lo, boxes.hi, boxes.grid, budget // 2, by_bound)
     if bw0 is not None:
         best = _refine_bandwidth(prob, best, sorted(set(ladder) | {best.bandwidth}), by_bound)
@@ -899,10 +911,13 @@ def _check_search(search: RobustSearch, model) -> tuple[tuple[int, bool], ...]:
     return delay_cases
 
 
-def _disturbance_models(search: RobustSearch, model) -> list[str]:
-    """The disturbance models searched, the loop's own first when it is among them."""
+def _disturbance_models(search: RobustSearch, model, centre=None) -> list[str]:
+    """The disturbance models searched, the loop's own first when it is among them; by default ``centre``'s (a
+    loop model; default ``model``) and :data:`FOLLOWING_DISTURBANCE_MODELS`."""
     estimated = getattr(model, "disturbance", "none") != "none"
-    default = (model.disturbance_model, *(FOLLOWING_DISTURBANCE_MODELS if estimated else ()))
+    centre = model if centre is None else centre
+    default = (centre.disturbance_model, model.disturbance_model,
+               *(FOLLOWING_DISTURBANCE_MODELS if estimated else ()))
     models = list(dict.fromkeys(search.disturbance_models or default))
     if model.disturbance_model in models:
         models.remove(model.disturbance_model)
