@@ -11,7 +11,8 @@ For each loop (``fci``, ``mcu``) these stateful controllers are built:
   searches the loop's own disturbance model (random walks) and then ``link_ramp``,
   every candidate fitting the motors' Coulomb friction online (``[loop.NAME] friction = "adapted"``);
 - the same without the friction fit (``--friction none``), and in ``fci`` also with the random walks alone
-  (``--disturbance-models constant --friction none``);
+  (``--disturbance-models constant --friction none``); these variants, and the two below, leave the nominal
+  plant unjudged (``--nominal-error inf``), the robust one bounds it at the default 3e-6 m;
 - in ``fci`` also the robust one without those delay cases (``--no-delay-cases``,
   random walks alone, no friction fit), to show what they cost there, and the robust one tuned on
   a loop whose link-side disturbances are ramps (``disturbance_model =
@@ -70,11 +71,13 @@ CONTROLLERS = ("paper", "nominal", "robust_no_delay", "robust", "robust_no_frict
                "robust_link_ramp")
 LABELS = {"paper": "paper's gains", "nominal": "nominal `tune --loop`",
           "robust_no_delay": "robust `tune --monte-carlo --no-delay-cases --disturbance-models constant "
-                             "--friction none`",
+                             "--friction none --nominal-error inf`",
           "robust": "robust `tune --monte-carlo`",
-          "robust_no_friction": "robust `tune --monte-carlo --friction none`",
-          "robust_constant": "robust `tune --monte-carlo --disturbance-models constant --friction none`",
-          "robust_link_ramp": "robust `tune --monte-carlo --friction none`, from a `link_ramp` loop"}
+          "robust_no_friction": "robust `tune --monte-carlo --friction none --nominal-error inf`",
+          "robust_constant": "robust `tune --monte-carlo --disturbance-models constant --friction none "
+                             "--nominal-error inf`",
+          "robust_link_ramp": "robust `tune --monte-carlo --friction none --nominal-error inf`, from a `link_ramp` "
+                              "loop"}
 #: The figure's labels of the controllers whose names are long.
 TICKS = {"robust_no_delay": "robust,\nno delay cases", "robust_no_friction": "robust,\nno friction fit",
          "robust_constant": "robust,\nrandom walks", "robust_link_ramp": "robust, from\nlink_ramp"}
@@ -153,7 +156,7 @@ def tuned(work: Path, loop: str, kind: str, tune_plants: int) -> tuple[Path, flo
     if kind in ("robust_no_delay", "robust_constant"):
         argv += ["--disturbance-models", "constant"]
     if kind.startswith("robust") and kind != "robust":
-        argv += ["--friction", "none"]
+        argv += ["--friction", "none", "--nominal-error", "inf"]  # the variants: what each search alone gives
     log(f"{loop} {kind}: fjm-codegen {' '.join(argv[:-3] + argv[-1:])} ...")
     start = time.perf_counter()
     with contextlib.redirect_stdout(io.StringIO()) as out:

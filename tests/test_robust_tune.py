@@ -3,7 +3,9 @@ plants, writes a config that ``generate`` accepts, and the written controller do
 tuner said (re-run independently through the compiled stateful C with its gains compiled in).
 
 Kept small: three plants, 3 s runs, a 2-point lattice and a few Nelder-Mead steps; the delay cases' bound on
-the steady error is :data:`DELAY_ERROR` (the 3 s runs are still settling over 1.5-3 s).
+the steady error is :data:`DELAY_ERROR` (the 3 s runs are still settling over 1.5-3 s). The 3 s runs cannot
+meet the default bound on the nominal plant, so these tunes leave it out (``--nominal-error inf``);
+tests/test_nominal_stage.py covers the stage.
 """
 from __future__ import annotations
 
@@ -20,7 +22,7 @@ PLANTS, HORIZON, DELAY_ERROR = 3, 3.0, 5e-3
 
 
 def _written(rows):
-    """The feasible row the tuner writes: the cheapest (no --nominal-error: the nominal plant does not rank)."""
+    """The feasible row the tuner writes: the cheapest (--nominal-error inf: the nominal plant is not judged)."""
     return min((r for r in rows if r["feasible"] == "1"), key=lambda r: float(r["cost"]))
 
 
@@ -34,7 +36,8 @@ def tuned(tmp_path_factory):
     with contextlib.redirect_stdout(buf):
         code = cli.main(["tune", "--task", "ellipse", "--loop", "fci", "--monte-carlo", str(PLANTS),
                          "--uncertainty", "0.1", "--horizon", str(HORIZON), "--grid", "2", "--max-evaluations", "6",
-                         "--seed", "2", "--delay-error", str(DELAY_ERROR), "--out", str(out / "robust.toml"),
+                         "--seed", "2", "--delay-error", str(DELAY_ERROR), "--nominal-error", "inf",
+                         "--out", str(out / "robust.toml"),
                          "--log", str(out / "robust.csv"), "--quiet"])
     assert code == 0
     return out, buf.getvalue()
@@ -49,7 +52,7 @@ def test_robust_tune_improves_the_percentile_over_its_start(tuned):
         (5.0, -20.0, 10.0, -100.0)
     best = min(costs)
     assert best < 0.1 * start, (best, start)
-    # the printed robust line is the best feasible row; without --nominal-error no candidate ran the nominal plant
+    # the printed robust line is the best feasible row; with --nominal-error inf no candidate ran the nominal plant
     row = _written(rows)
     got = float(re.search(r"robust: .*steady error p95 ([0-9.e+-]+) m", text).group(1))
     assert got == pytest.approx(float(row["cost"]), rel=1e-2)
@@ -151,7 +154,8 @@ def test_the_disturbance_model_is_searched_and_written(tmp_path, capsys):
                      "--uncertainty", "0.1",
                      "--horizon", "2", "--grid", "2", "--max-evaluations", "2", "--no-delay-cases",
                      "--fast-law", "corrected", "--disturbance-models", "link_ramp", "--friction-windows", "0.1,0.4",
-                     "--deadzones", "0", "--inertial", "none", "--out", str(out), "--log", str(tmp_path / "lr.csv"),
+                     "--deadzones", "0", "--inertial", "none", "--nominal-error", "inf", "--out", str(out),
+                     "--log", str(tmp_path / "lr.csv"),
                      "--quiet"])
     assert code == 0
     rows = list(csv.DictReader((tmp_path / "lr.csv").open()))
@@ -232,3 +236,17 @@ def test_a_later_disturbance_model_starts_from_the_best_controller_so_far():
     assert start.gains() == best_walk.gains()
     assert start.setting == best_walk.setting.but(model="link_ramp")
     assert result.best == min(result.history, key=rank)
+
+
+def test_the_nominal_plant_is_judged_by_default_at_the_goal_and_inf_turns_it_off():
+    """``tune --monte-carlo`` without ``--nominal-error`` bounds the nominal plant at the page's goal,
+    :data:`NOMINAL_ERROR` (3e-6 m); ``inf`` leaves it unjudged; a finite value is taken as it is."""
+    import math
+
+    from fjm_codegen.cli.tune import _nominal_error
+    from fjm_codegen.design.robust_options import NOMINAL_ERROR
+
+    assert NOMINAL_ERROR == 3e-6
+    assert _nominal_error(None) == NOMINAL_ERROR
+    assert _nominal_error(math.inf) is None
+    assert _nominal_error(1e-5) == 1e-5

@@ -251,7 +251,8 @@ def test_robust_tune_writes_the_shaping_and_keeps_the_torque_bound(tmp_path, cap
     out, log = tmp_path / "robust.toml", tmp_path / "log.csv"
     code = cli.main(["tune", "--config", str(src), "--task", "ellipse", "--loop", "fci", "--monte-carlo", "2",
                      "--grid", "2", "--max-evaluations", "0", "--no-delay-cases", "--fast-law", "paper",
-                     "--torque-bound", "150", "--out", str(out), "--log", str(log), "--quiet"])
+                     "--torque-bound", "150", "--nominal-error", "inf", "--out", str(out), "--log", str(log),
+                     "--quiet"])
     assert code == 0
     text = capsys.readouterr().out
     assert "every run's peak torque at most 150 N m" in text

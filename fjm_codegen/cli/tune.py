@@ -62,11 +62,11 @@ delay and one more (the controller built for the loop's delay), on the
 nominal plant and the first --delay-plants plants (default 1): the verdict
 ok, no error status and a steady error of at most --delay-error (default
 1e-4; --no-delay-cases: not judged). With --nominal-error E (in the task's
-units; default: not judged) a last stage judges the nominal plant at the
+units; default 3e-6; inf: not judged) a last stage judges the nominal plant at the
 built delay (the median of 5 runs, 4 of them with 1e-7 rad more noise on
 the angles): when the cheapest controller found is above E, it searches
-from there (lower bandwidths with each dead zone, the motor-side scales
-and process noises, then the gains) for the cheapest one within E and
+from there (each disturbance model at lower bandwidths with each dead zone,
+the motor-side scales, process noises and inertial fits, then the gains) for the cheapest one within E and
 keeps it; when none is, it keeps the cheapest and the summary gives the
 closest.
 Search: the
@@ -235,8 +235,13 @@ def _values(text: str | None, option: str, noun: str, form: str) -> tuple[float,
 
 
 def _nominal_error(value: float | None) -> float | None:
-    """``--nominal-error E``: the bound; None when not given or ``inf`` (not judged)."""
-    return None if value is None or value == math.inf else value
+    """``--nominal-error E``: the bound; :data:`~fjm_codegen.design.robust_options.NOMINAL_ERROR` when not
+    given, None for ``inf`` (not judged)."""
+    from fjm_codegen.design.robust_options import NOMINAL_ERROR
+
+    if value is None:
+        return NOMINAL_ERROR
+    return None if value == math.inf else value
 
 
 def _torque_bound(text: str | None):
@@ -399,7 +404,7 @@ def register(subparsers, common) -> None:
     p.add_argument("--nominal-error", type=float, default=None, metavar="E",
                    help="robust: bound on the nominal plant's steady error at the built delay (the median of 5 "
                         "runs), in the task's units: a last stage searches from the cheapest controller for the "
-                        "cheapest one within it (default: not judged)")
+                        "cheapest one within it (default: 3e-6; inf: not judged)")
     p.add_argument("--scheduler", help="robust: Dask scheduler address (tcp://HOST:PORT); default: run locally")
     p.add_argument("--out", default="tuned.toml", help="config to write (default: tuned.toml)")
     p.add_argument("--log", default=None, help="write every evaluation as CSV (columns below)")

@@ -34,8 +34,8 @@ FOLLOWING_DISTURBANCE_MODELS = ("link_ramp",)
 FRICTION_WINDOW_FACTORS = (0.5, 1.0, 2.0, 3.0, 4.0, 8.0)
 #: Default largest steady error (m) of a delay case (:attr:`RobustSearch.delay_error`).
 DELAY_ERROR = 1e-4
-#: A bound (m) on the steady error of the nominal plant at the built delay for ``tune --nominal-error``
-#: (:attr:`RobustSearch.nominal_error`; off by default): the nominal-plant goal of docs/robustness.md.
+#: A bound (m) on the steady error of the nominal plant at the built delay, ``tune --nominal-error``'s default
+#: (:attr:`RobustSearch.nominal_error`, which is off by default): the nominal-plant goal of docs/robustness.md.
 NOMINAL_ERROR = 3e-6
 #: Runs of the nominal plant that judge ``--nominal-error``: the one with the loop's own measurement and this
 #: many minus one with :data:`NOMINAL_DITHER` more on every angle (noise seeds :data:`NOMINAL_SEED` on); their
