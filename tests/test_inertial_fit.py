@@ -13,47 +13,26 @@ from __future__ import annotations
 import dataclasses
 
 import numpy as np
-import pytest
 
 from fjm_codegen.cli import main as cli
-from fjm_codegen.config.schema import load, preset_path
+from fjm_codegen.config.schema import load
 from fjm_codegen.model.plant import UNCERTAIN, nominal_theta, sample_plants
+from mcu_presets import mcu_config
 
 #: The robust ``mcu`` controller of the nominal-plant stage (docs/sweep.md): the paper's robust gains at a 2.887 Hz
 #: disturbance bandwidth, process noise 4.481 N m, the motor side x10, the friction fitted, a 0.3-step dead zone.
-_ELLIPSE = '''x_d  = "0.3*sin(t)"
-y_d  = "-0.6*cos(t)"
-slow = { k = 5.0, C1 = -20.0 }
-fast = { k = 10.0, C1 = -100.0 }'''
-_MCU = '''[loop.mcu]                  # a joint-drive MCU at 10 kHz: 17-bit encoders, no rate sensors
-rate = 10000.0
-delay = 1
-link_encoder_bits = 17
-motor_encoder_bits = 17
-velocity = "estimated"'''
-TRADE = ('''x_d  = "0.3*sin(t)"
-y_d  = "-0.6*cos(t)"
-slow = { k = 81.19, C1 = -485.1 }
-fast = { k = 9.428, C1 = -8.917 }''', _MCU + '''
-process_noise = 4.481
+TRADE_GAINS = (81.19, -485.1, 9.428, -8.917)
+TRADE_LOOP = """process_noise = 4.481
 motor_disturbance_scale = 10.0
 friction = "adapted"
 estimator_pose = [0.2587, 2.637]
 disturbance_bandwidth = 2.887
-measurement_deadzone = 0.3''')
+measurement_deadzone = 0.3"""
 
 
 def _config(tmp_path, name: str, inertial: str | None):
     """The paper preset with the trade-off mcu controller (and ``inertial`` when given), start-up shaped."""
-    from fjm_codegen.design.robust_options import StartShaping
-
-    text = preset_path("paper").read_text(encoding="utf-8")
-    assert text.count(_ELLIPSE) == 1 and text.count(_MCU) == 1
-    loop = TRADE[1] + (f'\ninertial = "{inertial}"' if inertial else "")
-    path = tmp_path / f"{name}.toml"
-    path.write_text(text.replace(_ELLIPSE, TRADE[0]).replace(_MCU, loop), encoding="utf-8")
-    cfg = load(path)
-    return StartShaping.of(cfg.task("ellipse"), cfg.pinv).apply(cfg, "ellipse")
+    return mcu_config(tmp_path, name, TRADE_GAINS, TRADE_LOOP + (f'\ninertial = "{inertial}"' if inertial else ""))
 
 
 def _scaled(arm, factors: dict):

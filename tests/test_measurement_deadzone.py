@@ -21,41 +21,22 @@ from fjm_codegen.config.schema import load, preset_path
 from fjm_codegen.config.uncertainty import FRICTION, RELATIVE
 from fjm_codegen.design.robust_options import StartShaping
 from fjm_codegen.model.plant import sample_plants
+from mcu_presets import MCU, mcu_config
 
-_ELLIPSE = '''x_d  = "0.3*sin(t)"
-y_d  = "-0.6*cos(t)"
-slow = { k = 5.0, C1 = -20.0 }
-fast = { k = 10.0, C1 = -100.0 }'''
-_MCU = '''[loop.mcu]                  # a joint-drive MCU at 10 kHz: 17-bit encoders, no rate sensors
-rate = 10000.0
-delay = 1
-link_encoder_bits = 17
-motor_encoder_bits = 17
-velocity = "estimated"'''
 #: The robust ``mcu`` controller of docs/robustness.md before the dead zone (tune --monte-carlo 20 --uncertainty
 #: 0.1: random walks, the paper's fast law, the friction fitted), at a 5 Hz disturbance bandwidth.
-ROBUST_MCU = ('''x_d  = "0.3*sin(t)"
-y_d  = "-0.6*cos(t)"
-slow = { k = 81.19, C1 = -485.1 }
-fast = { k = 9.428, C1 = -8.917 }''', _MCU + '''
-disturbance_bandwidth = 5.0
+ROBUST_GAINS = (81.19, -485.1, 9.428, -8.917)
+ROBUST_LOOP = """disturbance_bandwidth = 5.0
 process_noise = 0.1
 motor_disturbance_scale = 30.0
 friction = "adapted"
-estimator_pose = [0.2587, 2.637]''')
+estimator_pose = [0.2587, 2.637]"""
 LSB17 = 2 * math.pi / 2 ** 17
 
 
 def _config(tmp_path, name: str, deadzone: float | None, extra: str = ""):
-    text = preset_path("paper").read_text(encoding="utf-8")
-    assert text.count(_ELLIPSE) == 1 and text.count(_MCU) == 1
-    ellipse, loop = ROBUST_MCU
-    if deadzone is not None:
-        loop += f"\nmeasurement_deadzone = {deadzone}"
-    path = tmp_path / f"{name}.toml"
-    path.write_text(text.replace(_ELLIPSE, ellipse).replace(_MCU, loop + extra), encoding="utf-8")
-    cfg = load(path)
-    return StartShaping.of(cfg.task("ellipse"), cfg.pinv).apply(cfg, "ellipse")
+    zone = "" if deadzone is None else f"\nmeasurement_deadzone = {deadzone}"
+    return mcu_config(tmp_path, name, ROBUST_GAINS, ROBUST_LOOP + zone + extra)
 
 
 def test_the_estimator_carries_the_zone_per_encoder_and_the_header_states_it(tmp_path):
@@ -193,8 +174,8 @@ def test_bad_values_exit_2_with_one_line(case, body, message, tmp_path, monkeypa
     monkeypatch.chdir(tmp_path)
     text = preset_path("paper").read_text(encoding="utf-8")
     # a body that is a whole table replaces the loop (a loop without quantisation: no steps to count the zone in)
-    loop = body if body.startswith("[loop.mcu]") else _MCU + "\n" + body
-    (tmp_path / "bad.toml").write_text(text.replace(_MCU, loop), encoding="utf-8")
+    loop = body if body.startswith("[loop.mcu]") else MCU + "\n" + body
+    (tmp_path / "bad.toml").write_text(text.replace(MCU, loop), encoding="utf-8")
     capsys.readouterr()
     code = cli.main(["generate", "--config", "bad.toml", "--task", "ellipse", "--loop", "mcu", "--out", "gen"])
     _one_line(code, capsys.readouterr().err, message)
