@@ -22,13 +22,17 @@ motor_encoder_bits = 17
 velocity = "estimated"'''
 
 
-def mcu_config(tmp_path, name: str, gains: tuple[float, float, float, float], loop: str):
-    """The preset with the ellipse's gains ``(k, C1, fast k, fast C1)`` and ``loop`` (TOML lines) added to
-    ``[loop.mcu]``, written to ``tmp_path / name.toml`` and loaded, start-up shaped as the robust tuner's."""
+def mcu_config(tmp_path, name: str, gains: tuple[float, float, float, float], loop: str,
+               fast_law: str | None = None):
+    """The preset with the ellipse's gains ``(k, C1, fast k, fast C1)`` (and ``fast_law`` when given) and
+    ``loop`` (TOML lines) added to ``[loop.mcu]``, written to ``tmp_path / name.toml`` and loaded, start-up
+    shaped as the robust tuner's."""
     text = preset_path("paper").read_text(encoding="utf-8")
     assert text.count(ELLIPSE) == 1 and text.count(MCU) == 1
     k, c1, fk, fc1 = gains
     ellipse = ELLIPSE.split("\nslow")[0] + f"\nslow = {{ k = {k!r}, C1 = {c1!r} }}\nfast = {{ k = {fk!r}, C1 = {fc1!r} }}"
+    if fast_law is not None:
+        ellipse += f'\nfast_law = "{fast_law}"'
     path = tmp_path / f"{name}.toml"
     path.write_text(text.replace(ELLIPSE, ellipse).replace(MCU, MCU + ("\n" + loop if loop else "")),
                     encoding="utf-8")
