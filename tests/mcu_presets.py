@@ -38,3 +38,20 @@ def mcu_config(tmp_path, name: str, gains: tuple[float, float, float, float], lo
                     encoding="utf-8")
     cfg = load(path)
     return StartShaping.of(cfg.task("ellipse"), cfg.pinv).apply(cfg, "ellipse")
+
+
+def batch_errors(cfg, theta, seeds=None, noise=0.0, loop: str = "mcu"):
+    """Steady errors (m; inf where a run diverged) and error-status counts of the ellipse at ``cfg``'s gains on
+    the plants ``theta``, 10 s each: the compiled stateful C on the batch loop engine, gains as run-time inputs."""
+    import numpy as np
+
+    from fjm_codegen.design.closed_loop import METRICS
+    from fjm_codegen.design.sweep import evaluate_points
+    from fjm_codegen.sim.scenario import Scenario
+
+    task = cfg.task("ellipse")
+    gains = [task.slow.k, task.slow.C1, task.fast.k, task.fast.C1]
+    sc = Scenario.of(cfg, "ellipse", loop=loop, horizon=10.0)
+    m, div = evaluate_points(sc, np.tile(gains, (len(theta), 1)), theta, seeds=seeds, encoder_noise=noise,
+                             progress=False)
+    return np.where(div, np.inf, m[:, METRICS.index("error_steady")]), m[:, METRICS.index("bad_status")]

@@ -21,6 +21,7 @@ from fjm_codegen.config.schema import load, preset_path
 from fjm_codegen.design.robust_options import StartShaping
 from fjm_codegen.model.plant import nominal_theta
 from fjm_codegen.sim.simulate import simulate
+from step_mirror import mirror_steps
 
 _ELLIPSE = '''x_d  = "0.3*sin(t)"
 y_d  = "-0.6*cos(t)"
@@ -125,24 +126,14 @@ def test_the_c_step_matches_its_python_mirror_with_the_fit(tmp_path):
     the fit's steps) and the torque equal to rounding, step by step from the build's own state and over the
     whole sequence. The mirror without the fit (``friction = "none"``) misses the build's disturbance
     estimate by the fitted friction (0.1 N m or more)."""
-    from fjm_codegen.codegen.emit import emit_controller
-    from fjm_codegen.law.estimator import design
-    from fjm_codegen.law.uk import build_law
-    from fjm_codegen.model.planar import derive
-    from fjm_codegen.target.steps import StepCases, reference_steps, run_steps_on_host
+    from fjm_codegen.target.steps import reference_steps
 
     cfg = _config(tmp_path, "adapted")
     run = simulate(cfg, "ellipse", loop="fci", horizon=3.0, theta=_theta(0.0, 2.0))
     y, t = run.meas, run.t
-    est = design(cfg.arm, cfg.loop("fci"))
-    emitted = emit_controller(build_law(derive(cfg.arm), cfg.task("ellipse"), cfg.pinv), "double", cfg.source,
-                              estimator=est)
-    x0 = np.zeros(4 * cfg.arm.n)
-    status, u_ref, x_ref = reference_steps(cfg, "ellipse", "double", "fci", x0, t, y)
-    scale = np.maximum(np.abs(u_ref).max(axis=1), 1.0)
-    host = run_steps_on_host(emitted, StepCases("ellipse", "double", "fci", x0, t, y, status, u_ref, x_ref, scale))
+    m = mirror_steps(cfg, "fci", t, y)
+    host, status, u_ref, x_ref, u_step, x_step, x0 = m.host, m.status, m.u_ref, m.x_ref, m.u_step, m.x_step, m.x0
     assert host.status.tolist() == status.tolist()
-    _, u_step, x_step = reference_steps(cfg, "ellipse", "double", "fci", x0, t, y, observed=(host.u, host.x))
     np.testing.assert_allclose(host.x, x_step, rtol=1e-9, atol=1e-9)
     np.testing.assert_allclose(host.u, u_step, rtol=1e-9, atol=1e-6)
     np.testing.assert_allclose(host.x, x_ref, rtol=1e-5, atol=1e-5)

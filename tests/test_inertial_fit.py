@@ -17,7 +17,8 @@ import numpy as np
 from fjm_codegen.cli import main as cli
 from fjm_codegen.config.schema import load
 from fjm_codegen.model.plant import UNCERTAIN, nominal_theta, sample_plants
-from mcu_presets import mcu_config
+from mcu_presets import batch_errors, mcu_config
+from step_mirror import mirror_steps
 
 #: The robust ``mcu`` controller of the nominal-plant stage (docs/sweep.md): the paper's robust gains at a 2.887 Hz
 #: disturbance bandwidth, process noise 4.481 N m, the motor side x10, the friction fitted, a 0.3-step dead zone.
@@ -73,12 +74,8 @@ def test_the_c_step_matches_its_python_mirror_with_the_fit(tmp_path):
     +5 %: the generated C step and its mirror, every status equal, the estimate and torque equal to rounding step
     by step from the build's own state and over the first 0.1 s of the sequence; the mirror without the fit, from the same
     states, misses the build's link-side disturbance estimates by far more (the fit is what the C does)."""
-    from fjm_codegen.codegen.emit import emit_controller
-    from fjm_codegen.law.estimator import design
-    from fjm_codegen.law.uk import build_law
-    from fjm_codegen.model.planar import derive
     from fjm_codegen.sim.simulate import simulate
-    from fjm_codegen.target.steps import StepCases, reference_steps, run_steps_on_host
+    from fjm_codegen.target.steps import reference_steps
 
     cfg = _config(tmp_path, "fit", "adapted")
     n = cfg.arm.n
@@ -87,15 +84,9 @@ def test_the_c_step_matches_its_python_mirror_with_the_fit(tmp_path):
     theta[UNCERTAIN.index("com") * n:(UNCERTAIN.index("com") + 1) * n] = 1.05
     run = simulate(cfg, "ellipse", loop="mcu", horizon=0.5, theta=theta)
     y, t = run.meas, run.t
-    est = design(cfg.arm, cfg.loop("mcu"))
-    emitted = emit_controller(build_law(derive(cfg.arm), cfg.task("ellipse"), cfg.pinv), "double", cfg.source,
-                              estimator=est)
-    x0 = np.zeros(4 * n)
-    status, u_ref, x_ref = reference_steps(cfg, "ellipse", "double", "mcu", x0, t, y)
-    scale = np.maximum(np.abs(u_ref).max(axis=1), 1.0)
-    host = run_steps_on_host(emitted, StepCases("ellipse", "double", "mcu", x0, t, y, status, u_ref, x_ref, scale))
+    m = mirror_steps(cfg, "mcu", t, y)
+    host, status, u_ref, x_ref, u_step, x_step, x0 = m.host, m.status, m.u_ref, m.x_ref, m.u_step, m.x_step, m.x0
     assert host.status.tolist() == status.tolist()
-    _, u_step, x_step = reference_steps(cfg, "ellipse", "double", "mcu", x0, t, y, observed=(host.u, host.x))
     np.testing.assert_allclose(host.x, x_step, rtol=1e-9, atol=1e-9)
     np.testing.assert_allclose(host.u, u_step, rtol=1e-9, atol=1e-6)
     # the whole sequence over its first 0.1 s: later the dead zone's kink lets the rounding differences of two
@@ -110,17 +101,9 @@ def test_the_c_step_matches_its_python_mirror_with_the_fit(tmp_path):
 
 
 def _errors(cfg, theta, seeds=None, noise=0.0) -> np.ndarray:
-    from fjm_codegen.design.closed_loop import METRICS
-    from fjm_codegen.design.sweep import evaluate_points
-    from fjm_codegen.sim.scenario import Scenario
-
-    task = cfg.task("ellipse")
-    gains = [task.slow.k, task.slow.C1, task.fast.k, task.fast.C1]
-    sc = Scenario.of(cfg, "ellipse", loop="mcu", horizon=10.0)
-    m, div = evaluate_points(sc, np.tile(gains, (len(theta), 1)), theta, seeds=seeds, encoder_noise=noise,
-                             progress=False)
-    assert not np.any(m[:, METRICS.index("bad_status")] > 0)
-    return np.where(div, np.inf, m[:, METRICS.index("error_steady")])
+    errors, bad = batch_errors(cfg, theta, seeds, noise)
+    assert not np.any(bad > 0)
+    return errors
 
 
 def test_the_fit_halves_the_ensembles_error_and_keeps_the_nominal_plant(tmp_path):

@@ -21,7 +21,8 @@ from fjm_codegen.config.schema import load, preset_path
 from fjm_codegen.config.uncertainty import FRICTION, RELATIVE
 from fjm_codegen.design.robust_options import StartShaping
 from fjm_codegen.model.plant import sample_plants
-from mcu_presets import MCU, mcu_config
+from mcu_presets import MCU, batch_errors, mcu_config
+from step_mirror import mirror_steps
 
 #: The robust ``mcu`` controller of docs/robustness.md before the dead zone (tune --monte-carlo 20 --uncertainty
 #: 0.1: random walks, the paper's fast law, the friction fitted), at a 5 Hz disturbance bandwidth.
@@ -65,25 +66,15 @@ def test_the_c_step_matches_its_python_mirror_with_the_zone(tmp_path):
     loop (3000 samples): every status equal, the estimate and the torque equal to rounding, step by step from
     the build's own state and over the whole sequence. The mirror without the zone, from the same states, misses
     the build's next estimate by far more than that (the zone is what the C does)."""
-    from fjm_codegen.codegen.emit import emit_controller
-    from fjm_codegen.law.estimator import design
-    from fjm_codegen.law.uk import build_law
-    from fjm_codegen.model.planar import derive
     from fjm_codegen.sim.simulate import simulate
-    from fjm_codegen.target.steps import StepCases, reference_steps, run_steps_on_host
+    from fjm_codegen.target.steps import reference_steps
 
     cfg = _config(tmp_path, "zone", 0.3)
     run = simulate(cfg, "ellipse", loop="mcu", horizon=0.3)
     y, t = run.meas, run.t
-    est = design(cfg.arm, cfg.loop("mcu"))
-    emitted = emit_controller(build_law(derive(cfg.arm), cfg.task("ellipse"), cfg.pinv), "double", cfg.source,
-                              estimator=est)
-    x0 = np.zeros(4 * cfg.arm.n)
-    status, u_ref, x_ref = reference_steps(cfg, "ellipse", "double", "mcu", x0, t, y)
-    scale = np.maximum(np.abs(u_ref).max(axis=1), 1.0)
-    host = run_steps_on_host(emitted, StepCases("ellipse", "double", "mcu", x0, t, y, status, u_ref, x_ref, scale))
+    m = mirror_steps(cfg, "mcu", t, y)
+    host, status, u_ref, x_ref, u_step, x_step, x0 = m.host, m.status, m.u_ref, m.x_ref, m.u_step, m.x_step, m.x0
     assert host.status.tolist() == status.tolist()
-    _, u_step, x_step = reference_steps(cfg, "ellipse", "double", "mcu", x0, t, y, observed=(host.u, host.x))
     np.testing.assert_allclose(host.x, x_step, rtol=1e-9, atol=1e-9)
     np.testing.assert_allclose(host.u, u_step, rtol=1e-9, atol=1e-6)
     np.testing.assert_allclose(host.x, x_ref, rtol=1e-6, atol=1e-6)
@@ -100,16 +91,7 @@ def test_the_c_step_matches_its_python_mirror_with_the_zone(tmp_path):
 
 def _ensemble(cfg, plants) -> np.ndarray:
     """Steady errors of the plants, the compiled stateful C on the batch loop engine (gains as run-time inputs)."""
-    from fjm_codegen.design.closed_loop import METRICS
-    from fjm_codegen.design.sweep import evaluate_points
-    from fjm_codegen.sim.scenario import Scenario
-
-    task = cfg.task("ellipse")
-    gains = [task.slow.k, task.slow.C1, task.fast.k, task.fast.C1]
-    sc = Scenario.of(cfg, "ellipse", loop="mcu", horizon=10.0)
-    m, div = evaluate_points(sc, np.tile(gains, (len(plants), 1)), plants.theta, seeds=plants.seeds,
-                             encoder_noise=plants.encoder_noise, progress=False)
-    return np.where(div, np.inf, m[:, METRICS.index("error_steady")])
+    return batch_errors(cfg, plants.theta, plants.seeds, plants.encoder_noise)[0]
 
 
 def test_the_zone_halves_the_mcu_nominal_error_and_keeps_the_ensemble(tmp_path):

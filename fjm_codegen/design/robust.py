@@ -833,7 +833,7 @@ def _nominal_stage(prob: _RobustProblem, start: RobustEvaluation, boxes: SearchB
     ladder = [None] if bw0 is None else sorted(
         {float(f"{v:.4g}") for v in np.exp(np.linspace(math.log(min(b_lo, bw0)), math.log(bw0), NOMINAL_LADDER))}
         | {bw0})
-    models = dict.fromkeys((first.setting.model, *boxes.models)) if boxes.estimated else (first.setting.model,)
+    models = dict.fromkeys((first.setting.model, *boxes.models))
     for kind in models:
         for bw in ladder:
             for zone in boxes.zones:
@@ -1000,7 +1000,7 @@ def robust_tune(scenario: Scenario, uncertainty, search: RobustSearch = RobustSe
     plants = sample_plants(uncertainty, search.monte_carlo, search.seed)
     laws = [task_obj.fast_law] + ([law for law in ("paper", "corrected") if law != task_obj.fast_law]
                                   if search.search_fast_law else [])
-    models = _disturbance_models(search, model)
+    models = list(boxes.models)
     # feasible controllers within the nominal plant's bound by cost, then the feasible ones nearest to that bound;
     # before any is feasible, the ones nearest to the delay cases' bound
     by_cost = lambda e: (e.violation, e.nominal_excess, e.cost)  # noqa: E731
