@@ -178,10 +178,11 @@ def test_mcu_forms_match_plain_math(float_controllers, tmp_path, rng):
     y = ca.vertcat(ca.sin(a[0]), ca.cos(a[1]), ca.sin(a[2]) * ca.cos(a[2]) + ca.cos(a[2]),
                    ca.sin(a[0] + a[1]) - ca.cos(a[0] + a[1]), ca.fmax(a[3], a[0]), ca.fmin(a[0], a[3]),
                    ca.fmax(ca.sin(a[3]), 0.25))
-    # merged as in an emitted law: five distinct arguments, one call each
+    # merged as in an emitted law: five distinct arguments, one call each but for a0 + a1, whose pair comes
+    # from those of a0 and a1
     merged = ca.Function("f", [a], [ca.cse(y)])
     text = "\n".join(emit.print_body(merged, ["a"], ["y"], "float", mcu=True)[0])
-    assert text.count("fjm_sincosf(") == 5 and "fmaxf" not in text and "fminf" not in text
+    assert text.count("fjm_sincosf(") == 4 and "fmaxf" not in text and "fminf" not in text
     # unmerged: a repeated cos and a recomputed sum are printed correctly too
     f = ca.Function("f", [a], [y])
     lines, work = emit.print_body(f, ["a"], ["y"], "float", mcu=True)
@@ -210,3 +211,43 @@ def test_mcu_forms_match_plain_math(float_controllers, tmp_path, rng):
         # float rounding of the arguments (a0 + a1 is formed in float) and of the results
         tol = 8 * 2.0 ** -24 * (1 + np.nansum(np.abs(x)))
         assert np.allclose(out[ok], exact[ok], rtol=0, atol=tol), (x, out, exact)
+
+
+def _sincos_calls(f, mcu: bool) -> int:
+    """``fjm_sincosf`` calls plus plain ``sinf``/``cosf`` calls in the float C of ``f``."""
+    text = "\n".join(emit.print_body(f, ["a"], ["y"], "float", mcu=mcu)[0])
+    return text.count("fjm_sincosf(") + len(re.findall(r"\b(sinf|cosf)\(", text))
+
+
+def test_trig_sums_come_from_their_terms(rng):
+    """The sine and cosine of a sum are products of its terms' where those are taken anyway, and only there."""
+    import casadi as ca
+
+    a = ca.SX.sym("a", 4)
+    y = ca.vertcat(ca.sin(a[0]), ca.cos(a[1]), ca.sin(a[2]),
+                   ca.sin(a[0] + a[1]), ca.cos(a[0] + a[1] + a[2]),  # a sum, and a sum of that sum
+                   ca.cos(a[0] - a[2]),  # a difference
+                   ca.sin(a[0] + a[3]))  # a3 has no sine of its own: a call stays cheaper
+    f = ca.Function("f", [a], [ca.cse(y)])
+    g = emit.expand_trig_sums(f)
+    # seven arguments, seven plain calls; pairs of a0, a1, a2 and a0 + a3 only once the sums are rewritten
+    assert _sincos_calls(f, mcu=False) == 7 and _sincos_calls(f, mcu=True) == 4
+    for x in rng.uniform(-7, 7, (50, 4)):
+        assert np.allclose(np.array(g(x)).ravel(), np.array(f(x)).ravel(), rtol=0, atol=1e-14)
+    # nothing to rewrite: the same function back
+    h = ca.Function("h", [a], [a[0] * a[1]])
+    assert emit.expand_trig_sums(h) is h
+
+
+def test_planar_model_takes_one_pair_per_joint(three_link):
+    """A 3-link arm's gravity and inertia (absolute angles up to q0 + q1 + q2) print one sincos call per joint."""
+    import casadi as ca
+    from fjm_codegen.model.planar import derive
+
+    model = derive(three_link.arm)
+    f = ca.Function("m", [model.q], [ca.cse(ca.vertcat(ca.vec(model.D), model.G))])
+    text = "\n".join(emit.print_body(f, ["q"], ["y"], "float", mcu=True)[0])
+    assert text.count("fjm_sincosf(") == 3, text.count("fjm_sincosf(")
+    # directly, the sums q0 + q1, q1 + q2 and q0 + q1 + q2 would take their own calls
+    assert len({f.instruction_input(k)[0] for k in range(f.n_instructions())
+                if f.instruction_id(k) in (ca.OP_SIN, ca.OP_COS)}) > 3

@@ -100,6 +100,91 @@ def _trig_groups(f: ca.Function) -> dict[int, int | None]:
     return pairs
 
 
+def expand_trig_sums(f: ca.Function) -> ca.Function:
+    """``f`` with the sine and cosine of a sum ``a +/- b`` written through those of ``a`` and ``b``.
+
+    Only where ``f`` takes a sine or cosine of ``a`` and of ``b`` anyway: then
+    ``sin(a + b) = sin a cos b + cos a sin b`` (and its cosine) costs two
+    products and a sum instead of a call, since one ``fjm_sincosf`` call gives
+    both functions of an argument. The absolute angles of a planar arm are
+    such sums (its gravity takes ``sin(q_0 + q_1)``, its inertia ``cos q_1``),
+    so an arm of n joints calls n sine-cosine pairs per evaluation instead of
+    up to 2n - 1. Applied recursively, ``q_0 + q_1 + q_2`` reuses the pair of
+    ``q_0 + q_1``. The rounding differs from a direct call by a few float
+    units, as the range reduction of the sum itself does. Every other
+    instruction is replayed as it is, so the result is the same expression
+    graph with fewer trigonometric calls.
+    """
+    version: dict[int, int] = {}
+    wanted: set[tuple[int, int]] = set()  # (work slot, write count) of each value a sine or cosine reads
+    for k in range(f.n_instructions()):
+        op = f.instruction_id(k)
+        if op in (ca.OP_SIN, ca.OP_COS):
+            slot = f.instruction_input(k)[0]
+            wanted.add((slot, version.get(slot, 0)))
+        if op != ca.OP_OUTPUT:
+            out = f.instruction_output(k)[0]
+            version[out] = version.get(out, 0) + 1
+    if not wanted:
+        return f
+    inputs = [ca.SX.sym(f.name_in(j), f.sparsity_in(j)) for j in range(f.n_in())]
+    outputs: list[list] = [[None] * f.nnz_out(j) for j in range(f.n_out())]
+    # keyed by element hash (a node's address): every value replayed is held in ``alive``, so that no node
+    # is freed and its address reused by another while the keys are in use
+    has_trig: set[int] = set()  # the values whose sine or cosine f takes
+    memo: dict[int, tuple[ca.SX, ca.SX]] = {}
+    alive: list[ca.SX] = []
+
+    def trig(e: ca.SX) -> tuple[ca.SX, ca.SX]:
+        h = e.element_hash()
+        if h not in memo:
+            if (e.is_op(ca.OP_ADD) or e.is_op(ca.OP_SUB)) and e.dep(0).element_hash() in has_trig \
+                    and e.dep(1).element_hash() in has_trig:
+                sa, ca_ = trig(e.dep(0))
+                sb, cb = trig(e.dep(1))
+                if e.is_op(ca.OP_ADD):
+                    memo[h] = (sa * cb + ca_ * sb, ca_ * cb - sa * sb)
+                else:
+                    memo[h] = (sa * cb - ca_ * sb, ca_ * cb + sa * sb)
+            else:
+                memo[h] = (ca.sin(e), ca.cos(e))
+            alive.append(e)
+        return memo[h]
+
+    w: dict[int, ca.SX] = {}
+    version = {}
+    for k in range(f.n_instructions()):
+        op = f.instruction_id(k)
+        i = f.instruction_input(k)
+        o = f.instruction_output(k)
+        if op == ca.OP_OUTPUT:
+            outputs[o[0]][o[1]] = w[i[0]]
+            continue
+        if op == ca.OP_CONST:
+            value = ca.SX(f.instruction_constant(k))
+        elif op == ca.OP_INPUT:
+            value = inputs[i[0]].nz[i[1]]
+        elif op == ca.OP_ASSIGN:
+            value = w[i[0]]
+        elif op in (ca.OP_SIN, ca.OP_COS):
+            value = trig(w[i[0]])[0 if op == ca.OP_SIN else 1]
+        elif len(i) == 1:
+            value = ca.SX.unary(op, w[i[0]])
+        elif len(i) == 2:
+            value = ca.SX.binary(op, w[i[0]], w[i[1]])
+        else:
+            raise NotImplementedError(f"SX operation {op} is not supported by the trigonometric rewrite")
+        alive.append(value)
+        version[o[0]] = version.get(o[0], 0) + 1
+        if (o[0], version[o[0]]) in wanted:
+            has_trig.add(value.element_hash())
+        w[o[0]] = value
+    results = [ca.SX(f.sparsity_out(j), ca.vertcat(*outputs[j])) if outputs[j] else ca.SX(f.sparsity_out(j))
+               for j in range(f.n_out())]
+    return ca.Function(f.name(), inputs, results,
+                       [f.name_in(j) for j in range(f.n_in())], [f.name_out(j) for j in range(f.n_out())])
+
+
 def c_array_names(f: ca.Function, names: list[str], scalars=("t",)) -> list[str]:
     """Input names for :func:`print_body` where every input but ``scalars`` is a C array.
 
@@ -123,10 +208,14 @@ def print_body(f: ca.Function, inputs: list[str], outputs: list[str], real: str,
     come from one call ``fjm_sincos_t fjm_sincosf(x)`` (members ``s``, ``c``)
     that the caller defines (``controller.c.j2`` does), the second of a pair
     being kept in a spare work slot; ``fmin``/``fmax`` become comparisons
-    with the same NaN rule (a NaN operand yields the other one). Float only.
+    with the same NaN rule (a NaN operand yields the other one); and the
+    sine and cosine of a sum come from those of its terms where ``f`` needs
+    them anyway (:func:`expand_trig_sums`). Float only.
     """
     if mcu and real != "float":
         raise ValueError("the MCU forms are single precision: use real='float'")
+    if mcu:
+        f = expand_trig_sums(f)
     fn = (lambda name: name + "f") if real == "float" else (lambda name: name)
     lit = lambda v: c_literal(v, real)  # noqa: E731
     scalar_in = [f.nnz_in(i) == 1 and f.size1_in(i) == 1 for i in range(f.n_in())]
