@@ -16,7 +16,8 @@ For each loop model of the config with delay or estimated rates (the paper's
 (estimator prediction, correction, delay predictor, law), over a sequence of
 measurements recorded in a closed-loop run with a dropout
 (:func:`fjm_codegen.target.checks.check_steps_on_target`, ``--steps`` samples). The
-goal for the float ellipse controller is at most 4,000 instructions per step.
+goal for the float ellipse controller is at most 4,500 instructions per step
+(:data:`STEP_GOAL`), with disturbance estimation and the online fits included.
 
 For scale, the ellipse law is also measured as CasADi's own code generator
 prints it (same law, same states, same firmware): in double; in float with
@@ -71,6 +72,8 @@ from fjm_codegen.law.uk import build_law
 from fjm_codegen.model.planar import derive
 
 BEGIN, END = "<!-- target-cost:begin -->", "<!-- target-cost:end -->"
+#: M4F instructions allowed per stateful float step of the ellipse controller
+STEP_GOAL = 4500
 _MATH = r"\b(sin|cos|tan|sqrt|fabs|fmin|fmax|exp|log|pow|atan2|asin|acos|atan)\("
 
 
@@ -191,9 +194,9 @@ def loop_table(rows, cpu=target.CORTEX_M4F) -> str:
     goal = [r for r in rows if (r["task"], r["real"]) == ("ellipse", "float")]
     for r in goal:
         mean = r["check"].run.instructions.mean()
-        out += ["", f"Goal, float ellipse for `{r['loop']}`: at most 4,000 instructions per step; measured "
-                    f"{mean:.0f} (max {r['check'].run.instructions.max():.0f}): "
-                    f"{'met' if mean <= 4000 else 'NOT met'}."]
+        peak = r["check"].run.instructions.max()
+        out += ["", f"Goal, float ellipse for `{r['loop']}`: at most {STEP_GOAL:,} instructions per step; measured "
+                    f"{mean:.0f} (max {peak:.0f}): {'met' if peak <= STEP_GOAL else 'NOT met'}."]
     return "\n".join(out)
 
 

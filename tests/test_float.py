@@ -189,7 +189,9 @@ def test_mcu_forms_match_plain_math(float_controllers, tmp_path, rng):
     assert "cosf(" in "\n".join(lines)
     source = float_controllers["ellipse"].files["ellipse/fjm_ellipse_f.c"]
     start = source.index("#ifndef FJM_SINCOSF_DEFINED")
-    helper = source[start:source.index("#endif", start) + len("#endif")]
+    # the guard's own #endif is the first after fjm_sincosf (the fallback's attribute has one of its own)
+    end = source.index("#endif", source.index("static fjm_sincos_t fjm_sincosf(float x)", start))
+    helper = source[start:end + len("#endif")]
     body = "\n    ".join(lines)
     src = tmp_path / "mcu.c"
     src.write_text(f"#include <math.h>\n{helper}\n"
