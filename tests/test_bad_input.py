@@ -496,7 +496,6 @@ def test_disk_full_while_staging_leaves_the_tree_as_it_was(out_dir, capsys, monk
 
 def test_generation_into_a_new_directory_cleans_up_after_a_fault(tmp_path, capsys, monkeypatch):
     import errno
-    import tempfile
 
     from fjm_codegen.codegen import emit
 

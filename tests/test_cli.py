@@ -1,5 +1,4 @@
 """The command line as a user runs it."""
-import os
 import subprocess
 import sys
 from pathlib import Path

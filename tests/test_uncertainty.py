@@ -18,7 +18,6 @@ import pytest
 from fjm_codegen.cli import main as cli
 from fjm_codegen.config import load
 from fjm_codegen.config.schema import ConfigError, from_dict, preset_path
-from fjm_codegen.config.uncertainty import Uncertainty
 from fjm_codegen.model import plant
 
 ROOT = Path(__file__).resolve().parent.parent

@@ -16,6 +16,7 @@ from importlib import resources
 from pathlib import Path
 
 from fjm_codegen.config.expressions import Expression, ExpressionError, parse
+from fjm_codegen.config.uncertainty import Uncertainty, UncertaintyError, parse_uncertainty
 from fjm_codegen.config.urdf import Chain, UrdfError, read_chain
 
 
@@ -460,7 +461,7 @@ class Config:
     #: ``[excite]``: limits of ``fjm-codegen excite`` (defaults when the table is absent).
     excite: ExciteLimits | None = None
     #: ``[uncertainty]``: what the controller does not know (:mod:`fjm_codegen.config.uncertainty`), or None.
-    uncertainty: "Uncertainty | None" = None
+    uncertainty: Uncertainty | None = None
 
     def excite_limits(self) -> ExciteLimits:
         """The ``[excite]`` limits, or the documented defaults."""
@@ -549,7 +550,6 @@ def from_dict(data: dict, source: str = "<dict>", base: str | Path | None = None
             raise ConfigError(f"{where}.inertial", '"adapted" needs a planar arm (its regressor is that of the '
                                                    "planar link dynamics); this arm is spatial")
     excite = _excite(data["excite"], arm) if "excite" in data else None
-    from fjm_codegen.config.uncertainty import UncertaintyError, parse_uncertainty
 
     try:
         uncertainty = parse_uncertainty(data["uncertainty"], arm.n) if "uncertainty" in data else None
