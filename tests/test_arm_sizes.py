@@ -201,13 +201,7 @@ def test_verify(n, generated):
         assert float(m[1]) <= float(m[2]) <= 1e-9, line
 
 
-FLOAT_NEAR_SINGULAR = pytest.mark.xfail(
-    strict=False, reason="float end-effector laws exceed the float error budget at some near-singular states "
-                         "of arms other than the paper's (circle on 3 links at seed 0; ellipse of light_arm "
-                         "at --samples 2000 --seed 1)")
-
-
-@pytest.mark.parametrize("n", [1, 2, pytest.param(3, marks=FLOAT_NEAR_SINGULAR), 4], ids=lambda n: f"n={n}")
+@by_n
 def test_verify_float(n, generated):
     out, _ = generated(n, "float")
     stdout = ok(run_cli("verify", "--config", CASES[n].path, "--dir", out, "--samples", 200, *task_flags(n)))
