@@ -76,12 +76,11 @@ _COMPARE_OPS = {ca.OP_LT: "<", ca.OP_LE: "<=", ca.OP_EQ: "==", ca.OP_NE: "!=",
                 ca.OP_AND: "&&", ca.OP_OR: "||"}
 
 
-def _trig_groups(f: ca.Function) -> dict[int, int | None]:
-    """Sine and cosine of the same value: ``first instruction -> the other one (or None)``.
+def _trig_arguments(f: ca.Function) -> dict[tuple[int, int], dict[int, int]]:
+    """The values whose sine or cosine ``f`` takes: ``(slot, writes so far) -> {OP_SIN/OP_COS: first instruction}``.
 
     CasADi reuses work slots, so a value is a slot plus the number of writes
-    to it so far. Repeats of the same function of one value (which CSE has
-    merged away in an emitted law) are left out and printed as plain calls.
+    to it so far.
     """
     version: dict[int, int] = {}
     groups: dict[tuple[int, int], dict[int, int]] = {}
@@ -93,8 +92,17 @@ def _trig_groups(f: ca.Function) -> dict[int, int | None]:
         if op != ca.OP_OUTPUT:
             out = f.instruction_output(k)[0]
             version[out] = version.get(out, 0) + 1
+    return groups
+
+
+def _trig_groups(f: ca.Function) -> dict[int, int | None]:
+    """Sine and cosine of the same value: ``first instruction -> the other one (or None)``.
+
+    Repeats of the same function of one value (which CSE has merged away in
+    an emitted law) are left out and printed as plain calls.
+    """
     pairs = {}
-    for ops in groups.values():
+    for ops in _trig_arguments(f).values():
         ks = sorted(ops.values())
         pairs[ks[0]] = ks[1] if len(ks) == 2 else None
     return pairs
@@ -115,16 +123,7 @@ def expand_trig_sums(f: ca.Function) -> ca.Function:
     instruction is replayed as it is, so the result is the same expression
     graph with fewer trigonometric calls.
     """
-    version: dict[int, int] = {}
-    wanted: set[tuple[int, int]] = set()  # (work slot, write count) of each value a sine or cosine reads
-    for k in range(f.n_instructions()):
-        op = f.instruction_id(k)
-        if op in (ca.OP_SIN, ca.OP_COS):
-            slot = f.instruction_input(k)[0]
-            wanted.add((slot, version.get(slot, 0)))
-        if op != ca.OP_OUTPUT:
-            out = f.instruction_output(k)[0]
-            version[out] = version.get(out, 0) + 1
+    wanted = set(_trig_arguments(f))  # (work slot, write count) of each value a sine or cosine reads
     if not wanted:
         return f
     inputs = [ca.SX.sym(f.name_in(j), f.sparsity_in(j)) for j in range(f.n_in())]
@@ -152,7 +151,7 @@ def expand_trig_sums(f: ca.Function) -> ca.Function:
         return memo[h]
 
     w: dict[int, ca.SX] = {}
-    version = {}
+    version: dict[int, int] = {}
     for k in range(f.n_instructions()):
         op = f.instruction_id(k)
         i = f.instruction_input(k)
